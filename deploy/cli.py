@@ -1,0 +1,64 @@
+"""``l2c``: one command line for every role.
+
+Each subcommand lives in a module that exports ``Config`` (a dataclass with a
+docstring per field: those become the flags and their help) and
+``run(config) -> int``. Modules are imported only when their subcommand runs,
+so ``l2c --help`` stays fast and a role never loads another role's code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from deploy.config import ConfigError, add_arguments, from_args
+
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "train": ("deploy.train_command", "train in one process (the serial trainer) on the urban task"),
+    "sim": ("deploy.sim_command", "run the simulator node on the bus"),
+    "smoke": ("deploy.smoke_command", "bus smoke test: every message type over loopback Zenoh"),
+}
+"""name -> (module, one-line help)."""
+
+
+def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="l2c",
+        description="learn2comm: robots that learn what to say to each other. "
+        "Run `l2c COMMAND --help` for the flags of a command.",
+    )
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                        help="logging verbosity (default: INFO)")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    # Only the chosen subcommand's module is imported (its flags come from its Config).
+    chosen = next((a for a in argv if a in SUBCOMMANDS), None)
+    for name, (module_name, summary) in SUBCOMMANDS.items():
+        sub = commands.add_parser(name, help=summary, description=summary)
+        if name == chosen:
+            module = importlib.import_module(module_name)
+            sub.add_argument("--config", metavar="FILE", default=None,
+                             help="TOML file with values for the flags below; flags override it")
+            add_arguments(sub, module.Config)
+            sub.set_defaults(func=module)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    module = args.func
+    del args.log_level
+    try:
+        config = from_args(module.Config, args)
+    except ConfigError as err:
+        parser.exit(2, f"l2c {args.command}: error: {err}\n")
+    return int(module.run(config) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,275 @@
+"""Zenoh helpers: config builder, session lifetime, metered publishers, safe subscribers.
+
+The rules DESIGN.md learned the hard way are built in: multicast scouting off
+and endpoints on loopback by default; BLOCK congestion control for data that
+must arrive (DROP silently lost half a burst); callbacks only decode and
+enqueue; every session is closed; no fork after a session is open.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import threading
+from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Generic, TypeVar
+
+import zenoh
+
+from protocol.codec import decode, encode
+from protocol.errors import DecodeError
+from protocol.keys import Role, alive_key, alive_wildcard, parse_alive_key, parse_data_key
+from protocol.meter import BandwidthMeter
+from protocol.schemas import WireMessage
+
+log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=WireMessage)
+
+MODES = ("peer", "client", "router")
+
+
+@dataclass
+class BusConfig:
+    """How a process joins the Zenoh bus."""
+
+    mode: str = "peer"
+    """Zenoh mode: peer (default, no router needed), client (through a router) or router."""
+    listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:0"])
+    """Endpoints to listen on, e.g. tcp/127.0.0.1:7447 (port 0: any free port)."""
+    connect: list[str] = field(default_factory=list)
+    """Endpoints to connect to, e.g. tcp/127.0.0.1:7447 or a router's tcp/HOST:7447."""
+    multicast_scouting: bool = False
+    """Discover peers by UDP multicast (off: it finds strangers on shared networks)."""
+    zenoh_config_file: str = ""
+    """A Zenoh JSON5 config file (TLS, ACL, ...) applied first; the fields above override it."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        for name in ("listen", "connect"):
+            for endpoint in getattr(self, name):
+                if "/" not in endpoint:
+                    raise ValueError(f"{name} endpoint {endpoint!r} must look like tcp/HOST:PORT")
+        if self.zenoh_config_file and not Path(self.zenoh_config_file).is_file():
+            raise ValueError(f"zenoh_config_file {self.zenoh_config_file!r} does not exist")
+
+
+def zenoh_config(bus: BusConfig) -> zenoh.Config:
+    """A ``zenoh.Config`` for ``bus``."""
+    config = zenoh.Config.from_file(bus.zenoh_config_file) if bus.zenoh_config_file else zenoh.Config()
+    config.insert_json5("mode", json.dumps(bus.mode))
+    config.insert_json5("listen/endpoints", json.dumps(bus.listen))
+    config.insert_json5("connect/endpoints", json.dumps(bus.connect))
+    config.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    return config
+
+
+_open_sessions = 0
+_open_lock = threading.Lock()
+
+
+def _warn_fork() -> None:
+    if _open_sessions:
+        log.error("fork() with an open Zenoh session: the child's session will not work; use spawn")
+
+
+os.register_at_fork(before=_warn_fork)
+
+
+@contextmanager
+def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
+    """Open a session and always close it (a live subscriber keeps Python alive otherwise)."""
+    global _open_sessions
+    session = zenoh.open(zenoh_config(bus))
+    with _open_lock:
+        _open_sessions += 1
+    try:
+        yield session
+    finally:
+        session.close()
+        with _open_lock:
+            _open_sessions -= 1
+
+
+class MeteredPublisher:
+    """A publisher for one key that encodes, sends with BLOCK, and counts bytes."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        meter: BandwidthMeter | None = None,
+        must_arrive: bool = True,
+    ) -> None:
+        self.key = key
+        self.meter = meter
+        congestion = zenoh.CongestionControl.BLOCK if must_arrive else zenoh.CongestionControl.DROP
+        self._publisher = session.declare_publisher(key, congestion_control=congestion)
+        self._matched = threading.Event()
+        self._listener = self._publisher.declare_matching_listener(self._on_matching)
+        if self._publisher.matching_status:
+            self._matched.set()
+
+    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
+        if status.matching:
+            self._matched.set()
+        else:
+            self._matched.clear()
+
+    def wait_matched(self, timeout: float | None = None) -> bool:
+        """Block until some subscriber matches this key (no sleeping to 'let it connect')."""
+        return self._matched.wait(timeout)
+
+    def put(self, message: WireMessage) -> int:
+        """Send ``message``; returns the payload size in bytes."""
+        payload = encode(message)
+        self._publisher.put(payload)
+        if self.meter is not None:
+            self.meter.record(self.key, len(payload))
+        return len(payload)
+
+    def undeclare(self) -> None:
+        self._listener.undeclare()
+        self._publisher.undeclare()
+
+
+class BadInputLog:
+    """Counts refused messages per kind and logs the first of each kind only."""
+
+    def __init__(self, node: str) -> None:
+        self.node = node
+        self.counts: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    def refuse(self, key: str, reason: str, detail: str) -> None:
+        with self._lock:
+            self.counts[reason] += 1
+            first = self.counts[reason] == 1
+        if first:
+            log.warning("%s: dropped a message on %s (%s: %s); counting further ones silently",
+                        self.node, key, reason, detail)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+@dataclass(frozen=True)
+class Received(Generic[M]):
+    """A decoded message and the key it came on."""
+
+    key: str
+    message: M
+    size: int
+
+
+class Inbox(Generic[M]):
+    """A subscriber whose callback only decodes, checks and enqueues.
+
+    Hostile or malformed payloads are counted in ``bad`` and dropped, never raised.
+    ``get`` blocks in the node's own thread, never in Zenoh's.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        schema: type[M],
+        bad: BadInputLog,
+        run: str,
+        meter: BandwidthMeter | None = None,
+        maxsize: int = 0,
+    ) -> None:
+        self.schema = schema
+        self.bad = bad
+        self.run = run
+        self.meter = meter
+        self._queue: queue.Queue[Received[M]] = queue.Queue(maxsize)
+        self._subscriber = session.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        if self.meter is not None:
+            self.meter.record(key, len(payload))
+        try:
+            message = decode(payload, self.schema)
+        except DecodeError as err:
+            self.bad.refuse(key, err.kind.value, err.detail)
+            return
+        parsed = parse_data_key(key)
+        if message.run != self.run or (parsed is not None and parsed.run != self.run):
+            self.bad.refuse(key, "wrong_run", f"run {message.run!r}, expected {self.run!r}")
+            return
+        try:
+            self._queue.put_nowait(Received(key, message, len(payload)))
+        except queue.Full:
+            self.bad.refuse(key, "inbox_full", f"{self._queue.maxsize} messages waiting")
+
+    def get(self, timeout: float | None = None) -> Received[M] | None:
+        """The next message, or None after ``timeout`` seconds."""
+        try:
+            return self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def drain(self) -> list[Received[M]]:
+        out = []
+        while True:
+            try:
+                out.append(self._queue.get_nowait())
+            except queue.Empty:
+                return out
+
+    def undeclare(self) -> None:
+        self._subscriber.undeclare()
+
+
+def declare_alive(session: zenoh.Session, run: str, role: Role, entity_id: str) -> zenoh.LivelinessToken:
+    """Announce that this role instance is up; the token vanishes when the session dies."""
+    return session.liveliness().declare_token(alive_key(run, role, entity_id))
+
+
+class Liveliness:
+    """Tracks which role instances of a run are alive, from their tokens."""
+
+    def __init__(self, session: zenoh.Session, run: str) -> None:
+        self._alive: set[tuple[Role, str]] = set()
+        self._changed = threading.Condition()
+        self._subscriber = session.liveliness().declare_subscriber(
+            alive_wildcard(run), self._on_sample, history=True
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        parsed = parse_alive_key(str(sample.key_expr))
+        if parsed is None:
+            return
+        with self._changed:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(parsed)
+            else:
+                self._alive.discard(parsed)
+            self._changed.notify_all()
+
+    def alive(self) -> set[tuple[Role, str]]:
+        with self._changed:
+            return set(self._alive)
+
+    def wait_for(self, wanted: set[tuple[Role, str]], timeout: float | None = None) -> bool:
+        """Block until every wanted role instance is alive; False on timeout."""
+        with self._changed:
+            return self._changed.wait_for(lambda: wanted <= self._alive, timeout)
+
+    def wait_gone(self, role: Role, entity_id: str, timeout: float | None = None) -> bool:
+        with self._changed:
+            return self._changed.wait_for(lambda: (role, entity_id) not in self._alive, timeout)
+
+    def undeclare(self) -> None:
+        self._subscriber.undeclare()

@@ -1,0 +1,173 @@
+"""msgpack codec for the schemas: ``encode(msg) -> bytes``, ``decode(bytes) -> msg``.
+
+Wire layout: a msgpack map ``{"v": version, "t": type, <header and fields>}``;
+an array travels as ``[dtype, shape, raw little-endian bytes]``. ``decode``
+checks everything a hostile sender could get wrong (size, version, type, field
+set, scalar types and ranges, dtype whitelist, shape caps and byte count,
+finiteness) and raises only ``DecodeError``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, TypeVar
+
+import msgpack
+import numpy as np
+
+from protocol.errors import DecodeError, DecodeErrorKind
+from protocol.schemas import (
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    ArrayField,
+    BoolField,
+    FieldRule,
+    FloatField,
+    IntField,
+    StrField,
+    WireMessage,
+)
+
+MAX_PAYLOAD_BYTES = 32 * 2**20
+"""Payloads above this are refused before any parsing."""
+
+_VERSION_KEY, _TYPE_KEY = "v", "t"
+_DTYPES = {name: np.dtype(name).newbyteorder("<") for name in ("uint8", "int32", "int64", "float32")}
+
+M = TypeVar("M", bound=WireMessage)
+
+
+def encode(message: WireMessage) -> bytes:
+    """Serialise a message; raises ``ValueError`` if it breaks its own schema."""
+    body: dict[str, Any] = {_VERSION_KEY: SCHEMA_VERSION, _TYPE_KEY: message.TYPE}
+    for name, spec in type(message).rules().items():
+        value = getattr(message, name)
+        body[name] = _encode_array(name, value, spec) if isinstance(spec, ArrayField) else value
+    payload = msgpack.packb(body, use_bin_type=True)
+    # Validate what we send with the same rules we apply to what we receive.
+    try:
+        decode(payload, type(message))
+    except DecodeError as err:
+        raise ValueError(f"refusing to send an invalid {message.TYPE} message: {err}") from err
+    return payload
+
+
+def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = None) -> M:
+    """Parse and validate ``payload``; ``expected`` pins the message type."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise DecodeError(DecodeErrorKind.OVERSIZE, f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+    body = _unpack(bytes(payload))
+    if not isinstance(body, dict):
+        raise DecodeError(DecodeErrorKind.MALFORMED, f"top level is {type(body).__name__}, not map")
+    version = body.pop(_VERSION_KEY, None)
+    if version != SCHEMA_VERSION or isinstance(version, bool):
+        raise DecodeError(DecodeErrorKind.WRONG_VERSION, f"version {version!r} != {SCHEMA_VERSION}")
+    type_name = body.pop(_TYPE_KEY, None)
+    cls = MESSAGE_TYPES.get(type_name) if isinstance(type_name, str) else None
+    if cls is None:
+        raise DecodeError(DecodeErrorKind.WRONG_TYPE, f"unknown message type {type_name!r}")
+    if expected is not None and cls is not expected:
+        raise DecodeError(DecodeErrorKind.WRONG_TYPE, f"got {cls.TYPE}, expected {expected.TYPE}")
+    rules = cls.rules()
+    unknown = sorted(str(k) for k in body if k not in rules)
+    if unknown:
+        raise DecodeError(DecodeErrorKind.UNKNOWN_FIELD, f"{cls.TYPE}: unknown fields {unknown}")
+    values = {}
+    for name, spec in rules.items():
+        if name not in body:
+            raise DecodeError(DecodeErrorKind.MISSING_FIELD, f"{cls.TYPE}.{name} missing")
+        values[name] = _check(f"{cls.TYPE}.{name}", body[name], spec)
+    return cls(**values)  # type: ignore[return-value]
+
+
+def _unpack(payload: bytes) -> Any:
+    try:
+        return msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=True,
+            max_bin_len=MAX_PAYLOAD_BYTES,
+            max_str_len=4096,
+            max_array_len=64,
+            max_map_len=64,
+            max_ext_len=0,
+        )
+    except msgpack.ExtraData as err:
+        raise DecodeError(DecodeErrorKind.MALFORMED, "trailing bytes after the message") from err
+    except ValueError as err:
+        kind = DecodeErrorKind.TRUNCATED if "incomplete" in str(err) else DecodeErrorKind.MALFORMED
+        raise DecodeError(kind, f"not a msgpack message ({err})") from err
+    except Exception as err:  # msgpack raises a few unrelated types on hostile input
+        raise DecodeError(DecodeErrorKind.MALFORMED, f"not a msgpack message ({err!r})") from err
+
+
+def _encode_array(name: str, value: Any, spec: ArrayField) -> list[Any]:
+    if not isinstance(value, np.ndarray):
+        raise ValueError(f"field {name} must be a numpy array, got {type(value).__name__}")
+    if value.dtype.name not in _DTYPES:
+        raise ValueError(f"field {name}: dtype {value.dtype} not in {spec.dtypes}")
+    wire = np.ascontiguousarray(value, dtype=_DTYPES[value.dtype.name])
+    return [value.dtype.name, list(value.shape), wire.tobytes()]
+
+
+def _check(where: str, value: Any, spec: FieldRule) -> Any:
+    if isinstance(spec, ArrayField):
+        return _check_array(where, value, spec)
+    if isinstance(spec, BoolField):
+        if not isinstance(value, bool):
+            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be bool")
+        return value
+    if isinstance(spec, IntField):
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be int")
+        if not spec.low <= value <= spec.high:
+            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where}={value} out of range")
+        return value
+    if isinstance(spec, FloatField):
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be a number")
+        if not math.isfinite(value):
+            raise DecodeError(DecodeErrorKind.NON_FINITE, f"{where}={value}")
+        return float(value)
+    if isinstance(spec, StrField):
+        if value is None and spec.optional:
+            return None
+        if not isinstance(value, str) or len(value) > spec.max_len:
+            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be a short string")
+        if spec.pattern is not None and not spec.pattern.match(value):
+            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where}={value!r} has bad characters")
+        return value
+    raise AssertionError(f"no check for rule {spec!r}")
+
+
+def _check_array(where: str, value: Any, spec: ArrayField) -> np.ndarray:
+    if not (isinstance(value, list) and len(value) == 3):
+        raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be [dtype, shape, bytes]")
+    dtype_name, shape, data = value
+    if not isinstance(dtype_name, str) or dtype_name not in spec.dtypes:
+        raise DecodeError(DecodeErrorKind.BAD_DTYPE, f"{where} dtype {dtype_name!r} not in {spec.dtypes}")
+    if not (
+        isinstance(shape, list)
+        and len(shape) == spec.ndim
+        and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)
+    ):
+        raise DecodeError(DecodeErrorKind.BAD_SHAPE, f"{where} shape {shape!r} is not rank {spec.ndim}")
+    if any(d > cap for d, cap in zip(shape, spec.max_dims, strict=True)):
+        raise DecodeError(DecodeErrorKind.OVERSIZE, f"{where} shape {shape} exceeds {spec.max_dims}")
+    dtype = _DTYPES[dtype_name]
+    nbytes = math.prod(shape) * dtype.itemsize
+    if nbytes > spec.max_bytes:
+        raise DecodeError(DecodeErrorKind.OVERSIZE, f"{where} is {nbytes} bytes > {spec.max_bytes}")
+    if not isinstance(data, bytes) or len(data) != nbytes:
+        got = len(data) if isinstance(data, bytes) else type(data).__name__
+        raise DecodeError(DecodeErrorKind.BAD_SHAPE, f"{where}: {got} bytes for shape {shape}")
+    array = np.frombuffer(data, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="))
+    if array.dtype.kind == "f" and not np.isfinite(array).all():
+        raise DecodeError(DecodeErrorKind.NON_FINITE, f"{where} holds NaN or Inf")
+    return array
+
+
+def message_fields(message: WireMessage) -> dict[str, Any]:
+    """The message as a plain dict (for logs and tests)."""
+    return {f.name: getattr(message, f.name) for f in dataclasses.fields(message)}

@@ -1,0 +1,153 @@
+"""Every Zenoh key expression of the system is built here, and nowhere else.
+
+Data keys: ``l2c/<run>/<role>/<id>/<stream>``, where ``id`` names the agent the
+data concerns (``env`` for the simulator's team-level streams). Liveliness
+tokens live under the hermetic ``@l2c/<run>/alive/<role>/<id>`` (a leading ``@``
+chunk is never matched by ``**``, so data subscribers never see them).
+
+Each stream also says which link it models: ``onboard`` topics are the wire
+between a UAV's camera/autopilot and its own computer and never leave the
+vehicle; everything else is ``network`` and counts against the bandwidth budget.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+from protocol.schemas import (
+    NAME_PATTERN,
+    AgentMessage,
+    BatchReply,
+    BatchRequest,
+    CommandMessage,
+    ImageMessage,
+    ObservationMessage,
+    OutcomeMessage,
+    QGradient,
+    StateMessage,
+    WireMessage,
+)
+
+PREFIX = "l2c"
+ALIVE_PREFIX = "@l2c"
+ENV_ID = "env"
+"""The ``id`` chunk of the simulator's team-level streams."""
+
+
+class Role(StrEnum):
+    SIM = "sim"
+    AGENT = "agent"
+    CRITIC = "critic"
+    SUPERVISOR = "supervisor"
+
+
+class Link(StrEnum):
+    ONBOARD = "onboard"
+    NETWORK = "network"
+
+
+@dataclass(frozen=True)
+class Stream:
+    """One kind of topic: who publishes it, what it carries, which link it models."""
+
+    role: Role
+    name: str
+    schema: type[WireMessage]
+    link: Link
+
+
+STATE = Stream(Role.SIM, "state", StateMessage, Link.ONBOARD)
+IMAGE = Stream(Role.SIM, "image", ImageMessage, Link.ONBOARD)
+OUTCOME = Stream(Role.SIM, "outcome", OutcomeMessage, Link.NETWORK)
+COMMAND = Stream(Role.AGENT, "command", CommandMessage, Link.ONBOARD)
+MESSAGE = Stream(Role.AGENT, "message", AgentMessage, Link.NETWORK)
+OBSERVATION = Stream(Role.AGENT, "observation", ObservationMessage, Link.NETWORK)
+BATCH_REPLY = Stream(Role.AGENT, "batch_reply", BatchReply, Link.NETWORK)
+BATCH_REQUEST = Stream(Role.CRITIC, "batch_request", BatchRequest, Link.NETWORK)
+Q_GRADIENT = Stream(Role.CRITIC, "q_gradient", QGradient, Link.NETWORK)
+
+STREAMS: tuple[Stream, ...] = (
+    STATE,
+    IMAGE,
+    OUTCOME,
+    COMMAND,
+    MESSAGE,
+    OBSERVATION,
+    BATCH_REPLY,
+    BATCH_REQUEST,
+    Q_GRADIENT,
+)
+_BY_ROLE_AND_NAME = {(s.role.value, s.name): s for s in STREAMS}
+
+
+def check_name(kind: str, value: str) -> str:
+    """Refuse ids that would break a key expression (``/``, ``*``, ``$``, empty...)."""
+    if not NAME_PATTERN.match(value):
+        raise ValueError(f"{kind} {value!r} must match {NAME_PATTERN.pattern}")
+    return value
+
+
+def data_key(run: str, stream: Stream, entity_id: str) -> str:
+    """The key of ``stream`` for agent ``entity_id`` (or ``ENV_ID``) in ``run``."""
+    return "/".join(
+        (PREFIX, check_name("run id", run), stream.role.value, check_name("id", entity_id), stream.name)
+    )
+
+
+def stream_wildcard(run: str, stream: Stream) -> str:
+    """All agents' keys of one stream, e.g. every agent's observations for the critic."""
+    return "/".join((PREFIX, check_name("run id", run), stream.role.value, "*", stream.name))
+
+
+def run_wildcard(run: str) -> str:
+    """Every data key of a run (what ``l2c bw`` listens to)."""
+    return f"{PREFIX}/{check_name('run id', run)}/**"
+
+
+def alive_key(run: str, role: Role, entity_id: str) -> str:
+    """A role instance's liveliness token."""
+    return "/".join(
+        (ALIVE_PREFIX, check_name("run id", run), "alive", role.value, check_name("id", entity_id))
+    )
+
+
+def alive_wildcard(run: str) -> str:
+    return f"{ALIVE_PREFIX}/{check_name('run id', run)}/alive/**"
+
+
+@dataclass(frozen=True)
+class ParsedKey:
+    run: str
+    stream: Stream
+    entity_id: str
+
+
+def parse_data_key(key: str) -> ParsedKey | None:
+    """Inverse of ``data_key``; None for keys that are not ours."""
+    parts = key.split("/")
+    if len(parts) != 5 or parts[0] != PREFIX:
+        return None
+    _, run, role, entity_id, name = parts
+    stream = _BY_ROLE_AND_NAME.get((role, name))
+    if stream is None or not NAME_PATTERN.match(run) or not NAME_PATTERN.match(entity_id):
+        return None
+    return ParsedKey(run, stream, entity_id)
+
+
+def parse_alive_key(key: str) -> tuple[Role, str] | None:
+    """``(role, id)`` of a liveliness token key; None for keys that are not ours."""
+    parts = key.split("/")
+    if len(parts) != 5 or parts[0] != ALIVE_PREFIX or parts[2] != "alive":
+        return None
+    try:
+        role = Role(parts[3])
+    except ValueError:
+        return None
+    return (role, parts[4]) if NAME_PATTERN.match(parts[4]) else None
+
+
+def link_of(key: str) -> Link:
+    """Which link a key models; unknown keys count as network (the safe side)."""
+    parsed = parse_data_key(key)
+    return parsed.stream.link if parsed else Link.NETWORK

@@ -1,0 +1,250 @@
+"""Typed, versioned messages: one dataclass per stream, with the rules its fields obey.
+
+Every message carries the same header (run id, sender, episode id, step id);
+the codec adds the schema version and the message type on the wire. Field rules
+(`IntField`, `ArrayField`, ...) are declared once here and enforced by the codec
+on every decode, so a node never sees an out-of-spec value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+"""Bumped on any change to a schema below; decoders refuse other versions."""
+
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+"""Run ids, sender ids and agent ids: safe as Zenoh key chunks and in file names."""
+
+MAX_BATCH = 4096
+"""Largest mini-batch a batch request, reply or Q-gradient may carry."""
+
+MAX_VECTOR = 65536
+"""Largest abstract observation (floats) per agent."""
+
+
+# --- field rules ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class IntField:
+    low: int = 0
+    high: int = 2**62
+
+
+@dataclass(frozen=True)
+class FloatField:
+    """A finite float (NaN and Inf are refused)."""
+
+
+@dataclass(frozen=True)
+class BoolField:
+    pass
+
+
+@dataclass(frozen=True)
+class StrField:
+    optional: bool = False
+    max_len: int = 64
+    pattern: re.Pattern[str] | None = None
+
+
+@dataclass(frozen=True)
+class ArrayField:
+    """An ndarray: allowed dtypes, exact rank, a cap per dimension, a cap in bytes."""
+
+    dtypes: tuple[str, ...]
+    ndim: int
+    max_dims: tuple[int, ...]
+    max_bytes: int = 16 * 2**20
+
+
+FieldRule = IntField | FloatField | BoolField | StrField | ArrayField
+
+
+def rule(spec: FieldRule, **kwargs: Any) -> Any:
+    """A dataclass field that carries its wire rule in its metadata."""
+    return field(metadata={"rule": spec}, **kwargs)
+
+
+# --- messages ---------------------------------------------------------------------------
+
+
+@dataclass(eq=False)
+class WireMessage:
+    """The header every message carries."""
+
+    TYPE: ClassVar[str] = ""
+
+    run: str = rule(StrField(pattern=NAME_PATTERN))
+    """Run id: messages of another run are never mixed in."""
+    sender: str = rule(StrField(pattern=NAME_PATTERN))
+    """Role instance that sent it, e.g. ``sim``, ``uav1``, ``critic``."""
+    episode: int = rule(IntField())
+    """Episode id, counted from 0 by the simulator."""
+    step: int = rule(IntField())
+    """Step id within the run (lockstep counter), counted from 0."""
+
+    @classmethod
+    def rules(cls) -> dict[str, FieldRule]:
+        return {f.name: f.metadata["rule"] for f in dataclasses.fields(cls)}
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        for f in dataclasses.fields(self):
+            mine, theirs = getattr(self, f.name), getattr(other, f.name)
+            if isinstance(mine, np.ndarray):
+                same = (
+                    isinstance(theirs, np.ndarray)
+                    and mine.dtype == theirs.dtype
+                    and mine.shape == theirs.shape
+                    and np.array_equal(mine, theirs)
+                )
+            else:
+                same = mine == theirs
+            if not same:
+                return False
+        return True
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+def _vector(max_len: int, dtypes: tuple[str, ...] = ("float32",)) -> ArrayField:
+    return ArrayField(dtypes=dtypes, ndim=1, max_dims=(max_len,))
+
+
+def _matrix(max_rows: int, max_cols: int) -> ArrayField:
+    return ArrayField(dtypes=("float32",), ndim=2, max_dims=(max_rows, max_cols))
+
+
+@dataclass(eq=False)
+class StateMessage(WireMessage):
+    """Onboard link, simulator -> agent: the vehicle's rigid-body state this step."""
+
+    TYPE: ClassVar[str] = "state"
+    vector: np.ndarray = rule(_vector(1024))
+    """State vector (UAV: position, velocity, roll-pitch-yaw, angular rates)."""
+
+
+@dataclass(eq=False)
+class ImageMessage(WireMessage):
+    """Onboard link, simulator -> agent: a camera image, channels first."""
+
+    TYPE: ClassVar[str] = "image"
+    image: np.ndarray = rule(ArrayField(dtypes=("uint8",), ndim=3, max_dims=(16, 2048, 2048)))
+    """uint8 image (C, H, W): stacked grayscale frames or colour channels."""
+
+
+@dataclass(eq=False)
+class OutcomeMessage(WireMessage):
+    """Network, simulator -> critic and agents: team reward, episode end and info."""
+
+    TYPE: ClassVar[str] = "outcome"
+    reward: float = rule(FloatField())
+    """Team reward earned by the transition into this step."""
+    terminated: bool = rule(BoolField())
+    """The episode ended by success or failure."""
+    truncated: bool = rule(BoolField())
+    """The episode ended by the time limit."""
+    distance: float = rule(FloatField())
+    """Distance from UAV 1 to the person, metres."""
+    success: bool = rule(BoolField())
+    """UAV 1 came within the success radius."""
+    collision: str | None = rule(StrField(optional=True))
+    """Kind of object hit (building, car, sign, ...) or None."""
+    reason: str | None = rule(StrField(optional=True))
+    """Why the episode ended (success, too_far, collision, time_limit) or None."""
+
+
+@dataclass(eq=False)
+class CommandMessage(WireMessage):
+    """Onboard link, agent -> simulator: the actuator command for step ``step``."""
+
+    TYPE: ClassVar[str] = "command"
+    command: np.ndarray = rule(_vector(64))
+    """Normalised actuator command in [-1, 1] (UAV 1: forward speed, yaw rate)."""
+
+
+@dataclass(eq=False)
+class AgentMessage(WireMessage):
+    """Network, agent -> other agents: the learned message sent at ``step``.
+
+    Receivers use it as part of their observation at ``step + 1``.
+    """
+
+    TYPE: ClassVar[str] = "message"
+    message: np.ndarray = rule(_vector(256))
+    """The message head's output, bounded to [-1, 1]."""
+
+
+@dataclass(eq=False)
+class ObservationMessage(WireMessage):
+    """Network, agent -> critic: abstract observation and extended action at ``step``."""
+
+    TYPE: ClassVar[str] = "observation"
+    observation: np.ndarray = rule(_vector(MAX_VECTOR))
+    """Concatenated state vector, encoded image features and received messages."""
+    action: np.ndarray = rule(_vector(512))
+    """Extended action taken: actuator command then message."""
+
+
+@dataclass(eq=False)
+class BatchRequest(WireMessage):
+    """Network, critic -> one agent: that agent's slice of a sampled mini-batch."""
+
+    TYPE: ClassVar[str] = "batch_request"
+    batch_id: int = rule(IntField())
+    """Matches replies and Q-gradients to this request."""
+    indices: np.ndarray = rule(_vector(MAX_BATCH, dtypes=("int64", "int32")))
+    """Replay slots sampled (lets an agent that kept its data skip the slices)."""
+    observations: np.ndarray = rule(_matrix(MAX_BATCH, MAX_VECTOR))
+    """Abstract observations o_i of the sampled transitions (M, n_i); may have 0 rows."""
+    next_observations: np.ndarray = rule(_matrix(MAX_BATCH, MAX_VECTOR))
+    """Next abstract observations o'_i (M, n_i); may have 0 rows."""
+
+
+@dataclass(eq=False)
+class BatchReply(WireMessage):
+    """Network, agent -> critic: the actor's and target actor's actions on a batch."""
+
+    TYPE: ClassVar[str] = "batch_reply"
+    batch_id: int = rule(IntField())
+    """The request this answers."""
+    actions: np.ndarray = rule(_matrix(MAX_BATCH, 512))
+    """mu_i(o_i) for every sampled transition (M, k_i)."""
+    target_actions: np.ndarray = rule(_matrix(MAX_BATCH, 512))
+    """mu'_i(o'_i), the target actor at the next observation (M, k_i)."""
+
+
+@dataclass(eq=False)
+class QGradient(WireMessage):
+    """Network, critic -> one agent: dQ/da_i at (o, mu_i(o_i), a_-i stored)."""
+
+    TYPE: ClassVar[str] = "q_gradient"
+    batch_id: int = rule(IntField())
+    """The request whose actions this gradient is taken at."""
+    dq_da: np.ndarray = rule(_matrix(MAX_BATCH, 512))
+    """Gradient of the mean Q over the batch w.r.t. agent i's extended action (M, k_i)."""
+
+
+MESSAGE_TYPES: dict[str, type[WireMessage]] = {
+    cls.TYPE: cls
+    for cls in (
+        StateMessage,
+        ImageMessage,
+        OutcomeMessage,
+        CommandMessage,
+        AgentMessage,
+        ObservationMessage,
+        BatchRequest,
+        BatchReply,
+        QGradient,
+    )
+}
+"""Wire type name -> schema; the codec refuses any other type."""
