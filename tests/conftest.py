@@ -1,0 +1,6 @@
+"""Shared test set-up: offscreen rendering, one thread per test process."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_NUM_THREADS", "1")

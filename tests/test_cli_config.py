@@ -1,0 +1,126 @@
+"""The l2c command line: help for every flag, clear errors, TOML files, saved configs."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from deploy import cli
+from deploy.config import ConfigError, add_arguments, build, dump_toml, field_docs, from_args, load_toml, save
+
+
+@dataclass
+class Inner:
+    """A nested section."""
+
+    rate: float = 0.5
+    """Step size."""
+
+
+@dataclass
+class Example:
+    """A config like every role's."""
+
+    name: str = "run"
+    """Run name."""
+    steps: int = 10
+    """How many steps."""
+    fast: bool = False
+    """Go fast."""
+    endpoints: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:0"])
+    """Where to listen."""
+    limit: int | None = None
+    """Optional cap."""
+    inner: Inner = field(default_factory=Inner)
+    """Nested settings."""
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ValueError(f"steps must be >= 1, got {self.steps}")
+
+
+def parse(argv: list[str]) -> Example:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--config")
+    add_arguments(parser, Example)
+    return from_args(Example, parser.parse_args(argv))
+
+
+def test_docstrings_become_help() -> None:
+    assert field_docs(Example)["steps"] == "How many steps."
+    parser = argparse.ArgumentParser()
+    add_arguments(parser, Example)
+    text = parser.format_help()
+    for flag in ("--name", "--steps", "--fast", "--no-fast", "--endpoints", "--limit", "--inner-rate"):
+        assert flag in text
+    assert "How many steps. (default: 10)" in " ".join(text.split())
+
+
+def test_flags_override_file_overrides_defaults(tmp_path: Path) -> None:
+    assert parse([]) == Example()
+    path = tmp_path / "c.toml"
+    path.write_text('steps = 20\nname = "file"\n[inner]\nrate = 2\n')
+    config = parse(["--config", str(path), "--steps", "30", "--fast", "--endpoints", "a/b", "c/d"])
+    assert (config.name, config.steps, config.fast, config.inner.rate) == ("file", 30, True, 2.0)
+    assert config.endpoints == ["a/b", "c/d"]
+
+
+def test_saved_config_loads_back_identically(tmp_path: Path) -> None:
+    config = Example(name="x", steps=3, fast=True, limit=None, inner=Inner(rate=0.25))
+    path = save(config, tmp_path / "run" / "config.toml")
+    assert build(Example, load_toml(path)) == config
+    assert "[inner]" in dump_toml(config)
+
+
+def test_bad_values_and_unknown_keys_are_named(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="steps must be >= 1"):
+        parse(["--steps", "0"])
+    path = tmp_path / "c.toml"
+    path.write_text("stepz = 3\n")
+    with pytest.raises(ConfigError, match="stepz"):
+        parse(["--config", str(path)])
+    path.write_text('steps = "many"\n')
+    with pytest.raises(ConfigError, match="steps must be int"):
+        parse(["--config", str(path)])
+    path.write_text("steps = \n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        parse(["--config", str(path)])
+    with pytest.raises(ConfigError, match="does not exist"):
+        parse(["--config", str(tmp_path / "missing.toml")])
+
+
+def run_l2c(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_cli_unknown_flag_and_bad_value_fail_with_a_message() -> None:
+    result = run_l2c("smoke", "--bogus", "1")
+    assert result.returncode == 2 and "--bogus" in result.stderr
+    result = run_l2c("smoke", "--steps", "0")
+    assert result.returncode == 2 and "steps must be >= 1" in result.stderr
+    result = run_l2c("smoke", "--steps", "many")
+    assert result.returncode == 2 and "--steps" in result.stderr
+
+
+@pytest.mark.parametrize("command", sorted(cli.SUBCOMMANDS))
+def test_every_subcommand_documents_every_flag(command: str, capsys: pytest.CaptureFixture[str]) -> None:
+    module = pytest.importorskip(cli.SUBCOMMANDS[command][0])
+    with pytest.raises(SystemExit) as info:
+        cli.main([command, "--help"])
+    assert info.value.code == 0
+    text = capsys.readouterr().out
+    docs = field_docs(module.Config)
+    assert docs, "the Config dataclass has no field docstrings"
+    for flag_doc in docs.values():
+        assert flag_doc.split()[0] in text
+
+
+def test_smoke_command_exchanges_every_type() -> None:
+    result = run_l2c("smoke", "--steps", "2")
+    assert result.returncode == 0, result.stderr
+    assert '"failures": 0' in result.stdout and '"counts_match": true' in result.stdout

@@ -1,0 +1,108 @@
+"""Two real Zenoh sessions on loopback (multicast off) exchange every message type."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deploy.smoke_command import free_port
+from protocol import keys
+from protocol.bus import (
+    BadInputLog,
+    BusConfig,
+    Inbox,
+    Liveliness,
+    MeteredPublisher,
+    declare_alive,
+    open_session,
+    zenoh_config,
+)
+from protocol.codec import encode
+from protocol.examples import example_messages
+from protocol.keys import Role
+from protocol.meter import BandwidthMeter
+from protocol.schemas import StateMessage
+
+RUN = "bus-test"
+
+
+@pytest.fixture
+def sessions():
+    port = free_port()
+    with (
+        open_session(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])) as receiver,
+        open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as sender,
+    ):
+        yield sender, receiver
+
+
+def _entity(stream: keys.Stream, sender: str) -> str:
+    if stream is keys.OUTCOME:
+        return keys.ENV_ID
+    return sender if stream.role is Role.AGENT else "uav1"
+
+
+def test_config_pins_loopback_and_turns_multicast_off() -> None:
+    config = zenoh_config(BusConfig())
+    assert config.get_json("scouting/multicast/enabled") == "false"
+    assert "127.0.0.1" in config.get_json("listen/endpoints")
+    with pytest.raises(ValueError, match="mode"):
+        BusConfig(mode="mesh")
+
+
+def test_every_message_type_arrives_intact_and_meter_counts_sent_bytes(sessions) -> None:
+    sender, receiver = sessions
+    sent_meter, received_meter = BandwidthMeter(), BandwidthMeter()
+    bad = BadInputLog("test")
+    inboxes = {
+        s.name: Inbox(receiver, keys.stream_wildcard(RUN, s), s.schema, bad, RUN, meter=received_meter)
+        for s in keys.STREAMS
+    }
+    publishers: dict[str, MeteredPublisher] = {}
+    sent_bytes: dict[str, int] = {}
+    rng = np.random.default_rng(1)
+    for step in range(3):
+        for stream, message in example_messages(RUN, step, rng):
+            key = keys.data_key(RUN, stream, _entity(stream, message.sender))
+            if key not in publishers:
+                publishers[key] = MeteredPublisher(sender, key, sent_meter)
+                assert publishers[key].wait_matched(10)
+            size = publishers[key].put(message)
+            assert size == len(encode(message))
+            sent_bytes[key] = sent_bytes.get(key, 0) + size
+            got = inboxes[stream.name].get(timeout=10)
+            assert got is not None, f"{stream.name} lost"
+            assert got.key == key and got.message == message and got.size == size
+    assert bad.total == 0
+    for rates in sent_meter.rates():
+        assert rates.total_bytes == sent_bytes[rates.key]
+    assert sent_meter.total_bytes() == received_meter.total_bytes() == sum(sent_bytes.values())
+
+
+def test_hostile_payloads_are_counted_and_dropped(sessions) -> None:
+    sender, receiver = sessions
+    bad = BadInputLog("test")
+    inbox = Inbox(receiver, keys.stream_wildcard(RUN, keys.STATE), StateMessage, bad, RUN)
+    key = keys.data_key(RUN, keys.STATE, "uav1")
+    publisher = MeteredPublisher(sender, key)
+    assert publisher.wait_matched(10)
+    good = StateMessage(run=RUN, sender="sim", episode=0, step=5, vector=np.ones(12, np.float32))
+    other_run = StateMessage(run="intruder", sender="sim", episode=0, step=5, vector=np.ones(12, np.float32))
+    hostile = [b"", b"\xff" * 100, encode(good)[:-4], encode(other_run)]
+    raw = sender.declare_publisher(key)
+    for payload in hostile:
+        raw.put(payload)
+    publisher.put(good)  # the node keeps working after the junk
+    got = inbox.get(timeout=10)
+    assert got is not None and got.message == good
+    assert bad.total == len(hostile)
+    assert bad.counts["wrong_run"] == 1 and bad.counts["truncated"] == 2  # empty and cut short
+
+
+def test_liveliness_tracks_roles_coming_and_going(sessions) -> None:
+    sender, receiver = sessions
+    live = Liveliness(receiver, RUN)
+    token = declare_alive(sender, RUN, Role.CRITIC, "main")
+    assert live.wait_for({(Role.CRITIC, "main")}, timeout=10)
+    token.undeclare()
+    assert live.wait_gone(Role.CRITIC, "main", timeout=10)

@@ -1,0 +1,206 @@
+"""Codec: every schema round-trips, and every kind of bad input raises DecodeError only."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from protocol.codec import MAX_PAYLOAD_BYTES, decode, encode
+from protocol.errors import DecodeError, DecodeErrorKind
+from protocol.examples import example_messages
+from protocol.schemas import (
+    MESSAGE_TYPES,
+    NAME_PATTERN,
+    SCHEMA_VERSION,
+    ArrayField,
+    BoolField,
+    FloatField,
+    IntField,
+    StateMessage,
+    StrField,
+)
+
+names = st.from_regex(NAME_PATTERN, fullmatch=True)
+
+
+def strategy_for(rule) -> st.SearchStrategy:
+    """Values that obey one field rule (small arrays, to keep examples fast)."""
+    if isinstance(rule, IntField):
+        return st.integers(rule.low, min(rule.high, 2**40))
+    if isinstance(rule, FloatField):
+        return st.floats(allow_nan=False, allow_infinity=False)
+    if isinstance(rule, BoolField):
+        return st.booleans()
+    if isinstance(rule, StrField):
+        base = names if rule.pattern is not None else st.text(max_size=rule.max_len)
+        return st.none() | base if rule.optional else base
+    if isinstance(rule, ArrayField):
+        dims = st.tuples(*[st.integers(0, min(cap, 5)) for cap in rule.max_dims])
+
+        def array(dtype: str, shape: tuple[int, ...]) -> st.SearchStrategy:
+            n = int(np.prod(shape))
+            if dtype.startswith("float"):
+                elems = st.floats(-1e6, 1e6, width=32, allow_nan=False)
+            else:
+                info = np.iinfo(dtype)
+                elems = st.integers(int(info.min), int(info.max))
+            return st.lists(elems, min_size=n, max_size=n).map(
+                lambda xs: np.array(xs, dtype=dtype).reshape(shape)
+            )
+
+        return st.tuples(st.sampled_from(rule.dtypes), dims).flatmap(lambda ds: array(*ds))
+    raise AssertionError(rule)
+
+
+def message_strategy(cls) -> st.SearchStrategy:
+    return st.fixed_dictionaries({k: strategy_for(r) for k, r in cls.rules().items()}).map(
+        lambda kw: cls(**kw)
+    )
+
+
+@pytest.mark.parametrize("type_name", sorted(MESSAGE_TYPES))
+def test_every_schema_round_trips(type_name: str) -> None:
+    cls = MESSAGE_TYPES[type_name]
+
+    @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(message_strategy(cls))
+    def check(message) -> None:
+        decoded = decode(encode(message), cls)
+        assert decoded == message
+        for f in dataclasses.fields(cls):
+            value = getattr(decoded, f.name)
+            if isinstance(value, np.ndarray):
+                assert value.flags.writeable
+
+    check()
+
+
+def _valid_body() -> dict:
+    message = StateMessage(run="r", sender="sim", episode=1, step=2, vector=np.zeros(12, np.float32))
+    return msgpack.unpackb(encode(message))
+
+
+def _pack(body: dict) -> bytes:
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _expect(kind: DecodeErrorKind, payload: bytes, expected=StateMessage) -> None:
+    with pytest.raises(DecodeError) as info:
+        decode(payload, expected)
+    assert info.value.kind is kind, str(info.value)
+
+
+def test_truncated() -> None:
+    payload = encode(StateMessage(run="r", sender="s", episode=0, step=0, vector=np.ones(12, np.float32)))
+    for cut in (1, len(payload) // 2, len(payload) - 1):
+        _expect(DecodeErrorKind.TRUNCATED, payload[:cut])
+
+
+def test_malformed_not_a_map_or_trailing_bytes() -> None:
+    _expect(DecodeErrorKind.MALFORMED, _pack([1, 2, 3]))
+    _expect(DecodeErrorKind.MALFORMED, b"\xc1")  # a byte msgpack never uses
+    _expect(DecodeErrorKind.MALFORMED, _pack(_valid_body()) + b"\x00")
+
+
+def test_wrong_version() -> None:
+    for version in (SCHEMA_VERSION + 1, 0, "1", None, True):
+        body = _valid_body() | {"v": version}
+        _expect(DecodeErrorKind.WRONG_VERSION, _pack(body))
+
+
+def test_wrong_type() -> None:
+    _expect(DecodeErrorKind.WRONG_TYPE, _pack(_valid_body() | {"t": "no_such_type"}))
+    _expect(DecodeErrorKind.WRONG_TYPE, _pack(_valid_body() | {"t": 7}))
+    image = example_messages("r", 0, np.random.default_rng(0))[1][1]
+    _expect(DecodeErrorKind.WRONG_TYPE, encode(image), StateMessage)
+
+
+def test_unknown_and_missing_fields() -> None:
+    _expect(DecodeErrorKind.UNKNOWN_FIELD, _pack(_valid_body() | {"extra": 1}))
+    body = _valid_body()
+    del body["step"]
+    _expect(DecodeErrorKind.MISSING_FIELD, _pack(body))
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [("step", -1), ("step", 1.5), ("step", True), ("run", "a/b"), ("run", ""), ("sender", "x" * 65),
+     ("sender", None), ("episode", "3"), ("vector", "not an array"), ("vector", [1, 2])],
+)
+def test_bad_scalar_fields(field: str, value) -> None:
+    _expect(DecodeErrorKind.BAD_FIELD, _pack(_valid_body() | {field: value}))
+
+
+def test_bad_dtype() -> None:
+    for dtype in ("float64", "uint8", "object", "<f4", 3):
+        body = _valid_body()
+        body["vector"][0] = dtype
+        _expect(DecodeErrorKind.BAD_DTYPE, _pack(body))
+
+
+def test_bad_shape() -> None:
+    body = _valid_body()
+    body["vector"][1] = [3, 4]  # rank 2 for a vector
+    _expect(DecodeErrorKind.BAD_SHAPE, _pack(body))
+    body = _valid_body()
+    body["vector"][1] = [13]  # byte count does not match
+    _expect(DecodeErrorKind.BAD_SHAPE, _pack(body))
+    body = _valid_body()
+    body["vector"][1] = [-12]
+    _expect(DecodeErrorKind.BAD_SHAPE, _pack(body))
+
+
+def test_non_finite() -> None:
+    for bad in (np.nan, np.inf, -np.inf):
+        vector = np.zeros(12, np.float32)
+        vector[3] = bad
+        body = _valid_body()
+        body["vector"][2] = vector.tobytes()
+        _expect(DecodeErrorKind.NON_FINITE, _pack(body))
+    outcome = example_messages("r", 0, np.random.default_rng(0))[2][1]
+    body = msgpack.unpackb(encode(outcome)) | {"reward": float("nan")}
+    _expect(DecodeErrorKind.NON_FINITE, _pack(body), type(outcome))
+
+
+def test_oversize() -> None:
+    _expect(DecodeErrorKind.OVERSIZE, b"\x00" * (MAX_PAYLOAD_BYTES + 1))
+    body = _valid_body()
+    body["vector"][1] = [10**9]  # claims a huge array: refused before allocating
+    _expect(DecodeErrorKind.OVERSIZE, _pack(body))
+
+
+def test_encode_refuses_what_decode_would_refuse() -> None:
+    with pytest.raises(ValueError, match="non_finite"):
+        encode(StateMessage(run="r", sender="s", episode=0, step=0, vector=np.full(3, np.nan, np.float32)))
+    with pytest.raises(ValueError, match="bad_dtype"):
+        encode(StateMessage(run="r", sender="s", episode=0, step=0, vector=np.zeros(3, np.int64)))
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.binary(max_size=512))
+def test_random_bytes_raise_only_decode_error(payload: bytes) -> None:
+    try:
+        decode(payload)
+    except DecodeError:
+        pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_corrupted_valid_payloads_raise_only_decode_error(data) -> None:
+    stream_index = data.draw(st.integers(0, len(MESSAGE_TYPES) - 1))
+    _, message = example_messages("r", 3, np.random.default_rng(stream_index))[stream_index]
+    payload = bytearray(encode(message))
+    for _ in range(data.draw(st.integers(1, 4))):
+        payload[data.draw(st.integers(0, len(payload) - 1))] = data.draw(st.integers(0, 255))
+    try:
+        decoded = decode(bytes(payload))
+    except DecodeError:
+        return
+    # A flip that still decodes must still satisfy every rule: re-encoding accepts it.
+    assert decode(encode(decoded)) == decoded
