@@ -1,0 +1,130 @@
+"""PID velocity controller of UAV 1 (pure: numpy only, no MuJoCo).
+
+The paper: "a PID controller generates the moment and the force exerted on the
+agent to track the velocity commands". Commands are forward speed (m/s, along
+the heading in the horizontal plane) and yaw rate (rad/s). The same controller
+also holds the altitude, cancels sideways drift and keeps the attitude level.
+Every loop outputs an acceleration that is scaled by mass or inertia, so the
+gains are independent of the vehicle's size.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+GRAVITY_MPS2 = 9.81
+
+
+@dataclass
+class PID:
+    """One PID loop. The derivative acts on the measurement (no kick on set-point steps)."""
+
+    kp: float
+    ki: float = 0.0
+    kd: float = 0.0
+    integral_limit: float = math.inf
+    integrate_within: float = math.inf  # integrate only while |error| is below this
+    integral: float = 0.0
+
+    def reset(self) -> None:
+        self.integral = 0.0
+
+    def __call__(self, error: float, measurement_rate: float, dt: float) -> float:
+        """Control output for `error` (set-point minus measurement) and the measurement's rate."""
+        # Conditional integration: large transients do not wind the integral
+        # up, so set-point steps settle without the slow integral overshoot.
+        if abs(error) < self.integrate_within:
+            self.integral = min(max(self.integral + error * dt, -self.integral_limit),
+                                self.integral_limit)
+        return self.kp * error + self.ki * self.integral - self.kd * measurement_rate
+
+
+@dataclass(frozen=True)
+class RigidBodyState:
+    """The 12-dim state: world position and velocity, roll-pitch-yaw, body angular rates."""
+
+    position: np.ndarray  # (3,) m, world frame
+    velocity: np.ndarray  # (3,) m/s, world frame
+    rpy: np.ndarray  # (3,) rad: roll, pitch, yaw (ZYX)
+    body_rates: np.ndarray  # (3,) rad/s: p, q, r about the body axes
+
+    def vector(self) -> np.ndarray:
+        return np.concatenate([self.position, self.velocity, self.rpy, self.body_rates]).astype(
+            np.float32
+        )
+
+
+def _gains_factory() -> dict[str, PID]:
+    # Time constants ~0.25 s (speed), ~0.12 s (yaw rate); altitude and attitude
+    # are critically damped second-order loops. All stable at dt = 1/60 s.
+    return {
+        "forward": PID(kp=4.0, ki=2.0, integral_limit=1.0, integrate_within=0.1),
+        "lateral": PID(kp=4.0, ki=2.0, integral_limit=1.0, integrate_within=0.1),
+        "altitude": PID(kp=16.0, ki=4.0, kd=8.0, integral_limit=0.5, integrate_within=0.1),
+        "yaw_rate": PID(kp=8.0, ki=4.0, integral_limit=0.5, integrate_within=0.1),
+        "roll": PID(kp=36.0, ki=0.0, kd=12.0),
+        "pitch": PID(kp=36.0, ki=0.0, kd=12.0),
+    }
+
+
+@dataclass
+class VelocityController:
+    """Turns (forward speed, yaw rate) commands into a world-frame force and moment."""
+
+    mass_kg: float
+    inertia_kgm2: np.ndarray  # (3,) principal moments about the body axes
+    altitude_m: float
+    loops: dict[str, PID] = field(default_factory=_gains_factory)
+
+    def reset(self) -> None:
+        for loop in self.loops.values():
+            loop.reset()
+
+    def __call__(self, state: RigidBodyState, rotation: np.ndarray, forward_mps: float,
+                 yaw_rate_rad_s: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Force (N) and moment (N m), both in the world frame, for one physics step.
+
+        `rotation` is the body-to-world rotation matrix (3x3).
+        """
+        yaw = state.rpy[2]
+        heading = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        left = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+        v_forward = float(state.velocity @ heading)
+        v_left = float(state.velocity @ left)
+        # Horizontal loops act on velocity: the "measurement rate" would be an
+        # acceleration, which we do not need (kd = 0).
+        a_forward = self.loops["forward"](forward_mps - v_forward, 0.0, dt)
+        a_left = self.loops["lateral"](0.0 - v_left, 0.0, dt)
+        a_up = self.loops["altitude"](self.altitude_m - state.position[2], state.velocity[2], dt)
+        force = self.mass_kg * (a_forward * heading + a_left * left
+                                + np.array([0.0, 0.0, GRAVITY_MPS2 + a_up]))
+        p, q, r = state.body_rates
+        alpha = np.array([
+            self.loops["roll"](0.0 - state.rpy[0], p, dt),
+            self.loops["pitch"](0.0 - state.rpy[1], q, dt),
+            self.loops["yaw_rate"](yaw_rate_rad_s - r, 0.0, dt),
+        ])
+        moment = rotation @ (self.inertia_kgm2 * alpha)
+        return force, moment
+
+
+def rpy_from_quaternion(q: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (ZYX convention, rad) of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in q)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.array([roll, pitch, yaw])
+
+
+def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
+    """Body-to-world rotation matrix of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])

@@ -1,0 +1,64 @@
+"""Episode outcome and team reward (pure functions).
+
+Paper (Sec. III): success within 3 m of the person (+100); failure when more
+than 30 m away or touching any object (-100); +1 for each step that brings
+UAV 1 closer; -0.05 per step. The +1 costs nothing for stepping away, so
+flying back and forth earns +1 every other step (measured: an oscillating
+policy that never approaches earned 135 per episode vs 149 for a perfect one).
+reward="shaped" replaces it by k * (previous distance - current distance):
+potential-based (Phi = -k * distance), so the round trip earns nothing and the
+optimal policy is unchanged. All terms of a step are summed, the terminal one
+included.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from simulator.config import SimConfig
+
+SUCCESS = "success"
+TOO_FAR = "too_far"
+COLLISION = "collision"
+TIME_LIMIT = "time_limit"
+
+
+@dataclass(frozen=True)
+class Outcome:
+    terminated: bool
+    truncated: bool
+    success: bool
+    reason: str | None  # SUCCESS, TOO_FAR, COLLISION, TIME_LIMIT or None
+
+
+def judge(config: SimConfig, distance_m: float, collision: str | None, step: int) -> Outcome:
+    """Outcome after decision `step` (1-based) at `distance_m`, having touched `collision`.
+
+    Touching an obstacle fails even inside the success radius (unsafe); touching
+    the person is not a collision (it can only happen inside the success radius).
+    """
+    if collision is not None and collision != "person":
+        return Outcome(True, False, False, COLLISION)
+    if distance_m <= config.success_radius_m:
+        return Outcome(True, False, True, SUCCESS)
+    if distance_m > config.failure_radius_m:
+        return Outcome(True, False, False, TOO_FAR)
+    if step >= config.max_episode_steps:
+        return Outcome(False, True, False, TIME_LIMIT)
+    return Outcome(False, False, False, None)
+
+
+def team_reward(config: SimConfig, previous_distance_m: float, distance_m: float,
+                outcome: Outcome) -> float:
+    """Reward of one decision step, shared by both agents."""
+    reward = -config.time_penalty
+    if config.reward == "paper":
+        if distance_m < previous_distance_m:
+            reward += config.closer_reward
+    else:
+        reward += config.shaped_reward_per_m * (previous_distance_m - distance_m)
+    if outcome.success:
+        reward += config.success_reward
+    elif outcome.terminated:
+        reward += config.failure_reward
+    return float(reward)

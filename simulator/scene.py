@@ -1,0 +1,299 @@
+"""MJCF of the urban intersection, generated from a SimConfig (pure: no MuJoCo import).
+
+World frame: x east, y north, z up, origin at the centre of the crossing. One
+road runs along x, one along y. Buildings fill the four corner blocks, vans
+are parked at the curbs of the four arms, signs and lamp poles stand on the
+sidewalks. Every obstacle geom is named ``<kind>_<index>[_part]`` and is listed
+in ``Scene.geom_kinds`` so that contacts can be told apart (building, car,
+sign, pole, ground, person). The layout is drawn from ``config.layout_seed``.
+
+Rendering cost is dominated by shadows here: the scene disables them (light
+castshadow, shadowsize=0), uses no reflections and offsamples=0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from simulator.config import SimConfig
+
+OBSTACLE_KINDS = ("building", "car", "sign", "pole", "ground", "person")
+
+# Vehicle colours: none of them is close to the person's magenta.
+CAR_COLOURS = (
+    (0.9, 0.9, 0.9), (0.1, 0.1, 0.12), (0.55, 0.57, 0.6), (0.15, 0.25, 0.6),
+    (0.5, 0.08, 0.08), (0.1, 0.4, 0.2), (0.85, 0.7, 0.1),
+)
+BUILDING_COLOURS = (
+    (0.76, 0.68, 0.55), (0.62, 0.5, 0.42), (0.7, 0.72, 0.74), (0.55, 0.6, 0.66),
+    (0.8, 0.76, 0.7),
+)
+UAV1_BODY = "uav1"
+UAV1_GEOM = "uav1_hull"
+PERSON_BODY = "person"
+FRONT_CAMERA = "uav1_front"
+TOP_CAMERA = "uav2_down"
+CHASE_CAMERA = "chase"
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """Axis-aligned ground footprint of an obstacle (centre and half sizes, metres)."""
+
+    kind: str
+    cx: float
+    cy: float
+    hx: float
+    hy: float
+
+    def distance_to(self, x: float, y: float) -> float:
+        """Horizontal distance from (x, y) to this footprint (0 inside)."""
+        dx = max(abs(x - self.cx) - self.hx, 0.0)
+        dy = max(abs(y - self.cy) - self.hy, 0.0)
+        return float(np.hypot(dx, dy))
+
+
+@dataclass
+class Scene:
+    xml: str
+    geom_kinds: dict[str, str]
+    footprints: list[Footprint] = field(default_factory=list)
+
+
+def build_scene(config: SimConfig) -> Scene:
+    """Build the MJCF text, the geom-name-to-kind map and obstacle footprints."""
+    rng = np.random.default_rng(config.layout_seed)
+    builder = _Builder(config)
+    builder.ground_and_roads()
+    builder.buildings(rng)
+    builder.cars(rng)
+    builder.signs_and_poles(rng)
+    return Scene(xml=builder.to_xml(), geom_kinds=builder.geom_kinds,
+                 footprints=builder.footprints)
+
+
+def _f(*values: float) -> str:
+    return " ".join(f"{v:.4g}" for v in values)
+
+
+class _Builder:
+    def __init__(self, config: SimConfig) -> None:
+        self.c = config
+        self.static: list[str] = []
+        self.geom_kinds: dict[str, str] = {}
+        self.footprints: list[Footprint] = []
+
+    # -- helpers -----------------------------------------------------------------
+    def _obstacle_box(self, name: str, kind: str, pos: tuple[float, float, float],
+                      half: tuple[float, float, float], rgb: tuple[float, float, float]) -> None:
+        self.static.append(
+            f'<geom name="{name}" type="box" pos="{_f(*pos)}" size="{_f(*half)}" '
+            f'rgba="{_f(*rgb, 1)}"/>'
+        )
+        self.geom_kinds[name] = kind
+
+    def _obstacle_cylinder(self, name: str, kind: str, x: float, y: float, radius: float,
+                           height: float, rgb: tuple[float, float, float]) -> None:
+        self.static.append(
+            f'<geom name="{name}" type="cylinder" pos="{_f(x, y, height / 2)}" '
+            f'size="{_f(radius, height / 2)}" rgba="{_f(*rgb, 1)}"/>'
+        )
+        self.geom_kinds[name] = kind
+
+    def _visual_box(self, pos: tuple[float, float, float], half: tuple[float, float, float],
+                    rgb: tuple[float, float, float]) -> None:
+        # contype=conaffinity=0: painted surfaces, never in contact.
+        self.static.append(
+            f'<geom type="box" pos="{_f(*pos)}" size="{_f(*half)}" rgba="{_f(*rgb, 1)}" '
+            f'contype="0" conaffinity="0"/>'
+        )
+
+    # -- parts -------------------------------------------------------------------
+    def ground_and_roads(self) -> None:
+        c = self.c
+        extent = c.block_extent_m
+        self.static.append(
+            f'<geom name="ground" type="plane" size="{_f(extent + 20, extent + 20, 1)}" '
+            f'rgba="0.42 0.45 0.38 1"/>'
+        )
+        self.geom_kinds["ground"] = "ground"
+        half, side = c.road_half_width_m, c.sidewalk_width_m
+        # Sidewalk slabs, then asphalt on top of them (a little higher), then markings.
+        for half_x, half_y in ((extent, half + side), (half + side, extent)):
+            self._visual_box((0, 0, 0.01), (half_x, half_y, 0.01), (0.62, 0.62, 0.6))
+        for half_x, half_y in ((extent, half), (half, extent)):
+            self._visual_box((0, 0, 0.015), (half_x, half_y, 0.015), (0.22, 0.22, 0.24))
+        dash_len, spacing = 1.5, 4.0
+        along = half + 1.5
+        while along < c.spawn_arm_length_m + 8:
+            for sign in (1, -1):
+                self._visual_box((sign * along, 0, 0.032), (dash_len / 2, 0.08, 0.002),
+                                 (0.95, 0.95, 0.9))
+                self._visual_box((0, sign * along, 0.032), (0.08, dash_len / 2, 0.002),
+                                 (0.95, 0.95, 0.9))
+            along += spacing
+
+    def buildings(self, rng: np.random.Generator) -> None:
+        c = self.c
+        near, far = c.building_setback_m, c.block_extent_m
+        n = c.buildings_per_block
+        index = 0
+        for sx in (1, -1):
+            for sy in (1, -1):
+                # Split the block into n x n lots with seeded split points.
+                xs = _splits(rng, near, far, n)
+                ys = _splits(rng, near, far, n)
+                for i in range(n):
+                    for j in range(n):
+                        x0, x1 = xs[i], xs[i + 1]
+                        y0, y1 = ys[j], ys[j + 1]
+                        # Small seeded gaps between neighbours; the street fronts stay straight.
+                        x0 += 0.0 if i == 0 else rng.uniform(0.3, 1.0)
+                        y0 += 0.0 if j == 0 else rng.uniform(0.3, 1.0)
+                        height = rng.uniform(c.building_min_height_m, c.building_max_height_m)
+                        cx, cy = sx * (x0 + x1) / 2, sy * (y0 + y1) / 2
+                        hx, hy = (x1 - x0) / 2, (y1 - y0) / 2
+                        colour = BUILDING_COLOURS[int(rng.integers(len(BUILDING_COLOURS)))]
+                        self._obstacle_box(f"building_{index}", "building", (cx, cy, height / 2),
+                                           (hx, hy, height / 2), colour)
+                        self.footprints.append(Footprint("building", cx, cy, hx, hy))
+                        index += 1
+
+    def cars(self, rng: np.random.Generator) -> None:
+        c = self.c
+        lateral = c.road_half_width_m - 0.3 - c.car_width_m / 2
+        lo, hi = c.building_setback_m + 1.0, c.block_extent_m - c.car_length_m
+        placed: list[Footprint] = []
+        attempts = 0
+        while len(placed) < c.n_cars and attempts < 1000:
+            attempts += 1
+            along_x = bool(rng.integers(2))  # arm along the x road or the y road
+            direction = 1 if rng.integers(2) else -1
+            curb = 1 if rng.integers(2) else -1
+            along = direction * rng.uniform(lo, hi)
+            if along_x:
+                fp = Footprint("car", along, curb * lateral, c.car_length_m / 2, c.car_width_m / 2)
+            else:
+                fp = Footprint("car", curb * lateral, along, c.car_width_m / 2, c.car_length_m / 2)
+            if any(_overlap(fp, other, gap=1.0) for other in placed):
+                continue
+            placed.append(fp)
+        for index, fp in enumerate(placed):
+            colour = CAR_COLOURS[int(rng.integers(len(CAR_COLOURS)))]
+            body_h = 0.6 * c.car_height_m
+            self._obstacle_box(f"car_{index}_body", "car", (fp.cx, fp.cy, body_h / 2 + 0.15),
+                               (fp.hx, fp.hy, body_h / 2), colour)
+            cab_h = c.car_height_m - body_h - 0.15
+            self._obstacle_box(f"car_{index}_cabin", "car",
+                               (fp.cx, fp.cy, 0.15 + body_h + cab_h / 2),
+                               (fp.hx * (0.8 if fp.hx > fp.hy else 0.95),
+                                fp.hy * (0.8 if fp.hy > fp.hx else 0.95), cab_h / 2),
+                               (0.3, 0.35, 0.4))
+            self.footprints.append(fp)
+
+    def signs_and_poles(self, rng: np.random.Generator) -> None:
+        c = self.c
+        lateral = c.road_half_width_m + 0.5
+        lo, hi = c.building_setback_m - c.sidewalk_width_m, c.spawn_arm_length_m + 6
+        spots: list[tuple[float, float, bool]] = []
+        attempts = 0
+        while len(spots) < c.n_signs + c.n_poles and attempts < 1000:
+            attempts += 1
+            along_x = bool(rng.integers(2))
+            along = (1 if rng.integers(2) else -1) * rng.uniform(lo, hi)
+            side = (1 if rng.integers(2) else -1) * lateral
+            x, y = (along, side) if along_x else (side, along)
+            if any(np.hypot(x - sx, y - sy) < 3.0 for sx, sy, _ in spots):
+                continue
+            spots.append((x, y, along_x))
+        for index, (x, y, along_x) in enumerate(spots[: c.n_signs]):
+            post_h = c.uav1_altitude_m + 0.4
+            self._obstacle_cylinder(f"sign_{index}_post", "sign", x, y, 0.04, post_h,
+                                    (0.6, 0.6, 0.62))
+            plate = (0.03, 0.35, 0.35) if along_x else (0.35, 0.03, 0.35)
+            self._obstacle_box(f"sign_{index}_plate", "sign", (x, y, c.uav1_altitude_m + 0.05),
+                               plate, (0.85, 0.1, 0.1))
+            self.footprints.append(Footprint("sign", x, y, plate[0], plate[1]))
+        for index, (x, y, _) in enumerate(spots[c.n_signs:]):
+            self._obstacle_cylinder(f"pole_{index}", "pole", x, y, 0.1, 5.0, (0.25, 0.25, 0.28))
+            self.static.append(f'<geom type="sphere" pos="{_f(x, y, 5.0)}" size="0.25" '
+                               f'rgba="1 0.95 0.7 1" contype="0" conaffinity="0"/>')
+            self.footprints.append(Footprint("pole", x, y, 0.1, 0.1))
+
+    def to_xml(self) -> str:
+        c = self.c
+        offwidth = max(c.front_width, c.top_width, c.render_width)
+        offheight = max(c.front_height, c.top_height, c.render_height)
+        r, h = c.person_radius_m, c.person_height_m
+        hull = (0.3, 0.3, 0.06)
+        # Inertia of the hull as a solid box of the configured mass.
+        m = c.uav1_mass_kg
+        inertia = (m / 12 * (4 * hull[1] ** 2 + 4 * hull[2] ** 2),
+                   m / 12 * (4 * hull[0] ** 2 + 4 * hull[2] ** 2),
+                   m / 12 * (4 * hull[0] ** 2 + 4 * hull[1] ** 2))
+        rotors = "\n".join(
+            f'      <geom type="cylinder" pos="{_f(sx * 0.22, sy * 0.22, 0.07)}" size="0.09 0.01" '
+            f'rgba="0.1 0.1 0.1 1" contype="0" conaffinity="0" mass="0"/>'
+            for sx in (1, -1) for sy in (1, -1)
+        )
+        static = "\n    ".join(self.static)
+        # Down the open south road, above the roofs: nothing stands between it and UAV 1.
+        chase = (0.0, -(c.spawn_arm_length_m + 12), c.building_max_height_m + 4)
+        return f"""<mujoco model="urban_intersection">
+  <compiler angle="degree"/>
+  <option timestep="{c.physics_timestep_s:.10g}" gravity="0 0 -9.81" integrator="Euler"/>
+  <visual>
+    <global offwidth="{offwidth}" offheight="{offheight}"/>
+    <quality shadowsize="0" offsamples="0"/>
+    <map znear="0.002" zfar="4"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.35 0.35 0.35" specular="0 0 0"/>
+  </visual>
+  <statistic extent="60" center="0 0 2"/>
+  <default>
+    <geom solref="0.04 1"/>
+  </default>
+  <worldbody>
+    <light name="sun" directional="true" castshadow="false" pos="0 0 50" dir="0.3 0.2 -1"
+           diffuse="0.5 0.5 0.5" specular="0 0 0"/>
+    {static}
+    <camera name="{CHASE_CAMERA}" mode="targetbody" target="{UAV1_BODY}" pos="{_f(*chase)}"
+            fovy="50"/>
+    <body name="uav2" pos="0 0 {c.uav2_altitude_m:.4g}">
+      <geom type="box" size="0.35 0.35 0.06" pos="0 0 0.3" rgba="0.2 0.2 0.25 1"
+            contype="0" conaffinity="0"/>
+      <camera name="{TOP_CAMERA}" pos="0 0 0" xyaxes="1 0 0 0 1 0"
+              fovy="{c.top_fovy_deg:.6g}"/>
+    </body>
+    <body name="{PERSON_BODY}" mocap="true" pos="0 0 0">
+      <geom name="person_body" type="capsule" fromto="0 0 {r:.4g} 0 0 {max(h - r, r + 0.01):.4g}"
+            size="{r:.4g}" rgba="{_f(*c.person_rgb, 1)}" material="glow"/>
+    </body>
+    <body name="{UAV1_BODY}" pos="0 0 {c.uav1_altitude_m:.4g}">
+      <freejoint name="uav1_free"/>
+      <inertial pos="0 0 0" mass="{m:.6g}" diaginertia="{_f(*inertia)}"/>
+      <geom name="{UAV1_GEOM}" type="box" size="{_f(*hull)}" rgba="0.1 0.55 0.95 1" mass="0"/>
+{rotors}
+      <camera name="{FRONT_CAMERA}" pos="{hull[0] + 0.01:.4g} 0 0" xyaxes="0 -1 0 0 0 1"
+              fovy="{c.front_fovy_deg:.6g}"/>
+    </body>
+  </worldbody>
+  <asset>
+    <texture type="skybox" builtin="gradient" rgb1="0.55 0.7 0.9" rgb2="0.9 0.93 0.97"
+             width="32" height="32"/>
+    <material name="glow" emission="0.8" specular="0" reflectance="0"/>
+  </asset>
+</mujoco>
+"""
+
+
+def _splits(rng: np.random.Generator, near: float, far: float, n: int) -> list[float]:
+    """n lots between near and far, each at least 40% of the even split."""
+    weights = rng.uniform(0.4, 1.0, size=n)
+    edges = np.concatenate([[0.0], np.cumsum(weights) / weights.sum()])
+    return [near + (far - near) * float(e) for e in edges]
+
+
+def _overlap(a: Footprint, b: Footprint, gap: float) -> bool:
+    return (abs(a.cx - b.cx) < a.hx + b.hx + gap) and (abs(a.cy - b.cy) < a.hy + b.hy + gap)
