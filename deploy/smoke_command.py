@@ -61,25 +61,21 @@ def run(config: SmokeConfig) -> int:
     with open_session(receiver_bus) as receiver, open_session(sender_bus) as sender:
         bad = BadInputLog("smoke")
         inboxes = {
-            s.name: Inbox(receiver, keys.stream_wildcard(config.run, s), s.schema, bad, config.run,
+            s: Inbox(receiver, keys.stream_wildcard(config.run, s), s.schema, bad, config.run,
                           meter=received_meter)
             for s in keys.STREAMS
         }
         publishers: dict[str, MeteredPublisher] = {}
         for step in range(config.steps):
-            for stream, message in example_messages(config.run, step, rng):
-                if stream is keys.OUTCOME:
-                    entity = keys.ENV_ID
-                else:
-                    entity = message.sender if stream.role is keys.Role.AGENT else "uav1"
-                key = keys.data_key(config.run, stream, entity)
+            for stream, entity_id, message in example_messages(config.run, step, rng):
+                key = keys.data_key(config.run, stream, entity_id)
                 if key not in publishers:
                     publishers[key] = MeteredPublisher(sender, key, sent_meter)
                     if not publishers[key].wait_matched(config.timeout_s):
                         log.error("no subscriber matched %s", key)
                         return 1
                 publishers[key].put(message)
-                got = inboxes[stream.name].get(config.timeout_s)
+                got = inboxes[stream].get(config.timeout_s)
                 if got is None or got.message != message:
                     failures += 1
                     log.error("%s: %s", stream.name, "lost" if got is None else "corrupted")

@@ -19,12 +19,14 @@ import numpy as np
 from protocol.errors import DecodeError, DecodeErrorKind
 from protocol.schemas import (
     MESSAGE_TYPES,
+    METRIC_NAME,
     SCHEMA_VERSION,
     ArrayField,
     BoolField,
     FieldRule,
     FloatField,
     IntField,
+    MetricsField,
     StrField,
     WireMessage,
 )
@@ -130,6 +132,15 @@ def _check(where: str, value: Any, spec: FieldRule) -> Any:
         if not math.isfinite(value):
             raise DecodeError(DecodeErrorKind.NON_FINITE, f"{where}={value}")
         return float(value)
+    if isinstance(spec, MetricsField):
+        if not isinstance(value, dict) or len(value) > spec.max_entries:
+            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be a map of <= {spec.max_entries}")
+        out = {}
+        for name, number in value.items():
+            if not (isinstance(name, str) and METRIC_NAME.match(name)):
+                raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} has a bad metric name {name!r}")
+            out[name] = _check(f"{where}[{name}]", number, FloatField())
+        return out
     if isinstance(spec, StrField):
         if value is None and spec.optional:
             return None

@@ -11,7 +11,9 @@ from protocol.schemas import (
     BatchReply,
     BatchRequest,
     CommandMessage,
+    CriticProgress,
     ImageMessage,
+    MetricsMessage,
     ObservationMessage,
     OutcomeMessage,
     QGradient,
@@ -20,8 +22,8 @@ from protocol.schemas import (
 )
 
 
-def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tuple[Stream, WireMessage]]:
-    """Each stream with a plausible message for it, at the task's default sizes."""
+def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tuple[Stream, str, WireMessage]]:
+    """Each stream with the id its key carries and a plausible message, at the task's default sizes."""
     head = {"run": run, "episode": step // 300, "step": step}
     batch = 64
 
@@ -29,19 +31,23 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
         return rng.uniform(-1, 1, shape).astype(np.float32)
 
     return [
-        (keys.STATE, StateMessage(sender="sim", vector=floats(12), **head)),
-        (keys.IMAGE, ImageMessage(sender="sim", image=rng.integers(0, 256, (3, 48, 96), np.uint8), **head)),
-        (keys.OUTCOME, OutcomeMessage(sender="sim", reward=-0.05, terminated=False, truncated=False,
+        (keys.STATE, "uav1", StateMessage(sender="sim", vector=floats(12), **head)),
+        (keys.IMAGE, "uav1", ImageMessage(sender="sim", image=rng.integers(0, 256, (3, 48, 96), np.uint8), **head)),
+        (keys.OUTCOME, keys.ENV_ID, OutcomeMessage(sender="sim", reward=-0.05, terminated=False, truncated=False,
                                       distance=12.5, success=False, collision=None, reason=None, **head)),
-        (keys.COMMAND, CommandMessage(sender="uav1", command=floats(2), **head)),
-        (keys.MESSAGE, AgentMessage(sender="uav2", message=floats(4), **head)),
-        (keys.OBSERVATION, ObservationMessage(sender="uav1", observation=floats(36 + 32 + 4),
+        (keys.COMMAND, "uav1", CommandMessage(sender="uav1", command=floats(2), **head)),
+        (keys.MESSAGE, "uav2", AgentMessage(sender="uav2", message=floats(4), **head)),
+        (keys.OBSERVATION, "uav1", ObservationMessage(sender="uav1", observation=floats(36 + 32 + 4),
                                               action=floats(6), **head)),
-        (keys.BATCH_REQUEST, BatchRequest(sender="critic", batch_id=step,
+        (keys.BATCH_REQUEST, "uav1", BatchRequest(sender="critic", batch_id=step,
                                           indices=rng.integers(0, 10**6, batch, np.int64),
                                           observations=floats(batch, 72),
                                           next_observations=floats(batch, 72), **head)),
-        (keys.BATCH_REPLY, BatchReply(sender="uav1", batch_id=step, actions=floats(batch, 6),
+        (keys.BATCH_REPLY, "uav1", BatchReply(sender="uav1", batch_id=step, actions=floats(batch, 6),
                                       target_actions=floats(batch, 6), **head)),
-        (keys.Q_GRADIENT, QGradient(sender="critic", batch_id=step, dq_da=floats(batch, 6), **head)),
+        (keys.Q_GRADIENT, "uav1", QGradient(sender="critic", batch_id=step, dq_da=floats(batch, 6), **head)),
+        (keys.CRITIC_PROGRESS, "main", CriticProgress(sender="critic", transitions=step, updates=step, **head)),
+        (keys.SIM_METRICS, keys.ENV_ID, MetricsMessage(sender="sim", values={"env/steps_per_s": 40.0}, **head)),
+        (keys.AGENT_METRICS, "uav1", MetricsMessage(sender="uav1", values={"actor/loss": -1.5}, **head)),
+        (keys.CRITIC_METRICS, "main", MetricsMessage(sender="critic", values={"critic/loss": 0.25}, **head)),
     ]

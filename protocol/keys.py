@@ -21,7 +21,9 @@ from protocol.schemas import (
     BatchReply,
     BatchRequest,
     CommandMessage,
+    CriticProgress,
     ImageMessage,
+    MetricsMessage,
     ObservationMessage,
     OutcomeMessage,
     QGradient,
@@ -66,6 +68,10 @@ OBSERVATION = Stream(Role.AGENT, "observation", ObservationMessage, Link.NETWORK
 BATCH_REPLY = Stream(Role.AGENT, "batch_reply", BatchReply, Link.NETWORK)
 BATCH_REQUEST = Stream(Role.CRITIC, "batch_request", BatchRequest, Link.NETWORK)
 Q_GRADIENT = Stream(Role.CRITIC, "q_gradient", QGradient, Link.NETWORK)
+CRITIC_PROGRESS = Stream(Role.CRITIC, "progress", CriticProgress, Link.NETWORK)
+SIM_METRICS = Stream(Role.SIM, "metrics", MetricsMessage, Link.NETWORK)
+AGENT_METRICS = Stream(Role.AGENT, "metrics", MetricsMessage, Link.NETWORK)
+CRITIC_METRICS = Stream(Role.CRITIC, "metrics", MetricsMessage, Link.NETWORK)
 
 STREAMS: tuple[Stream, ...] = (
     STATE,
@@ -77,6 +83,10 @@ STREAMS: tuple[Stream, ...] = (
     BATCH_REPLY,
     BATCH_REQUEST,
     Q_GRADIENT,
+    CRITIC_PROGRESS,
+    SIM_METRICS,
+    AGENT_METRICS,
+    CRITIC_METRICS,
 )
 _BY_ROLE_AND_NAME = {(s.role.value, s.name): s for s in STREAMS}
 

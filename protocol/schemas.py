@@ -21,6 +21,9 @@ SCHEMA_VERSION = 1
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 """Run ids, sender ids and agent ids: safe as Zenoh key chunks and in file names."""
 
+METRIC_NAME = re.compile(r"^[A-Za-z0-9_./-]{1,64}$")
+"""Metric names may have ``/`` (``critic/loss``): they are map keys, never key chunks."""
+
 MAX_BATCH = 4096
 """Largest mini-batch a batch request, reply or Q-gradient may carry."""
 
@@ -64,7 +67,14 @@ class ArrayField:
     max_bytes: int = 16 * 2**20
 
 
-FieldRule = IntField | FloatField | BoolField | StrField | ArrayField
+@dataclass(frozen=True)
+class MetricsField:
+    """A small map of metric name -> finite float (names follow NAME_PATTERN)."""
+
+    max_entries: int = 48
+
+
+FieldRule = IntField | FloatField | BoolField | StrField | ArrayField | MetricsField
 
 
 def rule(spec: FieldRule, **kwargs: Any) -> Any:
@@ -230,7 +240,31 @@ class QGradient(WireMessage):
     batch_id: int = rule(IntField())
     """The request whose actions this gradient is taken at."""
     dq_da: np.ndarray = rule(_matrix(MAX_BATCH, 512))
-    """Gradient of the mean Q over the batch w.r.t. agent i's extended action (M, k_i)."""
+    """Per-sample gradient dQ(o_m, a_m)/da_i with a_i = mu_i(o_i,m) (M, k_i)."""
+
+
+@dataclass(eq=False)
+class CriticProgress(WireMessage):
+    """Network, critic -> all: the transition into ``step`` is stored and its updates done.
+
+    In deterministic lockstep mode agents wait for it before acting on ``step``,
+    so the distributed run makes the same updates in the same order as the serial one.
+    """
+
+    TYPE: ClassVar[str] = "critic_progress"
+    transitions: int = rule(IntField())
+    """Transitions stored in the replay buffer so far."""
+    updates: int = rule(IntField())
+    """Critic updates made so far."""
+
+
+@dataclass(eq=False)
+class MetricsMessage(WireMessage):
+    """Network, any role -> supervisor: named figures for the live status and logs."""
+
+    TYPE: ClassVar[str] = "metrics"
+    values: dict[str, float] = rule(MetricsField())
+    """Metric name -> value, names as in the CSV logs (e.g. ``critic/loss``)."""
 
 
 MESSAGE_TYPES: dict[str, type[WireMessage]] = {
@@ -245,6 +279,8 @@ MESSAGE_TYPES: dict[str, type[WireMessage]] = {
         BatchRequest,
         BatchReply,
         QGradient,
+        CriticProgress,
+        MetricsMessage,
     )
 }
 """Wire type name -> schema; the codec refuses any other type."""

@@ -36,12 +36,6 @@ def sessions():
         yield sender, receiver
 
 
-def _entity(stream: keys.Stream, sender: str) -> str:
-    if stream is keys.OUTCOME:
-        return keys.ENV_ID
-    return sender if stream.role is Role.AGENT else "uav1"
-
-
 def test_config_pins_loopback_and_turns_multicast_off() -> None:
     config = zenoh_config(BusConfig())
     assert config.get_json("scouting/multicast/enabled") == "false"
@@ -55,22 +49,22 @@ def test_every_message_type_arrives_intact_and_meter_counts_sent_bytes(sessions)
     sent_meter, received_meter = BandwidthMeter(), BandwidthMeter()
     bad = BadInputLog("test")
     inboxes = {
-        s.name: Inbox(receiver, keys.stream_wildcard(RUN, s), s.schema, bad, RUN, meter=received_meter)
+        s: Inbox(receiver, keys.stream_wildcard(RUN, s), s.schema, bad, RUN, meter=received_meter)
         for s in keys.STREAMS
     }
     publishers: dict[str, MeteredPublisher] = {}
     sent_bytes: dict[str, int] = {}
     rng = np.random.default_rng(1)
     for step in range(3):
-        for stream, message in example_messages(RUN, step, rng):
-            key = keys.data_key(RUN, stream, _entity(stream, message.sender))
+        for stream, entity_id, message in example_messages(RUN, step, rng):
+            key = keys.data_key(RUN, stream, entity_id)
             if key not in publishers:
                 publishers[key] = MeteredPublisher(sender, key, sent_meter)
                 assert publishers[key].wait_matched(10)
             size = publishers[key].put(message)
             assert size == len(encode(message))
             sent_bytes[key] = sent_bytes.get(key, 0) + size
-            got = inboxes[stream.name].get(timeout=10)
+            got = inboxes[stream].get(timeout=10)
             assert got is not None, f"{stream.name} lost"
             assert got.key == key and got.message == message and got.size == size
     assert bad.total == 0

@@ -21,6 +21,7 @@ from protocol.schemas import (
     BoolField,
     FloatField,
     IntField,
+    MetricsField,
     StateMessage,
     StrField,
 )
@@ -39,6 +40,9 @@ def strategy_for(rule) -> st.SearchStrategy:
     if isinstance(rule, StrField):
         base = names if rule.pattern is not None else st.text(max_size=rule.max_len)
         return st.none() | base if rule.optional else base
+    if isinstance(rule, MetricsField):
+        metric = st.from_regex(r"[a-z][a-z_/]{0,20}", fullmatch=True)
+        return st.dictionaries(metric, st.floats(allow_nan=False, allow_infinity=False), max_size=6)
     if isinstance(rule, ArrayField):
         dims = st.tuples(*[st.integers(0, min(cap, 5)) for cap in rule.max_dims])
 
@@ -116,7 +120,7 @@ def test_wrong_version() -> None:
 def test_wrong_type() -> None:
     _expect(DecodeErrorKind.WRONG_TYPE, _pack(_valid_body() | {"t": "no_such_type"}))
     _expect(DecodeErrorKind.WRONG_TYPE, _pack(_valid_body() | {"t": 7}))
-    image = example_messages("r", 0, np.random.default_rng(0))[1][1]
+    image = example_messages("r", 0, np.random.default_rng(0))[1][2]
     _expect(DecodeErrorKind.WRONG_TYPE, encode(image), StateMessage)
 
 
@@ -162,9 +166,17 @@ def test_non_finite() -> None:
         body = _valid_body()
         body["vector"][2] = vector.tobytes()
         _expect(DecodeErrorKind.NON_FINITE, _pack(body))
-    outcome = example_messages("r", 0, np.random.default_rng(0))[2][1]
+    outcome = example_messages("r", 0, np.random.default_rng(0))[2][2]
     body = msgpack.unpackb(encode(outcome)) | {"reward": float("nan")}
     _expect(DecodeErrorKind.NON_FINITE, _pack(body), type(outcome))
+
+
+def test_bad_metrics_map() -> None:
+    metrics = example_messages("r", 0, np.random.default_rng(0))[-1][2]
+    body = msgpack.unpackb(encode(metrics))
+    for values in ({"a b": 1.0}, {"x": "1"}, [1.0], {f"m{i}": 1.0 for i in range(49)}):
+        _expect(DecodeErrorKind.BAD_FIELD, _pack(body | {"values": values}), type(metrics))
+    _expect(DecodeErrorKind.NON_FINITE, _pack(body | {"values": {"x": float("inf")}}), type(metrics))
 
 
 def test_oversize() -> None:
@@ -193,8 +205,8 @@ def test_random_bytes_raise_only_decode_error(payload: bytes) -> None:
 @settings(max_examples=300, deadline=None)
 @given(st.data())
 def test_corrupted_valid_payloads_raise_only_decode_error(data) -> None:
-    stream_index = data.draw(st.integers(0, len(MESSAGE_TYPES) - 1))
-    _, message = example_messages("r", 3, np.random.default_rng(stream_index))[stream_index]
+    examples = example_messages("r", 3, np.random.default_rng(0))
+    _, _, message = examples[data.draw(st.integers(0, len(examples) - 1))]
     payload = bytearray(encode(message))
     for _ in range(data.draw(st.integers(1, 4))):
         payload[data.draw(st.integers(0, len(payload) - 1))] = data.draw(st.integers(0, 255))
