@@ -1,0 +1,113 @@
+"""``l2c bw``: live bandwidth per topic of a running system, and an end-of-run report.
+
+It joins the bus, listens to every data key of the run (``l2c/<run>/**``),
+counts payload bytes per key (the Zenoh wheel has no per-key statistics) and
+env steps (one ``outcome`` message per step), and shows a table like
+``ros2 topic bw``. On exit (Ctrl-C or ``--duration-s``) it writes the report.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+from deploy.bandwidth_report import report_figures, write_report
+from protocol import keys
+from protocol.bus import BusConfig, open_session
+from protocol.meter import BandwidthMeter
+
+log = logging.getLogger("l2c.bw")
+
+
+@dataclass
+class BwConfig:
+    """Bandwidth monitor settings."""
+
+    run: str = "local"
+    """Run id of the system to watch."""
+    bus: BusConfig = field(default_factory=lambda: BusConfig(listen=[], connect=["tcp/127.0.0.1:7447"]))
+    """How to join the running system's bus (by default: connect to the local supervisor's port)."""
+    window_s: float = 5.0
+    """Sliding window for the rates, seconds."""
+    refresh_s: float = 1.0
+    """How often the live table is redrawn, seconds."""
+    duration_s: float = 0.0
+    """Stop after this many seconds (0: run until Ctrl-C)."""
+    report_dir: str = ""
+    """Write bandwidth.txt/.json/.png here at the end (empty: print the table only)."""
+
+    def __post_init__(self) -> None:
+        keys.check_name("run", self.run)
+        for name in ("window_s", "refresh_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.duration_s < 0:
+            raise ValueError(f"duration_s must be >= 0, got {self.duration_s}")
+
+
+Config = BwConfig
+
+
+class TopicCounter:
+    """Subscriber callback: counts bytes per key; one outcome message = one env step."""
+
+    def __init__(self, meter: BandwidthMeter) -> None:
+        self.meter = meter
+        self._lock = threading.Lock()
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        size = len(sample.payload)
+        with self._lock:
+            self.meter.record(key, size)
+            parsed = keys.parse_data_key(key)
+            if parsed is not None and parsed.stream is keys.OUTCOME:
+                self.meter.count_step()
+
+    def table(self) -> Table:
+        with self._lock:
+            rows = self.meter.rates()
+            figures = report_figures(self.meter)
+        table = Table(title=f"bandwidth per topic ({self.meter.env_steps} env steps)")
+        for column in ("topic", "link", "B/s", "msg/s", "mean B", "min B", "max B", "B/step"):
+            table.add_column(column, justify="left" if column in ("topic", "link") else "right")
+        for r in rows:
+            table.add_row("/".join(r.key.split("/")[2:]), r.link.value, f"{r.bytes_per_s:,.0f}",
+                          f"{r.messages_per_s:.1f}", f"{r.size_mean:,.0f}", f"{r.size_min:,}",
+                          f"{r.size_max:,}", f"{r.bytes_per_step:,.0f}")
+        table.caption = (f"network {figures['network_bytes_per_step']:,.0f} B/step, "
+                         f"onboard {figures['onboard_bytes_per_step']:,.0f} B/step, raw images "
+                         f"{figures['raw_images_to_network_ratio']:.1f}x network")
+        return table
+
+
+def run(config: BwConfig) -> int:
+    meter = BandwidthMeter(window_s=config.window_s)
+    counter = TopicCounter(meter)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    console = Console()
+    deadline = time.monotonic() + config.duration_s if config.duration_s else None
+    with open_session(config.bus) as session:
+        subscriber = session.declare_subscriber(keys.run_wildcard(config.run), counter.on_sample)
+        log.info("listening to %s", keys.run_wildcard(config.run))
+        with Live(counter.table(), console=console, refresh_per_second=4, transient=False) as live:
+            while not stop.wait(config.refresh_s):
+                live.update(counter.table())
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+        subscriber.undeclare()
+    if config.report_dir:
+        figures = write_report(meter, config.report_dir)
+        log.info("report written to %s (raw images / network = %.1fx)", config.report_dir,
+                 figures["raw_images_to_network_ratio"])
+    return 0

@@ -1,0 +1,75 @@
+"""l2c bw: per-topic counts from a real subscriber equal what a fake system sent."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from deploy.bandwidth_report import write_report
+from deploy.bw_command import TopicCounter
+from deploy.smoke_command import free_port
+from protocol import keys
+from protocol.bus import BusConfig, MeteredPublisher, open_session
+from protocol.meter import BandwidthMeter
+from protocol.schemas import ImageMessage, ObservationMessage, OutcomeMessage
+
+RUN = "bw-test"
+
+
+def test_counts_and_report_match_the_bytes_sent(tmp_path: Path) -> None:
+    port = free_port()
+    meter = BandwidthMeter()
+    counter = TopicCounter(meter)
+    sent = BandwidthMeter()
+    steps = 20
+    with (
+        open_session(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])) as monitor,
+        open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as system,
+    ):
+        done = threading.Event()
+        expected_messages = 3 * steps
+
+        def on_sample(sample) -> None:
+            counter.on_sample(sample)
+            if sum(r.total_messages for r in meter.rates()) == expected_messages:
+                done.set()
+
+        monitor.declare_subscriber(keys.run_wildcard(RUN), on_sample)
+        image_pub = MeteredPublisher(system, keys.data_key(RUN, keys.IMAGE, "uav1"), sent)
+        obs_pub = MeteredPublisher(system, keys.data_key(RUN, keys.OBSERVATION, "uav1"), sent)
+        outcome_pub = MeteredPublisher(system, keys.data_key(RUN, keys.OUTCOME, keys.ENV_ID), sent)
+        for pub in (image_pub, obs_pub, outcome_pub):
+            assert pub.wait_matched(10)
+        head = {"run": RUN, "episode": 0}
+        for step in range(steps):
+            image_pub.put(ImageMessage(sender="sim", step=step, image=np.zeros((3, 64, 64), np.uint8), **head))
+            obs_pub.put(ObservationMessage(sender="uav1", step=step, observation=np.zeros(72, np.float32),
+                                           action=np.zeros(6, np.float32), **head))
+            outcome_pub.put(OutcomeMessage(sender="sim", step=step, reward=0.0, terminated=False, truncated=False,
+                                           distance=1.0, success=False, collision=None, reason=None, **head))
+        assert done.wait(10)
+    assert meter.env_steps == steps
+    assert {r.key: r.total_bytes for r in meter.rates()} == {r.key: r.total_bytes for r in sent.rates()}
+    figures = write_report(meter, tmp_path)
+    network = sent.total_bytes(keys.Link.NETWORK)
+    assert figures["network_bytes"] == network
+    assert figures["raw_images_to_network_ratio"] == sent.total_bytes(keys.Link.ONBOARD) / network
+    assert json.loads((tmp_path / "bandwidth.json").read_text())["env_steps"] == steps
+    assert (tmp_path / "bandwidth.png").stat().st_size > 1000
+    assert "network bytes/step" in (tmp_path / "bandwidth.txt").read_text()
+
+
+def test_cli_runs_for_a_set_duration_and_writes_a_report(tmp_path: Path) -> None:
+    port = free_port()
+    result = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "bw", "--run", RUN, "--duration-s", "1", "--bus-listen",
+         f"tcp/127.0.0.1:{port}", "--bus-connect", "--report-dir", str(tmp_path)],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert result.returncode == 0, result.stderr
+    assert json.loads((tmp_path / "bandwidth.json").read_text())["env_steps"] == 0
