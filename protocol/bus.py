@@ -114,7 +114,7 @@ class MeteredPublisher:
         self._publisher = session.declare_publisher(key, congestion_control=congestion)
         self._matched = threading.Event()
         self._listener = self._publisher.declare_matching_listener(self._on_matching)
-        if self._publisher.matching_status:
+        if self._publisher.matching_status.matching:
             self._matched.set()
 
     def _on_matching(self, status: zenoh.MatchingStatus) -> None:

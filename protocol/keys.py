@@ -8,6 +8,28 @@ chunk is never matched by ``**``, so data subscribers never see them).
 Each stream also says which link it models: ``onboard`` topics are the wire
 between a UAV's camera/autopilot and its own computer and never leave the
 vehicle; everything else is ``network`` and counts against the bandwidth budget.
+
+The lockstep contract (step ids are a run-wide counter of published observations):
+
+1. The simulator publishes, for step ``t`` of episode ``e``: each agent's
+   ``STATE`` (the env's vector observation, e.g. 3 stacked 12-dim states) and,
+   for agents with a camera, ``IMAGE`` (the env's uint8 image, channels
+   first), on ``l2c/<run>/sim/<agent>/{state,image}``; then one ``OUTCOME`` on
+   ``l2c/<run>/sim/env/outcome`` with the reward of the transition into ``t``
+   (0 at a reset) and ``terminated``/``truncated`` if ``t`` ends the episode.
+2. Agent ``i`` acts on step ``t`` once it has its state/image for ``t`` and the
+   other agents' ``MESSAGE`` of step ``t - 1`` (none at an episode's first
+   step: received messages start at zero). It publishes ``COMMAND`` (onboard,
+   agents with actuators only), ``MESSAGE`` and ``OBSERVATION`` (abstract
+   observation o_i(t) and extended action a_i(t)), all with step id ``t``.
+3. The simulator waits for the ``COMMAND`` of step ``t`` from every actuated
+   agent (timeout: a counted safe fallback, zero command), then advances
+   6 physics steps and publishes ``t + 1`` in the same episode, or, when ``t``
+   ended the episode, resets and publishes ``t + 1`` as episode ``e + 1``.
+4. The critic pairs o(t), a(t) with the ``OUTCOME`` and o(t + 1) of the same
+   episode into a transition; in deterministic lockstep mode it then runs the
+   update round(s) and publishes ``CRITIC_PROGRESS`` with step id ``t + 1``,
+   which agents await before acting on ``t + 1``.
 """
 
 from __future__ import annotations
