@@ -100,11 +100,18 @@ class UrbanSearchEnv(ParallelEnv):
     # -- episode ----------------------------------------------------------------------
     def reset(self, seed: int | None = None,
               options: dict | None = None) -> tuple[dict[str, Any], dict[str, dict]]:
+        """Start an episode. `options` may pin the start (tests, demos): "person_xy",
+        "person_yaw", "uav_xy", "uav_yaw" (metres, rad); the rest is drawn as usual."""
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         person_xy, uav_xy = self._sample_start()
         person_yaw = float(self._rng.uniform(-math.pi, math.pi))
         uav_yaw = float(self._rng.uniform(-math.pi, math.pi))
+        options = options or {}
+        person_xy = np.asarray(options.get("person_xy", person_xy), dtype=np.float64)
+        uav_xy = np.asarray(options.get("uav_xy", uav_xy), dtype=np.float64)
+        person_yaw = float(options.get("person_yaw", person_yaw))
+        uav_yaw = float(options.get("uav_yaw", uav_yaw))
         self.world.reset(uav_xy, uav_yaw, person_xy, person_yaw)
         self.agents = list(self.possible_agents)
         self._step = 0

@@ -96,12 +96,15 @@ class VelocityController:
         v_left = float(state.velocity @ left)
         # Horizontal loops act on velocity: the "measurement rate" would be an
         # acceleration, which we do not need (kd = 0).
-        a_forward = self.loops["forward"](forward_mps - v_forward, 0.0, dt)
-        a_left = self.loops["lateral"](0.0 - v_left, 0.0, dt)
+        # The set-points live in the turning heading frame: feed forward the
+        # rotating-frame terms (centripetal r * v_forward) so turns track too.
+        r = state.body_rates[2]
+        a_forward = self.loops["forward"](forward_mps - v_forward, 0.0, dt) - r * v_left
+        a_left = self.loops["lateral"](0.0 - v_left, 0.0, dt) + r * v_forward
         a_up = self.loops["altitude"](self.altitude_m - state.position[2], state.velocity[2], dt)
         force = self.mass_kg * (a_forward * heading + a_left * left
                                 + np.array([0.0, 0.0, GRAVITY_MPS2 + a_up]))
-        p, q, r = state.body_rates
+        p, q, _ = state.body_rates
         alpha = np.array([
             self.loops["roll"](0.0 - state.rpy[0], p, dt),
             self.loops["pitch"](0.0 - state.rpy[1], q, dt),

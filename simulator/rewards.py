@@ -21,6 +21,9 @@ SUCCESS = "success"
 TOO_FAR = "too_far"
 COLLISION = "collision"
 TIME_LIMIT = "time_limit"
+# "Closer" for the paper's +1 means by more than this (numerical hygiene: a
+# hovering UAV must not earn it from round-off).
+CLOSER_EPS_M = 1e-3
 
 
 @dataclass(frozen=True)
@@ -53,7 +56,7 @@ def team_reward(config: SimConfig, previous_distance_m: float, distance_m: float
     """Reward of one decision step, shared by both agents."""
     reward = -config.time_penalty
     if config.reward == "paper":
-        if distance_m < previous_distance_m:
+        if distance_m < previous_distance_m - CLOSER_EPS_M:
             reward += config.closer_reward
     else:
         reward += config.shaped_reward_per_m * (previous_distance_m - distance_m)

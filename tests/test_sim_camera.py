@@ -1,0 +1,66 @@
+"""The cameras see what they should: the person in UAV 2's top view, at the projected pixel."""
+
+import math
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from simulator import SimConfig, parallel_env  # noqa: E402
+
+
+def _person_mask(image_chw: np.ndarray) -> np.ndarray:
+    r, g, b = (image_chw[i].astype(int) for i in range(3))
+    return (r > 150) & (b > 150) & (g < 90)  # magenta, unique in the scene
+
+
+def _projected_pixel(cfg: SimConfig, x: float, y: float, z: float) -> tuple[float, float]:
+    """Pinhole projection of a world point into the top view (row, col), pixel centres."""
+    focal = (cfg.top_height / 2) / math.tan(math.radians(cfg.top_fovy_deg) / 2)
+    depth = cfg.uav2_altitude_m - z
+    col = cfg.top_width / 2 + focal * x / depth - 0.5
+    row = cfg.top_height / 2 - focal * y / depth - 0.5
+    return row, col
+
+
+@pytest.mark.parametrize("preset", ["default", "paper"])
+@pytest.mark.parametrize("person_xy", [(0.0, 0.0), (11.0, 1.5), (-2.0, -11.5), (4.0, 4.0)])
+def test_top_view_shows_the_person(preset, person_xy):
+    cfg = SimConfig(preset=preset)
+    env = parallel_env(cfg)
+    uav_xy = (-person_xy[0] / 2 - 3.0, 0.0)
+    obs, _ = env.reset(seed=0, options={"person_xy": person_xy, "uav_xy": uav_xy})
+    mask = _person_mask(obs["uav2"]["image"])
+    min_pixels = 4 if preset == "default" else 16
+    assert mask.sum() >= min_pixels, f"only {mask.sum()} person pixels"
+    rows, cols = np.nonzero(mask)
+    # The camera sees the top and, off-centre, a side of the capsule: aim at mid-height.
+    row, col = _projected_pixel(cfg, *person_xy, cfg.person_height_m / 2)
+    tolerance = 0.02 * cfg.top_width
+    assert abs(rows.mean() - row) < tolerance and abs(cols.mean() - col) < tolerance
+    env.close()
+
+
+def test_top_view_has_no_person_colour_without_the_person():
+    env = parallel_env()
+    obs, _ = env.reset(seed=0, options={"person_xy": (60.0, 60.0), "uav_xy": (0.0, 0.0)})
+    assert _person_mask(obs["uav2"]["image"]).sum() == 0
+    env.close()
+
+
+def test_front_camera_sees_the_person_ahead_not_behind():
+    env = parallel_env()
+    ahead, _ = env.reset(seed=0, options={"uav_xy": (-8.0, 0.0), "uav_yaw": 0.0,
+                                          "person_xy": (0.0, 0.0)})
+    behind, _ = env.reset(seed=0, options={"uav_xy": (-8.0, 0.0), "uav_yaw": math.pi,
+                                           "person_xy": (0.0, 0.0)})
+    empty, _ = env.reset(seed=0, options={"uav_xy": (-8.0, 0.0), "uav_yaw": 0.0,
+                                          "person_xy": (60.0, 60.0)})
+    with_person = ahead["uav1"]["image"][-1].astype(int)
+    without = empty["uav1"]["image"][-1].astype(int)
+    changed = np.abs(with_person - without) > 10
+    assert changed.sum() >= 10  # the person covers some pixels of the front view
+    assert not np.array_equal(behind["uav1"]["image"][-1], ahead["uav1"]["image"][-1])
+    env.close()
