@@ -1,0 +1,124 @@
+"""What every role process needs: a session, a liveliness token, publishers and
+inboxes declared in one place, bad-input counters, a bandwidth meter, and a
+stop flag set by SIGINT/SIGTERM.
+
+A node uses it as a context manager::
+
+    with NodeRuntime(run, Role.CRITIC, "main", bus) as node:
+        observations = node.inbox(keys.OBSERVATION, "*")
+        progress = node.publisher(keys.CRITIC_PROGRESS, "main")
+        node.wait_for({(Role.SIM, keys.ENV_ID)})
+        while not node.stopping: ...
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from types import TracebackType
+from typing import Any
+
+from protocol import keys
+from protocol.bus import (
+    BadInputLog,
+    BusConfig,
+    Inbox,
+    Liveliness,
+    MeteredPublisher,
+    declare_alive,
+    open_session,
+)
+from protocol.keys import Role, Stream
+from protocol.meter import BandwidthMeter
+from protocol.schemas import MetricsMessage
+
+log = logging.getLogger(__name__)
+
+
+class NodeRuntime:
+    """The bus side of one role instance."""
+
+    def __init__(self, run: str, role: Role, entity_id: str, bus: BusConfig,
+                 handle_signals: bool = True) -> None:
+        self.run = keys.check_name("run", run)
+        self.role = role
+        self.entity_id = keys.check_name("id", entity_id)
+        self.bus = bus
+        self.name = f"{role.value}/{entity_id}"
+        self.bad = BadInputLog(self.name)
+        self.meter = BandwidthMeter()
+        self.stop_event = threading.Event()
+        self._handle_signals = handle_signals
+        self._closers: list[Any] = []
+
+    # ------------------------------------------------------------------ lifetime
+    def __enter__(self) -> NodeRuntime:
+        if self._handle_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, self._on_signal)
+        self._session_cm = open_session(self.bus)
+        self.session = self._session_cm.__enter__()
+        self.liveliness = Liveliness(self.session, self.run)
+        self._token = declare_alive(self.session, self.run, self.role, self.entity_id)
+        log.info("%s joined run %s (%s mode, listen %s, connect %s)", self.name, self.run, self.bus.mode,
+                 self.bus.listen, self.bus.connect)
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        for closer in reversed(self._closers):
+            try:
+                closer.undeclare()
+            except Exception:  # a closed transport must not hide the real exit reason
+                log.debug("undeclare failed", exc_info=True)
+        self._token.undeclare()
+        self.liveliness.undeclare()
+        self._session_cm.__exit__(exc_type, exc, tb)
+        if self.bad.total:
+            log.warning("%s dropped %d bad messages: %s", self.name, self.bad.total, dict(self.bad.counts))
+        log.info("%s left run %s", self.name, self.run)
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        log.info("%s got %s: stopping", self.name, signal.Signals(signum).name)
+        self.stop_event.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self.stop_event.is_set()
+
+    # ------------------------------------------------------------------ topics
+    def publisher(self, stream: Stream, entity_id: str, must_arrive: bool = True) -> MeteredPublisher:
+        pub = MeteredPublisher(self.session, keys.data_key(self.run, stream, entity_id), self.meter, must_arrive)
+        self._closers.append(pub)
+        return pub
+
+    def inbox(self, stream: Stream, entity_id: str = "*", maxsize: int = 0) -> Inbox[Any]:
+        """Subscribe to ``stream`` of one entity, or of all (``*``)."""
+        if entity_id == "*":
+            key_expr = keys.stream_wildcard(self.run, stream)
+        else:
+            key_expr = keys.data_key(self.run, stream, entity_id)
+        box: Inbox[Any] = Inbox(self.session, key_expr, stream.schema, self.bad, self.run, self.meter, maxsize)
+        self._closers.append(box)
+        return box
+
+    def publish_metrics(self, publisher: MeteredPublisher, step: int, episode: int,
+                        values: dict[str, float]) -> None:
+        finite = {k: float(v) for k, v in values.items() if v == v and abs(float(v)) != float("inf")}
+        publisher.put(MetricsMessage(run=self.run, sender=self.entity_id, episode=episode, step=step,
+                                     values=dict(list(finite.items())[:48])))
+
+    # ------------------------------------------------------------------ peers
+    def wait_for(self, wanted: set[tuple[Role, str]], timeout: float | None = None) -> bool:
+        """Block until the wanted roles are alive (logging who is missing), or stop/timeout."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self.stopping:
+            if self.liveliness.wait_for(wanted, timeout=5.0):
+                return True
+            missing = sorted(f"{r.value}/{i}" for r, i in wanted - self.liveliness.alive())
+            log.info("%s waiting for %s", self.name, ", ".join(missing))
+            if deadline is not None and time.monotonic() > deadline:
+                return False
+        return False
