@@ -171,10 +171,12 @@ class Received(Generic[M]):
 
 
 class Inbox(Generic[M]):
-    """A subscriber whose callback only decodes, checks and enqueues.
+    """Subscribers whose callbacks only decode, check and enqueue, into one queue.
 
     Hostile or malformed payloads are counted in ``bad`` and dropped, never raised.
-    ``get`` blocks in the node's own thread, never in Zenoh's.
+    ``get`` blocks in the node's own thread, never in Zenoh's. Several key
+    expressions can feed one inbox (``also``), so that a node handles, say, batch
+    requests and Q-gradients in the order they were sent.
     """
 
     def __init__(
@@ -187,20 +189,28 @@ class Inbox(Generic[M]):
         meter: BandwidthMeter | None = None,
         maxsize: int = 0,
     ) -> None:
-        self.schema = schema
+        self.session = session
         self.bad = bad
         self.run = run
         self.meter = meter
         self._queue: queue.Queue[Received[M]] = queue.Queue(maxsize)
-        self._subscriber = session.declare_subscriber(key_expr, self._on_sample)
+        self._subscribers: list[zenoh.Subscriber] = []
+        self.also(key_expr, schema)
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def also(self, key_expr: str, schema: type[WireMessage]) -> Inbox[M]:
+        """Feed messages of ``schema`` on ``key_expr`` into this inbox too."""
+        self._subscribers.append(
+            self.session.declare_subscriber(key_expr, lambda sample: self._on_sample(sample, schema))
+        )
+        return self
+
+    def _on_sample(self, sample: zenoh.Sample, schema: type[WireMessage]) -> None:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
         if self.meter is not None:
             self.meter.record(key, len(payload))
         try:
-            message = decode(payload, self.schema)
+            message = decode(payload, schema)
         except DecodeError as err:
             self.bad.refuse(key, err.kind.value, err.detail)
             return
@@ -209,7 +219,7 @@ class Inbox(Generic[M]):
             self.bad.refuse(key, "wrong_run", f"run {message.run!r}, expected {self.run!r}")
             return
         try:
-            self._queue.put_nowait(Received(key, message, len(payload)))
+            self._queue.put_nowait(Received(key, message, len(payload)))  # type: ignore[arg-type]
         except queue.Full:
             self.bad.refuse(key, "inbox_full", f"{self._queue.maxsize} messages waiting")
 
@@ -229,7 +239,8 @@ class Inbox(Generic[M]):
                 return out
 
     def undeclare(self) -> None:
-        self._subscriber.undeclare()
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
 
 
 def declare_alive(session: zenoh.Session, run: str, role: Role, entity_id: str) -> zenoh.LivelinessToken:

@@ -38,7 +38,7 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
         (keys.COMMAND, "uav1", CommandMessage(sender="uav1", command=floats(2), **head)),
         (keys.MESSAGE, "uav2", AgentMessage(sender="uav2", message=floats(4), **head)),
         (keys.OBSERVATION, "uav1", ObservationMessage(sender="uav1", observation=floats(36 + 32 + 4),
-                                              action=floats(6), **head)),
+                                              previous_action=floats(6), **head)),
         (keys.BATCH_REQUEST, "uav1", BatchRequest(sender="critic", batch_id=step,
                                           indices=rng.integers(0, 10**6, batch, np.int64),
                                           observations=floats(batch, 72),

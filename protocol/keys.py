@@ -17,19 +17,24 @@ The lockstep contract (step ids are a run-wide counter of published observations
    first), on ``l2c/<run>/sim/<agent>/{state,image}``; then one ``OUTCOME`` on
    ``l2c/<run>/sim/env/outcome`` with the reward of the transition into ``t``
    (0 at a reset) and ``terminated``/``truncated`` if ``t`` ends the episode.
-2. Agent ``i`` acts on step ``t`` once it has its state/image for ``t`` and the
-   other agents' ``MESSAGE`` of step ``t - 1`` (none at an episode's first
-   step: received messages start at zero). It publishes ``COMMAND`` (onboard,
-   agents with actuators only), ``MESSAGE`` and ``OBSERVATION`` (abstract
-   observation o_i(t) and extended action a_i(t)), all with step id ``t``.
-3. The simulator waits for the ``COMMAND`` of step ``t`` from every actuated
-   agent (timeout: a counted safe fallback, zero command), then advances
-   6 physics steps and publishes ``t + 1`` in the same episode, or, when ``t``
-   ended the episode, resets and publishes ``t + 1`` as episode ``e + 1``.
-4. The critic pairs o(t), a(t) with the ``OUTCOME`` and o(t + 1) of the same
-   episode into a transition; in deterministic lockstep mode it then runs the
-   update round(s) and publishes ``CRITIC_PROGRESS`` with step id ``t + 1``,
-   which agents await before acting on ``t + 1``.
+2. Agent ``i`` computes its abstract observation o_i(t) once it has its
+   state/image for ``t`` and the other agents' ``MESSAGE`` of step ``t - 1``
+   (none at an episode's first step: received messages start at zero), and
+   publishes ``OBSERVATION`` (o_i(t) and the extended action a_i(t - 1) that
+   led to it). In deterministic lockstep mode it then serves the critic's
+   update round and waits for ``CRITIC_PROGRESS`` of step ``t``. Then, unless
+   the ``OUTCOME`` of ``t`` ended the episode (agents never act on a final
+   observation), it acts: ``COMMAND`` (onboard, agents with actuators only)
+   and ``MESSAGE``, step ``t``.
+3. If ``t`` ended the episode, the simulator resets and publishes ``t + 1`` as
+   episode ``e + 1``. Otherwise it waits for the ``COMMAND`` of step ``t`` from
+   every actuated agent (timeout: a counted safe fallback, zero command), then
+   advances 6 physics steps and publishes ``t + 1`` in the same episode.
+4. The critic turns the ``OUTCOME`` of ``t`` and every agent's ``OBSERVATION``
+   of ``t`` into the start of an episode or the transition
+   (o(t-1), a(t-1), r, o(t)); runs its update round(s), in which each agent
+   gets a ``BATCH_REQUEST``, answers with a ``BATCH_REPLY`` and may get a
+   ``Q_GRADIENT``; then publishes ``CRITIC_PROGRESS`` with step id ``t``.
 """
 
 from __future__ import annotations

@@ -94,15 +94,21 @@ class NodeRuntime:
         self._closers.append(pub)
         return pub
 
-    def inbox(self, stream: Stream, entity_id: str = "*", maxsize: int = 0) -> Inbox[Any]:
-        """Subscribe to ``stream`` of one entity, or of all (``*``)."""
-        if entity_id == "*":
-            key_expr = keys.stream_wildcard(self.run, stream)
-        else:
-            key_expr = keys.data_key(self.run, stream, entity_id)
-        box: Inbox[Any] = Inbox(self.session, key_expr, stream.schema, self.bad, self.run, self.meter, maxsize)
+    def inbox(self, stream: Stream, entity_id: str = "*", *more: tuple[Stream, str],
+              maxsize: int = 0) -> Inbox[Any]:
+        """Subscribe to ``stream`` of one entity (or of all: ``*``), plus ``more`` streams,
+        into one queue that keeps their arrival order."""
+        box: Inbox[Any] = Inbox(self.session, self._key_expr(stream, entity_id), stream.schema, self.bad,
+                                self.run, self.meter, maxsize)
+        for other, other_id in more:
+            box.also(self._key_expr(other, other_id), other.schema)
         self._closers.append(box)
         return box
+
+    def _key_expr(self, stream: Stream, entity_id: str) -> str:
+        if entity_id == "*":
+            return keys.stream_wildcard(self.run, stream)
+        return keys.data_key(self.run, stream, entity_id)
 
     def publish_metrics(self, publisher: MeteredPublisher, step: int, episode: int,
                         values: dict[str, float]) -> None:

@@ -195,13 +195,17 @@ class AgentMessage(WireMessage):
 
 @dataclass(eq=False)
 class ObservationMessage(WireMessage):
-    """Network, agent -> critic: abstract observation and extended action at ``step``."""
+    """Network, agent -> critic: abstract observation o_i(step) and the action that led to it.
+
+    Sent as soon as o_i(step) is known, before the agent acts on it, so that the
+    critic can store the transition (o(step-1), a(step-1), r, o(step)) first.
+    """
 
     TYPE: ClassVar[str] = "observation"
     observation: np.ndarray = rule(_vector(MAX_VECTOR))
     """Concatenated state vector, encoded image features and received messages."""
-    action: np.ndarray = rule(_vector(512))
-    """Extended action taken: actuator command then message."""
+    previous_action: np.ndarray = rule(_vector(512))
+    """Extended action (actuator command, then message) taken at ``step - 1``; empty at an episode's start."""
 
 
 @dataclass(eq=False)
