@@ -1,0 +1,97 @@
+"""Configuration of one agent's actor-encoder (networks, exploration, step sizes)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+def _check(cond: bool, field: str, value: object, why: str) -> None:
+    if not cond:
+        raise ValueError(f"AgentConfig.{field}={value!r}: {why}")
+
+
+@dataclass
+class AgentConfig:
+    """Hyper-parameters shared by every agent's actor-encoder (one copy per agent)."""
+
+    message_size: int = 4
+    """Size of the learned message each agent sends (floats in [-1,1]); 0 disables messages."""
+
+    feature_dim: int = 32
+    """Dimension D of the encoded image features f(v) sent to the critic (unused w/o camera)."""
+
+    conv_channels: int = 32
+    """Channels of every convolution layer of the image encoder (>= 1)."""
+
+    conv_layers: int = 4
+    """Number of stride-2 3x3 convolution layers of the encoder (1-8); batch norm between them."""
+
+    hidden: int = 256
+    """Width of the actor head's hidden layers (>= 1)."""
+
+    hidden_layers: int = 2
+    """Number of hidden layers of the actor head (>= 1)."""
+
+    actor_lr: float = 1e-3
+    """Initial actor step size epsilon_2(0) (Adam learning rate, > 0)."""
+
+    actor_lr_power: float = 0.0
+    """Decay exponent p of the actor step size eps(t)=eps(0)*(1+t/lr_decay_steps)^-p (>= 0)."""
+
+    encoder_lr: float = 3e-4
+    """Initial encoder+decoder step size epsilon_3(0) (slowest time scale, > 0)."""
+
+    encoder_lr_power: float = 0.0
+    """Decay exponent of the encoder step size (>= 0; larger = slower time scale)."""
+
+    lr_decay_steps: int = 100_000
+    """Time constant T (in updates) of the step-size decay (1+t/T)^-p (>= 1)."""
+
+    tau: float = 0.01
+    """Soft-update rate of the target actor: theta' <- tau*theta + (1-tau)*theta' (0 < tau <= 1)."""
+
+    action_l2: float = 0.0
+    """Weight of an L2 penalty on the actor's pre-tanh outputs (>= 0; MADDPG used 1e-3)."""
+
+    noise_std: float = 0.3
+    """Initial std of the Gaussian exploration noise on the actuator command (units of [-1,1])."""
+
+    noise_std_final: float = 0.05
+    """Final std of the actuator exploration noise after noise_decay_steps env steps (>= 0)."""
+
+    noise_decay_steps: int = 50_000
+    """Env steps over which the exploration noise std decays linearly (>= 1)."""
+
+    message_noise_std: float = 0.3
+    """Initial std of exploration noise on the message (0 = plain paper algorithm, no noise)."""
+
+    message_noise_std_final: float = 0.1
+    """Final std of the message exploration noise after noise_decay_steps (>= 0)."""
+
+    image_buffer_size: int = 10_000
+    """Images kept in the agent's local image buffer D_image (FIFO, uint8, >= 1)."""
+
+    encoder_batch: int = 32
+    """Images per encoder (autoencoder) update, P in the paper (>= 1)."""
+
+    def __post_init__(self) -> None:
+        _check(self.message_size >= 0, "message_size", self.message_size, "must be >= 0")
+        _check(self.feature_dim >= 1, "feature_dim", self.feature_dim, "must be >= 1")
+        _check(self.conv_channels >= 1, "conv_channels", self.conv_channels, "must be >= 1")
+        _check(1 <= self.conv_layers <= 8, "conv_layers", self.conv_layers, "must be in 1..8")
+        _check(self.hidden >= 1, "hidden", self.hidden, "must be >= 1")
+        _check(self.hidden_layers >= 1, "hidden_layers", self.hidden_layers, "must be >= 1")
+        for name in ("actor_lr", "encoder_lr"):
+            v = getattr(self, name)
+            _check(v > 0, name, v, "must be > 0")
+        for name in ("actor_lr_power", "encoder_lr_power", "action_l2", "noise_std",
+                     "noise_std_final", "message_noise_std", "message_noise_std_final"):
+            v = getattr(self, name)
+            _check(v >= 0, name, v, "must be >= 0")
+        _check(self.lr_decay_steps >= 1, "lr_decay_steps", self.lr_decay_steps, "must be >= 1")
+        _check(0 < self.tau <= 1, "tau", self.tau, "must be in (0, 1]")
+        _check(self.noise_decay_steps >= 1, "noise_decay_steps", self.noise_decay_steps,
+               "must be >= 1")
+        _check(self.image_buffer_size >= 1, "image_buffer_size", self.image_buffer_size,
+               "must be >= 1")
+        _check(self.encoder_batch >= 1, "encoder_batch", self.encoder_batch, "must be >= 1")

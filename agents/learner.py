@@ -1,0 +1,270 @@
+"""One agent's learner: actor-encoder, target actor, image buffer, exploration, updates.
+
+Everything here takes and returns plain tensors / ndarrays so that an agent node can run the
+same calls with the tensors arriving from (and going to) the critic over the bus:
+
+- ``abstract_observation(vector, image, received)`` -> o_i (what goes to the critic)
+- ``act(o_i, env_step, explore)`` -> extended action a_i = (actuator, message) in [-1,1]
+- ``policy_actions(o_batch)`` -> mu_i(o_i) and ``target_actions(o'_batch)`` -> mu'_i(o'_i)
+- ``policy_gradient_step(o_batch, dq_da)`` applies the critic's dQ/da_i to the actor
+- ``soft_update_target()``; ``observe_image(v)`` and ``encoder_step()`` for the autoencoder.
+
+Design choice (documented in README/DESIGN): the replay buffer holds the features f(v)
+computed at collection time, never images, so the policy gradient trains the actor head on
+top of features; the shared convolution layers are trained only by reconstruction on the
+agent's local image buffer, at the slowest time scale (smallest, fastest-decaying step size
+and/or every k env steps). Stored features therefore lag the current encoder; the slow time
+scale keeps that drift small relative to the critic's tracking.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from agents.config import AgentConfig
+from agents.image_buffer import ImageBuffer
+from agents.networks import ActorHead, ConvDecoder, ConvEncoder
+from agents.schedules import linear_decay, step_size_factor
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """Shapes of one agent, independent of the environment API."""
+
+    name: str
+    vector_dim: int
+    """Size of the vector (state) observation, 0 if none."""
+    image_shape: tuple[int, int, int] | None
+    """(C, H, W) of the uint8 camera image, None without camera."""
+    action_dim: int
+    """Size of the actuator command (0 for an agent that only speaks)."""
+    received_dim: int
+    """Total size of the messages received from the other agents."""
+    message_dim: int
+    """Size of this agent's own message (0 disables)."""
+    feature_dim: int = 32
+    """Encoded image feature size D (used only with a camera)."""
+
+    @property
+    def image_feature_dim(self) -> int:
+        return self.feature_dim if self.image_shape is not None else 0
+
+    @property
+    def obs_dim(self) -> int:
+        """Size of the abstract observation o_i = (vector, f(v), received messages)."""
+        return self.vector_dim + self.image_feature_dim + self.received_dim
+
+    @property
+    def ext_action_dim(self) -> int:
+        """Size of the extended action (actuator command, message)."""
+        return self.action_dim + self.message_dim
+
+
+def _soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for tp, sp in zip(target.parameters(), source.parameters(), strict=True):
+            tp.mul_(1.0 - tau).add_(sp, alpha=tau)
+        for tb, sb in zip(target.buffers(), source.buffers(), strict=True):
+            tb.copy_(sb)
+
+
+class AgentLearner:
+    """Actor-encoder of one agent with its optimisers, schedules and local image buffer."""
+
+    def __init__(self, spec: AgentSpec, config: AgentConfig, seed: int = 0) -> None:
+        self.spec, self.config = spec, config
+        self.rng = np.random.default_rng(seed)
+        gen_state = torch.random.get_rng_state()
+        torch.manual_seed(seed)
+        self.encoder = self.decoder = None
+        self.image_buffer = None
+        if spec.image_shape is not None:
+            self.encoder = ConvEncoder(spec.image_shape, spec.feature_dim, config.conv_channels,
+                                       config.conv_layers)
+            self.decoder = ConvDecoder(self.encoder, spec.image_shape[0])
+            self.encoder.eval()
+            self.ae_opt = torch.optim.Adam(
+                list(self.encoder.parameters()) + list(self.decoder.parameters()),
+                lr=config.encoder_lr)
+            self.ae_sched = torch.optim.lr_scheduler.LambdaLR(
+                self.ae_opt, lambda t: step_size_factor(t, config.lr_decay_steps,
+                                                        config.encoder_lr_power))
+            self.image_buffer = ImageBuffer(config.image_buffer_size, spec.image_shape)
+        self.actor = self.target_actor = None
+        if spec.ext_action_dim > 0:
+            self.actor = ActorHead(spec.obs_dim, spec.vector_dim, spec.ext_action_dim,
+                                   config.hidden, config.hidden_layers)
+            self.target_actor = copy.deepcopy(self.actor)
+            for p in self.target_actor.parameters():
+                p.requires_grad_(False)
+            self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
+            self.actor_sched = torch.optim.lr_scheduler.LambdaLR(
+                self.actor_opt, lambda t: step_size_factor(t, config.lr_decay_steps,
+                                                           config.actor_lr_power))
+        torch.random.set_rng_state(gen_state)
+        self.actor_updates = 0
+        self.encoder_updates = 0
+
+    # ----------------------------------------------------------------- acting
+    @torch.no_grad()
+    def encode(self, images: np.ndarray) -> np.ndarray:
+        """Images (B,C,H,W) uint8 -> features (B, D) float32 with the encoder in eval mode."""
+        if self.encoder is None:
+            return np.zeros((len(images), 0), dtype=np.float32)
+        self.encoder.eval()
+        return self.encoder(torch.as_tensor(np.asarray(images))).numpy()
+
+    def abstract_observation(self, vector: np.ndarray | None, image: np.ndarray | None,
+                             received: np.ndarray | None) -> np.ndarray:
+        """o_i = concat(vector obs, f(v), received messages), float32 of size spec.obs_dim."""
+        parts = []
+        if self.spec.vector_dim:
+            parts.append(np.asarray(vector, dtype=np.float32).reshape(-1))
+        if self.spec.image_shape is not None:
+            parts.append(self.encode(np.asarray(image)[None])[0])
+        if self.spec.received_dim:
+            parts.append(np.asarray(received, dtype=np.float32).reshape(-1))
+        if not parts:
+            return np.zeros(0, dtype=np.float32)
+        return np.concatenate(parts).astype(np.float32)
+
+    def noise_std(self, env_step: int) -> tuple[float, float]:
+        """(actuator std, message std) of the exploration noise at this env step."""
+        c = self.config
+        return (linear_decay(env_step, c.noise_std, c.noise_std_final, c.noise_decay_steps),
+                linear_decay(env_step, c.message_noise_std, c.message_noise_std_final,
+                             c.noise_decay_steps))
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, env_step: int = 0, explore: bool = True) -> np.ndarray:
+        """Extended action for one abstract observation (obs_dim,) -> (ext_action_dim,).
+
+        With ``explore`` the vector-obs statistics are updated and decaying Gaussian noise is
+        added to the actuator part (and, if configured, to the message), then clipped to [-1,1].
+        """
+        if self.actor is None:
+            return np.zeros(0, dtype=np.float32)
+        o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).reshape(1, -1)
+        if explore and self.actor.norm is not None:
+            self.actor.norm.update(o[:, : self.spec.vector_dim])
+        a = self.actor(o)[0][0].numpy().copy()
+        if explore:
+            s_act, s_msg = self.noise_std(env_step)
+            k = self.spec.action_dim
+            if k and s_act > 0:
+                a[:k] += s_act * self.rng.standard_normal(k)
+            if self.spec.message_dim and s_msg > 0:
+                a[k:] += s_msg * self.rng.standard_normal(self.spec.message_dim)
+            a = np.clip(a, -1.0, 1.0)
+        return a.astype(np.float32)
+
+    def random_action(self) -> np.ndarray:
+        """Uniform random extended action in [-1,1] (warm-up before learning starts)."""
+        return self.rng.uniform(-1, 1, self.spec.ext_action_dim).astype(np.float32)
+
+    # ---------------------------------------------------------- actor update round
+    @torch.no_grad()
+    def policy_actions(self, obs: torch.Tensor) -> torch.Tensor:
+        """mu_i(o_i) for a batch (M, obs_dim) -> (M, ext_action_dim)."""
+        if self.actor is None:
+            return torch.zeros(obs.shape[0], 0)
+        return self.actor(obs.float())[0]
+
+    @torch.no_grad()
+    def target_actions(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """mu'_i(o'_i) of the target actor for a batch (M, obs_dim) -> (M, ext_action_dim)."""
+        if self.target_actor is None:
+            return torch.zeros(next_obs.shape[0], 0)
+        return self.target_actor(next_obs.float())[0]
+
+    def policy_gradient_step(self, obs: torch.Tensor, dq_da: torch.Tensor) -> dict[str, float]:
+        """One actor step from the critic's per-sample gradients dQ/da_i (M, ext_action_dim).
+
+        Minimises the surrogate -(1/M) sum_m <dq_da_m, mu(o_m)>, whose gradient is exactly
+        -(1/M) sum_m dQ/da_i * dmu/dtheta (the sampled deterministic policy gradient).
+        """
+        if self.actor is None:
+            return {}
+        obs, dq_da = obs.float(), dq_da.detach().float()
+        act, pre = self.actor(obs)
+        loss = -(act * dq_da).sum(1).mean()
+        if self.config.action_l2 > 0:
+            loss = loss + self.config.action_l2 * (pre**2).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.sqrt(sum((p.grad**2).sum() for p in self.actor.parameters()))
+        lr = self.actor_opt.param_groups[0]["lr"]
+        self.actor_opt.step()
+        self.actor_sched.step()
+        self.actor_updates += 1
+        return {"actor_grad_norm": float(gnorm), "actor_lr": lr,
+                "dq_da_abs_mean": float(dq_da.abs().mean())}
+
+    def soft_update_target(self) -> None:
+        """theta' <- tau*theta + (1-tau)*theta' (running-norm buffers are copied)."""
+        if self.actor is not None:
+            _soft_update(self.target_actor, self.actor, self.config.tau)
+
+    # --------------------------------------------------------------- autoencoder
+    def observe_image(self, image: np.ndarray) -> None:
+        """Store a raw camera image (C,H,W) uint8 in the local image buffer."""
+        if self.image_buffer is not None:
+            self.image_buffer.add(image)
+
+    def reconstruction_loss(self, images: torch.Tensor) -> torch.Tensor:
+        """Mean squared error between images (in [0,1]) and g(f(v))."""
+        target = images.float() / 255.0 if images.dtype == torch.uint8 else images
+        return F.mse_loss(self.decoder(self.encoder(images)), target)
+
+    def encoder_step(self, images: np.ndarray | None = None) -> dict[str, float]:
+        """One autoencoder step on a batch from the image buffer (or the given images)."""
+        if self.encoder is None or (images is None and len(self.image_buffer) == 0):
+            return {}
+        if images is None:
+            images = self.image_buffer.sample(self.config.encoder_batch, self.rng)
+        self.encoder.train()
+        self.decoder.train()
+        loss = self.reconstruction_loss(torch.as_tensor(images))
+        self.ae_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        lr = self.ae_opt.param_groups[0]["lr"]
+        self.ae_opt.step()
+        self.ae_sched.step()
+        self.encoder.eval()
+        self.decoder.eval()
+        self.encoder_updates += 1
+        return {"ae_loss": float(loss.detach()), "encoder_lr": lr}
+
+    # --------------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        s: dict = {"rng": self.rng.bit_generator.state, "actor_updates": self.actor_updates,
+                   "encoder_updates": self.encoder_updates}
+        if self.actor is not None:
+            s.update(actor=self.actor.state_dict(), target_actor=self.target_actor.state_dict(),
+                     actor_opt=self.actor_opt.state_dict(),
+                     actor_sched=self.actor_sched.state_dict())
+        if self.encoder is not None:
+            s.update(encoder=self.encoder.state_dict(), decoder=self.decoder.state_dict(),
+                     ae_opt=self.ae_opt.state_dict(), ae_sched=self.ae_sched.state_dict(),
+                     image_buffer=self.image_buffer.state_dict())
+        return s
+
+    def load_state_dict(self, s: dict) -> None:
+        self.rng.bit_generator.state = s["rng"]
+        self.actor_updates, self.encoder_updates = s["actor_updates"], s["encoder_updates"]
+        if self.actor is not None:
+            self.actor.load_state_dict(s["actor"])
+            self.target_actor.load_state_dict(s["target_actor"])
+            self.actor_opt.load_state_dict(s["actor_opt"])
+            self.actor_sched.load_state_dict(s["actor_sched"])
+        if self.encoder is not None:
+            self.encoder.load_state_dict(s["encoder"])
+            self.decoder.load_state_dict(s["decoder"])
+            self.ae_opt.load_state_dict(s["ae_opt"])
+            self.ae_sched.load_state_dict(s["ae_sched"])
+            self.image_buffer.load_state_dict(s["image_buffer"])

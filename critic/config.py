@@ -1,0 +1,82 @@
+"""Configuration of the central critic, its TD learning, stabilisers and replay buffer."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+def _check(cond: bool, field: str, value: object, why: str) -> None:
+    if not cond:
+        raise ValueError(f"CriticConfig.{field}={value!r}: {why}")
+
+
+@dataclass
+class CriticConfig:
+    """Hyper-parameters of the central critic Q(o, a_1..a_N) and its replay buffer."""
+
+    hidden: int = 256
+    """Width of the critic's hidden layers (>= 1)."""
+
+    hidden_layers: int = 2
+    """Number of hidden layers of the critic (>= 1)."""
+
+    critic_lr: float = 1e-3
+    """Initial critic step size epsilon_1(0) (Adam learning rate; fastest time scale, > 0)."""
+
+    critic_lr_power: float = 0.0
+    """Decay exponent p of eps_1(t)=eps_1(0)*(1+t/lr_decay_steps)^-p (>= 0)."""
+
+    lr_decay_steps: int = 100_000
+    """Time constant T (in critic updates) of the step-size decay (>= 1)."""
+
+    gamma: float = 0.95
+    """Discount factor gamma in (0, 1)."""
+
+    tau: float = 0.01
+    """Soft-update rate of the target critic w' <- tau*w + (1-tau)*w' (0 < tau <= 1)."""
+
+    max_grad_norm: float = 10.0
+    """Clip the critic's gradient to this global L2 norm (0 disables clipping)."""
+
+    twin_q: bool = True
+    """TD3: learn two Q networks and bootstrap from the minimum of their targets."""
+
+    target_noise_std: float = 0.2
+    """TD3 target-policy smoothing: std of Gaussian noise on target actions (0 disables)."""
+
+    target_noise_clip: float = 0.5
+    """TD3 target-policy smoothing: clip of that noise (>= 0)."""
+
+    policy_delay: int = 2
+    """TD3 delayed updates: actor round and target soft updates every k critic updates (>= 1)."""
+
+    n_step: int = 1
+    """n-step returns: sum n rewards before bootstrapping (1 = the paper's one-step TD)."""
+
+    batch_size: int = 256
+    """Transitions M per critic update (>= 1)."""
+
+    replay_capacity: int = 1_000_000
+    """Observation frames kept in the replay buffer (transitions ~ frames minus episodes)."""
+
+    normalize_obs: bool = True
+    """Normalise the critic's vector-observation inputs by running mean/std (updated on add)."""
+
+    def __post_init__(self) -> None:
+        _check(self.hidden >= 1, "hidden", self.hidden, "must be >= 1")
+        _check(self.hidden_layers >= 1, "hidden_layers", self.hidden_layers, "must be >= 1")
+        _check(self.critic_lr > 0, "critic_lr", self.critic_lr, "must be > 0")
+        _check(self.critic_lr_power >= 0, "critic_lr_power", self.critic_lr_power, "must be >= 0")
+        _check(self.lr_decay_steps >= 1, "lr_decay_steps", self.lr_decay_steps, "must be >= 1")
+        _check(0 < self.gamma < 1, "gamma", self.gamma, "must be in (0, 1)")
+        _check(0 < self.tau <= 1, "tau", self.tau, "must be in (0, 1]")
+        _check(self.max_grad_norm >= 0, "max_grad_norm", self.max_grad_norm, "must be >= 0")
+        _check(self.target_noise_std >= 0, "target_noise_std", self.target_noise_std,
+               "must be >= 0")
+        _check(self.target_noise_clip >= 0, "target_noise_clip", self.target_noise_clip,
+               "must be >= 0")
+        _check(self.policy_delay >= 1, "policy_delay", self.policy_delay, "must be >= 1")
+        _check(self.n_step >= 1, "n_step", self.n_step, "must be >= 1")
+        _check(self.batch_size >= 1, "batch_size", self.batch_size, "must be >= 1")
+        _check(self.replay_capacity >= 2, "replay_capacity", self.replay_capacity,
+               "must be >= 2")

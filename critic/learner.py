@@ -1,0 +1,166 @@
+"""The central critic: Q learning on abstract observations and the actors' Q-gradients.
+
+Plain tensors in and out, so that a critic node can run the same calls with the agents'
+tensors arriving over the bus. One update round, as in Algorithm 1 (agent side in brackets):
+
+1. ``batch = replay.sample(M)``; send agent i its slices o_i, o'_i
+   [agent i returns mu_i(o_i) and the target mu'_i(o'_i)]
+2. ``update(batch tensors, target_actions)``: TD target y = r + discount * Q'(o', mu'(o'))
+   (min of twin targets, smoothed target actions if configured), one step on (Q - y)^2
+3. if ``wants_actor_update()``: ``action_gradients(o, a_stored, policy_actions)`` returns
+   dQ/da_i at (o, mu_i(o_i), a_-i stored) for each i [agent i: ``policy_gradient_step``,
+   ``soft_update_target``]; then ``soft_update_target()`` of the critic.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from critic.config import CriticConfig
+from critic.networks import MaskedRunningNorm, QNetwork
+from critic.schedules import step_size_factor
+
+Tensors = Sequence[torch.Tensor]
+
+
+def _soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for tp, sp in zip(target.parameters(), source.parameters(), strict=True):
+            tp.mul_(1.0 - tau).add_(sp, alpha=tau)
+
+
+class CentralCritic:
+    """Q(o_1..o_N, a_1..a_N; w) (twin if configured), its target, optimiser and schedule."""
+
+    def __init__(self, obs_dims: Sequence[int], action_dims: Sequence[int], config: CriticConfig,
+                 seed: int = 0, norm_mask: np.ndarray | None = None) -> None:
+        self.obs_dims = [int(d) for d in obs_dims]
+        self.action_dims = [int(d) for d in action_dims]
+        self.config = config
+        gen_state = torch.random.get_rng_state()
+        torch.manual_seed(seed)
+        in_dim = sum(self.obs_dims) + sum(self.action_dims)
+        n_q = 2 if config.twin_q else 1
+        self.qs = torch.nn.ModuleList(
+            QNetwork(in_dim, config.hidden, config.hidden_layers) for _ in range(n_q))
+        self.target_qs = copy.deepcopy(self.qs)
+        for p in self.target_qs.parameters():
+            p.requires_grad_(False)
+        torch.random.set_rng_state(gen_state)
+        mask = torch.zeros(sum(self.obs_dims), dtype=torch.bool)
+        if norm_mask is not None and config.normalize_obs:
+            mask = torch.as_tensor(np.asarray(norm_mask, dtype=bool))
+        self.norm = MaskedRunningNorm(mask)
+        self.opt = torch.optim.Adam(self.qs.parameters(), lr=config.critic_lr)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt, lambda t: step_size_factor(t, config.lr_decay_steps, config.critic_lr_power))
+        self.noise_gen = torch.Generator().manual_seed(seed + 7919)
+        self.updates = 0
+
+    # --------------------------------------------------------------- values
+    def _inputs(self, obs: Tensors, actions: Tensors) -> torch.Tensor:
+        o = self.norm(torch.cat([x.float() for x in obs], 1))
+        return torch.cat([o] + [a.float() for a in actions], 1)
+
+    def q_values(self, obs: Tensors, actions: Tensors, target: bool = False) -> list[torch.Tensor]:
+        """[Q_1(o,a), Q_2(o,a)] (one entry without twin), each (M,)."""
+        x = self._inputs(obs, actions)
+        return [q(x) for q in (self.target_qs if target else self.qs)]
+
+    @torch.no_grad()
+    def observe(self, obs: Sequence[np.ndarray]) -> None:
+        """Update the input normalisation with new observations (per agent, (B, obs_dim_i))."""
+        self.norm.update(torch.cat([torch.as_tensor(np.asarray(o, np.float32)).reshape(
+            -1, d) for o, d in zip(obs, self.obs_dims, strict=True)], 1))
+
+    @torch.no_grad()
+    def smooth(self, target_actions: Tensors) -> list[torch.Tensor]:
+        """TD3 target-policy smoothing: a' + clip(N(0, s^2), -c, c), clamped to [-1, 1]."""
+        s, c = self.config.target_noise_std, self.config.target_noise_clip
+        if s <= 0:
+            return [a.float() for a in target_actions]
+        out = []
+        for a in target_actions:
+            n = torch.randn(a.shape, generator=self.noise_gen) * s
+            out.append((a.float() + n.clamp(-c, c)).clamp(-1.0, 1.0))
+        return out
+
+    @torch.no_grad()
+    def td_target(self, reward: torch.Tensor, discount: torch.Tensor, next_obs: Tensors,
+                  target_actions: Tensors) -> torch.Tensor:
+        """y = r + discount * min_j Q'_j(o', a'), a' = (smoothed) target actors' actions at o'.
+
+        ``discount`` is gamma^k * (1 - terminated) from the replay buffer (k-step returns).
+        """
+        qs = self.q_values(next_obs, self.smooth(target_actions), target=True)
+        q_next = torch.min(torch.stack(qs), 0).values
+        return reward.float() + discount.float() * q_next
+
+    # -------------------------------------------------------------- updates
+    def update(self, obs: Tensors, actions: Tensors, reward: torch.Tensor,
+               discount: torch.Tensor, next_obs: Tensors,
+               target_actions: Tensors) -> dict[str, float]:
+        """One critic step on l(w) = mean_m sum_j (Q_j(o_m, a_m) - y_m)^2."""
+        y = self.td_target(reward, discount, next_obs, target_actions)
+        qs = self.q_values(obs, actions)
+        loss = sum(F.mse_loss(q, y) for q in qs)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.config.max_grad_norm > 0:
+            gnorm = torch.nn.utils.clip_grad_norm_(self.qs.parameters(), self.config.max_grad_norm)
+        else:
+            gnorm = torch.sqrt(sum((p.grad**2).sum() for p in self.qs.parameters()))
+        lr = self.opt.param_groups[0]["lr"]
+        self.opt.step()
+        self.sched.step()
+        self.updates += 1
+        return {"critic_loss": float(loss.detach()) / len(qs),
+                "q_mean": float(qs[0].mean().detach()),
+                "td_target_mean": float(y.mean()), "critic_grad_norm": float(gnorm.detach()),
+                "critic_lr": lr}
+
+    def wants_actor_update(self) -> bool:
+        """True after every ``policy_delay``-th critic update (TD3 delayed policy updates)."""
+        return self.updates % self.config.policy_delay == 0
+
+    def action_gradients(self, obs: Tensors, actions: Tensors,
+                         policy_actions: Tensors) -> tuple[list[torch.Tensor], dict[str, float]]:
+        """dQ_1/da_i at (o, mu_i(o_i), a_-i stored) for every agent i, each (M, a_i).
+
+        Per-sample gradients (Q_m depends only on sample m); the agent averages over M.
+        """
+        grads: list[torch.Tensor] = []
+        q_pi = []
+        for i, pa in enumerate(policy_actions):
+            a_i = pa.detach().float().clone().requires_grad_(True)
+            acts = [a_i if j == i else a.float() for j, a in enumerate(actions)]
+            q = self.q_values(obs, acts)[0]
+            (g,) = torch.autograd.grad(q.sum(), a_i) if a_i.shape[1] else (torch.zeros_like(a_i),)
+            grads.append(g.detach())
+            q_pi.append(float(q.detach().mean()))
+        return grads, {"policy_q_mean": float(np.mean(q_pi)) if q_pi else 0.0}
+
+    def soft_update_target(self) -> None:
+        """w' <- tau*w + (1-tau)*w'."""
+        _soft_update(self.target_qs, self.qs, self.config.tau)
+
+    # ----------------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        return {"qs": self.qs.state_dict(), "target_qs": self.target_qs.state_dict(),
+                "norm": self.norm.state_dict(), "opt": self.opt.state_dict(),
+                "sched": self.sched.state_dict(), "noise_gen": self.noise_gen.get_state(),
+                "updates": self.updates}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.qs.load_state_dict(s["qs"])
+        self.target_qs.load_state_dict(s["target_qs"])
+        self.norm.load_state_dict(s["norm"])
+        self.opt.load_state_dict(s["opt"])
+        self.sched.load_state_dict(s["sched"])
+        self.noise_gen.set_state(s["noise_gen"])
+        self.updates = int(s["updates"])

@@ -1,0 +1,188 @@
+"""Replay buffer of abstract observations for the central critic.
+
+Bounded memory: every array is preallocated at construction; observations are stored once
+per time step ("frames"), so o' of a transition is simply the next frame of the same episode
+(o' is not stored twice). Each agent's observation may be split into segments of different
+compact dtypes (e.g. float32 state, float16 image features and messages, which are bounded).
+
+Frame k holds o_k and, once the next frame is written, the transition (a_k, r_k, terminated_k)
+with ``valid[k] = True``. The last frame of an episode is only an o' (``valid`` stays False),
+so sampling never crosses an episode boundary; overwriting the oldest frame invalidates its
+transition. n-step returns walk forward along valid frames of the same episode and stop at
+a termination (no bootstrap) or a truncation (bootstrap from the last o').
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class TransitionBatch:
+    """A mini-batch of M transitions (numpy, float32 except ``index``)."""
+
+    obs: list[np.ndarray]
+    """Per agent i: o_i, shape (M, obs_dim_i)."""
+    actions: list[np.ndarray]
+    """Per agent i: stored extended action a_i, shape (M, ext_action_dim_i)."""
+    reward: np.ndarray
+    """(M,) n-step discounted return sum_{j<k} gamma^j r_{t+j}."""
+    discount: np.ndarray
+    """(M,) bootstrap factor gamma^k * (1 - terminated): y = reward + discount * Q'(o', a')."""
+    next_obs: list[np.ndarray]
+    """Per agent i: o'_i (k steps later), shape (M, obs_dim_i)."""
+    index: np.ndarray
+    """(M,) frame indices of o (agents may keep what they sent and look these up)."""
+
+
+Segments = Sequence[tuple[int, str]]
+
+
+class ReplayBuffer:
+    """Uniform replay of up to ``capacity`` observation frames."""
+
+    def __init__(self, capacity: int, obs_segments: Sequence[Segments],
+                 action_dims: Sequence[int], action_dtype: str = "float32") -> None:
+        if capacity < 2:
+            raise ValueError(f"ReplayBuffer capacity={capacity!r}: must be >= 2")
+        self.capacity = int(capacity)
+        self.obs_segments = [[(int(d), str(t)) for d, t in segs] for segs in obs_segments]
+        self.action_dims = [int(d) for d in action_dims]
+        c = self.capacity
+        self.obs = [[np.zeros((c, d), dtype=t) for d, t in segs] for segs in self.obs_segments]
+        self.actions = [np.zeros((c, d), dtype=action_dtype) for d in self.action_dims]
+        self.reward = np.zeros(c, dtype=np.float32)
+        self.terminated = np.zeros(c, dtype=bool)
+        self.valid = np.zeros(c, dtype=bool)
+        self.head = 0          # next frame slot to write
+        self.filled = 0        # frames written so far (<= capacity)
+        self.current = -1      # frame of the current observation o_t (-1: no open episode)
+        self.num_valid = 0
+
+    # --------------------------------------------------------------- writing
+    def _write_frame(self, obs: Sequence[np.ndarray]) -> int:
+        k = self.head
+        if self.valid[k]:
+            self.valid[k] = False
+            self.num_valid -= 1
+        for i, segs in enumerate(self.obs_segments):
+            o = np.asarray(obs[i], dtype=np.float32).reshape(-1)
+            start = 0
+            for s, (d, _) in enumerate(segs):
+                self.obs[i][s][k] = o[start:start + d]
+                start += d
+            if start != o.size:
+                raise ValueError(f"ReplayBuffer: agent {i} observation has {o.size} values, "
+                                 f"expected {start}")
+        self.head = (k + 1) % self.capacity
+        self.filled = min(self.filled + 1, self.capacity)
+        return k
+
+    def start_episode(self, obs: Sequence[np.ndarray]) -> None:
+        """Store the first observation o_0 of a new episode (per agent)."""
+        self.current = self._write_frame(obs)
+
+    def add(self, actions: Sequence[np.ndarray], reward: float, terminated: bool,
+            next_obs: Sequence[np.ndarray]) -> None:
+        """Store (a_t, r_t, terminated_t) for the current frame and o_{t+1} as the next frame.
+
+        After a termination or truncation call ``start_episode`` before the next ``add``.
+        """
+        p = self.current
+        if p < 0:
+            raise RuntimeError("ReplayBuffer.add before start_episode")
+        for i, a in enumerate(actions):
+            self.actions[i][p] = np.asarray(a, dtype=np.float32).reshape(-1)
+        self.reward[p] = reward
+        self.terminated[p] = bool(terminated)
+        self.current = self._write_frame(next_obs)
+        self.valid[p] = True
+        self.num_valid += 1
+
+    def __len__(self) -> int:
+        """Number of transitions that can be sampled."""
+        return self.num_valid
+
+    # -------------------------------------------------------------- sampling
+    def _gather_obs(self, k: np.ndarray) -> list[np.ndarray]:
+        return [np.concatenate([seg[k].astype(np.float32) for seg in segs], axis=1)
+                if segs else np.zeros((len(k), 0), np.float32) for segs in self.obs]
+
+    def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """Uniform sample of valid transition indices (rejection sampling over the frames)."""
+        if self.num_valid == 0:
+            raise ValueError("ReplayBuffer.sample: no transition stored")
+        out = np.empty(0, dtype=np.int64)
+        while out.size < batch_size:
+            k = rng.integers(0, self.filled, size=2 * (batch_size - out.size) + 8)
+            out = np.concatenate([out, k[self.valid[k]]])
+        return out[:batch_size]
+
+    def sample(self, batch_size: int, rng: np.random.Generator, n_step: int = 1,
+               gamma: float = 0.99) -> TransitionBatch:
+        idx = self.sample_indices(batch_size, rng)
+        return self.gather(idx, n_step, gamma)
+
+    def gather(self, idx: np.ndarray, n_step: int = 1, gamma: float = 0.99) -> TransitionBatch:
+        """The (n-step) transitions starting at frame indices ``idx`` (all must be valid)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        m = idx.size
+        ret = np.zeros(m, dtype=np.float64)
+        g = np.ones(m, dtype=np.float64)
+        done = np.zeros(m, dtype=bool)
+        last = idx.copy()
+        cur = idx.copy()
+        alive = np.ones(m, dtype=bool)
+        for _ in range(n_step):
+            ret[alive] += g[alive] * self.reward[cur[alive]]
+            g[alive] *= gamma
+            last[alive] = cur[alive]
+            term = self.terminated[cur]
+            done |= alive & term
+            nxt = (cur + 1) % self.capacity
+            alive = alive & ~term & self.valid[nxt]
+            cur = np.where(alive, nxt, cur)
+        nxt_frame = (last + 1) % self.capacity
+        return TransitionBatch(
+            obs=self._gather_obs(idx),
+            actions=[a[idx].astype(np.float32) for a in self.actions],
+            reward=ret.astype(np.float32),
+            discount=(g * ~done).astype(np.float32),
+            next_obs=self._gather_obs(nxt_frame),
+            index=idx)
+
+    # ----------------------------------------------------------------- state
+    def nbytes(self) -> int:
+        """Bytes held by the preallocated arrays."""
+        arrs = [a for segs in self.obs for a in segs] + self.actions + [
+            self.reward, self.terminated, self.valid]
+        return int(sum(a.nbytes for a in arrs))
+
+    def state_dict(self) -> dict:
+        s: dict = {"head": self.head, "filled": self.filled, "current": self.current,
+                   "num_valid": self.num_valid, "capacity": self.capacity,
+                   "reward": self.reward, "terminated": self.terminated, "valid": self.valid}
+        for i, segs in enumerate(self.obs):
+            for j, a in enumerate(segs):
+                s[f"obs_{i}_{j}"] = a
+        for i, a in enumerate(self.actions):
+            s[f"act_{i}"] = a
+        return s
+
+    def load_state_dict(self, s: dict) -> None:
+        if int(s["capacity"]) != self.capacity:
+            raise ValueError(f"ReplayBuffer.load_state_dict: capacity {s['capacity']} "
+                             f"!= {self.capacity}")
+        self.head, self.filled = int(s["head"]), int(s["filled"])
+        self.current, self.num_valid = int(s["current"]), int(s["num_valid"])
+        self.reward[:] = s["reward"]
+        self.terminated[:] = s["terminated"]
+        self.valid[:] = s["valid"]
+        for i, segs in enumerate(self.obs):
+            for j, a in enumerate(segs):
+                a[:] = s[f"obs_{i}_{j}"]
+        for i, a in enumerate(self.actions):
+            a[:] = s[f"act_{i}"]

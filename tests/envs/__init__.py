@@ -1,0 +1,1 @@
+"""Small PettingZoo environments for the learning-core tests."""

@@ -1,0 +1,128 @@
+"""Central critic: TD target by hand, soft updates, schedules, cadences, validation."""
+
+import numpy as np
+import pytest
+import torch
+
+from critic import CentralCritic, CriticConfig
+
+torch.set_num_threads(1)
+
+
+def _linear_q(critic, weights, bias):
+    """Make every Q network (and target) the linear map Q(x) = w.x + b via a 1-layer MLP."""
+    for nets in (critic.qs, critic.target_qs):
+        for k, q in enumerate(nets):
+            lin0, lin1 = q.net[0], q.net[2]
+            with torch.no_grad():
+                d = lin0.in_features
+                lin0.weight.zero_()
+                lin0.weight[:d, :d] = torch.eye(d)
+                lin0.bias.fill_(10.0)  # keep ReLU in its linear range
+                lin1.weight.zero_()
+                lin1.weight[0, :d] = torch.as_tensor(weights[k])
+                lin1.bias.fill_(bias[k] - 10.0 * float(np.sum(weights[k])))
+
+
+def _cfg(**kw):
+    base = dict(hidden=8, hidden_layers=1, normalize_obs=False, target_noise_std=0.0)
+    base.update(kw)
+    return CriticConfig(**base)
+
+
+def test_td_target_matches_hand_computation_single_q():
+    c = CentralCritic([2, 1], [1, 2], _cfg(twin_q=False, gamma=0.9))
+    w = [np.array([1.0, 2.0, 3.0, 0.5, -1.0, 4.0])]
+    _linear_q(c, w, [0.25])
+    o2 = [torch.tensor([[1.0, 2.0], [0.0, -1.0]]), torch.tensor([[3.0], [1.0]])]
+    a2 = [torch.tensor([[0.5], [-0.5]]), torch.tensor([[0.1, 0.2], [0.3, -0.4]])]
+    r = torch.tensor([1.0, -2.0])
+    disc = torch.tensor([0.9, 0.0])  # second transition terminated
+    y = c.td_target(r, disc, o2, a2)
+    x = np.array([[1, 2, 3, 0.5, 0.1, 0.2], [0, -1, 1, -0.5, 0.3, -0.4]])
+    q_next = x @ w[0] + 0.25
+    np.testing.assert_allclose(y.numpy(), [1 + 0.9 * q_next[0], -2.0], rtol=1e-6)
+
+
+def test_td_target_twin_takes_the_minimum_and_smoothing_is_clipped():
+    c = CentralCritic([1], [1], _cfg(twin_q=True))
+    _linear_q(c, [np.array([1.0, 1.0]), np.array([1.0, -1.0])], [0.0, 0.0])
+    o2, a2 = [torch.tensor([[2.0], [2.0]])], [torch.tensor([[0.5], [-0.5]])]
+    y = c.td_target(torch.zeros(2), torch.ones(2), o2, a2)
+    np.testing.assert_allclose(y.numpy(), [min(2.5, 1.5), min(1.5, 2.5)])
+    c2 = CentralCritic([1], [3], _cfg(target_noise_std=5.0, target_noise_clip=0.2))
+    a = torch.zeros(1000, 3)
+    s = c2.smooth([a])[0]
+    assert s.abs().max() <= 0.2 + 1e-6 and s.std() > 0.1
+    assert c2.smooth([torch.ones(10, 3)])[0].max() <= 1.0
+
+
+def test_update_minimises_the_td_loss_towards_a_fixed_target():
+    c = CentralCritic([3], [2], _cfg(twin_q=True, critic_lr=1e-2, hidden=32, tau=1.0))
+    g = torch.Generator().manual_seed(0)
+    o, a = [torch.randn(64, 3, generator=g)], [torch.rand(64, 2, generator=g) * 2 - 1]
+    r = (o[0].sum(1) + a[0][:, 0]).detach()
+    zero = torch.zeros(64)
+    losses = [c.update(o, a, r, zero, o, a)["critic_loss"] for _ in range(200)]
+    assert losses[-1] < 0.05 * losses[0]
+    assert c.updates == 200
+
+
+def test_soft_update_and_policy_delay_and_schedule():
+    c = CentralCritic([2], [1], _cfg(tau=0.1, policy_delay=3, critic_lr=1e-3,
+                                     critic_lr_power=1.0, lr_decay_steps=4))
+    before = [p.clone() for p in c.target_qs.parameters()]
+    with torch.no_grad():
+        for p in c.qs.parameters():
+            p.add_(2.0)
+    c.soft_update_target()
+    for tp, p, b in zip(c.target_qs.parameters(), c.qs.parameters(), before, strict=True):
+        torch.testing.assert_close(tp, 0.1 * p + 0.9 * b)
+    o, a = [torch.randn(4, 2)], [torch.randn(4, 1)]
+    flags, lrs = [], []
+    for _ in range(6):
+        lrs.append(c.update(o, a, torch.zeros(4), torch.zeros(4), o, a)["critic_lr"])
+        flags.append(c.wants_actor_update())
+    assert flags == [False, False, True, False, False, True]
+    assert lrs[0] == pytest.approx(1e-3) and lrs[4] == pytest.approx(1e-3 / 2)
+
+
+def test_action_gradients_are_per_sample_dq_da():
+    c = CentralCritic([1, 1], [2, 1], _cfg(twin_q=False))
+    w = np.array([0.0, 0.0, 1.5, -2.0, 0.7])
+    _linear_q(c, [w], [0.0])
+    o = [torch.randn(5, 1), torch.randn(5, 1)]
+    a = [torch.rand(5, 2) - 0.5, torch.rand(5, 1) - 0.5]
+    grads, m = c.action_gradients(o, a, [torch.zeros(5, 2), torch.zeros(5, 1)])
+    torch.testing.assert_close(grads[0], torch.tensor([[1.5, -2.0]]).expand(5, 2))
+    torch.testing.assert_close(grads[1], torch.full((5, 1), 0.7))
+    assert "policy_q_mean" in m
+
+
+def test_input_normalisation_only_on_masked_dimensions():
+    c = CentralCritic([2, 1], [0, 0], CriticConfig(hidden=4, hidden_layers=1),
+                      norm_mask=np.array([True, True, False]))
+    c.observe([np.array([[10.0, 20.0], [30.0, 40.0]]), np.array([[5.0], [7.0]])])
+    x = c.norm(torch.tensor([[20.0, 30.0, 6.0]]))
+    torch.testing.assert_close(x, torch.tensor([[0.0, 0.0, 6.0]]), atol=1e-3, rtol=0)
+
+
+@pytest.mark.parametrize("field,value", [("gamma", 1.0), ("tau", 2.0), ("n_step", 0),
+                                         ("policy_delay", 0), ("batch_size", 0),
+                                         ("critic_lr", -1.0), ("replay_capacity", 1)])
+def test_config_validation_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        CriticConfig(**{field: value})
+
+
+def test_critic_state_round_trip():
+    a = CentralCritic([2], [1], CriticConfig(hidden=8), seed=1)
+    b = CentralCritic([2], [1], CriticConfig(hidden=8), seed=2)
+    o, act = [torch.randn(8, 2)], [torch.rand(8, 1)]
+    a.observe([o[0].numpy()])
+    a.update(o, act, torch.ones(8), torch.ones(8) * 0.9, o, act)
+    b.load_state_dict(a.state_dict())
+    for qa, qb in zip(a.q_values(o, act) + a.q_values(o, act, target=True),
+                      b.q_values(o, act) + b.q_values(o, act, target=True), strict=True):
+        torch.testing.assert_close(qa, qb)
+    torch.testing.assert_close(a.smooth(act)[0], b.smooth(act)[0])

@@ -1,0 +1,121 @@
+"""Replay buffer: o' correctness, episode boundaries, wrap-around, n-step, save/restore."""
+
+import numpy as np
+import pytest
+
+from critic import ReplayBuffer
+
+
+def _obs(t):
+    """Two agents; agent 0 has a float32 and a float16 segment, agent 1 a float16 one."""
+    return [np.array([t, -t, 0.5], np.float32), np.array([t / 1000.0], np.float32)]
+
+
+def _fill(buf, episodes, terminated_last=True):
+    """Episodes given as lengths; frame value t is a global time counter. Returns transitions."""
+    t, trans = 0, []
+    for length in episodes:
+        buf.start_episode(_obs(t))
+        for k in range(length):
+            term = terminated_last and k == length - 1
+            buf.add([np.array([t % 7 / 7.0], np.float32), np.zeros(0, np.float32)],
+                    reward=float(t), terminated=term, next_obs=_obs(t + 1))
+            trans.append((t, term, k == length - 1))
+            t += 1
+        t += 1  # the final frame of each episode is an o' only
+    return trans
+
+
+def _make(capacity):
+    return ReplayBuffer(capacity, [[(2, "float32"), (1, "float16")], [(1, "float16")]], [1, 0])
+
+
+def test_next_obs_is_the_next_frame_and_never_crosses_episodes():
+    buf = _make(100)
+    trans = _fill(buf, [3, 5, 1, 4])
+    assert len(buf) == 13
+    rng = np.random.default_rng(0)
+    b = buf.sample(500, rng, n_step=1, gamma=0.9)
+    t = b.obs[0][:, 0]
+    np.testing.assert_array_equal(b.next_obs[0][:, 0], t + 1)       # o' = o_{t+1}
+    np.testing.assert_array_equal(b.next_obs[0][:, 1], -(t + 1))
+    np.testing.assert_array_equal(b.reward, t)
+    starts = {tt for tt, _, _ in trans}
+    assert set(t.astype(int)) == starts                                # every transition sampled
+    term = {tt for tt, te, _ in trans if te}
+    expect_disc = np.array([0.0 if int(x) in term else 0.9 for x in t], np.float32)
+    np.testing.assert_allclose(b.discount, expect_disc)
+    np.testing.assert_allclose(b.actions[0][:, 0], (t % 7) / 7.0, atol=1e-6)
+    assert b.actions[1].shape == (500, 0)
+    assert b.obs[0].dtype == np.float32 and b.obs[1].shape == (500, 1)
+
+
+def test_wrap_around_overwrites_oldest_and_invalidates_their_transitions():
+    buf = _make(10)
+    _fill(buf, [4, 4, 4])   # 15 frames into 10 slots
+    assert buf.filled == 10
+    b = buf.sample(300, np.random.default_rng(1))
+    t = b.obs[0][:, 0].astype(int)
+    np.testing.assert_array_equal(b.next_obs[0][:, 0].astype(int), t + 1)
+    # frames kept: the last 10 written, i.e. global times 5..14 of episode layout
+    # ep1 t=0..4 (frame 4 final), ep2 t=5..9, ep3 t=10..14; frame for t=5 was written 6th
+    kept_sources = set(range(5, 9)) | set(range(10, 14))
+    assert set(t) <= kept_sources and len(set(t)) == len(buf) == 8
+
+
+def test_n_step_returns_stop_at_termination_and_bootstrap_after_truncation():
+    g = 0.5
+    buf = _make(50)
+    _fill(buf, [5], terminated_last=True)
+    b = buf.gather(np.array([0, 2, 3, 4]), n_step=3, gamma=g)
+    np.testing.assert_allclose(b.reward, [0 + g * 1 + g * g * 2, 2 + g * 3 + g * g * 4,
+                                          3 + g * 4, 4])
+    np.testing.assert_allclose(b.discount, [g**3, 0, 0, 0])
+    np.testing.assert_array_equal(b.next_obs[0][:, 0], [3, 5, 5, 5])
+    buf2 = _make(50)
+    _fill(buf2, [5], terminated_last=False)   # truncated: bootstrap from the last o'
+    b2 = buf2.gather(np.array([3, 4]), n_step=3, gamma=g)
+    np.testing.assert_allclose(b2.reward, [3 + g * 4, 4])
+    np.testing.assert_allclose(b2.discount, [g**2, g])
+    np.testing.assert_array_equal(b2.next_obs[0][:, 0], [5, 5])
+
+
+def test_n_step_does_not_walk_across_the_write_head():
+    buf = _make(50)
+    buf.start_episode(_obs(0))
+    for t in range(3):   # episode still open: the current frame has no transition yet
+        buf.add([np.zeros(1, np.float32), np.zeros(0, np.float32)], 1.0, False, _obs(t + 1))
+    b = buf.gather(np.array([1, 2]), n_step=5, gamma=1.0)
+    np.testing.assert_allclose(b.reward, [2.0, 1.0])
+    np.testing.assert_array_equal(b.next_obs[0][:, 0], [3, 3])
+
+
+def test_save_restore_round_trip_gives_identical_samples():
+    buf = _make(20)
+    _fill(buf, [6, 7, 9])
+    other = _make(20)
+    other.load_state_dict({k: (v.copy() if isinstance(v, np.ndarray) else v)
+                           for k, v in buf.state_dict().items()})
+    b1 = buf.sample(64, np.random.default_rng(5), n_step=2, gamma=0.9)
+    b2 = other.sample(64, np.random.default_rng(5), n_step=2, gamma=0.9)
+    for x, y in zip(b1.obs + b1.next_obs + b1.actions + [b1.reward, b1.discount],
+                    b2.obs + b2.next_obs + b2.actions + [b2.reward, b2.discount], strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert len(other) == len(buf)
+    with pytest.raises(ValueError, match="capacity"):
+        _make(21).load_state_dict(buf.state_dict())
+
+
+def test_memory_is_preallocated_and_compact():
+    buf = _make(1000)
+    # float32 x2 + float16 + float16 + float32 action + float32 reward + 2 bools
+    assert buf.nbytes() == 1000 * (8 + 2 + 2 + 4 + 4 + 2)
+    assert buf.obs[0][1].dtype == np.float16
+
+
+def test_sampling_empty_buffer_raises_and_add_needs_episode():
+    buf = _make(10)
+    with pytest.raises(ValueError):
+        buf.sample(1, np.random.default_rng(0))
+    with pytest.raises(RuntimeError):
+        buf.add([np.zeros(1), np.zeros(0)], 0.0, False, _obs(0))

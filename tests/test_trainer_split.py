@@ -1,0 +1,88 @@
+"""The split is exact: actor updates from the critic's dQ/da_i equal joint-graph autograd."""
+
+import copy
+
+import pytest
+import torch
+
+from agents import AgentConfig, AgentLearner, AgentSpec
+from critic import CentralCritic, CriticConfig
+
+torch.set_num_threads(1)
+
+SPECS = [  # heterogeneous: mover+speaker with camera features, speaker only, mover only
+    AgentSpec("uav1", vector_dim=6, image_shape=(1, 8, 8), action_dim=2, received_dim=3,
+              message_dim=3, feature_dim=5),
+    AgentSpec("uav2", vector_dim=0, image_shape=(3, 8, 8), action_dim=0, received_dim=3,
+              message_dim=3, feature_dim=5),
+    AgentSpec("ugv", vector_dim=4, image_shape=None, action_dim=1, received_dim=6,
+              message_dim=0, feature_dim=5),
+]
+
+
+def _setup(twin, action_l2, seed=0):
+    acfg = AgentConfig(hidden=16, conv_channels=4, conv_layers=2, feature_dim=5,
+                       action_l2=action_l2, actor_lr=1e-2)
+    agents = [AgentLearner(s, acfg, seed=seed + k) for k, s in enumerate(SPECS)]
+    ccfg = CriticConfig(hidden=32, twin_q=twin, target_noise_std=0.2)
+    critic = CentralCritic([s.obs_dim for s in SPECS], [s.ext_action_dim for s in SPECS], ccfg,
+                           seed=seed)
+    g = torch.Generator().manual_seed(seed + 100)
+    m = 32
+    obs = [torch.randn(m, s.obs_dim, generator=g) for s in SPECS]
+    nxt = [torch.randn(m, s.obs_dim, generator=g) for s in SPECS]
+    acts = [torch.rand(m, s.ext_action_dim, generator=g) * 2 - 1 for s in SPECS]
+    rew, disc = torch.randn(m, generator=g), torch.full((m,), 0.95)
+    return agents, critic, obs, nxt, acts, rew, disc
+
+
+@pytest.mark.parametrize("twin,action_l2", [(False, 0.0), (True, 0.0), (True, 1e-3)])
+def test_actor_update_from_dq_da_equals_joint_autograd(twin, action_l2):
+    agents, critic, obs, nxt, acts, rew, disc = _setup(twin, action_l2)
+    # one full round as the trainer / the bus nodes run it
+    target_actions = [ag.target_actions(nxt[i]) for i, ag in enumerate(agents)]
+    policy_actions = [ag.policy_actions(obs[i]) for i, ag in enumerate(agents)]
+    critic.update(obs, acts, rew, disc, nxt, target_actions)
+    joint_agents = copy.deepcopy(agents)   # same weights and Adam state
+    w_before = [p.clone() for p in critic.qs.parameters()]
+    g_before = [p.grad.clone() for p in critic.qs.parameters()]
+    grads, _ = critic.action_gradients(obs, acts, policy_actions)
+    for i, ag in enumerate(agents):
+        ag.policy_gradient_step(obs[i], grads[i])
+    # the actor round leaves the critic's weights and accumulated gradients alone
+    for p, w, g in zip(critic.qs.parameters(), w_before, g_before, strict=True):
+        assert torch.equal(p, w) and torch.equal(p.grad, g)
+    # reference: one joint graph actor -> critic, autograd all the way
+    for i, ag in enumerate(joint_agents):
+        if ag.actor is None:
+            continue
+        a_i, pre = ag.actor(obs[i])
+        all_acts = [a_i if j == i else a for j, a in enumerate(acts)]
+        loss = -critic.q_values(obs, all_acts)[0].mean()
+        if action_l2:
+            loss = loss + action_l2 * (pre**2).mean()
+        ag.actor_opt.zero_grad(set_to_none=True)
+        critic.qs.zero_grad(set_to_none=True)
+        loss.backward()
+        for p_split, p_joint in zip(agents[i].actor.parameters(), ag.actor.parameters(),
+                                    strict=True):
+            torch.testing.assert_close(p_split.grad, p_joint.grad, rtol=1e-5, atol=1e-7)
+        ag.actor_opt.step()
+        for p_split, p_joint in zip(agents[i].actor.parameters(), ag.actor.parameters(),
+                                    strict=True):
+            torch.testing.assert_close(p_split, p_joint, rtol=1e-5, atol=1e-7)
+    # the policy gradient was not zero (the test would be vacuous otherwise)
+    assert all(g.abs().sum() > 0 for g in grads)
+
+
+def test_td_target_uses_the_target_actors_actions_at_next_obs():
+    agents, critic, obs, nxt, acts, rew, disc = _setup(True, 0.0)
+    critic.config.target_noise_std = 0.0
+    ta = [ag.target_actions(nxt[i]) for i, ag in enumerate(agents)]
+    y = critic.td_target(rew, disc, nxt, ta)
+    with torch.no_grad():
+        x = torch.cat([torch.cat(nxt, 1)] +
+                      [ag.target_actor(nxt[i])[0] if ag.target_actor is not None
+                       else torch.zeros(32, 0) for i, ag in enumerate(agents)], 1)
+        q = torch.min(critic.target_qs[0](x), critic.target_qs[1](x))
+    torch.testing.assert_close(y, rew + disc * q)
