@@ -14,7 +14,7 @@ import os
 import queue
 import threading
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -241,6 +241,32 @@ class Inbox(Generic[M]):
     def undeclare(self) -> None:
         for subscriber in self._subscribers:
             subscriber.undeclare()
+
+
+def serve(session: zenoh.Session, key: str, answer: Callable[[], WireMessage]) -> zenoh.Queryable:
+    """Answer every query on ``key`` with ``answer()`` (e.g. an agent's spec)."""
+
+    def on_query(query: zenoh.Query) -> None:
+        query.reply(key, encode(answer()))
+
+    return session.declare_queryable(key, on_query)
+
+
+def ask(session: zenoh.Session, key: str, schema: type[M], bad: BadInputLog, run: str,
+        timeout: float = 2.0) -> M | None:
+    """Query ``key`` once; the first valid reply of ``schema`` for ``run``, or None."""
+    for reply in session.get(key, timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            message = decode(reply.ok.payload.to_bytes(), schema)
+        except DecodeError as err:
+            bad.refuse(key, err.kind.value, err.detail)
+            continue
+        if message.run == run:
+            return message
+        bad.refuse(key, "wrong_run", f"run {message.run!r}, expected {run!r}")
+    return None
 
 
 def declare_alive(session: zenoh.Session, run: str, role: Role, entity_id: str) -> zenoh.LivelinessToken:

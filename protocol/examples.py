@@ -8,6 +8,7 @@ from protocol import keys
 from protocol.keys import Stream
 from protocol.schemas import (
     AgentMessage,
+    AgentSpecMessage,
     BatchReply,
     BatchRequest,
     CommandMessage,
@@ -17,6 +18,7 @@ from protocol.schemas import (
     ObservationMessage,
     OutcomeMessage,
     QGradient,
+    SpacesMessage,
     StateMessage,
     WireMessage,
 )
@@ -50,4 +52,8 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
         (keys.SIM_METRICS, keys.ENV_ID, MetricsMessage(sender="sim", values={"env/steps_per_s": 40.0}, **head)),
         (keys.AGENT_METRICS, "uav1", MetricsMessage(sender="uav1", values={"actor/loss": -1.5}, **head)),
         (keys.CRITIC_METRICS, "main", MetricsMessage(sender="critic", values={"critic/loss": 0.25}, **head)),
+        (keys.SPACES, "uav1", SpacesMessage(sender="sim", vector_dim=36, image_shape=np.array([3, 48, 96]),
+                                             action_dim=2, **head)),
+        (keys.AGENT_SPEC, "uav1", AgentSpecMessage(sender="uav1", vector_dim=36, feature_dim=32, received_dim=4,
+                                                   action_dim=2, message_dim=4, **head)),
     ]

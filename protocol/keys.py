@@ -45,6 +45,7 @@ from enum import StrEnum
 from protocol.schemas import (
     NAME_PATTERN,
     AgentMessage,
+    AgentSpecMessage,
     BatchReply,
     BatchRequest,
     CommandMessage,
@@ -54,6 +55,7 @@ from protocol.schemas import (
     ObservationMessage,
     OutcomeMessage,
     QGradient,
+    SpacesMessage,
     StateMessage,
     WireMessage,
 )
@@ -99,6 +101,10 @@ CRITIC_PROGRESS = Stream(Role.CRITIC, "progress", CriticProgress, Link.NETWORK)
 SIM_METRICS = Stream(Role.SIM, "metrics", MetricsMessage, Link.NETWORK)
 AGENT_METRICS = Stream(Role.AGENT, "metrics", MetricsMessage, Link.NETWORK)
 CRITIC_METRICS = Stream(Role.CRITIC, "metrics", MetricsMessage, Link.NETWORK)
+SPACES = Stream(Role.SIM, "spaces", SpacesMessage, Link.NETWORK)
+"""Answered by the simulator's queryable (per agent), asked once by each agent at start."""
+AGENT_SPEC = Stream(Role.AGENT, "spec", AgentSpecMessage, Link.NETWORK)
+"""Answered by each agent's queryable, asked once by the critic at start."""
 
 STREAMS: tuple[Stream, ...] = (
     STATE,
@@ -114,6 +120,8 @@ STREAMS: tuple[Stream, ...] = (
     SIM_METRICS,
     AGENT_METRICS,
     CRITIC_METRICS,
+    SPACES,
+    AGENT_SPEC,
 )
 _BY_ROLE_AND_NAME = {(s.role.value, s.name): s for s in STREAMS}
 

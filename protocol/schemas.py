@@ -271,6 +271,36 @@ class MetricsMessage(WireMessage):
     """Metric name -> value, names as in the CSV logs (e.g. ``critic/loss``)."""
 
 
+@dataclass(eq=False)
+class SpacesMessage(WireMessage):
+    """Network, simulator -> agent, on request: one agent's observation and action sizes."""
+
+    TYPE: ClassVar[str] = "spaces"
+    vector_dim: int = rule(IntField(high=MAX_VECTOR))
+    """Size of the vector observation published on ``state`` (0: none)."""
+    image_shape: np.ndarray = rule(_vector(3, dtypes=("int64", "int32")))
+    """(C, H, W) of the images published on ``image``; empty: no camera."""
+    action_dim: int = rule(IntField(high=64))
+    """Size of the actuator command the simulator expects (0: the agent only speaks)."""
+
+
+@dataclass(eq=False)
+class AgentSpecMessage(WireMessage):
+    """Network, agent -> critic, on request: the layout of its abstract observation and action."""
+
+    TYPE: ClassVar[str] = "agent_spec"
+    vector_dim: int = rule(IntField(high=MAX_VECTOR))
+    """Leading part of o_i: the vector observation (stored as float32, normalised)."""
+    feature_dim: int = rule(IntField(high=MAX_VECTOR))
+    """Next part of o_i: the encoded image features (0: no camera)."""
+    received_dim: int = rule(IntField(high=MAX_VECTOR))
+    """Last part of o_i: the messages received from the other agents."""
+    action_dim: int = rule(IntField(high=64))
+    """Leading part of the extended action: the actuator command."""
+    message_dim: int = rule(IntField(high=256))
+    """Last part of the extended action: the message sent to the others."""
+
+
 MESSAGE_TYPES: dict[str, type[WireMessage]] = {
     cls.TYPE: cls
     for cls in (
@@ -285,6 +315,8 @@ MESSAGE_TYPES: dict[str, type[WireMessage]] = {
         QGradient,
         CriticProgress,
         MetricsMessage,
+        SpacesMessage,
+        AgentSpecMessage,
     )
 }
 """Wire type name -> schema; the codec refuses any other type."""

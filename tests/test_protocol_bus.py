@@ -100,3 +100,28 @@ def test_liveliness_tracks_roles_coming_and_going(sessions) -> None:
     assert live.wait_for({(Role.CRITIC, "main")}, timeout=10)
     token.undeclare()
     assert live.wait_gone(Role.CRITIC, "main", timeout=10)
+
+
+def test_a_queryable_answers_specs_and_bad_replies_are_refused(sessions) -> None:
+    from protocol.bus import ask, serve
+    from protocol.schemas import SpacesMessage
+
+    sender, receiver = sessions
+    spaces = SpacesMessage(run=RUN, sender="sim", episode=0, step=0, vector_dim=36,
+                           image_shape=np.array([3, 48, 96]), action_dim=2)
+    key = keys.data_key(RUN, keys.SPACES, "uav1")
+    queryable = serve(sender, key, lambda: spaces)
+    bad = BadInputLog("test")
+    got = None
+    for _ in range(50):  # the queryable's declaration may take a moment to reach the other session
+        got = ask(receiver, key, SpacesMessage, bad, RUN, timeout=0.5)
+        if got is not None:
+            break
+    assert got == spaces
+    queryable.undeclare()
+    hostile = receiver.declare_queryable(key, lambda q: q.reply(key, b"\x00junk"))
+    for _ in range(50):
+        if ask(sender, key, SpacesMessage, bad, RUN, timeout=0.5) is None and bad.total:
+            break
+    assert bad.total >= 1
+    hostile.undeclare()

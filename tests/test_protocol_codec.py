@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from protocol import keys
 from protocol.codec import MAX_PAYLOAD_BYTES, decode, encode
 from protocol.errors import DecodeError, DecodeErrorKind
 from protocol.examples import example_messages
@@ -172,7 +173,7 @@ def test_non_finite() -> None:
 
 
 def test_bad_metrics_map() -> None:
-    metrics = example_messages("r", 0, np.random.default_rng(0))[-1][2]
+    metrics = next(m for s, _, m in example_messages("r", 0, np.random.default_rng(0)) if s is keys.CRITIC_METRICS)
     body = msgpack.unpackb(encode(metrics))
     for values in ({"a b": 1.0}, {"x": "1"}, [1.0], {f"m{i}": 1.0 for i in range(49)}):
         _expect(DecodeErrorKind.BAD_FIELD, _pack(body | {"values": values}), type(metrics))
