@@ -120,7 +120,7 @@ class UrbanSearchEnv(ParallelEnv):
         self._states[:] = state
         if self.config.observation == "camera":
             self._frames[:] = self.cameras.front_gray()
-            self._top[:] = self._render_top()
+            self._top = self._render_top()
         info = self._info(Outcome(False, False, False, None), None)
         return self._observations(), {agent: dict(info) for agent in self.agents}
 
@@ -139,7 +139,7 @@ class UrbanSearchEnv(ParallelEnv):
         if self.config.observation == "camera":
             self._frames[:-1] = self._frames[1:]
             self._frames[-1] = self.cameras.front_gray()
-            self._top[:] = self._render_top()
+            self._top = self._render_top()
 
         agents = self.agents
         observations = self._observations()
@@ -192,7 +192,8 @@ class UrbanSearchEnv(ParallelEnv):
 
     # -- observations -----------------------------------------------------------------
     def _render_top(self) -> np.ndarray:
-        return self.cameras.top_rgb().transpose(2, 0, 1)
+        # A fresh channels-first array each step: observations never alias buffers.
+        return np.ascontiguousarray(self.cameras.top_rgb().transpose(2, 0, 1))
 
     def _observations(self) -> dict[str, Any]:
         if self.config.observation == "ground_truth":
@@ -204,7 +205,7 @@ class UrbanSearchEnv(ParallelEnv):
             }
         return {
             "uav1": {"image": self._frames.copy(), "state": self._states.reshape(-1).copy()},
-            "uav2": {"image": np.ascontiguousarray(self._top)},
+            "uav2": {"image": self._top},
         }
 
     def _info(self, outcome: Outcome, collision: str | None) -> dict[str, Any]:

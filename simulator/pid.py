@@ -11,6 +11,7 @@ gains are independent of the vehicle's size.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -72,10 +73,14 @@ def _gains_factory() -> dict[str, PID]:
 
 @dataclass
 class VelocityController:
-    """Turns (forward speed, yaw rate) commands into a world-frame force and moment."""
+    """Turns (forward speed, yaw rate) commands into a world-frame force and moment.
+
+    Runs at every physics step, so it works on plain floats (numpy's per-call
+    overhead on 3-vectors would cost more than the physics).
+    """
 
     mass_kg: float
-    inertia_kgm2: np.ndarray  # (3,) principal moments about the body axes
+    inertia_kgm2: tuple[float, float, float]  # principal moments about the body axes
     altitude_m: float
     loops: dict[str, PID] = field(default_factory=_gains_factory)
 
@@ -83,51 +88,60 @@ class VelocityController:
         for loop in self.loops.values():
             loop.reset()
 
-    def __call__(self, state: RigidBodyState, rotation: np.ndarray, forward_mps: float,
-                 yaw_rate_rad_s: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, qpos: Sequence[float], qvel: Sequence[float], forward_mps: float,
+                 yaw_rate_rad_s: float, dt: float) -> tuple[list[float], list[float]]:
         """Force (N) and moment (N m), both in the world frame, for one physics step.
 
-        `rotation` is the body-to-world rotation matrix (3x3).
+        `qpos` = (x, y, z, qw, qx, qy, qz) and `qvel` = (vx, vy, vz world; p, q, r
+        body) of the free joint, as MuJoCo stores them.
         """
-        yaw = state.rpy[2]
-        heading = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-        left = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
-        v_forward = float(state.velocity @ heading)
-        v_left = float(state.velocity @ left)
-        # Horizontal loops act on velocity: the "measurement rate" would be an
-        # acceleration, which we do not need (kd = 0).
+        _, _, z, qw, qx, qy, qz = qpos
+        vx, vy, vz, p, q, r = qvel
+        roll, pitch, yaw = _rpy(qw, qx, qy, qz)
+        cos_yaw, sin_yaw = math.cos(yaw), math.sin(yaw)
+        v_forward = vx * cos_yaw + vy * sin_yaw
+        v_left = -vx * sin_yaw + vy * cos_yaw
+        loops = self.loops
+        # Horizontal loops act on velocity (kd = 0: its rate is an acceleration).
         # The set-points live in the turning heading frame: feed forward the
         # rotating-frame terms (centripetal r * v_forward) so turns track too.
-        r = state.body_rates[2]
-        a_forward = self.loops["forward"](forward_mps - v_forward, 0.0, dt) - r * v_left
-        a_left = self.loops["lateral"](0.0 - v_left, 0.0, dt) + r * v_forward
-        a_up = self.loops["altitude"](self.altitude_m - state.position[2], state.velocity[2], dt)
-        force = self.mass_kg * (a_forward * heading + a_left * left
-                                + np.array([0.0, 0.0, GRAVITY_MPS2 + a_up]))
-        p, q, _ = state.body_rates
-        alpha = np.array([
-            self.loops["roll"](0.0 - state.rpy[0], p, dt),
-            self.loops["pitch"](0.0 - state.rpy[1], q, dt),
-            self.loops["yaw_rate"](yaw_rate_rad_s - r, 0.0, dt),
-        ])
-        moment = rotation @ (self.inertia_kgm2 * alpha)
+        a_forward = loops["forward"](forward_mps - v_forward, 0.0, dt) - r * v_left
+        a_left = loops["lateral"](-v_left, 0.0, dt) + r * v_forward
+        a_up = loops["altitude"](self.altitude_m - z, vz, dt)
+        m = self.mass_kg
+        force = [m * (a_forward * cos_yaw - a_left * sin_yaw),
+                 m * (a_forward * sin_yaw + a_left * cos_yaw),
+                 m * (GRAVITY_MPS2 + a_up)]
+        ix, iy, iz = self.inertia_kgm2
+        tau = (ix * loops["roll"](-roll, p, dt),
+               iy * loops["pitch"](-pitch, q, dt),
+               iz * loops["yaw_rate"](yaw_rate_rad_s - r, 0.0, dt))
+        rot = _rotation(qw, qx, qy, qz)
+        moment = [rot[0] * tau[0] + rot[1] * tau[1] + rot[2] * tau[2],
+                  rot[3] * tau[0] + rot[4] * tau[1] + rot[5] * tau[2],
+                  rot[6] * tau[0] + rot[7] * tau[1] + rot[8] * tau[2]]
         return force, moment
 
 
-def rpy_from_quaternion(q: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw (ZYX convention, rad) of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = (float(v) for v in q)
+def _rpy(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
     roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
     yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.array([roll, pitch, yaw])
+    return roll, pitch, yaw
 
 
-def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
-    """Body-to-world rotation matrix of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = (float(v) for v in q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+def _rotation(w: float, x: float, y: float, z: float) -> tuple[float, ...]:
+    """Row-major body-to-world rotation matrix of a unit quaternion."""
+    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+
+
+def rpy_from_quaternion(q: Sequence[float]) -> np.ndarray:
+    """Roll, pitch, yaw (ZYX convention, rad) of a unit quaternion (w, x, y, z)."""
+    return np.array(_rpy(*(float(v) for v in q)))
+
+
+def rotation_from_quaternion(q: Sequence[float]) -> np.ndarray:
+    """Body-to-world rotation matrix (3x3) of a unit quaternion (w, x, y, z)."""
+    return np.array(_rotation(*(float(v) for v in q))).reshape(3, 3)

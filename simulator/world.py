@@ -16,12 +16,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from simulator.config import SimConfig  # noqa: E402
-from simulator.pid import (  # noqa: E402
-    RigidBodyState,
-    VelocityController,
-    rotation_from_quaternion,
-    rpy_from_quaternion,
-)
+from simulator.pid import RigidBodyState, VelocityController, rpy_from_quaternion  # noqa: E402
 from simulator.scene import PERSON_BODY, UAV1_BODY, UAV1_GEOM, Scene, build_scene  # noqa: E402
 
 # Contact priority when several kinds touch in one decision: the person last,
@@ -47,7 +42,7 @@ class World:
         self.geom_kind[self.model.geom("person_body").id] = "person"
         self.controller = VelocityController(
             mass_kg=float(self.model.body_subtreemass[self.uav_body]),
-            inertia_kgm2=self.model.body_inertia[self.uav_body].copy(),
+            inertia_kgm2=tuple(float(v) for v in self.model.body_inertia[self.uav_body]),
             altitude_m=config.uav1_altitude_m,
         )
         self.person_xy = np.zeros(2)
@@ -80,14 +75,15 @@ class World:
         """Advance one decision; return the kind of obstacle UAV 1 touched, if any."""
         touched: set[str] = set()
         dt = self.config.physics_timestep_s
+        data, wrench = self.data, self.data.xfrc_applied[self.uav_body]
         for _ in range(self.config.physics_steps_per_decision):
-            state = self.uav_state()
-            rotation = rotation_from_quaternion(self.data.qpos[3:7])
-            force, moment = self.controller(state, rotation, forward_mps, yaw_rate_rad_s, dt)
-            self.data.xfrc_applied[self.uav_body, 0:3] = force
-            self.data.xfrc_applied[self.uav_body, 3:6] = moment
-            mujoco.mj_step(self.model, self.data)
-            touched |= self._touching()
+            force, moment = self.controller(data.qpos[0:7].tolist(), data.qvel[0:6].tolist(),
+                                            forward_mps, yaw_rate_rad_s, dt)
+            wrench[0:3] = force
+            wrench[3:6] = moment
+            mujoco.mj_step(self.model, data)
+            if data.ncon:
+                touched |= self._touching()
         # mj_step leaves kinematics and contacts at the state before its
         # integration; one forward pass makes cameras and contacts current.
         mujoco.mj_forward(self.model, self.data)

@@ -180,3 +180,15 @@ def test_layout_seed_varies_the_city():
 
     assert build_scene(a).xml != build_scene(b).xml
     assert build_scene(a).xml == build_scene(SimConfig(layout_seed=0)).xml
+
+
+def test_observations_are_not_overwritten_by_later_steps():
+    env = parallel_env()
+    obs0, _ = env.reset(seed=2)
+    kept = {a: {k: v.copy() for k, v in o.items()} for a, o in obs0.items()}
+    for _ in range(3):
+        env.step({"uav1": np.array([1.0, 1.0], np.float32)})
+    for agent, parts in kept.items():
+        for key, value in parts.items():
+            np.testing.assert_array_equal(obs0[agent][key], value)
+    env.close()

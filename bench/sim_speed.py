@@ -1,0 +1,241 @@
+"""Env steps per second vs the bare MuJoCo floor, on one core.
+
+The floor is what a step cannot avoid: the same 6 `mj_step` calls and the same
+two camera renders (front at the front size, top at the top size) on the same
+model, with no env logic (no PID, no contacts, no stacking, no reward). It
+replays the env's own trajectory (the recorded wrenches and resets), because
+render time depends on what the cameras see. Env and floor run in alternating
+blocks so that load from other jobs hits both alike; figures are block medians.
+
+Usage: .venv/bin/python bench/sim_speed.py [--blocks 5] [--steps 100] [--out bench/results]
+Ends with one line of JSON.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One core: BLAS/OpenMP threads and Mesa llvmpipe's raster threads off, and the
+# process pinned to a single CPU (before numpy and mujoco are imported).
+for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[var] = "1"
+os.environ["LP_NUM_THREADS"] = "0"
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from simulator import parallel_env  # noqa: E402
+from simulator.scene import FRONT_CAMERA, TOP_CAMERA  # noqa: E402
+
+try:
+    import torch  # noqa: E402
+
+    torch.set_num_threads(1)
+except ImportError:  # the bench does not need torch; limit it only if present
+    pass
+
+
+def _env_block(env, steps: int, rng: np.random.Generator) -> float:
+    """Env steps/s over `steps` steps of random actions, resets included."""
+    start = time.perf_counter()
+    for _ in range(steps):
+        if not env.agents:
+            env.reset()
+        action = rng.uniform(-1, 1, size=2).astype(np.float32)
+        env.step({"uav1": action, "uav2": np.zeros(0, np.float32)})
+    return steps / (time.perf_counter() - start)
+
+
+class TrajectoryLog:
+    """Records what the env did to MuJoCo: each physics step's wrench and each reset.
+
+    Rendering cost depends on what the cameras see, so the floor must replay
+    the env's own trajectory rather than render a parked UAV.
+    """
+
+    def __init__(self, world) -> None:
+        self.world = world
+        self.events: list = []
+        reset = world.reset
+        log = self
+
+        class RecordingController:
+            def __init__(self, inner) -> None:
+                self.inner = inner
+
+            def __call__(self, *args):
+                force, moment = self.inner(*args)
+                log.events.append(np.array(force + moment))
+                return force, moment
+
+            def reset(self) -> None:
+                self.inner.reset()
+
+        def recording_reset(*args):
+            reset(*args)
+            self.events.append(self.snapshot())
+
+        world.controller = RecordingController(world.controller)
+        world.reset = recording_reset
+
+    def snapshot(self) -> tuple[np.ndarray, ...]:
+        d = self.world.data
+        return (d.qpos.copy(), d.qvel.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
+
+    def take(self) -> list:
+        events, self.events = self.events, []
+        return events
+
+
+class Floor:
+    """The env's physics steps (same wrenches, so the same trajectory) and renders, nothing else."""
+
+    def __init__(self, env) -> None:
+        cfg = env.config
+        self.model = env.world.model
+        self.data = mujoco.MjData(self.model)
+        self.body = self.model.body("uav1").id
+        self.substeps = cfg.physics_steps_per_decision
+        self.cameras = [
+            (mujoco.Renderer(self.model, cfg.front_height, cfg.front_width), FRONT_CAMERA),
+            (mujoco.Renderer(self.model, cfg.top_height, cfg.top_width), TOP_CAMERA),
+        ]
+
+    def _teleport(self, snapshot) -> None:
+        qpos, qvel, mocap_pos, mocap_quat = snapshot
+        self.data.qpos[:], self.data.qvel[:] = qpos, qvel
+        self.data.mocap_pos[:], self.data.mocap_quat[:] = mocap_pos, mocap_quat
+
+    def replay(self, start, events: list) -> float:
+        """Steps/s replaying `events` from the state `start`: mj_step x substeps + renders."""
+        self._teleport(start)
+        mujoco.mj_forward(self.model, self.data)
+        wrench = self.data.xfrc_applied[self.body]
+        steps, substep = 0, 0
+        begin = time.perf_counter()
+        for event in events:
+            if isinstance(event, tuple):  # an env reset: the floor jumps there too
+                self._teleport(event)
+                continue
+            wrench[:] = event
+            mujoco.mj_step(self.model, self.data)
+            substep += 1
+            if substep == self.substeps:
+                substep = 0
+                steps += 1
+                for renderer, camera in self.cameras:
+                    renderer.update_scene(self.data, camera=camera)
+                    renderer.render()
+        return steps / (time.perf_counter() - begin)
+
+    def close(self) -> None:
+        for renderer, _ in self.cameras:
+            renderer.close()
+
+
+def measure(preset: str, blocks: int, steps: int) -> dict[str, float]:
+    env = parallel_env(preset=preset)
+    log = TrajectoryLog(env.world)
+    env.reset(seed=0)
+    floor = Floor(env)
+    rng = np.random.default_rng(0)
+    _env_block(env, 10, rng)  # warm-up: GL contexts, caches
+    floor.replay(log.snapshot(), log.take())
+    env_rates, floor_rates = [], []
+    for _ in range(blocks):
+        start = log.snapshot()
+        env_rates.append(_env_block(env, steps, rng))
+        floor_rates.append(floor.replay(start, log.take()))
+    floor.close()
+    env.close()
+    env_sps, floor_sps = statistics.median(env_rates), statistics.median(floor_rates)
+    cfg = env.config
+    return {
+        "front_hw": f"{cfg.front_height}x{cfg.front_width}",
+        "top_hw": f"{cfg.top_height}x{cfg.top_width}",
+        "steps_per_s": round(env_sps, 1),
+        "floor_steps_per_s": round(floor_sps, 1),
+        "ratio_to_floor": round(env_sps / floor_sps, 3),
+    }
+
+
+def measure_ground_truth(steps: int) -> float:
+    env = parallel_env(observation="ground_truth")
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    _env_block(env, 50, rng)
+    rate = statistics.median(_env_block(env, steps, rng) for _ in range(3))
+    env.close()
+    return round(rate, 1)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--blocks", type=int, default=5, help="alternating blocks per preset")
+    parser.add_argument("--steps", type=int, default=100, help="steps per block")
+    parser.add_argument("--cpu", type=int, default=None, help="CPU to pin to (default: the last)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for sim_speed.json and sim_speed.md")
+    args = parser.parse_args()
+    cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {cpu})
+
+    results = {preset: measure(preset, args.blocks, args.steps) for preset in ("default", "paper")}
+    gt_sps = measure_ground_truth(args.steps * 10)
+    summary = {
+        "bench": "sim_speed",
+        "steps_per_s": results["default"]["steps_per_s"],
+        "ratio_to_floor": results["default"]["ratio_to_floor"],
+        "default_steps_per_s": results["default"]["steps_per_s"],
+        "default_floor_steps_per_s": results["default"]["floor_steps_per_s"],
+        "default_ratio_to_floor": results["default"]["ratio_to_floor"],
+        "paper_steps_per_s": results["paper"]["steps_per_s"],
+        "paper_floor_steps_per_s": results["paper"]["floor_steps_per_s"],
+        "paper_ratio_to_floor": results["paper"]["ratio_to_floor"],
+        "ground_truth_steps_per_s": gt_sps,
+        "cpus_used": 1,
+    }
+    for preset, r in results.items():
+        print(f"{preset:8s} front {r['front_hw']:>7s} top {r['top_hw']:>7s}: "
+              f"{r['steps_per_s']:7.1f} env steps/s, floor {r['floor_steps_per_s']:7.1f}, "
+              f"ratio {r['ratio_to_floor']:.3f}")
+    print(f"ground_truth (no rendering): {gt_sps:.1f} env steps/s")
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        command = "python " + " ".join(["bench/sim_speed.py", *sys.argv[1:]])
+        record = {**summary, "presets": results, "command": command,
+                  "mujoco": mujoco.__version__, "machine": platform.machine(),
+                  "cpu_count": os.cpu_count(), "date_utc": time.strftime("%Y-%m-%dT%H:%MZ",
+                                                                         time.gmtime())}
+        (args.out / "sim_speed.json").write_text(json.dumps(record, indent=2) + "\n")
+        lines = [
+            "# sim_speed", "",
+            f"Command: `MUJOCO_GL=egl .venv/bin/{command}` ({record['date_utc']}, "
+            f"MuJoCo {record['mujoco']}, pinned to 1 of {record['cpu_count']} CPUs, "
+            "llvmpipe single-threaded).", "",
+            "| preset | front HxW | top HxW | env steps/s | floor steps/s | ratio |",
+            "|---|---|---|---|---|---|",
+        ]
+        lines += [f"| {p} | {r['front_hw']} | {r['top_hw']} | {r['steps_per_s']} | "
+                  f"{r['floor_steps_per_s']} | {r['ratio_to_floor']} |" for p, r in results.items()]
+        lines += ["", f"Ground-truth observations (no rendering): {gt_sps} env steps/s.", "",
+                  "Floor: the same 6 mj_step calls and the same two camera renders per step on "
+                  "the same model, replaying the env's trajectory (recorded wrenches and resets), "
+                  "without env logic. Medians of alternating blocks; random actions.", ""]
+        (args.out / "sim_speed.md").write_text("\n".join(lines))
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
