@@ -35,7 +35,7 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
     return [
         (keys.STATE, "uav1", StateMessage(sender="sim", vector=floats(12), **head)),
         (keys.IMAGE, "uav1", ImageMessage(sender="sim", image=rng.integers(0, 256, (3, 48, 96), np.uint8), **head)),
-        (keys.OUTCOME, keys.ENV_ID, OutcomeMessage(sender="sim", reward=-0.05, terminated=False, truncated=False,
+        (keys.OUTCOME, keys.ENV_ID, OutcomeMessage(sender="sim", episode_start=False, reward=-0.05, terminated=False, truncated=False,
                                       distance=12.5, success=False, collision=None, reason=None, **head)),
         (keys.COMMAND, "uav1", CommandMessage(sender="uav1", command=floats(2), **head)),
         (keys.MESSAGE, "uav2", AgentMessage(sender="uav2", message=floats(4), **head)),

@@ -156,6 +156,8 @@ class OutcomeMessage(WireMessage):
     """Network, simulator -> critic and agents: team reward, episode end and info."""
 
     TYPE: ClassVar[str] = "outcome"
+    episode_start: bool = rule(BoolField())
+    """This step is the first observation of an episode (right after a reset; reward 0)."""
     reward: float = rule(FloatField())
     """Team reward earned by the transition into this step."""
     terminated: bool = rule(BoolField())

@@ -50,7 +50,7 @@ def test_counts_and_report_match_the_bytes_sent(tmp_path: Path) -> None:
             image_pub.put(ImageMessage(sender="sim", step=step, image=np.zeros((3, 64, 64), np.uint8), **head))
             obs_pub.put(ObservationMessage(sender="uav1", step=step, observation=np.zeros(72, np.float32),
                                            previous_action=np.zeros(6, np.float32), **head))
-            outcome_pub.put(OutcomeMessage(sender="sim", step=step, reward=0.0, terminated=False, truncated=False,
+            outcome_pub.put(OutcomeMessage(sender="sim", step=step, episode_start=step == 0, reward=0.0, terminated=False, truncated=False,
                                            distance=1.0, success=False, collision=None, reason=None, **head))
         assert done.wait(10)
     assert meter.env_steps == steps
