@@ -48,10 +48,30 @@ def test_counts_and_report_match_the_bytes_sent(tmp_path: Path) -> None:
         head = {"run": RUN, "episode": 0}
         for step in range(steps):
             image_pub.put(ImageMessage(sender="sim", step=step, image=np.zeros((3, 64, 64), np.uint8), **head))
-            obs_pub.put(ObservationMessage(sender="uav1", step=step, observation=np.zeros(72, np.float32),
-                                           previous_action=np.zeros(6, np.float32), **head))
-            outcome_pub.put(OutcomeMessage(sender="sim", step=step, episode_start=step == 0, reward=0.0, terminated=False, truncated=False,
-                                           distance=1.0, success=False, collision=None, reason=None, **head))
+            obs_pub.put(
+                ObservationMessage(
+                    sender="uav1",
+                    step=step,
+                    observation=np.zeros(72, np.float32),
+                    previous_action=np.zeros(6, np.float32),
+                    **head,
+                )
+            )
+            outcome_pub.put(
+                OutcomeMessage(
+                    sender="sim",
+                    step=step,
+                    episode_start=step == 0,
+                    reward=0.0,
+                    terminated=False,
+                    truncated=False,
+                    distance=1.0,
+                    success=False,
+                    collision=None,
+                    reason=None,
+                    **head,
+                )
+            )
         assert done.wait(10)
     assert meter.env_steps == steps
     assert {r.key: r.total_bytes for r in meter.rates()} == {r.key: r.total_bytes for r in sent.rates()}
@@ -67,9 +87,24 @@ def test_counts_and_report_match_the_bytes_sent(tmp_path: Path) -> None:
 def test_cli_runs_for_a_set_duration_and_writes_a_report(tmp_path: Path) -> None:
     port = free_port()
     result = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "bw", "--run", RUN, "--duration-s", "1", "--bus-listen",
-         f"tcp/127.0.0.1:{port}", "--bus-connect", "--report-dir", str(tmp_path)],
-        capture_output=True, text=True, timeout=60,
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "bw",
+            "--run",
+            RUN,
+            "--duration-s",
+            "1",
+            "--bus-listen",
+            f"tcp/127.0.0.1:{port}",
+            "--bus-connect",
+            "--report-dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert result.returncode == 0, result.stderr
     assert json.loads((tmp_path / "bandwidth.json").read_text())["env_steps"] == 0
