@@ -1,0 +1,104 @@
+"""Serial trainer plumbing: Dict/image observations, message channel, metrics, checkpoints."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+from envs.speaker_listener import parallel_env  # tests/ is on sys.path under pytest
+
+from deploy.serial_trainer import SerialTrainer, TrainConfig, describe_agent, preset
+
+torch.set_num_threads(1)
+
+
+def _cfg(tmp_path, **kw):
+    base = dict(env="envs.speaker_listener:parallel_env", env_kwargs="{}",
+                total_steps=120, learning_starts=30, eval_every=60, eval_episodes=3,
+                run_dir=str(tmp_path), progress=False, checkpoint_every=60, log_every=30,
+                encoder_every=2,
+                agent=dict(message_size=2, hidden=16, feature_dim=6, conv_channels=4,
+                           conv_layers=2, encoder_batch=8),
+                critic=dict(hidden=16, batch_size=16, replay_capacity=500))
+    base.update(kw)
+    return preset("default", **base)
+
+
+def test_dict_image_env_trains_and_writes_fixed_metric_names(tmp_path):
+    cfg = _cfg(tmp_path, env_kwargs=json.dumps({"speaker_image": True}))
+    tr = SerialTrainer(cfg)
+    spk, lst = tr.specs
+    assert spk.image_shape == (1, 8, 16) and spk.vector_dim == 1 and spk.action_dim == 0
+    assert spk.obs_dim == 1 + 6 + 2 and lst.obs_dim == 2 + 2 and lst.ext_action_dim == 1 + 2
+    hist = tr.train()
+    assert [h["env_step"] for h in hist] == [60, 120]
+    assert tr.agents[0].encoder_updates > 0 and tr.critic.updates == 120 - 30
+    assert tr.agents[1].actor_updates == tr.critic.updates // tr.config.critic.policy_delay
+    with open(tmp_path / "metrics.csv") as f:
+        names = {row["name"] for row in csv.DictReader(f)}
+    for name in ["train/episode_return", "train/success", "critic/critic_loss", "critic/q_mean",
+                 "critic/critic_lr", "agent/listener/actor_lr", "agent/speaker/ae_loss",
+                 "agent/speaker/encoder_lr", "agent/listener/noise_std", "eval/success_rate",
+                 "eval_zero_messages/success_rate"]:
+        assert name in names, name
+    assert (tmp_path / "checkpoint.pt").exists()
+
+
+def test_messages_arrive_one_step_later(tmp_path):
+    tr = SerialTrainer(_cfg(tmp_path))
+    tr._reset()
+    spk = tr.specs[0]
+    np.testing.assert_array_equal(tr._obs[1][2:], [0.0, 0.0])   # nothing received at t=0
+    forced = [np.array([0.25, -0.5], np.float32), np.array([0.0, 0.75, 0.125], np.float32)]
+    raw, messages, *_ = tr._env_step(tr.env, forced)
+    nxt = tr._abstract(raw, tr._received(messages), store_images=False)
+    np.testing.assert_array_equal(nxt[1][2:], [0.25, -0.5])    # listener hears the speaker
+    np.testing.assert_array_equal(nxt[0][spk.vector_dim:], [0.75, 0.125])
+    zero = tr._abstract(raw, tr._received(messages, zero=True), store_images=False)
+    np.testing.assert_array_equal(zero[1][2:], [0.0, 0.0])
+
+
+def test_resume_from_checkpoint_continues_bit_identically(tmp_path):
+    straight = SerialTrainer(_cfg(tmp_path / "a", eval_every=0))
+    straight.train()
+    first = SerialTrainer(_cfg(tmp_path / "b", eval_every=0, total_steps=60))
+    first.train()                                   # episodes are 6 steps: 60 is a boundary
+    resumed = SerialTrainer(_cfg(tmp_path / "b", eval_every=0, resume=True))
+    resumed.train()
+    assert resumed.env_step == straight.env_step == 120
+    for a, b in zip(straight.agents, resumed.agents, strict=True):
+        if a.actor is not None:
+            for p, q in zip(a.actor.parameters(), b.actor.parameters(), strict=True):
+                torch.testing.assert_close(p, q, rtol=0, atol=0)
+    for p, q in zip(straight.critic.qs.parameters(), resumed.critic.qs.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+    assert len(straight.replay) == len(resumed.replay)
+
+
+def test_action_scaling_and_space_parsing():
+    from gymnasium import spaces
+    io = describe_agent("x", spaces.Box(-5, 5, (3,), np.float32),
+                        spaces.Box(np.array([0.0, -2.0]), np.array([10.0, 2.0])))
+    np.testing.assert_allclose(io.scale(np.array([-1.0, 1.0])), [0.0, 2.0])
+    np.testing.assert_allclose(io.scale(np.array([0.0, 0.0])), [5.0, 0.0])
+    with pytest.raises(ValueError):
+        describe_agent("y", spaces.Discrete(3), spaces.Box(-1, 1, (1,)))
+
+
+def test_config_validation_and_presets():
+    with pytest.raises(ValueError, match="env_kwargs"):
+        TrainConfig(env_kwargs="{not json")
+    with pytest.raises(ValueError, match="updates_per_step"):
+        TrainConfig(updates_per_step=0)
+    paper = preset("paper")
+    assert not paper.critic.twin_q and paper.critic.policy_delay == 1
+    assert paper.critic.target_noise_std == 0 and paper.agent.message_noise_std == 0
+    assert paper.critic.critic_lr_power < paper.agent.actor_lr_power < paper.agent.encoder_lr_power
+    with pytest.raises(ValueError, match="preset"):
+        preset("nope")
+
+
+def test_serial_env_parses_pettingzoo_api():
+    from pettingzoo.test import parallel_api_test
+    parallel_api_test(parallel_env(speaker_image=True), num_cycles=20)
