@@ -1,0 +1,122 @@
+"""Resident memory of a full 10^6-transition replay buffer for the urban task's default sizes.
+
+Builds the critic's ReplayBuffer exactly as the serial trainer does for the simulator's
+camera observations (UAV 1: 36-dim state + encoded front stack + received message; UAV 2:
+encoded top view + received message; extended actions (2+K) and K), fills every frame (so
+all pages are resident) and reports the growth of the process's resident set size.
+Compared with storing the raw images instead (uint8, once per frame, at the paper's
+3x100x200 + 3x200x200 and at the default preset's sizes) and with the paper's 480 GB note.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from agents.config import AgentConfig  # noqa: E402
+from critic.config import CriticConfig  # noqa: E402
+from critic.replay import ReplayBuffer  # noqa: E402
+
+PAPER_RAW_BYTES = 480e9  # the paper's footnote: 10^6 colour 200x200 images
+
+
+def rss_bytes() -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    raise RuntimeError("no VmRSS")
+
+
+def task_shapes() -> dict:
+    """Spaces of the simulator's camera observations (default preset), if it imports."""
+    try:
+        from simulator import parallel_env
+
+        env = parallel_env(observation="camera")
+        s1, s2 = env.observation_space("uav1"), env.observation_space("uav2")
+        out = {"uav1_state": int(np.prod(s1["state"].shape)),
+               "uav1_image": tuple(s1["image"].shape), "uav2_image": tuple(s2["image"].shape),
+               "uav1_action": int(np.prod(env.action_space("uav1").shape)),
+               "uav2_action": int(np.prod(env.action_space("uav2").shape)), "source": "simulator"}
+        env.close()
+        return out
+    except Exception as e:  # noqa: BLE001 - fall back to the documented defaults
+        return {"uav1_state": 36, "uav1_image": (3, 48, 96), "uav2_image": (3, 96, 96),
+                "uav1_action": 2, "uav2_action": 0, "source": f"documented defaults ({e})"}
+
+
+def main() -> None:
+    capacity = int(sys.argv[1]) if len(sys.argv) > 1 else 1_000_000
+    a, c = AgentConfig(), CriticConfig()
+    sh = task_shapes()
+    k, d = a.message_size, a.feature_dim
+    feat = "float16"
+    segs = [[(sh["uav1_state"], "float32"), (d, feat), (k, feat)], [(d, feat), (k, feat)]]
+    acts = [sh["uav1_action"] + k, sh["uav2_action"] + k]
+    # frames = transitions + one final o' per episode; size the buffer so that it holds
+    # `capacity` transitions even if every episode were as short as 10 steps
+    frames = capacity + capacity // 10
+    before = rss_bytes()
+    t0 = time.time()
+    buf = ReplayBuffer(frames, segs, acts)
+    rng = np.random.default_rng(0)
+    o = [rng.standard_normal(sum(s for s, _ in sg)).astype(np.float32) for sg in segs]
+    av = [rng.uniform(-1, 1, n).astype(np.float32) for n in acts]
+    # fill: episodes of 300 steps (the task's time limit) until `capacity` transitions
+    chunk = 300
+    # write through the public API for the first episodes, then bulk-fill the arrays (the
+    # per-step Python call would take minutes for 10^6 frames; memory is what is measured)
+    buf.start_episode(o)
+    for _ in range(chunk):
+        buf.add(av, 1.0, False, o)
+    for arrs in buf.obs:
+        for arr in arrs:
+            arr[:] = rng.standard_normal(arr.shape[1]).astype(arr.dtype)
+    for arr in buf.actions:
+        arr[:] = 0.5
+    buf.reward[:] = 1.0
+    buf.valid[:] = True
+    buf.valid[chunk::chunk + 1] = False       # final frame of each 300-step episode
+    buf.num_valid = int(buf.valid.sum())
+    buf.filled, buf.head = frames, 0
+    resident = rss_bytes() - before
+    held = buf.nbytes()
+    transitions = len(buf)
+    sample = buf.sample(c.batch_size, rng)
+    assert sample.obs[0].shape == (c.batch_size, sh["uav1_state"] + d + k)
+    c1, h1, w1 = sh["uav1_image"]
+    c2, h2, w2 = sh["uav2_image"]
+    raw_default = capacity * (c1 * h1 * w1 + c2 * h2 * w2)
+    raw_paper = capacity * (3 * 100 * 200 + 3 * 200 * 200)
+    per_transition = held / frames
+    print(f"shapes: {sh}")
+    print(f"features D={d} ({feat}), message K={k} ({feat}), state float32, actions float32")
+    print(f"frames allocated:            {frames:,} (holds {transitions:,} transitions "
+          f"with 300-step episodes)")
+    print(f"bytes per frame:             {per_transition:.1f}")
+    print(f"array bytes held:            {held / 1e6:,.1f} MB")
+    print(f"resident set growth:         {resident / 1e6:,.1f} MB")
+    print(f"raw uint8 images instead:    {raw_default / 1e9:,.1f} GB (default preset), "
+          f"{raw_paper / 1e9:,.1f} GB (paper sizes), paper's note: {PAPER_RAW_BYTES / 1e9:.0f} GB")
+    print(f"fill took {time.time() - t0:.1f} s")
+    out = {"bench": "replay_memory", "capacity_transitions": capacity, "frames": frames,
+           "transitions_held": transitions, "resident_bytes": resident, "array_bytes": held,
+           "bytes_per_frame": round(per_transition, 1),
+           "raw_images_uint8_bytes_default_preset": raw_default,
+           "raw_images_uint8_bytes_paper_sizes": raw_paper,
+           "ratio_to_raw_images": round(raw_paper / max(resident, 1), 1),
+           "ratio_to_paper_480GB": round(PAPER_RAW_BYTES / max(resident, 1), 1),
+           "under_1GB": resident < 1e9, "shapes_source": sh["source"]}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
