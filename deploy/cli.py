@@ -19,6 +19,8 @@ from deploy.config import ConfigError, add_arguments, from_args
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("deploy.train_command", "train in one process (the serial trainer) on the urban task"),
     "sim": ("deploy.sim_command", "run the simulator node on the bus"),
+    "agent": ("deploy.agent_command", "run one agent's node on the bus (encoder, actor, image buffer)"),
+    "critic": ("deploy.critic_command", "run the central critic's node on the bus (critic, replay buffer)"),
     "bw": ("deploy.bw_command", "live bandwidth per topic of a running system, and an end-of-run report"),
     "smoke": ("deploy.smoke_command", "bus smoke test: every message type over loopback Zenoh"),
 }

@@ -1,0 +1,312 @@
+"""The agent process: wires topics to one ``AgentLearner`` (see ``protocol.keys`` for the contract).
+
+One event loop, one inbox: the simulator's state/image/outcome for this agent,
+the other agents' messages, and the critic's batch requests, Q-gradients and
+progress all arrive in one queue, so the critic's requests are handled in the
+order it sent them and nothing is ever waited for inside a Zenoh callback.
+
+Per step ``t``: observe (abstract observation o_i(t), sent to the critic with
+the action that led to it) -> in lockstep mode, serve the critic's update
+round until its progress reaches ``t`` -> encoder update on its cadence ->
+act (command on the onboard link, message to the others), unless ``t`` is
+the last step of its episode.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agents.learner import AgentLearner
+from protocol import keys
+from protocol.bus import ask, serve
+from protocol.keys import Role
+from protocol.lockstep import StepAssembler
+from protocol.node import NodeRuntime
+from protocol.schemas import (
+    AgentMessage,
+    AgentSpecMessage,
+    BatchReply,
+    BatchRequest,
+    CommandMessage,
+    CriticProgress,
+    ImageMessage,
+    ObservationMessage,
+    OutcomeMessage,
+    QGradient,
+    SpacesMessage,
+    StateMessage,
+)
+
+log = logging.getLogger("l2c.agent")
+
+
+@dataclass
+class AgentNodeSettings:
+    """What the agent node needs besides its learner (filled in by ``l2c agent``)."""
+
+    agent_id: str
+    team: list[str]
+    """Every agent of the team in a fixed order; received messages are concatenated in it."""
+    lockstep: bool = True
+    """Wait for the critic's progress before acting (deterministic, same as the serial trainer)."""
+    learning_starts: int = 2_000
+    """Random actions until this many transitions were made."""
+    encoder_every: int = 4
+    """Encoder update every k transitions."""
+    message_timeout_s: float = 10.0
+    """Give up waiting for a peer's message after this long (zeros are used, and counted)."""
+    checkpoint_path: str = ""
+    """Where the learner and counters are saved (on exit and every ``checkpoint_every``)."""
+    checkpoint_every: int = 0
+    """Save every this many transitions (0: only on exit)."""
+    metrics_every: int = 100
+    """Publish metrics every this many steps."""
+
+
+class Phase(Enum):
+    OBSERVE = "observe"
+    WAIT_CRITIC = "wait_critic"
+    ACT = "act"
+
+
+class AgentNode:
+    """One agent's process logic around an ``AgentLearner``."""
+
+    def __init__(self, node: NodeRuntime, settings: AgentNodeSettings,
+                 make_learner: Callable[[SpacesMessage], AgentLearner]) -> None:
+        self.node = node
+        self.s = settings
+        self.me = settings.agent_id
+        self.peers = [a for a in settings.team if a != self.me]
+        self.make_learner = make_learner
+        self.learner: AgentLearner | None = None
+        self.has_camera = False
+        self.transitions = 0
+        self.phase = Phase.OBSERVE
+        self.step: tuple[int, dict] | None = None
+        self.previous_action = np.zeros(0, np.float32)
+        self.observation = np.zeros(0, np.float32)
+        self.batches: dict[int, torch.Tensor] = {}
+        self.peer_messages: dict[tuple[str, int], np.ndarray] = {}
+        self.progress_step = -1
+        self.waiting_since = 0.0
+        self.counters = {"message_timeouts": 0, "unknown_batches": 0, "steps_overtaken": 0}
+        self.metrics: dict[str, float] = {}
+
+    # ----------------------------------------------------------------- set-up
+    def _declare(self) -> None:
+        n = self.node
+        self.inbox = n.inbox(keys.STATE, self.me, (keys.IMAGE, self.me), (keys.OUTCOME, keys.ENV_ID),
+                             (keys.MESSAGE, "*"), (keys.BATCH_REQUEST, self.me), (keys.Q_GRADIENT, self.me),
+                             (keys.CRITIC_PROGRESS, "main"))
+        self.command_pub = n.publisher(keys.COMMAND, self.me)
+        self.message_pub = n.publisher(keys.MESSAGE, self.me)
+        self.observation_pub = n.publisher(keys.OBSERVATION, self.me)
+        self.reply_pub = n.publisher(keys.BATCH_REPLY, self.me)
+        self.metrics_pub = n.publisher(keys.AGENT_METRICS, self.me, must_arrive=False)
+
+    def _learn_spaces(self) -> SpacesMessage | None:
+        key = keys.data_key(self.node.run, keys.SPACES, self.me)
+        while not self.node.stopping:
+            spaces = ask(self.node.session, key, SpacesMessage, self.node.bad, self.node.run, timeout=2.0)
+            if spaces is not None:
+                return spaces
+            log.info("%s: waiting for the simulator to describe my spaces (%s)", self.me, key)
+        return None
+
+    def _spec(self) -> AgentSpecMessage:
+        spec = self.learner.spec
+        return AgentSpecMessage(run=self.node.run, sender=self.me, episode=0, step=0, vector_dim=spec.vector_dim,
+                                feature_dim=spec.image_feature_dim, received_dim=spec.received_dim,
+                                action_dim=spec.action_dim, message_dim=spec.message_dim)
+
+    def _parts(self) -> list[str]:
+        return ["state", "outcome"] + (["image"] if self.has_camera else [])
+
+    # ------------------------------------------------------------------- run
+    def run(self) -> int:
+        self._declare()
+        if not self.node.wait_for({(Role.SIM, keys.ENV_ID)}):
+            return 0
+        spaces = self._learn_spaces()
+        if spaces is None:
+            return 0
+        self.learner = self.make_learner(spaces)
+        self.has_camera = len(spaces.image_shape) == 3
+        self._load_checkpoint()
+        self.assembler = StepAssembler(self._parts())
+        self._spec_queryable = serve(self.node.session, keys.data_key(self.node.run, keys.AGENT_SPEC, self.me),
+                                     self._spec)
+        log.info("%s: ready (obs %d, action %d, message %d, camera %s, lockstep %s)", self.me,
+                 self.learner.spec.obs_dim, self.learner.spec.action_dim, self.learner.spec.message_dim,
+                 self.has_camera, self.s.lockstep)
+        try:
+            while not self.node.stopping:
+                received = self.inbox.get(timeout=0.2)
+                if received is not None:
+                    self._dispatch(received.message)
+                self._advance()
+        finally:
+            self._spec_queryable.undeclare()
+            self._save_checkpoint()
+        return 0
+
+    # -------------------------------------------------------------- messages
+    def _dispatch(self, message: object) -> None:
+        if isinstance(message, StateMessage | ImageMessage | OutcomeMessage):
+            part = {StateMessage: "state", ImageMessage: "image", OutcomeMessage: "outcome"}[type(message)]
+            if part == "image" and not self.has_camera:
+                return
+            if isinstance(message, OutcomeMessage) and message.episode_start \
+                    and message.step <= self.assembler.last_popped:
+                log.warning("%s: simulator restarted (step ids from %d)", self.me, message.step)
+                self.assembler.restart_from(message.step)
+                self.phase, self.step = Phase.OBSERVE, None
+            self.assembler.add(message.step, part, message)
+        elif isinstance(message, AgentMessage):
+            if message.sender in self.peers:
+                self.peer_messages[(message.sender, message.step)] = message.message
+        elif isinstance(message, BatchRequest):
+            self._answer(message)
+        elif isinstance(message, QGradient):
+            self._apply(message)
+        elif isinstance(message, CriticProgress):
+            self.progress_step = max(self.progress_step, message.step)
+
+    def _answer(self, request: BatchRequest) -> None:
+        obs = torch.from_numpy(request.observations)
+        next_obs = torch.from_numpy(request.next_observations)
+        self.batches[request.batch_id] = obs
+        for old in [b for b in self.batches if b < request.batch_id - 8]:
+            del self.batches[old]
+        reply = BatchReply(run=self.node.run, sender=self.me, episode=request.episode, step=request.step,
+                           batch_id=request.batch_id,
+                           actions=self.learner.policy_actions(obs).numpy().astype(np.float32),
+                           target_actions=self.learner.target_actions(next_obs).numpy().astype(np.float32))
+        self.reply_pub.put(reply)
+
+    def _apply(self, gradient: QGradient) -> None:
+        obs = self.batches.pop(gradient.batch_id, None)
+        if obs is None or obs.shape[0] != gradient.dq_da.shape[0]:
+            self.counters["unknown_batches"] += 1
+            return
+        self.metrics.update(self.learner.policy_gradient_step(obs, torch.from_numpy(gradient.dq_da)))
+        self.learner.soft_update_target()
+
+    # ------------------------------------------------------------ step logic
+    def _advance(self) -> None:
+        """Move through observe -> wait for the critic -> act as far as the data allows."""
+        while True:
+            if self.phase is Phase.OBSERVE:
+                if not self._observe():
+                    return
+                self.phase = Phase.WAIT_CRITIC if self.s.lockstep else Phase.ACT
+            if self.phase is Phase.WAIT_CRITIC:
+                if self.progress_step < self.step[0]:
+                    return
+                self.phase = Phase.ACT
+            if self.phase is Phase.ACT:
+                self._act()
+                self.phase = Phase.OBSERVE
+
+    def _observe(self) -> bool:
+        if self.step is None:
+            self.step = self.assembler.pop()
+            if self.step is None:
+                return False
+            self.waiting_since = time.monotonic()
+        t, parts = self.step
+        outcome: OutcomeMessage = parts["outcome"]
+        received = self._received(t, outcome.episode_start)
+        if received is None:
+            return False
+        image = parts["image"].image if self.has_camera else None
+        if image is not None:
+            self.learner.observe_image(image)
+        self.observation = self.learner.abstract_observation(parts["state"].vector, image, received)
+        if outcome.episode_start:
+            self.previous_action = np.zeros(0, np.float32)
+        else:
+            self.transitions += 1
+        self.observation_pub.put(ObservationMessage(
+            run=self.node.run, sender=self.me, episode=outcome.episode, step=t,
+            observation=self.observation.astype(np.float32), previous_action=self.previous_action))
+        for key in [k for k in self.peer_messages if k[1] < t]:
+            del self.peer_messages[key]
+        return True
+
+    def _received(self, t: int, episode_start: bool) -> np.ndarray | None:
+        """The other agents' messages of step t-1, in team order (zeros at an episode start)."""
+        size = self.learner.spec.message_dim
+        if size == 0 or not self.peers:
+            return np.zeros(self.learner.spec.received_dim, np.float32)
+        if episode_start:
+            return np.zeros(size * len(self.peers), np.float32)
+        missing = [p for p in self.peers if (p, t - 1) not in self.peer_messages]
+        if missing:
+            if time.monotonic() - self.waiting_since < self.s.message_timeout_s:
+                return None
+            self.counters["message_timeouts"] += 1
+            log.warning("%s: no message of step %d from %s; using zeros", self.me, t - 1, missing)
+        return np.concatenate([self.peer_messages.get((p, t - 1), np.zeros(size, np.float32)) for p in self.peers])
+
+    def _act(self) -> None:
+        t, parts = self.step
+        outcome: OutcomeMessage = parts["outcome"]
+        self.step = None
+        if not outcome.episode_start and self.transitions % self.s.encoder_every == 0:
+            self.metrics.update(self.learner.encoder_step())
+        if self.s.checkpoint_every and not outcome.episode_start \
+                and self.transitions % self.s.checkpoint_every == 0:
+            self._save_checkpoint()
+        if t % self.s.metrics_every == 0:
+            self._publish_metrics(t, outcome.episode)
+        if outcome.terminated or outcome.truncated:
+            return  # never act on an episode's last observation
+        if self.transitions < self.s.learning_starts:
+            action = self.learner.random_action()
+        else:
+            action = self.learner.act(self.observation, self.transitions, explore=True)
+        self.previous_action = action.astype(np.float32)
+        k = self.learner.spec.action_dim
+        head = {"run": self.node.run, "sender": self.me, "episode": outcome.episode, "step": t}
+        if k:
+            self.command_pub.put(CommandMessage(command=self.previous_action[:k], **head))
+        if self.learner.spec.message_dim:
+            self.message_pub.put(AgentMessage(message=self.previous_action[k:], **head))
+
+    # --------------------------------------------------------------- metrics
+    def _publish_metrics(self, step: int, episode: int) -> None:
+        values = {f"agent/{self.me}/{k}": v for k, v in self.metrics.items()}
+        values.update({f"agent/{self.me}/{k}": float(v) for k, v in self.counters.items()})
+        values[f"agent/{self.me}/transitions"] = float(self.transitions)
+        values[f"agent/{self.me}/bad_input"] = float(self.node.bad.total)
+        self.node.publish_metrics(self.metrics_pub, step, episode, values)
+
+    # ----------------------------------------------------------- checkpoints
+    def _save_checkpoint(self) -> None:
+        if not self.s.checkpoint_path or self.learner is None:
+            return
+        path = Path(self.s.checkpoint_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        torch.save({"learner": self.learner.state_dict(), "transitions": self.transitions}, tmp)
+        tmp.replace(path)
+        log.info("%s: checkpoint saved to %s (%d transitions)", self.me, path, self.transitions)
+
+    def _load_checkpoint(self) -> None:
+        path = Path(self.s.checkpoint_path) if self.s.checkpoint_path else None
+        if path is None or not path.exists():
+            return
+        state = torch.load(path, weights_only=False)
+        self.learner.load_state_dict(state["learner"])
+        self.transitions = int(state["transitions"])
+        log.info("%s: resumed from %s (%d transitions)", self.me, path, self.transitions)

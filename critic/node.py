@@ -1,0 +1,303 @@
+"""The critic process: wires topics to the ``CentralCritic`` and its ``ReplayBuffer``.
+
+One event loop, one inbox (every agent's observations and batch replies, the
+simulator's outcomes). Per step ``t`` it stores the start of an episode or the
+transition into ``t``, runs its update rounds (each: a batch request to every
+agent, their replies with mu_i(o_i) and mu'_i(o'_i), one critic step, and on
+the policy-delay cadence the Q-gradients back), then publishes its progress,
+which agents in lockstep mode wait for before acting.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from critic.learner import CentralCritic
+from critic.replay import ReplayBuffer, TransitionBatch
+from protocol import keys
+from protocol.bus import ask
+from protocol.keys import Role
+from protocol.lockstep import StepAssembler
+from protocol.node import NodeRuntime
+from protocol.schemas import (
+    AgentSpecMessage,
+    BatchReply,
+    BatchRequest,
+    CriticProgress,
+    ObservationMessage,
+    OutcomeMessage,
+    QGradient,
+)
+
+log = logging.getLogger("l2c.critic")
+
+
+@dataclass
+class CriticNodeSettings:
+    """What the critic node needs besides its learner (filled in by ``l2c critic``)."""
+
+    team: list[str]
+    """Every agent of the team, in the order of the critic's inputs."""
+    seed: int = 0
+    """Seed of the replay sampling."""
+    learning_starts: int = 2_000
+    """No updates until this many transitions were stored."""
+    updates_per_step: float = 1.0
+    """Update rounds per transition (update-to-data ratio)."""
+    batch_size: int = 256
+    n_step: int = 1
+    gamma: float = 0.95
+    reply_timeout_s: float = 30.0
+    """Give up an update round whose replies have not all come in after this long."""
+    checkpoint_path: str = ""
+    """Critic, replay and counters are saved here on exit and every ``checkpoint_every`` transitions."""
+    checkpoint_every: int = 0
+    metrics_every: int = 100
+
+
+@dataclass
+class _Round:
+    batch_id: int
+    batch: TransitionBatch
+    started: float
+    replies: dict[str, BatchReply]
+
+
+class CriticNode:
+    def __init__(self, node: NodeRuntime, settings: CriticNodeSettings,
+                 make_learner: Callable[[list[AgentSpecMessage]], tuple[CentralCritic, ReplayBuffer]]) -> None:
+        self.node = node
+        self.s = settings
+        self.team = list(settings.team)
+        self.make_learner = make_learner
+        self.rng = np.random.default_rng(settings.seed)
+        self.transitions = 0
+        self.update_credit = 0.0
+        self.batch_id = 0
+        self.round: _Round | None = None
+        self.rounds_left = 0
+        self.current_step: int | None = None
+        self.previous_episode: int | None = None
+        self.metrics: dict[str, float] = {}
+        self.counters = {"rounds_abandoned": 0, "steps_overtaken": 0, "episode_breaks": 0}
+        self.episode_return = 0.0
+        self.episodes: deque[tuple[float, float, float]] = deque(maxlen=20)
+        self.started = time.monotonic()
+        self.started_transitions = 0
+
+    # ----------------------------------------------------------------- set-up
+    def _declare(self) -> None:
+        n = self.node
+        self.inbox = n.inbox(keys.OBSERVATION, "*", (keys.OUTCOME, keys.ENV_ID), (keys.BATCH_REPLY, "*"))
+        self.request_pubs = {a: n.publisher(keys.BATCH_REQUEST, a) for a in self.team}
+        self.gradient_pubs = {a: n.publisher(keys.Q_GRADIENT, a) for a in self.team}
+        self.progress_pub = n.publisher(keys.CRITIC_PROGRESS, "main")
+        self.metrics_pub = n.publisher(keys.CRITIC_METRICS, "main", must_arrive=False)
+
+    def _ask_specs(self) -> list[AgentSpecMessage] | None:
+        specs: dict[str, AgentSpecMessage] = {}
+        while not self.node.stopping and len(specs) < len(self.team):
+            for agent in self.team:
+                if agent not in specs:
+                    key = keys.data_key(self.node.run, keys.AGENT_SPEC, agent)
+                    spec = ask(self.node.session, key, AgentSpecMessage, self.node.bad, self.node.run, timeout=2.0)
+                    if spec is not None:
+                        specs[agent] = spec
+            if len(specs) < len(self.team):
+                log.info("critic: waiting for the specs of %s", sorted(set(self.team) - set(specs)))
+        return [specs[a] for a in self.team] if len(specs) == len(self.team) else None
+
+    def run(self) -> int:
+        self._declare()
+        if not self.node.wait_for({(Role.AGENT, a) for a in self.team} | {(Role.SIM, keys.ENV_ID)}):
+            return 0
+        specs = self._ask_specs()
+        if specs is None:
+            return 0
+        self.specs = specs
+        self.critic, self.replay = self.make_learner(specs)
+        self.obs_dims = [s.vector_dim + s.feature_dim + s.received_dim for s in specs]
+        self.action_dims = [s.action_dim + s.message_dim for s in specs]
+        self._load_checkpoint()
+        self.assembler = StepAssembler(["outcome", *self.team])
+        log.info("critic: ready (team %s, obs %s, actions %s, replay %d frames)", self.team, self.obs_dims,
+                 self.action_dims, self.replay.capacity)
+        try:
+            while not self.node.stopping:
+                received = self.inbox.get(timeout=0.2)
+                if received is not None:
+                    self._dispatch(received.message)
+                self._advance()
+        finally:
+            self._save_checkpoint()
+        return 0
+
+    # -------------------------------------------------------------- messages
+    def _dispatch(self, message: object) -> None:
+        if isinstance(message, OutcomeMessage):
+            if message.episode_start and message.step <= self.assembler.last_popped:
+                log.warning("critic: simulator restarted (step ids from %d)", message.step)
+                self.assembler.restart_from(message.step)
+            self.assembler.add(message.step, "outcome", message)
+        elif isinstance(message, ObservationMessage):
+            if message.sender in self.team:
+                self.assembler.add(message.step, message.sender, message)
+        elif isinstance(message, BatchReply):
+            if self.round is not None and message.batch_id == self.round.batch_id and message.sender in self.team:
+                self.round.replies[message.sender] = message
+
+    # ------------------------------------------------------------ step logic
+    def _advance(self) -> None:
+        while True:
+            if self.round is not None:
+                if not self._finish_round():
+                    return
+                continue
+            if self.rounds_left > 0:
+                self.rounds_left -= 1
+                self._start_round()
+                continue
+            if self.current_step is not None:
+                self.progress_pub.put(CriticProgress(run=self.node.run, sender="critic", episode=0,
+                                                     step=self.current_step, transitions=self.transitions,
+                                                     updates=self.critic.updates))
+                if self.current_step % self.s.metrics_every == 0:
+                    self._publish_metrics(self.current_step)
+                self.current_step = None
+            step = self.assembler.pop()
+            if step is None:
+                return
+            self._store(*step)
+
+    def _store(self, t: int, parts: dict) -> None:
+        outcome: OutcomeMessage = parts["outcome"]
+        observations = [parts[a].observation for a in self.team]
+        actions = [parts[a].previous_action for a in self.team]
+        if [o.size for o in observations] != self.obs_dims:
+            log.warning("critic: step %d has observation sizes %s, expected %s; skipped", t,
+                        [o.size for o in observations], self.obs_dims)
+            self.node.bad.refuse("observation", "bad_size", f"step {t}")
+            self.current_step = t
+            return
+        continues = (not outcome.episode_start and self.replay.current >= 0
+                     and [a.size for a in actions] == self.action_dims and self.previous_episode == outcome.episode)
+        if outcome.episode_start or not continues:
+            if not outcome.episode_start:
+                self.counters["episode_breaks"] += 1  # a peer restarted mid-episode: start afresh
+            self.replay.start_episode(observations)
+            self.episode_return = 0.0
+        else:
+            self.replay.add(actions, outcome.reward, outcome.terminated, observations)
+            self.transitions += 1
+            self.episode_return += outcome.reward
+            if self.transitions > self.s.learning_starts:
+                self.update_credit += self.s.updates_per_step
+                while self.update_credit >= 1.0:
+                    self.update_credit -= 1.0
+                    self.rounds_left += 1
+            if self.s.checkpoint_every and self.transitions % self.s.checkpoint_every == 0:
+                self._save_checkpoint()
+        self.critic.observe([o[None] for o in observations])
+        if outcome.terminated or outcome.truncated:
+            self.episodes.append((self.episode_return, float(outcome.success), float(outcome.step)))
+        self.previous_episode = outcome.episode
+        self.current_step = t
+
+    # ---------------------------------------------------------- update round
+    def _start_round(self) -> None:
+        batch = self.replay.sample(self.s.batch_size, self.rng, self.s.n_step, self.s.gamma)
+        self.batch_id += 1
+        self.round = _Round(self.batch_id, batch, time.monotonic(), {})
+        for i, agent in enumerate(self.team):
+            self.request_pubs[agent].put(BatchRequest(
+                run=self.node.run, sender="critic", episode=0, step=self.current_step or 0,
+                batch_id=self.batch_id, indices=batch.index.astype(np.int64),
+                observations=batch.obs[i], next_observations=batch.next_obs[i]))
+
+    def _finish_round(self) -> bool:
+        r = self.round
+        if len(r.replies) < len(self.team):
+            if time.monotonic() - r.started > self.s.reply_timeout_s:
+                log.warning("critic: no reply to batch %d from %s; round abandoned", r.batch_id,
+                            sorted(set(self.team) - set(r.replies)))
+                self.counters["rounds_abandoned"] += 1
+                self.round = None
+                return True
+            return False
+        self.round = None
+        m = len(r.batch.index)
+        replies = [r.replies[a] for a in self.team]
+        if any(rep.actions.shape != (m, d) or rep.target_actions.shape != (m, d)
+               for rep, d in zip(replies, self.action_dims, strict=True)):
+            self.node.bad.refuse("batch_reply", "bad_shape", f"batch {r.batch_id}")
+            self.counters["rounds_abandoned"] += 1
+            return True
+        b = r.batch
+        obs = [torch.from_numpy(x) for x in b.obs]
+        nxt = [torch.from_numpy(x) for x in b.next_obs]
+        acts = [torch.from_numpy(x) for x in b.actions]
+        target_actions = [torch.from_numpy(rep.target_actions) for rep in replies]
+        policy_actions = [torch.from_numpy(rep.actions) for rep in replies]
+        self.metrics.update(self.critic.update(obs, acts, torch.from_numpy(b.reward), torch.from_numpy(b.discount),
+                                               nxt, target_actions))
+        if self.critic.wants_actor_update():
+            grads, extra = self.critic.action_gradients(obs, acts, policy_actions)
+            self.metrics.update(extra)
+            for agent, grad in zip(self.team, grads, strict=True):
+                self.gradient_pubs[agent].put(QGradient(
+                    run=self.node.run, sender="critic", episode=0, step=self.current_step or 0,
+                    batch_id=r.batch_id, dq_da=grad.numpy().astype(np.float32)))
+            self.critic.soft_update_target()
+        return True
+
+    # --------------------------------------------------------------- metrics
+    def _publish_metrics(self, step: int) -> None:
+        values = {f"critic/{k}": v for k, v in self.metrics.items()}
+        values.update({f"critic/{k}": float(v) for k, v in self.counters.items()})
+        values["critic/transitions"] = float(self.transitions)
+        values["critic/replay_size"] = float(len(self.replay))
+        values["critic/bad_input"] = float(self.node.bad.total)
+        elapsed = time.monotonic() - self.started
+        if elapsed > 0:
+            values["train/env_steps_per_s"] = (self.transitions - self.started_transitions) / elapsed
+        if self.episodes:
+            returns, successes, _ = zip(*self.episodes, strict=True)
+            values["train/episode_return"] = float(np.mean(returns))
+            values["train/success_rate"] = float(np.mean(successes))
+        self.node.publish_metrics(self.metrics_pub, step, 0, values)
+
+    # ----------------------------------------------------------- checkpoints
+    def _save_checkpoint(self) -> None:
+        if not self.s.checkpoint_path or not hasattr(self, "critic"):
+            return
+        path = Path(self.s.checkpoint_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        torch.save({"critic": self.critic.state_dict(), "replay": self.replay.state_dict(),
+                    "rng": self.rng.bit_generator.state, "transitions": self.transitions,
+                    "update_credit": self.update_credit, "batch_id": self.batch_id}, tmp)
+        tmp.replace(path)
+        log.info("critic: checkpoint saved to %s (%d transitions, %d in replay)", path, self.transitions,
+                 len(self.replay))
+
+    def _load_checkpoint(self) -> None:
+        path = Path(self.s.checkpoint_path) if self.s.checkpoint_path else None
+        if path is None or not path.exists():
+            return
+        state = torch.load(path, weights_only=False)
+        self.critic.load_state_dict(state["critic"])
+        self.replay.load_state_dict(state["replay"])
+        self.rng.bit_generator.state = state["rng"]
+        self.transitions = self.started_transitions = int(state["transitions"])
+        self.update_credit = float(state["update_credit"])
+        self.batch_id = int(state["batch_id"])
+        self.replay.current = -1  # the episode in flight when it stopped is not continued
+        log.info("critic: resumed from %s (%d transitions, %d in replay)", path, self.transitions, len(self.replay))

@@ -1,0 +1,51 @@
+"""``l2c agent --id uav1``: one agent's process (encoder, actor, target actor, image buffer)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from agents.node import AgentNode, AgentNodeSettings
+from deploy.role_config import RoleConfig
+from deploy.roles import make_agent_learner
+from protocol.keys import Role, check_name
+from protocol.node import NodeRuntime
+
+log = logging.getLogger("l2c.agent")
+
+
+@dataclass
+class AgentRunConfig(RoleConfig):
+    """An agent process."""
+
+    id: str = "uav1"
+    """This agent's id (one of --team)."""
+    message_timeout_s: float = 10.0
+    """Use zeros for a peer's message that has not come after this many seconds (counted)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_name("id", self.id)
+        if self.id not in self.team:
+            raise ValueError(f"id {self.id!r} is not in team {self.team}")
+        if self.message_timeout_s <= 0:
+            raise ValueError(f"message_timeout_s must be > 0, got {self.message_timeout_s}")
+
+
+Config = AgentRunConfig
+
+
+def run(config: AgentRunConfig) -> int:
+    torch.set_num_threads(config.train.torch_threads)
+    settings = AgentNodeSettings(
+        agent_id=config.id, team=config.team, lockstep=config.lockstep,
+        learning_starts=config.train.learning_starts, encoder_every=config.train.encoder_every,
+        message_timeout_s=config.message_timeout_s,
+        checkpoint_path=str(Path(config.run_dir) / "checkpoints" / f"agent-{config.id}.pt"),
+        checkpoint_every=config.checkpoint_every)
+    with NodeRuntime(config.run, Role.AGENT, config.id, config.bus) as node:
+        return AgentNode(node, settings, lambda spaces: make_agent_learner(config.train, config.team, config.id,
+                                                                           spaces)).run()

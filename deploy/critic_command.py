@@ -1,0 +1,43 @@
+"""``l2c critic``: the central critic's process (critic, target critic, replay buffer)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from critic.node import CriticNode, CriticNodeSettings
+from deploy.role_config import RoleConfig
+from deploy.roles import make_critic
+from protocol.keys import Role
+from protocol.node import NodeRuntime
+
+
+@dataclass
+class CriticRunConfig(RoleConfig):
+    """The critic process."""
+
+    reply_timeout_s: float = 30.0
+    """Abandon an update round whose batch replies have not all come after this many seconds (counted)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.reply_timeout_s <= 0:
+            raise ValueError(f"reply_timeout_s must be > 0, got {self.reply_timeout_s}")
+
+
+Config = CriticRunConfig
+
+
+def run(config: CriticRunConfig) -> int:
+    torch.set_num_threads(config.train.torch_threads)
+    c = config.train
+    settings = CriticNodeSettings(
+        team=config.team, seed=c.seed, learning_starts=c.learning_starts, updates_per_step=c.updates_per_step,
+        batch_size=c.critic.batch_size, n_step=c.critic.n_step, gamma=c.critic.gamma,
+        reply_timeout_s=config.reply_timeout_s,
+        checkpoint_path=str(Path(config.run_dir) / "checkpoints" / "critic.pt"),
+        checkpoint_every=config.checkpoint_every)
+    with NodeRuntime(config.run, Role.CRITIC, "main", config.bus) as node:
+        return CriticNode(node, settings, lambda specs: make_critic(c, specs)).run()

@@ -1,0 +1,45 @@
+"""Settings every role process shares: run id, team, bus, run folder, learning config."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from deploy.serial_trainer import TrainConfig
+from protocol import keys
+from protocol.bus import BusConfig
+
+HUB_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where roles started by hand meet by default: the simulator listens, the others connect."""
+
+
+def joining_bus() -> BusConfig:
+    return BusConfig(listen=["tcp/127.0.0.1:0"], connect=[HUB_ENDPOINT])
+
+
+@dataclass
+class RoleConfig:
+    """Fields common to ``l2c agent`` and ``l2c critic`` (and written by ``l2c up``)."""
+
+    run: str = "local"
+    """Run id: every key of this run starts with l2c/<run>/ (roles of other runs are ignored)."""
+    team: list[str] = field(default_factory=lambda: ["uav1", "uav2"])
+    """Every agent of the team, in the order the critic concatenates them."""
+    lockstep: bool = True
+    """Deterministic lockstep: agents wait for the critic's update round before acting (same as the serial trainer)."""
+    run_dir: str = "runs/local"
+    """Run folder: checkpoints/ go here."""
+    checkpoint_every: int = 5_000
+    """Save a checkpoint every this many transitions, and on exit (0: only on exit)."""
+    bus: BusConfig = field(default_factory=joining_bus)
+    """How this process joins the Zenoh bus."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """Learning hyper-parameters; every role of a run must use the same values."""
+
+    def __post_init__(self) -> None:
+        keys.check_name("run", self.run)
+        if not self.team or len(set(self.team)) != len(self.team):
+            raise ValueError(f"team must list distinct agent ids, got {self.team}")
+        for agent in self.team:
+            keys.check_name("team agent id", agent)
+        if self.checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
