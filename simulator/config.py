@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Literal
 
 # Image sizes (height, width) per preset. "paper": the paper's 3x100x200 front
 # stack and 3x200x200 top view. "default": small sizes for CPU training; the
@@ -32,7 +33,7 @@ class SimConfig:
 
     seed: int = 0
     """Seed of the episode generator used until reset(seed=...) is called (integer)."""
-    preset: str = "default"
+    preset: Literal["default", "paper"] = "default"
     """Image size preset: 'default' (front 48x96, top 96x96, for CPU) or 'paper' (100x200, 200x200)."""
     front_height: int | None = None
     """UAV 1 front camera image height in pixels (None: from the preset)."""
@@ -46,9 +47,9 @@ class SimConfig:
     """Height in pixels of the third-person view returned by render()."""
     render_width: int = 320
     """Width in pixels of the third-person view returned by render()."""
-    observation: str = "camera"
+    observation: Literal["camera", "ground_truth"] = "camera"
     """'camera' (images + UAV 1 state) or 'ground_truth' (vectors only, no rendering at all)."""
-    reward: str = "shaped"
+    reward: Literal["shaped", "paper"] = "shaped"
     """'shaped' (k x decrease in distance, not farmable) or 'paper' (+1 per closer step, as published)."""
     render_mode: str | None = None
     """None or 'rgb_array' (render() returns the third-person view as HxWx3 uint8)."""

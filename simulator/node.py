@@ -1,0 +1,300 @@
+"""The simulator node (``l2c sim``): the urban search env on the bus, in lockstep.
+
+Per step id t (see ``protocol.keys`` for the whole contract) it publishes each
+agent's ``state`` and ``image`` (onboard link) and one team ``outcome``; then
+it waits for the ``command`` of step t from every actuated agent, steps the
+env and publishes t + 1. A command that does not come within the timeout is
+replaced by the safe fallback (zero: hover in place) and counted. When an
+episode ends it resets at once and publishes t + 1 as the next episode's first
+step. With ``real_time`` the steps follow a 10 Hz wall clock: commands are
+awaited until the next tick at most.
+
+Bad input never stops the node: undecodable payloads are dropped by the inbox,
+and commands for the wrong agent, with a wrong size, from a wrong sender or
+for a past step are counted, logged once per kind and dropped.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from protocol import keys
+from protocol.bus import BusConfig, serve
+from protocol.keys import Role
+from protocol.node import NodeRuntime
+from protocol.schemas import ImageMessage, OutcomeMessage, SpacesMessage, StateMessage
+from simulator.config import SimConfig
+from simulator.env import UrbanSearchEnv
+
+log = logging.getLogger("l2c.sim")
+
+SENDER = "sim"
+
+
+@dataclass
+class SimNodeConfig:
+    """Simulator node: the urban search env published on the bus."""
+
+    run: str = "l2c"
+    """Run id: the first chunk of every key; all roles of one run share it."""
+    command_timeout_s: float = 5.0
+    """Seconds to wait for each actuated agent's command of a step before the fallback (hover)."""
+    real_time: bool = False
+    """Advance at the decision rate in wall-clock time (10 Hz) instead of as fast as commands come."""
+    start_timeout_s: float = 0.0
+    """Seconds to wait for every agent's liveliness token before the first step (0: forever)."""
+    max_steps: int = 0
+    """Stop after publishing this many step ids (0: run until stopped)."""
+    max_episodes: int = 0
+    """Stop after this many finished episodes (0: run until stopped)."""
+    metrics_every: int = 50
+    """Publish sim metrics every this many steps (and at every episode end)."""
+    bus: BusConfig = field(default_factory=BusConfig)
+    """How this process joins the Zenoh bus."""
+    sim: SimConfig = field(default_factory=SimConfig)
+    """The simulated task."""
+
+    def __post_init__(self) -> None:
+        keys.check_name("run", self.run)
+        if not self.command_timeout_s > 0:
+            raise ValueError(f"command_timeout_s={self.command_timeout_s!r} must be > 0")
+        for name in ("start_timeout_s",):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be >= 0")
+        for name in ("max_steps", "max_episodes"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be >= 0")
+        if self.metrics_every < 1:
+            raise ValueError(f"metrics_every={self.metrics_every!r} must be >= 1")
+
+
+@dataclass
+class SimStats:
+    """What the node counts; also the source of its metrics messages."""
+
+    steps: int = 0
+    episodes: int = 0
+    successes: int = 0
+    missing_commands: int = 0
+    dropped_commands: Counter[str] = field(default_factory=Counter)
+    last_return: float = 0.0
+
+
+class SimNode:
+    def __init__(self, config: SimNodeConfig, stop: threading.Event | None = None) -> None:
+        self.config = config
+        self.stop = stop or threading.Event()
+        self.env = UrbanSearchEnv(config.sim)
+        self.agents = list(self.env.possible_agents)
+        self.actuated = [a for a in self.agents if self.env.action_space(a).shape[0] > 0]
+        self.stats = SimStats()
+        self._pending: dict[tuple[str, int], np.ndarray] = {}
+        self._logged_missing = False
+
+    # -- helpers ----------------------------------------------------------------------
+    def _spaces_message(self, agent: str) -> SpacesMessage:
+        space = self.env.observation_space(agent)
+        parts = dict(space.spaces) if hasattr(space, "spaces") else {"state": space}
+        vector = parts.get("state")
+        image = parts.get("image")
+        return SpacesMessage(
+            run=self.config.run, sender=SENDER, episode=self.stats.episodes, step=self.stats.steps,
+            vector_dim=int(vector.shape[0]) if vector is not None else 0,
+            image_shape=np.array(image.shape if image is not None else (), dtype=np.int64),
+            action_dim=int(self.env.action_space(agent).shape[0]),
+        )
+
+    def _split(self, observation: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
+        if isinstance(observation, dict):
+            return observation.get("state"), observation.get("image")
+        return observation, None
+
+    def _drop(self, node: NodeRuntime, key: str, reason: str, detail: str) -> None:
+        self.stats.dropped_commands[reason] += 1
+        node.bad.refuse(key, reason, detail)
+
+    # -- the loop ---------------------------------------------------------------------
+    def run(self) -> int:
+        c = self.config
+        with NodeRuntime(c.run, Role.SIM, keys.ENV_ID, c.bus) as node:
+            if node.stop_event is not self.stop:
+                # One stop flag: signals (NodeRuntime) and callers (tests) both end the loop.
+                node.stop_event = self.stop
+            states = {a: node.publisher(keys.STATE, a) for a in self.agents
+                      if self._spaces_message(a).vector_dim}
+            images = {a: node.publisher(keys.IMAGE, a) for a in self.agents
+                      if len(self._spaces_message(a).image_shape)}
+            outcome_pub = node.publisher(keys.OUTCOME, keys.ENV_ID)
+            metrics_pub = node.publisher(keys.SIM_METRICS, keys.ENV_ID)
+            commands = node.inbox(keys.COMMAND, "*")
+            queryables = [
+                serve(node.session, keys.data_key(c.run, keys.SPACES, a),
+                      lambda a=a: self._spaces_message(a))
+                for a in self.agents
+            ]
+            try:
+                wanted = {(Role.AGENT, a) for a in self.agents}
+                if not node.wait_for(wanted, timeout=c.start_timeout_s or None):
+                    log.error("agents %s did not come up; stopping", sorted(a for _, a in wanted))
+                    return 1
+                for pub in [*states.values(), *images.values(), outcome_pub]:
+                    pub.wait_matched(timeout=c.command_timeout_s)
+                self._loop(node, states, images, outcome_pub, metrics_pub, commands)
+            finally:
+                for queryable in queryables:
+                    queryable.undeclare()
+                self.env.close()
+        log.info("sim: %d steps, %d episodes (%d successes), %d missing commands, dropped %s",
+                 self.stats.steps, self.stats.episodes, self.stats.successes,
+                 self.stats.missing_commands, dict(self.stats.dropped_commands))
+        return 0
+
+    def _loop(self, node: NodeRuntime, states: dict, images: dict, outcome_pub: Any,
+              metrics_pub: Any, commands: Any) -> None:
+        c = self.config
+        dt = c.sim.decision_dt_s
+        step, episode, total = 0, 0, 0.0
+        observations, infos = self.env.reset(seed=c.sim.seed)
+        started = time.monotonic()
+        tick = started
+        self._publish(states, images, outcome_pub, observations, step, episode, 0.0,
+                      False, False, infos, episode_start=True)
+        while not self.stop.is_set():
+            if c.max_steps and step + 1 >= c.max_steps:
+                break
+            tick += dt
+            deadline = tick if c.real_time else time.monotonic() + c.command_timeout_s
+            actions = self._collect(node, commands, step, episode, deadline)
+            if actions is None:  # stopped while waiting: no step, no fallback counted
+                break
+            if c.real_time:
+                time.sleep(max(0.0, tick - time.monotonic()))
+            observations, rewards, terms, truncs, infos = self.env.step(actions)
+            step += 1
+            node.meter.count_step()
+            reward = float(rewards[self.agents[0]])
+            total += reward
+            ended = any(terms.values()) or any(truncs.values())
+            self._publish(states, images, outcome_pub, observations, step, episode, reward,
+                          any(terms.values()), any(truncs.values()), infos, episode_start=False)
+            self.stats.steps = step
+            if ended:
+                info = infos[self.agents[0]]
+                self.stats.episodes += 1
+                self.stats.successes += bool(info["success"])
+                self.stats.last_return = total
+                self._metrics(node, metrics_pub, step, episode, started)
+                if c.max_episodes and self.stats.episodes >= c.max_episodes:
+                    break
+                if c.max_steps and step + 1 >= c.max_steps:
+                    break
+                episode, total = episode + 1, 0.0
+                observations, infos = self.env.reset()
+                step += 1
+                if c.real_time:
+                    tick += dt
+                    time.sleep(max(0.0, tick - time.monotonic()))
+                self._publish(states, images, outcome_pub, observations, step, episode, 0.0,
+                              False, False, infos, episode_start=True)
+                self.stats.steps = step
+            elif step % c.metrics_every == 0:
+                self._metrics(node, metrics_pub, step, episode, started)
+
+    def _collect(self, node: NodeRuntime, commands: Any, step: int, episode: int,
+                 deadline: float) -> dict[str, np.ndarray] | None:
+        """Commands of `step` from every actuated agent, or the fallback after `deadline`;
+        None if the node was stopped meanwhile."""
+        actions: dict[str, np.ndarray] = {}
+        for agent in self.actuated:
+            pending = self._pending.pop((agent, step), None)
+            if pending is not None:
+                actions[agent] = pending
+        self._pending = {k: v for k, v in self._pending.items() if k[1] > step}
+        while len(actions) < len(self.actuated) and not self.stop.is_set():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            received = commands.get(timeout=min(remaining, 0.5))
+            if received is None:
+                continue
+            self._accept(node, received, step, episode, actions)
+        if self.stop.is_set():
+            return None
+        for agent in self.actuated:
+            if agent not in actions:
+                self.stats.missing_commands += 1
+                if not self._logged_missing:
+                    self._logged_missing = True
+                    log.warning("sim: no command from %s for step %d within the timeout; "
+                                "hovering (further misses are counted silently)", agent, step)
+                actions[agent] = np.zeros(self.env.action_space(agent).shape, np.float32)
+        return actions
+
+    def _accept(self, node: NodeRuntime, received: Any, step: int, episode: int,
+                actions: dict[str, np.ndarray]) -> None:
+        parsed = keys.parse_data_key(received.key)
+        message = received.message
+        agent = parsed.entity_id if parsed else ""
+        if agent not in self.actuated:
+            self._drop(node, received.key, "command_for_unknown_agent", f"agent {agent!r}")
+            return
+        if message.sender != agent:
+            self._drop(node, received.key, "command_sender_mismatch",
+                       f"sender {message.sender!r} on {agent!r}'s key")
+            return
+        shape = self.env.action_space(agent).shape
+        if message.command.shape != shape:
+            self._drop(node, received.key, "command_bad_size",
+                       f"shape {message.command.shape}, expected {shape}")
+            return
+        if message.step < step or (message.step == step and message.episode != episode):
+            self._drop(node, received.key, "command_stale",
+                       f"step {message.step} episode {message.episode}, now {step}/{episode}")
+            return
+        command = np.clip(message.command, -1.0, 1.0)
+        if message.step > step:
+            self._pending[(agent, message.step)] = command  # early: keep for its step
+        else:
+            actions[agent] = command
+
+    def _publish(self, states: dict, images: dict, outcome_pub: Any, observations: dict,
+                 step: int, episode: int, reward: float, terminated: bool, truncated: bool,
+                 infos: dict, episode_start: bool) -> None:
+        head = {"run": self.config.run, "sender": SENDER, "episode": episode, "step": step}
+        for agent in self.agents:
+            vector, image = self._split(observations[agent])
+            if vector is not None and agent in states:
+                states[agent].put(StateMessage(vector=np.asarray(vector, np.float32), **head))
+            if image is not None and agent in images:
+                images[agent].put(ImageMessage(image=image, **head))
+        info = infos[self.agents[0]]
+        outcome_pub.put(OutcomeMessage(
+            episode_start=episode_start, reward=reward, terminated=terminated,
+            truncated=truncated, distance=float(info["distance"]), success=bool(info["success"]),
+            collision=info["collision"], reason=info["reason"], **head,
+        ))
+
+    def _metrics(self, node: NodeRuntime, publisher: Any, step: int, episode: int,
+                 started: float) -> None:
+        s = self.stats
+        elapsed = max(time.monotonic() - started, 1e-9)
+        node.publish_metrics(publisher, step, episode, {
+            "env/steps_per_s": step / elapsed,
+            "env/episodes": s.episodes,
+            "env/success_rate": s.successes / s.episodes if s.episodes else 0.0,
+            "env/last_return": s.last_return,
+            "env/missing_commands": s.missing_commands,
+            "env/dropped_commands": sum(s.dropped_commands.values()),
+            "env/bad_inputs": node.bad.total,
+        })
+
+
+def run(config: SimNodeConfig, stop: threading.Event | None = None) -> int:
+    return SimNode(config, stop).run()
