@@ -63,6 +63,8 @@ class AgentNodeSettings:
     """Encoder update every k transitions."""
     message_timeout_s: float = 10.0
     """Give up waiting for a peer's message after this long (zeros are used, and counted)."""
+    critic_timeout_s: float = 60.0
+    """In lockstep, act anyway if the critic's progress has not come after this long (counted)."""
     checkpoint_path: str = ""
     """Where the learner and counters are saved (on exit and every ``checkpoint_every``)."""
     checkpoint_every: int = 0
@@ -98,7 +100,7 @@ class AgentNode:
         self.peer_messages: dict[tuple[str, int], np.ndarray] = {}
         self.progress_step = -1
         self.waiting_since = 0.0
-        self.counters = {"message_timeouts": 0, "unknown_batches": 0, "steps_overtaken": 0}
+        self.counters = {"message_timeouts": 0, "critic_timeouts": 0, "unknown_batches": 0}
         self.metrics: dict[str, float] = {}
 
     # ----------------------------------------------------------------- set-up
@@ -145,6 +147,10 @@ class AgentNode:
         self.assembler = StepAssembler(self._parts())
         self._spec_queryable = serve(self.node.session, keys.data_key(self.node.run, keys.AGENT_SPEC, self.me),
                                      self._spec)
+        if self.s.lockstep and not self.node.wait_for({(Role.CRITIC, "main")}):
+            return 0
+        # Only now may the simulator start stepping: everything this agent needs is subscribed.
+        self.node.announce()
         log.info("%s: ready (obs %d, action %d, message %d, camera %s, lockstep %s)", self.me,
                  self.learner.spec.obs_dim, self.learner.spec.action_dim, self.learner.spec.message_dim,
                  self.has_camera, self.s.lockstep)
@@ -211,7 +217,10 @@ class AgentNode:
                 self.phase = Phase.WAIT_CRITIC if self.s.lockstep else Phase.ACT
             if self.phase is Phase.WAIT_CRITIC:
                 if self.progress_step < self.step[0]:
-                    return
+                    if time.monotonic() - self.waiting_since < self.s.critic_timeout_s:
+                        return
+                    self.counters["critic_timeouts"] += 1
+                    log.warning("%s: no critic progress for step %d; acting without it", self.me, self.step[0])
                 self.phase = Phase.ACT
             if self.phase is Phase.ACT:
                 self._act()

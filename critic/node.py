@@ -87,7 +87,7 @@ class CriticNode:
         self.current_step: int | None = None
         self.previous_episode: int | None = None
         self.metrics: dict[str, float] = {}
-        self.counters = {"rounds_abandoned": 0, "steps_overtaken": 0, "episode_breaks": 0}
+        self.counters = {"rounds_abandoned": 0, "episode_breaks": 0}
         self.episode_return = 0.0
         self.episodes: deque[tuple[float, float, float]] = deque(maxlen=20)
         self.started = time.monotonic()
@@ -117,6 +117,7 @@ class CriticNode:
 
     def run(self) -> int:
         self._declare()
+        self.node.announce()  # after subscribing: agents wait for this token before they start
         if not self.node.wait_for({(Role.AGENT, a) for a in self.team} | {(Role.SIM, keys.ENV_ID)}):
             return 0
         specs = self._ask_specs()

@@ -46,6 +46,6 @@ def run(config: AgentRunConfig) -> int:
         message_timeout_s=config.message_timeout_s,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / f"agent-{config.id}.pt"),
         checkpoint_every=config.checkpoint_every)
-    with NodeRuntime(config.run, Role.AGENT, config.id, config.bus) as node:
+    with NodeRuntime(config.run, Role.AGENT, config.id, config.bus, announce_on_enter=False) as node:
         return AgentNode(node, settings, lambda spaces: make_agent_learner(config.train, config.team, config.id,
                                                                            spaces)).run()

@@ -39,5 +39,5 @@ def run(config: CriticRunConfig) -> int:
         reply_timeout_s=config.reply_timeout_s,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / "critic.pt"),
         checkpoint_every=config.checkpoint_every)
-    with NodeRuntime(config.run, Role.CRITIC, "main", config.bus) as node:
+    with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:
         return CriticNode(node, settings, lambda specs: make_critic(c, specs)).run()

@@ -41,7 +41,7 @@ class NodeRuntime:
     """The bus side of one role instance."""
 
     def __init__(self, run: str, role: Role, entity_id: str, bus: BusConfig,
-                 handle_signals: bool = True) -> None:
+                 handle_signals: bool = True, announce_on_enter: bool = True) -> None:
         self.run = keys.check_name("run", run)
         self.role = role
         self.entity_id = keys.check_name("id", entity_id)
@@ -51,6 +51,8 @@ class NodeRuntime:
         self.meter = BandwidthMeter()
         self.stop_event = threading.Event()
         self._handle_signals = handle_signals
+        self._announce_on_enter = announce_on_enter
+        self._token: Any = None
         self._closers: list[Any] = []
 
     # ------------------------------------------------------------------ lifetime
@@ -61,7 +63,8 @@ class NodeRuntime:
         self._session_cm = open_session(self.bus)
         self.session = self._session_cm.__enter__()
         self.liveliness = Liveliness(self.session, self.run)
-        self._token = declare_alive(self.session, self.run, self.role, self.entity_id)
+        if self._announce_on_enter:
+            self.announce()
         log.info("%s joined run %s (%s mode, listen %s, connect %s)", self.name, self.run, self.bus.mode,
                  self.bus.listen, self.bus.connect)
         return self
@@ -73,12 +76,21 @@ class NodeRuntime:
                 closer.undeclare()
             except Exception:  # a closed transport must not hide the real exit reason
                 log.debug("undeclare failed", exc_info=True)
-        self._token.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
         self.liveliness.undeclare()
         self._session_cm.__exit__(exc_type, exc, tb)
         if self.bad.total:
             log.warning("%s dropped %d bad messages: %s", self.name, self.bad.total, dict(self.bad.counts))
         log.info("%s left run %s", self.name, self.run)
+
+    def announce(self) -> None:
+        """Declare this role's liveliness token: peers that wait for it may start sending.
+
+        Declare subscriptions first, so that nothing sent after the token is missed.
+        """
+        if self._token is None:
+            self._token = declare_alive(self.session, self.run, self.role, self.entity_id)
 
     def _on_signal(self, signum: int, _frame: Any) -> None:
         log.info("%s got %s: stopping", self.name, signal.Signals(signum).name)

@@ -1,0 +1,283 @@
+"""``l2c up``: start every role of a run on this machine, watch them, stop them cleanly.
+
+The simulator listens on the run's hub port on loopback; the agents, the
+critic and this supervisor connect to it (Zenoh peer mode, no router; gossip
+lets the peers find each other directly). The run folder collects the
+effective configs, one log per role, checkpoints, metrics and the
+end-of-run report (bandwidth per topic, learning curve).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rich.console import Console, Group
+from rich.live import Live
+from rich.table import Table
+
+from deploy.agent_command import AgentRunConfig
+from deploy.bandwidth_report import write_report
+from deploy.bw_command import TopicCounter
+from deploy.config import save
+from deploy.critic_command import CriticRunConfig
+from deploy.role_config import RoleConfig
+from deploy.serial_trainer import TrainConfig
+from deploy.sim_command import Config as SimNodeConfig
+from deploy.supervisor import RoleProcess, Supervisor
+from protocol import keys
+from protocol.bus import BusConfig
+from protocol.meter import BandwidthMeter
+from protocol.node import NodeRuntime
+from protocol.schemas import MetricsMessage, OutcomeMessage
+from simulator.config import SimConfig
+
+log = logging.getLogger("l2c.up")
+
+
+def _camera_task() -> SimConfig:
+    return SimConfig()
+
+
+def _camera_training() -> TrainConfig:
+    # The camera task: the env's default observations (images + state), not the ground-truth stand-in.
+    return TrainConfig(env_kwargs="{}")
+
+
+@dataclass
+class UpConfig:
+    """A whole run on this machine: simulator, one process per agent, critic."""
+
+    run: str = "local"
+    """Run id (also the run folder's name under --runs-dir)."""
+    steps: int = 0
+    """Stop everything after this many env steps (0: run until Ctrl-C)."""
+    runs_dir: str = "runs"
+    """Parent folder of run folders."""
+    resume: bool = False
+    """Continue the run in an existing run folder from its checkpoints (otherwise an existing folder is refused)."""
+    port: int = 7447
+    """Loopback TCP port of the run's hub (the simulator listens on it)."""
+    team: list[str] = field(default_factory=lambda: ["uav1", "uav2"])
+    """Agent ids, in the critic's order; must be the simulator's agents."""
+    lockstep: bool = True
+    """Deterministic lockstep (agents wait for the critic's update round before acting)."""
+    max_restarts: int = 3
+    """Restart a crashed role at most this many times."""
+    checkpoint_every: int = 5_000
+    """Roles checkpoint every this many transitions, and on exit."""
+    status_every_s: float = 1.0
+    """Refresh period of the live status, seconds."""
+    command_timeout_s: float = 30.0
+    """The simulator's wait for each command before its fallback (lockstep updates take time)."""
+    sim: SimConfig = field(default_factory=_camera_task)
+    """The simulated task."""
+    train: TrainConfig = field(default_factory=_camera_training)
+    """Learning hyper-parameters shared by the agents and the critic."""
+
+    def __post_init__(self) -> None:
+        keys.check_name("run", self.run)
+        if self.steps < 0:
+            raise ValueError(f"steps must be >= 0, got {self.steps}")
+        if not 1 <= self.port <= 65535:
+            raise ValueError(f"port must be in 1..65535, got {self.port}")
+        if self.max_restarts < 0:
+            raise ValueError(f"max_restarts must be >= 0, got {self.max_restarts}")
+        if self.status_every_s <= 0:
+            raise ValueError(f"status_every_s must be > 0, got {self.status_every_s}")
+        RoleConfig(run=self.run, team=self.team)  # same checks as the roles will make
+
+
+Config = UpConfig
+
+
+class RunWatcher:
+    """The supervisor's view of the run: env steps and episodes from outcomes, roles' metrics."""
+
+    def __init__(self, folder: Path) -> None:
+        self.meter = BandwidthMeter(window_s=5.0)
+        self.counter = TopicCounter(self.meter)
+        self.env_steps = 0
+        self.episodes = 0
+        self.recent: deque[tuple[float, bool]] = deque(maxlen=50)
+        self.episode_return = 0.0
+        self.episode_length = 0
+        self.metrics: dict[str, float] = {}
+        self.started = time.monotonic()
+        self._lock = threading.Lock()
+        self._episodes_csv = open(folder / "episodes.csv", "a", newline="")  # noqa: SIM115
+        self._episodes = csv.writer(self._episodes_csv)
+        self._metrics_csv = open(folder / "metrics.csv", "a", newline="")  # noqa: SIM115
+        self._metrics = csv.writer(self._metrics_csv)
+        if self._episodes_csv.tell() == 0:
+            self._episodes.writerow(["env_step", "episode", "return", "length", "success", "reason"])
+            self._metrics.writerow(["step", "source", "name", "value"])
+
+    def on_outcome(self, outcome: OutcomeMessage) -> None:
+        with self._lock:
+            if outcome.episode_start:
+                self.episode_return, self.episode_length = 0.0, 0
+                return
+            self.env_steps += 1
+            self.episode_return += outcome.reward
+            self.episode_length += 1
+            if outcome.terminated or outcome.truncated:
+                self.episodes += 1
+                self.recent.append((self.episode_return, outcome.success))
+                self._episodes.writerow([self.env_steps, outcome.episode, f"{self.episode_return:.3f}",
+                                         self.episode_length, int(outcome.success), outcome.reason])
+                self._episodes_csv.flush()
+
+    def on_metrics(self, message: MetricsMessage) -> None:
+        with self._lock:
+            self.metrics.update(message.values)
+            for name, value in message.values.items():
+                self._metrics.writerow([message.step, message.sender, name, f"{value:.6g}"])
+            self._metrics_csv.flush()
+
+    def steps_per_s(self) -> float:
+        return self.env_steps / max(time.monotonic() - self.started, 1e-9)
+
+    def status(self, roles: list[RoleProcess]) -> Group:
+        with self._lock:
+            success = sum(s for _, s in self.recent) / len(self.recent) if self.recent else 0.0
+            returns = sum(r for r, _ in self.recent) / len(self.recent) if self.recent else 0.0
+            metrics = dict(self.metrics)
+        summary = Table(title="l2c up", show_header=False)
+        summary.add_row("env steps", f"{self.env_steps:,}  ({self.steps_per_s():.1f}/s)")
+        summary.add_row("episodes", f"{self.episodes:,}  success {success:.0%} / return {returns:.1f} "
+                        f"(last {len(self.recent)})")
+        for name in ("critic/critic_loss", "critic/q_mean", "critic/replay_size"):
+            if name in metrics:
+                summary.add_row(name, f"{metrics[name]:.4g}")
+        figures = self.meter.summary()
+        summary.add_row("network", f"{figures['network_bytes_per_step']:,.0f} B/step")
+        summary.add_row("onboard", f"{figures['onboard_bytes_per_step']:,.0f} B/step")
+        processes = Table(title="roles")
+        for column in ("role", "pid", "state", "restarts"):
+            processes.add_column(column)
+        for role in roles:
+            state = "running" if role.running else ("finished" if role.finished else "stopped")
+            processes.add_row(role.name, str(role.process.pid if role.process else "-"), state, str(role.restarts))
+        return Group(summary, processes)
+
+    def close(self) -> None:
+        self._episodes_csv.close()
+        self._metrics_csv.close()
+
+
+def _role_configs(config: UpConfig, folder: Path) -> dict[str, object]:
+    hub = f"tcp/127.0.0.1:{config.port}"
+    joining = BusConfig(listen=["tcp/127.0.0.1:0"], connect=[hub])
+    common = dict(run=config.run, team=config.team, lockstep=config.lockstep, run_dir=str(folder),
+                  checkpoint_every=config.checkpoint_every, train=config.train)
+    roles: dict[str, object] = {
+        "sim": SimNodeConfig(run=config.run, bus=BusConfig(listen=[hub]), sim=config.sim,
+                             command_timeout_s=config.command_timeout_s),
+        "critic": CriticRunConfig(bus=joining, **common),
+    }
+    for agent in config.team:
+        roles[f"agent-{agent}"] = AgentRunConfig(id=agent, bus=joining, **common)
+    return roles
+
+
+def run(config: UpConfig) -> int:
+    folder = Path(config.runs_dir) / config.run
+    if folder.exists() and any(folder.iterdir()) and not config.resume:
+        log.error("run folder %s exists: pass --resume to continue it, or choose another --run", folder)
+        return 2
+    (folder / "roles").mkdir(parents=True, exist_ok=True)
+    save(config, folder / "config.toml")
+    roles = []
+    for name, role_config in _role_configs(config, folder).items():
+        path = save(role_config, folder / "roles" / f"{name}.toml")
+        command = name.split("-")[0]
+        roles.append(RoleProcess(name, [sys.executable, "-m", "deploy.cli", command, "--config", str(path)],
+                                 folder / "logs" / f"{name}.log"))
+    supervisor = Supervisor(roles, max_restarts=config.max_restarts,
+                            env={"MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"})
+    watcher = RunWatcher(folder)
+    bus = BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{config.port}"])
+    code = 0
+    with NodeRuntime(config.run, keys.Role.SUPERVISOR, "main", bus) as node:
+        subscriber = node.session.declare_subscriber(keys.run_wildcard(config.run), watcher.counter.on_sample)
+        outcomes = node.inbox(keys.OUTCOME, keys.ENV_ID)
+        metrics = node.inbox(keys.SIM_METRICS, keys.ENV_ID, (keys.AGENT_METRICS, "*"), (keys.CRITIC_METRICS, "main"))
+        supervisor.start_all()
+        console = Console()
+        last_status = 0.0
+        with Live(watcher.status(roles), console=console, refresh_per_second=2) as live:
+            while not node.stopping:
+                received = outcomes.get(timeout=0.1)
+                while received is not None:
+                    watcher.on_outcome(received.message)
+                    received = outcomes.get(timeout=0)
+                for received in metrics.drain():
+                    watcher.on_metrics(received.message)
+                finished = supervisor.check()
+                if supervisor.failed:
+                    code = 1
+                    break
+                if finished:
+                    log.info("%s finished; stopping the run", ", ".join(finished))
+                    break
+                if config.steps and watcher.env_steps >= config.steps:
+                    log.info("reached %d env steps; stopping the run", config.steps)
+                    break
+                if time.monotonic() - last_status >= config.status_every_s:
+                    live.update(watcher.status(roles))
+                    last_status = time.monotonic()
+            live.update(watcher.status(roles))
+        # Ignore a second Ctrl-C while the roles save their checkpoints.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        supervisor.stop_all()
+        subscriber.undeclare()
+    watcher.close()
+    figures = write_report(watcher.meter, folder / "report")
+    summary = {"bench": "up", "env_steps": watcher.env_steps, "episodes": watcher.episodes,
+               "env_steps_per_s": round(watcher.steps_per_s(), 2),
+               "network_bytes_per_step": round(figures["network_bytes_per_step"], 1),
+               "raw_images_to_network_ratio": round(figures["raw_images_to_network_ratio"], 2),
+               "restarts": {r.name: r.restarts for r in roles}, "run_dir": str(folder)}
+    (folder / "report" / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    plot_learning_curve(folder / "episodes.csv", folder / "report" / "learning_curve.png")
+    print(json.dumps(summary))
+    return code
+
+
+def plot_learning_curve(episodes_csv: Path, path: Path, window: int = 20) -> None:
+    """Success rate and return per episode (moving average) against env steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(episodes_csv) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    steps = [int(r["env_step"]) for r in rows]
+    returns = [float(r["return"]) for r in rows]
+    success = [float(r["success"]) for r in rows]
+
+    def moving(xs: list[float]) -> list[float]:
+        return [sum(xs[max(0, i - window + 1): i + 1]) / (i + 1 - max(0, i - window + 1)) for i in range(len(xs))]
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    ax1.plot(steps, moving(success))
+    ax1.set_ylabel(f"success (last {window} episodes)")
+    ax1.set_ylim(-0.05, 1.05)
+    ax2.plot(steps, moving(returns))
+    ax2.set_ylabel("episode return")
+    ax2.set_xlabel("env steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
