@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from deploy.config import ConfigError, add_arguments, from_args
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "up": ("deploy.up_command", "start every role of a run on this machine (supervised), with a live status"),
     "train": ("deploy.train_command", "train in one process (the serial trainer) on the urban task"),
     "sim": ("deploy.sim_command", "run the simulator node on the bus"),
     "agent": ("deploy.agent_command", "run one agent's node on the bus (encoder, actor, image buffer)"),
