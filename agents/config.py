@@ -32,16 +32,16 @@ class AgentConfig:
     hidden_layers: int = 2
     """Number of hidden layers of the actor head (>= 1)."""
 
-    actor_lr: float = 1e-3
+    actor_lr: float = 5e-4
     """Initial actor step size epsilon_2(0) (Adam learning rate, > 0)."""
 
-    actor_lr_power: float = 0.0
+    actor_lr_power: float = 0.5
     """Decay exponent p of the actor step size eps(t)=eps(0)*(1+t/lr_decay_steps)^-p (>= 0)."""
 
     encoder_lr: float = 3e-4
     """Initial encoder+decoder step size epsilon_3(0) (slowest time scale, > 0)."""
 
-    encoder_lr_power: float = 0.0
+    encoder_lr_power: float = 0.75
     """Decay exponent of the encoder step size (>= 0; larger = slower time scale)."""
 
     lr_decay_steps: int = 100_000

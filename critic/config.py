@@ -23,7 +23,7 @@ class CriticConfig:
     critic_lr: float = 1e-3
     """Initial critic step size epsilon_1(0) (Adam learning rate; fastest time scale, > 0)."""
 
-    critic_lr_power: float = 0.0
+    critic_lr_power: float = 0.25
     """Decay exponent p of eps_1(t)=eps_1(0)*(1+t/lr_decay_steps)^-p (>= 0)."""
 
     lr_decay_steps: int = 100_000

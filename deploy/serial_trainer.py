@@ -145,7 +145,8 @@ def preset(name: str = "default", **overrides: Any) -> TrainConfig:
 
     - ``"paper"``: plain MADDPG/DDPG as in Algorithm 1: one Q network, no target smoothing,
       actor update every critic update, one-step TD, noise on the actuator only, gamma 0.99,
-      decaying step sizes critic > actor > encoder.
+      encoder update every env step, decaying step sizes critic > actor > encoder. (Unlike
+      the paper's listing, terminal transitions do not bootstrap: discount 0 at a termination.)
     - ``"default"``: the stabilised variant our measurements chose (see DESIGN.md and
       bench/results/learn_vector.md): TD3-style twin critics with target smoothing and delayed
       actor updates, exploration noise on messages, gamma 0.95.
@@ -158,6 +159,7 @@ def preset(name: str = "default", **overrides: Any) -> TrainConfig:
                  actor_lr_power=0.6, encoder_lr=1e-4, encoder_lr_power=0.8)
         c = dict(twin_q=False, target_noise_std=0.0, policy_delay=1, n_step=1, gamma=0.99,
                  critic_lr=1e-3, critic_lr_power=0.4, normalize_obs=True)
+        overrides.setdefault("encoder_every", 1)   # Algorithm 1: encoder step every env step
     elif name == "default":
         a, c = {}, {}
     else:

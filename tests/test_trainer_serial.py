@@ -108,7 +108,7 @@ def test_train_command_runs_the_serial_trainer(tmp_path, capsys):
     from deploy import train_command
 
     assert train_command.Config is TrainConfig
-    cfg = _cfg(tmp_path, total_steps=36, eval_every=36)
+    cfg = _cfg(tmp_path, total_steps=36, eval_every=36, progress=True)   # rich display on
     assert train_command.run(cfg) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["env_steps"] == 36 and "eval/success_rate" in out["last_eval"]
