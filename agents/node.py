@@ -99,6 +99,10 @@ class AgentNode:
         self.batches: dict[int, torch.Tensor] = {}
         self.peer_messages: dict[tuple[str, int], np.ndarray] = {}
         self.progress_step = -1
+        self.progress_gradients = 0
+        # Q-gradients applied; compared with the critic's counts, since Zenoh keeps order per key only.
+        self.gradients_applied: int | None = None
+        self.waiting_requests: list[BatchRequest] = []
         self.waiting_since = 0.0
         self.counters = {"message_timeouts": 0, "critic_timeouts": 0, "unknown_batches": 0}
         self.metrics: dict[str, float] = {}
@@ -181,11 +185,26 @@ class AgentNode:
             if message.sender in self.peers:
                 self.peer_messages[(message.sender, message.step)] = message.message
         elif isinstance(message, BatchRequest):
-            self._answer(message)
+            self._sync_gradients(message.gradients_before)
+            self.waiting_requests.append(message)
+            self._answer_ready_requests()
         elif isinstance(message, QGradient):
             self._apply(message)
+            self._answer_ready_requests()
         elif isinstance(message, CriticProgress):
-            self.progress_step = max(self.progress_step, message.step)
+            self._sync_gradients(message.gradients)
+            if message.step >= self.progress_step:
+                self.progress_step, self.progress_gradients = message.step, message.gradients
+
+    def _sync_gradients(self, critic_count: int) -> None:
+        if self.gradients_applied is None:  # first contact (or after a restart): adopt the critic's count
+            self.gradients_applied = critic_count
+
+    def _answer_ready_requests(self) -> None:
+        ready = [r for r in self.waiting_requests if r.gradients_before <= (self.gradients_applied or 0)]
+        for request in sorted(ready, key=lambda r: r.batch_id):
+            self.waiting_requests.remove(request)
+            self._answer(request)
 
     def _answer(self, request: BatchRequest) -> None:
         obs = torch.from_numpy(request.observations)
@@ -206,6 +225,7 @@ class AgentNode:
             return
         self.metrics.update(self.learner.policy_gradient_step(obs, torch.from_numpy(gradient.dq_da)))
         self.learner.soft_update_target()
+        self.gradients_applied = (self.gradients_applied or 0) + 1
 
     # ------------------------------------------------------------ step logic
     def _advance(self) -> None:
@@ -216,7 +236,7 @@ class AgentNode:
                     return
                 self.phase = Phase.WAIT_CRITIC if self.s.lockstep else Phase.ACT
             if self.phase is Phase.WAIT_CRITIC:
-                if self.progress_step < self.step[0]:
+                if self.progress_step < self.step[0] or (self.gradients_applied or 0) < self.progress_gradients:
                     if time.monotonic() - self.waiting_since < self.s.critic_timeout_s:
                         return
                     self.counters["critic_timeouts"] += 1
@@ -307,7 +327,8 @@ class AgentNode:
         path = Path(self.s.checkpoint_path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
-        torch.save({"learner": self.learner.state_dict(), "transitions": self.transitions}, tmp)
+        torch.save({"learner": self.learner.state_dict(), "transitions": self.transitions,
+                    "gradients_applied": self.gradients_applied}, tmp)
         tmp.replace(path)
         log.info("%s: checkpoint saved to %s (%d transitions)", self.me, path, self.transitions)
 

@@ -82,6 +82,7 @@ class CriticNode:
         self.transitions = 0
         self.update_credit = 0.0
         self.batch_id = 0
+        self.gradients_sent = 0
         self.round: _Round | None = None
         self.rounds_left = 0
         self.current_step: int | None = None
@@ -169,7 +170,7 @@ class CriticNode:
             if self.current_step is not None:
                 self.progress_pub.put(CriticProgress(run=self.node.run, sender="critic", episode=0,
                                                      step=self.current_step, transitions=self.transitions,
-                                                     updates=self.critic.updates))
+                                                     updates=self.critic.updates, gradients=self.gradients_sent))
                 if self.current_step % self.s.metrics_every == 0:
                     self._publish_metrics(self.current_step)
                 self.current_step = None
@@ -220,7 +221,7 @@ class CriticNode:
         for i, agent in enumerate(self.team):
             self.request_pubs[agent].put(BatchRequest(
                 run=self.node.run, sender="critic", episode=0, step=self.current_step or 0,
-                batch_id=self.batch_id, indices=batch.index.astype(np.int64),
+                batch_id=self.batch_id, gradients_before=self.gradients_sent, indices=batch.index.astype(np.int64),
                 observations=batch.obs[i], next_observations=batch.next_obs[i]))
 
     def _finish_round(self) -> bool:
@@ -256,6 +257,7 @@ class CriticNode:
                 self.gradient_pubs[agent].put(QGradient(
                     run=self.node.run, sender="critic", episode=0, step=self.current_step or 0,
                     batch_id=r.batch_id, dq_da=grad.numpy().astype(np.float32)))
+            self.gradients_sent += 1
             self.critic.soft_update_target()
         return True
 
@@ -284,7 +286,8 @@ class CriticNode:
         tmp = path.with_suffix(".tmp")
         torch.save({"critic": self.critic.state_dict(), "replay": self.replay.state_dict(),
                     "rng": self.rng.bit_generator.state, "transitions": self.transitions,
-                    "update_credit": self.update_credit, "batch_id": self.batch_id}, tmp)
+                    "update_credit": self.update_credit, "batch_id": self.batch_id,
+                    "gradients_sent": self.gradients_sent}, tmp)
         tmp.replace(path)
         log.info("critic: checkpoint saved to %s (%d transitions, %d in replay)", path, self.transitions,
                  len(self.replay))
@@ -300,5 +303,6 @@ class CriticNode:
         self.transitions = self.started_transitions = int(state["transitions"])
         self.update_credit = float(state["update_credit"])
         self.batch_id = int(state["batch_id"])
+        self.gradients_sent = int(state["gradients_sent"])
         self.replay.current = -1  # the episode in flight when it stopped is not continued
         log.info("critic: resumed from %s (%d transitions, %d in replay)", path, self.transitions, len(self.replay))

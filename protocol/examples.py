@@ -64,6 +64,7 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
             BatchRequest(
                 sender="critic",
                 batch_id=step,
+                gradients_before=step,
                 indices=rng.integers(0, 10**6, batch, np.int64),
                 observations=floats(batch, 72),
                 next_observations=floats(batch, 72),
@@ -76,7 +77,11 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
             BatchReply(sender="uav1", batch_id=step, actions=floats(batch, 6), target_actions=floats(batch, 6), **head),
         ),
         (keys.Q_GRADIENT, "uav1", QGradient(sender="critic", batch_id=step, dq_da=floats(batch, 6), **head)),
-        (keys.CRITIC_PROGRESS, "main", CriticProgress(sender="critic", transitions=step, updates=step, **head)),
+        (
+            keys.CRITIC_PROGRESS,
+            "main",
+            CriticProgress(sender="critic", transitions=step, updates=step, gradients=step, **head),
+        ),
         (keys.SIM_METRICS, keys.ENV_ID, MetricsMessage(sender="sim", values={"env/steps_per_s": 40.0}, **head)),
         (keys.AGENT_METRICS, "uav1", MetricsMessage(sender="uav1", values={"actor/loss": -1.5}, **head)),
         (keys.CRITIC_METRICS, "main", MetricsMessage(sender="critic", values={"critic/loss": 0.25}, **head)),

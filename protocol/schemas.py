@@ -217,6 +217,10 @@ class BatchRequest(WireMessage):
     TYPE: ClassVar[str] = "batch_request"
     batch_id: int = rule(IntField())
     """Matches replies and Q-gradients to this request."""
+    gradients_before: int = rule(IntField())
+    """Q-gradients sent to this agent before this request: answer only once all are applied.
+
+    Zenoh keeps order per key, not across keys, so the order is carried in the messages."""
     indices: np.ndarray = rule(_vector(MAX_BATCH, dtypes=("int64", "int32")))
     """Replay slots sampled (lets an agent that kept its data skip the slices)."""
     observations: np.ndarray = rule(_matrix(MAX_BATCH, MAX_VECTOR))
@@ -262,6 +266,8 @@ class CriticProgress(WireMessage):
     """Transitions stored in the replay buffer so far."""
     updates: int = rule(IntField())
     """Critic updates made so far."""
+    gradients: int = rule(IntField())
+    """Q-gradients sent to each agent so far; an agent acts once it has applied them all."""
 
 
 @dataclass(eq=False)

@@ -1,0 +1,241 @@
+"""The agent node alone on real loopback Zenoh, against a fake simulator, a fake peer and a fake critic."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from fakes import RUN, FakePeers, NodeThread, expect
+
+from agents.config import AgentConfig
+from agents.node import AgentNode, AgentNodeSettings
+from deploy.roles import make_agent_learner
+from deploy.serial_trainer import TrainConfig
+from protocol import keys
+from protocol.keys import Link, Role
+from protocol.schemas import (
+    AgentMessage,
+    BatchRequest,
+    CriticProgress,
+    ImageMessage,
+    OutcomeMessage,
+    QGradient,
+    SpacesMessage,
+    StateMessage,
+)
+
+TEAM = ["uav1", "uav2"]
+IMAGE_SHAPE = (3, 16, 16)
+
+
+def small_training() -> TrainConfig:
+    agent = AgentConfig(
+        message_size=4,
+        feature_dim=8,
+        conv_channels=4,
+        conv_layers=2,
+        hidden=16,
+        hidden_layers=1,
+        image_buffer_size=64,
+        encoder_batch=4,
+    )
+    return TrainConfig(learning_starts=1, encoder_every=1, agent=agent)
+
+
+def head(step: int, episode: int = 0, sender: str = "sim") -> dict:
+    return {"run": RUN, "sender": sender, "episode": episode, "step": step}
+
+
+def outcome(
+    step: int, start: bool = False, reward: float = 0.0, terminated: bool = False, episode: int = 0
+) -> OutcomeMessage:
+    return OutcomeMessage(
+        episode_start=start,
+        reward=reward,
+        terminated=terminated,
+        truncated=False,
+        distance=5.0,
+        success=False,
+        collision=None,
+        reason="success" if terminated else None,
+        **head(step, episode),
+    )
+
+
+@pytest.fixture
+def system():
+    config = small_training()
+    spaces = SpacesMessage(vector_dim=36, image_shape=np.array(IMAGE_SHAPE), action_dim=2, **head(0))
+    settings = AgentNodeSettings(
+        agent_id="uav1", team=TEAM, lockstep=True, learning_starts=1, encoder_every=1, message_timeout_s=30.0
+    )
+    agent = NodeThread(
+        Role.AGENT,
+        "uav1",
+        lambda runtime: AgentNode(runtime, settings, lambda s: make_agent_learner(config, TEAM, "uav1", s)),
+    )
+    fakes = FakePeers(agent.port)
+    fakes.serve(keys.SPACES, "uav1", lambda: spaces)
+    sent = {
+        "observation": fakes.listen(keys.OBSERVATION, "uav1"),
+        "command": fakes.listen(keys.COMMAND, "uav1"),
+        "message": fakes.listen(keys.MESSAGE, "uav1"),
+        "reply": fakes.listen(keys.BATCH_REPLY, "uav1"),
+    }
+    sent["keys"] = fakes.record_keys()
+    fakes.alive(Role.SIM, keys.ENV_ID)
+    fakes.alive(Role.CRITIC, "main")
+    agent.start()
+    assert fakes.liveliness.wait_for({(Role.AGENT, "uav1")}, timeout=60), "agent never announced itself"
+    yield agent, fakes, sent
+    agent.stop()
+    fakes.close()
+
+
+def publish_step(fakes: FakePeers, step: int, rng: np.random.Generator, **outcome_kw) -> None:
+    fakes.publish(keys.STATE, "uav1", StateMessage(vector=rng.standard_normal(36).astype(np.float32), **head(step)))
+    fakes.publish(keys.IMAGE, "uav1", ImageMessage(image=rng.integers(0, 256, IMAGE_SHAPE, np.uint8), **head(step)))
+    fakes.publish(keys.OUTCOME, keys.ENV_ID, outcome(step, **outcome_kw))
+
+
+def progress(fakes: FakePeers, step: int, gradients: int = 0) -> None:
+    fakes.publish(
+        keys.CRITIC_PROGRESS,
+        "main",
+        CriticProgress(transitions=step, updates=0, gradients=gradients, **head(step, 0, "critic")),
+    )
+
+
+def test_agent_node_follows_the_lockstep_contract(system) -> None:
+    agent, fakes, sent = system
+    rng = np.random.default_rng(0)
+    spec = fakes.ask(keys.AGENT_SPEC, "uav1")
+    assert (spec.vector_dim, spec.feature_dim, spec.received_dim, spec.action_dim, spec.message_dim) == (36, 8, 4, 2, 4)
+
+    # Step 0 starts an episode: the observation has no previous action and zero received messages.
+    publish_step(fakes, 0, rng, start=True)
+    obs0 = expect(sent["observation"], 0)
+    assert obs0.observation.shape == (36 + 8 + 4,) and obs0.previous_action.shape == (0,)
+    assert np.all(obs0.observation[-4:] == 0)
+    assert sent["command"].get(timeout=0) is None, "acted before the critic's progress (lockstep)"
+    progress(fakes, 0)
+    command0, message0 = expect(sent["command"], 0), expect(sent["message"], 0)
+    assert command0.command.shape == (2,) and message0.message.shape == (4,)
+    assert np.all(np.abs(command0.command) <= 1) and np.all(np.abs(message0.message) <= 1)
+
+    # Step 1: the peer's message of step 0 is part of the observation of step 1 (one-step delay).
+    peer_message = np.array([0.1, -0.2, 0.3, -0.4], np.float32)
+    fakes.publish(keys.MESSAGE, "uav2", AgentMessage(message=peer_message, **head(0, 0, "uav2")))
+    publish_step(fakes, 1, rng, reward=1.0)
+    obs1 = expect(sent["observation"], 1)
+    np.testing.assert_array_equal(obs1.observation[-4:], peer_message)
+    np.testing.assert_array_equal(obs1.previous_action, np.concatenate([command0.command, message0.message]))
+
+    # The critic's update round: a batch request is answered with mu(o) and mu'(o'), a Q-gradient moves the actor.
+    batch = rng.standard_normal((8, 48)).astype(np.float32)
+    fakes.publish(
+        keys.BATCH_REQUEST,
+        "uav1",
+        BatchRequest(
+            batch_id=1,
+            gradients_before=0,
+            indices=np.arange(8),
+            observations=batch,
+            next_observations=batch,
+            **head(1, 0, "critic"),
+        ),
+    )
+    reply = expect(sent["reply"])
+    assert reply.batch_id == 1 and reply.actions.shape == (8, 6) and reply.target_actions.shape == (8, 6)
+    learner = agent.node.learner
+    np.testing.assert_allclose(reply.actions, learner.policy_actions(torch.from_numpy(batch)).numpy(), atol=1e-6)
+    before = [p.detach().clone() for p in learner.actor.parameters()]
+    fakes.publish(
+        keys.Q_GRADIENT, "uav1", QGradient(batch_id=1, dq_da=np.ones((8, 6), np.float32), **head(1, 0, "critic"))
+    )
+    progress(fakes, 1, gradients=1)  # may overtake the Q-gradient: the count makes the agent wait for it
+    expect(sent["command"], 1)
+    assert any(not torch.equal(b, p) for b, p in zip(before, learner.actor.parameters(), strict=True))
+
+    # A request that says one more gradient was sent waits for it: answered only after that gradient.
+    fakes.publish(
+        keys.BATCH_REQUEST,
+        "uav1",
+        BatchRequest(
+            batch_id=3,
+            gradients_before=2,
+            indices=np.arange(8),
+            observations=batch,
+            next_observations=batch,
+            **head(1, 0, "critic"),
+        ),
+    )
+    fakes.publish(
+        keys.BATCH_REQUEST,
+        "uav1",
+        BatchRequest(
+            batch_id=2,
+            gradients_before=1,
+            indices=np.arange(8),
+            observations=batch,
+            next_observations=batch,
+            **head(1, 0, "critic"),
+        ),
+    )
+    assert expect(sent["reply"]).batch_id == 2
+    assert sent["reply"].get(timeout=0.5) is None
+    fakes.publish(
+        keys.Q_GRADIENT, "uav1", QGradient(batch_id=2, dq_da=np.ones((8, 6), np.float32), **head(1, 0, "critic"))
+    )
+    assert expect(sent["reply"]).batch_id == 3
+    fakes.publish(
+        keys.Q_GRADIENT, "uav1", QGradient(batch_id=3, dq_da=np.ones((8, 6), np.float32), **head(1, 0, "critic"))
+    )
+
+    # Step 2 ends the episode: observed and reported, never acted on; step 3 starts the next one.
+    fakes.publish(keys.MESSAGE, "uav2", AgentMessage(message=peer_message, **head(1, 0, "uav2")))
+    publish_step(fakes, 2, rng, reward=100.0, terminated=True)
+    expect(sent["observation"], 2)
+    progress(fakes, 2, gradients=3)
+    publish_step(fakes, 3, rng, start=True, episode=1)
+    obs3 = expect(sent["observation"], 3)
+    assert obs3.previous_action.shape == (0,) and np.all(obs3.observation[-4:] == 0)
+    assert all(c.message.step != 2 for c in sent["command"].drain()), "acted on an episode's final step"
+
+    # Nothing the agent sends is a raw image, and only its onboard command stays on the onboard link.
+    published = {key for key in sent["keys"] if key.startswith(f"l2c/{RUN}/agent/uav1/")}
+    streams = {keys.parse_data_key(key).stream for key in published}
+    assert keys.IMAGE not in streams
+    assert {s for s in streams if s.link is Link.ONBOARD} == {keys.COMMAND}
+
+
+def test_agent_node_counts_and_drops_hostile_messages_on_every_key(system) -> None:
+    agent, fakes, sent = system
+    rng = np.random.default_rng(1)
+    hostile_keys = [
+        (keys.STATE, "uav1"),
+        (keys.IMAGE, "uav1"),
+        (keys.OUTCOME, keys.ENV_ID),
+        (keys.MESSAGE, "uav2"),
+        (keys.BATCH_REQUEST, "uav1"),
+        (keys.Q_GRADIENT, "uav1"),
+        (keys.CRITIC_PROGRESS, "main"),
+    ]
+    for stream, entity in hostile_keys:
+        fakes.publish_raw(stream, entity, b"\x93junk")
+        fakes.publish_raw(stream, entity, rng.bytes(64))
+    # Well-formed but wrong: another run's state, and a Q-gradient for a batch the agent never saw.
+    fakes.publish(
+        keys.STATE,
+        "uav1",
+        StateMessage(vector=np.zeros(36, np.float32), run="other-run", sender="sim", episode=0, step=0),
+    )
+    fakes.publish(
+        keys.Q_GRADIENT, "uav1", QGradient(batch_id=99, dq_da=np.ones((8, 6), np.float32), **head(0, 0, "critic"))
+    )
+    publish_step(fakes, 0, rng, start=True)
+    expect(sent["observation"], 0)
+    progress(fakes, 0)
+    expect(sent["command"], 0)  # still working
+    assert agent.runtime.bad.total >= 2 * len(hostile_keys) + 1
+    assert agent.node.counters["unknown_batches"] == 1
