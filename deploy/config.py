@@ -81,14 +81,15 @@ def _flag(path: tuple[str, ...]) -> str:
     return "--" + "-".join(p.replace("_", "-") for p in path)
 
 
-def add_arguments(parser: argparse.ArgumentParser, cls: type, path: tuple[str, ...] = ()) -> None:
-    """One flag per field (nested dataclasses become prefixed flags)."""
+def add_arguments(parser: argparse.ArgumentParser, cls: type, path: tuple[str, ...] = (),
+                  description: str | None = None) -> None:
+    """One flag per field (a nested dataclass becomes a group of prefixed flags)."""
     docs = field_docs(cls)
-    group = parser.add_argument_group(".".join(path) or "options") if path else parser
+    group: Any = parser.add_argument_group(f"--{'-'.join(path)}-* ({'.'.join(path)})", description) if path else parser
     for f, tp in _fields(cls):
         here = (*path, f.name)
         if _is_dataclass_type(tp):
-            add_arguments(parser, tp, here)
+            add_arguments(parser, tp, here, docs.get(f.name))
             continue
         default = _default_of(f)
         help_text = docs.get(f.name, "")

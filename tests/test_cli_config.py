@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -109,7 +110,7 @@ def test_cli_unknown_flag_and_bad_value_fail_with_a_message() -> None:
 
 @pytest.mark.parametrize("command", sorted(cli.SUBCOMMANDS))
 def test_every_subcommand_documents_every_flag(command: str, capsys: pytest.CaptureFixture[str]) -> None:
-    module = pytest.importorskip(cli.SUBCOMMANDS[command][0])
+    module = importlib.import_module(cli.SUBCOMMANDS[command][0])
     with pytest.raises(SystemExit) as info:
         cli.main([command, "--help"])
     assert info.value.code == 0
