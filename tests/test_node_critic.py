@@ -1,0 +1,137 @@
+"""The critic node alone on real loopback Zenoh, against fake agents and a fake simulator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fakes import RUN, FakePeers, NodeThread, expect
+
+from critic.config import CriticConfig
+from critic.node import CriticNode, CriticNodeSettings
+from deploy.roles import make_critic
+from deploy.serial_trainer import TrainConfig
+from protocol import keys
+from protocol.keys import Role
+from protocol.schemas import AgentSpecMessage, BatchReply, ObservationMessage, OutcomeMessage
+
+TEAM = ["uav1", "uav2"]
+SPECS = {
+    "uav1": dict(vector_dim=4, feature_dim=0, received_dim=2, action_dim=2, message_dim=2),
+    "uav2": dict(vector_dim=3, feature_dim=0, received_dim=2, action_dim=0, message_dim=2),
+}
+OBS = {"uav1": 6, "uav2": 5}
+ACT = {"uav1": 4, "uav2": 2}
+
+
+def head(step: int, sender: str, episode: int = 0) -> dict:
+    return {"run": RUN, "sender": sender, "episode": episode, "step": step}
+
+
+@pytest.fixture
+def system():
+    config = TrainConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
+                                             replay_capacity=100))
+    settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=2, updates_per_step=1.0, batch_size=4,
+                                  reply_timeout_s=2.0)
+    critic = NodeThread(Role.CRITIC, "main", lambda runtime: CriticNode(
+        runtime, settings, lambda specs: make_critic(config, specs)))
+    fakes = FakePeers(critic.port)
+    for agent in TEAM:
+        spec = AgentSpecMessage(**SPECS[agent], **head(0, agent))
+        fakes.serve(keys.AGENT_SPEC, agent, lambda spec=spec: spec)
+        fakes.alive(Role.AGENT, agent)
+    fakes.alive(Role.SIM, keys.ENV_ID)
+    inboxes = {
+        "request": {a: fakes.listen(keys.BATCH_REQUEST, a) for a in TEAM},
+        "gradient": {a: fakes.listen(keys.Q_GRADIENT, a) for a in TEAM},
+        "progress": fakes.listen(keys.CRITIC_PROGRESS, "main"),
+    }
+    critic.start()
+    assert fakes.liveliness.wait_for({(Role.CRITIC, "main")}, timeout=60)
+    yield critic, fakes, inboxes
+    critic.stop()
+    fakes.close()
+
+
+class Episode:
+    """What the fake agents and simulator sent, to check the replay against."""
+
+    def __init__(self, fakes: FakePeers, rng: np.random.Generator) -> None:
+        self.fakes, self.rng = fakes, rng
+        self.observations: dict[int, dict[str, np.ndarray]] = {}
+        self.actions: dict[int, dict[str, np.ndarray]] = {}
+        self.rewards: dict[int, float] = {}
+
+    def step(self, t: int, start: bool = False, reward: float = 0.0) -> None:
+        self.fakes.publish(keys.OUTCOME, keys.ENV_ID, OutcomeMessage(
+            episode_start=start, reward=reward, terminated=False, truncated=False, distance=1.0, success=False,
+            collision=None, reason=None, **head(t, "sim")))
+        self.observations[t], self.actions[t], self.rewards[t] = {}, {}, reward
+        for agent in TEAM:
+            obs = self.rng.uniform(-1, 1, OBS[agent]).astype(np.float32)
+            previous = np.zeros(0, np.float32) if start else self.rng.uniform(-1, 1, ACT[agent]).astype(np.float32)
+            self.observations[t][agent], self.actions[t][agent] = obs, previous
+            self.fakes.publish(keys.OBSERVATION, agent, ObservationMessage(observation=obs, previous_action=previous,
+                                                                           **head(t, agent)))
+
+
+def reply(fakes: FakePeers, agent: str, batch_id: int, rows: int, columns: int | None = None) -> None:
+    columns = ACT[agent] if columns is None else columns
+    fakes.publish(keys.BATCH_REPLY, agent, BatchReply(
+        batch_id=batch_id, actions=np.full((rows, columns), 0.5, np.float32),
+        target_actions=np.full((rows, columns), -0.5, np.float32), **head(0, agent)))
+
+
+def test_critic_node_stores_transitions_and_runs_update_rounds(system) -> None:
+    critic, fakes, inbox = system
+    episode = Episode(fakes, np.random.default_rng(0))
+    episode.step(0, start=True)
+    assert expect(inbox["progress"], 0).transitions == 0
+    for t in (1, 2):
+        episode.step(t, reward=float(t))
+        assert expect(inbox["progress"], t).transitions == t  # no update before learning_starts
+
+    episode.step(3, reward=3.0)
+    requests = {a: expect(inbox["request"][a]) for a in TEAM}
+    for agent, request in requests.items():
+        assert request.observations.shape == (4, OBS[agent]) == request.next_observations.shape
+        assert request.gradients_before == 0
+        for row, frame in enumerate(request.indices):  # frame k holds o(k), its o' is o(k + 1)
+            np.testing.assert_allclose(request.observations[row], episode.observations[frame][agent], atol=1e-3)
+            np.testing.assert_allclose(request.next_observations[row], episode.observations[frame + 1][agent],
+                                       atol=1e-3)
+    for agent in TEAM:
+        reply(fakes, agent, requests[agent].batch_id, 4)
+    gradients = {a: expect(inbox["gradient"][a]) for a in TEAM}
+    for agent, gradient in gradients.items():
+        assert gradient.batch_id == requests[agent].batch_id and gradient.dq_da.shape == (4, ACT[agent])
+    progress = expect(inbox["progress"], 3)
+    assert (progress.transitions, progress.updates, progress.gradients) == (3, 1, 1)
+
+    replay = critic.node.replay
+    np.testing.assert_array_equal(replay.reward[:3], [1.0, 2.0, 3.0])
+    for k in range(3):
+        np.testing.assert_array_equal(replay.actions[0][k], episode.actions[k + 1]["uav1"])
+        np.testing.assert_array_equal(replay.actions[1][k], episode.actions[k + 1]["uav2"])
+
+
+def test_critic_node_drops_hostile_input_and_abandons_rounds_without_replies(system) -> None:
+    critic, fakes, inbox = system
+    episode = Episode(fakes, np.random.default_rng(1))
+    for stream, entity in [(keys.OBSERVATION, "uav1"), (keys.OUTCOME, keys.ENV_ID), (keys.BATCH_REPLY, "uav2")]:
+        fakes.publish_raw(stream, entity, b"\xc1\xc1")
+        fakes.publish_raw(stream, entity, np.random.default_rng(2).bytes(40))
+    for t in range(4):
+        episode.step(t, start=t == 0, reward=1.0)
+        if t < 3:
+            expect(inbox["progress"], t)
+    requests = {a: expect(inbox["request"][a]) for a in TEAM}
+    reply(fakes, "uav1", requests["uav1"].batch_id, 4)
+    reply(fakes, "uav2", requests["uav2"].batch_id, 4, columns=5)  # wrong width: refused, round dropped
+    assert expect(inbox["progress"], 3).updates == 0
+    episode.step(4, reward=1.0)
+    requests = {a: expect(inbox["request"][a]) for a in TEAM}
+    reply(fakes, "uav1", requests["uav1"].batch_id, 4)  # uav2 never answers: the round times out
+    assert expect(inbox["progress"], 4).updates == 0
+    assert critic.node.counters["rounds_abandoned"] == 2
+    assert critic.runtime.bad.total >= 6 + 1
