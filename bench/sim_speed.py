@@ -7,7 +7,7 @@ replays the env's own trajectory (the recorded wrenches and resets), because
 render time depends on what the cameras see. Env and floor run in alternating
 blocks so that load from other jobs hits both alike; figures are block medians.
 
-Usage: .venv/bin/python bench/sim_speed.py [--blocks 5] [--steps 100] [--out bench/results]
+Usage: .venv/bin/python bench/sim_speed.py [--blocks 40] [--steps 25] [--out bench/results]
 Ends with one line of JSON.
 """
 
@@ -37,6 +37,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from simulator import parallel_env  # noqa: E402
 from simulator.scene import FRONT_CAMERA, TOP_CAMERA  # noqa: E402
 
+# CPU time of this process, not wall time: the machine is shared, and a block
+# that loses the core to another job must not count that wait. With the process
+# pinned to one core and llvmpipe rendering in the calling thread, CPU time is
+# the work done. `--clock wall` measures wall time instead.
+CLOCK = time.process_time
+
 try:
     import torch  # noqa: E402
 
@@ -47,13 +53,13 @@ except ImportError:  # the bench does not need torch; limit it only if present
 
 def _env_block(env, steps: int, rng: np.random.Generator) -> float:
     """Env steps/s over `steps` steps of random actions, resets included."""
-    start = time.perf_counter()
+    start = CLOCK()
     for _ in range(steps):
         if not env.agents:
             env.reset()
         action = rng.uniform(-1, 1, size=2).astype(np.float32)
         env.step({"uav1": action, "uav2": np.zeros(0, np.float32)})
-    return steps / (time.perf_counter() - start)
+    return steps / (CLOCK() - start)
 
 
 class TrajectoryLog:
@@ -122,7 +128,7 @@ class Floor:
         mujoco.mj_forward(self.model, self.data)
         wrench = self.data.xfrc_applied[self.body]
         steps, substep = 0, 0
-        begin = time.perf_counter()
+        begin = CLOCK()
         for event in events:
             if isinstance(event, tuple):  # an env reset: the floor jumps there too
                 self._teleport(event)
@@ -136,7 +142,7 @@ class Floor:
                 for renderer, camera in self.cameras:
                     renderer.update_scene(self.data, camera=camera)
                     renderer.render()
-        return steps / (time.perf_counter() - begin)
+        return steps / (CLOCK() - begin)
 
     def close(self) -> None:
         for renderer, _ in self.cameras:
@@ -158,6 +164,8 @@ def measure(preset: str, blocks: int, steps: int) -> dict[str, float]:
         floor_rates.append(floor.replay(start, log.take()))
     floor.close()
     env.close()
+    # Short alternating blocks spread other jobs' load over both; the ratio of
+    # the median block rates is robust to a block that caught a burst.
     env_sps, floor_sps = statistics.median(env_rates), statistics.median(floor_rates)
     cfg = env.config
     return {
@@ -181,17 +189,21 @@ def measure_ground_truth(steps: int) -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--blocks", type=int, default=5, help="alternating blocks per preset")
-    parser.add_argument("--steps", type=int, default=100, help="steps per block")
+    parser.add_argument("--blocks", type=int, default=40, help="alternating blocks per preset")
+    parser.add_argument("--steps", type=int, default=25, help="steps per block")
     parser.add_argument("--cpu", type=int, default=None, help="CPU to pin to (default: the last)")
     parser.add_argument("--out", type=Path, default=None,
-                        help="folder for sim_speed.json and sim_speed.md")
+                        help="folder for sim_speed.json and sim_speed.md (sim_speed_wall.* with --clock wall)")
+    parser.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                        help="time source: process CPU time (robust on a shared machine) or wall")
     args = parser.parse_args()
+    global CLOCK
+    CLOCK = time.process_time if args.clock == "cpu" else time.perf_counter
     cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {cpu})
 
     results = {preset: measure(preset, args.blocks, args.steps) for preset in ("default", "paper")}
-    gt_sps = measure_ground_truth(args.steps * 10)
+    gt_sps = measure_ground_truth(1000)
     summary = {
         "bench": "sim_speed",
         "steps_per_s": results["default"]["steps_per_s"],
@@ -204,6 +216,7 @@ def main() -> int:
         "paper_ratio_to_floor": results["paper"]["ratio_to_floor"],
         "ground_truth_steps_per_s": gt_sps,
         "cpus_used": 1,
+        "clock": args.clock,
     }
     for preset, r in results.items():
         print(f"{preset:8s} front {r['front_hw']:>7s} top {r['top_hw']:>7s}: "
@@ -215,24 +228,29 @@ def main() -> int:
         command = "python " + " ".join(["bench/sim_speed.py", *sys.argv[1:]])
         record = {**summary, "presets": results, "command": command,
                   "mujoco": mujoco.__version__, "machine": platform.machine(),
-                  "cpu_count": os.cpu_count(), "date_utc": time.strftime("%Y-%m-%dT%H:%MZ",
+                  "cpu_count": os.cpu_count(), "loadavg_1min": round(os.getloadavg()[0], 2),
+                  "date_utc": time.strftime("%Y-%m-%dT%H:%MZ",
                                                                          time.gmtime())}
-        (args.out / "sim_speed.json").write_text(json.dumps(record, indent=2) + "\n")
+        suffix = "" if args.clock == "cpu" else f"_{args.clock}"
+        (args.out / f"sim_speed{suffix}.json").write_text(json.dumps(record, indent=2) + "\n")
         lines = [
             "# sim_speed", "",
             f"Command: `MUJOCO_GL=egl .venv/bin/{command}` ({record['date_utc']}, "
             f"MuJoCo {record['mujoco']}, pinned to 1 of {record['cpu_count']} CPUs, "
-            "llvmpipe single-threaded).", "",
+            f"llvmpipe single-threaded, {args.clock} clock, shared machine).", "",
             "| preset | front HxW | top HxW | env steps/s | floor steps/s | ratio |",
             "|---|---|---|---|---|---|",
         ]
         lines += [f"| {p} | {r['front_hw']} | {r['top_hw']} | {r['steps_per_s']} | "
                   f"{r['floor_steps_per_s']} | {r['ratio_to_floor']} |" for p, r in results.items()]
         lines += ["", f"Ground-truth observations (no rendering): {gt_sps} env steps/s.", "",
+                  "Targets: ratio to floor >= 0.9; >= 30 env steps/s at the paper preset on one "
+                  f"core. Load average (1 min) at the end: {record['loadavg_1min']} on "
+                  f"{record['cpu_count']} CPUs (other jobs were running).", "",
                   "Floor: the same 6 mj_step calls and the same two camera renders per step on "
                   "the same model, replaying the env's trajectory (recorded wrenches and resets), "
                   "without env logic. Medians of alternating blocks; random actions.", ""]
-        (args.out / "sim_speed.md").write_text("\n".join(lines))
+        (args.out / f"sim_speed{suffix}.md").write_text("\n".join(lines))
     print(json.dumps(summary))
     return 0
 

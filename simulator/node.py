@@ -1,7 +1,8 @@
 """The simulator node (``l2c sim``): the urban search env on the bus, in lockstep.
 
 Per step id t (see ``protocol.keys`` for the whole contract) it publishes each
-agent's ``state`` and ``image`` (onboard link) and one team ``outcome``; then
+agent's ``state`` (empty for an agent without a vector observation) and
+``image`` (agents with a camera), both onboard link, and one team ``outcome``; then
 it waits for the ``command`` of step t from every actuated agent, steps the
 env and publishes t + 1. A command that does not come within the timeout is
 replaced by the safe fallback (zero: hover in place) and counted. When an
@@ -123,12 +124,13 @@ class SimNode:
     # -- the loop ---------------------------------------------------------------------
     def run(self) -> int:
         c = self.config
-        with NodeRuntime(c.run, Role.SIM, keys.ENV_ID, c.bus) as node:
+        with NodeRuntime(c.run, Role.SIM, keys.ENV_ID, c.bus, announce_on_enter=False) as node:
             if node.stop_event is not self.stop:
                 # One stop flag: signals (NodeRuntime) and callers (tests) both end the loop.
                 node.stop_event = self.stop
-            states = {a: node.publisher(keys.STATE, a) for a in self.agents
-                      if self._spaces_message(a).vector_dim}
+            # Every agent gets a state each step (an empty vector if it has none): it is
+            # also the agent's signal that step t's observation is complete.
+            states = {a: node.publisher(keys.STATE, a) for a in self.agents}
             images = {a: node.publisher(keys.IMAGE, a) for a in self.agents
                       if len(self._spaces_message(a).image_shape)}
             outcome_pub = node.publisher(keys.OUTCOME, keys.ENV_ID)
@@ -139,6 +141,7 @@ class SimNode:
                       lambda a=a: self._spaces_message(a))
                 for a in self.agents
             ]
+            node.announce()  # only now: agents that see the token find everything declared
             try:
                 wanted = {(Role.AGENT, a) for a in self.agents}
                 if not node.wait_for(wanted, timeout=c.start_timeout_s or None):
@@ -270,8 +273,8 @@ class SimNode:
         head = {"run": self.config.run, "sender": SENDER, "episode": episode, "step": step}
         for agent in self.agents:
             vector, image = self._split(observations[agent])
-            if vector is not None and agent in states:
-                states[agent].put(StateMessage(vector=np.asarray(vector, np.float32), **head))
+            vector = np.zeros(0, np.float32) if vector is None else np.asarray(vector, np.float32)
+            states[agent].put(StateMessage(vector=vector, **head))
             if image is not None and agent in images:
                 images[agent].put(ImageMessage(image=image, **head))
         info = infos[self.agents[0]]

@@ -107,10 +107,12 @@ def test_lockstep_observations_and_reset_at_episode_end():
         for _ in range(9):
             out = agents.outcome()
             seen.append((out.step, out.episode, out.episode_start, out.truncated, out.reward))
-            state = agents.states.get(timeout=10)
-            assert state is not None and state.message.step == out.step
-            assert state.key == keys.data_key(RUN, keys.STATE, "uav1")
-            assert state.message.vector.shape == (36,)
+            vectors = {}
+            for _ in range(2):
+                got = agents.states.get(timeout=10)
+                assert got is not None and got.message.step == out.step
+                vectors[keys.parse_data_key(got.key).entity_id] = got.message.vector
+            assert vectors["uav1"].shape == (36,) and vectors["uav2"].shape == (0,)
             images = {}
             for _ in range(2):
                 got = agents.images.get(timeout=10)
