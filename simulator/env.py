@@ -20,6 +20,7 @@ of the first frame/state.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -235,7 +236,7 @@ class UrbanSearchEnv(ParallelEnv):
 
 
 def parallel_env(config: SimConfig | None = None, **kwargs: Any) -> UrbanSearchEnv:
-    """PettingZoo entry point: keyword arguments are SimConfig fields."""
+    """PettingZoo entry point: keyword arguments are SimConfig fields (overriding `config`'s)."""
     if config is not None and kwargs:
-        config = SimConfig(**{**config.__dict__, **kwargs})
+        config = dataclasses.replace(config, **kwargs)
     return UrbanSearchEnv(config or SimConfig(**kwargs))

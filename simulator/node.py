@@ -39,6 +39,12 @@ log = logging.getLogger("l2c.sim")
 SENDER = "sim"
 
 
+def episode_seed(seed: int, episode: int) -> int:
+    """Every episode is seeded like the serial trainer seeds it, so runs are reproducible
+    and a distributed run replays the serial one's episodes exactly."""
+    return seed * 1_000_003 + episode
+
+
 @dataclass
 class SimNodeConfig:
     """Simulator node: the urban search env published on the bus."""
@@ -164,7 +170,7 @@ class SimNode:
         c = self.config
         dt = c.sim.decision_dt_s
         step, episode, total = 0, 0, 0.0
-        observations, infos = self.env.reset(seed=c.sim.seed)
+        observations, infos = self.env.reset(seed=episode_seed(c.sim.seed, episode))
         started = time.monotonic()
         tick = started
         self._publish(states, images, outcome_pub, observations, step, episode, 0.0,
@@ -199,7 +205,7 @@ class SimNode:
                 if c.max_steps and step + 1 >= c.max_steps:
                     break
                 episode, total = episode + 1, 0.0
-                observations, infos = self.env.reset()
+                observations, infos = self.env.reset(seed=episode_seed(c.sim.seed, episode))
                 step += 1
                 if c.real_time:
                     tick += dt

@@ -6,6 +6,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
 
 from simulator import SimConfig, parallel_env  # noqa: E402
 from simulator.rewards import Outcome, judge, team_reward  # noqa: E402
@@ -155,3 +157,33 @@ def test_judge_precedence_and_person_contact():
     assert judge(cfg, 0.5, "person", 1) == Outcome(True, False, True, "success")
     assert judge(cfg, 10.0, None, cfg.max_episode_steps).truncated
     assert team_reward(cfg, 5.0, 5.0, Outcome(False, False, False, None)) == -0.05
+
+
+def test_touching_the_person_is_reported_as_person():
+    from simulator.world import World
+
+    world = World(SimConfig(uav1_altitude_m=1.0))  # low enough to meet the 1.8 m person
+    world.reset(np.array([-1.0, 0.0]), 0.0, np.array([0.0, 0.0]), 0.0)
+    kinds = {world.step(2.0, 0.0) for _ in range(5)}
+    assert "person" in kinds
+
+
+_ACTIONS = st.lists(st.tuples(st.floats(-1, 1), st.floats(-1, 1)), min_size=1, max_size=40)
+
+
+@settings(max_examples=25, deadline=None)
+@given(actions=_ACTIONS, seed=st.integers(0, 10_000))
+def test_shaped_return_telescopes_for_any_action_sequence(actions, seed):
+    env = _env(reward="shaped")
+    _, infos = env.reset(seed=seed)
+    d0, total, steps, info = infos["uav1"]["distance"], 0.0, 0, infos["uav1"]
+    for forward, yaw in actions:
+        if not env.agents:
+            break
+        _, r, _, _, infos = env.step({"uav1": np.array([forward, yaw], np.float32)})
+        total += r["uav1"]
+        steps += 1
+        info = infos["uav1"]
+    terminal = {"success": 100.0, "too_far": -100.0, "collision": -100.0}.get(info["reason"], 0.0)
+    expected = 3.0 * (d0 - info["distance"]) - 0.05 * steps + terminal
+    assert total == pytest.approx(expected, abs=1e-6)
