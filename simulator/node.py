@@ -7,8 +7,10 @@ it waits for the ``command`` of step t from every actuated agent, steps the
 env and publishes t + 1. A command that does not come within the timeout is
 replaced by the safe fallback (zero: hover in place) and counted. When an
 episode ends it resets at once and publishes t + 1 as the next episode's first
-step. With ``real_time`` the steps follow a 10 Hz wall clock: commands are
-awaited until the next tick at most.
+step. Episode e is reset with the serial trainer's seed (``episode_seed``), so
+a distributed run sees the same episodes as a serial one. With ``real_time``
+the steps follow a 10 Hz wall clock: commands are awaited until the next tick
+at most. ``record_every`` writes every N-th episode as an MP4.
 
 Bad input never stops the node: undecodable payloads are dropped by the inbox,
 and commands for the wrong agent, with a wrong size, from a wrong sender or
@@ -22,6 +24,7 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,6 +36,7 @@ from protocol.node import NodeRuntime
 from protocol.schemas import ImageMessage, OutcomeMessage, SpacesMessage, StateMessage
 from simulator.config import SimConfig
 from simulator.env import UrbanSearchEnv
+from simulator.recorder import EpisodeRecorder
 
 log = logging.getLogger("l2c.sim")
 
@@ -63,6 +67,10 @@ class SimNodeConfig:
     """Stop after this many finished episodes (0: run until stopped)."""
     metrics_every: int = 50
     """Publish sim metrics every this many steps (and at every episode end)."""
+    record_every: int = 0
+    """Record every N-th episode (0, N, 2N, ...) as MP4 under record_dir (0: never; slows the sim)."""
+    record_dir: str = "runs/videos"
+    """Folder for episode videos: third-person view beside both cameras."""
     bus: BusConfig = field(default_factory=BusConfig)
     """How this process joins the Zenoh bus."""
     sim: SimConfig = field(default_factory=SimConfig)
@@ -78,6 +86,8 @@ class SimNodeConfig:
         for name in ("max_steps", "max_episodes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be >= 0")
+        if self.record_every < 0:
+            raise ValueError(f"record_every={self.record_every!r} must be >= 0")
         if self.metrics_every < 1:
             raise ValueError(f"metrics_every={self.metrics_every!r} must be >= 1")
 
@@ -104,6 +114,7 @@ class SimNode:
         self.stats = SimStats()
         self._pending: dict[tuple[str, int], np.ndarray] = {}
         self._logged_missing = False
+        self._recorder: EpisodeRecorder | None = None
 
     # -- helpers ----------------------------------------------------------------------
     def _spaces_message(self, agent: str) -> SpacesMessage:
@@ -157,6 +168,7 @@ class SimNode:
                     pub.wait_matched(timeout=c.command_timeout_s)
                 self._loop(node, states, images, outcome_pub, metrics_pub, commands)
             finally:
+                self._stop_recording()
                 for queryable in queryables:
                     queryable.undeclare()
                 self.env.close()
@@ -175,6 +187,7 @@ class SimNode:
         tick = started
         self._publish(states, images, outcome_pub, observations, step, episode, 0.0,
                       False, False, infos, episode_start=True)
+        self._start_recording(episode, infos)
         while not self.stop.is_set():
             if c.max_steps and step + 1 >= c.max_steps:
                 break
@@ -194,7 +207,10 @@ class SimNode:
             self._publish(states, images, outcome_pub, observations, step, episode, reward,
                           any(terms.values()), any(truncs.values()), infos, episode_start=False)
             self.stats.steps = step
+            if self._recorder is not None:
+                self._capture(infos, total)
             if ended:
+                self._stop_recording()
                 info = infos[self.agents[0]]
                 self.stats.episodes += 1
                 self.stats.successes += bool(info["success"])
@@ -213,8 +229,31 @@ class SimNode:
                 self._publish(states, images, outcome_pub, observations, step, episode, 0.0,
                               False, False, infos, episode_start=True)
                 self.stats.steps = step
+                self._start_recording(episode, infos)
             elif step % c.metrics_every == 0:
                 self._metrics(node, metrics_pub, step, episode, started)
+
+    # -- recording ------------------------------------------------------------------
+    def _start_recording(self, episode: int, infos: dict) -> None:
+        every = self.config.record_every
+        if not every or episode % every:
+            return
+        path = Path(self.config.record_dir) / f"{self.config.run}-episode{episode:06d}.mp4"
+        self._recorder = EpisodeRecorder(self.env, path)
+        self._capture(infos, 0.0)
+
+    def _capture(self, infos: dict, total: float) -> None:
+        assert self._recorder is not None
+        info = infos[self.agents[0]]
+        outcome = (info["reason"] or "") + (f" ({info['collision']})" if info["collision"] else "")
+        self._recorder.capture(f"step {info['step']}  d={info['distance']:.1f} m  "
+                               f"return={total:.1f}  {outcome}")
+
+    def _stop_recording(self) -> None:
+        if self._recorder is not None:
+            self._recorder.close()
+            log.info("sim: recorded %s (%d frames)", self._recorder.path, self._recorder.frames)
+            self._recorder = None
 
     def _collect(self, node: NodeRuntime, commands: Any, step: int, episode: int,
                  deadline: float) -> dict[str, np.ndarray] | None:

@@ -217,3 +217,28 @@ def test_l2c_sim_runs_as_its_own_process():
             agents.close()
     assert steps == [0, 1, 2, 3]
     assert proc.returncode == 0, output
+
+
+def test_episodes_are_seeded_like_the_serial_trainer_and_recorded(tmp_path):
+    import cv2
+
+    from simulator import parallel_env
+    from simulator.node import episode_seed
+
+    with sim_and_agents(record_every=2, record_dir=str(tmp_path),
+                        sim={"observation": "ground_truth", "max_episode_steps": 2}) as (
+            node, agents, session):
+        distances = []
+        for _ in range(9):  # episodes 0, 1, 2 (3 step ids each)
+            out = agents.outcome()
+            if out.episode_start:
+                distances.append(out.distance)
+            if not (out.terminated or out.truncated):
+                agents.command(out.step, out.episode)
+    reference = parallel_env(observation="ground_truth")
+    expected = [reference.reset(seed=episode_seed(0, e))[1]["uav1"]["distance"] for e in range(3)]
+    assert distances == pytest.approx(expected, abs=1e-5)  # float32 on the wire
+    videos = sorted(p.name for p in tmp_path.iterdir())
+    assert videos == [f"{RUN}-episode000000.mp4", f"{RUN}-episode000002.mp4"]
+    video = cv2.VideoCapture(str(tmp_path / videos[0]))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 3  # reset + 2 steps
