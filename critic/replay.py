@@ -162,27 +162,30 @@ class ReplayBuffer:
         return int(sum(a.nbytes for a in arrs))
 
     def state_dict(self) -> dict:
+        """Counters and the written part of every array (copies; unwritten frames are zeros)."""
+        n = self.filled
         s: dict = {"head": self.head, "filled": self.filled, "current": self.current,
                    "num_valid": self.num_valid, "capacity": self.capacity,
-                   "reward": self.reward, "terminated": self.terminated, "valid": self.valid}
+                   "reward": self.reward[:n].copy(), "terminated": self.terminated[:n].copy(),
+                   "valid": self.valid[:n].copy()}
         for i, segs in enumerate(self.obs):
             for j, a in enumerate(segs):
-                s[f"obs_{i}_{j}"] = a
+                s[f"obs_{i}_{j}"] = a[:n].copy()
         for i, a in enumerate(self.actions):
-            s[f"act_{i}"] = a
+            s[f"act_{i}"] = a[:n].copy()
         return s
 
     def load_state_dict(self, s: dict) -> None:
         if int(s["capacity"]) != self.capacity:
             raise ValueError(f"ReplayBuffer.load_state_dict: capacity {s['capacity']} "
                              f"!= {self.capacity}")
-        self.head, self.filled = int(s["head"]), int(s["filled"])
+        n = int(s["filled"])
+        self.head, self.filled = int(s["head"]), n
         self.current, self.num_valid = int(s["current"]), int(s["num_valid"])
-        self.reward[:] = s["reward"]
-        self.terminated[:] = s["terminated"]
-        self.valid[:] = s["valid"]
-        for i, segs in enumerate(self.obs):
-            for j, a in enumerate(segs):
-                a[:] = s[f"obs_{i}_{j}"]
-        for i, a in enumerate(self.actions):
-            a[:] = s[f"act_{i}"]
+        arrays = [(self.reward, "reward"), (self.terminated, "terminated"), (self.valid, "valid")]
+        arrays += [(a, f"obs_{i}_{j}") for i, segs in enumerate(self.obs)
+                   for j, a in enumerate(segs)]
+        arrays += [(a, f"act_{i}") for i, a in enumerate(self.actions)]
+        for a, key in arrays:
+            a[:] = 0
+            a[:n] = s[key][:n]

@@ -104,6 +104,15 @@ def test_save_restore_round_trip_gives_identical_samples():
     assert len(other) == len(buf)
     with pytest.raises(ValueError, match="capacity"):
         _make(21).load_state_dict(buf.state_dict())
+    part = _make(100)                       # partly filled: only written frames are saved
+    _fill(part, [3, 4])
+    state = part.state_dict()
+    assert state["reward"].shape == (9,)
+    again = _make(100)
+    again.load_state_dict(state)
+    b1 = part.sample(32, np.random.default_rng(2))
+    b2 = again.sample(32, np.random.default_rng(2))
+    np.testing.assert_array_equal(b1.next_obs[0], b2.next_obs[0])
 
 
 def test_memory_is_preallocated_and_compact():

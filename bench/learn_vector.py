@@ -1,0 +1,189 @@
+"""Learning bench: the urban task with images replaced by ground truth.
+
+UAV 2 observes the person's and UAV 1's positions, UAV 1 only its own state, so UAV 1 can
+find the person only through UAV 2's messages. For each reward ('shaped', 'paper') and seed,
+trains with the serial trainer, evaluates the deterministic policy on 100 fixed-seed
+episodes (and again with all messages zeroed) every --eval-every env steps, and writes one
+JSON per run (bench/results/learn_vector_<reward>_s<seed>.json) as soon as it finishes, so
+the bench is incremental: finished runs are skipped, an interrupted run resumes from its
+checkpoint. ``--aggregate`` prints the curves, writes the PNG and the summary JSON.
+
+Target: >= 95% success within 100k env steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
+
+from deploy.serial_trainer import SerialTrainer, first_step_reaching, preset  # noqa: E402
+
+RESULTS = ROOT / "bench" / "results"
+
+
+def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
+    out = RESULTS / f"learn_vector_{args.tag}{reward}_s{seed}.json"
+    if out.exists():
+        return json.loads(out.read_text())
+    env_kwargs = json.dumps({"observation": "ground_truth", "reward": reward})
+    cfg = preset(args.preset, env="simulator:parallel_env", env_kwargs=env_kwargs,
+                 total_steps=args.steps, seed=seed, eval_every=args.eval_every,
+                 eval_episodes=args.eval_episodes, learning_starts=args.learning_starts,
+                 updates_per_step=args.utd, run_dir=str(ROOT / "runs" / "learn_vector" /
+                                                        f"{args.tag}{reward}_s{seed}"),
+                 checkpoint_every=args.eval_every, resume=True, progress=False,
+                 agent=dict(hidden=args.hidden, message_size=args.message_size,
+                            noise_decay_steps=args.noise_decay),
+                 critic=dict(hidden=args.hidden, batch_size=args.batch,
+                             gamma=args.gamma, n_step=args.n_step))
+    t0 = time.time()
+    tr = SerialTrainer(cfg)
+
+    def log(tr: SerialTrainer, ev: dict) -> None:
+        print(f"[{reward} s{seed}] step {int(ev['env_step']):6d}  "
+              f"success {ev['eval/success_rate']:.2f}  zero-msg "
+              f"{ev.get('eval_zero_messages/success_rate', float('nan')):.2f}  "
+              f"return {ev['eval/mean_return']:8.2f}  ({time.time() - t0:5.0f} s)", flush=True)
+
+    hist = tr.train(log)
+    res = {"reward": reward, "seed": seed, "steps": args.steps, "preset": args.preset,
+           "curve": hist, "wall_s": time.time() - t0,
+           "first_step_95pct": first_step_reaching(hist, "eval/success_rate", 0.95),
+           "config": {k: v for k, v in vars(args).items() if k not in ("aggregate",)}}
+    out.write_text(json.dumps(_clean(res), indent=1))
+    return res
+
+
+LOG_LINE = re.compile(r"^\[(\w+) s(\d+)\] step\s+(\d+)\s+success ([\d.]+)\s+zero-msg "
+                      r"([\d.na]+)\s+return\s+(-?[\d.]+)")
+
+
+def partial_runs(tag: str, done: set) -> list[dict]:
+    """Curves of unfinished runs, parsed from the bench logs (learn_vector_<tag><reward>.log)."""
+    curves: dict = {}
+    for log in sorted(RESULTS.glob(f"learn_vector_{tag}*.log")):
+        for line in log.read_text().splitlines():
+            m = LOG_LINE.match(line)
+            if not m or (m[1], int(m[2])) in done:
+                continue
+            curves.setdefault((m[1], int(m[2])), []).append({
+                "env_step": float(m[3]), "eval/success_rate": float(m[4]),
+                "eval_zero_messages/success_rate": float(m[5]), "eval/mean_return": float(m[6])})
+    return [{"reward": r, "seed": s, "curve": c, "partial": True, "wall_s": math.nan,
+             "first_step_95pct": first_step_reaching(c, "eval/success_rate", 0.95)}
+            for (r, s), c in sorted(curves.items())]
+
+
+def aggregate(args: argparse.Namespace) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [json.loads(p.read_text())
+            for p in sorted(RESULTS.glob(f"learn_vector_{args.tag}*_s*.json"))]
+    runs += partial_runs(args.tag, {(r["reward"], r["seed"]) for r in runs})
+    summary: dict = {"bench": "learn_vector", "tag": args.tag or "main"}
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for ax, reward in zip(axes, ("shaped", "paper"), strict=True):
+        rs = [r for r in runs if r["reward"] == reward]
+        for r in rs:
+            steps = [h["env_step"] for h in r["curve"]]
+            ax.plot(steps, [h["eval/success_rate"] for h in r["curve"]], "-o", ms=3,
+                    label=f"seed {r['seed']}" + (" (unfinished)" if r.get("partial") else ""))
+            ax.plot(steps, [h.get("eval_zero_messages/success_rate", math.nan)
+                            for h in r["curve"]], "--", alpha=0.6,
+                    label=f"seed {r['seed']}, messages zeroed")
+        ax.axhline(0.95, color="k", lw=0.8, ls=":")
+        ax.set_title(f"reward = {reward}")
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        if rs:
+            ax.legend(fontsize=7)
+        print(f"\nreward={reward}")
+        for r in rs:
+            print(f"  seed {r['seed']}: " + "  ".join(
+                f"{int(h['env_step']) // 1000}k:{h['eval/success_rate']:.2f}"
+                f"/{h.get('eval_zero_messages/success_rate', math.nan):.2f}"
+                for h in r["curve"]) + f"   first>=95%: {r['first_step_95pct']}"
+                + ("  (unfinished)" if r.get("partial") else ""))
+        if rs:
+            finals = [r["curve"][-1]["eval/success_rate"] for r in rs]
+            zeros = [r["curve"][-1].get("eval_zero_messages/success_rate", math.nan) for r in rs]
+            bests = [max(h["eval/success_rate"] for h in r["curve"]) for r in rs]
+            summary[f"{reward}_seeds"] = len(rs)
+            summary[f"{reward}_final_success_rate_mean"] = sum(finals) / len(finals)
+            summary[f"{reward}_final_success_rate_per_seed"] = finals
+            summary[f"{reward}_best_success_rate_per_seed"] = bests
+            summary[f"{reward}_final_success_rate_zero_messages_per_seed"] = zeros
+            summary[f"{reward}_first_env_steps_to_95pct_per_seed"] = [
+                r["first_step_95pct"] for r in rs]
+            summary[f"{reward}_wall_s_per_seed"] = [r["wall_s"] for r in rs]
+            summary[f"{reward}_last_env_step_per_seed"] = [r["curve"][-1]["env_step"] for r in rs]
+            summary[f"{reward}_unfinished_seeds"] = [r["seed"] for r in rs if r.get("partial")]
+    axes[0].set_ylabel("success rate (100 fixed-seed episodes)")
+    fig.tight_layout()
+    png = RESULTS / f"learn_vector{('_' + args.tag.rstrip('_')) if args.tag else ''}.png"
+    fig.savefig(png, dpi=110)
+    summary["png"] = str(png.relative_to(ROOT))
+    summary = _clean(summary)
+    (RESULTS / f"learn_vector{('_' + args.tag.rstrip('_')) if args.tag else ''}.json"
+     ).write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _clean(x):
+    """NaN -> None so that the output is strict JSON."""
+    if isinstance(x, float) and math.isnan(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_clean(v) for v in x]
+    return x
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--rewards", nargs="+", default=["shaped", "paper"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--steps", type=int, default=100_000)
+    p.add_argument("--eval-every", type=int, default=10_000)
+    p.add_argument("--eval-episodes", type=int, default=100)
+    p.add_argument("--learning-starts", type=int, default=2_000)
+    p.add_argument("--utd", type=float, default=1.0, help="updates per env step")
+    p.add_argument("--hidden", type=int, default=256)
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--message-size", type=int, default=4)
+    p.add_argument("--noise-decay", type=int, default=50_000)
+    p.add_argument("--gamma", type=float, default=0.95)
+    p.add_argument("--n-step", type=int, default=1)
+    p.add_argument("--preset", default="default")
+    p.add_argument("--tag", default="", help="prefix of result files (variants)")
+    p.add_argument("--aggregate", action="store_true", help="only aggregate finished runs")
+    args = p.parse_args()
+    if args.tag and not args.tag.endswith("_"):
+        args.tag += "_"
+    torch.set_num_threads(1)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if not args.aggregate:
+        for seed in args.seeds:
+            for reward in args.rewards:
+                run_one(reward, seed, args)
+    summary = aggregate(args)
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
