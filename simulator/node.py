@@ -151,7 +151,8 @@ class SimNode:
             images = {a: node.publisher(keys.IMAGE, a) for a in self.agents
                       if len(self._spaces_message(a).image_shape)}
             outcome_pub = node.publisher(keys.OUTCOME, keys.ENV_ID)
-            metrics_pub = node.publisher(keys.SIM_METRICS, keys.ENV_ID)
+            # Metrics may be dropped under congestion: they must never stall the lockstep.
+            metrics_pub = node.publisher(keys.SIM_METRICS, keys.ENV_ID, must_arrive=False)
             commands = node.inbox(keys.COMMAND, "*")
             queryables = [
                 serve(node.session, keys.data_key(c.run, keys.SPACES, a),
@@ -162,6 +163,8 @@ class SimNode:
             try:
                 wanted = {(Role.AGENT, a) for a in self.agents}
                 if not node.wait_for(wanted, timeout=c.start_timeout_s or None):
+                    if self.stop.is_set():
+                        return 0
                     log.error("agents %s did not come up; stopping", sorted(a for _, a in wanted))
                     return 1
                 for pub in [*states.values(), *images.values(), outcome_pub]:
