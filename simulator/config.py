@@ -174,6 +174,11 @@ class SimConfig:
             _bad("front_fovy_deg", self.front_fovy_deg, "in [1, 170]")
         if self.physics_timestep_s > 0.05:
             _bad("physics_timestep_s", self.physics_timestep_s, "<= 0.05 s for a stable PID")
+        # Flags and TOML give a list; keep the frozen config hashable.
+        try:
+            object.__setattr__(self, "person_rgb", tuple(float(c) for c in self.person_rgb))
+        except (TypeError, ValueError):
+            _bad("person_rgb", self.person_rgb, "three numbers in [0, 1]")
         if len(self.person_rgb) != 3 or not all(0.0 <= c <= 1.0 for c in self.person_rgb):
             _bad("person_rgb", self.person_rgb, "three numbers in [0, 1]")
         # Geometry that the episode logic relies on.
