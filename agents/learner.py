@@ -102,7 +102,8 @@ class AgentLearner:
             self.target_actor = copy.deepcopy(self.actor)
             for p in self.target_actor.parameters():
                 p.requires_grad_(False)
-            self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
+            self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr,
+                                              foreach=True)
             self.actor_sched = torch.optim.lr_scheduler.LambdaLR(
                 self.actor_opt, lambda t: step_size_factor(t, config.lr_decay_steps,
                                                            config.actor_lr_power))

@@ -56,7 +56,7 @@ class CentralCritic:
         if norm_mask is not None and config.normalize_obs:
             mask = torch.as_tensor(np.asarray(norm_mask, dtype=bool))
         self.norm = MaskedRunningNorm(mask)
-        self.opt = torch.optim.Adam(self.qs.parameters(), lr=config.critic_lr)
+        self.opt = torch.optim.Adam(self.qs.parameters(), lr=config.critic_lr, foreach=True)
         self.sched = torch.optim.lr_scheduler.LambdaLR(
             self.opt, lambda t: step_size_factor(t, config.lr_decay_steps, config.critic_lr_power))
         self.noise_gen = torch.Generator().manual_seed(seed + 7919)
@@ -123,6 +123,10 @@ class CentralCritic:
                 "q_mean": float(qs[0].mean().detach()),
                 "td_target_mean": float(y.mean()), "critic_grad_norm": float(gnorm.detach()),
                 "critic_lr": lr}
+
+    def next_update_has_actor_round(self) -> bool:
+        """Whether the coming ``update`` will be followed by an actor round (ask agents for mu)."""
+        return (self.updates + 1) % self.config.policy_delay == 0
 
     def wants_actor_update(self) -> bool:
         """True after every ``policy_delay``-th critic update (TD3 delayed policy updates)."""

@@ -423,9 +423,10 @@ class SerialTrainer:
         obs = [torch.from_numpy(x) for x in b.obs]
         nxt = [torch.from_numpy(x) for x in b.next_obs]
         acts = [torch.from_numpy(x) for x in b.actions]
-        # agents: target actions at o' and policy actions at o for their own slices
+        # agents: target actions at o' and (when an actor round follows) policy actions at o
         target_actions = [ag.target_actions(nxt[i]) for i, ag in enumerate(self.agents)]
-        policy_actions = [ag.policy_actions(obs[i]) for i, ag in enumerate(self.agents)]
+        if self.critic.next_update_has_actor_round():
+            policy_actions = [ag.policy_actions(obs[i]) for i, ag in enumerate(self.agents)]
         # critic: TD step
         m = {f"critic/{k}": v for k, v in self.critic.update(
             obs, acts, torch.from_numpy(b.reward), torch.from_numpy(b.discount), nxt,

@@ -81,8 +81,10 @@ def test_soft_update_and_policy_delay_and_schedule():
     o, a = [torch.randn(4, 2)], [torch.randn(4, 1)]
     flags, lrs = [], []
     for _ in range(6):
+        due = c.next_update_has_actor_round()
         lrs.append(c.update(o, a, torch.zeros(4), torch.zeros(4), o, a)["critic_lr"])
         flags.append(c.wants_actor_update())
+        assert due == flags[-1]
     assert flags == [False, False, True, False, False, True]
     assert lrs[0] == pytest.approx(1e-3) and lrs[4] == pytest.approx(1e-3 / 2)
 
