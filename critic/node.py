@@ -61,6 +61,8 @@ class CriticNodeSettings:
     """Critic, replay and counters are saved here on exit and every ``checkpoint_every`` transitions."""
     checkpoint_every: int = 0
     metrics_every: int = 100
+    max_transitions: int = 0
+    """Finish (checkpoint and exit) once this many transitions are stored and updated on (0: never)."""
 
 
 @dataclass
@@ -93,6 +95,7 @@ class CriticNode:
         self.episodes: deque[tuple[float, float, float]] = deque(maxlen=20)
         self.started = time.monotonic()
         self.started_transitions = 0
+        self.finished = False
 
     # ----------------------------------------------------------------- set-up
     def _declare(self) -> None:
@@ -133,13 +136,15 @@ class CriticNode:
         log.info("critic: ready (team %s, obs %s, actions %s, replay %d frames)", self.team, self.obs_dims,
                  self.action_dims, self.replay.capacity)
         try:
-            while not self.node.stopping:
+            while not self.node.stopping and not self.finished:
                 received = self.inbox.get(timeout=0.2)
                 if received is not None:
                     self._dispatch(received.message)
                 self._advance()
         finally:
             self._save_checkpoint()
+        if self.finished:
+            log.info("critic: finished after %d transitions", self.transitions)
         return 0
 
     # -------------------------------------------------------------- messages
@@ -174,6 +179,10 @@ class CriticNode:
                 if self.current_step % self.s.metrics_every == 0:
                     self._publish_metrics(self.current_step)
                 self.current_step = None
+                if self.s.max_transitions and self.transitions >= self.s.max_transitions:
+                    self._publish_metrics(self.current_step or 0)
+                    self.finished = True
+                    return
             step = self.assembler.pop()
             if step is None:
                 return

@@ -20,9 +20,13 @@ class CriticRunConfig(RoleConfig):
 
     reply_timeout_s: float = 30.0
     """Abandon an update round whose batch replies have not all come after this many seconds (counted)."""
+    max_transitions: int = 0
+    """Finish after this many transitions, with their updates done (0: run until stopped)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.max_transitions < 0:
+            raise ValueError(f"max_transitions must be >= 0, got {self.max_transitions}")
         if self.reply_timeout_s <= 0:
             raise ValueError(f"reply_timeout_s must be > 0, got {self.reply_timeout_s}")
 
@@ -38,6 +42,6 @@ def run(config: CriticRunConfig) -> int:
         batch_size=c.critic.batch_size, n_step=c.critic.n_step, gamma=c.critic.gamma,
         reply_timeout_s=config.reply_timeout_s,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / "critic.pt"),
-        checkpoint_every=config.checkpoint_every)
+        checkpoint_every=config.checkpoint_every, max_transitions=config.max_transitions)
     with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:
         return CriticNode(node, settings, lambda specs: make_critic(c, specs)).run()

@@ -59,7 +59,7 @@ class UpConfig:
     run: str = "local"
     """Run id (also the run folder's name under --runs-dir)."""
     steps: int = 0
-    """Stop everything after this many env steps (0: run until Ctrl-C)."""
+    """Stop everything once the critic has stored and learned from this many env steps (0: run until Ctrl-C)."""
     runs_dir: str = "runs"
     """Parent folder of run folders."""
     resume: bool = False
@@ -182,7 +182,7 @@ def _role_configs(config: UpConfig, folder: Path) -> dict[str, object]:
     roles: dict[str, object] = {
         "sim": SimNodeConfig(run=config.run, bus=BusConfig(listen=[hub]), sim=config.sim,
                              command_timeout_s=config.command_timeout_s),
-        "critic": CriticRunConfig(bus=joining, **common),
+        "critic": CriticRunConfig(bus=joining, max_transitions=config.steps, **common),
     }
     for agent in config.team:
         roles[f"agent-{agent}"] = AgentRunConfig(id=agent, bus=joining, **common)
@@ -228,9 +228,6 @@ def run(config: UpConfig) -> int:
                     break
                 if finished:
                     log.info("%s finished; stopping the run", ", ".join(finished))
-                    break
-                if config.steps and watcher.env_steps >= config.steps:
-                    log.info("reached %d env steps; stopping the run", config.steps)
                     break
                 if time.monotonic() - last_status >= config.status_every_s:
                     live.update(watcher.status(roles))

@@ -1,0 +1,159 @@
+"""Deterministic lockstep: the distributed roles learn exactly what the one-process trainer learns.
+
+Simulator, both agents and the critic run as nodes on real loopback Zenoh (threads of this
+process, each with its own session); after the same K env steps their actor and critic
+parameters must equal the serial trainer's, to float tolerance.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+import torch
+from fakes import RUN, NodeThread
+
+from agents.config import AgentConfig
+from agents.node import AgentNode, AgentNodeSettings
+from critic.config import CriticConfig
+from critic.node import CriticNode, CriticNodeSettings
+from deploy.roles import make_agent_learner, make_critic
+from deploy.serial_trainer import SerialTrainer, TrainConfig
+from deploy.smoke_command import free_port
+from protocol import keys
+from protocol.bus import BusConfig, Inbox, open_session
+from protocol.keys import Role
+from simulator.config import SimConfig
+from simulator.node import SimNode, SimNodeConfig
+
+TEAM = ["uav1", "uav2"]
+K = 60
+
+
+def training(observation: str) -> TrainConfig:
+    return TrainConfig(
+        env_kwargs=f'{{"observation": "{observation}", "reward": "shaped"}}',
+        total_steps=K,
+        learning_starts=10,
+        seed=3,
+        eval_every=0,
+        checkpoint_every=0,
+        progress=False,
+        log_every=1000,
+        encoder_every=4,
+        agent=AgentConfig(hidden=32, hidden_layers=1, feature_dim=8, conv_channels=8, conv_layers=3, encoder_batch=8),
+        critic=CriticConfig(hidden=32, hidden_layers=1, batch_size=16, replay_capacity=1000),
+    )
+
+
+@pytest.mark.parametrize("observation", ["ground_truth", "camera"])
+def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) -> None:
+    config = training(observation)
+    config.run_dir = str(tmp_path / "serial")
+    serial = SerialTrainer(config)
+    serial.train()
+
+    hub = free_port()
+    # Learners seed torch's global generator while they build; build them one at a time.
+    build_lock = threading.Lock()
+
+    def agent_node(agent: str):
+        settings = AgentNodeSettings(
+            agent_id=agent,
+            team=TEAM,
+            lockstep=True,
+            learning_starts=config.learning_starts,
+            encoder_every=config.encoder_every,
+        )
+
+        def make(spaces):
+            with build_lock:
+                return make_agent_learner(config, TEAM, agent, spaces)
+
+        return NodeThread(Role.AGENT, agent, lambda rt: AgentNode(rt, settings, make), connect=[f"tcp/127.0.0.1:{hub}"])
+
+    def make_critic_locked(specs):
+        with build_lock:
+            return make_critic(config, specs)
+
+    critic_settings = CriticNodeSettings(
+        team=TEAM,
+        seed=config.seed,
+        learning_starts=config.learning_starts,
+        updates_per_step=config.updates_per_step,
+        batch_size=config.critic.batch_size,
+        n_step=config.critic.n_step,
+        gamma=config.critic.gamma,
+        max_transitions=K,  # the critic stops after K: lockstep agents then freeze, waiting for it
+    )
+    sim_stop = threading.Event()
+    sim = SimNode(
+        SimNodeConfig(
+            run=RUN,
+            bus=BusConfig(listen=[f"tcp/127.0.0.1:{hub}"]),
+            command_timeout_s=60,
+            sim=SimConfig(observation=observation, reward="shaped", seed=config.seed),
+        ),
+        stop=sim_stop,
+    )
+    sim_thread = threading.Thread(target=sim.run, daemon=True)
+    sim_thread.start()
+    critic = NodeThread(
+        Role.CRITIC,
+        "main",
+        lambda rt: CriticNode(rt, critic_settings, make_critic_locked),
+        connect=[f"tcp/127.0.0.1:{hub}"],
+    )
+    agents = {a: agent_node(a) for a in TEAM}
+    done = threading.Event()
+    with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{hub}"])) as watcher:
+        from protocol.bus import BadInputLog
+
+        progress = Inbox(
+            watcher,
+            keys.data_key(RUN, keys.CRITIC_PROGRESS, "main"),
+            keys.CRITIC_PROGRESS.schema,
+            BadInputLog("watcher"),
+            RUN,
+        )
+        critic.start()
+        for node in agents.values():
+            node.start()
+        final = None
+        while final is None:
+            got = progress.get(timeout=120)
+            assert got is not None, "the distributed run stalled"
+            if got.message.transitions == K:
+                final = got.message
+        # The last round's Q-gradients may still be in flight to the agents.
+        for _ in range(600):
+            if all(n.node.gradients_applied == final.gradients for n in agents.values()):
+                done.set()
+                break
+            done.wait(0.05)
+        applied = {a: n.node.gradients_applied for a, n in agents.items()}
+        assert done.is_set(), f"agents applied {applied} of {final.gradients} Q-gradients ({final})"
+        progress.undeclare()
+    sim_stop.set()
+    for node in (critic, *agents.values()):
+        node.stop()
+    sim_thread.join(timeout=30)
+
+    assert critic.node.transitions == serial.env_step == K
+    assert critic.node.critic.updates == serial.critic.updates > 0
+    for mine, theirs in zip(critic.node.critic.qs.parameters(), serial.critic.qs.parameters(), strict=True):
+        torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-6)
+    for i, agent in enumerate(TEAM):
+        distributed, reference = agents[agent].node.learner, serial.agents[i]
+        assert distributed.actor_updates == reference.actor_updates > 0
+        for mine, theirs in zip(distributed.actor.parameters(), reference.actor.parameters(), strict=True):
+            torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-6)
+        for mine, theirs in zip(
+            distributed.target_actor.parameters(), reference.target_actor.parameters(), strict=True
+        ):
+            torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-6)
+        assert distributed.encoder_updates == reference.encoder_updates
+        if reference.encoder is not None:
+            assert reference.encoder_updates > 0
+            for mine, theirs in zip(distributed.encoder.parameters(), reference.encoder.parameters(), strict=True):
+                torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-6)
