@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# The main job: sets up .venv on first use, then trains on localhost.
-# Extra arguments go to `l2c train` (see `./run.sh --help`).
+# The main job: sets up .venv on first use, then trains on localhost with every
+# role in its own process over Zenoh (peer mode on loopback, no router):
+# `l2c up`. Extra arguments go to it (see `./run.sh --help`), e.g.
+#   ./run.sh --run demo --steps 20000
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
 bash scripts/ensure_env.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
-exec .venv/bin/l2c train "$@"
+exec .venv/bin/l2c up "$@"

@@ -56,8 +56,8 @@ def _camera_training() -> TrainConfig:
 class UpConfig:
     """A whole run on this machine: simulator, one process per agent, critic."""
 
-    run: str = "local"
-    """Run id (also the run folder's name under --runs-dir)."""
+    run: str = ""
+    """Run id, also the run folder's name under --runs-dir (empty: run-<date>-<time>, a fresh run)."""
     steps: int = 0
     """Stop everything once the critic has stored and learned from this many env steps (0: run until Ctrl-C)."""
     runs_dir: str = "runs"
@@ -84,6 +84,8 @@ class UpConfig:
     """Learning hyper-parameters shared by the agents and the critic."""
 
     def __post_init__(self) -> None:
+        if not self.run:
+            self.run = time.strftime("run-%Y%m%d-%H%M%S")
         keys.check_name("run", self.run)
         if self.steps < 0:
             raise ValueError(f"steps must be >= 0, got {self.steps}")
@@ -192,9 +194,11 @@ def _role_configs(config: UpConfig, folder: Path) -> dict[str, object]:
 def run(config: UpConfig) -> int:
     folder = Path(config.runs_dir) / config.run
     if folder.exists() and any(folder.iterdir()) and not config.resume:
-        log.error("run folder %s exists: pass --resume to continue it, or choose another --run", folder)
+        log.error("run folder %s exists: add --resume to continue it from its checkpoints, or choose another --run",
+                  folder)
         return 2
     (folder / "roles").mkdir(parents=True, exist_ok=True)
+    log.info("run %s: folder %s%s", config.run, folder, " (resuming)" if config.resume else "")
     save(config, folder / "config.toml")
     roles = []
     for name, role_config in _role_configs(config, folder).items():
