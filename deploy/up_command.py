@@ -237,6 +237,7 @@ def run(config: UpConfig) -> int:
                     live.update(watcher.status(roles))
                     last_status = time.monotonic()
             live.update(watcher.status(roles))
+        console.print()  # the live table ends without a newline
         # Ignore a second Ctrl-C while the roles save their checkpoints.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         supervisor.stop_all()

@@ -1,0 +1,101 @@
+"""End to end: ``l2c up`` runs every role as its own process, survives a killed critic, and resumes a run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from deploy.smoke_command import free_port
+from protocol import keys
+from protocol.bus import BadInputLog, BusConfig, Inbox, Liveliness, open_session
+from protocol.keys import Role
+from protocol.schemas import CriticProgress
+
+SMALL = [
+    "--sim-observation", "ground_truth", "--train-learning-starts", "20", "--train-critic-batch-size", "16",
+    "--train-critic-replay-capacity", "2000", "--train-agent-hidden", "32", "--train-critic-hidden", "32",
+    "--checkpoint-every", "20", "--status-every-s", "5",
+]
+
+
+def l2c_up(runs: Path, run: str, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "deploy.cli", "up", "--run", run, "--runs-dir", str(runs), "--port",
+            str(free_port()), *SMALL, *extra]
+
+
+def summary_of(stdout: str) -> dict:
+    return json.loads([line for line in stdout.splitlines() if line.startswith('{"bench": "up"')][-1])
+
+
+def test_up_runs_a_budget_then_resumes_it(tmp_path: Path) -> None:
+    first = subprocess.run(l2c_up(tmp_path, "e2e", "--steps", "40"), capture_output=True, text=True, timeout=240)
+    assert first.returncode == 0, first.stderr[-3000:]
+    folder = tmp_path / "e2e"
+    for name in ("config.toml", "roles/critic.toml", "logs/sim.log", "logs/agent-uav1.log", "episodes.csv",
+                 "metrics.csv", "report/bandwidth.json", "report/bandwidth.png", "report/summary.json"):
+        assert (folder / name).exists(), name
+    assert torch.load(folder / "checkpoints" / "critic.pt", weights_only=False)["transitions"] == 40
+    again = subprocess.run(l2c_up(tmp_path, "e2e", "--steps", "40"), capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "--resume" in again.stderr  # an existing run is never overwritten
+
+    resumed = subprocess.run(l2c_up(tmp_path, "e2e", "--steps", "80", "--resume"), capture_output=True, text=True,
+                             timeout=240)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    critic = torch.load(folder / "checkpoints" / "critic.pt", weights_only=False)
+    assert critic["transitions"] == 80
+    assert critic["replay"]["num_valid"] >= 79  # the first 40 transitions were kept across the restart
+    assert "resumed from" in (folder / "logs" / "critic.log").read_text()
+
+
+def test_up_restarts_a_killed_critic_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
+    port = free_port()
+    command = l2c_up(tmp_path, "crash")
+    command[command.index("--port") + 1] = str(port)
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session:
+            live = Liveliness(session, "crash")
+            progress = Inbox(session, keys.data_key("crash", keys.CRITIC_PROGRESS, "main"), CriticProgress,
+                             BadInputLog("test"), "crash")
+
+            def transitions_reach(n: int) -> int:
+                while True:
+                    got = progress.get(timeout=120)
+                    assert got is not None, "no progress from the critic"
+                    if got.message.transitions >= n:
+                        return got.message.transitions
+
+            assert live.wait_for({(Role.CRITIC, "main")}, timeout=120)
+            transitions_reach(45)  # past learning_starts and two checkpoints
+            critic_pid = _pid_of_role(tmp_path / "crash", "critic")
+            os.kill(critic_pid, signal.SIGKILL)
+            assert live.wait_gone(Role.CRITIC, "main", timeout=60)
+            assert live.wait_for({(Role.CRITIC, "main")}, timeout=120), "the critic was not restarted"
+            progress.drain()
+            assert transitions_reach(1) >= 40  # it resumed from its checkpoint, replay and all
+    finally:
+        process.send_signal(signal.SIGINT)
+        stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 0, stderr[-3000:]
+    summary = summary_of(stdout)
+    assert summary["restarts"]["critic"] == 1
+    assert "resumed from" in (tmp_path / "crash" / "logs" / "critic.log").read_text()
+
+
+def _pid_of_role(folder: Path, name: str) -> int:
+    """The pid the supervisor logged for a role (its own log line, in its stderr, is not reachable here)."""
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                cmdline = (proc / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if str(folder / "roles" / f"{name}.toml").encode() in cmdline:
+                return int(proc.name)
+    raise AssertionError(f"no process runs {name}")
