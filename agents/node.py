@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from agents.learner import AgentLearner
+from agents.sent_observations import SentObservations
 from protocol import keys
 from protocol.bus import ask, serve
 from protocol.keys import Role
@@ -83,13 +84,16 @@ class AgentNode:
     """One agent's process logic around an ``AgentLearner``."""
 
     def __init__(self, node: NodeRuntime, settings: AgentNodeSettings,
-                 make_learner: Callable[[SpacesMessage], AgentLearner]) -> None:
+                 make_learner: Callable[[SpacesMessage], AgentLearner],
+                 make_store: Callable[[AgentLearner], SentObservations] | None = None) -> None:
         self.node = node
         self.s = settings
         self.me = settings.agent_id
         self.peers = [a for a in settings.team if a != self.me]
         self.make_learner = make_learner
+        self.make_store = make_store
         self.learner: AgentLearner | None = None
+        self.sent: SentObservations | None = None
         self.has_camera = False
         self.transitions = 0
         self.phase = Phase.OBSERVE
@@ -104,7 +108,7 @@ class AgentNode:
         self.gradients_applied: int | None = None
         self.waiting_requests: list[BatchRequest] = []
         self.waiting_since = 0.0
-        self.counters = {"message_timeouts": 0, "critic_timeouts": 0, "unknown_batches": 0}
+        self.counters = {"message_timeouts": 0, "critic_timeouts": 0, "unknown_batches": 0, "store_misses": 0}
         self.metrics: dict[str, float] = {}
 
     # ----------------------------------------------------------------- set-up
@@ -146,6 +150,7 @@ class AgentNode:
         if spaces is None:
             return 0
         self.learner = self.make_learner(spaces)
+        self.sent = self.make_store(self.learner) if self.make_store else None
         self.has_camera = len(spaces.image_shape) == 3
         self._load_checkpoint()
         self.assembler = StepAssembler(self._parts())
@@ -179,6 +184,8 @@ class AgentNode:
                     and message.step <= self.assembler.last_popped:
                 log.warning("%s: simulator restarted (step ids from %d)", self.me, message.step)
                 self.assembler.restart_from(message.step)
+                if self.sent is not None:
+                    self.sent.clear()  # its step ids will be reused
                 self.phase, self.step = Phase.OBSERVE, None
             self.assembler.add(message.step, part, message)
         elif isinstance(message, AgentMessage):
@@ -207,16 +214,29 @@ class AgentNode:
             self._answer(request)
 
     def _answer(self, request: BatchRequest) -> None:
-        obs = torch.from_numpy(request.observations)
-        next_obs = torch.from_numpy(request.next_observations)
-        self.batches[request.batch_id] = obs
+        """Reply mu'_i(o'_i) (and mu_i(o_i) when an actor round follows) for the critic's batch."""
+        m = len(request.steps)
+        if request.next_observations.shape[0] == m:
+            obs, next_obs = request.observations, request.next_observations
+        else:  # asked by step id: look up what this agent sent
+            next_obs = self.sent.get(request.next_steps) if self.sent else None
+            obs = self.sent.get(request.steps) if self.sent and request.want_policy_actions else None
+            if next_obs is None or (request.want_policy_actions and obs is None):
+                self.counters["store_misses"] += 1  # e.g. after a restart: the critic resends the slices
+                obs = next_obs = None
+        k = self.learner.spec.ext_action_dim
+        empty = np.zeros((0, k), np.float32)
+        actions, target_actions = empty, empty
+        if next_obs is not None:
+            target_actions = self.learner.target_actions(torch.from_numpy(next_obs)).numpy().astype(np.float32)
+            if request.want_policy_actions:
+                batch = torch.from_numpy(obs)
+                self.batches[request.batch_id] = batch
+                actions = self.learner.policy_actions(batch).numpy().astype(np.float32)
         for old in [b for b in self.batches if b < request.batch_id - 8]:
             del self.batches[old]
-        reply = BatchReply(run=self.node.run, sender=self.me, episode=request.episode, step=request.step,
-                           batch_id=request.batch_id,
-                           actions=self.learner.policy_actions(obs).numpy().astype(np.float32),
-                           target_actions=self.learner.target_actions(next_obs).numpy().astype(np.float32))
-        self.reply_pub.put(reply)
+        self.reply_pub.put(BatchReply(run=self.node.run, sender=self.me, episode=request.episode, step=request.step,
+                                      batch_id=request.batch_id, actions=actions, target_actions=target_actions))
 
     def _apply(self, gradient: QGradient) -> None:
         obs = self.batches.pop(gradient.batch_id, None)
@@ -261,6 +281,8 @@ class AgentNode:
         if image is not None:
             self.learner.observe_image(image)
         self.observation = self.learner.abstract_observation(parts["state"].vector, image, received)
+        if self.sent is not None:
+            self.sent.put(t, self.observation)
         if outcome.episode_start:
             self.previous_action = np.zeros(0, np.float32)
         else:

@@ -57,6 +57,8 @@ class CriticNodeSettings:
     gamma: float = 0.95
     reply_timeout_s: float = 30.0
     """Give up an update round whose replies have not all come in after this long."""
+    send_slices: bool = False
+    """Send the sampled observations themselves instead of their step ids (agents then keep nothing)."""
     checkpoint_path: str = ""
     """Critic, replay and counters are saved here on exit and every ``checkpoint_every`` transitions."""
     checkpoint_every: int = 0
@@ -71,6 +73,7 @@ class _Round:
     batch: TransitionBatch
     started: float
     replies: dict[str, BatchReply]
+    want_policy_actions: bool
 
 
 class CriticNode:
@@ -90,7 +93,7 @@ class CriticNode:
         self.current_step: int | None = None
         self.previous_episode: int | None = None
         self.metrics: dict[str, float] = {}
-        self.counters = {"rounds_abandoned": 0, "episode_breaks": 0}
+        self.counters = {"rounds_abandoned": 0, "episode_breaks": 0, "slices_sent": 0}
         self.episode_return = 0.0
         self.episodes: deque[tuple[float, float, float]] = deque(maxlen=20)
         self.started = time.monotonic()
@@ -129,6 +132,10 @@ class CriticNode:
             return 0
         self.specs = specs
         self.critic, self.replay = self.make_learner(specs)
+        self.frame_steps = np.full(self.replay.capacity, -1, np.int64)  # step id of each replay frame
+        # Simulator restarts reuse step ids: frames of an older epoch are always sent as slices.
+        self.frame_epochs = np.zeros(self.replay.capacity, np.int32)
+        self.epoch = 0
         self.obs_dims = [s.vector_dim + s.feature_dim + s.received_dim for s in specs]
         self.action_dims = [s.action_dim + s.message_dim for s in specs]
         self._load_checkpoint()
@@ -153,13 +160,17 @@ class CriticNode:
             if message.episode_start and message.step <= self.assembler.last_popped:
                 log.warning("critic: simulator restarted (step ids from %d)", message.step)
                 self.assembler.restart_from(message.step)
+                self.epoch += 1
             self.assembler.add(message.step, "outcome", message)
         elif isinstance(message, ObservationMessage):
             if message.sender in self.team:
                 self.assembler.add(message.step, message.sender, message)
         elif isinstance(message, BatchReply):
             if self.round is not None and message.batch_id == self.round.batch_id and message.sender in self.team:
-                self.round.replies[message.sender] = message
+                if message.target_actions.shape[0] == 0 and len(self.round.batch.index) > 0:
+                    self._request(message.sender, with_slices=True)  # it no longer holds them: send them
+                else:
+                    self.round.replies[message.sender] = message
 
     # ------------------------------------------------------------ step logic
     def _advance(self) -> None:
@@ -204,9 +215,11 @@ class CriticNode:
             if not outcome.episode_start:
                 self.counters["episode_breaks"] += 1  # a peer restarted mid-episode: start afresh
             self.replay.start_episode(observations)
+            self.frame_steps[self.replay.current], self.frame_epochs[self.replay.current] = t, self.epoch
             self.episode_return = 0.0
         else:
             self.replay.add(actions, outcome.reward, outcome.terminated, observations)
+            self.frame_steps[self.replay.current], self.frame_epochs[self.replay.current] = t, self.epoch
             self.transitions += 1
             self.episode_return += outcome.reward
             if self.transitions > self.s.learning_starts:
@@ -226,12 +239,25 @@ class CriticNode:
     def _start_round(self) -> None:
         batch = self.replay.sample(self.s.batch_size, self.rng, self.s.n_step, self.s.gamma)
         self.batch_id += 1
-        self.round = _Round(self.batch_id, batch, time.monotonic(), {})
-        for i, agent in enumerate(self.team):
-            self.request_pubs[agent].put(BatchRequest(
-                run=self.node.run, sender="critic", episode=0, step=self.current_step or 0,
-                batch_id=self.batch_id, gradients_before=self.gradients_sent, indices=batch.index.astype(np.int64),
-                observations=batch.obs[i], next_observations=batch.next_obs[i]))
+        self.round = _Round(self.batch_id, batch, time.monotonic(), {}, self.critic.next_update_has_actor_round())
+        stale = (self.frame_epochs[batch.index] != self.epoch).any() or \
+            (self.frame_epochs[batch.next_index] != self.epoch).any()
+        for agent in self.team:
+            self._request(agent, with_slices=self.s.send_slices or bool(stale))
+
+    def _request(self, agent: str, with_slices: bool) -> None:
+        r, i = self.round, self.team.index(agent)
+        m = len(r.batch.index)
+        none = np.zeros((0, self.obs_dims[i]), np.float32)
+        self.request_pubs[agent].put(BatchRequest(
+            run=self.node.run, sender="critic", episode=0, step=self.current_step or 0, batch_id=r.batch_id,
+            gradients_before=self.gradients_sent, steps=self.frame_steps[r.batch.index],
+            next_steps=self.frame_steps[r.batch.next_index],
+            observations=r.batch.obs[i] if with_slices else none,
+            next_observations=r.batch.next_obs[i] if with_slices else none,
+            want_policy_actions=r.want_policy_actions))
+        if with_slices and m:
+            self.counters["slices_sent"] += 1
 
     def _finish_round(self) -> bool:
         r = self.round
@@ -246,7 +272,8 @@ class CriticNode:
         self.round = None
         m = len(r.batch.index)
         replies = [r.replies[a] for a in self.team]
-        if any(rep.actions.shape != (m, d) or rep.target_actions.shape != (m, d)
+        want = (m if r.want_policy_actions else 0)
+        if any(rep.actions.shape != (want, d) or rep.target_actions.shape != (m, d)
                for rep, d in zip(replies, self.action_dims, strict=True)):
             self.node.bad.refuse("batch_reply", "bad_shape", f"batch {r.batch_id}")
             self.counters["rounds_abandoned"] += 1
@@ -256,10 +283,10 @@ class CriticNode:
         nxt = [torch.from_numpy(x) for x in b.next_obs]
         acts = [torch.from_numpy(x) for x in b.actions]
         target_actions = [torch.from_numpy(rep.target_actions) for rep in replies]
-        policy_actions = [torch.from_numpy(rep.actions) for rep in replies]
         self.metrics.update(self.critic.update(obs, acts, torch.from_numpy(b.reward), torch.from_numpy(b.discount),
                                                nxt, target_actions))
         if self.critic.wants_actor_update():
+            policy_actions = [torch.from_numpy(rep.actions) for rep in replies]
             grads, extra = self.critic.action_gradients(obs, acts, policy_actions)
             self.metrics.update(extra)
             for agent, grad in zip(self.team, grads, strict=True):
@@ -296,7 +323,8 @@ class CriticNode:
         torch.save({"critic": self.critic.state_dict(), "replay": self.replay.state_dict(),
                     "rng": self.rng.bit_generator.state, "transitions": self.transitions,
                     "update_credit": self.update_credit, "batch_id": self.batch_id,
-                    "gradients_sent": self.gradients_sent}, tmp)
+                    "gradients_sent": self.gradients_sent, "frame_steps": self.frame_steps,
+                    "frame_epochs": self.frame_epochs, "epoch": self.epoch}, tmp)
         tmp.replace(path)
         log.info("critic: checkpoint saved to %s (%d transitions, %d in replay)", path, self.transitions,
                  len(self.replay))
@@ -313,5 +341,8 @@ class CriticNode:
         self.update_credit = float(state["update_credit"])
         self.batch_id = int(state["batch_id"])
         self.gradients_sent = int(state["gradients_sent"])
+        self.frame_steps[:] = state["frame_steps"]
+        self.frame_epochs[:] = state["frame_epochs"]
+        self.epoch = int(state["epoch"])
         self.replay.current = -1  # the episode in flight when it stopped is not continued
         log.info("critic: resumed from %s (%d transitions, %d in replay)", path, self.transitions, len(self.replay))

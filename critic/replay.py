@@ -36,6 +36,8 @@ class TransitionBatch:
     """Per agent i: o'_i (k steps later), shape (M, obs_dim_i)."""
     index: np.ndarray
     """(M,) frame indices of o (agents may keep what they sent and look these up)."""
+    next_index: np.ndarray | None = None
+    """(M,) frame indices of o' (k frames after ``index`` for k-step returns, fewer at an episode's end)."""
 
 
 Segments = Sequence[tuple[int, str]]
@@ -152,7 +154,8 @@ class ReplayBuffer:
             reward=ret.astype(np.float32),
             discount=(g * ~done).astype(np.float32),
             next_obs=self._gather_obs(nxt_frame),
-            index=idx)
+            index=idx,
+            next_index=nxt_frame)
 
     # ----------------------------------------------------------------- state
     def nbytes(self) -> int:

@@ -10,7 +10,7 @@ import torch
 
 from agents.node import AgentNode, AgentNodeSettings
 from deploy.role_config import RoleConfig
-from deploy.roles import make_agent_learner
+from deploy.roles import make_agent_learner, make_sent_store
 from protocol.keys import Role, check_name
 from protocol.node import NodeRuntime
 
@@ -47,5 +47,6 @@ def run(config: AgentRunConfig) -> int:
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / f"agent-{config.id}.pt"),
         checkpoint_every=config.checkpoint_every)
     with NodeRuntime(config.run, Role.AGENT, config.id, config.bus, announce_on_enter=False) as node:
-        return AgentNode(node, settings, lambda spaces: make_agent_learner(config.train, config.team, config.id,
-                                                                           spaces)).run()
+        return AgentNode(node, settings,
+                         lambda spaces: make_agent_learner(config.train, config.team, config.id, spaces),
+                         lambda learner: make_sent_store(config.train, learner)).run()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from agents.learner import AgentLearner, AgentSpec
+from agents.sent_observations import SentObservations, observation_segments
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer
 from deploy.serial_trainer import TrainConfig
@@ -39,11 +40,16 @@ def replay_layout(config: TrainConfig, specs: list[AgentSpecMessage]) -> tuple[l
     """Replay segments (compact dtypes) per agent and the mask of vector inputs to normalise."""
     segments, mask = [], []
     for s in specs:
-        compact = config.feature_dtype  # features and messages are bounded in [-1, 1]
-        parts = [(s.vector_dim, "float32"), (s.feature_dim, compact), (s.received_dim, compact)]
-        segments.append([(d, t) for d, t in parts if d > 0])
+        segments.append(observation_segments(s.vector_dim, s.feature_dim, s.received_dim, config.feature_dtype))
         mask += [True] * s.vector_dim + [False] * (s.feature_dim + s.received_dim)
     return segments, np.array(mask, bool)
+
+
+def make_sent_store(config: TrainConfig, learner: AgentLearner) -> SentObservations:
+    """The agent's store of what it sent, laid out like the critic's replay (a little longer than it)."""
+    spec = learner.spec
+    segments = observation_segments(spec.vector_dim, spec.image_feature_dim, spec.received_dim, config.feature_dtype)
+    return SentObservations(config.critic.replay_capacity + 4096, segments)
 
 
 def make_critic(config: TrainConfig, specs: list[AgentSpecMessage]) -> tuple[CentralCritic, ReplayBuffer]:

@@ -221,12 +221,16 @@ class BatchRequest(WireMessage):
     """Q-gradients sent to this agent before this request: answer only once all are applied.
 
     Zenoh keeps order per key, not across keys, so the order is carried in the messages."""
-    indices: np.ndarray = rule(_vector(MAX_BATCH, dtypes=("int64", "int32")))
-    """Replay slots sampled (lets an agent that kept its data skip the slices)."""
+    steps: np.ndarray = rule(_vector(MAX_BATCH, dtypes=("int64",)))
+    """Step ids of the sampled observations o_i (M,): an agent that kept what it sent looks them up."""
+    next_steps: np.ndarray = rule(_vector(MAX_BATCH, dtypes=("int64",)))
+    """Step ids of the next observations o'_i (M,) (n steps later for n-step returns)."""
     observations: np.ndarray = rule(_matrix(MAX_BATCH, MAX_VECTOR))
-    """Abstract observations o_i of the sampled transitions (M, n_i); may have 0 rows."""
+    """The o_i themselves (M, n_i), or 0 rows: look them up by ``steps``."""
     next_observations: np.ndarray = rule(_matrix(MAX_BATCH, MAX_VECTOR))
-    """Next abstract observations o'_i (M, n_i); may have 0 rows."""
+    """The o'_i themselves (M, n_i), or 0 rows: look them up by ``next_steps``."""
+    want_policy_actions: bool = rule(BoolField())
+    """An actor round follows this critic update: reply mu_i(o_i) too (else only mu'_i(o'_i))."""
 
 
 @dataclass(eq=False)
@@ -237,9 +241,12 @@ class BatchReply(WireMessage):
     batch_id: int = rule(IntField())
     """The request this answers."""
     actions: np.ndarray = rule(_matrix(MAX_BATCH, 512))
-    """mu_i(o_i) for every sampled transition (M, k_i)."""
+    """mu_i(o_i) for every sampled transition (M, k_i); 0 rows when not asked for."""
     target_actions: np.ndarray = rule(_matrix(MAX_BATCH, 512))
-    """mu'_i(o'_i), the target actor at the next observation (M, k_i)."""
+    """mu'_i(o'_i), the target actor at the next observation (M, k_i).
+
+    0 rows: the agent no longer holds some of the observations asked for by step id
+    (it restarted); the critic then asks again with the observations themselves."""
 
 
 @dataclass(eq=False)

@@ -17,7 +17,7 @@ from agents.config import AgentConfig
 from agents.node import AgentNode, AgentNodeSettings
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
-from deploy.roles import make_agent_learner, make_critic
+from deploy.roles import make_agent_learner, make_critic, make_sent_store
 from deploy.serial_trainer import SerialTrainer, TrainConfig
 from deploy.smoke_command import free_port
 from protocol import keys
@@ -70,7 +70,12 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
             with build_lock:
                 return make_agent_learner(config, TEAM, agent, spaces)
 
-        return NodeThread(Role.AGENT, agent, lambda rt: AgentNode(rt, settings, make), connect=[f"tcp/127.0.0.1:{hub}"])
+        return NodeThread(
+            Role.AGENT,
+            agent,
+            lambda rt: AgentNode(rt, settings, make, lambda learner: make_sent_store(config, learner)),
+            connect=[f"tcp/127.0.0.1:{hub}"],
+        )
 
     def make_critic_locked(specs):
         with build_lock:

@@ -139,7 +139,9 @@ def test_agent_node_follows_the_lockstep_contract(system) -> None:
         BatchRequest(
             batch_id=1,
             gradients_before=0,
-            indices=np.arange(8),
+            steps=np.arange(8),
+            next_steps=np.arange(8) + 1,
+            want_policy_actions=True,
             observations=batch,
             next_observations=batch,
             **head(1, 0, "critic"),
@@ -164,7 +166,9 @@ def test_agent_node_follows_the_lockstep_contract(system) -> None:
         BatchRequest(
             batch_id=3,
             gradients_before=2,
-            indices=np.arange(8),
+            steps=np.arange(8),
+            next_steps=np.arange(8) + 1,
+            want_policy_actions=True,
             observations=batch,
             next_observations=batch,
             **head(1, 0, "critic"),
@@ -176,7 +180,9 @@ def test_agent_node_follows_the_lockstep_contract(system) -> None:
         BatchRequest(
             batch_id=2,
             gradients_before=1,
-            indices=np.arange(8),
+            steps=np.arange(8),
+            next_steps=np.arange(8) + 1,
+            want_policy_actions=True,
             observations=batch,
             next_observations=batch,
             **head(1, 0, "critic"),

@@ -94,12 +94,20 @@ def test_critic_node_stores_transitions_and_runs_update_rounds(system) -> None:
     episode.step(3, reward=3.0)
     requests = {a: expect(inbox["request"][a]) for a in TEAM}
     for agent, request in requests.items():
-        assert request.observations.shape == (4, OBS[agent]) == request.next_observations.shape
-        assert request.gradients_before == 0
-        for row, frame in enumerate(request.indices):  # frame k holds o(k), its o' is o(k + 1)
-            np.testing.assert_allclose(request.observations[row], episode.observations[frame][agent], atol=1e-3)
-            np.testing.assert_allclose(request.next_observations[row], episode.observations[frame + 1][agent],
-                                       atol=1e-3)
+        # By default the critic asks by step id (frame k holds o(k), its o' is o(k + 1)): no observations sent.
+        assert request.observations.shape == (0, OBS[agent]) and request.gradients_before == 0
+        assert request.want_policy_actions  # policy_delay 1: every update has an actor round
+        np.testing.assert_array_equal(request.next_steps, request.steps + 1)
+        assert set(request.steps) <= {0, 1, 2}
+    # uav2 "restarted" and lost what it sent: its empty reply makes the critic send the observations themselves.
+    fakes.publish(keys.BATCH_REPLY, "uav2", BatchReply(batch_id=requests["uav2"].batch_id,
+                                                       actions=np.zeros((0, 2), np.float32),
+                                                       target_actions=np.zeros((0, 2), np.float32), **head(0, "uav2")))
+    resent = expect(inbox["request"]["uav2"])
+    assert resent.batch_id == requests["uav2"].batch_id and resent.observations.shape == (4, OBS["uav2"])
+    for row, step in enumerate(resent.steps):
+        np.testing.assert_allclose(resent.observations[row], episode.observations[step]["uav2"], atol=1e-3)
+        np.testing.assert_allclose(resent.next_observations[row], episode.observations[step + 1]["uav2"], atol=1e-3)
     for agent in TEAM:
         reply(fakes, agent, requests[agent].batch_id, 4)
     gradients = {a: expect(inbox["gradient"][a]) for a in TEAM}
