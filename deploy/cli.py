@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("deploy.sim_command", "run the simulator node on the bus"),
     "agent": ("deploy.agent_command", "run one agent's node on the bus (encoder, actor, image buffer)"),
     "critic": ("deploy.critic_command", "run the central critic's node on the bus (critic, replay buffer)"),
+    "router": ("deploy.router_command", "a Zenoh router (for roles on several hosts), no zenohd needed"),
     "bw": ("deploy.bw_command", "live bandwidth per topic of a running system, and an end-of-run report"),
     "smoke": ("deploy.smoke_command", "bus smoke test: every message type over loopback Zenoh"),
 }

@@ -82,16 +82,20 @@ def _flag(path: tuple[str, ...]) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser, cls: type, path: tuple[str, ...] = (),
-                  description: str | None = None) -> None:
-    """One flag per field (a nested dataclass becomes a group of prefixed flags)."""
+                  description: str | None = None, defaults: Any = None) -> None:
+    """One flag per field (a nested dataclass becomes a group of prefixed flags).
+
+    ``defaults`` is the nested section's default instance (its parent's default_factory),
+    whose values the help shows, rather than the section class's own defaults."""
     docs = field_docs(cls)
     group: Any = parser.add_argument_group(f"--{'-'.join(path)}-* ({'.'.join(path)})", description) if path else parser
     for f, tp in _fields(cls):
         here = (*path, f.name)
         if _is_dataclass_type(tp):
-            add_arguments(parser, tp, here, docs.get(f.name))
+            nested = getattr(defaults, f.name) if defaults is not None else _default_of(f)
+            add_arguments(parser, tp, here, docs.get(f.name), nested)
             continue
-        default = _default_of(f)
+        default = getattr(defaults, f.name) if defaults is not None else _default_of(f)
         help_text = docs.get(f.name, "")
         help_text += f" (default: {default!r})" if help_text else f"default: {default!r}"
         help_text = help_text.replace("%", "%%")
@@ -150,6 +154,7 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 def build(cls: type[C], values: dict[str, Any], where: str = "") -> C:
     """Instantiate ``cls`` from a nested dict, naming any unknown or invalid key."""
     known = {f.name: tp for f, tp in _fields(cls)}
+    fields_by_name = {f.name: f for f, _ in _fields(cls)}
     unknown = sorted(set(values) - set(known))
     if unknown:
         raise ConfigError(f"unknown config key(s) {', '.join(where + k for k in unknown)}; "
@@ -160,7 +165,10 @@ def build(cls: type[C], values: dict[str, Any], where: str = "") -> C:
         if _is_dataclass_type(tp):
             if not isinstance(value, dict):
                 raise ConfigError(f"{where}{name} must be a table of {tp.__name__} fields")
-            kwargs[name] = build(tp, value, f"{where}{name}.")
+            # Unset keys keep the section's default instance values (its default_factory), not the class's.
+            section_default = _default_of(fields_by_name[name])
+            base = dataclasses.asdict(section_default) if section_default is not None else {}
+            kwargs[name] = build(tp, _merge(base, value), f"{where}{name}.")
         else:
             kwargs[name] = _coerce(f"{where}{name}", value, tp)
     try:

@@ -68,6 +68,10 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
     config.insert_json5("listen/endpoints", json.dumps(bus.listen))
     config.insert_json5("connect/endpoints", json.dumps(bus.connect))
     config.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    if bus.mode == "client":
+        # A client cannot open without its router: wait for it instead of failing at once.
+        config.insert_json5("connect/timeout_ms", "-1")
+        config.insert_json5("connect/exit_on_failure", "false")
     return config
 
 

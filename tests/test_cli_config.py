@@ -125,3 +125,29 @@ def test_smoke_command_exchanges_every_type() -> None:
     result = run_l2c("smoke", "--steps", "2")
     assert result.returncode == 0, result.stderr
     assert '"failures": 0' in result.stdout and '"counts_match": true' in result.stdout
+
+
+@dataclass
+class WithFactory:
+    """A section whose default differs from its class's defaults."""
+
+    inner: Inner = field(default_factory=lambda: Inner(rate=9.0))
+    """Nested settings."""
+    other: int = 1
+    """Something else."""
+
+
+def test_a_section_keeps_its_factory_defaults_when_one_of_its_keys_is_set() -> None:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser, WithFactory)
+    assert "(default: 9.0)" in parser.format_help()
+    assert build(WithFactory, {"other": 2}).inner.rate == 9.0
+    assert build(WithFactory, {"inner": {}}).inner.rate == 9.0
+
+
+def test_role_bus_defaults_survive_a_partial_override() -> None:
+    from deploy.agent_command import AgentRunConfig
+    from deploy.role_config import HUB_ENDPOINT
+
+    config = build(AgentRunConfig, {"bus": {"listen": ["tcp/127.0.0.1:9999"]}})
+    assert config.bus.connect == [HUB_ENDPOINT] and config.bus.listen == ["tcp/127.0.0.1:9999"]

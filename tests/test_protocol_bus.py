@@ -125,3 +125,30 @@ def test_a_queryable_answers_specs_and_bad_replies_are_refused(sessions) -> None
             break
     assert bad.total >= 1
     hostile.undeclare()
+
+
+def test_clients_meet_through_a_router_session() -> None:
+    import threading
+
+    from deploy.router_command import RouterConfig
+    from deploy.router_command import run as run_router
+
+    port = free_port()
+    stop = threading.Event()
+    router = threading.Thread(target=run_router, args=(RouterConfig(BusConfig(mode="router",
+                                                                              listen=[f"tcp/127.0.0.1:{port}"])),
+                                                        stop), daemon=True)
+    router.start()
+    client = BusConfig(mode="client", listen=[], connect=[f"tcp/127.0.0.1:{port}"])
+    with open_session(client) as simulator, open_session(client) as critic:
+        bad = BadInputLog("test")
+        inbox = Inbox(critic, keys.stream_wildcard(RUN, keys.STATE), StateMessage, bad, RUN)
+        publisher = MeteredPublisher(simulator, keys.data_key(RUN, keys.STATE, "uav1"))
+        assert publisher.wait_matched(10)
+        message = StateMessage(run=RUN, sender="sim", episode=0, step=0, vector=np.ones(12, np.float32))
+        publisher.put(message)
+        got = inbox.get(timeout=10)
+        assert got is not None and got.message == message
+    stop.set()
+    router.join(timeout=10)
+    assert not router.is_alive()
