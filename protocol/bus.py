@@ -258,19 +258,31 @@ def serve(session: zenoh.Session, key: str, answer: Callable[[], WireMessage]) -
 
 def ask(session: zenoh.Session, key: str, schema: type[M], bad: BadInputLog, run: str,
         timeout: float = 2.0) -> M | None:
-    """Query ``key`` once; the first valid reply of ``schema`` for ``run``, or None."""
-    for reply in session.get(key, timeout=timeout):
-        if reply.ok is None:
-            continue
-        try:
-            message = decode(reply.ok.payload.to_bytes(), schema)
-        except DecodeError as err:
-            bad.refuse(key, err.kind.value, err.detail)
-            continue
-        if message.run == run:
-            return message
-        bad.refuse(key, "wrong_run", f"run {message.run!r}, expected {run!r}")
-    return None
+    """Query ``key`` once a queryable answers it; the first valid reply of ``schema`` for ``run``, or None.
+
+    A query sent before the queryable's declaration has reached this session finds nobody and
+    ends at once, so wait (up to ``timeout``) until the querier matches one."""
+    querier = session.declare_querier(key, timeout=timeout)
+    matched = threading.Event()
+    listener = querier.declare_matching_listener(lambda status: matched.set() if status.matching else None)
+    try:
+        if not (querier.matching_status.matching or matched.wait(timeout)):
+            return None
+        for reply in querier.get():
+            if reply.ok is None:
+                continue
+            try:
+                message = decode(reply.ok.payload.to_bytes(), schema)
+            except DecodeError as err:
+                bad.refuse(key, err.kind.value, err.detail)
+                continue
+            if message.run == run:
+                return message
+            bad.refuse(key, "wrong_run", f"run {message.run!r}, expected {run!r}")
+        return None
+    finally:
+        listener.undeclare()
+        querier.undeclare()
 
 
 def declare_alive(session: zenoh.Session, run: str, role: Role, entity_id: str) -> zenoh.LivelinessToken:

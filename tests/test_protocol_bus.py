@@ -112,18 +112,11 @@ def test_a_queryable_answers_specs_and_bad_replies_are_refused(sessions) -> None
     key = keys.data_key(RUN, keys.SPACES, "uav1")
     queryable = serve(sender, key, lambda: spaces)
     bad = BadInputLog("test")
-    got = None
-    for _ in range(50):  # the queryable's declaration may take a moment to reach the other session
-        got = ask(receiver, key, SpacesMessage, bad, RUN, timeout=0.5)
-        if got is not None:
-            break
-    assert got == spaces
+    assert ask(receiver, key, SpacesMessage, bad, RUN, timeout=10) == spaces  # waits for the queryable to match
     queryable.undeclare()
     hostile = receiver.declare_queryable(key, lambda q: q.reply(key, b"\x00junk"))
-    for _ in range(50):
-        if ask(sender, key, SpacesMessage, bad, RUN, timeout=0.5) is None and bad.total:
-            break
-    assert bad.total >= 1
+    assert ask(sender, key, SpacesMessage, bad, RUN, timeout=10) is None
+    assert bad.counts["truncated"] + bad.counts["malformed"] == 1
     hostile.undeclare()
 
 
