@@ -182,7 +182,7 @@ def _coerce(where: str, value: Any, tp: Any) -> Any:
     if optional and (value is None or value == "none"):
         return None
     if is_list:
-        if not isinstance(value, list):
+        if not isinstance(value, list | tuple):
             raise ConfigError(f"{where} must be a list, got {value!r}")
         return [_coerce_one(where, v, elem) for v in value]
     return _coerce_one(where, value, elem)

@@ -151,3 +151,20 @@ def test_role_bus_defaults_survive_a_partial_override() -> None:
 
     config = build(AgentRunConfig, {"bus": {"listen": ["tcp/127.0.0.1:9999"]}})
     assert config.bus.connect == [HUB_ENDPOINT] and config.bus.listen == ["tcp/127.0.0.1:9999"]
+
+
+@pytest.mark.parametrize("command", sorted(cli.SUBCOMMANDS))
+def test_every_subcommand_config_builds_with_defaults_and_empty_sections(command: str) -> None:
+    import dataclasses
+
+    module = importlib.import_module(cli.SUBCOMMANDS[command][0])
+    config = build(module.Config, {})
+    sections = {f.name: {} for f in dataclasses.fields(config) if dataclasses.is_dataclass(getattr(config, f.name))}
+    assert build(module.Config, sections) is not None
+    assert build(module.Config, load_toml_text(dump_toml(config))) is not None  # saved configs load back
+
+
+def load_toml_text(text: str) -> dict:
+    import tomllib
+
+    return tomllib.loads(text)
