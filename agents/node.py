@@ -339,6 +339,7 @@ class AgentNode:
         values = {f"agent/{self.me}/{k}": v for k, v in self.metrics.items()}
         values.update({f"agent/{self.me}/{k}": float(v) for k, v in self.counters.items()})
         values[f"agent/{self.me}/transitions"] = float(self.transitions)
+        values[f"agent/{self.me}/steps_overtaken"] = float(self.assembler.overtaken)
         values[f"agent/{self.me}/bad_input"] = float(self.node.bad.total)
         self.node.publish_metrics(self.metrics_pub, step, episode, values)
 

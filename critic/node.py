@@ -302,6 +302,7 @@ class CriticNode:
         values = {f"critic/{k}": v for k, v in self.metrics.items()}
         values.update({f"critic/{k}": float(v) for k, v in self.counters.items()})
         values["critic/transitions"] = float(self.transitions)
+        values["critic/steps_overtaken"] = float(self.assembler.overtaken)  # incomplete steps given up
         values["critic/replay_size"] = float(len(self.replay))
         values["critic/bad_input"] = float(self.node.bad.total)
         elapsed = time.monotonic() - self.started
