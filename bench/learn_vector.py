@@ -100,10 +100,11 @@ def aggregate(args: argparse.Namespace) -> dict:
         rs = [r for r in runs if r["reward"] == reward]
         for r in rs:
             steps = [h["env_step"] for h in r["curve"]]
-            ax.plot(steps, [h["eval/success_rate"] for h in r["curve"]], "-o", ms=3,
+            col = f"C{r['seed']}"
+            ax.plot(steps, [h["eval/success_rate"] for h in r["curve"]], "-o", ms=3, color=col,
                     label=f"seed {r['seed']}" + (" (unfinished)" if r.get("partial") else ""))
             ax.plot(steps, [h.get("eval_zero_messages/success_rate", math.nan)
-                            for h in r["curve"]], "--", alpha=0.6,
+                            for h in r["curve"]], "--", alpha=0.6, color=col,
                     label=f"seed {r['seed']}, messages zeroed")
         ax.axhline(0.95, color="k", lw=0.8, ls=":")
         ax.set_title(f"reward = {reward}")
