@@ -59,7 +59,8 @@ def distributed_rate(args: argparse.Namespace, runs: Path, start: int) -> tuple[
     port = free_port()
     command = [sys.executable, "-m", "deploy.cli", "up", "--run", "overhead", "--runs-dir", str(runs), "--port",
                str(port), "--steps", str(args.steps), "--train-learning-starts", str(args.learning_starts),
-               "--sim-preset", args.preset, "--status-every-s", "10", "--checkpoint-every", "0"]
+               "--sim-preset", args.preset, "--sim-observation", args.observation, "--status-every-s", "10",
+               "--checkpoint-every", "0"]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     times: dict[int, float] = {}
     with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session:
@@ -80,11 +81,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=700, help="env steps per run")
     parser.add_argument("--learning-starts", type=int, default=200, help="random steps before updates begin")
     parser.add_argument("--preset", default="default", choices=["default", "paper"], help="camera sizes")
+    parser.add_argument("--observation", default="camera", choices=["camera", "ground_truth"],
+                        help="camera images, or the ground-truth stand-in (no rendering: the bus's share is largest)")
     parser.add_argument("--out", type=Path, default=None, help="write <out>/bus_overhead.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
     start = args.learning_starts + 50  # past the first updates' warm-up
-    config = TrainConfig(env_kwargs=json.dumps({"preset": args.preset}), total_steps=args.steps,
+    env = {"preset": args.preset, "observation": args.observation}
+    config = TrainConfig(env_kwargs=json.dumps(env), total_steps=args.steps,
                          learning_starts=args.learning_starts, eval_every=0, checkpoint_every=0, progress=False)
     with tempfile.TemporaryDirectory() as tmp:
         config.run_dir = str(Path(tmp) / "serial")
@@ -94,14 +98,15 @@ def main() -> None:
         print(f"distributed: {distributed:.2f} env steps/s (4 processes over loopback Zenoh, lockstep)")
     ratio = distributed / serial
     print(f"ratio: {ratio:.3f} (target >= 0.8)")
-    figures = {"bench": "bus_overhead", "preset": args.preset, "steps": args.steps,
+    figures = {"bench": "bus_overhead", "preset": args.preset, "observation": args.observation, "steps": args.steps,
                "learning_starts": args.learning_starts, "timed_from_step": start,
                "serial_steps_per_s": round(serial, 3), "distributed_steps_per_s": round(distributed, 3),
                "ratio_distributed_to_serial": round(ratio, 3), "target_ratio": 0.8,
                "network_bytes_per_step": summary["network_bytes_per_step"], "cpu_count": os.cpu_count()}
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / f"bus_overhead_{args.preset}.json").write_text(json.dumps(figures, indent=2) + "\n")
+        name = args.preset if args.observation == "camera" else args.observation
+        (args.out / f"bus_overhead_{name}.json").write_text(json.dumps(figures, indent=2) + "\n")
     print(json.dumps(figures))
 
 
