@@ -57,6 +57,10 @@ class CriticNodeSettings:
     gamma: float = 0.95
     reply_timeout_s: float = 30.0
     """Give up an update round whose replies have not all come in after this long."""
+    lockstep: bool = True
+    """Agents wait for each step's update rounds; otherwise every step is stored as it comes and updates fit in."""
+    max_backlog_rounds: int = 2
+    """Without lockstep: update rounds owed at most (the rest of the update-to-data credit is dropped)."""
     send_slices: bool = False
     """Send the sampled observations themselves instead of their step ids (agents then keep nothing)."""
     checkpoint_path: str = ""
@@ -174,30 +178,38 @@ class CriticNode:
 
     # ------------------------------------------------------------ step logic
     def _advance(self) -> None:
+        """Lockstep: store step t, run its update rounds, then report progress (agents wait for it).
+        Otherwise: store and report every step as soon as it is complete, and update in between."""
         while True:
             if self.round is not None:
                 if not self._finish_round():
                     return
                 continue
-            if self.rounds_left > 0:
+            if self.current_step is not None and (self.rounds_left == 0 or not self.s.lockstep):
+                self._report(self.current_step)
+                self.current_step = None
+                if self.s.max_transitions and self.transitions >= self.s.max_transitions:
+                    self._publish_metrics(0)
+                    self.finished = True
+                    return
+                continue
+            if self.rounds_left > 0 and (self.s.lockstep or not self.assembler.ready()):
                 self.rounds_left -= 1
                 self._start_round()
                 continue
-            if self.current_step is not None:
-                self.progress_pub.put(CriticProgress(run=self.node.run, sender="critic", episode=0,
-                                                     step=self.current_step, transitions=self.transitions,
-                                                     updates=self.critic.updates, gradients=self.gradients_sent))
-                if self.current_step % self.s.metrics_every == 0:
-                    self._publish_metrics(self.current_step)
-                self.current_step = None
-                if self.s.max_transitions and self.transitions >= self.s.max_transitions:
-                    self._publish_metrics(self.current_step or 0)
-                    self.finished = True
-                    return
             step = self.assembler.pop()
             if step is None:
                 return
             self._store(*step)
+            if not self.s.lockstep:  # updates slower than the env: do what keeps up, keep every transition
+                self.rounds_left = min(self.rounds_left, self.s.max_backlog_rounds)
+
+    def _report(self, step: int) -> None:
+        self.progress_pub.put(CriticProgress(run=self.node.run, sender="critic", episode=0, step=step,
+                                             transitions=self.transitions, updates=self.critic.updates,
+                                             gradients=self.gradients_sent))
+        if step % self.s.metrics_every == 0:
+            self._publish_metrics(step)
 
     def _store(self, t: int, parts: dict) -> None:
         outcome: OutcomeMessage = parts["outcome"]

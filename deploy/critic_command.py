@@ -38,10 +38,18 @@ def run(config: CriticRunConfig) -> int:
     torch.set_num_threads(config.train.torch_threads)
     c = config.train
     settings = CriticNodeSettings(
-        team=config.team, seed=c.seed, learning_starts=c.learning_starts, updates_per_step=c.updates_per_step,
-        batch_size=c.critic.batch_size, n_step=c.critic.n_step, gamma=c.critic.gamma,
+        team=config.team,
+        lockstep=config.lockstep,
+        seed=c.seed,
+        learning_starts=c.learning_starts,
+        updates_per_step=c.updates_per_step,
+        batch_size=c.critic.batch_size,
+        n_step=c.critic.n_step,
+        gamma=c.critic.gamma,
         reply_timeout_s=config.reply_timeout_s,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / "critic.pt"),
-        checkpoint_every=config.checkpoint_every, max_transitions=config.max_transitions)
+        checkpoint_every=config.checkpoint_every,
+        max_transitions=config.max_transitions,
+    )
     with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:
         return CriticNode(node, settings, lambda specs: make_critic(c, specs)).run()

@@ -33,6 +33,10 @@ class StepAssembler:
         while len(self._pending) > self.max_pending:
             del self._pending[min(self._pending)]
 
+    def ready(self) -> bool:
+        """Some step is complete (``pop`` would return it)."""
+        return any(self.required <= parts.keys() for parts in self._pending.values())
+
     def pop(self) -> tuple[int, dict[str, Any]] | None:
         complete = [s for s, parts in self._pending.items() if self.required <= parts.keys()]
         if not complete:

@@ -27,12 +27,13 @@ def head(step: int, sender: str, episode: int = 0) -> dict:
     return {"run": RUN, "sender": sender, "episode": episode, "step": step}
 
 
-@pytest.fixture
-def system():
+@pytest.fixture(params=[True], ids=["lockstep"])
+def system(request):
+    lockstep = request.param
     config = TrainConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
                                              replay_capacity=100))
     settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=2, updates_per_step=1.0, batch_size=4,
-                                  reply_timeout_s=2.0)
+                                  reply_timeout_s=2.0, lockstep=lockstep)
     critic = NodeThread(Role.CRITIC, "main", lambda runtime: CriticNode(
         runtime, settings, lambda specs: make_critic(config, specs)))
     fakes = FakePeers(critic.port)
@@ -143,3 +144,15 @@ def test_critic_node_drops_hostile_input_and_abandons_rounds_without_replies(sys
     assert expect(inbox["progress"], 4).updates == 0
     assert critic.node.counters["rounds_abandoned"] == 2
     assert critic.runtime.bad.total >= 6 + 1
+
+
+@pytest.mark.parametrize("system", [False], indirect=True, ids=["free-running"])
+def test_without_lockstep_every_step_is_stored_while_rounds_wait(system) -> None:
+    critic, fakes, inbox = system
+    episode = Episode(fakes, np.random.default_rng(3))
+    for t in range(8):
+        episode.step(t, start=t == 0, reward=1.0)
+    # No agent ever replies, yet every step is stored and reported: updates fit in, they do not gate.
+    assert expect(inbox["progress"], 7).transitions == 7
+    assert expect(inbox["request"]["uav1"]).batch_id == 1
+    assert len(critic.node.replay) == 7
