@@ -77,8 +77,9 @@ class TopicCounter:
             rows = self.meter.rates()
             figures = report_figures(self.meter)
         table = Table(title=f"bandwidth per topic ({self.meter.env_steps} env steps)")
-        for column in ("topic", "link", "B/s", "msg/s", "mean B", "min B", "max B", "B/step"):
-            table.add_column(column, justify="left" if column in ("topic", "link") else "right")
+        table.add_column("topic", no_wrap=True, min_width=26)  # the key names are the point: never cut them
+        for column in ("link", "B/s", "msg/s", "mean B", "min B", "max B", "B/step"):
+            table.add_column(column, justify="left" if column == "link" else "right")
         for r in rows:
             table.add_row("/".join(r.key.split("/")[2:]), r.link.value, f"{r.bytes_per_s:,.0f}",
                           f"{r.messages_per_s:.1f}", f"{r.size_mean:,.0f}", f"{r.size_min:,}",
