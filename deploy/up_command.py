@@ -26,7 +26,6 @@ from rich.table import Table
 
 from deploy.agent_command import AgentRunConfig
 from deploy.bandwidth_report import write_report
-from deploy.bw_command import TopicCounter
 from deploy.config import save
 from deploy.critic_command import CriticRunConfig
 from deploy.role_config import RoleConfig
@@ -105,8 +104,7 @@ class RunWatcher:
     """The supervisor's view of the run: env steps and episodes from outcomes, roles' metrics."""
 
     def __init__(self, folder: Path) -> None:
-        self.meter = BandwidthMeter(window_s=5.0)
-        self.counter = TopicCounter(self.meter)
+        self.traffic: dict[str, tuple[int, int]] = {}  # key -> (bytes, messages) its sender reported
         self.env_steps = 0
         self.episodes = 0
         self.recent: deque[tuple[float, bool]] = deque(maxlen=50)
@@ -138,12 +136,22 @@ class RunWatcher:
                                          self.episode_length, int(outcome.success), outcome.reason])
                 self._episodes_csv.flush()
 
-    def on_metrics(self, message: MetricsMessage) -> None:
+    def on_metrics(self, message: MetricsMessage, run: str) -> None:
         with self._lock:
-            self.metrics.update(message.values)
             for name, value in message.values.items():
+                kind, _, suffix = name.partition("/")
+                if kind in ("sent_bytes", "sent_messages"):  # per-topic traffic counted by its sender
+                    key = f"{keys.PREFIX}/{run}/{suffix}"
+                    nbytes, messages = self.traffic.get(key, (0, 0))
+                    self.traffic[key] = (int(value), messages) if kind == "sent_bytes" else (nbytes, int(value))
+                    continue
+                self.metrics[name] = value
                 self._metrics.writerow([message.step, message.sender, name, f"{value:.6g}"])
             self._metrics_csv.flush()
+
+    def meter(self) -> BandwidthMeter:
+        with self._lock:
+            return BandwidthMeter.from_totals(dict(self.traffic), self.env_steps)
 
     def steps_per_s(self) -> float:
         return self.env_steps / max(time.monotonic() - self.started, 1e-9)
@@ -160,7 +168,7 @@ class RunWatcher:
         for name in ("critic/critic_loss", "critic/q_mean", "critic/replay_size"):
             if name in metrics:
                 summary.add_row(name, f"{metrics[name]:.4g}")
-        figures = self.meter.summary()
+        figures = self.meter().summary()
         summary.add_row("network", f"{figures['network_bytes_per_step']:,.0f} B/step")
         summary.add_row("onboard", f"{figures['onboard_bytes_per_step']:,.0f} B/step")
         processes = Table(title="roles")
@@ -212,7 +220,6 @@ def run(config: UpConfig) -> int:
     bus = BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{config.port}"])
     code = 0
     with NodeRuntime(config.run, keys.Role.SUPERVISOR, "main", bus) as node:
-        subscriber = node.session.declare_subscriber(keys.run_wildcard(config.run), watcher.counter.on_sample)
         outcomes = node.inbox(keys.OUTCOME, keys.ENV_ID)
         metrics = node.inbox(keys.SIM_METRICS, keys.ENV_ID, (keys.AGENT_METRICS, "*"), (keys.CRITIC_METRICS, "main"))
         supervisor.start_all()
@@ -225,7 +232,7 @@ def run(config: UpConfig) -> int:
                     watcher.on_outcome(received.message)
                     received = outcomes.get(timeout=0)
                 for received in metrics.drain():
-                    watcher.on_metrics(received.message)
+                    watcher.on_metrics(received.message, config.run)
                 finished = supervisor.check()
                 if supervisor.failed:
                     code = 1
@@ -241,9 +248,12 @@ def run(config: UpConfig) -> int:
         # Ignore a second Ctrl-C while the roles save their checkpoints.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         supervisor.stop_all()
-        subscriber.undeclare()
+        for received in outcomes.drain():
+            watcher.on_outcome(received.message)
+        for received in metrics.wait_quiet(timeout=2.0):  # the roles' final byte counts
+            watcher.on_metrics(received.message, config.run)
     watcher.close()
-    figures = write_report(watcher.meter, folder / "report")
+    figures = write_report(watcher.meter(), folder / "report")
     summary = {"bench": "up", "env_steps": watcher.env_steps, "episodes": watcher.episodes,
                "env_steps_per_s": round(watcher.steps_per_s(), 2),
                "network_bytes_per_step": round(figures["network_bytes_per_step"], 1),

@@ -234,6 +234,13 @@ class Inbox(Generic[M]):
         except queue.Empty:
             return None
 
+    def wait_quiet(self, timeout: float) -> list[Received[M]]:
+        """Everything that arrives until nothing has come for ``timeout`` seconds."""
+        out = []
+        while (got := self.get(timeout=timeout)) is not None:
+            out.append(got)
+        return out
+
     def drain(self) -> list[Received[M]]:
         out = []
         while True:

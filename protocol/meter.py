@@ -49,6 +49,15 @@ class BandwidthMeter:
         self._logs: dict[str, _KeyLog] = {}
         self.env_steps = 0
 
+    @classmethod
+    def from_totals(cls, totals: dict[str, tuple[int, int]], env_steps: int) -> BandwidthMeter:
+        """A meter that knows only run totals per key ``(bytes, messages)`` (no window rates)."""
+        meter = cls()
+        for key, (nbytes, messages) in totals.items():
+            meter._logs[key] = _KeyLog(total_bytes=int(nbytes), total_messages=int(messages))
+        meter.env_steps = env_steps
+        return meter
+
     def record(self, key: str, nbytes: int) -> None:
         log = self._logs.setdefault(key, _KeyLog())
         now = self._clock()
@@ -78,7 +87,8 @@ class BandwidthMeter:
                     link=link_of(key),
                     bytes_per_s=sum(sizes) / self.window_s,
                     messages_per_s=len(sizes) / self.window_s,
-                    size_mean=sum(sizes) / len(sizes) if sizes else 0.0,
+                    size_mean=sum(sizes) / len(sizes) if sizes else (
+                        log.total_bytes / log.total_messages if log.total_messages else 0.0),
                     size_min=min(sizes, default=0),
                     size_max=max(sizes, default=0),
                     total_bytes=log.total_bytes,

@@ -54,6 +54,8 @@ class NodeRuntime:
         self._announce_on_enter = announce_on_enter
         self._token: Any = None
         self._closers: list[Any] = []
+        self._metrics_pub: MeteredPublisher | None = None
+        self._last_metrics_head = (0, 0)
 
     # ------------------------------------------------------------------ lifetime
     def __enter__(self) -> NodeRuntime:
@@ -71,6 +73,11 @@ class NodeRuntime:
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
+        if self._metrics_pub is not None:
+            try:  # the final byte counts, so that the run's bandwidth report is complete
+                self.publish_traffic(self._metrics_pub, *self._last_metrics_head)
+            except Exception:
+                log.debug("final traffic report failed", exc_info=True)
         for closer in reversed(self._closers):
             try:
                 closer.undeclare()
@@ -104,14 +111,17 @@ class NodeRuntime:
     def publisher(self, stream: Stream, entity_id: str, must_arrive: bool = True) -> MeteredPublisher:
         pub = MeteredPublisher(self.session, keys.data_key(self.run, stream, entity_id), self.meter, must_arrive)
         self._closers.append(pub)
+        if stream.name == "metrics":
+            self._metrics_pub = pub
         return pub
 
     def inbox(self, stream: Stream, entity_id: str = "*", *more: tuple[Stream, str],
               maxsize: int = 0) -> Inbox[Any]:
         """Subscribe to ``stream`` of one entity (or of all: ``*``), plus ``more`` streams,
         into one queue that keeps their arrival order."""
+        # The meter counts what this node sends; what it receives is counted by its senders.
         box: Inbox[Any] = Inbox(self.session, self._key_expr(stream, entity_id), stream.schema, self.bad,
-                                self.run, self.meter, maxsize)
+                                self.run, None, maxsize)
         for other, other_id in more:
             box.also(self._key_expr(other, other_id), other.schema)
         self._closers.append(box)
@@ -127,6 +137,25 @@ class NodeRuntime:
         finite = {k: float(v) for k, v in values.items() if v == v and abs(float(v)) != float("inf")}
         publisher.put(MetricsMessage(run=self.run, sender=self.entity_id, episode=episode, step=step,
                                      values=dict(list(finite.items())[:48])))
+        self._last_metrics_head = (step, episode)
+        self.publish_traffic(publisher, step, episode)
+
+    def publish_traffic(self, publisher: MeteredPublisher, step: int, episode: int) -> None:
+        """Bytes and messages this node has sent per topic, as metrics (``sent_bytes/<role>/<id>/<stream>``).
+
+        The supervisor builds the run's bandwidth report from these instead of listening to
+        every topic itself, which would slow every publisher down."""
+        values: dict[str, float] = {}
+        for rates in self.meter.rates():
+            suffix = "/".join(rates.key.split("/")[2:])
+            if len(f"sent_messages/{suffix}") > 64:  # a metric name's limit; very long ids go uncounted
+                continue
+            values[f"sent_bytes/{suffix}"] = float(rates.total_bytes)
+            values[f"sent_messages/{suffix}"] = float(rates.total_messages)
+        items = list(values.items())
+        for start in range(0, len(items), 48):
+            publisher.put(MetricsMessage(run=self.run, sender=self.entity_id, episode=episode, step=step,
+                                         values=dict(items[start:start + 48])))
 
     # ------------------------------------------------------------------ peers
     def wait_for(self, wanted: set[tuple[Role, str]], timeout: float | None = None) -> bool:

@@ -41,6 +41,12 @@ def test_up_runs_a_budget_then_resumes_it(tmp_path: Path) -> None:
                  "metrics.csv", "report/bandwidth.json", "report/bandwidth.png", "report/summary.json"):
         assert (folder / name).exists(), name
     assert torch.load(folder / "checkpoints" / "critic.pt", weights_only=False)["transitions"] == 40
+    # The bandwidth report comes from every role's count of what it sent, final counts included.
+    report = json.loads((folder / "report" / "bandwidth.json").read_text())
+    observations = report["topics"]["l2c/e2e/agent/uav1/observation"]
+    assert observations["link"] == "network" and observations["messages"] >= 41  # 40 transitions + a start
+    assert report["topics"]["l2c/e2e/sim/uav1/state"]["link"] == "onboard"
+    assert report["env_steps"] >= 40 and report["network_bytes"] > 0
     again = subprocess.run(l2c_up(tmp_path, "e2e", "--steps", "40"), capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "--resume" in again.stderr  # an existing run is never overwritten
 
