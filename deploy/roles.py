@@ -8,22 +8,28 @@ critic ``seed * 1000 + 999``, replay sampling ``seed``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from agents.learner import AgentLearner, AgentSpec
 from agents.sent_observations import SentObservations, observation_segments
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer
-from deploy.serial_trainer import TrainConfig
-from protocol.schemas import AgentSpecMessage, SpacesMessage
+
+if TYPE_CHECKING:  # the serial trainer imports the rules below: no import cycle at run time
+    from deploy.serial_trainer import TrainConfig
+    from protocol.schemas import AgentSpecMessage, SpacesMessage
 
 
-def agent_seed(config: TrainConfig, index: int) -> int:
-    return config.seed * 1000 + 17 * index + 1
+def agent_seed(seed: int, index: int) -> int:
+    """Seed of the learner of the team's ``index``-th agent."""
+    return seed * 1000 + 17 * index + 1
 
 
-def critic_seed(config: TrainConfig) -> int:
-    return config.seed * 1000 + 999
+def critic_seed(seed: int) -> int:
+    return seed * 1000 + 999
 
 
 def make_agent_learner(config: TrainConfig, team: list[str], agent_id: str, spaces: SpacesMessage) -> AgentLearner:
@@ -33,15 +39,17 @@ def make_agent_learner(config: TrainConfig, team: list[str], agent_id: str, spac
     spec = AgentSpec(name=agent_id, vector_dim=spaces.vector_dim, image_shape=image_shape,  # type: ignore[arg-type]
                      action_dim=spaces.action_dim, received_dim=message * (len(team) - 1), message_dim=message,
                      feature_dim=config.agent.feature_dim)
-    return AgentLearner(spec, config.agent, seed=agent_seed(config, team.index(agent_id)))
+    return AgentLearner(spec, config.agent, seed=agent_seed(config.seed, team.index(agent_id)))
 
 
-def replay_layout(config: TrainConfig, specs: list[AgentSpecMessage]) -> tuple[list[list[tuple[int, str]]], np.ndarray]:
-    """Replay segments (compact dtypes) per agent and the mask of vector inputs to normalise."""
+def replay_layout(feature_dtype: str, dims: Sequence[tuple[int, int, int]]
+                  ) -> tuple[list[list[tuple[int, str]]], np.ndarray]:
+    """Replay segments (compact dtypes) per agent, from its (vector, feature, received) sizes,
+    and the mask of the vector inputs the critic normalises."""
     segments, mask = [], []
-    for s in specs:
-        segments.append(observation_segments(s.vector_dim, s.feature_dim, s.received_dim, config.feature_dtype))
-        mask += [True] * s.vector_dim + [False] * (s.feature_dim + s.received_dim)
+    for vector_dim, feature_dim, received_dim in dims:
+        segments.append(observation_segments(vector_dim, feature_dim, received_dim, feature_dtype))
+        mask += [True] * vector_dim + [False] * (feature_dim + received_dim)
     return segments, np.array(mask, bool)
 
 
@@ -54,9 +62,10 @@ def make_sent_store(config: TrainConfig, learner: AgentLearner) -> SentObservati
 
 def make_critic(config: TrainConfig, specs: list[AgentSpecMessage]) -> tuple[CentralCritic, ReplayBuffer]:
     """The central critic and its replay buffer for the agents' announced layouts."""
-    segments, mask = replay_layout(config, specs)
+    segments, mask = replay_layout(config.feature_dtype, [(s.vector_dim, s.feature_dim, s.received_dim)
+                                                          for s in specs])
     action_dims = [s.action_dim + s.message_dim for s in specs]
     replay = ReplayBuffer(config.critic.replay_capacity, segments, action_dims)
     critic = CentralCritic([s.vector_dim + s.feature_dim + s.received_dim for s in specs], action_dims, config.critic,
-                           seed=critic_seed(config), norm_mask=mask)
+                           seed=critic_seed(config.seed), norm_mask=mask)
     return critic, replay

@@ -43,6 +43,7 @@ from agents.learner import AgentLearner, AgentSpec
 from critic.config import CriticConfig
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer
+from deploy.roles import agent_seed, critic_seed, replay_layout
 
 
 def _check(cond: bool, name: str, value: object, why: str) -> None:
@@ -304,26 +305,21 @@ class SerialTrainer:
                    for n in self.names]
         msg = c.agent.message_size
         n = len(self.names)
-        self.specs = []
-        for k, io in enumerate(self.io):
-            self.specs.append(AgentSpec(
-                name=io.name, vector_dim=io.vector_dim, image_shape=io.image_shape,
-                action_dim=int(io.action_low.size), received_dim=msg * (n - 1),
-                message_dim=msg, feature_dim=c.agent.feature_dim))
-            del k
-        self.agents = [AgentLearner(s, c.agent, seed=c.seed * 1000 + 17 * i + 1)
+        self.specs = [
+            AgentSpec(name=io.name, vector_dim=io.vector_dim, image_shape=io.image_shape,
+                      action_dim=int(io.action_low.size), received_dim=msg * (n - 1),
+                      message_dim=msg, feature_dim=c.agent.feature_dim)
+            for io in self.io]
+        # Seeds and replay layout follow deploy.roles, exactly as the distributed roles build them.
+        self.agents = [AgentLearner(s, c.agent, seed=agent_seed(c.seed, i))
                        for i, s in enumerate(self.specs)]
-        segs, mask = [], []
-        for s in self.specs:
-            agent_segs = [(s.vector_dim, "float32"), (s.image_feature_dim, c.feature_dtype),
-                          (s.received_dim, c.feature_dtype)]
-            segs.append([(d, t) for d, t in agent_segs if d > 0])
-            mask += [True] * s.vector_dim + [False] * (s.image_feature_dim + s.received_dim)
+        segs, mask = replay_layout(c.feature_dtype, [(s.vector_dim, s.image_feature_dim, s.received_dim)
+                                                     for s in self.specs])
         self.replay = ReplayBuffer(c.critic.replay_capacity, segs,
                                    [s.ext_action_dim for s in self.specs])
         self.critic = CentralCritic([s.obs_dim for s in self.specs],
                                     [s.ext_action_dim for s in self.specs], c.critic,
-                                    seed=c.seed * 1000 + 999, norm_mask=np.array(mask, bool))
+                                    seed=critic_seed(c.seed), norm_mask=mask)
         self.rng = np.random.default_rng(c.seed)
         torch.manual_seed(c.seed)
         random.seed(c.seed)

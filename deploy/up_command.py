@@ -42,10 +42,6 @@ from simulator.config import SimConfig
 log = logging.getLogger("l2c.up")
 
 
-def _camera_task() -> SimConfig:
-    return SimConfig()
-
-
 def _camera_training() -> TrainConfig:
     # The camera task: the env's default observations (images + state), not the ground-truth stand-in.
     return TrainConfig(env_kwargs="{}")
@@ -77,7 +73,7 @@ class UpConfig:
     """Refresh period of the live status, seconds."""
     command_timeout_s: float = 30.0
     """The simulator's wait for each command before its fallback (lockstep updates take time)."""
-    sim: SimConfig = field(default_factory=_camera_task)
+    sim: SimConfig = field(default_factory=SimConfig)
     """The simulated task."""
     train: TrainConfig = field(default_factory=_camera_training)
     """Learning hyper-parameters shared by the agents and the critic."""

@@ -9,7 +9,6 @@ finiteness) and raises only ``DecodeError``.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any, TypeVar
 
@@ -177,8 +176,3 @@ def _check_array(where: str, value: Any, spec: ArrayField) -> np.ndarray:
     if array.dtype.kind == "f" and not np.isfinite(array).all():
         raise DecodeError(DecodeErrorKind.NON_FINITE, f"{where} holds NaN or Inf")
     return array
-
-
-def message_fields(message: WireMessage) -> dict[str, Any]:
-    """The message as a plain dict (for logs and tests)."""
-    return {f.name: getattr(message, f.name) for f in dataclasses.fields(message)}

@@ -52,6 +52,3 @@ class StepAssembler:
         """Accept step ids from ``step`` on again (a restarted peer counts from 0)."""
         self.last_popped = step - 1
         self._pending = {s: p for s, p in self._pending.items() if s >= step}
-
-    def __len__(self) -> int:
-        return len(self._pending)

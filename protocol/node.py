@@ -14,6 +14,7 @@ A node uses it as a context manager::
 from __future__ import annotations
 
 import logging
+import math
 import signal
 import threading
 import time
@@ -134,7 +135,7 @@ class NodeRuntime:
 
     def publish_metrics(self, publisher: MeteredPublisher, step: int, episode: int,
                         values: dict[str, float]) -> None:
-        finite = {k: float(v) for k, v in values.items() if v == v and abs(float(v)) != float("inf")}
+        finite = {k: float(v) for k, v in values.items() if math.isfinite(v)}
         publisher.put(MetricsMessage(run=self.run, sender=self.entity_id, episode=episode, step=step,
                                      values=dict(list(finite.items())[:48])))
         self._last_metrics_head = (step, episode)

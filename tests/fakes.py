@@ -8,7 +8,17 @@ from typing import Any
 
 from deploy.smoke_command import free_port
 from protocol import keys
-from protocol.bus import BadInputLog, BusConfig, Inbox, Liveliness, MeteredPublisher, ask, declare_alive, serve
+from protocol.bus import (
+    BadInputLog,
+    BusConfig,
+    Inbox,
+    Liveliness,
+    MeteredPublisher,
+    ask,
+    declare_alive,
+    open_session,
+    serve,
+)
 from protocol.keys import Role, Stream
 from protocol.node import NodeRuntime
 from protocol.schemas import WireMessage
@@ -20,8 +30,6 @@ class FakePeers:
     """One session that publishes and listens on behalf of the faked roles."""
 
     def __init__(self, node_port: int) -> None:
-        from protocol.bus import open_session
-
         self._cm = open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{node_port}"]))
         self.session = self._cm.__enter__()
         self.bad = BadInputLog("fakes")

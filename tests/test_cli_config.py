@@ -6,6 +6,7 @@ import argparse
 import importlib
 import subprocess
 import sys
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -161,10 +162,4 @@ def test_every_subcommand_config_builds_with_defaults_and_empty_sections(command
     config = build(module.Config, {})
     sections = {f.name: {} for f in dataclasses.fields(config) if dataclasses.is_dataclass(getattr(config, f.name))}
     assert build(module.Config, sections) is not None
-    assert build(module.Config, load_toml_text(dump_toml(config))) is not None  # saved configs load back
-
-
-def load_toml_text(text: str) -> dict:
-    import tomllib
-
-    return tomllib.loads(text)
+    assert build(module.Config, tomllib.loads(dump_toml(config))) is not None  # saved configs load back

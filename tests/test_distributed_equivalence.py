@@ -21,7 +21,7 @@ from deploy.roles import make_agent_learner, make_critic, make_sent_store
 from deploy.serial_trainer import SerialTrainer, TrainConfig
 from deploy.smoke_command import free_port
 from protocol import keys
-from protocol.bus import BusConfig, Inbox, open_session
+from protocol.bus import BadInputLog, BusConfig, Inbox, open_session
 from protocol.keys import Role
 from simulator.config import SimConfig
 from simulator.node import SimNode, SimNodeConfig
@@ -112,8 +112,6 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
     agents = {a: agent_node(a) for a in TEAM}
     done = threading.Event()
     with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{hub}"])) as watcher:
-        from protocol.bus import BadInputLog
-
         progress = Inbox(
             watcher,
             keys.data_key(RUN, keys.CRITIC_PROGRESS, "main"),
