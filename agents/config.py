@@ -74,7 +74,46 @@ class AgentConfig:
     encoder_batch: int = 32
     """Images per encoder (autoencoder) update, P in the paper (>= 1)."""
 
+    encoder: str = "conv"
+    """Image encoder: 'conv' (the paper's: stride-2 convolutions, linear layer to D features) or
+    'keypoints' (spatial softmax: D/2 learned keypoints (x, y); D must be even)."""
+
+    decoder: str = "deconv"
+    """Decoder of the 'conv' encoder: 'deconv' (transposed convolutions, the paper's) or
+    'upsample' (nearest upsampling + convolution, cheaper). The keypoint encoder has its own."""
+
+    encoder_norm: str = "batch"
+    """Normalisation between convolution layers: 'batch' (the paper's; its running statistics move
+    on every update), 'group' (no running statistics) or 'none'."""
+
+    reconstruction: str = "mse"
+    """Autoencoder loss: 'mse' (plain mean squared error) or 'foreground' (pixels that differ from
+    the running mean image weigh 1 + foreground_weight times more)."""
+
+    foreground_weight: float = 20.0
+    """Extra weight of foreground pixels with reconstruction='foreground' (>= 0)."""
+
+    encoder_pretrain_updates: int = 0
+    """Autoencoder updates done at once at env step encoder_pretrain_step on the warm-up images
+    (0: none; the encoder then learns from the first step on, every encoder_every steps)."""
+
+    encoder_pretrain_step: int = 1_000
+    """Env step of the pre-training burst; no encoder updates before it (>= 1)."""
+
     def __post_init__(self) -> None:
+        for name, allowed in (("encoder", ("conv", "keypoints")), ("decoder", ("deconv", "upsample")),
+                              ("encoder_norm", ("batch", "group", "none")),
+                              ("reconstruction", ("mse", "foreground"))):
+            v = getattr(self, name)
+            _check(v in allowed, name, v, f"must be one of {allowed}")
+        if self.encoder == "keypoints":
+            _check(self.feature_dim % 2 == 0, "feature_dim", self.feature_dim,
+                   "must be even with encoder='keypoints' (an x and a y per keypoint)")
+        _check(self.foreground_weight >= 0, "foreground_weight", self.foreground_weight, "must be >= 0")
+        _check(self.encoder_pretrain_updates >= 0, "encoder_pretrain_updates",
+               self.encoder_pretrain_updates, "must be >= 0")
+        _check(self.encoder_pretrain_step >= 1, "encoder_pretrain_step", self.encoder_pretrain_step,
+               "must be >= 1")
         _check(self.message_size >= 0, "message_size", self.message_size, "must be >= 0")
         _check(self.feature_dim >= 1, "feature_dim", self.feature_dim, "must be >= 1")
         _check(self.conv_channels >= 1, "conv_channels", self.conv_channels, "must be >= 1")

@@ -24,11 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from agents.config import AgentConfig
 from agents.image_buffer import ImageBuffer
-from agents.networks import ActorHead, ConvDecoder, ConvEncoder
+from agents.networks import ActorHead, ConvDecoder, ConvEncoder, KeypointDecoder, KeypointEncoder
 from agents.schedules import linear_decay, step_size_factor
 
 
@@ -73,6 +72,29 @@ def _soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -
             tb.copy_(sb)
 
 
+def foreground_weighted_mean(error: torch.Tensor, target: torch.Tensor, background: torch.Tensor,
+                             foreground_weight: float) -> torch.Tensor:
+    """Mean of ``error`` (B,C,H,W) where pixels whose target differs from the background image
+    by 0.1 or more (any channel) weigh 1 + foreground_weight, ramping up from no difference;
+    normalised by the mean weight, so the loss keeps the scale of a plain mean."""
+    with torch.no_grad():
+        difference = (target - background).abs().amax(1, keepdim=True)
+        weight = 1.0 + foreground_weight * (difference / 0.1).clamp(0.0, 1.0)
+    return (weight * error).mean() / weight.mean()
+
+
+def make_autoencoder(image_shape: tuple[int, int, int], feature_dim: int, config: AgentConfig
+                     ) -> tuple[torch.nn.Module, torch.nn.Module]:
+    """The encoder and decoder that ``config.encoder`` names (see ``agents.networks``)."""
+    if config.encoder == "keypoints":
+        encoder = KeypointEncoder(image_shape, feature_dim, config.conv_channels,
+                                  config.conv_layers, config.encoder_norm)
+        return encoder, KeypointDecoder(encoder, image_shape, config.conv_channels)
+    encoder = ConvEncoder(image_shape, feature_dim, config.conv_channels, config.conv_layers,
+                          config.encoder_norm)
+    return encoder, ConvDecoder(encoder, image_shape[0], config.decoder)
+
+
 class AgentLearner:
     """Actor-encoder of one agent with its optimisers, schedules and local image buffer."""
 
@@ -84,9 +106,7 @@ class AgentLearner:
         self.encoder = self.decoder = None
         self.image_buffer = None
         if spec.image_shape is not None:
-            self.encoder = ConvEncoder(spec.image_shape, spec.feature_dim, config.conv_channels,
-                                       config.conv_layers)
-            self.decoder = ConvDecoder(self.encoder, spec.image_shape[0])
+            self.encoder, self.decoder = make_autoencoder(spec.image_shape, spec.feature_dim, config)
             self.encoder.eval()
             self.ae_opt = torch.optim.Adam(
                 list(self.encoder.parameters()) + list(self.decoder.parameters()),
@@ -95,6 +115,11 @@ class AgentLearner:
                 self.ae_opt, lambda t: step_size_factor(t, config.lr_decay_steps,
                                                         config.encoder_lr_power))
             self.image_buffer = ImageBuffer(config.image_buffer_size, spec.image_shape)
+            # Running mean of the reconstruction targets: the "background" that the
+            # foreground-weighted loss measures pixels against.
+            self.target_mean = torch.zeros(0)
+            self._drift_images: np.ndarray | None = None
+            self._drift_features: np.ndarray | None = None
         self.actor = self.target_actor = None
         if spec.ext_action_dim > 0:
             self.actor = ActorHead(spec.obs_dim, spec.vector_dim, spec.ext_action_dim,
@@ -217,10 +242,65 @@ class AgentLearner:
         if self.image_buffer is not None:
             self.image_buffer.add(image)
 
-    def reconstruction_loss(self, images: torch.Tensor) -> torch.Tensor:
-        """Mean squared error between images (in [0,1]) and g(f(v))."""
-        target = images.float() / 255.0 if images.dtype == torch.uint8 else images
-        return F.mse_loss(self.decoder(self.encoder(images)), target)
+    def reconstruction_loss(self, images: torch.Tensor, track_background: bool = False
+                            ) -> torch.Tensor:
+        """Squared error between g(f(v)) and the decoder's target (the image, in [0,1]).
+
+        ``reconstruction="mse"``: the plain mean. ``"foreground"``: pixels that differ from
+        the running mean image (what is not background: the person, the other UAV) weigh
+        ``1 + foreground_weight`` times more, so a few-pixel target is not ignored."""
+        target = self.decoder.target(images)
+        error = (self.decoder(self.encoder(images)) - target) ** 2
+        if track_background:
+            with torch.no_grad():
+                batch_mean = target.mean(0)
+                if self.target_mean.shape != batch_mean.shape:
+                    self.target_mean = batch_mean.clone()
+                else:
+                    self.target_mean.lerp_(batch_mean, 0.01)
+        if self.config.reconstruction == "mse" or self.target_mean.shape != target.shape[1:]:
+            return error.mean()
+        return foreground_weighted_mean(error, target, self.target_mean,
+                                        self.config.foreground_weight)
+
+    def scheduled_encoder_steps(self, step: int, every: int) -> dict[str, float]:
+        """The autoencoder updates that env step ``step`` (1-based) calls for.
+
+        Without pre-training: one update every ``every`` steps. With
+        ``encoder_pretrain_updates`` N > 0: none before ``encoder_pretrain_step``, N at once
+        on the images of the warm-up (random actions) when it is reached, then one every
+        ``every`` steps (the slowest time scale)."""
+        c = self.config
+        if self.encoder is None:
+            return {}
+        if c.encoder_pretrain_updates > 0:
+            if step < c.encoder_pretrain_step:
+                return {}
+            if step == c.encoder_pretrain_step:
+                metrics: dict[str, float] = {}
+                for _ in range(c.encoder_pretrain_updates):
+                    metrics = self.encoder_step()
+                return {f"pretrain_{k}": v for k, v in metrics.items()}
+        if step % every:
+            return {}
+        return self.encoder_step()
+
+    def feature_drift(self) -> dict[str, float]:
+        """How far the features of a fixed image set moved since the last call.
+
+        The set is the first 64 images of the local buffer, fixed at the first call; the
+        figure is the mean L2 norm of f_now(v) - f_then(v), next to the mean feature norm."""
+        if self.encoder is None or len(self.image_buffer) == 0:
+            return {}
+        if self._drift_images is None:
+            self._drift_images = self.image_buffer.images[: min(64, len(self.image_buffer))].copy()
+        features = self.encode(self._drift_images)
+        out = {"feature_norm": float(np.linalg.norm(features, axis=1).mean())}
+        if self._drift_features is not None:
+            out["feature_drift"] = float(np.linalg.norm(features - self._drift_features,
+                                                        axis=1).mean())
+        self._drift_features = features
+        return out
 
     def encoder_step(self, images: np.ndarray | None = None) -> dict[str, float]:
         """One autoencoder step on a batch from the image buffer (or the given images)."""
@@ -230,7 +310,7 @@ class AgentLearner:
             images = self.image_buffer.sample(self.config.encoder_batch, self.rng)
         self.encoder.train()
         self.decoder.train()
-        loss = self.reconstruction_loss(torch.as_tensor(images))
+        loss = self.reconstruction_loss(torch.as_tensor(images), track_background=True)
         self.ae_opt.zero_grad(set_to_none=True)
         loss.backward()
         lr = self.ae_opt.param_groups[0]["lr"]
@@ -252,7 +332,7 @@ class AgentLearner:
         if self.encoder is not None:
             s.update(encoder=self.encoder.state_dict(), decoder=self.decoder.state_dict(),
                      ae_opt=self.ae_opt.state_dict(), ae_sched=self.ae_sched.state_dict(),
-                     image_buffer=self.image_buffer.state_dict())
+                     image_buffer=self.image_buffer.state_dict(), target_mean=self.target_mean)
         return s
 
     def load_state_dict(self, s: dict) -> None:
@@ -269,3 +349,4 @@ class AgentLearner:
             self.ae_opt.load_state_dict(s["ae_opt"])
             self.ae_sched.load_state_dict(s["ae_sched"])
             self.image_buffer.load_state_dict(s["image_buffer"])
+            self.target_mean = s.get("target_mean", torch.zeros(0)).clone()

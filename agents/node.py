@@ -313,8 +313,8 @@ class AgentNode:
         t, parts = self.step
         outcome: OutcomeMessage = parts["outcome"]
         self.step = None
-        if not outcome.episode_start and self.transitions % self.s.encoder_every == 0:
-            self.metrics.update(self.learner.encoder_step())
+        if not outcome.episode_start:
+            self.metrics.update(self.learner.scheduled_encoder_steps(self.transitions, self.s.encoder_every))
         if self.s.checkpoint_every and not outcome.episode_start \
                 and self.transitions % self.s.checkpoint_every == 0:
             self._save_checkpoint()

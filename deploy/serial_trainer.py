@@ -437,12 +437,26 @@ class SerialTrainer:
             self.critic.soft_update_target()
         return m
 
-    def encoder_round(self) -> dict[str, float]:
+    def encoder_round(self, step: int) -> dict[str, float]:
+        """The autoencoder updates each agent's schedule calls for at env step ``step``."""
         m = {}
         for ag in self.agents:
-            for k, v in ag.encoder_step().items():
+            for k, v in ag.scheduled_encoder_steps(step, self.config.encoder_every).items():
                 m[f"agent/{ag.spec.name}/{k}"] = v
         return m
+
+    def learn_step(self, step: int) -> dict[str, float]:
+        """Everything learned after env step ``step``: the update rounds its credit pays for
+        (update-to-data ratio), then the encoders' scheduled updates. Returns their metrics."""
+        c = self.config
+        means = _Mean()
+        if step > c.learning_starts:
+            self.update_credit += c.updates_per_step
+            while self.update_credit >= 1.0:
+                self.update_credit -= 1.0
+                means.add("", self.update_round())
+        means.add("", self.encoder_round(step))
+        return means.pop()
 
     # --------------------------------------------------------------- evaluation
     def evaluate(self, episodes: int | None = None, seed: int | None = None,
@@ -540,16 +554,12 @@ class SerialTrainer:
                 if ep is not None:
                     writer.write(step, ep)
                     recent = (recent + [ep])[-20:]
-                if step > c.learning_starts:
-                    self.update_credit += c.updates_per_step
-                    while self.update_credit >= 1.0:
-                        self.update_credit -= 1.0
-                        means.add("", self.update_round())
-                if step % c.encoder_every == 0:
-                    means.add("", self.encoder_round())
+                means.add("", self.learn_step(step))
                 if step % c.log_every == 0:
                     logged = means.pop()
                     for ag in self.agents:
+                        logged.update({f"agent/{ag.spec.name}/{k}": v
+                                       for k, v in ag.feature_drift().items()})
                         s_act, s_msg = ag.noise_std(step)
                         logged[f"agent/{ag.spec.name}/noise_std"] = s_act
                         logged[f"agent/{ag.spec.name}/message_noise_std"] = s_msg

@@ -21,7 +21,7 @@ PRESET_IMAGE_SIZES: dict[str, dict[str, int]] = {
     "paper": {"front_height": 100, "front_width": 200, "top_height": 200, "top_width": 200},
 }
 PRESETS = tuple(PRESET_IMAGE_SIZES)
-REWARDS = ("shaped", "paper")
+REWARDS = ("shaped", "paper", "potential")
 OBSERVATIONS = ("camera", "ground_truth")
 RENDER_MODES = (None, "rgb_array")
 MAX_IMAGE_SIDE = 1024
@@ -49,8 +49,9 @@ class SimConfig:
     """Width in pixels of the third-person view returned by render()."""
     observation: Literal["camera", "ground_truth"] = "camera"
     """'camera' (images + UAV 1 state) or 'ground_truth' (vectors only, no rendering at all)."""
-    reward: Literal["shaped", "paper"] = "shaped"
-    """'shaped' (k x decrease in distance, not farmable) or 'paper' (+1 per closer step, as published)."""
+    reward: Literal["shaped", "paper", "potential"] = "shaped"
+    """'shaped' (k x decrease in distance, not farmable), 'paper' (+1 per closer step, as published) or
+    'potential' (gamma*Phi(s')-Phi(s), Phi=-k*distance, 0 at terminal states: policy-invariant)."""
     render_mode: str | None = None
     """None or 'rgb_array' (render() returns the third-person view as HxWx3 uint8)."""
     max_episode_steps: int = 300
@@ -87,6 +88,8 @@ class SimConfig:
     """reward='paper' only: reward for a step that brings UAV 1 closer (paper: +1)."""
     shaped_reward_per_m: float = 3.0
     """reward='shaped' only: reward per metre of decrease in distance (3/m: ~+1 per step at full speed)."""
+    shaping_discount: float = 0.95
+    """reward='potential' only: the gamma of gamma*Phi(s')-Phi(s); set it to the learner's discount."""
     min_start_distance_m: float = 5.0
     """Smallest start distance in metres between UAV 1 and the person (above the success radius)."""
     spawn_arm_length_m: float = 12.0
@@ -166,6 +169,8 @@ class SimConfig:
         for name in ("failure_reward", "time_penalty", "closer_reward"):
             if not math.isfinite(getattr(self, name)):
                 _bad(name, getattr(self, name), "a finite number")
+        if not 0.0 < self.shaping_discount <= 1.0:
+            _bad("shaping_discount", self.shaping_discount, "in (0, 1]")
         if self.failure_reward > 0:
             _bad("failure_reward", self.failure_reward, "<= 0")
         if self.time_penalty < 0:

@@ -5,10 +5,18 @@ than 30 m away or touching any object (-100); +1 for each step that brings
 UAV 1 closer; -0.05 per step. The +1 costs nothing for stepping away, so
 flying back and forth earns +1 every other step (measured: an oscillating
 policy that never approaches earned 135 per episode vs 149 for a perfect one).
-reward="shaped" replaces it by k * (previous distance - current distance):
-potential-based (Phi = -k * distance), so the round trip earns nothing and the
-optimal policy is unchanged. All terms of a step are summed, the terminal one
-included.
+reward="shaped" replaces it by k * (previous distance - current distance): the
+undiscounted sum over any path telescopes to k * (start - end distance), so a
+round trip earns nothing and the reward cannot be farmed. It is *not* a
+potential-based shaping in the discounted sense, so it does not leave the
+optimal discounted policy exactly unchanged (it favours being close early a
+little less than the discounted potential below does).
+reward="potential" is Ng et al.'s potential-based shaping: gamma * Phi(s') -
+Phi(s) with Phi(s) = -k * distance and Phi = 0 at terminal states, gamma =
+``shaping_discount`` (set it to the learner's discount). For any policy its
+discounted sum over an episode that terminates is -Phi(s_0), a constant, so the
+optimal policy is that of the unshaped reward (success, failure and time
+penalty alone). All terms of a step are summed, the terminal one included.
 """
 
 from __future__ import annotations
@@ -58,6 +66,8 @@ def team_reward(config: SimConfig, previous_distance_m: float, distance_m: float
     if config.reward == "paper":
         if distance_m < previous_distance_m - CLOSER_EPS_M:
             reward += config.closer_reward
+    elif config.reward == "potential":
+        reward += potential_shaping(config, previous_distance_m, distance_m, outcome.terminated)
     else:
         reward += config.shaped_reward_per_m * (previous_distance_m - distance_m)
     if outcome.success:
@@ -65,3 +75,15 @@ def team_reward(config: SimConfig, previous_distance_m: float, distance_m: float
     elif outcome.terminated:
         reward += config.failure_reward
     return float(reward)
+
+
+def potential(config: SimConfig, distance_m: float) -> float:
+    """Phi(s) = -k * distance of a non-terminal state (k = shaped_reward_per_m)."""
+    return -config.shaped_reward_per_m * distance_m
+
+
+def potential_shaping(config: SimConfig, previous_distance_m: float, distance_m: float,
+                      terminated: bool) -> float:
+    """gamma * Phi(s') - Phi(s), with Phi(s') = 0 when s' is terminal (a truncation is not)."""
+    after = 0.0 if terminated else potential(config, distance_m)
+    return config.shaping_discount * after - potential(config, previous_distance_m)

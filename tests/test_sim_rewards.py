@@ -187,3 +187,32 @@ def test_shaped_return_telescopes_for_any_action_sequence(actions, seed):
     terminal = {"success": 100.0, "too_far": -100.0, "collision": -100.0}.get(info["reason"], 0.0)
     expected = 3.0 * (d0 - info["distance"]) - 0.05 * steps + terminal
     assert total == pytest.approx(expected, abs=1e-6)
+
+
+@settings(max_examples=25, deadline=None)
+@given(actions=_ACTIONS, seed=st.integers(0, 10_000), gamma=st.sampled_from([0.9, 0.95, 0.99]))
+def test_potential_shaping_discounted_sum_is_minus_the_start_potential(actions, seed, gamma):
+    """Policy invariance: sum_t gamma^t F_t = gamma^T Phi(s_T) - Phi(s_0), Phi(terminal) = 0."""
+    env = _env(reward="potential", shaping_discount=gamma)
+    _, infos = env.reset(seed=seed)
+    d0, shaped, steps, info = infos["uav1"]["distance"], 0.0, 0, infos["uav1"]
+    for forward, yaw in actions:
+        if not env.agents:
+            break
+        _, r, term, _, infos = env.step({"uav1": np.array([forward, yaw], np.float32)})
+        info = infos["uav1"]
+        terminal = {"success": 100.0, "too_far": -100.0, "collision": -100.0}.get(info["reason"], 0.0)
+        shaped += gamma**steps * (r["uav1"] + 0.05 - terminal)   # the shaping term alone
+        steps += 1
+    end = 0.0 if info["reason"] in ("success", "too_far", "collision") else -3.0 * info["distance"]
+    assert shaped == pytest.approx(gamma**steps * end + 3.0 * d0, abs=1e-6)
+
+
+def test_potential_shaping_is_zero_after_a_terminal_state_and_discounted_before():
+    cfg = SimConfig(reward="potential", shaping_discount=0.9)
+    going_on = Outcome(False, False, False, None)
+    assert team_reward(cfg, 5.0, 4.0, going_on) == pytest.approx(-0.05 + 0.9 * -12.0 + 15.0)
+    success = Outcome(True, False, True, "success")
+    assert team_reward(cfg, 3.5, 2.9, success) == pytest.approx(-0.05 + 100.0 + 3.0 * 3.5)
+    with pytest.raises(ValueError, match="shaping_discount"):
+        SimConfig(shaping_discount=1.5)

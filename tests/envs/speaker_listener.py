@@ -9,6 +9,9 @@ which succeeds on at most 2*radius/1.4 of the goals (~21% with the defaults).
 Reward (team, identical for both): decrease of |x - g| each step, +1 at the end on success.
 With ``speaker_image=True`` the speaker observes a Dict {"image": uint8 (1,8,16) with the
 goal drawn as a bright column, "state": (1,) time} instead (exercises the encoder path).
+With ``speaker_image="blob"`` the image is the urban task in small: a (3,24,24) fixed
+textured background with the goal as a 3x3 magenta square (column from the goal, row at
+random), so only an encoder that keeps a few-pixel target can tell the goal.
 """
 
 from __future__ import annotations
@@ -22,14 +25,17 @@ class SpeakerListenerEnv(ParallelEnv):
     metadata = {"name": "speaker_listener_v0", "render_modes": []}
 
     def __init__(self, horizon: int = 6, radius: float = 0.15, speed: float = 0.35,
-                 speaker_image: bool = False) -> None:
+                 speaker_image: bool | str = False) -> None:
         self.possible_agents = ["speaker", "listener"]
         self.agents: list[str] = []
         self.horizon, self.radius, self.speed = horizon, radius, speed
         self.speaker_image = speaker_image
+        self.image_shape = (3, 24, 24) if speaker_image == "blob" else (1, 8, 16)
+        self.background = np.random.default_rng(12345).integers(
+            40, 140, self.image_shape).astype(np.uint8)
         if speaker_image:
             self._spk_obs = spaces.Dict({
-                "image": spaces.Box(0, 255, (1, 8, 16), np.uint8),
+                "image": spaces.Box(0, 255, self.image_shape, np.uint8),
                 "state": spaces.Box(0.0, 1.0, (1,), np.float32)})
         else:
             self._spk_obs = spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -46,7 +52,12 @@ class SpeakerListenerEnv(ParallelEnv):
 
     def _obs(self) -> dict:
         tau = np.float32(self.t / self.horizon)
-        if self.speaker_image:
+        if self.speaker_image == "blob":
+            img = self.background.copy()
+            col = int(np.clip((self.goal + 1) / 2 * 21.999, 0, 21))
+            img[:, self.row:self.row + 3, col:col + 3] = np.array([255, 0, 255], np.uint8)[:, None, None]
+            spk = {"image": img, "state": np.array([tau], np.float32)}
+        elif self.speaker_image:
             img = np.zeros((1, 8, 16), np.uint8)
             col = int(np.clip((self.goal + 1) / 2 * 15.999, 0, 15))
             img[0, :, col] = 255
@@ -61,6 +72,7 @@ class SpeakerListenerEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self.goal = float(self.rng.choice([-1, 1]) * self.rng.uniform(0.3, 1.0))
         self.x, self.t = 0.0, 0
+        self.row = int(self.rng.integers(0, 22))
         return self._obs(), {a: {} for a in self.agents}
 
     def step(self, actions: dict):

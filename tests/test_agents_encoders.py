@@ -1,0 +1,158 @@
+"""Encoder options: keypoint (spatial softmax) autoencoder, cheaper decoder, norms, the
+foreground-weighted loss, the pre-training schedule and the feature drift figure."""
+
+import numpy as np
+import pytest
+import torch
+
+from agents import AgentConfig, AgentLearner, AgentSpec
+from agents.learner import foreground_weighted_mean
+from agents.networks import ConvDecoder, ConvEncoder, KeypointDecoder, KeypointEncoder
+
+torch.set_num_threads(1)
+
+
+def _blob_images(n, rng, shape=(3, 32, 32), size=4):
+    """A magenta square at a random place on one fixed textured background."""
+    background = np.random.default_rng(7).integers(0, 120, shape).astype(np.uint8)
+    images = np.repeat(background[None], n, 0)
+    where = rng.integers(0, shape[1] - size, (n, 2))
+    for k, (r, c) in enumerate(where):
+        images[k, :, r:r + size, c:c + size] = np.array([255, 0, 255], np.uint8)[:, None, None]
+    return images, where + size / 2
+
+
+def _learner(shape=(3, 32, 32), feature_dim=8, **kw):
+    kw = {"encoder_lr": 2e-3, **kw}
+    config = AgentConfig(feature_dim=feature_dim, conv_channels=16, conv_layers=3,
+                         image_buffer_size=512, **kw)
+    spec = AgentSpec("cam", 0, shape, 0, 0, 0, feature_dim)
+    return AgentLearner(spec, config, seed=0)
+
+
+@pytest.mark.parametrize("shape", [(3, 96, 96), (3, 48, 96), (1, 9, 17)])
+def test_keypoint_features_are_coordinates_and_decoder_works_at_half_resolution(shape):
+    enc = KeypointEncoder(shape, feature_dim=16, channels=8, layers=3)
+    dec = KeypointDecoder(enc, shape, channels=8)
+    x = torch.randint(0, 256, (2, *shape), dtype=torch.uint8)
+    f = enc(x)
+    assert f.shape == (2, 16) and torch.all(f.abs() <= 1)
+    half = ((shape[1] + 1) // 2, (shape[2] + 1) // 2)
+    assert dec(f).shape == (2, shape[0], *half) == dec.target(x).shape
+    with pytest.raises(ValueError, match="even"):
+        KeypointEncoder(shape, feature_dim=15, channels=8, layers=3)
+
+
+@pytest.mark.parametrize("norm", ["batch", "group", "none"])
+def test_upsample_decoder_restores_the_image_shape_with_every_norm(norm):
+    enc = ConvEncoder((3, 48, 96), 32, 8, 4, norm=norm)
+    dec = ConvDecoder(enc, 3, kind="upsample")
+    assert dec(enc(torch.zeros(2, 3, 48, 96))).shape == (2, 3, 48, 96)
+    assert not any(isinstance(m, torch.nn.ConvTranspose2d) for m in dec.modules())
+
+
+def test_keypoints_track_a_small_target_that_the_plain_autoencoder_loses():
+    rng = np.random.default_rng(0)
+    train, train_xy = _blob_images(512, rng)
+    test, test_xy = _blob_images(256, rng)
+    errors = {}
+    for name, option in {"keypoints": dict(encoder="keypoints", encoder_norm="group",
+                                           reconstruction="foreground"),
+                         "conv": dict(encoder="conv", reconstruction="mse")}.items():
+        learner = _learner(**option)
+        for image in train:
+            learner.observe_image(image)
+        for _ in range(200):
+            learner.encoder_step()
+        f, g = learner.encode(train), learner.encode(test)
+        w = np.linalg.lstsq(np.c_[f, np.ones(len(f))], train_xy, rcond=None)[0]
+        errors[name] = np.median(np.linalg.norm(np.c_[g, np.ones(len(g))] @ w - test_xy, axis=1))
+    guess = np.median(np.linalg.norm(test_xy - train_xy.mean(0), axis=1))
+    assert errors["keypoints"] < 1.5 < errors["conv"] < guess, (errors, guess)
+
+
+def test_foreground_loss_weighs_what_differs_from_the_mean_image():
+    background = torch.full((3, 8, 8), 0.2)
+    target = background.repeat(4, 1, 1, 1)
+    target[:, :, 2:4, 2:4] = 1.0                     # a 2x2 "person" on every image
+    on_person = torch.zeros_like(target)
+    on_person[:, :, 2:4, 2:4] = 1.0                  # an error only where the person is
+    off_person = torch.zeros_like(target)
+    off_person[:, :, 5:7, 5:7] = 1.0                 # the same error on the background
+    w = 20.0
+    weighted = foreground_weighted_mean(on_person, target, background, w)
+    assert float(weighted) == pytest.approx(float(on_person.mean()) * (1 + w) / (1 + w * 4 / 64))
+    assert float(foreground_weighted_mean(off_person, target, background, w)) < float(off_person.mean())
+    learner = _learner(encoder="keypoints", encoder_norm="group", reconstruction="foreground")
+    images, _ = _blob_images(8, np.random.default_rng(1))
+    with torch.no_grad():   # until a background mean exists the loss is the plain mean
+        t = torch.as_tensor(images)
+        plain = torch.nn.functional.mse_loss(learner.decoder(learner.encoder(t)),
+                                             learner.decoder.target(t))
+        assert float(learner.reconstruction_loss(t)) == pytest.approx(float(plain), rel=1e-5)
+
+
+def test_pretraining_burst_then_one_update_every_k_steps():
+    learner = _learner(encoder="keypoints", encoder_norm="group", encoder_pretrain_updates=5,
+                       encoder_pretrain_step=10)
+    images, _ = _blob_images(16, np.random.default_rng(2))
+    for image in images:
+        learner.observe_image(image)
+    calls = [learner.scheduled_encoder_steps(step, every=4) for step in range(1, 21)]
+    assert all(c == {} for c in calls[:9])                       # nothing before step 10
+    assert set(calls[9]) == {"pretrain_ae_loss", "pretrain_encoder_lr"}
+    assert learner.encoder_updates == 5 + 3                      # then steps 12 and 16 and 20
+    plain = _learner()
+    for image in images:
+        plain.observe_image(image)
+    for step in range(1, 9):
+        plain.scheduled_encoder_steps(step, every=4)
+    assert plain.encoder_updates == 2
+
+
+def test_feature_drift_is_zero_without_updates_and_positive_after():
+    learner = _learner(encoder="keypoints", encoder_norm="group")
+    images, _ = _blob_images(64, np.random.default_rng(3))
+    for image in images:
+        learner.observe_image(image)
+    assert "feature_drift" not in learner.feature_drift()
+    assert learner.feature_drift()["feature_drift"] == 0.0
+    for _ in range(5):
+        learner.encoder_step()
+    assert learner.feature_drift()["feature_drift"] > 0.0
+
+
+def test_group_norm_features_do_not_move_without_an_update_but_batch_norm_ones_do():
+    """BatchNorm's running statistics move on every training pass whatever the step size."""
+    images, _ = _blob_images(64, np.random.default_rng(4))
+    moved = {}
+    for norm in ("batch", "group"):
+        learner = _learner(encoder_norm=norm, encoder_lr=1e-12)
+        for image in images:
+            learner.observe_image(image)
+        before = learner.encode(images[:8])
+        for _ in range(3):
+            learner.encoder_step()
+        moved[norm] = float(np.abs(learner.encode(images[:8]) - before).max())
+    assert moved["group"] < 1e-5 < moved["batch"], moved
+
+
+def test_encoder_options_are_checked_by_name():
+    with pytest.raises(ValueError, match="AgentConfig.encoder="):
+        AgentConfig(encoder="vit")
+    with pytest.raises(ValueError, match="AgentConfig.feature_dim="):
+        AgentConfig(encoder="keypoints", feature_dim=31)
+    with pytest.raises(ValueError, match="AgentConfig.reconstruction="):
+        AgentConfig(reconstruction="l1")
+
+
+def test_state_dict_round_trip_keeps_the_background_mean():
+    learner = _learner(encoder="keypoints", encoder_norm="group", reconstruction="foreground")
+    images, _ = _blob_images(32, np.random.default_rng(5))
+    for image in images:
+        learner.observe_image(image)
+    learner.encoder_step()
+    other = _learner(encoder="keypoints", encoder_norm="group", reconstruction="foreground")
+    other.load_state_dict(learner.state_dict())
+    torch.testing.assert_close(other.target_mean, learner.target_mean)
+    np.testing.assert_array_equal(other.encode(images[:4]), learner.encode(images[:4]))
