@@ -29,7 +29,9 @@ import torch.nn.functional as F
 from agents.config import AgentConfig
 from agents.image_buffer import ImageBuffer
 from agents.networks import ActorHead, ConvDecoder, ConvEncoder
-from agents.schedules import linear_decay, step_size_factor
+from agents.schedules import linear_decay
+from common.nn import soft_update
+from common.schedules import step_size_factor
 
 
 @dataclass(frozen=True)
@@ -63,14 +65,6 @@ class AgentSpec:
     def ext_action_dim(self) -> int:
         """Size of the extended action (actuator command, message)."""
         return self.action_dim + self.message_dim
-
-
-def _soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
-    with torch.no_grad():
-        for tp, sp in zip(target.parameters(), source.parameters(), strict=True):
-            tp.mul_(1.0 - tau).add_(sp, alpha=tau)
-        for tb, sb in zip(target.buffers(), source.buffers(), strict=True):
-            tb.copy_(sb)
 
 
 class AgentLearner:
@@ -209,7 +203,7 @@ class AgentLearner:
     def soft_update_target(self) -> None:
         """theta' <- tau*theta + (1-tau)*theta' (running-norm buffers are copied)."""
         if self.actor is not None:
-            _soft_update(self.target_actor, self.actor, self.config.tau)
+            soft_update(self.target_actor, self.actor, self.config.tau)
 
     # --------------------------------------------------------------- autoencoder
     def observe_image(self, image: np.ndarray) -> None:

@@ -12,6 +12,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from common.nn import RunningNorm  # the running norm shared with the critic (re-exported)
+
 
 def conv_out(size: int) -> int:
     """Spatial size after a 3x3, stride 2, padding 1 convolution."""
@@ -71,34 +73,6 @@ class ConvDecoder(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         x = torch.relu(self.fc(features)).view(-1, *self.flat_shape)
         return torch.sigmoid(self.deconv(x))
-
-
-class RunningNorm(nn.Module):
-    """Per-dimension running mean/std of the vector observation (buffers, not parameters).
-
-    Statistics are updated only on acting (``update``), never inside a gradient step, so an
-    update is a pure function of its batch.
-    """
-
-    def __init__(self, dim: int, clip: float = 10.0) -> None:
-        super().__init__()
-        self.register_buffer("mean", torch.zeros(dim))
-        self.register_buffer("var", torch.ones(dim))
-        self.register_buffer("count", torch.tensor(1e-4))
-        self.clip = clip
-
-    @torch.no_grad()
-    def update(self, x: torch.Tensor) -> None:
-        x = x.reshape(-1, self.mean.numel()).float()
-        b_mean, b_var, b = x.mean(0), x.var(0, unbiased=False), x.shape[0]
-        tot = self.count + b
-        delta = b_mean - self.mean
-        self.mean += delta * b / tot
-        self.var.copy_((self.var * self.count + b_var * b + delta**2 * self.count * b / tot) / tot)
-        self.count.copy_(tot)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return ((x - self.mean) / torch.sqrt(self.var + 1e-6)).clamp(-self.clip, self.clip)
 
 
 class ActorHead(nn.Module):

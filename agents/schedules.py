@@ -2,14 +2,9 @@
 
 from __future__ import annotations
 
+from common.schedules import step_size_factor  # one law for every learner (re-exported)
 
-def step_size_factor(t: int, decay_steps: int, power: float) -> float:
-    """Multiplier of the initial step size after t updates: (1 + t/T)^-p.
-
-    With p in (0.5, 1] this satisfies the Robbins-Monro conditions; a larger p for a slower
-    component makes eps_slow(t)/eps_fast(t) -> 0, the multi-time-scale requirement.
-    """
-    return (1.0 + t / decay_steps) ** (-power)
+__all__ = ["linear_decay", "step_size_factor"]
 
 
 def linear_decay(t: int, start: float, end: float, steps: int) -> float:

@@ -21,17 +21,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from common.nn import RunningNorm, soft_update
+from common.schedules import step_size_factor
 from critic.config import CriticConfig
-from critic.networks import MaskedRunningNorm, QNetwork
-from critic.schedules import step_size_factor
+from critic.networks import QNetwork
 
 Tensors = Sequence[torch.Tensor]
-
-
-def _soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
-    with torch.no_grad():
-        for tp, sp in zip(target.parameters(), source.parameters(), strict=True):
-            tp.mul_(1.0 - tau).add_(sp, alpha=tau)
 
 
 class CentralCritic:
@@ -55,7 +50,7 @@ class CentralCritic:
         mask = torch.zeros(sum(self.obs_dims), dtype=torch.bool)
         if norm_mask is not None and config.normalize_obs:
             mask = torch.as_tensor(np.asarray(norm_mask, dtype=bool))
-        self.norm = MaskedRunningNorm(mask)
+        self.norm = RunningNorm(mask.numel(), mask=mask)
         self.opt = torch.optim.Adam(self.qs.parameters(), lr=config.critic_lr, foreach=True)
         self.sched = torch.optim.lr_scheduler.LambdaLR(
             self.opt, lambda t: step_size_factor(t, config.lr_decay_steps, config.critic_lr_power))
@@ -151,7 +146,7 @@ class CentralCritic:
 
     def soft_update_target(self) -> None:
         """w' <- tau*w + (1-tau)*w'."""
-        _soft_update(self.target_qs, self.qs, self.config.tau)
+        soft_update(self.target_qs, self.qs, self.config.tau)
 
     # ----------------------------------------------------------------- state
     def state_dict(self) -> dict:

@@ -1,0 +1,51 @@
+"""Torch pieces shared by the actor and the critic: running normalisation and soft updates."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class RunningNorm(nn.Module):
+    """Per-dimension running mean/std normalisation (buffers, not parameters).
+
+    With ``mask`` only the selected dimensions are normalised, the others pass unchanged.
+    Statistics change only in ``update`` (called on acting / observing), never inside a
+    gradient step, so an update is a pure function of its batch.
+    """
+
+    def __init__(self, dim: int, clip: float = 10.0, mask: torch.Tensor | None = None) -> None:
+        super().__init__()
+        if mask is not None:
+            if mask.numel() != dim:
+                raise ValueError(f"mask has {mask.numel()} entries, expected {dim}")
+            self.register_buffer("mask", mask.bool().clone())
+        else:
+            self.mask = None
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.tensor(1e-4))
+        self.clip = clip
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        x = x.reshape(-1, self.mean.numel()).float()
+        b_mean, b_var, b = x.mean(0), x.var(0, unbiased=False), x.shape[0]
+        tot = self.count + b
+        delta = b_mean - self.mean
+        self.mean += delta * b / tot
+        self.var.copy_((self.var * self.count + b_var * b + delta**2 * self.count * b / tot) / tot)
+        self.count.copy_(tot)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = ((x - self.mean) / torch.sqrt(self.var + 1e-6)).clamp(-self.clip, self.clip)
+        return z if self.mask is None else torch.where(self.mask, z, x)
+
+
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """theta' <- tau*theta + (1-tau)*theta' for parameters; buffers (running norms) are copied."""
+    with torch.no_grad():
+        for tp, sp in zip(target.parameters(), source.parameters(), strict=True):
+            tp.mul_(1.0 - tau).add_(sp, alpha=tau)
+        for tb, sb in zip(target.buffers(), source.buffers(), strict=True):
+            tb.copy_(sb)
