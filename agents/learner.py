@@ -7,7 +7,9 @@ same calls with the tensors arriving from (and going to) the critic over the bus
 - ``act(o_i, env_step, explore)`` -> extended action a_i = (actuator, message) in [-1,1]
 - ``policy_actions(o_batch)`` -> mu_i(o_i) and ``target_actions(o'_batch)`` -> mu'_i(o'_i)
 - ``policy_gradient_step(o_batch, dq_da)`` applies the critic's dQ/da_i to the actor
-- ``soft_update_target()``; ``observe_image(v)`` and ``encoder_step()`` for the autoencoder.
+- ``soft_update_target()``; ``round_actions`` and ``apply_q_gradient`` (the step plus the soft
+  update) are this agent's part of the update round of ``critic.rounds``
+- ``observe_image(v)`` and ``encoder_step()`` for the autoencoder.
 
 Design choice (documented in README/DESIGN): the replay buffer holds the features f(v)
 computed at collection time, never images, so the policy gradient trains the actor head on
@@ -20,7 +22,6 @@ scale keeps that drift small relative to the critic's tracking.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -32,39 +33,10 @@ from agents.networks import ActorHead, ConvDecoder, ConvEncoder
 from agents.schedules import linear_decay
 from common.nn import soft_update
 from common.schedules import step_size_factor
+from protocol.layout import AgentLayout
 
-
-@dataclass(frozen=True)
-class AgentSpec:
-    """Shapes of one agent, independent of the environment API."""
-
-    name: str
-    vector_dim: int
-    """Size of the vector (state) observation, 0 if none."""
-    image_shape: tuple[int, int, int] | None
-    """(C, H, W) of the uint8 camera image, None without camera."""
-    action_dim: int
-    """Size of the actuator command (0 for an agent that only speaks)."""
-    received_dim: int
-    """Total size of the messages received from the other agents."""
-    message_dim: int
-    """Size of this agent's own message (0 disables)."""
-    feature_dim: int = 32
-    """Encoded image feature size D (used only with a camera)."""
-
-    @property
-    def image_feature_dim(self) -> int:
-        return self.feature_dim if self.image_shape is not None else 0
-
-    @property
-    def obs_dim(self) -> int:
-        """Size of the abstract observation o_i = (vector, f(v), received messages)."""
-        return self.vector_dim + self.image_feature_dim + self.received_dim
-
-    @property
-    def ext_action_dim(self) -> int:
-        """Size of the extended action (actuator command, message)."""
-        return self.action_dim + self.message_dim
+AgentSpec = AgentLayout
+"""The agent side's name for the layout contract ``protocol.layout.AgentLayout``."""
 
 
 class AgentLearner:
@@ -204,6 +176,18 @@ class AgentLearner:
         """theta' <- tau*theta + (1-tau)*theta' (running-norm buffers are copied)."""
         if self.actor is not None:
             soft_update(self.target_actor, self.actor, self.config.tau)
+
+    def round_actions(self, next_obs: torch.Tensor, obs: torch.Tensor | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """This agent's part of an update round: mu'_i(o'_i), and mu_i(o_i) when ``obs`` is given
+        (an actor round follows)."""
+        return self.target_actions(next_obs), (None if obs is None else self.policy_actions(obs))
+
+    def apply_q_gradient(self, obs: torch.Tensor, dq_da: torch.Tensor) -> dict[str, float]:
+        """The end of an actor round: one actor step from dQ/da_i, then the soft target update."""
+        metrics = self.policy_gradient_step(obs, dq_da)
+        self.soft_update_target()
+        return metrics
 
     # --------------------------------------------------------------- autoencoder
     def observe_image(self, image: np.ndarray) -> None:

@@ -14,21 +14,25 @@ the last step of its episode.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from agents.learner import AgentLearner
+from agents.messages import peers_of, received_messages
 from agents.sent_observations import SentObservations
+from common.checkpoint import load_checkpoint, save_checkpoint
+from common.tally import MetricMeans
 from protocol import keys
 from protocol.bus import ask, serve
 from protocol.keys import Role
+from protocol.layout import IMAGE, STATE
 from protocol.lockstep import StepAssembler
 from protocol.node import NodeRuntime
 from protocol.schemas import (
@@ -47,6 +51,9 @@ from protocol.schemas import (
 )
 
 log = logging.getLogger("l2c.agent")
+
+OUTCOME = "outcome"
+"""The step assembler's name for the simulator's outcome of a step (beside ``STATE`` and ``IMAGE``)."""
 
 
 @dataclass
@@ -89,12 +96,14 @@ class AgentNode:
         self.node = node
         self.s = settings
         self.me = settings.agent_id
-        self.peers = [a for a in settings.team if a != self.me]
+        self.peers = peers_of(settings.team, self.me)
         self.make_learner = make_learner
         self.make_store = make_store
+        # Built by run() once the simulator has told this agent's spaces (the sizes depend on them).
         self.learner: AgentLearner | None = None
         self.sent: SentObservations | None = None
         self.has_camera = False
+        self.assembler: StepAssembler | None = None
         self.transitions = 0
         self.phase = Phase.OBSERVE
         self.step: tuple[int, dict] | None = None
@@ -109,20 +118,18 @@ class AgentNode:
         self.waiting_requests: list[BatchRequest] = []
         self.waiting_since = 0.0
         self.counters = {"message_timeouts": 0, "critic_timeouts": 0, "unknown_batches": 0, "store_misses": 0}
-        self.metrics: dict[str, float] = {}
+        self.means = MetricMeans()
+        # Topics: subscribed before run() announces this node.
+        self.inbox = node.inbox(keys.STATE, self.me, (keys.IMAGE, self.me), (keys.OUTCOME, keys.ENV_ID),
+                                (keys.MESSAGE, "*"), (keys.BATCH_REQUEST, self.me), (keys.Q_GRADIENT, self.me),
+                                (keys.CRITIC_PROGRESS, "main"))
+        self.command_pub = node.publisher(keys.COMMAND, self.me)
+        self.message_pub = node.publisher(keys.MESSAGE, self.me)
+        self.observation_pub = node.publisher(keys.OBSERVATION, self.me)
+        self.reply_pub = node.publisher(keys.BATCH_REPLY, self.me)
+        self.metrics_pub = node.publisher(keys.AGENT_METRICS, self.me, must_arrive=False)
 
     # ----------------------------------------------------------------- set-up
-    def _declare(self) -> None:
-        n = self.node
-        self.inbox = n.inbox(keys.STATE, self.me, (keys.IMAGE, self.me), (keys.OUTCOME, keys.ENV_ID),
-                             (keys.MESSAGE, "*"), (keys.BATCH_REQUEST, self.me), (keys.Q_GRADIENT, self.me),
-                             (keys.CRITIC_PROGRESS, "main"))
-        self.command_pub = n.publisher(keys.COMMAND, self.me)
-        self.message_pub = n.publisher(keys.MESSAGE, self.me)
-        self.observation_pub = n.publisher(keys.OBSERVATION, self.me)
-        self.reply_pub = n.publisher(keys.BATCH_REPLY, self.me)
-        self.metrics_pub = n.publisher(keys.AGENT_METRICS, self.me, must_arrive=False)
-
     def _learn_spaces(self) -> SpacesMessage | None:
         key = keys.data_key(self.node.run, keys.SPACES, self.me)
         while not self.node.stopping:
@@ -132,53 +139,47 @@ class AgentNode:
             log.info("%s: waiting for the simulator to describe my spaces (%s)", self.me, key)
         return None
 
-    def _spec(self) -> AgentSpecMessage:
-        spec = self.learner.spec
-        return AgentSpecMessage(run=self.node.run, sender=self.me, episode=0, step=0, vector_dim=spec.vector_dim,
-                                feature_dim=spec.image_feature_dim, received_dim=spec.received_dim,
-                                action_dim=spec.action_dim, message_dim=spec.message_dim)
+    def _build(self, spaces: SpacesMessage) -> None:
+        self.learner = self.make_learner(spaces)
+        self.sent = self.make_store(self.learner) if self.make_store else None
+        self.has_camera = self.learner.spec.image_shape is not None
+        self.assembler = StepAssembler([STATE, OUTCOME] + ([IMAGE] if self.has_camera else []))
+        self._load_checkpoint()
 
-    def _parts(self) -> list[str]:
-        return ["state", "outcome"] + (["image"] if self.has_camera else [])
+    def _spec(self) -> AgentSpecMessage:
+        return self.learner.spec.spec_message(self.node.run)
 
     # ------------------------------------------------------------------- run
     def run(self) -> int:
-        self._declare()
         if not self.node.wait_for({(Role.SIM, keys.ENV_ID)}):
             return 0
         spaces = self._learn_spaces()
         if spaces is None:
             return 0
-        self.learner = self.make_learner(spaces)
-        self.sent = self.make_store(self.learner) if self.make_store else None
-        self.has_camera = len(spaces.image_shape) == 3
-        self._load_checkpoint()
-        self.assembler = StepAssembler(self._parts())
-        self._spec_queryable = serve(self.node.session, keys.data_key(self.node.run, keys.AGENT_SPEC, self.me),
-                                     self._spec)
-        if self.s.lockstep and not self.node.wait_for({(Role.CRITIC, "main")}):
-            return 0
-        # Only now may the simulator start stepping: everything this agent needs is subscribed.
-        self.node.announce()
-        log.info("%s: ready (obs %d, action %d, message %d, camera %s, lockstep %s)", self.me,
-                 self.learner.spec.obs_dim, self.learner.spec.action_dim, self.learner.spec.message_dim,
-                 self.has_camera, self.s.lockstep)
-        try:
+        self._build(spaces)
+        with contextlib.ExitStack() as stack:
+            stack.callback(self._save_checkpoint)
+            queryable = serve(self.node.session, keys.data_key(self.node.run, keys.AGENT_SPEC, self.me), self._spec)
+            stack.callback(queryable.undeclare)
+            if self.s.lockstep and not self.node.wait_for({(Role.CRITIC, "main")}):
+                return 0
+            # Only now may the simulator start stepping: everything this agent needs is subscribed.
+            self.node.announce()
+            log.info("%s: ready (obs %d, action %d, message %d, camera %s, lockstep %s)", self.me,
+                     self.learner.spec.obs_dim, self.learner.spec.action_dim, self.learner.spec.message_dim,
+                     self.has_camera, self.s.lockstep)
             while not self.node.stopping:
                 received = self.inbox.get(timeout=0.2)
                 if received is not None:
                     self._dispatch(received.message)
                 self._advance()
-        finally:
-            self._spec_queryable.undeclare()
-            self._save_checkpoint()
         return 0
 
     # -------------------------------------------------------------- messages
     def _dispatch(self, message: object) -> None:
         if isinstance(message, StateMessage | ImageMessage | OutcomeMessage):
-            part = {StateMessage: "state", ImageMessage: "image", OutcomeMessage: "outcome"}[type(message)]
-            if part == "image" and not self.has_camera:
+            part = {StateMessage: STATE, ImageMessage: IMAGE, OutcomeMessage: OUTCOME}[type(message)]
+            if part == IMAGE and not self.has_camera:
                 return
             if isinstance(message, OutcomeMessage) and message.episode_start \
                     and message.step <= self.assembler.last_popped:
@@ -225,14 +226,14 @@ class AgentNode:
                 self.counters["store_misses"] += 1  # e.g. after a restart: the critic resends the slices
                 obs = next_obs = None
         k = self.learner.spec.ext_action_dim
-        empty = np.zeros((0, k), np.float32)
-        actions, target_actions = empty, empty
+        actions = target_actions = np.zeros((0, k), np.float32)
         if next_obs is not None:
-            target_actions = self.learner.target_actions(torch.from_numpy(next_obs)).numpy().astype(np.float32)
-            if request.want_policy_actions:
-                batch = torch.from_numpy(obs)
+            batch = torch.from_numpy(obs) if request.want_policy_actions else None
+            target, policy = self.learner.round_actions(torch.from_numpy(next_obs), batch)
+            target_actions = target.numpy().astype(np.float32)
+            if policy is not None:
                 self.batches[request.batch_id] = batch
-                actions = self.learner.policy_actions(batch).numpy().astype(np.float32)
+                actions = policy.numpy().astype(np.float32)
         for old in [b for b in self.batches if b < request.batch_id - 8]:
             del self.batches[old]
         self.reply_pub.put(BatchReply(run=self.node.run, sender=self.me, episode=request.episode, step=request.step,
@@ -243,8 +244,7 @@ class AgentNode:
         if obs is None or obs.shape[0] != gradient.dq_da.shape[0]:
             self.counters["unknown_batches"] += 1
             return
-        self.metrics.update(self.learner.policy_gradient_step(obs, torch.from_numpy(gradient.dq_da)))
-        self.learner.soft_update_target()
+        self.means.add(self.learner.apply_q_gradient(obs, torch.from_numpy(gradient.dq_da)))
         self.gradients_applied = (self.gradients_applied or 0) + 1
 
     # ------------------------------------------------------------ step logic
@@ -273,14 +273,14 @@ class AgentNode:
                 return False
             self.waiting_since = time.monotonic()
         t, parts = self.step
-        outcome: OutcomeMessage = parts["outcome"]
+        outcome: OutcomeMessage = parts[OUTCOME]
         received = self._received(t, outcome.episode_start)
         if received is None:
             return False
-        image = parts["image"].image if self.has_camera else None
+        image = parts[IMAGE].image if self.has_camera else None
         if image is not None:
             self.learner.observe_image(image)
-        self.observation = self.learner.abstract_observation(parts["state"].vector, image, received)
+        self.observation = self.learner.abstract_observation(parts[STATE].vector, image, received)
         if self.sent is not None:
             self.sent.put(t, self.observation)
         if outcome.episode_start:
@@ -295,26 +295,25 @@ class AgentNode:
         return True
 
     def _received(self, t: int, episode_start: bool) -> np.ndarray | None:
-        """The other agents' messages of step t-1, in team order (zeros at an episode start)."""
+        """The other agents' messages of step t-1 (``agents.messages``); None while still waiting for one."""
         size = self.learner.spec.message_dim
-        if size == 0 or not self.peers:
-            return np.zeros(self.learner.spec.received_dim, np.float32)
-        if episode_start:
-            return np.zeros(size * len(self.peers), np.float32)
-        missing = [p for p in self.peers if (p, t - 1) not in self.peer_messages]
+        if episode_start or size == 0:
+            return received_messages(self.peers, {}, size)
+        heard = {p: self.peer_messages[(p, t - 1)] for p in self.peers if (p, t - 1) in self.peer_messages}
+        missing = [p for p in self.peers if p not in heard]
         if missing:
             if time.monotonic() - self.waiting_since < self.s.message_timeout_s:
                 return None
             self.counters["message_timeouts"] += 1
             log.warning("%s: no message of step %d from %s; using zeros", self.me, t - 1, missing)
-        return np.concatenate([self.peer_messages.get((p, t - 1), np.zeros(size, np.float32)) for p in self.peers])
+        return received_messages(self.peers, heard, size)
 
     def _act(self) -> None:
         t, parts = self.step
-        outcome: OutcomeMessage = parts["outcome"]
+        outcome: OutcomeMessage = parts[OUTCOME]
         self.step = None
         if not outcome.episode_start and self.transitions % self.s.encoder_every == 0:
-            self.metrics.update(self.learner.encoder_step())
+            self.means.add(self.learner.encoder_step())
         if self.s.checkpoint_every and not outcome.episode_start \
                 and self.transitions % self.s.checkpoint_every == 0:
             self._save_checkpoint()
@@ -336,7 +335,7 @@ class AgentNode:
 
     # --------------------------------------------------------------- metrics
     def _publish_metrics(self, step: int, episode: int) -> None:
-        values = {f"agent/{self.me}/{k}": v for k, v in self.metrics.items()}
+        values = {f"agent/{self.me}/{k}": v for k, v in self.means.pop().items()}
         values.update({f"agent/{self.me}/{k}": float(v) for k, v in self.counters.items()})
         values[f"agent/{self.me}/transitions"] = float(self.transitions)
         values[f"agent/{self.me}/steps_overtaken"] = float(self.assembler.overtaken)
@@ -347,19 +346,15 @@ class AgentNode:
     def _save_checkpoint(self) -> None:
         if not self.s.checkpoint_path or self.learner is None:
             return
-        path = Path(self.s.checkpoint_path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        torch.save({"learner": self.learner.state_dict(), "transitions": self.transitions,
-                    "gradients_applied": self.gradients_applied}, tmp)
-        tmp.replace(path)
+        path = save_checkpoint(self.s.checkpoint_path, {"learner": self.learner.state_dict(),
+                                                        "transitions": self.transitions,
+                                                        "gradients_applied": self.gradients_applied})
         log.info("%s: checkpoint saved to %s (%d transitions)", self.me, path, self.transitions)
 
     def _load_checkpoint(self) -> None:
-        path = Path(self.s.checkpoint_path) if self.s.checkpoint_path else None
-        if path is None or not path.exists():
+        state = load_checkpoint(self.s.checkpoint_path)
+        if state is None:
             return
-        state = torch.load(path, weights_only=False)
         self.learner.load_state_dict(state["learner"])
         self.transitions = int(state["transitions"])
-        log.info("%s: resumed from %s (%d transitions)", self.me, path, self.transitions)
+        log.info("%s: resumed from %s (%d transitions)", self.me, self.s.checkpoint_path, self.transitions)

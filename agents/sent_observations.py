@@ -3,20 +3,13 @@
 Sending a batch's step ids instead of its observations is the big bandwidth win
 of the update round: 16 bytes per sampled transition instead of 8 bytes per
 observation value. The store keeps each part in the dtype the critic's replay
-uses for it (vector float32, image features and messages float16 by default),
+uses for it (``AgentLayout.segments``: vector float32, image features and messages float16 by default),
 so a looked-up batch is bit for bit the batch the critic would have sent.
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-
-def observation_segments(vector_dim: int, feature_dim: int, received_dim: int,
-                         compact_dtype: str = "float16") -> list[tuple[int, str]]:
-    """Parts of an abstract observation and their storage dtypes (features and messages are bounded)."""
-    parts = [(vector_dim, "float32"), (feature_dim, compact_dtype), (received_dim, compact_dtype)]
-    return [(d, t) for d, t in parts if d > 0]
 
 
 class SentObservations:

@@ -27,7 +27,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from deploy.serial_trainer import SerialTrainer, TrainConfig  # noqa: E402
+from deploy.run_config import TrainConfig  # noqa: E402
+from deploy.serial_trainer import SerialTrainer  # noqa: E402
 from deploy.smoke_command import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session  # noqa: E402

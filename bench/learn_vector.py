@@ -27,7 +27,8 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from deploy.serial_trainer import SerialTrainer, first_step_reaching, preset  # noqa: E402
+from deploy.run_config import preset  # noqa: E402
+from deploy.serial_trainer import SerialTrainer, first_step_reaching  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
 

@@ -5,26 +5,32 @@ simulator's outcomes). Per step ``t`` it stores the start of an episode or the
 transition into ``t``, runs its update rounds (each: a batch request to every
 agent, their replies with mu_i(o_i) and mu'_i(o'_i), one critic step, and on
 the policy-delay cadence the Q-gradients back), then publishes its progress,
-which agents in lockstep mode wait for before acting.
+which agents in lockstep mode wait for before acting. The round itself, the
+update-to-data credit and the episode figures are the pure ``critic.rounds`` and
+``common.tally``, the very calls the serial trainer makes: this node only moves messages.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import logging
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from common.checkpoint import load_checkpoint, save_checkpoint
+from common.tally import EpisodeTally, MetricMeans
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer, TransitionBatch
+from critic.rounds import UpdateCredit, critic_round, sample_batch
 from protocol import keys
 from protocol.bus import ask
 from protocol.keys import Role
+from protocol.layout import AgentLayout
 from protocol.lockstep import StepAssembler
 from protocol.node import NodeRuntime
 from protocol.schemas import (
@@ -47,14 +53,11 @@ class CriticNodeSettings:
     team: list[str]
     """Every agent of the team, in the order of the critic's inputs."""
     seed: int = 0
-    """Seed of the replay sampling."""
+    """Seed of the replay sampling (``deploy.roles.sampling_seed``)."""
     learning_starts: int = 2_000
     """No updates until this many transitions were stored."""
     updates_per_step: float = 1.0
     """Update rounds per transition (update-to-data ratio)."""
-    batch_size: int = 256
-    n_step: int = 1
-    gamma: float = 0.95
     reply_timeout_s: float = 30.0
     """Give up an update round whose replies have not all come in after this long."""
     lockstep: bool = True
@@ -81,39 +84,55 @@ class _Round:
 
 
 class CriticNode:
+    """The critic's process logic around ``CentralCritic`` and ``ReplayBuffer``; the maths is ``critic.rounds``."""
+
     def __init__(self, node: NodeRuntime, settings: CriticNodeSettings,
-                 make_learner: Callable[[list[AgentSpecMessage]], tuple[CentralCritic, ReplayBuffer]]) -> None:
+                 make_learner: Callable[[list[AgentLayout]], tuple[CentralCritic, ReplayBuffer]]) -> None:
         self.node = node
         self.s = settings
         self.team = list(settings.team)
         self.make_learner = make_learner
         self.rng = np.random.default_rng(settings.seed)
+        self.credit = UpdateCredit(settings.learning_starts, settings.updates_per_step)
         self.transitions = 0
-        self.update_credit = 0.0
         self.batch_id = 0
         self.gradients_sent = 0
         self.round: _Round | None = None
         self.rounds_left = 0
         self.current_step: int | None = None
         self.previous_episode: int | None = None
-        self.metrics: dict[str, float] = {}
+        self.means = MetricMeans()
         self.counters = {"rounds_abandoned": 0, "episode_breaks": 0, "slices_sent": 0}
-        self.episode_return = 0.0
-        self.episodes: deque[tuple[float, float, float]] = deque(maxlen=20)
+        self.tally = EpisodeTally()
         self.started = time.monotonic()
         self.started_transitions = 0
         self.finished = False
+        self.assembler = StepAssembler(["outcome", *self.team])
+        # Simulator restarts reuse step ids: frames of an older epoch are always sent as slices.
+        self.epoch = 0
+        # Built by run() once every agent has told its layout (the learner's sizes depend on them).
+        self.layouts: list[AgentLayout] = []
+        self.critic: CentralCritic | None = None
+        self.replay: ReplayBuffer | None = None
+        self.frame_steps = np.zeros(0, np.int64)  # step id of each replay frame
+        self.frame_epochs = np.zeros(0, np.int32)
+        # Topics: subscribed before run() announces this node.
+        self.inbox = node.inbox(keys.OBSERVATION, "*", (keys.OUTCOME, keys.ENV_ID), (keys.BATCH_REPLY, "*"))
+        self.request_pubs = {a: node.publisher(keys.BATCH_REQUEST, a) for a in self.team}
+        self.gradient_pubs = {a: node.publisher(keys.Q_GRADIENT, a) for a in self.team}
+        self.progress_pub = node.publisher(keys.CRITIC_PROGRESS, "main")
+        self.metrics_pub = node.publisher(keys.CRITIC_METRICS, "main", must_arrive=False)
+
+    @property
+    def obs_dims(self) -> list[int]:
+        return [layout.obs_dim for layout in self.layouts]
+
+    @property
+    def action_dims(self) -> list[int]:
+        return [layout.ext_action_dim for layout in self.layouts]
 
     # ----------------------------------------------------------------- set-up
-    def _declare(self) -> None:
-        n = self.node
-        self.inbox = n.inbox(keys.OBSERVATION, "*", (keys.OUTCOME, keys.ENV_ID), (keys.BATCH_REPLY, "*"))
-        self.request_pubs = {a: n.publisher(keys.BATCH_REQUEST, a) for a in self.team}
-        self.gradient_pubs = {a: n.publisher(keys.Q_GRADIENT, a) for a in self.team}
-        self.progress_pub = n.publisher(keys.CRITIC_PROGRESS, "main")
-        self.metrics_pub = n.publisher(keys.CRITIC_METRICS, "main", must_arrive=False)
-
-    def _ask_specs(self) -> list[AgentSpecMessage] | None:
+    def _ask_layouts(self) -> list[AgentLayout] | None:
         specs: dict[str, AgentSpecMessage] = {}
         while not self.node.stopping and len(specs) < len(self.team):
             for agent in self.team:
@@ -124,36 +143,34 @@ class CriticNode:
                         specs[agent] = spec
             if len(specs) < len(self.team):
                 log.info("critic: waiting for the specs of %s", sorted(set(self.team) - set(specs)))
-        return [specs[a] for a in self.team] if len(specs) == len(self.team) else None
+        if len(specs) < len(self.team):
+            return None
+        return [dataclasses.replace(AgentLayout.from_spec_message(specs[a]), name=a) for a in self.team]
+
+    def _build(self, layouts: list[AgentLayout]) -> None:
+        self.layouts = layouts
+        self.critic, self.replay = self.make_learner(layouts)
+        self.frame_steps = np.full(self.replay.capacity, -1, np.int64)
+        self.frame_epochs = np.zeros(self.replay.capacity, np.int32)
+        self._load_checkpoint()
 
     def run(self) -> int:
-        self._declare()
         self.node.announce()  # after subscribing: agents wait for this token before they start
         if not self.node.wait_for({(Role.AGENT, a) for a in self.team} | {(Role.SIM, keys.ENV_ID)}):
             return 0
-        specs = self._ask_specs()
-        if specs is None:
+        layouts = self._ask_layouts()
+        if layouts is None:
             return 0
-        self.specs = specs
-        self.critic, self.replay = self.make_learner(specs)
-        self.frame_steps = np.full(self.replay.capacity, -1, np.int64)  # step id of each replay frame
-        # Simulator restarts reuse step ids: frames of an older epoch are always sent as slices.
-        self.frame_epochs = np.zeros(self.replay.capacity, np.int32)
-        self.epoch = 0
-        self.obs_dims = [s.vector_dim + s.feature_dim + s.received_dim for s in specs]
-        self.action_dims = [s.action_dim + s.message_dim for s in specs]
-        self._load_checkpoint()
-        self.assembler = StepAssembler(["outcome", *self.team])
+        self._build(layouts)
         log.info("critic: ready (team %s, obs %s, actions %s, replay %d frames)", self.team, self.obs_dims,
                  self.action_dims, self.replay.capacity)
-        try:
+        with contextlib.ExitStack() as stack:
+            stack.callback(self._save_checkpoint)
             while not self.node.stopping and not self.finished:
                 received = self.inbox.get(timeout=0.2)
                 if received is not None:
                     self._dispatch(received.message)
                 self._advance()
-        finally:
-            self._save_checkpoint()
         if self.finished:
             log.info("critic: finished after %d transitions", self.transitions)
         return 0
@@ -223,33 +240,30 @@ class CriticNode:
             return
         continues = (not outcome.episode_start and self.replay.current >= 0
                      and [a.size for a in actions] == self.action_dims and self.previous_episode == outcome.episode)
+        ended = outcome.terminated or outcome.truncated
         if outcome.episode_start or not continues:
             if not outcome.episode_start:
                 self.counters["episode_breaks"] += 1  # a peer restarted mid-episode: start afresh
             self.replay.start_episode(observations)
             self.frame_steps[self.replay.current], self.frame_epochs[self.replay.current] = t, self.epoch
-            self.episode_return = 0.0
+            self.tally.start()
+            if ended:
+                self.tally.step(0.0, True, outcome.success)
         else:
             self.replay.add(actions, outcome.reward, outcome.terminated, observations)
             self.frame_steps[self.replay.current], self.frame_epochs[self.replay.current] = t, self.epoch
             self.transitions += 1
-            self.episode_return += outcome.reward
-            if self.transitions > self.s.learning_starts:
-                self.update_credit += self.s.updates_per_step
-                while self.update_credit >= 1.0:
-                    self.update_credit -= 1.0
-                    self.rounds_left += 1
+            self.tally.step(outcome.reward, ended, outcome.success)
+            self.rounds_left += self.credit.rounds_after(self.transitions)
             if self.s.checkpoint_every and self.transitions % self.s.checkpoint_every == 0:
                 self._save_checkpoint()
         self.critic.observe([o[None] for o in observations])
-        if outcome.terminated or outcome.truncated:
-            self.episodes.append((self.episode_return, float(outcome.success), float(outcome.step)))
         self.previous_episode = outcome.episode
         self.current_step = t
 
     # ---------------------------------------------------------- update round
     def _start_round(self) -> None:
-        batch = self.replay.sample(self.s.batch_size, self.rng, self.s.n_step, self.s.gamma)
+        batch = sample_batch(self.replay, self.critic.config, self.rng)
         self.batch_id += 1
         self.round = _Round(self.batch_id, batch, time.monotonic(), {}, self.critic.next_update_has_actor_round())
         stale = (self.frame_epochs[batch.index] != self.epoch).any() or \
@@ -290,28 +304,21 @@ class CriticNode:
             self.node.bad.refuse("batch_reply", "bad_shape", f"batch {r.batch_id}")
             self.counters["rounds_abandoned"] += 1
             return True
-        b = r.batch
-        obs = [torch.from_numpy(x) for x in b.obs]
-        nxt = [torch.from_numpy(x) for x in b.next_obs]
-        acts = [torch.from_numpy(x) for x in b.actions]
         target_actions = [torch.from_numpy(rep.target_actions) for rep in replies]
-        self.metrics.update(self.critic.update(obs, acts, torch.from_numpy(b.reward), torch.from_numpy(b.discount),
-                                               nxt, target_actions))
-        if self.critic.wants_actor_update():
-            policy_actions = [torch.from_numpy(rep.actions) for rep in replies]
-            grads, extra = self.critic.action_gradients(obs, acts, policy_actions)
-            self.metrics.update(extra)
+        policy_actions = [torch.from_numpy(rep.actions) for rep in replies] if r.want_policy_actions else None
+        metrics, grads = critic_round(self.critic, r.batch, target_actions, policy_actions)
+        self.means.add(metrics)
+        if grads is not None:
             for agent, grad in zip(self.team, grads, strict=True):
                 self.gradient_pubs[agent].put(QGradient(
                     run=self.node.run, sender="critic", episode=0, step=self.current_step or 0,
                     batch_id=r.batch_id, dq_da=grad.numpy().astype(np.float32)))
             self.gradients_sent += 1
-            self.critic.soft_update_target()
         return True
 
     # --------------------------------------------------------------- metrics
     def _publish_metrics(self, step: int) -> None:
-        values = {f"critic/{k}": v for k, v in self.metrics.items()}
+        values = {f"critic/{k}": v for k, v in self.means.pop().items()}
         values.update({f"critic/{k}": float(v) for k, v in self.counters.items()})
         values["critic/transitions"] = float(self.transitions)
         values["critic/steps_overtaken"] = float(self.assembler.overtaken)  # incomplete steps given up
@@ -320,42 +327,36 @@ class CriticNode:
         elapsed = time.monotonic() - self.started
         if elapsed > 0:
             values["train/env_steps_per_s"] = (self.transitions - self.started_transitions) / elapsed
-        if self.episodes:
-            returns, successes, _ = zip(*self.episodes, strict=True)
-            values["train/episode_return"] = float(np.mean(returns))
-            values["train/success_rate"] = float(np.mean(successes))
+        values.update({f"train/{k}": v for k, v in self.tally.means().items()})
         self.node.publish_metrics(self.metrics_pub, step, 0, values)
 
     # ----------------------------------------------------------- checkpoints
     def _save_checkpoint(self) -> None:
-        if not self.s.checkpoint_path or not hasattr(self, "critic"):
+        if not self.s.checkpoint_path or self.critic is None:
             return
-        path = Path(self.s.checkpoint_path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        torch.save({"critic": self.critic.state_dict(), "replay": self.replay.state_dict(),
-                    "rng": self.rng.bit_generator.state, "transitions": self.transitions,
-                    "update_credit": self.update_credit, "batch_id": self.batch_id,
-                    "gradients_sent": self.gradients_sent, "frame_steps": self.frame_steps,
-                    "frame_epochs": self.frame_epochs, "epoch": self.epoch}, tmp)
-        tmp.replace(path)
+        path = save_checkpoint(self.s.checkpoint_path, {
+            "critic": self.critic.state_dict(), "replay": self.replay.state_dict(),
+            "rng": self.rng.bit_generator.state, "transitions": self.transitions,
+            "update_credit": self.credit.credit, "batch_id": self.batch_id,
+            "gradients_sent": self.gradients_sent, "frame_steps": self.frame_steps,
+            "frame_epochs": self.frame_epochs, "epoch": self.epoch})
         log.info("critic: checkpoint saved to %s (%d transitions, %d in replay)", path, self.transitions,
                  len(self.replay))
 
     def _load_checkpoint(self) -> None:
-        path = Path(self.s.checkpoint_path) if self.s.checkpoint_path else None
-        if path is None or not path.exists():
+        state = load_checkpoint(self.s.checkpoint_path)
+        if state is None:
             return
-        state = torch.load(path, weights_only=False)
         self.critic.load_state_dict(state["critic"])
         self.replay.load_state_dict(state["replay"])
         self.rng.bit_generator.state = state["rng"]
         self.transitions = self.started_transitions = int(state["transitions"])
-        self.update_credit = float(state["update_credit"])
+        self.credit.credit = float(state["update_credit"])
         self.batch_id = int(state["batch_id"])
         self.gradients_sent = int(state["gradients_sent"])
         self.frame_steps[:] = state["frame_steps"]
         self.frame_epochs[:] = state["frame_epochs"]
         self.epoch = int(state["epoch"])
         self.replay.current = -1  # the episode in flight when it stopped is not continued
-        log.info("critic: resumed from %s (%d transitions, %d in replay)", path, self.transitions, len(self.replay))
+        log.info("critic: resumed from %s (%d transitions, %d in replay)", self.s.checkpoint_path, self.transitions,
+                 len(self.replay))

@@ -9,7 +9,7 @@ import torch
 
 from critic.node import CriticNode, CriticNodeSettings
 from deploy.role_config import RoleConfig
-from deploy.roles import make_critic
+from deploy.roles import make_critic, sampling_seed
 from protocol.keys import Role
 from protocol.node import NodeRuntime
 
@@ -40,16 +40,13 @@ def run(config: CriticRunConfig) -> int:
     settings = CriticNodeSettings(
         team=config.team,
         lockstep=config.lockstep,
-        seed=c.seed,
+        seed=sampling_seed(c.seed),
         learning_starts=c.learning_starts,
         updates_per_step=c.updates_per_step,
-        batch_size=c.critic.batch_size,
-        n_step=c.critic.n_step,
-        gamma=c.critic.gamma,
         reply_timeout_s=config.reply_timeout_s,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / "critic.pt"),
         checkpoint_every=config.checkpoint_every,
         max_transitions=config.max_transitions,
     )
     with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:
-        return CriticNode(node, settings, lambda specs: make_critic(c, specs)).run()
+        return CriticNode(node, settings, lambda layouts: make_critic(c, layouts)).run()

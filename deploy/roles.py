@@ -1,28 +1,31 @@
-"""How each role builds its learner from the run's ``TrainConfig``.
+"""One builder: how every role, and the serial trainer, makes its pieces from the run's ``TrainConfig``.
 
-The serial trainer and the distributed roles must build the same networks from
-the same seeds (the equivalence test relies on it), so both follow the rules
-here: agent ``i`` of the team gets seed ``seed * 1000 + 17 * i + 1``, the
-critic ``seed * 1000 + 999``, replay sampling ``seed``.
+The serial trainer and the distributed roles must build the same networks from the same
+seeds and see the same episodes (the equivalence test relies on it), so both build here:
+
+- seeds: agent ``i`` of the team ``seed * 1000 + 17 * i + 1``, the critic ``seed * 1000 + 999``,
+  replay sampling ``seed``, episode ``e`` ``seed * 1_000_003 + e`` (the simulator node and the
+  serial trainer reset their envs with it);
+- layouts: ``agent_layout`` makes an agent's ``AgentLayout`` from what the env provides;
+- replay layout, sent-observation store, agent learners and the critic.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agents.learner import AgentLearner, AgentSpec
-from agents.sent_observations import SentObservations, observation_segments
+from agents.learner import AgentLearner
+from agents.sent_observations import SentObservations
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer
+from deploy.run_config import TrainConfig
+from protocol.layout import AgentLayout, image_shape_of
+from protocol.schemas import SpacesMessage
 
-if TYPE_CHECKING:  # the serial trainer imports the rules below: no import cycle at run time
-    from deploy.serial_trainer import TrainConfig
-    from protocol.schemas import AgentSpecMessage, SpacesMessage
 
-
+# ------------------------------------------------------------------------ seeds
 def agent_seed(seed: int, index: int) -> int:
     """Seed of the learner of the team's ``index``-th agent."""
     return seed * 1000 + 17 * index + 1
@@ -32,40 +35,57 @@ def critic_seed(seed: int) -> int:
     return seed * 1000 + 999
 
 
-def make_agent_learner(config: TrainConfig, team: list[str], agent_id: str, spaces: SpacesMessage) -> AgentLearner:
-    """Agent ``agent_id``'s learner for the sizes the simulator announced."""
+def sampling_seed(seed: int) -> int:
+    """Seed of the replay sampling (the critic's generator)."""
+    return seed
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """Reset seed of the ``episode``-th training episode: the simulator node and the serial
+    trainer both use it, so a distributed run replays the serial one's episodes exactly."""
+    return seed * 1_000_003 + episode
+
+
+# ------------------------------------------------------------------------ layouts
+def agent_layout(config: TrainConfig, team: Sequence[str], agent_id: str, vector_dim: int,
+                 image_shape: tuple[int, int, int] | None, action_dim: int) -> AgentLayout:
+    """Agent ``agent_id``'s layout from what the env provides it (vector, camera, actuators)."""
     message = config.agent.message_size
-    image_shape = tuple(int(d) for d in spaces.image_shape) if len(spaces.image_shape) == 3 else None
-    spec = AgentSpec(name=agent_id, vector_dim=spaces.vector_dim, image_shape=image_shape,  # type: ignore[arg-type]
-                     action_dim=spaces.action_dim, received_dim=message * (len(team) - 1), message_dim=message,
-                     feature_dim=config.agent.feature_dim)
-    return AgentLearner(spec, config.agent, seed=agent_seed(config.seed, team.index(agent_id)))
+    return AgentLayout(name=agent_id, vector_dim=int(vector_dim), image_shape=image_shape, action_dim=int(action_dim),
+                       received_dim=message * (len(team) - 1), message_dim=message,
+                       feature_dim=config.agent.feature_dim)
 
 
-def replay_layout(feature_dtype: str, dims: Sequence[tuple[int, int, int]]
+def replay_layout(config: TrainConfig, layouts: Sequence[AgentLayout]
                   ) -> tuple[list[list[tuple[int, str]]], np.ndarray]:
-    """Replay segments (compact dtypes) per agent, from its (vector, feature, received) sizes,
-    and the mask of the vector inputs the critic normalises."""
-    segments, mask = [], []
-    for vector_dim, feature_dim, received_dim in dims:
-        segments.append(observation_segments(vector_dim, feature_dim, received_dim, feature_dtype))
-        mask += [True] * vector_dim + [False] * (feature_dim + received_dim)
-    return segments, np.array(mask, bool)
+    """Replay segments (compact dtypes) per agent and the mask of the inputs the critic normalises."""
+    segments = [layout.segments(config.feature_dtype) for layout in layouts]
+    mask = np.concatenate([layout.norm_mask() for layout in layouts]) if layouts else np.zeros(0, bool)
+    return segments, mask
+
+
+# ------------------------------------------------------------------------ learners
+def agent_learner(config: TrainConfig, team: Sequence[str], layout: AgentLayout) -> AgentLearner:
+    return AgentLearner(layout, config.agent, seed=agent_seed(config.seed, list(team).index(layout.name)))
+
+
+def make_agent_learner(config: TrainConfig, team: Sequence[str], agent_id: str, spaces: SpacesMessage) -> AgentLearner:
+    """Agent ``agent_id``'s learner for the sizes the simulator announced."""
+    layout = agent_layout(config, team, agent_id, spaces.vector_dim, image_shape_of(spaces.image_shape),
+                          spaces.action_dim)
+    return agent_learner(config, team, layout)
 
 
 def make_sent_store(config: TrainConfig, learner: AgentLearner) -> SentObservations:
     """The agent's store of what it sent, laid out like the critic's replay (a little longer than it)."""
-    spec = learner.spec
-    segments = observation_segments(spec.vector_dim, spec.image_feature_dim, spec.received_dim, config.feature_dtype)
-    return SentObservations(config.critic.replay_capacity + 4096, segments)
+    return SentObservations(config.critic.replay_capacity + 4096, learner.spec.segments(config.feature_dtype))
 
 
-def make_critic(config: TrainConfig, specs: list[AgentSpecMessage]) -> tuple[CentralCritic, ReplayBuffer]:
-    """The central critic and its replay buffer for the agents' announced layouts."""
-    segments, mask = replay_layout(config.feature_dtype, [(s.vector_dim, s.feature_dim, s.received_dim)
-                                                          for s in specs])
-    action_dims = [s.action_dim + s.message_dim for s in specs]
+def make_critic(config: TrainConfig, layouts: Sequence[AgentLayout]) -> tuple[CentralCritic, ReplayBuffer]:
+    """The central critic and its replay buffer for the agents' layouts (in team order)."""
+    segments, mask = replay_layout(config, layouts)
+    action_dims = [layout.ext_action_dim for layout in layouts]
     replay = ReplayBuffer(config.critic.replay_capacity, segments, action_dims)
-    critic = CentralCritic([s.vector_dim + s.feature_dim + s.received_dim for s in specs], action_dims, config.critic,
+    critic = CentralCritic([layout.obs_dim for layout in layouts], action_dims, config.critic,
                            seed=critic_seed(config.seed), norm_mask=mask)
     return critic, replay

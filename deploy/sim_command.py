@@ -1,12 +1,20 @@
 """``l2c sim``: the simulator node (the urban search env on the bus, in lockstep).
 
-The node itself lives in ``simulator.node``; this module is the CLI's handle on it.
+The node itself lives in ``simulator.node``; this module is the CLI's handle on it and gives
+it the run's episode seeds (``deploy.roles.episode_seed``, the serial trainer's rule).
 """
 
 from __future__ import annotations
 
-from simulator.node import SimNodeConfig, run
+import threading
+
+from deploy.roles import episode_seed
+from simulator.node import SimNode, SimNodeConfig
 
 Config = SimNodeConfig
 
 __all__ = ["Config", "run"]
+
+
+def run(config: SimNodeConfig, stop: threading.Event | None = None) -> int:
+    return SimNode(config, stop, episode_seed=episode_seed).run()

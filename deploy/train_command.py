@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import json
 
-from deploy.serial_trainer import PRESETS, SerialTrainer, TrainConfig, preset
+from deploy.run_config import PRESETS, TrainConfig, preset
+from deploy.serial_trainer import SerialTrainer
 
 Config = TrainConfig
 

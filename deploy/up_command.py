@@ -29,7 +29,7 @@ from deploy.bandwidth_report import write_report
 from deploy.config import save
 from deploy.critic_command import CriticRunConfig
 from deploy.role_config import RoleConfig
-from deploy.serial_trainer import TrainConfig
+from deploy.run_config import TrainConfig
 from deploy.sim_command import Config as SimNodeConfig
 from deploy.supervisor import RoleProcess, Supervisor
 from protocol import keys

@@ -96,7 +96,8 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
             keys.AGENT_SPEC,
             "uav1",
             AgentSpecMessage(
-                sender="uav1", vector_dim=36, feature_dim=32, received_dim=4, action_dim=2, message_dim=4, **head
+                sender="uav1", vector_dim=36, image_shape=np.array([3, 48, 96]), feature_dim=32, received_dim=4,
+                action_dim=2, message_dim=4, **head
             ),
         ),
     ]

@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Bumped on any change to a schema below; decoders refuse other versions."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
@@ -301,11 +301,15 @@ class SpacesMessage(WireMessage):
 
 @dataclass(eq=False)
 class AgentSpecMessage(WireMessage):
-    """Network, agent -> critic, on request: the layout of its abstract observation and action."""
+    """Network, agent -> critic, on request: the layout of its abstract observation and action.
+
+    The wire form of ``protocol.layout.AgentLayout`` (build it with ``AgentLayout.spec_message``)."""
 
     TYPE: ClassVar[str] = "agent_spec"
     vector_dim: int = rule(IntField(high=MAX_VECTOR))
     """Leading part of o_i: the vector observation (stored as float32, normalised)."""
+    image_shape: np.ndarray = rule(_vector(3, dtypes=("int64", "int32")))
+    """(C, H, W) of the agent's camera images (they stay on board); empty: no camera."""
     feature_dim: int = rule(IntField(high=MAX_VECTOR))
     """Next part of o_i: the encoded image features (0: no camera)."""
     received_dim: int = rule(IntField(high=MAX_VECTOR))

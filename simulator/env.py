@@ -29,6 +29,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from protocol.layout import IMAGE, STATE
 from simulator.config import SimConfig
 from simulator.rewards import Outcome, judge, team_reward
 from simulator.scene import Footprint
@@ -74,13 +75,13 @@ class UrbanSearchEnv(ParallelEnv):
                     "uav2": spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)}
         return {
             "uav1": spaces.Dict({
-                "image": spaces.Box(0, 255, shape=(STACK, c.front_height, c.front_width),
-                                    dtype=np.uint8),
-                "state": state,
+                IMAGE: spaces.Box(0, 255, shape=(STACK, c.front_height, c.front_width),
+                                  dtype=np.uint8),
+                STATE: state,
             }),
             "uav2": spaces.Dict({
-                "image": spaces.Box(0, 255, shape=(3, c.top_height, c.top_width),
-                                    dtype=np.uint8),
+                IMAGE: spaces.Box(0, 255, shape=(3, c.top_height, c.top_width),
+                                  dtype=np.uint8),
             }),
         }
 
@@ -205,8 +206,8 @@ class UrbanSearchEnv(ParallelEnv):
                 "uav2": np.array([person[0], person[1], uav[0], uav[1]], dtype=np.float32),
             }
         return {
-            "uav1": {"image": self._frames.copy(), "state": self._states.reshape(-1).copy()},
-            "uav2": {"image": self._top},
+            "uav1": {IMAGE: self._frames.copy(), STATE: self._states.reshape(-1).copy()},
+            "uav2": {IMAGE: self._top},
         }
 
     def _info(self, outcome: Outcome, collision: str | None) -> dict[str, Any]:

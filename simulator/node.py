@@ -7,8 +7,9 @@ it waits for the ``command`` of step t from every actuated agent, steps the
 env and publishes t + 1. A command that does not come within the timeout is
 replaced by the safe fallback (zero: hover in place) and counted. When an
 episode ends it resets at once and publishes t + 1 as the next episode's first
-step. Episode e is reset with the serial trainer's seed (``episode_seed``), so
-a distributed run sees the same episodes as a serial one. With ``real_time``
+step. Episode e is reset with ``episode_seed(sim.seed, e)``, the rule the serial trainer
+uses (``deploy.roles.episode_seed``, given by ``l2c sim``), so a distributed run sees the
+same episodes as a serial one. With ``real_time``
 the steps follow a 10 Hz wall clock: commands are awaited until the next tick
 at most. ``record_every`` writes every N-th episode as an MP4.
 
@@ -23,15 +24,18 @@ import logging
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from common.tally import EpisodeTally
 from protocol import keys
 from protocol.bus import BusConfig, serve
 from protocol.keys import Role
+from protocol.layout import IMAGE, STATE
 from protocol.node import NodeRuntime
 from protocol.schemas import ImageMessage, OutcomeMessage, SpacesMessage, StateMessage
 from simulator.config import SimConfig
@@ -41,12 +45,6 @@ from simulator.recorder import EpisodeRecorder
 log = logging.getLogger("l2c.sim")
 
 SENDER = "sim"
-
-
-def episode_seed(seed: int, episode: int) -> int:
-    """Every episode is seeded like the serial trainer seeds it, so runs are reproducible
-    and a distributed run replays the serial one's episodes exactly."""
-    return seed * 1_000_003 + episode
 
 
 @dataclass
@@ -97,16 +95,30 @@ class SimStats:
     """What the node counts; also the source of its metrics messages."""
 
     steps: int = 0
-    episodes: int = 0
-    successes: int = 0
     missing_commands: int = 0
     dropped_commands: Counter[str] = field(default_factory=Counter)
-    last_return: float = 0.0
+    tally: EpisodeTally = field(default_factory=EpisodeTally)
+    """Return, length and success of the episode in flight and of the finished ones."""
+
+    @property
+    def episodes(self) -> int:
+        return self.tally.episodes
+
+    @property
+    def successes(self) -> int:
+        return self.tally.successes
+
+    @property
+    def last_return(self) -> float:
+        return self.tally.last.ret if self.tally.last is not None else 0.0
 
 
 class SimNode:
-    def __init__(self, config: SimNodeConfig, stop: threading.Event | None = None) -> None:
+    def __init__(self, config: SimNodeConfig, stop: threading.Event | None = None, *,
+                 episode_seed: Callable[[int, int], int]) -> None:
         self.config = config
+        self.episode_seed = episode_seed
+        """(seed, episode index) -> the reset seed of that episode."""
         self.stop = stop or threading.Event()
         self.env = UrbanSearchEnv(config.sim)
         self.agents = list(self.env.possible_agents)
@@ -119,9 +131,9 @@ class SimNode:
     # -- helpers ----------------------------------------------------------------------
     def _spaces_message(self, agent: str) -> SpacesMessage:
         space = self.env.observation_space(agent)
-        parts = dict(space.spaces) if hasattr(space, "spaces") else {"state": space}
-        vector = parts.get("state")
-        image = parts.get("image")
+        parts = dict(space.spaces) if hasattr(space, "spaces") else {STATE: space}
+        vector = parts.get(STATE)
+        image = parts.get(IMAGE)
         return SpacesMessage(
             run=self.config.run, sender=SENDER, episode=self.stats.episodes, step=self.stats.steps,
             vector_dim=int(vector.shape[0]) if vector is not None else 0,
@@ -131,7 +143,7 @@ class SimNode:
 
     def _split(self, observation: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
         if isinstance(observation, dict):
-            return observation.get("state"), observation.get("image")
+            return observation.get(STATE), observation.get(IMAGE)
         return observation, None
 
     def _drop(self, node: NodeRuntime, key: str, reason: str, detail: str) -> None:
@@ -184,8 +196,9 @@ class SimNode:
               metrics_pub: Any, commands: Any) -> None:
         c = self.config
         dt = c.sim.decision_dt_s
-        step, episode, total = 0, 0, 0.0
-        observations, infos = self.env.reset(seed=episode_seed(c.sim.seed, episode))
+        step, episode = 0, 0
+        tally = self.stats.tally
+        observations, infos = self.env.reset(seed=self.episode_seed(c.sim.seed, episode))
         started = time.monotonic()
         tick = started
         self._publish(states, images, outcome_pub, observations, step, episode, 0.0,
@@ -205,26 +218,22 @@ class SimNode:
             step += 1
             node.meter.count_step()
             reward = float(rewards[self.agents[0]])
-            total += reward
             ended = any(terms.values()) or any(truncs.values())
+            finished = tally.step(reward, ended, bool(infos[self.agents[0]]["success"]))
             self._publish(states, images, outcome_pub, observations, step, episode, reward,
                           any(terms.values()), any(truncs.values()), infos, episode_start=False)
             self.stats.steps = step
             if self._recorder is not None:
-                self._capture(infos, total)
-            if ended:
+                self._capture(infos, tally.ret if finished is None else finished.ret)
+            if finished is not None:
                 self._stop_recording()
-                info = infos[self.agents[0]]
-                self.stats.episodes += 1
-                self.stats.successes += bool(info["success"])
-                self.stats.last_return = total
                 self._metrics(node, metrics_pub, step, episode, started)
-                if c.max_episodes and self.stats.episodes >= c.max_episodes:
+                if c.max_episodes and tally.episodes >= c.max_episodes:
                     break
                 if c.max_steps and step + 1 >= c.max_steps:
                     break
-                episode, total = episode + 1, 0.0
-                observations, infos = self.env.reset(seed=episode_seed(c.sim.seed, episode))
+                episode += 1
+                observations, infos = self.env.reset(seed=self.episode_seed(c.sim.seed, episode))
                 step += 1
                 if c.real_time:
                     tick += dt
@@ -345,7 +354,3 @@ class SimNode:
             "env/dropped_commands": sum(s.dropped_commands.values()),
             "env/bad_inputs": node.bad.total,
         })
-
-
-def run(config: SimNodeConfig, stop: threading.Event | None = None) -> int:
-    return SimNode(config, stop).run()

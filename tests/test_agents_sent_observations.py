@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.sent_observations import SentObservations, observation_segments
+from agents.sent_observations import SentObservations
 from critic.replay import ReplayBuffer
+from protocol.layout import AgentLayout
 
 
 def test_lookups_equal_the_replay_batches_and_forget_overwritten_steps() -> None:
-    segments = observation_segments(vector_dim=3, feature_dim=4, received_dim=2, compact_dtype="float16")
+    layout = AgentLayout("a", vector_dim=3, image_shape=(1, 8, 8), action_dim=1, received_dim=2, message_dim=0,
+                         feature_dim=4)
+    segments = layout.segments("float16")
     store = SentObservations(capacity=8, segments=segments)
     replay = ReplayBuffer(8, [segments], [1])
     rng = np.random.default_rng(0)

@@ -17,8 +17,9 @@ from agents.config import AgentConfig
 from agents.node import AgentNode, AgentNodeSettings
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
-from deploy.roles import make_agent_learner, make_critic, make_sent_store
-from deploy.serial_trainer import SerialTrainer, TrainConfig
+from deploy.roles import episode_seed, make_agent_learner, make_critic, make_sent_store
+from deploy.run_config import TrainConfig
+from deploy.serial_trainer import SerialTrainer
 from deploy.smoke_command import free_port
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session
@@ -77,18 +78,15 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
             connect=[f"tcp/127.0.0.1:{hub}"],
         )
 
-    def make_critic_locked(specs):
+    def make_critic_locked(layouts):
         with build_lock:
-            return make_critic(config, specs)
+            return make_critic(config, layouts)
 
     critic_settings = CriticNodeSettings(
         team=TEAM,
         seed=config.seed,
         learning_starts=config.learning_starts,
         updates_per_step=config.updates_per_step,
-        batch_size=config.critic.batch_size,
-        n_step=config.critic.n_step,
-        gamma=config.critic.gamma,
         max_transitions=K,  # the critic stops after K: lockstep agents then freeze, waiting for it
     )
     sim_stop = threading.Event()
@@ -100,6 +98,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
             sim=SimConfig(observation=observation, reward="shaped", seed=config.seed),
         ),
         stop=sim_stop,
+        episode_seed=episode_seed,
     )
     sim_thread = threading.Thread(target=sim.run, daemon=True)
     sim_thread.start()

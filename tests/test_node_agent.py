@@ -10,7 +10,7 @@ from fakes import RUN, FakePeers, NodeThread, expect
 from agents.config import AgentConfig
 from agents.node import AgentNode, AgentNodeSettings
 from deploy.roles import make_agent_learner
-from deploy.serial_trainer import TrainConfig
+from deploy.run_config import TrainConfig
 from protocol import keys
 from protocol.keys import Link, Role
 from protocol.schemas import (

@@ -9,15 +9,17 @@ from fakes import RUN, FakePeers, NodeThread, expect
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
 from deploy.roles import make_critic
-from deploy.serial_trainer import TrainConfig
+from deploy.run_config import TrainConfig
 from protocol import keys
 from protocol.keys import Role
 from protocol.schemas import AgentSpecMessage, BatchReply, ObservationMessage, OutcomeMessage
 
 TEAM = ["uav1", "uav2"]
 SPECS = {
-    "uav1": dict(vector_dim=4, feature_dim=0, received_dim=2, action_dim=2, message_dim=2),
-    "uav2": dict(vector_dim=3, feature_dim=0, received_dim=2, action_dim=0, message_dim=2),
+    "uav1": dict(vector_dim=4, image_shape=np.zeros(0, np.int64), feature_dim=0, received_dim=2, action_dim=2,
+                 message_dim=2),
+    "uav2": dict(vector_dim=3, image_shape=np.zeros(0, np.int64), feature_dim=0, received_dim=2, action_dim=0,
+                 message_dim=2),
 }
 OBS = {"uav1": 6, "uav2": 5}
 ACT = {"uav1": 4, "uav2": 2}
@@ -32,10 +34,10 @@ def system(request):
     lockstep = request.param
     config = TrainConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
                                              replay_capacity=100))
-    settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=2, updates_per_step=1.0, batch_size=4,
+    settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=2, updates_per_step=1.0,
                                   reply_timeout_s=2.0, lockstep=lockstep)
     critic = NodeThread(Role.CRITIC, "main", lambda runtime: CriticNode(
-        runtime, settings, lambda specs: make_critic(config, specs)))
+        runtime, settings, lambda layouts: make_critic(config, layouts)))
     fakes = FakePeers(critic.port)
     for agent in TEAM:
         spec = AgentSpecMessage(**SPECS[agent], **head(0, agent))

@@ -19,6 +19,7 @@ from contextlib import contextmanager  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+from deploy.roles import episode_seed  # noqa: E402
 from deploy.smoke_command import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import (  # noqa: E402
@@ -85,7 +86,7 @@ def sim_and_agents(**overrides):
     config = SimNodeConfig(run=RUN, bus=BusConfig(listen=[f"tcp/127.0.0.1:{port}"]),
                            sim=SimConfig(**sim_kwargs), start_timeout_s=30.0, **overrides)
     stop = threading.Event()
-    node = SimNode(config, stop)
+    node = SimNode(config, stop, episode_seed=episode_seed)
     result: dict[str, int] = {}
     thread = threading.Thread(target=lambda: result.setdefault("rc", node.run()), daemon=True)
     with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session:
@@ -223,7 +224,6 @@ def test_episodes_are_seeded_like_the_serial_trainer_and_recorded(tmp_path):
     import cv2
 
     from simulator import parallel_env
-    from simulator.node import episode_seed
 
     with sim_and_agents(record_every=2, record_dir=str(tmp_path),
                         sim={"observation": "ground_truth", "max_episode_steps": 2}) as (

@@ -8,7 +8,9 @@ import pytest
 import torch
 from envs.speaker_listener import parallel_env  # tests/ is on sys.path under pytest
 
-from deploy.serial_trainer import SerialTrainer, TrainConfig, describe_agent, preset
+from deploy.env_adapter import describe_agent
+from deploy.run_config import TrainConfig, preset
+from deploy.serial_trainer import SerialTrainer
 
 torch.set_num_threads(1)
 
@@ -37,12 +39,14 @@ def test_dict_image_env_trains_and_writes_fixed_metric_names(tmp_path):
     assert tr.agents[1].actor_updates == tr.critic.updates // tr.config.critic.policy_delay
     with open(tmp_path / "metrics.csv") as f:
         names = {row["name"] for row in csv.DictReader(f)}
-    for name in ["train/episode_return", "train/success", "critic/critic_loss", "critic/q_mean",
+    for name in ["train/episode_return", "train/success_rate", "critic/critic_loss", "critic/q_mean",
                  "critic/critic_lr", "agent/listener/actor_lr", "agent/speaker/ae_loss",
                  "agent/speaker/encoder_lr", "agent/listener/noise_std", "eval/success_rate",
                  "eval_zero_messages/success_rate"]:
         assert name in names, name
     assert (tmp_path / "checkpoint.pt").exists()
+    with open(tmp_path / "episodes.csv") as f:
+        assert len(list(csv.DictReader(f))) == 120 // 6  # the speaker-listener episodes are 6 steps
 
 
 def test_messages_arrive_one_step_later(tmp_path):

@@ -1,0 +1,77 @@
+"""The run folder's figures, written the same way by ``l2c up`` and ``l2c train``.
+
+- ``metrics.csv``: long format, columns ``step,source,name,value,wall_time``: ``step`` is
+  env steps (transitions) so far, ``source`` the process that measured it (``train`` for the
+  serial trainer; ``sim``, ``critic``, ``uav1``, ... under ``l2c up``), ``name`` a fixed
+  metric name, ``wall_time`` Unix seconds. Update figures (losses, step sizes, gradient
+  norms) are means over the updates since the source's previous row; counters and gauges
+  are their current value; ``train/*`` are means over the last 20 episodes.
+- ``episodes.csv``: one row per finished training episode,
+  ``env_step,episode,return,length,success,reason``.
+- ``tb/``: the same scalars as TensorBoard events, if tensorboard is installed.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from pathlib import Path
+
+from common.tally import Episode
+
+METRICS_COLUMNS = ["step", "source", "name", "value", "wall_time"]
+EPISODES_COLUMNS = ["env_step", "episode", "return", "length", "success", "reason"]
+
+
+def _open_csv(path: Path, columns: list[str]):  # noqa: ANN202
+    path.parent.mkdir(parents=True, exist_ok=True)
+    file = open(path, "a", newline="")  # noqa: SIM115
+    writer = csv.writer(file)
+    if file.tell() == 0:
+        writer.writerow(columns)
+    return file, writer
+
+
+class MetricsWriter:
+    """``metrics.csv`` (and TensorBoard) of a run folder; see the module docstring for the columns."""
+
+    def __init__(self, run_dir: Path, tensorboard: bool = True) -> None:
+        self.path = Path(run_dir) / "metrics.csv"
+        self.file, self.csv = _open_csv(self.path, METRICS_COLUMNS)
+        self.tb = None
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.tb = SummaryWriter(str(Path(run_dir) / "tb"))
+            except ImportError:
+                self.tb = None
+
+    def write(self, step: int, source: str, values: dict[str, float]) -> None:
+        t = time.time()
+        for k, v in values.items():
+            self.csv.writerow([step, source, k, f"{float(v):.6g}", f"{t:.3f}"])
+            if self.tb is not None:
+                self.tb.add_scalar(k, float(v), step)
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+class EpisodeLog:
+    """``episodes.csv`` of a run folder: one row per finished episode."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.path = Path(run_dir) / "episodes.csv"
+        self.file, self.csv = _open_csv(self.path, EPISODES_COLUMNS)
+
+    def write(self, env_step: int, episode: int, finished: Episode, reason: str | None = None) -> None:
+        self.csv.writerow([env_step, episode, f"{finished.ret:.3f}", finished.length, int(finished.success),
+                           reason or ""])
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()

@@ -1,0 +1,142 @@
+"""The run's learning settings: ``TrainConfig`` and its named presets.
+
+Every role of a run (agents, critic) and the serial trainer read the same ``TrainConfig``;
+this module imports only the learners' configs, so a role process loads no trainer code,
+no environment and no gymnasium.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from agents.config import AgentConfig
+from critic.config import CriticConfig
+
+
+def _check(cond: bool, name: str, value: object, why: str) -> None:
+    if not cond:
+        raise ValueError(f"TrainConfig.{name}={value!r}: {why}")
+
+
+@dataclass
+class TrainConfig:
+    """Serial training run: environment, loop cadences, evaluation, logging, checkpoints."""
+
+    env: str = "simulator:parallel_env"
+    """Environment factory as 'module:function' returning a PettingZoo ParallelEnv."""
+
+    env_kwargs: str = '{"observation": "ground_truth", "reward": "shaped"}'
+    """Keyword arguments of the environment factory, as a JSON object string."""
+
+    total_steps: int = 100_000
+    """Environment steps to train for (>= 1)."""
+
+    learning_starts: int = 2_000
+    """Env steps of uniformly random actions before the first update (>= 0)."""
+
+    updates_per_step: float = 1.0
+    """Update-to-data ratio: critic update rounds per env step (> 0; 0.25 = one every 4)."""
+
+    encoder_every: int = 4
+    """Autoencoder update every k env steps (slowest time scale, >= 1)."""
+
+    seed: int = 0
+    """Seed of networks, exploration, replay sampling and training episodes."""
+
+    eval_every: int = 5_000
+    """Evaluate the deterministic policy every this many env steps (0 disables)."""
+
+    eval_episodes: int = 100
+    """Evaluation episodes, with fixed seeds eval_seed, eval_seed+1, ... (>= 1)."""
+
+    eval_seed: int = 1_000_000
+    """Seed of the first evaluation episode (the same set for every evaluation)."""
+
+    eval_zero_messages: bool = True
+    """Also evaluate with every received message replaced by zeros (does the message matter?)."""
+
+    log_every: int = 1_000
+    """Write averaged update metrics every this many env steps (>= 1)."""
+
+    run_dir: str = "runs/train"
+    """Directory for metrics.csv, TensorBoard events and checkpoint.pt."""
+
+    checkpoint_every: int = 25_000
+    """Save a checkpoint every this many env steps, and at the end (0: only at the end)."""
+
+    resume: bool = False
+    """Resume from run_dir/checkpoint.pt if it exists."""
+
+    progress: bool = True
+    """Show a rich progress display."""
+
+    torch_threads: int = 1
+    """torch.set_num_threads for this process (>= 1)."""
+
+    feature_dtype: str = "float16"
+    """Replay dtype of encoded image features and messages (bounded in [-1,1]): float16|float32."""
+
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    """Actor-encoder hyper-parameters (same for every agent)."""
+
+    critic: CriticConfig = field(default_factory=CriticConfig)
+    """Central critic, stabilisers and replay hyper-parameters."""
+
+    def __post_init__(self) -> None:
+        _check(":" in self.env, "env", self.env, "must be 'module:function'")
+        try:
+            kw = json.loads(self.env_kwargs)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"TrainConfig.env_kwargs={self.env_kwargs!r}: not JSON ({e})") from e
+        _check(isinstance(kw, dict), "env_kwargs", self.env_kwargs, "must be a JSON object")
+        _check(self.total_steps >= 1, "total_steps", self.total_steps, "must be >= 1")
+        _check(self.learning_starts >= 0, "learning_starts", self.learning_starts, "must be >= 0")
+        _check(self.updates_per_step > 0, "updates_per_step", self.updates_per_step,
+               "must be > 0")
+        _check(self.encoder_every >= 1, "encoder_every", self.encoder_every, "must be >= 1")
+        _check(self.eval_every >= 0, "eval_every", self.eval_every, "must be >= 0")
+        _check(self.eval_episodes >= 1, "eval_episodes", self.eval_episodes, "must be >= 1")
+        _check(self.log_every >= 1, "log_every", self.log_every, "must be >= 1")
+        _check(self.checkpoint_every >= 0, "checkpoint_every", self.checkpoint_every,
+               "must be >= 0")
+        _check(self.torch_threads >= 1, "torch_threads", self.torch_threads, "must be >= 1")
+        _check(self.feature_dtype in ("float16", "float32"), "feature_dtype", self.feature_dtype,
+               "must be float16 or float32")
+        if isinstance(self.agent, dict):
+            self.agent = AgentConfig(**self.agent)
+        if isinstance(self.critic, dict):
+            self.critic = CriticConfig(**self.critic)
+
+
+def preset(name: str = "default", **overrides: Any) -> TrainConfig:
+    """Named configurations.
+
+    - ``"paper"``: plain MADDPG/DDPG as in Algorithm 1: one Q network, no target smoothing,
+      actor update every critic update, one-step TD, noise on the actuator only, gamma 0.99,
+      encoder update every env step, decaying step sizes critic > actor > encoder. (Unlike
+      the paper's listing, terminal transitions do not bootstrap: discount 0 at a termination.)
+    - ``"default"``: the stabilised variant our measurements chose (see DESIGN.md and
+      bench/results/learn_vector.md): TD3-style twin critics with target smoothing and delayed
+      actor updates, exploration noise on messages, gamma 0.95.
+    Keyword overrides go to TrainConfig; ``agent={...}`` / ``critic={...}`` update sub-configs.
+    """
+    agent_kw = dict(overrides.pop("agent", {}) or {})
+    critic_kw = dict(overrides.pop("critic", {}) or {})
+    if name == "paper":
+        a = dict(message_noise_std=0.0, message_noise_std_final=0.0, actor_lr=1e-4,
+                 actor_lr_power=0.6, encoder_lr=1e-4, encoder_lr_power=0.8)
+        c = dict(twin_q=False, target_noise_std=0.0, policy_delay=1, n_step=1, gamma=0.99,
+                 critic_lr=1e-3, critic_lr_power=0.4, normalize_obs=True)
+        overrides.setdefault("encoder_every", 1)   # Algorithm 1: encoder step every env step
+    elif name == "default":
+        a, c = {}, {}
+    else:
+        raise ValueError(f"preset name={name!r}: must be 'paper' or 'default'")
+    a.update(agent_kw)
+    c.update(critic_kw)
+    return TrainConfig(agent=AgentConfig(**a), critic=CriticConfig(**c), **overrides)
+
+
+PRESETS = ("default", "paper")

@@ -1,0 +1,96 @@
+"""The agent-layout contract: the sizes of one agent, written once for every role.
+
+An agent's abstract observation is ``o_i = (vector, f(image), received messages)`` and its
+extended action is ``a_i = (actuator command, message)``. ``AgentLayout`` holds those sizes;
+the simulator, the agents, the critic and the serial trainer all derive ``obs_dim``, the
+replay segments and the critic's normalisation mask from it, and it crosses the bus as an
+``AgentSpecMessage`` (agent -> critic). What the simulator provides (vector size, image
+shape, actuator size) crosses as a ``SpacesMessage`` (simulator -> agent), whose Dict
+observations use the keys ``STATE`` and ``IMAGE``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.schemas import AgentSpecMessage
+
+STATE = "state"
+"""Key of the vector (state) part of a Dict observation, and the onboard stream that carries it."""
+IMAGE = "image"
+"""Key of the camera part of a Dict observation, and the onboard stream that carries it."""
+
+
+def image_shape_of(shape: np.ndarray | tuple[int, ...] | None) -> tuple[int, int, int] | None:
+    """(C, H, W) as a tuple of ints, or None for an empty / missing shape (no camera)."""
+    if shape is None or len(shape) == 0:
+        return None
+    if len(shape) != 3:
+        raise ValueError(f"an image shape is (C, H, W), got {tuple(shape)}")
+    c, h, w = (int(d) for d in shape)
+    return c, h, w
+
+
+@dataclass(frozen=True)
+class AgentLayout:
+    """Sizes of one agent, independent of the environment API and of the bus."""
+
+    name: str
+    vector_dim: int
+    """Size of the vector (state) observation, 0 if none."""
+    image_shape: tuple[int, int, int] | None
+    """(C, H, W) of the uint8 camera image, None without camera."""
+    action_dim: int
+    """Size of the actuator command (0 for an agent that only speaks)."""
+    received_dim: int
+    """Total size of the messages received from the other agents."""
+    message_dim: int
+    """Size of this agent's own message (0 disables)."""
+    feature_dim: int = 32
+    """Encoded image feature size D (used only with a camera)."""
+
+    @property
+    def image_feature_dim(self) -> int:
+        """Size of f(image) inside o_i: ``feature_dim`` with a camera, 0 without."""
+        return self.feature_dim if self.image_shape is not None else 0
+
+    @property
+    def obs_parts(self) -> tuple[int, int, int]:
+        """Sizes of the three parts of o_i: (vector, image features, received messages)."""
+        return self.vector_dim, self.image_feature_dim, self.received_dim
+
+    @property
+    def obs_dim(self) -> int:
+        """Size of the abstract observation o_i = (vector, f(v), received messages)."""
+        return sum(self.obs_parts)
+
+    @property
+    def ext_action_dim(self) -> int:
+        """Size of the extended action (actuator command, message)."""
+        return self.action_dim + self.message_dim
+
+    def segments(self, compact_dtype: str = "float16") -> list[tuple[int, str]]:
+        """Storage of o_i's parts (replay, sent store): the vector float32, features and
+        messages (bounded in [-1, 1]) in ``compact_dtype``; empty parts left out."""
+        parts = zip(self.obs_parts, ("float32", compact_dtype, compact_dtype), strict=True)
+        return [(d, t) for d, t in parts if d > 0]
+
+    def norm_mask(self) -> np.ndarray:
+        """Which entries of o_i the critic normalises: the vector part only."""
+        return np.array([True] * self.vector_dim + [False] * (self.image_feature_dim + self.received_dim), bool)
+
+    # ------------------------------------------------------------------ on the wire
+    def spec_message(self, run: str, episode: int = 0, step: int = 0) -> AgentSpecMessage:
+        shape = np.array(self.image_shape if self.image_shape is not None else (), np.int64)
+        return AgentSpecMessage(run=run, sender=self.name, episode=episode, step=step, vector_dim=self.vector_dim,
+                                image_shape=shape, feature_dim=self.image_feature_dim,
+                                received_dim=self.received_dim, action_dim=self.action_dim,
+                                message_dim=self.message_dim)
+
+    @classmethod
+    def from_spec_message(cls, message: AgentSpecMessage) -> AgentLayout:
+        return cls(name=message.sender, vector_dim=message.vector_dim, image_shape=image_shape_of(message.image_shape),
+                   action_dim=message.action_dim, received_dim=message.received_dim,
+                   message_dim=message.message_dim, feature_dim=message.feature_dim)
