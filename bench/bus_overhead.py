@@ -46,11 +46,8 @@ def serial_rate(config: TrainConfig, start: int) -> float:
         step = trainer.env_step
         if step == start:
             began = time.perf_counter()
-        if step > config.learning_starts:
-            trainer.update_credit += config.updates_per_step
-            while trainer.update_credit >= 1.0:
-                trainer.update_credit -= 1.0
-                trainer.update_round()
+        for _ in range(trainer.credit.rounds_after(step)):
+            trainer.update_round()
         if step % config.encoder_every == 0:
             trainer.encoder_round()
     return (config.total_steps - start) / (time.perf_counter() - began)

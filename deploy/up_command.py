@@ -10,13 +10,13 @@ end-of-run report (bandwidth per topic, learning curve).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import logging
 import signal
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,10 +24,12 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
+from common.tally import EpisodeTally
 from deploy.agent_command import AgentRunConfig
 from deploy.bandwidth_report import write_report
 from deploy.config import save
 from deploy.critic_command import CriticRunConfig
+from deploy.metrics import EpisodeLog, MetricsWriter
 from deploy.role_config import RoleConfig
 from deploy.run_config import TrainConfig
 from deploy.sim_command import Config as SimNodeConfig
@@ -74,7 +76,7 @@ class UpConfig:
     command_timeout_s: float = 30.0
     """The simulator's wait for each command before its fallback (lockstep updates take time)."""
     sim: SimConfig = field(default_factory=SimConfig)
-    """The simulated task."""
+    """The simulated task (its episodes are seeded from train.seed, as l2c train seeds them)."""
     train: TrainConfig = field(default_factory=_camera_training)
     """Learning hyper-parameters shared by the agents and the critic."""
 
@@ -102,38 +104,30 @@ class RunWatcher:
     def __init__(self, folder: Path) -> None:
         self.traffic: dict[str, tuple[int, int]] = {}  # key -> (bytes, messages) its sender reported
         self.env_steps = 0
-        self.episodes = 0
-        self.recent: deque[tuple[float, bool]] = deque(maxlen=50)
-        self.episode_return = 0.0
-        self.episode_length = 0
+        self.tally = EpisodeTally(window=50)
         self.metrics: dict[str, float] = {}
         self.started = time.monotonic()
         self._lock = threading.Lock()
-        self._episodes_csv = open(folder / "episodes.csv", "a", newline="")  # noqa: SIM115
-        self._episodes = csv.writer(self._episodes_csv)
-        self._metrics_csv = open(folder / "metrics.csv", "a", newline="")  # noqa: SIM115
-        self._metrics = csv.writer(self._metrics_csv)
-        if self._episodes_csv.tell() == 0:
-            self._episodes.writerow(["env_step", "episode", "return", "length", "success", "reason"])
-            self._metrics.writerow(["step", "source", "name", "value"])
+        self._episodes = EpisodeLog(folder)
+        self._metrics = MetricsWriter(folder)
+
+    @property
+    def episodes(self) -> int:
+        return self.tally.episodes
 
     def on_outcome(self, outcome: OutcomeMessage) -> None:
         with self._lock:
             if outcome.episode_start:
-                self.episode_return, self.episode_length = 0.0, 0
+                self.tally.start()
                 return
             self.env_steps += 1
-            self.episode_return += outcome.reward
-            self.episode_length += 1
-            if outcome.terminated or outcome.truncated:
-                self.episodes += 1
-                self.recent.append((self.episode_return, outcome.success))
-                self._episodes.writerow([self.env_steps, outcome.episode, f"{self.episode_return:.3f}",
-                                         self.episode_length, int(outcome.success), outcome.reason])
-                self._episodes_csv.flush()
+            finished = self.tally.step(outcome.reward, outcome.terminated or outcome.truncated, outcome.success)
+            if finished is not None:
+                self._episodes.write(self.env_steps, outcome.episode, finished, outcome.reason)
 
     def on_metrics(self, message: MetricsMessage, run: str) -> None:
         with self._lock:
+            values: dict[str, float] = {}
             for name, value in message.values.items():
                 kind, _, suffix = name.partition("/")
                 if kind in ("sent_bytes", "sent_messages"):  # per-topic traffic counted by its sender
@@ -141,9 +135,10 @@ class RunWatcher:
                     nbytes, messages = self.traffic.get(key, (0, 0))
                     self.traffic[key] = (int(value), messages) if kind == "sent_bytes" else (nbytes, int(value))
                     continue
-                self.metrics[name] = value
-                self._metrics.writerow([message.step, message.sender, name, f"{value:.6g}"])
-            self._metrics_csv.flush()
+                values[name] = value
+            self.metrics.update(values)
+            if values:  # step: the env steps seen so far, as in l2c train's rows
+                self._metrics.write(self.env_steps, message.sender, values)
 
     def meter(self) -> BandwidthMeter:
         with self._lock:
@@ -154,13 +149,13 @@ class RunWatcher:
 
     def status(self, roles: list[RoleProcess]) -> Group:
         with self._lock:
-            success = sum(s for _, s in self.recent) / len(self.recent) if self.recent else 0.0
-            returns = sum(r for r, _ in self.recent) / len(self.recent) if self.recent else 0.0
+            recent = self.tally.means()
+            success, returns = recent.get("success_rate", 0.0), recent.get("episode_return", 0.0)
             metrics = dict(self.metrics)
         summary = Table(title="l2c up", show_header=False)
         summary.add_row("env steps", f"{self.env_steps:,}  ({self.steps_per_s():.1f}/s)")
         summary.add_row("episodes", f"{self.episodes:,}  success {success:.0%} / return {returns:.1f} "
-                        f"(last {len(self.recent)})")
+                        f"(last {len(self.tally.recent)})")
         for name in ("critic/critic_loss", "critic/q_mean", "critic/replay_size"):
             if name in metrics:
                 summary.add_row(name, f"{metrics[name]:.4g}")
@@ -176,17 +171,21 @@ class RunWatcher:
         return Group(summary, processes)
 
     def close(self) -> None:
-        self._episodes_csv.close()
-        self._metrics_csv.close()
+        self._episodes.close()
+        self._metrics.close()
 
 
 def _role_configs(config: UpConfig, folder: Path) -> dict[str, object]:
     hub = f"tcp/127.0.0.1:{config.port}"
     joining = BusConfig(listen=["tcp/127.0.0.1:0"], connect=[hub])
+    if config.sim.seed != config.train.seed:
+        log.warning("sim.seed %d replaced by train.seed %d: the simulator's episodes follow the run's seed",
+                    config.sim.seed, config.train.seed)
+    sim = dataclasses.replace(config.sim, seed=config.train.seed)  # episodes seeded as l2c train seeds them
     common = dict(run=config.run, team=config.team, lockstep=config.lockstep, run_dir=str(folder),
                   checkpoint_every=config.checkpoint_every, train=config.train)
     roles: dict[str, object] = {
-        "sim": SimNodeConfig(run=config.run, bus=BusConfig(listen=[hub]), sim=config.sim,
+        "sim": SimNodeConfig(run=config.run, bus=BusConfig(listen=[hub]), sim=sim,
                              command_timeout_s=config.command_timeout_s),
         "critic": CriticRunConfig(bus=joining, max_transitions=config.steps, **common),
     }
