@@ -9,7 +9,10 @@ Per step ``t``: observe (abstract observation o_i(t), sent to the critic with
 the action that led to it) -> in lockstep mode, serve the critic's update
 round until its progress reaches ``t`` -> encoder update on its cadence ->
 act (command on the onboard link, message to the others), unless ``t`` is
-the last step of its episode.
+the last step of its episode. The numbers all come from pure calls the serial
+trainer makes too: ``AgentLearner.round_actions`` / ``apply_q_gradient`` for the
+update round and ``agents.messages`` for what the agent hears; this node only
+moves messages.
 """
 
 from __future__ import annotations
@@ -158,11 +161,11 @@ class AgentNode:
             return 0
         self._build(spaces)
         with contextlib.ExitStack() as stack:
-            stack.callback(self._save_checkpoint)
             queryable = serve(self.node.session, keys.data_key(self.node.run, keys.AGENT_SPEC, self.me), self._spec)
             stack.callback(queryable.undeclare)
             if self.s.lockstep and not self.node.wait_for({(Role.CRITIC, "main")}):
                 return 0
+            stack.callback(self._save_checkpoint)  # runs before the queryable goes
             # Only now may the simulator start stepping: everything this agent needs is subscribed.
             self.node.announce()
             log.info("%s: ready (obs %d, action %d, message %d, camera %s, lockstep %s)", self.me,
