@@ -28,7 +28,7 @@ import torch
 
 from agents.config import AgentConfig
 from agents.image_buffer import ImageBuffer
-from agents.networks import ActorHead, ConvDecoder, ConvEncoder, KeypointDecoder, KeypointEncoder
+from agents.networks import ActorHead, ConvDecoder, ConvEncoder, KeypointDecoder, KeypointEncoder, as_float_image
 from agents.schedules import linear_decay
 from common.nn import soft_update
 from common.schedules import step_size_factor
@@ -230,16 +230,29 @@ class AgentLearner:
         target = self.decoder.target(images)
         error = (self.decoder(self.encoder(images)) - target) ** 2
         if track_background:
-            with torch.no_grad():
-                batch_mean = target.mean(0)
-                if self.target_mean.shape != batch_mean.shape:
-                    self.target_mean = batch_mean.clone()
-                else:
-                    self.target_mean.lerp_(batch_mean, 0.01)
+            self._track_background(images, target)
         if self.config.reconstruction == "mse" or self.target_mean.shape != target.shape[1:]:
             return error.mean()
         return foreground_weighted_mean(error, target, self.target_mean,
                                         self.config.foreground_weight)
+
+    @torch.no_grad()
+    def _track_background(self, images: torch.Tensor, target: torch.Tensor) -> None:
+        """Running means (rate 0.01 per batch) of the decoder's targets, for the foreground
+        weights, and of the inputs, which the keypoint encoder subtracts."""
+        batch_mean = target.mean(0)
+        first = self.target_mean.shape != batch_mean.shape
+        if first:
+            self.target_mean = batch_mean.clone()
+        else:
+            self.target_mean.lerp_(batch_mean, 0.01)
+        input_mean = getattr(self.encoder, "input_mean", None)
+        if input_mean is not None:
+            batch_input = as_float_image(images).mean(0)
+            if first:
+                input_mean.copy_(batch_input)
+            else:
+                input_mean.lerp_(batch_input, 0.01)
 
     def scheduled_encoder_steps(self, step: int, every: int) -> dict[str, float]:
         """The autoencoder updates that env step ``step`` (1-based) calls for.

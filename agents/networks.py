@@ -170,9 +170,13 @@ class KeypointEncoder(nn.Module):
         self.register_buffer("grid_x", gx.reshape(-1), persistent=False)
         self.register_buffer("grid_y", gy.reshape(-1), persistent=False)
         self.log_temperature = nn.Parameter(torch.tensor(math.log(temperature)))
+        # The mean image of the agent's buffer, subtracted from every input: what never moves
+        # (buildings, road markings) cancels, so the maps cannot settle on static edges and
+        # find what moves instead. Set by the learner from its images, never by gradients.
+        self.register_buffer("input_mean", torch.zeros(c, h, w))
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        maps = self.conv(as_float_image(image)).flatten(2)          # (B, K, cells)
+        maps = self.conv(as_float_image(image) - self.input_mean).flatten(2)   # (B, K, cells)
         p = torch.softmax(maps / self.log_temperature.exp(), dim=2)
         return torch.cat([p @ self.grid_x, p @ self.grid_y], 1)     # (B, 2K)
 

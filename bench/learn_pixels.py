@@ -35,7 +35,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from deploy.serial_trainer import SerialTrainer, first_step_reaching, preset  # noqa: E402
+from deploy.run_config import preset  # noqa: E402
+from deploy.serial_trainer import SerialTrainer, first_step_reaching  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
 
@@ -47,7 +48,7 @@ CONFIGS: dict[str, dict] = {
     # warm-up images, then updated rarely (the slowest time scale), no BatchNorm drift.
     "keypoints": dict(preset="default", encoder_every=32, agent=dict(
         encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="foreground",
-        encoder_pretrain_updates=400, encoder_pretrain_step=1_000)),
+        encoder_pretrain_updates=300, encoder_pretrain_step=1_000)),
     # The paper's learner (Algorithm 1: one critic, no smoothing, actor every update, gamma
     # 0.99, encoder step every env step) with the paper's plain MSE conv autoencoder.
     "paper": dict(preset="paper", agent=dict(encoder="conv", decoder="deconv", encoder_norm="batch",
