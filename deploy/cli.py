@@ -23,6 +23,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "agent": ("deploy.agent_command", "run one agent's node on the bus (encoder, actor, image buffer)"),
     "critic": ("deploy.critic_command", "run the central critic's node on the bus (critic, replay buffer)"),
     "router": ("deploy.router_command", "a Zenoh router (for roles on several hosts), no zenohd needed"),
+    "eval": ("deploy.eval_command", "evaluate a trained team (l2c up or l2c train run): success with its interval, "
+             "message ablations, videos"),
     "bw": ("deploy.bw_command", "live bandwidth per topic of a running system, and an end-of-run report"),
     "smoke": ("deploy.smoke_command", "bus smoke test: every message type over loopback Zenoh"),
 }
@@ -46,6 +48,8 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
             module = importlib.import_module(module_name)
             sub.add_argument("--config", metavar="FILE", default=None,
                              help="TOML file with values for the flags below; flags override it")
+            for name, text in getattr(module, "POSITIONALS", ()):
+                sub.add_argument(name, nargs="?", default=argparse.SUPPRESS, help=text)
             add_arguments(sub, module.Config)
             sub.set_defaults(func=module)
     return parser

@@ -3,7 +3,9 @@
 The serial trainer and the distributed roles must build the same networks from
 the same seeds (the equivalence test relies on it), so both follow the rules
 here: agent ``i`` of the team gets seed ``seed * 1000 + 17 * i + 1``, the
-critic ``seed * 1000 + 999``, replay sampling ``seed``.
+critic ``seed * 1000 + 999``, replay sampling ``seed``. Training episodes are reset
+with even seeds and evaluation episodes with odd ones, so no evaluation episode is
+ever a training episode, whatever the seeds of the two runs.
 """
 
 from __future__ import annotations
@@ -30,6 +32,18 @@ def agent_seed(seed: int, index: int) -> int:
 
 def critic_seed(seed: int) -> int:
     return seed * 1000 + 999
+
+
+def training_episode_seed(seed: int, episode: int) -> int:
+    """Reset seed of training episode ``episode`` of a run seeded ``seed``: always even
+    (``simulator.node.episode_seed`` is the same function, on the simulator's side of the imports)."""
+    return 2 * (seed * 1_000_003 + episode)
+
+
+def evaluation_episode_seed(eval_seed: int, index: int) -> int:
+    """Reset seed of the ``index``-th evaluation episode of the set starting at ``eval_seed``: always odd,
+    so disjoint from every training episode by construction."""
+    return 2 * (eval_seed + index) + 1
 
 
 def make_agent_learner(config: TrainConfig, team: list[str], agent_id: str, spaces: SpacesMessage) -> AgentLearner:

@@ -43,7 +43,8 @@ from agents.learner import AgentLearner, AgentSpec
 from critic.config import CriticConfig
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer
-from deploy.roles import agent_seed, critic_seed, replay_layout
+from deploy import evaluation
+from deploy.roles import agent_seed, critic_seed, replay_layout, training_episode_seed
 
 
 def _check(cond: bool, name: str, value: object, why: str) -> None:
@@ -80,10 +81,10 @@ class TrainConfig:
     """Evaluate the deterministic policy every this many env steps (0 disables)."""
 
     eval_episodes: int = 100
-    """Evaluation episodes, with fixed seeds eval_seed, eval_seed+1, ... (>= 1)."""
+    """Evaluation episodes, the same fixed set each time (seeds from deploy.roles.evaluation_episode_seed, >= 1)."""
 
     eval_seed: int = 1_000_000
-    """Seed of the first evaluation episode (the same set for every evaluation)."""
+    """First index of the evaluation set (odd reset seeds, disjoint from every training episode's)."""
 
     eval_zero_messages: bool = True
     """Also evaluate with every received message replaced by zeros (does the message matter?)."""
@@ -376,7 +377,7 @@ class SerialTrainer:
         return raw, messages, reward, terminated, truncated, success
 
     def _reset(self) -> None:
-        raw, _ = self.env.reset(seed=int(self.config.seed * 1_000_003 + self.episode))
+        raw, _ = self.env.reset(seed=training_episode_seed(self.config.seed, self.episode))
         self._messages = [np.zeros(s.message_dim, np.float32) for s in self.specs]
         self._obs = self._abstract(raw, self._received(self._messages), store_images=True)
         self.replay.start_episode(self._obs)
@@ -447,33 +448,20 @@ class SerialTrainer:
     # --------------------------------------------------------------- evaluation
     def evaluate(self, episodes: int | None = None, seed: int | None = None,
                  zero_messages: bool = False) -> dict[str, float]:
-        """Deterministic policy on fixed-seed episodes; messages optionally zeroed."""
+        """Deterministic policy on the fixed evaluation set (deploy.evaluation); messages optionally
+        zeroed. success_rate (with its 95% Wilson interval) only where the env reports success."""
         c = self.config
         episodes = episodes or c.eval_episodes
         seed = c.eval_seed if seed is None else seed
         if self.eval_env is None:
             self.eval_env = self.env_fn()
-        env = self.eval_env
-        succ, rets, lens = [], [], []
-        for k in range(episodes):
-            raw, _ = env.reset(seed=int(seed + k))
-            messages = [np.zeros(s.message_dim, np.float32) for s in self.specs]
-            obs = self._abstract(raw, self._received(messages, zero_messages), False)
-            ret, length, success = 0.0, 0, False
-            while True:
-                actions = [ag.act(o, explore=False) for ag, o in zip(self.agents, obs, strict=True)]
-                raw, messages, r, term, trunc, s = self._env_step(env, actions)
-                ret += r
-                length += 1
-                success = success or s
-                if term or trunc:
-                    break
-                obs = self._abstract(raw, self._received(messages, zero_messages), False, obs)
-            succ.append(success)
-            rets.append(ret)
-            lens.append(length)
-        return {"success_rate": float(np.mean(succ)), "mean_return": float(np.mean(rets)),
-                "mean_length": float(np.mean(lens))}
+        results = evaluation.evaluate(self.eval_env, evaluation.TeamPolicy(self.io, self.agents),
+                                      evaluation.evaluation_seeds(seed, episodes),
+                                      "zero" if zero_messages else "live")
+        s = evaluation.summarize(results)
+        keys = ("success_rate", "success_rate_ci95_low", "success_rate_ci95_high", "mean_return",
+                "mean_length", "mean_final_distance", "collision_rate")
+        return {k: float(s[k]) for k in keys if k in s}
 
     def _eval_metrics(self) -> dict[str, float]:
         e = self.evaluate()
@@ -587,7 +575,8 @@ class _Progress:
 
     def update(self, step: int, recent: list[dict[str, float]], ev: dict | None) -> None:
         if ev is not None:
-            self.last_eval = f"eval success {ev['eval/success_rate']:.0%}"
+            self.last_eval = (f"eval success {ev['eval/success_rate']:.0%}" if "eval/success_rate" in ev
+                              else f"eval return {ev['eval/mean_return']:.2f}")
         if step % 100 and ev is None:
             return
         info = self.last_eval

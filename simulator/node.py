@@ -45,8 +45,9 @@ SENDER = "sim"
 
 def episode_seed(seed: int, episode: int) -> int:
     """Every episode is seeded like the serial trainer seeds it, so runs are reproducible
-    and a distributed run replays the serial one's episodes exactly."""
-    return seed * 1_000_003 + episode
+    and a distributed run replays the serial one's episodes exactly. Always even: evaluation
+    episodes get odd seeds (``deploy.roles.evaluation_episode_seed``)."""
+    return 2 * (seed * 1_000_003 + episode)
 
 
 @dataclass

@@ -1,0 +1,171 @@
+"""``l2c eval RUN_DIR_OR_CHECKPOINT``: evaluate a trained team, deterministically, without learning.
+
+Runs the decentralised actors and encoders only (no critic, no exploration noise) on a fixed set of
+evaluation episodes whose seeds are disjoint from every training episode's
+(``deploy.roles.evaluation_episode_seed``). Reads an ``l2c up`` run folder (config.toml and
+checkpoints/agent-<id>.pt) or an ``l2c train`` run folder / checkpoint.pt.
+
+Prints the success rate with its 95% Wilson interval, mean return, final distance, collisions by
+kind and episode length, and, as its last line, one JSON object with the same figures.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from deploy import evaluation
+from deploy.evaluation import MESSAGE_MODES
+
+log = logging.getLogger("l2c.eval")
+
+POSITIONALS = (("checkpoint", "an l2c up run folder, or an l2c train run folder or checkpoint.pt"),)
+"""Positional arguments of this command (cli.py adds them), each also a field of Config."""
+
+
+@dataclass
+class EvalConfig:
+    """Evaluate a trained team: decentralised actors and encoders only."""
+
+    checkpoint: str = ""
+    """An l2c up run folder (config.toml + checkpoints/agent-*.pt) or an l2c train run folder / checkpoint.pt."""
+    episodes: int = 100
+    """Evaluation episodes (>= 1)."""
+    seed: int = 1_000_000
+    """First index of the evaluation set (the set training's own evaluations use by default)."""
+    messages: str = "live"
+    """live | zero | shuffle, or several separated by commas (e.g. live,zero): how received messages are treated."""
+    video: str = ""
+    """Folder for H.264 MP4s of the first --record episodes of each messages mode (empty: no video)."""
+    record: int = 1
+    """How many episodes to film with --video (>= 1)."""
+    analyse_messages: bool = False
+    """Also plot each message component against the person's bearing and distance, and probe the messages."""
+    out: str = ""
+    """Folder for the message analysis PNG (empty: <run folder>/eval)."""
+    json_out: str = ""
+    """Also write the final JSON object to this file."""
+    torch_threads: int = 1
+    """torch.set_num_threads for this process (>= 1)."""
+
+    def __post_init__(self) -> None:
+        if not self.checkpoint:
+            raise ValueError("a run folder or checkpoint is required: l2c eval RUN_DIR_OR_CHECKPOINT")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.record < 1:
+            raise ValueError(f"record must be >= 1, got {self.record}")
+        if self.torch_threads < 1:
+            raise ValueError(f"torch_threads must be >= 1, got {self.torch_threads}")
+        for mode in self.modes:
+            if mode not in MESSAGE_MODES:
+                raise ValueError(f"messages={self.messages!r}: each must be one of {', '.join(MESSAGE_MODES)}")
+
+    @property
+    def modes(self) -> list[str]:
+        return [m.strip() for m in self.messages.split(",") if m.strip()]
+
+
+Config = EvalConfig
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}%"
+
+
+def describe(summary: dict[str, Any], mode: str) -> list[str]:
+    lines = [f"messages {mode}: {summary['episodes']} episodes"]
+    if "success_rate" in summary:
+        lines.append(f"  success        {summary['successes']}/{summary['episodes']} = {_pct(summary['success_rate'])}"
+                     f"  (95% Wilson interval {_pct(summary['success_rate_ci95_low'])}"
+                     f" - {_pct(summary['success_rate_ci95_high'])})")
+    lines.append(f"  return         mean {summary['mean_return']:.2f}  (std {summary['std_return']:.2f})")
+    if "mean_final_distance" in summary:
+        lines.append(f"  final distance mean {summary['mean_final_distance']:.2f} m, "
+                     f"median {summary['median_final_distance']:.2f} m")
+    collisions = summary.get("collisions", {})
+    kinds = ", ".join(f"{k} {v}" for k, v in collisions.items()) or "none"
+    lines.append(f"  collisions     {kinds}  ({_pct(summary['collision_rate'])} of episodes)")
+    lines.append(f"  length         mean {summary['mean_length']:.1f} steps")
+    if "reasons" in summary:
+        lines.append("  outcomes       " + ", ".join(f"{k} {v}" for k, v in summary["reasons"].items()))
+    return lines
+
+
+def run(config: EvalConfig) -> int:
+    torch.set_num_threads(config.torch_threads)
+    try:
+        team = evaluation.load_team(config.checkpoint)
+    except (FileNotFoundError, ImportError, RuntimeError, ValueError, KeyError) as err:
+        print(f"l2c eval: error: {err}", file=sys.stderr)
+        return 2
+    seeds = evaluation.evaluation_seeds(config.seed, config.episodes)
+    # The shuffle pool comes from live episodes right after the evaluation set: disjoint from it and from training.
+    pool_seeds = evaluation.evaluation_seeds(config.seed + config.episodes, min(config.episodes, 20))
+    print(f"l2c eval {config.checkpoint}: l2c {team.source} checkpoint after {team.env_steps:,} env steps; "
+          f"{config.episodes} episodes, seeds {seeds[0]}, {seeds[1] if len(seeds) > 1 else ''}...")
+    film = bool(config.video)
+    env = team.make_env(render=film or config.analyse_messages)
+    out_dir = Path(config.out) if config.out else team.run_dir / "eval"
+    by_mode: dict[str, dict[str, Any]] = {}
+    videos: list[str] = []
+    started = time.monotonic()
+    try:
+        for mode in config.modes:
+            results = []
+            recorder = None
+            if config.analyse_messages and mode == "live":
+                from deploy.message_analysis import MessageRecorder
+
+                recorder = MessageRecorder()
+            pool = evaluation.record_pool(env, team.policy, pool_seeds) if mode == "shuffle" else None
+            filmed = config.record if film else 0
+            for k, seed in enumerate(seeds):
+                observers = []
+                if k < filmed:
+                    from deploy.video import EpisodeFilm
+
+                    path = Path(config.video) / f"eval-{mode}-{k:03d}-seed{seed}.mp4"
+                    film_k = EpisodeFilm(path, team.policy.names, [s.message_dim for s in team.policy.specs], mode)
+                    observers.append(film_k)
+                if recorder is not None:
+                    observers.append(recorder)
+                observer = (lambda env_, rec, obs=observers: [o(env_, rec) for o in obs]) if observers else None
+                results += evaluation.evaluate(env, team.policy, [seed], mode, observer=observer, pool=pool)
+                if k < filmed:
+                    film_k.close()
+                    videos.append(str(path))
+            summary = evaluation.summarize(results)
+            if recorder is not None:
+                from deploy.message_analysis import analyse
+
+                labels = [f"{n} m{c}" for n, s in zip(team.policy.names, team.policy.specs, strict=True)
+                          for c in range(s.message_dim)]
+                summary.update(analyse(recorder, labels, out_dir / "messages.png"))
+            by_mode[mode] = summary
+            for line in describe(summary, mode):
+                print(line)
+            if "probe_r2_live" in summary:
+                print(f"  message probe  person's offset from UAV 1: R^2 {summary['probe_r2_live']:.2f}, "
+                      f"error {summary['probe_error_m_live']:.2f} m live; R^2 {summary['probe_r2_shuffled']:.2f}, "
+                      f"error {summary['probe_error_m_shuffled']:.2f} m shuffled "
+                      f"(mean guess {summary['probe_error_m_mean_guess']:.2f} m); {summary['message_analysis_png']}")
+    finally:
+        if hasattr(env, "close"):
+            env.close()
+    first = by_mode[config.modes[0]]
+    line = {"command": "eval", "checkpoint": config.checkpoint, "source": team.source, "env_steps": team.env_steps,
+            "messages": config.modes[0], "seed": config.seed, "seconds": round(time.monotonic() - started, 2),
+            **first, "by_messages": by_mode, "videos": videos}
+    if config.json_out:
+        Path(config.json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(config.json_out).write_text(json.dumps(line, indent=2) + "\n")
+    print(json.dumps(line))
+    return 0

@@ -1,0 +1,128 @@
+"""What the messages say: each component against the person's bearing and distance from UAV 1,
+and how much of the person's position relative to UAV 1 a small probe recovers from them.
+
+The recorder is an evaluation observer: the message an agent sends at step t was computed from the
+observation of step t-1, so it is paired with the geometry of step t-1. The probe is a ridge
+regression (on the messages and their squares) from every agent's message to the person's offset
+from UAV 1 in UAV 1's frame (forward, left; metres), fitted on 80% of the episodes and scored on the
+other 20%; "shuffled" refits it with the messages permuted across samples (the level of no
+information), "mean" is always guessing the training mean.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _geometry(env: Any) -> tuple[float, float, float, float] | None:
+    world = getattr(env, "world", None)
+    if world is None:
+        return None
+    state = world.uav_state().vector()
+    dx, dy = np.asarray(world.person_xy, float) - np.asarray(world.uav_xy(), float)
+    yaw = float(state[8])
+    forward = math.cos(yaw) * dx + math.sin(yaw) * dy
+    left = -math.sin(yaw) * dx + math.cos(yaw) * dy
+    return forward, left, math.degrees(math.atan2(left, forward)), math.hypot(dx, dy)
+
+
+class MessageRecorder:
+    """Collects (messages, geometry) pairs across evaluation episodes (urban task only)."""
+
+    def __init__(self) -> None:
+        self.messages: list[np.ndarray] = []
+        self.geometry: list[tuple[float, float, float, float]] = []
+        self.episode: list[int] = []
+        self._last: tuple[float, float, float, float] | None = None
+        self._episodes = -1
+
+    def __call__(self, env: Any, record: Any) -> None:
+        if record.step == 0:
+            self._episodes += 1
+        elif self._last is not None:
+            self.messages.append(np.concatenate([np.asarray(m, np.float32).reshape(-1) for m in record.messages]))
+            self.geometry.append(self._last)
+            self.episode.append(self._episodes)
+        self._last = _geometry(env)
+
+
+def _ridge_fit_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, alpha: float = 1e-2
+                       ) -> np.ndarray:
+    def features(x: np.ndarray) -> np.ndarray:
+        return np.hstack([x, x**2])
+
+    f_train, f_test = features(x_train), features(x_test)
+    mu, sd = f_train.mean(0), f_train.std(0) + 1e-8
+    a, b = (f_train - mu) / sd, (f_test - mu) / sd
+    a1 = np.hstack([a, np.ones((len(a), 1))])
+    reg = alpha * len(a) * np.eye(a1.shape[1])
+    reg[-1, -1] = 0.0
+    w = np.linalg.solve(a1.T @ a1 + reg, a1.T @ y_train)
+    return np.hstack([b, np.ones((len(b), 1))]) @ w
+
+
+def probe(messages: np.ndarray, target: np.ndarray, episode: np.ndarray, seed: int = 0) -> dict[str, float]:
+    """R^2 and mean error (metres) of the probe, live and with messages shuffled, and the mean guess."""
+    rng = np.random.default_rng(seed)
+    episodes = np.unique(episode)
+    test_eps = set(rng.permutation(episodes)[: max(1, len(episodes) // 5)].tolist())
+    test = np.array([e in test_eps for e in episode])
+    train = ~test
+    if train.sum() < 4 or test.sum() < 1:
+        return {}
+
+    def score(pred: np.ndarray) -> tuple[float, float]:
+        y = target[test]
+        ss_res = float(((y - pred) ** 2).sum())
+        ss_tot = float(((y - target[train].mean(0)) ** 2).sum())
+        return 1.0 - ss_res / max(ss_tot, 1e-12), float(np.linalg.norm(y - pred, axis=1).mean())
+
+    r2, err = score(_ridge_fit_predict(messages[train], target[train], messages[test]))
+    shuffled = messages[rng.permutation(len(messages))]
+    r2_s, err_s = score(_ridge_fit_predict(shuffled[train], target[train], shuffled[test]))
+    _, err_mean = score(np.repeat(target[train].mean(0, keepdims=True), test.sum(), axis=0))
+    return {"probe_r2_live": r2, "probe_error_m_live": err, "probe_r2_shuffled": r2_s,
+            "probe_error_m_shuffled": err_s, "probe_error_m_mean_guess": err_mean,
+            "probe_train_samples": int(train.sum()), "probe_test_samples": int(test.sum())}
+
+
+def analyse(recorder: MessageRecorder, labels: list[str], out_png: Path) -> dict[str, Any]:
+    """Write the PNG and return the probe's figures (empty without messages or geometry)."""
+    if not recorder.messages:
+        return {"message_analysis": "no messages or no urban-task geometry recorded"}
+    m = np.stack(recorder.messages)
+    g = np.array(recorder.geometry, float)
+    ep = np.array(recorder.episode)
+    result: dict[str, Any] = probe(m, g[:, :2], ep)
+    _plot(m, g, labels, out_png)
+    result["message_analysis_png"] = str(out_png)
+    return result
+
+
+def _plot(m: np.ndarray, g: np.ndarray, labels: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = m.shape[1]
+    fig, axes = plt.subplots(k, 2, figsize=(8, 1.9 * k + 0.6), squeeze=False, sharey="row")
+    for c in range(k):
+        for col, (x, name) in enumerate(((g[:, 2], "bearing of the person from UAV 1 (deg, + left)"),
+                                         (g[:, 3], "distance from UAV 1 to the person (m)"))):
+            ax = axes[c][col]
+            ax.scatter(x, m[:, c], s=3, alpha=0.35, c=g[:, 3] if col == 0 else g[:, 2], cmap="viridis")
+            ax.set_ylim(-1.05, 1.05)
+            if col == 0:
+                ax.set_ylabel(labels[c] if c < len(labels) else f"m{c}", fontsize=8)
+            if c == k - 1:
+                ax.set_xlabel(name, fontsize=8)
+    fig.suptitle("message components against where the person is (colour: the other axis)", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
