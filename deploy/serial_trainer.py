@@ -59,8 +59,9 @@ class TrainConfig:
     env: str = "simulator:parallel_env"
     """Environment factory as 'module:function' returning a PettingZoo ParallelEnv."""
 
-    env_kwargs: str = '{"observation": "ground_truth", "reward": "shaped"}'
-    """Keyword arguments of the environment factory, as a JSON object string."""
+    env_kwargs: str = "{}"
+    """Keyword arguments of the environment factory, as a JSON object string ({} for the bundled task: the
+    camera task with the shaped reward, as l2c up; '{"observation": "ground_truth"}' is the vector stand-in)."""
 
     total_steps: int = 100_000
     """Environment steps to train for (>= 1)."""
@@ -226,7 +227,8 @@ def describe_agent(name: str, obs_space: spaces.Space, act_space: spaces.Space) 
     else:
         raise ValueError(f"agent {name}: unsupported observation space {obs_space}")
     if not isinstance(act_space, spaces.Box):
-        raise ValueError(f"agent {name}: action space must be a Box, got {act_space}")
+        raise ValueError(f"agent {name}: action space must be a Box (MADDPG here needs continuous actions), "
+                         f"got {act_space}")
     lo = np.asarray(act_space.low, np.float64).reshape(-1)
     hi = np.asarray(act_space.high, np.float64).reshape(-1)
     return _AgentIO(name, vkey, ikey, vdim, ishape, lo, hi)  # type: ignore[arg-type]

@@ -9,8 +9,13 @@ and calls ``run(config)``. ``preset(name)`` gives the named starting points ("de
 from __future__ import annotations
 
 import json
+import sys
+import time
+from pathlib import Path
 
+from deploy.config import save
 from deploy.serial_trainer import PRESETS, SerialTrainer, TrainConfig, preset
+from deploy.train_report import tensorboard_note, write_report
 
 Config = TrainConfig
 
@@ -20,17 +25,31 @@ __all__ = ["Config", "PRESETS", "preset", "run"]
 def run(config: TrainConfig) -> int:
     """Train until config.total_steps; on Ctrl-C save a checkpoint (resume with resume=True).
 
-    Prints the evaluation history as one JSON line at the end. Returns the exit status.
+    The run folder gets config.toml, metrics.csv, TensorBoard events, checkpoint.pt and report/
+    (summary.json with finished / interrupted / failed, learning_curve.png). Prints the evaluation
+    history as one JSON line at the end. Returns the exit status.
     """
-    trainer = SerialTrainer(config)
+    run_dir = Path(config.run_dir)
+    try:
+        trainer = SerialTrainer(config)
+    except (ValueError, ImportError, AttributeError, TypeError) as err:  # e.g. a discrete action space
+        print(f"l2c train: error: {err}", file=sys.stderr)
+        return 2
+    save(config, run_dir / "config.toml")
+    print(tensorboard_note(run_dir), file=sys.stderr)
+    started = time.monotonic()
+    status, code = "failed", 1
     try:
         history = trainer.train()
+        status, code = "finished", 0
     except KeyboardInterrupt:
         path = trainer.save_checkpoint()
         print(f"interrupted at env step {trainer.env_step}; checkpoint saved to {path}")
-        return 130
+        status, code = "interrupted", 130
+        return code
+    finally:
+        summary = write_report(run_dir, status, trainer.env_step, trainer.episode, time.monotonic() - started)
     last = history[-1] if history else {}
-    print(json.dumps({"command": "train", "env_steps": trainer.env_step,
-                      "episodes": trainer.episode, "run_dir": config.run_dir,
-                      "last_eval": last}))
-    return 0
+    print(json.dumps({"command": "train", "status": summary["status"], "env_steps": trainer.env_step,
+                      "episodes": trainer.episode, "run_dir": config.run_dir, "last_eval": last}))
+    return code

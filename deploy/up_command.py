@@ -32,6 +32,7 @@ from deploy.role_config import RoleConfig
 from deploy.serial_trainer import TrainConfig
 from deploy.sim_command import Config as SimNodeConfig
 from deploy.supervisor import RoleProcess, Supervisor
+from deploy.up_eval import UpEvaluator
 from protocol import keys
 from protocol.bus import BusConfig
 from protocol.meter import BandwidthMeter
@@ -73,6 +74,13 @@ class UpConfig:
     """Refresh period of the live status, seconds."""
     command_timeout_s: float = 30.0
     """The simulator's wait for each command before its fallback (lockstep updates take time)."""
+    eval_every: int = 10_000
+    """Evaluate the latest agent checkpoints every this many env steps, messages live and zeroed, and at the end
+    (0: never; evaluations happen at checkpoint steps, so let --checkpoint-every divide it)."""
+    eval_episodes: int = 20
+    """Episodes of each evaluation (fixed seeds, disjoint from training's; --train-eval-seed picks the set)."""
+    record_every: int = 0
+    """Film the first episode of every N-th evaluation as H.264 MP4 under videos/ (0: never)."""
     sim: SimConfig = field(default_factory=SimConfig)
     """The simulated task."""
     train: TrainConfig = field(default_factory=_camera_training)
@@ -90,6 +98,11 @@ class UpConfig:
             raise ValueError(f"max_restarts must be >= 0, got {self.max_restarts}")
         if self.status_every_s <= 0:
             raise ValueError(f"status_every_s must be > 0, got {self.status_every_s}")
+        for name in ("eval_every", "record_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.eval_episodes < 1:
+            raise ValueError(f"eval_episodes must be >= 1, got {self.eval_episodes}")
         RoleConfig(run=self.run, team=self.team)  # same checks as the roles will make
 
 
@@ -107,6 +120,7 @@ class RunWatcher:
         self.episode_return = 0.0
         self.episode_length = 0
         self.metrics: dict[str, float] = {}
+        self.last_eval: dict | None = None
         self.started = time.monotonic()
         self._lock = threading.Lock()
         self._episodes_csv = open(folder / "episodes.csv", "a", newline="")  # noqa: SIM115
@@ -145,6 +159,15 @@ class RunWatcher:
                 self._metrics.writerow([message.step, message.sender, name, f"{value:.6g}"])
             self._metrics_csv.flush()
 
+    def on_eval(self, entry: dict) -> None:
+        """An evaluation of the agents' checkpoints (deploy.up_eval) into metrics.csv and the status."""
+        with self._lock:
+            self.last_eval = entry
+            for name, value in entry.items():
+                if "/" in name:
+                    self._metrics.writerow([entry["env_step"], "eval", name, f"{value:.6g}"])
+            self._metrics_csv.flush()
+
     def meter(self) -> BandwidthMeter:
         with self._lock:
             return BandwidthMeter.from_totals(dict(self.traffic), self.env_steps)
@@ -161,6 +184,8 @@ class RunWatcher:
         summary.add_row("env steps", f"{self.env_steps:,}  ({self.steps_per_s():.1f}/s)")
         summary.add_row("episodes", f"{self.episodes:,}  success {success:.0%} / return {returns:.1f} "
                         f"(last {len(self.recent)})")
+        if self.last_eval is not None:
+            summary.add_row(f"eval at {self.last_eval['env_step']:,}", _eval_text(self.last_eval))
         for name in ("critic/critic_loss", "critic/q_mean", "critic/replay_size"):
             if name in metrics:
                 summary.add_row(name, f"{metrics[name]:.4g}")
@@ -178,6 +203,16 @@ class RunWatcher:
     def close(self) -> None:
         self._episodes_csv.close()
         self._metrics_csv.close()
+
+
+def _eval_text(entry: dict) -> str:
+    if "eval/success_rate" not in entry:
+        return f"return {entry.get('eval/mean_return', float('nan')):.1f}"
+    text = (f"success {entry['eval/success_rate']:.0%} [{entry['eval/success_rate_ci95_low']:.0%}-"
+            f"{entry['eval/success_rate_ci95_high']:.0%}] ({entry['episodes']} episodes)")
+    if "eval_zero_messages/success_rate" in entry:
+        text += f", messages zeroed {entry['eval_zero_messages/success_rate']:.0%}"
+    return text
 
 
 def _role_configs(config: UpConfig, folder: Path) -> dict[str, object]:
@@ -213,6 +248,9 @@ def run(config: UpConfig) -> int:
     supervisor = Supervisor(roles, max_restarts=config.max_restarts,
                             env={"MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"})
     watcher = RunWatcher(folder)
+    evaluator = (UpEvaluator(folder, config.team, config.eval_every, config.eval_episodes, config.train.eval_seed,
+                             config.record_every) if config.eval_every else None)
+    status = "interrupted"
     bus = BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{config.port}"])
     code = 0
     with NodeRuntime(config.run, keys.Role.SUPERVISOR, "main", bus) as node:
@@ -229,12 +267,16 @@ def run(config: UpConfig) -> int:
                     received = outcomes.get(timeout=0)
                 for received in metrics.drain():
                     watcher.on_metrics(received.message, config.run)
+                if evaluator is not None and (entry := evaluator.poll(watcher.env_steps)) is not None:
+                    watcher.on_eval(entry)
                 finished = supervisor.check()
                 if supervisor.failed:
                     code = 1
+                    status = "failed"
                     break
                 if finished:
                     log.info("%s finished; stopping the run", ", ".join(finished))
+                    status = "finished"
                     break
                 if time.monotonic() - last_status >= config.status_every_s:
                     live.update(watcher.status(roles))
@@ -248,21 +290,31 @@ def run(config: UpConfig) -> int:
             watcher.on_outcome(received.message)
         for received in metrics.wait_quiet(timeout=2.0):  # the roles' final byte counts
             watcher.on_metrics(received.message, config.run)
+    if evaluator is not None:
+        if status != "failed" and watcher.env_steps >= config.eval_every:
+            log.info("evaluating the final checkpoints (%d episodes)", config.eval_episodes)
+            for entry in evaluator.final():
+                watcher.on_eval(entry)
+        evaluator.stop()
     watcher.close()
     figures = write_report(watcher.meter(), folder / "report")
-    summary = {"bench": "up", "env_steps": watcher.env_steps, "episodes": watcher.episodes,
+    history = evaluator.history if evaluator is not None else []
+    summary = {"bench": "up", "status": status, "env_steps": watcher.env_steps, "episodes": watcher.episodes,
                "env_steps_per_s": round(watcher.steps_per_s(), 2),
                "network_bytes_per_step": round(figures["network_bytes_per_step"], 1),
                "raw_images_to_network_ratio": round(figures["raw_images_to_network_ratio"], 2),
-               "restarts": {r.name: r.restarts for r in roles}, "run_dir": str(folder)}
+               "restarts": {r.name: r.restarts for r in roles}, "run_dir": str(folder),
+               "final_eval": history[-1] if history else None, "eval": history}
     (folder / "report" / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    plot_learning_curve(folder / "episodes.csv", folder / "report" / "learning_curve.png")
+    plot_learning_curve(folder / "episodes.csv", folder / "report" / "learning_curve.png", evaluations=history)
     print(json.dumps(summary))
     return code
 
 
-def plot_learning_curve(episodes_csv: Path, path: Path, window: int = 20) -> None:
-    """Success rate and return per episode (moving average) against env steps."""
+def plot_learning_curve(episodes_csv: Path, path: Path, window: int = 20,
+                        evaluations: list[dict] | None = None) -> None:
+    """Success rate and return per episode (moving average) against env steps, with the evaluations
+    (deterministic policy, fixed seeds; 95% Wilson intervals) where there are any."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -280,12 +332,31 @@ def plot_learning_curve(episodes_csv: Path, path: Path, window: int = 20) -> Non
         return [sum(xs[max(0, i - window + 1): i + 1]) / (i + 1 - max(0, i - window + 1)) for i in range(len(xs))]
 
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    ax1.plot(steps, moving(success))
-    ax1.set_ylabel(f"success (last {window} episodes)")
+    ax1.plot(steps, moving(success), label=f"training episodes (last {window})")
+    ax1.set_ylabel("success")
     ax1.set_ylim(-0.05, 1.05)
-    ax2.plot(steps, moving(returns))
+    ax2.plot(steps, moving(returns), label=f"training episodes (last {window})")
+    _plot_evaluations(ax1, ax2, evaluations or [])
     ax2.set_ylabel("episode return")
     ax2.set_xlabel("env steps")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _plot_evaluations(ax1: object, ax2: object, evaluations: list[dict]) -> None:
+    if not evaluations:
+        return
+    x = [e["env_step"] for e in evaluations]
+    for prefix, colour, label in (("eval", "C1", "evaluation"),
+                                  ("eval_zero_messages", "C2", "evaluation, messages zeroed")):
+        rate = [e.get(f"{prefix}/success_rate") for e in evaluations]
+        if all(r is not None for r in rate):
+            low = [r - e[f"{prefix}/success_rate_ci95_low"] for r, e in zip(rate, evaluations, strict=True)]
+            high = [e[f"{prefix}/success_rate_ci95_high"] - r for r, e in zip(rate, evaluations, strict=True)]
+            ax1.errorbar(x, rate, yerr=[low, high], fmt="o-", color=colour, ms=4, capsize=3, label=label)
+        ret = [e.get(f"{prefix}/mean_return") for e in evaluations]
+        if all(r is not None for r in ret):
+            ax2.plot(x, ret, "o-", color=colour, ms=4, label=label)
+    ax1.legend(fontsize=8)
+    ax2.legend(fontsize=8)
