@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "router": ("deploy.router_command", "a Zenoh router (for roles on several hosts), no zenohd needed"),
     "eval": ("deploy.eval_command", "evaluate a trained team (l2c up or l2c train run): success with its interval, "
              "message ablations, videos"),
+    "sweep": ("deploy.sweep", "train seeds x presets (serial, resumable); curves and final success with 95% intervals"),
     "bw": ("deploy.bw_command", "live bandwidth per topic of a running system, and an end-of-run report"),
     "smoke": ("deploy.smoke_command", "bus smoke test: every message type over loopback Zenoh"),
 }
@@ -48,6 +49,10 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
             module = importlib.import_module(module_name)
             sub.add_argument("--config", metavar="FILE", default=None,
                              help="TOML file with values for the flags below; flags override it")
+            if hasattr(module, "PRESET_SECTION"):
+                sub.add_argument("--preset", metavar="NAME", default=None,
+                                 help="learning preset deploy/presets/NAME.toml (default, paper), under --config "
+                                 "and the flags")
             for name, text in getattr(module, "POSITIONALS", ()):
                 sub.add_argument(name, nargs="?", default=argparse.SUPPRESS, help=text)
             add_arguments(sub, module.Config)
@@ -63,8 +68,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     module = args.func
     del args.log_level
     try:
-        config = from_args(module.Config, args)
-    except ConfigError as err:
+        base = None
+        if hasattr(module, "PRESET_SECTION"):
+            if args.preset:
+                from deploy import presets
+
+                base = presets.values(args.preset)
+                for part in reversed(module.PRESET_SECTION):
+                    base = {part: base}
+            del args.preset
+        config = from_args(module.Config, args, base)
+    except (ConfigError, ValueError) as err:
         parser.exit(2, f"l2c {args.command}: error: {err}\n")
     return int(module.run(config) or 0)
 

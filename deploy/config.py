@@ -208,10 +208,11 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"config file {path} is not valid TOML: {err}") from err
 
 
-def from_args(cls: type[C], args: argparse.Namespace) -> C:
-    """Defaults < ``args.config`` TOML file < the flags given on the command line."""
+def from_args(cls: type[C], args: argparse.Namespace, base: dict[str, Any] | None = None) -> C:
+    """Defaults < ``base`` (e.g. a preset) < ``args.config`` TOML file < the flags given on the command line."""
     flat = {k: v for k, v in vars(args).items() if k not in ("config", "command", "func")}
     values = load_toml(args.config) if getattr(args, "config", None) else {}
+    values = _merge(base or {}, values)
     return build(cls, _merge(values, _unflatten(flat)))
 
 

@@ -56,8 +56,6 @@ class EvalConfig:
     """torch.set_num_threads for this process (>= 1)."""
 
     def __post_init__(self) -> None:
-        if not self.checkpoint:
-            raise ValueError("a run folder or checkpoint is required: l2c eval RUN_DIR_OR_CHECKPOINT")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.record < 1:
@@ -101,6 +99,10 @@ def describe(summary: dict[str, Any], mode: str) -> list[str]:
 
 def run(config: EvalConfig) -> int:
     torch.set_num_threads(config.torch_threads)
+    if not config.checkpoint:
+        print("l2c eval: error: a run folder or checkpoint is required: l2c eval RUN_DIR_OR_CHECKPOINT",
+              file=sys.stderr)
+        return 2
     try:
         team = evaluation.load_team(config.checkpoint)
     except (FileNotFoundError, ImportError, RuntimeError, ValueError, KeyError) as err:

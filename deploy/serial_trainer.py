@@ -153,23 +153,17 @@ def preset(name: str = "default", **overrides: Any) -> TrainConfig:
     - ``"default"``: the stabilised variant our measurements chose (see DESIGN.md and
       bench/results/learn_vector.md): TD3-style twin critics with target smoothing and delayed
       actor updates, exploration noise on messages, gamma 0.95.
-    Keyword overrides go to TrainConfig; ``agent={...}`` / ``critic={...}`` update sub-configs.
+    The values are the files deploy/presets/<name>.toml. Keyword overrides go to TrainConfig;
+    ``agent={...}`` / ``critic={...}`` update sub-configs.
     """
-    agent_kw = dict(overrides.pop("agent", {}) or {})
-    critic_kw = dict(overrides.pop("critic", {}) or {})
-    if name == "paper":
-        a = dict(message_noise_std=0.0, message_noise_std_final=0.0, actor_lr=1e-4,
-                 actor_lr_power=0.6, encoder_lr=1e-4, encoder_lr_power=0.8)
-        c = dict(twin_q=False, target_noise_std=0.0, policy_delay=1, n_step=1, gamma=0.99,
-                 critic_lr=1e-3, critic_lr_power=0.4, normalize_obs=True)
-        overrides.setdefault("encoder_every", 1)   # Algorithm 1: encoder step every env step
-    elif name == "default":
-        a, c = {}, {}
-    else:
-        raise ValueError(f"preset name={name!r}: must be 'paper' or 'default'")
-    a.update(agent_kw)
-    c.update(critic_kw)
-    return TrainConfig(agent=AgentConfig(**a), critic=CriticConfig(**c), **overrides)
+    from deploy import presets
+
+    base = presets.values(name)
+    a = dict(base.pop("agent", {}))
+    c = dict(base.pop("critic", {}))
+    a.update(dict(overrides.pop("agent", {}) or {}))
+    c.update(dict(overrides.pop("critic", {}) or {}))
+    return TrainConfig(agent=AgentConfig(**a), critic=CriticConfig(**c), **{**base, **overrides})
 
 
 PRESETS = ("default", "paper")

@@ -18,6 +18,8 @@ from deploy.serial_trainer import PRESETS, SerialTrainer, TrainConfig, preset
 from deploy.train_report import tensorboard_note, write_report
 
 Config = TrainConfig
+PRESET_SECTION: tuple[str, ...] = ()
+"""Where --preset puts its TrainConfig values in Config."""
 
 __all__ = ["Config", "PRESETS", "preset", "run"]
 

@@ -107,6 +107,8 @@ class UpConfig:
 
 
 Config = UpConfig
+PRESET_SECTION: tuple[str, ...] = ("train",)
+"""Where --preset puts its TrainConfig values in Config."""
 
 
 class RunWatcher:

@@ -1,0 +1,65 @@
+"""Presets are files (deploy/presets/*.toml) that train, up and sweep load with --preset."""
+
+from __future__ import annotations
+
+import pytest
+
+from deploy import presets
+from deploy.cli import build_parser
+from deploy.config import from_args
+from deploy.serial_trainer import TrainConfig, preset
+from deploy.up_command import UpConfig
+
+
+def test_default_preset_file_is_the_dataclass_defaults() -> None:
+    assert presets.names() == ["default", "paper"]
+    assert preset("default") == TrainConfig()
+
+
+def test_paper_preset_is_the_plain_algorithm() -> None:
+    p = preset("paper", total_steps=7)
+    assert (p.critic.twin_q, p.critic.target_noise_std, p.critic.policy_delay, p.critic.gamma) == (False, 0.0, 1, 0.99)
+    assert (p.agent.message_noise_std, p.encoder_every, p.total_steps) == (0.0, 1, 7)
+    with pytest.raises(ValueError, match="does not exist"):
+        preset("nope")
+
+
+@pytest.mark.parametrize("command", ["train", "up"])
+def test_preset_flag_sits_under_the_flags(command: str) -> None:
+    argv = [command, "--preset", "paper"]
+    argv += ["--critic-gamma", "0.9"] if command == "train" else ["--train-critic-gamma", "0.9"]
+    args = build_parser(argv).parse_args(argv)
+    module = args.func
+    base = presets.values(args.preset)
+    for part in reversed(module.PRESET_SECTION):
+        base = {part: base}
+    del args.preset, args.log_level
+    config = from_args(module.Config, args, base)
+    train = config if command == "train" else config.train
+    assert isinstance(config, TrainConfig | UpConfig)
+    assert train.critic.twin_q is False and train.critic.gamma == 0.9   # the preset, then the flag
+
+
+def test_sweep_runs_seeds_x_presets_resumably_and_aggregates(tmp_path, capsys) -> None:
+    import json
+
+    from deploy.cli import main
+
+    argv = ["sweep", "--preset", "default", "paper", "--seeds", "0", "1", "--out", str(tmp_path), "--name", "tiny",
+            "--train-env", "envs.speaker_listener:parallel_env", "--train-total-steps", "40",
+            "--train-learning-starts", "20", "--train-eval-every", "20", "--train-eval-episodes", "3",
+            "--train-agent-hidden", "16", "--train-critic-hidden", "16", "--train-critic-batch-size", "8",
+            "--train-critic-replay-capacity", "300", "--train-checkpoint-every", "0"]
+    assert main(argv) == 0
+    result = json.loads((tmp_path / "tiny.json").read_text())
+    assert set(result["configs"]) == {"default", "paper"} and result["metric"] == "success_rate"
+    for c in result["configs"].values():
+        assert c["eval"]["steps"] == [20, 40] and len(c["eval"]["per_seed"]) == 2
+        assert c["final"]["ci95_low"] <= c["final"]["mean"] <= c["final"]["ci95_high"]
+        assert c["final"]["pooled_episodes"] == 6
+    assert (tmp_path / "tiny.png").exists() and "| paper |" in (tmp_path / "tiny.md").read_text()
+    config = json.loads(json.dumps(result["train_overrides"]))
+    assert config["total_steps"] == 40 and "run_dir" not in config
+    capsys.readouterr()
+    assert main(argv) == 0   # everything finished: nothing is trained again
+    assert capsys.readouterr().out.count("finished already") == 4
