@@ -9,6 +9,10 @@ the bench is incremental: finished runs are skipped, an interrupted run resumes 
 checkpoint. ``--aggregate`` prints the curves, writes the PNG and the summary JSON.
 
 Target: >= 95% success within 100k env steps.
+
+``--presets default paper`` compares whole presets (deploy/presets/*.toml, each as it is: only the
+task, the budget and the evaluation are set here) through ``l2c sweep``: resumable runs under
+runs/presets_vector/, results in bench/results/presets_vector.{md,json,png} with 95% intervals.
 """
 
 from __future__ import annotations
@@ -155,8 +159,25 @@ def _clean(x):
     return x
 
 
+def presets_vector(args: argparse.Namespace) -> int:
+    """Presets against each other on the vector task, through l2c sweep (deploy/sweep.py)."""
+    from deploy.serial_trainer import TrainConfig
+    from deploy.sweep import SweepConfig
+    from deploy.sweep import run as sweep
+
+    env_kwargs = json.dumps({"observation": "ground_truth", "reward": args.rewards[0]})
+    train = TrainConfig(env="simulator:parallel_env", env_kwargs=env_kwargs, total_steps=args.steps,
+                        eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                        checkpoint_every=args.eval_every, progress=False)
+    return sweep(SweepConfig(preset=args.presets, seeds=args.seeds, out=str(ROOT / "runs" / "presets_vector"),
+                             results_dir=str(RESULTS), name="presets_vector", aggregate_only=args.aggregate,
+                             train=train))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--presets", nargs="+", default=None,
+                   help="compare these presets as they are (l2c sweep) on the first of --rewards")
     p.add_argument("--rewards", nargs="+", default=["shaped", "paper"])
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--steps", type=int, default=100_000)
@@ -178,6 +199,8 @@ def main() -> None:
         args.tag += "_"
     torch.set_num_threads(1)
     os.environ.setdefault("MUJOCO_GL", "egl")
+    if args.presets:
+        sys.exit(presets_vector(args))
     if not args.aggregate:
         for seed in args.seeds:
             for reward in args.rewards:
