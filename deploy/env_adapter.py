@@ -76,7 +76,8 @@ def describe_agent(name: str, obs_space: spaces.Space, act_space: spaces.Space) 
     else:
         raise ValueError(f"agent {name}: unsupported observation space {obs_space}")
     if not isinstance(act_space, spaces.Box):
-        raise ValueError(f"agent {name}: action space must be a Box, got {act_space}")
+        raise ValueError(f"agent {name}: action space must be a Box (MADDPG here needs continuous actions), "
+                         f"got {act_space}")
     lo = np.asarray(act_space.low, np.float64).reshape(-1)
     hi = np.asarray(act_space.high, np.float64).reshape(-1)
     return AgentIO(name, vkey, ikey, vdim, ishape, lo, hi)  # type: ignore[arg-type]

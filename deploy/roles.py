@@ -4,8 +4,10 @@ The serial trainer and the distributed roles must build the same networks from t
 seeds and see the same episodes (the equivalence test relies on it), so both build here:
 
 - seeds: agent ``i`` of the team ``seed * 1000 + 17 * i + 1``, the critic ``seed * 1000 + 999``,
-  replay sampling ``seed``, episode ``e`` ``seed * 1_000_003 + e`` (the simulator node and the
-  serial trainer reset their envs with it);
+  replay sampling ``seed``; training episode ``e`` is reset with the even seed
+  ``2 * (seed * 1_000_003 + e)`` (the simulator node and the serial trainer both use it) and
+  evaluation episode ``k`` with the odd seed ``2 * (eval_seed + k) + 1``, so no evaluation
+  episode is ever a training episode, whatever the seeds of the two runs;
 - layouts: ``agent_layout`` makes an agent's ``AgentLayout`` from what the env provides;
 - replay layout, sent-observation store, agent learners and the critic.
 """
@@ -41,9 +43,15 @@ def sampling_seed(seed: int) -> int:
 
 
 def episode_seed(seed: int, episode: int) -> int:
-    """Reset seed of the ``episode``-th training episode: the simulator node and the serial
-    trainer both use it, so a distributed run replays the serial one's episodes exactly."""
-    return seed * 1_000_003 + episode
+    """Reset seed of the ``episode``-th training episode, always even: the simulator node and the
+    serial trainer both use it, so a distributed run replays the serial one's episodes exactly."""
+    return 2 * (seed * 1_000_003 + episode)
+
+
+def evaluation_episode_seed(eval_seed: int, index: int) -> int:
+    """Reset seed of the ``index``-th evaluation episode of the set starting at ``eval_seed``:
+    always odd, so disjoint from every training episode by construction."""
+    return 2 * (eval_seed + index) + 1
 
 
 # ------------------------------------------------------------------------ layouts

@@ -32,7 +32,7 @@ from agents.messages import peers_of, received_messages
 from common.checkpoint import load_checkpoint, save_checkpoint
 from common.tally import EpisodeTally, MetricMeans
 from critic.rounds import UpdateCredit, critic_round, sample_batch
-from deploy import roles
+from deploy import evaluation, roles
 from deploy.env_adapter import describe_agent, make_env_factory
 from deploy.metrics import EpisodeLog, MetricsWriter
 from deploy.run_config import TrainConfig
@@ -177,29 +177,20 @@ class SerialTrainer:
     # --------------------------------------------------------------- evaluation
     def evaluate(self, episodes: int | None = None, seed: int | None = None,
                  zero_messages: bool = False) -> dict[str, float]:
-        """Deterministic policy on fixed-seed episodes; messages optionally zeroed."""
+        """Deterministic policy on the fixed evaluation set (deploy.evaluation); messages optionally
+        zeroed. success_rate (with its 95% Wilson interval) only where the env reports success."""
         c = self.config
         episodes = episodes or c.eval_episodes
         seed = c.eval_seed if seed is None else seed
         if self.eval_env is None:
             self.eval_env = self.env_fn()
-        env = self.eval_env
-        tally = EpisodeTally(window=episodes)
-        for k in range(episodes):
-            raw, _ = env.reset(seed=int(seed + k))
-            messages = [np.zeros(s.message_dim, np.float32) for s in self.specs]
-            obs = self._abstract(raw, self._received(messages, zero_messages), False)
-            success = False
-            while True:
-                actions = [ag.act(o, explore=False) for ag, o in zip(self.agents, obs, strict=True)]
-                raw, messages, r, term, trunc, s = self._env_step(env, actions)
-                success = success or s
-                if tally.step(r, term or trunc, success) is not None:
-                    break
-                obs = self._abstract(raw, self._received(messages, zero_messages), False, obs)
-        means = tally.means()
-        return {"success_rate": means["success_rate"], "mean_return": means["episode_return"],
-                "mean_length": means["episode_length"]}
+        results = evaluation.evaluate(self.eval_env, evaluation.TeamPolicy(self.io, self.agents),
+                                      evaluation.evaluation_seeds(seed, episodes),
+                                      "zero" if zero_messages else "live")
+        s = evaluation.summarize(results)
+        keys = ("success_rate", "success_rate_ci95_low", "success_rate_ci95_high", "mean_return",
+                "mean_length", "mean_final_distance", "collision_rate")
+        return {k: float(s[k]) for k in keys if k in s}
 
     def _eval_metrics(self) -> dict[str, float]:
         e = self.evaluate()
@@ -306,7 +297,8 @@ class _Progress:
 
     def update(self, step: int, tally: EpisodeTally, ev: dict | None) -> None:
         if ev is not None:
-            self.last_eval = f"eval success {ev['eval/success_rate']:.0%}"
+            self.last_eval = (f"eval success {ev['eval/success_rate']:.0%}" if "eval/success_rate" in ev
+                              else f"eval return {ev['eval/mean_return']:.2f}")
         if step % 100 and ev is None:
             return
         info = self.last_eval
