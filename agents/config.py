@@ -20,8 +20,8 @@ class AgentConfig:
     feature_dim: int = 32
     """Dimension D of the encoded image features f(v) sent to the critic (unused w/o camera)."""
 
-    conv_channels: int = 32
-    """Channels of every convolution layer of the image encoder (>= 1)."""
+    conv_channels: int = 16
+    """Channels of every convolution layer of the image encoder (>= 1; the paper's preset: 32)."""
 
     conv_layers: int = 4
     """Number of stride-2 3x3 convolution layers of the encoder (1-8); batch norm between them."""
@@ -74,28 +74,33 @@ class AgentConfig:
     encoder_batch: int = 32
     """Images per encoder (autoencoder) update, P in the paper (>= 1)."""
 
-    encoder: str = "conv"
-    """Image encoder: 'conv' (the paper's: stride-2 convolutions, linear layer to D features) or
-    'keypoints' (spatial softmax: D/2 learned keypoints (x, y); D must be even)."""
+    encoder: str = "keypoints"
+    """Image encoder: 'keypoints' (spatial softmax over the input minus its mean image: D/2 learned
+    keypoints (x, y) that follow what moves; D must be even) or 'conv' (the paper's: stride-2
+    convolutions, a linear layer to D features)."""
 
     decoder: str = "deconv"
     """Decoder of the 'conv' encoder: 'deconv' (transposed convolutions, the paper's) or
     'upsample' (nearest upsampling + convolution, cheaper). The keypoint encoder has its own."""
 
-    encoder_norm: str = "batch"
-    """Normalisation between convolution layers: 'batch' (the paper's; its running statistics move
-    on every update), 'group' (no running statistics) or 'none'."""
+    subtract_mean_image: bool = True
+    """encoder='keypoints' only: subtract the running mean image of the local buffer from every input,
+    so static scenery cancels and the keypoints follow what moves."""
 
-    reconstruction: str = "mse"
-    """Autoencoder loss: 'mse' (plain mean squared error) or 'foreground' (pixels that differ from
-    the running mean image weigh 1 + foreground_weight times more)."""
+    encoder_norm: str = "group"
+    """Normalisation between convolution layers: 'group' (no running statistics), 'batch' (the
+    paper's; its running statistics move on every update, so features drift) or 'none'."""
+
+    reconstruction: str = "foreground"
+    """Autoencoder loss: 'foreground' (pixels that differ from the running mean image weigh
+    1 + foreground_weight times more) or 'mse' (the paper's plain mean squared error)."""
 
     foreground_weight: float = 20.0
     """Extra weight of foreground pixels with reconstruction='foreground' (>= 0)."""
 
-    encoder_pretrain_updates: int = 0
+    encoder_pretrain_updates: int = 300
     """Autoencoder updates done at once at env step encoder_pretrain_step on the warm-up images
-    (0: none; the encoder then learns from the first step on, every encoder_every steps)."""
+    (0: none, as in the paper; the encoder then learns from the first step on, every encoder_every steps)."""
 
     encoder_pretrain_step: int = 1_000
     """Env step of the pre-training burst; no encoder updates before it (>= 1)."""

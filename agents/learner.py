@@ -247,7 +247,7 @@ class AgentLearner:
         else:
             self.target_mean.lerp_(batch_mean, 0.01)
         input_mean = getattr(self.encoder, "input_mean", None)
-        if input_mean is not None:
+        if input_mean is not None and self.config.subtract_mean_image:
             batch_input = as_float_image(images).mean(0)
             if first:
                 input_mean.copy_(batch_input)

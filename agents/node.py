@@ -70,7 +70,7 @@ class AgentNodeSettings:
     """Wait for the critic's progress before acting (deterministic, same as the serial trainer)."""
     learning_starts: int = 2_000
     """Random actions until this many transitions were made."""
-    encoder_every: int = 4
+    encoder_every: int = 32
     """Encoder update every k transitions."""
     message_timeout_s: float = 10.0
     """Give up waiting for a peer's message after this long (zeros are used, and counted)."""

@@ -11,7 +11,7 @@ held-out images to the ground truth:
 - UAV 1 (front camera): whether the person is inside the camera's horizontal field of view
   (accuracy of a linear classifier, against always guessing the majority).
 
-    .venv/bin/python bench/probe_features.py --updates 1500
+    .venv/bin/python bench/probe_features.py --updates 300
 
 Target: person position error <= 1 m (success is within 3 m). Ends with one JSON line.
 """
@@ -38,9 +38,12 @@ from agents.learner import AgentLearner, AgentSpec  # noqa: E402
 from simulator import parallel_env  # noqa: E402
 
 OPTIONS: dict[str, dict] = {
-    "conv_mse (paper)": dict(encoder="conv", decoder="deconv", encoder_norm="batch", reconstruction="mse"),
-    "conv_upsample_foreground": dict(encoder="conv", decoder="upsample", encoder_norm="group",
+    "conv_mse (paper)": dict(encoder="conv", decoder="deconv", encoder_norm="batch", conv_channels=32,
+                             reconstruction="mse"),
+    "conv_upsample_foreground": dict(encoder="conv", decoder="upsample", encoder_norm="group", conv_channels=32,
                                      reconstruction="foreground"),
+    "keypoints_no_mean_subtraction": dict(encoder="keypoints", encoder_norm="group", conv_channels=16,
+                                          reconstruction="foreground", subtract_mean_image=False),
     "keypoints_mse": dict(encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="mse"),
     "keypoints_foreground": dict(encoder="keypoints", encoder_norm="group", conv_channels=16,
                                  reconstruction="foreground"),
@@ -106,7 +109,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--images", type=int, default=5000, help="images collected (train + test)")
     p.add_argument("--train-images", type=int, default=4000, help="of which the autoencoder and probe train on")
-    p.add_argument("--updates", type=int, default=1500, help="autoencoder updates per option")
+    p.add_argument("--updates", type=int, default=300,
+                   help="autoencoder updates per option (300: the default pre-training burst)")
     p.add_argument("--episode-steps", type=int, default=25, help="steps per episode before a fresh start")
     p.add_argument("--options", nargs="*", default=list(OPTIONS), help="encoder options to probe")
     p.add_argument("--torch-threads", type=int, default=2)

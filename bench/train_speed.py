@@ -13,7 +13,12 @@ into phases by timing the learners' own calls:
 - encoder update: the autoencoder steps (``AgentLearner.encoder_step``)
 - other: the rest (replay insertion, abstract observations, Python)
 
-    .venv/bin/python bench/train_speed.py --steps 1200 --learning-starts 400
+    .venv/bin/python bench/train_speed.py --steps 3500 --learning-starts 2000
+
+The default camera config pre-trains its encoders in one burst at env step
+``encoder_pretrain_step`` (before learning starts, so outside the timed window); the burst's
+wall time is reported on its own and also spread over a 200k-step run
+(``ratio_with_pretraining_over_200k``), so that the steady-state figure hides nothing.
 
 Target: camera steps/s >= 0.6 x ground-truth steps/s. Ends with one JSON line.
 Extra ``--camera-agent KEY=VALUE`` settings (AgentConfig fields) measure a lever on the camera
@@ -84,27 +89,33 @@ def instrument(trainer: SerialTrainer, clock: PhaseClock) -> None:
 
 def measure(observation: str, args: argparse.Namespace, agent_overrides: dict[str, Any]) -> dict:
     env_kwargs = json.dumps({"observation": observation, "reward": "shaped"})
-    config = preset("default", env_kwargs=env_kwargs, total_steps=args.steps, seed=args.seed,
+    extra = {"encoder_every": args.encoder_every} if args.encoder_every and observation == "camera" else {}
+    config = preset("default", env_kwargs=env_kwargs, **extra, total_steps=args.steps, seed=args.seed,
                     learning_starts=args.learning_starts, eval_every=0, progress=False,
                     torch_threads=args.torch_threads, run_dir=str(ROOT / "runs" / "train_speed"),
                     agent=agent_overrides)
     trainer = SerialTrainer(config)
     clock = PhaseClock()
     instrument(trainer, clock)
-    began = None
+    began, pretrain_s = None, 0.0
     while trainer.env_step < config.total_steps:
         trainer.collect_step()
         step = trainer.env_step
         if step == args.learning_starts:
             clock.on, began = True, time.perf_counter()
+        t0 = time.perf_counter()
         trainer.learn_step(step)
+        if step == config.agent.encoder_pretrain_step and config.agent.encoder_pretrain_updates:
+            pretrain_s += time.perf_counter() - t0
     wall = time.perf_counter() - began
     steps = config.total_steps - args.learning_starts
     per_step_ms = {k: 1000 * clock.seconds[k] / steps for k in PHASES[:-1]}
     per_step_ms["other"] = 1000 * wall / steps - sum(per_step_ms.values())
     return {"steps_per_s": steps / wall, "ms_per_step": {k: round(v, 2) for k, v in per_step_ms.items()},
-            "agent": {k: getattr(config.agent, k) for k in ("encoder", "decoder", "encoder_norm",
-                                                             "reconstruction", "encoder_batch")},
+            "pretrain_s": pretrain_s,
+            "agent": {k: getattr(config.agent, k) for k in ("encoder", "decoder", "encoder_norm", "conv_channels",
+                                                             "reconstruction", "encoder_batch",
+                                                             "encoder_pretrain_updates")},
             "encoder_every": config.encoder_every}
 
 
@@ -121,12 +132,14 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--steps", type=int, default=1200, help="env steps per task (total, warm-up included)")
-    p.add_argument("--learning-starts", type=int, default=400, help="random warm-up steps, not timed")
+    p.add_argument("--steps", type=int, default=3500, help="env steps per task (total, warm-up included)")
+    p.add_argument("--learning-starts", type=int, default=2000, help="random warm-up steps, not timed")
     p.add_argument("--torch-threads", type=int, default=1, help="torch threads, the same for both tasks")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--camera-agent", action="append", default=[], metavar="KEY=VALUE",
                    help="AgentConfig override for the camera task only (a lever to measure)")
+    p.add_argument("--encoder-every", type=int, default=None,
+                   help="TrainConfig.encoder_every for the camera task (default: the config's)")
     p.add_argument("--skip-ground-truth", action="store_true", help="measure the camera task only")
     args = p.parse_args()
     overrides = parse_overrides(args.camera_agent)
@@ -137,8 +150,13 @@ def main() -> None:
     for task, r in results.items():
         phases = "  ".join(f"{k} {v:6.2f}" for k, v in r["ms_per_step"].items())
         print(f"{task:13s} {r['steps_per_s']:6.1f} steps/s   ms/step: {phases}")
+    camera = results["camera"]
+    if camera["pretrain_s"]:
+        print(f"camera encoder pre-training burst: {camera['pretrain_s']:.1f} s once "
+              f"({1000 * camera['pretrain_s'] / 200_000:.2f} ms/step over a 200k-step run)")
     line = {"bench": "train_speed", "camera_steps_per_s": round(results["camera"]["steps_per_s"], 2),
             "camera_ms_per_step": results["camera"]["ms_per_step"], "camera_agent": results["camera"]["agent"],
+            "camera_pretrain_s": round(camera["pretrain_s"], 1), "encoder_every": camera["encoder_every"],
             "camera_overrides": overrides, "steps": args.steps, "learning_starts": args.learning_starts,
             "torch_threads": args.torch_threads}
     if "ground_truth" in results:
@@ -146,6 +164,8 @@ def main() -> None:
         line.update(ground_truth_steps_per_s=round(gt, 2),
                     ground_truth_ms_per_step=results["ground_truth"]["ms_per_step"],
                     ratio_camera_to_ground_truth=round(results["camera"]["steps_per_s"] / gt, 3))
+        per_step_with_burst = 1 / camera["steps_per_s"] + camera["pretrain_s"] / 200_000
+        line["ratio_with_pretraining_over_200k"] = round(1 / per_step_with_burst / gt, 3)
     print(json.dumps(line))
 
 

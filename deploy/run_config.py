@@ -40,7 +40,7 @@ class TrainConfig:
     updates_per_step: float = 1.0
     """Update-to-data ratio: critic update rounds per env step (> 0; 0.25 = one every 4)."""
 
-    encoder_every: int = 4
+    encoder_every: int = 32
     """Autoencoder update every k env steps (slowest time scale, >= 1)."""
 
     seed: int = 0

@@ -102,7 +102,7 @@ def test_pretraining_burst_then_one_update_every_k_steps():
     assert all(c == {} for c in calls[:9])                       # nothing before step 10
     assert set(calls[9]) == {"pretrain_ae_loss", "pretrain_encoder_lr"}
     assert learner.encoder_updates == 5 + 3                      # then steps 12 and 16 and 20
-    plain = _learner()
+    plain = _learner(encoder_pretrain_updates=0)   # the paper's schedule: from the first step on
     for image in images:
         plain.observe_image(image)
     for step in range(1, 9):
@@ -127,7 +127,7 @@ def test_group_norm_features_do_not_move_without_an_update_but_batch_norm_ones_d
     images, _ = _blob_images(64, np.random.default_rng(4))
     moved = {}
     for norm in ("batch", "group"):
-        learner = _learner(encoder_norm=norm, encoder_lr=1e-12)
+        learner = _learner(encoder="conv", encoder_norm=norm, encoder_lr=1e-12)
         for image in images:
             learner.observe_image(image)
         before = learner.encode(images[:8])
@@ -156,3 +156,17 @@ def test_state_dict_round_trip_keeps_the_background_mean():
     other.load_state_dict(learner.state_dict())
     torch.testing.assert_close(other.target_mean, learner.target_mean)
     np.testing.assert_array_equal(other.encode(images[:4]), learner.encode(images[:4]))
+
+
+def test_keypoint_input_mean_follows_the_images_unless_switched_off():
+    images, _ = _blob_images(32, np.random.default_rng(6))
+    for subtract in (True, False):
+        learner = _learner(encoder="keypoints", encoder_norm="group", subtract_mean_image=subtract)
+        for image in images:
+            learner.observe_image(image)
+        learner.encoder_step()
+        mean = learner.encoder.input_mean
+        if subtract:   # after one batch: that batch's mean image, in [0, 1]
+            assert 0.05 < float(mean.mean()) < 0.9
+        else:
+            assert float(mean.abs().max()) == 0.0

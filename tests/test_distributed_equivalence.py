@@ -42,7 +42,9 @@ def training(observation: str) -> TrainConfig:
         progress=False,
         log_every=1000,
         encoder_every=4,
-        agent=AgentConfig(hidden=32, hidden_layers=1, feature_dim=8, conv_channels=8, conv_layers=3, encoder_batch=8),
+        # the default keypoint encoder, its pre-training burst at step 20 and its later updates
+        agent=AgentConfig(hidden=32, hidden_layers=1, feature_dim=8, conv_channels=8, conv_layers=3, encoder_batch=8,
+                          encoder_pretrain_updates=3, encoder_pretrain_step=20),
         critic=CriticConfig(hidden=32, hidden_layers=1, batch_size=16, replay_capacity=1000),
     )
 

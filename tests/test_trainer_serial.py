@@ -21,7 +21,8 @@ def _cfg(tmp_path, **kw):
                 run_dir=str(tmp_path), progress=False, checkpoint_every=60, log_every=30,
                 encoder_every=2,
                 agent=dict(message_size=2, hidden=16, feature_dim=6, conv_channels=4,
-                           conv_layers=2, encoder_batch=8),
+                           conv_layers=2, encoder_batch=8, encoder_pretrain_updates=2,
+                           encoder_pretrain_step=20),
                 critic=dict(hidden=16, batch_size=16, replay_capacity=500))
     base.update(kw)
     return preset("default", **base)

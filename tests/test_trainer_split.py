@@ -21,7 +21,7 @@ SPECS = [  # heterogeneous: mover+speaker with camera features, speaker only, mo
 
 
 def _setup(twin, action_l2, seed=0):
-    acfg = AgentConfig(hidden=16, conv_channels=4, conv_layers=2, feature_dim=5,
+    acfg = AgentConfig(hidden=16, encoder="conv", conv_channels=4, conv_layers=2, feature_dim=5,
                        action_l2=action_l2, actor_lr=1e-2)
     agents = [AgentLearner(s, acfg, seed=seed + k) for k, s in enumerate(SPECS)]
     ccfg = CriticConfig(hidden=32, twin_q=twin, target_noise_std=0.2)
