@@ -35,6 +35,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
+from deploy.evaluation import export_policy  # noqa: E402
 from deploy.run_config import preset  # noqa: E402
 from deploy.serial_trainer import SerialTrainer, first_step_reaching  # noqa: E402
 
@@ -94,6 +95,8 @@ def run_one(name: str, seed: int, args: argparse.Namespace) -> dict:
         write(tr.history, finished=False)
 
     history = trainer.train(log)
+    # The acting part (actors and encoders, a few MB): `l2c eval` reads it like the checkpoint.
+    export_policy(Path(cfg.run_dir) / "checkpoint.pt", RESULTS / f"learn_pixels_{name}_s{seed}_policy.pt")
     return write(history, finished=True)
 
 

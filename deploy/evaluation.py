@@ -356,3 +356,14 @@ def _load_train(checkpoint: Path, run_dir: Path) -> LoadedTeam:
         _load_actor_encoder(ag, st)
     return LoadedTeam(TeamPolicy(io, learners), make_env, "train", run_dir, config, int(state["env_step"]),
                       {"env": config.env, "env_kwargs": kwargs})
+
+
+def export_policy(checkpoint: str | Path, out: str | Path) -> Path:
+    """Write the acting part of an ``l2c train`` checkpoint (config, each agent's actor and encoder,
+    the env step) to ``out``: a few MB that ``l2c eval out`` reads like the full checkpoint."""
+    from common.checkpoint import save_checkpoint
+
+    state = _safe_load(Path(checkpoint))
+    agents = [{k: v for k, v in agent.items() if k in ("actor", "encoder")} for agent in state["agents"]]
+    return save_checkpoint(Path(out), {"config": state["config"], "agents": agents,
+                                       "env_step": state["env_step"]})

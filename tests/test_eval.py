@@ -99,6 +99,16 @@ def test_eval_of_a_train_checkpoint_matches_the_trainers_own_evaluation(train_ru
         assert out["by_messages"][mode]["success_rate"] == ref["success_rate"]
 
 
+def test_an_exported_policy_evaluates_like_its_checkpoint(train_run: Path, tmp_path: Path, capsys) -> None:
+    policy = evaluation.export_policy(train_run / "checkpoint.pt", tmp_path / "policy.pt")
+    assert policy.stat().st_size < (train_run / "checkpoint.pt").stat().st_size / 3
+    outs = []
+    for path in (train_run / "checkpoint.pt", policy):
+        assert main(["eval", str(path), "--episodes", "6"]) == 0
+        outs.append(last_json(capsys.readouterr().out))
+    assert outs[0]["mean_return"] == outs[1]["mean_return"] and outs[0]["env_steps"] == outs[1]["env_steps"]
+
+
 def _config_of(run_dir: Path) -> dict:
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     c = dict(state["config"])
