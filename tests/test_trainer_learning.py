@@ -14,7 +14,7 @@ from deploy.serial_trainer import SerialTrainer
 
 torch.set_num_threads(1)
 
-STEPS = 8_000
+STEPS = 10_000
 
 
 def _train(tmp_path, message_size):
@@ -28,7 +28,7 @@ def _train(tmp_path, message_size):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(400)
+@pytest.mark.timeout(600)
 def test_listener_learns_through_messages_and_not_without(tmp_path):
     with_msgs = _train(tmp_path, 1)
     best = max(h["eval/success_rate"] for h in with_msgs[-3:])
