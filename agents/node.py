@@ -34,6 +34,7 @@ from common.checkpoint import load_checkpoint, save_checkpoint
 from common.tally import MetricMeans
 from protocol import keys
 from protocol.bus import ask, serve
+from protocol.faults import GradientCount, Timeouts
 from protocol.keys import Role
 from protocol.layout import IMAGE, STATE
 from protocol.lockstep import StepAssembler
@@ -72,10 +73,9 @@ class AgentNodeSettings:
     """Random actions until this many transitions were made."""
     encoder_every: int = 4
     """Encoder update every k transitions."""
-    message_timeout_s: float = 10.0
-    """Give up waiting for a peer's message after this long (zeros are used, and counted)."""
-    critic_timeout_s: float = 60.0
-    """In lockstep, act anyway if the critic's progress has not come after this long (counted)."""
+    timeout_s: float = 30.0
+    """The run's one timeout (``protocol.faults.Timeouts``): a peer's message is given up after a quarter of
+    it (zeros, the observation marked unheard), the critic's progress (lockstep) after half of it."""
     checkpoint_path: str = ""
     """Where the learner and counters are saved (on exit and every ``checkpoint_every``)."""
     checkpoint_every: int = 0
@@ -116,11 +116,21 @@ class AgentNode:
         self.peer_messages: dict[tuple[str, int], np.ndarray] = {}
         self.progress_step = -1
         self.progress_gradients = 0
+        self.progress_at = 0.0
         # Q-gradients applied; compared with the critic's counts, since Zenoh keeps order per key only.
-        self.gradients_applied: int | None = None
-        self.waiting_requests: list[BatchRequest] = []
+        self.gradients = GradientCount()
+        self.timeouts = Timeouts(settings.timeout_s)
+        self.waiting_requests: list[tuple[float, BatchRequest]] = []
         self.waiting_since = 0.0
-        self.counters = {"message_timeouts": 0, "critic_timeouts": 0, "unknown_batches": 0, "store_misses": 0}
+        self.counters = {"message_timeouts": 0, "critic_timeouts": 0, "unknown_batches": 0, "store_misses": 0,
+                         "replies_resent": 0, "resends": 0}
+        # What this agent sent lately, sent again when a peer shows it missed it (protocol.faults).
+        self.replies: dict[int, BatchReply] = {}
+        self.recent_actions: list[CommandMessage | AgentMessage] = []
+        self.observation_message: ObservationMessage | None = None
+        self.last_resend = 0.0
+        self.heard_all = True
+        self.last_episode: int | None = None
         self.means = MetricMeans()
         # Topics: subscribed before run() announces this node.
         self.inbox = node.inbox(keys.STATE, self.me, (keys.IMAGE, self.me), (keys.OUTCOME, keys.ENV_ID),
@@ -175,6 +185,8 @@ class AgentNode:
                 received = self.inbox.get(timeout=0.2)
                 if received is not None:
                     self._dispatch(received.message)
+                else:
+                    self._give_up_lost_gradients()  # only with nothing queued: a gradient in the queue is not lost
                 self._advance()
         return 0
 
@@ -184,6 +196,10 @@ class AgentNode:
             part = {StateMessage: STATE, ImageMessage: IMAGE, OutcomeMessage: OUTCOME}[type(message)]
             if part == IMAGE and not self.has_camera:
                 return
+            if message.step <= self.assembler.last_popped and message.episode == self.last_episode \
+                    and message.step >= self.assembler.last_popped - 1:
+                self._resend(message.step)  # the simulator waits on a step this agent has handled: something got lost
+                return
             if isinstance(message, OutcomeMessage) and message.episode_start \
                     and message.step <= self.assembler.last_popped:
                 log.warning("%s: simulator restarted (step ids from %d)", self.me, message.step)
@@ -191,31 +207,69 @@ class AgentNode:
                 if self.sent is not None:
                     self.sent.clear()  # its step ids will be reused
                 self.phase, self.step = Phase.OBSERVE, None
+                self.progress_step = -1
             self.assembler.add(message.step, part, message)
         elif isinstance(message, AgentMessage):
             if message.sender in self.peers:
                 self.peer_messages[(message.sender, message.step)] = message.message
         elif isinstance(message, BatchRequest):
-            self._sync_gradients(message.gradients_before)
-            self.waiting_requests.append(message)
+            self.gradients.on_request(message.gradients_before)
+            if message.batch_id in self.replies:  # asked again: the reply was lost
+                self.counters["replies_resent"] += 1
+                self.reply_pub.put(self.replies[message.batch_id])
+                return
+            if all(r.batch_id != message.batch_id for _, r in self.waiting_requests):
+                self.waiting_requests.append((time.monotonic(), message))
             self._answer_ready_requests()
         elif isinstance(message, QGradient):
             self._apply(message)
             self._answer_ready_requests()
         elif isinstance(message, CriticProgress):
-            self._sync_gradients(message.gradients)
+            self.gradients.on_count(message.gradients)  # first contact (or after a restart): adopt its count
             if message.step >= self.progress_step:
+                if (message.step, message.gradients) != (self.progress_step, self.progress_gradients):
+                    self.progress_at = time.monotonic()
                 self.progress_step, self.progress_gradients = message.step, message.gradients
 
-    def _sync_gradients(self, critic_count: int) -> None:
-        if self.gradients_applied is None:  # first contact (or after a restart): adopt the critic's count
-            self.gradients_applied = critic_count
+    @property
+    def gradients_applied(self) -> int | None:
+        return self.gradients.applied
+
+    def _give_up_lost_gradients(self) -> None:
+        """A Q-gradient that a waiting request or the critic's progress counts has not come a resend interval
+        after them, with nothing else queued: it was lost; adopt the critic's count (``GradientCount``)."""
+        now = time.monotonic()
+        for since, request in self.waiting_requests:
+            if not self.gradients.ready(request.gradients_before) and now - since > self.timeouts.resend_s:
+                log.warning("%s: Q-gradients before batch %d never came; counted lost", self.me, request.batch_id)
+                self.gradients.give_up(request.gradients_before)
+        if self.phase is Phase.WAIT_CRITIC and self.step is not None and self.progress_step >= self.step[0] \
+                and now - self.progress_at > self.timeouts.resend_s:
+            self.gradients.give_up(self.progress_gradients)
+        self._answer_ready_requests()
 
     def _answer_ready_requests(self) -> None:
-        ready = [r for r in self.waiting_requests if r.gradients_before <= (self.gradients_applied or 0)]
-        for request in sorted(ready, key=lambda r: r.batch_id):
-            self.waiting_requests.remove(request)
-            self._answer(request)
+        ready = [(t, r) for t, r in self.waiting_requests if self.gradients.ready(r.gradients_before)]
+        for item in sorted(ready, key=lambda item: item[1].batch_id):
+            self.waiting_requests.remove(item)
+            self._answer(item[1])
+
+    def _resend(self, step: int) -> None:
+        """A peer missed what this agent sent (the simulator republished ``step``, which this agent has handled):
+        send again its command for it, its messages of it and of the step before (what the peers need to
+        observe it) and, while it waits for the critic, its observation of it."""
+        now = time.monotonic()
+        if now - self.last_resend < self.timeouts.resend_s / 2:
+            return
+        self.last_resend = now
+        self.counters["resends"] += 1
+        for sent in self.recent_actions:
+            if isinstance(sent, CommandMessage) and sent.step == step:
+                self.command_pub.put(sent)
+            elif isinstance(sent, AgentMessage) and sent.step >= step - 1:
+                self.message_pub.put(sent)
+        if self.phase is Phase.WAIT_CRITIC and self.observation_message is not None:
+            self.observation_pub.put(self.observation_message)
 
     def _answer(self, request: BatchRequest) -> None:
         """Reply mu'_i(o'_i) (and mu_i(o_i) when an actor round follows) for the critic's batch."""
@@ -239,16 +293,23 @@ class AgentNode:
                 actions = policy.numpy().astype(np.float32)
         for old in [b for b in self.batches if b < request.batch_id - 8]:
             del self.batches[old]
-        self.reply_pub.put(BatchReply(run=self.node.run, sender=self.me, episode=request.episode, step=request.step,
-                                      batch_id=request.batch_id, actions=actions, target_actions=target_actions))
+        reply = BatchReply(run=self.node.run, sender=self.me, episode=request.episode, step=request.step,
+                           batch_id=request.batch_id, actions=actions, target_actions=target_actions)
+        if next_obs is not None:  # kept, in case the critic asks again (its copy was lost)
+            self.replies[request.batch_id] = reply
+            for old in [b for b in self.replies if b < request.batch_id - 8]:
+                del self.replies[old]
+        self.reply_pub.put(reply)
 
     def _apply(self, gradient: QGradient) -> None:
         obs = self.batches.pop(gradient.batch_id, None)
+        self.replies.pop(gradient.batch_id, None)
         if obs is None or obs.shape[0] != gradient.dq_da.shape[0]:
             self.counters["unknown_batches"] += 1
+            self.gradients.on_gradient()  # the critic counted it: stay in step with its count
             return
         self.means.add(self.learner.apply_q_gradient(obs, torch.from_numpy(gradient.dq_da)))
-        self.gradients_applied = (self.gradients_applied or 0) + 1
+        self.gradients.on_gradient()
 
     # ------------------------------------------------------------ step logic
     def _advance(self) -> None:
@@ -260,7 +321,7 @@ class AgentNode:
                 self.phase = Phase.WAIT_CRITIC if self.s.lockstep else Phase.ACT
             if self.phase is Phase.WAIT_CRITIC:
                 if self.progress_step < self.step[0] or (self.gradients_applied or 0) < self.progress_gradients:
-                    if time.monotonic() - self.waiting_since < self.s.critic_timeout_s:
+                    if time.monotonic() - self.waiting_since < self.timeouts.critic_s:
                         return
                     self.counters["critic_timeouts"] += 1
                     log.warning("%s: no critic progress for step %d; acting without it", self.me, self.step[0])
@@ -290,9 +351,12 @@ class AgentNode:
             self.previous_action = np.zeros(0, np.float32)
         else:
             self.transitions += 1
-        self.observation_pub.put(ObservationMessage(
+        self.last_episode = outcome.episode
+        self.observation_message = ObservationMessage(
             run=self.node.run, sender=self.me, episode=outcome.episode, step=t,
-            observation=self.observation.astype(np.float32), previous_action=self.previous_action))
+            observation=self.observation.astype(np.float32), previous_action=self.previous_action,
+            heard_all=self.heard_all)
+        self.observation_pub.put(self.observation_message)
         for key in [k for k in self.peer_messages if k[1] < t]:
             del self.peer_messages[key]
         return True
@@ -300,15 +364,17 @@ class AgentNode:
     def _received(self, t: int, episode_start: bool) -> np.ndarray | None:
         """The other agents' messages of step t-1 (``agents.messages``); None while still waiting for one."""
         size = self.learner.spec.message_dim
+        self.heard_all = True
         if episode_start or size == 0:
             return received_messages(self.peers, {}, size)
         heard = {p: self.peer_messages[(p, t - 1)] for p in self.peers if (p, t - 1) in self.peer_messages}
         missing = [p for p in self.peers if p not in heard]
         if missing:
-            if time.monotonic() - self.waiting_since < self.s.message_timeout_s:
+            if time.monotonic() - self.waiting_since < self.timeouts.message_s:
                 return None
             self.counters["message_timeouts"] += 1
-            log.warning("%s: no message of step %d from %s; using zeros", self.me, t - 1, missing)
+            self.heard_all = False  # the critic stores no transition through this observation
+            log.warning("%s: no message of step %d from %s; using zeros (marked unheard)", self.me, t - 1, missing)
         return received_messages(self.peers, heard, size)
 
     def _act(self) -> None:
@@ -331,10 +397,14 @@ class AgentNode:
         self.previous_action = action.astype(np.float32)
         k = self.learner.spec.action_dim
         head = {"run": self.node.run, "sender": self.me, "episode": outcome.episode, "step": t}
+        sent: list[CommandMessage | AgentMessage] = []
         if k:
-            self.command_pub.put(CommandMessage(command=self.previous_action[:k], **head))
+            sent.append(CommandMessage(command=self.previous_action[:k], **head))
+            self.command_pub.put(sent[-1])
         if self.learner.spec.message_dim:
-            self.message_pub.put(AgentMessage(message=self.previous_action[k:], **head))
+            sent.append(AgentMessage(message=self.previous_action[k:], **head))
+            self.message_pub.put(sent[-1])
+        self.recent_actions = (self.recent_actions + sent)[-2 * len(sent):] if sent else self.recent_actions
 
     # --------------------------------------------------------------- metrics
     def _publish_metrics(self, step: int, episode: int) -> None:
@@ -351,7 +421,7 @@ class AgentNode:
             return
         path = save_checkpoint(self.s.checkpoint_path, {"learner": self.learner.state_dict(),
                                                         "transitions": self.transitions,
-                                                        "gradients_applied": self.gradients_applied})
+                                                        "gradients_applied": self.gradients.applied})
         log.info("%s: checkpoint saved to %s (%d transitions)", self.me, path, self.transitions)
 
     def _load_checkpoint(self) -> None:

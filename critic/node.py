@@ -29,6 +29,7 @@ from critic.replay import ReplayBuffer, TransitionBatch
 from critic.rounds import UpdateCredit, critic_round, sample_batch
 from protocol import keys
 from protocol.bus import ask
+from protocol.faults import Timeouts, transition_continues
 from protocol.keys import Role
 from protocol.layout import AgentLayout
 from protocol.lockstep import StepAssembler
@@ -58,8 +59,9 @@ class CriticNodeSettings:
     """No updates until this many transitions were stored."""
     updates_per_step: float = 1.0
     """Update rounds per transition (update-to-data ratio)."""
-    reply_timeout_s: float = 30.0
-    """Give up an update round whose replies have not all come in after this long."""
+    timeout_s: float = 30.0
+    """The run's one timeout (``protocol.faults.Timeouts``): a round whose replies have not all come after a
+    quarter of it is abandoned; requests and progress are sent again every ``resend_s`` meanwhile."""
     lockstep: bool = True
     """Agents wait for each step's update rounds; otherwise every step is stored as it comes and updates fit in."""
     max_backlog_rounds: int = 2
@@ -81,6 +83,10 @@ class _Round:
     started: float
     replies: dict[str, BatchReply]
     want_policy_actions: bool
+    sent: float = 0.0
+    """When the requests were last sent (they are sent again to the agents that have not replied)."""
+    with_slices: frozenset[str] = frozenset()
+    """Agents asked with the observations themselves."""
 
 
 class CriticNode:
@@ -101,8 +107,13 @@ class CriticNode:
         self.rounds_left = 0
         self.current_step: int | None = None
         self.previous_episode: int | None = None
+        self.previous_step: int | None = None
+        self.timeouts = Timeouts(settings.timeout_s)
+        self.last_progress: CriticProgress | None = None
+        self.last_progress_sent = 0.0
         self.means = MetricMeans()
-        self.counters = {"rounds_abandoned": 0, "episode_breaks": 0, "slices_sent": 0}
+        self.counters = {"rounds_abandoned": 0, "episode_breaks": 0, "slices_sent": 0, "requests_resent": 0,
+                         "progress_resent": 0, "unexecuted_skipped": 0, "unheard_skipped": 0}
         self.tally = EpisodeTally()
         self.started = time.monotonic()
         self.started_transitions = 0
@@ -171,6 +182,7 @@ class CriticNode:
                 if received is not None:
                     self._dispatch(received.message)
                 self._advance()
+                self._heartbeat()
         if self.finished:
             log.info("critic: finished after %d transitions", self.transitions)
         return 0
@@ -178,6 +190,8 @@ class CriticNode:
     # -------------------------------------------------------------- messages
     def _dispatch(self, message: object) -> None:
         if isinstance(message, OutcomeMessage):
+            if message.step == self.assembler.last_popped and message.episode == self.previous_episode:
+                return  # the simulator republished the step it waits on: already stored
             if message.episode_start and message.step <= self.assembler.last_popped:
                 log.warning("critic: simulator restarted (step ids from %d)", message.step)
                 self.assembler.restart_from(message.step)
@@ -189,7 +203,8 @@ class CriticNode:
         elif isinstance(message, BatchReply):
             if self.round is not None and message.batch_id == self.round.batch_id and message.sender in self.team:
                 if message.target_actions.shape[0] == 0 and len(self.round.batch.index) > 0:
-                    self._request(message.sender, with_slices=True)  # it no longer holds them: send them
+                    if message.sender not in self.round.with_slices:
+                        self._request(message.sender, with_slices=True)  # it no longer holds them: send them
                 else:
                     self.round.replies[message.sender] = message
 
@@ -222,11 +237,30 @@ class CriticNode:
                 self.rounds_left = min(self.rounds_left, self.s.max_backlog_rounds)
 
     def _report(self, step: int) -> None:
-        self.progress_pub.put(CriticProgress(run=self.node.run, sender="critic", episode=0, step=step,
-                                             transitions=self.transitions, updates=self.critic.updates,
-                                             gradients=self.gradients_sent))
+        self.last_progress = CriticProgress(run=self.node.run, sender="critic", episode=0, step=step,
+                                            transitions=self.transitions, updates=self.critic.updates,
+                                            gradients=self.gradients_sent)
+        self.progress_pub.put(self.last_progress)
+        self.last_progress_sent = time.monotonic()
         if step % self.s.metrics_every == 0:
             self._publish_metrics(step)
+
+    def _heartbeat(self) -> None:
+        """While waiting, send again what the agents may have missed (``protocol.faults``): the requests
+        of the round in flight to the agents that have not replied, or the last progress."""
+        now = time.monotonic()
+        if self.round is not None:
+            r = self.round
+            if now - r.sent > self.timeouts.resend_s:
+                for agent in self.team:
+                    if agent not in r.replies:
+                        self.counters["requests_resent"] += 1
+                        self._request(agent, with_slices=agent in r.with_slices)
+                r.sent = now
+        elif self.last_progress is not None and now - self.last_progress_sent > self.timeouts.resend_s:
+            self.counters["progress_resent"] += 1
+            self.progress_pub.put(self.last_progress)
+            self.last_progress_sent = now
 
     def _store(self, t: int, parts: dict) -> None:
         outcome: OutcomeMessage = parts["outcome"]
@@ -238,12 +272,24 @@ class CriticNode:
             self.node.bad.refuse("observation", "bad_size", f"step {t}")
             self.current_step = t
             return
-        continues = (not outcome.episode_start and self.replay.current >= 0
-                     and [a.size for a in actions] == self.action_dims and self.previous_episode == outcome.episode)
+        if not all(parts[a].heard_all for a in self.team):
+            # A peer's message is missing from o_t (zeros stand in): no transition into or out of it is stored.
+            self.counters["unheard_skipped"] += 1
+            self.replay.current = -1
+            self.previous_episode, self.previous_step, self.current_step = outcome.episode, t, t
+            return
+        if outcome.commands_missing and not outcome.episode_start:
+            self.counters["unexecuted_skipped"] += 1  # the simulator hovered instead of the reported action
+        continues = transition_continues(
+            episode_start=outcome.episode_start, open_episode=self.replay.current >= 0, step=t,
+            previous_step=self.previous_step, episode=outcome.episode, previous_episode=self.previous_episode,
+            actions_complete=[a.size for a in actions] == self.action_dims,
+            commands_executed=not outcome.commands_missing)
+        self.previous_step = t
         ended = outcome.terminated or outcome.truncated
         if outcome.episode_start or not continues:
             if not outcome.episode_start:
-                self.counters["episode_breaks"] += 1  # a peer restarted mid-episode: start afresh
+                self.counters["episode_breaks"] += 1  # a gap, a restarted peer or an unexecuted action
             self.replay.start_episode(observations)
             self.frame_steps[self.replay.current], self.frame_epochs[self.replay.current] = t, self.epoch
             self.tally.start()
@@ -265,7 +311,8 @@ class CriticNode:
     def _start_round(self) -> None:
         batch = sample_batch(self.replay, self.critic.config, self.rng)
         self.batch_id += 1
-        self.round = _Round(self.batch_id, batch, time.monotonic(), {}, self.critic.next_update_has_actor_round())
+        self.round = _Round(self.batch_id, batch, time.monotonic(), {}, self.critic.next_update_has_actor_round(),
+                            sent=time.monotonic())
         stale = (self.frame_epochs[batch.index] != self.epoch).any() or \
             (self.frame_epochs[batch.next_index] != self.epoch).any()
         for agent in self.team:
@@ -284,11 +331,12 @@ class CriticNode:
             want_policy_actions=r.want_policy_actions))
         if with_slices and m:
             self.counters["slices_sent"] += 1
+            r.with_slices = r.with_slices | {agent}
 
     def _finish_round(self) -> bool:
         r = self.round
         if len(r.replies) < len(self.team):
-            if time.monotonic() - r.started > self.s.reply_timeout_s:
+            if time.monotonic() - r.started > self.timeouts.reply_s:
                 log.warning("critic: no reply to batch %d from %s; round abandoned", r.batch_id,
                             sorted(set(self.team) - set(r.replies)))
                 self.counters["rounds_abandoned"] += 1

@@ -23,16 +23,12 @@ class AgentRunConfig(RoleConfig):
 
     id: str = "uav1"
     """This agent's id (one of --team)."""
-    message_timeout_s: float = 10.0
-    """Use zeros for a peer's message that has not come after this many seconds (counted)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         check_name("id", self.id)
         if self.id not in self.team:
             raise ValueError(f"id {self.id!r} is not in team {self.team}")
-        if self.message_timeout_s <= 0:
-            raise ValueError(f"message_timeout_s must be > 0, got {self.message_timeout_s}")
 
 
 Config = AgentRunConfig
@@ -43,7 +39,7 @@ def run(config: AgentRunConfig) -> int:
     settings = AgentNodeSettings(
         agent_id=config.id, team=config.team, lockstep=config.lockstep,
         learning_starts=config.train.learning_starts, encoder_every=config.train.encoder_every,
-        message_timeout_s=config.message_timeout_s,
+        timeout_s=config.timeout_s,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / f"agent-{config.id}.pt"),
         checkpoint_every=config.checkpoint_every)
     with NodeRuntime(config.run, Role.AGENT, config.id, config.bus, announce_on_enter=False) as node:

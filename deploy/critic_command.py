@@ -18,8 +18,6 @@ from protocol.node import NodeRuntime
 class CriticRunConfig(RoleConfig):
     """The critic process."""
 
-    reply_timeout_s: float = 30.0
-    """Abandon an update round whose batch replies have not all come after this many seconds (counted)."""
     max_transitions: int = 0
     """Finish after this many transitions, with their updates done (0: run until stopped)."""
 
@@ -27,8 +25,6 @@ class CriticRunConfig(RoleConfig):
         super().__post_init__()
         if self.max_transitions < 0:
             raise ValueError(f"max_transitions must be >= 0, got {self.max_transitions}")
-        if self.reply_timeout_s <= 0:
-            raise ValueError(f"reply_timeout_s must be > 0, got {self.reply_timeout_s}")
 
 
 Config = CriticRunConfig
@@ -43,7 +39,7 @@ def run(config: CriticRunConfig) -> int:
         seed=sampling_seed(c.seed),
         learning_starts=c.learning_starts,
         updates_per_step=c.updates_per_step,
-        reply_timeout_s=config.reply_timeout_s,
+        timeout_s=config.timeout_s,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / "critic.pt"),
         checkpoint_every=config.checkpoint_every,
         max_transitions=config.max_transitions,

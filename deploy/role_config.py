@@ -30,6 +30,9 @@ class RoleConfig:
     """Run folder: checkpoints/ go here."""
     checkpoint_every: int = 5_000
     """Save a checkpoint every this many transitions, and on exit (0: only on exit)."""
+    timeout_s: float = 30.0
+    """The run's one timeout, from which every wait on a peer derives (``protocol.faults.Timeouts``): a peer's
+    message or the critic's batch replies are given up after a quarter of it, the critic's progress after half."""
     bus: BusConfig = field(default_factory=joining_bus)
     """How this process joins the Zenoh bus."""
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -41,5 +44,7 @@ class RoleConfig:
             raise ValueError(f"team must list distinct agent ids, got {self.team}")
         for agent in self.team:
             keys.check_name("team agent id", agent)
+        if not self.timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
         if self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")

@@ -74,8 +74,9 @@ class UpConfig:
     """Roles checkpoint every this many transitions, and on exit."""
     status_every_s: float = 1.0
     """Refresh period of the live status, seconds."""
-    command_timeout_s: float = 30.0
-    """The simulator's wait for each command before its fallback (lockstep updates take time)."""
+    timeout_s: float = 30.0
+    """The run's one timeout: the simulator's wait for each command before its fallback (hover, never stored);
+    every other wait on a peer is a fraction of it, and lost messages are sent again every timeout/20 s."""
     eval_every: int = 10_000
     """Evaluate the latest agent checkpoints every this many env steps, messages live and zeroed, and at the end
     (0: never; evaluations happen at checkpoint steps, so let --checkpoint-every divide it)."""
@@ -119,6 +120,7 @@ class RunWatcher:
     def __init__(self, folder: Path) -> None:
         self.traffic: dict[str, tuple[int, int]] = {}  # key -> (bytes, messages) its sender reported
         self.env_steps = 0
+        self._last_outcome: tuple[int, int] | None = None
         self.tally = EpisodeTally(window=50)
         self.metrics: dict[str, float] = {}
         self.last_eval: dict | None = None
@@ -133,6 +135,10 @@ class RunWatcher:
 
     def on_outcome(self, outcome: OutcomeMessage) -> None:
         with self._lock:
+            if self._last_outcome is not None and outcome.step <= self._last_outcome[0] \
+                    and not (outcome.episode_start and outcome.episode != self._last_outcome[1]):
+                return  # republished by the simulator while it waits for commands: seen already
+            self._last_outcome = (outcome.step, outcome.episode)
             if outcome.episode_start:
                 self.tally.start()
                 return
@@ -218,10 +224,10 @@ def _role_configs(config: UpConfig, folder: Path) -> dict[str, object]:
                     config.sim.seed, config.train.seed)
     sim = dataclasses.replace(config.sim, seed=config.train.seed)  # episodes seeded as l2c train seeds them
     common = dict(run=config.run, team=config.team, lockstep=config.lockstep, run_dir=str(folder),
-                  checkpoint_every=config.checkpoint_every, train=config.train)
+                  checkpoint_every=config.checkpoint_every, train=config.train, timeout_s=config.timeout_s)
     roles: dict[str, object] = {
         "sim": SimNodeConfig(run=config.run, bus=BusConfig(listen=[hub]), sim=sim,
-                             command_timeout_s=config.command_timeout_s),
+                             timeout_s=config.timeout_s, state_path=str(folder / "checkpoints" / "sim.json")),
         "critic": CriticRunConfig(bus=joining, max_transitions=config.steps, **common),
     }
     for agent in config.team:

@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Bumped on any change to a schema below; decoders refuse other versions."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
@@ -172,6 +172,9 @@ class OutcomeMessage(WireMessage):
     """Kind of object hit (building, car, sign, ...) or None."""
     reason: str | None = rule(StrField(optional=True))
     """Why the episode ended (success, too_far, collision, time_limit) or None."""
+    commands_missing: bool = rule(BoolField(), default=False)
+    """Some actuated agent's command for ``step - 1`` did not come in time and the fallback (hover) was
+    executed instead: the transition into this step is not the one the agents report (never stored)."""
 
 
 @dataclass(eq=False)
@@ -208,6 +211,9 @@ class ObservationMessage(WireMessage):
     """Concatenated state vector, encoded image features and received messages."""
     previous_action: np.ndarray = rule(_vector(512))
     """Extended action (actuator command, then message) taken at ``step - 1``; empty at an episode's start."""
+    heard_all: bool = rule(BoolField(), default=True)
+    """Every peer's message of ``step - 1`` was heard; False: zeros stand in for a missing one, so no
+    transition through this observation is stored."""
 
 
 @dataclass(eq=False)

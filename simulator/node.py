@@ -20,6 +20,7 @@ for a past step are counted, logged once per kind and dropped.
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -34,6 +35,7 @@ import numpy as np
 from common.tally import EpisodeTally
 from protocol import keys
 from protocol.bus import BusConfig, serve
+from protocol.faults import Timeouts
 from protocol.keys import Role
 from protocol.layout import IMAGE, STATE
 from protocol.node import NodeRuntime
@@ -53,8 +55,13 @@ class SimNodeConfig:
 
     run: str = "l2c"
     """Run id: the first chunk of every key; all roles of one run share it."""
-    command_timeout_s: float = 5.0
-    """Seconds to wait for each actuated agent's command of a step before the fallback (hover)."""
+    timeout_s: float = 30.0
+    """Seconds to wait for each actuated agent's command of a step before the fallback (hover, marked in the
+    outcome so that it is never stored as the agents' action); the step is republished every
+    ``protocol.faults.Timeouts(timeout_s).resend_s`` meanwhile, for peers that missed it."""
+    state_path: str = ""
+    """File where the step and episode counters are kept, so that a restarted simulator continues them with a
+    fresh episode (empty: they restart at 0)."""
     real_time: bool = False
     """Advance at the decision rate in wall-clock time (10 Hz) instead of as fast as commands come."""
     start_timeout_s: float = 0.0
@@ -76,8 +83,8 @@ class SimNodeConfig:
 
     def __post_init__(self) -> None:
         keys.check_name("run", self.run)
-        if not self.command_timeout_s > 0:
-            raise ValueError(f"command_timeout_s={self.command_timeout_s!r} must be > 0")
+        if not self.timeout_s > 0:
+            raise ValueError(f"timeout_s={self.timeout_s!r} must be > 0")
         for name in ("start_timeout_s",):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be >= 0")
@@ -96,6 +103,8 @@ class SimStats:
 
     steps: int = 0
     missing_commands: int = 0
+    resends: int = 0
+    """Times the step in flight was republished while waiting for its commands."""
     dropped_commands: Counter[str] = field(default_factory=Counter)
     tally: EpisodeTally = field(default_factory=EpisodeTally)
     """Return, length and success of the episode in flight and of the finished ones."""
@@ -125,6 +134,9 @@ class SimNode:
         self.actuated = [a for a in self.agents if self.env.action_space(a).shape[0] > 0]
         self.stats = SimStats()
         self._pending: dict[tuple[str, int], np.ndarray] = {}
+        self.timeouts = Timeouts(config.timeout_s)
+        self._last_publish: tuple | None = None
+        self._commands_missing = False
         self._logged_missing = False
         self._recorder: EpisodeRecorder | None = None
 
@@ -180,7 +192,7 @@ class SimNode:
                     log.error("agents %s did not come up; stopping", sorted(a for _, a in wanted))
                     return 1
                 for pub in [*states.values(), *images.values(), outcome_pub]:
-                    pub.wait_matched(timeout=c.command_timeout_s)
+                    pub.wait_matched(timeout=self.timeouts.command_s)
                 self._loop(node, states, images, outcome_pub, metrics_pub, commands)
             finally:
                 self._stop_recording()
@@ -196,7 +208,8 @@ class SimNode:
               metrics_pub: Any, commands: Any) -> None:
         c = self.config
         dt = c.sim.decision_dt_s
-        step, episode = 0, 0
+        first_step, episode = self._load_counters()
+        step = first_step
         tally = self.stats.tally
         observations, infos = self.env.reset(seed=self.episode_seed(c.sim.seed, episode))
         started = time.monotonic()
@@ -205,10 +218,10 @@ class SimNode:
                       False, False, infos, episode_start=True)
         self._start_recording(episode, infos)
         while not self.stop.is_set():
-            if c.max_steps and step + 1 >= c.max_steps:
+            if c.max_steps and step - first_step + 1 >= c.max_steps:
                 break
             tick += dt
-            deadline = tick if c.real_time else time.monotonic() + c.command_timeout_s
+            deadline = tick if c.real_time else time.monotonic() + self.timeouts.command_s
             actions = self._collect(node, commands, step, episode, deadline)
             if actions is None:  # stopped while waiting: no step, no fallback counted
                 break
@@ -221,7 +234,8 @@ class SimNode:
             ended = any(terms.values()) or any(truncs.values())
             finished = tally.step(reward, ended, bool(infos[self.agents[0]]["success"]))
             self._publish(states, images, outcome_pub, observations, step, episode, reward,
-                          any(terms.values()), any(truncs.values()), infos, episode_start=False)
+                          any(terms.values()), any(truncs.values()), infos, episode_start=False,
+                          commands_missing=self._commands_missing)
             self.stats.steps = step
             if self._recorder is not None:
                 self._capture(infos, tally.ret if finished is None else finished.ret)
@@ -230,7 +244,7 @@ class SimNode:
                 self._metrics(node, metrics_pub, step, episode, started)
                 if c.max_episodes and tally.episodes >= c.max_episodes:
                     break
-                if c.max_steps and step + 1 >= c.max_steps:
+                if c.max_steps and step - first_step + 1 >= c.max_steps:
                     break
                 episode += 1
                 observations, infos = self.env.reset(seed=self.episode_seed(c.sim.seed, episode))
@@ -277,18 +291,28 @@ class SimNode:
             if pending is not None:
                 actions[agent] = pending
         self._pending = {k: v for k, v in self._pending.items() if k[1] > step}
+        resend_at = time.monotonic() + self.timeouts.resend_s
         while len(actions) < len(self.actuated) and not self.stop.is_set():
-            remaining = deadline - time.monotonic()
+            now = time.monotonic()
+            remaining = deadline - now
             if remaining <= 0:
                 break
-            received = commands.get(timeout=min(remaining, 0.5))
+            if now >= resend_at and self._last_publish is not None:
+                # A peer may have missed this step (or restarted): publish it again; agents that had
+                # already acted on it answer by resending their commands and messages.
+                self._publish(*self._last_publish[0], **self._last_publish[1])
+                self.stats.resends += 1
+                resend_at = now + self.timeouts.resend_s
+            received = commands.get(timeout=max(0.0, min(remaining, resend_at - now, 0.5)))
             if received is None:
                 continue
             self._accept(node, received, step, episode, actions)
         if self.stop.is_set():
             return None
+        self._commands_missing = False
         for agent in self.actuated:
             if agent not in actions:
+                self._commands_missing = True
                 self.stats.missing_commands += 1
                 if not self._logged_missing:
                     self._logged_missing = True
@@ -326,7 +350,10 @@ class SimNode:
 
     def _publish(self, states: dict, images: dict, outcome_pub: Any, observations: dict,
                  step: int, episode: int, reward: float, terminated: bool, truncated: bool,
-                 infos: dict, episode_start: bool) -> None:
+                 infos: dict, episode_start: bool, commands_missing: bool = False) -> None:
+        self._last_publish = ((states, images, outcome_pub, observations, step, episode, reward, terminated,
+                               truncated, infos),
+                              {"episode_start": episode_start, "commands_missing": commands_missing})
         head = {"run": self.config.run, "sender": SENDER, "episode": episode, "step": step}
         for agent in self.agents:
             vector, image = self._split(observations[agent])
@@ -338,8 +365,33 @@ class SimNode:
         outcome_pub.put(OutcomeMessage(
             episode_start=episode_start, reward=reward, terminated=terminated,
             truncated=truncated, distance=float(info["distance"]), success=bool(info["success"]),
-            collision=info["collision"], reason=info["reason"], **head,
+            collision=info["collision"], reason=info["reason"], commands_missing=commands_missing, **head,
         ))
+        self._save_counters(step, episode)
+
+    # -- counters across restarts -----------------------------------------------------
+    def _load_counters(self) -> tuple[int, int]:
+        """(first step id, first episode id): after the last ones published by an earlier run of this
+        simulator (a restart or --resume starts a fresh episode), else (0, 0)."""
+        path = Path(self.config.state_path) if self.config.state_path else None
+        if path is None or not path.exists():
+            return 0, 0
+        try:
+            saved = json.loads(path.read_text())
+            step, episode = int(saved["step"]), int(saved["episode"])
+        except (ValueError, KeyError, TypeError) as err:
+            raise SystemExit(f"sim: cannot read the counters file {path}: {err} (delete it to restart at 0)") from None
+        log.info("sim: continuing after step %d, episode %d (%s)", step, episode, path)
+        return step + 1, episode + 1
+
+    def _save_counters(self, step: int, episode: int) -> None:
+        if not self.config.state_path:
+            return
+        path = Path(self.config.state_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"step": step, "episode": episode}))
+        tmp.replace(path)
 
     def _metrics(self, node: NodeRuntime, publisher: Any, step: int, episode: int,
                  started: float) -> None:
@@ -351,6 +403,7 @@ class SimNode:
             "env/success_rate": s.successes / s.episodes if s.episodes else 0.0,
             "env/last_return": s.last_return,
             "env/missing_commands": s.missing_commands,
+            "env/resends": s.resends,
             "env/dropped_commands": sum(s.dropped_commands.values()),
             "env/bad_inputs": node.bad.total,
         })

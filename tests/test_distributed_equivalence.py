@@ -94,7 +94,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
         SimNodeConfig(
             run=RUN,
             bus=BusConfig(listen=[f"tcp/127.0.0.1:{hub}"]),
-            command_timeout_s=60,
+            timeout_s=60,
             sim=SimConfig(observation=observation, reward="shaped", seed=config.seed),
         ),
         stop=sim_stop,

@@ -63,11 +63,12 @@ def outcome(
 
 
 @pytest.fixture
-def system():
+def system(request):
+    timeout_s = getattr(request, "param", 120.0)
     config = small_training()
     spaces = SpacesMessage(vector_dim=36, image_shape=np.array(IMAGE_SHAPE), action_dim=2, **head(0))
     settings = AgentNodeSettings(
-        agent_id="uav1", team=TEAM, lockstep=True, learning_starts=1, encoder_every=1, message_timeout_s=30.0
+        agent_id="uav1", team=TEAM, lockstep=True, learning_starts=1, encoder_every=1, timeout_s=timeout_s
     )
     agent = NodeThread(
         Role.AGENT,
@@ -245,3 +246,48 @@ def test_agent_node_counts_and_drops_hostile_messages_on_every_key(system) -> No
     expect(sent["command"], 0)  # still working
     assert agent.runtime.bad.total >= 2 * len(hostile_keys) + 1
     assert agent.node.counters["unknown_batches"] == 1
+
+
+def request_batch(fakes: FakePeers, batch_id: int, gradients_before: int, batch: np.ndarray) -> None:
+    fakes.publish(keys.BATCH_REQUEST, "uav1", BatchRequest(
+        batch_id=batch_id, gradients_before=gradients_before, steps=np.arange(len(batch)),
+        next_steps=np.arange(len(batch)) + 1, want_policy_actions=True, observations=batch,
+        next_observations=batch, **head(1, 0, "critic")))
+
+
+@pytest.mark.parametrize("system", [10.0], indirect=True, ids=["timeout-10s"])
+def test_agent_node_resynchronises_after_lost_messages(system) -> None:
+    # timeout 10 s: resend every 0.5 s, a peer's message given up after 2.5 s, the critic's progress after 5 s.
+    agent, fakes, sent = system
+    rng = np.random.default_rng(1)
+    publish_step(fakes, 0, rng, start=True)
+    expect(sent["observation"], 0)
+    progress(fakes, 0)
+    expect(sent["command"], 0)
+    fakes.publish(keys.MESSAGE, "uav2", AgentMessage(message=np.zeros(4, np.float32), **head(0, 0, "uav2")))
+    publish_step(fakes, 1, rng, reward=1.0)
+    assert expect(sent["observation"], 1).heard_all
+
+    # The Q-gradient of batch 1 is lost: the critic's progress counts it, the agent gives it up and acts.
+    batch = rng.standard_normal((8, 48)).astype(np.float32)
+    request_batch(fakes, 1, 0, batch)
+    assert expect(sent["reply"]).batch_id == 1
+    progress(fakes, 1, gradients=1)
+    expect(sent["command"], 1, timeout=2.5)  # before the 5 s critic timeout
+    assert agent.node.counters["critic_timeouts"] == 0 and agent.node.gradients.lost == 1
+    # The next request counts that gradient: answered at once, and its reply again when asked again.
+    request_batch(fakes, 2, 1, batch)
+    first = expect(sent["reply"], timeout=2.0)
+    request_batch(fakes, 2, 1, batch)
+    second = expect(sent["reply"], timeout=2.0)
+    assert first.batch_id == second.batch_id == 2 and np.array_equal(first.actions, second.actions)
+    assert agent.node.counters["replies_resent"] == 1
+
+    # The simulator republishes step 1 (its command was lost): the agent sends its command again.
+    publish_step(fakes, 1, rng, reward=1.0)
+    assert expect(sent["command"], 1, timeout=2.0).step == 1
+
+    # uav2's message of step 1 never comes: o2 is marked unheard, so the critic stores nothing through it.
+    publish_step(fakes, 2, rng, reward=1.0)
+    obs2 = expect(sent["observation"], 2, timeout=5.0)
+    assert not obs2.heard_all and agent.node.counters["message_timeouts"] == 1

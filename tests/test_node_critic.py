@@ -35,7 +35,7 @@ def system(request):
     config = TrainConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
                                              replay_capacity=100))
     settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=2, updates_per_step=1.0,
-                                  reply_timeout_s=2.0, lockstep=lockstep)
+                                  timeout_s=8.0, lockstep=lockstep)
     critic = NodeThread(Role.CRITIC, "main", lambda runtime: CriticNode(
         runtime, settings, lambda layouts: make_critic(config, layouts)))
     fakes = FakePeers(critic.port)
@@ -65,16 +65,18 @@ class Episode:
         self.actions: dict[int, dict[str, np.ndarray]] = {}
         self.rewards: dict[int, float] = {}
 
-    def step(self, t: int, start: bool = False, reward: float = 0.0) -> None:
+    def step(self, t: int, start: bool = False, reward: float = 0.0, commands_missing: bool = False,
+             unheard: tuple[str, ...] = ()) -> None:
         self.fakes.publish(keys.OUTCOME, keys.ENV_ID, OutcomeMessage(
             episode_start=start, reward=reward, terminated=False, truncated=False, distance=1.0, success=False,
-            collision=None, reason=None, **head(t, "sim")))
+            collision=None, reason=None, commands_missing=commands_missing, **head(t, "sim")))
         self.observations[t], self.actions[t], self.rewards[t] = {}, {}, reward
         for agent in TEAM:
             obs = self.rng.uniform(-1, 1, OBS[agent]).astype(np.float32)
             previous = np.zeros(0, np.float32) if start else self.rng.uniform(-1, 1, ACT[agent]).astype(np.float32)
             self.observations[t][agent], self.actions[t][agent] = obs, previous
             self.fakes.publish(keys.OBSERVATION, agent, ObservationMessage(observation=obs, previous_action=previous,
+                                                                           heard_all=agent not in unheard,
                                                                            **head(t, agent)))
 
 
@@ -158,3 +160,50 @@ def test_without_lockstep_every_step_is_stored_while_rounds_wait(system) -> None
     assert expect(inbox["progress"], 7).transitions == 7
     assert expect(inbox["request"]["uav1"]).batch_id == 1
     assert len(critic.node.replay) == 7
+
+
+def test_critic_node_stores_only_transitions_that_happened(system) -> None:
+    critic, fakes, inbox = system
+    episode = Episode(fakes, np.random.default_rng(4))
+    episode.step(0, start=True)
+    expect(inbox["progress"], 0)
+    episode.step(1, reward=1.0)
+    assert expect(inbox["progress"], 1).transitions == 1  # (o0, a0, r1, o1)
+    episode.step(3, reward=3.0)  # step 2 never completed (overtaken): no (o1, a2, r3, o3) stitched over the gap
+    assert expect(inbox["progress"], 3).transitions == 1
+    episode.step(4, reward=4.0, commands_missing=True)  # the simulator hovered: a3 never happened
+    assert expect(inbox["progress"], 4).transitions == 1
+    episode.step(5, reward=5.0, unheard=("uav2",))  # o5 holds zeros for a missing message
+    assert expect(inbox["progress"], 5).transitions == 1
+    episode.step(6, reward=6.0)  # nothing out of o5 either
+    assert expect(inbox["progress"], 6).transitions == 1
+    episode.step(7, reward=7.0)
+    assert expect(inbox["progress"], 7).transitions == 2  # (o6, a6, r7, o7)
+    replay = critic.node.replay
+    assert len(replay) == 2
+    stored = sorted(float(r) for r, v in zip(replay.reward, replay.valid, strict=True) if v)
+    assert stored == [1.0, 7.0]
+    k = int(np.flatnonzero(replay.valid & (replay.reward == 7.0))[0])
+    np.testing.assert_array_equal(replay.actions[0][k], episode.actions[7]["uav1"])
+    np.testing.assert_allclose(replay.obs[0][0][k], episode.observations[6]["uav1"][:4], atol=1e-3)
+    c = critic.node.counters
+    assert (c["unexecuted_skipped"], c["unheard_skipped"]) == (1, 1)
+
+
+def test_critic_node_resends_a_lost_request_and_its_progress(system) -> None:
+    critic, fakes, inbox = system
+    episode = Episode(fakes, np.random.default_rng(5))
+    for t in range(3):
+        episode.step(t, start=t == 0, reward=1.0)
+        expect(inbox["progress"], t)
+    episode.step(3, reward=1.0)
+    requests = {a: expect(inbox["request"][a]) for a in TEAM}
+    reply(fakes, "uav1", requests["uav1"].batch_id, 4)
+    # uav2 lost its request (or restarted): it is asked again well before the round would be abandoned (2 s).
+    again = expect(inbox["request"]["uav2"], timeout=1.5)
+    assert again.batch_id == requests["uav2"].batch_id
+    reply(fakes, "uav2", again.batch_id, 4)
+    progress = expect(inbox["progress"], 3)
+    assert progress.updates == 1 and critic.node.counters["rounds_abandoned"] == 0
+    # Waiting for step 4, the critic repeats its progress for agents that missed it.
+    assert expect(inbox["progress"], timeout=1.5).step == 3

@@ -137,7 +137,7 @@ def test_lockstep_observations_and_reset_at_episode_end():
 
 
 def test_bad_commands_are_counted_and_dropped_and_a_missing_one_falls_back():
-    with sim_and_agents(command_timeout_s=0.5, sim={"observation": "ground_truth"}) as (
+    with sim_and_agents(timeout_s=0.5, sim={"observation": "ground_truth"}) as (
             node, agents, session):
         out = agents.outcome()
         assert out.step == 0
@@ -165,7 +165,7 @@ def test_bad_commands_are_counted_and_dropped_and_a_missing_one_falls_back():
 
 
 def test_garbage_is_counted_and_reported_in_metrics():
-    with sim_and_agents(command_timeout_s=2.0, metrics_every=2,
+    with sim_and_agents(timeout_s=2.0, metrics_every=2,
                         sim={"observation": "ground_truth"}) as (node, agents, session):
         metrics = Inbox(session, keys.data_key(RUN, keys.SIM_METRICS, keys.ENV_ID),
                         MetricsMessage, agents.bad, RUN)
@@ -242,3 +242,35 @@ def test_episodes_are_seeded_like_the_serial_trainer_and_recorded(tmp_path):
     assert videos == [f"{RUN}-episode000000.mp4", f"{RUN}-episode000002.mp4"]
     video = cv2.VideoCapture(str(tmp_path / videos[0]))
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 3  # reset + 2 steps
+
+
+def test_a_step_is_republished_while_waiting_and_a_fallback_is_marked_in_the_outcome():
+    # timeout 3 s: the step in flight is published again every 0.5 s for peers that missed it.
+    with sim_and_agents(timeout_s=3.0, sim={"observation": "ground_truth"}) as (node, agents, session):
+        first = agents.outcome()
+        assert first.step == 0 and not first.commands_missing
+        again = agents.outcome(timeout=2.0)  # nobody answered: step 0 comes again, well before the timeout
+        assert (again.step, again.episode, again.episode_start) == (0, 0, True)
+        out = agents.outcome()
+        while out.step == 0:
+            out = agents.outcome()
+        # The fallback (hover) was executed, not uav1's action: the outcome says so.
+        assert out.step == 1 and out.commands_missing
+        agents.command(1, 0)
+        out = agents.outcome()
+        while out.step == 1:
+            out = agents.outcome()
+        assert out.step == 2 and not out.commands_missing
+    assert node.stats.resends >= 1 and node.stats.missing_commands == 1
+
+
+def test_a_restarted_simulator_continues_its_step_and_episode_ids(tmp_path):
+    state = str(tmp_path / "sim.json")
+    with sim_and_agents(timeout_s=5.0, state_path=state, sim={"observation": "ground_truth"}) as (_, agents, _s):
+        assert agents.outcome().step == 0
+        agents.command(0, 0)
+        assert agents.outcome().step == 1
+    with sim_and_agents(timeout_s=5.0, state_path=state, sim={"observation": "ground_truth"}) as (_, agents, _s):
+        out = agents.outcome()
+    # A fresh episode after the last step published: no step id or episode id is reused.
+    assert (out.step, out.episode, out.episode_start) == (2, 1, True)
