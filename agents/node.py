@@ -30,7 +30,7 @@ import torch
 from agents.learner import AgentLearner
 from agents.messages import peers_of, received_messages
 from agents.sent_observations import SentObservations
-from common.checkpoint import load_checkpoint, save_checkpoint
+from common.checkpoint import restore, save_checkpoint
 from common.tally import MetricMeans
 from protocol import keys
 from protocol.bus import ask, serve
@@ -425,9 +425,8 @@ class AgentNode:
         log.info("%s: checkpoint saved to %s (%d transitions)", self.me, path, self.transitions)
 
     def _load_checkpoint(self) -> None:
-        state = load_checkpoint(self.s.checkpoint_path)
+        state = restore(self.s.checkpoint_path, lambda state: self.learner.load_state_dict(state["learner"]))
         if state is None:
             return
-        self.learner.load_state_dict(state["learner"])
         self.transitions = int(state["transitions"])
         log.info("%s: resumed from %s (%d transitions)", self.me, self.s.checkpoint_path, self.transitions)

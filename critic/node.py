@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from common.checkpoint import load_checkpoint, save_checkpoint
+from common.checkpoint import restore, save_checkpoint
 from common.tally import EpisodeTally, MetricMeans
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer, TransitionBatch
@@ -392,9 +392,12 @@ class CriticNode:
                  len(self.replay))
 
     def _load_checkpoint(self) -> None:
-        state = load_checkpoint(self.s.checkpoint_path)
-        if state is None:
+        if restore(self.s.checkpoint_path, self._apply_checkpoint) is None:
             return
+        log.info("critic: resumed from %s (%d transitions, %d in replay)", self.s.checkpoint_path, self.transitions,
+                 len(self.replay))
+
+    def _apply_checkpoint(self, state: dict) -> None:
         self.critic.load_state_dict(state["critic"])
         self.replay.load_state_dict(state["replay"])
         self.rng.bit_generator.state = state["rng"]
@@ -406,5 +409,3 @@ class CriticNode:
         self.frame_epochs[:] = state["frame_epochs"]
         self.epoch = int(state["epoch"])
         self.replay.current = -1  # the episode in flight when it stopped is not continued
-        log.info("critic: resumed from %s (%d transitions, %d in replay)", self.s.checkpoint_path, self.transitions,
-                 len(self.replay))

@@ -9,8 +9,10 @@ from pathlib import Path
 import torch
 
 from agents.node import AgentNode, AgentNodeSettings
+from common.checkpoint import CheckpointError
 from deploy.role_config import RoleConfig
 from deploy.roles import make_agent_learner, make_sent_store
+from deploy.supervisor import FATAL_EXIT
 from protocol.keys import Role, check_name
 from protocol.node import NodeRuntime
 
@@ -42,7 +44,11 @@ def run(config: AgentRunConfig) -> int:
         timeout_s=config.timeout_s,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / f"agent-{config.id}.pt"),
         checkpoint_every=config.checkpoint_every)
-    with NodeRuntime(config.run, Role.AGENT, config.id, config.bus, announce_on_enter=False) as node:
-        return AgentNode(node, settings,
-                         lambda spaces: make_agent_learner(config.train, config.team, config.id, spaces),
-                         lambda learner: make_sent_store(config.train, learner)).run()
+    try:
+        with NodeRuntime(config.run, Role.AGENT, config.id, config.bus, announce_on_enter=False) as node:
+            return AgentNode(node, settings,
+                             lambda spaces: make_agent_learner(config.train, config.team, config.id, spaces),
+                             lambda learner: make_sent_store(config.train, learner)).run()
+    except CheckpointError as err:
+        logging.getLogger("l2c").error("%s: not restarting (fix or move the file away)", err)
+        return FATAL_EXIT

@@ -67,6 +67,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     module = args.func
     del args.log_level
+    given = {k for k in vars(args) if k not in ("config", "command", "func", "preset")}
+    from_file_or_preset = bool(getattr(args, "config", None) or getattr(args, "preset", None))
     try:
         base = None
         if hasattr(module, "PRESET_SECTION"):
@@ -78,6 +80,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     base = {part: base}
             del args.preset
         config = from_args(module.Config, args, base)
+        if hasattr(module, "resolve"):  # e.g. l2c up --resume: the run's saved config, flags checked against it
+            config = module.resolve(config, given, from_file_or_preset)
     except (ConfigError, ValueError) as err:
         parser.exit(2, f"l2c {args.command}: error: {err}\n")
     return int(module.run(config) or 0)

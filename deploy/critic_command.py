@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
+from common.checkpoint import CheckpointError
 from critic.node import CriticNode, CriticNodeSettings
 from deploy.role_config import RoleConfig
 from deploy.roles import make_critic, sampling_seed
+from deploy.supervisor import FATAL_EXIT
 from protocol.keys import Role
 from protocol.node import NodeRuntime
 
@@ -44,5 +47,9 @@ def run(config: CriticRunConfig) -> int:
         checkpoint_every=config.checkpoint_every,
         max_transitions=config.max_transitions,
     )
-    with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:
-        return CriticNode(node, settings, lambda layouts: make_critic(c, layouts)).run()
+    try:
+        with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:
+            return CriticNode(node, settings, lambda layouts: make_critic(c, layouts)).run()
+    except CheckpointError as err:
+        logging.getLogger("l2c").error("%s: not restarting (fix or move the file away)", err)
+        return FATAL_EXIT

@@ -9,6 +9,7 @@ end-of-run report (bandwidth per topic, learning curve).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -17,6 +18,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,7 +29,7 @@ from rich.table import Table
 from common.tally import EpisodeTally
 from deploy.agent_command import AgentRunConfig
 from deploy.bandwidth_report import write_report
-from deploy.config import save
+from deploy.config import build, load_toml, save
 from deploy.critic_command import CriticRunConfig
 from deploy.metrics import EpisodeLog, MetricsWriter
 from deploy.role_config import RoleConfig
@@ -113,6 +115,45 @@ Config = UpConfig
 PRESET_SECTION: tuple[str, ...] = ("train",)
 """Where --preset puts its TrainConfig values in Config."""
 
+RESUME_MAY_CHANGE = frozenset({"steps", "resume", "run", "runs_dir", "port", "max_restarts", "status_every_s",
+                               "timeout_s", "eval_every", "eval_episodes", "record_every"})
+"""What a resumed run may change (its budget, how it is watched); everything else is the saved config's."""
+
+
+def resolve(config: UpConfig, given: set[str], from_file_or_preset: bool = False) -> UpConfig:
+    """With --resume: the run's saved ``config.toml``, where the flags ``given`` may change only
+    ``RESUME_MAY_CHANGE``; a flag that conflicts with the saved run is refused, by name."""
+    if not config.resume:
+        return config
+    if "run" not in given:
+        raise ValueError("--resume needs --run <the run to continue>")
+    folder = Path(config.runs_dir) / config.run
+    saved_path = folder / "config.toml"
+    if not saved_path.exists():
+        raise ValueError(f"--resume: there is no run to continue in {folder} (no {saved_path.name}); "
+                         "leave out --resume to start it")
+    if from_file_or_preset:
+        raise ValueError(f"--resume continues the run with its saved {saved_path}: leave out --preset and --config")
+    saved = build(UpConfig, load_toml(saved_path))
+    conflicts = []
+    for name in sorted(given):
+        if name.split(".")[0] in RESUME_MAY_CHANGE:
+            continue
+        mine, theirs = _get(config, name), _get(saved, name)
+        if mine != theirs:
+            conflicts.append(f"--{name.replace('.', '-').replace('_', '-')} {mine!r} (the run has {theirs!r})")
+    if conflicts:
+        raise ValueError("--resume: these flags differ from the run's saved config, which the resumed run keeps: "
+                         + "; ".join(conflicts) + " (leave them out, or start a new --run)")
+    changed = ({name.split(".")[0] for name in given} & RESUME_MAY_CHANGE) | {"resume", "run", "runs_dir"}
+    return dataclasses.replace(saved, **{name: getattr(config, name) for name in changed})
+
+
+def _get(config: object, dotted: str) -> object:
+    for part in dotted.split("."):
+        config = getattr(config, part)
+    return config
+
 
 class RunWatcher:
     """The supervisor's view of the run: env steps and episodes from outcomes, roles' metrics."""
@@ -120,6 +161,7 @@ class RunWatcher:
     def __init__(self, folder: Path) -> None:
         self.traffic: dict[str, tuple[int, int]] = {}  # key -> (bytes, messages) its sender reported
         self.env_steps = 0
+        self.started_steps = 0
         self._last_outcome: tuple[int, int] | None = None
         self.tally = EpisodeTally(window=50)
         self.metrics: dict[str, float] = {}
@@ -174,7 +216,7 @@ class RunWatcher:
             return BandwidthMeter.from_totals(dict(self.traffic), self.env_steps)
 
     def steps_per_s(self) -> float:
-        return self.env_steps / max(time.monotonic() - self.started, 1e-9)
+        return (self.env_steps - self.started_steps) / max(time.monotonic() - self.started, 1e-9)
 
     def status(self, roles: list[RoleProcess]) -> Group:
         with self._lock:
@@ -204,6 +246,22 @@ class RunWatcher:
     def close(self) -> None:
         self._episodes.close()
         self._metrics.close()
+
+
+def env_steps_so_far(folder: Path) -> int:
+    """Env steps of a run's earlier parts: its last summary's count, or its last finished episode's."""
+    steps = 0
+    summary = folder / "report" / "summary.json"
+    if summary.exists():
+        with contextlib.suppress(ValueError, KeyError, TypeError):
+            steps = int(json.loads(summary.read_text())["env_steps"])
+    episodes = folder / "episodes.csv"
+    if episodes.exists():
+        with open(episodes) as f:
+            rows = list(csv.DictReader(f))
+        if rows:
+            steps = max(steps, int(rows[-1]["env_step"]))
+    return steps
 
 
 def _eval_text(entry: dict) -> str:
@@ -241,6 +299,9 @@ def run(config: UpConfig) -> int:
         log.error("run folder %s exists: add --resume to continue it from its checkpoints, or choose another --run",
                   folder)
         return 2
+    if config.resume and not (folder / "config.toml").exists():
+        log.error("--resume: there is no run to continue in %s; leave out --resume to start it", folder)
+        return 2
     (folder / "roles").mkdir(parents=True, exist_ok=True)
     log.info("run %s: folder %s%s", config.run, folder, " (resuming)" if config.resume else "")
     save(config, folder / "config.toml")
@@ -253,6 +314,8 @@ def run(config: UpConfig) -> int:
     supervisor = Supervisor(roles, max_restarts=config.max_restarts,
                             env={"MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"})
     watcher = RunWatcher(folder)
+    if config.resume:  # env steps count on from the run's earlier parts
+        watcher.env_steps = watcher.started_steps = env_steps_so_far(folder)
     evaluator = (UpEvaluator(folder, config.team, config.eval_every, config.eval_episodes, config.train.eval_seed,
                              config.record_every) if config.eval_every else None)
     status = "interrupted"
@@ -264,7 +327,7 @@ def run(config: UpConfig) -> int:
         supervisor.start_all()
         console = Console()
         last_status = 0.0
-        with Live(watcher.status(roles), console=console, refresh_per_second=2) as live:
+        with Live(watcher.status(roles), console=console, refresh_per_second=2) as live, _logs_above(live):
             while not node.stopping:
                 received = outcomes.get(timeout=0.1)
                 while received is not None:
@@ -287,7 +350,8 @@ def run(config: UpConfig) -> int:
                     live.update(watcher.status(roles))
                     last_status = time.monotonic()
             live.update(watcher.status(roles))
-        console.print()  # the live table ends without a newline
+        with contextlib.suppress(OSError):  # the terminal may be gone (SIGHUP): the report is still written
+            console.print()  # the live table ends without a newline
         # Ignore a second Ctrl-C while the roles save their checkpoints.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         supervisor.stop_all()
@@ -310,10 +374,28 @@ def run(config: UpConfig) -> int:
                "raw_images_to_network_ratio": round(figures["raw_images_to_network_ratio"], 2),
                "restarts": {r.name: r.restarts for r in roles}, "run_dir": str(folder),
                "final_eval": history[-1] if history else None, "eval": history}
+    if supervisor.failed:
+        summary["failure"] = supervisor.failed
     (folder / "report" / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot_learning_curve(folder / "episodes.csv", folder / "report" / "learning_curve.png", evaluations=history)
-    print(json.dumps(summary))
+    with contextlib.suppress(OSError):
+        print(json.dumps(summary))
     return code
+
+
+@contextlib.contextmanager
+def _logs_above(_live: Live) -> Iterator[None]:
+    """Log lines go through the live display's console (printed above it), never across it."""
+    handlers = [h for h in logging.getLogger().handlers
+                if isinstance(h, logging.StreamHandler) and h.stream in (sys.__stderr__, sys.__stdout__)]
+    previous = [h.stream for h in handlers]
+    for handler in handlers:
+        handler.setStream(sys.stderr)  # while the display is live, sys.stderr prints above it
+    try:
+        yield
+    finally:
+        for handler, stream in zip(handlers, previous, strict=True):
+            handler.setStream(stream)
 
 
 def plot_learning_curve(episodes_csv: Path, path: Path, window: int = 20,

@@ -1,6 +1,6 @@
 """What every role process needs: a session, a liveliness token, publishers and
 inboxes declared in one place, bad-input counters, a bandwidth meter, and a
-stop flag set by SIGINT/SIGTERM.
+stop flag set by SIGINT/SIGTERM/SIGHUP.
 
 A node uses it as a context manager::
 
@@ -61,7 +61,7 @@ class NodeRuntime:
     # ------------------------------------------------------------------ lifetime
     def __enter__(self) -> NodeRuntime:
         if self._handle_signals and threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: the terminal closed
                 signal.signal(sig, self._on_signal)
         self._session_cm = open_session(self.bus)
         self.session = self._session_cm.__enter__()

@@ -60,3 +60,41 @@ def test_the_supervisor_counts_a_republished_step_once(tmp_path) -> None:
     watcher.on_outcome(outcome(1, 0))
     assert watcher.env_steps == 4
     watcher.close()
+
+
+def test_resume_keeps_the_saved_config_and_refuses_conflicting_flags_by_name(tmp_path, capsys) -> None:
+    from deploy.cli import main
+    from deploy.config import save
+    from deploy.up_command import UpConfig, resolve
+    from simulator.config import SimConfig
+
+    save(UpConfig(run="r", runs_dir=str(tmp_path), sim=SimConfig(observation="ground_truth"), checkpoint_every=7),
+         tmp_path / "r" / "config.toml")
+    given = {"run", "runs_dir", "resume", "steps"}
+    resumed = resolve(UpConfig(run="r", runs_dir=str(tmp_path), resume=True, steps=99), given)
+    assert (resumed.sim.observation, resumed.checkpoint_every, resumed.steps) == ("ground_truth", 7, 99)
+    with pytest.raises(ValueError, match=r"--sim-observation 'camera' \(the run has 'ground_truth'\)"):
+        resolve(UpConfig(run="r", runs_dir=str(tmp_path), resume=True, sim=SimConfig(observation="camera")),
+                given | {"sim.observation"})
+    for argv, message in ((["--run", "nothing-here"], "no run to continue"), ([], "needs --run"),
+                          (["--run", "r", "--checkpoint-every", "9"], "--checkpoint-every 9")):
+        with pytest.raises(SystemExit) as exit_:
+            main(["up", "--runs-dir", str(tmp_path), "--resume", *argv])
+        assert exit_.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "nothing-here").exists()
+
+
+def test_a_corrupt_or_foreign_checkpoint_is_one_error_that_names_the_file(tmp_path) -> None:
+    import torch
+
+    from common.checkpoint import CheckpointError, load_checkpoint, restore, save_checkpoint
+
+    path = save_checkpoint(tmp_path / "agent-uav1.pt", {"learner": {"w": torch.zeros(3)}})
+    path.write_bytes(path.read_bytes()[:40])  # truncated
+    with pytest.raises(CheckpointError, match="agent-uav1.pt cannot be read"):
+        load_checkpoint(path)
+    save_checkpoint(path, {"learner": {"w": torch.zeros(3)}})
+    target = torch.nn.Linear(2, 2)
+    with pytest.raises(CheckpointError, match="agent-uav1.pt does not fit this run"):
+        restore(path, lambda state: target.load_state_dict(state["learner"]))
+    assert restore(tmp_path / "none.pt", lambda state: None) is None

@@ -78,3 +78,59 @@ while True: time.sleep(1)
             pass
     supervisor.stop_all()
     assert stubborn.process.returncode == -9
+
+
+def test_a_child_that_fails_the_same_way_at_start_up_fails_the_run_at_once_with_its_log(tmp_path: Path) -> None:
+    port_taken = child(tmp_path, "sim", "print('starting'); print('OSError: [Errno 98] Address already in use')"
+                       "; raise SystemExit(1)")
+    supervisor = Supervisor([port_taken], max_restarts=3)
+    supervisor.start_all()
+    wait_until(supervisor, lambda: supervisor.failed is not None)
+    assert port_taken.restarts == 0 and "Address already in use" in supervisor.failed and "--port" in supervisor.failed
+    same = child(tmp_path, "agent", "print('ValueError: size mismatch for actor'); raise SystemExit(1)")
+    fatal = child(tmp_path, "critic", "print('checkpoint /x/critic.pt cannot be read'); raise SystemExit(78)")
+    supervisor = Supervisor([same, fatal], max_restarts=3)
+    supervisor.start_all()
+    wait_until(supervisor, lambda: fatal.process.poll() is not None and supervisor.failed is not None)
+    assert fatal.restarts == 0 and "critic.pt" in supervisor.failed
+    supervisor.failed = None
+    wait_until(supervisor, lambda: supervisor.failed is not None)
+    assert same.restarts == 1 and "the same way twice" in supervisor.failed and "size mismatch" in supervisor.failed
+
+
+def test_children_die_with_a_killed_supervisor(tmp_path: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import time
+
+    pid_file = tmp_path / "child.pid"
+    code = f"""
+import sys, time
+from pathlib import Path
+from deploy.supervisor import RoleProcess, Supervisor
+sleeper = "import os, time; open({str(pid_file)!r}, 'w').write(str(os.getpid())); time.sleep(120)"
+role = RoleProcess("sleeper", [sys.executable, "-c", sleeper], Path({str(tmp_path / 'sleeper.log')!r}))
+Supervisor([role]).start_all()
+time.sleep(120)
+"""
+    parent = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1])
+    for _ in range(400):
+        if pid_file.exists() and pid_file.read_text():
+            break
+        time.sleep(0.05)
+    pid = int(pid_file.read_text())
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    for _ in range(200):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        try:
+            os.waitpid(pid, os.WNOHANG)
+        except ChildProcessError:
+            pass
+        time.sleep(0.05)
+    os.kill(pid, signal.SIGKILL)
+    raise AssertionError("the child outlived its supervisor")
