@@ -7,6 +7,7 @@ parameters must equal the serial trainer's, to float tolerance.
 
 from __future__ import annotations
 
+import json
 import threading
 
 import pytest
@@ -29,11 +30,13 @@ from simulator.node import SimNode, SimNodeConfig
 
 TEAM = ["uav1", "uav2"]
 K = 60
+EPISODES = {"max_episode_steps": 25, "success_radius_m": 9.0, "min_start_distance_m": 9.5}
+"""Short episodes with a wide success radius: the K steps cross a truncation (step 25) and a termination."""
 
 
 def training(observation: str) -> TrainConfig:
     return TrainConfig(
-        env_kwargs=f'{{"observation": "{observation}", "reward": "shaped"}}',
+        env_kwargs=json.dumps({"observation": observation, "reward": "shaped", **EPISODES}),
         total_steps=K,
         learning_starts=10,
         seed=3,
@@ -95,7 +98,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
             run=RUN,
             bus=BusConfig(listen=[f"tcp/127.0.0.1:{hub}"]),
             timeout_s=60,
-            sim=SimConfig(observation=observation, reward="shaped", seed=config.seed),
+            sim=SimConfig(observation=observation, reward="shaped", seed=config.seed, **EPISODES),
         ),
         stop=sim_stop,
         episode_seed=episode_seed,
@@ -118,6 +121,8 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
             BadInputLog("watcher"),
             RUN,
         )
+        outcomes = Inbox(watcher, keys.data_key(RUN, keys.OUTCOME, keys.ENV_ID), keys.OUTCOME.schema,
+                         BadInputLog("watcher"), RUN)
         critic.start()
         for node in agents.values():
             node.start()
@@ -136,6 +141,10 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
         applied = {a: n.node.gradients_applied for a, n in agents.items()}
         assert done.is_set(), f"agents applied {applied} of {final.gradients} Q-gradients ({final})"
         progress.undeclare()
+        ends = {(o.message.step, o.message.terminated, o.message.truncated) for o in outcomes.drain()
+                if o.message.terminated or o.message.truncated}
+        outcomes.undeclare()
+    assert any(term for _, term, _ in ends) and any(trunc for _, _, trunc in ends), ends
     sim_stop.set()
     for node in (critic, *agents.values()):
         node.stop()

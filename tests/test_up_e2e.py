@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from deploy.smoke_command import free_port
@@ -49,6 +50,7 @@ def test_up_runs_a_budget_then_resumes_it(tmp_path: Path) -> None:
     assert report["env_steps"] >= 40 and report["network_bytes"] > 0
     again = subprocess.run(l2c_up(tmp_path, "e2e", "--steps", "40"), capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "--resume" in again.stderr  # an existing run is never overwritten
+    episodes = (folder / "episodes.csv").read_text().splitlines()[1:]
 
     resumed = subprocess.run(l2c_up(tmp_path, "e2e", "--steps", "80", "--resume"), capture_output=True, text=True,
                              timeout=240)
@@ -57,9 +59,14 @@ def test_up_runs_a_budget_then_resumes_it(tmp_path: Path) -> None:
     assert critic["transitions"] == 80
     assert critic["replay"]["num_valid"] >= 79  # the first 40 transitions were kept across the restart
     assert "resumed from" in (folder / "logs" / "critic.log").read_text()
+    # Counters continue: env steps and episode ids of the resumed part follow those of the first.
+    rows = [line.split(",") for line in (folder / "episodes.csv").read_text().splitlines()[1:]]
+    first, later = rows[:len(episodes)], rows[len(episodes):]
+    if first and later:
+        assert int(later[0][0]) > int(first[-1][0]) and int(later[0][1]) > int(first[-1][1])
 
 
-def test_up_restarts_a_killed_critic_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
+def test_up_restarts_a_killed_critic_and_stops_everything_on_sighup(tmp_path: Path) -> None:
     port = free_port()
     command = l2c_up(tmp_path, "crash")
     command[command.index("--port") + 1] = str(port)
@@ -84,13 +91,19 @@ def test_up_restarts_a_killed_critic_and_stops_cleanly_on_ctrl_c(tmp_path: Path)
             assert live.wait_gone(Role.CRITIC, "main", timeout=60)
             assert live.wait_for({(Role.CRITIC, "main")}, timeout=120), "the critic was not restarted"
             progress.drain()
-            assert transitions_reach(1) >= 40  # it resumed from its checkpoint, replay and all
+            resumed = transitions_reach(1)
+            assert resumed >= 40  # it resumed from its checkpoint, replay and all
+            transitions_reach(resumed + 20)  # and the run goes on
     finally:
-        process.send_signal(signal.SIGINT)
+        process.send_signal(signal.SIGHUP)  # the terminal closed: everything stops, the report is written
         stdout, stderr = process.communicate(timeout=120)
     assert process.returncode == 0, stderr[-3000:]
     summary = summary_of(stdout)
-    assert summary["restarts"]["critic"] == 1
+    assert summary["restarts"]["critic"] == 1 and summary["status"] == "interrupted"
+    assert json.loads((tmp_path / "crash" / "report" / "summary.json").read_text())["status"] == "interrupted"
+    for name in ("sim", "critic", "agent-uav1", "agent-uav2"):
+        with pytest.raises(AssertionError, match="no process runs"):
+            _pid_of_role(tmp_path / "crash", name)
     assert "resumed from" in (tmp_path / "crash" / "logs" / "critic.log").read_text()
 
 
