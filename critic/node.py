@@ -18,6 +18,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -26,6 +27,7 @@ from common.checkpoint import restore, save_checkpoint
 from common.tally import EpisodeTally, MetricMeans
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer, TransitionBatch
+from critic.replay_increments import load_increments, save_increment
 from critic.rounds import UpdateCredit, critic_round, sample_batch
 from protocol import keys
 from protocol.bus import ask
@@ -125,6 +127,8 @@ class CriticNode:
         self.layouts: list[AgentLayout] = []
         self.critic: CentralCritic | None = None
         self.replay: ReplayBuffer | None = None
+        self.frames_written = 0  # frames ever written to the replay (its increments are checkpointed)
+        self.frames_saved = 0
         self.frame_steps = np.zeros(0, np.int64)  # step id of each replay frame
         self.frame_epochs = np.zeros(0, np.int32)
         # Topics: subscribed before run() announces this node.
@@ -291,12 +295,14 @@ class CriticNode:
             if not outcome.episode_start:
                 self.counters["episode_breaks"] += 1  # a gap, a restarted peer or an unexecuted action
             self.replay.start_episode(observations)
+            self.frames_written += 1
             self.frame_steps[self.replay.current], self.frame_epochs[self.replay.current] = t, self.epoch
             self.tally.start()
             if ended:
                 self.tally.step(0.0, True, outcome.success)
         else:
             self.replay.add(actions, outcome.reward, outcome.terminated, observations)
+            self.frames_written += 1
             self.frame_steps[self.replay.current], self.frame_epochs[self.replay.current] = t, self.epoch
             self.transitions += 1
             self.tally.step(outcome.reward, ended, outcome.success)
@@ -382,8 +388,12 @@ class CriticNode:
     def _save_checkpoint(self) -> None:
         if not self.s.checkpoint_path or self.critic is None:
             return
+        # The replay goes in increments (only the frames since the last save): cheap at any replay size.
+        increments = Path(self.s.checkpoint_path).with_suffix(".replay")
+        replay = save_increment(self.replay, increments, self.frames_written, self.frames_saved)
+        self.frames_saved = self.frames_written
         path = save_checkpoint(self.s.checkpoint_path, {
-            "critic": self.critic.state_dict(), "replay": self.replay.state_dict(),
+            "critic": self.critic.state_dict(), "replay_increments": replay,
             "rng": self.rng.bit_generator.state, "transitions": self.transitions,
             "update_credit": self.credit.credit, "batch_id": self.batch_id,
             "gradients_sent": self.gradients_sent, "frame_steps": self.frame_steps,
@@ -399,7 +409,12 @@ class CriticNode:
 
     def _apply_checkpoint(self, state: dict) -> None:
         self.critic.load_state_dict(state["critic"])
-        self.replay.load_state_dict(state["replay"])
+        if "replay_increments" in state:
+            increments = Path(self.s.checkpoint_path).with_suffix(".replay")
+            self.frames_written = self.frames_saved = load_increments(self.replay, increments,
+                                                                      state["replay_increments"])
+        else:  # a whole replay (older checkpoints)
+            self.replay.load_state_dict(state["replay"])
         self.rng.bit_generator.state = state["rng"]
         self.transitions = self.started_transitions = int(state["transitions"])
         self.credit.credit = float(state["update_credit"])

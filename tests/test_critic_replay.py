@@ -128,3 +128,37 @@ def test_sampling_empty_buffer_raises_and_add_needs_episode():
         buf.sample(1, np.random.default_rng(0))
     with pytest.raises(RuntimeError):
         buf.add([np.zeros(1), np.zeros(0)], 0.0, False, _obs(0))
+
+
+def test_the_replay_is_checkpointed_in_increments_that_rebuild_it_exactly(tmp_path) -> None:
+    from critic.replay_increments import load_increments, save_increment
+
+    def buffer() -> ReplayBuffer:
+        return ReplayBuffer(50, [[(3, "float32"), (2, "float16")]], [2])
+
+    rng = np.random.default_rng(0)
+    replay, written, saved, counters = buffer(), 0, 0, None
+    for k in range(137):
+        obs = [rng.uniform(-1, 1, 5)]
+        if k % 11 == 0:
+            replay.start_episode(obs)
+        else:
+            replay.add([rng.uniform(-1, 1, 2)], float(k), k % 11 == 10 and k % 2 == 0, obs)
+        written += 1
+        if written % 7 == 0:
+            counters = save_increment(replay, tmp_path, written, saved)
+            saved = written
+    expected = replay.state_dict()
+    expected_current = replay.current
+    # A critic killed now loses the frames since the last increment (137 - 133 = 4), no more.
+    again = buffer()
+    assert load_increments(again, tmp_path, counters) == 133
+    counters = save_increment(replay, tmp_path, written, saved)
+    again = buffer()
+    assert load_increments(again, tmp_path, counters) == 137 and again.current == -1
+    got = again.state_dict()
+    for key, value in expected.items():
+        if key != "current":
+            np.testing.assert_array_equal(got[key], value, err_msg=key)
+    assert expected_current >= 0
+    assert len(list(tmp_path.glob("seg-*.npz"))) <= 50 // 7 + 3  # overwritten increments are deleted

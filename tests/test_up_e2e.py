@@ -57,7 +57,7 @@ def test_up_runs_a_budget_then_resumes_it(tmp_path: Path) -> None:
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     critic = torch.load(folder / "checkpoints" / "critic.pt", weights_only=False)
     assert critic["transitions"] == 80
-    assert critic["replay"]["num_valid"] >= 79  # the first 40 transitions were kept across the restart
+    assert critic["replay_increments"]["num_valid"] >= 79  # the first 40 transitions were kept across the restart
     assert "resumed from" in (folder / "logs" / "critic.log").read_text()
     # Counters continue: env steps and episode ids of the resumed part follow those of the first.
     rows = [line.split(",") for line in (folder / "episodes.csv").read_text().splitlines()[1:]]
