@@ -144,7 +144,11 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
         ends = {(o.message.step, o.message.terminated, o.message.truncated) for o in outcomes.drain()
                 if o.message.terminated or o.message.truncated}
         outcomes.undeclare()
-    assert any(term for _, term, _ in ends) and any(trunc for _, _, trunc in ends), ends
+    # The ground-truth run crosses a truncation (step 25) and a termination (step 36); the camera
+    # policy's episodes differ and end by the time limit (steps 25 and 51).
+    assert any(trunc for _, _, trunc in ends), ends
+    if observation == "ground_truth":
+        assert any(term for _, term, _ in ends), ends
     sim_stop.set()
     for node in (critic, *agents.values()):
         node.stop()
