@@ -109,6 +109,10 @@ class UpConfig:
         if self.eval_episodes < 1:
             raise ValueError(f"eval_episodes must be >= 1, got {self.eval_episodes}")
         RoleConfig(run=self.run, team=self.team)  # same checks as the roles will make
+        from simulator.env import AGENTS
+
+        if sorted(self.team) != sorted(AGENTS):  # otherwise the roles would wait for each other for ever
+            raise ValueError(f"team {self.team} must list the simulator's agents {list(AGENTS)} (in any order)")
 
 
 Config = UpConfig

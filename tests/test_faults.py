@@ -98,3 +98,10 @@ def test_a_corrupt_or_foreign_checkpoint_is_one_error_that_names_the_file(tmp_pa
     with pytest.raises(CheckpointError, match="agent-uav1.pt does not fit this run"):
         restore(path, lambda state: target.load_state_dict(state["learner"]))
     assert restore(tmp_path / "none.pt", lambda state: None) is None
+
+
+def test_up_refuses_a_team_that_is_not_the_simulators() -> None:
+    from deploy.up_command import UpConfig
+
+    with pytest.raises(ValueError, match=r"team \['uav1', 'uav3'\] must list the simulator's agents"):
+        UpConfig(run="r", team=["uav1", "uav3"])
