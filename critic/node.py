@@ -18,17 +18,20 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from common.checkpoint import load_checkpoint, save_checkpoint
+from common.checkpoint import restore, save_checkpoint
 from common.tally import EpisodeTally, MetricMeans
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer, TransitionBatch
+from critic.replay_increments import load_increments, save_increment
 from critic.rounds import UpdateCredit, critic_round, sample_batch
 from protocol import keys
 from protocol.bus import ask
+from protocol.faults import Timeouts, transition_continues
 from protocol.keys import Role
 from protocol.layout import AgentLayout
 from protocol.lockstep import StepAssembler
@@ -58,8 +61,9 @@ class CriticNodeSettings:
     """No updates until this many transitions were stored."""
     updates_per_step: float = 1.0
     """Update rounds per transition (update-to-data ratio)."""
-    reply_timeout_s: float = 30.0
-    """Give up an update round whose replies have not all come in after this long."""
+    timeout_s: float = 30.0
+    """The run's one timeout (``protocol.faults.Timeouts``): a round whose replies have not all come after a
+    quarter of it is abandoned; requests and progress are sent again every ``resend_s`` meanwhile."""
     lockstep: bool = True
     """Agents wait for each step's update rounds; otherwise every step is stored as it comes and updates fit in."""
     max_backlog_rounds: int = 2
@@ -81,6 +85,10 @@ class _Round:
     started: float
     replies: dict[str, BatchReply]
     want_policy_actions: bool
+    sent: float = 0.0
+    """When the requests were last sent (they are sent again to the agents that have not replied)."""
+    with_slices: frozenset[str] = frozenset()
+    """Agents asked with the observations themselves."""
 
 
 class CriticNode:
@@ -101,8 +109,13 @@ class CriticNode:
         self.rounds_left = 0
         self.current_step: int | None = None
         self.previous_episode: int | None = None
+        self.previous_step: int | None = None
+        self.timeouts = Timeouts(settings.timeout_s)
+        self.last_progress: CriticProgress | None = None
+        self.last_progress_sent = 0.0
         self.means = MetricMeans()
-        self.counters = {"rounds_abandoned": 0, "episode_breaks": 0, "slices_sent": 0}
+        self.counters = {"rounds_abandoned": 0, "episode_breaks": 0, "slices_sent": 0, "requests_resent": 0,
+                         "progress_resent": 0, "unexecuted_skipped": 0, "unheard_skipped": 0}
         self.tally = EpisodeTally()
         self.started = time.monotonic()
         self.started_transitions = 0
@@ -114,6 +127,8 @@ class CriticNode:
         self.layouts: list[AgentLayout] = []
         self.critic: CentralCritic | None = None
         self.replay: ReplayBuffer | None = None
+        self.frames_written = 0  # frames ever written to the replay (its increments are checkpointed)
+        self.frames_saved = 0
         self.frame_steps = np.zeros(0, np.int64)  # step id of each replay frame
         self.frame_epochs = np.zeros(0, np.int32)
         # Topics: subscribed before run() announces this node.
@@ -171,6 +186,7 @@ class CriticNode:
                 if received is not None:
                     self._dispatch(received.message)
                 self._advance()
+                self._heartbeat()
         if self.finished:
             log.info("critic: finished after %d transitions", self.transitions)
         return 0
@@ -178,6 +194,8 @@ class CriticNode:
     # -------------------------------------------------------------- messages
     def _dispatch(self, message: object) -> None:
         if isinstance(message, OutcomeMessage):
+            if message.step == self.assembler.last_popped and message.episode == self.previous_episode:
+                return  # the simulator republished the step it waits on: already stored
             if message.episode_start and message.step <= self.assembler.last_popped:
                 log.warning("critic: simulator restarted (step ids from %d)", message.step)
                 self.assembler.restart_from(message.step)
@@ -189,7 +207,8 @@ class CriticNode:
         elif isinstance(message, BatchReply):
             if self.round is not None and message.batch_id == self.round.batch_id and message.sender in self.team:
                 if message.target_actions.shape[0] == 0 and len(self.round.batch.index) > 0:
-                    self._request(message.sender, with_slices=True)  # it no longer holds them: send them
+                    if message.sender not in self.round.with_slices:
+                        self._request(message.sender, with_slices=True)  # it no longer holds them: send them
                 else:
                     self.round.replies[message.sender] = message
 
@@ -222,11 +241,30 @@ class CriticNode:
                 self.rounds_left = min(self.rounds_left, self.s.max_backlog_rounds)
 
     def _report(self, step: int) -> None:
-        self.progress_pub.put(CriticProgress(run=self.node.run, sender="critic", episode=0, step=step,
-                                             transitions=self.transitions, updates=self.critic.updates,
-                                             gradients=self.gradients_sent))
+        self.last_progress = CriticProgress(run=self.node.run, sender="critic", episode=0, step=step,
+                                            transitions=self.transitions, updates=self.critic.updates,
+                                            gradients=self.gradients_sent)
+        self.progress_pub.put(self.last_progress)
+        self.last_progress_sent = time.monotonic()
         if step % self.s.metrics_every == 0:
             self._publish_metrics(step)
+
+    def _heartbeat(self) -> None:
+        """While waiting, send again what the agents may have missed (``protocol.faults``): the requests
+        of the round in flight to the agents that have not replied, or the last progress."""
+        now = time.monotonic()
+        if self.round is not None:
+            r = self.round
+            if now - r.sent > self.timeouts.resend_s:
+                for agent in self.team:
+                    if agent not in r.replies:
+                        self.counters["requests_resent"] += 1
+                        self._request(agent, with_slices=agent in r.with_slices)
+                r.sent = now
+        elif self.last_progress is not None and now - self.last_progress_sent > self.timeouts.resend_s:
+            self.counters["progress_resent"] += 1
+            self.progress_pub.put(self.last_progress)
+            self.last_progress_sent = now
 
     def _store(self, t: int, parts: dict) -> None:
         outcome: OutcomeMessage = parts["outcome"]
@@ -238,19 +276,33 @@ class CriticNode:
             self.node.bad.refuse("observation", "bad_size", f"step {t}")
             self.current_step = t
             return
-        continues = (not outcome.episode_start and self.replay.current >= 0
-                     and [a.size for a in actions] == self.action_dims and self.previous_episode == outcome.episode)
+        if not all(parts[a].heard_all for a in self.team):
+            # A peer's message is missing from o_t (zeros stand in): no transition into or out of it is stored.
+            self.counters["unheard_skipped"] += 1
+            self.replay.current = -1
+            self.previous_episode, self.previous_step, self.current_step = outcome.episode, t, t
+            return
+        if outcome.commands_missing and not outcome.episode_start:
+            self.counters["unexecuted_skipped"] += 1  # the simulator hovered instead of the reported action
+        continues = transition_continues(
+            episode_start=outcome.episode_start, open_episode=self.replay.current >= 0, step=t,
+            previous_step=self.previous_step, episode=outcome.episode, previous_episode=self.previous_episode,
+            actions_complete=[a.size for a in actions] == self.action_dims,
+            commands_executed=not outcome.commands_missing)
+        self.previous_step = t
         ended = outcome.terminated or outcome.truncated
         if outcome.episode_start or not continues:
             if not outcome.episode_start:
-                self.counters["episode_breaks"] += 1  # a peer restarted mid-episode: start afresh
+                self.counters["episode_breaks"] += 1  # a gap, a restarted peer or an unexecuted action
             self.replay.start_episode(observations)
+            self.frames_written += 1
             self.frame_steps[self.replay.current], self.frame_epochs[self.replay.current] = t, self.epoch
             self.tally.start()
             if ended:
                 self.tally.step(0.0, True, outcome.success)
         else:
             self.replay.add(actions, outcome.reward, outcome.terminated, observations)
+            self.frames_written += 1
             self.frame_steps[self.replay.current], self.frame_epochs[self.replay.current] = t, self.epoch
             self.transitions += 1
             self.tally.step(outcome.reward, ended, outcome.success)
@@ -265,7 +317,8 @@ class CriticNode:
     def _start_round(self) -> None:
         batch = sample_batch(self.replay, self.critic.config, self.rng)
         self.batch_id += 1
-        self.round = _Round(self.batch_id, batch, time.monotonic(), {}, self.critic.next_update_has_actor_round())
+        self.round = _Round(self.batch_id, batch, time.monotonic(), {}, self.critic.next_update_has_actor_round(),
+                            sent=time.monotonic())
         stale = (self.frame_epochs[batch.index] != self.epoch).any() or \
             (self.frame_epochs[batch.next_index] != self.epoch).any()
         for agent in self.team:
@@ -284,11 +337,12 @@ class CriticNode:
             want_policy_actions=r.want_policy_actions))
         if with_slices and m:
             self.counters["slices_sent"] += 1
+            r.with_slices = r.with_slices | {agent}
 
     def _finish_round(self) -> bool:
         r = self.round
         if len(r.replies) < len(self.team):
-            if time.monotonic() - r.started > self.s.reply_timeout_s:
+            if time.monotonic() - r.started > self.timeouts.reply_s:
                 log.warning("critic: no reply to batch %d from %s; round abandoned", r.batch_id,
                             sorted(set(self.team) - set(r.replies)))
                 self.counters["rounds_abandoned"] += 1
@@ -334,8 +388,12 @@ class CriticNode:
     def _save_checkpoint(self) -> None:
         if not self.s.checkpoint_path or self.critic is None:
             return
+        # The replay goes in increments (only the frames since the last save): cheap at any replay size.
+        increments = Path(self.s.checkpoint_path).with_suffix(".replay")
+        replay = save_increment(self.replay, increments, self.frames_written, self.frames_saved)
+        self.frames_saved = self.frames_written
         path = save_checkpoint(self.s.checkpoint_path, {
-            "critic": self.critic.state_dict(), "replay": self.replay.state_dict(),
+            "critic": self.critic.state_dict(), "replay_increments": replay,
             "rng": self.rng.bit_generator.state, "transitions": self.transitions,
             "update_credit": self.credit.credit, "batch_id": self.batch_id,
             "gradients_sent": self.gradients_sent, "frame_steps": self.frame_steps,
@@ -344,11 +402,19 @@ class CriticNode:
                  len(self.replay))
 
     def _load_checkpoint(self) -> None:
-        state = load_checkpoint(self.s.checkpoint_path)
-        if state is None:
+        if restore(self.s.checkpoint_path, self._apply_checkpoint) is None:
             return
+        log.info("critic: resumed from %s (%d transitions, %d in replay)", self.s.checkpoint_path, self.transitions,
+                 len(self.replay))
+
+    def _apply_checkpoint(self, state: dict) -> None:
         self.critic.load_state_dict(state["critic"])
-        self.replay.load_state_dict(state["replay"])
+        if "replay_increments" in state:
+            increments = Path(self.s.checkpoint_path).with_suffix(".replay")
+            self.frames_written = self.frames_saved = load_increments(self.replay, increments,
+                                                                      state["replay_increments"])
+        else:  # a whole replay (older checkpoints)
+            self.replay.load_state_dict(state["replay"])
         self.rng.bit_generator.state = state["rng"]
         self.transitions = self.started_transitions = int(state["transitions"])
         self.credit.credit = float(state["update_credit"])
@@ -358,5 +424,3 @@ class CriticNode:
         self.frame_epochs[:] = state["frame_epochs"]
         self.epoch = int(state["epoch"])
         self.replay.current = -1  # the episode in flight when it stopped is not continued
-        log.info("critic: resumed from %s (%d transitions, %d in replay)", self.s.checkpoint_path, self.transitions,
-                 len(self.replay))

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
+from common.checkpoint import CheckpointError
 from critic.node import CriticNode, CriticNodeSettings
 from deploy.role_config import RoleConfig
 from deploy.roles import make_critic, sampling_seed
+from deploy.supervisor import FATAL_EXIT
 from protocol.keys import Role
 from protocol.node import NodeRuntime
 
@@ -18,8 +21,6 @@ from protocol.node import NodeRuntime
 class CriticRunConfig(RoleConfig):
     """The critic process."""
 
-    reply_timeout_s: float = 30.0
-    """Abandon an update round whose batch replies have not all come after this many seconds (counted)."""
     max_transitions: int = 0
     """Finish after this many transitions, with their updates done (0: run until stopped)."""
 
@@ -27,8 +28,6 @@ class CriticRunConfig(RoleConfig):
         super().__post_init__()
         if self.max_transitions < 0:
             raise ValueError(f"max_transitions must be >= 0, got {self.max_transitions}")
-        if self.reply_timeout_s <= 0:
-            raise ValueError(f"reply_timeout_s must be > 0, got {self.reply_timeout_s}")
 
 
 Config = CriticRunConfig
@@ -43,10 +42,14 @@ def run(config: CriticRunConfig) -> int:
         seed=sampling_seed(c.seed),
         learning_starts=c.learning_starts,
         updates_per_step=c.updates_per_step,
-        reply_timeout_s=config.reply_timeout_s,
+        timeout_s=config.timeout_s,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / "critic.pt"),
         checkpoint_every=config.checkpoint_every,
         max_transitions=config.max_transitions,
     )
-    with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:
-        return CriticNode(node, settings, lambda layouts: make_critic(c, layouts)).run()
+    try:
+        with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:
+            return CriticNode(node, settings, lambda layouts: make_critic(c, layouts)).run()
+    except CheckpointError as err:
+        logging.getLogger("l2c").error("%s: not restarting (fix or move the file away)", err)
+        return FATAL_EXIT
