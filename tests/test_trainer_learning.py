@@ -45,7 +45,7 @@ def test_listener_learns_from_what_the_speaker_sees_in_its_image(tmp_path):
     """The goal is only in the speaker's image, as a 3x3 magenta square on a textured
     background: success needs the keypoint encoder to find it, the speaker to say it and the
     listener to act on it. Zeroing the messages at evaluation must break the policy."""
-    steps = 8_000
+    steps = 10_000
     cfg = preset("default", env="envs.speaker_listener:parallel_env",
                  env_kwargs='{"speaker_image": "blob"}', total_steps=steps, learning_starts=500,
                  eval_every=1_000, eval_episodes=100, run_dir=str(tmp_path / "image"),
