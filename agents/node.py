@@ -13,11 +13,18 @@ the last step of its episode. The numbers all come from pure calls the serial
 trainer makes too: ``AgentLearner.round_actions`` / ``apply_q_gradient`` for the
 update round and ``agents.messages`` for what the agent hears; this node only
 moves messages.
+
+What it believes follows ``protocol.trust``: messages of another epoch, step ids outside
+the window, slices, images and gradients of the wrong shape, gradients that are not finite
+or longer than ``max_q_gradient_norm``, and critic progress beyond what this agent has
+observed are refused and counted (``node.bad``) and change nothing. A checkpoint made for
+other spaces is neither loaded nor overwritten.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -30,7 +37,7 @@ import torch
 from agents.learner import AgentLearner
 from agents.messages import peers_of, received_messages
 from agents.sent_observations import SentObservations
-from common.checkpoint import load_checkpoint, save_checkpoint
+from common.checkpoint import checkpoint_problem, layout_record, load_checkpoint, save_checkpoint
 from common.tally import MetricMeans
 from protocol import keys
 from protocol.bus import ask, serve
@@ -51,6 +58,15 @@ from protocol.schemas import (
     QGradient,
     SpacesMessage,
     StateMessage,
+)
+from protocol.trust import (
+    GRADIENT_SLACK,
+    MAX_WAITING_REQUESTS,
+    EpochGate,
+    Refusal,
+    batch_request_problem,
+    gradient_problem,
+    in_window,
 )
 
 log = logging.getLogger("l2c.agent")
@@ -82,6 +98,12 @@ class AgentNodeSettings:
     """Save every this many transitions (0: only on exit)."""
     metrics_every: int = 100
     """Publish metrics every this many steps."""
+    max_q_gradient_norm: float = 1e3
+    """Refuse a Q-gradient with a per-sample norm above this (a forged or broken one)."""
+
+
+MAX_BATCHES = 16
+"""Batches kept for their Q-gradient (the newest ones, in order of arrival)."""
 
 
 class Phase(Enum):
@@ -121,6 +143,10 @@ class AgentNode:
         self.waiting_requests: list[BatchRequest] = []
         self.waiting_since = 0.0
         self.counters = {"message_timeouts": 0, "critic_timeouts": 0, "unknown_batches": 0, "store_misses": 0}
+        self.epochs = EpochGate()
+        """The simulator's lifetime this agent follows (from its spaces, then its messages)."""
+        self.checkpoint_refused = False
+        """The checkpoint on disk was made for other spaces: it is neither loaded nor overwritten."""
         self.means = MetricMeans()
         # Topics: subscribed before run() announces this node.
         self.inbox = node.inbox(keys.STATE, self.me, (keys.IMAGE, self.me), (keys.OUTCOME, keys.ENV_ID),
@@ -146,11 +172,40 @@ class AgentNode:
         self.learner = self.make_learner(spaces)
         self.sent = self.make_store(self.learner) if self.make_store else None
         self.has_camera = self.learner.spec.image_shape is not None
-        self.assembler = StepAssembler([STATE, OUTCOME] + ([IMAGE] if self.has_camera else []))
-        self._load_checkpoint()
+        self.assembler = StepAssembler([STATE, OUTCOME] + ([IMAGE] if self.has_camera else []),
+                                       anchor=spaces.step)
+        self.epochs = EpochGate(spaces.epoch)
+        if not self._load_checkpoint():
+            self.learner = self.make_learner(spaces)  # nothing half-loaded stays
+            self.sent = self.make_store(self.learner) if self.make_store else None
 
     def _spec(self) -> AgentSpecMessage:
-        return self.learner.spec.spec_message(self.node.run)
+        # Epoch and current step tell a (re)starting critic where the run is.
+        return dataclasses.replace(self.learner.spec.spec_message(self.node.run), epoch=self.epochs.epoch or 0,
+                                   step=max(self.assembler.current or 0, 0))
+
+    def _refuse(self, message: object, refusal: Refusal | str | None, detail: str = "") -> bool:
+        """Count a refused message (True) or do nothing (None: accepted, False)."""
+        if refusal is None:
+            return False
+        if isinstance(refusal, str):
+            refusal = Refusal(refusal, detail)
+        self.node.bad.refuse(getattr(message, "TYPE", "?"), refusal.reason, refusal.detail)
+        return True
+
+    def _part_problem(self, part: str, message: object) -> Refusal | None:
+        spec = self.learner.spec
+        if part == STATE and message.vector.shape != (spec.vector_dim,):
+            return Refusal("state_bad_shape", f"{message.vector.shape}, expected ({spec.vector_dim},)")
+        if part == IMAGE and message.image.shape != tuple(spec.image_shape):
+            return Refusal("image_bad_shape", f"{message.image.shape}, expected {tuple(spec.image_shape)}")
+        return None
+
+    def _same_epoch(self, message: object) -> bool:
+        if self.epochs.check(message.epoch) == "same":
+            return True
+        self._refuse(message, "other_epoch", f"epoch {message.epoch}, following {self.epochs.epoch}")
+        return False
 
     # ------------------------------------------------------------------- run
     def run(self) -> int:
@@ -184,26 +239,61 @@ class AgentNode:
             part = {StateMessage: STATE, ImageMessage: IMAGE, OutcomeMessage: OUTCOME}[type(message)]
             if part == IMAGE and not self.has_camera:
                 return
-            if isinstance(message, OutcomeMessage) and message.episode_start \
-                    and message.step <= self.assembler.last_popped:
-                log.warning("%s: simulator restarted (step ids from %d)", self.me, message.step)
+            verdict = self.epochs.check(message.epoch)
+            if verdict == "old":  # a replayed capture of an older simulator: no false restart
+                self._refuse(message, "old_epoch", f"epoch {message.epoch} < {self.epochs.epoch}")
+                return
+            if self._refuse(message, self._part_problem(part, message)):
+                return
+            if verdict == "new":
+                log.warning("%s: simulator restarted (epoch %d, step ids from %d)", self.me, message.epoch,
+                            message.step)
+                self.epochs.adopt(message.epoch)
                 self.assembler.restart_from(message.step)
                 if self.sent is not None:
                     self.sent.clear()  # its step ids will be reused
                 self.phase, self.step = Phase.OBSERVE, None
-            self.assembler.add(message.step, part, message)
+            self._refuse(message, self.assembler.add(message.step, part, message), f"step {message.step}")
         elif isinstance(message, AgentMessage):
-            if message.sender in self.peers:
-                self.peer_messages[(message.sender, message.step)] = message.message
+            current = self.assembler.current or 0
+            key = (message.sender, message.step)
+            if message.sender not in self.peers or not self._same_epoch(message):
+                return
+            if message.message.shape != (self.learner.spec.message_dim,):
+                self._refuse(message, "message_bad_size", f"{message.message.shape}")
+            elif not in_window(message.step, current, self.assembler.window, behind=2):
+                self._refuse(message, "message_outside_window", f"step {message.step}, now {current}")
+            elif key in self.peer_messages:
+                self._refuse(message, "duplicate_message", f"step {message.step}")
+            else:
+                self.peer_messages[key] = message.message
         elif isinstance(message, BatchRequest):
+            if not self._same_epoch(message) or self._refuse(message, batch_request_problem(
+                    message.steps, message.next_steps, message.observations, message.next_observations,
+                    self.learner.spec.obs_dim)):
+                return
             self._sync_gradients(message.gradients_before)
-            self.waiting_requests.append(message)
+            if message.gradients_before > self.gradients_applied + GRADIENT_SLACK:
+                self._refuse(message, "request_too_far_ahead", f"waits for gradient {message.gradients_before}")
+            elif len(self.waiting_requests) >= MAX_WAITING_REQUESTS:
+                self._refuse(message, "requests_full", f"{len(self.waiting_requests)} waiting")
+            else:
+                self.waiting_requests.append(message)
             self._answer_ready_requests()
         elif isinstance(message, QGradient):
-            self._apply(message)
-            self._answer_ready_requests()
+            if self._same_epoch(message):
+                self._apply(message)
+                self._answer_ready_requests()
         elif isinstance(message, CriticProgress):
+            if not self._same_epoch(message):
+                return
+            if message.step > self.assembler.last_popped:  # the critic cannot be past what I observed
+                self._refuse(message, "progress_ahead", f"step {message.step}, observed {self.assembler.last_popped}")
+                return
             self._sync_gradients(message.gradients)
+            if message.gradients > self.gradients_applied + GRADIENT_SLACK:
+                self._refuse(message, "progress_too_far_ahead", f"{message.gradients} gradients")
+                return
             if message.step >= self.progress_step:
                 self.progress_step, self.progress_gradients = message.step, message.gradients
 
@@ -237,16 +327,21 @@ class AgentNode:
             if policy is not None:
                 self.batches[request.batch_id] = batch
                 actions = policy.numpy().astype(np.float32)
-        for old in [b for b in self.batches if b < request.batch_id - 8]:
-            del self.batches[old]
+        while len(self.batches) > MAX_BATCHES:  # the oldest arrival goes (batch ids may be forged)
+            del self.batches[next(iter(self.batches))]
         self.reply_pub.put(BatchReply(run=self.node.run, sender=self.me, episode=request.episode, step=request.step,
-                                      batch_id=request.batch_id, actions=actions, target_actions=target_actions))
+                                      epoch=request.epoch, batch_id=request.batch_id, actions=actions,
+                                      target_actions=target_actions))
 
     def _apply(self, gradient: QGradient) -> None:
-        obs = self.batches.pop(gradient.batch_id, None)
-        if obs is None or obs.shape[0] != gradient.dq_da.shape[0]:
+        obs = self.batches.get(gradient.batch_id)
+        if obs is None:
             self.counters["unknown_batches"] += 1
             return
+        if self._refuse(gradient, gradient_problem(gradient.dq_da, obs.shape[0], self.learner.spec.ext_action_dim,
+                                                   self.s.max_q_gradient_norm)):
+            return  # the batch stays: the critic's real gradient may still come
+        del self.batches[gradient.batch_id]
         self.means.add(self.learner.apply_q_gradient(obs, torch.from_numpy(gradient.dq_da)))
         self.gradients_applied = (self.gradients_applied or 0) + 1
 
@@ -291,7 +386,7 @@ class AgentNode:
         else:
             self.transitions += 1
         self.observation_pub.put(ObservationMessage(
-            run=self.node.run, sender=self.me, episode=outcome.episode, step=t,
+            run=self.node.run, sender=self.me, episode=outcome.episode, step=t, epoch=outcome.epoch,
             observation=self.observation.astype(np.float32), previous_action=self.previous_action))
         for key in [k for k in self.peer_messages if k[1] < t]:
             del self.peer_messages[key]
@@ -330,7 +425,8 @@ class AgentNode:
             action = self.learner.act(self.observation, self.transitions, explore=True)
         self.previous_action = action.astype(np.float32)
         k = self.learner.spec.action_dim
-        head = {"run": self.node.run, "sender": self.me, "episode": outcome.episode, "step": t}
+        head = {"run": self.node.run, "sender": self.me, "episode": outcome.episode, "step": t,
+                "epoch": outcome.epoch}
         if k:
             self.command_pub.put(CommandMessage(command=self.previous_action[:k], **head))
         if self.learner.spec.message_dim:
@@ -346,18 +442,34 @@ class AgentNode:
         self.node.publish_metrics(self.metrics_pub, step, episode, values)
 
     # ----------------------------------------------------------- checkpoints
+    def _layout(self) -> dict:
+        return layout_record(self.learner.spec)
+
     def _save_checkpoint(self) -> None:
-        if not self.s.checkpoint_path or self.learner is None:
+        if not self.s.checkpoint_path or self.learner is None or self.checkpoint_refused:
             return
         path = save_checkpoint(self.s.checkpoint_path, {"learner": self.learner.state_dict(),
                                                         "transitions": self.transitions,
-                                                        "gradients_applied": self.gradients_applied})
+                                                        "gradients_applied": self.gradients_applied,
+                                                        "layout": self._layout()})
         log.info("%s: checkpoint saved to %s (%d transitions)", self.me, path, self.transitions)
 
-    def _load_checkpoint(self) -> None:
+    def _load_checkpoint(self) -> bool:
+        """Resume from the checkpoint if there is one for these spaces; False if one was refused."""
         state = load_checkpoint(self.s.checkpoint_path)
         if state is None:
-            return
-        self.learner.load_state_dict(state["learner"])
+            return True
+        problem = checkpoint_problem(state.get("layout"), self._layout())
+        if problem is None:
+            try:
+                self.learner.load_state_dict(state["learner"])
+            except (KeyError, RuntimeError, ValueError) as err:
+                problem = f"its networks do not fit ({str(err).splitlines()[0]})"
+        if problem is not None:
+            self.checkpoint_refused = True
+            log.error("%s: checkpoint %s refused, and it will not be overwritten: %s", self.me,
+                      self.s.checkpoint_path, problem)
+            return False
         self.transitions = int(state["transitions"])
         log.info("%s: resumed from %s (%d transitions)", self.me, self.s.checkpoint_path, self.transitions)
+        return True

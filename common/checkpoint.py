@@ -1,10 +1,18 @@
-"""Checkpoint files, written atomically: a crash mid-save never leaves a torn checkpoint."""
+"""Checkpoint files, written atomically (a crash mid-save never leaves a torn checkpoint) and
+read without running code: ``torch.load(weights_only=True)`` with only the numpy types our
+checkpoints hold allowed, so a file planted in a run folder cannot execute anything.
+
+A checkpoint also records the layout it was made for (``layout_record``); a role refuses
+one made for other sizes (``checkpoint_problem``) and then never overwrites it.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 
@@ -18,8 +26,37 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
     return path
 
 
+def _numpy_globals() -> list[Any]:
+    """What pickled numpy arrays and RNG states need, and nothing that can run code."""
+    reconstruct = np._core.multiarray._reconstruct if hasattr(np, "_core") else np.core.multiarray._reconstruct
+    dtypes = [type(np.dtype(name)) for name in ("uint8", "int8", "int16", "int32", "int64", "uint16", "uint32",
+                                                 "uint64", "float16", "float32", "float64", "bool")]
+    return [reconstruct, np.ndarray, np.dtype, np.random.PCG64, *dtypes,
+            np._core.multiarray.scalar if hasattr(np, "_core") else np.core.multiarray.scalar]
+
+
+def safe_load(path: str | Path) -> Any:
+    """``torch.load`` that cannot run code (weights_only) but reads our numpy arrays and RNG states."""
+    with torch.serialization.safe_globals(_numpy_globals()):
+        return torch.load(path, weights_only=True, map_location="cpu")
+
+
 def load_checkpoint(path: str | Path | None) -> dict[str, Any] | None:
     """The state saved at ``path``, or None when there is no path or no file."""
     if not path or not Path(path).exists():
         return None
-    return torch.load(path, weights_only=False)
+    return safe_load(path)
+
+
+def layout_record(layout: Any) -> dict[str, Any]:
+    """A layout dataclass (``protocol.layout.AgentLayout``) as plain values for a checkpoint."""
+    record = dataclasses.asdict(layout)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in record.items()}
+
+
+def checkpoint_problem(saved: Any, current: Any) -> str | None:
+    """Why a checkpoint made for layout(s) ``saved`` does not fit ``current`` (None: it fits;
+    a checkpoint without a record is judged by its tensors' shapes when loaded)."""
+    if saved is None or saved == current:
+        return None
+    return f"made for {saved}, this run has {current}"

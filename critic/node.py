@@ -8,6 +8,11 @@ the policy-delay cadence the Q-gradients back), then publishes its progress,
 which agents in lockstep mode wait for before acting. The round itself, the
 update-to-data credit and the episode figures are the pure ``critic.rounds`` and
 ``common.tally``, the very calls the serial trainer makes: this node only moves messages.
+
+What it believes follows ``protocol.trust``: messages of an older epoch (replays), step ids
+outside the window, observations and replies of the wrong size, actions outside [-1, 1] and
+second replies to one request are refused and counted (``node.bad``) and change nothing. A
+checkpoint made for other layouts is neither loaded nor overwritten.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from common.checkpoint import load_checkpoint, save_checkpoint
+from common.checkpoint import checkpoint_problem, layout_record, load_checkpoint, save_checkpoint
 from common.tally import EpisodeTally, MetricMeans
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer, TransitionBatch
@@ -42,6 +47,7 @@ from protocol.schemas import (
     OutcomeMessage,
     QGradient,
 )
+from protocol.trust import EpochGate, Refusal, actions_problem
 
 log = logging.getLogger("l2c.critic")
 
@@ -110,6 +116,10 @@ class CriticNode:
         self.assembler = StepAssembler(["outcome", *self.team])
         # Simulator restarts reuse step ids: frames of an older epoch are always sent as slices.
         self.epoch = 0
+        self.epochs = EpochGate()
+        """The simulator's lifetime on the wire (``protocol.trust``); ``epoch`` above counts its restarts."""
+        self.checkpoint_refused = False
+        """The checkpoint on disk was made for other layouts: it is neither loaded nor overwritten."""
         # Built by run() once every agent has told its layout (the learner's sizes depend on them).
         self.layouts: list[AgentLayout] = []
         self.critic: CentralCritic | None = None
@@ -145,6 +155,9 @@ class CriticNode:
                 log.info("critic: waiting for the specs of %s", sorted(set(self.team) - set(specs)))
         if len(specs) < len(self.team):
             return None
+        # Where the run is (the agents heard it from the simulator): the epoch and the step window's anchor.
+        self.epochs = EpochGate(max(spec.epoch for spec in specs.values()))
+        self.assembler.anchor = max(spec.step for spec in specs.values())
         return [dataclasses.replace(AgentLayout.from_spec_message(specs[a]), name=a) for a in self.team]
 
     def _build(self, layouts: list[AgentLayout]) -> None:
@@ -152,7 +165,9 @@ class CriticNode:
         self.critic, self.replay = self.make_learner(layouts)
         self.frame_steps = np.full(self.replay.capacity, -1, np.int64)
         self.frame_epochs = np.zeros(self.replay.capacity, np.int32)
-        self._load_checkpoint()
+        if not self._load_checkpoint():  # nothing half-loaded stays
+            self.critic, self.replay = self.make_learner(layouts)
+            self.frame_steps[:], self.frame_epochs[:] = -1, 0
 
     def run(self) -> int:
         self.node.announce()  # after subscribing: agents wait for this token before they start
@@ -176,19 +191,44 @@ class CriticNode:
         return 0
 
     # -------------------------------------------------------------- messages
+    def _refuse(self, message: object, refusal: Refusal | str | None, detail: str = "") -> bool:
+        """Count a refused message (True) or do nothing (None: accepted, False)."""
+        if refusal is None:
+            return False
+        if isinstance(refusal, str):
+            refusal = Refusal(refusal, detail)
+        self.node.bad.refuse(message if isinstance(message, str) else message.TYPE, refusal.reason, refusal.detail)
+        return True
+
+    def _observation_problem(self, message: ObservationMessage) -> Refusal | None:
+        i = self.team.index(message.sender)
+        if message.observation.size != self.obs_dims[i] or message.previous_action.size not in (0, self.action_dims[i]):
+            return Refusal("observation_bad_size", f"{message.observation.size} / {message.previous_action.size}")
+        if message.previous_action.size and float(abs(message.previous_action).max()) > 1.0 + 1e-4:
+            return Refusal("action_out_of_range", "previous action outside [-1, 1]")
+        return None
+
     def _dispatch(self, message: object) -> None:
-        if isinstance(message, OutcomeMessage):
-            if message.episode_start and message.step <= self.assembler.last_popped:
-                log.warning("critic: simulator restarted (step ids from %d)", message.step)
+        if isinstance(message, OutcomeMessage | ObservationMessage):
+            part = "outcome" if isinstance(message, OutcomeMessage) else message.sender
+            if part != "outcome" and (part not in self.team
+                                      or self._refuse(message, self._observation_problem(message))):
+                return
+            verdict = self.epochs.check(message.epoch)
+            if verdict == "old":  # a replayed capture of an older simulator: no false restart
+                self._refuse(message, "old_epoch", f"epoch {message.epoch} < {self.epochs.epoch}")
+                return
+            if verdict == "new":
+                log.warning("critic: simulator restarted (epoch %d, step ids from %d)", message.epoch, message.step)
+                self.epochs.adopt(message.epoch)
                 self.assembler.restart_from(message.step)
                 self.epoch += 1
-            self.assembler.add(message.step, "outcome", message)
-        elif isinstance(message, ObservationMessage):
-            if message.sender in self.team:
-                self.assembler.add(message.step, message.sender, message)
+            self._refuse(message, self.assembler.add(message.step, part, message), f"step {message.step}")
         elif isinstance(message, BatchReply):
             if self.round is not None and message.batch_id == self.round.batch_id and message.sender in self.team:
-                if message.target_actions.shape[0] == 0 and len(self.round.batch.index) > 0:
+                if message.sender in self.round.replies:
+                    self._refuse(message, "duplicate_reply", f"batch {message.batch_id}")
+                elif message.target_actions.shape[0] == 0 and len(self.round.batch.index) > 0:
                     self._request(message.sender, with_slices=True)  # it no longer holds them: send them
                 else:
                     self.round.replies[message.sender] = message
@@ -223,6 +263,7 @@ class CriticNode:
 
     def _report(self, step: int) -> None:
         self.progress_pub.put(CriticProgress(run=self.node.run, sender="critic", episode=0, step=step,
+                                             epoch=self.epochs.epoch or 0,
                                              transitions=self.transitions, updates=self.critic.updates,
                                              gradients=self.gradients_sent))
         if step % self.s.metrics_every == 0:
@@ -277,7 +318,7 @@ class CriticNode:
         none = np.zeros((0, self.obs_dims[i]), np.float32)
         self.request_pubs[agent].put(BatchRequest(
             run=self.node.run, sender="critic", episode=0, step=self.current_step or 0, batch_id=r.batch_id,
-            gradients_before=self.gradients_sent, steps=self.frame_steps[r.batch.index],
+            epoch=self.epochs.epoch or 0, gradients_before=self.gradients_sent, steps=self.frame_steps[r.batch.index],
             next_steps=self.frame_steps[r.batch.next_index],
             observations=r.batch.obs[i] if with_slices else none,
             next_observations=r.batch.next_obs[i] if with_slices else none,
@@ -299,9 +340,12 @@ class CriticNode:
         m = len(r.batch.index)
         replies = [r.replies[a] for a in self.team]
         want = (m if r.want_policy_actions else 0)
-        if any(rep.actions.shape != (want, d) or rep.target_actions.shape != (m, d)
-               for rep, d in zip(replies, self.action_dims, strict=True)):
-            self.node.bad.refuse("batch_reply", "bad_shape", f"batch {r.batch_id}")
+        problems = [actions_problem(name, actions, rows, d)
+                    for rep, d in zip(replies, self.action_dims, strict=True)
+                    for name, actions, rows in (("actions", rep.actions, want),
+                                                ("target_actions", rep.target_actions, m))]
+        if any(problems):
+            self._refuse("batch_reply", next(p for p in problems if p is not None))
             self.counters["rounds_abandoned"] += 1
             return True
         target_actions = [torch.from_numpy(rep.target_actions) for rep in replies]
@@ -312,7 +356,7 @@ class CriticNode:
             for agent, grad in zip(self.team, grads, strict=True):
                 self.gradient_pubs[agent].put(QGradient(
                     run=self.node.run, sender="critic", episode=0, step=self.current_step or 0,
-                    batch_id=r.batch_id, dq_da=grad.numpy().astype(np.float32)))
+                    epoch=self.epochs.epoch or 0, batch_id=r.batch_id, dq_da=grad.numpy().astype(np.float32)))
             self.gradients_sent += 1
         return True
 
@@ -331,24 +375,38 @@ class CriticNode:
         self.node.publish_metrics(self.metrics_pub, step, 0, values)
 
     # ----------------------------------------------------------- checkpoints
+    def _layouts_record(self) -> list[dict]:
+        return [layout_record(layout) for layout in self.layouts]
+
     def _save_checkpoint(self) -> None:
-        if not self.s.checkpoint_path or self.critic is None:
+        if not self.s.checkpoint_path or self.critic is None or self.checkpoint_refused:
             return
         path = save_checkpoint(self.s.checkpoint_path, {
             "critic": self.critic.state_dict(), "replay": self.replay.state_dict(),
             "rng": self.rng.bit_generator.state, "transitions": self.transitions,
             "update_credit": self.credit.credit, "batch_id": self.batch_id,
             "gradients_sent": self.gradients_sent, "frame_steps": self.frame_steps,
-            "frame_epochs": self.frame_epochs, "epoch": self.epoch})
+            "frame_epochs": self.frame_epochs, "epoch": self.epoch, "layouts": self._layouts_record()})
         log.info("critic: checkpoint saved to %s (%d transitions, %d in replay)", path, self.transitions,
                  len(self.replay))
 
-    def _load_checkpoint(self) -> None:
+    def _load_checkpoint(self) -> bool:
+        """Resume from the checkpoint if there is one for these layouts; False if one was refused."""
         state = load_checkpoint(self.s.checkpoint_path)
         if state is None:
-            return
-        self.critic.load_state_dict(state["critic"])
-        self.replay.load_state_dict(state["replay"])
+            return True
+        problem = checkpoint_problem(state.get("layouts"), self._layouts_record())
+        if problem is None:
+            try:
+                self.critic.load_state_dict(state["critic"])
+                self.replay.load_state_dict(state["replay"])
+            except (KeyError, RuntimeError, ValueError) as err:
+                problem = f"its networks or replay do not fit ({str(err).splitlines()[0]})"
+        if problem is not None:
+            self.checkpoint_refused = True
+            log.error("critic: checkpoint %s refused, and it will not be overwritten: %s", self.s.checkpoint_path,
+                      problem)
+            return False
         self.rng.bit_generator.state = state["rng"]
         self.transitions = self.started_transitions = int(state["transitions"])
         self.credit.credit = float(state["update_credit"])
@@ -360,3 +418,4 @@ class CriticNode:
         self.replay.current = -1  # the episode in flight when it stopped is not continued
         log.info("critic: resumed from %s (%d transitions, %d in replay)", self.s.checkpoint_path, self.transitions,
                  len(self.replay))
+        return True

@@ -27,9 +27,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from agents.learner import AgentLearner, AgentSpec
+from common.checkpoint import safe_load
 from deploy.roles import agent_seed, evaluation_episode_seed
 from deploy.stats import wilson_interval
 
@@ -243,12 +243,7 @@ class LoadedTeam:
 
 def _safe_load(path: Path) -> dict:
     """torch.load with weights_only=True, allowing the numpy arrays and RNG states checkpoints hold."""
-    allowed = [np.core.multiarray._reconstruct, np.ndarray, np.dtype, np.random.PCG64,
-               type(np.dtype(np.uint8)), type(np.dtype(np.float32)), type(np.dtype(np.float16)),
-               type(np.dtype(np.int64)), type(np.dtype(np.bool_)), type(np.dtype(np.float64)),
-               type(np.dtype(np.uint64)), type(np.dtype(np.int32))]
-    with torch.serialization.safe_globals(allowed):
-        return torch.load(path, weights_only=True, map_location="cpu")
+    return safe_load(path)
 
 
 def _load_actor_encoder(learner: AgentLearner, state: dict) -> None:

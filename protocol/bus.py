@@ -27,12 +27,19 @@ from protocol.errors import DecodeError
 from protocol.keys import Role, alive_key, alive_wildcard, parse_alive_key, parse_data_key
 from protocol.meter import BandwidthMeter
 from protocol.schemas import WireMessage
+from protocol.trust import sender_problem
 
 log = logging.getLogger(__name__)
 
 M = TypeVar("M", bound=WireMessage)
 
 MODES = ("peer", "client", "router")
+
+INBOX_MAX = 4096
+"""Messages an inbox holds at most; beyond it new ones are refused (counted ``inbox_full``)."""
+
+INBOX_MAX_PER_KEY = 512
+"""Messages of one key an inbox holds at most, so that a flood on one key cannot crowd out the others."""
 
 
 @dataclass
@@ -177,7 +184,9 @@ class Received(Generic[M]):
 class Inbox(Generic[M]):
     """Subscribers whose callbacks only decode, check and enqueue, into one queue.
 
-    Hostile or malformed payloads are counted in ``bad`` and dropped, never raised.
+    Hostile or malformed payloads are counted in ``bad`` and dropped, never raised, and so
+    are messages whose ``sender`` field is not the owner of their key (``protocol.trust``:
+    identity comes from the key). The queue is bounded, in all and per key.
     ``get`` blocks in the node's own thread, never in Zenoh's. Several key
     expressions can feed one inbox (``also``), so that a node handles, say, batch
     requests and Q-gradients in the order they were sent.
@@ -191,13 +200,17 @@ class Inbox(Generic[M]):
         bad: BadInputLog,
         run: str,
         meter: BandwidthMeter | None = None,
-        maxsize: int = 0,
+        maxsize: int = INBOX_MAX,
+        per_key: int = INBOX_MAX_PER_KEY,
     ) -> None:
         self.session = session
         self.bad = bad
         self.run = run
         self.meter = meter
+        self.per_key = per_key
         self._queue: queue.Queue[Received[M]] = queue.Queue(maxsize)
+        self._queued: Counter[str] = Counter()
+        self._queued_lock = threading.Lock()
         self._subscribers: list[zenoh.Subscriber] = []
         self.also(key_expr, schema)
 
@@ -222,17 +235,37 @@ class Inbox(Generic[M]):
         if message.run != self.run or (parsed is not None and parsed.run != self.run):
             self.bad.refuse(key, "wrong_run", f"run {message.run!r}, expected {self.run!r}")
             return
+        if (problem := sender_problem(key, message.sender)) is not None:
+            self.bad.refuse(key, problem, f"sender {message.sender!r} on {key}")
+            return
+        with self._queued_lock:
+            if self._queued[key] >= self.per_key:
+                full = True
+            else:
+                full, self._queued[key] = False, self._queued[key] + 1
+        if full:
+            self.bad.refuse(key, "inbox_full", f"{self.per_key} messages of {key} waiting")
+            return
         try:
             self._queue.put_nowait(Received(key, message, len(payload)))  # type: ignore[arg-type]
         except queue.Full:
+            self._taken(key)
             self.bad.refuse(key, "inbox_full", f"{self._queue.maxsize} messages waiting")
+
+    def _taken(self, key: str) -> None:
+        with self._queued_lock:
+            self._queued[key] -= 1
+            if self._queued[key] <= 0:
+                del self._queued[key]
 
     def get(self, timeout: float | None = None) -> Received[M] | None:
         """The next message, or None after ``timeout`` seconds."""
         try:
-            return self._queue.get(timeout=timeout)
+            got = self._queue.get(timeout=timeout)
         except queue.Empty:
             return None
+        self._taken(got.key)
+        return got
 
     def wait_quiet(self, timeout: float) -> list[Received[M]]:
         """Everything that arrives until nothing has come for ``timeout`` seconds."""
@@ -245,9 +278,11 @@ class Inbox(Generic[M]):
         out = []
         while True:
             try:
-                out.append(self._queue.get_nowait())
+                got = self._queue.get_nowait()
             except queue.Empty:
                 return out
+            self._taken(got.key)
+            out.append(got)
 
     def undeclare(self) -> None:
         for subscriber in self._subscribers:
@@ -283,9 +318,12 @@ def ask(session: zenoh.Session, key: str, schema: type[M], bad: BadInputLog, run
             except DecodeError as err:
                 bad.refuse(key, err.kind.value, err.detail)
                 continue
-            if message.run == run:
+            if message.run != run:
+                bad.refuse(key, "wrong_run", f"run {message.run!r}, expected {run!r}")
+            elif (problem := sender_problem(key, message.sender)) is not None:
+                bad.refuse(key, problem, f"sender {message.sender!r} on {key}")
+            else:
                 return message
-            bad.refuse(key, "wrong_run", f"run {message.run!r}, expected {run!r}")
         return None
     finally:
         listener.undeclare()

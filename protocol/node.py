@@ -23,6 +23,7 @@ from typing import Any
 
 from protocol import keys
 from protocol.bus import (
+    INBOX_MAX,
     BadInputLog,
     BusConfig,
     Inbox,
@@ -34,6 +35,7 @@ from protocol.bus import (
 from protocol.keys import Role, Stream
 from protocol.meter import BandwidthMeter
 from protocol.schemas import MetricsMessage
+from protocol.trust import SENDER_OF_ROLE
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +110,11 @@ class NodeRuntime:
     def stopping(self) -> bool:
         return self.stop_event.is_set()
 
+    @property
+    def sender(self) -> str:
+        """The sender field of this role's messages: the owner of its keys (``protocol.trust.key_sender``)."""
+        return self.entity_id if self.role is Role.AGENT else SENDER_OF_ROLE[self.role]
+
     # ------------------------------------------------------------------ topics
     def publisher(self, stream: Stream, entity_id: str, must_arrive: bool = True) -> MeteredPublisher:
         pub = MeteredPublisher(self.session, keys.data_key(self.run, stream, entity_id), self.meter, must_arrive)
@@ -117,7 +124,7 @@ class NodeRuntime:
         return pub
 
     def inbox(self, stream: Stream, entity_id: str = "*", *more: tuple[Stream, str],
-              maxsize: int = 0) -> Inbox[Any]:
+              maxsize: int = INBOX_MAX) -> Inbox[Any]:
         """Subscribe to ``stream`` of one entity (or of all: ``*``), plus ``more`` streams,
         into one queue that keeps their arrival order."""
         # The meter counts what this node sends; what it receives is counted by its senders.
@@ -136,7 +143,7 @@ class NodeRuntime:
     def publish_metrics(self, publisher: MeteredPublisher, step: int, episode: int,
                         values: dict[str, float]) -> None:
         finite = {k: float(v) for k, v in values.items() if math.isfinite(v)}
-        publisher.put(MetricsMessage(run=self.run, sender=self.entity_id, episode=episode, step=step,
+        publisher.put(MetricsMessage(run=self.run, sender=self.sender, episode=episode, step=step,
                                      values=dict(list(finite.items())[:48])))
         self._last_metrics_head = (step, episode)
         self.publish_traffic(publisher, step, episode)
@@ -155,7 +162,7 @@ class NodeRuntime:
             values[f"sent_messages/{suffix}"] = float(rates.total_messages)
         items = list(values.items())
         for start in range(0, len(items), 48):
-            publisher.put(MetricsMessage(run=self.run, sender=self.entity_id, episode=episode, step=step,
+            publisher.put(MetricsMessage(run=self.run, sender=self.sender, episode=episode, step=step,
                                          values=dict(items[start:start + 48])))
 
     # ------------------------------------------------------------------ peers

@@ -15,8 +15,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-SCHEMA_VERSION = 2
-"""Bumped on any change to a schema below; decoders refuse other versions."""
+SCHEMA_VERSION = 3
+"""Bumped on any change to a schema below; decoders refuse other versions (3: the header's ``epoch``)."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 """Run ids, sender ids and agent ids: safe as Zenoh key chunks and in file names."""
@@ -99,6 +99,9 @@ class WireMessage:
     """Episode id, counted from 0 by the simulator."""
     step: int = rule(IntField())
     """Step id within the run (lockstep counter), counted from 0."""
+    epoch: int = rule(IntField(), default=0, kw_only=True)
+    """The simulator's lifetime this message belongs to (its start time in ns; every role copies the
+    epoch it follows): captures of an older epoch are replays and are refused (``protocol.trust``)."""
 
     @classmethod
     def rules(cls) -> dict[str, FieldRule]:

@@ -14,8 +14,10 @@ the steps follow a 10 Hz wall clock: commands are awaited until the next tick
 at most. ``record_every`` writes every N-th episode as an MP4.
 
 Bad input never stops the node: undecodable payloads are dropped by the inbox,
-and commands for the wrong agent, with a wrong size, from a wrong sender or
-for a past step are counted, logged once per kind and dropped.
+and commands for the wrong agent, with a wrong size, from a wrong sender, of another
+epoch (``protocol.trust``: every message of this simulator's lifetime carries its epoch,
+its start time in ns), for a past step or for a step more than ``COMMAND_WINDOW`` ahead
+are counted, logged once per kind and dropped.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from protocol.keys import Role
 from protocol.layout import IMAGE, STATE
 from protocol.node import NodeRuntime
 from protocol.schemas import ImageMessage, OutcomeMessage, SpacesMessage, StateMessage
+from protocol.trust import in_window
 from simulator.config import SimConfig
 from simulator.env import UrbanSearchEnv
 from simulator.recorder import EpisodeRecorder
@@ -45,6 +48,10 @@ from simulator.recorder import EpisodeRecorder
 log = logging.getLogger("l2c.sim")
 
 SENDER = "sim"
+
+COMMAND_WINDOW = 2
+"""Early commands are kept for at most this many steps ahead (an agent acts only on a step
+the simulator has published, so a real command is never early): pending ones stay bounded."""
 
 
 @dataclass
@@ -125,6 +132,8 @@ class SimNode:
         self.actuated = [a for a in self.agents if self.env.action_space(a).shape[0] > 0]
         self.stats = SimStats()
         self._pending: dict[tuple[str, int], np.ndarray] = {}
+        self.epoch = time.time_ns()
+        """This simulator's lifetime: a restarted simulator has a larger one (``protocol.trust.EpochGate``)."""
         self._logged_missing = False
         self._recorder: EpisodeRecorder | None = None
 
@@ -135,7 +144,7 @@ class SimNode:
         vector = parts.get(STATE)
         image = parts.get(IMAGE)
         return SpacesMessage(
-            run=self.config.run, sender=SENDER, episode=self.stats.episodes, step=self.stats.steps,
+            run=self.config.run, sender=SENDER, episode=self.stats.episodes, step=self.stats.steps, epoch=self.epoch,
             vector_dim=int(vector.shape[0]) if vector is not None else 0,
             image_shape=np.array(image.shape if image is not None else (), dtype=np.int64),
             action_dim=int(self.env.action_space(agent).shape[0]),
@@ -314,9 +323,15 @@ class SimNode:
             self._drop(node, received.key, "command_bad_size",
                        f"shape {message.command.shape}, expected {shape}")
             return
+        if message.epoch != self.epoch:
+            self._drop(node, received.key, "command_other_epoch", f"epoch {message.epoch}, now {self.epoch}")
+            return
         if message.step < step or (message.step == step and message.episode != episode):
             self._drop(node, received.key, "command_stale",
                        f"step {message.step} episode {message.episode}, now {step}/{episode}")
+            return
+        if not in_window(message.step, step, COMMAND_WINDOW) or (agent, message.step) in self._pending:
+            self._drop(node, received.key, "command_future", f"step {message.step}, now {step}")
             return
         command = np.clip(message.command, -1.0, 1.0)
         if message.step > step:
@@ -327,7 +342,7 @@ class SimNode:
     def _publish(self, states: dict, images: dict, outcome_pub: Any, observations: dict,
                  step: int, episode: int, reward: float, terminated: bool, truncated: bool,
                  infos: dict, episode_start: bool) -> None:
-        head = {"run": self.config.run, "sender": SENDER, "episode": episode, "step": step}
+        head = {"run": self.config.run, "sender": SENDER, "episode": episode, "step": step, "epoch": self.epoch}
         for agent in self.agents:
             vector, image = self._split(observations[agent])
             vector = np.zeros(0, np.float32) if vector is None else np.asarray(vector, np.float32)

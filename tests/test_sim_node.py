@@ -62,14 +62,16 @@ class FakeAgents:
         self.command_key = keys.data_key(RUN, keys.COMMAND, "uav1")
         self.commands = MeteredPublisher(session, self.command_key)
         self.tokens = [declare_alive(session, RUN, Role.AGENT, a) for a in ("uav1", "uav2")]
+        self.epoch = 0
 
     def outcome(self, timeout: float = 20.0) -> OutcomeMessage:
         got = self.outcomes.get(timeout=timeout)
         assert got is not None, "no outcome from the sim"
+        self.epoch = got.message.epoch  # agents copy the simulator's epoch into their commands
         return got.message
 
     def command(self, step: int, episode: int, value=(1.0, 0.0), sender: str = "uav1") -> None:
-        self.commands.put(CommandMessage(run=RUN, sender=sender, episode=episode, step=step,
+        self.commands.put(CommandMessage(run=RUN, sender=sender, episode=episode, step=step, epoch=self.epoch,
                                          command=np.asarray(value, np.float32)))
 
     def close(self) -> None:
@@ -159,9 +161,9 @@ def test_bad_commands_are_counted_and_dropped_and_a_missing_one_falls_back():
     stats = node.stats
     assert stats.missing_commands == 1
     assert stats.dropped_commands["command_bad_size"] == 1
-    assert stats.dropped_commands["command_sender_mismatch"] == 1
     assert stats.dropped_commands["command_stale"] == 1
-    assert sum(stats.dropped_commands.values()) == 3  # the garbage is the inbox's count
+    # The garbage and the wrong sender are the inbox's count (identity comes from the key).
+    assert sum(stats.dropped_commands.values()) == 2
 
 
 def test_garbage_is_counted_and_reported_in_metrics():
