@@ -31,7 +31,7 @@ def _numpy_globals() -> list[Any]:
     reconstruct = np._core.multiarray._reconstruct if hasattr(np, "_core") else np.core.multiarray._reconstruct
     dtypes = [type(np.dtype(name)) for name in ("uint8", "int8", "int16", "int32", "int64", "uint16", "uint32",
                                                  "uint64", "float16", "float32", "float64", "bool")]
-    return [reconstruct, np.ndarray, np.dtype, np.random.PCG64, *dtypes,
+    return [reconstruct, np.ndarray, np.dtype, np.random.PCG64, bytes, *dtypes,
             np._core.multiarray.scalar if hasattr(np, "_core") else np.core.multiarray.scalar]
 
 

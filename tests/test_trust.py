@@ -1,0 +1,406 @@
+"""One test per trust rule (protocol/trust.py): a forged message in, its refusal counted, the node's state unchanged.
+
+The nodes run here without a bus (a stub runtime records what they would publish), so each
+rule is checked in milliseconds; tests/test_secure.py checks what only the bus can (mTLS, ACL).
+"""
+
+from __future__ import annotations
+
+import copy
+import pickle
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from agents.config import AgentConfig
+from agents.node import AgentNode, AgentNodeSettings
+from common.checkpoint import load_checkpoint, save_checkpoint
+from critic.config import CriticConfig
+from critic.node import CriticNode, CriticNodeSettings
+from deploy.roles import make_agent_learner, make_critic, make_sent_store
+from deploy.run_config import TrainConfig
+from protocol import keys
+from protocol.bus import BadInputLog, Inbox
+from protocol.codec import encode
+from protocol.keys import Role
+from protocol.layout import AgentLayout
+from protocol.lockstep import StepAssembler
+from protocol.schemas import (
+    AgentMessage,
+    BatchReply,
+    BatchRequest,
+    CommandMessage,
+    CriticProgress,
+    ObservationMessage,
+    OutcomeMessage,
+    QGradient,
+    SpacesMessage,
+    StateMessage,
+)
+from protocol.trust import EpochGate, gradient_problem, in_window, key_sender
+
+RUN = "trust"
+EPOCH = 1_000
+TEAM = ["uav1", "uav2"]
+
+
+class StubRuntime:
+    """What a node needs of NodeRuntime, with no bus: publishers record what they are given."""
+
+    def __init__(self, role: Role, entity_id: str) -> None:
+        self.run, self.role, self.entity_id = RUN, role, entity_id
+        self.bad = BadInputLog(entity_id)
+        self.sent: dict[str, list] = {}
+        self.stopping = False
+
+    def inbox(self, *args, **kwargs) -> None:
+        return None
+
+    def publish_metrics(self, *args, **kwargs) -> None:
+        pass
+
+    def publisher(self, stream, entity_id, must_arrive=True):
+        box = self.sent.setdefault(f"{stream.name}/{entity_id}", [])
+        return SimpleNamespace(put=box.append)
+
+
+def head(step: int, sender: str, episode: int = 0, epoch: int = EPOCH) -> dict:
+    return {"run": RUN, "sender": sender, "episode": episode, "step": step, "epoch": epoch}
+
+
+def outcome(step: int, start: bool = False, reward: float = 0.0, epoch: int = EPOCH) -> OutcomeMessage:
+    return OutcomeMessage(episode_start=start, reward=reward, terminated=False, truncated=False, distance=5.0,
+                          success=False, collision=None, reason=None, **head(step, "sim", epoch=epoch))
+
+
+# ------------------------------------------------------------------ pure rules
+def test_identity_comes_from_the_key() -> None:
+    assert key_sender(keys.data_key(RUN, keys.COMMAND, "uav1")) == "uav1"
+    assert key_sender(keys.data_key(RUN, keys.OUTCOME, keys.ENV_ID)) == "sim"
+    assert key_sender(keys.data_key(RUN, keys.Q_GRADIENT, "uav1")) == "critic"
+
+
+def test_epoch_gate_refuses_older_epochs_and_adopts_newer_ones() -> None:
+    gate = EpochGate(EPOCH)
+    assert [gate.check(e) for e in (EPOCH, EPOCH - 1, EPOCH + 1)] == ["same", "old", "new"]
+    gate.adopt(EPOCH - 5)
+    assert gate.epoch == EPOCH
+    assert EpochGate().check(123) == "same"  # unknown yet: the first one is taken
+
+
+def test_step_window() -> None:
+    assert in_window(10, 5, window=5) and not in_window(11, 5, window=5)
+    assert not in_window(2, 5, window=5, behind=2) and in_window(3, 5, window=5, behind=2)
+
+
+def test_assembler_refuses_far_future_steps_and_never_evicts_the_live_step() -> None:
+    assembler = StepAssembler(["state", "outcome"], max_pending=8, window=100, anchor=0)
+    assert assembler.add(0, "state", "real") is None
+    # 70 outcomes at step 2^40 (the issue's hang): refused, nothing held.
+    assert {assembler.add(2**40 + i, "outcome", "forged") for i in range(70)} == {"step_outside_window"}
+    # A flood inside the window: bounded, the furthest future goes first, the live step 0 stays.
+    reasons = [assembler.add(step, "outcome", "forged") for step in range(1, 60)]
+    assert len(assembler._pending) == 8 and 0 in assembler._pending
+    assert "pending_full" in reasons
+    assert assembler.add(0, "state", "replayed") == "duplicate_part"
+    assert assembler.add(0, "outcome", "real") is None
+    assert assembler.pop() == (0, {"state": "real", "outcome": "real"})
+
+
+def test_gradients_must_be_finite_bounded_and_of_the_batch_shape() -> None:
+    assert gradient_problem(np.ones((4, 3), np.float32), 4, 3, 10.0) is None
+    assert gradient_problem(np.full((4, 3), 1e6, np.float32), 4, 3, 10.0).reason == "gradient_too_large"
+    assert gradient_problem(np.full((4, 3), np.nan, np.float32), 4, 3, 10.0).reason == "gradient_not_finite"
+    assert gradient_problem(np.ones((4, 2), np.float32), 4, 3, 10.0).reason == "gradient_bad_shape"
+
+
+def _sample(key: str, message) -> SimpleNamespace:
+    payload = encode(message)
+    return SimpleNamespace(key_expr=key, payload=SimpleNamespace(to_bytes=lambda: payload))
+
+
+def _offline_inbox(bad: BadInputLog, **kwargs) -> Inbox:
+    session = SimpleNamespace(declare_subscriber=lambda key, callback: SimpleNamespace(undeclare=lambda: None))
+    return Inbox(session, "l2c/trust/**", CommandMessage, bad, RUN, **kwargs)
+
+
+def test_inbox_refuses_a_sender_field_that_is_not_the_keys_owner() -> None:
+    bad = BadInputLog("test")
+    inbox = _offline_inbox(bad)
+    command = CommandMessage(command=np.zeros(2, np.float32), **head(3, "uav1"))
+    inbox._on_sample(_sample(keys.data_key(RUN, keys.COMMAND, "uav2"), command), CommandMessage)
+    assert bad.counts["sender_mismatch"] == 1 and inbox.get(timeout=0) is None
+    inbox._on_sample(_sample(keys.data_key(RUN, keys.COMMAND, "uav1"), command), CommandMessage)
+    assert inbox.get(timeout=0).message == command
+
+
+def test_inbox_is_bounded_per_key_so_a_flood_cannot_crowd_out_other_keys() -> None:
+    bad = BadInputLog("test")
+    inbox = _offline_inbox(bad, maxsize=100, per_key=10)
+    flood = keys.data_key(RUN, keys.COMMAND, "uav2")
+    for step in range(1000):
+        inbox._on_sample(_sample(flood, CommandMessage(command=np.zeros(2, np.float32), **head(step, "uav2"))),
+                         CommandMessage)
+    assert bad.counts["inbox_full"] == 990
+    real = CommandMessage(command=np.zeros(2, np.float32), **head(0, "uav1"))
+    inbox._on_sample(_sample(keys.data_key(RUN, keys.COMMAND, "uav1"), real), CommandMessage)
+    got = inbox.drain()
+    assert len(got) == 11 and got[-1].message == real
+    assert not inbox._queued  # the per-key counts go back to zero as messages are taken
+
+
+# ------------------------------------------------------------------ the agent node
+def small_training() -> TrainConfig:
+    agent = AgentConfig(message_size=4, feature_dim=8, conv_channels=4, conv_layers=2, hidden=16, hidden_layers=1,
+                        image_buffer_size=64, encoder_batch=4)
+    return TrainConfig(learning_starts=1, encoder_every=1, agent=agent)
+
+
+SPACES = SpacesMessage(vector_dim=36, image_shape=np.zeros(0, np.int64), action_dim=2, **head(0, "sim"))
+
+
+def make_agent(tmp_path: Path | None = None, spaces: SpacesMessage = SPACES, max_norm: float = 100.0) -> AgentNode:
+    config = small_training()
+    settings = AgentNodeSettings(agent_id="uav1", team=TEAM, learning_starts=1, encoder_every=1,
+                                 max_q_gradient_norm=max_norm,
+                                 checkpoint_path=str(tmp_path / "agent.pt") if tmp_path else "")
+    agent = AgentNode(StubRuntime(Role.AGENT, "uav1"), settings,
+                      lambda s: make_agent_learner(config, TEAM, "uav1", s),
+                      lambda learner: make_sent_store(config, learner))
+    agent._build(spaces)
+    return agent
+
+
+def feed_step(agent: AgentNode, step: int, start: bool = False) -> None:
+    """The simulator's step, the peer's message of the step before, then the critic's progress."""
+    if not start:
+        agent._dispatch(AgentMessage(message=np.zeros(4, np.float32), **head(step - 1, "uav2")))
+    agent._dispatch(StateMessage(vector=np.zeros(36, np.float32), **head(step, "sim")))
+    agent._dispatch(outcome(step, start))
+    agent._advance()
+    agent._dispatch(CriticProgress(transitions=step, updates=0, gradients=0, **head(step, "critic")))
+    agent._advance()
+    assert agent.assembler.last_popped == step and agent.step is None
+
+
+def request(batch_id: int, width: int = 40, rows: int = 4, gradients_before: int = 0) -> BatchRequest:
+    obs = np.zeros((rows, width), np.float32)
+    return BatchRequest(batch_id=batch_id, gradients_before=gradients_before, steps=np.arange(rows),
+                        next_steps=np.arange(rows) + 1, observations=obs, next_observations=obs,
+                        want_policy_actions=True, **head(0, "critic"))
+
+
+def snapshot(agent: AgentNode) -> dict:
+    return {"actor": [p.detach().clone() for p in agent.learner.actor.parameters()],
+            "pending": copy.deepcopy(agent.assembler._pending), "last_popped": agent.assembler.last_popped,
+            "peer_messages": dict(agent.peer_messages), "progress": (agent.progress_step, agent.progress_gradients),
+            "batches": list(agent.batches), "waiting": len(agent.waiting_requests),
+            "sent_steps": agent.sent.steps.copy(), "replies": len(agent.node.sent.get("batch_reply/uav1", []))}
+
+
+def assert_unchanged(before: dict, after: dict) -> None:
+    assert all(torch.equal(a, b) for a, b in zip(before.pop("actor"), after.pop("actor"), strict=True))
+    assert np.array_equal(before.pop("sent_steps"), after.pop("sent_steps"))
+    assert before == after
+
+
+def test_agent_refuses_far_future_steps_and_keeps_its_live_step() -> None:
+    agent = make_agent()
+    feed_step(agent, 0, start=True)
+    agent._dispatch(StateMessage(vector=np.zeros(36, np.float32), **head(1, "sim")))  # live step 1, incomplete
+    before = snapshot(agent)
+    for i in range(70):
+        agent._dispatch(outcome(2**40 + i))
+    agent._dispatch(CriticProgress(transitions=0, updates=0, gradients=0, **head(5_000_000, "critic")))
+    assert agent.node.bad.counts["step_outside_window"] == 70 and agent.node.bad.counts["progress_ahead"] == 1
+    assert_unchanged(before, snapshot(agent))
+
+
+def test_agent_refuses_a_replayed_episode_start_of_an_older_epoch() -> None:
+    agent = make_agent()
+    for t in range(3):
+        feed_step(agent, t, start=t == 0)
+    before = snapshot(agent)
+    agent._dispatch(outcome(0, start=True, epoch=EPOCH - 1))  # a capture of the previous simulator
+    agent._dispatch(outcome(1, start=True))  # a capture of this one: a step already handled
+    assert agent.node.bad.counts["old_epoch"] == 1 and agent.node.bad.counts["step_stale"] == 1
+    assert_unchanged(before, snapshot(agent))  # no restart path: the sent-observation store is intact
+
+
+def test_agent_refuses_batch_slices_of_the_wrong_width_without_crashing() -> None:
+    agent = make_agent()
+    before = snapshot(agent)
+    for batch_id in range(1, 4):
+        agent._dispatch(request(batch_id, width=41))
+    assert agent.node.bad.counts["batch_bad_shape"] == 3
+    assert_unchanged(before, snapshot(agent))
+    agent._dispatch(request(4))  # a right one is still answered
+    assert agent.node.sent["batch_reply/uav1"][-1].batch_id == 4
+
+
+def test_agent_refuses_a_huge_q_gradient_and_still_applies_the_real_one() -> None:
+    agent = make_agent()
+    agent._dispatch(request(1))
+    before = snapshot(agent)
+    agent._dispatch(QGradient(batch_id=1, dq_da=np.full((4, 6), 1e6, np.float32), **head(0, "critic")))
+    assert agent.node.bad.counts["gradient_too_large"] == 1
+    assert_unchanged(before, snapshot(agent))
+    agent._dispatch(QGradient(batch_id=1, dq_da=np.ones((4, 6), np.float32), **head(0, "critic")))
+    assert agent.gradients_applied == 1 and agent.counters["unknown_batches"] == 0
+
+
+def test_agent_bounds_peer_messages_and_requests() -> None:
+    agent = make_agent()
+    feed_step(agent, 0, start=True)
+    before = snapshot(agent)
+    for step in range(1_000, 2_000):
+        agent._dispatch(AgentMessage(message=np.zeros(4, np.float32), **head(step, "uav2")))
+    agent._dispatch(AgentMessage(message=np.zeros(3, np.float32), **head(0, "uav2")))
+    agent._dispatch(AgentMessage(message=np.zeros(4, np.float32), **head(0, "uav2", epoch=EPOCH - 1)))
+    for i in range(100):  # requests that wait for gradients that will never come
+        agent._dispatch(request(10 + i, gradients_before=10_000))
+    counts = agent.node.bad.counts
+    assert counts["message_outside_window"] == 1_000 and counts["message_bad_size"] == 1
+    assert counts["other_epoch"] == 1 and counts["request_too_far_ahead"] == 100
+    assert_unchanged(before, snapshot(agent))
+
+
+def test_agent_checkpoint_of_other_spaces_is_refused_and_never_overwritten(tmp_path: Path) -> None:
+    agent = make_agent(tmp_path)
+    agent.transitions = 7
+    agent._save_checkpoint()
+    saved = (tmp_path / "agent.pt").read_bytes()
+    other = SpacesMessage(vector_dim=12, image_shape=np.zeros(0, np.int64), action_dim=2, **head(0, "sim"))
+    impostor = make_agent(tmp_path, spaces=other)  # joined a different run's spaces
+    assert impostor.checkpoint_refused and impostor.transitions == 0
+    impostor._save_checkpoint()
+    assert (tmp_path / "agent.pt").read_bytes() == saved
+    assert make_agent(tmp_path).transitions == 7  # the right spaces still resume from it
+
+
+class _Exploit:
+    def __reduce__(self):
+        return (Path.write_text, (Path(self.target), "owned"))
+
+
+def test_a_checkpoint_cannot_run_code(tmp_path: Path) -> None:
+    exploit = _Exploit()
+    exploit.target = str(tmp_path / "ran")
+    path = tmp_path / "planted.pt"
+    torch.save({"learner": exploit}, path)
+    with pytest.raises(pickle.UnpicklingError):
+        load_checkpoint(path)
+    assert not (tmp_path / "ran").exists()
+    save_checkpoint(tmp_path / "ok.pt", {"a": np.arange(3), "rng": np.random.default_rng(0).bit_generator.state})
+    assert list(load_checkpoint(tmp_path / "ok.pt")["a"]) == [0, 1, 2]
+
+
+# ------------------------------------------------------------------ the critic node
+LAYOUTS = [AgentLayout(name="uav1", vector_dim=4, image_shape=None, action_dim=2, received_dim=2, message_dim=2,
+                       feature_dim=0),
+           AgentLayout(name="uav2", vector_dim=3, image_shape=None, action_dim=0, received_dim=2, message_dim=2,
+                       feature_dim=0)]
+
+
+def make_critic_node(tmp_path: Path | None = None, layouts: list[AgentLayout] = LAYOUTS) -> CriticNode:
+    config = TrainConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
+                                             replay_capacity=100))
+    settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=1000, reply_timeout_s=2.0,
+                                  checkpoint_path=str(tmp_path / "critic.pt") if tmp_path else "")
+    node = CriticNode(StubRuntime(Role.CRITIC, "main"), settings, lambda ls: make_critic(config, ls))
+    node.epochs = EpochGate(EPOCH)
+    node.assembler.anchor = 0
+    node._build(layouts)
+    return node
+
+
+def critic_step(node: CriticNode, t: int, start: bool = False, reward: float = 0.0, epoch: int = EPOCH,
+                obs_size: dict | None = None) -> None:
+    node._dispatch(outcome(t, start, reward, epoch=epoch))
+    for layout in LAYOUTS:
+        size = (obs_size or {}).get(layout.name, layout.obs_dim)
+        action = np.zeros(0 if start else layout.ext_action_dim, np.float32)
+        node._dispatch(ObservationMessage(observation=np.zeros(size, np.float32), previous_action=action,
+                                          **head(t, layout.name, epoch=epoch)))
+    node._advance()
+
+
+def critic_state(node: CriticNode) -> tuple:
+    return (node.transitions, len(node.replay), float(node.replay.reward[: node.replay.filled].sum()), node.epoch,
+            node.assembler.last_popped, len(node.assembler._pending), len(node.node.sent["progress/main"]))
+
+
+def test_critic_refuses_forged_far_future_steps_and_old_epochs() -> None:
+    node = make_critic_node()
+    for t in range(3):
+        critic_step(node, t, start=t == 0, reward=1.0)
+    before = critic_state(node)
+    for t in range(5_000_000, 5_000_030):  # the issue's 30 complete forged steps with reward 12345
+        critic_step(node, t, reward=12345.0)
+    critic_step(node, 0, start=True, epoch=EPOCH - 1)  # a replayed episode start of an older simulator
+    critic_step(node, 3, obs_size={"uav1": 5})  # wrong observation size: refused before it takes a slot
+    counts = node.node.bad.counts
+    assert counts["step_outside_window"] == 30 * 3 and counts["old_epoch"] == 3
+    assert counts["observation_bad_size"] == 1
+    assert critic_state(node)[:5] == before[:5]  # no transition, no reward, no restart
+    assert 12345.0 not in node.replay.reward
+
+
+def test_critic_refuses_replies_out_of_range_and_second_replies() -> None:
+    node = make_critic_node()
+    node.credit.learning_starts = 0
+    for t in range(4):
+        critic_step(node, t, start=t == 0)
+    assert node.round is not None
+    r = node.round
+    m = len(r.batch.index)
+    good = {a.name: np.zeros((m, a.ext_action_dim), np.float32) for a in LAYOUTS}
+    forged = BatchReply(batch_id=r.batch_id, actions=np.full((m if r.want_policy_actions else 0, 4), 9.0, np.float32),
+                        target_actions=np.full((m, 4), 9.0, np.float32), **head(3, "uav1"))
+    node._dispatch(forged)
+    node._dispatch(BatchReply(batch_id=r.batch_id, actions=good["uav1"], target_actions=good["uav1"],
+                              **head(3, "uav1")))
+    assert node.node.bad.counts["duplicate_reply"] == 1
+    node._dispatch(BatchReply(batch_id=r.batch_id, actions=good["uav2"][: m if r.want_policy_actions else 0],
+                              target_actions=good["uav2"], **head(3, "uav2")))
+    updates = node.critic.updates
+    node._advance()
+    assert node.node.bad.counts["reply_out_of_range"] == 1 and node.critic.updates == updates
+
+
+def test_critic_checkpoint_of_other_layouts_is_refused_and_never_overwritten(tmp_path: Path) -> None:
+    node = make_critic_node(tmp_path)
+    node._save_checkpoint()
+    saved = (tmp_path / "critic.pt").read_bytes()
+    wider = [LAYOUTS[0], AgentLayout(name="uav2", vector_dim=9, image_shape=None, action_dim=0, received_dim=2,
+                                     message_dim=2, feature_dim=0)]
+    impostor = make_critic_node(tmp_path, layouts=wider)
+    assert impostor.checkpoint_refused
+    impostor._save_checkpoint()
+    assert (tmp_path / "critic.pt").read_bytes() == saved
+
+
+# ------------------------------------------------------------------ the simulator node
+def test_simulator_refuses_future_and_other_epoch_commands() -> None:
+    from simulator import SimConfig
+    from simulator.node import SimNode, SimNodeConfig
+
+    sim = SimNode(SimNodeConfig(run=RUN, sim=SimConfig(observation="ground_truth")), episode_seed=lambda s, e: e)
+    stub = StubRuntime(Role.SIM, keys.ENV_ID)
+    key = keys.data_key(RUN, keys.COMMAND, "uav1")
+
+    def command(step: int, epoch: int) -> SimpleNamespace:
+        message = CommandMessage(command=np.ones(2, np.float32), **head(step, "uav1", epoch=epoch))
+        return SimpleNamespace(key=key, message=message)
+
+    actions: dict = {}
+    for step in range(10, 150):  # the issue's 150 forged steps ahead
+        sim._accept(stub, command(step, sim.epoch), 5, 0, actions)
+    sim._accept(stub, command(5, sim.epoch - 1), 5, 0, actions)  # a replay of an older lifetime
+    assert sim.stats.dropped_commands["command_future"] == 140
+    assert sim.stats.dropped_commands["command_other_epoch"] == 1
+    assert actions == {} and sim._pending == {}
+    sim.env.close()
