@@ -19,6 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from agents.learner import AgentLearner
+from common.memory import check_fits
 from agents.sent_observations import SentObservations
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer
@@ -81,18 +82,27 @@ def make_agent_learner(config: TrainConfig, team: Sequence[str], agent_id: str, 
     """Agent ``agent_id``'s learner for the sizes the simulator announced."""
     layout = agent_layout(config, team, agent_id, spaces.vector_dim, image_shape_of(spaces.image_shape),
                           spaces.action_dim)
+    if layout.image_shape is not None:
+        size = config.agent.image_buffer_size
+        check_fits("agent.image_buffer_size", size, size * int(np.prod(layout.image_shape)))
     return agent_learner(config, team, layout)
 
 
 def make_sent_store(config: TrainConfig, learner: AgentLearner) -> SentObservations:
     """The agent's store of what it sent, laid out like the critic's replay (a little longer than it)."""
-    return SentObservations(config.critic.replay_capacity + 4096, learner.spec.segments(config.feature_dtype))
+    segments = learner.spec.segments(config.feature_dtype)
+    capacity = config.critic.replay_capacity + 4096
+    check_fits("critic.replay_capacity", config.critic.replay_capacity,
+               capacity * sum(d * np.dtype(t).itemsize for d, t in segments))
+    return SentObservations(capacity, segments)
 
 
 def make_critic(config: TrainConfig, layouts: Sequence[AgentLayout]) -> tuple[CentralCritic, ReplayBuffer]:
     """The central critic and its replay buffer for the agents' layouts (in team order)."""
     segments, mask = replay_layout(config, layouts)
     action_dims = [layout.ext_action_dim for layout in layouts]
+    frame = sum(d * np.dtype(t).itemsize for segs in segments for d, t in segs) + 4 * sum(action_dims) + 6
+    check_fits("critic.replay_capacity", config.critic.replay_capacity, config.critic.replay_capacity * frame)
     replay = ReplayBuffer(config.critic.replay_capacity, segments, action_dims)
     critic = CentralCritic([layout.obs_dim for layout in layouts], action_dims, config.critic,
                            seed=critic_seed(config.seed), norm_mask=mask)

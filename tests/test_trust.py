@@ -404,3 +404,15 @@ def test_simulator_refuses_future_and_other_epoch_commands() -> None:
     assert sim.stats.dropped_commands["command_other_epoch"] == 1
     assert actions == {} and sim._pending == {}
     sim.env.close()
+
+
+# ------------------------------------------------------------------ memory bounds
+def test_a_replay_capacity_beyond_the_machines_memory_is_refused_naming_the_field() -> None:
+    from common.memory import check_fits, physical_memory_bytes
+
+    check_fits("critic.replay_capacity", 100, 100 * 64)
+    with pytest.raises(ValueError, match="critic.replay_capacity=1,000,000,000 needs .* lower critic.replay_capacity"):
+        check_fits("critic.replay_capacity", 10**9, 80 * 10**9, total=16 * 2**30)
+    huge = TrainConfig(critic=CriticConfig(replay_capacity=physical_memory_bytes() // 8))
+    with pytest.raises(ValueError, match="critic.replay_capacity"):
+        make_critic(huge, LAYOUTS)
