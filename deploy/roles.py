@@ -19,8 +19,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from agents.learner import AgentLearner
-from common.memory import check_fits
 from agents.sent_observations import SentObservations
+from common.memory import check_fits
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer
 from deploy.run_config import TrainConfig
