@@ -28,6 +28,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("deploy.sweep", "train seeds x presets (serial, resumable); curves and final success with 95% intervals"),
     "bw": ("deploy.bw_command", "live bandwidth per topic of a running system, and an end-of-run report"),
     "smoke": ("deploy.smoke_command", "bus smoke test: every message type over loopback Zenoh"),
+    "secure": ("deploy.secure_command", "per-run certificates (mTLS) and access-control configs for roles started "
+               "by hand"),
 }
 """name -> (module, one-line help)."""
 

@@ -2,7 +2,9 @@
 
 The simulator listens on the run's hub port on loopback; the agents, the
 critic and this supervisor connect to it (Zenoh peer mode, no router; gossip
-lets the peers find each other directly). The run folder collects the
+lets the peers find each other directly). ``--secure`` makes per-run
+certificates and gives every role TLS links with mutual authentication and the
+run's access-control rules (``deploy.secure``); ``--bus-*`` reach every role. The run folder collects the
 effective configs, one log per role, checkpoints, metrics and the
 end-of-run report (bandwidth per topic, learning curve).
 """
@@ -32,6 +34,7 @@ from deploy.critic_command import CriticRunConfig
 from deploy.metrics import EpisodeLog, MetricsWriter
 from deploy.role_config import RoleConfig
 from deploy.run_config import TrainConfig
+from deploy.secure import SUPERVISOR, config_path, make_credentials
 from deploy.sim_command import Config as SimNodeConfig
 from deploy.supervisor import RoleProcess, Supervisor
 from deploy.up_eval import UpEvaluator
@@ -43,6 +46,10 @@ from protocol.schemas import MetricsMessage, OutcomeMessage
 from simulator.config import SimConfig
 
 log = logging.getLogger("l2c.up")
+
+
+def _up_bus() -> BusConfig:
+    return BusConfig(listen=["tcp/127.0.0.1:0"], connect=[])
 
 
 def _camera_training() -> TrainConfig:
@@ -83,6 +90,12 @@ class UpConfig:
     """Episodes of each evaluation (fixed seeds, disjoint from training's; --train-eval-seed picks the set)."""
     record_every: int = 0
     """Film the first episode of every N-th evaluation as H.264 MP4 under videos/ (0: never)."""
+    secure: bool = False
+    """Per-run certificates (in <run folder>/secure/): TLS with mutual authentication between the roles, and an
+    access-control config that lets each role publish only its own keys and subscribe only to what it needs."""
+    bus: BusConfig = field(default_factory=_up_bus)
+    """How the roles join the bus: listen (every role but the simulator, which listens on the hub port), connect
+    (extra endpoints for every role, e.g. a router), mode, a Zenoh config file for every role (not with --secure)."""
     sim: SimConfig = field(default_factory=SimConfig)
     """The simulated task (its episodes are seeded from train.seed, as l2c train seeds them)."""
     train: TrainConfig = field(default_factory=_camera_training)
@@ -106,6 +119,9 @@ class UpConfig:
         if self.eval_episodes < 1:
             raise ValueError(f"eval_episodes must be >= 1, got {self.eval_episodes}")
         RoleConfig(run=self.run, team=self.team)  # same checks as the roles will make
+        if self.secure and self.bus.zenoh_config_file:
+            raise ValueError("secure and bus.zenoh_config_file exclude each other: --secure writes each role's "
+                             "Zenoh config itself")
 
 
 Config = UpConfig
@@ -210,9 +226,34 @@ def _eval_text(entry: dict) -> str:
     return text
 
 
+def _secure_endpoint(endpoint: str) -> str:
+    return "tls/" + endpoint.split("/", 1)[1] if endpoint.startswith("tcp/") else endpoint
+
+
+def role_buses(config: UpConfig, folder: Path) -> dict[str, BusConfig]:
+    """Each role's (and the supervisor's) bus: the simulator listens on the hub, the others connect to it;
+    under --secure every endpoint is TLS and every role gets its own certificate and the run's ACL."""
+    b = config.bus
+    scheme = "tls" if config.secure else "tcp"
+    hub = f"{scheme}/127.0.0.1:{config.port}"
+    listen = [_secure_endpoint(e) for e in b.listen] if config.secure else list(b.listen)
+    connect = [_secure_endpoint(e) for e in b.connect] if config.secure else list(b.connect)
+    credentials = make_credentials(folder / "secure", config.run, config.team) if config.secure else None
+
+    def bus(identity: str, listen: list[str], connect: list[str]) -> BusConfig:
+        file = config_path(credentials, identity) if credentials else b.zenoh_config_file
+        return BusConfig(mode=b.mode, listen=listen, connect=connect, multicast_scouting=b.multicast_scouting,
+                         zenoh_config_file=file)
+
+    buses = {"sim": bus("sim", [hub], connect), "critic": bus("critic", listen, [hub, *connect]),
+             "supervisor": bus(SUPERVISOR, [], [hub, *connect])}
+    for agent in config.team:
+        buses[f"agent-{agent}"] = bus(agent, listen, [hub, *connect])
+    return buses
+
+
 def _role_configs(config: UpConfig, folder: Path) -> dict[str, object]:
-    hub = f"tcp/127.0.0.1:{config.port}"
-    joining = BusConfig(listen=["tcp/127.0.0.1:0"], connect=[hub])
+    buses = role_buses(config, folder)
     if config.sim.seed != config.train.seed:
         log.warning("sim.seed %d replaced by train.seed %d: the simulator's episodes follow the run's seed",
                     config.sim.seed, config.train.seed)
@@ -220,12 +261,12 @@ def _role_configs(config: UpConfig, folder: Path) -> dict[str, object]:
     common = dict(run=config.run, team=config.team, lockstep=config.lockstep, run_dir=str(folder),
                   checkpoint_every=config.checkpoint_every, train=config.train)
     roles: dict[str, object] = {
-        "sim": SimNodeConfig(run=config.run, bus=BusConfig(listen=[hub]), sim=sim,
-                             command_timeout_s=config.command_timeout_s),
-        "critic": CriticRunConfig(bus=joining, max_transitions=config.steps, **common),
+        "sim": SimNodeConfig(run=config.run, bus=buses["sim"], sim=sim, command_timeout_s=config.command_timeout_s),
+        "critic": CriticRunConfig(bus=buses["critic"], max_transitions=config.steps, **common),
     }
     for agent in config.team:
-        roles[f"agent-{agent}"] = AgentRunConfig(id=agent, bus=joining, **common)
+        roles[f"agent-{agent}"] = AgentRunConfig(id=agent, bus=buses[f"agent-{agent}"], **common)
+    roles["supervisor"] = buses["supervisor"]
     return roles
 
 
@@ -239,7 +280,9 @@ def run(config: UpConfig) -> int:
     log.info("run %s: folder %s%s", config.run, folder, " (resuming)" if config.resume else "")
     save(config, folder / "config.toml")
     roles = []
-    for name, role_config in _role_configs(config, folder).items():
+    role_configs = _role_configs(config, folder)
+    bus = role_configs.pop("supervisor")
+    for name, role_config in role_configs.items():
         path = save(role_config, folder / "roles" / f"{name}.toml")
         command = name.split("-")[0]
         roles.append(RoleProcess(name, [sys.executable, "-m", "deploy.cli", command, "--config", str(path)],
@@ -250,7 +293,6 @@ def run(config: UpConfig) -> int:
     evaluator = (UpEvaluator(folder, config.team, config.eval_every, config.eval_episodes, config.train.eval_seed,
                              config.record_every) if config.eval_every else None)
     status = "interrupted"
-    bus = BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{config.port}"])
     code = 0
     with NodeRuntime(config.run, keys.Role.SUPERVISOR, "main", bus) as node:
         outcomes = node.inbox(keys.OUTCOME, keys.ENV_ID)
