@@ -8,6 +8,7 @@ enqueue; every session is closed; no fork after a session is open.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -300,7 +301,8 @@ def serve(session: zenoh.Session, key: str, answer: Callable[[], WireMessage]) -
 
 def ask(session: zenoh.Session, key: str, schema: type[M], bad: BadInputLog, run: str,
         timeout: float = 2.0) -> M | None:
-    """Query ``key`` once a queryable answers it; the first valid reply of ``schema`` for ``run``, or None.
+    """Query ``key`` once a queryable answers it; the valid reply of ``schema`` for ``run``, or None (also when
+    valid replies disagree: an impostor answers beside the real role).
 
     A query sent before the queryable's declaration has reached this session finds nobody and
     ends at once, so wait (up to ``timeout``) until the querier matches one."""
@@ -310,6 +312,7 @@ def ask(session: zenoh.Session, key: str, schema: type[M], bad: BadInputLog, run
     try:
         if not (querier.matching_status.matching or matched.wait(timeout)):
             return None
+        answers: list[M] = []
         for reply in querier.get():
             if reply.ok is None:
                 continue
@@ -323,8 +326,13 @@ def ask(session: zenoh.Session, key: str, schema: type[M], bad: BadInputLog, run
             elif (problem := sender_problem(key, message.sender)) is not None:
                 bad.refuse(key, problem, f"sender {message.sender!r} on {key}")
             else:
-                return message
-        return None
+                answers.append(message)
+        # Two answers that disagree (beyond the header): one is an impostor, believe neither and ask again.
+        bodies = {encode(dataclasses.replace(m, episode=0, step=0)) for m in answers}
+        if len(bodies) > 1:
+            bad.refuse(key, "conflicting_replies", f"{len(bodies)} different answers")
+            return None
+        return answers[0] if answers else None
     finally:
         listener.undeclare()
         querier.undeclare()

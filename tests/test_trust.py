@@ -416,3 +416,24 @@ def test_a_replay_capacity_beyond_the_machines_memory_is_refused_naming_the_fiel
     huge = TrainConfig(critic=CriticConfig(replay_capacity=physical_memory_bytes() // 8))
     with pytest.raises(ValueError, match="critic.replay_capacity"):
         make_critic(huge, LAYOUTS)
+
+
+def test_conflicting_answers_to_a_query_are_both_refused() -> None:
+    from protocol import bus
+
+    real = SpacesMessage(vector_dim=36, image_shape=np.zeros(0, np.int64), action_dim=2, **head(4, "sim"))
+    fake = SpacesMessage(vector_dim=7, image_shape=np.zeros(0, np.int64), action_dim=3, **head(0, "sim"))
+
+    def session_answering(*answers):
+        replies = [SimpleNamespace(ok=SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda a=a: encode(a))))
+                   for a in answers]
+        listener = SimpleNamespace(undeclare=lambda: None)
+        querier = SimpleNamespace(declare_matching_listener=lambda cb: listener, undeclare=lambda: None,
+                                  matching_status=SimpleNamespace(matching=True), get=lambda: iter(replies))
+        return SimpleNamespace(declare_querier=lambda key, timeout: querier)
+
+    key = keys.data_key(RUN, keys.SPACES, "uav1")
+    bad = BadInputLog("test")
+    assert bus.ask(session_answering(real), key, SpacesMessage, bad, RUN) == real
+    assert bus.ask(session_answering(real, fake), key, SpacesMessage, bad, RUN) is None
+    assert bad.counts["conflicting_replies"] == 1
