@@ -87,6 +87,8 @@ class _Round:
     started: float
     replies: dict[str, BatchReply]
     want_policy_actions: bool
+    resent: set[str] = dataclasses.field(default_factory=set)
+    """Agents that were sent the slices themselves (once per round)."""
 
 
 class CriticNode:
@@ -226,9 +228,11 @@ class CriticNode:
             self._refuse(message, self.assembler.add(message.step, part, message), f"step {message.step}")
         elif isinstance(message, BatchReply):
             if self.round is not None and message.batch_id == self.round.batch_id and message.sender in self.team:
-                if message.sender in self.round.replies:
+                empty = message.target_actions.shape[0] == 0 and len(self.round.batch.index) > 0
+                if message.sender in self.round.replies or (empty and message.sender in self.round.resent):
                     self._refuse(message, "duplicate_reply", f"batch {message.batch_id}")
-                elif message.target_actions.shape[0] == 0 and len(self.round.batch.index) > 0:
+                elif empty:
+                    self.round.resent.add(message.sender)
                     self._request(message.sender, with_slices=True)  # it no longer holds them: send them
                 else:
                     self.round.replies[message.sender] = message
