@@ -1,11 +1,19 @@
-"""Checkpoint files, written atomically: a crash mid-save never leaves a torn checkpoint."""
+"""Checkpoint files, written atomically (a crash mid-save never leaves a torn checkpoint) and
+read without running code: ``torch.load(weights_only=True)`` with only the numpy types our
+checkpoints hold allowed, so a file planted in a run folder cannot execute anything.
+
+A checkpoint also records the layout it was made for (``layout_record``); a role refuses
+one made for other sizes (``checkpoint_problem``) and then never overwrites it.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 
@@ -23,12 +31,27 @@ class CheckpointError(Exception):
     """A checkpoint that cannot be used (truncated, corrupt, or of another run's sizes); names the file."""
 
 
+def _numpy_globals() -> list[Any]:
+    """What pickled numpy arrays and RNG states need, and nothing that can run code."""
+    reconstruct = np._core.multiarray._reconstruct if hasattr(np, "_core") else np.core.multiarray._reconstruct
+    dtypes = [type(np.dtype(name)) for name in ("uint8", "int8", "int16", "int32", "int64", "uint16", "uint32",
+                                                 "uint64", "float16", "float32", "float64", "bool")]
+    return [reconstruct, np.ndarray, np.dtype, np.random.PCG64, bytes, *dtypes,
+            np._core.multiarray.scalar if hasattr(np, "_core") else np.core.multiarray.scalar]
+
+
+def safe_load(path: str | Path) -> Any:
+    """``torch.load`` that cannot run code (weights_only) but reads our numpy arrays and RNG states."""
+    with torch.serialization.safe_globals(_numpy_globals()):
+        return torch.load(path, weights_only=True, map_location="cpu")
+
+
 def load_checkpoint(path: str | Path | None) -> dict[str, Any] | None:
     """The state saved at ``path``, or None when there is no path or no file; ``CheckpointError`` if unreadable."""
     if not path or not Path(path).exists():
         return None
     try:
-        state = torch.load(path, weights_only=False)
+        state = safe_load(path)
     except Exception as err:
         raise CheckpointError(f"checkpoint {path} cannot be read ({type(err).__name__}: {err})") from err
     if not isinstance(state, dict):
@@ -48,3 +71,17 @@ def restore(path: str | Path | None, apply: Callable[[dict[str, Any]], None]) ->
         raise CheckpointError(f"checkpoint {path} does not fit this run ({type(err).__name__}: "
                               f"{str(err).splitlines()[0] if str(err) else ''})") from err
     return state
+
+
+def layout_record(layout: Any) -> dict[str, Any]:
+    """A layout dataclass (``protocol.layout.AgentLayout``) as plain values for a checkpoint."""
+    record = dataclasses.asdict(layout)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in record.items()}
+
+
+def checkpoint_problem(saved: Any, current: Any) -> str | None:
+    """Why a checkpoint made for layout(s) ``saved`` does not fit ``current`` (None: it fits;
+    a checkpoint without a record is judged by its tensors' shapes when loaded)."""
+    if saved is None or saved == current:
+        return None
+    return f"made for {saved}, this run has {current}"

@@ -8,6 +8,14 @@ the policy-delay cadence the Q-gradients back), then publishes its progress,
 which agents in lockstep mode wait for before acting. The round itself, the
 update-to-data credit and the episode figures are the pure ``critic.rounds`` and
 ``common.tally``, the very calls the serial trainer makes: this node only moves messages.
+
+What it believes follows ``protocol.trust``: messages of an older epoch (replays), step ids
+outside the window, observations and replies of the wrong size, actions outside [-1, 1] and
+second, different replies to one request are refused and counted (``node.bad``) and change
+nothing; a copy of what it holds already (the simulator's republished step, an agent's resent
+observation or reply: ``protocol.faults``) is no refusal. A checkpoint that cannot be read or
+was made for other layouts is refused with ``CheckpointError`` naming the file: the role exits
+(code 78, no restart) and never overwrites it.
 """
 
 from __future__ import annotations
@@ -23,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.checkpoint import restore, save_checkpoint
+from common.checkpoint import CheckpointError, checkpoint_problem, layout_record, restore, save_checkpoint
 from common.tally import EpisodeTally, MetricMeans
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer, TransitionBatch
@@ -45,6 +53,7 @@ from protocol.schemas import (
     OutcomeMessage,
     QGradient,
 )
+from protocol.trust import EpochGate, Refusal, actions_problem, repeats
 
 log = logging.getLogger("l2c.critic")
 
@@ -88,7 +97,7 @@ class _Round:
     sent: float = 0.0
     """When the requests were last sent (they are sent again to the agents that have not replied)."""
     with_slices: frozenset[str] = frozenset()
-    """Agents asked with the observations themselves."""
+    """Agents asked with the observations themselves (so an empty reply makes it send them once per round)."""
 
 
 class CriticNode:
@@ -110,6 +119,8 @@ class CriticNode:
         self.current_step: int | None = None
         self.previous_episode: int | None = None
         self.previous_step: int | None = None
+        self.popped: tuple[int, dict] | None = None
+        """The last step taken from the assembler (a copy of one of its parts, sent again, is not hostile)."""
         self.timeouts = Timeouts(settings.timeout_s)
         self.last_progress: CriticProgress | None = None
         self.last_progress_sent = 0.0
@@ -123,6 +134,10 @@ class CriticNode:
         self.assembler = StepAssembler(["outcome", *self.team])
         # Simulator restarts reuse step ids: frames of an older epoch are always sent as slices.
         self.epoch = 0
+        self.epochs = EpochGate()
+        """The simulator's lifetime on the wire (``protocol.trust``); ``epoch`` above counts its restarts."""
+        self.checkpoint_refused = False
+        """The checkpoint on disk cannot be used here (unreadable, other layouts): never overwritten."""
         # Built by run() once every agent has told its layout (the learner's sizes depend on them).
         self.layouts: list[AgentLayout] = []
         self.critic: CentralCritic | None = None
@@ -160,6 +175,9 @@ class CriticNode:
                 log.info("critic: waiting for the specs of %s", sorted(set(self.team) - set(specs)))
         if len(specs) < len(self.team):
             return None
+        # Where the run is (the agents heard it from the simulator): the epoch and the step window's anchor.
+        self.epochs = EpochGate(max(spec.epoch for spec in specs.values()))
+        self.assembler.anchor = max(spec.step for spec in specs.values())
         return [dataclasses.replace(AgentLayout.from_spec_message(specs[a]), name=a) for a in self.team]
 
     def _build(self, layouts: list[AgentLayout]) -> None:
@@ -167,7 +185,7 @@ class CriticNode:
         self.critic, self.replay = self.make_learner(layouts)
         self.frame_steps = np.full(self.replay.capacity, -1, np.int64)
         self.frame_epochs = np.zeros(self.replay.capacity, np.int32)
-        self._load_checkpoint()
+        self._load_checkpoint()  # CheckpointError: the role exits (code 78) and never overwrites the file
 
     def run(self) -> int:
         self.node.announce()  # after subscribing: agents wait for this token before they start
@@ -192,23 +210,59 @@ class CriticNode:
         return 0
 
     # -------------------------------------------------------------- messages
+    def _refuse(self, message: object, refusal: Refusal | str | None, detail: str = "") -> bool:
+        """Count a refused message (True) or do nothing (None: accepted, False)."""
+        if refusal is None:
+            return False
+        if isinstance(refusal, str):
+            refusal = Refusal(refusal, detail)
+        self.node.bad.refuse(message if isinstance(message, str) else message.TYPE, refusal.reason, refusal.detail)
+        return True
+
+    def _repeat(self, step: int, part: str, message: object) -> bool:
+        """``message`` is a copy of the part held for ``step`` or of the last step stored (``trust.repeats``)."""
+        if self.popped is not None and step == self.popped[0]:
+            return repeats(self.popped[1].get(part), message)
+        return repeats(self.assembler.held(step, part), message)
+
+    def _observation_problem(self, message: ObservationMessage) -> Refusal | None:
+        i = self.team.index(message.sender)
+        if message.observation.size != self.obs_dims[i] or message.previous_action.size not in (0, self.action_dims[i]):
+            return Refusal("observation_bad_size", f"{message.observation.size} / {message.previous_action.size}")
+        if message.previous_action.size and float(abs(message.previous_action).max()) > 1.0 + 1e-4:
+            return Refusal("action_out_of_range", "previous action outside [-1, 1]")
+        return None
+
     def _dispatch(self, message: object) -> None:
-        if isinstance(message, OutcomeMessage):
-            if message.step == self.assembler.last_popped and message.episode == self.previous_episode:
-                return  # the simulator republished the step it waits on: already stored
-            if message.episode_start and message.step <= self.assembler.last_popped:
-                log.warning("critic: simulator restarted (step ids from %d)", message.step)
+        if isinstance(message, OutcomeMessage | ObservationMessage):
+            part = "outcome" if isinstance(message, OutcomeMessage) else message.sender
+            if part != "outcome" and (part not in self.team
+                                      or self._refuse(message, self._observation_problem(message))):
+                return
+            verdict = self.epochs.check(message.epoch)
+            if verdict == "old":  # a replayed capture of an older simulator: no false restart
+                self._refuse(message, "old_epoch", f"epoch {message.epoch} < {self.epochs.epoch}")
+                return
+            if verdict == "new":
+                log.warning("critic: simulator restarted (epoch %d, step ids from %d)", message.epoch, message.step)
+                self.epochs.adopt(message.epoch)
                 self.assembler.restart_from(message.step)
                 self.epoch += 1
-            self.assembler.add(message.step, "outcome", message)
-        elif isinstance(message, ObservationMessage):
-            if message.sender in self.team:
-                self.assembler.add(message.step, message.sender, message)
+                self.popped = None
+            elif self._repeat(message.step, part, message):
+                return  # republished by the simulator / resent by an agent: held or stored already
+            self._refuse(message, self.assembler.add(message.step, part, message), f"step {message.step}")
         elif isinstance(message, BatchReply):
             if self.round is not None and message.batch_id == self.round.batch_id and message.sender in self.team:
-                if message.target_actions.shape[0] == 0 and len(self.round.batch.index) > 0:
-                    if message.sender not in self.round.with_slices:
+                r = self.round
+                empty = message.target_actions.shape[0] == 0 and len(r.batch.index) > 0
+                if message.sender in r.replies:
+                    if not repeats(r.replies[message.sender], message):  # else: the same reply, sent again
+                        self._refuse(message, "duplicate_reply", f"batch {message.batch_id}")
+                elif empty:
+                    if message.sender not in r.with_slices:
                         self._request(message.sender, with_slices=True)  # it no longer holds them: send them
+                    # else: once per agent and round (an answer to a request sent again, or a forgery)
                 else:
                     self.round.replies[message.sender] = message
 
@@ -236,12 +290,14 @@ class CriticNode:
             step = self.assembler.pop()
             if step is None:
                 return
+            self.popped = step
             self._store(*step)
             if not self.s.lockstep:  # updates slower than the env: do what keeps up, keep every transition
                 self.rounds_left = min(self.rounds_left, self.s.max_backlog_rounds)
 
     def _report(self, step: int) -> None:
         self.last_progress = CriticProgress(run=self.node.run, sender="critic", episode=0, step=step,
+                                            epoch=self.epochs.epoch or 0,
                                             transitions=self.transitions, updates=self.critic.updates,
                                             gradients=self.gradients_sent)
         self.progress_pub.put(self.last_progress)
@@ -330,7 +386,7 @@ class CriticNode:
         none = np.zeros((0, self.obs_dims[i]), np.float32)
         self.request_pubs[agent].put(BatchRequest(
             run=self.node.run, sender="critic", episode=0, step=self.current_step or 0, batch_id=r.batch_id,
-            gradients_before=self.gradients_sent, steps=self.frame_steps[r.batch.index],
+            epoch=self.epochs.epoch or 0, gradients_before=self.gradients_sent, steps=self.frame_steps[r.batch.index],
             next_steps=self.frame_steps[r.batch.next_index],
             observations=r.batch.obs[i] if with_slices else none,
             next_observations=r.batch.next_obs[i] if with_slices else none,
@@ -353,9 +409,12 @@ class CriticNode:
         m = len(r.batch.index)
         replies = [r.replies[a] for a in self.team]
         want = (m if r.want_policy_actions else 0)
-        if any(rep.actions.shape != (want, d) or rep.target_actions.shape != (m, d)
-               for rep, d in zip(replies, self.action_dims, strict=True)):
-            self.node.bad.refuse("batch_reply", "bad_shape", f"batch {r.batch_id}")
+        problems = [actions_problem(name, actions, rows, d)
+                    for rep, d in zip(replies, self.action_dims, strict=True)
+                    for name, actions, rows in (("actions", rep.actions, want),
+                                                ("target_actions", rep.target_actions, m))]
+        if any(problems):
+            self._refuse("batch_reply", next(p for p in problems if p is not None))
             self.counters["rounds_abandoned"] += 1
             return True
         target_actions = [torch.from_numpy(rep.target_actions) for rep in replies]
@@ -366,7 +425,7 @@ class CriticNode:
             for agent, grad in zip(self.team, grads, strict=True):
                 self.gradient_pubs[agent].put(QGradient(
                     run=self.node.run, sender="critic", episode=0, step=self.current_step or 0,
-                    batch_id=r.batch_id, dq_da=grad.numpy().astype(np.float32)))
+                    epoch=self.epochs.epoch or 0, batch_id=r.batch_id, dq_da=grad.numpy().astype(np.float32)))
             self.gradients_sent += 1
         return True
 
@@ -385,8 +444,11 @@ class CriticNode:
         self.node.publish_metrics(self.metrics_pub, step, 0, values)
 
     # ----------------------------------------------------------- checkpoints
+    def _layouts_record(self) -> list[dict]:
+        return [layout_record(layout) for layout in self.layouts]
+
     def _save_checkpoint(self) -> None:
-        if not self.s.checkpoint_path or self.critic is None:
+        if not self.s.checkpoint_path or self.critic is None or self.checkpoint_refused:
             return
         # The replay goes in increments (only the frames since the last save): cheap at any replay size.
         increments = Path(self.s.checkpoint_path).with_suffix(".replay")
@@ -397,17 +459,26 @@ class CriticNode:
             "rng": self.rng.bit_generator.state, "transitions": self.transitions,
             "update_credit": self.credit.credit, "batch_id": self.batch_id,
             "gradients_sent": self.gradients_sent, "frame_steps": self.frame_steps,
-            "frame_epochs": self.frame_epochs, "epoch": self.epoch})
+            "frame_epochs": self.frame_epochs, "epoch": self.epoch, "layouts": self._layouts_record()})
         log.info("critic: checkpoint saved to %s (%d transitions, %d in replay)", path, self.transitions,
                  len(self.replay))
 
     def _load_checkpoint(self) -> None:
-        if restore(self.s.checkpoint_path, self._apply_checkpoint) is None:
-            return
+        """Resume from the checkpoint if there is one; ``CheckpointError`` (naming the file) if it cannot be read
+        or was made for other layouts: then it is neither loaded nor ever overwritten by this node."""
+        try:
+            if restore(self.s.checkpoint_path, self._apply_checkpoint) is None:
+                return
+        except CheckpointError:
+            self.checkpoint_refused = True
+            raise
         log.info("critic: resumed from %s (%d transitions, %d in replay)", self.s.checkpoint_path, self.transitions,
                  len(self.replay))
 
     def _apply_checkpoint(self, state: dict) -> None:
+        problem = checkpoint_problem(state.get("layouts"), self._layouts_record())
+        if problem is not None:
+            raise ValueError(f"made for other layouts: {problem}")
         self.critic.load_state_dict(state["critic"])
         if "replay_increments" in state:
             increments = Path(self.s.checkpoint_path).with_suffix(".replay")
