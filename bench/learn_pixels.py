@@ -50,6 +50,10 @@ CONFIGS: dict[str, dict] = {
     "keypoints": dict(preset="default", encoder_every=32, agent=dict(
         encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="foreground",
         encoder_pretrain_updates=300, encoder_pretrain_step=1_000)),
+    # The same encoder frozen after its pre-training burst: the replay's features never drift.
+    "keypoints_frozen": dict(preset="default", encoder_every=10**9, agent=dict(
+        encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="foreground",
+        encoder_pretrain_updates=300, encoder_pretrain_step=1_000)),
     # The paper's learner (Algorithm 1: one critic, no smoothing, actor every update, gamma
     # 0.99, encoder step every env step) with the paper's plain MSE conv autoencoder.
     "paper": dict(preset="paper", agent=dict(encoder="conv", decoder="deconv", encoder_norm="batch",
