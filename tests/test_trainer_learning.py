@@ -44,24 +44,24 @@ def test_listener_learns_through_messages_and_not_without(tmp_path):
 def test_listener_learns_from_what_the_speaker_sees_in_its_image(tmp_path):
     """The goal is only in the speaker's image, as a 3x3 magenta square on a textured
     background: success needs the keypoint encoder to find it, the speaker to say it and the
-    listener to act on it. Zeroing the messages at evaluation must break the policy. The encoder
-    learns only in its pre-training burst and is then frozen: with updates every 8 steps after it
-    (lr 1e-3, or 3e-4) the drifting features slowed the listener (0.55 and 0.83 after 10k steps)."""
+    listener to act on it. Zeroing the messages at evaluation must break the policy. After its
+    pre-training burst the encoder learns every 8 steps at the default (slow) step size; at
+    lr 1e-3 its features drifted enough to hold the listener at 0.55 after 10k steps."""
     steps = 10_000
     cfg = preset("default", env="envs.speaker_listener:parallel_env",
                  env_kwargs='{"speaker_image": "blob"}', total_steps=steps, learning_starts=500,
                  eval_every=1_000, eval_episodes=100, run_dir=str(tmp_path / "image"),
-                 progress=False, checkpoint_every=0, seed=0, encoder_every=10 * steps,
+                 progress=False, checkpoint_every=0, seed=0, encoder_every=8,
                  agent=dict(message_size=1, hidden=64, noise_decay_steps=steps,
                             encoder="keypoints", encoder_norm="group", conv_channels=16,
                             conv_layers=3, feature_dim=8, reconstruction="foreground",
-                            encoder_lr=1e-3, encoder_pretrain_updates=150,
+                            encoder_pretrain_updates=150,
                             encoder_pretrain_step=400),
                  critic=dict(hidden=64, batch_size=128, replay_capacity=20_000))
     trainer = SerialTrainer(cfg, env_fn=lambda: parallel_env(speaker_image="blob"))
     history = trainer.train()
     speaker = trainer.agents[0]
-    assert speaker.encoder_updates == 150
+    assert speaker.encoder_updates == 150 + (steps - 400) // 8
     best = max(h["eval/success_rate"] for h in history[-3:])
     assert best >= 0.8, [h["eval/success_rate"] for h in history]
     assert history[-1]["eval_zero_messages/success_rate"] <= 0.45
