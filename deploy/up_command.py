@@ -371,7 +371,18 @@ def run(config: UpConfig) -> int:
     with NodeRuntime(config.run, keys.Role.SUPERVISOR, "main", bus) as node:
         outcomes = node.inbox(keys.OUTCOME, keys.ENV_ID)
         metrics = node.inbox(keys.SIM_METRICS, keys.ENV_ID, (keys.AGENT_METRICS, "*"), (keys.CRITIC_METRICS, "main"))
-        supervisor.start_all()
+        # The supervisor connects to the simulator's hub, which exists only once the simulator
+        # runs: start it first and the others once the supervisor hears it, so that no outcome
+        # is published before the supervisor is connected (Zenoh retries a failed connect with
+        # a growing back-off, seconds, in which a short run could pass unseen).
+        sim = next(role for role in roles if role.name == "sim")
+        others = [role for role in roles if role is not sim]
+        supervisor.start(sim)
+        while not (node.stopping or supervisor.failed or supervisor.check()) \
+                and not node.liveliness.wait_for({(keys.Role.SIM, keys.ENV_ID)}, timeout=0.2):
+            pass
+        for role in others:
+            supervisor.start(role)
         console = Console()
         last_status = 0.0
         with Live(watcher.status(roles), console=console, refresh_per_second=2) as live, _logs_above(live):
