@@ -154,12 +154,13 @@ class KeypointEncoder(nn.Module):
         self.keypoints = feature_dim // 2
         mods: list[nn.Module] = []
         in_c = c
-        for k in range(max(layers, 3)):
-            last = k == max(layers, 3) - 1
+        depth = max(layers, 3)
+        for k in range(depth):
+            last = k == depth - 1
             out_c = self.keypoints if last else channels
-            stride = 2 if k == 0 else 1
-            mods.append(nn.Conv2d(in_c, out_c, 5 if k == 0 else 3, stride=stride,
-                                  padding=2 if k == 0 else 1))
+            first = k == 0   # 5x5, stride 2 to half resolution; then 3x3 at that resolution
+            mods.append(nn.Conv2d(in_c, out_c, 5 if first else 3, stride=2 if first else 1,
+                                  padding=2 if first else 1))
             if not last:
                 mods += [feature_norm(norm, out_c), nn.ReLU()]
             in_c = out_c

@@ -38,6 +38,7 @@ import torch  # noqa: E402
 from deploy.evaluation import export_policy  # noqa: E402
 from deploy.run_config import preset  # noqa: E402
 from deploy.serial_trainer import SerialTrainer, first_step_reaching  # noqa: E402
+from deploy.stats import nan_to_none  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
 
@@ -89,7 +90,7 @@ def run_one(name: str, seed: int, args: argparse.Namespace) -> dict:
                "curve": history, "wall_s_this_sitting": time.time() - t0, "command": command,
                "first_step_90pct": first_step_reaching(history, "eval/success_rate", 0.90),
                "train_config": {"preset": spec["preset"], **{k: v for k, v in spec.items() if k != "preset"}}}
-        out.write_text(json.dumps(_clean(res), indent=1))
+        out.write_text(json.dumps(nan_to_none(res), indent=1))
         return res
 
     def log(tr: SerialTrainer, ev: dict) -> None:
@@ -144,20 +145,9 @@ def aggregate() -> dict:
                                         f"{h.get('eval_zero_messages/success_rate', math.nan):.2f}"
                                         for h in r["curve"]) for r in rs))
     summary["png"] = "bench/results/learn_pixels.png"
-    summary = _clean(summary)
+    summary = nan_to_none(summary)
     (RESULTS / "learn_pixels.json").write_text(json.dumps(summary, indent=1))
     return summary
-
-
-def _clean(x):
-    """NaN -> None so that the output is strict JSON."""
-    if isinstance(x, float) and math.isnan(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_clean(v) for v in x]
-    return x
 
 
 def main() -> None:

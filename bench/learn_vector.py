@@ -33,6 +33,7 @@ import torch  # noqa: E402
 
 from deploy.run_config import preset  # noqa: E402
 from deploy.serial_trainer import SerialTrainer, first_step_reaching  # noqa: E402
+from deploy.stats import nan_to_none  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
 
@@ -66,7 +67,7 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
            "curve": hist, "wall_s": time.time() - t0,
            "first_step_95pct": first_step_reaching(hist, "eval/success_rate", 0.95),
            "config": {k: v for k, v in vars(args).items() if k not in ("aggregate",)}}
-    out.write_text(json.dumps(_clean(res), indent=1))
+    out.write_text(json.dumps(nan_to_none(res), indent=1))
     return res
 
 
@@ -143,21 +144,10 @@ def aggregate(args: argparse.Namespace) -> dict:
     png = RESULTS / f"learn_vector{('_' + args.tag.rstrip('_')) if args.tag else ''}.png"
     fig.savefig(png, dpi=110)
     summary["png"] = str(png.relative_to(ROOT))
-    summary = _clean(summary)
+    summary = nan_to_none(summary)
     (RESULTS / f"learn_vector{('_' + args.tag.rstrip('_')) if args.tag else ''}.json"
      ).write_text(json.dumps(summary, indent=1))
     return summary
-
-
-def _clean(x):
-    """NaN -> None so that the output is strict JSON."""
-    if isinstance(x, float) and math.isnan(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_clean(v) for v in x]
-    return x
 
 
 def presets_vector(args: argparse.Namespace) -> int:

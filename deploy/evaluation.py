@@ -28,9 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from agents.learner import AgentLearner, AgentSpec
+from agents.learner import AgentLearner
+from agents.messages import peers_of, received_messages
 from common.checkpoint import safe_load
-from deploy.roles import agent_seed, evaluation_episode_seed
+from deploy import roles
+from deploy.roles import evaluation_episode_seed
 from deploy.stats import wilson_interval
 
 MESSAGE_MODES = ("live", "zero", "shuffle")
@@ -49,22 +51,23 @@ class TeamPolicy:
     def initial_messages(self) -> list[np.ndarray]:
         return [np.zeros(s.message_dim, np.float32) for s in self.specs]
 
-    def received(self, messages: Sequence[np.ndarray]) -> list[np.ndarray]:
-        """What each agent hears: the others' messages in team order."""
-        out = []
-        for i in range(len(self.names)):
-            parts = [m for j, m in enumerate(messages) if j != i]
-            out.append(np.concatenate(parts).astype(np.float32) if parts else np.zeros(0, np.float32))
-        return out
+    def received(self, messages: Sequence[np.ndarray], zero: bool = False) -> list[np.ndarray]:
+        """What each agent hears: the others' messages in team order (all zeros with ``zero``)."""
+        heard = {} if zero else dict(zip(self.names, messages, strict=True))
+        return [received_messages(peers_of(self.names, s.name), heard, s.message_dim) for s in self.specs]
 
-    def observe(self, raw: dict, received: Sequence[np.ndarray],
-                prev: list[np.ndarray] | None = None) -> list[np.ndarray]:
+    def observe(self, raw: dict, received: Sequence[np.ndarray], prev: list[np.ndarray] | None = None,
+                store_images: bool = False) -> list[np.ndarray]:
+        """Each agent's abstract observation; ``store_images`` also keeps the images in the agents'
+        local buffers (training does, evaluation does not)."""
         obs = []
         for i, (io, ag) in enumerate(zip(self.io, self.learners, strict=True)):
             if io.name not in raw:      # agent left the env: keep its last observation
                 obs.append(prev[i] if prev is not None else np.zeros(ag.spec.obs_dim, np.float32))
                 continue
             vec, img = io.split(raw[io.name])
+            if store_images and img is not None:
+                ag.observe_image(img)
             obs.append(ag.abstract_observation(vec, img, received[i]))
         return obs
 
@@ -241,11 +244,6 @@ class LoadedTeam:
     details: dict = field(default_factory=dict)
 
 
-def _safe_load(path: Path) -> dict:
-    """torch.load with weights_only=True, allowing the numpy arrays and RNG states checkpoints hold."""
-    return safe_load(path)
-
-
 def _load_actor_encoder(learner: AgentLearner, state: dict) -> None:
     """Only what acting needs (actor and encoder); optimisers and buffers stay behind."""
     if learner.actor is not None:
@@ -260,13 +258,8 @@ def _team(env: Any, names: Sequence[str], train_config: Any) -> tuple[list[Any],
     from deploy.env_adapter import describe_agent
 
     io = [describe_agent(n, env.observation_space(n), env.action_space(n)) for n in names]
-    msg, n = train_config.agent.message_size, len(names)
-    learners = []
-    for i, x in enumerate(io):
-        spec = AgentSpec(name=x.name, vector_dim=x.vector_dim, image_shape=x.image_shape,
-                         action_dim=int(x.action_low.size), received_dim=msg * (n - 1), message_dim=msg,
-                         feature_dim=train_config.agent.feature_dim)
-        learners.append(AgentLearner(spec, train_config.agent, seed=agent_seed(train_config.seed, i)))
+    learners = [roles.agent_learner(train_config, names, roles.agent_layout(
+        train_config, names, x.name, x.vector_dim, x.image_shape, x.action_dim)) for x in io]
     return io, learners
 
 
@@ -309,7 +302,7 @@ def _load_up(run_dir: Path, require_consistent: bool) -> LoadedTeam:
         p = run_dir / "checkpoints" / f"agent-{agent}.pt"
         if not p.exists():
             raise FileNotFoundError(f"{p} is missing (has agent {agent} saved a checkpoint yet?)")
-        states[agent] = _safe_load(p)
+        states[agent] = safe_load(p)
     transitions = {a: int(s["transitions"]) for a, s in states.items()}
     if require_consistent and len(set(transitions.values())) > 1:
         raise RuntimeError(f"agent checkpoints of {run_dir} are from different steps {transitions}; "
@@ -332,7 +325,7 @@ def _load_train(checkpoint: Path, run_dir: Path) -> LoadedTeam:
     from deploy.env_adapter import make_env_factory
     from deploy.run_config import TrainConfig
 
-    state = _safe_load(checkpoint)
+    state = safe_load(checkpoint)
     config = build(TrainConfig, dict(state["config"]))
     factory = make_env_factory(config.env, config.env_kwargs)
     kwargs = json.loads(config.env_kwargs)
@@ -358,7 +351,7 @@ def export_policy(checkpoint: str | Path, out: str | Path) -> Path:
     the env step) to ``out``: a few MB that ``l2c eval out`` reads like the full checkpoint."""
     from common.checkpoint import save_checkpoint
 
-    state = _safe_load(Path(checkpoint))
+    state = safe_load(Path(checkpoint))
     agents = [{k: v for k, v in agent.items() if k in ("actor", "encoder")} for agent in state["agents"]]
     return save_checkpoint(Path(out), {"config": state["config"], "agents": agents,
                                        "env_step": state["env_step"]})

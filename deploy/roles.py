@@ -75,6 +75,10 @@ def replay_layout(config: TrainConfig, layouts: Sequence[AgentLayout]
 
 # ------------------------------------------------------------------------ learners
 def agent_learner(config: TrainConfig, team: Sequence[str], layout: AgentLayout) -> AgentLearner:
+    """The learner of ``layout``'s agent, once its image buffer is known to fit in memory."""
+    if layout.image_shape is not None:
+        size = config.agent.image_buffer_size
+        check_fits("agent.image_buffer_size", size, size * int(np.prod(layout.image_shape)))
     return AgentLearner(layout, config.agent, seed=agent_seed(config.seed, list(team).index(layout.name)))
 
 
@@ -82,9 +86,6 @@ def make_agent_learner(config: TrainConfig, team: Sequence[str], agent_id: str, 
     """Agent ``agent_id``'s learner for the sizes the simulator announced."""
     layout = agent_layout(config, team, agent_id, spaces.vector_dim, image_shape_of(spaces.image_shape),
                           spaces.action_dim)
-    if layout.image_shape is not None:
-        size = config.agent.image_buffer_size
-        check_fits("agent.image_buffer_size", size, size * int(np.prod(layout.image_shape)))
     return agent_learner(config, team, layout)
 
 

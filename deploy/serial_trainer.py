@@ -28,7 +28,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from agents.messages import peers_of, received_messages
 from common.checkpoint import load_checkpoint, save_checkpoint
 from common.tally import EpisodeTally, MetricMeans
 from critic.rounds import UpdateCredit, critic_round, sample_batch
@@ -56,6 +55,7 @@ class SerialTrainer:
         self.specs = [roles.agent_layout(c, self.names, io.name, io.vector_dim, io.image_shape, io.action_dim)
                       for io in self.io]
         self.agents = [roles.agent_learner(c, self.names, s) for s in self.specs]
+        self.team = evaluation.TeamPolicy(self.io, self.agents)   # the message channel and env wiring
         self.critic, self.replay = roles.make_critic(c, self.specs)
         self.rng = np.random.default_rng(roles.sampling_seed(c.seed))
         torch.manual_seed(c.seed)
@@ -71,34 +71,14 @@ class SerialTrainer:
 
     # ------------------------------------------------------------ env helpers
     def _received(self, messages: list[np.ndarray], zero: bool = False) -> list[np.ndarray]:
-        heard = {} if zero else dict(zip(self.names, messages, strict=True))
-        return [received_messages(peers_of(self.names, s.name), heard, s.message_dim) for s in self.specs]
+        return self.team.received(messages, zero)
 
     def _abstract(self, raw: dict, received: list[np.ndarray], store_images: bool,
                   prev: list[np.ndarray] | None = None) -> list[np.ndarray]:
-        obs = []
-        for i, (io, ag) in enumerate(zip(self.io, self.agents, strict=True)):
-            if io.name not in raw:          # agent left the env: keep its last observation
-                obs.append(prev[i] if prev is not None else np.zeros(ag.spec.obs_dim, np.float32))
-                continue
-            vec, img = io.split(raw[io.name])
-            if store_images and img is not None:
-                ag.observe_image(img)
-            obs.append(ag.abstract_observation(vec, img, received[i]))
-        return obs
-
-    def _split_action(self, i: int, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        k = self.specs[i].action_dim
-        return self.io[i].scale(a[:k]), a[k:].astype(np.float32)
+        return self.team.observe(raw, received, prev, store_images)
 
     def _env_step(self, env: Any, actions: list[np.ndarray]):
-        env_actions = {}
-        messages = []
-        for i, a in enumerate(actions):
-            act, m = self._split_action(i, a)
-            if self.names[i] in env.agents:
-                env_actions[self.names[i]] = act
-            messages.append(m)
+        env_actions, messages = self.team.split(actions, env.agents)
         raw, rew, term, trunc, infos = env.step(env_actions)
         reward = float(np.mean(list(rew.values()))) if rew else 0.0
         terminated = any(bool(v) for v in term.values())
@@ -184,7 +164,7 @@ class SerialTrainer:
         seed = c.eval_seed if seed is None else seed
         if self.eval_env is None:
             self.eval_env = self.env_fn()
-        results = evaluation.evaluate(self.eval_env, evaluation.TeamPolicy(self.io, self.agents),
+        results = evaluation.evaluate(self.eval_env, self.team,
                                       evaluation.evaluation_seeds(seed, episodes),
                                       "zero" if zero_messages else "live")
         s = evaluation.summarize(results)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -53,3 +54,14 @@ def bootstrap_mean_ci(samples: np.ndarray, level: float = 0.95, resamples: int =
     if squeeze:
         return mean[0], low[0], high[0]
     return mean, low, high
+
+
+def nan_to_none(x: Any) -> Any:
+    """NaN -> None throughout dicts and lists, so that the output is strict JSON."""
+    if isinstance(x, float) and math.isnan(x):
+        return None
+    if isinstance(x, dict):
+        return {k: nan_to_none(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [nan_to_none(v) for v in x]
+    return x
