@@ -167,7 +167,7 @@ def build(cls: type[C], values: dict[str, Any], where: str = "") -> C:
                 raise ConfigError(f"{where}{name} must be a table of {tp.__name__} fields")
             # Unset keys keep the section's default instance values (its default_factory), not the class's.
             section_default = _default_of(fields_by_name[name])
-            base = dataclasses.asdict(section_default) if section_default is not None else {}
+            base = _customised(section_default, tp) if section_default is not None else {}
             kwargs[name] = build(tp, _merge(base, value), f"{where}{name}.")
         else:
             kwargs[name] = _coerce(f"{where}{name}", value, tp)
@@ -175,6 +175,24 @@ def build(cls: type[C], values: dict[str, Any], where: str = "") -> C:
         return cls(**kwargs)
     except ValueError as err:
         raise ConfigError(f"{where or cls.__name__ + ': '}{err}") from err
+
+
+def _customised(section_default: Any, cls: type) -> dict[str, Any]:
+    """The values where a section's default instance differs from ``cls()``: only those are merged under
+    the given keys. Values a class derives in ``__post_init__`` (the simulator's image sizes, from its
+    preset) stay underived, so ``--sim-preset paper`` still derives them from the preset it names."""
+    return _diff(dataclasses.asdict(section_default), dataclasses.asdict(cls()))
+
+
+def _diff(mine: dict[str, Any], plain: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in mine.items():
+        if isinstance(v, dict) and isinstance(plain.get(k), dict):
+            if nested := _diff(v, plain[k]):
+                out[k] = nested
+        elif v != plain.get(k):
+            out[k] = v
+    return out
 
 
 def _coerce(where: str, value: Any, tp: Any) -> Any:

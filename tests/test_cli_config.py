@@ -163,3 +163,21 @@ def test_every_subcommand_config_builds_with_defaults_and_empty_sections(command
     sections = {f.name: {} for f in dataclasses.fields(config) if dataclasses.is_dataclass(getattr(config, f.name))}
     assert build(module.Config, sections) is not None
     assert build(module.Config, tomllib.loads(dump_toml(config))) is not None  # saved configs load back
+
+
+def test_a_preset_flag_derives_the_values_its_class_derives(tmp_path: Path) -> None:
+    # The first wave's `l2c up --sim-preset paper` ran at the default image sizes: the section's default
+    # instance had its sizes derived already, and they were merged under the preset flag.
+    from deploy.sim_command import Config as SimNodeConfig
+    from deploy.up_command import UpConfig, _role_configs
+
+    argv = ["up", "--sim-preset", "paper", "--run", "paper-sizes"]
+    args = cli.build_parser(argv).parse_args(argv)
+    up = from_args(UpConfig, argparse.Namespace(**{k: v for k, v in vars(args).items() if "." in k or k == "run"}))
+    assert (up.sim.front_height, up.sim.front_width, up.sim.top_height, up.sim.top_width) == (100, 200, 200, 200)
+    sim_role = _role_configs(up, tmp_path)["sim"]
+    (tmp_path / "sim.toml").write_text(dump_toml(sim_role))
+    written = build(SimNodeConfig, load_toml(tmp_path / "sim.toml"))  # what the simulator process reads
+    assert (written.sim.front_width, written.sim.top_height) == (200, 200)
+    assert build(UpConfig, {"sim": {"preset": "paper", "top_height": 150}}).sim.top_height == 150  # set wins
+    assert build(UpConfig, {"train": {"seed": 3}}).train.env_kwargs == "{}"  # the factory's own values stay
