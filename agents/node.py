@@ -65,7 +65,6 @@ from protocol.schemas import (
     StateMessage,
 )
 from protocol.trust import (
-    GRADIENT_SLACK,
     MAX_WAITING_REQUESTS,
     EpochGate,
     Refusal,
@@ -156,6 +155,7 @@ class AgentNode:
         self.recent_actions: list[CommandMessage | AgentMessage] = []
         self.observation_message: ObservationMessage | None = None
         self.last_resend = 0.0
+        self.last_give_up = 0.0
         self.heard_all = True
         self.handled: dict[int, OutcomeMessage] = {}
         """The outcomes of the last steps taken from the assembler: the simulator republishing one of
@@ -251,8 +251,11 @@ class AgentNode:
                 received = self.inbox.get(timeout=0.2)
                 if received is not None:
                     self._dispatch(received.message)
-                else:
-                    self._give_up_lost_gradients()  # only with nothing queued: a gradient in the queue is not lost
+                # With nothing queued (a queued gradient is not lost), or at least every resend interval: a flood
+                # keeps the inbox full, and giving up a gradient that then comes is corrected by the next request.
+                if received is None or time.monotonic() - self.last_give_up > self.timeouts.resend_s:
+                    self.last_give_up = time.monotonic()
+                    self._give_up_lost_gradients()
                 self._advance()
         return 0
 
@@ -304,11 +307,9 @@ class AgentNode:
                     message.steps, message.next_steps, message.observations, message.next_observations,
                     self.learner.spec.obs_dim)):
                 return
-            self.gradients.on_count(message.gradients_before)  # first contact: adopt the critic's count
-            if message.gradients_before > self.gradients.applied + GRADIENT_SLACK:
-                self._refuse(message, "request_too_far_ahead", f"waits for gradient {message.gradients_before}")
-                return
-            self.gradients.on_request(message.gradients_before)  # a lower count: the critic restarted
+            # A count ahead of ours waits (bounded) and is adopted after a resend interval: never refused, or a
+            # burst of lost gradients (a flood fills the inbox) would leave every later request refused for ever.
+            self.gradients.on_request(message.gradients_before)  # first contact, or a lower count: adopted
             if message.batch_id in self.replies:  # asked again: the reply was lost
                 self.counters["replies_resent"] += 1
                 self.reply_pub.put(self.replies[message.batch_id])
@@ -331,9 +332,6 @@ class AgentNode:
                 self._refuse(message, "progress_ahead", f"step {message.step}, observed {self.assembler.last_popped}")
                 return
             self.gradients.on_count(message.gradients)  # first contact (or after a restart): adopt its count
-            if message.gradients > self.gradients.applied + GRADIENT_SLACK:
-                self._refuse(message, "progress_too_far_ahead", f"{message.gradients} gradients")
-                return
             if message.step >= self.progress_step:
                 if (message.step, message.gradients) != (self.progress_step, self.progress_gradients):
                     self.progress_at = time.monotonic()
@@ -413,6 +411,11 @@ class AgentNode:
     def _apply(self, gradient: QGradient) -> None:
         obs = self.batches.get(gradient.batch_id)
         if obs is None:
+            # Only a gradient the critic could have sent moves the count (a forged one would inflate it).
+            rows = len(gradient.dq_da) if gradient.dq_da.ndim else 0
+            if self._refuse(gradient, gradient_problem(gradient.dq_da, rows, self.learner.spec.ext_action_dim,
+                                                       self.s.max_q_gradient_norm)):
+                return
             self.counters["unknown_batches"] += 1
             self.gradients.on_gradient()  # the critic counted it: stay in step with its count
             return

@@ -68,7 +68,10 @@ class GradientCount:
     before it: the agent answers a request only once it has applied every gradient sent
     before the request. A lost gradient would stall that rule for ever, so the agent gives
     up on it after a while (``give_up``); a critic that restarted from an older checkpoint
-    counts lower, and its count is adopted at once.
+    counts lower, and its count is adopted at once. So whatever was lost (a flood that fills
+    the inbox can drop dozens of gradients) or forged, the count is the critic's again within
+    a resend interval: no count is ever refused for being too far ahead, which would stall
+    every later request for good.
     """
 
     def __init__(self) -> None:

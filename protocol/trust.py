@@ -46,9 +46,6 @@ MAX_PENDING_STEPS = 64
 MAX_WAITING_REQUESTS = 16
 """Batch requests an agent holds while it waits for earlier Q-gradients."""
 
-GRADIENT_SLACK = 8
-"""A batch request may wait for at most this many Q-gradients the agent has not applied yet."""
-
 ACTION_BOUND = 1.0 + 1e-4
 """Actions, commands and messages are tanh outputs in [-1, 1] (plus float noise)."""
 

@@ -40,7 +40,7 @@ from protocol.schemas import (
     SpacesMessage,
     StateMessage,
 )
-from protocol.trust import EpochGate, gradient_problem, in_window, key_sender
+from protocol.trust import MAX_WAITING_REQUESTS, EpochGate, gradient_problem, in_window, key_sender
 
 RUN = "trust"
 EPOCH = 1_000
@@ -286,8 +286,28 @@ def test_agent_bounds_peer_messages_and_requests() -> None:
         agent._dispatch(request(10 + i, gradients_before=10_000))
     counts = agent.node.bad.counts
     assert counts["message_outside_window"] == 1_000 and counts["message_bad_size"] == 1
-    assert counts["other_epoch"] == 1 and counts["request_too_far_ahead"] == 100
-    assert_unchanged(before, snapshot(agent))
+    assert counts["other_epoch"] == 1 and counts["requests_full"] == 100 - MAX_WAITING_REQUESTS
+    after = snapshot(agent)
+    assert after.pop("waiting") == MAX_WAITING_REQUESTS and before.pop("waiting") == 0
+    assert_unchanged(before, after)
+
+
+def test_agent_is_answering_again_a_resend_interval_after_a_burst_of_lost_gradients() -> None:
+    # A flood that fills the inbox can drop dozens of the critic's Q-gradients in a row. The agent's count
+    # then lags the critic's by any amount: the request waits, and a resend interval later it is answered.
+    agent = make_agent()
+    agent._dispatch(request(1, gradients_before=0))
+    assert agent.node.sent["batch_reply/uav1"][-1].batch_id == 1 and agent.gradients_applied == 0
+    agent._dispatch(request(60, gradients_before=50))  # gradients 0..49 (batches 1..50) never came
+    assert agent.node.sent["batch_reply/uav1"][-1].batch_id == 1 and len(agent.waiting_requests) == 1
+    agent.waiting_requests = [(since - agent.timeouts.resend_s - 1, r) for since, r in agent.waiting_requests]
+    agent._give_up_lost_gradients()
+    assert agent.node.sent["batch_reply/uav1"][-1].batch_id == 60 and agent.gradients.lost == 50
+    # A gradient for a batch this agent no longer holds moves the count only when it is one the critic could send.
+    agent._dispatch(QGradient(batch_id=7, dq_da=np.full((4, 6), 1e6, np.float32), **head(0, "critic")))
+    assert agent.node.bad.counts["gradient_too_large"] == 1 and agent.gradients_applied == 50
+    agent._dispatch(QGradient(batch_id=7, dq_da=np.ones((4, 6), np.float32), **head(0, "critic")))
+    assert agent.counters["unknown_batches"] == 1 and agent.gradients_applied == 51
 
 
 def test_agent_checkpoint_of_other_spaces_is_refused_and_never_overwritten(tmp_path: Path) -> None:
