@@ -14,7 +14,7 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from deploy.config import ConfigError, add_arguments, from_args
+from deploy.config import ConfigError, add_arguments, from_args, load_toml
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "up": ("deploy.up_command", "start every role of a run on this machine (supervised), with a live status"),
@@ -57,7 +57,7 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
                                  "and the flags")
             for name, text in getattr(module, "POSITIONALS", ()):
                 sub.add_argument(name, nargs="?", default=argparse.SUPPRESS, help=text)
-            add_arguments(sub, module.Config)
+            add_arguments(sub, module.Config, hidden=frozenset(getattr(module, "NOT_USED", {})))
             sub.set_defaults(func=module)
     return parser
 
@@ -81,12 +81,30 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for part in reversed(module.PRESET_SECTION):
                     base = {part: base}
             del args.preset
+        _refuse_not_used(module, given, load_toml(args.config) if getattr(args, "config", None) else {})
         config = from_args(module.Config, args, base)
         if hasattr(module, "resolve"):  # e.g. l2c up --resume: the run's saved config, flags checked against it
             config = module.resolve(config, given, from_file_or_preset)
     except (ConfigError, ValueError) as err:
         parser.exit(2, f"l2c {args.command}: error: {err}\n")
     return int(module.run(config) or 0)
+
+
+def _refuse_not_used(module: object, given: set[str], from_file: dict) -> None:
+    """A field this command does not use (``module.NOT_USED``), set by a flag or the --config file: say which
+    and what to use instead, rather than run without it."""
+    not_used: dict[str, str] = getattr(module, "NOT_USED", {})
+    named = sorted((given | set(_dotted(from_file))) & set(not_used))
+    if named:
+        raise ConfigError("; ".join(f"--{n.replace('.', '-').replace('_', '-')} is not used here: {not_used[n]}"
+                                    for n in named))
+
+
+def _dotted(table: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k, v in table.items():
+        out += _dotted(v, f"{prefix}{k}.") if isinstance(v, dict) else [f"{prefix}{k}"]
+    return out
 
 
 if __name__ == "__main__":

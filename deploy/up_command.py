@@ -135,6 +135,22 @@ Config = UpConfig
 PRESET_SECTION: tuple[str, ...] = ("train",)
 """Where --preset puts its TrainConfig values in Config."""
 
+NOT_USED: dict[str, str] = {
+    "train.env": "l2c up always runs the bundled simulator (its --sim-* flags)",
+    "train.env_kwargs": "use --sim-observation, --sim-reward and the other --sim-* flags",
+    "train.total_steps": "use --steps",
+    "train.eval_every": "use --eval-every",
+    "train.eval_episodes": "use --eval-episodes",
+    "train.eval_zero_messages": "l2c up always evaluates with messages live and zeroed",
+    "train.log_every": "the roles publish their metrics every update round; --status-every-s paces the display",
+    "train.run_dir": "use --runs-dir and --run",
+    "train.checkpoint_every": "use --checkpoint-every",
+    "train.resume": "use --resume",
+    "train.progress": "l2c up shows its own live status",
+}
+"""TrainConfig fields that only ``l2c train`` reads: given to ``l2c up`` (flag or --config file) they are
+refused with what to use instead, rather than silently ignored, and hidden from ``--help``."""
+
 RESUME_MAY_CHANGE = frozenset({"steps", "resume", "run", "runs_dir", "port", "max_restarts", "status_every_s",
                                "timeout_s", "eval_every", "eval_episodes", "record_every"})
 """What a resumed run may change (its budget, how it is watched); everything else is the saved config's."""

@@ -181,3 +181,21 @@ def test_a_preset_flag_derives_the_values_its_class_derives(tmp_path: Path) -> N
     assert (written.sim.front_width, written.sim.top_height) == (200, 200)
     assert build(UpConfig, {"sim": {"preset": "paper", "top_height": 150}}).sim.top_height == 150  # set wins
     assert build(UpConfig, {"train": {"seed": 3}}).train.env_kwargs == "{}"  # the factory's own values stay
+
+
+def test_up_refuses_the_train_fields_only_l2c_train_reads(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        cli.main(["up", "--train-total-steps", "5", "--train-eval-every", "7", "--run", "x", "--runs-dir",
+                  str(tmp_path)])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and "--train-total-steps is not used here: use --steps" in err
+    assert "--train-eval-every is not used here: use --eval-every" in err
+    (tmp_path / "up.toml").write_text("[train]\nprogress = false\n")
+    with pytest.raises(SystemExit) as info:
+        cli.main(["up", "--config", str(tmp_path / "up.toml"), "--run", "x", "--runs-dir", str(tmp_path)])
+    assert info.value.code == 2 and "--train-progress is not used here" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["up", "--help"])
+    help_text = capsys.readouterr().out
+    assert "--train-total-steps" not in help_text and "--train-seed" in help_text
+    assert not (tmp_path / "x").exists()  # refused before anything started
