@@ -152,8 +152,9 @@ NOT_USED: dict[str, str] = {
 refused with what to use instead, rather than silently ignored, and hidden from ``--help``."""
 
 RESUME_MAY_CHANGE = frozenset({"steps", "resume", "run", "runs_dir", "port", "max_restarts", "status_every_s",
-                               "timeout_s", "eval_every", "eval_episodes", "record_every"})
-"""What a resumed run may change (its budget, how it is watched); everything else is the saved config's."""
+                               "timeout_s", "eval_every", "eval_episodes", "record_every", "bus"})
+"""What a resumed run may change (its budget, how it is watched, how its roles reach each other: a run
+moved to other hosts or behind a router); everything else is the saved config's."""
 
 
 def resolve(config: UpConfig, given: set[str], from_file_or_preset: bool = False) -> UpConfig:

@@ -66,6 +66,7 @@ def test_resume_keeps_the_saved_config_and_refuses_conflicting_flags_by_name(tmp
     from deploy.cli import main
     from deploy.config import save
     from deploy.up_command import UpConfig, resolve
+    from protocol.bus import BusConfig
     from simulator.config import SimConfig
 
     save(UpConfig(run="r", runs_dir=str(tmp_path), sim=SimConfig(observation="ground_truth"), checkpoint_every=7),
@@ -73,6 +74,9 @@ def test_resume_keeps_the_saved_config_and_refuses_conflicting_flags_by_name(tmp
     given = {"run", "runs_dir", "resume", "steps"}
     resumed = resolve(UpConfig(run="r", runs_dir=str(tmp_path), resume=True, steps=99), given)
     assert (resumed.sim.observation, resumed.checkpoint_every, resumed.steps) == ("ground_truth", 7, 99)
+    router = BusConfig(connect=["tcp/10.0.0.2:7447"])  # the run moved behind a router: how roles meet, not what
+    moved = resolve(UpConfig(run="r", runs_dir=str(tmp_path), resume=True, bus=router), given | {"bus.connect"})
+    assert moved.bus.connect == ["tcp/10.0.0.2:7447"] and moved.sim.observation == "ground_truth"
     with pytest.raises(ValueError, match=r"--sim-observation 'camera' \(the run has 'ground_truth'\)"):
         resolve(UpConfig(run="r", runs_dir=str(tmp_path), resume=True, sim=SimConfig(observation="camera")),
                 given | {"sim.observation"})
