@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -118,3 +119,40 @@ def _pid_of_role(folder: Path, name: str) -> int:
             if str(folder / "roles" / f"{name}.toml").encode() in cmdline:
                 return int(proc.name)
     raise AssertionError(f"no process runs {name}")
+
+
+def test_up_returns_to_full_speed_after_an_agent_is_paused_past_every_timeout(tmp_path: Path) -> None:
+    # The first wave's run never recovered from SIGSTOP + SIGCONT of uav2 (894 -> 897 steps in 100 s). With a
+    # 4 s timeout, a 6 s pause outlasts every wait on a peer; the run must then go on at lockstep speed, not
+    # at one step per timeout (40 steps would take 160 s at that pace).
+    port = free_port()
+    command = l2c_up(tmp_path, "pause", "--timeout-s", "4")
+    command[command.index("--port") + 1] = str(port)
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session:
+            live = Liveliness(session, "pause")
+            progress = Inbox(session, keys.data_key("pause", keys.CRITIC_PROGRESS, "main"), CriticProgress,
+                             BadInputLog("test"), "pause")
+
+            def transitions_reach(n: int, timeout: float) -> int:
+                deadline = time.monotonic() + timeout
+                while True:
+                    got = progress.get(timeout=max(0.1, deadline - time.monotonic()))
+                    assert got is not None and time.monotonic() < deadline, f"fewer than {n} transitions in time"
+                    if got.message.transitions >= n:
+                        return got.message.transitions
+
+            assert live.wait_for({(Role.CRITIC, "main")}, timeout=120)
+            before = transitions_reach(45, timeout=120)  # learning, past two checkpoints
+            uav2 = _pid_of_role(tmp_path / "pause", "agent-uav2")
+            os.kill(uav2, signal.SIGSTOP)
+            time.sleep(6.0)
+            os.kill(uav2, signal.SIGCONT)
+            progress.drain()
+            transitions_reach(before + 40, timeout=60)
+    finally:
+        process.send_signal(signal.SIGTERM)
+        stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 0, stderr[-3000:]
+    assert summary_of(stdout)["restarts"]["agent-uav2"] == 0  # paused, not restarted
