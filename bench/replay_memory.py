@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -51,6 +52,32 @@ def task_shapes() -> dict:
     except Exception as e:  # noqa: BLE001 - fall back to the documented defaults
         return {"uav1_state": 36, "uav1_image": (3, 48, 96), "uav2_image": (3, 96, 96),
                 "uav1_action": 2, "uav2_action": 0, "source": f"documented defaults ({e})"}
+
+
+INCREMENT = 5_000
+"""Frames per checkpoint increment: l2c up's default --checkpoint-every."""
+
+
+def checkpoint_timing(buf: ReplayBuffer) -> dict:
+    """What checkpointing a full buffer costs the critic: one increment (what each checkpoint writes, whatever
+    the buffer's size) and a restart's rebuild from every increment."""
+    from critic.replay_increments import load_increments, save_increment
+
+    frames = buf.capacity
+    with tempfile.TemporaryDirectory() as folder:
+        saved = 0
+        for written in range(INCREMENT, frames + 1, INCREMENT):  # the increments a run would have left
+            save_increment(buf, folder, written, saved)
+            saved = written
+        t0 = time.perf_counter()
+        counters = save_increment(buf, folder, saved + INCREMENT, saved)  # one more, on the full (wrapped) buffer
+        increment_s = time.perf_counter() - t0
+        files = list(Path(folder).glob("seg-*.npz"))
+        on_disk = sum(f.stat().st_size for f in files)
+        t0 = time.perf_counter()
+        load_increments(buf, folder, counters)
+        load_s = time.perf_counter() - t0
+    return {"increment_save_s": increment_s, "load_s": load_s, "increments": len(files), "bytes_on_disk": on_disk}
 
 
 def main() -> None:
@@ -107,6 +134,9 @@ def main() -> None:
     print(f"raw uint8 images instead:    {raw_default / 1e9:,.1f} GB (default preset), "
           f"{raw_paper / 1e9:,.1f} GB (paper sizes), paper's note: {PAPER_RAW_BYTES / 1e9:.0f} GB")
     print(f"fill took {time.time() - t0:.1f} s")
+    timing = checkpoint_timing(buf)
+    print(f"checkpoint increment of {INCREMENT:,} frames on the full buffer: {timing['increment_save_s']:.3f} s; "
+          f"rebuilding the full buffer from its {timing['increments']} increments: {timing['load_s']:.1f} s")
     out = {"bench": "replay_memory", "capacity_transitions": capacity, "frames": frames,
            "transitions_held": transitions, "resident_bytes": resident, "array_bytes": held,
            "bytes_per_frame": round(per_transition, 1),
@@ -114,7 +144,12 @@ def main() -> None:
            "raw_images_uint8_bytes_paper_sizes": raw_paper,
            "ratio_to_raw_images": round(raw_paper / max(resident, 1), 1),
            "ratio_to_paper_480GB": round(PAPER_RAW_BYTES / max(resident, 1), 1),
-           "under_1GB": resident < 1e9, "shapes_source": sh["source"]}
+           "under_1GB": resident < 1e9, "shapes_source": sh["source"],
+           "checkpoint_increment_frames": INCREMENT,
+           "checkpoint_increment_save_s": round(timing["increment_save_s"], 3),
+           "checkpoint_increments_full_buffer": timing["increments"],
+           "checkpoint_full_load_s": round(timing["load_s"], 2),
+           "checkpoint_bytes_on_disk": timing["bytes_on_disk"]}
     print(json.dumps(out))
 
 
