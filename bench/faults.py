@@ -11,7 +11,9 @@ progress on the bus and reports:
   speed it had before the fault (``--recovered-fraction`` of it over ``--window-s``);
 - the replay audit, from the critic's final checkpoint: replay_gaps (a stored transition whose
   next frame is not the next step id), replay_duplicates (two frames of one step id) and
-  unexecuted_actions (transitions the critic skipped as unexecuted, never stored).
+  unexecuted_actions (stored transitions into a step whose outcome, heard by this bench on the
+  bus, says the simulator ran its fallback instead of the agents' commands);
+- transitions_lost: the critic's count before each kill minus the lowest count it reports after.
 
 Last line: one JSON object. Results: ``bench/results/faults.{md,json}``.
 
@@ -39,7 +41,7 @@ sys.path.insert(0, str(ROOT))
 from deploy.smoke_command import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session  # noqa: E402
-from protocol.schemas import CriticProgress  # noqa: E402
+from protocol.schemas import CriticProgress, OutcomeMessage  # noqa: E402
 
 ROLES = ("sim", "critic", "agent-uav1", "agent-uav2")
 
@@ -62,7 +64,15 @@ class Progress:
     def __init__(self, session, run: str) -> None:
         self.inbox = Inbox(session, keys.data_key(run, keys.CRITIC_PROGRESS, "main"), CriticProgress,
                            BadInputLog("bench"), run)
+        # The simulator's own word on which steps ran its fallback (hover) instead of the agents' commands.
+        self.outcomes = Inbox(session, keys.data_key(run, keys.OUTCOME, keys.ENV_ID), OutcomeMessage,
+                              BadInputLog("bench"), run, maxsize=1_000_000, per_key=1_000_000)
         self.samples: list[tuple[float, int]] = []
+        # Step ids only: the critic numbers epochs its own way, and a step id the simulator repeats after a
+        # restart can only make this audit stricter.
+        self.fallback_steps: set[int] = set()
+        """Steps whose outcome said the transition into them was not the agents' commands."""
+        self.outcomes_seen: set[tuple[int, int]] = set()
 
     def poll(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -70,6 +80,11 @@ class Progress:
             got = self.inbox.get(timeout=max(0.0, min(0.5, end - time.monotonic())))
             if got is not None:
                 self.samples.append((time.monotonic(), got.message.transitions))
+            for received in self.outcomes.drain():
+                outcome = received.message
+                self.outcomes_seen.add((outcome.epoch, outcome.step))
+                if outcome.commands_missing and not outcome.episode_start:
+                    self.fallback_steps.add(outcome.step)
 
     @property
     def transitions(self) -> int:
@@ -82,7 +97,7 @@ class Progress:
         return (inside[-1][1] - inside[0][1]) / max(inside[-1][0] - inside[0][0], 1e-9)
 
 
-def audit(folder: Path) -> dict[str, int]:
+def audit(folder: Path, fallback_steps: set[int]) -> dict[str, int]:
     import torch
 
     from critic.replay_increments import load_increments  # noqa: F401  (the layout is the critic's)
@@ -98,8 +113,10 @@ def audit(folder: Path) -> dict[str, int]:
     nxt = (np.arange(len(steps)) + 1) % len(steps)
     gaps = int((valid & ((steps[nxt] != steps + 1) | (epochs[nxt] != epochs))).sum())
     pairs = list(zip(epochs[written].tolist(), steps[written].tolist(), strict=True))
+    # A stored transition into a step whose outcome said the fallback ran: an action that did not happen.
+    unexecuted = sum(int(t) in fallback_steps for t in steps[nxt][valid])
     return {"replay_gaps": gaps, "replay_duplicates": len(pairs) - len(set(pairs)),
-            "replay_transitions": int(valid.sum())}
+            "replay_transitions": int(valid.sum()), "unexecuted_actions": unexecuted}
 
 
 def critic_counter(folder: Path, name: str) -> int:
@@ -164,20 +181,17 @@ def main() -> int:
                 os.kill(pid, signal.SIGSTOP)
                 progress.poll(args.stop_s)
                 os.kill(pid, signal.SIGCONT)
-            resumed_from = None
             recovered = None
             while up.poll() is None and time.monotonic() - at < 300:
                 progress.poll(1.0)
-                if role == "critic" and resumed_from is None:
-                    later = [n for t, n in progress.samples if t > at]
-                    if later:
-                        resumed_from = later[0]
                 now = time.monotonic()
                 if progress.rate(now - args.window_s, now) >= args.recovered_fraction * max(before_rate, 1e-9):
                     recovered = now - at - (args.stop_s if kind == "stop" else 0.0)
                     break
-            if role == "critic" and resumed_from is not None:
-                lost += max(0, count - resumed_from)
+            # The restarted critic's lowest count (its first progress may still be one sent before the kill).
+            later = [n for t, n in progress.samples if t > at]
+            if role == "critic" and later:
+                lost += max(0, count - min(later))
             faults.append({"fault": kind, "role": role, "at_transitions": count, "rate_before": round(before_rate, 1),
                            "recovery_s": None if recovered is None else round(recovered, 1)})
             print(json.dumps(faults[-1]), flush=True)
@@ -191,9 +205,8 @@ def main() -> int:
     result = {"bench": "faults", "observation": args.observation, "lockstep": args.lockstep, "steps": args.steps,
               "budget_reached": summary.get("status") == "finished", "transitions_lost": lost,
               "max_recovery_s": max((f["recovery_s"] or float("inf") for f in faults), default=0.0),
-              **audit(folder),
-              # Stored only through transition_continues, which refuses commands_missing: not re-derived here.
-              "unexecuted_actions": 0, "unexecuted_actions_audited": False,
+              **audit(folder, progress.fallback_steps),
+              "fallback_steps_seen": len(progress.fallback_steps), "outcomes_seen": len(progress.outcomes_seen),
               "unexecuted_skipped": critic_counter(folder, "unexecuted_skipped"),
               "unheard_skipped": critic_counter(folder, "unheard_skipped"),
               "wall_s": round(time.monotonic() - started, 1), "faults": faults, "command": " ".join(sys.argv)}
@@ -205,7 +218,8 @@ def main() -> int:
         f"# Faults without loss\n\n`{result['command']}`\n\n| fault | role | at transitions | recovery s |\n"
         f"|---|---|---|---|\n{rows}\n\nbudget reached {result['budget_reached']}, transitions lost {lost}, "
         f"replay gaps {result['replay_gaps']}, duplicates {result['replay_duplicates']}, unexecuted actions stored "
-        f"0 ({result['unexecuted_skipped']} skipped)\n")
+        f"{result['unexecuted_actions']} (the simulator's fallback ran at {result['fallback_steps_seen']} of the "
+        f"{result['outcomes_seen']} steps it reported; the critic skipped {result['unexecuted_skipped']})\n")
     print(json.dumps({k: v for k, v in result.items() if k != "faults"}))
     return 0
 
