@@ -260,7 +260,7 @@ class AgentLearner:
         Without pre-training: one update every ``every`` steps. With
         ``encoder_pretrain_updates`` N > 0: none before ``encoder_pretrain_step``, N at once
         on the images of the warm-up (random actions) when it is reached, then one every
-        ``every`` steps (the slowest time scale)."""
+        ``every`` steps (the slowest time scale), or none with ``every`` 0 (frozen after the burst)."""
         c = self.config
         if self.encoder is None:
             return {}
@@ -272,7 +272,7 @@ class AgentLearner:
                 for _ in range(c.encoder_pretrain_updates):
                     metrics = self.encoder_step()
                 return {f"pretrain_{k}": v for k, v in metrics.items()}
-        if step % every:
+        if every == 0 or step % every:
             return {}
         return self.encoder_step()
 

@@ -52,7 +52,7 @@ CONFIGS: dict[str, dict] = {
         encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="foreground",
         encoder_pretrain_updates=300, encoder_pretrain_step=1_000)),
     # The same encoder frozen after its pre-training burst: the replay's features never drift.
-    "keypoints_frozen": dict(preset="default", encoder_every=10**9, agent=dict(
+    "keypoints_frozen": dict(preset="default", encoder_every=0, agent=dict(
         encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="foreground",
         encoder_pretrain_updates=300, encoder_pretrain_step=1_000)),
     # The paper's learner (Algorithm 1: one critic, no smoothing, actor every update, gamma

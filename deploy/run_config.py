@@ -41,7 +41,8 @@ class TrainConfig:
     """Update-to-data ratio: critic update rounds per env step (> 0; 0.25 = one every 4)."""
 
     encoder_every: int = 32
-    """Autoencoder update every k env steps (slowest time scale, >= 1)."""
+    """Autoencoder update every k env steps (slowest time scale, >= 0; 0: frozen after the pre-training burst,
+    so the features in the replay never drift; needs agent.encoder_pretrain_updates > 0)."""
 
     seed: int = 0
     """Seed of networks, exploration, replay sampling and training episodes."""
@@ -96,7 +97,7 @@ class TrainConfig:
         _check(self.learning_starts >= 0, "learning_starts", self.learning_starts, "must be >= 0")
         _check(self.updates_per_step > 0, "updates_per_step", self.updates_per_step,
                "must be > 0")
-        _check(self.encoder_every >= 1, "encoder_every", self.encoder_every, "must be >= 1")
+        _check(self.encoder_every >= 0, "encoder_every", self.encoder_every, "must be >= 0")
         _check(self.eval_every >= 0, "eval_every", self.eval_every, "must be >= 0")
         _check(self.eval_episodes >= 1, "eval_episodes", self.eval_episodes, "must be >= 1")
         _check(self.log_every >= 1, "log_every", self.log_every, "must be >= 1")
@@ -109,6 +110,9 @@ class TrainConfig:
             self.agent = AgentConfig(**self.agent)
         if isinstance(self.critic, dict):
             self.critic = CriticConfig(**self.critic)
+        _check(self.encoder_every > 0 or self.agent.encoder_pretrain_updates > 0, "encoder_every", self.encoder_every,
+               "0 (frozen after the pre-training burst) needs agent.encoder_pretrain_updates > 0, or the encoder "
+               "would never learn")
 
 
 def preset(name: str = "default", **overrides: Any) -> TrainConfig:

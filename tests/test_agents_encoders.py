@@ -108,6 +108,21 @@ def test_pretraining_burst_then_one_update_every_k_steps():
     for step in range(1, 9):
         plain.scheduled_encoder_steps(step, every=4)
     assert plain.encoder_updates == 2
+    frozen = _learner(encoder="keypoints", encoder_norm="group", encoder_pretrain_updates=5, encoder_pretrain_step=10)
+    for image in images:
+        frozen.observe_image(image)
+    for step in range(1, 200):
+        frozen.scheduled_encoder_steps(step, every=0)   # frozen after its burst
+    assert frozen.encoder_updates == 5
+
+
+def test_a_frozen_encoder_needs_its_pretraining_burst():
+    from agents.config import AgentConfig
+    from deploy.run_config import TrainConfig
+
+    assert TrainConfig(encoder_every=0).encoder_every == 0
+    with pytest.raises(ValueError, match="would never learn"):
+        TrainConfig(encoder_every=0, agent=AgentConfig(encoder_pretrain_updates=0))
 
 
 def test_feature_drift_is_zero_without_updates_and_positive_after():
