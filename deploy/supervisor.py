@@ -28,6 +28,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from protocol.bus import exec_follows
+
 log = logging.getLogger("l2c.supervisor")
 
 FATAL_EXIT = 78
@@ -94,8 +96,9 @@ class Supervisor:
     def start(self, role: RoleProcess) -> None:
         role.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(role.log_path, "ab") as out:
-            role.process = subprocess.Popen(role.argv, stdout=out, stderr=subprocess.STDOUT, env=self.env,
-                                            start_new_session=True, preexec_fn=_die_with_parent)
+            with exec_follows():  # the fork that preexec_fn needs is followed by exec: no session is shared
+                role.process = subprocess.Popen(role.argv, stdout=out, stderr=subprocess.STDOUT, env=self.env,
+                                                start_new_session=True, preexec_fn=_die_with_parent)
         role.started = time.monotonic()
         log.info("started %s (pid %d), log: %s", role.name, role.process.pid, role.log_path)
 

@@ -85,11 +85,23 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
 
 _open_sessions = 0
 _open_lock = threading.Lock()
+_exec_follows = threading.local()
 
 
 def _warn_fork() -> None:
-    if _open_sessions:
+    if _open_sessions and not getattr(_exec_follows, "active", False):
         log.error("fork() with an open Zenoh session: the child's session will not work; use spawn")
+
+
+@contextmanager
+def exec_follows() -> Iterator[None]:
+    """Around a ``subprocess.Popen`` whose ``preexec_fn`` forces a fork: the child execs at once and never
+    touches the parent's session, so the fork warning would be a false alarm."""
+    _exec_follows.active = True
+    try:
+        yield
+    finally:
+        _exec_follows.active = False
 
 
 os.register_at_fork(before=_warn_fork)

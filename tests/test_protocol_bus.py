@@ -145,3 +145,17 @@ def test_clients_meet_through_a_router_session() -> None:
     stop.set()
     router.join(timeout=10)
     assert not router.is_alive()
+
+
+def test_a_fork_that_execs_at_once_is_not_reported_as_sharing_the_session(caplog) -> None:
+    import subprocess
+    import sys
+
+    from protocol.bus import BusConfig, exec_follows, open_session
+
+    with open_session(BusConfig(listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[])):
+        with exec_follows():  # how the supervisor starts each role (preexec_fn forces a fork)
+            subprocess.run([sys.executable, "-c", "pass"], preexec_fn=lambda: None, check=True)
+        assert "fork() with an open Zenoh session" not in caplog.text
+        subprocess.run([sys.executable, "-c", "pass"], preexec_fn=lambda: None, check=True)
+        assert "fork() with an open Zenoh session" in caplog.text  # any other fork is still reported
