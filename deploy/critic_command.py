@@ -11,7 +11,8 @@ import torch
 from common.checkpoint import CheckpointError
 from critic.node import CriticNode, CriticNodeSettings
 from deploy.role_config import RoleConfig
-from deploy.roles import make_critic, sampling_seed
+from deploy.roles import make_critic
+from deploy.seeds import sampling_seed
 from deploy.supervisor import FATAL_EXIT
 from protocol.keys import Role
 from protocol.node import NodeRuntime

@@ -2,7 +2,7 @@
 
 Runs the decentralised actors and encoders only (no critic, no exploration noise) on a fixed set of
 evaluation episodes whose seeds are disjoint from every training episode's
-(``deploy.roles.evaluation_episode_seed``). Reads an ``l2c up`` run folder (config.toml and
+(``deploy.seeds.evaluation_episode_seed``). Reads an ``l2c up`` run folder (config.toml and
 checkpoints/agent-<id>.pt) or an ``l2c train`` run folder / checkpoint.pt.
 
 Prints the success rate with its 95% Wilson interval, mean return, final distance, collisions by

@@ -32,7 +32,7 @@ from agents.learner import AgentLearner
 from agents.messages import peers_of, received_messages
 from common.checkpoint import safe_load
 from deploy import roles
-from deploy.roles import evaluation_episode_seed
+from deploy.seeds import evaluation_episode_seed
 from deploy.stats import wilson_interval
 
 MESSAGE_MODES = ("live", "zero", "shuffle")

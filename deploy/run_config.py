@@ -51,7 +51,7 @@ class TrainConfig:
     """Evaluate the deterministic policy every this many env steps (0 disables)."""
 
     eval_episodes: int = 100
-    """Evaluation episodes, the same fixed set each time (seeds from deploy.roles.evaluation_episode_seed, >= 1)."""
+    """Evaluation episodes, the same fixed set each time (seeds from deploy.seeds.evaluation_episode_seed, >= 1)."""
 
     eval_seed: int = 1_000_000
     """First index of the evaluation set (odd reset seeds, disjoint from every training episode's)."""

@@ -31,7 +31,7 @@ import torch
 from common.checkpoint import load_checkpoint, save_checkpoint
 from common.tally import EpisodeTally, MetricMeans
 from critic.rounds import UpdateCredit, critic_round, sample_batch
-from deploy import evaluation, roles
+from deploy import evaluation, roles, seeds
 from deploy.env_adapter import describe_agent, make_env_factory
 from deploy.metrics import EpisodeLog, MetricsWriter
 from deploy.run_config import TrainConfig
@@ -57,7 +57,7 @@ class SerialTrainer:
         self.agents = [roles.agent_learner(c, self.names, s) for s in self.specs]
         self.team = evaluation.TeamPolicy(self.io, self.agents)   # the message channel and env wiring
         self.critic, self.replay = roles.make_critic(c, self.specs)
-        self.rng = np.random.default_rng(roles.sampling_seed(c.seed))
+        self.rng = np.random.default_rng(seeds.sampling_seed(c.seed))
         torch.manual_seed(c.seed)
         random.seed(c.seed)
         self.env_step = 0
@@ -87,7 +87,7 @@ class SerialTrainer:
         return raw, messages, reward, terminated, truncated, success
 
     def _reset(self) -> None:
-        raw, _ = self.env.reset(seed=roles.episode_seed(self.config.seed, self.episode))
+        raw, _ = self.env.reset(seed=seeds.episode_seed(self.config.seed, self.episode))
         self._messages = [np.zeros(s.message_dim, np.float32) for s in self.specs]
         self._obs = self._abstract(raw, self._received(self._messages), store_images=True)
         self.replay.start_episode(self._obs)

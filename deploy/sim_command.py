@@ -1,14 +1,14 @@
 """``l2c sim``: the simulator node (the urban search env on the bus, in lockstep).
 
 The node itself lives in ``simulator.node``; this module is the CLI's handle on it and gives
-it the run's episode seeds (``deploy.roles.episode_seed``, the serial trainer's rule).
+it the run's episode seeds (``deploy.seeds.episode_seed``, the serial trainer's rule).
 """
 
 from __future__ import annotations
 
 import threading
 
-from deploy.roles import episode_seed
+from deploy.seeds import episode_seed
 from simulator.node import SimNode, SimNodeConfig
 
 Config = SimNodeConfig

@@ -18,8 +18,9 @@ from agents.config import AgentConfig
 from agents.node import AgentNode, AgentNodeSettings
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
-from deploy.roles import episode_seed, make_agent_learner, make_critic, make_sent_store
+from deploy.roles import make_agent_learner, make_critic, make_sent_store
 from deploy.run_config import TrainConfig
+from deploy.seeds import episode_seed
 from deploy.serial_trainer import SerialTrainer
 from deploy.smoke_command import free_port
 from protocol import keys

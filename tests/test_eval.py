@@ -13,8 +13,8 @@ import torch
 
 from deploy import evaluation
 from deploy.cli import main
-from deploy.roles import episode_seed, evaluation_episode_seed
 from deploy.run_config import preset
+from deploy.seeds import episode_seed, evaluation_episode_seed
 from deploy.serial_trainer import SerialTrainer
 from deploy.smoke_command import free_port
 from deploy.stats import bootstrap_mean_ci, wilson_interval

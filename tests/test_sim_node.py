@@ -19,7 +19,7 @@ from contextlib import contextmanager  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from deploy.roles import episode_seed  # noqa: E402
+from deploy.seeds import episode_seed  # noqa: E402
 from deploy.smoke_command import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import (  # noqa: E402

@@ -43,3 +43,11 @@ def test_role_processes_load_no_trainer_code_and_no_gymnasium() -> None:
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_the_simulator_process_loads_no_torch() -> None:
+    # l2c sim renders and steps; loading torch would cost it ~1.4 s and ~200 MB at every (re)start.
+    code = "import sys, deploy.sim_command; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
