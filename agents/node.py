@@ -45,7 +45,7 @@ from common.checkpoint import CheckpointError, checkpoint_problem, layout_record
 from common.tally import MetricMeans
 from protocol import keys
 from protocol.bus import ask, serve
-from protocol.faults import GradientCount, Timeouts
+from protocol.faults import FREE_RUN_LEAD, GradientCount, Timeouts
 from protocol.keys import Role
 from protocol.layout import IMAGE, STATE
 from protocol.lockstep import StepAssembler
@@ -434,9 +434,9 @@ class AgentNode:
             if self.phase is Phase.OBSERVE:
                 if not self._observe():
                     return
-                self.phase = Phase.WAIT_CRITIC if self.s.lockstep else Phase.ACT
+                self.phase = Phase.WAIT_CRITIC
             if self.phase is Phase.WAIT_CRITIC:
-                if self.progress_step < self.step[0] or (self.gradients_applied or 0) < self.progress_gradients:
+                if self._critic_behind():
                     if time.monotonic() - self.waiting_since < self.timeouts.critic_s:
                         return
                     self.counters["critic_timeouts"] += 1
@@ -445,6 +445,15 @@ class AgentNode:
             if self.phase is Phase.ACT:
                 self._act()
                 self.phase = Phase.OBSERVE
+
+    def _critic_behind(self) -> bool:
+        """Whether this step waits for the critic: in lockstep until it has done this step's update round;
+        free-running only while a critic it has heard is more than ``FREE_RUN_LEAD`` steps behind (bounded
+        staleness; a run without a critic is not held back)."""
+        t = self.step[0]
+        if self.s.lockstep:
+            return self.progress_step < t or (self.gradients_applied or 0) < self.progress_gradients
+        return self.progress_step >= 0 and t - self.progress_step > FREE_RUN_LEAD
 
     def _observe(self) -> bool:
         if self.step is None:

@@ -76,7 +76,8 @@ class UpConfig:
     team: list[str] = field(default_factory=lambda: ["uav1", "uav2"])
     """Agent ids, in the critic's order; must be the simulator's agents."""
     lockstep: bool = True
-    """Deterministic lockstep (agents wait for the critic's update round before acting)."""
+    """Deterministic lockstep (agents wait for the critic's update round before acting); otherwise free-running:
+    agents act at once, waiting only to stay within 32 steps of what the critic has stored."""
     max_restarts: int = 3
     """Restart a crashed role at most this many times."""
     checkpoint_every: int = 5_000

@@ -24,6 +24,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+FREE_RUN_LEAD = 32
+"""Free-running (no lockstep), an agent still waits while the critic's last stored step is more than this
+many steps behind its own: a critic slower than the simulator, or one restarting behind a backlog, would
+otherwise fall out of its step window (``protocol.trust.STEP_WINDOW``) and its bounded pending steps,
+refuse every later step as too far ahead, and never store again."""
+
 
 @dataclass(frozen=True)
 class Timeouts:

@@ -162,10 +162,11 @@ def small_training() -> TrainConfig:
 SPACES = SpacesMessage(vector_dim=36, image_shape=np.zeros(0, np.int64), action_dim=2, **head(0, "sim"))
 
 
-def make_agent(tmp_path: Path | None = None, spaces: SpacesMessage = SPACES, max_norm: float = 100.0) -> AgentNode:
+def make_agent(tmp_path: Path | None = None, spaces: SpacesMessage = SPACES, max_norm: float = 100.0,
+               lockstep: bool = True) -> AgentNode:
     config = small_training()
     settings = AgentNodeSettings(agent_id="uav1", team=TEAM, learning_starts=1, encoder_every=1,
-                                 max_q_gradient_norm=max_norm,
+                                 max_q_gradient_norm=max_norm, lockstep=lockstep,
                                  checkpoint_path=str(tmp_path / "agent.pt") if tmp_path else "")
     agent = AgentNode(StubRuntime(Role.AGENT, "uav1"), settings,
                       lambda s: make_agent_learner(config, TEAM, "uav1", s),
@@ -512,3 +513,31 @@ def test_conflicting_answers_to_a_query_are_both_refused() -> None:
     assert bus.ask(session_answering(real), key, SpacesMessage, bad, RUN) == real
     assert bus.ask(session_answering(real, fake), key, SpacesMessage, bad, RUN) is None
     assert bad.counts["conflicting_replies"] == 1
+
+
+def test_a_free_running_agent_stays_within_a_bounded_lead_of_the_critic() -> None:
+    # Free-running, a critic slower than the simulator (or restarting behind a backlog) fell out of its step
+    # window and refused every later step: the faults bench's free-running run stored nothing more after a kill.
+    from protocol.faults import FREE_RUN_LEAD
+
+    agent = make_agent(lockstep=False)
+
+    def step(t: int) -> None:
+        if t:
+            agent._dispatch(AgentMessage(message=np.zeros(4, np.float32), **head(t - 1, "uav2")))
+        agent._dispatch(StateMessage(vector=np.zeros(36, np.float32), **head(t, "sim")))
+        agent._dispatch(outcome(t, start=t == 0))
+        agent._advance()
+
+    for t in range(10):  # no critic heard yet: nothing holds the team back
+        step(t)
+    assert agent.step is None
+    agent._dispatch(CriticProgress(transitions=0, updates=0, gradients=0, **head(0, "critic")))
+    for t in range(10, FREE_RUN_LEAD + 1):
+        step(t)
+        assert agent.step is None  # acted at once, no critic round awaited
+    step(FREE_RUN_LEAD + 1)
+    assert agent.step is not None and agent.step[0] == FREE_RUN_LEAD + 1  # waits: the critic is too far behind
+    agent._dispatch(CriticProgress(transitions=1, updates=0, gradients=0, **head(1, "critic")))
+    agent._advance()
+    assert agent.step is None and agent.counters["critic_timeouts"] == 0
