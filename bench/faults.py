@@ -6,14 +6,15 @@ progress on the bus and reports:
 
 - budget_reached: the run stored its ``--steps`` transitions and finished;
 - transitions_lost: transitions the critic had counted before a kill that its restart did
-  not keep (at most those since its last checkpoint increment);
-- max_recovery_s: after each fault, the time until the run again stored transitions at the
-  speed it had before the fault (``--recovered-fraction`` of it over ``--window-s``);
+  not keep (its count before the kill minus the lowest it reports after; at most those since
+  its last checkpoint increment);
+- max_recovery_s: after each fault (after a pause: after SIGCONT), the time until the run again
+  stored transitions at the speed it had before the fault (``--recovered-fraction`` of it over
+  ``--window-s``, from progress heard after the fault only);
 - the replay audit, from the critic's final checkpoint: replay_gaps (a stored transition whose
   next frame is not the next step id), replay_duplicates (two frames of one step id) and
   unexecuted_actions (stored transitions into a step whose outcome, heard by this bench on the
-  bus, says the simulator ran its fallback instead of the agents' commands);
-- transitions_lost: the critic's count before each kill minus the lowest count it reports after.
+  bus, says the simulator ran its fallback instead of the agents' commands).
 
 Last line: one JSON object. Results: ``bench/results/faults.{md,json}``.
 
@@ -97,6 +98,23 @@ class Progress:
         return (inside[-1][1] - inside[0][1]) / max(inside[-1][0] - inside[0][0], 1e-9)
 
 
+IN_FLIGHT_S = 0.3
+"""Progress heard this soon after a fault was sent before it (queued on the way): not a sign of recovery."""
+
+
+def lost_at(samples: list[tuple[float, int]], at: float, count: int) -> int:
+    """Transitions a critic killed at ``at`` with ``count`` stored did not keep: ``count`` minus the lowest count
+    it reports after, up to when it is past ``count`` again (a restarted critic reports its checkpoint's count,
+    possibly after other faults)."""
+    lowest = count
+    for t, n in samples:
+        if t > at + IN_FLIGHT_S:
+            if n > count:
+                break
+            lowest = min(lowest, n)
+    return count - lowest
+
+
 def audit(folder: Path, fallback_steps: set[int]) -> dict[str, int]:
     import torch
 
@@ -160,7 +178,6 @@ def main() -> int:
     up = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                           env={**os.environ, "MUJOCO_GL": "egl"})
     faults: list[dict] = []
-    lost = 0
     with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session:
         progress = Progress(session, run)
         while progress.transitions < 250 and up.poll() is None:  # past learning_starts: updates running
@@ -182,21 +199,20 @@ def main() -> int:
                 progress.poll(args.stop_s)
                 os.kill(pid, signal.SIGCONT)
             recovered = None
+            resumed = at + (args.stop_s if kind == "stop" else 0.0) + IN_FLIGHT_S  # what came before is stale
             while up.poll() is None and time.monotonic() - at < 300:
                 progress.poll(1.0)
                 now = time.monotonic()
-                if progress.rate(now - args.window_s, now) >= args.recovered_fraction * max(before_rate, 1e-9):
+                if now - resumed >= 1.0 and progress.rate(max(resumed, now - args.window_s), now) \
+                        >= args.recovered_fraction * max(before_rate, 1e-9):
                     recovered = now - at - (args.stop_s if kind == "stop" else 0.0)
                     break
-            # The restarted critic's lowest count (its first progress may still be one sent before the kill).
-            later = [n for t, n in progress.samples if t > at]
-            if role == "critic" and later:
-                lost += max(0, count - min(later))
             faults.append({"fault": kind, "role": role, "at_transitions": count, "rate_before": round(before_rate, 1),
-                           "recovery_s": None if recovered is None else round(recovered, 1)})
-            print(json.dumps(faults[-1]), flush=True)
+                           "recovery_s": None if recovered is None else round(recovered, 1), "at_s": at})
+            print(json.dumps({k: v for k, v in faults[-1].items() if k != "at_s"}), flush=True)
         while up.poll() is None and time.monotonic() - started < args.max_wall_s:
             progress.poll(2.0)
+    lost = sum(lost_at(progress.samples, f["at_s"], f["at_transitions"]) for f in faults if f["role"] == "critic")
     if up.poll() is None:
         up.send_signal(signal.SIGTERM)
     stdout, _ = up.communicate(timeout=300)
@@ -209,7 +225,8 @@ def main() -> int:
               "fallback_steps_seen": len(progress.fallback_steps), "outcomes_seen": len(progress.outcomes_seen),
               "unexecuted_skipped": critic_counter(folder, "unexecuted_skipped"),
               "unheard_skipped": critic_counter(folder, "unheard_skipped"),
-              "wall_s": round(time.monotonic() - started, 1), "faults": faults, "command": " ".join(sys.argv)}
+              "wall_s": round(time.monotonic() - started, 1), "command": " ".join(sys.argv),
+              "faults": [{k: v for k, v in f.items() if k != "at_s"} for f in faults]}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
