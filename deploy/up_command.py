@@ -393,44 +393,50 @@ def run(config: UpConfig) -> int:
         # runs: start it first and the others once the supervisor hears it, so that no outcome
         # is published before the supervisor is connected (Zenoh retries a failed connect with
         # a growing back-off, seconds, in which a short run could pass unseen).
-        sim = next(role for role in roles if role.name == "sim")
-        others = [role for role in roles if role is not sim]
-        supervisor.start(sim)
-        while not (node.stopping or supervisor.failed or supervisor.check()) \
-                and not node.liveliness.wait_for({(keys.Role.SIM, keys.ENV_ID)}, timeout=0.2):
-            pass
-        for role in others:
-            supervisor.start(role)
-        console = Console()
-        last_status = 0.0
-        with Live(watcher.status(roles), console=console, refresh_per_second=2) as live, _logs_above(live):
-            while not node.stopping:
-                received = outcomes.get(timeout=0.1)
-                while received is not None:
-                    watcher.on_outcome(received.message)
-                    received = outcomes.get(timeout=0)
-                for received in metrics.drain():
-                    watcher.on_metrics(received.message, config.run)
-                if evaluator is not None and (entry := evaluator.poll(watcher.env_steps)) is not None:
-                    watcher.on_eval(entry)
-                finished = supervisor.check()
-                if supervisor.failed:
-                    code = 1
-                    status = "failed"
-                    break
-                if finished:
-                    log.info("%s finished; stopping the run", ", ".join(finished))
-                    status = "finished"
-                    break
-                if time.monotonic() - last_status >= config.status_every_s:
-                    live.update(watcher.status(roles))
-                    last_status = time.monotonic()
-            live.update(watcher.status(roles))
-        with contextlib.suppress(OSError):  # the terminal may be gone (SIGHUP): the report is still written
-            console.print()  # the live table ends without a newline
-        # Ignore a second Ctrl-C while the roles save their checkpoints.
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        supervisor.stop_all()
+        # Whatever ends the loop (Ctrl-C, SIGTERM/SIGHUP, a failed role, an error here, the stdout of a closed
+        # terminal or pipe), the roles are stopped: none is left behind.
+        try:
+            sim = next(role for role in roles if role.name == "sim")
+            others = [role for role in roles if role is not sim]
+            supervisor.start(sim)
+            while not (node.stopping or supervisor.failed or supervisor.check()) \
+                    and not node.liveliness.wait_for({(keys.Role.SIM, keys.ENV_ID)}, timeout=0.2):
+                pass
+            for role in others:
+                supervisor.start(role)
+            console = Console()
+            last_status = 0.0
+            with Live(watcher.status(roles), console=console, refresh_per_second=2) as live, _logs_above(live):
+                while not node.stopping:
+                    received = outcomes.get(timeout=0.1)
+                    while received is not None:
+                        watcher.on_outcome(received.message)
+                        received = outcomes.get(timeout=0)
+                    for received in metrics.drain():
+                        watcher.on_metrics(received.message, config.run)
+                    if evaluator is not None and (entry := evaluator.poll(watcher.env_steps)) is not None:
+                        watcher.on_eval(entry)
+                    finished = supervisor.check()
+                    if supervisor.failed:
+                        code = 1
+                        status = "failed"
+                        break
+                    if finished:
+                        log.info("%s finished; stopping the run", ", ".join(finished))
+                        status = "finished"
+                        break
+                    if time.monotonic() - last_status >= config.status_every_s:
+                        live.update(watcher.status(roles))
+                        last_status = time.monotonic()
+                live.update(watcher.status(roles))
+            with contextlib.suppress(OSError):  # the terminal may be gone (SIGHUP): the report is still written
+                console.print()  # the live table ends without a newline
+        except OSError as err:  # the display's terminal or pipe is gone: stop, and still write the report
+            log.warning("the status display failed (%s); stopping the run", err)
+        finally:
+            # Ignore a second Ctrl-C while the roles save their checkpoints.
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            supervisor.stop_all()
         for received in outcomes.drain():
             watcher.on_outcome(received.message)
         for received in metrics.wait_quiet(timeout=2.0):  # the roles' final byte counts

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -38,6 +39,18 @@ from protocol.schemas import MetricsMessage
 from protocol.trust import SENDER_OF_ROLE
 
 log = logging.getLogger(__name__)
+
+
+STOP_GRACE_S = 60.0
+"""A role still running this long after SIGTERM/SIGINT/SIGHUP exits at once (longer than the supervisor's own
+30 s before its SIGKILL, so under ``l2c up`` the supervisor decides)."""
+
+
+def _exit_after(seconds: float, name: str) -> None:
+    time.sleep(seconds)
+    log.error("%s still running %.0f s after the stop signal; exiting now", name, seconds)
+    logging.shutdown()
+    os._exit(75)
 
 
 class NodeRuntime:
@@ -104,6 +117,11 @@ class NodeRuntime:
 
     def _on_signal(self, signum: int, _frame: Any) -> None:
         log.info("%s got %s: stopping", self.name, signal.Signals(signum).name)
+        if not self.stop_event.is_set():
+            # A role busy in a long computation (an encoder's pre-training burst takes minutes on a loaded
+            # CPU) sees the flag only when it returns; if its supervisor died (PDEATHSIG), nobody would kill
+            # it. Its checkpoints are atomic, so ending it after a grace period loses only what is unsaved.
+            threading.Thread(target=_exit_after, args=(STOP_GRACE_S, self.name), daemon=True).start()
         self.stop_event.set()
 
     @property

@@ -109,3 +109,28 @@ def test_up_refuses_a_team_that_is_not_the_simulators() -> None:
 
     with pytest.raises(ValueError, match=r"team \['uav1', 'uav3'\] must list the simulator's agents"):
         UpConfig(run="r", team=["uav1", "uav3"])
+
+
+def test_a_role_busy_when_told_to_stop_exits_after_the_grace_period() -> None:
+    # An agent in its encoder pre-training burst sees the stop flag only minutes later; when its supervisor
+    # has died, nobody would SIGKILL it (the faults bench found one running six minutes after SIGTERM).
+    import subprocess
+    import sys
+    import time
+
+    code = (
+        "import os, signal, time\n"
+        "import protocol.node as node\n"
+        "from deploy.smoke_command import free_port\n"
+        "from protocol.bus import BusConfig\n"
+        "from protocol.keys import Role\n"
+        "node.STOP_GRACE_S = 1.0\n"
+        "with node.NodeRuntime('grace', Role.AGENT, 'uav1', BusConfig(listen=[f'tcp/127.0.0.1:{free_port()}'],"
+        " connect=[])):\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    time.sleep(60)  # busy: never looks at the flag\n"
+    )
+    started = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 75, done.stderr[-2000:]
+    assert time.monotonic() - started < 30 and "still running 1 s after the stop signal" in done.stderr
