@@ -11,6 +11,10 @@ same calls with the tensors arriving from (and going to) the critic over the bus
   update) are this agent's part of the update round of ``critic.rounds``
 - ``observe_image(v)`` and ``encoder_step()`` for the autoencoder.
 
+Device: the networks, optimiser state and update tensors live on ``device`` (see
+``common.device``); every call takes CPU tensors / ndarrays (or tensors on any device) and returns
+CPU ones, and ``state_dict`` is all CPU, so nodes and checkpoints never see the device.
+
 Design choice (documented in README/DESIGN): the replay buffer holds the features f(v)
 computed at collection time, never images, so the policy gradient trains the actor head on
 top of features; the shared convolution layers are trained only by reconstruction on the
@@ -30,6 +34,7 @@ from agents.config import AgentConfig
 from agents.image_buffer import ImageBuffer
 from agents.networks import ActorHead, ConvDecoder, ConvEncoder, KeypointDecoder, KeypointEncoder, as_float_image
 from agents.schedules import linear_decay
+from common.device import CPU, to_cpu
 from common.nn import soft_update
 from common.schedules import step_size_factor
 from protocol.layout import AgentLayout
@@ -64,15 +69,19 @@ def make_autoencoder(image_shape: tuple[int, int, int], feature_dim: int, config
 class AgentLearner:
     """Actor-encoder of one agent with its optimisers, schedules and local image buffer."""
 
-    def __init__(self, spec: AgentSpec, config: AgentConfig, seed: int = 0) -> None:
+    def __init__(self, spec: AgentSpec, config: AgentConfig, seed: int = 0, device: torch.device = CPU) -> None:
         self.spec, self.config = spec, config
+        self.device = device
         self.rng = np.random.default_rng(seed)
         gen_state = torch.random.get_rng_state()
         torch.manual_seed(seed)
         self.encoder = self.decoder = None
         self.image_buffer = None
         if spec.image_shape is not None:
+            # Built on the CPU from the seed, then moved: the same initial weights on every device.
             self.encoder, self.decoder = make_autoencoder(spec.image_shape, spec.feature_dim, config)
+            self.encoder.to(device)
+            self.decoder.to(device)
             self.encoder.eval()
             self.ae_opt = torch.optim.Adam(
                 list(self.encoder.parameters()) + list(self.decoder.parameters()),
@@ -83,13 +92,13 @@ class AgentLearner:
             self.image_buffer = ImageBuffer(config.image_buffer_size, spec.image_shape)
             # Running mean of the reconstruction targets: the "background" that the
             # foreground-weighted loss measures pixels against.
-            self.target_mean = torch.zeros(0)
+            self.target_mean = torch.zeros(0, device=device)
             self._drift_images: np.ndarray | None = None
             self._drift_features: np.ndarray | None = None
         self.actor = self.target_actor = None
         if spec.ext_action_dim > 0:
             self.actor = ActorHead(spec.obs_dim, spec.vector_dim, spec.ext_action_dim,
-                                   config.hidden, config.hidden_layers)
+                                   config.hidden, config.hidden_layers).to(device)
             self.target_actor = copy.deepcopy(self.actor)
             for p in self.target_actor.parameters():
                 p.requires_grad_(False)
@@ -109,7 +118,7 @@ class AgentLearner:
         if self.encoder is None:
             return np.zeros((len(images), 0), dtype=np.float32)
         self.encoder.eval()
-        return self.encoder(torch.as_tensor(np.asarray(images))).numpy()
+        return self.encoder(torch.as_tensor(np.asarray(images)).to(self.device)).cpu().numpy()
 
     def abstract_observation(self, vector: np.ndarray | None, image: np.ndarray | None,
                              received: np.ndarray | None) -> np.ndarray:
@@ -141,10 +150,10 @@ class AgentLearner:
         """
         if self.actor is None:
             return np.zeros(0, dtype=np.float32)
-        o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).reshape(1, -1)
+        o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).reshape(1, -1).to(self.device)
         if explore and self.actor.norm is not None:
             self.actor.norm.update(o[:, : self.spec.vector_dim])
-        a = self.actor(o)[0][0].numpy().copy()
+        a = self.actor(o)[0][0].cpu().numpy().copy()
         if explore:
             s_act, s_msg = self.noise_std(env_step)
             k = self.spec.action_dim
@@ -165,14 +174,14 @@ class AgentLearner:
         """mu_i(o_i) for a batch (M, obs_dim) -> (M, ext_action_dim)."""
         if self.actor is None:
             return torch.zeros(obs.shape[0], 0)
-        return self.actor(obs.float())[0]
+        return self.actor(obs.to(self.device).float())[0].cpu()
 
     @torch.no_grad()
     def target_actions(self, next_obs: torch.Tensor) -> torch.Tensor:
         """mu'_i(o'_i) of the target actor for a batch (M, obs_dim) -> (M, ext_action_dim)."""
         if self.target_actor is None:
             return torch.zeros(next_obs.shape[0], 0)
-        return self.target_actor(next_obs.float())[0]
+        return self.target_actor(next_obs.to(self.device).float())[0].cpu()
 
     def policy_gradient_step(self, obs: torch.Tensor, dq_da: torch.Tensor) -> dict[str, float]:
         """One actor step from the critic's per-sample gradients dQ/da_i (M, ext_action_dim).
@@ -182,7 +191,7 @@ class AgentLearner:
         """
         if self.actor is None:
             return {}
-        obs, dq_da = obs.float(), dq_da.detach().float()
+        obs, dq_da = obs.to(self.device).float(), dq_da.detach().to(self.device).float()
         act, pre = self.actor(obs)
         loss = -(act * dq_da).sum(1).mean()
         if self.config.action_l2 > 0:
@@ -301,7 +310,7 @@ class AgentLearner:
             images = self.image_buffer.sample(self.config.encoder_batch, self.rng)
         self.encoder.train()
         self.decoder.train()
-        loss = self.reconstruction_loss(torch.as_tensor(images), track_background=True)
+        loss = self.reconstruction_loss(torch.as_tensor(images).to(self.device), track_background=True)
         self.ae_opt.zero_grad(set_to_none=True)
         loss.backward()
         lr = self.ae_opt.param_groups[0]["lr"]
@@ -316,6 +325,7 @@ class AgentLearner:
     def state_dict(self) -> dict:
         s: dict = {"rng": self.rng.bit_generator.state, "actor_updates": self.actor_updates,
                    "encoder_updates": self.encoder_updates}
+        # All CPU (common.device.to_cpu), so a checkpoint made on a GPU loads anywhere.
         if self.actor is not None:
             s.update(actor=self.actor.state_dict(), target_actor=self.target_actor.state_dict(),
                      actor_opt=self.actor_opt.state_dict(),
@@ -324,7 +334,7 @@ class AgentLearner:
             s.update(encoder=self.encoder.state_dict(), decoder=self.decoder.state_dict(),
                      ae_opt=self.ae_opt.state_dict(), ae_sched=self.ae_sched.state_dict(),
                      image_buffer=self.image_buffer.state_dict(), target_mean=self.target_mean)
-        return s
+        return to_cpu(s)
 
     def load_state_dict(self, s: dict) -> None:
         self.rng.bit_generator.state = s["rng"]
@@ -340,4 +350,4 @@ class AgentLearner:
             self.ae_opt.load_state_dict(s["ae_opt"])
             self.ae_sched.load_state_dict(s["ae_sched"])
             self.image_buffer.load_state_dict(s["image_buffer"])
-            self.target_mean = s.get("target_mean", torch.zeros(0)).clone()
+            self.target_mean = s.get("target_mean", torch.zeros(0)).clone().to(self.device)

@@ -10,6 +10,10 @@ tensors arriving over the bus. One update round, as in Algorithm 1 (agent side i
 3. if ``wants_actor_update()``: ``action_gradients(o, a_stored, policy_actions)`` returns
    dQ/da_i at (o, mu_i(o_i), a_-i stored) for each i [agent i: ``policy_gradient_step``,
    ``soft_update_target``]; then ``soft_update_target()`` of the critic.
+
+Device: networks, optimiser state and the batch tensors live on ``device`` (``common.device``);
+calls take CPU tensors (or tensors on any device) and return CPU ones, ``state_dict`` is all CPU.
+The target-smoothing noise is drawn on the CPU, so a seed gives the same noise on every device.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from common.device import CPU, to_cpu
 from common.nn import RunningNorm, soft_update
 from common.schedules import step_size_factor
 from critic.config import CriticConfig
@@ -33,7 +38,8 @@ class CentralCritic:
     """Q(o_1..o_N, a_1..a_N; w) (twin if configured), its target, optimiser and schedule."""
 
     def __init__(self, obs_dims: Sequence[int], action_dims: Sequence[int], config: CriticConfig,
-                 seed: int = 0, norm_mask: np.ndarray | None = None) -> None:
+                 seed: int = 0, norm_mask: np.ndarray | None = None, device: torch.device = CPU) -> None:
+        self.device = device
         self.obs_dims = [int(d) for d in obs_dims]
         self.action_dims = [int(d) for d in action_dims]
         self.config = config
@@ -42,7 +48,7 @@ class CentralCritic:
         in_dim = sum(self.obs_dims) + sum(self.action_dims)
         n_q = 2 if config.twin_q else 1
         self.qs = torch.nn.ModuleList(
-            QNetwork(in_dim, config.hidden, config.hidden_layers) for _ in range(n_q))
+            QNetwork(in_dim, config.hidden, config.hidden_layers) for _ in range(n_q)).to(device)
         self.target_qs = copy.deepcopy(self.qs)
         for p in self.target_qs.parameters():
             p.requires_grad_(False)
@@ -50,7 +56,7 @@ class CentralCritic:
         mask = torch.zeros(sum(self.obs_dims), dtype=torch.bool)
         if norm_mask is not None and config.normalize_obs:
             mask = torch.as_tensor(np.asarray(norm_mask, dtype=bool))
-        self.norm = RunningNorm(mask.numel(), mask=mask)
+        self.norm = RunningNorm(mask.numel(), mask=mask).to(device)
         self.opt = torch.optim.Adam(self.qs.parameters(), lr=config.critic_lr, foreach=True)
         self.sched = torch.optim.lr_scheduler.LambdaLR(
             self.opt, lambda t: step_size_factor(t, config.lr_decay_steps, config.critic_lr_power))
@@ -59,8 +65,8 @@ class CentralCritic:
 
     # --------------------------------------------------------------- values
     def _inputs(self, obs: Tensors, actions: Tensors) -> torch.Tensor:
-        o = self.norm(torch.cat([x.float() for x in obs], 1))
-        return torch.cat([o] + [a.float() for a in actions], 1)
+        o = self.norm(torch.cat([x.to(self.device).float() for x in obs], 1))
+        return torch.cat([o] + [a.to(self.device).float() for a in actions], 1)
 
     def q_values(self, obs: Tensors, actions: Tensors, target: bool = False) -> list[torch.Tensor]:
         """[Q_1(o,a), Q_2(o,a)] (one entry without twin), each (M,)."""
@@ -71,18 +77,18 @@ class CentralCritic:
     def observe(self, obs: Sequence[np.ndarray]) -> None:
         """Update the input normalisation with new observations (per agent, (B, obs_dim_i))."""
         self.norm.update(torch.cat([torch.as_tensor(np.asarray(o, np.float32)).reshape(
-            -1, d) for o, d in zip(obs, self.obs_dims, strict=True)], 1))
+            -1, d) for o, d in zip(obs, self.obs_dims, strict=True)], 1).to(self.device))
 
     @torch.no_grad()
     def smooth(self, target_actions: Tensors) -> list[torch.Tensor]:
         """TD3 target-policy smoothing: a' + clip(N(0, s^2), -c, c), clamped to [-1, 1]."""
         s, c = self.config.target_noise_std, self.config.target_noise_clip
         if s <= 0:
-            return [a.float() for a in target_actions]
+            return [a.to(self.device).float() for a in target_actions]
         out = []
         for a in target_actions:
-            n = torch.randn(a.shape, generator=self.noise_gen) * s
-            out.append((a.float() + n.clamp(-c, c)).clamp(-1.0, 1.0))
+            n = (torch.randn(a.shape, generator=self.noise_gen) * s).to(self.device)
+            out.append((a.to(self.device).float() + n.clamp(-c, c)).clamp(-1.0, 1.0))
         return out
 
     @torch.no_grad()
@@ -94,7 +100,7 @@ class CentralCritic:
         """
         qs = self.q_values(next_obs, self.smooth(target_actions), target=True)
         q_next = torch.min(torch.stack(qs), 0).values
-        return reward.float() + discount.float() * q_next
+        return reward.to(self.device).float() + discount.to(self.device).float() * q_next
 
     # -------------------------------------------------------------- updates
     def update(self, obs: Tensors, actions: Tensors, reward: torch.Tensor,
@@ -136,11 +142,11 @@ class CentralCritic:
         grads: list[torch.Tensor] = []
         q_pi = []
         for i, pa in enumerate(policy_actions):
-            a_i = pa.detach().float().clone().requires_grad_(True)
-            acts = [a_i if j == i else a.float() for j, a in enumerate(actions)]
+            a_i = pa.detach().to(self.device).float().clone().requires_grad_(True)
+            acts = [a_i if j == i else a.to(self.device).float() for j, a in enumerate(actions)]
             q = self.q_values(obs, acts)[0]
             (g,) = torch.autograd.grad(q.sum(), a_i) if a_i.shape[1] else (torch.zeros_like(a_i),)
-            grads.append(g.detach())
+            grads.append(g.detach().cpu())
             q_pi.append(float(q.detach().mean()))
         return grads, {"policy_q_mean": float(np.mean(q_pi)) if q_pi else 0.0}
 
@@ -150,10 +156,11 @@ class CentralCritic:
 
     # ----------------------------------------------------------------- state
     def state_dict(self) -> dict:
-        return {"qs": self.qs.state_dict(), "target_qs": self.target_qs.state_dict(),
-                "norm": self.norm.state_dict(), "opt": self.opt.state_dict(),
-                "sched": self.sched.state_dict(), "noise_gen": self.noise_gen.get_state(),
-                "updates": self.updates}
+        # All CPU (common.device.to_cpu), so a checkpoint made on a GPU loads anywhere.
+        return to_cpu({"qs": self.qs.state_dict(), "target_qs": self.target_qs.state_dict(),
+                       "norm": self.norm.state_dict(), "opt": self.opt.state_dict(),
+                       "sched": self.sched.state_dict(), "noise_gen": self.noise_gen.get_state(),
+                       "updates": self.updates})
 
     def load_state_dict(self, s: dict) -> None:
         self.qs.load_state_dict(s["qs"])

@@ -10,6 +10,7 @@ import torch
 
 from agents.node import AgentNode, AgentNodeSettings
 from common.checkpoint import CheckpointError
+from common.device import DeviceUnavailable, resolve_device
 from deploy.role_config import RoleConfig
 from deploy.roles import make_agent_learner, make_sent_store
 from deploy.supervisor import FATAL_EXIT
@@ -38,6 +39,11 @@ Config = AgentRunConfig
 
 def run(config: AgentRunConfig) -> int:
     torch.set_num_threads(config.train.torch_threads)
+    try:
+        device = resolve_device(config.train.device, "--train-device")
+    except DeviceUnavailable as err:  # the same on every restart: not restarted by l2c up
+        logging.getLogger("l2c").error("l2c agent: %s", err)
+        return FATAL_EXIT
     settings = AgentNodeSettings(
         agent_id=config.id, team=config.team, lockstep=config.lockstep,
         learning_starts=config.train.learning_starts, encoder_every=config.train.encoder_every,
@@ -47,7 +53,7 @@ def run(config: AgentRunConfig) -> int:
     try:
         with NodeRuntime(config.run, Role.AGENT, config.id, config.bus, announce_on_enter=False) as node:
             return AgentNode(node, settings,
-                             lambda spaces: make_agent_learner(config.train, config.team, config.id, spaces),
+                             lambda spaces: make_agent_learner(config.train, config.team, config.id, spaces, device),
                              lambda learner: make_sent_store(config.train, learner)).run()
     except CheckpointError as err:
         logging.getLogger("l2c").error("%s: not restarting (fix or move the file away)", err)

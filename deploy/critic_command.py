@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from common.checkpoint import CheckpointError
+from common.device import DeviceUnavailable, resolve_device
 from critic.node import CriticNode, CriticNodeSettings
 from deploy.role_config import RoleConfig
 from deploy.roles import make_critic, sampling_seed
@@ -36,6 +37,11 @@ Config = CriticRunConfig
 def run(config: CriticRunConfig) -> int:
     torch.set_num_threads(config.train.torch_threads)
     c = config.train
+    try:
+        device = resolve_device(c.device, "--train-device")
+    except DeviceUnavailable as err:  # the same on every restart: not restarted by l2c up
+        logging.getLogger("l2c").error("l2c critic: %s", err)
+        return FATAL_EXIT
     settings = CriticNodeSettings(
         team=config.team,
         lockstep=config.lockstep,
@@ -49,7 +55,7 @@ def run(config: CriticRunConfig) -> int:
     )
     try:
         with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:
-            return CriticNode(node, settings, lambda layouts: make_critic(c, layouts)).run()
+            return CriticNode(node, settings, lambda layouts: make_critic(c, layouts, device)).run()
     except CheckpointError as err:
         logging.getLogger("l2c").error("%s: not restarting (fix or move the file away)", err)
         return FATAL_EXIT

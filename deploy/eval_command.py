@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 
+from common.device import DEVICE_NAMES, DeviceName, DeviceUnavailable, resolve_device
 from deploy import evaluation
 from deploy.evaluation import MESSAGE_MODES
 
@@ -54,6 +55,9 @@ class EvalConfig:
     """Also write the final JSON object to this file."""
     torch_threads: int = 1
     """torch.set_num_threads for this process (>= 1)."""
+    device: DeviceName = "cpu"
+    """Where the actors and encoders run: cpu, cuda, or auto (cuda where there is one); any device reads any
+    run's checkpoints, whatever device trained it."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -62,6 +66,8 @@ class EvalConfig:
             raise ValueError(f"record must be >= 1, got {self.record}")
         if self.torch_threads < 1:
             raise ValueError(f"torch_threads must be >= 1, got {self.torch_threads}")
+        if self.device not in DEVICE_NAMES:
+            raise ValueError(f"device must be one of {', '.join(DEVICE_NAMES)}, got {self.device!r}")
         for mode in self.modes:
             if mode not in MESSAGE_MODES:
                 raise ValueError(f"messages={self.messages!r}: each must be one of {', '.join(MESSAGE_MODES)}")
@@ -104,8 +110,9 @@ def run(config: EvalConfig) -> int:
               file=sys.stderr)
         return 2
     try:
-        team = evaluation.load_team(config.checkpoint)
-    except (FileNotFoundError, ImportError, RuntimeError, ValueError, KeyError) as err:
+        device = resolve_device(config.device, "--device")
+        team = evaluation.load_team(config.checkpoint, device=device)
+    except (DeviceUnavailable, FileNotFoundError, ImportError, RuntimeError, ValueError, KeyError) as err:
         print(f"l2c eval: error: {err}", file=sys.stderr)
         return 2
     seeds = evaluation.evaluation_seeds(config.seed, config.episodes)

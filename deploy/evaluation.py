@@ -27,10 +27,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from agents.learner import AgentLearner
 from agents.messages import peers_of, received_messages
 from common.checkpoint import safe_load
+from common.device import CPU
 from deploy import roles
 from deploy.roles import evaluation_episode_seed
 from deploy.stats import wilson_interval
@@ -254,12 +256,13 @@ def _load_actor_encoder(learner: AgentLearner, state: dict) -> None:
         learner.encoder.eval()
 
 
-def _team(env: Any, names: Sequence[str], train_config: Any) -> tuple[list[Any], list[AgentLearner]]:
+def _team(env: Any, names: Sequence[str], train_config: Any, device: torch.device
+          ) -> tuple[list[Any], list[AgentLearner]]:
     from deploy.env_adapter import describe_agent
 
     io = [describe_agent(n, env.observation_space(n), env.action_space(n)) for n in names]
     learners = [roles.agent_learner(train_config, names, roles.agent_layout(
-        train_config, names, x.name, x.vector_dim, x.image_shape, x.action_dim)) for x in io]
+        train_config, names, x.name, x.vector_dim, x.image_shape, x.action_dim), device) for x in io]
     return io, learners
 
 
@@ -271,25 +274,26 @@ def _run_dir_of(path: Path) -> Path:
     return path
 
 
-def load_team(path: str | Path, require_consistent: bool = True) -> LoadedTeam:
+def load_team(path: str | Path, require_consistent: bool = True, device: torch.device = CPU) -> LoadedTeam:
     """Read an ``l2c up`` run folder (or one of its agent checkpoints) or an ``l2c train`` run folder
     (or its checkpoint.pt). ``require_consistent``: refuse up checkpoints saved at different
-    transition counts (one agent saved, the other not yet)."""
+    transition counts (one agent saved, the other not yet). The actors and encoders run on ``device``, whatever
+    device trained them (checkpoints are CPU tensors)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist")
     run_dir = _run_dir_of(path)
     if path.is_file() and path.parent.name != "checkpoints":
-        return _load_train(path, run_dir)
+        return _load_train(path, run_dir, device)
     if (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").glob("agent-*.pt")):
-        return _load_up(run_dir, require_consistent)
+        return _load_up(run_dir, require_consistent, device)
     if (run_dir / "checkpoint.pt").exists():
-        return _load_train(run_dir / "checkpoint.pt", run_dir)
+        return _load_train(run_dir / "checkpoint.pt", run_dir, device)
     raise FileNotFoundError(f"{path}: neither an l2c up run folder (checkpoints/agent-*.pt) nor an l2c train "
                             "checkpoint (checkpoint.pt)")
 
 
-def _load_up(run_dir: Path, require_consistent: bool) -> LoadedTeam:
+def _load_up(run_dir: Path, require_consistent: bool, device: torch.device) -> LoadedTeam:
     from deploy.config import build, load_toml
     from deploy.up_command import UpConfig
     from simulator.env import UrbanSearchEnv
@@ -312,7 +316,7 @@ def _load_up(run_dir: Path, require_consistent: bool) -> LoadedTeam:
         return UrbanSearchEnv(dataclasses.replace(up.sim, render_mode="rgb_array" if render else None))
 
     env = make_env()
-    io, learners = _team(env, up.team, up.train)
+    io, learners = _team(env, up.team, up.train, device)
     env.close()
     for ag, agent in zip(learners, up.team, strict=True):
         _load_actor_encoder(ag, states[agent]["learner"])
@@ -320,7 +324,7 @@ def _load_up(run_dir: Path, require_consistent: bool) -> LoadedTeam:
                       min(transitions.values()), {"transitions": transitions, "sim": dataclasses.asdict(up.sim)})
 
 
-def _load_train(checkpoint: Path, run_dir: Path) -> LoadedTeam:
+def _load_train(checkpoint: Path, run_dir: Path, device: torch.device) -> LoadedTeam:
     from deploy.config import build
     from deploy.env_adapter import make_env_factory
     from deploy.run_config import TrainConfig
@@ -337,7 +341,7 @@ def _load_train(checkpoint: Path, run_dir: Path) -> LoadedTeam:
 
     env = make_env()
     names = list(env.possible_agents)
-    io, learners = _team(env, names, config)
+    io, learners = _team(env, names, config, device)
     if hasattr(env, "close"):
         env.close()
     for ag, st in zip(learners, state["agents"], strict=True):

@@ -17,9 +17,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import torch
 
 from agents.learner import AgentLearner
 from agents.sent_observations import SentObservations
+from common.device import CPU
 from common.memory import check_fits
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer
@@ -74,19 +76,25 @@ def replay_layout(config: TrainConfig, layouts: Sequence[AgentLayout]
 
 
 # ------------------------------------------------------------------------ learners
-def agent_learner(config: TrainConfig, team: Sequence[str], layout: AgentLayout) -> AgentLearner:
-    """The learner of ``layout``'s agent, once its image buffer is known to fit in memory."""
+def agent_learner(config: TrainConfig, team: Sequence[str], layout: AgentLayout,
+                  device: torch.device = CPU) -> AgentLearner:
+    """The learner of ``layout``'s agent on ``device``, once its image buffer is known to fit in memory.
+
+    The device is the caller's (resolved from its own --device), not ``config.device``: a run trained on
+    a GPU is evaluated on whatever machine evaluates it."""
     if layout.image_shape is not None:
         size = config.agent.image_buffer_size
         check_fits("agent.image_buffer_size", size, size * int(np.prod(layout.image_shape)))
-    return AgentLearner(layout, config.agent, seed=agent_seed(config.seed, list(team).index(layout.name)))
+    return AgentLearner(layout, config.agent, seed=agent_seed(config.seed, list(team).index(layout.name)),
+                        device=device)
 
 
-def make_agent_learner(config: TrainConfig, team: Sequence[str], agent_id: str, spaces: SpacesMessage) -> AgentLearner:
-    """Agent ``agent_id``'s learner for the sizes the simulator announced."""
+def make_agent_learner(config: TrainConfig, team: Sequence[str], agent_id: str, spaces: SpacesMessage,
+                       device: torch.device = CPU) -> AgentLearner:
+    """Agent ``agent_id``'s learner on ``device`` for the sizes the simulator announced."""
     layout = agent_layout(config, team, agent_id, spaces.vector_dim, image_shape_of(spaces.image_shape),
                           spaces.action_dim)
-    return agent_learner(config, team, layout)
+    return agent_learner(config, team, layout, device)
 
 
 def make_sent_store(config: TrainConfig, learner: AgentLearner) -> SentObservations:
@@ -98,13 +106,14 @@ def make_sent_store(config: TrainConfig, learner: AgentLearner) -> SentObservati
     return SentObservations(capacity, segments)
 
 
-def make_critic(config: TrainConfig, layouts: Sequence[AgentLayout]) -> tuple[CentralCritic, ReplayBuffer]:
-    """The central critic and its replay buffer for the agents' layouts (in team order)."""
+def make_critic(config: TrainConfig, layouts: Sequence[AgentLayout], device: torch.device = CPU
+                ) -> tuple[CentralCritic, ReplayBuffer]:
+    """The central critic on ``device`` and its replay buffer (CPU numpy) for the agents' layouts (in team order)."""
     segments, mask = replay_layout(config, layouts)
     action_dims = [layout.ext_action_dim for layout in layouts]
     frame = sum(d * np.dtype(t).itemsize for segs in segments for d, t in segs) + 4 * sum(action_dims) + 6
     check_fits("critic.replay_capacity", config.critic.replay_capacity, config.critic.replay_capacity * frame)
     replay = ReplayBuffer(config.critic.replay_capacity, segments, action_dims)
     critic = CentralCritic([layout.obs_dim for layout in layouts], action_dims, config.critic,
-                           seed=critic_seed(config.seed), norm_mask=mask)
+                           seed=critic_seed(config.seed), norm_mask=mask, device=device)
     return critic, replay

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from agents.config import AgentConfig
+from common.device import DEVICE_NAMES, DeviceName
 from critic.config import CriticConfig
 
 
@@ -76,6 +77,11 @@ class TrainConfig:
     torch_threads: int = 1
     """torch.set_num_threads for this process (>= 1)."""
 
+    device: DeviceName = "cpu"
+    """Where this process's learners compute (networks, replay batches, encoder updates): cpu, cuda, or auto
+    (cuda where there is one, else cpu). Per process, like torch_threads: each role may pick its own; what
+    crosses the bus and what is checkpointed is CPU either way."""
+
     feature_dtype: str = "float16"
     """Replay dtype of encoded image features and messages (bounded in [-1,1]): float16|float32."""
 
@@ -103,6 +109,7 @@ class TrainConfig:
         _check(self.checkpoint_every >= 0, "checkpoint_every", self.checkpoint_every,
                "must be >= 0")
         _check(self.torch_threads >= 1, "torch_threads", self.torch_threads, "must be >= 1")
+        _check(self.device in DEVICE_NAMES, "device", self.device, f"must be one of {', '.join(DEVICE_NAMES)}")
         _check(self.feature_dtype in ("float16", "float32"), "feature_dtype", self.feature_dtype,
                "must be float16 or float32")
         if isinstance(self.agent, dict):

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from common.checkpoint import load_checkpoint, save_checkpoint
+from common.device import resolve_device
 from common.tally import EpisodeTally, MetricMeans
 from critic.rounds import UpdateCredit, critic_round, sample_batch
 from deploy import evaluation, roles
@@ -46,6 +47,7 @@ class SerialTrainer:
     def __init__(self, config: TrainConfig, env_fn: Callable[[], Any] | None = None) -> None:
         self.config = c = config
         torch.set_num_threads(c.torch_threads)
+        self.device = resolve_device(c.device, "--device")  # before the env: a bad flag fails fast
         self.env_fn = env_fn or make_env_factory(c.env, c.env_kwargs)
         self.env = self.env_fn()
         self.eval_env = None
@@ -54,9 +56,9 @@ class SerialTrainer:
                    for n in self.names]
         self.specs = [roles.agent_layout(c, self.names, io.name, io.vector_dim, io.image_shape, io.action_dim)
                       for io in self.io]
-        self.agents = [roles.agent_learner(c, self.names, s) for s in self.specs]
+        self.agents = [roles.agent_learner(c, self.names, s, self.device) for s in self.specs]
         self.team = evaluation.TeamPolicy(self.io, self.agents)   # the message channel and env wiring
-        self.critic, self.replay = roles.make_critic(c, self.specs)
+        self.critic, self.replay = roles.make_critic(c, self.specs, self.device)
         self.rng = np.random.default_rng(roles.sampling_seed(c.seed))
         torch.manual_seed(c.seed)
         random.seed(c.seed)

@@ -28,6 +28,7 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
+from common.device import DeviceUnavailable, resolve_device
 from common.tally import EpisodeTally
 from deploy.agent_command import AgentRunConfig
 from deploy.bandwidth_report import write_report
@@ -139,6 +140,9 @@ RESUME_MAY_CHANGE = frozenset({"steps", "resume", "run", "runs_dir", "port", "ma
                                "timeout_s", "eval_every", "eval_episodes", "record_every"})
 """What a resumed run may change (its budget, how it is watched); everything else is the saved config's."""
 
+RESUME_MAY_CHANGE_HARDWARE = frozenset({"train.device", "train.torch_threads"})
+"""Per-process hardware a resumed run may change too: checkpoints are CPU tensors, whatever device wrote them."""
+
 
 def resolve(config: UpConfig, given: set[str], from_file_or_preset: bool = False) -> UpConfig:
     """With --resume: the run's saved ``config.toml``, where the flags ``given`` may change only
@@ -157,7 +161,7 @@ def resolve(config: UpConfig, given: set[str], from_file_or_preset: bool = False
     saved = build(UpConfig, load_toml(saved_path))
     conflicts = []
     for name in sorted(given):
-        if name.split(".")[0] in RESUME_MAY_CHANGE:
+        if name.split(".")[0] in RESUME_MAY_CHANGE or name in RESUME_MAY_CHANGE_HARDWARE:
             continue
         mine, theirs = _get(config, name), _get(saved, name)
         if mine != theirs:
@@ -166,7 +170,9 @@ def resolve(config: UpConfig, given: set[str], from_file_or_preset: bool = False
         raise ValueError("--resume: these flags differ from the run's saved config, which the resumed run keeps: "
                          + "; ".join(conflicts) + " (leave them out, or start a new --run)")
     changed = ({name.split(".")[0] for name in given} & RESUME_MAY_CHANGE) | {"resume", "run", "runs_dir"}
-    return dataclasses.replace(saved, **{name: getattr(config, name) for name in changed})
+    resumed = dataclasses.replace(saved, **{name: getattr(config, name) for name in changed})
+    hardware = {name.split(".")[1]: _get(config, name) for name in given & RESUME_MAY_CHANGE_HARDWARE}
+    return dataclasses.replace(resumed, train=dataclasses.replace(resumed.train, **hardware)) if hardware else resumed
 
 
 def _get(config: object, dotted: str) -> object:
@@ -347,6 +353,11 @@ def run(config: UpConfig) -> int:
         return 2
     if config.resume and not (folder / "config.toml").exists():
         log.error("--resume: there is no run to continue in %s; leave out --resume to start it", folder)
+        return 2
+    try:  # here, not in each role: one clear line rather than roles that fail one by one
+        resolve_device(config.train.device, "--train-device")
+    except DeviceUnavailable as err:
+        log.error("%s", err)
         return 2
     (folder / "roles").mkdir(parents=True, exist_ok=True)
     log.info("run %s: folder %s%s", config.run, folder, " (resuming)" if config.resume else "")

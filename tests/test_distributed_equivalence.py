@@ -16,6 +16,7 @@ from fakes import RUN, NodeThread
 
 from agents.config import AgentConfig
 from agents.node import AgentNode, AgentNodeSettings
+from common.device import resolve_device
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
 from deploy.roles import episode_seed, make_agent_learner, make_critic, make_sent_store
@@ -52,10 +53,18 @@ def training(observation: str) -> TrainConfig:
     )
 
 
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=CUDA)])
 @pytest.mark.parametrize("observation", ["ground_truth", "camera"])
-def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) -> None:
+def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, device: str) -> None:
     config = training(observation)
     config.run_dir = str(tmp_path / "serial")
+    config.device = device  # the serial trainer's; the roles get theirs as their commands give it
+    on = resolve_device(device)
+    # GPU kernels may sum in another order from one call to the next: a little more slack there.
+    tolerance = {"rtol": 1e-5, "atol": 1e-6} if device == "cpu" else {"rtol": 1e-4, "atol": 1e-5}
     serial = SerialTrainer(config)
     serial.train()
 
@@ -74,7 +83,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
 
         def make(spaces):
             with build_lock:
-                return make_agent_learner(config, TEAM, agent, spaces)
+                return make_agent_learner(config, TEAM, agent, spaces, on)
 
         return NodeThread(
             Role.AGENT,
@@ -85,7 +94,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
 
     def make_critic_locked(layouts):
         with build_lock:
-            return make_critic(config, layouts)
+            return make_critic(config, layouts, on)
 
     critic_settings = CriticNodeSettings(
         team=TEAM,
@@ -159,18 +168,18 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
     assert critic.node.transitions == serial.env_step == K
     assert critic.node.critic.updates == serial.critic.updates > 0
     for mine, theirs in zip(critic.node.critic.qs.parameters(), serial.critic.qs.parameters(), strict=True):
-        torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(mine, theirs, **tolerance)
     for i, agent in enumerate(TEAM):
         distributed, reference = agents[agent].node.learner, serial.agents[i]
         assert distributed.actor_updates == reference.actor_updates > 0
         for mine, theirs in zip(distributed.actor.parameters(), reference.actor.parameters(), strict=True):
-            torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(mine, theirs, **tolerance)
         for mine, theirs in zip(
             distributed.target_actor.parameters(), reference.target_actor.parameters(), strict=True
         ):
-            torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(mine, theirs, **tolerance)
         assert distributed.encoder_updates == reference.encoder_updates
         if reference.encoder is not None:
             assert reference.encoder_updates > 0
             for mine, theirs in zip(distributed.encoder.parameters(), reference.encoder.parameters(), strict=True):
-                torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-6)
+                torch.testing.assert_close(mine, theirs, **tolerance)
