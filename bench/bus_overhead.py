@@ -1,13 +1,16 @@
-"""Env steps/s while learning: every role its own process over Zenoh vs the one-process trainer.
+"""Env steps/s while learning: every role its own process over Zenoh vs the one-process trainer, on both tasks.
 
-Same configuration, same run: first the serial trainer, then ``l2c up`` (simulator,
-one process per agent, critic; deterministic lockstep, so both do exactly the same
-work), each timed from env step ``--learning-starts`` to ``--steps`` (updates on
-throughout). The distributed rate is read off the critic's progress messages.
+Same configuration, same run, same cores. For each task (the ground-truth stand-in, where the bus's hops
+dominate, and the camera task): first the serial trainer, with torch using every core this process may run
+on and with one thread (the faster is the baseline), then ``l2c up`` (simulator, one process per agent,
+critic; deterministic lockstep, so both do exactly the same work). Each is timed from 50 env steps after
+learning starts to the end, updates on throughout. The distributed rate is read off the critic's progress
+messages; the CPU each process of the distributed run used per env step is read from /proc over the same
+span (the supervisor's share is the figure to watch).
 
-    .venv/bin/python bench/bus_overhead.py --steps 700 --learning-starts 200
+    .venv/bin/python bench/bus_overhead.py --out bench/results
 
-Target: distributed / serial >= 0.8.
+Target: distributed / serial >= 0.8 on the ground-truth task. Ends with one line of JSON.
 """
 
 from __future__ import annotations
@@ -25,8 +28,6 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import torch  # noqa: E402
-
 from deploy.run_config import TrainConfig  # noqa: E402
 from deploy.serial_trainer import SerialTrainer  # noqa: E402
 from deploy.smoke_command import free_port  # noqa: E402
@@ -34,9 +35,38 @@ from protocol import keys  # noqa: E402
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session  # noqa: E402
 from protocol.schemas import CriticProgress  # noqa: E402
 
+TASKS = ("ground_truth", "camera")
+CLOCK_TICKS_PER_S = os.sysconf("SC_CLK_TCK")
 
-def serial_rate(config: TrainConfig, start: int) -> float:
-    """Steps/s of the serial trainer between env steps ``start`` and ``config.total_steps``.
+
+def cores_available() -> int:
+    """The cores this process may run on (its affinity set), which the distributed run's processes share too."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a live process (None once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS_PER_S
+
+
+def role_processes(up_pid: int) -> dict[str, int]:
+    """``l2c up``'s process ("supervisor") and its children, by role (the name after ``deploy.cli``)."""
+    found = {"supervisor": up_pid}
+    children = Path(f"/proc/{up_pid}/task/{up_pid}/children")
+    for pid in (int(p) for p in children.read_text().split()) if children.exists() else ():
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        config = next((a.decode() for a in argv if a.endswith(b".toml")), str(pid))
+        found[Path(config).stem] = pid  # roles/<name>.toml: sim, critic, agent-uav1, ...
+    return found
+
+
+def serial_rate(config: TrainConfig, start: int, max_s: float) -> float:
+    """Steps/s of the serial trainer from env step ``start`` to ``config.total_steps``, or to where it is after
+    ``max_s`` seconds of that span (a thread count that stalls on a busy machine must not stall the bench).
 
     The loop is ``SerialTrainer.train``'s, minus evaluation, logging and checkpoints."""
     trainer = SerialTrainer(config)
@@ -47,61 +77,97 @@ def serial_rate(config: TrainConfig, start: int) -> float:
         if step == start:
             began = time.perf_counter()
         trainer.learn_step(step)
-    return (config.total_steps - start) / (time.perf_counter() - began)
+        if began is not None and step > start and time.perf_counter() - began > max_s:
+            break
+    return (trainer.env_step - start) / (time.perf_counter() - began)
 
 
-def distributed_rate(args: argparse.Namespace, runs: Path, start: int) -> tuple[float, dict]:
+def distributed_rate(observation: str, preset: str, steps: int, learning_starts: int, runs: Path, start: int
+                     ) -> tuple[float, dict[str, float], dict]:
+    """Env steps/s of ``l2c up`` between env steps ``start`` and ``steps``, the CPU ms per env step of each of its
+    processes over that span, and its end-of-run summary."""
     port = free_port()
     command = [sys.executable, "-m", "deploy.cli", "up", "--run", "overhead", "--runs-dir", str(runs), "--port",
-               str(port), "--steps", str(args.steps), "--train-learning-starts", str(args.learning_starts),
-               "--sim-preset", args.preset, "--sim-observation", args.observation, "--status-every-s", "10",
-               "--checkpoint-every", "0"]
+               str(port), "--steps", str(steps), "--train-learning-starts", str(learning_starts),
+               "--sim-preset", preset, "--sim-observation", observation, "--status-every-s", "10",
+               "--checkpoint-every", "0", "--eval-every", "0"]  # as the serial loop: no evaluation, no checkpoints
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     times: dict[int, float] = {}
+    cpu_at: dict[int, dict[str, float | None]] = {}
     with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session:
         progress = Inbox(session, keys.data_key("overhead", keys.CRITIC_PROGRESS, "main"), CriticProgress,
                          BadInputLog("bench"), "overhead")
-        while args.steps not in times:
+        while steps not in times:
             got = progress.get(timeout=300)
             if got is None:
                 raise RuntimeError("the distributed run stalled")
-            times.setdefault(got.message.transitions, time.perf_counter())
+            transitions = got.message.transitions
+            if transitions not in times:
+                times[transitions] = time.perf_counter()
+                if transitions in (start, steps):
+                    cpu_at[transitions] = {name: cpu_seconds(pid) for name, pid in role_processes(process.pid).items()}
     stdout, _ = process.communicate(timeout=300)
     summary = json.loads([line for line in stdout.splitlines() if line.startswith('{"bench": "up"')][-1])
-    return (args.steps - start) / (times[args.steps] - times[start]), summary
+    first, last = cpu_at[start], cpu_at[steps]
+    cpu_ms = {name: round(1000 * (last[name] - first[name]) / (steps - start), 3)
+              for name in sorted(last) if last[name] is not None and first.get(name) is not None}
+    return (steps - start) / (times[steps] - times[start]), cpu_ms, summary
+
+
+def measure_task(observation: str, args: argparse.Namespace, cores: int, tmp: Path) -> dict:
+    steps, learning_starts = getattr(args, f"{observation}_steps"), getattr(args, f"{observation}_learning_starts")
+    start = learning_starts + 50  # past the first updates' warm-up
+    env = {"preset": args.preset, "observation": observation}
+    # The one process may use every core the distributed run shares: torch's threads = cores. Small networks
+    # may not gain from a second thread (or lose, on a busy machine), so one thread is timed too, and the
+    # baseline is the faster of the two: the best this process does on these cores.
+    by_threads: dict[int, float] = {}
+    for threads in sorted({1, cores}, reverse=True):
+        config = TrainConfig(env_kwargs=json.dumps(env), total_steps=steps, learning_starts=learning_starts,
+                             eval_every=0, checkpoint_every=0, progress=False, torch_threads=threads,
+                             run_dir=str(tmp / f"serial-{observation}-{threads}"))
+        by_threads[threads] = serial_rate(config, start, args.serial_max_s)
+        print(f"{observation}: serial      {by_threads[threads]:.2f} env steps/s (from step {start}, learning, "
+              f"{threads} torch threads)", flush=True)
+    best_threads = max(by_threads, key=by_threads.__getitem__)
+    serial = by_threads[best_threads]
+    distributed, cpu_ms, summary = distributed_rate(observation, args.preset, steps, learning_starts,
+                                                    tmp / f"up-{observation}", start)
+    ratio = distributed / serial
+    print(f"{observation}: distributed {distributed:.2f} env steps/s (4 roles over loopback Zenoh, lockstep); "
+          f"ratio {ratio:.3f}; CPU ms per env step {cpu_ms}", flush=True)
+    return {"steps": steps, "learning_starts": learning_starts, "timed_from_step": start,
+            "serial_env_steps_per_s_by_torch_threads": {str(t): round(r, 3) for t, r in by_threads.items()},
+            "serial_torch_threads": best_threads, "serial_env_steps_per_s": round(serial, 3),
+            "distributed_env_steps_per_s": round(distributed, 3),
+            "ratio_distributed_to_serial": round(ratio, 3), "cpu_ms_per_env_step": cpu_ms,
+            "network_bytes_per_env_step": summary["network_bytes_per_step"]}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=700, help="env steps per run")
-    parser.add_argument("--learning-starts", type=int, default=200, help="random steps before updates begin")
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS,
+                        help="ground_truth (no rendering, no encoder: the bus's share is largest) and/or camera")
+    parser.add_argument("--ground-truth-steps", type=int, default=2000, help="env steps per run, ground-truth task")
+    parser.add_argument("--ground-truth-learning-starts", type=int, default=500,
+                        help="random steps before updates begin, ground-truth task")
+    parser.add_argument("--camera-steps", type=int, default=500, help="env steps per run, camera task")
+    parser.add_argument("--camera-learning-starts", type=int, default=200,
+                        help="random steps before updates begin, camera task")
+    parser.add_argument("--serial-max-s", type=float, default=150.0,
+                        help="time each serial run for at most this many seconds after its timing starts")
     parser.add_argument("--preset", default="default", choices=["default", "paper"], help="camera sizes")
-    parser.add_argument("--observation", default="camera", choices=["camera", "ground_truth"],
-                        help="camera images, or the ground-truth stand-in (no rendering: the bus's share is largest)")
     parser.add_argument("--out", type=Path, default=None, help="write <out>/bus_overhead.json")
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    start = args.learning_starts + 50  # past the first updates' warm-up
-    env = {"preset": args.preset, "observation": args.observation}
-    config = TrainConfig(env_kwargs=json.dumps(env), total_steps=args.steps,
-                         learning_starts=args.learning_starts, eval_every=0, checkpoint_every=0, progress=False)
+    cores = cores_available()
     with tempfile.TemporaryDirectory() as tmp:
-        config.run_dir = str(Path(tmp) / "serial")
-        serial = serial_rate(config, start)
-        print(f"serial:      {serial:.2f} env steps/s (steps {start}..{args.steps}, learning)")
-        distributed, summary = distributed_rate(args, Path(tmp), start)
-        print(f"distributed: {distributed:.2f} env steps/s (4 processes over loopback Zenoh, lockstep)")
-    ratio = distributed / serial
-    print(f"ratio: {ratio:.3f} (target >= 0.8)")
-    figures = {"bench": "bus_overhead", "preset": args.preset, "observation": args.observation, "steps": args.steps,
-               "learning_starts": args.learning_starts, "timed_from_step": start,
-               "serial_steps_per_s": round(serial, 3), "distributed_steps_per_s": round(distributed, 3),
-               "ratio_distributed_to_serial": round(ratio, 3), "target_ratio": 0.8,
-               "network_bytes_per_step": summary["network_bytes_per_step"], "cpu_count": os.cpu_count()}
+        tasks = {task: measure_task(task, args, cores, Path(tmp)) for task in args.tasks}
+    figures = {"bench": "bus_overhead", "preset": args.preset, "cores": cores,
+               "role_torch_threads": TrainConfig().torch_threads, "load_average_1min": round(os.getloadavg()[0], 2),
+               "target_ratio_ground_truth": 0.8, "tasks": tasks}
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        name = args.preset if args.observation == "camera" else args.observation
-        (args.out / f"bus_overhead_{name}.json").write_text(json.dumps(figures, indent=2) + "\n")
+        (args.out / "bus_overhead.json").write_text(json.dumps(figures, indent=2) + "\n")
     print(json.dumps(figures))
 
 

@@ -136,6 +136,11 @@ Config = UpConfig
 PRESET_SECTION: tuple[str, ...] = ("train",)
 """Where --preset puts its TrainConfig values in Config."""
 
+WATCH_PERIOD_S = 0.25
+"""How often the supervisor wakes to read outcomes and metrics and check its children. Waking once per
+outcome put a fifth process into every lockstep step, competing for the cores at the moment the
+agents take their states (bench/results/bus_overhead.md); a batch every 0.25 s costs next to nothing."""
+
 RESUME_MAY_CHANGE = frozenset({"steps", "resume", "run", "runs_dir", "port", "max_restarts", "status_every_s",
                                "timeout_s", "eval_every", "eval_episodes", "record_every"})
 """What a resumed run may change (its budget, how it is watched); everything else is the saved config's."""
@@ -397,11 +402,9 @@ def run(config: UpConfig) -> int:
         console = Console()
         last_status = 0.0
         with Live(watcher.status(roles), console=console, refresh_per_second=2) as live, _logs_above(live):
-            while not node.stopping:
-                received = outcomes.get(timeout=0.1)
-                while received is not None:
+            while not node.stop_event.wait(WATCH_PERIOD_S):
+                for received in outcomes.drain():
                     watcher.on_outcome(received.message)
-                    received = outcomes.get(timeout=0)
                 for received in metrics.drain():
                     watcher.on_metrics(received.message, config.run)
                 if evaluator is not None and (entry := evaluator.poll(watcher.env_steps)) is not None:
