@@ -28,6 +28,7 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
+from common.device import DeviceUnavailable, resolve_device
 from common.tally import EpisodeTally
 from deploy.agent_command import AgentRunConfig
 from deploy.bandwidth_report import write_report
@@ -152,10 +153,18 @@ NOT_USED: dict[str, str] = {
 """TrainConfig fields that only ``l2c train`` reads: given to ``l2c up`` (flag or --config file) they are
 refused with what to use instead, rather than silently ignored, and hidden from ``--help``."""
 
+WATCH_PERIOD_S = 0.25
+"""How often the supervisor wakes to read outcomes and metrics and check its children. Waking once per
+outcome put a fifth process into every lockstep step, competing for the cores at the moment the
+agents take their states (bench/results/bus_overhead.md); a batch every 0.25 s costs next to nothing."""
+
 RESUME_MAY_CHANGE = frozenset({"steps", "resume", "run", "runs_dir", "port", "max_restarts", "status_every_s",
                                "timeout_s", "eval_every", "eval_episodes", "record_every", "bus"})
 """What a resumed run may change (its budget, how it is watched, how its roles reach each other: a run
 moved to other hosts or behind a router); everything else is the saved config's."""
+
+RESUME_MAY_CHANGE_HARDWARE = frozenset({"train.device", "train.torch_threads"})
+"""Per-process hardware a resumed run may change too: checkpoints are CPU tensors, whatever device wrote them."""
 
 
 def resolve(config: UpConfig, given: set[str], from_file_or_preset: bool = False) -> UpConfig:
@@ -175,7 +184,7 @@ def resolve(config: UpConfig, given: set[str], from_file_or_preset: bool = False
     saved = build(UpConfig, load_toml(saved_path))
     conflicts = []
     for name in sorted(given):
-        if name.split(".")[0] in RESUME_MAY_CHANGE:
+        if name.split(".")[0] in RESUME_MAY_CHANGE or name in RESUME_MAY_CHANGE_HARDWARE:
             continue
         mine, theirs = _get(config, name), _get(saved, name)
         if mine != theirs:
@@ -184,7 +193,9 @@ def resolve(config: UpConfig, given: set[str], from_file_or_preset: bool = False
         raise ValueError("--resume: these flags differ from the run's saved config, which the resumed run keeps: "
                          + "; ".join(conflicts) + " (leave them out, or start a new --run)")
     changed = ({name.split(".")[0] for name in given} & RESUME_MAY_CHANGE) | {"resume", "run", "runs_dir"}
-    return dataclasses.replace(saved, **{name: getattr(config, name) for name in changed})
+    resumed = dataclasses.replace(saved, **{name: getattr(config, name) for name in changed})
+    hardware = {name.split(".")[1]: _get(config, name) for name in given & RESUME_MAY_CHANGE_HARDWARE}
+    return dataclasses.replace(resumed, train=dataclasses.replace(resumed.train, **hardware)) if hardware else resumed
 
 
 def _get(config: object, dotted: str) -> object:
@@ -366,6 +377,11 @@ def run(config: UpConfig) -> int:
     if config.resume and not (folder / "config.toml").exists():
         log.error("--resume: there is no run to continue in %s; leave out --resume to start it", folder)
         return 2
+    try:  # here, not in each role: one clear line rather than roles that fail one by one
+        resolve_device(config.train.device, "--train-device")
+    except DeviceUnavailable as err:
+        log.error("%s", err)
+        return 2
     (folder / "roles").mkdir(parents=True, exist_ok=True)
     log.info("run %s: folder %s%s", config.run, folder, " (resuming)" if config.resume else "")
     save(config, folder / "config.toml")
@@ -407,11 +423,9 @@ def run(config: UpConfig) -> int:
             console = Console()
             last_status = 0.0
             with Live(watcher.status(roles), console=console, refresh_per_second=2) as live, _logs_above(live):
-                while not node.stopping:
-                    received = outcomes.get(timeout=0.1)
-                    while received is not None:
+                while not node.stop_event.wait(WATCH_PERIOD_S):
+                    for received in outcomes.drain():
                         watcher.on_outcome(received.message)
-                        received = outcomes.get(timeout=0)
                     for received in metrics.drain():
                         watcher.on_metrics(received.message, config.run)
                     if evaluator is not None and (entry := evaluator.poll(watcher.env_steps)) is not None:
