@@ -5,6 +5,12 @@ an array travels as ``[dtype, shape, raw little-endian bytes]``. ``decode``
 checks everything a hostile sender could get wrong (size, version, type, field
 set, scalar types and ranges, dtype whitelist, shape caps and byte count,
 finiteness) and raises only ``DecodeError``.
+
+Update traffic may travel compact: ``wire_floats`` gives float16 for a float32 array when the run
+asks for it (and every value fits), ``wire_ids`` int32 for step ids that fit; fields that allow it
+(``ArrayField.decoded_dtype``) are decoded back to float32 / int64, so receivers, and the trust
+checks on what they received, only ever see the wide dtypes. ``wire_rounded`` is what a receiver
+will see, for a one-process trainer that emulates the wire.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from protocol.schemas import (
     MESSAGE_TYPES,
     METRIC_NAME,
     SCHEMA_VERSION,
+    TOPIC_NAME,
     ArrayField,
     BoolField,
     FieldRule,
@@ -27,6 +34,7 @@ from protocol.schemas import (
     IntField,
     MetricsField,
     StrField,
+    TrafficField,
     WireMessage,
 )
 
@@ -34,9 +42,41 @@ MAX_PAYLOAD_BYTES = 32 * 2**20
 """Payloads above this are refused before any parsing."""
 
 _VERSION_KEY, _TYPE_KEY = "v", "t"
-_DTYPES = {name: np.dtype(name).newbyteorder("<") for name in ("uint8", "int32", "int64", "float32")}
+_DTYPES = {name: np.dtype(name).newbyteorder("<")
+           for name in ("uint8", "int32", "int64", "float16", "float32")}
+
+WIRE_FLOAT_DTYPES = ("float32", "float16")
+"""How update traffic's floats may travel (``TrainConfig.update_wire_dtype``)."""
+
+FLOAT16_MAX = float(np.finfo(np.float16).max)
+"""65504: a float32 beyond it would become Inf as float16."""
 
 M = TypeVar("M", bound=WireMessage)
+
+
+def wire_floats(values: np.ndarray, wire_dtype: str) -> np.ndarray:
+    """``values`` as they should travel: float16 when ``wire_dtype`` is float16 and every value fits in it,
+    else float32 (a rare value beyond 65504 then travels exactly instead of as an Inf the receiver refuses)."""
+    if wire_dtype not in WIRE_FLOAT_DTYPES:
+        raise ValueError(f"wire dtype {wire_dtype!r} not in {WIRE_FLOAT_DTYPES}")
+    wide = np.asarray(values, dtype=np.float32)
+    if wire_dtype == "float16" and (wide.size == 0 or float(np.abs(wide).max()) <= FLOAT16_MAX):
+        return wide.astype(np.float16)
+    return wide
+
+
+def wire_rounded(values: np.ndarray, wire_dtype: str) -> np.ndarray:
+    """The float32 values a receiver decodes when ``values`` travel as ``wire_floats(values, wire_dtype)``."""
+    return wire_floats(values, wire_dtype).astype(np.float32)
+
+
+def wire_ids(ids: np.ndarray) -> np.ndarray:
+    """Step ids as they travel: int32 (half the bytes) while they fit, else int64; decoded as int64."""
+    ids = np.asarray(ids, dtype=np.int64)
+    info = np.iinfo(np.int32)
+    if ids.size == 0 or (int(ids.min()) >= info.min and int(ids.max()) <= info.max):
+        return ids.astype(np.int32)
+    return ids
 
 
 def encode(message: WireMessage) -> bytes:
@@ -140,6 +180,8 @@ def _check(where: str, value: Any, spec: FieldRule) -> Any:
                 raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} has a bad metric name {name!r}")
             out[name] = _check(f"{where}[{name}]", number, FloatField())
         return out
+    if isinstance(spec, TrafficField):
+        return _check_traffic(where, value, spec)
     if isinstance(spec, StrField):
         if value is None and spec.optional:
             return None
@@ -149,6 +191,20 @@ def _check(where: str, value: Any, spec: FieldRule) -> Any:
             raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where}={value!r} has bad characters")
         return value
     raise AssertionError(f"no check for rule {spec!r}")
+
+
+def _check_traffic(where: str, value: Any, spec: TrafficField) -> dict[str, tuple[int, int]]:
+    if not isinstance(value, dict) or len(value) > spec.max_entries:
+        raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be a map of <= {spec.max_entries}")
+    out = {}
+    for topic, counts in value.items():
+        if not (isinstance(topic, str) and TOPIC_NAME.match(topic)):
+            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} has a bad topic {topic!r}")
+        if not (isinstance(counts, list | tuple) and len(counts) == 2):
+            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where}[{topic}] must be [bytes, messages]")
+        nbytes, messages = (_check(f"{where}[{topic}]", n, IntField()) for n in counts)
+        out[topic] = (nbytes, messages)
+    return out
 
 
 def _check_array(where: str, value: Any, spec: ArrayField) -> np.ndarray:
@@ -172,7 +228,7 @@ def _check_array(where: str, value: Any, spec: ArrayField) -> np.ndarray:
     if not isinstance(data, bytes) or len(data) != nbytes:
         got = len(data) if isinstance(data, bytes) else type(data).__name__
         raise DecodeError(DecodeErrorKind.BAD_SHAPE, f"{where}: {got} bytes for shape {shape}")
-    array = np.frombuffer(data, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="))
+    array = np.frombuffer(data, dtype=dtype).reshape(shape).astype(spec.decoded_dtype or dtype.newbyteorder("="))
     if array.dtype.kind == "f" and not np.isfinite(array).all():
         raise DecodeError(DecodeErrorKind.NON_FINITE, f"{where} holds NaN or Inf")
     return array

@@ -20,6 +20,7 @@ from protocol.schemas import (
     QGradient,
     SpacesMessage,
     StateMessage,
+    TrafficMessage,
     WireMessage,
 )
 
@@ -87,6 +88,14 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
         (keys.SIM_METRICS, keys.ENV_ID, MetricsMessage(sender="sim", values={"env/steps_per_s": 40.0}, **head)),
         (keys.AGENT_METRICS, "uav1", MetricsMessage(sender="uav1", values={"actor/loss": -1.5}, **head)),
         (keys.CRITIC_METRICS, "main", MetricsMessage(sender="critic", values={"critic/loss": 0.25}, **head)),
+        (keys.SIM_TRAFFIC, keys.ENV_ID,
+         TrafficMessage(sender="sim", sent={"sim/uav1/image": (60_073 * step, step), "sim/env/outcome": (154, 1)},
+                        **head)),
+        (keys.AGENT_TRAFFIC, "uav1",
+         TrafficMessage(sender="uav1", sent={"agent/uav1/batch_reply": (9_342 * step, step)}, **head)),
+        (keys.CRITIC_TRAFFIC, "main",
+         TrafficMessage(sender="critic", sent={"critic/uav1/q_gradient": (3_100 * step, step),
+                                               "critic/main/progress": (100 * step, step)}, **head)),
         (
             keys.SPACES,
             "uav1",

@@ -57,6 +57,7 @@ from protocol.schemas import (
     QGradient,
     SpacesMessage,
     StateMessage,
+    TrafficMessage,
     WireMessage,
 )
 
@@ -101,6 +102,11 @@ CRITIC_PROGRESS = Stream(Role.CRITIC, "progress", CriticProgress, Link.NETWORK)
 SIM_METRICS = Stream(Role.SIM, "metrics", MetricsMessage, Link.NETWORK)
 AGENT_METRICS = Stream(Role.AGENT, "metrics", MetricsMessage, Link.NETWORK)
 CRITIC_METRICS = Stream(Role.CRITIC, "metrics", MetricsMessage, Link.NETWORK)
+SIM_TRAFFIC = Stream(Role.SIM, "traffic", TrafficMessage, Link.NETWORK)
+AGENT_TRAFFIC = Stream(Role.AGENT, "traffic", TrafficMessage, Link.NETWORK)
+CRITIC_TRAFFIC = Stream(Role.CRITIC, "traffic", TrafficMessage, Link.NETWORK)
+"""Each role's bytes and messages per topic it publishes (``TrafficMessage``), beside its metrics."""
+TRAFFIC_OF_ROLE = {Role.SIM: SIM_TRAFFIC, Role.AGENT: AGENT_TRAFFIC, Role.CRITIC: CRITIC_TRAFFIC}
 SPACES = Stream(Role.SIM, "spaces", SpacesMessage, Link.NETWORK)
 """Answered by the simulator's queryable (per agent), asked once by each agent at start."""
 AGENT_SPEC = Stream(Role.AGENT, "spec", AgentSpecMessage, Link.NETWORK)
@@ -120,6 +126,9 @@ STREAMS: tuple[Stream, ...] = (
     SIM_METRICS,
     AGENT_METRICS,
     CRITIC_METRICS,
+    SIM_TRAFFIC,
+    AGENT_TRAFFIC,
+    CRITIC_TRAFFIC,
     SPACES,
     AGENT_SPEC,
 )

@@ -3,6 +3,7 @@
 Pure bookkeeping (no bus import): publishers or a listening subscriber call
 ``record(key, nbytes)``; the simulator's step counter calls ``count_step()``.
 Reports split totals into onboard-link and network topics (see ``protocol.keys``).
+``TrafficTotals`` merges the senders' own counts (``TrafficMessage``) into run totals.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from protocol.keys import Link, link_of
+from protocol.keys import PREFIX, Link, link_of
+from protocol.trust import Refusal, traffic_problem
 
 
 @dataclass(frozen=True)
@@ -118,6 +120,44 @@ class BandwidthMeter:
             "onboard_bytes_per_step": self.bytes_per_step(Link.ONBOARD),
             "network_bytes_per_step": self.bytes_per_step(Link.NETWORK),
         }
+
+
+class TrafficTotals:
+    """Run totals per key from the senders' traffic reports (``TrafficMessage.sent``).
+
+    A report holds totals since its sender started. A total that goes down means the sender
+    restarted (its meter starts from zero again): what it reported before is kept as a base, so a
+    restarted role's earlier bytes still count."""
+
+    def __init__(self, run: str) -> None:
+        self.run = run
+        self._base: dict[str, tuple[int, int]] = {}
+        self._last: dict[str, tuple[int, int]] = {}
+
+    def add(self, sender: str, sent: dict[str, tuple[int, int]]) -> Refusal | None:
+        """Take one report; a report about topics ``sender`` does not own is refused whole (``protocol.trust``)."""
+        if (refusal := traffic_problem(self.run, sender, sent)) is not None:
+            return refusal
+        for topic, (nbytes, messages) in sent.items():
+            key = f"{PREFIX}/{self.run}/{topic}"
+            last = self._last.get(key, (0, 0))
+            if nbytes < last[0] or messages < last[1]:  # the sender restarted
+                base = self._base.get(key, (0, 0))
+                self._base[key] = (base[0] + last[0], base[1] + last[1])
+            self._last[key] = (nbytes, messages)
+        return None
+
+    def totals(self) -> dict[str, tuple[int, int]]:
+        """Key -> (bytes, messages) over every lifetime of its sender."""
+        out = {}
+        for key, (nbytes, messages) in self._last.items():
+            base = self._base.get(key, (0, 0))
+            out[key] = (base[0] + nbytes, base[1] + messages)
+        return out
+
+    def meter(self, env_steps: int) -> BandwidthMeter:
+        """A meter of these totals (no window rates), for ``deploy.bandwidth_report``."""
+        return BandwidthMeter.from_totals(self.totals(), env_steps)
 
 
 def format_table(rows: list[KeyRates]) -> str:

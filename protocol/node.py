@@ -1,6 +1,7 @@
 """What every role process needs: a session, a liveliness token, publishers and
-inboxes declared in one place, bad-input counters, a bandwidth meter, and a
-stop flag set by SIGINT/SIGTERM/SIGHUP.
+inboxes declared in one place, bad-input counters, a bandwidth meter (reported
+as ``TrafficMessage`` beside the node's metrics), and a stop flag set by
+SIGINT/SIGTERM/SIGHUP.
 
 A node uses it as a context manager::
 
@@ -34,7 +35,7 @@ from protocol.bus import (
 )
 from protocol.keys import Role, Stream
 from protocol.meter import BandwidthMeter
-from protocol.schemas import MetricsMessage
+from protocol.schemas import MetricsMessage, TrafficField, TrafficMessage
 from protocol.trust import SENDER_OF_ROLE
 
 log = logging.getLogger(__name__)
@@ -57,7 +58,7 @@ class NodeRuntime:
         self._announce_on_enter = announce_on_enter
         self._token: Any = None
         self._closers: list[Any] = []
-        self._metrics_pub: MeteredPublisher | None = None
+        self._traffic_pub: MeteredPublisher | None = None
         self._last_metrics_head = (0, 0)
 
     # ------------------------------------------------------------------ lifetime
@@ -76,9 +77,9 @@ class NodeRuntime:
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        if self._metrics_pub is not None:
+        if self._traffic_pub is not None:
             try:  # the final byte counts, so that the run's bandwidth report is complete
-                self.publish_traffic(self._metrics_pub, *self._last_metrics_head)
+                self.publish_traffic(*self._last_metrics_head)
             except Exception:
                 log.debug("final traffic report failed", exc_info=True)
         for closer in reversed(self._closers):
@@ -119,8 +120,11 @@ class NodeRuntime:
     def publisher(self, stream: Stream, entity_id: str, must_arrive: bool = True) -> MeteredPublisher:
         pub = MeteredPublisher(self.session, keys.data_key(self.run, stream, entity_id), self.meter, must_arrive)
         self._closers.append(pub)
-        if stream.name == "metrics":
-            self._metrics_pub = pub
+        if stream.name == "metrics" and self.role in keys.TRAFFIC_OF_ROLE:
+            # Must arrive (BLOCK): a report is small and rare, and the last one completes the run's totals.
+            self._traffic_pub = MeteredPublisher(
+                self.session, keys.data_key(self.run, keys.TRAFFIC_OF_ROLE[self.role], entity_id), self.meter)
+            self._closers.append(self._traffic_pub)
         return pub
 
     def inbox(self, stream: Stream, entity_id: str = "*", *more: tuple[Stream, str],
@@ -142,28 +146,27 @@ class NodeRuntime:
 
     def publish_metrics(self, publisher: MeteredPublisher, step: int, episode: int,
                         values: dict[str, float]) -> None:
+        """Named figures on ``publisher``, then this node's traffic report (``publish_traffic``)."""
         finite = {k: float(v) for k, v in values.items() if math.isfinite(v)}
         publisher.put(MetricsMessage(run=self.run, sender=self.sender, episode=episode, step=step,
                                      values=dict(list(finite.items())[:48])))
         self._last_metrics_head = (step, episode)
-        self.publish_traffic(publisher, step, episode)
+        self.publish_traffic(step, episode)
 
-    def publish_traffic(self, publisher: MeteredPublisher, step: int, episode: int) -> None:
-        """Bytes and messages this node has sent per topic, as metrics (``sent_bytes/<role>/<id>/<stream>``).
+    def publish_traffic(self, step: int, episode: int) -> None:
+        """Bytes and messages this node has sent per topic so far, as a ``TrafficMessage`` on its traffic key.
 
         The supervisor builds the run's bandwidth report from these instead of listening to
-        every topic itself, which would slow every publisher down."""
-        values: dict[str, float] = {}
-        for rates in self.meter.rates():
-            suffix = "/".join(rates.key.split("/")[2:])
-            if len(f"sent_messages/{suffix}") > 64:  # a metric name's limit; very long ids go uncounted
-                continue
-            values[f"sent_bytes/{suffix}"] = float(rates.total_bytes)
-            values[f"sent_messages/{suffix}"] = float(rates.total_messages)
-        items = list(values.items())
-        for start in range(0, len(items), 48):
-            publisher.put(MetricsMessage(run=self.run, sender=self.sender, episode=episode, step=step,
-                                         values=dict(items[start:start + 48])))
+        every topic itself, which would slow every publisher down. Nothing before the node's
+        first metrics publisher (which declares the traffic key beside it)."""
+        if self._traffic_pub is None:
+            return
+        prefix_len = len(f"{keys.PREFIX}/{self.run}/")
+        totals = [(r.key[prefix_len:], (r.total_bytes, r.total_messages)) for r in self.meter.rates()]
+        per_message = TrafficField().max_entries
+        for start in range(0, len(totals), per_message):  # a report per 64 topics (the receiver merges them)
+            self._traffic_pub.put(TrafficMessage(run=self.run, sender=self.sender, episode=episode, step=step,
+                                                 sent=dict(totals[start:start + per_message])))
 
     # ------------------------------------------------------------------ peers
     def wait_for(self, wanted: set[tuple[Role, str]], timeout: float | None = None) -> bool:

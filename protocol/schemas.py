@@ -15,15 +15,19 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-SCHEMA_VERSION = 3
-"""Bumped on any change to a schema below; decoders refuse other versions (3, one bump for two
-changes: the header's ``epoch``; the ``commands_missing`` / ``heard_all`` marks of outcomes / observations)."""
+SCHEMA_VERSION = 4
+"""Bumped on any change to a schema below; decoders refuse other versions (3: the header's ``epoch``; the
+``commands_missing`` / ``heard_all`` marks of outcomes / observations. 4: update traffic may travel as float16
+and step ids as int32; the typed ``TrafficMessage`` replaces byte counts in metric names)."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 """Run ids, sender ids and agent ids: safe as Zenoh key chunks and in file names."""
 
 METRIC_NAME = re.compile(r"^[A-Za-z0-9_./-]{1,64}$")
 """Metric names may have ``/`` (``critic/loss``): they are map keys, never key chunks."""
+
+TOPIC_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}/[A-Za-z0-9_.-]{1,64}/[A-Za-z0-9_.-]{1,64}$")
+"""A data key without its ``l2c/<run>/`` prefix, ``<role>/<id>/<stream>`` (a traffic report's map keys)."""
 
 MAX_BATCH = 4096
 """Largest mini-batch a batch request, reply or Q-gradient may carry."""
@@ -63,9 +67,13 @@ class ArrayField:
     """An ndarray: allowed dtypes, exact rank, a cap per dimension, a cap in bytes."""
 
     dtypes: tuple[str, ...]
+    """Dtypes accepted on the wire."""
     ndim: int
     max_dims: tuple[int, ...]
     max_bytes: int = 16 * 2**20
+    decoded_dtype: str | None = None
+    """The dtype the decoder hands out whatever the wire dtype (``float32`` for update traffic that may
+    travel as float16): no receiver ever computes on the compact wire form."""
 
 
 @dataclass(frozen=True)
@@ -75,7 +83,14 @@ class MetricsField:
     max_entries: int = 48
 
 
-FieldRule = IntField | FloatField | BoolField | StrField | ArrayField | MetricsField
+@dataclass(frozen=True)
+class TrafficField:
+    """A map of topic (``TOPIC_NAME``) -> (bytes, messages), both non-negative ints."""
+
+    max_entries: int = 64
+
+
+FieldRule = IntField | FloatField | BoolField | StrField | ArrayField | MetricsField | TrafficField
 
 
 def rule(spec: FieldRule, **kwargs: Any) -> Any:
@@ -133,8 +148,15 @@ def _vector(max_len: int, dtypes: tuple[str, ...] = ("float32",)) -> ArrayField:
     return ArrayField(dtypes=dtypes, ndim=1, max_dims=(max_len,))
 
 
-def _matrix(max_rows: int, max_cols: int) -> ArrayField:
-    return ArrayField(dtypes=("float32",), ndim=2, max_dims=(max_rows, max_cols))
+def _update_matrix(max_rows: int, max_cols: int) -> ArrayField:
+    """Update traffic (batch slices, replies, Q-gradients): float32, or float16 when the run's
+    ``update_wire_dtype`` says so (``protocol.codec.wire_floats``); always decoded as float32."""
+    return ArrayField(dtypes=("float32", "float16"), ndim=2, max_dims=(max_rows, max_cols), decoded_dtype="float32")
+
+
+def _step_ids() -> ArrayField:
+    """Step ids of a batch: int32 on the wire while they fit (``protocol.codec.wire_ids``), decoded as int64."""
+    return ArrayField(dtypes=("int64", "int32"), ndim=1, max_dims=(MAX_BATCH,), decoded_dtype="int64")
 
 
 @dataclass(eq=False)
@@ -231,13 +253,13 @@ class BatchRequest(WireMessage):
     """Q-gradients sent to this agent before this request: answer only once all are applied.
 
     Zenoh keeps order per key, not across keys, so the order is carried in the messages."""
-    steps: np.ndarray = rule(_vector(MAX_BATCH, dtypes=("int64",)))
+    steps: np.ndarray = rule(_step_ids())
     """Step ids of the sampled observations o_i (M,): an agent that kept what it sent looks them up."""
-    next_steps: np.ndarray = rule(_vector(MAX_BATCH, dtypes=("int64",)))
+    next_steps: np.ndarray = rule(_step_ids())
     """Step ids of the next observations o'_i (M,) (n steps later for n-step returns)."""
-    observations: np.ndarray = rule(_matrix(MAX_BATCH, MAX_VECTOR))
+    observations: np.ndarray = rule(_update_matrix(MAX_BATCH, MAX_VECTOR))
     """The o_i themselves (M, n_i), or 0 rows: look them up by ``steps``."""
-    next_observations: np.ndarray = rule(_matrix(MAX_BATCH, MAX_VECTOR))
+    next_observations: np.ndarray = rule(_update_matrix(MAX_BATCH, MAX_VECTOR))
     """The o'_i themselves (M, n_i), or 0 rows: look them up by ``next_steps``."""
     want_policy_actions: bool = rule(BoolField())
     """An actor round follows this critic update: reply mu_i(o_i) too (else only mu'_i(o'_i))."""
@@ -250,9 +272,9 @@ class BatchReply(WireMessage):
     TYPE: ClassVar[str] = "batch_reply"
     batch_id: int = rule(IntField())
     """The request this answers."""
-    actions: np.ndarray = rule(_matrix(MAX_BATCH, 512))
+    actions: np.ndarray = rule(_update_matrix(MAX_BATCH, 512))
     """mu_i(o_i) for every sampled transition (M, k_i); 0 rows when not asked for."""
-    target_actions: np.ndarray = rule(_matrix(MAX_BATCH, 512))
+    target_actions: np.ndarray = rule(_update_matrix(MAX_BATCH, 512))
     """mu'_i(o'_i), the target actor at the next observation (M, k_i).
 
     0 rows: the agent no longer holds some of the observations asked for by step id
@@ -266,7 +288,7 @@ class QGradient(WireMessage):
     TYPE: ClassVar[str] = "q_gradient"
     batch_id: int = rule(IntField())
     """The request whose actions this gradient is taken at."""
-    dq_da: np.ndarray = rule(_matrix(MAX_BATCH, 512))
+    dq_da: np.ndarray = rule(_update_matrix(MAX_BATCH, 512))
     """Per-sample gradient dQ(o_m, a_m)/da_i with a_i = mu_i(o_i,m) (M, k_i)."""
 
 
@@ -294,6 +316,19 @@ class MetricsMessage(WireMessage):
     TYPE: ClassVar[str] = "metrics"
     values: dict[str, float] = rule(MetricsField())
     """Metric name -> value, names as in the CSV logs (e.g. ``critic/loss``)."""
+
+
+@dataclass(eq=False)
+class TrafficMessage(WireMessage):
+    """Network, any role -> supervisor and ``l2c bw``: what its sender has published so far, per topic.
+
+    The sender counts its own payloads (``protocol.meter``), so a run's bandwidth report needs no
+    listener on every topic (which would slow every publisher). Counts are totals since the sender
+    started; a sender reports only topics it owns (``protocol.trust.traffic_problem``)."""
+
+    TYPE: ClassVar[str] = "traffic"
+    sent: dict[str, tuple[int, int]] = rule(TrafficField())
+    """Topic ``<role>/<id>/<stream>`` -> (payload bytes, messages) published on it since the sender started."""
 
 
 @dataclass(eq=False)
@@ -344,6 +379,7 @@ MESSAGE_TYPES: dict[str, type[WireMessage]] = {
         QGradient,
         CriticProgress,
         MetricsMessage,
+        TrafficMessage,
         SpacesMessage,
         AgentSpecMessage,
     )

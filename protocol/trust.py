@@ -20,6 +20,11 @@ refusal by its reason (``BadInputLog``), and leaves its state as it was.
 - **Shapes** of every batch slice, reply and gradient checked against the run's layout
   (``batch_request_problem``, ``reply_problem``).
 - **Gradients finite and bounded** (``gradient_problem``): refused beyond a configured norm.
+- **Traffic reports only about the sender's own topics** (``traffic_problem``): a role cannot
+  inflate or hide another role's bytes.
+
+Every check runs on decoded values: update traffic that travelled as float16 is float32 by then
+(``protocol.codec``), so shapes, finiteness and norms are those the learner will use.
 
 A copy of a message a node already holds or handled lately is not hostile: the resynchronisation
 of ``protocol.faults`` sends things again on purpose (the simulator republishes the step it waits
@@ -34,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.codec import encode
-from protocol.keys import Role, parse_data_key
+from protocol.keys import PREFIX, Role, parse_data_key
 
 STEP_WINDOW = 256
 """How far ahead of a node's current step a step id may be (the simulator, waiting for
@@ -67,6 +72,17 @@ def sender_problem(key: str, sender: str) -> str | None:
     owner = key_sender(key)
     if owner is not None and sender != owner:
         return "sender_mismatch"
+    return None
+
+
+def traffic_problem(run: str, sender: str, sent: dict[str, tuple[int, int]]) -> Refusal | None:
+    """A traffic report (``TrafficMessage.sent``) may name only data keys of ``run`` that ``sender`` owns."""
+    for topic in sent:
+        owner = key_sender(f"{PREFIX}/{run}/{topic}")
+        if owner is None:
+            return Refusal("traffic_unknown_topic", f"{topic!r} is no data key of this run")
+        if owner != sender:
+            return Refusal("traffic_foreign_topic", f"{sender!r} reported {topic!r}, which is {owner!r}'s")
     return None
 
 

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from protocol import keys
-from protocol.codec import MAX_PAYLOAD_BYTES, decode, encode
+from protocol.codec import MAX_PAYLOAD_BYTES, decode, encode, wire_floats, wire_ids, wire_rounded
 from protocol.errors import DecodeError, DecodeErrorKind
 from protocol.examples import example_messages
 from protocol.schemas import (
@@ -19,12 +19,15 @@ from protocol.schemas import (
     NAME_PATTERN,
     SCHEMA_VERSION,
     ArrayField,
+    BatchReply,
+    BatchRequest,
     BoolField,
     FloatField,
     IntField,
     MetricsField,
     StateMessage,
     StrField,
+    TrafficField,
 )
 
 names = st.from_regex(NAME_PATTERN, fullmatch=True)
@@ -44,12 +47,18 @@ def strategy_for(rule) -> st.SearchStrategy:
     if isinstance(rule, MetricsField):
         metric = st.from_regex(r"[a-z][a-z_/]{0,20}", fullmatch=True)
         return st.dictionaries(metric, st.floats(allow_nan=False, allow_infinity=False), max_size=6)
+    if isinstance(rule, TrafficField):
+        topic = st.tuples(names, names, names).map("/".join)
+        count = st.integers(0, 2**40)
+        return st.dictionaries(topic, st.tuples(count, count), max_size=6)
     if isinstance(rule, ArrayField):
         dims = st.tuples(*[st.integers(0, min(cap, 5)) for cap in rule.max_dims])
 
         def array(dtype: str, shape: tuple[int, ...]) -> st.SearchStrategy:
             n = int(np.prod(shape))
-            if dtype.startswith("float"):
+            if dtype == "float16":
+                elems = st.floats(-6e4, 6e4, width=16, allow_nan=False)
+            elif dtype.startswith("float"):
                 elems = st.floats(-1e6, 1e6, width=32, allow_nan=False)
             else:
                 info = np.iinfo(dtype)
@@ -60,6 +69,14 @@ def strategy_for(rule) -> st.SearchStrategy:
 
         return st.tuples(st.sampled_from(rule.dtypes), dims).flatmap(lambda ds: array(*ds))
     raise AssertionError(rule)
+
+
+def as_decoded(message):
+    """``message`` as a receiver sees it: compact wire dtypes widened (``ArrayField.decoded_dtype``)."""
+    widened = {name: getattr(message, name).astype(rule.decoded_dtype)
+               for name, rule in type(message).rules().items()
+               if isinstance(rule, ArrayField) and rule.decoded_dtype is not None}
+    return dataclasses.replace(message, **widened)
 
 
 def message_strategy(cls) -> st.SearchStrategy:
@@ -76,7 +93,7 @@ def test_every_schema_round_trips(type_name: str) -> None:
     @given(message_strategy(cls))
     def check(message) -> None:
         decoded = decode(encode(message), cls)
-        assert decoded == message
+        assert decoded == as_decoded(message)
         for f in dataclasses.fields(cls):
             value = getattr(decoded, f.name)
             if isinstance(value, np.ndarray):
@@ -217,3 +234,58 @@ def test_corrupted_valid_payloads_raise_only_decode_error(data) -> None:
         return
     # A flip that still decodes must still satisfy every rule: re-encoding accepts it.
     assert decode(encode(decoded)) == decoded
+
+
+def _reply(actions: np.ndarray) -> BatchReply:
+    return BatchReply(run="r", sender="uav1", episode=0, step=1, batch_id=2, actions=actions, target_actions=actions)
+
+
+def test_update_traffic_as_float16_is_half_the_bytes_and_decodes_as_float32() -> None:
+    values = np.random.default_rng(0).uniform(-1, 1, (256, 6)).astype(np.float32)
+    wide, compact = encode(_reply(wire_floats(values, "float32"))), encode(_reply(wire_floats(values, "float16")))
+    assert len(compact) < 0.52 * len(wide)
+    decoded = decode(compact, BatchReply)
+    assert decoded.actions.dtype == decoded.target_actions.dtype == np.float32  # no math on float16
+    np.testing.assert_array_equal(decoded.actions, wire_rounded(values, "float16"))
+    assert 0 < np.abs(decoded.actions - values).max() <= 2**-11  # half a float16 step near 1
+    np.testing.assert_array_equal(decode(wide, BatchReply).actions, values)  # float32: exact
+    np.testing.assert_array_equal(wire_rounded(values, "float32"), values)
+
+
+def test_a_value_beyond_float16_travels_as_float32_never_as_inf() -> None:
+    values = np.array([[1.0, 7e4]], np.float32)
+    assert wire_floats(values, "float16").dtype == np.float32
+    np.testing.assert_array_equal(decode(encode(_reply(wire_floats(values, "float16"))), BatchReply).actions, values)
+    body = msgpack.unpackb(encode(_reply(wire_floats(np.ones((1, 2), np.float32), "float16"))))
+    body["actions"][2] = np.array([[1.0, np.inf]], np.float16).tobytes()  # a sender that overflowed anyway
+    _expect(DecodeErrorKind.NON_FINITE, _pack(body), BatchReply)
+    with pytest.raises(ValueError, match="wire dtype"):
+        wire_floats(values, "bfloat16")
+
+
+def test_float16_only_where_the_schema_allows_it() -> None:
+    with pytest.raises(ValueError, match="bad_dtype"):
+        encode(StateMessage(run="r", sender="s", episode=0, step=0, vector=np.zeros(3, np.float16)))
+
+
+def test_step_ids_travel_as_int32_while_they_fit() -> None:
+    assert wire_ids(np.array([0, 2**31 - 1])).dtype == np.int32
+    assert wire_ids(np.array([0, 2**31])).dtype == np.int64
+    for ids in (np.arange(256) * 1000, np.array([5, 2**40])):
+        request = BatchRequest(run="r", sender="critic", episode=0, step=1, batch_id=1, gradients_before=0,
+                               steps=wire_ids(ids), next_steps=wire_ids(ids + 1),
+                               observations=np.zeros((0, 4), np.float32),
+                               next_observations=np.zeros((0, 4), np.float32), want_policy_actions=False)
+        decoded = decode(encode(request), BatchRequest)
+        assert decoded.steps.dtype == np.int64
+        np.testing.assert_array_equal(decoded.next_steps, ids + 1)
+
+
+def test_bad_traffic_map() -> None:
+    traffic = next(m for s, _, m in example_messages("r", 0, np.random.default_rng(0)) if s is keys.AGENT_TRAFFIC)
+    body = msgpack.unpackb(encode(traffic))
+    for sent in ({"agent/uav1": [1, 1]}, {"agent/uav 1/x": [1, 1]}, {"agent/uav1/x": [1]},
+                 {"agent/uav1/x": [-1, 1]}, {"agent/uav1/x": [1.5, 1]}, {"agent/uav1/x": "1,1"}, [1, 1]):
+        _expect(DecodeErrorKind.BAD_FIELD, _pack(body | {"sent": sent}), type(traffic))
+    too_many = {f"agent/uav1/s{i}": [1, 1] for i in range(65)}  # msgpack's own map cap refuses it first
+    _expect(DecodeErrorKind.MALFORMED, _pack(body | {"sent": too_many}), type(traffic))

@@ -84,3 +84,32 @@ def test_meter_window_rates_sizes_and_totals() -> None:
 def test_meter_refuses_a_bad_window() -> None:
     with pytest.raises(ValueError, match="window_s"):
         BandwidthMeter(window_s=0)
+
+
+def test_traffic_totals_merge_reports_and_survive_a_sender_restart() -> None:
+    from protocol.meter import TrafficTotals
+
+    totals = TrafficTotals("r")
+    assert totals.add("uav1", {"agent/uav1/batch_reply": (1000, 10), "agent/uav1/observation": (400, 4)}) is None
+    assert totals.add("critic", {"critic/uav1/q_gradient": (300, 3)}) is None
+    assert totals.add("uav1", {"agent/uav1/batch_reply": (1500, 15)}) is None  # a later report: totals, not sums
+    assert totals.add("uav1", {"agent/uav1/batch_reply": (200, 2)}) is None  # restarted: its meter began again
+    assert totals.totals() == {"l2c/r/agent/uav1/batch_reply": (1700, 17), "l2c/r/agent/uav1/observation": (400, 4),
+                               "l2c/r/critic/uav1/q_gradient": (300, 3)}
+    meter = totals.meter(env_steps=10)
+    assert meter.total_bytes(Link.NETWORK) == 2400 and meter.env_steps == 10
+
+
+@pytest.mark.parametrize(("sender", "topic", "reason"), [
+    ("uav2", "agent/uav1/batch_reply", "traffic_foreign_topic"),  # one agent hiding or inflating another's bytes
+    ("critic", "sim/uav1/image", "traffic_foreign_topic"),
+    ("uav1", "agent/uav1/no_such_stream", "traffic_unknown_topic"),
+])
+def test_a_traffic_report_about_another_roles_topics_is_refused_whole(sender: str, topic: str, reason: str) -> None:
+    from protocol.meter import TrafficTotals
+
+    totals = TrafficTotals("r")
+    own = {"uav1": "agent/uav1/message", "uav2": "agent/uav2/message", "critic": "critic/main/progress"}[sender]
+    refusal = totals.add(sender, {own: (10, 1), topic: (10**9, 1)})
+    assert refusal is not None and refusal.reason == reason
+    assert totals.totals() == {}  # nothing of it counted, its own topic neither
