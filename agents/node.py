@@ -45,6 +45,7 @@ from common.checkpoint import CheckpointError, checkpoint_problem, layout_record
 from common.tally import MetricMeans
 from protocol import keys
 from protocol.bus import ask, serve
+from protocol.codec import wire_floats
 from protocol.faults import GradientCount, Timeouts
 from protocol.keys import Role
 from protocol.layout import IMAGE, STATE
@@ -104,6 +105,8 @@ class AgentNodeSettings:
     """Publish metrics every this many steps."""
     max_q_gradient_norm: float = 1e3
     """Refuse a Q-gradient with a per-sample norm above this (a forged or broken one)."""
+    update_wire_dtype: str = "float32"
+    """How the batch replies' actions travel (``TrainConfig.update_wire_dtype``): float32 or float16."""
 
 
 MAX_BATCHES = 16
@@ -393,10 +396,12 @@ class AgentNode:
         if next_obs is not None:
             batch = torch.from_numpy(obs) if request.want_policy_actions else None
             target, policy = self.learner.round_actions(torch.from_numpy(next_obs), batch)
-            target_actions = target.numpy().astype(np.float32)
+            target_actions = target.numpy()
             if policy is not None:
                 self.batches[request.batch_id] = batch
-                actions = policy.numpy().astype(np.float32)
+                actions = policy.numpy()
+        wire = self.s.update_wire_dtype  # the critic decodes float32 whatever travels
+        actions, target_actions = wire_floats(actions, wire), wire_floats(target_actions, wire)
         while len(self.batches) > MAX_BATCHES:  # the oldest arrival goes (batch ids may be forged)
             del self.batches[next(iter(self.batches))]
         reply = BatchReply(run=self.node.run, sender=self.me, episode=request.episode, step=request.step,

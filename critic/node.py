@@ -39,6 +39,7 @@ from critic.replay_increments import load_increments, save_increment
 from critic.rounds import UpdateCredit, critic_round, sample_batch
 from protocol import keys
 from protocol.bus import ask
+from protocol.codec import wire_floats, wire_ids
 from protocol.faults import Timeouts, transition_continues
 from protocol.keys import Role
 from protocol.layout import AgentLayout
@@ -79,6 +80,8 @@ class CriticNodeSettings:
     """Without lockstep: update rounds owed at most (the rest of the update-to-data credit is dropped)."""
     send_slices: bool = False
     """Send the sampled observations themselves instead of their step ids (agents then keep nothing)."""
+    update_wire_dtype: str = "float32"
+    """How Q-gradients and observation slices travel (``TrainConfig.update_wire_dtype``): float32 or float16."""
     checkpoint_path: str = ""
     """Critic, replay and counters are saved here on exit and every ``checkpoint_every`` transitions."""
     checkpoint_every: int = 0
@@ -384,12 +387,13 @@ class CriticNode:
         r, i = self.round, self.team.index(agent)
         m = len(r.batch.index)
         none = np.zeros((0, self.obs_dims[i]), np.float32)
+        wire = self.s.update_wire_dtype  # the agent decodes float32 / int64 whatever travels
         self.request_pubs[agent].put(BatchRequest(
             run=self.node.run, sender="critic", episode=0, step=self.current_step or 0, batch_id=r.batch_id,
-            epoch=self.epochs.epoch or 0, gradients_before=self.gradients_sent, steps=self.frame_steps[r.batch.index],
-            next_steps=self.frame_steps[r.batch.next_index],
-            observations=r.batch.obs[i] if with_slices else none,
-            next_observations=r.batch.next_obs[i] if with_slices else none,
+            epoch=self.epochs.epoch or 0, gradients_before=self.gradients_sent,
+            steps=wire_ids(self.frame_steps[r.batch.index]), next_steps=wire_ids(self.frame_steps[r.batch.next_index]),
+            observations=wire_floats(r.batch.obs[i] if with_slices else none, wire),
+            next_observations=wire_floats(r.batch.next_obs[i] if with_slices else none, wire),
             want_policy_actions=r.want_policy_actions))
         if with_slices and m:
             self.counters["slices_sent"] += 1
@@ -425,7 +429,8 @@ class CriticNode:
             for agent, grad in zip(self.team, grads, strict=True):
                 self.gradient_pubs[agent].put(QGradient(
                     run=self.node.run, sender="critic", episode=0, step=self.current_step or 0,
-                    epoch=self.epochs.epoch or 0, batch_id=r.batch_id, dq_da=grad.numpy().astype(np.float32)))
+                    epoch=self.epochs.epoch or 0, batch_id=r.batch_id,
+                    dq_da=wire_floats(grad.numpy(), self.s.update_wire_dtype)))
             self.gradients_sent += 1
         return True
 

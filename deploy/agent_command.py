@@ -43,7 +43,7 @@ def run(config: AgentRunConfig) -> int:
         learning_starts=config.train.learning_starts, encoder_every=config.train.encoder_every,
         timeout_s=config.timeout_s,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / f"agent-{config.id}.pt"),
-        checkpoint_every=config.checkpoint_every)
+        checkpoint_every=config.checkpoint_every, update_wire_dtype=config.train.update_wire_dtype)
     try:
         with NodeRuntime(config.run, Role.AGENT, config.id, config.bus, announce_on_enter=False) as node:
             return AgentNode(node, settings,

@@ -46,6 +46,7 @@ def run(config: CriticRunConfig) -> int:
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / "critic.pt"),
         checkpoint_every=config.checkpoint_every,
         max_transitions=config.max_transitions,
+        update_wire_dtype=c.update_wire_dtype,
     )
     try:
         with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:

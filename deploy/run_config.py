@@ -13,6 +13,7 @@ from typing import Any
 
 from agents.config import AgentConfig
 from critic.config import CriticConfig
+from protocol.codec import WIRE_FLOAT_DTYPES
 
 
 def _check(cond: bool, name: str, value: object, why: str) -> None:
@@ -79,6 +80,12 @@ class TrainConfig:
     feature_dtype: str = "float16"
     """Replay dtype of encoded image features and messages (bounded in [-1,1]): float16|float32."""
 
+    update_wire_dtype: str = "float32"
+    """How update traffic's floats travel between agents and critic: float32 (exact) | float16 (half the bytes
+    of batch replies mu/mu', Q-gradients dQ/da and observation slices of batch requests; ~3 significant digits,
+    values beyond 65504 go as float32). Receivers compute in float32; the serial trainer rounds the same way,
+    so distributed = serial still holds (bench/results/bandwidth.md)."""
+
     agent: AgentConfig = field(default_factory=AgentConfig)
     """Actor-encoder hyper-parameters (same for every agent)."""
 
@@ -105,6 +112,8 @@ class TrainConfig:
         _check(self.torch_threads >= 1, "torch_threads", self.torch_threads, "must be >= 1")
         _check(self.feature_dtype in ("float16", "float32"), "feature_dtype", self.feature_dtype,
                "must be float16 or float32")
+        _check(self.update_wire_dtype in WIRE_FLOAT_DTYPES, "update_wire_dtype", self.update_wire_dtype,
+               f"must be one of {WIRE_FLOAT_DTYPES}")
         if isinstance(self.agent, dict):
             self.agent = AgentConfig(**self.agent)
         if isinstance(self.critic, dict):

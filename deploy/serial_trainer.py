@@ -35,6 +35,7 @@ from deploy import evaluation, roles
 from deploy.env_adapter import describe_agent, make_env_factory
 from deploy.metrics import EpisodeLog, MetricsWriter
 from deploy.run_config import TrainConfig
+from protocol.codec import wire_rounded
 
 SOURCE = "train"
 """The ``source`` column of this trainer's rows in metrics.csv."""
@@ -123,19 +124,27 @@ class SerialTrainer:
         return None
 
     def update_round(self) -> dict[str, float]:
-        """One critic update and, on its cadence, the actor round (``critic.rounds``)."""
+        """One critic update and, on its cadence, the actor round (``critic.rounds``).
+
+        Actions and Q-gradients are rounded as the wire would round them (``update_wire_dtype``),
+        so that this trainer learns what the distributed roles learn."""
         batch = sample_batch(self.replay, self.config.critic, self.rng)
         want = self.critic.next_update_has_actor_round()
         obs = [torch.from_numpy(x) for x in batch.obs]
         replies = [ag.round_actions(torch.from_numpy(batch.next_obs[i]), obs[i] if want else None)
                    for i, ag in enumerate(self.agents)]
-        critic_metrics, grads = critic_round(self.critic, batch, [t for t, _ in replies],
-                                             [p for _, p in replies] if want else None)
+        critic_metrics, grads = critic_round(self.critic, batch, [self._wire(t) for t, _ in replies],
+                                             [self._wire(p) for _, p in replies] if want else None)
         m = {f"critic/{k}": v for k, v in critic_metrics.items()}
         if grads is not None:
             for i, ag in enumerate(self.agents):
-                m.update({f"agent/{ag.spec.name}/{k}": v for k, v in ag.apply_q_gradient(obs[i], grads[i]).items()})
+                m.update({f"agent/{ag.spec.name}/{k}": v
+                          for k, v in ag.apply_q_gradient(obs[i], self._wire(grads[i])).items()})
         return m
+
+    def _wire(self, values: torch.Tensor) -> torch.Tensor:
+        """``values`` as the receiving role decodes them (float32; rounded through float16 if the wire is)."""
+        return torch.from_numpy(wire_rounded(values.detach().numpy(), self.config.update_wire_dtype))
 
     def encoder_round(self, step: int) -> dict[str, float]:
         """The autoencoder updates each agent's schedule calls for at env step ``step``."""

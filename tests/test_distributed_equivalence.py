@@ -52,9 +52,13 @@ def training(observation: str) -> TrainConfig:
     )
 
 
-@pytest.mark.parametrize("observation", ["ground_truth", "camera"])
-def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) -> None:
+@pytest.mark.parametrize(("observation", "wire"), [("ground_truth", "float32"), ("camera", "float32"),
+                                                   ("ground_truth", "float16")])
+def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, wire: str) -> None:
+    """float16 on the wire: the serial trainer rounds actions and Q-gradients as the wire does, so the
+    parameters still agree (without that rounding they drift apart after the first actor round)."""
     config = training(observation)
+    config.update_wire_dtype = wire
     config.run_dir = str(tmp_path / "serial")
     serial = SerialTrainer(config)
     serial.train()
@@ -70,6 +74,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
             lockstep=True,
             learning_starts=config.learning_starts,
             encoder_every=config.encoder_every,
+            update_wire_dtype=config.update_wire_dtype,
         )
 
         def make(spaces):
@@ -93,6 +98,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
         learning_starts=config.learning_starts,
         updates_per_step=config.updates_per_step,
         max_transitions=K,  # the critic stops after K: lockstep agents then freeze, waiting for it
+        update_wire_dtype=config.update_wire_dtype,
     )
     sim_stop = threading.Event()
     sim = SimNode(
@@ -157,6 +163,12 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str) 
     sim_thread.join(timeout=30)
 
     assert critic.node.transitions == serial.env_step == K
+    # What travelled: a float16 Q-gradient takes 2 bytes a value, a float32 one 4, plus a header of ~120 B.
+    bytes_per_value = {"float32": 4, "float16": 2}[wire]
+    for rates in critic.runtime.meter.rates():
+        if rates.key.endswith("/q_gradient"):
+            values = 16 * critic.node.action_dims[TEAM.index(rates.key.split("/")[3])]  # M=16 rows
+            assert values * bytes_per_value < rates.size_mean < values * bytes_per_value + 160, rates
     assert critic.node.critic.updates == serial.critic.updates > 0
     for mine, theirs in zip(critic.node.critic.qs.parameters(), serial.critic.qs.parameters(), strict=True):
         torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-6)
