@@ -36,11 +36,16 @@ def report_figures(meter: BandwidthMeter) -> dict[str, Any]:
     return figures
 
 
-def write_report(meter: BandwidthMeter, folder: str | Path, title: str = "bandwidth") -> dict[str, Any]:
-    """Writes ``<title>.txt``, ``<title>.json`` and ``<title>.png`` into ``folder``."""
+def write_report(meter: BandwidthMeter, folder: str | Path, title: str = "bandwidth",
+                 sender_totals: dict[str, tuple[int, int]] | None = None) -> dict[str, Any]:
+    """Writes ``<title>.txt``, ``<title>.json`` and ``<title>.png`` into ``folder``; ``sender_totals``
+    (key -> (bytes, messages) since each sender started, from their traffic reports) go into the JSON."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     figures = report_figures(meter)
+    if sender_totals:
+        figures["sender_totals"] = {key: {"total_bytes": nbytes, "messages": messages}
+                                    for key, (nbytes, messages) in sorted(sender_totals.items())}
     lines = [
         format_table(meter.rates()),
         "",

@@ -3,7 +3,10 @@
 It joins the bus, listens to every data key of the run (``l2c/<run>/**``),
 counts payload bytes per key (the Zenoh wheel has no per-key statistics) and
 env steps (one ``outcome`` message per step), and shows a table like
-``ros2 topic bw``. On exit (Ctrl-C or ``--duration-s``) it writes the report.
+``ros2 topic bw``. Beside what it heard since it joined, the table shows each
+topic's total since its sender started, from the roles' own traffic reports
+(``TrafficMessage``, checked like every input: see ``protocol.trust``). On exit
+(Ctrl-C or ``--duration-s``) it writes the report.
 """
 
 from __future__ import annotations
@@ -21,8 +24,12 @@ from rich.table import Table
 
 from deploy.bandwidth_report import report_figures, write_report
 from protocol import keys
-from protocol.bus import BusConfig, open_session
-from protocol.meter import BandwidthMeter
+from protocol.bus import BadInputLog, BusConfig, open_session
+from protocol.codec import decode
+from protocol.errors import DecodeError
+from protocol.meter import BandwidthMeter, TrafficTotals
+from protocol.schemas import TrafficMessage
+from protocol.trust import sender_problem
 
 log = logging.getLogger("l2c.bw")
 
@@ -57,10 +64,14 @@ Config = BwConfig
 
 
 class TopicCounter:
-    """Subscriber callback: counts bytes per key; one outcome message = one env step."""
+    """Subscriber callback: counts bytes per key; one outcome message = one env step; takes the roles'
+    traffic reports into ``reported`` (totals since each sender started)."""
 
-    def __init__(self, meter: BandwidthMeter) -> None:
+    def __init__(self, meter: BandwidthMeter, run: str) -> None:
         self.meter = meter
+        self.run = run
+        self.reported = TrafficTotals(run)
+        self.bad = BadInputLog("l2c bw")
         self._lock = threading.Lock()
 
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -71,19 +82,43 @@ class TopicCounter:
             parsed = keys.parse_data_key(key)
             if parsed is not None and parsed.stream is keys.OUTCOME:
                 self.meter.count_step()
+        if parsed is not None and parsed.stream.schema is TrafficMessage:
+            self.on_traffic(key, sample.payload.to_bytes())
+
+    def on_traffic(self, key: str, payload: bytes) -> None:
+        """A role's report of its own traffic: decoded and checked as every node checks its input."""
+        try:
+            message = decode(payload, TrafficMessage)
+        except DecodeError as err:
+            self.bad.refuse(key, err.kind.value, err.detail)
+            return
+        problem = ("wrong_run" if message.run != self.run else sender_problem(key, message.sender))
+        if problem is not None:
+            self.bad.refuse(key, problem, f"sender {message.sender!r}, run {message.run!r} on {key}")
+            return
+        with self._lock:
+            refusal = self.reported.add(message.sender, message.sent)
+        if refusal is not None:
+            self.bad.refuse(key, refusal.reason, refusal.detail)
+
+    def sender_totals(self) -> dict[str, tuple[int, int]]:
+        with self._lock:
+            return self.reported.totals()
 
     def table(self) -> Table:
         with self._lock:
             rows = self.meter.rates()
             figures = report_figures(self.meter)
+            reported = self.reported.totals()
         table = Table(title=f"bandwidth per topic ({self.meter.env_steps} env steps)")
         table.add_column("topic", no_wrap=True, min_width=26)  # the key names are the point: never cut them
-        for column in ("link", "B/s", "msg/s", "mean B", "min B", "max B", "B/step"):
+        for column in ("link", "B/s", "msg/s", "mean B", "min B", "max B", "B/step", "sent total B"):
             table.add_column(column, justify="left" if column == "link" else "right")
         for r in rows:
+            sent = reported.get(r.key)
             table.add_row("/".join(r.key.split("/")[2:]), r.link.value, f"{r.bytes_per_s:,.0f}",
                           f"{r.messages_per_s:.1f}", f"{r.size_mean:,.0f}", f"{r.size_min:,}",
-                          f"{r.size_max:,}", f"{r.bytes_per_step:,.0f}")
+                          f"{r.size_max:,}", f"{r.bytes_per_step:,.0f}", "-" if sent is None else f"{sent[0]:,}")
         table.caption = (f"network {figures['network_bytes_per_step']:,.0f} B/step, "
                          f"onboard {figures['onboard_bytes_per_step']:,.0f} B/step, raw images "
                          f"{figures['raw_images_to_network_ratio']:.1f}x network")
@@ -92,7 +127,7 @@ class TopicCounter:
 
 def run(config: BwConfig) -> int:
     meter = BandwidthMeter(window_s=config.window_s)
-    counter = TopicCounter(meter)
+    counter = TopicCounter(meter, config.run)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -107,8 +142,10 @@ def run(config: BwConfig) -> int:
                 if deadline is not None and time.monotonic() >= deadline:
                     break
         subscriber.undeclare()
+    if counter.bad.total:
+        log.warning("l2c bw refused %d traffic reports: %s", counter.bad.total, dict(counter.bad.counts))
     if config.report_dir:
-        figures = write_report(meter, config.report_dir)
+        figures = write_report(meter, config.report_dir, sender_totals=counter.sender_totals())
         log.info("report written to %s (raw images / network = %.1fx)", config.report_dir,
                  figures["raw_images_to_network_ratio"])
     return 0

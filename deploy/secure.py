@@ -56,7 +56,8 @@ def _grants(run: str, identity: str, team: list[str]) -> dict[str, list[str]]:
                 "query": [f"{p}/agent/{a}/spec" for a in team], "liveliness_token": [f"{alive}/critic/**"], **watch}
     if identity == SUPERVISOR:
         return {"declare_subscriber": [f"{p}/sim/env/outcome", f"{p}/sim/env/metrics", f"{p}/agent/*/metrics",
-                                       f"{p}/critic/main/metrics"],
+                                       f"{p}/critic/main/metrics", f"{p}/sim/env/traffic", f"{p}/agent/*/traffic",
+                                       f"{p}/critic/main/traffic"],
                 "liveliness_token": [f"{alive}/supervisor/**"], **watch}
     if identity == MONITOR:
         return {"declare_subscriber": [f"{p}/**"], **watch}

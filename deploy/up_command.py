@@ -41,10 +41,11 @@ from deploy.sim_command import Config as SimNodeConfig
 from deploy.supervisor import RoleProcess, Supervisor
 from deploy.up_eval import UpEvaluator
 from protocol import keys
-from protocol.bus import BusConfig
-from protocol.meter import BandwidthMeter
+from protocol.bus import BadInputLog, BusConfig, Received
+from protocol.meter import BandwidthMeter, TrafficTotals
 from protocol.node import NodeRuntime
-from protocol.schemas import MetricsMessage, OutcomeMessage
+from protocol.schemas import MetricsMessage, OutcomeMessage, TrafficMessage
+from protocol.trust import Refusal
 from simulator.config import SimConfig
 
 log = logging.getLogger("l2c.up")
@@ -176,10 +177,11 @@ def _get(config: object, dotted: str) -> object:
 
 
 class RunWatcher:
-    """The supervisor's view of the run: env steps and episodes from outcomes, roles' metrics."""
+    """The supervisor's view of the run: env steps and episodes from outcomes, roles' metrics and traffic."""
 
-    def __init__(self, folder: Path) -> None:
-        self.traffic: dict[str, tuple[int, int]] = {}  # key -> (bytes, messages) its sender reported
+    def __init__(self, folder: Path, run: str) -> None:
+        self.traffic = TrafficTotals(run)
+        """Key -> (bytes, messages), as each key's sender reported them (``TrafficMessage``)."""
         self.env_steps = 0
         self.started_steps = 0
         self._last_outcome: tuple[int, int] | None = None
@@ -209,20 +211,24 @@ class RunWatcher:
             if finished is not None:
                 self._episodes.write(self.env_steps, outcome.episode, finished, outcome.reason)
 
-    def on_metrics(self, message: MetricsMessage, run: str) -> None:
+    def on_metrics(self, message: MetricsMessage) -> None:
         with self._lock:
-            values: dict[str, float] = {}
-            for name, value in message.values.items():
-                kind, _, suffix = name.partition("/")
-                if kind in ("sent_bytes", "sent_messages"):  # per-topic traffic counted by its sender
-                    key = f"{keys.PREFIX}/{run}/{suffix}"
-                    nbytes, messages = self.traffic.get(key, (0, 0))
-                    self.traffic[key] = (int(value), messages) if kind == "sent_bytes" else (nbytes, int(value))
-                    continue
-                values[name] = value
-            self.metrics.update(values)
-            if values:  # step: the env steps seen so far, as in l2c train's rows
-                self._metrics.write(self.env_steps, message.sender, values)
+            self.metrics.update(message.values)
+            if message.values:  # step: the env steps seen so far, as in l2c train's rows
+                self._metrics.write(self.env_steps, message.sender, message.values)
+
+    def on_traffic(self, message: TrafficMessage) -> Refusal | None:
+        """A role's byte counts per topic; refused (and returned) if it names topics of another role."""
+        with self._lock:
+            return self.traffic.add(message.sender, message.sent)
+
+    def on_report(self, received: Received, bad: BadInputLog) -> None:
+        """A message of the roles' metrics-and-traffic inbox."""
+        if isinstance(received.message, TrafficMessage):
+            if (refusal := self.on_traffic(received.message)) is not None:
+                bad.refuse(received.key, refusal.reason, refusal.detail)
+        else:
+            self.on_metrics(received.message)
 
     def on_eval(self, entry: dict) -> None:
         """An evaluation of the agents' checkpoints (deploy.up_eval) into metrics.csv and the status."""
@@ -233,7 +239,7 @@ class RunWatcher:
 
     def meter(self) -> BandwidthMeter:
         with self._lock:
-            return BandwidthMeter.from_totals(dict(self.traffic), self.env_steps)
+            return self.traffic.meter(self.env_steps)
 
     def steps_per_s(self) -> float:
         return (self.env_steps - self.started_steps) / max(time.monotonic() - self.started, 1e-9)
@@ -361,7 +367,7 @@ def run(config: UpConfig) -> int:
                                  folder / "logs" / f"{name}.log"))
     supervisor = Supervisor(roles, max_restarts=config.max_restarts,
                             env={"MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"})
-    watcher = RunWatcher(folder)
+    watcher = RunWatcher(folder, config.run)
     if config.resume:  # env steps count on from the run's earlier parts
         watcher.env_steps = watcher.started_steps = env_steps_so_far(folder)
     evaluator = (UpEvaluator(folder, config.team, config.eval_every, config.eval_episodes, config.train.eval_seed,
@@ -370,7 +376,8 @@ def run(config: UpConfig) -> int:
     code = 0
     with NodeRuntime(config.run, keys.Role.SUPERVISOR, "main", bus) as node:
         outcomes = node.inbox(keys.OUTCOME, keys.ENV_ID)
-        metrics = node.inbox(keys.SIM_METRICS, keys.ENV_ID, (keys.AGENT_METRICS, "*"), (keys.CRITIC_METRICS, "main"))
+        metrics = node.inbox(keys.SIM_METRICS, keys.ENV_ID, (keys.AGENT_METRICS, "*"), (keys.CRITIC_METRICS, "main"),
+                             (keys.SIM_TRAFFIC, keys.ENV_ID), (keys.AGENT_TRAFFIC, "*"), (keys.CRITIC_TRAFFIC, "main"))
         # The supervisor connects to the simulator's hub, which exists only once the simulator
         # runs: start it first and the others once the supervisor hears it, so that no outcome
         # is published before the supervisor is connected (Zenoh retries a failed connect with
@@ -392,7 +399,7 @@ def run(config: UpConfig) -> int:
                     watcher.on_outcome(received.message)
                     received = outcomes.get(timeout=0)
                 for received in metrics.drain():
-                    watcher.on_metrics(received.message, config.run)
+                    watcher.on_report(received, node.bad)
                 if evaluator is not None and (entry := evaluator.poll(watcher.env_steps)) is not None:
                     watcher.on_eval(entry)
                 finished = supervisor.check()
@@ -416,7 +423,7 @@ def run(config: UpConfig) -> int:
         for received in outcomes.drain():
             watcher.on_outcome(received.message)
         for received in metrics.wait_quiet(timeout=2.0):  # the roles' final byte counts
-            watcher.on_metrics(received.message, config.run)
+            watcher.on_report(received, node.bad)
     if evaluator is not None:
         if status != "failed" and watcher.env_steps >= config.eval_every:
             log.info("evaluating the final checkpoints (%d episodes)", config.eval_episodes)

@@ -16,15 +16,20 @@ from deploy.smoke_command import free_port
 from protocol import keys
 from protocol.bus import BusConfig, MeteredPublisher, open_session
 from protocol.meter import BandwidthMeter
-from protocol.schemas import ImageMessage, ObservationMessage, OutcomeMessage
+from protocol.schemas import ImageMessage, ObservationMessage, OutcomeMessage, TrafficMessage
 
 RUN = "bw-test"
+
+
+def sent_totals(meter: BandwidthMeter, stream: str) -> tuple[int, int]:
+    rates = next(r for r in meter.rates() if r.key.endswith(f"/{stream}"))
+    return rates.total_bytes, rates.total_messages
 
 
 def test_counts_and_report_match_the_bytes_sent(tmp_path: Path) -> None:
     port = free_port()
     meter = BandwidthMeter()
-    counter = TopicCounter(meter)
+    counter = TopicCounter(meter, RUN)
     sent = BandwidthMeter()
     steps = 20
     with (
@@ -32,7 +37,7 @@ def test_counts_and_report_match_the_bytes_sent(tmp_path: Path) -> None:
         open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as system,
     ):
         done = threading.Event()
-        expected_messages = 3 * steps
+        expected_messages = 3 * steps + 2  # and two traffic reports
 
         def on_sample(sample) -> None:
             counter.on_sample(sample)
@@ -72,12 +77,23 @@ def test_counts_and_report_match_the_bytes_sent(tmp_path: Path) -> None:
                     **head,
                 )
             )
+        # The simulator's own report of its topics, and a forged one: uav1 claiming the simulator's images.
+        sim_traffic = {"sim/uav1/image": sent_totals(sent, "image"), "sim/env/outcome": sent_totals(sent, "outcome")}
+        sim_report = MeteredPublisher(system, keys.data_key(RUN, keys.SIM_TRAFFIC, keys.ENV_ID))
+        forged_report = MeteredPublisher(system, keys.data_key(RUN, keys.AGENT_TRAFFIC, "uav1"))
+        assert sim_report.wait_matched(10) and forged_report.wait_matched(10)
+        sim_report.put(TrafficMessage(sender="sim", step=steps, sent=sim_traffic, **head))
+        forged_report.put(TrafficMessage(sender="uav1", step=steps, sent={"sim/uav1/image": (1, 1)}, **head))
         assert done.wait(10)
+    assert counter.sender_totals() == {f"l2c/{RUN}/{topic}": counts for topic, counts in sim_traffic.items()}
+    assert counter.bad.counts == {"traffic_foreign_topic": 1}
     assert meter.env_steps == steps
-    assert {r.key: r.total_bytes for r in meter.rates()} == {r.key: r.total_bytes for r in sent.rates()}
-    figures = write_report(meter, tmp_path)
-    network = sent.total_bytes(keys.Link.NETWORK)
-    assert figures["network_bytes"] == network
+    heard = {r.key: r.total_bytes for r in meter.rates() if not r.key.endswith("/traffic")}
+    assert heard == {r.key: r.total_bytes for r in sent.rates()}
+    figures = write_report(meter, tmp_path, sender_totals=counter.sender_totals())
+    assert figures["sender_totals"][f"l2c/{RUN}/sim/uav1/image"]["total_bytes"] == sim_traffic["sim/uav1/image"][0]
+    network = meter.total_bytes(keys.Link.NETWORK)  # the traffic reports are network topics too
+    assert figures["network_bytes"] == network > sent.total_bytes(keys.Link.NETWORK)
     assert figures["raw_images_to_network_ratio"] == sent.total_bytes(keys.Link.ONBOARD) / network
     assert json.loads((tmp_path / "bandwidth.json").read_text())["env_steps"] == steps
     assert (tmp_path / "bandwidth.png").stat().st_size > 1000

@@ -51,7 +51,7 @@ def test_the_supervisor_counts_a_republished_step_once(tmp_path) -> None:
                               terminated=end, truncated=False, distance=1.0, success=end, collision=None,
                               reason="success" if end else None)
 
-    watcher = RunWatcher(tmp_path)
+    watcher = RunWatcher(tmp_path, "r")
     for message in (outcome(0, start=True), outcome(0, start=True), outcome(1), outcome(1), outcome(2, end=True),
                     outcome(2, end=True), outcome(3, 1, start=True), outcome(4, 1)):
         watcher.on_outcome(message)

@@ -145,3 +145,60 @@ def test_clients_meet_through_a_router_session() -> None:
     stop.set()
     router.join(timeout=10)
     assert not router.is_alive()
+
+
+def test_nodes_report_their_traffic_typed_and_the_watcher_refuses_forged_reports(tmp_path) -> None:
+    from deploy.up_command import RunWatcher
+    from protocol.node import NodeRuntime
+    from protocol.schemas import AgentMessage, MetricsMessage, TrafficMessage
+
+    port = free_port()
+    with open_session(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])) as supervisor:
+        bad = BadInputLog("supervisor")
+        reports = Inbox(supervisor, keys.stream_wildcard(RUN, keys.AGENT_TRAFFIC), TrafficMessage, bad, RUN)
+        reports.also(keys.stream_wildcard(RUN, keys.AGENT_METRICS), MetricsMessage)
+        watcher = RunWatcher(tmp_path, RUN)
+        with NodeRuntime(RUN, Role.AGENT, "uav1", BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"]),
+                         handle_signals=False) as node:
+            messages = node.publisher(keys.MESSAGE, "uav1")
+            metrics = node.publisher(keys.AGENT_METRICS, "uav1", must_arrive=False)  # declares the traffic key too
+            assert metrics.wait_matched(10)
+            for step in range(3):
+                messages.put(AgentMessage(run=RUN, sender="uav1", episode=0, step=step,
+                                          message=np.zeros(4, np.float32)))
+            node.publish_metrics(metrics, step=3, episode=0, values={"actor/loss": 1.0})
+            sent = {r.key: (r.total_bytes, r.total_messages) for r in node.meter.rates()}
+            got = [reports.get(timeout=10), reports.get(timeout=10)]
+            assert all(g is not None for g in got)
+            for received in got:
+                watcher.on_report(received, bad)
+            traffic = next(g.message for g in got if isinstance(g.message, TrafficMessage))
+            assert traffic.sender == "uav1" and set(traffic.sent) <= {"agent/uav1/message", "agent/uav1/metrics"}
+            message_key = keys.data_key(RUN, keys.MESSAGE, "uav1")
+            assert watcher.traffic.totals()[message_key] == sent[message_key]
+            assert "actor/loss" in watcher.metrics and not any("bytes" in name for name in watcher.metrics)
+        # The last report, sent as the node closes, completes the totals (its traffic key included).
+        final = reports.get(timeout=10)
+        assert final is not None and isinstance(final.message, TrafficMessage)
+        watcher.on_report(final, bad)
+        assert keys.data_key(RUN, keys.AGENT_TRAFFIC, "uav1") in watcher.traffic.totals()
+
+        # Forged: uav2 (on its own key) reports uav1's topic; and a report on uav1's key that uav2 signs.
+        with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as intruder:
+            forged = TrafficMessage(run=RUN, sender="uav2", episode=0, step=9,
+                                    sent={"agent/uav1/message": (10**9, 10**6)})
+            own_key = MeteredPublisher(intruder, keys.data_key(RUN, keys.AGENT_TRAFFIC, "uav2"))
+            other_key = MeteredPublisher(intruder, keys.data_key(RUN, keys.AGENT_TRAFFIC, "uav1"))
+            assert own_key.wait_matched(10) and other_key.wait_matched(10)
+            own_key.put(forged)
+            other_key.put(forged)
+            received = reports.get(timeout=10)
+            assert received is not None
+            watcher.on_report(received, bad)
+            assert reports.get(timeout=1) is None  # the other never reached the queue
+            own_key.undeclare()
+            other_key.undeclare()
+        assert bad.counts["traffic_foreign_topic"] == 1 and bad.counts["sender_mismatch"] == 1
+        assert watcher.traffic.totals()[message_key] == sent[message_key]
+        reports.undeclare()
+        watcher.close()
