@@ -1,18 +1,24 @@
 """Network bytes per env step, every network topic including the update traffic, vs the raw images.
 
-Runs ``l2c up`` (all roles as processes on loopback Zenoh, learning on) at the default
-and the paper camera sizes, then splits what crossed the network:
+Runs ``l2c up`` (all roles as processes on loopback Zenoh, lockstep, learning on) at one camera
+size preset for each wire configuration (update traffic dtype, batch size M, update-to-data
+ratio), and splits what crossed the network (from the roles' own traffic reports):
 
 - observation path: abstract observations (features, not pixels), messages, outcomes,
-  progress, metrics;
+  progress, metrics, traffic reports;
 - update traffic: batch requests (step ids), batch replies (mu, mu'), Q-gradients;
 
-and compares with the raw images the cameras produced per step (the onboard ``image``
-topics), i.e. what sending the images over the network instead would cost.
+and compares with the raw images the cameras produced per step (the onboard ``image`` topics),
+i.e. what sending the images over the network instead would cost. The image sizes are checked:
+one frame of both cameras must be the preset's C*H*W per camera (plus headers). Raw bytes per
+env step are a little above one frame: episode starts and the simulator's republished steps
+send images without an env step (``image_messages_per_env_step_per_camera``).
 
-    .venv/bin/python bench/bandwidth.py --steps 600 --learning-starts 200
+    nice .venv/bin/python bench/bandwidth.py --steps 400 --learning-starts 100 --keep
 
-Target: at least 100x fewer network bytes than raw image bytes.
+Target: at least 100x fewer network bytes than raw image bytes, update traffic included, at the
+paper's sizes, once learning runs (observation path + update bytes per round x rounds per step).
+Ends by printing one line of JSON.
 """
 
 from __future__ import annotations
@@ -23,78 +29,154 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from deploy.smoke_command import free_port  # noqa: E402
+from simulator.config import SimConfig  # noqa: E402
 
 UPDATE_STREAMS = ("batch_request", "batch_reply", "q_gradient")
+TARGET_RATIO = 100.0
 
 
-def measure(preset: str, args: argparse.Namespace, runs: Path) -> dict:
-    run = f"bw-{preset}"
-    command = [sys.executable, "-m", "deploy.cli", "up", "--run", run, "--runs-dir", str(runs), "--port",
-               str(free_port()), "--steps", str(args.steps), "--train-learning-starts", str(args.learning_starts),
-               "--sim-preset", preset, "--status-every-s", "10", "--checkpoint-every", "0"]
-    subprocess.run(command, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=1800)
+@dataclass(frozen=True)
+class WireSetting:
+    """One configuration of the update traffic."""
+
+    wire: str
+    """``TrainConfig.update_wire_dtype``: float32 | float16."""
+    batch: int
+    """Critic mini-batch M."""
+    updates_per_step: float
+    """Update rounds per env step (update-to-data ratio)."""
+
+    @property
+    def name(self) -> str:
+        return f"{self.wire}-M{self.batch}-utd{self.updates_per_step:g}"
+
+    @classmethod
+    def parse(cls, text: str) -> WireSetting:
+        """``float16:64:0.125`` -> WireSetting("float16", 64, 0.125)."""
+        wire, batch, utd = text.split(":")
+        return cls(wire, int(batch), float(utd))
+
+
+DEFAULT_SETTINGS = ("float32:256:1", "float16:256:1", "float32:64:0.125", "float16:64:0.125", "float16:256:0.03125")
+
+
+def expected_image_bytes(preset: str) -> int:
+    """Pixel bytes per env step of both cameras at ``preset`` (3 channels, uint8), headers left out."""
+    sim = SimConfig(preset=preset)
+    return 3 * (sim.front_height * sim.front_width + sim.top_height * sim.top_width)
+
+
+def measure(index: int, setting: WireSetting, args: argparse.Namespace, runs: Path) -> dict:
+    # Every message carries the run id: the same short one for every setting, so they compare fairly.
+    run = f"bw{index}"
+    command = ["-m", "deploy.cli", "up", "--run", run, "--runs-dir", "<tmp>", "--port", "<free>",
+               "--steps", str(args.steps), "--train-learning-starts", str(args.learning_starts),
+               "--sim-preset", args.preset, "--train-update-wire-dtype", setting.wire,
+               "--train-critic-batch-size", str(setting.batch),
+               "--train-updates-per-step", str(setting.updates_per_step),
+               "--eval-every", "0", "--status-every-s", "10", "--checkpoint-every", "0"]
+    real = [sys.executable] + [str(runs) if c == "<tmp>" else str(free_port()) if c == "<free>" else c
+                               for c in command]
+    started = time.monotonic()
+    subprocess.run(real, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=1800)
+    wall = time.monotonic() - started
     report = json.loads((runs / run / "report" / "bandwidth.json").read_text())
     steps = report["env_steps"]
-    update = sum(t["total_bytes"] for k, t in report["topics"].items()
-                 if t["link"] == "network" and k.rsplit("/", 1)[-1] in UPDATE_STREAMS)
-    requests = sum(t["messages"] for k, t in report["topics"].items() if k.endswith("/batch_request"))
-    agents = sum(1 for k in report["topics"] if k.endswith("/batch_request"))
-    updates = requests / agents if agents else 0
+    topics = report["topics"]
+    per_stream = {s: sum(t["total_bytes"] for k, t in topics.items() if k.endswith(f"/{s}")) for s in UPDATE_STREAMS}
+    update = sum(per_stream.values())
+    agents = sum(1 for k in topics if k.endswith("/batch_request"))
+    rounds = sum(t["messages"] for k, t in topics.items() if k.endswith("/batch_request")) / max(agents, 1)
     network = report["network_bytes"]
     raw = report["raw_image_bytes"]
+    image_topics = {k: t for k, t in topics.items() if k.endswith("/image") and t["messages"]}
+    frame = sum(t["total_bytes"] / t["messages"] for t in image_topics.values())
+    summary = json.loads((runs / run / "report" / "summary.json").read_text())
     if args.keep:
-        shutil.copy(runs / run / "report" / "bandwidth.png", args.out / f"bandwidth_{preset}.png")
-        shutil.copy(runs / run / "report" / "bandwidth.txt", args.out / f"bandwidth_{preset}.txt")
+        for suffix in ("png", "txt"):
+            shutil.copy(runs / run / "report" / f"bandwidth.{suffix}",
+                        args.out / f"bandwidth_{args.preset}_{setting.name}.{suffix}")
     observation_path = (network - update) / steps
-    per_update = update / updates if updates else 0.0
-    steady = observation_path + per_update * args.updates_per_step  # once learning runs on every step
+    per_round = update / rounds if rounds else 0.0
+    learning = observation_path + per_round * setting.updates_per_step  # once learning runs on every step
     return {
-        "preset": preset,
+        "setting": setting.name,
+        "run_id": run,
+        "update_wire_dtype": setting.wire,
+        "batch_size": setting.batch,
+        "updates_per_step": setting.updates_per_step,
         "env_steps": steps,
-        "updates": updates,
+        "update_rounds": rounds,
+        "wall_s": round(wall, 1),
         "raw_image_bytes_per_step": raw / steps,
+        "image_bytes_per_camera_frame": frame,
+        "image_messages_per_env_step_per_camera": sum(t["messages"] for k, t in image_topics.items())
+        / (len(image_topics) * steps),
+        "env_steps_per_s": summary["env_steps_per_s"],
         "network_bytes_per_step": network / steps,
-        "observation_path_bytes_per_step": (network - update) / steps,
-        "update_bytes_per_update": update / updates if updates else 0.0,
+        "observation_path_bytes_per_step": observation_path,
+        "update_bytes_per_round": per_round,
+        "update_bytes_per_round_by_stream": {s: b / rounds if rounds else 0.0 for s, b in per_stream.items()},
         "raw_images_to_network_ratio": raw / network,
         "raw_images_to_observation_path_ratio": raw / (network - update),
-        "learning_network_bytes_per_step": steady,
-        "raw_images_to_learning_network_ratio": (raw / steps) / steady,
+        "learning_network_bytes_per_step": learning,
+        "raw_images_to_learning_network_ratio": (raw / steps) / learning,
+        "command": " ".join(["python", *command]),
     }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=600, help="env steps per run")
-    parser.add_argument("--learning-starts", type=int, default=200, help="steps before update traffic begins")
-    parser.add_argument("--updates-per-step", type=float, default=1.0, help="the run's update-to-data ratio")
-    parser.add_argument("--presets", nargs="+", default=["default", "paper"], help="camera size presets")
+    parser.add_argument("--steps", type=int, default=400, help="env steps per run")
+    parser.add_argument("--learning-starts", type=int, default=100, help="env steps before update traffic begins")
+    parser.add_argument("--preset", default="paper", choices=["default", "paper"], help="camera size preset")
+    parser.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS),
+                        help="wire settings as WIRE_DTYPE:BATCH:UPDATES_PER_STEP, e.g. float16:64:0.125")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results", help="results folder")
     parser.add_argument("--keep", action="store_true", help="copy each run's table and PNG into --out")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    settings = [WireSetting.parse(s) for s in args.settings]
+    expected = expected_image_bytes(args.preset)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for preset in args.presets:
-            row = measure(preset, args, Path(tmp))
+        for index, setting in enumerate(settings):
+            row = measure(index, setting, args, Path(tmp))
+            # The preset must have applied: one image of each camera is the preset's pixels (+ a ~75 B header).
+            if not expected <= row["image_bytes_per_camera_frame"] < expected + 400:
+                raise SystemExit(f"{setting.name}: {row['image_bytes_per_camera_frame']:.0f} image B per frame of "
+                                 f"both cameras, expected {expected} (+ headers) at --preset {args.preset}")
             rows.append(row)
-            print(f"{preset:>8}: raw images {row['raw_image_bytes_per_step']:,.0f} B/step | network "
-                  f"{row['network_bytes_per_step']:,.0f} B/step ({row['raw_images_to_network_ratio']:.1f}x fewer) | "
-                  f"without update traffic {row['observation_path_bytes_per_step']:,.0f} B/step "
-                  f"({row['raw_images_to_observation_path_ratio']:.1f}x fewer) | "
-                  f"{row['update_bytes_per_update']:,.0f} B per update round | while learning "
-                  f"{row['learning_network_bytes_per_step']:,.0f} B/step "
-                  f"({row['raw_images_to_learning_network_ratio']:.1f}x fewer)")
-    figures = {"bench": "bandwidth", "steps": args.steps, "learning_starts": args.learning_starts,
-               "target_ratio": 100.0, "runs": rows}
+            print(f"{row['setting']:>22}: raw images {row['raw_image_bytes_per_step']:,.0f} B/step | observation "
+                  f"path {row['observation_path_bytes_per_step']:,.0f} B/step | {row['update_bytes_per_round']:,.0f}"
+                  f" B per update round | while learning {row['learning_network_bytes_per_step']:,.0f} B/step "
+                  f"({row['raw_images_to_learning_network_ratio']:.1f}x below raw images)", flush=True)
+    best = max(rows, key=lambda r: r["raw_images_to_learning_network_ratio"])
+    figures = {"bench": "bandwidth", "preset": args.preset, "steps": args.steps,
+               "learning_starts": args.learning_starts, "expected_image_pixel_bytes_per_step": expected,
+               "target_ratio": TARGET_RATIO,
+               "command": " ".join(["python", "bench/bandwidth.py", *sys.argv[1:]]), "runs": rows,
+               "best_setting": best["setting"],
+               "best_raw_images_to_learning_network_ratio": round(best["raw_images_to_learning_network_ratio"], 1),
+               "target_met_by": [r["setting"] for r in rows
+                                 if r["raw_images_to_learning_network_ratio"] >= TARGET_RATIO]}
     (args.out / "bandwidth.json").write_text(json.dumps(figures, indent=2) + "\n")
-    print(json.dumps(figures))
+    summary = {"bench": "bandwidth", "preset": args.preset,
+               "raw_image_bytes_per_step": round(rows[0]["raw_image_bytes_per_step"]),
+               **{f"learning_network_bytes_per_step[{r['setting']}]": round(r["learning_network_bytes_per_step"])
+                  for r in rows},
+               **{f"raw_images_to_learning_network_ratio[{r['setting']}]":
+                  round(r["raw_images_to_learning_network_ratio"], 1) for r in rows},
+               "target_ratio": TARGET_RATIO, "target_met_by": figures["target_met_by"]}
+    print(json.dumps(summary))
 
 
 if __name__ == "__main__":
