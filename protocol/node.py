@@ -158,7 +158,8 @@ class NodeRuntime:
 
         The supervisor builds the run's bandwidth report from these instead of listening to
         every topic itself, which would slow every publisher down. Nothing before the node's
-        first metrics publisher (which declares the traffic key beside it)."""
+        first metrics publisher (which declares the traffic key beside it). A report's own bytes
+        are counted in the next one, so the last report (~200 B) is the one thing no total holds."""
         if self._traffic_pub is None:
             return
         prefix_len = len(f"{keys.PREFIX}/{self.run}/")

@@ -48,8 +48,9 @@ def test_up_runs_a_budget_then_resumes_it(tmp_path: Path) -> None:
     assert observations["link"] == "network" and observations["messages"] >= 41  # 40 transitions + a start
     assert report["topics"]["l2c/e2e/sim/uav1/state"]["link"] == "onboard"
     assert report["env_steps"] >= 40 and report["network_bytes"] > 0
-    # Typed traffic reports (TrafficMessage), not byte counts dressed up as metrics.
-    assert {"l2c/e2e/sim/env/traffic", "l2c/e2e/critic/main/traffic", "l2c/e2e/agent/uav2/traffic"} <= set(
+    # Typed traffic reports (TrafficMessage), not byte counts dressed up as metrics. A report's own bytes
+    # are in its sender's next report: roles that reported more than once (at step 0 and on exit) show them.
+    assert {"l2c/e2e/critic/main/traffic", "l2c/e2e/agent/uav1/traffic", "l2c/e2e/agent/uav2/traffic"} <= set(
         report["topics"])
     assert "sent_bytes" not in (folder / "metrics.csv").read_text()
     again = subprocess.run(l2c_up(tmp_path, "e2e", "--steps", "40"), capture_output=True, text=True, timeout=60)
