@@ -92,7 +92,7 @@ class AgentNodeSettings:
     """Wait for the critic's progress before acting (deterministic, same as the serial trainer)."""
     learning_starts: int = 2_000
     """Random actions until this many transitions were made."""
-    encoder_every: int = 32
+    encoder_every: int = 0
     """Encoder update every k transitions (0: none after the pre-training burst)."""
     timeout_s: float = 30.0
     """The run's one timeout (``protocol.faults.Timeouts``): a peer's message is given up after a quarter of

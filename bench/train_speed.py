@@ -99,8 +99,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # Cadences of the default encoder (a one-update "burst": only the steady state is timed).
     "keypoints_every_4": dict(encoder_every=4, agent=dict(encoder_pretrain_updates=1)),
     "keypoints_every_64": dict(encoder_every=64, agent=dict(encoder_pretrain_updates=1)),
-    # Frozen after the burst (encoder_every 0): what bench/learn_pixels.py's keypoints_frozen trains with.
-    "keypoints_frozen": dict(encoder_every=0, agent=dict(encoder_pretrain_updates=1)),
+    "keypoints_every_32": dict(encoder_every=32, agent=dict(encoder_pretrain_updates=1)),  # the default until now
 }
 
 

@@ -42,7 +42,7 @@ class TrainConfig:
     updates_per_step: float = 1.0
     """Update-to-data ratio: critic update rounds per env step (> 0; 0.25 = one every 4)."""
 
-    encoder_every: int = 32
+    encoder_every: int = 0
     """Autoencoder update every k env steps (slowest time scale, >= 0; 0: frozen after the pre-training burst,
     so the features in the replay never drift; needs agent.encoder_pretrain_updates > 0)."""
 
