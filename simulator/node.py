@@ -361,6 +361,9 @@ class SimNode:
         command = np.clip(message.command, -1.0, 1.0)
         if message.step > step:
             self._pending[(agent, message.step)] = command  # early: keep for its step
+        elif agent in actions:  # the first command of a step is the one executed; a resent copy is no news
+            if not np.array_equal(actions[agent], command):
+                self._drop(node, received.key, "command_duplicate", f"a second, different command for step {step}")
         else:
             actions[agent] = command
 

@@ -479,6 +479,11 @@ def test_simulator_refuses_future_and_other_epoch_commands() -> None:
     assert sim.stats.dropped_commands["command_future"] == 140
     assert sim.stats.dropped_commands["command_other_epoch"] == 1
     assert actions == {} and sim._pending == {}
+    sim._accept(stub, command(5, sim.epoch), 5, 0, actions)
+    sim._accept(stub, command(5, sim.epoch), 5, 0, actions)  # resent by the agent (protocol.faults): no news
+    other = CommandMessage(command=-np.ones(2, np.float32), **head(5, "uav1", epoch=sim.epoch))
+    sim._accept(stub, SimpleNamespace(key=key, message=other), 5, 0, actions)  # a different one: refused
+    assert np.array_equal(actions["uav1"], np.ones(2)) and sim.stats.dropped_commands["command_duplicate"] == 1
     sim.env.close()
 
 
