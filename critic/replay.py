@@ -8,7 +8,13 @@ compact dtypes (e.g. float32 state, float16 image features and messages, which a
 Frame k holds o_k and, once the next frame is written, the transition (a_k, r_k, terminated_k)
 with ``valid[k] = True``. The last frame of an episode is only an o' (``valid`` stays False),
 so sampling never crosses an episode boundary; overwriting the oldest frame invalidates its
-transition. n-step returns walk forward along valid frames of the same episode and stop at
+transition.
+
+Several streams of episodes (rollout groups) may write into one buffer, interleaved: each
+stream has its own open frame (``open_frame(stream)``), and frame k's o' is ``next[k]``, the
+frame its stream wrote after it (``k + 1`` with one stream). A stream's episode never continues
+into another's frame: ``add`` for one stream links only its own frames, and a stream whose open
+frame is overwritten (it paused for a whole capacity of frames) has its episode closed. n-step returns walk forward along valid frames of the same episode and stop at
 a termination (no bootstrap) or a truncation (bootstrap from the last o').
 """
 
@@ -59,10 +65,36 @@ class ReplayBuffer:
         self.reward = np.zeros(c, dtype=np.float32)
         self.terminated = np.zeros(c, dtype=bool)
         self.valid = np.zeros(c, dtype=bool)
+        self.next = ((np.arange(c, dtype=np.int64) + 1) % c).astype(np.int32)
+        """Frame k's o' (where ``valid[k]``): the frame its stream wrote next."""
         self.head = 0          # next frame slot to write
         self.filled = 0        # frames written so far (<= capacity)
-        self.current = -1      # frame of the current observation o_t (-1: no open episode)
+        self.open: dict[int, int] = {}
+        """Per stream (rollout group), the frame of its current observation o_t (absent: no open episode)."""
         self.num_valid = 0
+
+    @property
+    def current(self) -> int:
+        """Stream 0's open frame (-1: no open episode); setting -1 closes its episode."""
+        return self.open.get(0, -1)
+
+    @current.setter
+    def current(self, frame: int) -> None:
+        self._set_open(0, frame)
+
+    def open_frame(self, stream: int = 0) -> int:
+        """The frame of ``stream``'s current observation, -1 when it has no open episode."""
+        return self.open.get(stream, -1)
+
+    def end_episode(self, stream: int = 0) -> None:
+        """Close ``stream``'s open episode (its next observation must start one)."""
+        self.open.pop(stream, None)
+
+    def _set_open(self, stream: int, frame: int) -> None:
+        if frame < 0:
+            self.open.pop(stream, None)
+        else:
+            self.open[stream] = int(frame)
 
     # --------------------------------------------------------------- writing
     def _write_frame(self, obs: Sequence[np.ndarray]) -> int:
@@ -70,6 +102,8 @@ class ReplayBuffer:
         if self.valid[k]:
             self.valid[k] = False
             self.num_valid -= 1
+        for stream in [s for s, frame in self.open.items() if frame == k]:
+            del self.open[stream]  # that stream paused for a whole capacity: its episode cannot continue
         for i, segs in enumerate(self.obs_segments):
             o = np.asarray(obs[i], dtype=np.float32).reshape(-1)
             start = 0
@@ -83,24 +117,26 @@ class ReplayBuffer:
         self.filled = min(self.filled + 1, self.capacity)
         return k
 
-    def start_episode(self, obs: Sequence[np.ndarray]) -> None:
-        """Store the first observation o_0 of a new episode (per agent)."""
-        self.current = self._write_frame(obs)
+    def start_episode(self, obs: Sequence[np.ndarray], stream: int = 0) -> None:
+        """Store the first observation o_0 of a new episode (per agent) of ``stream``."""
+        self._set_open(stream, self._write_frame(obs))
 
     def add(self, actions: Sequence[np.ndarray], reward: float, terminated: bool,
-            next_obs: Sequence[np.ndarray]) -> None:
-        """Store (a_t, r_t, terminated_t) for the current frame and o_{t+1} as the next frame.
+            next_obs: Sequence[np.ndarray], stream: int = 0) -> None:
+        """Store (a_t, r_t, terminated_t) for ``stream``'s open frame and o_{t+1} as its next frame.
 
         After a termination or truncation call ``start_episode`` before the next ``add``.
         """
-        p = self.current
+        p = self.open_frame(stream)
         if p < 0:
-            raise RuntimeError("ReplayBuffer.add before start_episode")
+            raise RuntimeError(f"ReplayBuffer.add before start_episode (stream {stream})")
         for i, a in enumerate(actions):
             self.actions[i][p] = np.asarray(a, dtype=np.float32).reshape(-1)
         self.reward[p] = reward
         self.terminated[p] = bool(terminated)
-        self.current = self._write_frame(next_obs)
+        k = self._write_frame(next_obs)
+        self._set_open(stream, k)
+        self.next[p] = k
         self.valid[p] = True
         self.num_valid += 1
 
@@ -144,10 +180,10 @@ class ReplayBuffer:
             last[alive] = cur[alive]
             term = self.terminated[cur]
             done |= alive & term
-            nxt = (cur + 1) % self.capacity
+            nxt = self.next[cur]
             alive = alive & ~term & self.valid[nxt]
             cur = np.where(alive, nxt, cur)
-        nxt_frame = (last + 1) % self.capacity
+        nxt_frame = self.next[last]
         return TransitionBatch(
             obs=self._gather_obs(idx),
             actions=[a[idx].astype(np.float32) for a in self.actions],
@@ -161,16 +197,16 @@ class ReplayBuffer:
     def nbytes(self) -> int:
         """Bytes held by the preallocated arrays."""
         arrs = [a for segs in self.obs for a in segs] + self.actions + [
-            self.reward, self.terminated, self.valid]
+            self.reward, self.terminated, self.valid, self.next]
         return int(sum(a.nbytes for a in arrs))
 
     def state_dict(self) -> dict:
         """Counters and the written part of every array (copies; unwritten frames are zeros)."""
         n = self.filled
         s: dict = {"head": self.head, "filled": self.filled, "current": self.current,
-                   "num_valid": self.num_valid, "capacity": self.capacity,
+                   "open": dict(self.open), "num_valid": self.num_valid, "capacity": self.capacity,
                    "reward": self.reward[:n].copy(), "terminated": self.terminated[:n].copy(),
-                   "valid": self.valid[:n].copy()}
+                   "valid": self.valid[:n].copy(), "next": self.next[:n].copy()}
         for i, segs in enumerate(self.obs):
             for j, a in enumerate(segs):
                 s[f"obs_{i}_{j}"] = a[:n].copy()
@@ -184,7 +220,11 @@ class ReplayBuffer:
                              f"!= {self.capacity}")
         n = int(s["filled"])
         self.head, self.filled = int(s["head"]), n
-        self.current, self.num_valid = int(s["current"]), int(s["num_valid"])
+        self.open = {int(k): int(v) for k, v in s.get("open", {0: s["current"]}).items() if int(v) >= 0}
+        self.num_valid = int(s["num_valid"])
+        self.next[:] = (np.arange(self.capacity) + 1) % self.capacity  # older checkpoints: one stream
+        if "next" in s:
+            self.next[:n] = s["next"][:n]
         arrays = [(self.reward, "reward"), (self.terminated, "terminated"), (self.valid, "valid")]
         arrays += [(a, f"obs_{i}_{j}") for i, segs in enumerate(self.obs)
                    for j, a in enumerate(segs)]

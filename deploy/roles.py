@@ -4,8 +4,9 @@ The serial trainer and the distributed roles must build the same networks from t
 seeds and see the same episodes (the equivalence test relies on it), so both build here:
 
 - seeds: agent ``i`` of the team ``seed * 1000 + 17 * i + 1``, the critic ``seed * 1000 + 999``,
-  replay sampling ``seed``; training episode ``e`` is reset with the even seed
-  ``2 * (seed * 1_000_003 + e)`` (the simulator node and the serial trainer both use it) and
+  replay sampling ``seed``; training episode ``e`` of rollout group ``g`` is reset with the even seed
+  ``2 * (seed * 1_000_003 + e + g * 2**40)`` (the simulator node and the serial trainer both use it;
+  group 0's are the seeds of a run without groups, and the groups never share an episode) and
   evaluation episode ``k`` with the odd seed ``2 * (eval_seed + k) + 1``, so no evaluation
   episode is ever a training episode, whatever the seeds of the two runs;
 - layouts: ``agent_layout`` makes an agent's ``AgentLayout`` from what the env provides;
@@ -43,10 +44,15 @@ def sampling_seed(seed: int) -> int:
     return seed
 
 
-def episode_seed(seed: int, episode: int) -> int:
-    """Reset seed of the ``episode``-th training episode, always even: the simulator node and the
-    serial trainer both use it, so a distributed run replays the serial one's episodes exactly."""
-    return 2 * (seed * 1_000_003 + episode)
+GROUP_EPISODE_STRIDE = 2**40
+"""Episode seeds of rollout group g start this far (times g) after group 0's: no two groups share an episode."""
+
+
+def episode_seed(seed: int, episode: int, group: int = 0) -> int:
+    """Reset seed of the ``episode``-th training episode of rollout ``group``, always even: the simulator node
+    and the serial trainer both use it, so a distributed run replays the serial one's episodes exactly
+    (group 0: the seeds of a run without groups)."""
+    return 2 * (seed * 1_000_003 + episode + group * GROUP_EPISODE_STRIDE)
 
 
 def evaluation_episode_seed(eval_seed: int, index: int) -> int:
@@ -102,7 +108,7 @@ def make_critic(config: TrainConfig, layouts: Sequence[AgentLayout]) -> tuple[Ce
     """The central critic and its replay buffer for the agents' layouts (in team order)."""
     segments, mask = replay_layout(config, layouts)
     action_dims = [layout.ext_action_dim for layout in layouts]
-    frame = sum(d * np.dtype(t).itemsize for segs in segments for d, t in segs) + 4 * sum(action_dims) + 6
+    frame = sum(d * np.dtype(t).itemsize for segs in segments for d, t in segs) + 4 * sum(action_dims) + 10
     check_fits("critic.replay_capacity", config.critic.replay_capacity, config.critic.replay_capacity * frame)
     replay = ReplayBuffer(config.critic.replay_capacity, segments, action_dims)
     critic = CentralCritic([layout.obs_dim for layout in layouts], action_dims, config.critic,

@@ -180,6 +180,8 @@ class Received(Generic[M]):
     key: str
     message: M
     size: int
+    group: int = 0
+    """The rollout group named by the key (``protocol.keys``): 0 for a key without a group chunk."""
 
 
 class Inbox(Generic[M]):
@@ -248,7 +250,8 @@ class Inbox(Generic[M]):
             self.bad.refuse(key, "inbox_full", f"{self.per_key} messages of {key} waiting")
             return
         try:
-            self._queue.put_nowait(Received(key, message, len(payload)))  # type: ignore[arg-type]
+            self._queue.put_nowait(Received(key, message, len(payload),  # type: ignore[arg-type]
+                                            parsed.group if parsed is not None else 0))
         except queue.Full:
             self._taken(key)
             self.bad.refuse(key, "inbox_full", f"{self._queue.maxsize} messages waiting")
@@ -338,9 +341,10 @@ def ask(session: zenoh.Session, key: str, schema: type[M], bad: BadInputLog, run
         querier.undeclare()
 
 
-def declare_alive(session: zenoh.Session, run: str, role: Role, entity_id: str) -> zenoh.LivelinessToken:
-    """Announce that this role instance is up; the token vanishes when the session dies."""
-    return session.liveliness().declare_token(alive_key(run, role, entity_id))
+def declare_alive(session: zenoh.Session, run: str, role: Role, entity_id: str,
+                  group: int = 0) -> zenoh.LivelinessToken:
+    """Announce that this role instance (of rollout ``group``) is up; the token vanishes when the session dies."""
+    return session.liveliness().declare_token(alive_key(run, role, entity_id, group))
 
 
 class Liveliness:

@@ -44,12 +44,14 @@ class NodeRuntime:
     """The bus side of one role instance."""
 
     def __init__(self, run: str, role: Role, entity_id: str, bus: BusConfig,
-                 handle_signals: bool = True, announce_on_enter: bool = True) -> None:
+                 handle_signals: bool = True, announce_on_enter: bool = True, group: int = 0) -> None:
         self.run = keys.check_name("run", run)
         self.role = role
         self.entity_id = keys.check_name("id", entity_id)
+        self.group = keys.check_group(group)
+        """The rollout group of a grouped role instance (a simulator); its liveliness token carries it."""
         self.bus = bus
-        self.name = f"{role.value}/{entity_id}"
+        self.name = f"{role.value}/{keys.instance_id(entity_id, group)}"
         self.bad = BadInputLog(self.name)
         self.meter = BandwidthMeter()
         self.stop_event = threading.Event()
@@ -100,7 +102,7 @@ class NodeRuntime:
         Declare subscriptions first, so that nothing sent after the token is missed.
         """
         if self._token is None:
-            self._token = declare_alive(self.session, self.run, self.role, self.entity_id)
+            self._token = declare_alive(self.session, self.run, self.role, self.entity_id, self.group)
 
     def _on_signal(self, signum: int, _frame: Any) -> None:
         log.info("%s got %s: stopping", self.name, signal.Signals(signum).name)
@@ -116,29 +118,36 @@ class NodeRuntime:
         return self.entity_id if self.role is Role.AGENT else SENDER_OF_ROLE[self.role]
 
     # ------------------------------------------------------------------ topics
-    def publisher(self, stream: Stream, entity_id: str, must_arrive: bool = True) -> MeteredPublisher:
-        pub = MeteredPublisher(self.session, keys.data_key(self.run, stream, entity_id), self.meter, must_arrive)
+    def publisher(self, stream: Stream, entity_id: str, must_arrive: bool = True, group: int = 0) -> MeteredPublisher:
+        pub = MeteredPublisher(self.session, keys.data_key(self.run, stream, entity_id, group), self.meter,
+                               must_arrive)
         self._closers.append(pub)
         if stream.name == "metrics":
             self._metrics_pub = pub
         return pub
 
     def inbox(self, stream: Stream, entity_id: str = "*", *more: tuple[Stream, str],
-              maxsize: int = INBOX_MAX) -> Inbox[Any]:
+              maxsize: int = INBOX_MAX, groups: tuple[int, ...] | range = (0,)) -> Inbox[Any]:
         """Subscribe to ``stream`` of one entity (or of all: ``*``), plus ``more`` streams,
-        into one queue that keeps their arrival order."""
+        into one queue that keeps their arrival order. A grouped stream (``Stream.grouped``) is
+        subscribed for each of ``groups`` (``Received.group`` tells them apart); any other once."""
         # The meter counts what this node sends; what it receives is counted by its senders.
-        box: Inbox[Any] = Inbox(self.session, self._key_expr(stream, entity_id), stream.schema, self.bad,
+        box: Inbox[Any] | None = None
+        for one, one_id in ((stream, entity_id), *more):
+            for group in (groups if one.grouped else (0,)):
+                if box is None:
+                    box = Inbox(self.session, self._key_expr(one, one_id, group), one.schema, self.bad,
                                 self.run, None, maxsize)
-        for other, other_id in more:
-            box.also(self._key_expr(other, other_id), other.schema)
+                else:
+                    box.also(self._key_expr(one, one_id, group), one.schema)
+        assert box is not None, "groups must name at least one group"
         self._closers.append(box)
         return box
 
-    def _key_expr(self, stream: Stream, entity_id: str) -> str:
+    def _key_expr(self, stream: Stream, entity_id: str, group: int = 0) -> str:
         if entity_id == "*":
-            return keys.stream_wildcard(self.run, stream)
-        return keys.data_key(self.run, stream, entity_id)
+            return keys.stream_wildcard(self.run, stream, group)
+        return keys.data_key(self.run, stream, entity_id, group)
 
     def publish_metrics(self, publisher: MeteredPublisher, step: int, episode: int,
                         values: dict[str, float]) -> None:

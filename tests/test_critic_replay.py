@@ -117,8 +117,8 @@ def test_save_restore_round_trip_gives_identical_samples():
 
 def test_memory_is_preallocated_and_compact():
     buf = _make(1000)
-    # float32 x2 + float16 + float16 + float32 action + float32 reward + 2 bools
-    assert buf.nbytes() == 1000 * (8 + 2 + 2 + 4 + 4 + 2)
+    # float32 x2 + float16 + float16 + float32 action + float32 reward + 2 bools + int32 next frame
+    assert buf.nbytes() == 1000 * (8 + 2 + 2 + 4 + 4 + 2 + 4)
     assert buf.obs[0][1].dtype == np.float16
 
 
@@ -158,7 +158,69 @@ def test_the_replay_is_checkpointed_in_increments_that_rebuild_it_exactly(tmp_pa
     assert load_increments(again, tmp_path, counters) == 137 and again.current == -1
     got = again.state_dict()
     for key, value in expected.items():
-        if key != "current":
+        if key not in ("current", "open"):  # the episode in flight is not continued
             np.testing.assert_array_equal(got[key], value, err_msg=key)
     assert expected_current >= 0
     assert len(list(tmp_path.glob("seg-*.npz"))) <= 50 // 7 + 3  # overwritten increments are deleted
+
+
+def test_interleaved_streams_keep_their_own_episodes() -> None:
+    """Two rollout groups writing into one replay, interleaved: each o' is its own group's next
+    observation, episode ends are per group, and n-step returns never cross into the other group."""
+    buf = ReplayBuffer(64, [[(1, "float32")]], [1])
+    # group g's observation at its step t is 100 * g + t; rewards likewise; group 1's episode ends after 3 steps.
+    for t in range(6):
+        for g in (0, 1):
+            obs = [np.array([100.0 * g + t])]
+            if t == 0 or (g == 1 and t == 4):
+                buf.start_episode(obs, stream=g)
+            else:
+                buf.add([np.zeros(1)], 100.0 * g + t, g == 1 and t == 3, obs, stream=g)
+    assert len(buf) == 5 + 4  # group 0: 5 transitions; group 1: 3, its new episode's first frame, then 1
+    batch = buf.gather(np.flatnonzero(buf.valid))
+    got = sorted(zip(batch.obs[0][:, 0], batch.next_obs[0][:, 0], batch.reward, batch.discount, strict=True))
+    assert [(o, n) for o, n, _, _ in got] == [(t, t + 1) for t in range(5)] + [(100, 101), (101, 102), (102, 103),
+                                                                               (104, 105)]
+    assert [d for o, _, _, d in got if o == 102] == [0.0]  # group 1's termination: no bootstrap
+    three = buf.gather(np.flatnonzero(buf.valid), n_step=3, gamma=1.0)
+    for o, n, r in zip(three.obs[0][:, 0], three.next_obs[0][:, 0], three.reward, strict=True):
+        assert (o >= 100) == (n >= 100)  # never into the other group
+        if o == 101:  # 102 + 103, stopped at the termination
+            assert (n, r) == (103, 205.0)
+
+
+def test_a_stream_whose_open_frame_is_overwritten_is_closed() -> None:
+    buf = ReplayBuffer(4, [[(1, "float32")]], [1])
+    buf.start_episode([np.zeros(1)], stream=1)
+    buf.start_episode([np.zeros(1)], stream=0)
+    for _ in range(3):
+        buf.add([np.zeros(1)], 0.0, False, [np.ones(1)], stream=0)
+    assert buf.open_frame(1) == -1 and buf.open_frame(0) >= 0  # group 1 paused for a whole capacity
+    with pytest.raises(RuntimeError, match="stream 1"):
+        buf.add([np.zeros(1)], 0.0, False, [np.ones(1)], stream=1)
+
+
+def test_increments_of_interleaved_streams_rebuild_the_links(tmp_path) -> None:
+    from critic.replay_increments import load_increments, save_increment
+
+    def buffer() -> ReplayBuffer:
+        return ReplayBuffer(40, [[(2, "float32")]], [1])
+
+    rng = np.random.default_rng(1)
+    replay, written, saved, counters = buffer(), 0, 0, None
+    for k in range(90):
+        g = 0 if k % 5 else 1  # group 1 writes one frame in five: its links span increments
+        if replay.open_frame(g) < 0 or rng.random() < 0.05:
+            replay.start_episode([rng.uniform(-1, 1, 2)], stream=g)
+        else:
+            replay.add([rng.uniform(-1, 1, 1)], float(k), False, [rng.uniform(-1, 1, 2)], stream=g)
+        written += 1
+        if written % 3 == 0:
+            counters = save_increment(replay, tmp_path, written, saved)
+            saved = written
+    again = buffer()
+    load_increments(again, tmp_path, counters)
+    expected, got = replay.state_dict(), again.state_dict()
+    for key in ("valid", "next", "reward", "obs_0_0", "act_0"):
+        np.testing.assert_array_equal(got[key][expected["valid"]], expected[key][expected["valid"]], err_msg=key)
+    np.testing.assert_array_equal(got["valid"], expected["valid"])
