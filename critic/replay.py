@@ -8,14 +8,14 @@ compact dtypes (e.g. float32 state, float16 image features and messages, which a
 Frame k holds o_k and, once the next frame is written, the transition (a_k, r_k, terminated_k)
 with ``valid[k] = True``. The last frame of an episode is only an o' (``valid`` stays False),
 so sampling never crosses an episode boundary; overwriting the oldest frame invalidates its
-transition.
+transition. n-step returns walk forward along valid frames of the same episode and stop at
+a termination (no bootstrap) or a truncation (bootstrap from the last o').
 
 Several streams of episodes (rollout groups) may write into one buffer, interleaved: each
 stream has its own open frame (``open_frame(stream)``), and frame k's o' is ``next[k]``, the
 frame its stream wrote after it (``k + 1`` with one stream). A stream's episode never continues
 into another's frame: ``add`` for one stream links only its own frames, and a stream whose open
-frame is overwritten (it paused for a whole capacity of frames) has its episode closed. n-step returns walk forward along valid frames of the same episode and stop at
-a termination (no bootstrap) or a truncation (bootstrap from the last o').
+frame is overwritten (it paused for a whole capacity of frames) has its episode closed.
 """
 
 from __future__ import annotations
