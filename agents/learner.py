@@ -141,17 +141,26 @@ class AgentLearner:
         """
         if self.actor is None:
             return np.zeros(0, dtype=np.float32)
-        o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).reshape(1, -1)
+        return self.act_batch(np.asarray(obs, dtype=np.float32).reshape(1, -1), [env_step], explore)[0]
+
+    @torch.no_grad()
+    def act_batch(self, obs: np.ndarray, env_steps: list[int], explore: bool = True) -> np.ndarray:
+        """``act`` for B observations at once (B, obs_dim) -> (B, ext_action_dim), one forward pass (rollout
+        groups acting together); row b's noise follows ``env_steps[b]``, drawn in row order."""
+        if self.actor is None:
+            return np.zeros((len(obs), 0), dtype=np.float32)
+        o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).reshape(len(obs), -1)
         if explore and self.actor.norm is not None:
             self.actor.norm.update(o[:, : self.spec.vector_dim])
-        a = self.actor(o)[0][0].numpy().copy()
+        a = self.actor(o)[0].numpy().copy()
         if explore:
-            s_act, s_msg = self.noise_std(env_step)
             k = self.spec.action_dim
-            if k and s_act > 0:
-                a[:k] += s_act * self.rng.standard_normal(k)
-            if self.spec.message_dim and s_msg > 0:
-                a[k:] += s_msg * self.rng.standard_normal(self.spec.message_dim)
+            for row, env_step in zip(a, env_steps, strict=True):
+                s_act, s_msg = self.noise_std(env_step)
+                if k and s_act > 0:
+                    row[:k] += s_act * self.rng.standard_normal(k)
+                if self.spec.message_dim and s_msg > 0:
+                    row[k:] += s_msg * self.rng.standard_normal(self.spec.message_dim)
             a = np.clip(a, -1.0, 1.0)
         return a.astype(np.float32)
 

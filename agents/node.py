@@ -14,6 +14,12 @@ trainer makes too: ``AgentLearner.round_actions`` / ``apply_q_gradient`` for the
 update round and ``agents.messages`` for what the agent hears; this node only
 moves messages.
 
+Rollout groups (``groups`` > 1): the one agent process serves every group's simulator, one actor
+for all (as in the paper). Everything of the lockstep is kept per group (``_Group``: the step
+being assembled, the phase, the messages heard, the critic's progress, the epoch), the learner,
+the update round and the store of what it sent (by ``protocol.keys.frame_key``) are shared,
+and the groups that are ready to act together act in one batched forward pass.
+
 What it believes follows ``protocol.trust``: messages of another epoch, step ids outside
 the window, slices, images and gradients of the wrong shape, gradients that are not finite
 or longer than ``max_q_gradient_norm``, and critic progress beyond what this agent has
@@ -32,8 +38,9 @@ import dataclasses
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
+from typing import Any
 
 import numpy as np
 import torch
@@ -104,6 +111,12 @@ class AgentNodeSettings:
     """Publish metrics every this many steps."""
     max_q_gradient_norm: float = 1e3
     """Refuse a Q-gradient with a per-sample norm above this (a forged or broken one)."""
+    groups: int = 1
+    """Rollout groups (simulators) this agent serves, each with its own lockstep; one learner for all."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.groups <= keys.MAX_GROUPS:
+            raise ValueError(f"groups must be in 1..{keys.MAX_GROUPS}, got {self.groups}")
 
 
 MAX_BATCHES = 16
@@ -114,6 +127,38 @@ class Phase(Enum):
     OBSERVE = "observe"
     WAIT_CRITIC = "wait_critic"
     ACT = "act"
+
+
+@dataclass
+class _Group:
+    """What the agent keeps of one rollout group's lockstep (see the module's docstring)."""
+
+    index: int
+    command_pub: Any
+    message_pub: Any
+    observation_pub: Any
+    assembler: StepAssembler | None = None
+    epochs: EpochGate = field(default_factory=EpochGate)
+    """The lifetime of this group's simulator that the agent follows (from its spaces, then its messages)."""
+    phase: Phase = Phase.OBSERVE
+    step: tuple[int, dict] | None = None
+    count: int = 0
+    """The agent's transition count (all groups) when this group's step was observed: the schedules' clock."""
+    previous_action: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    observation: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    peer_messages: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)
+    progress_step: int = -1
+    progress_gradients: int = 0
+    progress_at: float = 0.0
+    waiting_since: float = 0.0
+    heard_all: bool = True
+    recent_actions: list[CommandMessage | AgentMessage] = field(default_factory=list)
+    """What the agent sent lately in this group, sent again when a peer shows it missed it (protocol.faults)."""
+    observation_message: ObservationMessage | None = None
+    last_resend: float = 0.0
+    handled: dict[int, OutcomeMessage] = field(default_factory=dict)
+    """The outcomes of the last steps taken from the assembler: the simulator republishing one of
+    them (the very same outcome) is a step heard again, answered by resending, not a stale or hostile input."""
 
 
 class AgentNode:
@@ -132,36 +177,18 @@ class AgentNode:
         self.learner: AgentLearner | None = None
         self.sent: SentObservations | None = None
         self.has_camera = False
-        self.assembler: StepAssembler | None = None
         self.transitions = 0
-        self.phase = Phase.OBSERVE
-        self.step: tuple[int, dict] | None = None
-        self.previous_action = np.zeros(0, np.float32)
-        self.observation = np.zeros(0, np.float32)
+        """Transitions of every group (the schedules and the warm-up count them all, as the critic does)."""
         self.batches: dict[int, torch.Tensor] = {}
-        self.peer_messages: dict[tuple[str, int], np.ndarray] = {}
-        self.progress_step = -1
-        self.progress_gradients = 0
-        self.progress_at = 0.0
         # Q-gradients applied; compared with the critic's counts, since Zenoh keeps order per key only.
         self.gradients = GradientCount()
         self.timeouts = Timeouts(settings.timeout_s)
         self.waiting_requests: list[tuple[float, BatchRequest]] = []
-        self.waiting_since = 0.0
         self.counters = {"message_timeouts": 0, "critic_timeouts": 0, "unknown_batches": 0, "store_misses": 0,
                          "replies_resent": 0, "resends": 0}
         # What this agent sent lately, sent again when a peer shows it missed it (protocol.faults).
         self.replies: dict[int, BatchReply] = {}
-        self.recent_actions: list[CommandMessage | AgentMessage] = []
-        self.observation_message: ObservationMessage | None = None
-        self.last_resend = 0.0
         self.last_give_up = 0.0
-        self.heard_all = True
-        self.handled: dict[int, OutcomeMessage] = {}
-        """The outcomes of the last steps taken from the assembler: the simulator republishing one of
-        them (the very same outcome) is a step heard again, answered by resending, not a stale or hostile input."""
-        self.epochs = EpochGate()
-        """The simulator's lifetime this agent follows (from its spaces, then its messages)."""
         self.checkpoint_refused = False
         """The checkpoint on disk cannot be used here (unreadable, or made for other spaces): it is neither
         loaded nor overwritten (the role exits with ``CheckpointError``)."""
@@ -169,34 +196,70 @@ class AgentNode:
         # Topics: subscribed before run() announces this node.
         self.inbox = node.inbox(keys.STATE, self.me, (keys.IMAGE, self.me), (keys.OUTCOME, keys.ENV_ID),
                                 (keys.MESSAGE, "*"), (keys.BATCH_REQUEST, self.me), (keys.Q_GRADIENT, self.me),
-                                (keys.CRITIC_PROGRESS, "main"))
-        self.command_pub = node.publisher(keys.COMMAND, self.me)
-        self.message_pub = node.publisher(keys.MESSAGE, self.me)
-        self.observation_pub = node.publisher(keys.OBSERVATION, self.me)
+                                (keys.CRITIC_PROGRESS, "main"), groups=range(settings.groups))
+        self.groups = [_Group(g, node.publisher(keys.COMMAND, self.me, group=g),
+                              node.publisher(keys.MESSAGE, self.me, group=g),
+                              node.publisher(keys.OBSERVATION, self.me, group=g)) for g in range(settings.groups)]
         self.reply_pub = node.publisher(keys.BATCH_REPLY, self.me)
         self.metrics_pub = node.publisher(keys.AGENT_METRICS, self.me, must_arrive=False)
 
+    # ------------------------------------------------- group 0 (a one-group run's lockstep)
+    @property
+    def assembler(self) -> StepAssembler | None:
+        return self.groups[0].assembler
+
+    @property
+    def step(self) -> tuple[int, dict] | None:
+        return self.groups[0].step
+
+    @property
+    def peer_messages(self) -> dict[tuple[str, int], np.ndarray]:
+        return self.groups[0].peer_messages
+
+    @property
+    def progress_step(self) -> int:
+        return self.groups[0].progress_step
+
+    @property
+    def progress_gradients(self) -> int:
+        return self.groups[0].progress_gradients
+
+    @property
+    def epochs(self) -> EpochGate:
+        """Group 0's simulator lifetime: the epoch of the run's update round (batch requests, Q-gradients)."""
+        return self.groups[0].epochs
+
     # ----------------------------------------------------------------- set-up
-    def _learn_spaces(self) -> SpacesMessage | None:
-        key = keys.data_key(self.node.run, keys.SPACES, self.me)
-        while not self.node.stopping:
+    def _learn_spaces(self) -> list[SpacesMessage] | None:
+        """Every group's simulator's description of this agent's spaces (the same sizes in all groups)."""
+        found: list[SpacesMessage] = []
+        while not self.node.stopping and len(found) < len(self.groups):
+            key = keys.data_key(self.node.run, keys.SPACES, self.me, len(found))
             spaces = ask(self.node.session, key, SpacesMessage, self.node.bad, self.node.run, timeout=2.0)
             if spaces is not None:
-                return spaces
-            log.info("%s: waiting for the simulator to describe my spaces (%s)", self.me, key)
-        return None
+                found.append(spaces)
+            else:
+                log.info("%s: waiting for the simulator to describe my spaces (%s)", self.me, key)
+        return found if len(found) == len(self.groups) else None
 
-    def _build(self, spaces: SpacesMessage) -> None:
+    def _build(self, spaces: SpacesMessage, *more: SpacesMessage) -> None:
+        """The learner from group 0's ``spaces``; each group's lockstep from its own (``more``: groups 1 ..)."""
+        every = [spaces, *more]
+        sizes = {(s.vector_dim, tuple(s.image_shape), s.action_dim) for s in every}
+        if len(sizes) > 1:
+            raise ValueError(f"{self.me}: the groups' simulators describe different spaces {sorted(sizes)}: "
+                             "every group must run the same task")
         self.learner = self.make_learner(spaces)
         self.sent = self.make_store(self.learner) if self.make_store else None
         self.has_camera = self.learner.spec.image_shape is not None
-        self.assembler = StepAssembler([STATE, OUTCOME] + ([IMAGE] if self.has_camera else []),
-                                       anchor=spaces.step)
-        self.epochs = EpochGate(spaces.epoch)
+        for g, group_spaces in zip(self.groups, every, strict=False):
+            g.assembler = StepAssembler([STATE, OUTCOME] + ([IMAGE] if self.has_camera else []),
+                                        anchor=group_spaces.step)
+            g.epochs = EpochGate(group_spaces.epoch)
         self._load_checkpoint()  # CheckpointError: the role exits (code 78) and never overwrites the file
 
     def _spec(self) -> AgentSpecMessage:
-        # Epoch and current step tell a (re)starting critic where the run is.
+        # Epoch and current step (group 0's) tell a (re)starting critic where the run is.
         return dataclasses.replace(self.learner.spec.spec_message(self.node.run), epoch=self.epochs.epoch or 0,
                                    step=max(self.assembler.current or 0, 0))
 
@@ -217,25 +280,27 @@ class AgentNode:
             return Refusal("image_bad_shape", f"{message.image.shape}, expected {tuple(spec.image_shape)}")
         return None
 
-    def _heard_again(self, part: str, message: object) -> bool:
+    def _heard_again(self, g: _Group, part: str, message: object) -> bool:
         """A part of a step this agent took from the assembler lately, republished by the simulator while it
         waits on that step: its outcome must be the very one handled (anything else is stale, and refused)."""
-        return part != OUTCOME or repeats(self.handled[message.step], message)
+        return part != OUTCOME or repeats(g.handled[message.step], message)
 
-    def _same_epoch(self, message: object) -> bool:
-        if self.epochs.check(message.epoch) == "same":
+    def _same_epoch(self, message: object, g: _Group | None = None) -> bool:
+        """``message`` is of the epoch followed in group ``g`` (default group 0's: the update round's)."""
+        epochs = (g or self.groups[0]).epochs
+        if epochs.check(message.epoch) == "same":
             return True
-        self._refuse(message, "other_epoch", f"epoch {message.epoch}, following {self.epochs.epoch}")
+        self._refuse(message, "other_epoch", f"epoch {message.epoch}, following {epochs.epoch}")
         return False
 
     # ------------------------------------------------------------------- run
     def run(self) -> int:
-        if not self.node.wait_for({(Role.SIM, keys.ENV_ID)}):
+        if not self.node.wait_for({(Role.SIM, keys.instance_id(keys.ENV_ID, g.index)) for g in self.groups}):
             return 0
         spaces = self._learn_spaces()
         if spaces is None:
             return 0
-        self._build(spaces)
+        self._build(*spaces)
         with contextlib.ExitStack() as stack:
             queryable = serve(self.node.session, keys.data_key(self.node.run, keys.AGENT_SPEC, self.me), self._spec)
             stack.callback(queryable.undeclare)
@@ -244,13 +309,13 @@ class AgentNode:
             stack.callback(self._save_checkpoint)  # runs before the queryable goes
             # Only now may the simulator start stepping: everything this agent needs is subscribed.
             self.node.announce()
-            log.info("%s: ready (obs %d, action %d, message %d, camera %s, lockstep %s)", self.me,
+            log.info("%s: ready (obs %d, action %d, message %d, camera %s, lockstep %s, groups %d)", self.me,
                      self.learner.spec.obs_dim, self.learner.spec.action_dim, self.learner.spec.message_dim,
-                     self.has_camera, self.s.lockstep)
+                     self.has_camera, self.s.lockstep, len(self.groups))
             while not self.node.stopping:
                 received = self.inbox.get(timeout=0.2)
                 if received is not None:
-                    self._dispatch(received.message)
+                    self._dispatch(received.message, received.group)
                 # With nothing queued (a queued gradient is not lost), or at least every resend interval: a flood
                 # keeps the inbox full, and giving up a gradient that then comes is corrected by the next request.
                 if received is None or time.monotonic() - self.last_give_up > self.timeouts.resend_s:
@@ -260,48 +325,50 @@ class AgentNode:
         return 0
 
     # -------------------------------------------------------------- messages
-    def _dispatch(self, message: object) -> None:
+    def _dispatch(self, message: object, group: int = 0) -> None:
+        """Handle one message of rollout ``group`` (the group its key names; ungrouped streams: 0)."""
+        g = self.groups[group]
         if isinstance(message, StateMessage | ImageMessage | OutcomeMessage):
             part = {StateMessage: STATE, ImageMessage: IMAGE, OutcomeMessage: OUTCOME}[type(message)]
             if part == IMAGE and not self.has_camera:
                 return
-            verdict = self.epochs.check(message.epoch)
+            verdict = g.epochs.check(message.epoch)
             if verdict == "old":  # a replayed capture of an older simulator: no false restart
-                self._refuse(message, "old_epoch", f"epoch {message.epoch} < {self.epochs.epoch}")
+                self._refuse(message, "old_epoch", f"epoch {message.epoch} < {g.epochs.epoch}")
                 return
             if self._refuse(message, self._part_problem(part, message)):
                 return
             if verdict == "new":
-                log.warning("%s: simulator restarted (epoch %d, step ids from %d)", self.me, message.epoch,
-                            message.step)
-                self.epochs.adopt(message.epoch)
-                self.assembler.restart_from(message.step)
+                log.warning("%s: simulator%s restarted (epoch %d, step ids from %d)", self.me,
+                            f" of group {group}" if group else "", message.epoch, message.step)
+                g.epochs.adopt(message.epoch)
+                g.assembler.restart_from(message.step)
                 if self.sent is not None:
-                    self.sent.clear()  # its step ids will be reused
-                self.phase, self.step = Phase.OBSERVE, None
-                self.progress_step = -1
-                self.handled.clear()
-            elif message.step in self.handled and self._heard_again(part, message):
+                    self.sent.clear_group(group, len(self.groups))  # its step ids will be reused
+                g.phase, g.step = Phase.OBSERVE, None
+                g.progress_step = -1
+                g.handled.clear()
+            elif message.step in g.handled and self._heard_again(g, part, message):
                 if part == OUTCOME:  # the simulator waits on a step this agent has handled: something got lost
-                    self._resend(message.step)
+                    self._resend(g, message.step)
                 return
-            elif repeats(self.assembler.held(message.step, part), message):
+            elif repeats(g.assembler.held(message.step, part), message):
                 return  # republished while the step waits for its other parts: held already
-            self._refuse(message, self.assembler.add(message.step, part, message), f"step {message.step}")
+            self._refuse(message, g.assembler.add(message.step, part, message), f"step {message.step}")
         elif isinstance(message, AgentMessage):
-            current = self.assembler.current or 0
+            current = g.assembler.current or 0
             key = (message.sender, message.step)
-            if message.sender not in self.peers or not self._same_epoch(message):
+            if message.sender not in self.peers or not self._same_epoch(message, g):
                 return
             if message.message.shape != (self.learner.spec.message_dim,):
                 self._refuse(message, "message_bad_size", f"{message.message.shape}")
-            elif not in_window(message.step, current, self.assembler.window, behind=2):
+            elif not in_window(message.step, current, g.assembler.window, behind=2):
                 self._refuse(message, "message_outside_window", f"step {message.step}, now {current}")
-            elif key in self.peer_messages:
-                if not np.array_equal(self.peer_messages[key], message.message):  # else: resent, already heard
+            elif key in g.peer_messages:
+                if not np.array_equal(g.peer_messages[key], message.message):  # else: resent, already heard
                     self._refuse(message, "duplicate_message", f"step {message.step}")
             else:
-                self.peer_messages[key] = message.message
+                g.peer_messages[key] = message.message
         elif isinstance(message, BatchRequest):
             if not self._same_epoch(message) or self._refuse(message, batch_request_problem(
                     message.steps, message.next_steps, message.observations, message.next_observations,
@@ -326,16 +393,16 @@ class AgentNode:
                 self._apply(message)
                 self._answer_ready_requests()
         elif isinstance(message, CriticProgress):
-            if not self._same_epoch(message):
+            if not self._same_epoch(message, g):
                 return
-            if message.step > self.assembler.last_popped:  # the critic cannot be past what I observed
-                self._refuse(message, "progress_ahead", f"step {message.step}, observed {self.assembler.last_popped}")
+            if message.step > g.assembler.last_popped:  # the critic cannot be past what I observed
+                self._refuse(message, "progress_ahead", f"step {message.step}, observed {g.assembler.last_popped}")
                 return
             self.gradients.on_count(message.gradients)  # first contact (or after a restart): adopt its count
-            if message.step >= self.progress_step:
-                if (message.step, message.gradients) != (self.progress_step, self.progress_gradients):
-                    self.progress_at = time.monotonic()
-                self.progress_step, self.progress_gradients = message.step, message.gradients
+            if message.step >= g.progress_step:
+                if (message.step, message.gradients) != (g.progress_step, g.progress_gradients):
+                    g.progress_at = time.monotonic()
+                g.progress_step, g.progress_gradients = message.step, message.gradients
 
     @property
     def gradients_applied(self) -> int | None:
@@ -349,9 +416,10 @@ class AgentNode:
             if not self.gradients.ready(request.gradients_before) and now - since > self.timeouts.resend_s:
                 log.warning("%s: Q-gradients before batch %d never came; counted lost", self.me, request.batch_id)
                 self.gradients.give_up(request.gradients_before)
-        if self.phase is Phase.WAIT_CRITIC and self.step is not None and self.progress_step >= self.step[0] \
-                and now - self.progress_at > self.timeouts.resend_s:
-            self.gradients.give_up(self.progress_gradients)
+        for g in self.groups:
+            if g.phase is Phase.WAIT_CRITIC and g.step is not None and g.progress_step >= g.step[0] \
+                    and now - g.progress_at > self.timeouts.resend_s:
+                self.gradients.give_up(g.progress_gradients)
         self._answer_ready_requests()
 
     def _answer_ready_requests(self) -> None:
@@ -360,22 +428,22 @@ class AgentNode:
             self.waiting_requests.remove(item)
             self._answer(item[1])
 
-    def _resend(self, step: int) -> None:
-        """A peer missed what this agent sent (the simulator republished ``step``, which this agent has handled):
-        send again its command for it, its messages of it and of the step before (what the peers need to
-        observe it) and, while it waits for the critic, its observation of it."""
+    def _resend(self, g: _Group, step: int) -> None:
+        """A peer missed what this agent sent (group ``g``'s simulator republished ``step``, which this agent has
+        handled): send again its command for it, its messages of it and of the step before (what the peers need
+        to observe it) and, while it waits for the critic, its observation of it."""
         now = time.monotonic()
-        if now - self.last_resend < self.timeouts.resend_s / 2:
+        if now - g.last_resend < self.timeouts.resend_s / 2:
             return
-        self.last_resend = now
+        g.last_resend = now
         self.counters["resends"] += 1
-        for sent in self.recent_actions:
+        for sent in g.recent_actions:
             if isinstance(sent, CommandMessage) and sent.step == step:
-                self.command_pub.put(sent)
+                g.command_pub.put(sent)
             elif isinstance(sent, AgentMessage) and sent.step >= step - 1:
-                self.message_pub.put(sent)
-        if self.phase is Phase.WAIT_CRITIC and self.observation_message is not None:
-            self.observation_pub.put(self.observation_message)
+                g.message_pub.put(sent)
+        if g.phase is Phase.WAIT_CRITIC and g.observation_message is not None:
+            g.observation_pub.put(g.observation_message)
 
     def _answer(self, request: BatchRequest) -> None:
         """Reply mu'_i(o'_i) (and mu_i(o_i) when an actor round follows) for the critic's batch."""
@@ -429,108 +497,133 @@ class AgentNode:
 
     # ------------------------------------------------------------ step logic
     def _advance(self) -> None:
-        """Move through observe -> wait for the critic -> act as far as the data allows."""
+        """Move every group through observe -> wait for the critic -> act as far as the data allows; the groups
+        that are ready to act together act in one batched forward pass."""
         while True:
-            if self.phase is Phase.OBSERVE:
-                if not self._observe():
-                    return
-                self.phase = Phase.WAIT_CRITIC if self.s.lockstep else Phase.ACT
-            if self.phase is Phase.WAIT_CRITIC:
-                if self.progress_step < self.step[0] or (self.gradients_applied or 0) < self.progress_gradients:
-                    if time.monotonic() - self.waiting_since < self.timeouts.critic_s:
-                        return
-                    self.counters["critic_timeouts"] += 1
-                    log.warning("%s: no critic progress for step %d; acting without it", self.me, self.step[0])
-                self.phase = Phase.ACT
-            if self.phase is Phase.ACT:
-                self._act()
-                self.phase = Phase.OBSERVE
+            ready = [g for g in self.groups if self._until_act(g)]
+            if not ready:
+                return
+            self._act(ready)
 
-    def _observe(self) -> bool:
-        if self.step is None:
-            self.step = self.assembler.pop()
-            if self.step is None:
+    def _until_act(self, g: _Group) -> bool:
+        """Advance group ``g`` up to acting; True when it is ready to act."""
+        if g.phase is Phase.OBSERVE:
+            if not self._observe(g):
                 return False
-            self.handled[self.step[0]] = self.step[1][OUTCOME]
-            for old in sorted(self.handled)[:-2]:  # the step in flight and the one before it
-                del self.handled[old]
-            self.waiting_since = time.monotonic()
-        t, parts = self.step
+            g.phase = Phase.WAIT_CRITIC if self.s.lockstep else Phase.ACT
+        if g.phase is Phase.WAIT_CRITIC:
+            if g.progress_step < g.step[0] or (self.gradients_applied or 0) < g.progress_gradients:
+                if time.monotonic() - g.waiting_since < self.timeouts.critic_s:
+                    return False
+                self.counters["critic_timeouts"] += 1
+                log.warning("%s: no critic progress for step %d; acting without it", self.me, g.step[0])
+            g.phase = Phase.ACT
+        return True
+
+    def _observe(self, g: _Group) -> bool:
+        if g.step is None:
+            g.step = g.assembler.pop()
+            if g.step is None:
+                return False
+            g.handled[g.step[0]] = g.step[1][OUTCOME]
+            for old in sorted(g.handled)[:-2]:  # the step in flight and the one before it
+                del g.handled[old]
+            g.waiting_since = time.monotonic()
+        t, parts = g.step
         outcome: OutcomeMessage = parts[OUTCOME]
-        received = self._received(t, outcome.episode_start)
+        received = self._received(g, t, outcome.episode_start)
         if received is None:
             return False
         image = parts[IMAGE].image if self.has_camera else None
         if image is not None:
             self.learner.observe_image(image)
-        self.observation = self.learner.abstract_observation(parts[STATE].vector, image, received)
+        g.observation = self.learner.abstract_observation(parts[STATE].vector, image, received)
         if self.sent is not None:
-            self.sent.put(t, self.observation)
+            self.sent.put(keys.frame_key(g.index, t, len(self.groups)), g.observation)
         if outcome.episode_start:
-            self.previous_action = np.zeros(0, np.float32)
+            g.previous_action = np.zeros(0, np.float32)
         else:
             self.transitions += 1
-        self.observation_message = ObservationMessage(
+        g.count = self.transitions
+        g.observation_message = ObservationMessage(
             run=self.node.run, sender=self.me, episode=outcome.episode, step=t, epoch=outcome.epoch,
-            observation=self.observation.astype(np.float32), previous_action=self.previous_action,
-            heard_all=self.heard_all)
-        self.observation_pub.put(self.observation_message)
-        for key in [k for k in self.peer_messages if k[1] < t]:
-            del self.peer_messages[key]
+            observation=g.observation.astype(np.float32), previous_action=g.previous_action,
+            heard_all=g.heard_all)
+        g.observation_pub.put(g.observation_message)
+        for key in [k for k in g.peer_messages if k[1] < t]:
+            del g.peer_messages[key]
         return True
 
-    def _received(self, t: int, episode_start: bool) -> np.ndarray | None:
-        """The other agents' messages of step t-1 (``agents.messages``); None while still waiting for one."""
+    def _received(self, g: _Group, t: int, episode_start: bool) -> np.ndarray | None:
+        """The other agents' messages of step t-1 in group ``g`` (``agents.messages``); None while still waiting."""
         size = self.learner.spec.message_dim
-        self.heard_all = True
+        g.heard_all = True
         if episode_start or size == 0:
             return received_messages(self.peers, {}, size)
-        heard = {p: self.peer_messages[(p, t - 1)] for p in self.peers if (p, t - 1) in self.peer_messages}
+        heard = {p: g.peer_messages[(p, t - 1)] for p in self.peers if (p, t - 1) in g.peer_messages}
         missing = [p for p in self.peers if p not in heard]
         if missing:
-            if time.monotonic() - self.waiting_since < self.timeouts.message_s:
+            if time.monotonic() - g.waiting_since < self.timeouts.message_s:
                 return None
             self.counters["message_timeouts"] += 1
-            self.heard_all = False  # the critic stores no transition through this observation
+            g.heard_all = False  # the critic stores no transition through this observation
             log.warning("%s: no message of step %d from %s; using zeros (marked unheard)", self.me, t - 1, missing)
         return received_messages(self.peers, heard, size)
 
-    def _act(self) -> None:
-        t, parts = self.step
+    def _act(self, ready: list[_Group]) -> None:
+        """Act in every group of ``ready`` (each has observed its step and may act on it)."""
+        acting: list[_Group] = []
+        for g in ready:
+            t, parts = g.step
+            outcome: OutcomeMessage = parts[OUTCOME]
+            g.phase = Phase.OBSERVE
+            if not outcome.episode_start:
+                self.means.add(self.learner.scheduled_encoder_steps(g.count, self.s.encoder_every))
+            if self.s.checkpoint_every and not outcome.episode_start and g.count % self.s.checkpoint_every == 0:
+                self._save_checkpoint()
+            if t % self.s.metrics_every == 0 and g.index == 0:
+                self._publish_metrics(t, outcome.episode)
+            if not (outcome.terminated or outcome.truncated):  # never act on an episode's last observation
+                acting.append(g)
+        learned = [g for g in acting if g.count >= self.s.learning_starts]
+        actions = {}
+        if len(learned) > 1:  # one forward pass for the groups acting together
+            batch = self.learner.act_batch(np.stack([g.observation for g in learned]), [g.count for g in learned],
+                                           explore=True)
+            actions = {g.index: a for g, a in zip(learned, batch, strict=True)}
+        for g in acting:
+            if g.count < self.s.learning_starts:
+                action = self.learner.random_action()
+            elif g.index in actions:
+                action = actions[g.index]
+            else:
+                action = self.learner.act(g.observation, g.count, explore=True)
+            self._send_action(g, action)
+        for g in ready:
+            g.step = None
+
+    def _send_action(self, g: _Group, action: np.ndarray) -> None:
+        t, parts = g.step
         outcome: OutcomeMessage = parts[OUTCOME]
-        self.step = None
-        if not outcome.episode_start:
-            self.means.add(self.learner.scheduled_encoder_steps(self.transitions, self.s.encoder_every))
-        if self.s.checkpoint_every and not outcome.episode_start \
-                and self.transitions % self.s.checkpoint_every == 0:
-            self._save_checkpoint()
-        if t % self.s.metrics_every == 0:
-            self._publish_metrics(t, outcome.episode)
-        if outcome.terminated or outcome.truncated:
-            return  # never act on an episode's last observation
-        if self.transitions < self.s.learning_starts:
-            action = self.learner.random_action()
-        else:
-            action = self.learner.act(self.observation, self.transitions, explore=True)
-        self.previous_action = action.astype(np.float32)
+        g.previous_action = action.astype(np.float32)
         k = self.learner.spec.action_dim
         head = {"run": self.node.run, "sender": self.me, "episode": outcome.episode, "step": t,
                 "epoch": outcome.epoch}
         sent: list[CommandMessage | AgentMessage] = []
         if k:
-            sent.append(CommandMessage(command=self.previous_action[:k], **head))
-            self.command_pub.put(sent[-1])
+            sent.append(CommandMessage(command=g.previous_action[:k], **head))
+            g.command_pub.put(sent[-1])
         if self.learner.spec.message_dim:
-            sent.append(AgentMessage(message=self.previous_action[k:], **head))
-            self.message_pub.put(sent[-1])
-        self.recent_actions = (self.recent_actions + sent)[-2 * len(sent):] if sent else self.recent_actions
+            sent.append(AgentMessage(message=g.previous_action[k:], **head))
+            g.message_pub.put(sent[-1])
+        g.recent_actions = (g.recent_actions + sent)[-2 * len(sent):] if sent else g.recent_actions
 
     # --------------------------------------------------------------- metrics
     def _publish_metrics(self, step: int, episode: int) -> None:
         values = {f"agent/{self.me}/{k}": v for k, v in self.means.pop().items()}
         values.update({f"agent/{self.me}/{k}": float(v) for k, v in self.counters.items()})
         values[f"agent/{self.me}/transitions"] = float(self.transitions)
-        values[f"agent/{self.me}/steps_overtaken"] = float(self.assembler.overtaken)
+        values[f"agent/{self.me}/steps_overtaken"] = float(sum(g.assembler.overtaken for g in self.groups))
         values[f"agent/{self.me}/bad_input"] = float(self.node.bad.total)
         self.node.publish_metrics(self.metrics_pub, step, episode, values)
 

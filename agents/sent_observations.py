@@ -1,5 +1,9 @@
 """What an agent sent to the critic, kept by step id, so the critic can ask by step id.
 
+With rollout groups the id is ``protocol.keys.frame_key(group, step, groups)`` (= step * groups +
+group); a capacity that is a multiple of ``groups`` gives every group its own slots (a key's slot
+keeps its group's residue), so the groups never overwrite each other's observations.
+
 Sending a batch's step ids instead of its observations is the big bandwidth win
 of the update round: 16 bytes per sampled transition instead of 8 bytes per
 observation value. The store keeps each part in the dtype the critic's replay
@@ -47,6 +51,11 @@ class SentObservations:
     def clear(self) -> None:
         """Forget everything (the simulator restarted: its step ids start again)."""
         self.steps[:] = -1
+
+    def clear_group(self, group: int, groups: int) -> None:
+        """Forget what was sent in one rollout group of ``groups`` (its simulator restarted): the frames whose
+        ``protocol.keys.frame_key`` is of that group. With one group, everything."""
+        self.steps[(self.steps >= 0) & (self.steps % groups == group)] = -1
 
     def nbytes(self) -> int:
         return int(self.steps.nbytes + sum(p.nbytes for p in self.parts))

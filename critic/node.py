@@ -9,6 +9,11 @@ which agents in lockstep mode wait for before acting. The round itself, the
 update-to-data credit and the episode figures are the pure ``critic.rounds`` and
 ``common.tally``, the very calls the serial trainer makes: this node only moves messages.
 
+Rollout groups (``groups`` > 1): one critic, one replay, one update round for every group; each
+group's steps are assembled, stored and reported on their own (``_Line``: its assembler, epoch,
+continuity and progress), the replay keeps each group's episodes apart (one stream per group),
+and the update-to-data credit counts every group's transitions.
+
 What it believes follows ``protocol.trust``: messages of an older epoch (replays), step ids
 outside the window, observations and replies of the wrong size, actions outside [-1, 1] and
 second, different replies to one request are refused and counted (``node.bad``) and change
@@ -25,8 +30,9 @@ import dataclasses
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -85,6 +91,12 @@ class CriticNodeSettings:
     metrics_every: int = 100
     max_transitions: int = 0
     """Finish (checkpoint and exit) once this many transitions are stored and updated on (0: never)."""
+    groups: int = 1
+    """Rollout groups feeding this critic (simulators 0 .. groups - 1); their transitions share the replay."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.groups <= keys.MAX_GROUPS:
+            raise ValueError(f"groups must be in 1..{keys.MAX_GROUPS}, got {self.groups}")
 
 
 @dataclass
@@ -98,6 +110,25 @@ class _Round:
     """When the requests were last sent (they are sent again to the agents that have not replied)."""
     with_slices: frozenset[str] = frozenset()
     """Agents asked with the observations themselves (so an empty reply makes it send them once per round)."""
+
+
+@dataclass
+class _Line:
+    """One rollout group's lockstep, as the critic follows it."""
+
+    index: int
+    assembler: StepAssembler
+    progress_pub: Any
+    epochs: EpochGate = field(default_factory=EpochGate)
+    """The group's simulator lifetime on the wire (``protocol.trust``)."""
+    restarts: int = 0
+    """Restarts of the group's simulator seen (frames of an older one are always sent as slices)."""
+    previous_step: int | None = None
+    previous_episode: int | None = None
+    popped: tuple[int, dict] | None = None
+    """The last step taken from the assembler (a copy of one of its parts, sent again, is not hostile)."""
+    last_progress: CriticProgress | None = None
+    last_progress_sent: float = 0.0
 
 
 class CriticNode:
@@ -117,13 +148,9 @@ class CriticNode:
         self.round: _Round | None = None
         self.rounds_left = 0
         self.current_step: int | None = None
-        self.previous_episode: int | None = None
-        self.previous_step: int | None = None
-        self.popped: tuple[int, dict] | None = None
-        """The last step taken from the assembler (a copy of one of its parts, sent again, is not hostile)."""
+        self.current_group = 0
+        """The group of ``current_step``: the step stored last, whose progress is reported next."""
         self.timeouts = Timeouts(settings.timeout_s)
-        self.last_progress: CriticProgress | None = None
-        self.last_progress_sent = 0.0
         self.means = MetricMeans()
         self.counters = {"rounds_abandoned": 0, "episode_breaks": 0, "slices_sent": 0, "requests_resent": 0,
                          "progress_resent": 0, "unexecuted_skipped": 0, "unheard_skipped": 0}
@@ -131,11 +158,11 @@ class CriticNode:
         self.started = time.monotonic()
         self.started_transitions = 0
         self.finished = False
-        self.assembler = StepAssembler(["outcome", *self.team])
-        # Simulator restarts reuse step ids: frames of an older epoch are always sent as slices.
-        self.epoch = 0
-        self.epochs = EpochGate()
-        """The simulator's lifetime on the wire (``protocol.trust``); ``epoch`` above counts its restarts."""
+        self.progress_pub = node.publisher(keys.CRITIC_PROGRESS, "main")
+        self.lines = [_Line(g, StepAssembler(["outcome", *self.team]),
+                            node.publisher(keys.CRITIC_PROGRESS, "main", group=g) if g else self.progress_pub)
+                      for g in range(settings.groups)]
+        self._next_line = 0
         self.checkpoint_refused = False
         """The checkpoint on disk cannot be used here (unreadable, other layouts): never overwritten."""
         # Built by run() once every agent has told its layout (the learner's sizes depend on them).
@@ -145,13 +172,33 @@ class CriticNode:
         self.frames_written = 0  # frames ever written to the replay (its increments are checkpointed)
         self.frames_saved = 0
         self.frame_steps = np.zeros(0, np.int64)  # step id of each replay frame
-        self.frame_epochs = np.zeros(0, np.int32)
+        self.frame_epochs = np.zeros(0, np.int32)  # its group's simulator restarts when it was stored
+        self.frame_groups = np.zeros(0, np.int64)  # its rollout group
         # Topics: subscribed before run() announces this node.
-        self.inbox = node.inbox(keys.OBSERVATION, "*", (keys.OUTCOME, keys.ENV_ID), (keys.BATCH_REPLY, "*"))
+        self.inbox = node.inbox(keys.OBSERVATION, "*", (keys.OUTCOME, keys.ENV_ID), (keys.BATCH_REPLY, "*"),
+                                groups=range(settings.groups))
         self.request_pubs = {a: node.publisher(keys.BATCH_REQUEST, a) for a in self.team}
         self.gradient_pubs = {a: node.publisher(keys.Q_GRADIENT, a) for a in self.team}
-        self.progress_pub = node.publisher(keys.CRITIC_PROGRESS, "main")
         self.metrics_pub = node.publisher(keys.CRITIC_METRICS, "main", must_arrive=False)
+
+    # ------------------------------------------------- group 0 (a one-group run's lockstep)
+    @property
+    def assembler(self) -> StepAssembler:
+        return self.lines[0].assembler
+
+    @property
+    def epochs(self) -> EpochGate:
+        """Group 0's simulator lifetime: the epoch of the update round's messages (requests, Q-gradients)."""
+        return self.lines[0].epochs
+
+    @epochs.setter
+    def epochs(self, gate: EpochGate) -> None:
+        self.lines[0].epochs = gate
+
+    @property
+    def epoch(self) -> int:
+        """Restarts of group 0's simulator seen."""
+        return self.lines[0].restarts
 
     @property
     def obs_dims(self) -> list[int]:
@@ -185,11 +232,13 @@ class CriticNode:
         self.critic, self.replay = self.make_learner(layouts)
         self.frame_steps = np.full(self.replay.capacity, -1, np.int64)
         self.frame_epochs = np.zeros(self.replay.capacity, np.int32)
+        self.frame_groups = np.zeros(self.replay.capacity, np.int64)
         self._load_checkpoint()  # CheckpointError: the role exits (code 78) and never overwrites the file
 
     def run(self) -> int:
         self.node.announce()  # after subscribing: agents wait for this token before they start
-        if not self.node.wait_for({(Role.AGENT, a) for a in self.team} | {(Role.SIM, keys.ENV_ID)}):
+        sims = {(Role.SIM, keys.instance_id(keys.ENV_ID, line.index)) for line in self.lines}
+        if not self.node.wait_for({(Role.AGENT, a) for a in self.team} | sims):
             return 0
         layouts = self._ask_layouts()
         if layouts is None:
@@ -202,7 +251,7 @@ class CriticNode:
             while not self.node.stopping and not self.finished:
                 received = self.inbox.get(timeout=0.2)
                 if received is not None:
-                    self._dispatch(received.message)
+                    self._dispatch(received.message, received.group)
                 self._advance()
                 self._heartbeat()
         if self.finished:
@@ -219,11 +268,12 @@ class CriticNode:
         self.node.bad.refuse(message if isinstance(message, str) else message.TYPE, refusal.reason, refusal.detail)
         return True
 
-    def _repeat(self, step: int, part: str, message: object) -> bool:
+    @staticmethod
+    def _repeat(line: _Line, step: int, part: str, message: object) -> bool:
         """``message`` is a copy of the part held for ``step`` or of the last step stored (``trust.repeats``)."""
-        if self.popped is not None and step == self.popped[0]:
-            return repeats(self.popped[1].get(part), message)
-        return repeats(self.assembler.held(step, part), message)
+        if line.popped is not None and step == line.popped[0]:
+            return repeats(line.popped[1].get(part), message)
+        return repeats(line.assembler.held(step, part), message)
 
     def _observation_problem(self, message: ObservationMessage) -> Refusal | None:
         i = self.team.index(message.sender)
@@ -233,25 +283,28 @@ class CriticNode:
             return Refusal("action_out_of_range", "previous action outside [-1, 1]")
         return None
 
-    def _dispatch(self, message: object) -> None:
+    def _dispatch(self, message: object, group: int = 0) -> None:
+        """Handle one message of rollout ``group`` (the group its key names; batch replies: 0)."""
         if isinstance(message, OutcomeMessage | ObservationMessage):
+            line = self.lines[group]
             part = "outcome" if isinstance(message, OutcomeMessage) else message.sender
             if part != "outcome" and (part not in self.team
                                       or self._refuse(message, self._observation_problem(message))):
                 return
-            verdict = self.epochs.check(message.epoch)
+            verdict = line.epochs.check(message.epoch)
             if verdict == "old":  # a replayed capture of an older simulator: no false restart
-                self._refuse(message, "old_epoch", f"epoch {message.epoch} < {self.epochs.epoch}")
+                self._refuse(message, "old_epoch", f"epoch {message.epoch} < {line.epochs.epoch}")
                 return
             if verdict == "new":
-                log.warning("critic: simulator restarted (epoch %d, step ids from %d)", message.epoch, message.step)
-                self.epochs.adopt(message.epoch)
-                self.assembler.restart_from(message.step)
-                self.epoch += 1
-                self.popped = None
-            elif self._repeat(message.step, part, message):
+                log.warning("critic: simulator%s restarted (epoch %d, step ids from %d)",
+                            f" of group {group}" if group else "", message.epoch, message.step)
+                line.epochs.adopt(message.epoch)
+                line.assembler.restart_from(message.step)
+                line.restarts += 1
+                line.popped = None
+            elif self._repeat(line, message.step, part, message):
                 return  # republished by the simulator / resent by an agent: held or stored already
-            self._refuse(message, self.assembler.add(message.step, part, message), f"step {message.step}")
+            self._refuse(message, line.assembler.add(message.step, part, message), f"step {message.step}")
         elif isinstance(message, BatchReply):
             if self.round is not None and message.batch_id == self.round.batch_id and message.sender in self.team:
                 r = self.round
@@ -276,33 +329,44 @@ class CriticNode:
                     return
                 continue
             if self.current_step is not None and (self.rounds_left == 0 or not self.s.lockstep):
-                self._report(self.current_step)
+                self._report(self.lines[self.current_group], self.current_step)
                 self.current_step = None
                 if self.s.max_transitions and self.transitions >= self.s.max_transitions:
                     self._publish_metrics(0)
                     self.finished = True
                     return
                 continue
-            if self.rounds_left > 0 and (self.s.lockstep or not self.assembler.ready()):
+            if self.rounds_left > 0 and (self.s.lockstep or not any(line.assembler.ready() for line in self.lines)):
                 self.rounds_left -= 1
                 self._start_round()
                 continue
-            step = self.assembler.pop()
+            line, step = self._pop()
             if step is None:
                 return
-            self.popped = step
-            self._store(*step)
+            line.popped = step
+            self._store(line, *step)
             if not self.s.lockstep:  # updates slower than the env: do what keeps up, keep every transition
                 self.rounds_left = min(self.rounds_left, self.s.max_backlog_rounds)
 
-    def _report(self, step: int) -> None:
-        self.last_progress = CriticProgress(run=self.node.run, sender="critic", episode=0, step=step,
-                                            epoch=self.epochs.epoch or 0,
+    def _pop(self) -> tuple[_Line, tuple[int, dict] | None]:
+        """The next complete step of some group, taking the groups in turn (one group: its next step)."""
+        n = len(self.lines)
+        for k in range(n):
+            line = self.lines[(self._next_line + k) % n]
+            step = line.assembler.pop()
+            if step is not None:
+                self._next_line = (line.index + 1) % n
+                return line, step
+        return self.lines[0], None
+
+    def _report(self, line: _Line, step: int) -> None:
+        line.last_progress = CriticProgress(run=self.node.run, sender="critic", episode=0, step=step,
+                                            epoch=line.epochs.epoch or 0,
                                             transitions=self.transitions, updates=self.critic.updates,
                                             gradients=self.gradients_sent)
-        self.progress_pub.put(self.last_progress)
-        self.last_progress_sent = time.monotonic()
-        if step % self.s.metrics_every == 0:
+        line.progress_pub.put(line.last_progress)
+        line.last_progress_sent = time.monotonic()
+        if step % self.s.metrics_every == 0 and line.index == 0:
             self._publish_metrics(step)
 
     def _heartbeat(self) -> None:
@@ -317,12 +381,17 @@ class CriticNode:
                         self.counters["requests_resent"] += 1
                         self._request(agent, with_slices=agent in r.with_slices)
                 r.sent = now
-        elif self.last_progress is not None and now - self.last_progress_sent > self.timeouts.resend_s:
-            self.counters["progress_resent"] += 1
-            self.progress_pub.put(self.last_progress)
-            self.last_progress_sent = now
+        else:
+            for line in self.lines:
+                if line.last_progress is not None and now - line.last_progress_sent > self.timeouts.resend_s:
+                    self.counters["progress_resent"] += 1
+                    line.progress_pub.put(line.last_progress)
+                    line.last_progress_sent = now
 
-    def _store(self, t: int, parts: dict) -> None:
+    def _store(self, line: _Line, t: int, parts: dict) -> None:
+        """Store group ``line``'s step ``t``: the start of an episode, or the transition into it."""
+        g = line.index
+        self.current_group = g
         outcome: OutcomeMessage = parts["outcome"]
         observations = [parts[a].observation for a in self.team]
         actions = [parts[a].previous_action for a in self.team]
@@ -335,39 +404,42 @@ class CriticNode:
         if not all(parts[a].heard_all for a in self.team):
             # A peer's message is missing from o_t (zeros stand in): no transition into or out of it is stored.
             self.counters["unheard_skipped"] += 1
-            self.replay.current = -1
-            self.previous_episode, self.previous_step, self.current_step = outcome.episode, t, t
+            self.replay.end_episode(g)
+            line.previous_episode, line.previous_step, self.current_step = outcome.episode, t, t
             return
         if outcome.commands_missing and not outcome.episode_start:
             self.counters["unexecuted_skipped"] += 1  # the simulator hovered instead of the reported action
         continues = transition_continues(
-            episode_start=outcome.episode_start, open_episode=self.replay.current >= 0, step=t,
-            previous_step=self.previous_step, episode=outcome.episode, previous_episode=self.previous_episode,
+            episode_start=outcome.episode_start, open_episode=self.replay.open_frame(g) >= 0, step=t,
+            previous_step=line.previous_step, episode=outcome.episode, previous_episode=line.previous_episode,
             actions_complete=[a.size for a in actions] == self.action_dims,
             commands_executed=not outcome.commands_missing)
-        self.previous_step = t
+        line.previous_step = t
         ended = outcome.terminated or outcome.truncated
         if outcome.episode_start or not continues:
             if not outcome.episode_start:
                 self.counters["episode_breaks"] += 1  # a gap, a restarted peer or an unexecuted action
-            self.replay.start_episode(observations)
-            self.frames_written += 1
-            self.frame_steps[self.replay.current], self.frame_epochs[self.replay.current] = t, self.epoch
+            self.replay.start_episode(observations, stream=g)
+            self._frame_written(line, t)
             self.tally.start()
             if ended:
                 self.tally.step(0.0, True, outcome.success)
         else:
-            self.replay.add(actions, outcome.reward, outcome.terminated, observations)
-            self.frames_written += 1
-            self.frame_steps[self.replay.current], self.frame_epochs[self.replay.current] = t, self.epoch
+            self.replay.add(actions, outcome.reward, outcome.terminated, observations, stream=g)
+            self._frame_written(line, t)
             self.transitions += 1
             self.tally.step(outcome.reward, ended, outcome.success)
             self.rounds_left += self.credit.rounds_after(self.transitions)
             if self.s.checkpoint_every and self.transitions % self.s.checkpoint_every == 0:
                 self._save_checkpoint()
         self.critic.observe([o[None] for o in observations])
-        self.previous_episode = outcome.episode
+        line.previous_episode = outcome.episode
         self.current_step = t
+
+    def _frame_written(self, line: _Line, t: int) -> None:
+        k = self.replay.open_frame(line.index)
+        self.frames_written += 1
+        self.frame_steps[k], self.frame_epochs[k], self.frame_groups[k] = t, line.restarts, line.index
 
     # ---------------------------------------------------------- update round
     def _start_round(self) -> None:
@@ -375,8 +447,9 @@ class CriticNode:
         self.batch_id += 1
         self.round = _Round(self.batch_id, batch, time.monotonic(), {}, self.critic.next_update_has_actor_round(),
                             sent=time.monotonic())
-        stale = (self.frame_epochs[batch.index] != self.epoch).any() or \
-            (self.frame_epochs[batch.next_index] != self.epoch).any()
+        restarts = np.array([line.restarts for line in self.lines])
+        stale = any((self.frame_epochs[i] != restarts[self.frame_groups[i]]).any()
+                    for i in (batch.index, batch.next_index))
         for agent in self.team:
             self._request(agent, with_slices=self.s.send_slices or bool(stale))
 
@@ -386,14 +459,18 @@ class CriticNode:
         none = np.zeros((0, self.obs_dims[i]), np.float32)
         self.request_pubs[agent].put(BatchRequest(
             run=self.node.run, sender="critic", episode=0, step=self.current_step or 0, batch_id=r.batch_id,
-            epoch=self.epochs.epoch or 0, gradients_before=self.gradients_sent, steps=self.frame_steps[r.batch.index],
-            next_steps=self.frame_steps[r.batch.next_index],
+            epoch=self.epochs.epoch or 0, gradients_before=self.gradients_sent, steps=self._frame_keys(r.batch.index),
+            next_steps=self._frame_keys(r.batch.next_index),
             observations=r.batch.obs[i] if with_slices else none,
             next_observations=r.batch.next_obs[i] if with_slices else none,
             want_policy_actions=r.want_policy_actions))
         if with_slices and m:
             self.counters["slices_sent"] += 1
             r.with_slices = r.with_slices | {agent}
+
+    def _frame_keys(self, frames: np.ndarray) -> np.ndarray:
+        """How the agents know these replay frames (``protocol.keys.frame_key``: the step ids, with one group)."""
+        return keys.frame_key(self.frame_groups[frames], self.frame_steps[frames], len(self.lines))
 
     def _finish_round(self) -> bool:
         r = self.round
@@ -434,7 +511,7 @@ class CriticNode:
         values = {f"critic/{k}": v for k, v in self.means.pop().items()}
         values.update({f"critic/{k}": float(v) for k, v in self.counters.items()})
         values["critic/transitions"] = float(self.transitions)
-        values["critic/steps_overtaken"] = float(self.assembler.overtaken)  # incomplete steps given up
+        values["critic/steps_overtaken"] = float(sum(line.assembler.overtaken for line in self.lines))  # given up
         values["critic/replay_size"] = float(len(self.replay))
         values["critic/bad_input"] = float(self.node.bad.total)
         elapsed = time.monotonic() - self.started
@@ -459,7 +536,8 @@ class CriticNode:
             "rng": self.rng.bit_generator.state, "transitions": self.transitions,
             "update_credit": self.credit.credit, "batch_id": self.batch_id,
             "gradients_sent": self.gradients_sent, "frame_steps": self.frame_steps,
-            "frame_epochs": self.frame_epochs, "epoch": self.epoch, "layouts": self._layouts_record()})
+            "frame_epochs": self.frame_epochs, "epoch": self.epoch, "frame_groups": self.frame_groups,
+            "group_restarts": [line.restarts for line in self.lines], "layouts": self._layouts_record()})
         log.info("critic: checkpoint saved to %s (%d transitions, %d in replay)", path, self.transitions,
                  len(self.replay))
 
@@ -493,5 +571,10 @@ class CriticNode:
         self.gradients_sent = int(state["gradients_sent"])
         self.frame_steps[:] = state["frame_steps"]
         self.frame_epochs[:] = state["frame_epochs"]
-        self.epoch = int(state["epoch"])
-        self.replay.current = -1  # the episode in flight when it stopped is not continued
+        self.frame_groups[:] = state.get("frame_groups", 0)
+        restarts = list(state.get("group_restarts", [state["epoch"]]))
+        for line in self.lines:
+            line.restarts = int(restarts[line.index]) if line.index < len(restarts) else 0
+        unknown = self.frame_groups >= len(self.lines)  # of a group this run no longer has: always sent as slices
+        self.frame_epochs[unknown], self.frame_groups[unknown] = -1, 0
+        self.replay.open = {}  # no episode in flight when it stopped is continued

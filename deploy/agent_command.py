@@ -41,14 +41,14 @@ def run(config: AgentRunConfig) -> int:
     settings = AgentNodeSettings(
         agent_id=config.id, team=config.team, lockstep=config.lockstep,
         learning_starts=config.train.learning_starts, encoder_every=config.train.encoder_every,
-        timeout_s=config.timeout_s,
+        timeout_s=config.timeout_s, groups=config.groups,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / f"agent-{config.id}.pt"),
         checkpoint_every=config.checkpoint_every)
     try:
         with NodeRuntime(config.run, Role.AGENT, config.id, config.bus, announce_on_enter=False) as node:
             return AgentNode(node, settings,
                              lambda spaces: make_agent_learner(config.train, config.team, config.id, spaces),
-                             lambda learner: make_sent_store(config.train, learner)).run()
+                             lambda learner: make_sent_store(config.train, learner, config.groups)).run()
     except CheckpointError as err:
         logging.getLogger("l2c").error("%s: not restarting (fix or move the file away)", err)
         return FATAL_EXIT

@@ -43,6 +43,7 @@ def run(config: CriticRunConfig) -> int:
         learning_starts=c.learning_starts,
         updates_per_step=c.updates_per_step,
         timeout_s=config.timeout_s,
+        groups=config.groups,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / "critic.pt"),
         checkpoint_every=config.checkpoint_every,
         max_transitions=config.max_transitions,

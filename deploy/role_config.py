@@ -30,6 +30,9 @@ class RoleConfig:
     """Run folder: checkpoints/ go here."""
     checkpoint_every: int = 5_000
     """Save a checkpoint every this many transitions, and on exit (0: only on exit)."""
+    groups: int = 1
+    """Rollout groups of the run: simulators 0 .. groups - 1 (``l2c sim --group``), each an independent copy of the
+    task; every agent and the critic serve them all."""
     timeout_s: float = 30.0
     """The run's one timeout, from which every wait on a peer derives (``protocol.faults.Timeouts``): a peer's
     message or the critic's batch replies are given up after a quarter of it, the critic's progress after half."""
@@ -44,6 +47,8 @@ class RoleConfig:
             raise ValueError(f"team must list distinct agent ids, got {self.team}")
         for agent in self.team:
             keys.check_name("team agent id", agent)
+        if not 1 <= self.groups <= keys.MAX_GROUPS:
+            raise ValueError(f"groups must be in 1..{keys.MAX_GROUPS}, got {self.groups}")
         if not self.timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
         if self.checkpoint_every < 0:

@@ -95,10 +95,11 @@ def make_agent_learner(config: TrainConfig, team: Sequence[str], agent_id: str, 
     return agent_learner(config, team, layout)
 
 
-def make_sent_store(config: TrainConfig, learner: AgentLearner) -> SentObservations:
-    """The agent's store of what it sent, laid out like the critic's replay (a little longer than it)."""
+def make_sent_store(config: TrainConfig, learner: AgentLearner, groups: int = 1) -> SentObservations:
+    """The agent's store of what it sent, laid out like the critic's replay (a little longer than it; a multiple
+    of ``groups``, so that the rollout groups' frames never share a slot: ``agents.sent_observations``)."""
     segments = learner.spec.segments(config.feature_dtype)
-    capacity = config.critic.replay_capacity + 4096
+    capacity = -(-(config.critic.replay_capacity + 4096) // groups) * groups
     check_fits("critic.replay_capacity", config.critic.replay_capacity,
                capacity * sum(d * np.dtype(t).itemsize for d, t in segments))
     return SentObservations(capacity, segments)

@@ -13,7 +13,10 @@ node that holds it, so each receiver checks what reaches it): a role may publish
 queries and declare liveliness tokens only on its own keys (the simulator on ``sim/**``, agent
 ``uav1`` on ``agent/uav1/**``, the critic on ``critic/**``), and subscribe and query only
 what it needs. The sender is known from its certificate, so the key is the proof of identity
-that ``protocol.trust`` takes it for.
+that ``protocol.trust`` takes it for. Rollout groups: every per-group key it may subscribe to or
+query is granted for every group (``<key>/g<k>``, ``_grouped``); the groups' simulators share the
+``sim`` certificate, so one simulator could publish another group's keys (each is as trusted as
+the simulator of a one-group run).
 """
 
 from __future__ import annotations
@@ -43,8 +46,21 @@ def identities(team: list[str]) -> list[str]:
     return ["sim", "critic", SUPERVISOR, MONITOR, *team]
 
 
+def _grouped(key_exprs: list[str]) -> list[str]:
+    """``key_exprs`` and their rollout groups' keys (``protocol.keys``: one more chunk, ``g<k>``)."""
+    return [*key_exprs, *(f"{k}/*" for k in key_exprs)]
+
+
 def _grants(run: str, identity: str, team: list[str]) -> dict[str, list[str]]:
     """What ``identity`` may do, message kind -> key expressions (what others accept from it)."""
+    grants = _grants_of_group_0(run, identity, team)
+    for kind in ("declare_subscriber", "query"):
+        if kind in grants:
+            grants[kind] = _grouped(grants[kind])
+    return grants
+
+
+def _grants_of_group_0(run: str, identity: str, team: list[str]) -> dict[str, list[str]]:
     p, alive = f"{keys.PREFIX}/{run}", f"{keys.ALIVE_PREFIX}/{run}/alive"
     watch = {"declare_liveliness_subscriber": [f"{alive}/**"], "liveliness_query": [f"{alive}/**"]}
     if identity == "sim":

@@ -1,7 +1,7 @@
 """``l2c sim``: the simulator node (the urban search env on the bus, in lockstep).
 
 The node itself lives in ``simulator.node``; this module is the CLI's handle on it and gives
-it the run's episode seeds (``deploy.roles.episode_seed``, the serial trainer's rule).
+it the run's episode seeds (``deploy.roles.episode_seed``, the serial trainer's rule, for its rollout group).
 """
 
 from __future__ import annotations
@@ -17,4 +17,4 @@ __all__ = ["Config", "run"]
 
 
 def run(config: SimNodeConfig, stop: threading.Event | None = None) -> int:
-    return SimNode(config, stop, episode_seed=episode_seed).run()
+    return SimNode(config, stop, episode_seed=lambda seed, episode: episode_seed(seed, episode, config.group)).run()

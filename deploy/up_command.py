@@ -2,7 +2,10 @@
 
 The simulator listens on the run's hub port on loopback; the agents, the
 critic and this supervisor connect to it (Zenoh peer mode, no router; gossip
-lets the peers find each other directly). ``--secure`` makes per-run
+lets the peers find each other directly). With ``--groups N`` there are N
+simulators (rollout groups, each its own copy of the task with its own episodes,
+``sim``, ``sim-g1``, ...): group 0's listens on the hub port and is started
+first, the others connect to it like every other role. ``--secure`` makes per-run
 certificates and gives every role TLS links with mutual authentication and the
 run's access-control rules (``deploy.secure``); ``--bus-*`` reach every role. The run folder collects the
 effective configs, one log per role, checkpoints, metrics and the
@@ -72,7 +75,10 @@ class UpConfig:
     resume: bool = False
     """Continue the run in an existing run folder from its checkpoints (otherwise an existing folder is refused)."""
     port: int = 7447
-    """Loopback TCP port of the run's hub (the simulator listens on it)."""
+    """Loopback TCP port of the run's hub (group 0's simulator listens on it)."""
+    groups: int = 1
+    """Rollout groups: simulator processes, each an independent copy of the task with its own episodes (seeded
+    apart), all feeding the one critic; each agent process serves every group (one actor per agent)."""
     team: list[str] = field(default_factory=lambda: ["uav1", "uav2"])
     """Agent ids, in the critic's order; must be the simulator's agents."""
     lockstep: bool = True
@@ -112,6 +118,8 @@ class UpConfig:
             raise ValueError(f"steps must be >= 0, got {self.steps}")
         if not 1 <= self.port <= 65535:
             raise ValueError(f"port must be in 1..65535, got {self.port}")
+        if not 1 <= self.groups <= keys.MAX_GROUPS:
+            raise ValueError(f"groups must be in 1..{keys.MAX_GROUPS}, got {self.groups}")
         if self.max_restarts < 0:
             raise ValueError(f"max_restarts must be >= 0, got {self.max_restarts}")
         if self.status_every_s <= 0:
@@ -182,7 +190,7 @@ class RunWatcher:
         self.traffic: dict[str, tuple[int, int]] = {}  # key -> (bytes, messages) its sender reported
         self.env_steps = 0
         self.started_steps = 0
-        self._last_outcome: tuple[int, int] | None = None
+        self._last_outcome: dict[int, tuple[int, int]] = {}  # per rollout group: its last (step, episode)
         self.tally = EpisodeTally(window=50)
         self.metrics: dict[str, float] = {}
         self.last_eval: dict | None = None
@@ -195,12 +203,14 @@ class RunWatcher:
     def episodes(self) -> int:
         return self.tally.episodes
 
-    def on_outcome(self, outcome: OutcomeMessage) -> None:
+    def on_outcome(self, outcome: OutcomeMessage, group: int = 0) -> None:
+        """An outcome of rollout ``group`` (env steps count every group's)."""
         with self._lock:
-            if self._last_outcome is not None and outcome.step <= self._last_outcome[0] \
-                    and not (outcome.episode_start and outcome.episode != self._last_outcome[1]):
+            last = self._last_outcome.get(group)
+            if last is not None and outcome.step <= last[0] \
+                    and not (outcome.episode_start and outcome.episode != last[1]):
                 return  # republished by the simulator while it waits for commands: seen already
-            self._last_outcome = (outcome.step, outcome.episode)
+            self._last_outcome[group] = (outcome.step, outcome.episode)
             if outcome.episode_start:
                 self.tally.start()
                 return
@@ -315,9 +325,16 @@ def role_buses(config: UpConfig, folder: Path) -> dict[str, BusConfig]:
 
     buses = {"sim": bus("sim", [hub], connect), "critic": bus("critic", listen, [hub, *connect]),
              "supervisor": bus(SUPERVISOR, [], [hub, *connect])}
+    for group in range(1, config.groups):  # the other groups' simulators join through group 0's hub
+        buses[sim_role(group)] = bus("sim", listen, [hub, *connect])
     for agent in config.team:
         buses[f"agent-{agent}"] = bus(agent, listen, [hub, *connect])
     return buses
+
+
+def sim_role(group: int) -> str:
+    """The role name (log, TOML, status row) of group ``group``'s simulator: ``sim``, ``sim-g1``, ..."""
+    return "sim" if group == 0 else f"sim-g{group}"
 
 
 def _role_configs(config: UpConfig, folder: Path) -> dict[str, object]:
@@ -327,12 +344,15 @@ def _role_configs(config: UpConfig, folder: Path) -> dict[str, object]:
                     config.sim.seed, config.train.seed)
     sim = dataclasses.replace(config.sim, seed=config.train.seed)  # episodes seeded as l2c train seeds them
     common = dict(run=config.run, team=config.team, lockstep=config.lockstep, run_dir=str(folder),
-                  checkpoint_every=config.checkpoint_every, train=config.train, timeout_s=config.timeout_s)
+                  checkpoint_every=config.checkpoint_every, train=config.train, timeout_s=config.timeout_s,
+                  groups=config.groups)
     roles: dict[str, object] = {
-        "sim": SimNodeConfig(run=config.run, bus=buses["sim"], sim=sim, timeout_s=config.timeout_s,
-                             state_path=str(folder / "checkpoints" / "sim.json")),
-        "critic": CriticRunConfig(bus=buses["critic"], max_transitions=config.steps, **common),
+        sim_role(g): SimNodeConfig(run=config.run, group=g, bus=buses[sim_role(g)], sim=sim,
+                                   timeout_s=config.timeout_s,
+                                   state_path=str(folder / "checkpoints" / f"{sim_role(g)}.json"))
+        for g in range(config.groups)
     }
+    roles["critic"] = CriticRunConfig(bus=buses["critic"], max_transitions=config.steps, **common)
     for agent in config.team:
         roles[f"agent-{agent}"] = AgentRunConfig(id=agent, bus=buses[f"agent-{agent}"], **common)
     roles["supervisor"] = buses["supervisor"]
@@ -369,12 +389,15 @@ def run(config: UpConfig) -> int:
     status = "interrupted"
     code = 0
     with NodeRuntime(config.run, keys.Role.SUPERVISOR, "main", bus) as node:
-        outcomes = node.inbox(keys.OUTCOME, keys.ENV_ID)
-        metrics = node.inbox(keys.SIM_METRICS, keys.ENV_ID, (keys.AGENT_METRICS, "*"), (keys.CRITIC_METRICS, "main"))
+        groups = range(config.groups)
+        outcomes = node.inbox(keys.OUTCOME, keys.ENV_ID, groups=groups)
+        metrics = node.inbox(keys.SIM_METRICS, keys.ENV_ID, (keys.AGENT_METRICS, "*"), (keys.CRITIC_METRICS, "main"),
+                             groups=groups)
         # The supervisor connects to the simulator's hub, which exists only once the simulator
         # runs: start it first and the others once the supervisor hears it, so that no outcome
         # is published before the supervisor is connected (Zenoh retries a failed connect with
-        # a growing back-off, seconds, in which a short run could pass unseen).
+        # a growing back-off, seconds, in which a short run could pass unseen). With rollout groups, group 0's
+        # simulator is the hub and the other groups' simulators start with the other roles.
         sim = next(role for role in roles if role.name == "sim")
         others = [role for role in roles if role is not sim]
         supervisor.start(sim)
@@ -389,7 +412,7 @@ def run(config: UpConfig) -> int:
             while not node.stopping:
                 received = outcomes.get(timeout=0.1)
                 while received is not None:
-                    watcher.on_outcome(received.message)
+                    watcher.on_outcome(received.message, received.group)
                     received = outcomes.get(timeout=0)
                 for received in metrics.drain():
                     watcher.on_metrics(received.message, config.run)
@@ -414,7 +437,7 @@ def run(config: UpConfig) -> int:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         supervisor.stop_all()
         for received in outcomes.drain():
-            watcher.on_outcome(received.message)
+            watcher.on_outcome(received.message, received.group)
         for received in metrics.wait_quiet(timeout=2.0):  # the roles' final byte counts
             watcher.on_metrics(received.message, config.run)
     if evaluator is not None:

@@ -62,6 +62,9 @@ class SimNodeConfig:
 
     run: str = "l2c"
     """Run id: the first chunk of every key; all roles of one run share it."""
+    group: int = 0
+    """Rollout group of this simulator (0 .. groups - 1): each group is an independent copy of the task with its own
+    episodes, step ids and keys (``protocol.keys``); the agents and the critic serve every group."""
     timeout_s: float = 30.0
     """Seconds to wait for each actuated agent's command of a step before the fallback (hover, marked in the
     outcome so that it is never stored as the agents' action); the step is republished every
@@ -90,6 +93,7 @@ class SimNodeConfig:
 
     def __post_init__(self) -> None:
         keys.check_name("run", self.run)
+        keys.check_group(self.group)
         if not self.timeout_s > 0:
             raise ValueError(f"timeout_s={self.timeout_s!r} must be > 0")
         for name in ("start_timeout_s",):
@@ -175,21 +179,22 @@ class SimNode:
     # -- the loop ---------------------------------------------------------------------
     def run(self) -> int:
         c = self.config
-        with NodeRuntime(c.run, Role.SIM, keys.ENV_ID, c.bus, announce_on_enter=False) as node:
+        g = c.group
+        with NodeRuntime(c.run, Role.SIM, keys.ENV_ID, c.bus, announce_on_enter=False, group=g) as node:
             if node.stop_event is not self.stop:
                 # One stop flag: signals (NodeRuntime) and callers (tests) both end the loop.
                 node.stop_event = self.stop
             # Every agent gets a state each step (an empty vector if it has none): it is
             # also the agent's signal that step t's observation is complete.
-            states = {a: node.publisher(keys.STATE, a) for a in self.agents}
-            images = {a: node.publisher(keys.IMAGE, a) for a in self.agents
+            states = {a: node.publisher(keys.STATE, a, group=g) for a in self.agents}
+            images = {a: node.publisher(keys.IMAGE, a, group=g) for a in self.agents
                       if len(self._spaces_message(a).image_shape)}
-            outcome_pub = node.publisher(keys.OUTCOME, keys.ENV_ID)
+            outcome_pub = node.publisher(keys.OUTCOME, keys.ENV_ID, group=g)
             # Metrics may be dropped under congestion: they must never stall the lockstep.
-            metrics_pub = node.publisher(keys.SIM_METRICS, keys.ENV_ID, must_arrive=False)
-            commands = node.inbox(keys.COMMAND, "*")
+            metrics_pub = node.publisher(keys.SIM_METRICS, keys.ENV_ID, must_arrive=False, group=g)
+            commands = node.inbox(keys.COMMAND, "*", groups=(g,))
             queryables = [
-                serve(node.session, keys.data_key(c.run, keys.SPACES, a),
+                serve(node.session, keys.data_key(c.run, keys.SPACES, a, g),
                       lambda a=a: self._spaces_message(a))
                 for a in self.agents
             ]
@@ -274,7 +279,8 @@ class SimNode:
         every = self.config.record_every
         if not every or episode % every:
             return
-        path = Path(self.config.record_dir) / f"{self.config.run}-episode{episode:06d}.mp4"
+        group = f"-g{self.config.group}" if self.config.group else ""
+        path = Path(self.config.record_dir) / f"{self.config.run}{group}-episode{episode:06d}.mp4"
         self._recorder = EpisodeRecorder(self.env, path)
         self._capture(infos, 0.0)
 

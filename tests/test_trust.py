@@ -62,8 +62,8 @@ class StubRuntime:
     def publish_metrics(self, *args, **kwargs) -> None:
         pass
 
-    def publisher(self, stream, entity_id, must_arrive=True):
-        box = self.sent.setdefault(f"{stream.name}/{entity_id}", [])
+    def publisher(self, stream, entity_id, must_arrive=True, group=0):
+        box = self.sent.setdefault(f"{stream.name}/{entity_id}" + (f"/g{group}" if group else ""), [])
         return SimpleNamespace(put=box.append)
 
 
