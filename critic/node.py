@@ -58,6 +58,7 @@ from protocol.schemas import (
     ObservationMessage,
     OutcomeMessage,
     QGradient,
+    SpacesMessage,
 )
 from protocol.trust import EpochGate, Refusal, actions_problem, repeats
 
@@ -225,6 +226,14 @@ class CriticNode:
         # Where the run is (the agents heard it from the simulator): the epoch and the step window's anchor.
         self.epochs = EpochGate(max(spec.epoch for spec in specs.values()))
         self.assembler.anchor = max(spec.step for spec in specs.values())
+        for line in self.lines[1:]:  # the other groups': asked of their simulators (the specs tell group 0's)
+            key = keys.data_key(self.node.run, keys.SPACES, self.team[0], line.index)
+            spaces = None
+            while spaces is None and not self.node.stopping:
+                spaces = ask(self.node.session, key, SpacesMessage, self.node.bad, self.node.run, timeout=2.0)
+            if spaces is None:
+                return None
+            line.epochs, line.assembler.anchor = EpochGate(spaces.epoch), spaces.step
         return [dataclasses.replace(AgentLayout.from_spec_message(specs[a]), name=a) for a in self.team]
 
     def _build(self, layouts: list[AgentLayout]) -> None:

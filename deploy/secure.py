@@ -69,7 +69,8 @@ def _grants_of_group_0(run: str, identity: str, team: list[str]) -> dict[str, li
     if identity == "critic":
         return {"put": [f"{p}/critic/**"],
                 "declare_subscriber": [f"{p}/agent/*/observation", f"{p}/sim/env/outcome", f"{p}/agent/*/batch_reply"],
-                "query": [f"{p}/agent/{a}/spec" for a in team], "liveliness_token": [f"{alive}/critic/**"], **watch}
+                "query": [*(f"{p}/agent/{a}/spec" for a in team), f"{p}/sim/*/spaces"],
+                "liveliness_token": [f"{alive}/critic/**"], **watch}
     if identity == SUPERVISOR:
         return {"declare_subscriber": [f"{p}/sim/env/outcome", f"{p}/sim/env/metrics", f"{p}/agent/*/metrics",
                                        f"{p}/critic/main/metrics"],

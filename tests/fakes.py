@@ -97,9 +97,9 @@ class NodeThread:
     """Runs a node's ``run()`` in a thread with its own NodeRuntime on a fresh loopback port."""
 
     def __init__(self, role: Role, entity_id: str, make_node: Callable[[NodeRuntime], Any],
-                 connect: list[str] | None = None) -> None:
+                 connect: list[str] | None = None, bus: BusConfig | None = None) -> None:
         self.port = free_port()
-        bus = BusConfig(listen=[f"tcp/127.0.0.1:{self.port}"], connect=connect or [])
+        bus = bus or BusConfig(listen=[f"tcp/127.0.0.1:{self.port}"], connect=connect or [])
         self.runtime = NodeRuntime(RUN, role, entity_id, bus, handle_signals=False, announce_on_enter=False)
         self.runtime.__enter__()
         self.node = make_node(self.runtime)
