@@ -106,7 +106,12 @@ class WireMessage:
 
     @classmethod
     def rules(cls) -> dict[str, FieldRule]:
-        return {f.name: f.metadata["rule"] for f in dataclasses.fields(cls)}
+        """Field name -> its wire rule (made once per class: every decode asks for them)."""
+        cached = cls.__dict__.get("_rules")
+        if cached is None:
+            cached = {f.name: f.metadata["rule"] for f in dataclasses.fields(cls)}
+            cls._rules = cached  # type: ignore[attr-defined]
+        return cached
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
