@@ -4,7 +4,7 @@
     - ``in_process``: the critic node's own code path (``CriticNode._dispatch`` / ``_advance``, every message
       decoded by the codec first, as the inbox does), with no bus: what the node's Python costs;
     - ``bus``: a real critic node on loopback Zenoh, fed by a fake publisher of outcome and observation messages
-      (a window of 200 steps ahead of the critic's progress, so nothing is dropped): what a real critic takes in.
+      (48 steps ahead of the critic's progress at most, so nothing is dropped): what a real critic takes in.
     Updates on: one update round per transition (update-to-data 1, batch 256, the default critic), the agents'
     replies made up on the spot (zeros: the critic's side of a round costs the same).
 (b) **env steps/s for N = 1, 2, 4 groups**: ``l2c up --groups N`` on the ground-truth task (lockstep), timed off
@@ -60,7 +60,9 @@ LAYOUTS = [AgentLayout(name="uav1", vector_dim=36, image_shape=None, action_dim=
                        feature_dim=0)]
 """The ground-truth task's sizes (o: 40 and 8 floats; extended actions 6 and 4)."""
 EPISODE = 300
-WINDOW = 200
+WINDOW = 48
+"""Steps the fake publisher runs ahead of the critic's progress: below the critic's bound on steps it assembles at
+once (``protocol.trust.MAX_PENDING_STEPS``), since the three streams of a burst need not arrive interleaved."""
 
 
 def _training() -> TrainConfig:
