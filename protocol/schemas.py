@@ -237,7 +237,9 @@ class BatchRequest(WireMessage):
 
     Zenoh keeps order per key, not across keys, so the order is carried in the messages."""
     steps: np.ndarray = rule(_vector(MAX_BATCH, dtypes=("int64",)))
-    """Step ids of the sampled observations o_i (M,): an agent that kept what it sent looks them up."""
+    """Step ids of the sampled observations o_i (M,): an agent that kept what it sent looks them up. With rollout
+    groups each names (group, step) as ``protocol.keys.frame_key`` (step * groups + group; the step id itself with
+    one group, so the wire is unchanged)."""
     next_steps: np.ndarray = rule(_vector(MAX_BATCH, dtypes=("int64",)))
     """Step ids of the next observations o'_i (M,) (n steps later for n-step returns)."""
     observations: np.ndarray = rule(_matrix(MAX_BATCH, MAX_VECTOR))
