@@ -48,7 +48,7 @@ def identities(team: list[str]) -> list[str]:
 
 def _grouped(key_exprs: list[str]) -> list[str]:
     """``key_exprs`` and their rollout groups' keys (``protocol.keys``: one more chunk, ``g<k>``)."""
-    return [*key_exprs, *(f"{k}/*" for k in key_exprs)]
+    return [*key_exprs, *(f"{k}/*" for k in key_exprs if not k.endswith("**"))]  # ``**`` covers them already
 
 
 def _grants(run: str, identity: str, team: list[str]) -> dict[str, list[str]]:
