@@ -4,8 +4,9 @@ The serial trainer and the distributed roles must build the same networks from t
 seeds and see the same episodes (the equivalence test relies on it), so both build here:
 
 - seeds: agent ``i`` of the team ``seed * 1000 + 17 * i + 1``, the critic ``seed * 1000 + 999``,
-  replay sampling ``seed``; training episode ``e`` is reset with the even seed
-  ``2 * (seed * 1_000_003 + e)`` (the simulator node and the serial trainer both use it) and
+  replay sampling ``seed``; training episode ``e`` of rollout group ``g`` is reset with the even seed
+  ``2 * (seed * 1_000_003 + e + g * 2**40)`` (the simulator node and the serial trainer both use it;
+  group 0's are the seeds of a run without groups, and the groups never share an episode) and
   evaluation episode ``k`` with the odd seed ``2 * (eval_seed + k) + 1``, so no evaluation
   episode is ever a training episode, whatever the seeds of the two runs;
 - layouts: ``agent_layout`` makes an agent's ``AgentLayout`` from what the env provides;
@@ -73,10 +74,11 @@ def make_agent_learner(config: TrainConfig, team: Sequence[str], agent_id: str, 
     return agent_learner(config, team, layout, device)
 
 
-def make_sent_store(config: TrainConfig, learner: AgentLearner) -> SentObservations:
-    """The agent's store of what it sent, laid out like the critic's replay (a little longer than it)."""
+def make_sent_store(config: TrainConfig, learner: AgentLearner, groups: int = 1) -> SentObservations:
+    """The agent's store of what it sent, laid out like the critic's replay (a little longer than it; a multiple
+    of ``groups``, so that the rollout groups' frames never share a slot: ``agents.sent_observations``)."""
     segments = learner.spec.segments(config.feature_dtype)
-    capacity = config.critic.replay_capacity + 4096
+    capacity = -(-(config.critic.replay_capacity + 4096) // groups) * groups
     check_fits("critic.replay_capacity", config.critic.replay_capacity,
                capacity * sum(d * np.dtype(t).itemsize for d, t in segments))
     return SentObservations(capacity, segments)
@@ -87,7 +89,7 @@ def make_critic(config: TrainConfig, layouts: Sequence[AgentLayout], device: tor
     """The central critic on ``device`` and its replay buffer (CPU numpy) for the agents' layouts (in team order)."""
     segments, mask = replay_layout(config, layouts)
     action_dims = [layout.ext_action_dim for layout in layouts]
-    frame = sum(d * np.dtype(t).itemsize for segs in segments for d, t in segs) + 4 * sum(action_dims) + 6
+    frame = sum(d * np.dtype(t).itemsize for segs in segments for d, t in segs) + 4 * sum(action_dims) + 10
     check_fits("critic.replay_capacity", config.critic.replay_capacity, config.critic.replay_capacity * frame)
     replay = ReplayBuffer(config.critic.replay_capacity, segments, action_dims)
     critic = CentralCritic([layout.obs_dim for layout in layouts], action_dims, config.critic,

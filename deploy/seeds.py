@@ -17,10 +17,15 @@ def sampling_seed(seed: int) -> int:
     return seed
 
 
-def episode_seed(seed: int, episode: int) -> int:
-    """Reset seed of the ``episode``-th training episode, always even: the simulator node and the
-    serial trainer both use it, so a distributed run replays the serial one's episodes exactly."""
-    return 2 * (seed * 1_000_003 + episode)
+GROUP_EPISODE_STRIDE = 2**40
+"""Episode seeds of rollout group g start this far (times g) after group 0's: no two groups share an episode."""
+
+
+def episode_seed(seed: int, episode: int, group: int = 0) -> int:
+    """Reset seed of the ``episode``-th training episode of rollout ``group``, always even: the simulator node
+    and the serial trainer both use it, so a distributed run replays the serial one's episodes exactly
+    (group 0: the seeds of a run without groups)."""
+    return 2 * (seed * 1_000_003 + episode + group * GROUP_EPISODE_STRIDE)
 
 
 def evaluation_episode_seed(eval_seed: int, index: int) -> int:

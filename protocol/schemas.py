@@ -26,8 +26,9 @@ NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 METRIC_NAME = re.compile(r"^[A-Za-z0-9_./-]{1,64}$")
 """Metric names may have ``/`` (``critic/loss``): they are map keys, never key chunks."""
 
-TOPIC_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}/[A-Za-z0-9_.-]{1,64}/[A-Za-z0-9_.-]{1,64}$")
-"""A data key without its ``l2c/<run>/`` prefix, ``<role>/<id>/<stream>`` (a traffic report's map keys)."""
+TOPIC_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}/[A-Za-z0-9_.-]{1,64}/[A-Za-z0-9_.-]{1,64}(/g[0-9]{1,4})?$")
+"""A data key without its ``l2c/<run>/`` prefix, ``<role>/<id>/<stream>`` and a rollout group's ``/g<k>`` (a traffic
+report's map keys)."""
 
 MAX_BATCH = 4096
 """Largest mini-batch a batch request, reply or Q-gradient may carry."""
@@ -121,7 +122,12 @@ class WireMessage:
 
     @classmethod
     def rules(cls) -> dict[str, FieldRule]:
-        return {f.name: f.metadata["rule"] for f in dataclasses.fields(cls)}
+        """Field name -> its wire rule (made once per class: every decode asks for them)."""
+        cached = cls.__dict__.get("_rules")
+        if cached is None:
+            cached = {f.name: f.metadata["rule"] for f in dataclasses.fields(cls)}
+            cls._rules = cached  # type: ignore[attr-defined]
+        return cached
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
@@ -254,7 +260,9 @@ class BatchRequest(WireMessage):
 
     Zenoh keeps order per key, not across keys, so the order is carried in the messages."""
     steps: np.ndarray = rule(_step_ids())
-    """Step ids of the sampled observations o_i (M,): an agent that kept what it sent looks them up."""
+    """Step ids of the sampled observations o_i (M,): an agent that kept what it sent looks them up. With rollout
+    groups each names (group, step) as ``protocol.keys.frame_key`` (step * groups + group; the step id itself with
+    one group, so the wire is unchanged)."""
     next_steps: np.ndarray = rule(_step_ids())
     """Step ids of the next observations o'_i (M,) (n steps later for n-step returns)."""
     observations: np.ndarray = rule(_update_matrix(MAX_BATCH, MAX_VECTOR))
