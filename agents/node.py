@@ -484,22 +484,19 @@ class AgentNode:
 
     def _apply(self, gradient: QGradient) -> None:
         obs = self.batches.get(gradient.batch_id)
-        if obs is None:
-            # Only a gradient the critic could have sent moves the count (a forged one would inflate it).
-            rows = len(gradient.dq_da) if gradient.dq_da.ndim else 0
-            if self._refuse(gradient, gradient_problem(gradient.dq_da, rows, self.learner.spec.ext_action_dim,
-                                                       self.s.max_q_gradient_norm)):
-                return
-            self.counters["unknown_batches"] += 1
-            self.gradients.on_gradient()  # the critic counted it: stay in step with its count
-            return
-        if self._refuse(gradient, gradient_problem(gradient.dq_da, obs.shape[0], self.learner.spec.ext_action_dim,
+        # Checked even for a batch this agent no longer holds: only a gradient the critic could have sent may move
+        # the count (a forged one would inflate it).
+        rows = obs.shape[0] if obs is not None else (len(gradient.dq_da) if gradient.dq_da.ndim else 0)
+        if self._refuse(gradient, gradient_problem(gradient.dq_da, rows, self.learner.spec.ext_action_dim,
                                                    self.s.max_q_gradient_norm)):
-            return  # the batch stays: the critic's real gradient may still come
-        del self.batches[gradient.batch_id]
-        self.replies.pop(gradient.batch_id, None)
-        self.means.add(self.learner.apply_q_gradient(obs, torch.from_numpy(gradient.dq_da)))
-        self.gradients.on_gradient()
+            return  # a held batch stays: the critic's real gradient may still come
+        if obs is None:
+            self.counters["unknown_batches"] += 1
+        else:
+            del self.batches[gradient.batch_id]
+            self.replies.pop(gradient.batch_id, None)
+            self.means.add(self.learner.apply_q_gradient(obs, torch.from_numpy(gradient.dq_da)))
+        self.gradients.on_gradient()  # applied, or counted by the critic for a batch gone here: stay in step
 
     # ------------------------------------------------------------ step logic
     def _advance(self) -> None:

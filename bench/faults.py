@@ -178,6 +178,7 @@ def main() -> int:
     up = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                           env={**os.environ, "MUJOCO_GL": "egl"})
     faults: list[dict] = []
+    critic_kills: list[tuple[float, int]] = []  # (when, stored transitions then): for transitions_lost
     with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session:
         progress = Progress(session, run)
         while progress.transitions < 250 and up.poll() is None:  # past learning_starts: updates running
@@ -208,11 +209,13 @@ def main() -> int:
                     recovered = now - at - (args.stop_s if kind == "stop" else 0.0)
                     break
             faults.append({"fault": kind, "role": role, "at_transitions": count, "rate_before": round(before_rate, 1),
-                           "recovery_s": None if recovered is None else round(recovered, 1), "at_s": at})
-            print(json.dumps({k: v for k, v in faults[-1].items() if k != "at_s"}), flush=True)
+                           "recovery_s": None if recovered is None else round(recovered, 1)})
+            if role == "critic":
+                critic_kills.append((at, count))
+            print(json.dumps(faults[-1]), flush=True)
         while up.poll() is None and time.monotonic() - started < args.max_wall_s:
             progress.poll(2.0)
-    lost = sum(lost_at(progress.samples, f["at_s"], f["at_transitions"]) for f in faults if f["role"] == "critic")
+    lost = sum(lost_at(progress.samples, at, count) for at, count in critic_kills)
     if up.poll() is None:
         up.send_signal(signal.SIGTERM)
     stdout, _ = up.communicate(timeout=300)
@@ -226,7 +229,7 @@ def main() -> int:
               "unexecuted_skipped": critic_counter(folder, "unexecuted_skipped"),
               "unheard_skipped": critic_counter(folder, "unheard_skipped"),
               "wall_s": round(time.monotonic() - started, 1), "command": " ".join(sys.argv),
-              "faults": [{k: v for k, v in f.items() if k != "at_s"} for f in faults]}
+              "faults": faults}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")

@@ -72,39 +72,66 @@ def test_up_runs_a_budget_then_resumes_it(tmp_path: Path) -> None:
         assert int(later[0][0]) > int(first[-1][0]) and int(later[0][1]) > int(first[-1][1])
 
 
+class WatchedRun:
+    """An ``l2c up`` process and a session on its hub that follows the critic's progress; on leaving the
+    ``with`` block the run gets ``stop_signal`` and its output is kept (``stdout``, ``stderr``, ``returncode``)."""
+
+    def __init__(self, runs: Path, run: str, *extra: str, stop_signal: int = signal.SIGTERM) -> None:
+        self.run, self.stop_signal, self.port = run, stop_signal, free_port()
+        command = l2c_up(runs, run, *extra)
+        command[command.index("--port") + 1] = str(self.port)
+        self.command = command
+
+    def __enter__(self) -> WatchedRun:
+        self.process = subprocess.Popen(self.command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            self._session = open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{self.port}"]))
+            session = self._session.__enter__()
+            self.live = Liveliness(session, self.run)
+            self.progress = Inbox(session, keys.data_key(self.run, keys.CRITIC_PROGRESS, "main"), CriticProgress,
+                                  BadInputLog("test"), self.run)
+        except BaseException:
+            self._stop()
+            raise
+        return self
+
+    def transitions_reach(self, n: int, within_s: float | None = None) -> int:
+        """The critic's count once it is >= n; fails after 120 s without progress, or after ``within_s``."""
+        deadline = None if within_s is None else time.monotonic() + within_s
+        while True:
+            got = self.progress.get(timeout=120 if deadline is None else max(0.1, deadline - time.monotonic()))
+            assert got is not None, "no progress from the critic"
+            assert deadline is None or time.monotonic() < deadline, f"fewer than {n} transitions in time"
+            if got.message.transitions >= n:
+                return got.message.transitions
+
+    def _stop(self) -> None:
+        self.process.send_signal(self.stop_signal)
+        self.stdout, self.stderr = self.process.communicate(timeout=120)
+        self.returncode = self.process.returncode
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            self._session.__exit__(*exc)
+        finally:
+            self._stop()
+
+
 def test_up_restarts_a_killed_critic_and_stops_everything_on_sighup(tmp_path: Path) -> None:
-    port = free_port()
-    command = l2c_up(tmp_path, "crash")
-    command[command.index("--port") + 1] = str(port)
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session:
-            live = Liveliness(session, "crash")
-            progress = Inbox(session, keys.data_key("crash", keys.CRITIC_PROGRESS, "main"), CriticProgress,
-                             BadInputLog("test"), "crash")
-
-            def transitions_reach(n: int) -> int:
-                while True:
-                    got = progress.get(timeout=120)
-                    assert got is not None, "no progress from the critic"
-                    if got.message.transitions >= n:
-                        return got.message.transitions
-
-            assert live.wait_for({(Role.CRITIC, "main")}, timeout=120)
-            transitions_reach(45)  # past learning_starts and two checkpoints
-            critic_pid = _pid_of_role(tmp_path / "crash", "critic")
-            os.kill(critic_pid, signal.SIGKILL)
-            assert live.wait_gone(Role.CRITIC, "main", timeout=60)
-            assert live.wait_for({(Role.CRITIC, "main")}, timeout=120), "the critic was not restarted"
-            progress.drain()
-            resumed = transitions_reach(1)
-            assert resumed >= 40  # it resumed from its checkpoint, replay and all
-            transitions_reach(resumed + 20)  # and the run goes on
-    finally:
-        process.send_signal(signal.SIGHUP)  # the terminal closed: everything stops, the report is written
-        stdout, stderr = process.communicate(timeout=120)
-    assert process.returncode == 0, stderr[-3000:]
-    summary = summary_of(stdout)
+    # SIGHUP: the terminal closed; everything stops and the report is written.
+    with WatchedRun(tmp_path, "crash", stop_signal=signal.SIGHUP) as up:
+        assert up.live.wait_for({(Role.CRITIC, "main")}, timeout=120)
+        up.transitions_reach(45)  # past learning_starts and two checkpoints
+        critic_pid = _pid_of_role(tmp_path / "crash", "critic")
+        os.kill(critic_pid, signal.SIGKILL)
+        assert up.live.wait_gone(Role.CRITIC, "main", timeout=60)
+        assert up.live.wait_for({(Role.CRITIC, "main")}, timeout=120), "the critic was not restarted"
+        up.progress.drain()
+        resumed = up.transitions_reach(1)
+        assert resumed >= 40  # it resumed from its checkpoint, replay and all
+        up.transitions_reach(resumed + 20)  # and the run goes on
+    assert up.returncode == 0, up.stderr[-3000:]
+    summary = summary_of(up.stdout)
     assert summary["restarts"]["critic"] == 1 and summary["status"] == "interrupted"
     assert json.loads((tmp_path / "crash" / "report" / "summary.json").read_text())["status"] == "interrupted"
     for name in ("sim", "critic", "agent-uav1", "agent-uav2"):
@@ -130,34 +157,14 @@ def test_up_returns_to_full_speed_after_an_agent_is_paused_past_every_timeout(tm
     # The first wave's run never recovered from SIGSTOP + SIGCONT of uav2 (894 -> 897 steps in 100 s). With a
     # 4 s timeout, a 6 s pause outlasts every wait on a peer; the run must then go on at lockstep speed, not
     # at one step per timeout (40 steps would take 160 s at that pace).
-    port = free_port()
-    command = l2c_up(tmp_path, "pause", "--timeout-s", "4")
-    command[command.index("--port") + 1] = str(port)
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session:
-            live = Liveliness(session, "pause")
-            progress = Inbox(session, keys.data_key("pause", keys.CRITIC_PROGRESS, "main"), CriticProgress,
-                             BadInputLog("test"), "pause")
-
-            def transitions_reach(n: int, timeout: float) -> int:
-                deadline = time.monotonic() + timeout
-                while True:
-                    got = progress.get(timeout=max(0.1, deadline - time.monotonic()))
-                    assert got is not None and time.monotonic() < deadline, f"fewer than {n} transitions in time"
-                    if got.message.transitions >= n:
-                        return got.message.transitions
-
-            assert live.wait_for({(Role.CRITIC, "main")}, timeout=120)
-            before = transitions_reach(45, timeout=120)  # learning, past two checkpoints
-            uav2 = _pid_of_role(tmp_path / "pause", "agent-uav2")
-            os.kill(uav2, signal.SIGSTOP)
-            time.sleep(6.0)
-            os.kill(uav2, signal.SIGCONT)
-            progress.drain()
-            transitions_reach(before + 40, timeout=60)
-    finally:
-        process.send_signal(signal.SIGTERM)
-        stdout, stderr = process.communicate(timeout=120)
-    assert process.returncode == 0, stderr[-3000:]
-    assert summary_of(stdout)["restarts"]["agent-uav2"] == 0  # paused, not restarted
+    with WatchedRun(tmp_path, "pause", "--timeout-s", "4") as up:
+        assert up.live.wait_for({(Role.CRITIC, "main")}, timeout=120)
+        before = up.transitions_reach(45, within_s=120)  # learning, past two checkpoints
+        uav2 = _pid_of_role(tmp_path / "pause", "agent-uav2")
+        os.kill(uav2, signal.SIGSTOP)
+        time.sleep(6.0)
+        os.kill(uav2, signal.SIGCONT)
+        up.progress.drain()
+        up.transitions_reach(before + 40, within_s=60)
+    assert up.returncode == 0, up.stderr[-3000:]
+    assert summary_of(up.stdout)["restarts"]["agent-uav2"] == 0  # paused, not restarted
