@@ -6,12 +6,12 @@ progress on the bus and reports:
 
 - budget_reached: the run stored its ``--steps`` transitions and finished;
 - transitions_lost: transitions the critic had counted before a kill that its restart did
-  not keep (its count before the kill minus the lowest it reports after; at most those since
-  its last checkpoint increment);
+  not keep (its count before the kill minus the lowest it reports after; the critic journals
+  every step it stores, so a kill should cost at most the step in flight);
 - max_recovery_s: after each fault (after a pause: after SIGCONT), the time until the run again
   stored transitions at the speed it had before the fault (``--recovered-fraction`` of it over
   ``--window-s``, from progress heard after the fault only);
-- the replay audit, from the critic's final checkpoint: replay_gaps (a stored transition whose
+- the replay audit, from the replay the critic left on disk: replay_gaps (a stored transition whose
   next frame is not the next step id), replay_duplicates (two frames of one step id) and
   unexecuted_actions (stored transitions into a step whose outcome, heard by this bench on the
   bus, says the simulator ran its fallback instead of the agents' commands).
@@ -33,8 +33,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -116,19 +114,12 @@ def lost_at(samples: list[tuple[float, int]], at: float, count: int) -> int:
 
 
 def audit(folder: Path, fallback_steps: set[int]) -> dict[str, int]:
-    import torch
+    from critic.replay_journal import read_replay_folder
 
-    from critic.replay_increments import load_increments  # noqa: F401  (the layout is the critic's)
-
-    state = torch.load(folder / "checkpoints" / "critic.pt", weights_only=False)
-    steps, epochs = np.asarray(state["frame_steps"]), np.asarray(state["frame_epochs"])
-    increments = folder / "checkpoints" / "critic.replay"
-    valid = np.zeros(len(steps), bool)
-    for path in sorted(increments.glob("seg-*.npz")):
-        with np.load(path) as seg:
-            valid[seg["slots"]] = seg["valid"]
+    replay, _ = read_replay_folder(folder / "checkpoints" / "critic.replay")
+    steps, epochs, valid = replay["frame_step"], replay["frame_epoch"], replay["valid"]
     written = steps >= 0
-    nxt = (np.arange(len(steps)) + 1) % len(steps)
+    nxt = replay["next"]
     gaps = int((valid & ((steps[nxt] != steps + 1) | (epochs[nxt] != epochs))).sum())
     pairs = list(zip(epochs[written].tolist(), steps[written].tolist(), strict=True))
     # A stored transition into a step whose outcome said the fallback ran: an action that did not happen.

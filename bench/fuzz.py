@@ -41,6 +41,7 @@ import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
 from common.checkpoint import load_checkpoint  # noqa: E402
+from critic.replay_journal import read_replay_folder  # noqa: E402
 from deploy.smoke_command import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
@@ -239,27 +240,9 @@ def _role_of(pid: int) -> str:
 
 
 def saved_replay(checkpoints: Path) -> dict[str, np.ndarray]:
-    """The critic's replay as checkpointed: whole in critic.pt (older checkpoints) or, since the replay is saved
-    in increments, rebuilt from critic.replay/seg-*.npz (each ring slot once, its last write)."""
-    critic = load_checkpoint(checkpoints / "critic.pt") or {}
-    if "replay" in critic:
-        return critic["replay"]
-    arrays: dict[str, np.ndarray] = {}
-    for path in sorted((checkpoints / "critic.replay").glob("seg-*.npz")):
-        with np.load(path) as seg:
-            slots = seg["slots"]
-            for key in seg.files:
-                if key == "slots":
-                    continue
-                part = seg[key]
-                size = max(int(slots.max()) + 1, len(arrays.get(key, ())))
-                if key not in arrays or len(arrays[key]) < size:
-                    grown = np.zeros((size, *part.shape[1:]), part.dtype)
-                    if key in arrays:
-                        grown[:len(arrays[key])] = arrays[key]
-                    arrays[key] = grown
-                arrays[key][slots] = part
-    return arrays
+    """The critic's replay as it left it on disk (``critic.replay_journal``: increments and journal)."""
+    folder = checkpoints / "critic.replay"
+    return read_replay_folder(folder)[0] if folder.is_dir() else {}
 
 
 def one_run(mode: str, steps: int, flood_s: float, out_dir: Path, rng: random.Random) -> dict:

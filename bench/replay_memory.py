@@ -59,25 +59,34 @@ INCREMENT = 5_000
 
 
 def checkpoint_timing(buf: ReplayBuffer) -> dict:
-    """What checkpointing a full buffer costs the critic: one increment (what each checkpoint writes, whatever
-    the buffer's size) and a restart's rebuild from every increment."""
-    from critic.replay_increments import load_increments, save_increment
+    """What the replay on disk costs the critic on a full buffer (``critic.replay_journal``, with the critic's
+    per-frame arrays): journaling one stored step, one checkpoint's increment (whatever the buffer's size) and
+    a restart's rebuild from every increment."""
+    from critic.replay_journal import ReplayStore
 
     frames = buf.capacity
+    meta = {"step": np.arange(frames, dtype=np.int64), "epoch": np.zeros(frames, np.int32),
+            "group": np.zeros(frames, np.int64)}
     with tempfile.TemporaryDirectory() as folder:
-        saved = 0
+        store = ReplayStore(folder, buf, meta)
         for written in range(INCREMENT, frames + 1, INCREMENT):  # the increments a run would have left
-            save_increment(buf, folder, written, saved)
-            saved = written
+            store.changed[written - INCREMENT:written] = True
+            store.compact({"written": written})
+        written = frames
         t0 = time.perf_counter()
-        counters = save_increment(buf, folder, saved + INCREMENT, saved)  # one more, on the full (wrapped) buffer
+        for k in range(INCREMENT):  # one checkpoint interval of stored steps: each journaled as it is stored
+            store.append([k - 1, k], {"written": written + k + 1})
+        append_s = (time.perf_counter() - t0) / INCREMENT
+        t0 = time.perf_counter()
+        store.compact({"written": written + INCREMENT})  # the checkpoint's increment, on the full (wrapped) buffer
         increment_s = time.perf_counter() - t0
-        files = list(Path(folder).glob("seg-*.npz"))
+        files = list(Path(folder).glob("inc-*.npz"))
         on_disk = sum(f.stat().st_size for f in files)
         t0 = time.perf_counter()
-        load_increments(buf, folder, counters)
+        ReplayStore(folder, buf, meta).load()
         load_s = time.perf_counter() - t0
-    return {"increment_save_s": increment_s, "load_s": load_s, "increments": len(files), "bytes_on_disk": on_disk}
+    return {"append_s": append_s, "increment_save_s": increment_s, "load_s": load_s, "increments": len(files),
+            "bytes_on_disk": on_disk}
 
 
 def main() -> None:
@@ -135,7 +144,8 @@ def main() -> None:
           f"{raw_paper / 1e9:,.1f} GB (paper sizes), paper's note: {PAPER_RAW_BYTES / 1e9:.0f} GB")
     print(f"fill took {time.time() - t0:.1f} s")
     timing = checkpoint_timing(buf)
-    print(f"checkpoint increment of {INCREMENT:,} frames on the full buffer: {timing['increment_save_s']:.3f} s; "
+    print(f"journaling one stored step: {timing['append_s'] * 1e6:.0f} us; "
+          f"checkpoint increment of {INCREMENT:,} frames on the full buffer: {timing['increment_save_s']:.3f} s; "
           f"rebuilding the full buffer from its {timing['increments']} increments: {timing['load_s']:.1f} s")
     out = {"bench": "replay_memory", "capacity_transitions": capacity, "frames": frames,
            "transitions_held": transitions, "resident_bytes": resident, "array_bytes": held,
@@ -145,6 +155,7 @@ def main() -> None:
            "ratio_to_raw_images": round(raw_paper / max(resident, 1), 1),
            "ratio_to_paper_480GB": round(PAPER_RAW_BYTES / max(resident, 1), 1),
            "under_1GB": resident < 1e9, "shapes_source": sh["source"],
+           "journal_append_us": round(timing["append_s"] * 1e6, 1),
            "checkpoint_increment_frames": INCREMENT,
            "checkpoint_increment_save_s": round(timing["increment_save_s"], 3),
            "checkpoint_increments_full_buffer": timing["increments"],

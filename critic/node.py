@@ -41,7 +41,7 @@ from common.checkpoint import CheckpointError, checkpoint_problem, layout_record
 from common.tally import EpisodeTally, MetricMeans
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer, TransitionBatch
-from critic.replay_increments import load_increments, save_increment
+from critic.replay_journal import ReplayFolderError, ReplayStore
 from critic.rounds import UpdateCredit, critic_round, sample_batch
 from protocol import keys
 from protocol.bus import ask
@@ -90,7 +90,9 @@ class CriticNodeSettings:
     update_wire_dtype: str = "float32"
     """How Q-gradients and observation slices travel (``TrainConfig.update_wire_dtype``): float32 or float16."""
     checkpoint_path: str = ""
-    """Critic, replay and counters are saved here on exit and every ``checkpoint_every`` transitions."""
+    """Critic and counters are saved here on exit and every ``checkpoint_every`` transitions; the replay goes
+    beside it (``<path>.replay/``, ``critic.replay_journal``): every stored step journaled at once, compacted at
+    each checkpoint, so a killed critic loses only the step in flight."""
     checkpoint_every: int = 0
     metrics_every: int = 100
     max_transitions: int = 0
@@ -173,8 +175,8 @@ class CriticNode:
         self.layouts: list[AgentLayout] = []
         self.critic: CentralCritic | None = None
         self.replay: ReplayBuffer | None = None
-        self.frames_written = 0  # frames ever written to the replay (its increments are checkpointed)
-        self.frames_saved = 0
+        self.frames_written = 0  # frames ever written to the replay
+        self.store: ReplayStore | None = None  # the replay on disk (with a checkpoint path)
         self.frame_steps = np.zeros(0, np.int64)  # step id of each replay frame
         self.frame_epochs = np.zeros(0, np.int32)  # its group's simulator restarts when it was stored
         self.frame_groups = np.zeros(0, np.int64)  # its rollout group
@@ -245,6 +247,9 @@ class CriticNode:
         self.frame_steps = np.full(self.replay.capacity, -1, np.int64)
         self.frame_epochs = np.zeros(self.replay.capacity, np.int32)
         self.frame_groups = np.zeros(self.replay.capacity, np.int64)
+        if self.s.checkpoint_path:
+            self.store = ReplayStore(Path(self.s.checkpoint_path).with_suffix(".replay"), self.replay,
+                                     {"step": self.frame_steps, "epoch": self.frame_epochs, "group": self.frame_groups})
         self._load_checkpoint()  # CheckpointError: the role exits (code 78) and never overwrites the file
 
     def run(self) -> int:
@@ -432,14 +437,15 @@ class CriticNode:
             if not outcome.episode_start:
                 self.counters["episode_breaks"] += 1  # a gap, a restarted peer or an unexecuted action
             self.replay.start_episode(observations, stream=g)
-            self._frame_written(line, t)
+            self._frame_written(line, t, [self.replay.open_frame(g)])
             self.tally.start()
             if ended:
                 self.tally.step(0.0, True, outcome.success)
         else:
+            completed = self.replay.open_frame(g)
             self.replay.add(actions, outcome.reward, outcome.terminated, observations, stream=g)
-            self._frame_written(line, t)
             self.transitions += 1
+            self._frame_written(line, t, [completed, self.replay.open_frame(g)])
             self.tally.step(outcome.reward, ended, outcome.success)
             self.rounds_left += self.credit.rounds_after(self.transitions)
             if self.s.checkpoint_every and self.transitions % self.s.checkpoint_every == 0:
@@ -448,10 +454,19 @@ class CriticNode:
         line.previous_episode = outcome.episode
         self.current_step = t
 
-    def _frame_written(self, line: _Line, t: int) -> None:
+    def _frame_written(self, line: _Line, t: int, changed: list[int]) -> None:
+        """Note the frame just written for group ``line``'s step ``t`` and journal the ``changed`` slots."""
         k = self.replay.open_frame(line.index)
         self.frames_written += 1
         self.frame_steps[k], self.frame_epochs[k], self.frame_groups[k] = t, line.restarts, line.index
+        if self.store is not None:
+            self.store.append(changed, self._counters())
+
+    def _counters(self) -> dict[str, int]:
+        """What the replay on disk keeps beside the frames (the newest record wins on restart)."""
+        restarts = {f"restarts_{line.index}": line.restarts for line in self.lines}
+        return {"written": self.frames_written, "transitions": self.transitions, "batch_id": self.batch_id,
+                "gradients_sent": self.gradients_sent, **restarts}
 
     # ---------------------------------------------------------- update round
     def _start_round(self) -> None:
@@ -541,54 +556,52 @@ class CriticNode:
     def _save_checkpoint(self) -> None:
         if not self.s.checkpoint_path or self.critic is None or self.checkpoint_refused:
             return
-        # The replay goes in increments (only the frames since the last save): cheap at any replay size.
-        increments = Path(self.s.checkpoint_path).with_suffix(".replay")
-        replay = save_increment(self.replay, increments, self.frames_written, self.frames_saved)
-        self.frames_saved = self.frames_written
+        if self.store is not None:
+            self.store.compact(self._counters())  # the steps journaled since the last checkpoint, as one increment
         path = save_checkpoint(self.s.checkpoint_path, {
-            "critic": self.critic.state_dict(), "replay_increments": replay,
-            "rng": self.rng.bit_generator.state, "transitions": self.transitions,
-            "update_credit": self.credit.credit, "batch_id": self.batch_id,
-            "gradients_sent": self.gradients_sent, "frame_steps": self.frame_steps,
-            "frame_epochs": self.frame_epochs, "epoch": self.epoch, "frame_groups": self.frame_groups,
+            "critic": self.critic.state_dict(), "rng": self.rng.bit_generator.state, "transitions": self.transitions,
+            "update_credit": self.credit.credit, "batch_id": self.batch_id, "gradients_sent": self.gradients_sent,
             "group_restarts": [line.restarts for line in self.lines], "layouts": self._layouts_record()})
         log.info("critic: checkpoint saved to %s (%d transitions, %d in replay)", path, self.transitions,
                  len(self.replay))
 
     def _load_checkpoint(self) -> None:
-        """Resume from the checkpoint if there is one; ``CheckpointError`` (naming the file) if it cannot be read
-        or was made for other layouts: then it is neither loaded nor ever overwritten by this node."""
+        """Resume from the checkpoint and the replay on disk, if any; ``CheckpointError`` (naming the file) if
+        either cannot be read or was made for other layouts: then neither is loaded nor ever overwritten."""
         try:
-            if restore(self.s.checkpoint_path, self._apply_checkpoint) is None:
-                return
+            state = restore(self.s.checkpoint_path, self._apply_checkpoint)
+            try:
+                counters = self.store.load() if self.store is not None else None
+            except ReplayFolderError as err:
+                raise CheckpointError(str(err)) from err
         except CheckpointError:
             self.checkpoint_refused = True
             raise
-        log.info("critic: resumed from %s (%d transitions, %d in replay)", self.s.checkpoint_path, self.transitions,
-                 len(self.replay))
+        if counters is not None:  # the journal's counters are the newest: the network may be older
+            self.frames_written = int(counters["written"])
+            self.transitions = self.started_transitions = int(counters["transitions"])
+            self.batch_id = max(self.batch_id, int(counters["batch_id"]))
+            self.gradients_sent = max(self.gradients_sent, int(counters["gradients_sent"]))
+            for line in self.lines:
+                line.restarts = int(counters.get(f"restarts_{line.index}", line.restarts))
+            unknown = self.frame_groups >= len(self.lines)  # of a group this run no longer has: sent as slices
+            self.frame_epochs[unknown], self.frame_groups[unknown] = -1, 0
+        if state is not None or counters is not None:
+            log.info("critic: resumed from %s (%d transitions, %d in replay%s)", self.s.checkpoint_path,
+                     self.transitions, len(self.replay), "" if state is not None else "; no network checkpoint yet")
 
     def _apply_checkpoint(self, state: dict) -> None:
         problem = checkpoint_problem(state.get("layouts"), self._layouts_record())
         if problem is not None:
             raise ValueError(f"made for other layouts: {problem}")
+        if "replay" in state or "replay_increments" in state:
+            raise ValueError("its replay was saved by an older learn2comm (whole, or as seg-*.npz); "
+                             "start a new run folder")
         self.critic.load_state_dict(state["critic"])
-        if "replay_increments" in state:
-            increments = Path(self.s.checkpoint_path).with_suffix(".replay")
-            self.frames_written = self.frames_saved = load_increments(self.replay, increments,
-                                                                      state["replay_increments"])
-        else:  # a whole replay (older checkpoints)
-            self.replay.load_state_dict(state["replay"])
         self.rng.bit_generator.state = state["rng"]
         self.transitions = self.started_transitions = int(state["transitions"])
         self.credit.credit = float(state["update_credit"])
         self.batch_id = int(state["batch_id"])
         self.gradients_sent = int(state["gradients_sent"])
-        self.frame_steps[:] = state["frame_steps"]
-        self.frame_epochs[:] = state["frame_epochs"]
-        self.frame_groups[:] = state.get("frame_groups", 0)
-        restarts = list(state.get("group_restarts", [state["epoch"]]))
-        for line in self.lines:
-            line.restarts = int(restarts[line.index]) if line.index < len(restarts) else 0
-        unknown = self.frame_groups >= len(self.lines)  # of a group this run no longer has: always sent as slices
-        self.frame_epochs[unknown], self.frame_groups[unknown] = -1, 0
-        self.replay.open = {}  # no episode in flight when it stopped is continued
+        for line, restarts in zip(self.lines, state["group_restarts"], strict=False):
+            line.restarts = int(restarts)

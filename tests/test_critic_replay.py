@@ -130,40 +130,6 @@ def test_sampling_empty_buffer_raises_and_add_needs_episode():
         buf.add([np.zeros(1), np.zeros(0)], 0.0, False, _obs(0))
 
 
-def test_the_replay_is_checkpointed_in_increments_that_rebuild_it_exactly(tmp_path) -> None:
-    from critic.replay_increments import load_increments, save_increment
-
-    def buffer() -> ReplayBuffer:
-        return ReplayBuffer(50, [[(3, "float32"), (2, "float16")]], [2])
-
-    rng = np.random.default_rng(0)
-    replay, written, saved, counters = buffer(), 0, 0, None
-    for k in range(137):
-        obs = [rng.uniform(-1, 1, 5)]
-        if k % 11 == 0:
-            replay.start_episode(obs)
-        else:
-            replay.add([rng.uniform(-1, 1, 2)], float(k), k % 11 == 10 and k % 2 == 0, obs)
-        written += 1
-        if written % 7 == 0:
-            counters = save_increment(replay, tmp_path, written, saved)
-            saved = written
-    expected = replay.state_dict()
-    expected_current = replay.current
-    # A critic killed now loses the frames since the last increment (137 - 133 = 4), no more.
-    again = buffer()
-    assert load_increments(again, tmp_path, counters) == 133
-    counters = save_increment(replay, tmp_path, written, saved)
-    again = buffer()
-    assert load_increments(again, tmp_path, counters) == 137 and again.current == -1
-    got = again.state_dict()
-    for key, value in expected.items():
-        if key not in ("current", "open"):  # the episode in flight is not continued
-            np.testing.assert_array_equal(got[key], value, err_msg=key)
-    assert expected_current >= 0
-    assert len(list(tmp_path.glob("seg-*.npz"))) <= 50 // 7 + 3  # overwritten increments are deleted
-
-
 def test_interleaved_streams_keep_their_own_episodes() -> None:
     """Two rollout groups writing into one replay, interleaved: each o' is its own group's next
     observation, episode ends are per group, and n-step returns never cross into the other group."""
@@ -198,29 +164,3 @@ def test_a_stream_whose_open_frame_is_overwritten_is_closed() -> None:
     assert buf.open_frame(1) == -1 and buf.open_frame(0) >= 0  # group 1 paused for a whole capacity
     with pytest.raises(RuntimeError, match="stream 1"):
         buf.add([np.zeros(1)], 0.0, False, [np.ones(1)], stream=1)
-
-
-def test_increments_of_interleaved_streams_rebuild_the_links(tmp_path) -> None:
-    from critic.replay_increments import load_increments, save_increment
-
-    def buffer() -> ReplayBuffer:
-        return ReplayBuffer(40, [[(2, "float32")]], [1])
-
-    rng = np.random.default_rng(1)
-    replay, written, saved, counters = buffer(), 0, 0, None
-    for k in range(90):
-        g = 0 if k % 5 else 1  # group 1 writes one frame in five: its links span increments
-        if replay.open_frame(g) < 0 or rng.random() < 0.05:
-            replay.start_episode([rng.uniform(-1, 1, 2)], stream=g)
-        else:
-            replay.add([rng.uniform(-1, 1, 1)], float(k), False, [rng.uniform(-1, 1, 2)], stream=g)
-        written += 1
-        if written % 3 == 0:
-            counters = save_increment(replay, tmp_path, written, saved)
-            saved = written
-    again = buffer()
-    load_increments(again, tmp_path, counters)
-    expected, got = replay.state_dict(), again.state_dict()
-    for key in ("valid", "next", "reward", "obs_0_0", "act_0"):
-        np.testing.assert_array_equal(got[key][expected["valid"]], expected[key][expected["valid"]], err_msg=key)
-    np.testing.assert_array_equal(got["valid"], expected["valid"])

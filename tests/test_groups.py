@@ -22,6 +22,7 @@ from agents.config import AgentConfig
 from agents.node import AgentNode, AgentNodeSettings
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
+from critic.replay_journal import read_replay_folder
 from deploy import router_command
 from deploy.roles import make_agent_learner, make_critic, make_sent_store
 from deploy.run_config import TrainConfig
@@ -176,8 +177,9 @@ def test_up_runs_two_groups_as_processes(tmp_path) -> None:
         assert (folder / name).exists(), name
     critic = torch.load(folder / "checkpoints" / "critic.pt", weights_only=False)
     assert critic["transitions"] == 40
-    written = critic["replay_increments"]["written"]
-    assert set(np.unique(critic["frame_groups"][:written])) == {0, 1}  # both groups' frames in the one replay
+    frames, counters = read_replay_folder(folder / "checkpoints" / "critic.replay")
+    assert counters["transitions"] == 40
+    assert set(np.unique(frames["frame_group"][:counters["written"]])) == {0, 1}  # both groups' frames, one replay
     summary = json.loads([line for line in done.stdout.splitlines() if line.startswith('{"bench": "up"')][-1])
     assert summary["env_steps"] >= 40 and set(summary["restarts"]) == {"sim", "sim-g1", "critic", "agent-uav1",
                                                                         "agent-uav2"}

@@ -444,12 +444,18 @@ def test_critic_refuses_replies_out_of_range_and_second_replies() -> None:
 
 def test_critic_checkpoint_of_other_layouts_is_refused_and_never_overwritten(tmp_path: Path) -> None:
     node = make_critic_node(tmp_path)
+    for t in range(3):
+        critic_step(node, t, start=t == 0)
     node._save_checkpoint()
     saved = (tmp_path / "critic.pt").read_bytes()
     wider = [LAYOUTS[0], AgentLayout(name="uav2", vector_dim=9, image_shape=None, action_dim=0, received_dim=2,
                                      message_dim=2, feature_dim=0)]
     with pytest.raises(CheckpointError, match="critic.pt does not fit"):
         make_critic_node(tmp_path, layouts=wider)  # the role exits on it (code 78, no restart)
+    (tmp_path / "critic.pt").unlink()
+    with pytest.raises(CheckpointError, match=r"critic.replay/inc-\d+.npz cannot be used"):
+        make_critic_node(tmp_path, layouts=wider)  # the replay on disk alone is judged by its sizes too
+    (tmp_path / "critic.pt").write_bytes(saved)
     impostor = make_critic_node(layouts=wider)
     impostor.s.checkpoint_path = str(tmp_path / "critic.pt")
     with pytest.raises(CheckpointError):
@@ -457,6 +463,35 @@ def test_critic_checkpoint_of_other_layouts_is_refused_and_never_overwritten(tmp
     assert impostor.checkpoint_refused
     impostor._save_checkpoint()
     assert (tmp_path / "critic.pt").read_bytes() == saved
+
+
+def test_a_killed_critic_restarts_with_every_transition_it_stored(tmp_path: Path) -> None:
+    """Killed between checkpoints (no exit save): the journal gives back every stored transition."""
+    node = make_critic_node(tmp_path)
+    for t in range(12):
+        critic_step(node, t, start=t == 0, reward=float(t))
+        if t == 4:
+            node._save_checkpoint()  # a checkpoint, then 7 more steps journaled only
+    assert node.transitions == 11
+    node.store.close()  # SIGKILL: nothing more is written
+    again = make_critic_node(tmp_path)
+    assert (again.transitions, len(again.replay)) == (11, 11)
+    assert float(again.replay.reward[:again.replay.filled].sum()) == float(sum(range(1, 12)))
+    np.testing.assert_array_equal(again.frame_steps[:12], np.arange(12))
+    assert again.replay.open == {}  # the episode in flight starts again: the next step opens one
+    critic_step(again, 12, reward=12.0)
+    assert again.transitions == 11 and again.counters["episode_breaks"] == 1
+    critic_step(again, 13, reward=13.0)
+    assert again.transitions == 12
+
+
+def test_a_replay_folder_without_a_network_checkpoint_is_still_resumed(tmp_path: Path) -> None:
+    node = make_critic_node(tmp_path)
+    for t in range(6):
+        critic_step(node, t, start=t == 0)
+    node.store.close()  # killed before its first checkpoint
+    assert not (tmp_path / "critic.pt").exists()
+    assert make_critic_node(tmp_path).transitions == 5
 
 
 # ------------------------------------------------------------------ the simulator node

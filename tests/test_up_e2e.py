@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from critic.replay_journal import read_replay_folder
 from deploy.smoke_command import free_port
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, Liveliness, open_session
@@ -63,7 +64,8 @@ def test_up_runs_a_budget_then_resumes_it(tmp_path: Path) -> None:
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     critic = torch.load(folder / "checkpoints" / "critic.pt", weights_only=False)
     assert critic["transitions"] == 80
-    assert critic["replay_increments"]["num_valid"] >= 79  # the first 40 transitions were kept across the restart
+    _, counters = read_replay_folder(folder / "checkpoints" / "critic.replay")
+    assert counters["num_valid"] >= 79  # the first 40 transitions were kept across the restart
     assert "resumed from" in (folder / "logs" / "critic.log").read_text()
     # Counters continue: env steps and episode ids of the resumed part follow those of the first.
     rows = [line.split(",") for line in (folder / "episodes.csv").read_text().splitlines()[1:]]

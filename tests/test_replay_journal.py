@@ -1,0 +1,114 @@
+"""The critic's replay on disk (``critic.replay_journal``): a kill at any step loses nothing stored."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from critic.replay import ReplayBuffer
+from critic.replay_journal import ReplayFolderError, ReplayStore, read_replay_folder
+
+CAPACITY = 40
+
+
+def _buffer(obs_dim: int = 2) -> tuple[ReplayBuffer, np.ndarray]:
+    return ReplayBuffer(CAPACITY, [[(obs_dim, "float32"), (1, "float16")]], [1]), np.full(CAPACITY, -1, np.int64)
+
+
+def _write(replay: ReplayBuffer, steps: np.ndarray, store: ReplayStore, k: int, rng: np.random.Generator) -> None:
+    """Step ``k`` of two interleaved streams (stream 1 writes one frame in five: its links span increments)."""
+    g = 0 if k % 5 else 1
+    obs = [rng.uniform(-1, 1, 3)]
+    if replay.open_frame(g) < 0 or rng.random() < 0.08:
+        replay.start_episode(obs, stream=g)
+        changed = [replay.open_frame(g)]
+    else:
+        completed = replay.open_frame(g)
+        replay.add([rng.uniform(-1, 1, 1)], float(k), rng.random() < 0.1, obs, stream=g)
+        changed = [completed, replay.open_frame(g)]
+    steps[replay.open_frame(g)] = k
+    store.append(changed, {"written": k + 1, "transitions": int(replay.valid.sum())})
+
+
+def _assert_same(got: ReplayBuffer, expected: ReplayBuffer) -> None:
+    want, have = expected.state_dict(), got.state_dict()
+    for key, value in want.items():
+        if key not in ("current", "open"):  # the episode in flight is not continued
+            np.testing.assert_array_equal(have[key], value, err_msg=key)
+
+
+@pytest.mark.parametrize("kill_after", [1, 6, 7, 30, 95])
+def test_a_critic_killed_after_any_step_gets_back_every_frame_it_stored(tmp_path, kill_after) -> None:
+    rng = np.random.default_rng(kill_after)
+    replay, steps = _buffer()
+    store = ReplayStore(tmp_path, replay, {"step": steps})
+    for k in range(kill_after):
+        _write(replay, steps, store, k, rng)
+        if (k + 1) % 7 == 0:  # a checkpoint
+            store.compact({"written": k + 1, "transitions": int(replay.valid.sum())})
+    # killed here: no compaction, the journal is all there is of the last steps
+    again, again_steps = _buffer()
+    counters = ReplayStore(tmp_path, again, {"step": again_steps}).load()
+    assert counters["written"] == kill_after and counters["transitions"] == int(replay.valid.sum())
+    _assert_same(again, replay)
+    np.testing.assert_array_equal(again_steps, steps)
+    assert again.open == {}
+    arrays, read = read_replay_folder(tmp_path)  # what benches and audits read, without a buffer
+    assert read == counters
+    np.testing.assert_array_equal(arrays["frame_step"], steps[:len(arrays["frame_step"])])
+
+
+def test_a_resumed_store_goes_on_and_keeps_few_files(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    replay, steps = _buffer()
+    store = ReplayStore(tmp_path, replay, {"step": steps})
+    for k in range(50):
+        _write(replay, steps, store, k, rng)
+    store.close()  # killed: 50 steps in the journal only
+    replay, steps = _buffer()
+    store = ReplayStore(tmp_path, replay, {"step": steps})
+    assert store.load()["written"] == 50
+    assert [p.name for p in tmp_path.iterdir()] == ["inc-000000000050.npz"]  # the journal, compacted
+    for k in range(50, 250):  # several times the capacity, a checkpoint every 20 steps
+        _write(replay, steps, store, k, rng)
+        if (k + 1) % 20 == 0:
+            store.compact({"written": k + 1, "transitions": int(replay.valid.sum())})
+    incs = sorted(tmp_path.glob("inc-*.npz"))
+    assert len(incs) <= CAPACITY // 20 + 2 and len(list(tmp_path.glob("journal-*.bin"))) == 1
+    again, again_steps = _buffer()
+    assert ReplayStore(tmp_path, again, {"step": again_steps}).load()["written"] == 250
+    _assert_same(again, replay)
+
+
+def test_a_record_torn_by_the_kill_is_dropped_and_the_step_before_it_kept(tmp_path) -> None:
+    rng = np.random.default_rng(3)
+    replay, steps = _buffer()
+    store = ReplayStore(tmp_path, replay, {"step": steps})
+    for k in range(12):
+        _write(replay, steps, store, k, rng)
+    store.close()
+    journal = next(tmp_path.glob("journal-*.bin"))
+    journal.write_bytes(journal.read_bytes()[:-5])  # killed inside the last write
+    again, again_steps = _buffer()
+    assert ReplayStore(tmp_path, again, {"step": again_steps}).load()["written"] == 11
+
+
+def test_a_replay_folder_of_other_sizes_is_refused_naming_the_file(tmp_path) -> None:
+    rng = np.random.default_rng(4)
+    replay, steps = _buffer()
+    store = ReplayStore(tmp_path, replay, {"step": steps})
+    for k in range(10):
+        _write(replay, steps, store, k, rng)
+    store.compact({"written": 10, "transitions": 0})
+    other, other_steps = _buffer(obs_dim=5)
+    with pytest.raises(ReplayFolderError, match="inc-000000000010.npz"):
+        ReplayStore(tmp_path, other, {"step": other_steps}).load()
+    (tmp_path / "inc-000000000010.npz").write_bytes(b"not an increment")
+    with pytest.raises(ReplayFolderError, match="cannot be used"):
+        ReplayStore(tmp_path, _buffer()[0], {"step": steps}).load()
+
+
+def test_an_empty_folder_is_no_saved_replay(tmp_path) -> None:
+    replay, steps = _buffer()
+    assert ReplayStore(tmp_path / "none", replay, {"step": steps}).load() is None
+    assert ReplayStore(tmp_path, replay, {"step": steps}).load() is None
