@@ -171,7 +171,7 @@ def ingest_bus(transitions: int, runs: Path) -> dict:
             rng = np.random.default_rng(0)
             steps = int(transitions * EPISODE / (EPISODE - 1)) + 2
             messages = [_step_messages(t, rng, epoch) for t in range(steps)]  # made before the clock starts
-            acked, t = -1, 0
+            acked, t, stored = -1, 0, 0
             began, cpu_began = time.perf_counter(), _cpu_s(critic.pid)
             while t < steps:
                 while t < steps and t - acked <= WINDOW:
@@ -181,12 +181,12 @@ def ingest_bus(transitions: int, runs: Path) -> dict:
                 got = progress.get(timeout=60)
                 if got is None:
                     raise RuntimeError(f"the critic stalled at step {acked}")
-                acked = max([acked, got.message.step, *(g.message.step for g in progress.drain())])
-            stored = 0
+                heard = [got, *progress.drain()]
+                acked = max([acked, *(g.message.step for g in heard)])
+                stored = max([stored, *(g.message.transitions for g in heard)])
             while acked < steps - 1 and (got := progress.get(timeout=60)) is not None:
-                acked = max(acked, got.message.step)
+                acked, stored = max(acked, got.message.step), max(stored, got.message.transitions)
             elapsed, cpu = time.perf_counter() - began, _cpu_s(critic.pid) - cpu_began
-            stored = got.message.transitions if got is not None else 0
         finally:
             critic.terminate()
             critic.wait(timeout=60)

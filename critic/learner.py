@@ -33,6 +33,9 @@ from critic.networks import QNetwork
 
 Tensors = Sequence[torch.Tensor]
 
+UNFOLDED_MAX = 256
+"""Observations queued at most before they are folded into the input normalisation (bounds the queue)."""
+
 
 class CentralCritic:
     """Q(o_1..o_N, a_1..a_N; w) (twin if configured), its target, optimiser and schedule."""
@@ -62,9 +65,13 @@ class CentralCritic:
             self.opt, lambda t: step_size_factor(t, config.lr_decay_steps, config.critic_lr_power))
         self.noise_gen = torch.Generator().manual_seed(seed + 7919)
         self.updates = 0
+        self._unfolded: list[np.ndarray] = []
+        """Observations not yet folded into ``norm`` (rows of every agent's observation, concatenated)."""
+        self._unfolded_rows_count = 0
 
     # --------------------------------------------------------------- values
     def _inputs(self, obs: Tensors, actions: Tensors) -> torch.Tensor:
+        self.fold_observed()
         o = self.norm(torch.cat([x.to(self.device).float() for x in obs], 1))
         return torch.cat([o] + [a.to(self.device).float() for a in actions], 1)
 
@@ -73,11 +80,24 @@ class CentralCritic:
         x = self._inputs(obs, actions)
         return [q(x) for q in (self.target_qs if target else self.qs)]
 
-    @torch.no_grad()
     def observe(self, obs: Sequence[np.ndarray]) -> None:
-        """Update the input normalisation with new observations (per agent, (B, obs_dim_i))."""
-        self.norm.update(torch.cat([torch.as_tensor(np.asarray(o, np.float32)).reshape(
-            -1, d) for o, d in zip(obs, self.obs_dims, strict=True)], 1).to(self.device))
+        """Queue new observations (per agent, (B, obs_dim_i)) for the input normalisation. They are folded in as
+        one batch before the critic's next use (``fold_observed``): folding each stored frame on its own cost
+        more than the rest of storing it."""
+        rows = np.concatenate([np.asarray(o, np.float32).reshape(-1, d) for o, d in zip(obs, self.obs_dims,
+                                                                                          strict=True)], 1)
+        self._unfolded.append(rows)
+        self._unfolded_rows_count += len(rows)
+        if self._unfolded_rows_count >= UNFOLDED_MAX:
+            self.fold_observed()
+
+    @torch.no_grad()
+    def fold_observed(self) -> None:
+        """Update the input normalisation with the observations queued since the last fold."""
+        if self._unfolded:
+            rows = np.concatenate(self._unfolded)
+            self._unfolded, self._unfolded_rows_count = [], 0
+            self.norm.update(torch.from_numpy(rows).to(self.device))
 
     @torch.no_grad()
     def smooth(self, target_actions: Tensors) -> list[torch.Tensor]:
@@ -160,7 +180,11 @@ class CentralCritic:
         return to_cpu({"qs": self.qs.state_dict(), "target_qs": self.target_qs.state_dict(),
                        "norm": self.norm.state_dict(), "opt": self.opt.state_dict(),
                        "sched": self.sched.state_dict(), "noise_gen": self.noise_gen.get_state(),
-                       "updates": self.updates})
+                       "updates": self.updates, "unfolded": self._unfolded_rows()})
+
+    def _unfolded_rows(self) -> np.ndarray:
+        # Saved as they are, not folded: a run that checkpoints then folds exactly as one that does not.
+        return np.concatenate(self._unfolded) if self._unfolded else np.zeros((0, sum(self.obs_dims)), np.float32)
 
     def load_state_dict(self, s: dict) -> None:
         self.qs.load_state_dict(s["qs"])
@@ -170,3 +194,5 @@ class CentralCritic:
         self.sched.load_state_dict(s["sched"])
         self.noise_gen.set_state(s["noise_gen"])
         self.updates = int(s["updates"])
+        rows = np.asarray(s.get("unfolded", np.zeros((0, sum(self.obs_dims)), np.float32)), np.float32)
+        self._unfolded, self._unfolded_rows_count = ([rows] if len(rows) else []), len(rows)

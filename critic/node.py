@@ -46,7 +46,7 @@ from critic.rounds import UpdateCredit, critic_round, sample_batch
 from protocol import keys
 from protocol.bus import ask
 from protocol.codec import wire_floats, wire_ids
-from protocol.faults import Timeouts, transition_continues
+from protocol.faults import PROGRESS_BATCH_STEPS, Timeouts, transition_continues
 from protocol.keys import Role
 from protocol.layout import AgentLayout
 from protocol.lockstep import StepAssembler
@@ -133,8 +133,13 @@ class _Line:
     previous_episode: int | None = None
     popped: tuple[int, dict] | None = None
     """The last step taken from the assembler (a copy of one of its parts, sent again, is not hostile)."""
+    stored_before_restart: int = -1
+    """The last step taken from the assembler before this critic restarted (the journal's): what arrives of it
+    or of an earlier step is what peers send again after the restart, not a new step."""
     last_progress: CriticProgress | None = None
     last_progress_sent: float = 0.0
+    unreported: int = 0
+    """Steps stored since ``last_progress`` was last sent (free-running: progress goes out in batches)."""
 
 
 class CriticNode:
@@ -266,11 +271,15 @@ class CriticNode:
         with contextlib.ExitStack() as stack:
             stack.callback(self._save_checkpoint)
             while not self.node.stopping and not self.finished:
-                received = self.inbox.get(timeout=0.2)
+                unreported = any(line.unreported for line in self.lines)
+                received = self.inbox.get(timeout=0 if unreported else 0.2)
                 if received is not None:
                     self._dispatch(received.message, received.group)
+                elif unreported:
+                    self._send_unreported()  # caught up with the inbox: where it stands, in one message
                 self._advance()
                 self._heartbeat()
+            self._send_unreported()
         if self.finished:
             log.info("critic: finished after %d transitions", self.transitions)
         return 0
@@ -290,6 +299,8 @@ class CriticNode:
         """``message`` is a copy of the part held for ``step`` or of the last step stored (``trust.repeats``)."""
         if line.popped is not None and step == line.popped[0]:
             return repeats(line.popped[1].get(part), message)
+        if line.popped is None and step <= line.stored_before_restart:
+            return True  # held before the restart (its messages were not kept to compare)
         return repeats(line.assembler.held(step, part), message)
 
     def _observation_problem(self, message: ObservationMessage) -> Refusal | None:
@@ -381,10 +392,24 @@ class CriticNode:
                                             epoch=line.epochs.epoch or 0,
                                             transitions=self.transitions, updates=self.critic.updates,
                                             gradients=self.gradients_sent)
-        line.progress_pub.put(line.last_progress)
-        line.last_progress_sent = time.monotonic()
+        line.unreported += 1
+        if self.s.lockstep or line.unreported >= PROGRESS_BATCH_STEPS:
+            self._send_progress(line)
         if step % self.s.metrics_every == 0 and line.index == 0:
             self._publish_metrics(step)
+
+    def _send_progress(self, line: _Line) -> None:
+        """Tell the agents how far group ``line`` is stored, once what it acknowledges is journaled."""
+        if self.store is not None:
+            self.store.flush()
+        line.progress_pub.put(line.last_progress)
+        line.last_progress_sent = time.monotonic()
+        line.unreported = 0
+
+    def _send_unreported(self) -> None:
+        for line in self.lines:
+            if line.unreported:
+                self._send_progress(line)
 
     def _heartbeat(self) -> None:
         """While waiting, send again what the agents may have missed (``protocol.faults``): the requests
@@ -402,8 +427,7 @@ class CriticNode:
             for line in self.lines:
                 if line.last_progress is not None and now - line.last_progress_sent > self.timeouts.resend_s:
                     self.counters["progress_resent"] += 1
-                    line.progress_pub.put(line.last_progress)
-                    line.last_progress_sent = now
+                    self._send_progress(line)
 
     def _store(self, line: _Line, t: int, parts: dict) -> None:
         """Store group ``line``'s step ``t``: the start of an episode, or the transition into it."""
@@ -464,9 +488,12 @@ class CriticNode:
 
     def _counters(self) -> dict[str, int]:
         """What the replay on disk keeps beside the frames (the newest record wins on restart)."""
-        restarts = {f"restarts_{line.index}": line.restarts for line in self.lines}
+        lines = {}
+        for line in self.lines:
+            lines.update({f"restarts_{line.index}": line.restarts, f"popped_{line.index}": line.assembler.last_popped,
+                          f"sim_epoch_{line.index}": line.epochs.epoch or 0})
         return {"written": self.frames_written, "transitions": self.transitions, "batch_id": self.batch_id,
-                "gradients_sent": self.gradients_sent, **restarts}
+                "gradients_sent": self.gradients_sent, **lines}
 
     # ---------------------------------------------------------- update round
     def _start_round(self) -> None:
@@ -584,6 +611,11 @@ class CriticNode:
             self.gradients_sent = max(self.gradients_sent, int(counters["gradients_sent"]))
             for line in self.lines:
                 line.restarts = int(counters.get(f"restarts_{line.index}", line.restarts))
+                if counters.get(f"sim_epoch_{line.index}") == (line.epochs.epoch or 0):  # the same simulator
+                    line.stored_before_restart = int(counters[f"popped_{line.index}"])
+                    line.assembler.last_popped = max(line.assembler.last_popped, line.stored_before_restart)
+                else:  # it restarted while this critic was down: its step ids may start again
+                    line.restarts += 1
             unknown = self.frame_groups >= len(self.lines)  # of a group this run no longer has: sent as slices
             self.frame_epochs[unknown], self.frame_groups[unknown] = -1, 0
         if state is not None or counters is not None:

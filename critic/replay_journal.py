@@ -1,15 +1,16 @@
 """The critic's replay on disk: every stored step journaled as it is stored, compacted at checkpoints.
 
 A critic may be killed at any moment, and what it stored must survive it: a restart loses at most the
-step in flight. The folder (``<checkpoint>.replay/``) holds
+steps it had not yet acknowledged. The folder (``<checkpoint>.replay/``) holds
 
 - ``inc-<end>.npz``: an increment, the ring slots changed since the previous one (``end``: frames ever
   written when it was saved), written at each checkpoint. Increments apply in order of ``end``, so a
   slot's later write wins; one whose every frame was overwritten since is deleted.
 - ``journal-<start>.bin``: one record per stored step since the increment ending at ``start``: the slots
   that step changed (its new frame, and the frame whose transition it completed) with their values, and
-  the counters after it. Writes are unbuffered, so a record is in the kernel once ``append`` returns and
-  survives the process; a record torn by a kill inside its write fails its CRC and is dropped.
+  the counters after it. Records are written unbuffered at each ``flush`` (the critic flushes before it
+  reports its progress, so every step it has acknowledged is in the kernel and survives the process); a
+  record torn by a kill inside the write fails its CRC and is dropped.
 
 Each increment and record carries the caller's per-frame arrays (the critic's step id, epoch and group of
 each frame) and counters (transitions, ...) with the replay's own, so the newest one describes the whole
@@ -148,7 +149,10 @@ class ReplayStore:
         """Slots changed since the last increment (what the next one saves)."""
         self.compacted = 0
         """Frames ever written when the last increment was saved (its journal is ``journal-<compacted>.bin``)."""
+        self._columns = list(self.arrays.values())
         self._journal: BinaryIO | None = None
+        self._pending: list[bytes] = []
+        """Records appended, not yet written (``flush``)."""
         self._counter_names: tuple[str, ...] = ()
 
     # ------------------------------------------------------------------ reading
@@ -182,15 +186,23 @@ class ReplayStore:
     # ------------------------------------------------------------------ writing
     def append(self, slots: Sequence[int], counters: Mapping[str, int]) -> None:
         """Journal one stored step: the ``slots`` it changed and the ``counters`` after it (``written``: frames
-        ever written, and the caller's own); every call must give the same counter names."""
+        ever written, and the caller's own; every call must give the same names). Held until ``flush``."""
         slots = np.asarray(slots, np.int64)
         self.changed[slots] = True
         if self._journal is None:
             self._open_journal(tuple(counters))
-        values = [len(slots), *(self._counter(counters, name) for name in self._counter_names)]
-        parts = [np.asarray(values, np.int64).tobytes(), slots.tobytes()]
-        parts += [np.ascontiguousarray(a[slots]).tobytes() for a in self.arrays.values()]
-        self._write_record(b"".join(parts))
+        n = len(slots)
+        # Consecutive slots (a transition and its next frame, one stream) as a slice: no fancy-index copies.
+        rows = slice(int(slots[0]), int(slots[0]) + n) if n and slots[-1] - slots[0] == n - 1 else slots
+        values = [n, *(self._counter(counters, name) for name in self._counter_names)]
+        parts = [np.asarray(values, np.int64).tobytes(), slots.tobytes(), *(a[rows].tobytes() for a in self._columns)]
+        self._record(b"".join(parts))
+
+    def flush(self) -> None:
+        """Write the steps appended since the last flush (one write: then they survive the process)."""
+        if self._pending:
+            self._journal.write(b"".join(self._pending))
+            self._pending.clear()
 
     def compact(self, counters: Mapping[str, int]) -> Path | None:
         """Save the slots changed since the last increment as one, start a new journal and delete the files it
@@ -208,6 +220,7 @@ class ReplayStore:
                      **{name: a[slots] for name, a in self.arrays.items()})
             tmp.replace(path)
             self.changed[:] = False
+        self._pending.clear()  # the increment holds what they would have journaled
         self.close()
         self.compacted = written
         for old in self.folder.glob("journal-*.bin"):
@@ -219,7 +232,9 @@ class ReplayStore:
         return path
 
     def close(self) -> None:
+        """Flush and close the journal (a later ``append`` opens it again)."""
         if self._journal is not None:
+            self.flush()
             self._journal.close()
             self._journal = None
 
@@ -234,7 +249,7 @@ class ReplayStore:
         self._journal = open(self.folder / f"journal-{self.compacted:012d}.bin", "wb", buffering=0)  # noqa: SIM115
         schema = {"counters": list(self._counter_names),
                   "arrays": [[name, a.dtype.str, list(a.shape[1:])] for name, a in self.arrays.items()]}
-        self._write_record(json.dumps(schema).encode())
+        self._record(json.dumps(schema).encode())
 
-    def _write_record(self, payload: bytes) -> None:
-        self._journal.write(_RECORD_HEADER.pack(len(payload), zlib.crc32(payload)) + payload)
+    def _record(self, payload: bytes) -> None:
+        self._pending.append(_RECORD_HEADER.pack(len(payload), zlib.crc32(payload)) + payload)

@@ -30,6 +30,11 @@ many steps behind its own: a critic slower than the simulator, or one restarting
 otherwise fall out of its step window (``protocol.trust.STEP_WINDOW``) and its bounded pending steps,
 refuse every later step as too far ahead, and never store again."""
 
+PROGRESS_BATCH_STEPS = 8
+"""Free-running, the critic reports its progress once it has caught up with its inbox, or after this many
+stored steps if it has not (well below ``FREE_RUN_LEAD``): one message per burst instead of one per step,
+and never a step reported before it is journaled."""
+
 
 @dataclass(frozen=True)
 class Timeouts:

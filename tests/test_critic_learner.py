@@ -105,6 +105,7 @@ def test_input_normalisation_only_on_masked_dimensions():
     c = CentralCritic([2, 1], [0, 0], CriticConfig(hidden=4, hidden_layers=1),
                       norm_mask=np.array([True, True, False]))
     c.observe([np.array([[10.0, 20.0], [30.0, 40.0]]), np.array([[5.0], [7.0]])])
+    c.fold_observed()  # done before every use of the critic
     x = c.norm(torch.tensor([[20.0, 30.0, 6.0]]))
     torch.testing.assert_close(x, torch.tensor([[0.0, 0.0, 6.0]]), atol=1e-3, rtol=0)
 

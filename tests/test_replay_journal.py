@@ -28,6 +28,7 @@ def _write(replay: ReplayBuffer, steps: np.ndarray, store: ReplayStore, k: int, 
         changed = [completed, replay.open_frame(g)]
     steps[replay.open_frame(g)] = k
     store.append(changed, {"written": k + 1, "transitions": int(replay.valid.sum())})
+    store.flush()  # acknowledged: the critic flushes before it reports progress
 
 
 def _assert_same(got: ReplayBuffer, expected: ReplayBuffer) -> None:
@@ -78,6 +79,19 @@ def test_a_resumed_store_goes_on_and_keeps_few_files(tmp_path) -> None:
     again, again_steps = _buffer()
     assert ReplayStore(tmp_path, again, {"step": again_steps}).load()["written"] == 250
     _assert_same(again, replay)
+
+
+def test_steps_appended_but_not_flushed_are_the_ones_a_kill_loses(tmp_path) -> None:
+    rng = np.random.default_rng(5)
+    replay, steps = _buffer()
+    store = ReplayStore(tmp_path, replay, {"step": steps})
+    for k in range(9):
+        _write(replay, steps, store, k, rng)
+    for k in range(9, 13):  # stored, not yet acknowledged (free-running: progress goes out in batches)
+        store.append([k], {"written": k + 1, "transitions": 0})
+    del store  # SIGKILL
+    again, again_steps = _buffer()
+    assert ReplayStore(tmp_path, again, {"step": again_steps}).load()["written"] == 9
 
 
 def test_a_record_torn_by_the_kill_is_dropped_and_the_step_before_it_kept(tmp_path) -> None:

@@ -479,6 +479,9 @@ def test_a_killed_critic_restarts_with_every_transition_it_stored(tmp_path: Path
     assert float(again.replay.reward[:again.replay.filled].sum()) == float(sum(range(1, 12)))
     np.testing.assert_array_equal(again.frame_steps[:12], np.arange(12))
     assert again.replay.open == {}  # the episode in flight starts again: the next step opens one
+    written = again.frames_written
+    critic_step(again, 11, reward=11.0)  # the last stored step, sent again by its peers after the restart
+    assert (again.frames_written, again.transitions, again.node.bad.total) == (written, 11, 0)
     critic_step(again, 12, reward=12.0)
     assert again.transitions == 11 and again.counters["episode_breaks"] == 1
     critic_step(again, 13, reward=13.0)
