@@ -34,6 +34,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -119,11 +121,12 @@ def audit(folder: Path, fallback_steps: set[int]) -> dict[str, int]:
     replay, _ = read_replay_folder(folder / "checkpoints" / "critic.replay")
     steps, epochs, valid = replay["frame_step"], replay["frame_epoch"], replay["valid"]
     written = steps >= 0
-    nxt = replay["next"]
-    gaps = int((valid & ((steps[nxt] != steps + 1) | (epochs[nxt] != epochs))).sum())
+    k = np.flatnonzero(valid)  # stored transitions: frame k to its o', frame next[k]
+    nxt = replay["next"][k]
+    gaps = int(((steps[nxt] != steps[k] + 1) | (epochs[nxt] != epochs[k])).sum())
     pairs = list(zip(epochs[written].tolist(), steps[written].tolist(), strict=True))
     # A stored transition into a step whose outcome said the fallback ran: an action that did not happen.
-    unexecuted = sum(int(t) in fallback_steps for t in steps[nxt][valid])
+    unexecuted = sum(int(t) in fallback_steps for t in steps[nxt])
     return {"replay_gaps": gaps, "replay_duplicates": len(pairs) - len(set(pairs)),
             "replay_transitions": int(valid.sum()), "unexecuted_actions": unexecuted}
 
