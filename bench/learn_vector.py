@@ -46,8 +46,8 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
     cfg = preset(args.preset, env="simulator:parallel_env", env_kwargs=env_kwargs,
                  total_steps=args.steps, seed=seed, eval_every=args.eval_every,
                  eval_episodes=args.eval_episodes, learning_starts=args.learning_starts,
-                 updates_per_step=args.utd, run_dir=str(ROOT / "runs" / "learn_vector" /
-                                                        f"{args.tag}{reward}_s{seed}"),
+                 updates_per_step=args.utd, update_wire_dtype=args.update_wire_dtype,
+                 run_dir=str(ROOT / "runs" / "learn_vector" / f"{args.tag}{reward}_s{seed}"),
                  checkpoint_every=args.eval_every, resume=True, progress=False,
                  agent=dict(hidden=args.hidden, message_size=args.message_size,
                             noise_decay_steps=args.noise_decay),
@@ -176,6 +176,8 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=100)
     p.add_argument("--learning-starts", type=int, default=2_000)
     p.add_argument("--utd", type=float, default=1.0, help="updates per env step")
+    p.add_argument("--update-wire-dtype", default="float32", choices=["float32", "float16"],
+                   help="how update traffic would travel (the serial trainer rounds as the wire would)")
     p.add_argument("--hidden", type=int, default=256)
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--message-size", type=int, default=4)

@@ -74,8 +74,9 @@ def checkpoint_timing(buf: ReplayBuffer) -> dict:
             store.compact({"written": written})
         written = frames
         t0 = time.perf_counter()
-        for k in range(INCREMENT):  # one checkpoint interval of stored steps: each journaled as it is stored
-            store.append([k - 1, k], {"written": written + k + 1})
+        for k in range(INCREMENT):  # a checkpoint interval of steps, each journaled as lockstep does (a write each)
+            store.mark([k - 1, k])
+            store.flush({"written": written + k + 1})
         append_s = (time.perf_counter() - t0) / INCREMENT
         t0 = time.perf_counter()
         store.compact({"written": written + INCREMENT})  # the checkpoint's increment, on the full (wrapped) buffer
@@ -144,7 +145,7 @@ def main() -> None:
           f"{raw_paper / 1e9:,.1f} GB (paper sizes), paper's note: {PAPER_RAW_BYTES / 1e9:.0f} GB")
     print(f"fill took {time.time() - t0:.1f} s")
     timing = checkpoint_timing(buf)
-    print(f"journaling one stored step: {timing['append_s'] * 1e6:.0f} us; "
+    print(f"journaling one stored step (lockstep: one write per step): {timing['append_s'] * 1e6:.0f} us; "
           f"checkpoint increment of {INCREMENT:,} frames on the full buffer: {timing['increment_save_s']:.3f} s; "
           f"rebuilding the full buffer from its {timing['increments']} increments: {timing['load_s']:.1f} s")
     out = {"bench": "replay_memory", "capacity_transitions": capacity, "frames": frames,

@@ -172,8 +172,10 @@ def ingest_bus(transitions: int, runs: Path) -> dict:
             steps = int(transitions * EPISODE / (EPISODE - 1)) + 2
             messages = [_step_messages(t, rng, epoch) for t in range(steps)]  # made before the clock starts
             acked, t, stored = -1, 0, 0
-            began, cpu_began = time.perf_counter(), _cpu_s(critic.pid)
+            began = cpu_began = None  # timed from the first progress: the critic's start-up is not ingest
             while t < steps:
+                if began is None and acked >= 0:
+                    began, cpu_began, first = time.perf_counter(), _cpu_s(critic.pid), stored
                 while t < steps and t - acked <= WINDOW:
                     for message in messages[t]:
                         pubs[message.sender].put(message)
@@ -187,6 +189,7 @@ def ingest_bus(transitions: int, runs: Path) -> dict:
             while acked < steps - 1 and (got := progress.get(timeout=60)) is not None:
                 acked, stored = max(acked, got.message.step), max(stored, got.message.transitions)
             elapsed, cpu = time.perf_counter() - began, _cpu_s(critic.pid) - cpu_began
+            stored -= first
         finally:
             critic.terminate()
             critic.wait(timeout=60)

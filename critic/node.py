@@ -46,7 +46,7 @@ from critic.rounds import UpdateCredit, critic_round, sample_batch
 from protocol import keys
 from protocol.bus import ask
 from protocol.codec import wire_floats, wire_ids
-from protocol.faults import PROGRESS_BATCH_STEPS, Timeouts, transition_continues
+from protocol.faults import PROGRESS_BATCH_S, PROGRESS_BATCH_STEPS, Timeouts, transition_continues
 from protocol.keys import Role
 from protocol.layout import AgentLayout
 from protocol.lockstep import StepAssembler
@@ -178,6 +178,8 @@ class CriticNode:
         """The checkpoint on disk cannot be used here (unreadable, other layouts): never overwritten."""
         # Built by run() once every agent has told its layout (the learner's sizes depend on them).
         self.layouts: list[AgentLayout] = []
+        self.obs_dims: list[int] = []
+        self.action_dims: list[int] = []
         self.critic: CentralCritic | None = None
         self.replay: ReplayBuffer | None = None
         self.frames_written = 0  # frames ever written to the replay
@@ -211,13 +213,6 @@ class CriticNode:
         """Restarts of group 0's simulator seen."""
         return self.lines[0].restarts
 
-    @property
-    def obs_dims(self) -> list[int]:
-        return [layout.obs_dim for layout in self.layouts]
-
-    @property
-    def action_dims(self) -> list[int]:
-        return [layout.ext_action_dim for layout in self.layouts]
 
     # ----------------------------------------------------------------- set-up
     def _ask_layouts(self) -> list[AgentLayout] | None:
@@ -248,6 +243,8 @@ class CriticNode:
 
     def _build(self, layouts: list[AgentLayout]) -> None:
         self.layouts = layouts
+        self.obs_dims = [layout.obs_dim for layout in layouts]  # checked against every message: computed once
+        self.action_dims = [layout.ext_action_dim for layout in layouts]
         self.critic, self.replay = self.make_learner(layouts)
         self.frame_steps = np.full(self.replay.capacity, -1, np.int64)
         self.frame_epochs = np.zeros(self.replay.capacity, np.int32)
@@ -271,11 +268,12 @@ class CriticNode:
         with contextlib.ExitStack() as stack:
             stack.callback(self._save_checkpoint)
             while not self.node.stopping and not self.finished:
-                unreported = any(line.unreported for line in self.lines)
-                received = self.inbox.get(timeout=0 if unreported else 0.2)
+                due = min((line.last_progress_sent + PROGRESS_BATCH_S for line in self.lines if line.unreported),
+                          default=None)
+                received = self.inbox.get(timeout=0.2 if due is None else max(0.0, due - time.monotonic()))
                 if received is not None:
                     self._dispatch(received.message, received.group)
-                elif unreported:
+                elif due is not None:
                     self._send_unreported()  # caught up with the inbox: where it stands, in one message
                 self._advance()
                 self._heartbeat()
@@ -401,7 +399,7 @@ class CriticNode:
     def _send_progress(self, line: _Line) -> None:
         """Tell the agents how far group ``line`` is stored, once what it acknowledges is journaled."""
         if self.store is not None:
-            self.store.flush()
+            self.store.flush(self._counters())
         line.progress_pub.put(line.last_progress)
         line.last_progress_sent = time.monotonic()
         line.unreported = 0
@@ -484,7 +482,7 @@ class CriticNode:
         self.frames_written += 1
         self.frame_steps[k], self.frame_epochs[k], self.frame_groups[k] = t, line.restarts, line.index
         if self.store is not None:
-            self.store.append(changed, self._counters())
+            self.store.mark(changed)  # journaled before the step is acknowledged (``_send_progress``)
 
     def _counters(self) -> dict[str, int]:
         """What the replay on disk keeps beside the frames (the newest record wins on restart)."""

@@ -6,10 +6,10 @@ steps it had not yet acknowledged. The folder (``<checkpoint>.replay/``) holds
 - ``inc-<end>.npz``: an increment, the ring slots changed since the previous one (``end``: frames ever
   written when it was saved), written at each checkpoint. Increments apply in order of ``end``, so a
   slot's later write wins; one whose every frame was overwritten since is deleted.
-- ``journal-<start>.bin``: one record per stored step since the increment ending at ``start``: the slots
-  that step changed (its new frame, and the frame whose transition it completed) with their values, and
-  the counters after it. Records are written unbuffered at each ``flush`` (the critic flushes before it
-  reports its progress, so every step it has acknowledged is in the kernel and survives the process); a
+- ``journal-<start>.bin``: since the increment ending at ``start``, one record per ``flush``: the slots the
+  steps stored since the last flush changed (each step's new frame, and the frame whose transition it
+  completed) with their values, and the counters. The critic flushes before it reports its progress, and
+  writes are unbuffered, so every step it has acknowledged is in the kernel and survives the process; a
   record torn by a kill inside the write fails its CRC and is dropped.
 
 Each increment and record carries the caller's per-frame arrays (the critic's step id, epoch and group of
@@ -151,8 +151,8 @@ class ReplayStore:
         """Frames ever written when the last increment was saved (its journal is ``journal-<compacted>.bin``)."""
         self._columns = list(self.arrays.values())
         self._journal: BinaryIO | None = None
-        self._pending: list[bytes] = []
-        """Records appended, not yet written (``flush``)."""
+        self._unflushed: list[int] = []
+        """Slots marked since the last flush."""
         self._counter_names: tuple[str, ...] = ()
 
     # ------------------------------------------------------------------ reading
@@ -184,30 +184,31 @@ class ReplayStore:
         return counters
 
     # ------------------------------------------------------------------ writing
-    def append(self, slots: Sequence[int], counters: Mapping[str, int]) -> None:
-        """Journal one stored step: the ``slots`` it changed and the ``counters`` after it (``written``: frames
-        ever written, and the caller's own; every call must give the same names). Held until ``flush``."""
-        slots = np.asarray(slots, np.int64)
+    def mark(self, slots: Sequence[int]) -> None:
+        """Note the ``slots`` a stored step changed (the next ``flush`` journals them)."""
+        self._unflushed.extend(slots)
+
+    def flush(self, counters: Mapping[str, int]) -> None:
+        """Journal the slots marked since the last flush, with their values now and the ``counters`` (``written``:
+        frames ever written, and the caller's own; every flush must give the same names), in one write: from
+        then on they survive the process."""
+        if not self._unflushed:
+            return
+        slots = np.unique(np.asarray(self._unflushed, np.int64))
+        self._unflushed.clear()
         self.changed[slots] = True
         if self._journal is None:
             self._open_journal(tuple(counters))
-        n = len(slots)
-        # Consecutive slots (a transition and its next frame, one stream) as a slice: no fancy-index copies.
-        rows = slice(int(slots[0]), int(slots[0]) + n) if n and slots[-1] - slots[0] == n - 1 else slots
-        values = [n, *(self._counter(counters, name) for name in self._counter_names)]
-        parts = [np.asarray(values, np.int64).tobytes(), slots.tobytes(), *(a[rows].tobytes() for a in self._columns)]
-        self._record(b"".join(parts))
-
-    def flush(self) -> None:
-        """Write the steps appended since the last flush (one write: then they survive the process)."""
-        if self._pending:
-            self._journal.write(b"".join(self._pending))
-            self._pending.clear()
+        values = [len(slots), *(self._counter(counters, name) for name in self._counter_names)]
+        parts = [np.asarray(values, np.int64).tobytes(), slots.tobytes(), *(a[slots].tobytes() for a in self._columns)]
+        self._write(b"".join(parts))
 
     def compact(self, counters: Mapping[str, int]) -> Path | None:
         """Save the slots changed since the last increment as one, start a new journal and delete the files it
         makes redundant (the old journal, increments overwritten since); the increment's path, if any."""
         written = self._counter(counters, "written")
+        self.changed[np.asarray(self._unflushed, np.int64)] = True
+        self._unflushed.clear()
         path = None
         if written > self.compacted or self.changed.any():
             self.folder.mkdir(parents=True, exist_ok=True)
@@ -220,7 +221,6 @@ class ReplayStore:
                      **{name: a[slots] for name, a in self.arrays.items()})
             tmp.replace(path)
             self.changed[:] = False
-        self._pending.clear()  # the increment holds what they would have journaled
         self.close()
         self.compacted = written
         for old in self.folder.glob("journal-*.bin"):
@@ -232,9 +232,8 @@ class ReplayStore:
         return path
 
     def close(self) -> None:
-        """Flush and close the journal (a later ``append`` opens it again)."""
+        """Close the journal (a later ``flush`` opens it again); what was marked since the last flush is not kept."""
         if self._journal is not None:
-            self.flush()
             self._journal.close()
             self._journal = None
 
@@ -249,7 +248,7 @@ class ReplayStore:
         self._journal = open(self.folder / f"journal-{self.compacted:012d}.bin", "wb", buffering=0)  # noqa: SIM115
         schema = {"counters": list(self._counter_names),
                   "arrays": [[name, a.dtype.str, list(a.shape[1:])] for name, a in self.arrays.items()]}
-        self._record(json.dumps(schema).encode())
+        self._write(json.dumps(schema).encode())
 
-    def _record(self, payload: bytes) -> None:
-        self._pending.append(_RECORD_HEADER.pack(len(payload), zlib.crc32(payload)) + payload)
+    def _write(self, payload: bytes) -> None:
+        self._journal.write(_RECORD_HEADER.pack(len(payload), zlib.crc32(payload)) + payload)

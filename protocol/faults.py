@@ -31,9 +31,10 @@ otherwise fall out of its step window (``protocol.trust.STEP_WINDOW``) and its b
 refuse every later step as too far ahead, and never store again."""
 
 PROGRESS_BATCH_STEPS = 8
-"""Free-running, the critic reports its progress once it has caught up with its inbox, or after this many
-stored steps if it has not (well below ``FREE_RUN_LEAD``): one message per burst instead of one per step,
-and never a step reported before it is journaled."""
+"""Free-running, the critic reports its progress after this many stored steps (well below ``FREE_RUN_LEAD``),
+or once it has caught up with its inbox and ``PROGRESS_BATCH_S`` has passed since its last report: one
+message per burst instead of one per step, and never a step reported before it is journaled."""
+PROGRESS_BATCH_S = 0.002
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,8 @@ def _buffer(obs_dim: int = 2) -> tuple[ReplayBuffer, np.ndarray]:
     return ReplayBuffer(CAPACITY, [[(obs_dim, "float32"), (1, "float16")]], [1]), np.full(CAPACITY, -1, np.int64)
 
 
-def _write(replay: ReplayBuffer, steps: np.ndarray, store: ReplayStore, k: int, rng: np.random.Generator) -> None:
+def _write(replay: ReplayBuffer, steps: np.ndarray, store: ReplayStore, k: int, rng: np.random.Generator,
+           flush: bool = True) -> None:
     """Step ``k`` of two interleaved streams (stream 1 writes one frame in five: its links span increments)."""
     g = 0 if k % 5 else 1
     obs = [rng.uniform(-1, 1, 3)]
@@ -27,8 +28,9 @@ def _write(replay: ReplayBuffer, steps: np.ndarray, store: ReplayStore, k: int, 
         replay.add([rng.uniform(-1, 1, 1)], float(k), rng.random() < 0.1, obs, stream=g)
         changed = [completed, replay.open_frame(g)]
     steps[replay.open_frame(g)] = k
-    store.append(changed, {"written": k + 1, "transitions": int(replay.valid.sum())})
-    store.flush()  # acknowledged: the critic flushes before it reports progress
+    store.mark(changed)
+    if flush:  # acknowledged: the critic flushes before it reports progress
+        store.flush({"written": k + 1, "transitions": int(replay.valid.sum())})
 
 
 def _assert_same(got: ReplayBuffer, expected: ReplayBuffer) -> None:
@@ -88,10 +90,10 @@ def test_steps_appended_but_not_flushed_are_the_ones_a_kill_loses(tmp_path) -> N
     for k in range(9):
         _write(replay, steps, store, k, rng)
     for k in range(9, 13):  # stored, not yet acknowledged (free-running: progress goes out in batches)
-        store.append([k], {"written": k + 1, "transitions": 0})
+        _write(replay, steps, store, k, rng, flush=k == 10)  # one flush of steps 9 and 10
     del store  # SIGKILL
     again, again_steps = _buffer()
-    assert ReplayStore(tmp_path, again, {"step": again_steps}).load()["written"] == 9
+    assert ReplayStore(tmp_path, again, {"step": again_steps}).load()["written"] == 11
 
 
 def test_a_record_torn_by_the_kill_is_dropped_and_the_step_before_it_kept(tmp_path) -> None:
