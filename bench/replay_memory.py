@@ -77,7 +77,7 @@ def checkpoint_timing(buf: ReplayBuffer) -> dict:
         for k in range(INCREMENT):  # a checkpoint interval of steps, each journaled as lockstep does (a write each)
             store.mark([k - 1, k])
             store.flush({"written": written + k + 1})
-        append_s = (time.perf_counter() - t0) / INCREMENT
+        journal_step_s = (time.perf_counter() - t0) / INCREMENT
         t0 = time.perf_counter()
         store.compact({"written": written + INCREMENT})  # the checkpoint's increment, on the full (wrapped) buffer
         increment_s = time.perf_counter() - t0
@@ -86,8 +86,8 @@ def checkpoint_timing(buf: ReplayBuffer) -> dict:
         t0 = time.perf_counter()
         ReplayStore(folder, buf, meta).load()
         load_s = time.perf_counter() - t0
-    return {"append_s": append_s, "increment_save_s": increment_s, "load_s": load_s, "increments": len(files),
-            "bytes_on_disk": on_disk}
+    return {"journal_step_s": journal_step_s, "increment_save_s": increment_s, "load_s": load_s,
+            "increments": len(files), "bytes_on_disk": on_disk}
 
 
 def main() -> None:
@@ -145,7 +145,7 @@ def main() -> None:
           f"{raw_paper / 1e9:,.1f} GB (paper sizes), paper's note: {PAPER_RAW_BYTES / 1e9:.0f} GB")
     print(f"fill took {time.time() - t0:.1f} s")
     timing = checkpoint_timing(buf)
-    print(f"journaling one stored step (lockstep: one write per step): {timing['append_s'] * 1e6:.0f} us; "
+    print(f"journaling one stored step (lockstep: one write per step): {timing['journal_step_s'] * 1e6:.0f} us; "
           f"checkpoint increment of {INCREMENT:,} frames on the full buffer: {timing['increment_save_s']:.3f} s; "
           f"rebuilding the full buffer from its {timing['increments']} increments: {timing['load_s']:.1f} s")
     out = {"bench": "replay_memory", "capacity_transitions": capacity, "frames": frames,
@@ -156,7 +156,7 @@ def main() -> None:
            "ratio_to_raw_images": round(raw_paper / max(resident, 1), 1),
            "ratio_to_paper_480GB": round(PAPER_RAW_BYTES / max(resident, 1), 1),
            "under_1GB": resident < 1e9, "shapes_source": sh["source"],
-           "journal_append_us": round(timing["append_s"] * 1e6, 1),
+           "journal_step_us": round(timing["journal_step_s"] * 1e6, 1),
            "checkpoint_increment_frames": INCREMENT,
            "checkpoint_increment_save_s": round(timing["increment_save_s"], 3),
            "checkpoint_increments_full_buffer": timing["increments"],
