@@ -33,6 +33,9 @@ from critic.replay import ReplayBuffer
 REPLAY_COUNTERS = ("written", "head", "filled", "num_valid")
 """The replay's own counters, kept with every increment and record (``written``: frames ever written)."""
 _RECORD_HEADER = struct.Struct("<II")  # payload length, CRC-32 of the payload
+JOURNAL_MAX_SLOTS = 50_000
+"""A journal holding this many slots is compacted into an increment, whatever the checkpoint cadence (a run
+checkpointing only on exit would otherwise grow one journal without bound, and a restart would read it all)."""
 
 
 def replay_arrays(replay: ReplayBuffer) -> dict[str, np.ndarray]:
@@ -153,6 +156,8 @@ class ReplayStore:
         self._journal: BinaryIO | None = None
         self._unflushed: list[int] = []
         """Slots marked since the last flush."""
+        self._journaled = 0
+        """Slots written to the live journal."""
         self._counter_names: tuple[str, ...] = ()
 
     # ------------------------------------------------------------------ reading
@@ -202,6 +207,9 @@ class ReplayStore:
         values = [len(slots), *(self._counter(counters, name) for name in self._counter_names)]
         parts = [np.asarray(values, np.int64).tobytes(), slots.tobytes(), *(a[slots].tobytes() for a in self._columns)]
         self._write(b"".join(parts))
+        self._journaled += len(slots)
+        if self._journaled >= JOURNAL_MAX_SLOTS:
+            self.compact(counters)
 
     def compact(self, counters: Mapping[str, int]) -> Path | None:
         """Save the slots changed since the last increment as one, start a new journal and delete the files it
@@ -236,6 +244,7 @@ class ReplayStore:
         if self._journal is not None:
             self._journal.close()
             self._journal = None
+            self._journaled = 0
 
     def _counter(self, counters: Mapping[str, int], name: str) -> int:
         if name in counters:

@@ -128,3 +128,19 @@ def test_an_empty_folder_is_no_saved_replay(tmp_path) -> None:
     replay, steps = _buffer()
     assert ReplayStore(tmp_path / "none", replay, {"step": steps}).load() is None
     assert ReplayStore(tmp_path, replay, {"step": steps}).load() is None
+
+
+def test_a_long_journal_is_compacted_without_a_checkpoint(tmp_path, monkeypatch) -> None:
+    import critic.replay_journal as journal
+
+    monkeypatch.setattr(journal, "JOURNAL_MAX_SLOTS", 10)
+    rng = np.random.default_rng(6)
+    replay, steps = _buffer()
+    store = ReplayStore(tmp_path, replay, {"step": steps})
+    for k in range(33):  # never a checkpoint (checkpoint_every 0)
+        _write(replay, steps, store, k, rng)
+    assert len(list(tmp_path.glob("inc-*.npz"))) >= 3
+    store.close()
+    again, again_steps = _buffer()
+    assert ReplayStore(tmp_path, again, {"step": again_steps}).load()["written"] == 33
+    _assert_same(again, replay)
