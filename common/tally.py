@@ -17,35 +17,48 @@ class Episode:
 
 
 class EpisodeTally:
-    """The episode in flight (return and length so far) and the finished ones.
+    """The episodes in flight (return and length so far) and the finished ones.
 
     ``step`` adds one transition's reward; when the episode ends it returns the finished
-    ``Episode`` and starts the next. Means are over the last ``window`` episodes.
+    ``Episode`` and starts the next. Several streams of episodes (rollout groups) each have
+    their own episode in flight and share the finished ones. Means are over the last
+    ``window`` episodes.
     """
 
     def __init__(self, window: int = 20) -> None:
-        self.ret = 0.0
-        self.length = 0
+        self.in_flight: dict[int, tuple[float, int]] = {}
+        """Per stream: (return, length) of its episode so far."""
         self.episodes = 0
         self.successes = 0
         self.last: Episode | None = None
         self.recent: deque[Episode] = deque(maxlen=window)
 
-    def start(self) -> None:
-        """A new episode begins (a reset, or a break in the data: what was in flight is dropped)."""
-        self.ret, self.length = 0.0, 0
+    @property
+    def ret(self) -> float:
+        """Stream 0's return so far."""
+        return self.in_flight.get(0, (0.0, 0))[0]
 
-    def step(self, reward: float, ended: bool = False, success: bool = False) -> Episode | None:
-        self.ret += float(reward)
-        self.length += 1
+    @property
+    def length(self) -> int:
+        """Stream 0's length so far."""
+        return self.in_flight.get(0, (0.0, 0))[1]
+
+    def start(self, stream: int = 0) -> None:
+        """A new episode of ``stream`` begins (a reset, or a break in the data: what was in flight is dropped)."""
+        self.in_flight[stream] = (0.0, 0)
+
+    def step(self, reward: float, ended: bool = False, success: bool = False, stream: int = 0) -> Episode | None:
+        ret, length = self.in_flight.get(stream, (0.0, 0))
+        ret, length = ret + float(reward), length + 1
+        self.in_flight[stream] = (ret, length)
         if not ended:
             return None
-        episode = Episode(self.ret, self.length, bool(success))
+        episode = Episode(ret, length, bool(success))
         self.episodes += 1
         self.successes += episode.success
         self.recent.append(episode)
         self.last = episode
-        self.start()
+        self.start(stream)
         return episode
 
     def means(self) -> dict[str, float]:

@@ -460,15 +460,15 @@ class CriticNode:
                 self.counters["episode_breaks"] += 1  # a gap, a restarted peer or an unexecuted action
             self.replay.start_episode(observations, stream=g)
             self._frame_written(line, t, [self.replay.open_frame(g)])
-            self.tally.start()
+            self.tally.start(g)
             if ended:
-                self.tally.step(0.0, True, outcome.success)
+                self.tally.step(0.0, True, outcome.success, stream=g)
         else:
             completed = self.replay.open_frame(g)
             self.replay.add(actions, outcome.reward, outcome.terminated, observations, stream=g)
             self.transitions += 1
             self._frame_written(line, t, [completed, self.replay.open_frame(g)])
-            self.tally.step(outcome.reward, ended, outcome.success)
+            self.tally.step(outcome.reward, ended, outcome.success, stream=g)
             self.rounds_left += self.credit.rounds_after(self.transitions)
             if self.s.checkpoint_every and self.transitions % self.s.checkpoint_every == 0:
                 self._save_checkpoint()

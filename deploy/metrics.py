@@ -7,7 +7,7 @@
   norms) are means over the updates since the source's previous row; counters and gauges
   are their current value; ``train/*`` are means over the last 20 episodes.
 - ``episodes.csv``: one row per finished training episode,
-  ``env_step,episode,return,length,success,reason``.
+  ``env_step,episode,return,length,success,reason,group`` (group: the rollout group it ran in).
 - ``tb/``: the same scalars as TensorBoard events, if tensorboard is installed.
 """
 
@@ -20,7 +20,8 @@ from pathlib import Path
 from common.tally import Episode
 
 METRICS_COLUMNS = ["step", "source", "name", "value", "wall_time"]
-EPISODES_COLUMNS = ["env_step", "episode", "return", "length", "success", "reason"]
+EPISODES_COLUMNS = ["env_step", "episode", "return", "length", "success", "reason", "group"]
+"""``group``: the rollout group (simulator) the episode ran in, last so that files of before it still append."""
 
 
 def _open_csv(path: Path, columns: list[str]):  # noqa: ANN202
@@ -68,9 +69,9 @@ class EpisodeLog:
         self.path = Path(run_dir) / "episodes.csv"
         self.file, self.csv = _open_csv(self.path, EPISODES_COLUMNS)
 
-    def write(self, env_step: int, episode: int, finished: Episode, reason: str | None = None) -> None:
+    def write(self, env_step: int, episode: int, finished: Episode, reason: str | None = None, group: int = 0) -> None:
         self.csv.writerow([env_step, episode, f"{finished.ret:.3f}", finished.length, int(finished.success),
-                           reason or ""])
+                           reason or "", group])
         self.file.flush()
 
     def close(self) -> None:

@@ -243,12 +243,13 @@ class RunWatcher:
                 return  # republished by the simulator while it waits for commands: seen already
             self._last_outcome[group] = (outcome.step, outcome.episode)
             if outcome.episode_start:
-                self.tally.start()
+                self.tally.start(group)
                 return
             self.env_steps += 1
-            finished = self.tally.step(outcome.reward, outcome.terminated or outcome.truncated, outcome.success)
+            finished = self.tally.step(outcome.reward, outcome.terminated or outcome.truncated, outcome.success,
+                                       stream=group)
             if finished is not None:
-                self._episodes.write(self.env_steps, outcome.episode, finished, outcome.reason)
+                self._episodes.write(self.env_steps, outcome.episode, finished, outcome.reason, group)
 
     def on_metrics(self, message: MetricsMessage) -> None:
         with self._lock:

@@ -183,3 +183,20 @@ def test_up_runs_two_groups_as_processes(tmp_path) -> None:
     summary = json.loads([line for line in done.stdout.splitlines() if line.startswith('{"bench": "up"')][-1])
     assert summary["env_steps"] >= 40 and set(summary["restarts"]) == {"sim", "sim-g1", "critic", "agent-uav1",
                                                                         "agent-uav2"}
+
+
+def test_episodes_of_interleaved_groups_are_tallied_apart() -> None:
+    """One tally (the critic's, l2c up's episodes.csv) for every group: each group's episode in flight is its own."""
+    from common.tally import EpisodeTally
+
+    tally = EpisodeTally()
+    tally.start(0)
+    tally.start(1)  # group 1's reset must not drop group 0's episode in flight
+    finished = []
+    for t in range(6):
+        for g in (0, 1):
+            episode = tally.step(1.0 + g, ended=t == 2 + g, success=g == 0, stream=g)
+            if episode is not None:
+                finished.append((g, episode.ret, episode.length, episode.success))
+    assert finished == [(0, 3.0, 3, True), (1, 8.0, 4, False)]
+    assert tally.episodes == 2 and tally.means()["episode_length"] == 3.5
