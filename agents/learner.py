@@ -285,7 +285,7 @@ class AgentLearner:
         if c.encoder_pretrain_updates > 0:
             if step < c.encoder_pretrain_step:
                 return {}
-            if step == c.encoder_pretrain_step:
+            if self.encoder_updates == 0:  # reached (or passed, by an agent catching up after a restart)
                 metrics: dict[str, float] = {}
                 for _ in range(c.encoder_pretrain_updates):
                     metrics = self.encoder_step()

@@ -182,6 +182,8 @@ class AgentNode:
         self.sent: SentObservations | None = None
         self.has_camera = False
         self.transitions = 0
+        self.resumed_behind = False
+        """Resumed from a checkpoint and not yet heard the critic's count (``_catch_up``)."""
         """Transitions of every group (the schedules and the warm-up count them all, as the critic does)."""
         self.batches: dict[int, torch.Tensor] = {}
         # Q-gradients applied; compared with the critic's counts, since Zenoh keeps order per key only.
@@ -403,10 +405,27 @@ class AgentNode:
                 self._refuse(message, "progress_ahead", f"step {message.step}, observed {g.assembler.last_popped}")
                 return
             self.gradients.on_count(message.gradients)  # first contact (or after a restart): adopt its count
+            self._catch_up(message)
             if message.step >= g.progress_step:
                 if (message.step, message.gradients) != (g.progress_step, g.progress_gradients):
                     g.progress_at = time.monotonic()
                 g.progress_step, g.progress_gradients = message.step, message.gradients
+
+    def _catch_up(self, progress: CriticProgress) -> None:
+        """Resumed from a checkpoint, this agent's transition count lags the run's by what it counted since (up to
+        ``checkpoint_every``); the critic's count, kept exactly across any restart, is the run's. Adopt it once,
+        if it is ahead by no more than that lag can be, so that schedules (noise, learning start, the encoder's
+        pre-training burst) go on in step with the peers'."""
+        if not self.resumed_behind:
+            return
+        self.resumed_behind = False
+        lag = progress.transitions - self.transitions
+        if 0 < lag <= self.s.checkpoint_every + FREE_RUN_LEAD * len(self.groups):
+            log.info("%s: %d transitions behind the critic after resuming; counting from its %d", self.me, lag,
+                     progress.transitions)
+            self.transitions = progress.transitions
+            for g in self.groups:
+                g.count = self.transitions
 
     @property
     def gradients_applied(self) -> int | None:
@@ -661,6 +680,7 @@ class AgentNode:
                 raise ValueError(f"made for other spaces: {problem}")
             self.learner.load_state_dict(state["learner"])
             self.transitions = int(state["transitions"])
+            self.resumed_behind = True
 
         try:
             state = restore(self.s.checkpoint_path, apply)

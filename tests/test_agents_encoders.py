@@ -114,6 +114,13 @@ def test_pretraining_burst_then_one_update_every_k_steps():
     for step in range(1, 200):
         frozen.scheduled_encoder_steps(step, every=0)   # frozen after its burst
     assert frozen.encoder_updates == 5
+    caught_up = _learner(encoder="keypoints", encoder_norm="group", encoder_pretrain_updates=5,
+                         encoder_pretrain_step=10)
+    for image in images:
+        caught_up.observe_image(image)
+    for step in (8, 9, 13, 14):  # a resumed agent adopting the critic's count jumps past step 10
+        caught_up.scheduled_encoder_steps(step, every=0)
+    assert caught_up.encoder_updates == 5  # its burst came at 13, once
 
 
 def test_a_frozen_encoder_needs_its_pretraining_burst():

@@ -327,6 +327,25 @@ def test_agent_checkpoint_of_other_spaces_is_refused_and_never_overwritten(tmp_p
     assert make_agent(tmp_path).transitions == 7  # the right spaces still resume from it
 
 
+@pytest.mark.parametrize("critic_count,adopted", [(12, 12), (50, 7), (5, 7)])
+def test_a_resumed_agent_counts_from_the_critics_transitions_once(tmp_path: Path, critic_count: int,
+                                                                   adopted: int) -> None:
+    """Its checkpoint's count lags the run's; the critic's (kept exactly) is adopted if the lag is plausible
+    (at most checkpoint_every + the free-running lead: 10 + 32 here), never backwards, and only once."""
+    agent = make_agent(tmp_path)
+    agent.transitions = 7
+    agent._save_checkpoint()
+    again = make_agent(tmp_path)
+    again.s.checkpoint_every = 10
+    again._dispatch(StateMessage(vector=np.zeros(36, np.float32), **head(0, "sim")))
+    again._dispatch(outcome(0, True))
+    again._advance()
+    again._dispatch(CriticProgress(transitions=critic_count, updates=0, gradients=0, **head(0, "critic")))
+    assert again.transitions == adopted
+    again._dispatch(CriticProgress(transitions=critic_count + 5, updates=0, gradients=0, **head(0, "critic")))
+    assert again.transitions == adopted
+
+
 class _Exploit:
     def __reduce__(self):
         return (Path.write_text, (Path(self.target), "owned"))
