@@ -65,6 +65,9 @@ from protocol.trust import EpochGate, Refusal, actions_problem, repeats
 
 log = logging.getLogger("l2c.critic")
 
+INBOX_BATCH = 32
+"""Messages taken from the inbox at most before the steps they complete are stored (a step is three or more)."""
+
 
 @dataclass
 class CriticNodeSettings:
@@ -273,6 +276,8 @@ class CriticNode:
                 received = self.inbox.get(timeout=0.2 if due is None else max(0.0, due - time.monotonic()))
                 if received is not None:
                     self._dispatch(received.message, received.group)
+                    for more in self.inbox.drain(limit=INBOX_BATCH - 1):  # what else waits: one _advance for all
+                        self._dispatch(more.message, more.group)
                 elif due is not None:
                     self._send_unreported()  # caught up with the inbox: where it stands, in one message
                 self._advance()

@@ -199,7 +199,7 @@ class ReplayStore:
         then on they survive the process."""
         if not self._unflushed:
             return
-        slots = np.unique(np.asarray(self._unflushed, np.int64))
+        slots = np.fromiter(sorted(set(self._unflushed)), np.int64)  # a few slots: cheaper than np.unique
         self._unflushed.clear()
         self.changed[slots] = True
         if self._journal is None:

@@ -290,15 +290,17 @@ class Inbox(Generic[M]):
             out.append(got)
         return out
 
-    def drain(self) -> list[Received[M]]:
+    def drain(self, limit: int | None = None) -> list[Received[M]]:
+        """What waits now (at most ``limit`` messages), without blocking."""
         out = []
-        while True:
+        while limit is None or len(out) < limit:
             try:
                 got = self._queue.get_nowait()
             except queue.Empty:
                 return out
             self._taken(got.key)
             out.append(got)
+        return out
 
     def undeclare(self) -> None:
         for subscriber in self._subscribers:

@@ -51,6 +51,7 @@ token carries the group the same way (``@l2c/<run>/alive/sim/env/g<k>``).
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 from enum import StrEnum
@@ -237,6 +238,7 @@ class ParsedKey:
     """The rollout group (0 for a key without a group chunk)."""
 
 
+@functools.lru_cache(maxsize=4096)  # every received message's key: a run has a few dozen (bounded against floods)
 def parse_data_key(key: str) -> ParsedKey | None:
     """Inverse of ``data_key``; None for keys that are not ours (a group chunk on a stream that has none too)."""
     parts = key.split("/")
