@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -36,6 +37,23 @@ class RunningNorm(nn.Module):
         self.mean += delta * b / tot
         self.var.copy_((self.var * self.count + b_var * b + delta**2 * self.count * b / tot) / tot)
         self.count.copy_(tot)
+
+    @torch.no_grad()
+    def update_rows(self, rows: np.ndarray) -> None:
+        """``update`` with each row of ``rows`` (N, dim) in turn, bit for bit, in numpy: one torch call per row
+        cost more than the rest of storing a transition (the critic folds its queued observations so)."""
+        mean, var = self.mean.cpu().numpy().copy(), self.var.cpu().numpy().copy()
+        count = np.float32(self.count.item())
+        for x in np.asarray(rows, np.float32).reshape(-1, mean.size):
+            # update() with b = 1: batch mean = x, batch variance = 0; the same float32 operations in order.
+            tot = np.float32(count + np.float32(1))
+            delta = x - mean
+            mean = mean + delta * np.float32(1) / tot
+            var = (var * count + np.float32(0) * np.float32(1) + delta * delta * count * np.float32(1) / tot) / tot
+            count = tot
+        self.mean.copy_(torch.from_numpy(mean))
+        self.var.copy_(torch.from_numpy(var))
+        self.count.fill_(float(count))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         z = ((x - self.mean) / torch.sqrt(self.var + 1e-6)).clamp(-self.clip, self.clip)

@@ -81,9 +81,9 @@ class CentralCritic:
         return [q(x) for q in (self.target_qs if target else self.qs)]
 
     def observe(self, obs: Sequence[np.ndarray]) -> None:
-        """Queue new observations (per agent, (B, obs_dim_i)) for the input normalisation. They are folded in as
-        one batch before the critic's next use (``fold_observed``): folding each stored frame on its own cost
-        more than the rest of storing it."""
+        """Queue new observations (per agent, (B, obs_dim_i)) for the input normalisation. They are folded in
+        before the critic's next use (``fold_observed``), exactly as if each had been folded at once: one torch
+        update per stored frame cost more than the rest of storing it."""
         rows = np.concatenate([np.asarray(o, np.float32).reshape(-1, d) for o, d in zip(obs, self.obs_dims,
                                                                                           strict=True)], 1)
         self._unfolded.append(rows)
@@ -93,11 +93,20 @@ class CentralCritic:
 
     @torch.no_grad()
     def fold_observed(self) -> None:
-        """Update the input normalisation with the observations queued since the last fold."""
-        if self._unfolded:
-            rows = np.concatenate(self._unfolded)
-            self._unfolded, self._unfolded_rows_count = [], 0
+        """Update the input normalisation with the observations queued since the last fold, in order: runs of
+        single frames in numpy (``RunningNorm.update_rows``, bit for bit the same), batches as one update."""
+        single: list[np.ndarray] = []
+        for rows in self._unfolded:
+            if len(rows) == 1:
+                single.append(rows)
+                continue
+            if single:
+                self.norm.update_rows(np.concatenate(single))
+                single = []
             self.norm.update(torch.from_numpy(rows).to(self.device))
+        if single:
+            self.norm.update_rows(np.concatenate(single))
+        self._unfolded, self._unfolded_rows_count = [], 0
 
     @torch.no_grad()
     def smooth(self, target_actions: Tensors) -> list[torch.Tensor]:
@@ -180,7 +189,8 @@ class CentralCritic:
         return to_cpu({"qs": self.qs.state_dict(), "target_qs": self.target_qs.state_dict(),
                        "norm": self.norm.state_dict(), "opt": self.opt.state_dict(),
                        "sched": self.sched.state_dict(), "noise_gen": self.noise_gen.get_state(),
-                       "updates": self.updates, "unfolded": self._unfolded_rows()})
+                       "updates": self.updates, "unfolded": self._unfolded_rows(),
+                       "unfolded_lengths": np.array([len(rows) for rows in self._unfolded], np.int64)})
 
     def _unfolded_rows(self) -> np.ndarray:
         # Saved as they are, not folded: a run that checkpoints then folds exactly as one that does not.
@@ -195,4 +205,6 @@ class CentralCritic:
         self.noise_gen.set_state(s["noise_gen"])
         self.updates = int(s["updates"])
         rows = np.asarray(s.get("unfolded", np.zeros((0, sum(self.obs_dims)), np.float32)), np.float32)
-        self._unfolded, self._unfolded_rows_count = ([rows] if len(rows) else []), len(rows)
+        lengths = np.asarray(s.get("unfolded_lengths", [len(rows)] if len(rows) else []), np.int64)
+        self._unfolded = np.split(rows, np.cumsum(lengths)[:-1]) if len(rows) else []
+        self._unfolded_rows_count = len(rows)

@@ -129,3 +129,25 @@ def test_critic_state_round_trip():
                       b.q_values(o, act) + b.q_values(o, act, target=True), strict=True):
         torch.testing.assert_close(qa, qb)
     torch.testing.assert_close(a.smooth(act)[0], b.smooth(act)[0])
+
+
+def test_queued_observations_fold_bit_for_bit_as_one_update_each():
+    """The critic queues what it observes and folds it before its next use (ingest speed); the statistics must
+    be exactly those of one RunningNorm.update per observation, in order, batches included."""
+    from common.nn import RunningNorm
+
+    rng = np.random.default_rng(0)
+    c = CentralCritic([2, 1], [0, 0], CriticConfig(hidden=4, hidden_layers=1))
+    reference = RunningNorm(3)
+    for k in range(300):  # past UNFOLDED_MAX: folds on its own too
+        rows = 3 if k % 50 == 7 else 1
+        obs = [rng.normal(5, 3, (rows, 2)).astype(np.float32), rng.normal(-2, 9, (rows, 1)).astype(np.float32)]
+        c.observe(obs)
+        reference.update(torch.from_numpy(np.concatenate(obs, 1)))
+        if k == 150:
+            restored = CentralCritic([2, 1], [0, 0], CriticConfig(hidden=4, hidden_layers=1))
+            restored.load_state_dict(c.state_dict())  # what is queued is saved as it is
+            c = restored
+    c.fold_observed()
+    for name in ("mean", "var", "count"):
+        assert torch.equal(getattr(c.norm, name), getattr(reference, name)), name
