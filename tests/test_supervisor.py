@@ -87,13 +87,14 @@ def test_a_child_that_fails_the_same_way_at_start_up_fails_the_run_at_once_with_
     supervisor.start_all()
     wait_until(supervisor, lambda: supervisor.failed is not None)
     assert port_taken.restarts == 0 and "Address already in use" in supervisor.failed and "--port" in supervisor.failed
-    same = child(tmp_path, "agent", "print('ValueError: size mismatch for actor'); raise SystemExit(1)")
     fatal = child(tmp_path, "critic", "print('checkpoint /x/critic.pt cannot be read'); raise SystemExit(78)")
-    supervisor = Supervisor([same, fatal], max_restarts=3)
+    supervisor = Supervisor([fatal], max_restarts=3)  # one child per supervisor: which fails first is no race
     supervisor.start_all()
     wait_until(supervisor, lambda: fatal.process.poll() is not None and supervisor.failed is not None)
     assert fatal.restarts == 0 and "critic.pt" in supervisor.failed
-    supervisor.failed = None
+    same = child(tmp_path, "agent", "print('ValueError: size mismatch for actor'); raise SystemExit(1)")
+    supervisor = Supervisor([same], max_restarts=3)
+    supervisor.start_all()
     wait_until(supervisor, lambda: supervisor.failed is not None)
     assert same.restarts == 1 and "the same way twice" in supervisor.failed and "size mismatch" in supervisor.failed
 
