@@ -401,6 +401,8 @@ class AgentNode:
         elif isinstance(message, CriticProgress):
             if not self._same_epoch(message, g):
                 return
+            if g.assembler.last_popped < 0:
+                return  # heard before this agent observed anything (it has just started): nothing to judge it by
             if message.step > g.assembler.last_popped:  # the critic cannot be past what I observed
                 self._refuse(message, "progress_ahead", f"step {message.step}, observed {g.assembler.last_popped}")
                 return

@@ -603,3 +603,10 @@ def test_a_free_running_agent_stays_within_a_bounded_lead_of_the_critic() -> Non
     agent._dispatch(CriticProgress(transitions=1, updates=0, gradients=0, **head(1, "critic")))
     agent._advance()
     assert agent.step is None and agent.counters["critic_timeouts"] == 0
+
+
+def test_critic_progress_heard_before_the_first_observation_is_no_refusal() -> None:
+    """A restarted agent hears the critic's (resent) progress before it has observed a step: not hostile."""
+    agent = make_agent()
+    agent._dispatch(CriticProgress(transitions=999, updates=0, gradients=0, **head(1001, "critic")))
+    assert agent.node.bad.total == 0 and agent.progress_step < 0
