@@ -131,14 +131,14 @@ class _Growing:
         self.name, self.dtype, self.shape, self.arrays = name, dtype, shape, arrays
 
     def __setitem__(self, slots: np.ndarray, values: np.ndarray) -> None:
-        old = self.arrays.get(self.name, np.zeros((0, *self.shape), self.dtype))
-        size = max(len(old), int(slots.max()) + 1 if len(slots) else 0)
-        if size > len(old):
+        array = self.arrays.get(self.name, np.zeros((0, *self.shape), self.dtype))
+        size = int(slots.max()) + 1 if len(slots) else 0
+        if size > len(array):
             grown = np.zeros((size, *self.shape), self.dtype)
-            grown[:len(old)] = old
-            old = self.arrays[self.name] = grown
-        self.arrays[self.name] = old
-        old[slots] = values
+            grown[:len(array)] = array
+            array = grown
+        self.arrays[self.name] = array
+        array[slots] = values
 
 
 class ReplayStore:
