@@ -106,3 +106,12 @@ def test_up_secure_gives_every_role_tls_and_its_own_certificate(tmp_path: Path) 
     assert (tmp_path / "secure" / "uav1.key").stat().st_mode & 0o077 == 0  # private keys are private
     with pytest.raises(ValueError, match="exclude each other"):
         UpConfig(run=RUN, secure=True, bus=BusConfig(zenoh_config_file=str(tmp_path / "secure" / "sim.json5")))
+
+
+def test_up_secure_gives_every_group_simulator_the_simulators_certificate(tmp_path: Path) -> None:
+    """Group simulators are the role ``sim`` (one identity: the access control lets it publish every group's
+    keys); they connect to the hub like every other role. Checked end to end by hand: ``l2c up --groups 2
+    --secure`` stores both groups' transitions and refuses nothing."""
+    buses = role_buses(UpConfig(run=RUN, secure=True, port=7555, groups=2), tmp_path)
+    assert buses["sim-g1"].zenoh_config_file == buses["sim"].zenoh_config_file
+    assert buses["sim-g1"].connect == ["tls/127.0.0.1:7555"] and buses["sim-g1"].listen == ["tls/127.0.0.1:0"]
