@@ -94,8 +94,8 @@ class CriticNodeSettings:
     """How Q-gradients and observation slices travel (``TrainConfig.update_wire_dtype``): float32 or float16."""
     checkpoint_path: str = ""
     """Critic and counters are saved here on exit and every ``checkpoint_every`` transitions; the replay goes
-    beside it (``<path>.replay/``, ``critic.replay_journal``): every stored step journaled at once, compacted at
-    each checkpoint, so a killed critic loses only the step in flight."""
+    beside it (``<path>.replay/``, ``critic.replay_journal``): journaled before each progress report, compacted at
+    each checkpoint, so a killed critic loses only the steps it had not yet reported."""
     checkpoint_every: int = 0
     metrics_every: int = 100
     max_transitions: int = 0
