@@ -182,9 +182,9 @@ class AgentNode:
         self.sent: SentObservations | None = None
         self.has_camera = False
         self.transitions = 0
+        """Transitions of every group (the schedules and the warm-up count them all, as the critic does)."""
         self.resumed_behind = False
         """Resumed from a checkpoint and not yet heard the critic's count (``_catch_up``)."""
-        """Transitions of every group (the schedules and the warm-up count them all, as the critic does)."""
         self.batches: dict[int, torch.Tensor] = {}
         # Q-gradients applied; compared with the critic's counts, since Zenoh keeps order per key only.
         self.gradients = GradientCount()

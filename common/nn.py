@@ -44,12 +44,14 @@ class RunningNorm(nn.Module):
         cost more than the rest of storing a transition (the critic folds its queued observations so)."""
         mean, var = self.mean.cpu().numpy().copy(), self.var.cpu().numpy().copy()
         count = np.float32(self.count.item())
+        one = np.float32(1)
         for x in np.asarray(rows, np.float32).reshape(-1, mean.size):
-            # update() with b = 1: batch mean = x, batch variance = 0; the same float32 operations in order.
-            tot = np.float32(count + np.float32(1))
+            # update() with b = 1: batch mean = x and batch variance 0, so its terms "* b" and "+ b_var * b" are
+            # exact no-ops; what is left are the same float32 operations in the same order.
+            tot = count + one
             delta = x - mean
-            mean = mean + delta * np.float32(1) / tot
-            var = (var * count + np.float32(0) * np.float32(1) + delta * delta * count * np.float32(1) / tot) / tot
+            mean = mean + delta / tot
+            var = (var * count + delta * delta * count / tot) / tot
             count = tot
         self.mean.copy_(torch.from_numpy(mean))
         self.var.copy_(torch.from_numpy(var))

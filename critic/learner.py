@@ -185,16 +185,12 @@ class CentralCritic:
 
     # ----------------------------------------------------------------- state
     def state_dict(self) -> dict:
+        self.fold_observed()  # bit for bit what folding later would give: a checkpoint changes nothing
         # All CPU (common.device.to_cpu), so a checkpoint made on a GPU loads anywhere.
         return to_cpu({"qs": self.qs.state_dict(), "target_qs": self.target_qs.state_dict(),
                        "norm": self.norm.state_dict(), "opt": self.opt.state_dict(),
                        "sched": self.sched.state_dict(), "noise_gen": self.noise_gen.get_state(),
-                       "updates": self.updates, "unfolded": self._unfolded_rows(),
-                       "unfolded_lengths": np.array([len(rows) for rows in self._unfolded], np.int64)})
-
-    def _unfolded_rows(self) -> np.ndarray:
-        # Saved as they are, not folded: a run that checkpoints then folds exactly as one that does not.
-        return np.concatenate(self._unfolded) if self._unfolded else np.zeros((0, sum(self.obs_dims)), np.float32)
+                       "updates": self.updates})
 
     def load_state_dict(self, s: dict) -> None:
         self.qs.load_state_dict(s["qs"])
@@ -204,7 +200,6 @@ class CentralCritic:
         self.sched.load_state_dict(s["sched"])
         self.noise_gen.set_state(s["noise_gen"])
         self.updates = int(s["updates"])
-        rows = np.asarray(s.get("unfolded", np.zeros((0, sum(self.obs_dims)), np.float32)), np.float32)
-        lengths = np.asarray(s.get("unfolded_lengths", [len(rows)] if len(rows) else []), np.int64)
-        self._unfolded = np.split(rows, np.cumsum(lengths)[:-1]) if len(rows) else []
-        self._unfolded_rows_count = len(rows)
+        self._unfolded, self._unfolded_rows_count = [], 0
+        if len(s.get("unfolded", ())):  # checkpoints of 2026-12-15 saved the queue (single frames) unfolded
+            self.norm.update_rows(np.asarray(s["unfolded"], np.float32))

@@ -16,6 +16,7 @@ will see, for a one-process trainer that emulates the wire.
 from __future__ import annotations
 
 import math
+import re
 from typing import Any, TypeVar
 
 import msgpack
@@ -172,14 +173,8 @@ def _check(where: str, value: Any, spec: FieldRule) -> Any:
             raise DecodeError(DecodeErrorKind.NON_FINITE, f"{where}={value}")
         return float(value)
     if isinstance(spec, MetricsField):
-        if not isinstance(value, dict) or len(value) > spec.max_entries:
-            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be a map of <= {spec.max_entries}")
-        out = {}
-        for name, number in value.items():
-            if not (isinstance(name, str) and METRIC_NAME.match(name)):
-                raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} has a bad metric name {name!r}")
-            out[name] = _check(f"{where}[{name}]", number, FloatField())
-        return out
+        return {name: _check(f"{where}[{name}]", number, FloatField())
+                for name, number in _map_items(where, value, spec.max_entries, METRIC_NAME, "metric name")}
     if isinstance(spec, TrafficField):
         return _check_traffic(where, value, spec)
     if isinstance(spec, StrField):
@@ -193,13 +188,20 @@ def _check(where: str, value: Any, spec: FieldRule) -> Any:
     raise AssertionError(f"no check for rule {spec!r}")
 
 
+def _map_items(where: str, value: Any, max_entries: int, key_pattern: re.Pattern[str], what: str
+               ) -> list[tuple[str, Any]]:
+    """The entries of a map field whose keys must match ``key_pattern`` (a metric name, a topic)."""
+    if not isinstance(value, dict) or len(value) > max_entries:
+        raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be a map of <= {max_entries}")
+    for key in value:
+        if not (isinstance(key, str) and key_pattern.match(key)):
+            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} has a bad {what} {key!r}")
+    return list(value.items())
+
+
 def _check_traffic(where: str, value: Any, spec: TrafficField) -> dict[str, tuple[int, int]]:
-    if not isinstance(value, dict) or len(value) > spec.max_entries:
-        raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be a map of <= {spec.max_entries}")
     out = {}
-    for topic, counts in value.items():
-        if not (isinstance(topic, str) and TOPIC_NAME.match(topic)):
-            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} has a bad topic {topic!r}")
+    for topic, counts in _map_items(where, value, spec.max_entries, TOPIC_NAME, "topic"):
         if not (isinstance(counts, list | tuple) and len(counts) == 2):
             raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where}[{topic}] must be [bytes, messages]")
         nbytes, messages = (_check(f"{where}[{topic}]", n, IntField()) for n in counts)

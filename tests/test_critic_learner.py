@@ -146,7 +146,7 @@ def test_queued_observations_fold_bit_for_bit_as_one_update_each():
         reference.update(torch.from_numpy(np.concatenate(obs, 1)))
         if k == 150:
             restored = CentralCritic([2, 1], [0, 0], CriticConfig(hidden=4, hidden_layers=1))
-            restored.load_state_dict(c.state_dict())  # what is queued is saved as it is
+            restored.load_state_dict(c.state_dict())  # a checkpoint folds what is queued: the same figures
             c = restored
     c.fold_observed()
     for name in ("mean", "var", "count"):

@@ -40,18 +40,31 @@ def _assert_same(got: ReplayBuffer, expected: ReplayBuffer) -> None:
             np.testing.assert_array_equal(have[key], value, err_msg=key)
 
 
-@pytest.mark.parametrize("kill_after", [1, 6, 7, 30, 95])
-def test_a_critic_killed_after_any_step_gets_back_every_frame_it_stored(tmp_path, kill_after) -> None:
-    rng = np.random.default_rng(kill_after)
+def _filled(tmp_path, seed: int, steps_to_write: int, checkpoint_every: int = 0
+            ) -> tuple[ReplayBuffer, np.ndarray, ReplayStore]:
+    """A replay and its store after ``steps_to_write`` steps, each acknowledged (compacted every
+    ``checkpoint_every``, as a critic's checkpoints do; 0: never)."""
+    rng = np.random.default_rng(seed)
     replay, steps = _buffer()
     store = ReplayStore(tmp_path, replay, {"step": steps})
-    for k in range(kill_after):
+    for k in range(steps_to_write):
         _write(replay, steps, store, k, rng)
-        if (k + 1) % 7 == 0:  # a checkpoint
+        if checkpoint_every and (k + 1) % checkpoint_every == 0:
             store.compact({"written": k + 1, "transitions": int(replay.valid.sum())})
+    return replay, steps, store
+
+
+def _reloaded(tmp_path, obs_dim: int = 2) -> tuple[ReplayBuffer, np.ndarray, dict[str, int] | None]:
+    """What a restarted critic rebuilds from the folder."""
+    again, again_steps = _buffer(obs_dim)
+    return again, again_steps, ReplayStore(tmp_path, again, {"step": again_steps}).load()
+
+
+@pytest.mark.parametrize("kill_after", [1, 6, 7, 30, 95])
+def test_a_critic_killed_after_any_step_gets_back_every_frame_it_stored(tmp_path, kill_after) -> None:
+    replay, steps, _ = _filled(tmp_path, kill_after, kill_after, checkpoint_every=7)
     # killed here: no compaction, the journal is all there is of the last steps
-    again, again_steps = _buffer()
-    counters = ReplayStore(tmp_path, again, {"step": again_steps}).load()
+    again, again_steps, counters = _reloaded(tmp_path)
     assert counters["written"] == kill_after and counters["transitions"] == int(replay.valid.sum())
     _assert_same(again, replay)
     np.testing.assert_array_equal(again_steps, steps)
@@ -63,10 +76,7 @@ def test_a_critic_killed_after_any_step_gets_back_every_frame_it_stored(tmp_path
 
 def test_a_resumed_store_goes_on_and_keeps_few_files(tmp_path) -> None:
     rng = np.random.default_rng(0)
-    replay, steps = _buffer()
-    store = ReplayStore(tmp_path, replay, {"step": steps})
-    for k in range(50):
-        _write(replay, steps, store, k, rng)
+    _, _, store = _filled(tmp_path, 0, 50)
     store.close()  # killed: 50 steps in the journal only
     replay, steps = _buffer()
     store = ReplayStore(tmp_path, replay, {"step": steps})
@@ -78,50 +88,35 @@ def test_a_resumed_store_goes_on_and_keeps_few_files(tmp_path) -> None:
             store.compact({"written": k + 1, "transitions": int(replay.valid.sum())})
     incs = sorted(tmp_path.glob("inc-*.npz"))
     assert len(incs) <= CAPACITY // 20 + 2 and len(list(tmp_path.glob("journal-*.bin"))) == 1
-    again, again_steps = _buffer()
-    assert ReplayStore(tmp_path, again, {"step": again_steps}).load()["written"] == 250
+    again, _, counters = _reloaded(tmp_path)
+    assert counters["written"] == 250
     _assert_same(again, replay)
 
 
-def test_steps_appended_but_not_flushed_are_the_ones_a_kill_loses(tmp_path) -> None:
-    rng = np.random.default_rng(5)
-    replay, steps = _buffer()
-    store = ReplayStore(tmp_path, replay, {"step": steps})
-    for k in range(9):
-        _write(replay, steps, store, k, rng)
+def test_steps_marked_but_not_flushed_are_the_ones_a_kill_loses(tmp_path) -> None:
+    replay, steps, store = _filled(tmp_path, 5, 9)
+    rng = np.random.default_rng(55)
     for k in range(9, 13):  # stored, not yet acknowledged (free-running: progress goes out in batches)
         _write(replay, steps, store, k, rng, flush=k == 10)  # one flush of steps 9 and 10
     del store  # SIGKILL
-    again, again_steps = _buffer()
-    assert ReplayStore(tmp_path, again, {"step": again_steps}).load()["written"] == 11
+    assert _reloaded(tmp_path)[2]["written"] == 11
 
 
 def test_a_record_torn_by_the_kill_is_dropped_and_the_step_before_it_kept(tmp_path) -> None:
-    rng = np.random.default_rng(3)
-    replay, steps = _buffer()
-    store = ReplayStore(tmp_path, replay, {"step": steps})
-    for k in range(12):
-        _write(replay, steps, store, k, rng)
+    _, _, store = _filled(tmp_path, 3, 12)
     store.close()
     journal = next(tmp_path.glob("journal-*.bin"))
     journal.write_bytes(journal.read_bytes()[:-5])  # killed inside the last write
-    again, again_steps = _buffer()
-    assert ReplayStore(tmp_path, again, {"step": again_steps}).load()["written"] == 11
+    assert _reloaded(tmp_path)[2]["written"] == 11
 
 
 def test_a_replay_folder_of_other_sizes_is_refused_naming_the_file(tmp_path) -> None:
-    rng = np.random.default_rng(4)
-    replay, steps = _buffer()
-    store = ReplayStore(tmp_path, replay, {"step": steps})
-    for k in range(10):
-        _write(replay, steps, store, k, rng)
-    store.compact({"written": 10, "transitions": 0})
-    other, other_steps = _buffer(obs_dim=5)
+    _filled(tmp_path, 4, 10, checkpoint_every=10)
     with pytest.raises(ReplayFolderError, match="inc-000000000010.npz"):
-        ReplayStore(tmp_path, other, {"step": other_steps}).load()
+        _reloaded(tmp_path, obs_dim=5)
     (tmp_path / "inc-000000000010.npz").write_bytes(b"not an increment")
     with pytest.raises(ReplayFolderError, match="cannot be used"):
-        ReplayStore(tmp_path, _buffer()[0], {"step": steps}).load()
+        _reloaded(tmp_path)
 
 
 def test_an_empty_folder_is_no_saved_replay(tmp_path) -> None:
@@ -134,13 +129,9 @@ def test_a_long_journal_is_compacted_without_a_checkpoint(tmp_path, monkeypatch)
     import critic.replay_journal as journal
 
     monkeypatch.setattr(journal, "JOURNAL_MAX_SLOTS", 10)
-    rng = np.random.default_rng(6)
-    replay, steps = _buffer()
-    store = ReplayStore(tmp_path, replay, {"step": steps})
-    for k in range(33):  # never a checkpoint (checkpoint_every 0)
-        _write(replay, steps, store, k, rng)
+    replay, _, store = _filled(tmp_path, 6, 33)  # never a checkpoint (checkpoint_every 0)
     assert len(list(tmp_path.glob("inc-*.npz"))) >= 3
     store.close()
-    again, again_steps = _buffer()
-    assert ReplayStore(tmp_path, again, {"step": again_steps}).load()["written"] == 33
+    again, _, counters = _reloaded(tmp_path)
+    assert counters["written"] == 33
     _assert_same(again, replay)
