@@ -205,7 +205,9 @@ class ReplayStore:
         if self._journal is None:
             self._open_journal(tuple(counters))
         values = [len(slots), *(self._counter(counters, name) for name in self._counter_names)]
-        parts = [np.asarray(values, np.int64).tobytes(), slots.tobytes(), *(a[slots].tobytes() for a in self._columns)]
+        # One stream's steps since the last flush are consecutive slots: a slice is a view, no gather per column.
+        rows = slice(int(slots[0]), int(slots[-1]) + 1) if slots[-1] - slots[0] + 1 == len(slots) else slots
+        parts = [np.asarray(values, np.int64).tobytes(), slots.tobytes(), *(a[rows].tobytes() for a in self._columns)]
         self._write(b"".join(parts))
         self._journaled += len(slots)
         if self._journaled >= JOURNAL_MAX_SLOTS:
