@@ -105,6 +105,18 @@ class AgentConfig:
     encoder_pretrain_step: int = 1_000
     """Env step of the pre-training burst; no encoder updates before it (>= 1)."""
 
+    encoder_ema: float = 0.0
+    """Rate of the feature encoder, what makes the features sent to the critic and read by the actor:
+    0 = the trained encoder itself; in (0, 1], an exponential moving average of it,
+    theta' <- rate*theta + (1-rate)*theta' after every autoencoder update (SAC-AE's 0.05), so the
+    replay's features move more slowly than the encoder that learns."""
+
+    augment_shift: int = 0
+    """Random shift of the autoencoder's training images (DrQ), in pixels: each image is padded
+    by this many pixels (edge pixels repeated) and cropped back at a random offset, and the
+    mean images it is compared with are shifted with it. 0: none. Only the autoencoder's updates
+    see shifted images; the features sent to the critic never do (the replay holds features)."""
+
     def __post_init__(self) -> None:
         for name, allowed in (("encoder", ("conv", "keypoints")), ("decoder", ("deconv", "upsample")),
                               ("encoder_norm", ("batch", "group", "none")),
@@ -119,6 +131,8 @@ class AgentConfig:
                self.encoder_pretrain_updates, "must be >= 0")
         _check(self.encoder_pretrain_step >= 1, "encoder_pretrain_step", self.encoder_pretrain_step,
                "must be >= 1")
+        _check(0 <= self.encoder_ema <= 1, "encoder_ema", self.encoder_ema, "must be in [0, 1]")
+        _check(self.augment_shift >= 0, "augment_shift", self.augment_shift, "must be >= 0")
         _check(self.message_size >= 0, "message_size", self.message_size, "must be >= 0")
         _check(self.feature_dim >= 1, "feature_dim", self.feature_dim, "must be >= 1")
         _check(self.conv_channels >= 1, "conv_channels", self.conv_channels, "must be >= 1")

@@ -32,7 +32,15 @@ import torch
 
 from agents.config import AgentConfig
 from agents.image_buffer import ImageBuffer
-from agents.networks import ActorHead, ConvDecoder, ConvEncoder, KeypointDecoder, KeypointEncoder, as_float_image
+from agents.networks import (
+    ActorHead,
+    ConvDecoder,
+    ConvEncoder,
+    KeypointDecoder,
+    KeypointEncoder,
+    as_float_image,
+    random_shift,
+)
 from agents.schedules import linear_decay
 from common.device import CPU, to_cpu
 from common.nn import soft_update
@@ -75,7 +83,7 @@ class AgentLearner:
         self.rng = np.random.default_rng(seed)
         gen_state = torch.random.get_rng_state()
         torch.manual_seed(seed)
-        self.encoder = self.decoder = None
+        self.encoder = self.decoder = self.feature_encoder = None
         self.image_buffer = None
         if spec.image_shape is not None:
             # Built on the CPU from the seed, then moved: the same initial weights on every device.
@@ -83,6 +91,13 @@ class AgentLearner:
             self.encoder.to(device)
             self.decoder.to(device)
             self.encoder.eval()
+            # What makes the features the critic and the actor see: the encoder itself, or its slow
+            # moving average (``encoder_ema``), which no gradient touches.
+            self.feature_encoder = self.encoder
+            if config.encoder_ema > 0:
+                self.feature_encoder = copy.deepcopy(self.encoder)
+                for p in self.feature_encoder.parameters():
+                    p.requires_grad_(False)
             self.ae_opt = torch.optim.Adam(
                 list(self.encoder.parameters()) + list(self.decoder.parameters()),
                 lr=config.encoder_lr)
@@ -117,8 +132,8 @@ class AgentLearner:
         """Images (B,C,H,W) uint8 -> features (B, D) float32 with the encoder in eval mode."""
         if self.encoder is None:
             return np.zeros((len(images), 0), dtype=np.float32)
-        self.encoder.eval()
-        return self.encoder(torch.as_tensor(np.asarray(images)).to(self.device)).cpu().numpy()
+        self.feature_encoder.eval()
+        return self.feature_encoder(torch.as_tensor(np.asarray(images)).to(self.device)).cpu().numpy()
 
     def abstract_observation(self, vector: np.ndarray | None, image: np.ndarray | None,
                              received: np.ndarray | None) -> np.ndarray:
@@ -238,21 +253,37 @@ class AgentLearner:
         if self.image_buffer is not None:
             self.image_buffer.add(image)
 
-    def reconstruction_loss(self, images: torch.Tensor, track_background: bool = False
-                            ) -> torch.Tensor:
+    def reconstruction_loss(self, images: torch.Tensor, track_background: bool = False,
+                            shifts: torch.Tensor | None = None) -> torch.Tensor:
         """Squared error between g(f(v)) and the decoder's target (the image, in [0,1]).
 
         ``reconstruction="mse"``: the plain mean. ``"foreground"``: pixels that differ from
         the running mean image (what is not background: the person, the other UAV) weigh
-        ``1 + foreground_weight`` times more, so a few-pixel target is not ignored."""
-        target = self.decoder.target(images)
-        error = (self.decoder(self.encoder(images)) - target) ** 2
+        ``1 + foreground_weight`` times more, so a few-pixel target is not ignored.
+
+        ``shifts`` (B, 2), with ``augment_shift`` > 0: the images are randomly shifted first
+        (``agents.networks.random_shift``), and so are the mean images they are compared with,
+        so what never moves still cancels; the running means follow the unshifted images."""
+        pad = self.config.augment_shift if shifts is not None else 0
+        inputs = random_shift(images, shifts, pad) if pad else images
+        target = self.decoder.target(inputs)
+        input_mean = getattr(self.encoder, "input_mean", None)
+        if pad and input_mean is not None:
+            features = self.encoder(inputs, random_shift(input_mean, shifts, pad))
+        else:
+            features = self.encoder(inputs)
+        error = (self.decoder(features) - target) ** 2
         if track_background:
-            self._track_background(images, target)
+            self._track_background(images, self.decoder.target(images) if pad else target)
         if self.config.reconstruction == "mse" or self.target_mean.shape != target.shape[1:]:
             return error.mean()
-        return foreground_weighted_mean(error, target, self.target_mean,
-                                        self.config.foreground_weight)
+        background = self.target_mean
+        if pad:  # the decoder's target may be smaller than the image (keypoints: half): shift in its pixels
+            scale = target.shape[-1] / inputs.shape[-1]
+            target_pad = round(pad * scale)
+            scaled = ((shifts - pad).float() * scale).round().long() + target_pad
+            background = random_shift(background, scaled.clamp(0, 2 * target_pad), target_pad)
+        return foreground_weighted_mean(error, target, background, self.config.foreground_weight)
 
     @torch.no_grad()
     def _track_background(self, images: torch.Tensor, target: torch.Tensor) -> None:
@@ -317,9 +348,13 @@ class AgentLearner:
             return {}
         if images is None:
             images = self.image_buffer.sample(self.config.encoder_batch, self.rng)
+        shifts = None
+        if self.config.augment_shift:
+            shifts = torch.as_tensor(self.rng.integers(0, 2 * self.config.augment_shift + 1, (len(images), 2)))
         self.encoder.train()
         self.decoder.train()
-        loss = self.reconstruction_loss(torch.as_tensor(images).to(self.device), track_background=True)
+        loss = self.reconstruction_loss(torch.as_tensor(images).to(self.device), track_background=True,
+                                        shifts=shifts)
         self.ae_opt.zero_grad(set_to_none=True)
         loss.backward()
         lr = self.ae_opt.param_groups[0]["lr"]
@@ -327,6 +362,8 @@ class AgentLearner:
         self.ae_sched.step()
         self.encoder.eval()
         self.decoder.eval()
+        if self.feature_encoder is not self.encoder:
+            soft_update(self.feature_encoder, self.encoder, self.config.encoder_ema)
         self.encoder_updates += 1
         return {"ae_loss": float(loss.detach()), "encoder_lr": lr}
 
@@ -343,6 +380,8 @@ class AgentLearner:
             s.update(encoder=self.encoder.state_dict(), decoder=self.decoder.state_dict(),
                      ae_opt=self.ae_opt.state_dict(), ae_sched=self.ae_sched.state_dict(),
                      image_buffer=self.image_buffer.state_dict(), target_mean=self.target_mean)
+            if self.feature_encoder is not self.encoder:
+                s["feature_encoder"] = self.feature_encoder.state_dict()
         return to_cpu(s)
 
     def load_state_dict(self, s: dict) -> None:
@@ -355,6 +394,8 @@ class AgentLearner:
             self.actor_sched.load_state_dict(s["actor_sched"])
         if self.encoder is not None:
             self.encoder.load_state_dict(s["encoder"])
+            if self.feature_encoder is not self.encoder:  # a checkpoint without one: start from the encoder
+                self.feature_encoder.load_state_dict(s.get("feature_encoder", s["encoder"]))
             self.decoder.load_state_dict(s["decoder"])
             self.ae_opt.load_state_dict(s["ae_opt"])
             self.ae_sched.load_state_dict(s["ae_sched"])

@@ -176,8 +176,11 @@ class KeypointEncoder(nn.Module):
         # find what moves instead. Set by the learner from its images, never by gradients.
         self.register_buffer("input_mean", torch.zeros(c, h, w))
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
-        maps = self.conv(as_float_image(image) - self.input_mean).flatten(2)   # (B, K, cells)
+    def forward(self, image: torch.Tensor, input_mean: torch.Tensor | None = None) -> torch.Tensor:
+        """``input_mean``: the mean image to subtract in place of the stored one, e.g. (B,C,H,W) shifted
+        with randomly shifted training images."""
+        mean = self.input_mean if input_mean is None else input_mean
+        maps = self.conv(as_float_image(image) - mean).flatten(2)   # (B, K, cells)
         p = torch.softmax(maps / self.log_temperature.exp(), dim=2)
         return torch.cat([p @ self.grid_x, p @ self.grid_y], 1)     # (B, 2K)
 
@@ -221,6 +224,19 @@ class KeypointDecoder(nn.Module):
     def target(self, image: torch.Tensor) -> torch.Tensor:
         """What the decoder reconstructs: the image averaged over 2x2 cells, in [0,1]."""
         return F.adaptive_avg_pool2d(as_float_image(image), self.out_size)
+
+
+def random_shift(images: torch.Tensor, offsets: torch.Tensor, pad: int) -> torch.Tensor:
+    """Each image of ``images`` (B,C,H,W, or one (C,H,W) for every offset) padded by ``pad`` pixels
+    (edges repeated) and cropped back to H x W at its row of ``offsets`` (B, 2: rows, columns, each in
+    [0, 2*pad]): DrQ's random shift. ``pad`` 0 returns the images unchanged."""
+    if pad == 0:
+        return images
+    batch = images if images.dim() == 4 else images.expand(len(offsets), *images.shape)
+    h, w = batch.shape[-2:]
+    padded = F.pad(batch.float(), (pad, pad, pad, pad), mode="replicate").to(images.dtype)
+    return torch.stack([padded[b, :, int(dy):int(dy) + h, int(dx):int(dx) + w]
+                        for b, (dy, dx) in enumerate(offsets.tolist())])
 
 
 class ActorHead(nn.Module):

@@ -11,6 +11,10 @@ held-out images to the ground truth:
 - UAV 1 (front camera): whether the person is inside the camera's horizontal field of view
   (accuracy of a linear classifier, against always guessing the majority).
 
+The drift figure: after those updates, ``--drift-updates`` more (32: one every 32 env steps for
+1,000 steps, the updated encoder's cadence), and the mean L2 move of the held-out images'
+features (UAV 2's), i.e. how far what the replay stores moves under continued training.
+
     .venv/bin/python bench/probe_features.py --updates 300
 
 Target: person position error <= 1 m (success is within 3 m). Ends with one JSON line.
@@ -47,6 +51,14 @@ OPTIONS: dict[str, dict] = {
     "keypoints_mse": dict(encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="mse"),
     "keypoints_foreground": dict(encoder="keypoints", encoder_norm="group", conv_channels=16,
                                  reconstruction="foreground"),
+    # DrQ's random shift of the training images (4 px of 96, as DrQ's 4 of 84), mean images shifted with them.
+    "keypoints_foreground_shift4": dict(encoder="keypoints", encoder_norm="group", conv_channels=16,
+                                        reconstruction="foreground", augment_shift=4),
+    "conv_mse_shift4 (paper + DrQ)": dict(encoder="conv", decoder="deconv", encoder_norm="batch", conv_channels=32,
+                                          reconstruction="mse", augment_shift=4),
+    # The features from a moving average of the encoder (SAC-AE's rate 0.05).
+    "keypoints_foreground_ema": dict(encoder="keypoints", encoder_norm="group", conv_channels=16,
+                                     reconstruction="foreground", encoder_ema=0.05),
 }
 
 
@@ -89,6 +101,7 @@ def ridge(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, alpha: f
 
 
 def train_encoder(images: np.ndarray, option: dict, updates: int, seed: int) -> tuple[AgentLearner, float]:
+    """An agent's learner whose image buffer holds ``images``, after ``updates`` autoencoder updates."""
     config = AgentConfig(image_buffer_size=len(images), **option)
     spec = AgentSpec("probe", vector_dim=0, image_shape=tuple(images.shape[1:]), action_dim=0,
                      received_dim=0, message_dim=0, feature_dim=config.feature_dim)
@@ -111,6 +124,8 @@ def main() -> None:
     p.add_argument("--train-images", type=int, default=4000, help="of which the autoencoder and probe train on")
     p.add_argument("--updates", type=int, default=300,
                    help="autoencoder updates per option (300: the default pre-training burst)")
+    p.add_argument("--drift-updates", type=int, default=32,
+                   help="further updates over which the features' drift is measured (0: not measured)")
     p.add_argument("--episode-steps", type=int, default=25, help="steps per episode before a fresh start")
     p.add_argument("--options", nargs="*", default=list(OPTIONS), help="encoder options to probe")
     p.add_argument("--torch-threads", type=int, default=2)
@@ -134,6 +149,11 @@ def main() -> None:
         for target in ("person", "uav"):
             pred = ridge(f[:n], data[target][:n], f[n:])
             row[f"{target}_error_m"] = float(np.median(np.linalg.norm(pred - data[target][n:], axis=1)))
+        if args.drift_updates:
+            for _ in range(args.drift_updates):
+                top_learner.encoder_step()
+            moved = encode_all(top_learner, data["top"][n:]) - f[n:]
+            row["top_feature_drift"] = float(np.linalg.norm(moved, axis=1).mean())
         front_learner, row["front_ae_loss"] = train_encoder(data["front"][:n], option, args.updates, args.seed)
         g = encode_all(front_learner, data["front"])
         guess = ridge(g[:n], data["in_view"][:n], g[n:]) > 0.5
@@ -142,13 +162,15 @@ def main() -> None:
         results[name] = row
         print(f"{name:26s} person {row['person_error_m']:5.2f} m  uav1 {row['uav_error_m']:5.2f} m  "
               f"front in-view acc {row['front_in_view_accuracy']:.2f}  "
+              f"drift {row.get('top_feature_drift', math.nan):.3f}  "
               f"(ae loss top {row['top_ae_loss']:.5f}, front {row['front_ae_loss']:.5f}; {row['seconds']:.0f} s)",
               flush=True)
     print(f"guessing the mean: person {baseline_person:.2f} m; majority in-view accuracy {majority:.2f}")
     default = AgentConfig()
     default_name = next((k for k, v in OPTIONS.items()
                          if all(getattr(default, f) == x for f, x in v.items())), None)
-    line = {"bench": "probe_features", "updates": args.updates, "train_images": n,
+    line = {"bench": "probe_features", "updates": args.updates, "drift_updates": args.drift_updates,
+            "train_images": n,
             "test_images": len(data["top"]) - n,
             "person_error_m": results.get(default_name, {}).get("person_error_m"),
             "default_option": default_name, "mean_guess_person_error_m": baseline_person,

@@ -251,9 +251,9 @@ def _load_actor_encoder(learner: AgentLearner, state: dict) -> None:
     if learner.actor is not None:
         learner.actor.load_state_dict(state["actor"])
         learner.actor.eval()
-    if learner.encoder is not None:
-        learner.encoder.load_state_dict(state["encoder"])
-        learner.encoder.eval()
+    if learner.encoder is not None:  # what acts is the feature encoder (the encoder, or its moving average)
+        learner.feature_encoder.load_state_dict(state.get("feature_encoder", state["encoder"]))
+        learner.feature_encoder.eval()
 
 
 def _team(env: Any, names: Sequence[str], train_config: Any, device: torch.device
@@ -356,6 +356,7 @@ def export_policy(checkpoint: str | Path, out: str | Path) -> Path:
     from common.checkpoint import save_checkpoint
 
     state = safe_load(Path(checkpoint))
-    agents = [{k: v for k, v in agent.items() if k in ("actor", "encoder")} for agent in state["agents"]]
+    acting = ("actor", "encoder", "feature_encoder")
+    agents = [{k: v for k, v in agent.items() if k in acting} for agent in state["agents"]]
     return save_checkpoint(Path(out), {"config": state["config"], "agents": agents,
                                        "env_step": state["env_step"]})

@@ -192,3 +192,67 @@ def test_keypoint_input_mean_follows_the_images_unless_switched_off():
             assert 0.05 < float(mean.mean()) < 0.9
         else:
             assert float(mean.abs().max()) == 0.0
+
+
+def test_random_shift_moves_each_image_by_its_offset_and_repeats_the_edges():
+    from agents.networks import random_shift
+    images = torch.arange(2 * 1 * 4 * 4, dtype=torch.uint8).reshape(2, 1, 4, 4)
+    offsets = torch.tensor([[1, 1], [0, 2]])        # (rows, columns) in [0, 2 * pad]; pad itself is no shift
+    out = random_shift(images, offsets, pad=1)
+    assert out.dtype == torch.uint8 and out.shape == images.shape
+    assert torch.equal(out[0], images[0])
+    # offset (0, 2): content moves one row down (the top row repeated) and one column left (the right one repeated)
+    expected = torch.cat([images[1, :, :1], images[1, :, :3]], 1)
+    expected = torch.cat([expected[:, :, 1:], expected[:, :, 3:]], 2)
+    assert torch.equal(out[1], expected)
+    one = random_shift(images[0].float(), offsets, pad=1)  # one image (a mean image) for every offset
+    assert one.shape == (2, 1, 4, 4) and torch.equal(one[0], images[0].float())
+    assert random_shift(images, offsets, pad=0) is images
+
+
+def test_unshifted_augmentation_is_the_plain_loss_and_shifted_keypoints_still_track_the_target():
+    rng = np.random.default_rng(0)
+    train, train_xy = _blob_images(512, rng)
+    test, test_xy = _blob_images(256, rng)
+    option = dict(encoder="keypoints", encoder_norm="group", reconstruction="foreground")
+    plain, shifted = _learner(**option), _learner(augment_shift=3, **option)
+    for image in train:
+        plain.observe_image(image)
+        shifted.observe_image(image)
+    plain.encoder_step(train[:32])
+    shifted.encoder_step(train[:32])     # the same first step: both now hold the same mean images
+    batch = torch.as_tensor(train[32:64])
+    none = torch.full((32, 2), 3)
+    assert torch.allclose(shifted.reconstruction_loss(batch, shifts=none), plain.reconstruction_loss(batch),
+                          atol=1e-5)
+    for _ in range(200):
+        shifted.encoder_step()
+    f, g = shifted.encode(train), shifted.encode(test)
+    w = np.linalg.lstsq(np.c_[f, np.ones(len(f))], train_xy, rcond=None)[0]
+    error = np.median(np.linalg.norm(np.c_[g, np.ones(len(g))] @ w - test_xy, axis=1))
+    assert error < 1.5, error
+
+
+def test_ema_feature_encoder_follows_the_encoder_at_its_rate_and_is_what_acts_and_is_saved():
+    rng = np.random.default_rng(0)
+    images, _ = _blob_images(64, rng)
+    learner, again = _learner(encoder_ema=0.1), _learner(encoder_ema=0.1)
+    assert learner.feature_encoder is not learner.encoder
+    start = [p.clone() for p in learner.feature_encoder.parameters()]
+    learner.encoder_step(images[:32])
+    for first, ema, now in zip(start, learner.feature_encoder.parameters(), learner.encoder.parameters(),
+                               strict=True):
+        assert not ema.requires_grad
+        assert torch.allclose(ema, 0.9 * first + 0.1 * now, atol=1e-6)
+    assert torch.equal(learner.feature_encoder.input_mean, learner.encoder.input_mean)  # buffers copied
+    with torch.no_grad():
+        online = learner.encoder(torch.as_tensor(images)).numpy()
+    assert not np.allclose(learner.encode(images), online)         # the features are the average's
+    again.load_state_dict(learner.state_dict())
+    assert np.array_equal(again.encode(images), learner.encode(images))
+    plain = _learner()
+    assert plain.feature_encoder is plain.encoder and "feature_encoder" not in plain.state_dict()
+    with pytest.raises(ValueError, match="encoder_ema"):
+        AgentConfig(encoder_ema=1.5)
+    with pytest.raises(ValueError, match="augment_shift"):
+        AgentConfig(augment_shift=-1)
