@@ -21,7 +21,7 @@ from protocol.codec import encode
 from protocol.examples import example_messages
 from protocol.keys import Role
 from protocol.meter import BandwidthMeter
-from protocol.schemas import StateMessage
+from protocol.schemas import ObservationMessage, StateMessage
 
 RUN = "bus-test"
 
@@ -91,6 +91,35 @@ def test_hostile_payloads_are_counted_and_dropped(sessions) -> None:
     assert got is not None and got.message == good
     assert bad.total == len(hostile)
     assert bad.counts["wrong_run"] == 1 and bad.counts["truncated"] == 2  # empty and cut short
+
+
+def test_a_grouped_inbox_tells_groups_apart_and_drops_hostile_input_on_any_groups_key(sessions) -> None:
+    """What a critic of two rollout groups subscribes to: every agent's observations of groups 0 and 1."""
+    sender, receiver = sessions
+    bad = BadInputLog("test")
+    inbox = Inbox(receiver, keys.stream_wildcard(RUN, keys.OBSERVATION), ObservationMessage, bad, RUN)
+    inbox.also(keys.stream_wildcard(RUN, keys.OBSERVATION, group=1), ObservationMessage)
+
+    def observation(sender_name: str, step: int) -> ObservationMessage:
+        return ObservationMessage(run=RUN, sender=sender_name, episode=0, step=step, epoch=1,
+                                  observation=np.ones(4, np.float32), previous_action=np.zeros(0, np.float32))
+
+    publishers = {g: MeteredPublisher(sender, keys.data_key(RUN, keys.OBSERVATION, "uav1", group=g)) for g in (0, 1, 2)}
+    for g in (0, 1):
+        assert publishers[g].wait_matched(10)
+    raw = sender.declare_publisher(keys.data_key(RUN, keys.OBSERVATION, "uav1", group=1))
+    impostor = sender.declare_publisher(keys.data_key(RUN, keys.OBSERVATION, "uav2", group=1))
+    for payload in (b"", b"\xff" * 64, encode(observation("uav1", 3))[:-3]):
+        raw.put(payload)
+    impostor.put(encode(observation("uav1", 4)))  # uav1's message on uav2's key of group 1
+    publishers[2].put(observation("uav1", 5))       # a group this critic does not have: never subscribed
+    publishers[1].put(observation("uav1", 6))
+    publishers[0].put(observation("uav1", 7))
+    got = inbox.wait_quiet(1.0)
+    assert sorted((g.group, g.message.step) for g in got) == [(0, 7), (1, 6)]  # two keys: no order between them
+    assert bad.total == 4 and bad.counts["sender_mismatch"] == 1
+    raw.undeclare()
+    impostor.undeclare()
 
 
 def test_liveliness_tracks_roles_coming_and_going(sessions) -> None:

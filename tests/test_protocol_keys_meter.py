@@ -113,3 +113,21 @@ def test_a_traffic_report_about_another_roles_topics_is_refused_whole(sender: st
     refusal = totals.add(sender, {own: (10, 1), topic: (10**9, 1)})
     assert refusal is not None and refusal.reason == reason
     assert totals.totals() == {}  # nothing of it counted, its own topic neither
+
+
+def test_group_chunks_parse_only_in_their_one_spelling_and_only_on_grouped_streams() -> None:
+    key = keys.data_key("r", keys.OBSERVATION, "uav1", group=7)
+    assert key == "l2c/r/agent/uav1/observation/g7"
+    assert keys.parse_data_key(key) == keys.ParsedKey("r", keys.OBSERVATION, "uav1", 7)
+    base = "l2c/r/agent/uav1/observation"
+    assert keys.parse_data_key(base).group == 0
+    for forged in ("g0", "g01", "g256", "g-1", "g", "group1", "g1/x"):
+        assert keys.parse_data_key(f"{base}/{forged}") is None, forged  # group 0 has no chunk; no other spelling
+    assert keys.parse_data_key("l2c/r/agent/uav1/batch_reply/g1") is None  # one topic per run: no group
+    with pytest.raises(ValueError, match="not per group"):
+        keys.data_key("r", keys.BATCH_REPLY, "uav1", group=1)
+    with pytest.raises(ValueError, match="0..255"):
+        keys.data_key("r", keys.OBSERVATION, "uav1", group=keys.MAX_GROUPS)
+    for groups in (1, 2, 5):
+        for group in range(groups):
+            assert keys.frame_group_step(keys.frame_key(group, 1234, groups), groups) == (group, 1234)

@@ -371,26 +371,28 @@ LAYOUTS = [AgentLayout(name="uav1", vector_dim=4, image_shape=None, action_dim=2
                        feature_dim=0)]
 
 
-def make_critic_node(tmp_path: Path | None = None, layouts: list[AgentLayout] = LAYOUTS) -> CriticNode:
+def make_critic_node(tmp_path: Path | None = None, layouts: list[AgentLayout] = LAYOUTS, groups: int = 1
+                     ) -> CriticNode:
     config = TrainConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
                                              replay_capacity=100))
-    settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=1000, timeout_s=8.0,
+    settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=1000, timeout_s=8.0, groups=groups,
                                   checkpoint_path=str(tmp_path / "critic.pt") if tmp_path else "")
     node = CriticNode(StubRuntime(Role.CRITIC, "main"), settings, lambda ls: make_critic(config, ls))
-    node.epochs = EpochGate(EPOCH)
-    node.assembler.anchor = 0
+    for line in node.lines:
+        line.epochs = EpochGate(EPOCH)
+        line.assembler.anchor = 0
     node._build(layouts)
     return node
 
 
 def critic_step(node: CriticNode, t: int, start: bool = False, reward: float = 0.0, epoch: int = EPOCH,
-                obs_size: dict | None = None) -> None:
-    node._dispatch(outcome(t, start, reward, epoch=epoch))
+                obs_size: dict | None = None, group: int = 0) -> None:
+    node._dispatch(outcome(t, start, reward, epoch=epoch), group)
     for layout in LAYOUTS:
         size = (obs_size or {}).get(layout.name, layout.obs_dim)
         action = np.zeros(0 if start else layout.ext_action_dim, np.float32)
         node._dispatch(ObservationMessage(observation=np.zeros(size, np.float32), previous_action=action,
-                                          **head(t, layout.name, epoch=epoch)))
+                                          **head(t, layout.name, epoch=epoch)), group)
     node._advance()
 
 
@@ -505,6 +507,36 @@ def test_a_killed_critic_restarts_with_every_transition_it_stored(tmp_path: Path
     assert again.transitions == 11 and again.counters["episode_breaks"] == 1
     critic_step(again, 13, reward=13.0)
     assert again.transitions == 12
+
+
+def test_a_killed_critic_of_two_groups_gives_each_group_back_its_own_transitions(tmp_path: Path) -> None:
+    """Two rollout groups interleaved, a kill between checkpoints: each group's transitions come back under its
+    own group, each group's resent last step is recognised, and each group's episode starts again on its own."""
+    node = make_critic_node(tmp_path, groups=2)
+    for t in range(8):
+        for g in (0, 1):
+            critic_step(node, t, start=t == 0, reward=100.0 * g + t, group=g)
+        if t == 3:
+            node._save_checkpoint()
+    assert node.transitions == 14
+    node.store.close()  # SIGKILL
+    again = make_critic_node(tmp_path, groups=2)
+    assert (again.transitions, len(again.replay), again.replay.filled) == (14, 14, 16)
+    filled = again.replay.filled
+    stored = {(int(g), int(t)) for g, t in zip(again.frame_groups[:filled], again.frame_steps[:filled], strict=True)}
+    assert stored == {(g, t) for g in (0, 1) for t in range(8)}
+    valid = again.replay.valid[:filled]
+    for g in (0, 1):  # every reward is stored under the group that earned it
+        mine = valid & (again.frame_groups[:filled] == g)
+        assert sorted(again.replay.reward[:filled][mine].tolist()) == [100.0 * g + t for t in range(1, 8)]
+    written = again.frames_written
+    for g in (0, 1):
+        critic_step(again, 7, reward=100.0 * g + 7, group=g)  # each group's last stored step, resent
+    assert (again.frames_written, again.transitions, again.node.bad.total) == (written, 14, 0)
+    for t in (8, 9):
+        for g in (0, 1):
+            critic_step(again, t, reward=100.0 * g + t, group=g)
+    assert again.counters["episode_breaks"] == 2 and again.transitions == 16  # one break per group, then on
 
 
 def test_a_replay_folder_without_a_network_checkpoint_is_still_resumed(tmp_path: Path) -> None:
