@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from typing import Any, TypeVar
 
 import msgpack
@@ -111,16 +112,95 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = N
         raise DecodeError(DecodeErrorKind.WRONG_TYPE, f"unknown message type {type_name!r}")
     if expected is not None and cls is not expected:
         raise DecodeError(DecodeErrorKind.WRONG_TYPE, f"got {cls.TYPE}, expected {expected.TYPE}")
-    rules = cls.rules()
-    unknown = sorted(str(k) for k in body if k not in rules)
-    if unknown:
+    checkers = _CHECKERS.get(cls) or _compile_checkers(cls)
+    if body.keys() - checkers.keys():
+        unknown = sorted(str(k) for k in body if k not in checkers)
         raise DecodeError(DecodeErrorKind.UNKNOWN_FIELD, f"{cls.TYPE}: unknown fields {unknown}")
     values = {}
-    for name, spec in rules.items():
+    for name, check in checkers.items():
         if name not in body:
             raise DecodeError(DecodeErrorKind.MISSING_FIELD, f"{cls.TYPE}.{name} missing")
-        values[name] = _check(f"{cls.TYPE}.{name}", body[name], spec)
+        values[name] = check(body[name])
     return cls(**values)  # type: ignore[return-value]
+
+
+_CHECKERS: dict[type, dict[str, Callable[[Any], Any]]] = {}
+"""Per message class, field name -> its check (``_field_checker``), made at its first decode."""
+
+
+def _compile_checkers(cls: type[WireMessage]) -> dict[str, Callable[[Any], Any]]:
+    checkers = {name: _field_checker(f"{cls.TYPE}.{name}", spec) for name, spec in cls.rules().items()}
+    _CHECKERS[cls] = checkers
+    return checkers
+
+
+def _field_checker(where: str, spec: FieldRule) -> Callable[[Any], Any]:
+    """``_check`` for one field, with the rule's branch chosen once: what every decode of the field runs.
+
+    ``type(value) is int`` is ``isinstance(value, int)`` without bool (bool is a subclass of int)."""
+    if isinstance(spec, IntField):
+        low, high = spec.low, spec.high
+
+        def check_int(value: Any) -> int:
+            if type(value) is not int:
+                if isinstance(value, int) and not isinstance(value, bool):
+                    return _check(where, value, spec)  # an int subclass: the general rule decides
+                raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be int")
+            if not low <= value <= high:
+                raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where}={value} out of range")
+            return value
+        return check_int
+    if isinstance(spec, FloatField):
+        def check_float(value: Any) -> float:
+            if type(value) is float and math.isfinite(value):
+                return value
+            return _check(where, value, spec)  # ints, and what is refused, with the general rule's message
+        return check_float
+    if isinstance(spec, BoolField):
+        def check_bool(value: Any) -> bool:
+            if value is True or value is False:
+                return value
+            raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be bool")
+        return check_bool
+    if isinstance(spec, StrField) and spec.pattern is not None and not spec.optional:
+        max_len, match = spec.max_len, spec.pattern.match
+
+        def check_str(value: Any) -> str:
+            if type(value) is str and len(value) <= max_len and match(value):
+                return value
+            return _check(where, value, spec)
+        return check_str
+    if isinstance(spec, ArrayField):
+        return _array_checker(where, spec)
+    return lambda value: _check(where, value, spec)
+
+
+def _array_checker(where: str, spec: ArrayField) -> Callable[[Any], np.ndarray]:
+    """``_check_array`` for one field: a well-formed array is taken in one pass of cheap tests; anything
+    else goes to ``_check_array``, which finds what is wrong and says it the same way."""
+    wire = {name: (_DTYPES[name], np.dtype(spec.decoded_dtype or _DTYPES[name].newbyteorder("=")))
+            for name in spec.dtypes}
+    ndim, max_dims, max_bytes = spec.ndim, spec.max_dims, spec.max_bytes
+
+    def check_array(value: Any) -> np.ndarray:
+        if type(value) is list and len(value) == 3:
+            dtype_name, shape, data = value
+            dtypes = wire.get(dtype_name) if type(dtype_name) is str else None
+            if dtypes is not None and type(shape) is list and len(shape) == ndim and type(data) is bytes:
+                count = 1
+                for d, cap in zip(shape, max_dims, strict=True):
+                    if type(d) is not int or not 0 <= d <= cap:
+                        break
+                    count *= d
+                else:
+                    dtype, decoded = dtypes
+                    nbytes = count * dtype.itemsize
+                    if nbytes <= max_bytes and len(data) == nbytes:
+                        array = np.frombuffer(data, dtype=dtype).reshape(shape).astype(decoded)
+                        if decoded.kind != "f" or np.isfinite(array).all():
+                            return array
+        return _check_array(where, value, spec)
+    return check_array
 
 
 def _unpack(payload: bytes) -> Any:

@@ -289,3 +289,37 @@ def test_bad_traffic_map() -> None:
         _expect(DecodeErrorKind.BAD_FIELD, _pack(body | {"sent": sent}), type(traffic))
     too_many = {f"agent/uav1/s{i}": [1, 1] for i in range(65)}  # msgpack's own map cap refuses it first
     _expect(DecodeErrorKind.MALFORMED, _pack(body | {"sent": too_many}), type(traffic))
+
+
+HOSTILE_VALUES = [True, False, None, 0, -1, 1, 2**62, 2**62 + 1, 2**63, 1.5, -0.0, float("nan"), float("inf"), "",
+                  "x", "a/b", "é" * 70, b"raw", [], [1, 2], {}, {"a": 1.0}, ["float32", [2], b"\0" * 8],
+                  ["float32", [2], b"\0" * 7], ["float64", [1], b"\0" * 8], ["float32", [True], b""],
+                  ["float32", [-1], b""], ["float32", [1, 1], b"\0" * 4], ["int64", [1], b"\0" * 8],
+                  ["float32", [1], np.float32(np.nan).tobytes()], ["float16", [2], b"\0\x7c" * 2],
+                  ["uint8", [1, 2, 2], b"\0" * 4], ["float32", [0], b""], ["int32", [2], b"\1\0\0\0" * 2]]
+
+
+def _general_decode(payload: bytes, cls):
+    """The rules applied by the general ``_check`` alone: what the compiled checks must agree with."""
+    from protocol.codec import _check
+    body = msgpack.unpackb(payload, raw=False)
+    body.pop("v"), body.pop("t")
+    return cls(**{name: _check(f"{cls.TYPE}.{name}", body[name], spec) for name, spec in cls.rules().items()})
+
+
+@pytest.mark.parametrize("type_name", sorted(MESSAGE_TYPES))
+def test_compiled_field_checks_take_and_refuse_exactly_what_the_general_rules_do(type_name: str) -> None:
+    cls = MESSAGE_TYPES[type_name]
+    message = next(m for _, _, m in example_messages("r", 3, np.random.default_rng(0)) if type(m) is cls)
+    body = msgpack.unpackb(encode(message), raw=False)
+    for name in cls.rules():
+        for value in HOSTILE_VALUES:
+            payload = _pack({**body, name: value})
+            try:
+                expected = _general_decode(payload, cls)
+            except DecodeError as err:
+                with pytest.raises(DecodeError) as got:
+                    decode(payload, cls)
+                assert (got.value.kind, str(got.value)) == (err.kind, str(err)), (name, value)
+            else:
+                assert decode(payload, cls) == expected, (name, value)
