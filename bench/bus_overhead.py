@@ -3,7 +3,8 @@
 Same configuration, same run, same cores. For each task (the ground-truth stand-in, where the bus's hops
 dominate, and the camera task): first the serial trainer, with torch using every core this process may run
 on and with one thread (the faster is the baseline), then ``l2c up`` (simulator, one process per agent,
-critic; deterministic lockstep, so both do exactly the same work). Each is timed from 50 env steps after
+critic; deterministic lockstep, so both do exactly the same work), its roles likewise with as many torch
+threads as cores and with one (the faster is its figure). Each is timed from 50 env steps after
 learning starts to the end, updates on throughout. The distributed rate is read off the critic's progress
 messages; the CPU each process of the distributed run used per env step is read from /proc over the same
 span (the supervisor's share is the figure to watch).
@@ -82,15 +83,16 @@ def serial_rate(config: TrainConfig, start: int, max_s: float) -> float:
     return (trainer.env_step - start) / (time.perf_counter() - began)
 
 
-def distributed_rate(observation: str, preset: str, steps: int, learning_starts: int, runs: Path, start: int
-                     ) -> tuple[float, dict[str, float], dict]:
-    """Env steps/s of ``l2c up`` between env steps ``start`` and ``steps``, the CPU ms per env step of each of its
-    processes over that span, and its end-of-run summary."""
+def distributed_rate(observation: str, preset: str, steps: int, learning_starts: int, runs: Path, start: int,
+                     threads: int = 1) -> tuple[float, dict[str, float], dict]:
+    """Env steps/s of ``l2c up`` (every role with ``threads`` torch threads) between env steps ``start`` and
+    ``steps``, the CPU ms per env step of each of its processes over that span, and its end-of-run summary."""
     port = free_port()
     command = [sys.executable, "-m", "deploy.cli", "up", "--run", "overhead", "--runs-dir", str(runs), "--port",
                str(port), "--steps", str(steps), "--train-learning-starts", str(learning_starts),
                "--sim-preset", preset, "--sim-observation", observation, "--status-every-s", "10",
-               "--checkpoint-every", "0", "--eval-every", "0"]  # as the serial loop: no evaluation, no checkpoints
+               "--checkpoint-every", "0", "--eval-every", "0",  # as the serial loop: no evaluation, no checkpoints
+               "--train-torch-threads", str(threads)]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     times: dict[int, float] = {}
     cpu_at: dict[int, dict[str, float | None]] = {}
@@ -131,15 +133,23 @@ def measure_task(observation: str, args: argparse.Namespace, cores: int, tmp: Pa
               f"{threads} torch threads)", flush=True)
     best_threads = max(by_threads, key=by_threads.__getitem__)
     serial = by_threads[best_threads]
-    distributed, cpu_ms, summary = distributed_rate(observation, args.preset, steps, learning_starts,
-                                                    tmp / f"up-{observation}", start)
+    # The same choice for the roles: in lockstep they mostly run one at a time (each waits on the others within a
+    # step), so a role may use a second core while the rest wait.
+    runs: dict[int, tuple[float, dict[str, float], dict]] = {}
+    for threads in sorted({1, cores}, reverse=True):
+        runs[threads] = distributed_rate(observation, args.preset, steps, learning_starts,
+                                         tmp / f"up-{observation}-{threads}", start, threads)
+        print(f"{observation}: distributed {runs[threads][0]:.2f} env steps/s (4 roles over loopback Zenoh, lockstep, "
+              f"{threads} torch threads each); CPU ms per env step {runs[threads][1]}", flush=True)
+    role_threads = max(runs, key=lambda t: runs[t][0])
+    distributed, cpu_ms, summary = runs[role_threads]
     ratio = distributed / serial
-    print(f"{observation}: distributed {distributed:.2f} env steps/s (4 roles over loopback Zenoh, lockstep); "
-          f"ratio {ratio:.3f}; CPU ms per env step {cpu_ms}", flush=True)
+    print(f"{observation}: ratio {ratio:.3f} (best distributed / best serial)", flush=True)
     return {"steps": steps, "learning_starts": learning_starts, "timed_from_step": start,
             "serial_env_steps_per_s_by_torch_threads": {str(t): round(r, 3) for t, r in by_threads.items()},
             "serial_torch_threads": best_threads, "serial_env_steps_per_s": round(serial, 3),
-            "distributed_env_steps_per_s": round(distributed, 3),
+            "distributed_env_steps_per_s_by_torch_threads": {str(t): round(r[0], 3) for t, r in runs.items()},
+            "distributed_torch_threads": role_threads, "distributed_env_steps_per_s": round(distributed, 3),
             "ratio_distributed_to_serial": round(ratio, 3), "cpu_ms_per_env_step": cpu_ms,
             "network_bytes_per_env_step": summary["network_bytes_per_step"]}
 
@@ -163,7 +173,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tasks = {task: measure_task(task, args, cores, Path(tmp)) for task in args.tasks}
     figures = {"bench": "bus_overhead", "preset": args.preset, "cores": cores,
-               "role_torch_threads": TrainConfig().torch_threads, "load_average_1min": round(os.getloadavg()[0], 2),
+               "load_average_1min": round(os.getloadavg()[0], 2),
                "target_ratio_ground_truth": 0.8, "tasks": tasks}
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
