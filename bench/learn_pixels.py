@@ -76,14 +76,16 @@ def run_one(name: str, seed: int, args: argparse.Namespace) -> dict:
     cfg = preset(spec["preset"], env_kwargs=json.dumps({"observation": "camera", "reward": "shaped"}),
                  total_steps=args.steps, seed=seed, eval_every=args.eval_every,
                  eval_episodes=args.eval_episodes, learning_starts=args.learning_starts,
-                 run_dir=str(Path(args.runs_dir) / f"{name}_s{seed}"), checkpoint_every=args.eval_every,
+                 run_dir=str(Path(args.runs_dir) / f"{name}_s{seed}"),
+                 checkpoint_every=args.checkpoint_every or args.eval_every,
                  resume=True, progress=False, agent=agent,
                  critic=dict(hidden=args.hidden, batch_size=args.batch), **extra)
     t0 = time.time()
     trainer = SerialTrainer(cfg)
     command = " ".join(["bench/learn_pixels.py", "--configs", name, "--seeds", str(seed),
                         "--steps", str(args.steps), "--eval-every", str(args.eval_every),
-                        "--eval-episodes", str(args.eval_episodes)])
+                        "--eval-episodes", str(args.eval_episodes)]
+                       + (["--checkpoint-every", str(args.checkpoint_every)] if args.checkpoint_every else []))
 
     def write(history: list[dict], finished: bool) -> dict:
         res = {"config": name, "seed": seed, "steps": args.steps, "finished": finished,
@@ -158,6 +160,8 @@ def main() -> None:
     p.add_argument("--eval-every", type=int, default=20_000)
     p.add_argument("--eval-episodes", type=int, default=100)
     p.add_argument("--learning-starts", type=int, default=2_000)
+    p.add_argument("--checkpoint-every", type=int, default=0,
+                   help="env steps between checkpoints (0: at every evaluation); a slow run then loses less")
     p.add_argument("--hidden", type=int, default=128, help="actor and critic MLP width")
     p.add_argument("--batch", type=int, default=128, help="critic mini-batch M")
     p.add_argument("--runs-dir", default=str(ROOT / "runs" / "learn_pixels"),
