@@ -219,12 +219,16 @@ def test_unshifted_augmentation_is_the_plain_loss_and_shifted_keypoints_still_tr
     for image in train:
         plain.observe_image(image)
         shifted.observe_image(image)
-    plain.encoder_step(train[:32])
-    shifted.encoder_step(train[:32])     # the same first step: both now hold the same mean images
+    first = torch.as_tensor(train[:32])
+    for learner in (plain, shifted):  # the same weights (seed) and now the same mean images, no step taken
+        learner.reconstruction_loss(first, track_background=True)
     batch = torch.as_tensor(train[32:64])
-    none = torch.full((32, 2), 3)
+    none = torch.full((32, 2), 3)        # offset = pad: no shift
     assert torch.allclose(shifted.reconstruction_loss(batch, shifts=none), plain.reconstruction_loss(batch),
-                          atol=1e-5)
+                          rtol=1e-6, atol=0)
+    moved = torch.full((32, 2), 0)
+    assert not torch.allclose(shifted.reconstruction_loss(batch, shifts=moved), plain.reconstruction_loss(batch),
+                              rtol=1e-3, atol=0)
     for _ in range(200):
         shifted.encoder_step()
     f, g = shifted.encode(train), shifted.encode(test)
