@@ -367,6 +367,29 @@ class AgentLearner:
         self.encoder_updates += 1
         return {"ae_loss": float(loss.detach()), "encoder_lr": lr}
 
+    def feature_gradient_step(self, images: np.ndarray, dl_df: torch.Tensor, weight: float) -> dict[str, float]:
+        """One encoder step down the critic's TD loss: ``images`` (B,C,H,W) are the ones this agent kept onboard
+        for B sampled steps, ``dl_df`` (B, D) the critic's dl/df for their features (the feature part of
+        ``CentralCritic.update``'s observation gradients, which carry the loss's 1/M). Minimises
+        ``weight`` * sum_b <dl_df_b, f(v_b)>, whose gradient is ``weight`` times the TD loss's own gradient
+        through these samples' features (the chain rule),
+        with the autoencoder's optimiser: the slowest time scale, beside reconstruction (SAC-AE's critic
+        gradient into the encoder, the paper's future work). The decoder is untouched."""
+        if self.encoder is None or len(images) == 0:
+            return {}
+        g = dl_df.detach().to(self.device).float()
+        self.encoder.train()
+        features = self.encoder(torch.as_tensor(np.asarray(images)).to(self.device))
+        loss = weight * (features * g).sum()
+        self.ae_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.sqrt(sum((p.grad**2).sum() for p in self.encoder.parameters() if p.grad is not None))
+        self.ae_opt.step()
+        self.encoder.eval()
+        if self.feature_encoder is not self.encoder:
+            soft_update(self.feature_encoder, self.encoder, self.config.encoder_ema)
+        return {"feature_gradient_norm": float(gnorm), "dl_df_abs_mean": float(g.abs().mean())}
+
     # --------------------------------------------------------------- state
     def state_dict(self) -> dict:
         s: dict = {"rng": self.rng.bit_generator.state, "actor_updates": self.actor_updates,

@@ -134,13 +134,23 @@ class CentralCritic:
     # -------------------------------------------------------------- updates
     def update(self, obs: Tensors, actions: Tensors, reward: torch.Tensor,
                discount: torch.Tensor, next_obs: Tensors,
-               target_actions: Tensors) -> dict[str, float]:
-        """One critic step on l(w) = mean_m sum_j (Q_j(o_m, a_m) - y_m)^2."""
+               target_actions: Tensors, observation_gradients: list[torch.Tensor] | None = None
+               ) -> dict[str, float]:
+        """One critic step on l(w) = mean_m sum_j (Q_j(o_m, a_m) - y_m)^2.
+
+        ``observation_gradients``, a list to fill: also dl/do_i for every agent i, each (M, obs_dim_i), from
+        the same backward pass (the target y is a constant): how each sample's observation, its image
+        features among it, should move to lower the TD error. An agent backpropagates its feature part
+        through its encoder (``AgentLearner.feature_gradient_step``): features shaped by the task."""
         y = self.td_target(reward, discount, next_obs, target_actions)
+        if observation_gradients is not None:
+            obs = [o.detach().to(self.device).float().requires_grad_(True) for o in obs]
         qs = self.q_values(obs, actions)
         loss = sum(F.mse_loss(q, y) for q in qs)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
+        if observation_gradients is not None:
+            observation_gradients[:] = [o.grad.detach().cpu() for o in obs]
         if self.config.max_grad_norm > 0:
             gnorm = torch.nn.utils.clip_grad_norm_(self.qs.parameters(), self.config.max_grad_norm)
         else:
