@@ -13,6 +13,8 @@ class ImageBuffer:
         self.images = np.zeros((self.capacity, *image_shape), dtype=np.uint8)
         self.head = 0
         self.size = 0
+        self.added = 0
+        """Images ever added: image n (counted from 0) is held while n >= added - size."""
 
     def __len__(self) -> int:
         return self.size
@@ -21,6 +23,14 @@ class ImageBuffer:
         self.images[self.head] = image
         self.head = (self.head + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+        self.added += 1
+
+    def by_number(self, numbers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The images numbered ``numbers`` (as ``added`` counted them) that are still held, and which of
+        ``numbers`` they are (a bool mask): what a learner kept onboard for the steps a batch samples."""
+        numbers = np.asarray(numbers, np.int64)
+        held = (numbers >= self.added - self.size) & (numbers < self.added) & (numbers >= 0)
+        return self.images[numbers[held] % self.capacity], held
 
     def sample(self, batch: int, rng: np.random.Generator) -> np.ndarray:
         if self.size == 0:
@@ -29,9 +39,11 @@ class ImageBuffer:
 
     def state_dict(self) -> dict:
         return {"images": self.images[: self.size].copy() if self.size < self.capacity
-                else self.images.copy(), "head": self.head, "size": self.size}
+                else self.images.copy(), "head": self.head, "size": self.size, "added": self.added}
 
     def load_state_dict(self, state: dict) -> None:
         n = state["size"]
         self.images[:n] = state["images"][:n]
         self.head, self.size = int(state["head"]), int(n)
+        # An older checkpoint has no count: number the held images so that image n sits at n % capacity.
+        self.added = int(state.get("added", n if n < self.capacity else self.capacity + self.head))

@@ -30,19 +30,21 @@ def sample_batch(replay: ReplayBuffer, config: CriticConfig, rng: np.random.Gene
 
 
 def critic_round(critic: CentralCritic, batch: TransitionBatch, target_actions: Sequence[torch.Tensor],
-                 policy_actions: Sequence[torch.Tensor] | None) -> tuple[dict[str, float], list[torch.Tensor] | None]:
+                 policy_actions: Sequence[torch.Tensor] | None, observation_gradients: list[torch.Tensor] | None = None
+                 ) -> tuple[dict[str, float], list[torch.Tensor] | None]:
     """TD step on ``batch`` with the target actors' mu'(o'); then, on the policy-delay cadence,
     dQ/da_i at (o, mu_i(o_i), a_-i stored) for every agent and the critic's soft target update.
 
     ``policy_actions`` (mu_i(o_i) per agent) are needed only when an actor round follows
     (``critic.next_update_has_actor_round()`` before the call). Returns the metrics and the
-    Q-gradients, or None when no actor round follows.
+    Q-gradients, or None when no actor round follows. ``observation_gradients``, a list to fill: the TD
+    loss's dl/do_i per agent (``CentralCritic.update``).
     """
     obs = [torch.from_numpy(x) for x in batch.obs]
     nxt = [torch.from_numpy(x) for x in batch.next_obs]
     acts = [torch.from_numpy(x) for x in batch.actions]
     metrics = critic.update(obs, acts, torch.from_numpy(batch.reward), torch.from_numpy(batch.discount), nxt,
-                            target_actions)
+                            target_actions, observation_gradients)
     if not critic.wants_actor_update():
         return metrics, None
     if policy_actions is None:

@@ -53,3 +53,11 @@ class RoleConfig:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
         if self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
+        refuse_serial_only(self.train)
+
+
+def refuse_serial_only(train: TrainConfig) -> None:
+    """What the bus roles cannot do yet is refused by name, never ignored."""
+    if train.feature_gradient_weight > 0:
+        raise ValueError(f"train.feature_gradient_weight={train.feature_gradient_weight}: task-shaped features run in "
+                         "the serial trainer only so far (l2c train); the bus roles do not carry them yet")

@@ -46,6 +46,11 @@ class TrainConfig:
     """Autoencoder update every k env steps (slowest time scale, >= 0; 0: frozen after the pre-training burst,
     so the features in the replay never drift; needs agent.encoder_pretrain_updates > 0)."""
 
+    feature_gradient_weight: float = 0.0
+    """Features shaped by the task: on every actor round the critic's dl_TD/df for the batch's image features
+    is backpropagated through each camera agent's encoder, on the images it kept for those steps, scaled by
+    this weight (>= 0; 0: off, the encoder learns by reconstruction only). Serial trainer only, so far."""
+
     seed: int = 0
     """Seed of networks, exploration, replay sampling and training episodes."""
 
@@ -117,6 +122,8 @@ class TrainConfig:
         _check(self.checkpoint_every >= 0, "checkpoint_every", self.checkpoint_every,
                "must be >= 0")
         _check(self.torch_threads >= 1, "torch_threads", self.torch_threads, "must be >= 1")
+        _check(self.feature_gradient_weight >= 0, "feature_gradient_weight", self.feature_gradient_weight,
+               "must be >= 0")
         _check(self.device in DEVICE_NAMES, "device", self.device, f"must be one of {', '.join(DEVICE_NAMES)}")
         _check(self.feature_dtype in ("float16", "float32"), "feature_dtype", self.feature_dtype,
                "must be float16 or float32")

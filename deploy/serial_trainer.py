@@ -71,6 +71,9 @@ class SerialTrainer:
         self.tally = EpisodeTally()
         self._obs: list[np.ndarray] | None = None
         self._messages: list[np.ndarray] = []
+        # The number (``ImageBuffer.added``) of the image each replay frame's features were made from, for the
+        # task-shaped feature step: every stored observation adds one image to each camera agent's buffer.
+        self.frame_images = np.full(self.replay.capacity, -1, np.int64)
 
     # ------------------------------------------------------------ env helpers
     def _received(self, messages: list[np.ndarray], zero: bool = False) -> list[np.ndarray]:
@@ -94,6 +97,7 @@ class SerialTrainer:
         self._messages = [np.zeros(s.message_dim, np.float32) for s in self.specs]
         self._obs = self._abstract(raw, self._received(self._messages), store_images=True)
         self.replay.start_episode(self._obs)
+        self._frame_written()
         self.critic.observe([o[None] for o in self._obs])
         self.tally.start()
 
@@ -113,6 +117,7 @@ class SerialTrainer:
         next_obs = self._abstract(raw, self._received(messages), store_images=True,
                                   prev=self._obs)
         self.replay.add(actions, reward, terminated, next_obs)
+        self._frame_written()
         self.critic.observe([o[None] for o in next_obs])
         self._obs = next_obs
         self.env_step += 1
@@ -125,6 +130,28 @@ class SerialTrainer:
             return stats
         return None
 
+    def _frame_written(self) -> None:
+        cameras = [ag.image_buffer for ag in self.agents if ag.image_buffer is not None]
+        if cameras:
+            self.frame_images[self.replay.open_frame(0)] = cameras[0].added - 1
+
+    def _feature_round(self, batch: Any, observation_gradients: list[torch.Tensor]) -> dict[str, float]:
+        """Each camera agent's encoder step down the TD loss (``feature_gradient_weight``), on the images it still
+        holds of the batch's steps (at most ``encoder_batch`` of them)."""
+        m: dict[str, float] = {}
+        numbers = self.frame_images[batch.index]
+        for ag, grad in zip(self.agents, observation_gradients, strict=True):
+            if ag.image_buffer is None:
+                continue
+            images, held = ag.image_buffer.by_number(numbers)
+            n = min(len(images), ag.config.encoder_batch)
+            start = ag.spec.vector_dim
+            dl_df = self._wire(grad[torch.from_numpy(held)][:n, start:start + ag.spec.image_feature_dim])
+            step = ag.feature_gradient_step(images[:n], dl_df, self.config.feature_gradient_weight)
+            m.update({f"agent/{ag.spec.name}/{k}": v for k, v in step.items()})
+            m[f"agent/{ag.spec.name}/feature_gradient_rows"] = float(n)
+        return m
+
     def update_round(self) -> dict[str, float]:
         """One critic update and, on its cadence, the actor round (``critic.rounds``).
 
@@ -135,13 +162,18 @@ class SerialTrainer:
         obs = [torch.from_numpy(x) for x in batch.obs]
         replies = [ag.round_actions(torch.from_numpy(batch.next_obs[i]), obs[i] if want else None)
                    for i, ag in enumerate(self.agents)]
+        shaped = self.config.feature_gradient_weight > 0 and want
+        observation_gradients: list[torch.Tensor] | None = [] if shaped else None
         critic_metrics, grads = critic_round(self.critic, batch, [self._wire(t) for t, _ in replies],
-                                             [self._wire(p) for _, p in replies] if want else None)
+                                             [self._wire(p) for _, p in replies] if want else None,
+                                             observation_gradients)
         m = {f"critic/{k}": v for k, v in critic_metrics.items()}
         if grads is not None:
             for i, ag in enumerate(self.agents):
                 m.update({f"agent/{ag.spec.name}/{k}": v
                           for k, v in ag.apply_q_gradient(obs[i], self._wire(grads[i])).items()})
+            if observation_gradients:
+                m.update(self._feature_round(batch, observation_gradients))
         return m
 
     def _wire(self, values: torch.Tensor) -> torch.Tensor:
@@ -203,7 +235,7 @@ class SerialTrainer:
                 "critic": self.critic.state_dict(), "replay": self.replay.state_dict(),
                 "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
                 "py_rng": random.getstate(), "env_step": self.env_step, "episode": self.episode,
-                "update_credit": self.credit.credit, "history": self.history}
+                "update_credit": self.credit.credit, "history": self.history, "frame_images": self.frame_images}
 
     def load_state_dict(self, s: dict) -> None:
         for ag, st in zip(self.agents, s["agents"], strict=True):
@@ -216,6 +248,8 @@ class SerialTrainer:
         self.env_step, self.episode = int(s["env_step"]), int(s["episode"])
         self.credit.credit = float(s["update_credit"])
         self.history = list(s["history"])
+        if "frame_images" in s:  # a checkpoint from before: no frame knows its image, no feature step until new ones
+            self.frame_images[:] = s["frame_images"]
         self._obs = None
 
     def save_checkpoint(self, path: Path | None = None) -> Path:

@@ -38,7 +38,7 @@ from deploy.bandwidth_report import write_report
 from deploy.config import build, load_toml, save
 from deploy.critic_command import CriticRunConfig
 from deploy.metrics import EpisodeLog, MetricsWriter
-from deploy.role_config import RoleConfig
+from deploy.role_config import RoleConfig, refuse_serial_only
 from deploy.run_config import TrainConfig
 from deploy.secure import SUPERVISOR, config_path, make_credentials
 from deploy.sim_command import Config as SimNodeConfig
@@ -127,6 +127,7 @@ class UpConfig:
             raise ValueError(f"max_restarts must be >= 0, got {self.max_restarts}")
         if self.status_every_s <= 0:
             raise ValueError(f"status_every_s must be > 0, got {self.status_every_s}")
+        refuse_serial_only(self.train)
         for name in ("eval_every", "record_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -74,3 +74,48 @@ def test_the_feature_step_is_the_td_losss_gradient_through_the_encoder():
         torch.testing.assert_close(p.grad, 0.5 * g, rtol=1e-4, atol=1e-7)
     assert metrics["feature_gradient_norm"] > 0
     assert all(p.grad is None for p in learner.decoder.parameters())  # reconstruction is not touched
+
+
+def test_the_serial_trainer_steps_each_camera_encoder_on_the_images_behind_the_sampled_features(tmp_path):
+    from envs.speaker_listener import parallel_env  # tests/ is on sys.path under pytest
+
+    from deploy.run_config import preset
+    from deploy.serial_trainer import SerialTrainer
+
+    cfg = preset("default", env="envs.speaker_listener:parallel_env", env_kwargs='{"speaker_image": "blob"}',
+                 total_steps=300, learning_starts=200, eval_every=0, run_dir=str(tmp_path), progress=False,
+                 checkpoint_every=0, seed=0, feature_gradient_weight=1.0,
+                 agent=dict(message_size=1, hidden=16, encoder="keypoints", encoder_norm="group", conv_channels=4,
+                            conv_layers=3, feature_dim=4, encoder_pretrain_updates=5, encoder_pretrain_step=20),
+                 critic=dict(hidden=16, batch_size=32, replay_capacity=1000))
+    trainer = SerialTrainer(cfg, env_fn=lambda: parallel_env(speaker_image="blob"))
+    speaker = trainer.agents[0]
+    assert speaker.image_buffer is not None
+    for _ in range(150):  # past the burst (frozen after it), before any update
+        trainer.collect_step()
+    frames = np.flatnonzero(trainer.frame_images >= 0)[30:140]  # stored after the burst
+    images, held = speaker.image_buffer.by_number(trainer.frame_images[frames])
+    assert held.all()
+    stored = np.concatenate([segment[frames] for segment in trainer.replay.obs[0]], 1).astype(np.float32)
+    d = speaker.spec.vector_dim
+    np.testing.assert_allclose(stored[:, d:d + 4], speaker.encode(images), atol=2e-3)  # those images made them
+    before = [p.detach().clone() for p in speaker.encoder.parameters()]
+    trainer.total_steps = 300
+    metrics = {}
+    while trainer.env_step < 300:
+        trainer.collect_step()
+        metrics.update(trainer.learn_step(trainer.env_step))
+    assert metrics["agent/speaker/feature_gradient_rows"] > 0 and metrics["agent/speaker/feature_gradient_norm"] > 0
+    assert any(not torch.equal(a, b) for a, b in zip(before, speaker.encoder.parameters(), strict=True))
+
+
+def test_the_bus_roles_refuse_task_shaped_features_by_name():
+    from deploy.role_config import RoleConfig
+    from deploy.run_config import TrainConfig
+    from deploy.up_command import UpConfig
+
+    for make in (lambda t: RoleConfig(train=t), lambda t: UpConfig(train=t)):
+        with pytest.raises(ValueError, match="feature_gradient_weight=0.5: task-shaped features run in the serial"):
+            make(TrainConfig(feature_gradient_weight=0.5))
+    with pytest.raises(ValueError, match="feature_gradient_weight"):
+        TrainConfig(feature_gradient_weight=-1.0)
