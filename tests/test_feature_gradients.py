@@ -100,7 +100,6 @@ def test_the_serial_trainer_steps_each_camera_encoder_on_the_images_behind_the_s
     d = speaker.spec.vector_dim
     np.testing.assert_allclose(stored[:, d:d + 4], speaker.encode(images), atol=2e-3)  # those images made them
     before = [p.detach().clone() for p in speaker.encoder.parameters()]
-    trainer.total_steps = 300
     metrics = {}
     while trainer.env_step < 300:
         trainer.collect_step()
