@@ -360,10 +360,7 @@ class AgentLearner:
         lr = self.ae_opt.param_groups[0]["lr"]
         self.ae_opt.step()
         self.ae_sched.step()
-        self.encoder.eval()
-        self.decoder.eval()
-        if self.feature_encoder is not self.encoder:
-            soft_update(self.feature_encoder, self.encoder, self.config.encoder_ema)
+        self._encoder_stepped()
         self.encoder_updates += 1
         return {"ae_loss": float(loss.detach()), "encoder_lr": lr}
 
@@ -372,9 +369,9 @@ class AgentLearner:
         for B sampled steps, ``dl_df`` (B, D) the critic's dl/df for their features (the feature part of
         ``CentralCritic.update``'s observation gradients, which carry the loss's 1/M). Minimises
         ``weight`` * sum_b <dl_df_b, f(v_b)>, whose gradient is ``weight`` times the TD loss's own gradient
-        through these samples' features (the chain rule),
-        with the autoencoder's optimiser: the slowest time scale, beside reconstruction (SAC-AE's critic
-        gradient into the encoder, the paper's future work). The decoder is untouched."""
+        through these samples' features (the chain rule), with the autoencoder's optimiser: the slowest time
+        scale, beside reconstruction (SAC-AE's critic gradient into the encoder, the paper's future work). The
+        decoder is untouched."""
         if self.encoder is None or len(images) == 0:
             return {}
         g = dl_df.detach().to(self.device).float()
@@ -385,10 +382,15 @@ class AgentLearner:
         loss.backward()
         gnorm = torch.sqrt(sum((p.grad**2).sum() for p in self.encoder.parameters() if p.grad is not None))
         self.ae_opt.step()
+        self._encoder_stepped()
+        return {"feature_gradient_norm": float(gnorm), "dl_df_abs_mean": float(g.abs().mean())}
+
+    def _encoder_stepped(self) -> None:
+        """After any encoder step: back to eval mode, and the moving-average feature encoder follows."""
         self.encoder.eval()
+        self.decoder.eval()
         if self.feature_encoder is not self.encoder:
             soft_update(self.feature_encoder, self.encoder, self.config.encoder_ema)
-        return {"feature_gradient_norm": float(gnorm), "dl_df_abs_mean": float(g.abs().mean())}
 
     # --------------------------------------------------------------- state
     def state_dict(self) -> dict:

@@ -71,9 +71,11 @@ class SerialTrainer:
         self.tally = EpisodeTally()
         self._obs: list[np.ndarray] | None = None
         self._messages: list[np.ndarray] = []
-        # The number (``ImageBuffer.added``) of the image each replay frame's features were made from, for the
-        # task-shaped feature step: every stored observation adds one image to each camera agent's buffer.
-        self.frame_images = np.full(self.replay.capacity, -1, np.int64)
+        # With task-shaped features: the number (``ImageBuffer.added``) of the image each replay frame's features
+        # were made from (every stored observation adds one image to each camera agent's buffer); else None.
+        self._camera_images = [ag.image_buffer for ag in self.agents if ag.image_buffer is not None]
+        self.frame_images = (np.full(self.replay.capacity, -1, np.int64)
+                             if c.feature_gradient_weight > 0 and self._camera_images else None)
 
     # ------------------------------------------------------------ env helpers
     def _received(self, messages: list[np.ndarray], zero: bool = False) -> list[np.ndarray]:
@@ -131,9 +133,8 @@ class SerialTrainer:
         return None
 
     def _frame_written(self) -> None:
-        cameras = [ag.image_buffer for ag in self.agents if ag.image_buffer is not None]
-        if cameras:
-            self.frame_images[self.replay.open_frame(0)] = cameras[0].added - 1
+        if self.frame_images is not None:
+            self.frame_images[self.replay.open_frame(0)] = self._camera_images[0].added - 1
 
     def _feature_round(self, batch: Any, observation_gradients: list[torch.Tensor]) -> dict[str, float]:
         """Each camera agent's encoder step down the TD loss (``feature_gradient_weight``), on the images it still
@@ -162,7 +163,7 @@ class SerialTrainer:
         obs = [torch.from_numpy(x) for x in batch.obs]
         replies = [ag.round_actions(torch.from_numpy(batch.next_obs[i]), obs[i] if want else None)
                    for i, ag in enumerate(self.agents)]
-        shaped = self.config.feature_gradient_weight > 0 and want
+        shaped = self.frame_images is not None and want
         observation_gradients: list[torch.Tensor] | None = [] if shaped else None
         critic_metrics, grads = critic_round(self.critic, batch, [self._wire(t) for t, _ in replies],
                                              [self._wire(p) for _, p in replies] if want else None,
@@ -235,7 +236,8 @@ class SerialTrainer:
                 "critic": self.critic.state_dict(), "replay": self.replay.state_dict(),
                 "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
                 "py_rng": random.getstate(), "env_step": self.env_step, "episode": self.episode,
-                "update_credit": self.credit.credit, "history": self.history, "frame_images": self.frame_images}
+                "update_credit": self.credit.credit, "history": self.history,
+                **({"frame_images": self.frame_images} if self.frame_images is not None else {})}
 
     def load_state_dict(self, s: dict) -> None:
         for ag, st in zip(self.agents, s["agents"], strict=True):
@@ -248,7 +250,7 @@ class SerialTrainer:
         self.env_step, self.episode = int(s["env_step"]), int(s["episode"])
         self.credit.credit = float(s["update_credit"])
         self.history = list(s["history"])
-        if "frame_images" in s:  # a checkpoint from before: no frame knows its image, no feature step until new ones
+        if self.frame_images is not None and "frame_images" in s:  # else no stored frame knows its image yet
             self.frame_images[:] = s["frame_images"]
         self._obs = None
 
