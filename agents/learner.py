@@ -9,7 +9,10 @@ same calls with the tensors arriving from (and going to) the critic over the bus
 - ``policy_gradient_step(o_batch, dq_da)`` applies the critic's dQ/da_i to the actor
 - ``soft_update_target()``; ``round_actions`` and ``apply_q_gradient`` (the step plus the soft
   update) are this agent's part of the update round of ``critic.rounds``
-- ``observe_image(v)`` and ``encoder_step()`` for the autoencoder.
+- ``observe_image(v)`` and ``encoder_step()`` for the autoencoder;
+- with the actors trained at the critic (``TrainConfig.actors_learn_at``): the critic's copy
+  (``actor_only``) plays the update round's part at the critic and gives its ``actor_weights``;
+  the agent acts with them (``load_actor_weights``).
 
 Device: the networks, optimiser state and update tensors live on ``device`` (see
 ``common.device``); every call takes CPU tensors / ndarrays (or tensors on any device) and returns
@@ -43,7 +46,7 @@ from agents.networks import (
 )
 from agents.schedules import linear_decay
 from common.device import CPU, to_cpu
-from common.nn import soft_update
+from common.nn import flat_size, flat_weights, load_flat_weights, soft_update
 from common.schedules import step_size_factor
 from protocol.layout import AgentLayout
 
@@ -77,15 +80,23 @@ def make_autoencoder(image_shape: tuple[int, int, int], feature_dim: int, config
 class AgentLearner:
     """Actor-encoder of one agent with its optimisers, schedules and local image buffer."""
 
-    def __init__(self, spec: AgentSpec, config: AgentConfig, seed: int = 0, device: torch.device = CPU) -> None:
+    def __init__(self, spec: AgentSpec, config: AgentConfig, seed: int = 0, device: torch.device = CPU,
+                 actor_trained_here: bool = True, actor_only: bool = False) -> None:
+        """``actor_trained_here``: False when the critic trains this actor and sends its weights
+        (``TrainConfig.actors_learn_at = "critic"``): acting then leaves the weights as they came, running
+        statistics included. ``actor_only``: the critic's copy of the actor, without autoencoder or images (the
+        autoencoder is built and dropped all the same, so that the copy starts from this agent's weights)."""
         self.spec, self.config = spec, config
         self.device = device
+        self.actor_trained_here = actor_trained_here
         self.rng = np.random.default_rng(seed)
         gen_state = torch.random.get_rng_state()
         torch.manual_seed(seed)
         self.encoder = self.decoder = self.feature_encoder = None
         self.image_buffer = None
-        if spec.image_shape is not None:
+        if spec.image_shape is not None and actor_only:
+            make_autoencoder(spec.image_shape, spec.feature_dim, config)  # the same draws before the actor's
+        elif spec.image_shape is not None:
             # Built on the CPU from the seed, then moved: the same initial weights on every device.
             self.encoder, self.decoder = make_autoencoder(spec.image_shape, spec.feature_dim, config)
             self.encoder.to(device)
@@ -174,7 +185,7 @@ class AgentLearner:
         if self.actor is None:
             return np.zeros((len(obs), 0), dtype=np.float32)
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).reshape(len(obs), -1).to(self.device)
-        if explore and self.actor.norm is not None:
+        if explore and self.actor.norm is not None and self.actor_trained_here:
             self.actor.norm.update(o[:, : self.spec.vector_dim])
         a = self.actor(o)[0].cpu().numpy().copy()
         if explore:
@@ -246,6 +257,26 @@ class AgentLearner:
         metrics = self.policy_gradient_step(obs, dq_da)
         self.soft_update_target()
         return metrics
+
+    # ------------------------------------------- actors trained at the critic
+    @torch.no_grad()
+    def observe_for_norm(self, obs: np.ndarray) -> None:
+        """The critic's copy of this actor: its running statistics follow every observation the critic stores
+        (the agent's own follow what it acts on)."""
+        if self.actor is not None and self.actor.norm is not None:
+            self.actor.norm.update(torch.as_tensor(np.asarray(obs, np.float32)[: self.spec.vector_dim]).to(self.device))
+
+    def actor_weights(self) -> np.ndarray:
+        """The actor's parameters and running statistics as one float32 vector (``common.nn.flat_weights``)."""
+        return flat_weights(self.actor) if self.actor is not None else np.zeros(0, np.float32)
+
+    def actor_weights_size(self) -> int:
+        return flat_size(self.actor) if self.actor is not None else 0
+
+    def load_actor_weights(self, flat: np.ndarray) -> None:
+        """Act with ``flat`` (``actor_weights`` of the critic's copy) from now on."""
+        if self.actor is not None:
+            load_flat_weights(self.actor, flat)
 
     # --------------------------------------------------------------- autoencoder
     def observe_image(self, image: np.ndarray) -> None:

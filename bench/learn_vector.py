@@ -47,6 +47,7 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
                  total_steps=args.steps, seed=seed, eval_every=args.eval_every,
                  eval_episodes=args.eval_episodes, learning_starts=args.learning_starts,
                  updates_per_step=args.utd, update_wire_dtype=args.update_wire_dtype,
+                 actors_learn_at=args.actors_learn_at, actor_sync_every=args.actor_sync_every,
                  run_dir=str(ROOT / "runs" / "learn_vector" / f"{args.tag}{reward}_s{seed}"),
                  checkpoint_every=args.eval_every, resume=True, progress=False,
                  agent=dict(hidden=args.hidden, message_size=args.message_size,
@@ -185,6 +186,11 @@ def main() -> None:
     p.add_argument("--gamma", type=float, default=0.95)
     p.add_argument("--n-step", type=int, default=1)
     p.add_argument("--preset", default="default")
+    p.add_argument("--actors-learn-at", default="agents", choices=["agents", "critic"],
+                   help="agents: the paper's update round; critic: the critic trains copies of the actors and sends "
+                        "their weights every --actor-sync-every transitions (TrainConfig.actors_learn_at)")
+    p.add_argument("--actor-sync-every", type=int, default=1000,
+                   help="with --actors-learn-at critic: transitions between two weight sendings")
     p.add_argument("--tag", default="", help="prefix of result files (variants)")
     p.add_argument("--aggregate", action="store_true", help="only aggregate finished runs")
     args = p.parse_args()

@@ -69,3 +69,26 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
             tp.mul_(1.0 - tau).add_(sp, alpha=tau)
         for tb, sb in zip(target.buffers(), source.buffers(), strict=True):
             tb.copy_(sb)
+
+
+def flat_weights(module: nn.Module) -> np.ndarray:
+    """Every parameter and buffer of ``module`` (its ``state_dict`` order) as one float32 vector: what an actor's
+    weights are on the wire (``load_flat_weights`` reads it back into a module of the same shape)."""
+    return torch.cat([t.detach().reshape(-1).float().cpu() for t in module.state_dict().values()]).numpy()
+
+
+def flat_size(module: nn.Module) -> int:
+    """Length of ``flat_weights(module)``."""
+    return sum(t.numel() for t in module.state_dict().values())
+
+
+@torch.no_grad()
+def load_flat_weights(module: nn.Module, flat: np.ndarray) -> None:
+    """Copy ``flat`` (``flat_weights`` of a module of the same shape) into ``module``; ValueError on another size."""
+    flat = np.asarray(flat, np.float32).reshape(-1)
+    if flat.size != flat_size(module):
+        raise ValueError(f"{flat.size} weights for a module of {flat_size(module)}")
+    at = 0
+    for t in module.state_dict().values():  # state_dict tensors share storage with the module's
+        t.copy_(torch.from_numpy(flat[at:at + t.numel()]).reshape(t.shape).to(t.dtype))
+        at += t.numel()

@@ -9,12 +9,18 @@ One round (agent side in brackets; ``AgentLearner.round_actions`` / ``apply_q_gr
 
 ``UpdateCredit`` decides how many rounds follow each stored transition (the
 update-to-data ratio), the same way in one process and on the bus.
+
+With the actors trained at the critic (``TrainConfig.actors_learn_at = "critic"``) the agents' part
+of the round is played by the critic's copies of their actors (``ActorCopy``), so no round crosses
+the network: ``local_round`` is the whole round, and every ``actor_sync_every`` transitions
+(``sync_due``) the copies' weights go to the agents, which act with them.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -74,3 +80,39 @@ class UpdateCredit:
             self.credit -= 1.0
             rounds += 1
         return rounds
+
+
+# ------------------------------------------------------------- actors trained at the critic
+class ActorCopy(Protocol):
+    """The critic's copy of one agent's actor (``agents.learner.AgentLearner(actor_only=True)``, built by
+    ``deploy.roles``: the critic imports no agent code)."""
+
+    def round_actions(self, next_obs: torch.Tensor, obs: torch.Tensor | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor | None]: ...
+
+    def apply_q_gradient(self, obs: torch.Tensor, dq_da: torch.Tensor) -> dict[str, float]: ...
+
+    def observe_for_norm(self, obs: np.ndarray) -> None: ...
+
+    def actor_weights(self) -> np.ndarray: ...
+
+
+def local_round(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[ActorCopy]
+                ) -> tuple[dict[str, float], list[dict[str, float]]]:
+    """One update round with every actor at the critic: the copies' mu'(o') (and mu(o) when an actor round
+    follows), ``critic_round``, then each copy's actor step down its dQ/da. Returns the critic's metrics and each
+    copy's (empty without an actor round). The same numbers as the round over the bus with float32 traffic."""
+    want = critic.next_update_has_actor_round()
+    obs = [torch.from_numpy(x) for x in batch.obs]
+    replies = [copy.round_actions(torch.from_numpy(batch.next_obs[i]), obs[i] if want else None)
+               for i, copy in enumerate(copies)]
+    metrics, grads = critic_round(critic, batch, [t for t, _ in replies], [p for _, p in replies] if want else None)
+    if grads is None:
+        return metrics, [{} for _ in copies]
+    return metrics, [copy.apply_q_gradient(o, g) for copy, o, g in zip(copies, obs, grads, strict=True)]
+
+
+def sync_due(transitions: int, learning_starts: int, every: int) -> bool:
+    """Whether the copies' weights go to the agents once ``transitions`` transitions are stored and their rounds
+    done: at ``learning_starts`` (the agents stop acting at random right after it) and every ``every`` after."""
+    return transitions >= learning_starts and (transitions - learning_starts) % every == 0

@@ -10,7 +10,8 @@ seeds and see the same episodes (the equivalence test relies on it), so both bui
   evaluation episode ``k`` with the odd seed ``2 * (eval_seed + k) + 1``, so no evaluation
   episode is ever a training episode, whatever the seeds of the two runs;
 - layouts: ``agent_layout`` makes an agent's ``AgentLayout`` from what the env provides;
-- replay layout, sent-observation store, agent learners and the critic.
+- replay layout, sent-observation store, agent learners, the critic and (actors trained at the critic)
+  its copies of the actors.
 """
 
 from __future__ import annotations
@@ -63,7 +64,15 @@ def agent_learner(config: TrainConfig, team: Sequence[str], layout: AgentLayout,
         size = config.agent.image_buffer_size
         check_fits("agent.image_buffer_size", size, size * int(np.prod(layout.image_shape)))
     return AgentLearner(layout, config.agent, seed=agent_seed(config.seed, list(team).index(layout.name)),
-                        device=device)
+                        device=device, actor_trained_here=config.actors_learn_at == "agents")
+
+
+def actor_copies(config: TrainConfig, team: Sequence[str], layouts: Sequence[AgentLayout],
+                 device: torch.device = CPU) -> list[AgentLearner]:
+    """The critic's copies of the agents' actors (``actors_learn_at = "critic"``), in team order: each starts
+    from its agent's initial weights (the same seed); no autoencoder, no images."""
+    return [AgentLearner(layout, config.agent, seed=agent_seed(config.seed, list(team).index(layout.name)),
+                         device=device, actor_only=True) for layout in layouts]
 
 
 def make_agent_learner(config: TrainConfig, team: Sequence[str], agent_id: str, spaces: SpacesMessage,

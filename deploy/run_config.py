@@ -16,6 +16,9 @@ from common.device import DEVICE_NAMES, DeviceName
 from critic.config import CriticConfig
 from protocol.codec import WIRE_FLOAT_DTYPES
 
+ACTOR_HOMES = ("agents", "critic")
+"""Where the actors can learn (``TrainConfig.actors_learn_at``)."""
+
 
 def _check(cond: bool, name: str, value: object, why: str) -> None:
     if not cond:
@@ -98,6 +101,17 @@ class TrainConfig:
     values beyond 65504 go as float32). Receivers compute in float32; the serial trainer rounds the same way,
     so distributed = serial still holds (bench/results/bandwidth.md)."""
 
+    actors_learn_at: str = "agents"
+    """Where the actors learn. agents: the paper's update round, each agent steps its own actor down the
+    Q-gradients the critic sends for every batch (update traffic grows with the batch size and the
+    update-to-data ratio). critic: the critic trains a copy of every actor on its replay, so no round crosses the
+    network, and sends each agent its actor's weights every actor_sync_every transitions (in update_wire_dtype);
+    the agents act with them (decentralised acting, as before)."""
+
+    actor_sync_every: int = 1_000
+    """With actors_learn_at = critic: transitions between two sendings of the actors' weights to the agents
+    (>= 1): their policy is up to this many transitions behind the critic's copy."""
+
     agent: AgentConfig = field(default_factory=AgentConfig)
     """Actor-encoder hyper-parameters (same for every agent)."""
 
@@ -129,6 +143,11 @@ class TrainConfig:
                "must be float16 or float32")
         _check(self.update_wire_dtype in WIRE_FLOAT_DTYPES, "update_wire_dtype", self.update_wire_dtype,
                f"must be one of {WIRE_FLOAT_DTYPES}")
+        _check(self.actors_learn_at in ACTOR_HOMES, "actors_learn_at", self.actors_learn_at,
+               f"must be one of {', '.join(ACTOR_HOMES)}")
+        _check(self.actor_sync_every >= 1, "actor_sync_every", self.actor_sync_every, "must be >= 1")
+        _check(self.actors_learn_at == "agents" or self.feature_gradient_weight == 0, "feature_gradient_weight",
+               self.feature_gradient_weight, "needs actors_learn_at = agents (the encoders are at the agents)")
         if isinstance(self.agent, dict):
             self.agent = AgentConfig(**self.agent)
         if isinstance(self.critic, dict):

@@ -31,7 +31,7 @@ import torch
 from common.checkpoint import load_checkpoint, save_checkpoint
 from common.device import resolve_device
 from common.tally import EpisodeTally, MetricMeans
-from critic.rounds import UpdateCredit, critic_round, sample_batch
+from critic.rounds import UpdateCredit, critic_round, local_round, sample_batch, sync_due
 from deploy import evaluation, roles, seeds
 from deploy.env_adapter import describe_agent, make_env_factory
 from deploy.metrics import EpisodeLog, MetricsWriter
@@ -60,6 +60,9 @@ class SerialTrainer:
         self.agents = [roles.agent_learner(c, self.names, s, self.device) for s in self.specs]
         self.team = evaluation.TeamPolicy(self.io, self.agents)   # the message channel and env wiring
         self.critic, self.replay = roles.make_critic(c, self.specs, self.device)
+        # Actors trained at the critic: its copies learn, the agents act with the weights last sent to them.
+        self.copies = (roles.actor_copies(c, self.names, self.specs, self.device)
+                       if c.actors_learn_at == "critic" else [])
         self.rng = np.random.default_rng(seeds.sampling_seed(c.seed))
         torch.manual_seed(c.seed)
         random.seed(c.seed)
@@ -100,7 +103,7 @@ class SerialTrainer:
         self._obs = self._abstract(raw, self._received(self._messages), store_images=True)
         self.replay.start_episode(self._obs)
         self._frame_written()
-        self.critic.observe([o[None] for o in self._obs])
+        self._critic_observes(self._obs)
         self.tally.start()
 
     # ------------------------------------------------------------------ steps
@@ -120,7 +123,7 @@ class SerialTrainer:
                                   prev=self._obs)
         self.replay.add(actions, reward, terminated, next_obs)
         self._frame_written()
-        self.critic.observe([o[None] for o in next_obs])
+        self._critic_observes(next_obs)
         self._obs = next_obs
         self.env_step += 1
         finished = self.tally.step(reward, terminated or truncated, success)
@@ -131,6 +134,12 @@ class SerialTrainer:
             self._obs = None
             return stats
         return None
+
+    def _critic_observes(self, observations: list[np.ndarray]) -> None:
+        """What the critic does with every observation it stores: its input statistics (and its actor copies')."""
+        self.critic.observe([o[None] for o in observations])
+        for copy, o in zip(self.copies, observations, strict=False):
+            copy.observe_for_norm(o)
 
     def _frame_written(self) -> None:
         if self.frame_images is not None:
@@ -159,6 +168,12 @@ class SerialTrainer:
         Actions and Q-gradients are rounded as the wire would round them (``update_wire_dtype``),
         so that this trainer learns what the distributed roles learn."""
         batch = sample_batch(self.replay, self.config.critic, self.rng)
+        if self.copies:  # the whole round at the critic: nothing crosses a wire, nothing is rounded
+            critic_metrics, actor_metrics = local_round(self.critic, batch, self.copies)
+            m = {f"critic/{k}": v for k, v in critic_metrics.items()}
+            for ag, metrics in zip(self.agents, actor_metrics, strict=True):
+                m.update({f"agent/{ag.spec.name}/{k}": v for k, v in metrics.items()})
+            return m
         want = self.critic.next_update_has_actor_round()
         obs = [torch.from_numpy(x) for x in batch.obs]
         replies = [ag.round_actions(torch.from_numpy(batch.next_obs[i]), obs[i] if want else None)
@@ -195,8 +210,15 @@ class SerialTrainer:
         means = MetricMeans()
         for _ in range(self.credit.rounds_after(step)):
             means.add(self.update_round())
+        if self.copies and sync_due(step, self.config.learning_starts, self.config.actor_sync_every):
+            self.sync_actors()
         means.add(self.encoder_round(step))
         return means.pop()
+
+    def sync_actors(self) -> None:
+        """The agents act from now on with their critic copies' weights, as the wire carries them."""
+        for ag, copy in zip(self.agents, self.copies, strict=True):
+            ag.load_actor_weights(wire_rounded(copy.actor_weights(), self.config.update_wire_dtype))
 
     # --------------------------------------------------------------- evaluation
     def evaluate(self, episodes: int | None = None, seed: int | None = None,
@@ -233,6 +255,7 @@ class SerialTrainer:
     def state_dict(self) -> dict:
         return {"config": dataclasses.asdict(self.config),
                 "agents": [ag.state_dict() for ag in self.agents],
+                **({"actor_copies": [copy.state_dict() for copy in self.copies]} if self.copies else {}),
                 "critic": self.critic.state_dict(), "replay": self.replay.state_dict(),
                 "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
                 "py_rng": random.getstate(), "env_step": self.env_step, "episode": self.episode,
@@ -242,6 +265,8 @@ class SerialTrainer:
     def load_state_dict(self, s: dict) -> None:
         for ag, st in zip(self.agents, s["agents"], strict=True):
             ag.load_state_dict(st)
+        for copy, st in zip(self.copies, s.get("actor_copies", []), strict=True):
+            copy.load_state_dict(st)
         self.critic.load_state_dict(s["critic"])
         self.replay.load_state_dict(s["replay"])
         self.rng.bit_generator.state = s["rng"]
