@@ -77,6 +77,10 @@ def make_autoencoder(image_shape: tuple[int, int, int], feature_dim: int, config
     return encoder, ConvDecoder(encoder, image_shape[0], config.decoder)
 
 
+MAX_ACTOR_WEIGHT = 1e4
+"""Largest parameter magnitude of an actor's weights the agent accepts from the critic (trained ones are below 10)."""
+
+
 class AgentLearner:
     """Actor-encoder of one agent with its optimisers, schedules and local image buffer."""
 
@@ -134,6 +138,7 @@ class AgentLearner:
                 self.actor_opt, lambda t: step_size_factor(t, config.lr_decay_steps,
                                                            config.actor_lr_power))
         torch.random.set_rng_state(gen_state)
+        self._scratch_actor: ActorHead | None = None  # where sent weights are checked before they are used
         self.actor_updates = 0
         self.encoder_updates = 0
 
@@ -274,9 +279,25 @@ class AgentLearner:
         return flat_size(self.actor) if self.actor is not None else 0
 
     def load_actor_weights(self, flat: np.ndarray) -> None:
-        """Act with ``flat`` (``actor_weights`` of the critic's copy) from now on."""
-        if self.actor is not None:
-            load_flat_weights(self.actor, flat)
+        """Act with ``flat`` (``actor_weights`` of the critic's copy) from now on. ValueError, and the actor
+        unchanged, for weights no actor could have: the wrong size, parameters beyond ``MAX_ACTOR_WEIGHT``,
+        running statistics with a variance below zero, or actions that are not finite."""
+        if self.actor is None:
+            return
+        if self._scratch_actor is None:
+            self._scratch_actor = copy.deepcopy(self.actor)
+        scratch = self._scratch_actor
+        load_flat_weights(scratch, flat)
+        with torch.no_grad():
+            if any(float(p.abs().max()) > MAX_ACTOR_WEIGHT for p in scratch.parameters()):
+                raise ValueError(f"a parameter beyond {MAX_ACTOR_WEIGHT:g}")
+            if scratch.norm is not None and (float(scratch.norm.var.min()) < 0 or float(scratch.norm.count) <= 0):
+                raise ValueError("running statistics with a negative variance or count")
+            probe = torch.zeros(2, self.spec.obs_dim, device=self.device)
+            probe[1].uniform_(-1.0, 1.0)
+            if not torch.isfinite(scratch(probe)[1]).all():
+                raise ValueError("actions that are not finite")
+        load_flat_weights(self.actor, flat)
 
     # --------------------------------------------------------------- autoencoder
     def observe_image(self, image: np.ndarray) -> None:

@@ -59,6 +59,7 @@ from protocol.layout import IMAGE, STATE
 from protocol.lockstep import StepAssembler
 from protocol.node import NodeRuntime
 from protocol.schemas import (
+    ActorWeights,
     AgentMessage,
     AgentSpecMessage,
     BatchReply,
@@ -80,6 +81,7 @@ from protocol.trust import (
     gradient_problem,
     in_window,
     repeats,
+    weights_problem,
 )
 
 log = logging.getLogger("l2c.agent")
@@ -117,10 +119,15 @@ class AgentNodeSettings:
 
     groups: int = 1
     """Rollout groups (simulators) this agent serves, each with its own lockstep; one learner for all."""
+    actors_learn_at: str = "agents"
+    """``TrainConfig.actors_learn_at``: agents (this agent serves the update rounds and steps its actor down the
+    Q-gradients) or critic (it acts with the weights the critic sends, and refuses update-round traffic)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.groups <= keys.MAX_GROUPS:
             raise ValueError(f"groups must be in 1..{keys.MAX_GROUPS}, got {self.groups}")
+        if self.actors_learn_at not in ("agents", "critic"):
+            raise ValueError(f"actors_learn_at must be agents or critic, got {self.actors_learn_at!r}")
 
 
 MAX_BATCHES = 16
@@ -202,7 +209,10 @@ class AgentNode:
         # Topics: subscribed before run() announces this node.
         self.inbox = node.inbox(keys.STATE, self.me, (keys.IMAGE, self.me), (keys.OUTCOME, keys.ENV_ID),
                                 (keys.MESSAGE, "*"), (keys.BATCH_REQUEST, self.me), (keys.Q_GRADIENT, self.me),
-                                (keys.CRITIC_PROGRESS, "main"), groups=range(settings.groups))
+                                (keys.ACTOR_WEIGHTS, self.me), (keys.CRITIC_PROGRESS, "main"),
+                                groups=range(settings.groups))
+        self.weights_heard: ActorWeights | None = None
+        """The last actor weights applied (actors trained at the critic)."""
         self.groups = [_Group(g, node.publisher(keys.COMMAND, self.me, group=g),
                               node.publisher(keys.MESSAGE, self.me, group=g),
                               node.publisher(keys.OBSERVATION, self.me, group=g)) for g in range(settings.groups)]
@@ -375,6 +385,11 @@ class AgentNode:
                     self._refuse(message, "duplicate_message", f"step {message.step}")
             else:
                 g.peer_messages[key] = message.message
+        elif isinstance(message, BatchRequest | QGradient) and self.s.actors_learn_at == "critic":
+            self._refuse(message, "update_round_unexpected", "this run's actors learn at the critic")
+        elif isinstance(message, ActorWeights):
+            if self._same_epoch(message):
+                self._apply_weights(message)
         elif isinstance(message, BatchRequest):
             if not self._same_epoch(message) or self._refuse(message, batch_request_problem(
                     message.steps, message.next_steps, message.observations, message.next_observations,
@@ -518,6 +533,26 @@ class AgentNode:
             self.replies.pop(gradient.batch_id, None)
             self.means.add(self.learner.apply_q_gradient(obs, torch.from_numpy(gradient.dq_da)))
         self.gradients.on_gradient()  # applied, or counted by the critic for a batch gone here: stay in step
+
+    def _apply_weights(self, message: ActorWeights) -> None:
+        """Act with the critic's weights from now on: only a newer sending, of this actor's size, finite."""
+        if self.s.actors_learn_at != "critic":
+            self._refuse(message, "weights_unexpected", "this run's actors learn at the agents")
+            return
+        last = self.weights_heard
+        if last is not None and message.version <= last.version:
+            if not (message.version == last.version and repeats(last, message)):  # else: sent again, applied
+                self._refuse(message, "weights_old", f"version {message.version}, applied {last.version}")
+            return
+        if self._refuse(message, weights_problem(message.weights, self.learner.actor_weights_size())):
+            return
+        try:
+            self.learner.load_actor_weights(message.weights)
+        except ValueError as err:
+            self._refuse(message, "weights_bad_values", str(err))
+            return
+        self.weights_heard = message
+        self.gradients.on_numbered(message.version)
 
     # ------------------------------------------------------------ step logic
     def _advance(self) -> None:

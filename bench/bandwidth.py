@@ -6,7 +6,9 @@ ratio), and splits what crossed the network (from the roles' own traffic reports
 
 - observation path: abstract observations (features, not pixels), messages, outcomes,
   progress, metrics, traffic reports;
-- update traffic: batch requests (step ids), batch replies (mu, mu'), Q-gradients;
+- update traffic: batch requests (step ids), batch replies (mu, mu'), Q-gradients; or, with the
+  actors trained at the critic (a setting ``WIRE:M:UTD:critic<K>``), the actors' weights every K
+  transitions, and no round on the network;
 
 and compares with the raw images the cameras produced per step (the onboard ``image`` topics),
 i.e. what sending the images over the network instead would cost. The image sizes are checked:
@@ -17,7 +19,8 @@ send images without an env step (``image_messages_per_env_step_per_camera``).
     nice .venv/bin/python bench/bandwidth.py --steps 400 --learning-starts 100 --keep
 
 Target: at least 100x fewer network bytes than raw image bytes, update traffic included, at the
-paper's sizes, once learning runs (observation path + update bytes per round x rounds per step).
+paper's sizes, once learning runs (observation path + update bytes per round x rounds per step, or
++ bytes per weight sending / K).
 Ends by printing one line of JSON.
 """
 
@@ -39,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 from deploy.smoke_command import free_port  # noqa: E402
 from simulator.config import SimConfig  # noqa: E402
 
-UPDATE_STREAMS = ("batch_request", "batch_reply", "q_gradient")
+UPDATE_STREAMS = ("batch_request", "batch_reply", "q_gradient", "actor_weights")
 TARGET_RATIO = 100.0
 
 
@@ -53,16 +56,24 @@ class WireSetting:
     """Critic mini-batch M."""
     updates_per_step: float
     """Update rounds per env step (update-to-data ratio)."""
+    sync_every: int = 0
+    """0: the actors learn at the agents (the paper's update round over the bus); K > 0: at the critic
+    (``TrainConfig.actors_learn_at = "critic"``), whose copies' weights go to the agents every K transitions."""
 
     @property
     def name(self) -> str:
-        return f"{self.wire}-M{self.batch}-utd{self.updates_per_step:g}"
+        at_critic = f"-critic-sync{self.sync_every}" if self.sync_every else ""
+        return f"{self.wire}-M{self.batch}-utd{self.updates_per_step:g}{at_critic}"
 
     @classmethod
     def parse(cls, text: str) -> WireSetting:
-        """``float16:64:0.125`` -> WireSetting("float16", 64, 0.125)."""
-        wire, batch, utd = text.split(":")
-        return cls(wire, int(batch), float(utd))
+        """``float16:64:0.125`` -> WireSetting("float16", 64, 0.125); ``float16:256:1:critic1000``: the actors
+        learn at the critic, weights every 1000 transitions."""
+        wire, batch, utd, *where = text.split(":")
+        if where and not (len(where) == 1 and where[0].startswith("critic") and where[0][6:].isdigit()
+                          and int(where[0][6:]) > 0):
+            raise SystemExit(f"--settings {text}: the fourth part must be critic<K>, K >= 1 (e.g. critic1000)")
+        return cls(wire, int(batch), float(utd), int(where[0][6:]) if where else 0)
 
 
 DEFAULT_SETTINGS = ("float32:256:1", "float16:256:1", "float32:64:0.125", "float16:64:0.125", "float16:256:0.03125")
@@ -83,6 +94,8 @@ def measure(index: int, setting: WireSetting, args: argparse.Namespace, runs: Pa
                "--train-critic-batch-size", str(setting.batch),
                "--train-updates-per-step", str(setting.updates_per_step),
                "--eval-every", "0", "--status-every-s", "10", "--checkpoint-every", "0"]
+    if setting.sync_every:
+        command += ["--train-actors-learn-at", "critic", "--train-actor-sync-every", str(setting.sync_every)]
     real = [sys.executable] + [str(runs) if c == "<tmp>" else str(free_port()) if c == "<free>" else c
                                for c in command]
     started = time.monotonic()
@@ -93,8 +106,11 @@ def measure(index: int, setting: WireSetting, args: argparse.Namespace, runs: Pa
     topics = report["topics"]
     per_stream = {s: sum(t["total_bytes"] for k, t in topics.items() if k.endswith(f"/{s}")) for s in UPDATE_STREAMS}
     update = sum(per_stream.values())
-    agents = sum(1 for k in topics if k.endswith("/batch_request"))
-    rounds = sum(t["messages"] for k, t in topics.items() if k.endswith("/batch_request")) / max(agents, 1)
+    # What the update traffic is counted in: rounds (each a batch request to every agent), or, with the actors at
+    # the critic, weight sendings (one to every agent).
+    counted = "actor_weights" if setting.sync_every else "batch_request"
+    agents = sum(1 for k in topics if k.endswith(f"/{counted}"))
+    rounds = sum(t["messages"] for k, t in topics.items() if k.endswith(f"/{counted}")) / max(agents, 1)
     network = report["network_bytes"]
     raw = report["raw_image_bytes"]
     image_topics = {k: t for k, t in topics.items() if k.endswith("/image") and t["messages"]}
@@ -106,13 +122,18 @@ def measure(index: int, setting: WireSetting, args: argparse.Namespace, runs: Pa
                         args.out / f"bandwidth_{args.preset}_{setting.name}.{suffix}")
     observation_path = (network - update) / steps
     per_round = update / rounds if rounds else 0.0
-    learning = observation_path + per_round * setting.updates_per_step  # once learning runs on every step
+    # Once learning runs on every step: a round per 1 / updates_per_step steps, or a sending per sync_every steps.
+    learning = observation_path + per_round * (1 / setting.sync_every if setting.sync_every
+                                               else setting.updates_per_step)
     return {
         "setting": setting.name,
         "run_id": run,
         "update_wire_dtype": setting.wire,
         "batch_size": setting.batch,
         "updates_per_step": setting.updates_per_step,
+        "actors_learn_at": "critic" if setting.sync_every else "agents",
+        "actor_sync_every": setting.sync_every or None,
+        "update_bytes_counted_per": "weight sending" if setting.sync_every else "update round",
         "env_steps": steps,
         "update_rounds": rounds,
         "wall_s": round(wall, 1),

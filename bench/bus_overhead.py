@@ -84,7 +84,7 @@ def serial_rate(config: TrainConfig, start: int, max_s: float) -> float:
 
 
 def distributed_rate(observation: str, preset: str, steps: int, learning_starts: int, runs: Path, start: int,
-                     threads: int = 1) -> tuple[float, dict[str, float], dict]:
+                     threads: int = 1, extra: list[str] | None = None) -> tuple[float, dict[str, float], dict]:
     """Env steps/s of ``l2c up`` (every role with ``threads`` torch threads) between env steps ``start`` and
     ``steps``, the CPU ms per env step of each of its processes over that span, and its end-of-run summary."""
     port = free_port()
@@ -92,7 +92,7 @@ def distributed_rate(observation: str, preset: str, steps: int, learning_starts:
                str(port), "--steps", str(steps), "--train-learning-starts", str(learning_starts),
                "--sim-preset", preset, "--sim-observation", observation, "--status-every-s", "10",
                "--checkpoint-every", "0", "--eval-every", "0",  # as the serial loop: no evaluation, no checkpoints
-               "--train-torch-threads", str(threads)]
+               "--train-torch-threads", str(threads), *(extra or [])]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     times: dict[int, float] = {}
     cpu_at: dict[int, dict[str, float | None]] = {}
@@ -116,6 +116,12 @@ def distributed_rate(observation: str, preset: str, steps: int, learning_starts:
     return (steps - start) / (times[steps] - times[start]), cpu_ms, summary
 
 
+def wire_flags(args: argparse.Namespace) -> list[str]:
+    """The ``l2c up`` flags of the update traffic settings (the serial trainer gets the same values)."""
+    return ["--train-actors-learn-at", args.actors_learn_at, "--train-actor-sync-every", str(args.actor_sync_every),
+            "--train-update-wire-dtype", args.update_wire_dtype]
+
+
 def measure_task(observation: str, args: argparse.Namespace, cores: int, tmp: Path) -> dict:
     steps, learning_starts = getattr(args, f"{observation}_steps"), getattr(args, f"{observation}_learning_starts")
     start = learning_starts + 50  # past the first updates' warm-up
@@ -127,7 +133,9 @@ def measure_task(observation: str, args: argparse.Namespace, cores: int, tmp: Pa
     for threads in sorted({1, cores}, reverse=True):
         config = TrainConfig(env_kwargs=json.dumps(env), total_steps=steps, learning_starts=learning_starts,
                              eval_every=0, checkpoint_every=0, progress=False, torch_threads=threads,
-                             run_dir=str(tmp / f"serial-{observation}-{threads}"))
+                             run_dir=str(tmp / f"serial-{observation}-{threads}"),
+                             actors_learn_at=args.actors_learn_at, actor_sync_every=args.actor_sync_every,
+                             update_wire_dtype=args.update_wire_dtype)
         by_threads[threads] = serial_rate(config, start, args.serial_max_s)
         print(f"{observation}: serial      {by_threads[threads]:.2f} env steps/s (from step {start}, learning, "
               f"{threads} torch threads)", flush=True)
@@ -138,7 +146,7 @@ def measure_task(observation: str, args: argparse.Namespace, cores: int, tmp: Pa
     runs: dict[int, tuple[float, dict[str, float], dict]] = {}
     for threads in sorted({1, cores}, reverse=True):
         runs[threads] = distributed_rate(observation, args.preset, steps, learning_starts,
-                                         tmp / f"up-{observation}-{threads}", start, threads)
+                                         tmp / f"up-{observation}-{threads}", start, threads, wire_flags(args))
         print(f"{observation}: distributed {runs[threads][0]:.2f} env steps/s (4 roles over loopback Zenoh, lockstep, "
               f"{threads} torch threads each); CPU ms per env step {runs[threads][1]}", flush=True)
     role_threads = max(runs, key=lambda t: runs[t][0])
@@ -167,17 +175,26 @@ def main() -> None:
     parser.add_argument("--serial-max-s", type=float, default=150.0,
                         help="time each serial run for at most this many seconds after its timing starts")
     parser.add_argument("--preset", default="default", choices=["default", "paper"], help="camera sizes")
-    parser.add_argument("--out", type=Path, default=None, help="write <out>/bus_overhead.json")
+    parser.add_argument("--actors-learn-at", default="agents", choices=["agents", "critic"],
+                        help="TrainConfig.actors_learn_at, for both: agents (update rounds over the bus) or critic")
+    parser.add_argument("--actor-sync-every", type=int, default=1000,
+                        help="TrainConfig.actor_sync_every (with --actors-learn-at critic)")
+    parser.add_argument("--update-wire-dtype", default="float32", choices=["float32", "float16"],
+                        help="TrainConfig.update_wire_dtype, for both")
+    parser.add_argument("--out", type=Path, default=None, help="write <out>/<--name>.json")
+    parser.add_argument("--name", default="bus_overhead", help="file name of the JSON under --out")
     args = parser.parse_args()
     cores = cores_available()
     with tempfile.TemporaryDirectory() as tmp:
         tasks = {task: measure_task(task, args, cores, Path(tmp)) for task in args.tasks}
     figures = {"bench": "bus_overhead", "preset": args.preset, "cores": cores,
                "load_average_1min": round(os.getloadavg()[0], 2),
-               "target_ratio_ground_truth": 0.8, "tasks": tasks}
+               "target_ratio_ground_truth": 0.8, "actors_learn_at": args.actors_learn_at,
+               "actor_sync_every": args.actor_sync_every, "update_wire_dtype": args.update_wire_dtype,
+               "command": " ".join(["python", "bench/bus_overhead.py", *sys.argv[1:]]), "tasks": tasks}
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "bus_overhead.json").write_text(json.dumps(figures, indent=2) + "\n")
+        (args.out / f"{args.name}.json").write_text(json.dumps(figures, indent=2) + "\n")
     print(json.dumps(figures))
 
 

@@ -9,6 +9,12 @@ which agents in lockstep mode wait for before acting. The round itself, the
 update-to-data credit and the episode figures are the pure ``critic.rounds`` and
 ``common.tally``, the very calls the serial trainer makes: this node only moves messages.
 
+Actors trained at the critic (``actors_learn_at = "critic"``): the round is ``critic.rounds.local_round`` with
+the critic's copies of the actors, run here in place of the requests and replies, and every ``actor_sync_every``
+transitions (``critic.rounds.sync_due``) each agent gets its copy's weights (``ActorWeights``) before the progress
+that reports the step; the progress counts them where it counts Q-gradients otherwise, so an agent in lockstep
+acts on a step only with the weights sent for it.
+
 Rollout groups (``groups`` > 1): one critic, one replay, one update round for every group; each
 group's steps are assembled, stored and reported on their own (``_Line``: its assembler, epoch,
 continuity and progress), the replay keeps each group's episodes apart (one stream per group),
@@ -42,7 +48,7 @@ from common.tally import EpisodeTally, MetricMeans
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer, TransitionBatch
 from critic.replay_journal import ReplayFolderError, ReplayStore
-from critic.rounds import UpdateCredit, critic_round, sample_batch
+from critic.rounds import ActorCopy, UpdateCredit, critic_round, local_round, sample_batch, sync_due
 from protocol import keys
 from protocol.bus import ask
 from protocol.codec import wire_floats, wire_ids
@@ -52,6 +58,7 @@ from protocol.layout import AgentLayout
 from protocol.lockstep import StepAssembler
 from protocol.node import NodeRuntime
 from protocol.schemas import (
+    ActorWeights,
     AgentSpecMessage,
     BatchReply,
     BatchRequest,
@@ -102,10 +109,19 @@ class CriticNodeSettings:
     """Finish (checkpoint and exit) once this many transitions are stored and updated on (0: never)."""
     groups: int = 1
     """Rollout groups feeding this critic (simulators 0 .. groups - 1); their transitions share the replay."""
+    actors_learn_at: str = "agents"
+    """``TrainConfig.actors_learn_at``: agents (update rounds over the bus) or critic (its copies of the actors learn
+    here; their weights go to the agents every ``actor_sync_every`` transitions)."""
+    actor_sync_every: int = 1_000
+    """``TrainConfig.actor_sync_every``."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.groups <= keys.MAX_GROUPS:
             raise ValueError(f"groups must be in 1..{keys.MAX_GROUPS}, got {self.groups}")
+        if self.actors_learn_at not in ("agents", "critic"):
+            raise ValueError(f"actors_learn_at must be agents or critic, got {self.actors_learn_at!r}")
+        if self.actor_sync_every < 1:
+            raise ValueError(f"actor_sync_every must be >= 1, got {self.actor_sync_every}")
 
 
 @dataclass
@@ -149,11 +165,19 @@ class CriticNode:
     """The critic's process logic around ``CentralCritic`` and ``ReplayBuffer``; the maths is ``critic.rounds``."""
 
     def __init__(self, node: NodeRuntime, settings: CriticNodeSettings,
-                 make_learner: Callable[[list[AgentLayout]], tuple[CentralCritic, ReplayBuffer]]) -> None:
+                 make_learner: Callable[[list[AgentLayout]], tuple[CentralCritic, ReplayBuffer]],
+                 make_copies: Callable[[list[AgentLayout]], list[ActorCopy]] | None = None) -> None:
+        """``make_copies``: the copies of the agents' actors, with ``actors_learn_at = "critic"``."""
         self.node = node
         self.s = settings
         self.team = list(settings.team)
         self.make_learner = make_learner
+        if settings.actors_learn_at == "critic" and make_copies is None:
+            raise ValueError("actors_learn_at = critic needs make_copies")
+        self.make_copies = make_copies if settings.actors_learn_at == "critic" else None
+        self.copies: list[ActorCopy] = []
+        self.sync_pending = False
+        """The actors' weights are due once the rounds of the step stored last are done."""
         self.rng = np.random.default_rng(settings.seed)
         self.credit = UpdateCredit(settings.learning_starts, settings.updates_per_step)
         self.transitions = 0
@@ -195,6 +219,8 @@ class CriticNode:
                                 groups=range(settings.groups))
         self.request_pubs = {a: node.publisher(keys.BATCH_REQUEST, a) for a in self.team}
         self.gradient_pubs = {a: node.publisher(keys.Q_GRADIENT, a) for a in self.team}
+        self.weights_pubs = ({a: node.publisher(keys.ACTOR_WEIGHTS, a) for a in self.team}
+                             if self.make_copies is not None else {})
         self.metrics_pub = node.publisher(keys.CRITIC_METRICS, "main", must_arrive=False)
 
     # ------------------------------------------------- group 0 (a one-group run's lockstep)
@@ -249,6 +275,7 @@ class CriticNode:
         self.obs_dims = [layout.obs_dim for layout in layouts]  # checked against every message: computed once
         self.action_dims = [layout.ext_action_dim for layout in layouts]
         self.critic, self.replay = self.make_learner(layouts)
+        self.copies = self.make_copies(layouts) if self.make_copies is not None else []
         self.frame_steps = np.full(self.replay.capacity, -1, np.int64)
         self.frame_epochs = np.zeros(self.replay.capacity, np.int32)
         self.frame_groups = np.zeros(self.replay.capacity, np.int64)
@@ -360,6 +387,8 @@ class CriticNode:
                     return
                 continue
             if self.current_step is not None and (self.rounds_left == 0 or not self.s.lockstep):
+                if self.sync_pending:
+                    self._send_weights()
                 self._report(self.lines[self.current_group], self.current_step)
                 self.current_step = None
                 if self.s.max_transitions and self.transitions >= self.s.max_transitions:
@@ -369,7 +398,10 @@ class CriticNode:
                 continue
             if self.rounds_left > 0 and (self.s.lockstep or not any(line.assembler.ready() for line in self.lines)):
                 self.rounds_left -= 1
-                self._start_round()
+                if self.copies:
+                    self._local_round()
+                else:
+                    self._start_round()
                 continue
             line, step = self._pop()
             if step is None:
@@ -475,9 +507,13 @@ class CriticNode:
             self._frame_written(line, t, [completed, self.replay.open_frame(g)])
             self.tally.step(outcome.reward, ended, outcome.success, stream=g)
             self.rounds_left += self.credit.rounds_after(self.transitions)
+            self.sync_pending = bool(self.copies) and sync_due(self.transitions, self.s.learning_starts,
+                                                               self.s.actor_sync_every)
             if self.s.checkpoint_every and self.transitions % self.s.checkpoint_every == 0:
                 self._save_checkpoint()
         self.critic.observe([o[None] for o in observations])
+        for copy, o in zip(self.copies, observations, strict=False):
+            copy.observe_for_norm(o)
         line.previous_episode = outcome.episode
         self.current_step = t
 
@@ -509,6 +545,24 @@ class CriticNode:
                     for i in (batch.index, batch.next_index))
         for agent in self.team:
             self._request(agent, with_slices=self.s.send_slices or bool(stale))
+
+    def _local_round(self) -> None:
+        """The whole round here, with the copies of the actors (``critic.rounds.local_round``)."""
+        metrics, actor_metrics = local_round(self.critic, sample_batch(self.replay, self.critic.config, self.rng),
+                                             self.copies)
+        for agent, m in zip(self.team, actor_metrics, strict=True):
+            metrics.update({f"{agent}/{k}": v for k, v in m.items()})
+        self.means.add(metrics)
+
+    def _send_weights(self) -> None:
+        """Each agent its copy's weights, as the wire carries them; counted where Q-gradients are counted."""
+        self.sync_pending = False
+        self.gradients_sent += 1
+        for agent, copy in zip(self.team, self.copies, strict=True):
+            self.weights_pubs[agent].put(ActorWeights(
+                run=self.node.run, sender="critic", episode=0, step=self.current_step or 0,
+                epoch=self.epochs.epoch or 0, version=self.gradients_sent,
+                weights=wire_floats(copy.actor_weights(), self.s.update_wire_dtype)))
 
     def _request(self, agent: str, with_slices: bool) -> None:
         r, i = self.round, self.team.index(agent)
@@ -590,6 +644,7 @@ class CriticNode:
             self.store.compact(self._counters())  # the steps journaled since the last checkpoint, as one increment
         path = save_checkpoint(self.s.checkpoint_path, {
             "critic": self.critic.state_dict(), "rng": self.rng.bit_generator.state, "transitions": self.transitions,
+            "actor_copies": [copy.state_dict() for copy in self.copies],
             "update_credit": self.credit.credit, "batch_id": self.batch_id, "gradients_sent": self.gradients_sent,
             "group_restarts": [line.restarts for line in self.lines], "layouts": self._layouts_record()})
         log.info("critic: checkpoint saved to %s (%d transitions, %d in replay)", path, self.transitions,
@@ -633,6 +688,8 @@ class CriticNode:
             raise ValueError("its replay was saved by an older learn2comm (whole, or as seg-*.npz); "
                              "start a new run folder")
         self.critic.load_state_dict(state["critic"])
+        for copy, copy_state in zip(self.copies, state.get("actor_copies", []), strict=False):
+            copy.load_state_dict(copy_state)
         self.rng.bit_generator.state = state["rng"]
         self.transitions = self.started_transitions = int(state["transitions"])
         self.credit.credit = float(state["update_credit"])

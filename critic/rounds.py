@@ -96,6 +96,10 @@ class ActorCopy(Protocol):
 
     def actor_weights(self) -> np.ndarray: ...
 
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, s: dict) -> None: ...
+
 
 def local_round(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[ActorCopy]
                 ) -> tuple[dict[str, float], list[dict[str, float]]]:

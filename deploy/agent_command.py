@@ -49,12 +49,15 @@ def run(config: AgentRunConfig) -> int:
         learning_starts=config.train.learning_starts, encoder_every=config.train.encoder_every,
         timeout_s=config.timeout_s, groups=config.groups,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / f"agent-{config.id}.pt"),
-        checkpoint_every=config.checkpoint_every, update_wire_dtype=config.train.update_wire_dtype)
+        checkpoint_every=config.checkpoint_every, update_wire_dtype=config.train.update_wire_dtype,
+        actors_learn_at=config.train.actors_learn_at)
     try:
         with NodeRuntime(config.run, Role.AGENT, config.id, config.bus, announce_on_enter=False) as node:
             return AgentNode(node, settings,
                              lambda spaces: make_agent_learner(config.train, config.team, config.id, spaces, device),
-                             lambda learner: make_sent_store(config.train, learner, config.groups)).run()
+                             # Actors trained at the critic: it never asks for what this agent sent.
+                             (lambda learner: make_sent_store(config.train, learner, config.groups))
+                             if config.train.actors_learn_at == "agents" else None).run()
     except CheckpointError as err:
         logging.getLogger("l2c").error("%s: not restarting (fix or move the file away)", err)
         return FATAL_EXIT

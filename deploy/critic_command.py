@@ -12,7 +12,7 @@ from common.checkpoint import CheckpointError
 from common.device import DeviceUnavailable, resolve_device
 from critic.node import CriticNode, CriticNodeSettings
 from deploy.role_config import RoleConfig
-from deploy.roles import make_critic
+from deploy.roles import actor_copies, make_critic
 from deploy.seeds import sampling_seed
 from deploy.supervisor import FATAL_EXIT
 from protocol.keys import Role
@@ -55,10 +55,13 @@ def run(config: CriticRunConfig) -> int:
         checkpoint_every=config.checkpoint_every,
         max_transitions=config.max_transitions,
         update_wire_dtype=c.update_wire_dtype,
+        actors_learn_at=c.actors_learn_at,
+        actor_sync_every=c.actor_sync_every,
     )
     try:
         with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:
-            return CriticNode(node, settings, lambda layouts: make_critic(c, layouts, device)).run()
+            return CriticNode(node, settings, lambda layouts: make_critic(c, layouts, device),
+                              lambda layouts: actor_copies(c, config.team, layouts, device)).run()
     except CheckpointError as err:
         logging.getLogger("l2c").error("%s: not restarting (fix or move the file away)", err)
         return FATAL_EXIT

@@ -82,7 +82,8 @@ def _grants_of_group_0(run: str, identity: str, team: list[str]) -> dict[str, li
     return {"put": [f"{p}/agent/{a}/**"], "declare_queryable": [f"{p}/agent/{a}/**"], "reply": [f"{p}/agent/{a}/**"],
             "declare_subscriber": [f"{p}/sim/{a}/state", f"{p}/sim/{a}/image", f"{p}/sim/env/outcome",
                                    f"{p}/agent/*/message", f"{p}/critic/{a}/batch_request",
-                                   f"{p}/critic/{a}/q_gradient", f"{p}/critic/main/progress"],
+                                   f"{p}/critic/{a}/q_gradient", f"{p}/critic/{a}/actor_weights",
+                                   f"{p}/critic/main/progress"],
             "query": [f"{p}/sim/{a}/spaces"], "liveliness_token": [f"{alive}/agent/{a}"], **watch}
 
 

@@ -7,6 +7,7 @@ import numpy as np
 from protocol import keys
 from protocol.keys import Stream
 from protocol.schemas import (
+    ActorWeights,
     AgentMessage,
     AgentSpecMessage,
     BatchReply,
@@ -80,6 +81,7 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
             BatchReply(sender="uav1", batch_id=step, actions=floats(batch, 6), target_actions=floats(batch, 6), **head),
         ),
         (keys.Q_GRADIENT, "uav1", QGradient(sender="critic", batch_id=step, dq_da=floats(batch, 6), **head)),
+        (keys.ACTOR_WEIGHTS, "uav1", ActorWeights(sender="critic", version=step, weights=floats(4_000), **head)),
         (
             keys.CRITIC_PROGRESS,
             "main",

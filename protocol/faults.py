@@ -115,6 +115,14 @@ class GradientCount:
         if self.applied is not None:
             self.applied += 1
 
+    def on_numbered(self, number: int) -> None:
+        """What the critic counts arrived with its own number (actor weights carry theirs): adopted, and what was
+        numbered before it and never came is counted lost."""
+        if self.applied is not None and number - 1 > self.applied:
+            self.lost += number - 1 - self.applied
+        if self.applied is None or number > self.applied:
+            self.applied = number
+
     def give_up(self, critic_count: int) -> None:
         """The gradients up to ``critic_count`` did not come within the resend interval: count them lost."""
         applied = self.applied or 0

@@ -34,7 +34,9 @@ The lockstep contract (step ids are a run-wide counter of published observations
    of ``t`` into the start of an episode or the transition
    (o(t-1), a(t-1), r, o(t)); runs its update round(s), in which each agent
    gets a ``BATCH_REQUEST``, answers with a ``BATCH_REPLY`` and may get a
-   ``Q_GRADIENT``; then publishes ``CRITIC_PROGRESS`` with step id ``t``.
+   ``Q_GRADIENT``; then publishes ``CRITIC_PROGRESS`` with step id ``t``. With the actors trained
+   at the critic (``TrainConfig.actors_learn_at``) the rounds cross no network: every
+   ``actor_sync_every`` transitions it sends each agent ``ACTOR_WEIGHTS`` before that progress.
 
 Rollout groups (``l2c up --groups N``): N simulators, each an independent copy of the task,
 feed one critic; each agent process serves every group. The per-group streams
@@ -58,6 +60,7 @@ from enum import StrEnum
 
 from protocol.schemas import (
     NAME_PATTERN,
+    ActorWeights,
     AgentMessage,
     AgentSpecMessage,
     BatchReply,
@@ -114,6 +117,8 @@ OBSERVATION = Stream(Role.AGENT, "observation", ObservationMessage, Link.NETWORK
 BATCH_REPLY = Stream(Role.AGENT, "batch_reply", BatchReply, Link.NETWORK)
 BATCH_REQUEST = Stream(Role.CRITIC, "batch_request", BatchRequest, Link.NETWORK)
 Q_GRADIENT = Stream(Role.CRITIC, "q_gradient", QGradient, Link.NETWORK)
+ACTOR_WEIGHTS = Stream(Role.CRITIC, "actor_weights", ActorWeights, Link.NETWORK)
+"""Actors trained at the critic: each agent's weights, instead of the update round's three streams."""
 CRITIC_PROGRESS = Stream(Role.CRITIC, "progress", CriticProgress, Link.NETWORK, grouped=True)
 SIM_METRICS = Stream(Role.SIM, "metrics", MetricsMessage, Link.NETWORK, grouped=True)
 AGENT_METRICS = Stream(Role.AGENT, "metrics", MetricsMessage, Link.NETWORK)
@@ -138,6 +143,7 @@ STREAMS: tuple[Stream, ...] = (
     BATCH_REPLY,
     BATCH_REQUEST,
     Q_GRADIENT,
+    ACTOR_WEIGHTS,
     CRITIC_PROGRESS,
     SIM_METRICS,
     AGENT_METRICS,

@@ -15,10 +15,10 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """Bumped on any change to a schema below; decoders refuse other versions (3: the header's ``epoch``; the
 ``commands_missing`` / ``heard_all`` marks of outcomes / observations. 4: update traffic may travel as float16
-and step ids as int32; the typed ``TrafficMessage`` replaces byte counts in metric names)."""
+and step ids as int32; the typed ``TrafficMessage`` replaces byte counts in metric names. 5: ``ActorWeights``)."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 """Run ids, sender ids and agent ids: safe as Zenoh key chunks and in file names."""
@@ -300,6 +300,26 @@ class QGradient(WireMessage):
     """Per-sample gradient dQ(o_m, a_m)/da_i with a_i = mu_i(o_i,m) (M, k_i)."""
 
 
+MAX_WEIGHTS = 2**22
+"""Most floats an actor's weights may have on the wire (16 MiB as float32)."""
+
+
+@dataclass(eq=False)
+class ActorWeights(WireMessage):
+    """Network, critic -> one agent (actors trained at the critic): the weights to act with from now on.
+
+    The critic's copy of the agent's actor, parameters and running statistics in ``state_dict`` order
+    (``common.nn.flat_weights``), sent every ``actor_sync_every`` transitions instead of any update round.
+    """
+
+    TYPE: ClassVar[str] = "actor_weights"
+    version: int = rule(IntField())
+    """Sendings of weights so far, this one included (the critic's progress counts them as ``gradients``)."""
+    weights: np.ndarray = rule(ArrayField(dtypes=("float32", "float16"), ndim=1, max_dims=(MAX_WEIGHTS,),
+                                          decoded_dtype="float32"))
+    """The actor's flat weights, float16 when the run's ``update_wire_dtype`` is."""
+
+
 @dataclass(eq=False)
 class CriticProgress(WireMessage):
     """Network, critic -> all: the transition into ``step`` is stored and its updates done.
@@ -385,6 +405,7 @@ MESSAGE_TYPES: dict[str, type[WireMessage]] = {
         BatchRequest,
         BatchReply,
         QGradient,
+        ActorWeights,
         CriticProgress,
         MetricsMessage,
         TrafficMessage,

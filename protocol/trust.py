@@ -157,6 +157,15 @@ def gradient_problem(dq_da: np.ndarray, rows: int, width: int, max_norm: float) 
     return None
 
 
+def weights_problem(weights: np.ndarray, size: int) -> Refusal | None:
+    """An actor's flat weights for an actor of ``size`` floats: the right length, finite."""
+    if weights.shape != (size,):
+        return Refusal("weights_bad_size", f"shape {weights.shape}, expected ({size},)")
+    if not np.isfinite(weights).all():
+        return Refusal("weights_not_finite", "NaN or Inf")
+    return None
+
+
 def actions_problem(name: str, actions: np.ndarray, rows: int, width: int) -> Refusal | None:
     """Actions an actor could have produced: shape (rows, width), inside [-1, 1]."""
     if actions.shape != (rows, width):

@@ -19,7 +19,7 @@ from agents.node import AgentNode, AgentNodeSettings
 from common.device import resolve_device
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
-from deploy.roles import make_agent_learner, make_critic, make_sent_store
+from deploy.roles import actor_copies, make_agent_learner, make_critic, make_sent_store
 from deploy.run_config import TrainConfig
 from deploy.seeds import episode_seed
 from deploy.serial_trainer import SerialTrainer
@@ -58,13 +58,19 @@ CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GP
 
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=CUDA)])
-@pytest.mark.parametrize(("observation", "wire"), [("ground_truth", "float32"), ("camera", "float32"),
-                                                   ("ground_truth", "float16")])
-def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, wire: str, device: str) -> None:
+@pytest.mark.parametrize(("observation", "wire", "actors"), [
+    ("ground_truth", "float32", "agents"), ("camera", "float32", "agents"), ("ground_truth", "float16", "agents"),
+    ("ground_truth", "float16", "critic")])
+def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, wire: str, actors: str,
+                                                    device: str) -> None:
     """float16 on the wire: the serial trainer rounds actions and Q-gradients as the wire does, so the
-    parameters still agree (without that rounding they drift apart after the first actor round)."""
+    parameters still agree (without that rounding they drift apart after the first actor round). Actors
+    trained at the critic: its copies learn what the serial trainer's learn, and the agents act with the weights
+    sent every 7 transitions, rounded as the wire rounds them."""
     config = training(observation)
     config.update_wire_dtype = wire
+    config.actors_learn_at = actors
+    config.actor_sync_every = 7
     config.run_dir = str(tmp_path / "serial")
     config.device = device  # the serial trainer's; the roles get theirs as their commands give it
     on = resolve_device(device)
@@ -85,6 +91,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, 
             learning_starts=config.learning_starts,
             encoder_every=config.encoder_every,
             update_wire_dtype=config.update_wire_dtype,
+            actors_learn_at=actors,
         )
 
         def make(spaces):
@@ -94,13 +101,18 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, 
         return NodeThread(
             Role.AGENT,
             agent,
-            lambda rt: AgentNode(rt, settings, make, lambda learner: make_sent_store(config, learner)),
+            lambda rt: AgentNode(rt, settings, make,
+                                 (lambda learner: make_sent_store(config, learner)) if actors == "agents" else None),
             connect=[f"tcp/127.0.0.1:{hub}"],
         )
 
     def make_critic_locked(layouts):
         with build_lock:
             return make_critic(config, layouts, on)
+
+    def make_copies_locked(layouts):
+        with build_lock:
+            return actor_copies(config, TEAM, layouts, on)
 
     critic_settings = CriticNodeSettings(
         team=TEAM,
@@ -109,6 +121,8 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, 
         updates_per_step=config.updates_per_step,
         max_transitions=K,  # the critic stops after K: lockstep agents then freeze, waiting for it
         update_wire_dtype=config.update_wire_dtype,
+        actors_learn_at=actors,
+        actor_sync_every=config.actor_sync_every,
     )
     sim_stop = threading.Event()
     sim = SimNode(
@@ -126,7 +140,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, 
     critic = NodeThread(
         Role.CRITIC,
         "main",
-        lambda rt: CriticNode(rt, critic_settings, make_critic_locked),
+        lambda rt: CriticNode(rt, critic_settings, make_critic_locked, make_copies_locked),
         connect=[f"tcp/127.0.0.1:{hub}"],
     )
     agents = {a: agent_node(a) for a in TEAM}
@@ -175,13 +189,33 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, 
     assert critic.node.transitions == serial.env_step == K
     # What travelled: a float16 Q-gradient takes 2 bytes a value, a float32 one 4, plus a header of ~120 B.
     bytes_per_value = {"float32": 4, "float16": 2}[wire]
+    streams = {rates.key.split("/")[-1] for rates in critic.runtime.meter.rates()}
     for rates in critic.runtime.meter.rates():
         if rates.key.endswith("/q_gradient"):
             values = 16 * critic.node.action_dims[TEAM.index(rates.key.split("/")[3])]  # M=16 rows
             assert values * bytes_per_value < rates.size_mean < values * bytes_per_value + 160, rates
+        if rates.key.endswith("/actor_weights"):
+            values = critic.node.copies[TEAM.index(rates.key.split("/")[3])].actor_weights_size()
+            assert values * bytes_per_value < rates.size_mean < values * bytes_per_value + 160, rates
     assert critic.node.critic.updates == serial.critic.updates > 0
     for mine, theirs in zip(critic.node.critic.qs.parameters(), serial.critic.qs.parameters(), strict=True):
         torch.testing.assert_close(mine, theirs, **tolerance)
+    if actors == "critic":
+        # No update round crossed the bus; the weights went out at 10, 17, ..., 59 transitions.
+        assert "actor_weights" in streams and not streams & {"batch_request", "q_gradient"}, streams
+        assert final.gradients == 8
+        for i, agent in enumerate(TEAM):
+            copy, reference = critic.node.copies[i], serial.copies[i]
+            assert copy.actor_updates == reference.actor_updates > 0
+            for mine, theirs in ((copy.actor, reference.actor), (copy.target_actor, reference.target_actor)):
+                for a, b in zip(mine.state_dict().values(), theirs.state_dict().values(), strict=True):
+                    torch.testing.assert_close(a, b, **tolerance)
+            acting, serial_acting = agents[agent].node.learner, serial.agents[i]
+            assert acting.actor_updates == 0
+            for a, b in zip(acting.actor.state_dict().values(), serial_acting.actor.state_dict().values(), strict=True):
+                torch.testing.assert_close(a, b, **tolerance)
+        return
+    assert "actor_weights" not in streams, streams
     for i, agent in enumerate(TEAM):
         distributed, reference = agents[agent].node.learner, serial.agents[i]
         assert distributed.actor_updates == reference.actor_updates > 0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -9,11 +11,13 @@ from fakes import RUN, FakePeers, NodeThread, expect
 
 from agents.config import AgentConfig
 from agents.node import AgentNode, AgentNodeSettings
+from common.nn import flat_weights
 from deploy.roles import make_agent_learner
 from deploy.run_config import TrainConfig
 from protocol import keys
 from protocol.keys import Link, Role
 from protocol.schemas import (
+    ActorWeights,
     AgentMessage,
     BatchRequest,
     CriticProgress,
@@ -291,3 +295,80 @@ def test_agent_node_resynchronises_after_lost_messages(system) -> None:
     publish_step(fakes, 2, rng, reward=1.0)
     obs2 = expect(sent["observation"], 2, timeout=5.0)
     assert not obs2.heard_all and agent.node.counters["message_timeouts"] == 1
+
+
+@pytest.fixture
+def weights_system():
+    """The agent of a run whose actors learn at the critic."""
+    config = small_training()
+    config.actors_learn_at = "critic"
+    spaces = SpacesMessage(vector_dim=36, image_shape=np.array(IMAGE_SHAPE), action_dim=2, **head(0))
+    settings = AgentNodeSettings(agent_id="uav1", team=TEAM, lockstep=True, learning_starts=1, encoder_every=1,
+                                 actors_learn_at="critic")
+    agent = NodeThread(Role.AGENT, "uav1", lambda runtime: AgentNode(
+        runtime, settings, lambda s: make_agent_learner(config, TEAM, "uav1", s)))
+    fakes = FakePeers(agent.port)
+    fakes.serve(keys.SPACES, "uav1", lambda: spaces)
+    sent = {"observation": fakes.listen(keys.OBSERVATION, "uav1"), "command": fakes.listen(keys.COMMAND, "uav1"),
+            "reply": fakes.listen(keys.BATCH_REPLY, "uav1")}
+    fakes.alive(Role.SIM, keys.ENV_ID)
+    fakes.alive(Role.CRITIC, "main")
+    agent.start()
+    assert fakes.liveliness.wait_for({(Role.AGENT, "uav1")}, timeout=60), "agent never announced itself"
+    yield agent, fakes, sent
+    agent.stop()
+    fakes.close()
+
+
+def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_system) -> None:
+    agent, fakes, sent = weights_system
+    rng = np.random.default_rng(3)
+    publish_step(fakes, 0, rng, start=True)
+    expect(sent["observation"], 0)
+    progress(fakes, 0)
+    expect(sent["command"], 0)  # random: before learning starts
+    learner = agent.node.learner
+    size = learner.actor_weights_size()
+
+    def weights(version: int, values: np.ndarray) -> ActorWeights:
+        return ActorWeights(version=version, weights=values, **head(1, 0, "critic"))
+
+    def peer_said(step: int) -> None:
+        fakes.publish(keys.MESSAGE, "uav2", AgentMessage(message=np.zeros(4, np.float32), **head(step, 0, "uav2")))
+
+    # The progress of step 1 counts one sending of weights: the agent acts on step 1 only once it has them.
+    peer_said(0)
+    publish_step(fakes, 1, rng)
+    expect(sent["observation"], 1)
+    progress(fakes, 1, gradients=1)
+    assert sent["command"].get(timeout=1.0) is None, "acted before the weights the critic's progress counts"
+    trained = copy.deepcopy(learner.actor)  # an actor as the critic's copy could be: other parameters
+    with torch.no_grad():
+        for p in trained.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    first = flat_weights(trained)
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(1, first))
+    expect(sent["command"], 1)
+    np.testing.assert_array_equal(learner.actor_weights(), first)
+
+    # Refused and counted, changing nothing: the wrong size, an older version, update-round traffic.
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(2, np.zeros(size + 1, np.float32)))
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(1, np.zeros(size, np.float32)))
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(3, np.full(size, -1.0, np.float32)))  # variance < 0
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(3, np.full(size, 1e5, np.float32)))
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(1, first))  # the same sending again: no refusal
+    request_batch(fakes, 1, 0, rng.standard_normal((8, 48)).astype(np.float32))
+    fakes.publish(keys.Q_GRADIENT, "uav1",
+                  QGradient(batch_id=1, dq_da=np.ones((8, 6), np.float32), **head(1, 0, "critic")))
+    second = first.copy()
+    second[0] = 0.5
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(2, second))  # after the hostile ones: still heard
+    peer_said(1)
+    publish_step(fakes, 2, rng)
+    progress(fakes, 2, gradients=2)
+    expect(sent["command"], 2)
+    np.testing.assert_array_equal(learner.actor_weights(), second)
+    counts = agent.runtime.bad.counts
+    assert (counts["weights_bad_size"], counts["weights_old"], counts["weights_bad_values"],
+            counts["update_round_unexpected"]) == (1, 1, 2, 2), counts
+    assert sent["reply"].get(timeout=0) is None and learner.actor_updates == 0
