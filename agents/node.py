@@ -49,6 +49,7 @@ from agents.learner import AgentLearner
 from agents.messages import peers_of, received_messages
 from agents.sent_observations import SentObservations
 from common.checkpoint import CheckpointError, checkpoint_problem, layout_record, restore, save_checkpoint
+from common.schedules import sync_due
 from common.tally import MetricMeans
 from protocol import keys
 from protocol.bus import ask, serve
@@ -121,7 +122,12 @@ class AgentNodeSettings:
     """Rollout groups (simulators) this agent serves, each with its own lockstep; one learner for all."""
     actors_learn_at: str = "agents"
     """``TrainConfig.actors_learn_at``: agents (this agent serves the update rounds and steps its actor down the
-    Q-gradients) or critic (it acts with the weights the critic sends, and refuses update-round traffic)."""
+    Q-gradients) or critic (it acts with the weights the critic sends, and refuses update-round traffic). With the
+    actors at the critic the lockstep waits for the critic only at the steps whose weights are due
+    (``common.schedules.sync_due``): in between nothing the critic does changes the actions, so the simulator and the
+    agents step on while the critic stores and learns, and the run stays exactly the serial trainer's."""
+    actor_sync_every: int = 1_000
+    """``TrainConfig.actor_sync_every`` (with the actors at the critic)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.groups <= keys.MAX_GROUPS:
@@ -584,6 +590,9 @@ class AgentNode:
         round; free-running only while a critic it has heard is more than ``FREE_RUN_LEAD`` steps behind
         (bounded staleness; a run without a critic is not held back)."""
         t = g.step[0]
+        if self.s.lockstep and self.s.actors_learn_at == "critic" and not sync_due(
+                g.count, self.s.learning_starts, self.s.actor_sync_every):
+            return False  # no weights are due for this step: the critic's progress cannot change the action
         if self.s.lockstep:
             return g.progress_step < t or (self.gradients_applied or 0) < g.progress_gradients
         return g.progress_step >= 0 and t - g.progress_step > FREE_RUN_LEAD

@@ -1,4 +1,5 @@
-"""The decaying step size of every learner (critic epsilon_1, actors epsilon_2, encoders epsilon_3)."""
+"""The decaying step size of every learner (critic epsilon_1, actors epsilon_2, encoders epsilon_3), and when the
+critic sends the actors' weights (actors trained at the critic)."""
 
 from __future__ import annotations
 
@@ -10,3 +11,10 @@ def step_size_factor(t: int, decay_steps: int, power: float) -> float:
     component makes eps_slow(t)/eps_fast(t) -> 0, the multi-time-scale requirement.
     """
     return (1.0 + t / decay_steps) ** (-power)
+
+
+def sync_due(transitions: int, learning_starts: int, every: int) -> bool:
+    """Whether the critic's copies' weights go to the agents once ``transitions`` transitions are stored and their
+    rounds done: at ``learning_starts`` (the agents stop acting at random right after it) and every ``every`` after.
+    The critic, the agents (which wait for them only then) and the serial trainer all ask this."""
+    return transitions >= learning_starts and (transitions - learning_starts) % every == 0

@@ -11,7 +11,7 @@ update-to-data credit and the episode figures are the pure ``critic.rounds`` and
 
 Actors trained at the critic (``actors_learn_at = "critic"``): the round is ``critic.rounds.local_round`` with
 the critic's copies of the actors, run here in place of the requests and replies, and every ``actor_sync_every``
-transitions (``critic.rounds.sync_due``) each agent gets its copy's weights (``ActorWeights``) before the progress
+transitions (``common.schedules.sync_due``) each agent gets its copy's weights (``ActorWeights``) before the progress
 that reports the step; the progress counts them where it counts Q-gradients otherwise, so an agent in lockstep
 acts on a step only with the weights sent for it.
 
@@ -44,11 +44,12 @@ import numpy as np
 import torch
 
 from common.checkpoint import CheckpointError, checkpoint_problem, layout_record, restore, save_checkpoint
+from common.schedules import sync_due
 from common.tally import EpisodeTally, MetricMeans
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer, TransitionBatch
 from critic.replay_journal import ReplayFolderError, ReplayStore
-from critic.rounds import ActorCopy, UpdateCredit, critic_round, local_round, sample_batch, sync_due
+from critic.rounds import ActorCopy, UpdateCredit, critic_round, local_round, sample_batch
 from protocol import keys
 from protocol.bus import ask
 from protocol.codec import wire_floats, wire_ids

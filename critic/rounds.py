@@ -13,7 +13,7 @@ update-to-data ratio), the same way in one process and on the bus.
 With the actors trained at the critic (``TrainConfig.actors_learn_at = "critic"``) the agents' part
 of the round is played by the critic's copies of their actors (``ActorCopy``), so no round crosses
 the network: ``local_round`` is the whole round, and every ``actor_sync_every`` transitions
-(``sync_due``) the copies' weights go to the agents, which act with them.
+(``common.schedules.sync_due``) the copies' weights go to the agents, which act with them.
 """
 
 from __future__ import annotations
@@ -114,9 +114,3 @@ def local_round(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[
     if grads is None:
         return metrics, [{} for _ in copies]
     return metrics, [copy.apply_q_gradient(o, g) for copy, o, g in zip(copies, obs, grads, strict=True)]
-
-
-def sync_due(transitions: int, learning_starts: int, every: int) -> bool:
-    """Whether the copies' weights go to the agents once ``transitions`` transitions are stored and their rounds
-    done: at ``learning_starts`` (the agents stop acting at random right after it) and every ``every`` after."""
-    return transitions >= learning_starts and (transitions - learning_starts) % every == 0

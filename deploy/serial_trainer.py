@@ -30,8 +30,9 @@ import torch
 
 from common.checkpoint import load_checkpoint, save_checkpoint
 from common.device import resolve_device
+from common.schedules import sync_due
 from common.tally import EpisodeTally, MetricMeans
-from critic.rounds import UpdateCredit, critic_round, local_round, sample_batch, sync_due
+from critic.rounds import UpdateCredit, critic_round, local_round, sample_batch
 from deploy import evaluation, roles, seeds
 from deploy.env_adapter import describe_agent, make_env_factory
 from deploy.metrics import EpisodeLog, MetricsWriter

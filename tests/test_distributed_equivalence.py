@@ -92,6 +92,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, 
             encoder_every=config.encoder_every,
             update_wire_dtype=config.update_wire_dtype,
             actors_learn_at=actors,
+            actor_sync_every=config.actor_sync_every,
         )
 
         def make(spaces):

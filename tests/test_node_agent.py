@@ -304,7 +304,7 @@ def weights_system():
     config.actors_learn_at = "critic"
     spaces = SpacesMessage(vector_dim=36, image_shape=np.array(IMAGE_SHAPE), action_dim=2, **head(0))
     settings = AgentNodeSettings(agent_id="uav1", team=TEAM, lockstep=True, learning_starts=1, encoder_every=1,
-                                 actors_learn_at="critic")
+                                 actors_learn_at="critic", actor_sync_every=1)
     agent = NodeThread(Role.AGENT, "uav1", lambda runtime: AgentNode(
         runtime, settings, lambda s: make_agent_learner(config, TEAM, "uav1", s)))
     fakes = FakePeers(agent.port)
@@ -325,8 +325,8 @@ def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_s
     rng = np.random.default_rng(3)
     publish_step(fakes, 0, rng, start=True)
     expect(sent["observation"], 0)
-    progress(fakes, 0)
-    expect(sent["command"], 0)  # random: before learning starts
+    expect(sent["command"], 0)  # no weights are due for it: acted without waiting for the critic's progress
+    progress(fakes, 0)  # which comes all the same (its first contact: the count the agent adopts)
     learner = agent.node.learner
     size = learner.actor_weights_size()
 
