@@ -26,8 +26,10 @@ class AgentConfig:
     conv_layers: int = 4
     """Number of stride-2 3x3 convolution layers of the encoder (1-8); batch norm between them."""
 
-    hidden: int = 256
-    """Width of the actor head's hidden layers (>= 1)."""
+    hidden: int = 128
+    """Width of the actor head's hidden layers (>= 1). 128: every learning figure that met its bar was measured at
+    2 x 128 (bench/results/learn_vector.md, learn_pixels.md); 2 x 256 reached 62-93% where 2 x 128 reached 95%
+    (presets_vector.md)."""
 
     hidden_layers: int = 2
     """Number of hidden layers of the actor head (>= 1)."""

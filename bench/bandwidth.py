@@ -76,7 +76,7 @@ class WireSetting:
         return cls(wire, int(batch), float(utd), int(where[0][6:]) if where else 0)
 
 
-DEFAULT_SETTINGS = ("float32:256:1", "float16:256:1", "float32:64:0.125", "float16:64:0.125", "float16:256:0.03125")
+DEFAULT_SETTINGS = ("float16:128:1:critic1000", "float32:128:1", "float16:128:1", "float16:64:0.125")
 
 
 def expected_image_bytes(preset: str) -> int:
@@ -178,7 +178,8 @@ def main() -> None:
             rows.append(row)
             print(f"{row['setting']:>22}: raw images {row['raw_image_bytes_per_step']:,.0f} B/step | observation "
                   f"path {row['observation_path_bytes_per_step']:,.0f} B/step | {row['update_bytes_per_round']:,.0f}"
-                  f" B per update round | while learning {row['learning_network_bytes_per_step']:,.0f} B/step "
+                  f" B per {row['update_bytes_counted_per']} | while learning "
+                  f"{row['learning_network_bytes_per_step']:,.0f} B/step "
                   f"({row['raw_images_to_learning_network_ratio']:.1f}x below raw images)", flush=True)
     best = max(rows, key=lambda r: r["raw_images_to_learning_network_ratio"])
     figures = {"bench": "bandwidth", "preset": args.preset, "steps": args.steps,

@@ -14,8 +14,8 @@ def _check(cond: bool, field: str, value: object, why: str) -> None:
 class CriticConfig:
     """Hyper-parameters of the central critic Q(o, a_1..a_N) and its replay buffer."""
 
-    hidden: int = 256
-    """Width of the critic's hidden layers (>= 1)."""
+    hidden: int = 128
+    """Width of the critic's hidden layers (>= 1; 128 as the actors', see ``AgentConfig.hidden``)."""
 
     hidden_layers: int = 2
     """Number of hidden layers of the critic (>= 1)."""
@@ -53,8 +53,8 @@ class CriticConfig:
     n_step: int = 1
     """n-step returns: sum n rewards before bootstrapping (1 = the paper's one-step TD)."""
 
-    batch_size: int = 256
-    """Transitions M per critic update (>= 1)."""
+    batch_size: int = 128
+    """Transitions M per critic update (>= 1; 128, as in every learning figure that met its bar)."""
 
     replay_capacity: int = 1_000_000
     """Observation frames kept in the replay buffer (transitions ~ frames minus episodes)."""
