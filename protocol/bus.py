@@ -223,8 +223,12 @@ class Inbox(Generic[M]):
         self.run = run
         self.meter = meter
         self.per_key = per_key
-        self._queue: queue.Queue[Received[M]] = queue.Queue(maxsize)
+        self.maxsize = maxsize
+        # A C queue (put and get ~0.6 us, against ~11 us for queue.Queue, whose Python condition variables also
+        # make every wake-up of a waiting node cost more); the bounds are kept by the counts beside it.
+        self._queue: queue.SimpleQueue[Received[M]] = queue.SimpleQueue()
         self._queued: Counter[str] = Counter()
+        self._queued_total = 0
         self._queued_lock = threading.Lock()
         self._subscribers: list[zenoh.Subscriber] = []
         self.also(key_expr, schema)
@@ -254,23 +258,21 @@ class Inbox(Generic[M]):
             self.bad.refuse(key, problem, f"sender {message.sender!r} on {key}")
             return
         with self._queued_lock:
-            if self._queued[key] >= self.per_key:
-                full = True
-            else:
-                full, self._queued[key] = False, self._queued[key] + 1
+            full = self._queued[key] >= self.per_key or self._queued_total >= self.maxsize
+            if not full:
+                self._queued[key] += 1
+                self._queued_total += 1
         if full:
-            self.bad.refuse(key, "inbox_full", f"{self.per_key} messages of {key} waiting")
+            waiting = f"{self.per_key} messages of {key}" if self._queued[key] >= self.per_key else f"{self.maxsize}"
+            self.bad.refuse(key, "inbox_full", f"{waiting} messages waiting")
             return
-        try:
-            self._queue.put_nowait(Received(key, message, len(payload),  # type: ignore[arg-type]
-                                            parsed.group if parsed is not None else 0))
-        except queue.Full:
-            self._taken(key)
-            self.bad.refuse(key, "inbox_full", f"{self._queue.maxsize} messages waiting")
+        self._queue.put(Received(key, message, len(payload),  # type: ignore[arg-type]
+                                 parsed.group if parsed is not None else 0))
 
     def _taken(self, key: str) -> None:
         with self._queued_lock:
             self._queued[key] -= 1
+            self._queued_total -= 1
             if self._queued[key] <= 0:
                 del self._queued[key]
 

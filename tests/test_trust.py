@@ -152,6 +152,20 @@ def test_inbox_is_bounded_per_key_so_a_flood_cannot_crowd_out_other_keys() -> No
     assert not inbox._queued  # the per-key counts go back to zero as messages are taken
 
 
+def test_inbox_is_bounded_in_all_too() -> None:
+    bad = BadInputLog("test")
+    inbox = _offline_inbox(bad, maxsize=15, per_key=10)
+    for agent in ("uav1", "uav2"):
+        for step in range(20):
+            inbox._on_sample(_sample(keys.data_key(RUN, keys.COMMAND, agent),
+                                     CommandMessage(command=np.zeros(2, np.float32), **head(step, agent))),
+                             CommandMessage)
+    assert bad.counts["inbox_full"] == 25 and len(inbox.drain()) == 15
+    inbox._on_sample(_sample(keys.data_key(RUN, keys.COMMAND, "uav1"),
+                             CommandMessage(command=np.zeros(2, np.float32), **head(99, "uav1"))), CommandMessage)
+    assert inbox.get(timeout=0).message.step == 99  # room again once taken
+
+
 # ------------------------------------------------------------------ the agent node
 def small_training() -> TrainConfig:
     agent = AgentConfig(message_size=4, feature_dim=8, conv_channels=4, conv_layers=2, hidden=16, hidden_layers=1,
