@@ -124,8 +124,9 @@ class AgentNodeSettings:
     """``TrainConfig.actors_learn_at``: agents (this agent serves the update rounds and steps its actor down the
     Q-gradients) or critic (it acts with the weights the critic sends, and refuses update-round traffic). With the
     actors at the critic the lockstep waits for the critic only at the steps whose weights are due
-    (``common.schedules.sync_due``): in between nothing the critic does changes the actions, so the simulator and the
-    agents step on while the critic stores and learns, and the run stays exactly the serial trainer's."""
+    (``common.schedules.sync_due``), and otherwise only while it is more than ``FREE_RUN_LEAD`` steps behind: nothing
+    the critic does in between changes the actions, so the simulator and the agents step on while the critic stores
+    and learns, and the run stays exactly the serial trainer's."""
     actor_sync_every: int = 1_000
     """``TrainConfig.actor_sync_every`` (with the actors at the critic)."""
 
@@ -592,7 +593,9 @@ class AgentNode:
         t = g.step[0]
         if self.s.lockstep and self.s.actors_learn_at == "critic" and not sync_due(
                 g.count, self.s.learning_starts, self.s.actor_sync_every):
-            return False  # no weights are due for this step: the critic's progress cannot change the action
+            # No weights are due for this step, so the critic's progress cannot change the action: wait only to
+            # stay within FREE_RUN_LEAD of it, as free-running (the critic's step window, its bounded backlog).
+            return g.progress_step >= 0 and t - g.progress_step > FREE_RUN_LEAD
         if self.s.lockstep:
             return g.progress_step < t or (self.gradients_applied or 0) < g.progress_gradients
         return g.progress_step >= 0 and t - g.progress_step > FREE_RUN_LEAD
