@@ -156,6 +156,9 @@ def main() -> int:
     parser.add_argument("--recovered-fraction", type=float, default=0.5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-wall-s", type=float, default=1800.0)
+    parser.add_argument("--up-flags", nargs=argparse.REMAINDER, default=[],
+                        help="more l2c up flags, last on the command line (e.g. --train-actors-learn-at critic "
+                             "--train-actor-sync-every 500)")
     parser.add_argument("--runs-dir", default=str(ROOT / "runs" / "bench-faults"))
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "faults"))
     args = parser.parse_args()
@@ -167,7 +170,7 @@ def main() -> int:
                str(port), "--steps", str(args.steps), "--sim-observation", args.observation,
                "--checkpoint-every", str(args.checkpoint_every), "--timeout-s", str(args.timeout_s),
                "--max-restarts", str(4 * args.kill_rounds + 2), "--eval-every", "0",
-               "--train-learning-starts", "200", "--lockstep" if args.lockstep else "--no-lockstep"]
+               "--train-learning-starts", "200", "--lockstep" if args.lockstep else "--no-lockstep", *args.up_flags]
     started = time.monotonic()
     up = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                           env={**os.environ, "MUJOCO_GL": "egl"})
