@@ -64,17 +64,19 @@ def test_messages_arrive_one_step_later(tmp_path):
     np.testing.assert_array_equal(zero[1][2:], [0.0, 0.0])
 
 
-def test_resume_from_checkpoint_continues_bit_identically(tmp_path):
-    straight = SerialTrainer(_cfg(tmp_path / "a", eval_every=0))
+@pytest.mark.parametrize("actors", ["agents", "critic"])
+def test_resume_from_checkpoint_continues_bit_identically(tmp_path, actors):
+    mode = dict(actors_learn_at=actors, actor_sync_every=7)
+    straight = SerialTrainer(_cfg(tmp_path / "a", eval_every=0, **mode))
     straight.train()
-    first = SerialTrainer(_cfg(tmp_path / "b", eval_every=0, total_steps=60))
+    first = SerialTrainer(_cfg(tmp_path / "b", eval_every=0, total_steps=60, **mode))
     first.train()                                   # episodes are 6 steps: 60 is a boundary
-    resumed = SerialTrainer(_cfg(tmp_path / "b", eval_every=0, resume=True))
+    resumed = SerialTrainer(_cfg(tmp_path / "b", eval_every=0, resume=True, **mode))
     resumed.train()
     assert resumed.env_step == straight.env_step == 120
-    for a, b in zip(straight.agents, resumed.agents, strict=True):
+    for a, b in zip([*straight.agents, *straight.copies], [*resumed.agents, *resumed.copies], strict=True):
         if a.actor is not None:
-            for p, q in zip(a.actor.parameters(), b.actor.parameters(), strict=True):
+            for p, q in zip(a.actor.state_dict().values(), b.actor.state_dict().values(), strict=True):
                 torch.testing.assert_close(p, q, rtol=0, atol=0)
     for p, q in zip(straight.critic.qs.parameters(), resumed.critic.qs.parameters(), strict=True):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
@@ -117,3 +119,27 @@ def test_train_command_runs_the_serial_trainer(tmp_path, capsys):
     assert train_command.run(cfg) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["env_steps"] == 36 and "eval/success_rate" in out["last_eval"]
+
+
+def test_actors_at_the_critic_start_as_the_agents_and_reach_them_every_k_steps(tmp_path):
+    """The critic's copies are built from the agents' seeds (the camera agent's autoencoder draws included); the
+    agents act with the copies' weights as the wire carried them at the last sending, and never learn themselves."""
+    from common.schedules import sync_due
+    from protocol.codec import wire_rounded
+
+    cfg = _cfg(tmp_path, env_kwargs=json.dumps({"speaker_image": True}), eval_every=0, actors_learn_at="critic",
+               actor_sync_every=25, total_steps=80, update_wire_dtype="float16")
+    tr = SerialTrainer(cfg)
+    initial = []
+    for agent, copy in zip(tr.agents, tr.copies, strict=True):
+        assert copy.encoder is None and copy.image_buffer is None
+        np.testing.assert_array_equal(agent.actor_weights(), copy.actor_weights())
+        initial.append(agent.actor_weights())
+    assert [t for t in range(1, 81) if sync_due(t, 30, 25)] == [30, 55, 80]
+    tr.train()  # the last sending: right after the rounds of transition 80
+    for agent, copy, before in zip(tr.agents, tr.copies, initial, strict=True):
+        if copy.actor is None:
+            continue
+        assert agent.actor_updates == 0 < copy.actor_updates
+        np.testing.assert_array_equal(agent.actor_weights(), wire_rounded(copy.actor_weights(), "float16"))
+        assert not np.array_equal(agent.actor_weights(), before)
