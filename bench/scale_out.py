@@ -244,10 +244,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1_000, help="env steps (transitions) of each l2c up run")
     parser.add_argument("--learning-starts", type=int, nargs="+", default=[10**6, 200],
                         help="l2c up runs with these warm-ups: beyond --steps is updates off; 200: on from step 200")
-    parser.add_argument("--out", type=Path, default=None, help="write <out>/scale_out.json")
+    parser.add_argument("--out", type=Path, default=None, help="write <out>/<--name>.json")
+    parser.add_argument("--name", default="scale_out", help="file name of the JSON under --out")
     args = parser.parse_args()
     torch.set_num_threads(TrainConfig().torch_threads)
-    figures: dict = {"bench": "scale_out", "cpu_count": os.cpu_count(), "load_average_1min_at_start":
+    figures: dict = {"bench": "scale_out", "command": " ".join(["python", "bench/scale_out.py", *sys.argv[1:]]),
+                     "cpu_count": os.cpu_count(), "load_average_1min_at_start":
                      round(os.getloadavg()[0], 2)}
     off, off_cpu = ingest_in_process(args.ingest_transitions, updates=False)
     print(f"critic ingest, in process, updates off: {off:,.0f} transitions/s ({off_cpu:,.0f} per CPU s)")
@@ -281,7 +283,7 @@ def main() -> None:
                 figures[f"{label}_groups{row['groups']}_ratio_to_groups{rows[0]['groups']}"] = row["ratio_to_first"]
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "scale_out.json").write_text(json.dumps(figures, indent=2) + "\n")
+        (args.out / f"{args.name}.json").write_text(json.dumps(figures, indent=2) + "\n")
     print(json.dumps(figures))
 
 
