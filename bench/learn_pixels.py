@@ -55,6 +55,11 @@ CONFIGS: dict[str, dict] = {
     "keypoints_frozen": dict(preset="default", encoder_every=0, agent=dict(
         encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="foreground",
         encoder_pretrain_updates=300, encoder_pretrain_step=1_000)),
+    # The frozen encoder shaped by the task after its burst (TrainConfig.feature_gradient_weight): on every actor
+    # round the critic's dl_TD/df of the batch goes back through each camera agent's encoder, on its own images.
+    "keypoints_shaped": dict(preset="default", encoder_every=0, feature_gradient_weight=1.0, agent=dict(
+        encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="foreground",
+        encoder_pretrain_updates=300, encoder_pretrain_step=1_000)),
     # The paper's learner (Algorithm 1: one critic, no smoothing, actor every update, gamma
     # 0.99, encoder step every env step) with the paper's plain MSE conv autoencoder.
     "paper": dict(preset="paper", agent=dict(encoder="conv", decoder="deconv", encoder_norm="batch",
