@@ -594,8 +594,9 @@ class AgentNode:
         if self.s.lockstep and self.s.actors_learn_at == "critic" and not sync_due(
                 g.count, self.s.learning_starts, self.s.actor_sync_every):
             # No weights are due for this step, so the critic's progress cannot change the action: wait only to
-            # stay within FREE_RUN_LEAD of it, as free-running (the critic's step window, its bounded backlog).
-            return g.progress_step >= 0 and t - g.progress_step > FREE_RUN_LEAD
+            # stay within FREE_RUN_LEAD of it (the critic's step window, its bounded backlog), and until it has
+            # reported at all (a critic still starting up would otherwise be left hundreds of steps behind).
+            return g.progress_step < 0 or t - g.progress_step > FREE_RUN_LEAD
         if self.s.lockstep:
             return g.progress_step < t or (self.gradients_applied or 0) < g.progress_gradients
         return g.progress_step >= 0 and t - g.progress_step > FREE_RUN_LEAD

@@ -325,8 +325,9 @@ def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_s
     rng = np.random.default_rng(3)
     publish_step(fakes, 0, rng, start=True)
     expect(sent["observation"], 0)
-    expect(sent["command"], 0)  # no weights are due for it: acted without waiting for the critic's progress
-    progress(fakes, 0)  # which comes all the same (its first contact: the count the agent adopts)
+    assert sent["command"].get(timeout=1.0) is None, "stepped on before the critic had reported anything"
+    progress(fakes, 0)
+    expect(sent["command"], 0)
     learner = agent.node.learner
     size = learner.actor_weights_size()
 
@@ -337,6 +338,8 @@ def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_s
         fakes.publish(keys.MESSAGE, "uav2", AgentMessage(message=np.zeros(4, np.float32), **head(step, 0, "uav2")))
 
     # The progress of step 1 counts one sending of weights: the agent acts on step 1 only once it has them.
+    # (Steps for which no weights are due it acts on without waiting, up to FREE_RUN_LEAD steps ahead of the
+    # critic: tests/test_distributed_equivalence.py, K = 7.)
     peer_said(0)
     publish_step(fakes, 1, rng)
     expect(sent["observation"], 1)
