@@ -102,8 +102,10 @@ def aggregate(args: argparse.Namespace) -> dict:
             for p in sorted(RESULTS.glob(f"learn_vector_{args.tag}*_s*.json"))]
     runs += partial_runs(args.tag, {(r["reward"], r["seed"]) for r in runs})
     summary: dict = {"bench": "learn_vector", "tag": args.tag or "main"}
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    for ax, reward in zip(axes, ("shaped", "paper"), strict=True):
+    rewards = [reward for reward in ("shaped", "paper") if any(r["reward"] == reward for r in runs)] or ["paper"]
+    fig, axes = plt.subplots(1, len(rewards), figsize=(5.5 * len(rewards) + 0.5, 4), sharey=True, squeeze=False)
+    axes = axes[0]
+    for ax, reward in zip(axes, rewards, strict=True):
         rs = [r for r in runs if r["reward"] == reward]
         for r in rs:
             steps = [h["env_step"] for h in r["curve"]]
