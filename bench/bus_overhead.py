@@ -4,7 +4,8 @@ Same configuration, same run, same cores. For each task (the ground-truth stand-
 dominate, and the camera task): first the serial trainer, with torch using every core this process may run
 on and with one thread (the faster is the baseline), then ``l2c up`` (simulator, one process per agent,
 critic; deterministic lockstep, so both do exactly the same work), its roles likewise with as many torch
-threads as cores and with one (the faster is its figure). Each is timed from 50 env steps after
+threads as cores and with one, and with ``--critic-threads N`` every role at one but the critic at N (the
+fastest is its figure). Each is timed from 50 env steps after
 learning starts to the end, updates on throughout. The distributed rate is read off the critic's progress
 messages; the CPU each process of the distributed run used per env step is read from /proc over the same
 span (the supervisor's share is the figure to watch).
@@ -84,7 +85,8 @@ def serial_rate(config: TrainConfig, start: int, max_s: float) -> float:
 
 
 def distributed_rate(observation: str, preset: str, steps: int, learning_starts: int, runs: Path, start: int,
-                     threads: int = 1, extra: list[str] | None = None) -> tuple[float, dict[str, float], dict]:
+                     threads: int = 1, extra: list[str] | None = None, critic_threads: int = 0
+                     ) -> tuple[float, dict[str, float], dict]:
     """Env steps/s of ``l2c up`` (every role with ``threads`` torch threads) between env steps ``start`` and
     ``steps``, the CPU ms per env step of each of its processes over that span, and its end-of-run summary."""
     port = free_port()
@@ -92,7 +94,7 @@ def distributed_rate(observation: str, preset: str, steps: int, learning_starts:
                str(port), "--steps", str(steps), "--train-learning-starts", str(learning_starts),
                "--sim-preset", preset, "--sim-observation", observation, "--status-every-s", "10",
                "--checkpoint-every", "0", "--eval-every", "0",  # as the serial loop: no evaluation, no checkpoints
-               "--train-torch-threads", str(threads), *(extra or [])]
+               "--train-torch-threads", str(threads), "--critic-torch-threads", str(critic_threads), *(extra or [])]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     times: dict[int, float] = {}
     cpu_at: dict[int, dict[str, float | None]] = {}
@@ -143,12 +145,17 @@ def measure_task(observation: str, args: argparse.Namespace, cores: int, tmp: Pa
     serial = by_threads[best_threads]
     # The same choice for the roles: in lockstep they mostly run one at a time (each waits on the others within a
     # step), so a role may use a second core while the rest wait.
-    runs: dict[int, tuple[float, dict[str, float], dict]] = {}
-    for threads in sorted({1, cores}, reverse=True):
-        runs[threads] = distributed_rate(observation, args.preset, steps, learning_starts,
-                                         tmp / f"up-{observation}-{threads}", start, threads, wire_flags(args))
-        print(f"{observation}: distributed {runs[threads][0]:.2f} env steps/s (4 roles over loopback Zenoh, lockstep, "
-              f"{threads} torch threads each); CPU ms per env step {runs[threads][1]}", flush=True)
+    # Keyed "<roles' threads>" or, with --critic-threads, "1+<critic's threads>": every role at 1, the critic at more.
+    runs: dict[str, tuple[float, dict[str, float], dict]] = {}
+    variants = [(t, 0) for t in sorted({1, cores}, reverse=True)]
+    variants += [(1, args.critic_threads)] if args.critic_threads > 1 else []
+    for threads, critic_threads in variants:
+        label = f"1+{critic_threads}" if critic_threads else str(threads)
+        runs[label] = distributed_rate(observation, args.preset, steps, learning_starts,
+                                       tmp / f"up-{observation}-{label}", start, threads, wire_flags(args),
+                                       critic_threads)
+        print(f"{observation}: distributed {runs[label][0]:.2f} env steps/s (4 roles over loopback Zenoh, lockstep, "
+              f"torch threads {label} each); CPU ms per env step {runs[label][1]}", flush=True)
     role_threads = max(runs, key=lambda t: runs[t][0])
     distributed, cpu_ms, summary = runs[role_threads]
     ratio = distributed / serial
@@ -181,6 +188,9 @@ def main() -> None:
                         help="TrainConfig.actor_sync_every (with --actors-learn-at critic)")
     parser.add_argument("--update-wire-dtype", default="float32", choices=["float32", "float16"],
                         help="TrainConfig.update_wire_dtype, for both")
+    parser.add_argument("--critic-threads", type=int, default=0,
+                        help="also time the distributed run with every role at 1 torch thread but the critic at this "
+                             "many (l2c up --critic-torch-threads; 0: not)")
     parser.add_argument("--out", type=Path, default=None, help="write <out>/<--name>.json")
     parser.add_argument("--name", default="bus_overhead", help="file name of the JSON under --out")
     args = parser.parse_args()

@@ -112,6 +112,10 @@ class UpConfig:
     """The simulated task (its episodes are seeded from train.seed, as l2c train seeds them)."""
     train: TrainConfig = field(default_factory=_camera_training)
     """Learning hyper-parameters shared by the agents and the critic."""
+    critic_torch_threads: int = 0
+    """torch threads of the critic process alone (0: train.torch_threads, as every role). With the actors trained at
+    the critic (train.actors_learn_at = critic) nearly all the learning is the critic's: it may use a core the other
+    roles leave idle."""
 
     def __post_init__(self) -> None:
         if not self.run:
@@ -127,6 +131,8 @@ class UpConfig:
             raise ValueError(f"max_restarts must be >= 0, got {self.max_restarts}")
         if self.status_every_s <= 0:
             raise ValueError(f"status_every_s must be > 0, got {self.status_every_s}")
+        if self.critic_torch_threads < 0:
+            raise ValueError(f"critic_torch_threads must be >= 0, got {self.critic_torch_threads}")
         refuse_serial_only(self.train)
         for name in ("eval_every", "record_every"):
             if getattr(self, name) < 0:
@@ -169,9 +175,10 @@ outcome put a fifth process into every lockstep step, competing for the cores at
 agents take their states (bench/results/bus_overhead.md); a batch every 0.25 s costs next to nothing."""
 
 RESUME_MAY_CHANGE = frozenset({"steps", "resume", "run", "runs_dir", "port", "max_restarts", "status_every_s",
-                               "timeout_s", "eval_every", "eval_episodes", "record_every", "bus"})
+                               "timeout_s", "eval_every", "eval_episodes", "record_every", "bus",
+                               "critic_torch_threads"})
 """What a resumed run may change (its budget, how it is watched, how its roles reach each other: a run
-moved to other hosts or behind a router); everything else is the saved config's."""
+moved to other hosts or behind a router, the critic's threads); everything else is the saved config's."""
 
 RESUME_MAY_CHANGE_HARDWARE = frozenset({"train.device", "train.torch_threads"})
 """Per-process hardware a resumed run may change too: checkpoints are CPU tensors, whatever device wrote them."""
@@ -389,7 +396,10 @@ def _role_configs(config: UpConfig, folder: Path) -> dict[str, object]:
                                    state_path=str(folder / "checkpoints" / f"{sim_role(g)}.json"))
         for g in range(config.groups)
     }
-    roles["critic"] = CriticRunConfig(bus=buses["critic"], max_transitions=config.steps, **common)
+    critic_train = (dataclasses.replace(config.train, torch_threads=config.critic_torch_threads)
+                    if config.critic_torch_threads else config.train)
+    roles["critic"] = CriticRunConfig(bus=buses["critic"], max_transitions=config.steps,
+                                      **{**common, "train": critic_train})
     for agent in config.team:
         roles[f"agent-{agent}"] = AgentRunConfig(id=agent, bus=buses[f"agent-{agent}"], **common)
     roles["supervisor"] = buses["supervisor"]
