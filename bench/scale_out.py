@@ -5,7 +5,7 @@
       decoded by the codec first, as the inbox does), with no bus: what the node's Python costs;
     - ``bus``: a real critic node on loopback Zenoh, fed by a fake publisher of outcome and observation messages
       (48 steps ahead of the critic's progress at most, so nothing is dropped): what a real critic takes in.
-    Updates on: one update round per transition (update-to-data 1, batch 256, the default critic), the agents'
+    Updates on: one update round per transition (update-to-data 1, the default critic and its batch), the agents'
     replies made up on the spot (zeros: the critic's side of a round costs the same).
 (b) **env steps/s for N = 1, 2, 4 groups**: ``l2c up --groups N`` on the ground-truth task (lockstep), timed off
     the critic's progress messages from 20% of the budget to its end, as a ratio to N = 1 in the same run.
@@ -254,7 +254,8 @@ def main() -> None:
     off, off_cpu = ingest_in_process(args.ingest_transitions, updates=False)
     print(f"critic ingest, in process, updates off: {off:,.0f} transitions/s ({off_cpu:,.0f} per CPU s)")
     on, on_cpu = ingest_in_process(args.update_transitions, updates=True)
-    print(f"critic ingest, in process, updates on (1 round per transition, batch 256): {on:,.1f} transitions/s "
+    print(f"critic ingest, in process, updates on (1 round per transition, batch {_training().critic.batch_size}): "
+          f"{on:,.1f} transitions/s "
           f"({on_cpu:,.1f} per CPU s)")
     with tempfile.TemporaryDirectory() as tmp:
         bus = ingest_bus(args.ingest_transitions, Path(tmp))
