@@ -115,7 +115,7 @@ class UpConfig:
     critic_torch_threads: int = 0
     """torch threads of the critic process alone (0: train.torch_threads, as every role). With the actors trained at
     the critic (train.actors_learn_at = critic) nearly all the learning is the critic's: it may use a core the other
-    roles leave idle."""
+    roles leave idle (on 2 cores it did not help: bench/results/bus_overhead.md)."""
 
     def __post_init__(self) -> None:
         if not self.run:
