@@ -276,9 +276,11 @@ def _run_dir_of(path: Path) -> Path:
 
 def load_team(path: str | Path, require_consistent: bool = True, device: torch.device = CPU) -> LoadedTeam:
     """Read an ``l2c up`` run folder (or one of its agent checkpoints) or an ``l2c train`` run folder
-    (or its checkpoint.pt). ``require_consistent``: refuse up checkpoints saved at different
-    transition counts (one agent saved, the other not yet). The actors and encoders run on ``device``, whatever
-    device trained them (checkpoints are CPU tensors)."""
+    (or its checkpoint.pt). ``require_consistent``: refuse up checkpoints whose policies are from different update
+    rounds (one agent saved, the other not yet): their Q-gradients (or weight sendings) applied differ. Their
+    transition counts may differ by what one agent observed and the other not yet when the run stopped, which
+    changes no policy. The actors and encoders run on ``device``, whatever device trained them (checkpoints are
+    CPU tensors)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist")
@@ -308,9 +310,10 @@ def _load_up(run_dir: Path, require_consistent: bool, device: torch.device) -> L
             raise FileNotFoundError(f"{p} is missing (has agent {agent} saved a checkpoint yet?)")
         states[agent] = safe_load(p)
     transitions = {a: int(s["transitions"]) for a, s in states.items()}
-    if require_consistent and len(set(transitions.values())) > 1:
-        raise RuntimeError(f"agent checkpoints of {run_dir} are from different steps {transitions}; "
-                           "try again once every agent has saved")
+    learned = {a: int(s.get("gradients_applied") or 0) for a, s in states.items()}
+    if require_consistent and len(set(learned.values())) > 1:
+        raise RuntimeError(f"agent checkpoints of {run_dir} are from different update rounds (updates applied "
+                           f"{learned}, at transitions {transitions}); try again once every agent has saved")
 
     def make_env(render: bool = False) -> Any:
         return UrbanSearchEnv(dataclasses.replace(up.sim, render_mode="rgb_array" if render else None))

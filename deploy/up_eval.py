@@ -5,8 +5,8 @@ Design: the learning roles are left alone (no role pauses, nothing new crosses t
 starts ``l2c eval RUN_DIR --messages live,zero`` as a child process on the fixed evaluation set
 (odd seeds, disjoint from training) and reads its JSON when it ends; at the end of the run it
 evaluates the final checkpoints the roles saved on exit. So evaluations happen at checkpoint steps:
-choose ``--checkpoint-every`` dividing ``--eval-every``. A checkpoint set whose agents saved at
-different steps is refused by the loader and retried when the files change.
+choose ``--checkpoint-every`` dividing ``--eval-every``. A checkpoint set whose agents saved after
+different update rounds is refused by the loader and retried when the files change.
 """
 
 from __future__ import annotations
