@@ -69,11 +69,15 @@ def outcome(
 @pytest.fixture
 def system(request):
     timeout_s = getattr(request, "param", 120.0)
-    config = small_training()
-    spaces = SpacesMessage(vector_dim=36, image_shape=np.array(IMAGE_SHAPE), action_dim=2, **head(0))
     settings = AgentNodeSettings(
         agent_id="uav1", team=TEAM, lockstep=True, learning_starts=1, encoder_every=1, timeout_s=timeout_s
     )
+    yield from _agent_against_fakes(small_training(), settings)
+
+
+def _agent_against_fakes(config: TrainConfig, settings: AgentNodeSettings):
+    """Agent uav1's node against a fake simulator, peer and critic: yields (agent, fakes, what it sent)."""
+    spaces = SpacesMessage(vector_dim=36, image_shape=np.array(IMAGE_SHAPE), action_dim=2, **head(0))
     agent = NodeThread(
         Role.AGENT,
         "uav1",
@@ -302,22 +306,9 @@ def weights_system():
     """The agent of a run whose actors learn at the critic."""
     config = small_training()
     config.actors_learn_at = "critic"
-    spaces = SpacesMessage(vector_dim=36, image_shape=np.array(IMAGE_SHAPE), action_dim=2, **head(0))
     settings = AgentNodeSettings(agent_id="uav1", team=TEAM, lockstep=True, learning_starts=1, encoder_every=1,
                                  actors_learn_at="critic", actor_sync_every=1)
-    agent = NodeThread(Role.AGENT, "uav1", lambda runtime: AgentNode(
-        runtime, settings, lambda s: make_agent_learner(config, TEAM, "uav1", s)))
-    fakes = FakePeers(agent.port)
-    fakes.serve(keys.SPACES, "uav1", lambda: spaces)
-    sent = {"observation": fakes.listen(keys.OBSERVATION, "uav1"), "command": fakes.listen(keys.COMMAND, "uav1"),
-            "reply": fakes.listen(keys.BATCH_REPLY, "uav1")}
-    fakes.alive(Role.SIM, keys.ENV_ID)
-    fakes.alive(Role.CRITIC, "main")
-    agent.start()
-    assert fakes.liveliness.wait_for({(Role.AGENT, "uav1")}, timeout=60), "agent never announced itself"
-    yield agent, fakes, sent
-    agent.stop()
-    fakes.close()
+    yield from _agent_against_fakes(config, settings)
 
 
 def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_system) -> None:
