@@ -81,6 +81,10 @@ MAX_ACTOR_WEIGHT = 1e4
 """Largest parameter magnitude of an actor's weights the agent accepts from the critic (trained ones are below 10)."""
 
 
+NORM_ROWS_MAX = 256
+"""Observations the critic's copy of an actor queues at most before folding them into its statistics."""
+
+
 class AgentLearner:
     """Actor-encoder of one agent with its optimisers, schedules and local image buffer."""
 
@@ -139,6 +143,7 @@ class AgentLearner:
                                                            config.actor_lr_power))
         torch.random.set_rng_state(gen_state)
         self._scratch_actor: ActorHead | None = None  # where sent weights are checked before they are used
+        self._norm_rows: list[np.ndarray] = []  # the critic's copy: observations not yet in its statistics
         self.actor_updates = 0
         self.encoder_updates = 0
 
@@ -255,6 +260,7 @@ class AgentLearner:
                       ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """This agent's part of an update round: mu'_i(o'_i), and mu_i(o_i) when ``obs`` is given
         (an actor round follows)."""
+        self._fold_norm()
         return self.target_actions(next_obs), (None if obs is None else self.policy_actions(obs))
 
     def apply_q_gradient(self, obs: torch.Tensor, dq_da: torch.Tensor) -> dict[str, float]:
@@ -264,16 +270,28 @@ class AgentLearner:
         return metrics
 
     # ------------------------------------------- actors trained at the critic
-    @torch.no_grad()
     def observe_for_norm(self, obs: np.ndarray) -> None:
         """The critic's copy of this actor: its running statistics follow every observation the critic stores
-        (the agent's own follow what it acts on)."""
+        (the agent's own follow what it acts on). Queued and folded in before the actor is next used
+        (``_fold_norm``), as the critic folds its own: one torch update per stored frame costs more than storing it."""
         if self.actor is not None and self.actor.norm is not None:
-            self.actor.norm.update(torch.as_tensor(np.asarray(obs, np.float32)[: self.spec.vector_dim]).to(self.device))
+            self._norm_rows.append(np.asarray(obs, np.float32)[: self.spec.vector_dim])
+            if len(self._norm_rows) >= NORM_ROWS_MAX:
+                self._fold_norm()
+
+    def _fold_norm(self) -> None:
+        """The queued observations into the running statistics, bit for bit as one update each
+        (``RunningNorm.update_rows``)."""
+        if self._norm_rows:
+            self.actor.norm.update_rows(np.stack(self._norm_rows))
+            self._norm_rows = []
 
     def actor_weights(self) -> np.ndarray:
         """The actor's parameters and running statistics as one float32 vector (``common.nn.flat_weights``)."""
-        return flat_weights(self.actor) if self.actor is not None else np.zeros(0, np.float32)
+        if self.actor is None:
+            return np.zeros(0, np.float32)
+        self._fold_norm()
+        return flat_weights(self.actor)
 
     def actor_weights_size(self) -> int:
         return flat_size(self.actor) if self.actor is not None else 0
@@ -293,8 +311,9 @@ class AgentLearner:
                 raise ValueError(f"a parameter beyond {MAX_ACTOR_WEIGHT:g}")
             if scratch.norm is not None and (float(scratch.norm.var.min()) < 0 or float(scratch.norm.count) <= 0):
                 raise ValueError("running statistics with a negative variance or count")
-            probe = torch.zeros(2, self.spec.obs_dim, device=self.device)
-            probe[1].uniform_(-1.0, 1.0)
+            # Zeros and a fixed spread in [-1, 1]: no draw from torch's generator, which the learners share.
+            probe = torch.stack([torch.zeros(self.spec.obs_dim), torch.linspace(-1.0, 1.0, self.spec.obs_dim)])
+            probe = probe.to(self.device)
             if not torch.isfinite(scratch(probe)[1]).all():
                 raise ValueError("actions that are not finite")
         load_flat_weights(self.actor, flat)
@@ -446,6 +465,8 @@ class AgentLearner:
 
     # --------------------------------------------------------------- state
     def state_dict(self) -> dict:
+        if self.actor is not None:
+            self._fold_norm()
         s: dict = {"rng": self.rng.bit_generator.state, "actor_updates": self.actor_updates,
                    "encoder_updates": self.encoder_updates}
         # All CPU (common.device.to_cpu), so a checkpoint made on a GPU loads anywhere.
@@ -462,6 +483,7 @@ class AgentLearner:
         return to_cpu(s)
 
     def load_state_dict(self, s: dict) -> None:
+        self._norm_rows = []
         self.rng.bit_generator.state = s["rng"]
         self.actor_updates, self.encoder_updates = s["actor_updates"], s["encoder_updates"]
         if self.actor is not None:

@@ -49,7 +49,7 @@ from agents.learner import AgentLearner
 from agents.messages import peers_of, received_messages
 from agents.sent_observations import SentObservations
 from common.checkpoint import CheckpointError, checkpoint_problem, layout_record, restore, save_checkpoint
-from common.schedules import sync_due
+from common.schedules import ACTOR_HOMES, sync_due
 from common.tally import MetricMeans
 from protocol import keys
 from protocol.bus import ask, serve
@@ -133,8 +133,8 @@ class AgentNodeSettings:
     def __post_init__(self) -> None:
         if not 1 <= self.groups <= keys.MAX_GROUPS:
             raise ValueError(f"groups must be in 1..{keys.MAX_GROUPS}, got {self.groups}")
-        if self.actors_learn_at not in ("agents", "critic"):
-            raise ValueError(f"actors_learn_at must be agents or critic, got {self.actors_learn_at!r}")
+        if self.actors_learn_at not in ACTOR_HOMES:
+            raise ValueError(f"actors_learn_at must be one of {ACTOR_HOMES}, got {self.actors_learn_at!r}")
 
 
 MAX_BATCHES = 16

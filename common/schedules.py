@@ -13,6 +13,10 @@ def step_size_factor(t: int, decay_steps: int, power: float) -> float:
     return (1.0 + t / decay_steps) ** (-power)
 
 
+ACTOR_HOMES = ("agents", "critic")
+"""Where the actors can learn (``TrainConfig.actors_learn_at``, and the node settings that carry it)."""
+
+
 def sync_due(transitions: int, learning_starts: int, every: int) -> bool:
     """Whether the critic's copies' weights go to the agents once ``transitions`` transitions are stored and their
     rounds done: at ``learning_starts`` (the agents stop acting at random right after it) and every ``every`` after.

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from common.checkpoint import CheckpointError, checkpoint_problem, layout_record, restore, save_checkpoint
-from common.schedules import sync_due
+from common.schedules import ACTOR_HOMES, sync_due
 from common.tally import EpisodeTally, MetricMeans
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer, TransitionBatch
@@ -119,8 +119,8 @@ class CriticNodeSettings:
     def __post_init__(self) -> None:
         if not 1 <= self.groups <= keys.MAX_GROUPS:
             raise ValueError(f"groups must be in 1..{keys.MAX_GROUPS}, got {self.groups}")
-        if self.actors_learn_at not in ("agents", "critic"):
-            raise ValueError(f"actors_learn_at must be agents or critic, got {self.actors_learn_at!r}")
+        if self.actors_learn_at not in ACTOR_HOMES:
+            raise ValueError(f"actors_learn_at must be one of {ACTOR_HOMES}, got {self.actors_learn_at!r}")
         if self.actor_sync_every < 1:
             raise ValueError(f"actor_sync_every must be >= 1, got {self.actor_sync_every}")
 

@@ -13,11 +13,9 @@ from typing import Any
 
 from agents.config import AgentConfig
 from common.device import DEVICE_NAMES, DeviceName
+from common.schedules import ACTOR_HOMES
 from critic.config import CriticConfig
 from protocol.codec import WIRE_FLOAT_DTYPES
-
-ACTOR_HOMES = ("agents", "critic")
-"""Where the actors can learn (``TrainConfig.actors_learn_at``)."""
 
 
 def _check(cond: bool, name: str, value: object, why: str) -> None:

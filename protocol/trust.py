@@ -158,11 +158,10 @@ def gradient_problem(dq_da: np.ndarray, rows: int, width: int, max_norm: float) 
 
 
 def weights_problem(weights: np.ndarray, size: int) -> Refusal | None:
-    """An actor's flat weights for an actor of ``size`` floats: the right length, finite."""
+    """An actor's flat weights for an actor of ``size`` floats: the right length (the codec has refused any that
+    are not finite; what values an actor can have, ``AgentLearner.load_actor_weights`` checks)."""
     if weights.shape != (size,):
         return Refusal("weights_bad_size", f"shape {weights.shape}, expected ({size},)")
-    if not np.isfinite(weights).all():
-        return Refusal("weights_not_finite", "NaN or Inf")
     return None
 
 
