@@ -12,6 +12,10 @@ span (the supervisor's share is the figure to watch).
 
     .venv/bin/python bench/bus_overhead.py --out bench/results
 
+With ``--repeats R`` each task runs R serial-then-distributed pairs back to back and reports the median of the
+pairs' ratios: this machine's speed drifts by up to 2x between runs minutes apart, so a ratio is only fair
+between neighbours.
+
 Target: distributed / serial >= 0.8 on the ground-truth task. Ends with one line of JSON.
 """
 
@@ -20,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -124,7 +129,9 @@ def wire_flags(args: argparse.Namespace) -> list[str]:
             "--train-update-wire-dtype", args.update_wire_dtype]
 
 
-def measure_task(observation: str, args: argparse.Namespace, cores: int, tmp: Path) -> dict:
+def measure_once(observation: str, args: argparse.Namespace, threads_to_time: list[int], tmp: Path,
+                 repeat: int) -> dict:
+    """One serial-then-distributed pair: each timed at every thread count, the best of each compared."""
     steps, learning_starts = getattr(args, f"{observation}_steps"), getattr(args, f"{observation}_learning_starts")
     start = learning_starts + 50  # past the first updates' warm-up
     env = {"preset": args.preset, "observation": observation}
@@ -132,34 +139,34 @@ def measure_task(observation: str, args: argparse.Namespace, cores: int, tmp: Pa
     # may not gain from a second thread (or lose, on a busy machine), so one thread is timed too, and the
     # baseline is the faster of the two: the best this process does on these cores.
     by_threads: dict[int, float] = {}
-    for threads in sorted({1, cores}, reverse=True):
+    for threads in threads_to_time:
         config = TrainConfig(env_kwargs=json.dumps(env), total_steps=steps, learning_starts=learning_starts,
                              eval_every=0, checkpoint_every=0, progress=False, torch_threads=threads,
-                             run_dir=str(tmp / f"serial-{observation}-{threads}"),
+                             run_dir=str(tmp / f"serial-{observation}-{threads}-{repeat}"),
                              actors_learn_at=args.actors_learn_at, actor_sync_every=args.actor_sync_every,
                              update_wire_dtype=args.update_wire_dtype)
         by_threads[threads] = serial_rate(config, start, args.serial_max_s)
-        print(f"{observation}: serial      {by_threads[threads]:.2f} env steps/s (from step {start}, learning, "
-              f"{threads} torch threads)", flush=True)
+        print(f"{observation} #{repeat}: serial      {by_threads[threads]:.2f} env steps/s (from step {start}, "
+              f"learning, {threads} torch threads)", flush=True)
     best_threads = max(by_threads, key=by_threads.__getitem__)
     serial = by_threads[best_threads]
     # The same choice for the roles: in lockstep they mostly run one at a time (each waits on the others within a
     # step), so a role may use a second core while the rest wait.
     # Keyed "<roles' threads>" or, with --critic-threads, "1+<critic's threads>": every role at 1, the critic at more.
     runs: dict[str, tuple[float, dict[str, float], dict]] = {}
-    variants = [(t, 0) for t in sorted({1, cores}, reverse=True)]
+    variants = [(t, 0) for t in threads_to_time]
     variants += [(1, args.critic_threads)] if args.critic_threads > 1 else []
     for threads, critic_threads in variants:
         label = f"1+{critic_threads}" if critic_threads else str(threads)
         runs[label] = distributed_rate(observation, args.preset, steps, learning_starts,
-                                       tmp / f"up-{observation}-{label}", start, threads, wire_flags(args),
+                                       tmp / f"up-{observation}-{label}-{repeat}", start, threads, wire_flags(args),
                                        critic_threads)
-        print(f"{observation}: distributed {runs[label][0]:.2f} env steps/s (4 roles over loopback Zenoh, lockstep, "
-              f"torch threads {label} each); CPU ms per env step {runs[label][1]}", flush=True)
+        print(f"{observation} #{repeat}: distributed {runs[label][0]:.2f} env steps/s (4 roles over loopback Zenoh, "
+              f"lockstep, torch threads {label} each); CPU ms per env step {runs[label][1]}", flush=True)
     role_threads = max(runs, key=lambda t: runs[t][0])
     distributed, cpu_ms, summary = runs[role_threads]
     ratio = distributed / serial
-    print(f"{observation}: ratio {ratio:.3f} (best distributed / best serial)", flush=True)
+    print(f"{observation} #{repeat}: ratio {ratio:.3f} (best distributed / best serial)", flush=True)
     return {"steps": steps, "learning_starts": learning_starts, "timed_from_step": start,
             "serial_env_steps_per_s_by_torch_threads": {str(t): round(r, 3) for t, r in by_threads.items()},
             "serial_torch_threads": best_threads, "serial_env_steps_per_s": round(serial, 3),
@@ -167,6 +174,22 @@ def measure_task(observation: str, args: argparse.Namespace, cores: int, tmp: Pa
             "distributed_torch_threads": role_threads, "distributed_env_steps_per_s": round(distributed, 3),
             "ratio_distributed_to_serial": round(ratio, 3), "cpu_ms_per_env_step": cpu_ms,
             "network_bytes_per_env_step": summary["network_bytes_per_step"]}
+
+
+def measure_task(observation: str, args: argparse.Namespace, cores: int, tmp: Path) -> dict:
+    """``--repeats`` interleaved pairs, since this machine's speed drifts between runs minutes apart: each pair's
+    ratio compares two runs made back to back, and the task's figure is the median of the pairs' ratios."""
+    threads_to_time = args.torch_threads or sorted({1, cores}, reverse=True)
+    pairs = [measure_once(observation, args, threads_to_time, tmp, repeat) for repeat in range(args.repeats)]
+    ratios = [pair["ratio_distributed_to_serial"] for pair in pairs]
+    median = float(statistics.median(ratios))
+    print(f"{observation}: ratios {ratios}, median {median:.3f}", flush=True)
+    median_pair = min(pairs, key=lambda pair: abs(pair["ratio_distributed_to_serial"] - median))
+    return {**median_pair, "ratio_distributed_to_serial": round(median, 3),
+            "ratio_distributed_to_serial_per_pair": ratios,
+            "serial_env_steps_per_s_per_pair": [pair["serial_env_steps_per_s"] for pair in pairs],
+            "distributed_env_steps_per_s_per_pair": [pair["distributed_env_steps_per_s"] for pair in pairs],
+            "pairs": pairs}
 
 
 def main() -> None:
@@ -191,6 +214,11 @@ def main() -> None:
     parser.add_argument("--critic-threads", type=int, default=0,
                         help="also time the distributed run with every role at 1 torch thread but the critic at this "
                              "many (l2c up --critic-torch-threads; 0: not)")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="serial-then-distributed pairs per task, run back to back; the figure is the median of "
+                             "the pairs' ratios")
+    parser.add_argument("--torch-threads", type=int, nargs="+", default=None,
+                        help="torch thread counts to time each side at (default: the cores available, and 1)")
     parser.add_argument("--out", type=Path, default=None, help="write <out>/<--name>.json")
     parser.add_argument("--name", default="bus_overhead", help="file name of the JSON under --out")
     args = parser.parse_args()
@@ -201,6 +229,7 @@ def main() -> None:
                "load_average_1min": round(os.getloadavg()[0], 2),
                "target_ratio_ground_truth": 0.8, "actors_learn_at": args.actors_learn_at,
                "actor_sync_every": args.actor_sync_every, "update_wire_dtype": args.update_wire_dtype,
+               "repeats": args.repeats,
                "command": " ".join(["python", "bench/bus_overhead.py", *sys.argv[1:]]), "tasks": tasks}
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
