@@ -12,7 +12,8 @@
 
     nice -n 10 .venv/bin/python bench/scale_out.py --out bench/results
 
-Target (a): >= 5,000 transitions/s with updates off. The last line of output is the JSON of all figures.
+Target (a): >= 5,000 transitions/s with updates off: the median of ``--ingest-repeats`` feeds of a fresh critic.
+The last line of output is the JSON of all figures.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -171,7 +173,7 @@ def ingest_bus(transitions: int, runs: Path) -> dict:
             rng = np.random.default_rng(0)
             steps = int(transitions * EPISODE / (EPISODE - 1)) + 2
             messages = [_step_messages(t, rng, epoch) for t in range(steps)]  # made before the clock starts
-            acked, t, stored = -1, 0, 0
+            acked, t, stored, refused = -1, 0, 0, 0
             began = cpu_began = None  # timed from the first progress: the critic's start-up is not ingest
             while t < steps:
                 if began is None and acked >= 0:
@@ -184,6 +186,7 @@ def ingest_bus(transitions: int, runs: Path) -> dict:
                 if got is None:
                     raise RuntimeError(f"the critic stalled at step {acked}")
                 heard = [got, *progress.drain()]
+                refused = _refused(metrics, refused)
                 acked = max([acked, *(g.message.step for g in heard)])
                 stored = max([stored, *(g.message.transitions for g in heard)])
             while acked < steps - 1 and (got := progress.get(timeout=60)) is not None:
@@ -193,12 +196,17 @@ def ingest_bus(transitions: int, runs: Path) -> dict:
         finally:
             critic.terminate()
             critic.wait(timeout=60)
-        refused = 0.0
-        for got in metrics.drain():  # its final metrics count what it refused
-            refused = max(refused, got.message.values.get("critic/bad_input", 0.0))
+        refused = _refused(metrics, refused)  # its final metrics count what it refused
         for closer in [*specs, *tokens, progress, metrics, *pubs.values()]:
             closer.undeclare()
-    return {"wall": stored / elapsed, "per_cpu_s": stored / cpu, "stored": stored, "refused": int(refused)}
+    return {"wall": stored / elapsed, "per_cpu_s": stored / cpu, "stored": stored, "refused": refused}
+
+
+def _refused(metrics: Inbox, refused: int) -> int:
+    """The most messages the critic's metrics (drained: they would fill the inbox in a long feed) say it refused."""
+    for got in metrics.drain():
+        refused = max(refused, int(got.message.values.get("critic/bad_input", 0.0)))
+    return refused
 
 
 def _spec(layout: AgentLayout, epoch: int) -> object:
@@ -238,7 +246,10 @@ def scale(groups: int, steps: int, learning_starts: int, runs: Path) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--ingest-transitions", type=int, default=20_000, help="transitions fed with updates off")
+    parser.add_argument("--ingest-transitions", type=int, default=100_000,
+                        help="transitions fed with updates off, per feed (100,000: ~20 s, so start-up weighs little)")
+    parser.add_argument("--ingest-repeats", type=int, default=3,
+                        help="feeds of a fresh critic process; the figure is their median (this machine drifts)")
     parser.add_argument("--update-transitions", type=int, default=300, help="transitions fed with updates on")
     parser.add_argument("--groups", type=int, nargs="+", default=[1, 2, 4], help="rollout groups to time")
     parser.add_argument("--steps", type=int, default=1_000, help="env steps (transitions) of each l2c up run")
@@ -257,13 +268,24 @@ def main() -> None:
     print(f"critic ingest, in process, updates on (1 round per transition, batch {_training().critic.batch_size}): "
           f"{on:,.1f} transitions/s "
           f"({on_cpu:,.1f} per CPU s)")
-    with tempfile.TemporaryDirectory() as tmp:
-        bus = ingest_bus(args.ingest_transitions, Path(tmp))
-    print(f"critic process over loopback Zenoh, updates off: {bus['wall']:,.0f} transitions/s "
-          f"({bus['per_cpu_s']:,.0f} per CPU s of the critic; {bus['stored']} stored, {bus['refused']} refused)")
-    figures.update({"ingest_transitions_per_s": round(bus["wall"]),
-                    "ingest_transitions_per_critic_cpu_s": round(bus["per_cpu_s"]),
-                    "ingest_bus_transitions_stored": bus["stored"], "ingest_bus_refused_messages": bus["refused"],
+    feeds = []
+    for repeat in range(args.ingest_repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            feeds.append(ingest_bus(args.ingest_transitions, Path(tmp)))
+        bus = feeds[-1]
+        print(f"critic process over loopback Zenoh, updates off, feed {repeat}: {bus['wall']:,.0f} transitions/s "
+              f"({bus['per_cpu_s']:,.0f} per CPU s of the critic; {bus['stored']} stored, {bus['refused']} refused)",
+              flush=True)
+    wall = statistics.median(feed["wall"] for feed in feeds)
+    per_cpu = statistics.median(feed["per_cpu_s"] for feed in feeds)
+    print(f"critic process over loopback Zenoh, updates off, median of {len(feeds)} feeds: {wall:,.0f} transitions/s "
+          f"({per_cpu:,.0f} per CPU s)")
+    figures.update({"ingest_transitions_per_s": round(wall),
+                    "ingest_transitions_per_critic_cpu_s": round(per_cpu),
+                    "ingest_transitions_per_s_per_feed": [round(feed["wall"]) for feed in feeds],
+                    "ingest_transitions_per_critic_cpu_s_per_feed": [round(feed["per_cpu_s"]) for feed in feeds],
+                    "ingest_bus_transitions_stored": [feed["stored"] for feed in feeds],
+                    "ingest_bus_refused_messages": sum(feed["refused"] for feed in feeds),
                     "ingest_in_process_updates_off_transitions_per_s": round(off),
                     "ingest_in_process_updates_off_transitions_per_cpu_s": round(off_cpu),
                     "ingest_in_process_updates_on_transitions_per_s": round(on, 1),
