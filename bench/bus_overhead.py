@@ -101,26 +101,26 @@ def distributed_rate(observation: str, preset: str, steps: int, learning_starts:
                "--checkpoint-every", "0", "--eval-every", "0",  # as the serial loop: no evaluation, no checkpoints
                "--train-torch-threads", str(threads), "--critic-torch-threads", str(critic_threads), *(extra or [])]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    times: dict[int, float] = {}
-    cpu_at: dict[int, dict[str, float | None]] = {}
+    # The span runs from the first progress at or past ``start`` to the one at ``steps``: a critic that batches its
+    # reports (free-running, or with the actors at the critic) does not report every transition count.
+    marks: list[tuple[int, float, dict[str, float | None]]] = []  # (transitions, time, CPU s per process)
     with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as session:
         progress = Inbox(session, keys.data_key("overhead", keys.CRITIC_PROGRESS, "main"), CriticProgress,
                          BadInputLog("bench"), "overhead")
-        while steps not in times:
+        while not marks or marks[-1][0] < steps:
             got = progress.get(timeout=300)
             if got is None:
                 raise RuntimeError("the distributed run stalled")
             transitions = got.message.transitions
-            if transitions not in times:
-                times[transitions] = time.perf_counter()
-                if transitions in (start, steps):
-                    cpu_at[transitions] = {name: cpu_seconds(pid) for name, pid in role_processes(process.pid).items()}
+            if transitions >= steps or (not marks and transitions >= start):
+                marks.append((transitions, time.perf_counter(),
+                              {name: cpu_seconds(pid) for name, pid in role_processes(process.pid).items()}))
     stdout, _ = process.communicate(timeout=300)
     summary = json.loads([line for line in stdout.splitlines() if line.startswith('{"bench": "up"')][-1])
-    first, last = cpu_at[start], cpu_at[steps]
-    cpu_ms = {name: round(1000 * (last[name] - first[name]) / (steps - start), 3)
+    (first_n, first_t, first), (last_n, last_t, last) = marks[0], marks[-1]
+    cpu_ms = {name: round(1000 * (last[name] - first[name]) / (last_n - first_n), 3)
               for name in sorted(last) if last[name] is not None and first.get(name) is not None}
-    return (steps - start) / (times[steps] - times[start]), cpu_ms, summary
+    return (last_n - first_n) / (last_t - first_t), cpu_ms, summary
 
 
 def wire_flags(args: argparse.Namespace) -> list[str]:
