@@ -388,9 +388,10 @@ class CriticNode:
                     return
                 continue
             if self.current_step is not None and (self.rounds_left == 0 or not self.s.lockstep):
-                if self.sync_pending:
+                weights_sent = self.sync_pending
+                if weights_sent:
                     self._send_weights()
-                self._report(self.lines[self.current_group], self.current_step)
+                self._report(self.lines[self.current_group], self.current_step, urgent=weights_sent)
                 self.current_step = None
                 if self.s.max_transitions and self.transitions >= self.s.max_transitions:
                     self._publish_metrics(0)
@@ -423,13 +424,18 @@ class CriticNode:
                 return line, step
         return self.lines[0], None
 
-    def _report(self, line: _Line, step: int) -> None:
+    def _report(self, line: _Line, step: int, urgent: bool = False) -> None:
+        """Progress up to ``step``: sent now in lockstep where the agents wait for it (every step of the paper's round;
+        with the actors here, the steps weights were sent at, ``urgent``), else batched as when free-running."""
         line.last_progress = CriticProgress(run=self.node.run, sender="critic", episode=0, step=step,
                                             epoch=line.epochs.epoch or 0,
                                             transitions=self.transitions, updates=self.critic.updates,
                                             gradients=self.gradients_sent)
         line.unreported += 1
-        if self.s.lockstep or line.unreported >= PROGRESS_BATCH_STEPS:
+        # With the actors here, an agent waits only at a weight sending or FREE_RUN_LEAD steps behind: a report per
+        # step would cost the critic a message and every agent a wake-up per step for nothing.
+        waited_for = self.s.lockstep and (not self.copies or urgent)
+        if waited_for or line.unreported >= PROGRESS_BATCH_STEPS:
             self._send_progress(line)
         if step % self.s.metrics_every == 0 and line.index == 0:
             self._publish_metrics(step)
