@@ -89,14 +89,12 @@ class AgentLearner:
     """Actor-encoder of one agent with its optimisers, schedules and local image buffer."""
 
     def __init__(self, spec: AgentSpec, config: AgentConfig, seed: int = 0, device: torch.device = CPU,
-                 actor_trained_here: bool = True, actor_only: bool = False) -> None:
-        """``actor_trained_here``: False when the critic trains this actor and sends its weights
-        (``TrainConfig.actors_learn_at = "critic"``): acting then leaves the weights as they came, running
-        statistics included. ``actor_only``: the critic's copy of the actor, without autoencoder or images (the
-        autoencoder is built and dropped all the same, so that the copy starts from this agent's weights)."""
+                 actor_only: bool = False) -> None:
+        """``actor_only``: the critic's copy of the actor (``TrainConfig.actors_learn_at = "critic"``), without
+        autoencoder or images (the autoencoder is built and dropped all the same, so that the copy starts from this
+        agent's weights)."""
         self.spec, self.config = spec, config
         self.device = device
-        self.actor_trained_here = actor_trained_here
         self.rng = np.random.default_rng(seed)
         gen_state = torch.random.get_rng_state()
         torch.manual_seed(seed)
@@ -195,7 +193,7 @@ class AgentLearner:
         if self.actor is None:
             return np.zeros((len(obs), 0), dtype=np.float32)
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).reshape(len(obs), -1).to(self.device)
-        if explore and self.actor.norm is not None and self.actor_trained_here:
+        if explore and self.actor.norm is not None:  # also with the actors at the critic: see load_actor_weights
             self.actor.norm.update(o[:, : self.spec.vector_dim])
         a = self.actor(o)[0].cpu().numpy().copy()
         if explore:
@@ -271,9 +269,9 @@ class AgentLearner:
 
     # ------------------------------------------- actors trained at the critic
     def observe_for_norm(self, obs: np.ndarray) -> None:
-        """The critic's copy of this actor: its running statistics follow every observation the critic stores
-        (the agent's own follow what it acts on). Queued and folded in before the actor is next used
-        (``_fold_norm``), as the critic folds its own: one torch update per stored frame costs more than storing it."""
+        """The critic's copy of this actor: its running statistics take in what the agent acts on, as the agent's
+        own would (the critic calls this once the step's rounds are done). Queued and folded in before the actor is
+        next used (``_fold_norm``), as the critic folds its own: a torch update per frame costs more than storing it."""
         if self.actor is not None and self.actor.norm is not None:
             self._norm_rows.append(np.asarray(obs, np.float32)[: self.spec.vector_dim])
             if len(self._norm_rows) >= NORM_ROWS_MAX:
@@ -297,9 +295,14 @@ class AgentLearner:
         return flat_size(self.actor) if self.actor is not None else 0
 
     def load_actor_weights(self, flat: np.ndarray) -> None:
-        """Act with ``flat`` (``actor_weights`` of the critic's copy) from now on. ValueError, and the actor
-        unchanged, for weights no actor could have: the wrong size, parameters beyond ``MAX_ACTOR_WEIGHT``,
-        running statistics with a variance below zero, or actions that are not finite."""
+        """Act with the parameters of ``flat`` (``actor_weights`` of the critic's copy) from now on. ValueError, and
+        the actor unchanged, for weights no actor could have: the wrong size, parameters beyond
+        ``MAX_ACTOR_WEIGHT``, running statistics with a variance below zero, or actions that are not finite.
+
+        The agent keeps its own running statistics, updated as it acts: the copy's take in the same observations
+        (``observe_for_norm``: what this agent acts on), so the sent ones are the same, only older by the lag, and
+        rounded by the wire. So the statistics never lag, and with weights every transition as float32 the agent acts
+        as the paper's round would have it act, bit for bit."""
         if self.actor is None:
             return
         if self._scratch_actor is None:
@@ -309,14 +312,17 @@ class AgentLearner:
         with torch.no_grad():
             if any(float(p.abs().max()) > MAX_ACTOR_WEIGHT for p in scratch.parameters()):
                 raise ValueError(f"a parameter beyond {MAX_ACTOR_WEIGHT:g}")
-            if scratch.norm is not None and (float(scratch.norm.var.min()) < 0 or float(scratch.norm.count) <= 0):
-                raise ValueError("running statistics with a negative variance or count")
+            if scratch.norm is not None:
+                if float(scratch.norm.var.min()) < 0 or float(scratch.norm.count) <= 0:
+                    raise ValueError("running statistics with a negative variance or count")
+                scratch.norm.load_state_dict(self.actor.norm.state_dict())  # what the agent will act with
             # Zeros and a fixed spread in [-1, 1]: no draw from torch's generator, which the learners share.
             probe = torch.stack([torch.zeros(self.spec.obs_dim), torch.linspace(-1.0, 1.0, self.spec.obs_dim)])
             probe = probe.to(self.device)
             if not torch.isfinite(scratch(probe)[1]).all():
                 raise ValueError("actions that are not finite")
-        load_flat_weights(self.actor, flat)
+            for mine, sent in zip(self.actor.parameters(), scratch.parameters(), strict=True):
+                mine.copy_(sent)
 
     # --------------------------------------------------------------- autoencoder
     def observe_image(self, image: np.ndarray) -> None:

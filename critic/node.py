@@ -179,6 +179,8 @@ class CriticNode:
         self.copies: list[ActorCopy] = []
         self.sync_pending = False
         """The actors' weights are due once the rounds of the step stored last are done."""
+        self.acted_on: list[np.ndarray] | None = None
+        """Observations of the step being stored that the agents will act on (``_copies_observe``)."""
         self.rng = np.random.default_rng(settings.seed)
         self.credit = UpdateCredit(settings.learning_starts, settings.updates_per_step)
         self.transitions = 0
@@ -391,6 +393,7 @@ class CriticNode:
                 weights_sent = self.sync_pending
                 if weights_sent:
                     self._send_weights()
+                self._copies_observe()
                 self._report(self.lines[self.current_group], self.current_step, urgent=weights_sent)
                 self.current_step = None
                 if self.s.max_transitions and self.transitions >= self.s.max_transitions:
@@ -519,10 +522,19 @@ class CriticNode:
             if self.s.checkpoint_every and self.transitions % self.s.checkpoint_every == 0:
                 self._save_checkpoint()
         self.critic.observe([o[None] for o in observations])
-        for copy, o in zip(self.copies, observations, strict=False):
-            copy.observe_for_norm(o)
+        if self.copies and not ended and self.transitions >= self.s.learning_starts:
+            self.acted_on = observations  # the agents act on these next (never on an episode's last observation)
         line.previous_episode = outcome.episode
         self.current_step = t
+
+    def _copies_observe(self) -> None:
+        """The actor copies take into their running statistics what the agents act on, after the step's rounds and
+        weight sending, as an agent's own actor does when it acts next: the copies then learn exactly what the
+        agents' actors would (with weights every transition as float32, the paper's round, bit for bit)."""
+        if self.acted_on is not None:
+            for copy, o in zip(self.copies, self.acted_on, strict=True):
+                copy.observe_for_norm(o)
+            self.acted_on = None
 
     def _frame_written(self, line: _Line, t: int, changed: list[int]) -> None:
         """Note the frame just written for group ``line``'s step ``t`` and journal the ``changed`` slots."""

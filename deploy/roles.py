@@ -64,7 +64,7 @@ def agent_learner(config: TrainConfig, team: Sequence[str], layout: AgentLayout,
         size = config.agent.image_buffer_size
         check_fits("agent.image_buffer_size", size, size * int(np.prod(layout.image_shape)))
     return AgentLearner(layout, config.agent, seed=agent_seed(config.seed, list(team).index(layout.name)),
-                        device=device, actor_trained_here=config.actors_learn_at == "agents")
+                        device=device)
 
 
 def actor_copies(config: TrainConfig, team: Sequence[str], layouts: Sequence[AgentLayout],

@@ -118,6 +118,8 @@ class SerialTrainer:
         else:
             actions = [ag.act(o, self.env_step, explore=True)
                        for ag, o in zip(self.agents, self._obs, strict=True)]
+            for copy, o in zip(self.copies, self._obs, strict=False):
+                copy.observe_for_norm(o)  # what the agent's own actor would have taken into its statistics
         raw, messages, reward, terminated, truncated, success = self._env_step(self.env, actions)
         self._messages = messages
         next_obs = self._abstract(raw, self._received(messages), store_images=True,
@@ -137,10 +139,9 @@ class SerialTrainer:
         return None
 
     def _critic_observes(self, observations: list[np.ndarray]) -> None:
-        """What the critic does with every observation it stores: its input statistics (and its actor copies')."""
+        """What the critic does with every observation it stores: its input statistics. (Its actor copies take in
+        only what the agents act on, in ``collect_step``, as the agents' own actors do.)"""
         self.critic.observe([o[None] for o in observations])
-        for copy, o in zip(self.copies, observations, strict=False):
-            copy.observe_for_norm(o)
 
     def _frame_written(self) -> None:
         if self.frame_images is not None:

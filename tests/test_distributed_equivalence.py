@@ -213,8 +213,12 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, 
                     torch.testing.assert_close(a, b, **tolerance)
             acting, serial_acting = agents[agent].node.learner, serial.agents[i]
             assert acting.actor_updates == 0
-            for a, b in zip(acting.actor.state_dict().values(), serial_acting.actor.state_dict().values(), strict=True):
+            # The parameters are the last sending's; the running statistics are the agent's own, which also took in
+            # what it acted on past the serial run's end (it need not wait for the critic between sendings).
+            for a, b in zip(acting.actor.parameters(), serial_acting.actor.parameters(), strict=True):
                 torch.testing.assert_close(a, b, **tolerance)
+            if acting.actor.norm is not None:
+                assert acting.actor.norm.count >= serial_acting.actor.norm.count > 1
         return
     assert "actor_weights" not in streams, streams
     for i, agent in enumerate(TEAM):

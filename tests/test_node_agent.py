@@ -311,6 +311,10 @@ def weights_system():
     yield from _agent_against_fakes(config, settings)
 
 
+def parameters(module: torch.nn.Module) -> np.ndarray:
+    return np.concatenate([p.detach().numpy().reshape(-1) for p in module.parameters()])
+
+
 def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_system) -> None:
     agent, fakes, sent = weights_system
     rng = np.random.default_rng(3)
@@ -343,7 +347,9 @@ def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_s
     first = flat_weights(trained)
     fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(1, first))
     expect(sent["command"], 1)
-    np.testing.assert_array_equal(learner.actor_weights(), first)
+    # It acts with the sent parameters, and its own running statistics (the critic's copy takes in the same steps).
+    np.testing.assert_array_equal(parameters(learner.actor), parameters(trained))
+    assert learner.actor.norm.count > 1
 
     # Refused and counted, changing nothing: the wrong size, an older version, update-round traffic.
     fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(2, np.zeros(size + 1, np.float32)))
@@ -354,14 +360,14 @@ def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_s
     request_batch(fakes, 1, 0, rng.standard_normal((8, 48)).astype(np.float32))
     fakes.publish(keys.Q_GRADIENT, "uav1",
                   QGradient(batch_id=1, dq_da=np.ones((8, 6), np.float32), **head(1, 0, "critic")))
-    second = first.copy()
-    second[0] = 0.5
-    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(2, second))  # after the hostile ones: still heard
+    with torch.no_grad():
+        next(trained.parameters()).add_(0.5)
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(2, flat_weights(trained)))  # after the hostile ones: heard
     peer_said(1)
     publish_step(fakes, 2, rng)
     progress(fakes, 2, gradients=2)
     expect(sent["command"], 2)
-    np.testing.assert_array_equal(learner.actor_weights(), second)
+    np.testing.assert_array_equal(parameters(learner.actor), parameters(trained))
     counts = agent.runtime.bad.counts
     assert (counts["weights_bad_size"], counts["weights_old"], counts["weights_bad_values"],
             counts["update_round_unexpected"]) == (1, 1, 2, 2), counts

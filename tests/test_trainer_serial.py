@@ -123,7 +123,8 @@ def test_train_command_runs_the_serial_trainer(tmp_path, capsys):
 
 def test_actors_at_the_critic_start_as_the_agents_and_reach_them_every_k_steps(tmp_path):
     """The critic's copies are built from the agents' seeds (the camera agent's autoencoder draws included); the
-    agents act with the copies' weights as the wire carried them at the last sending, and never learn themselves."""
+    agents act with the copies' parameters as the wire carried them at the last sending, and never learn themselves;
+    their running statistics, their own, are the copies' (both take in what the agents act on)."""
     from common.schedules import sync_due
     from protocol.codec import wire_rounded
 
@@ -141,5 +142,32 @@ def test_actors_at_the_critic_start_as_the_agents_and_reach_them_every_k_steps(t
         if copy.actor is None:
             continue
         assert agent.actor_updates == 0 < copy.actor_updates
-        np.testing.assert_array_equal(agent.actor_weights(), wire_rounded(copy.actor_weights(), "float16"))
+        copy.actor_weights()  # folds what it has queued into its statistics
+        for mine, sent in zip(agent.actor.parameters(), copy.actor.parameters(), strict=True):
+            np.testing.assert_array_equal(mine.detach().numpy(), wire_rounded(sent.detach().numpy(), "float16"))
+        for name, mine in agent.actor.norm.state_dict().items():
+            torch.testing.assert_close(mine, copy.actor.norm.state_dict()[name], rtol=0, atol=0)
+        assert agent.actor.norm.count > 1
         assert not np.array_equal(agent.actor_weights(), before)
+
+
+def test_actors_at_the_critic_with_weights_every_transition_as_float32_are_the_papers_round(tmp_path):
+    """With weights sent after every transition, unrounded, the actors at the critic learn exactly what the paper's
+    round teaches the agents' own actors: same actions stored, same actor and critic parameters, bit for bit. So
+    whatever the actors at the critic learn differently comes from the lag and the rounding alone."""
+    runs = {}
+    for mode in ("agents", "critic"):
+        cfg = _cfg(tmp_path / mode, eval_every=0, checkpoint_every=0, total_steps=150, actors_learn_at=mode,
+                   actor_sync_every=1, update_wire_dtype="float32")
+        runs[mode] = SerialTrainer(cfg)
+        runs[mode].train()
+    paper, at_critic = runs["agents"], runs["critic"]
+    for agent, copy in zip(paper.agents, at_critic.copies, strict=True):
+        if agent.actor is None:
+            continue
+        assert agent.actor.norm is not None and agent.actor_updates == copy.actor_updates > 0
+        np.testing.assert_array_equal(agent.actor_weights(), copy.actor_weights())
+    for mine, theirs in zip(paper.critic.state_dict().values(), at_critic.critic.state_dict().values(), strict=True):
+        torch.testing.assert_close(mine, theirs, rtol=0, atol=0)
+    for mine, theirs in zip(paper.replay.actions, at_critic.replay.actions, strict=True):
+        np.testing.assert_array_equal(mine, theirs)
