@@ -113,4 +113,4 @@ def local_round(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[
     metrics, grads = critic_round(critic, batch, [t for t, _ in replies], [p for _, p in replies] if want else None)
     if grads is None:
         return metrics, [{} for _ in copies]
-    return metrics, [copy.apply_q_gradient(o, g.contiguous()) for copy, o, g in zip(copies, obs, grads, strict=True)]
+    return metrics, [copy.apply_q_gradient(o, g) for copy, o, g in zip(copies, obs, grads, strict=True)]
