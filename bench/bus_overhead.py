@@ -178,7 +178,8 @@ def measure_once(observation: str, args: argparse.Namespace, threads_to_time: li
 
 def measure_task(observation: str, args: argparse.Namespace, cores: int, tmp: Path) -> dict:
     """``--repeats`` interleaved pairs, since this machine's speed drifts between runs minutes apart: each pair's
-    ratio compares two runs made back to back, and the task's figure is the median of the pairs' ratios."""
+    ratio compares two runs made back to back, and the task's figure is the median of the pairs' ratios. The other
+    figures are those of the pair whose ratio is nearest that median (with an odd ``--repeats``, the median's own)."""
     threads_to_time = args.torch_threads or sorted({1, cores}, reverse=True)
     pairs = [measure_once(observation, args, threads_to_time, tmp, repeat) for repeat in range(args.repeats)]
     ratios = [pair["ratio_distributed_to_serial"] for pair in pairs]
