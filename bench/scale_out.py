@@ -4,7 +4,9 @@
     - ``in_process``: the critic node's own code path (``CriticNode._dispatch`` / ``_advance``, every message
       decoded by the codec first, as the inbox does), with no bus: what the node's Python costs;
     - ``bus``: a real critic node on loopback Zenoh, fed by a fake publisher of outcome and observation messages
-      (48 steps ahead of the critic's progress at most, so nothing is dropped): what a real critic takes in.
+      (48 steps ahead of the critic's progress at most, so nothing is dropped): what a real critic takes in. The
+      feed is encoded before the clock starts (the publisher stands in for senders on other hosts); each repeat
+      also feeds it encoded as sent, as the earlier runs did.
     Updates on: one update round per transition (update-to-data 1, the default critic and its batch), the agents'
     replies made up on the spot (zeros: the critic's side of a round costs the same).
 (b) **env steps/s for N = 1, 2, 4 groups**: ``l2c up --groups N`` on the ground-truth task (lockstep), timed off
@@ -146,9 +148,13 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def ingest_bus(transitions: int, runs: Path) -> dict:
+def ingest_bus(transitions: int, runs: Path, encode_live: bool = False) -> dict:
     """A real critic process (``l2c critic``, updates off, free-running) on loopback Zenoh, fed by this process:
-    transitions/s of wall time and per CPU second of the critic process, and the messages it refused."""
+    transitions/s of wall time and per CPU second of the critic process, and the messages it refused.
+
+    The feed's messages are encoded before the clock starts, so that on these 2 cores the fake publisher (which
+    stands in for senders on other hosts) takes as little of the critic's CPU as it can; ``encode_live``: encoded
+    as they are sent, as the runs before 2026-12-15's last one did (the feeder then used ~0.7 of a core)."""
     port = free_port()
     command = [sys.executable, "-m", "deploy.cli", "critic", "--run", RUN, "--team", *TEAM, "--no-lockstep",
                "--run-dir", str(runs / "ingest"), "--checkpoint-every", "0", "--train-learning-starts", "1000000000",
@@ -172,15 +178,19 @@ def ingest_bus(transitions: int, runs: Path) -> dict:
                     raise RuntimeError("the critic process did not subscribe")
             rng = np.random.default_rng(0)
             steps = int(transitions * EPISODE / (EPISODE - 1)) + 2
-            messages = [_step_messages(t, rng, epoch) for t in range(steps)]  # made before the clock starts
+            made = [_step_messages(t, rng, epoch) for t in range(steps)]  # before the clock starts
+            messages = [[(pubs[m.sender], m if encode_live else encode(m)) for m in step] for step in made]
             acked, t, stored, refused = -1, 0, 0, 0
             began = cpu_began = None  # timed from the first progress: the critic's start-up is not ingest
             while t < steps:
                 if began is None and acked >= 0:
                     began, cpu_began, first = time.perf_counter(), _cpu_s(critic.pid), stored
                 while t < steps and t - acked <= WINDOW:
-                    for message in messages[t]:
-                        pubs[message.sender].put(message)
+                    for pub, message in messages[t]:
+                        if encode_live:
+                            pub.put(message)
+                        else:
+                            pub.put_encoded(message)
                     t += 1
                 got = progress.get(timeout=60)
                 if got is None:
@@ -268,24 +278,30 @@ def main() -> None:
     print(f"critic ingest, in process, updates on (1 round per transition, batch {_training().critic.batch_size}): "
           f"{on:,.1f} transitions/s "
           f"({on_cpu:,.1f} per CPU s)")
-    feeds = []
-    for repeat in range(args.ingest_repeats):
-        with tempfile.TemporaryDirectory() as tmp:
-            feeds.append(ingest_bus(args.ingest_transitions, Path(tmp)))
-        bus = feeds[-1]
-        print(f"critic process over loopback Zenoh, updates off, feed {repeat}: {bus['wall']:,.0f} transitions/s "
-              f"({bus['per_cpu_s']:,.0f} per CPU s of the critic; {bus['stored']} stored, {bus['refused']} refused)",
-              flush=True)
+    feeds, live_feeds = [], []
+    for repeat in range(args.ingest_repeats):  # the two kinds of feed in turn, so that both meet the same drift
+        for encode_live, kind in ((False, "encoded beforehand"), (True, "encoded as sent")):
+            with tempfile.TemporaryDirectory() as tmp:
+                bus = ingest_bus(args.ingest_transitions, Path(tmp), encode_live)
+            (live_feeds if encode_live else feeds).append(bus)
+            print(f"critic process over loopback Zenoh, updates off, feed {repeat} ({kind}): {bus['wall']:,.0f} "
+                  f"transitions/s ({bus['per_cpu_s']:,.0f} per CPU s of the critic; {bus['stored']} stored, "
+                  f"{bus['refused']} refused)", flush=True)
     wall = statistics.median(feed["wall"] for feed in feeds)
     per_cpu = statistics.median(feed["per_cpu_s"] for feed in feeds)
+    live_wall = statistics.median(feed["wall"] for feed in live_feeds)
     print(f"critic process over loopback Zenoh, updates off, median of {len(feeds)} feeds: {wall:,.0f} transitions/s "
-          f"({per_cpu:,.0f} per CPU s)")
-    figures.update({"ingest_transitions_per_s": round(wall),
+          f"({per_cpu:,.0f} per CPU s); with the feeder encoding as it sends: {live_wall:,.0f} transitions/s")
+    figures.update({"ingest_live_encoding_transitions_per_s": round(live_wall),
+                    "ingest_live_encoding_transitions_per_critic_cpu_s": round(
+                        statistics.median(feed["per_cpu_s"] for feed in live_feeds)),
+                    "ingest_live_encoding_transitions_per_s_per_feed": [round(feed["wall"]) for feed in live_feeds],
+                    "ingest_transitions_per_s": round(wall),
                     "ingest_transitions_per_critic_cpu_s": round(per_cpu),
                     "ingest_transitions_per_s_per_feed": [round(feed["wall"]) for feed in feeds],
                     "ingest_transitions_per_critic_cpu_s_per_feed": [round(feed["per_cpu_s"]) for feed in feeds],
                     "ingest_bus_transitions_stored": [feed["stored"] for feed in feeds],
-                    "ingest_bus_refused_messages": sum(feed["refused"] for feed in feeds),
+                    "ingest_bus_refused_messages": sum(feed["refused"] for feed in feeds + live_feeds),
                     "ingest_in_process_updates_off_transitions_per_s": round(off),
                     "ingest_in_process_updates_off_transitions_per_cpu_s": round(off_cpu),
                     "ingest_in_process_updates_on_transitions_per_s": round(on, 1),

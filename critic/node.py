@@ -219,7 +219,7 @@ class CriticNode:
         self.frame_groups = np.zeros(0, np.int64)  # its rollout group
         # Topics: subscribed before run() announces this node.
         self.inbox = node.inbox(keys.OBSERVATION, "*", (keys.OUTCOME, keys.ENV_ID), (keys.BATCH_REPLY, "*"),
-                                groups=range(settings.groups))
+                                groups=range(settings.groups), pull=True)
         self.request_pubs = {a: node.publisher(keys.BATCH_REQUEST, a) for a in self.team}
         self.gradient_pubs = {a: node.publisher(keys.Q_GRADIENT, a) for a in self.team}
         self.weights_pubs = ({a: node.publisher(keys.ACTOR_WEIGHTS, a) for a in self.team}

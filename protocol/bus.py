@@ -4,6 +4,11 @@ The rules DESIGN.md learned the hard way are built in: multicast scouting off
 and endpoints on loopback by default; BLOCK congestion control for data that
 must arrive (DROP silently lost half a burst); callbacks only decode and
 enqueue; every session is closed; no fork after a session is open.
+
+Two inboxes: ``Inbox`` decodes on Zenoh's callback threads (bounded, refuses
+what overflows); ``PullInbox``, for a node that takes in thousands of messages
+a second (the critic), decodes in the node's own thread, which pulls Zenoh's
+FIFO channels while it is busy: no GIL hand-over per message.
 """
 
 from __future__ import annotations
@@ -14,12 +19,13 @@ import logging
 import os
 import queue
 import threading
+import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 import zenoh
 
@@ -153,7 +159,10 @@ class MeteredPublisher:
 
     def put(self, message: WireMessage) -> int:
         """Send ``message``; returns the payload size in bytes."""
-        payload = encode(message)
+        return self.put_encoded(encode(message))
+
+    def put_encoded(self, payload: bytes) -> int:
+        """Send a payload ``encode`` made earlier (a bench's prepared feed); returns its size in bytes."""
         self._publisher.put(payload)
         if self.meter is not None:
             self.meter.record(self.key, len(payload))
@@ -194,6 +203,29 @@ class Received(Generic[M]):
     size: int
     group: int = 0
     """The rollout group named by the key (``protocol.keys``): 0 for a key without a group chunk."""
+
+
+def accept_sample(sample: zenoh.Sample, schema: type[WireMessage], run: str, bad: BadInputLog,
+                  meter: BandwidthMeter | None = None) -> Received[WireMessage] | None:
+    """``sample`` decoded and checked as an inbox takes it in, or None (refused and counted in ``bad``): a payload
+    that breaks ``schema``, a message of another run, or one whose ``sender`` does not own its key."""
+    key = str(sample.key_expr)
+    payload = sample.payload.to_bytes()
+    if meter is not None:
+        meter.record(key, len(payload))
+    try:
+        message = decode(payload, schema)
+    except DecodeError as err:
+        bad.refuse(key, err.kind.value, err.detail)
+        return None
+    parsed = parse_data_key(key)
+    if message.run != run or (parsed is not None and parsed.run != run):
+        bad.refuse(key, "wrong_run", f"run {message.run!r}, expected {run!r}")
+        return None
+    if (problem := sender_problem(key, message.sender)) is not None:
+        bad.refuse(key, problem, f"sender {message.sender!r} on {key}")
+        return None
+    return Received(key, message, len(payload), parsed.group if parsed is not None else 0)
 
 
 class Inbox(Generic[M]):
@@ -241,22 +273,10 @@ class Inbox(Generic[M]):
         return self
 
     def _on_sample(self, sample: zenoh.Sample, schema: type[WireMessage]) -> None:
-        key = str(sample.key_expr)
-        payload = sample.payload.to_bytes()
-        if self.meter is not None:
-            self.meter.record(key, len(payload))
-        try:
-            message = decode(payload, schema)
-        except DecodeError as err:
-            self.bad.refuse(key, err.kind.value, err.detail)
+        accepted = accept_sample(sample, schema, self.run, self.bad, self.meter)
+        if accepted is None:
             return
-        parsed = parse_data_key(key)
-        if message.run != self.run or (parsed is not None and parsed.run != self.run):
-            self.bad.refuse(key, "wrong_run", f"run {message.run!r}, expected {self.run!r}")
-            return
-        if (problem := sender_problem(key, message.sender)) is not None:
-            self.bad.refuse(key, problem, f"sender {message.sender!r} on {key}")
-            return
+        key = accepted.key
         with self._queued_lock:
             full = self._queued[key] >= self.per_key or self._queued_total >= self.maxsize
             if not full:
@@ -266,8 +286,7 @@ class Inbox(Generic[M]):
             waiting = f"{self.per_key} messages of {key}" if self._queued[key] >= self.per_key else f"{self.maxsize}"
             self.bad.refuse(key, "inbox_full", f"{waiting} messages waiting")
             return
-        self._queue.put(Received(key, message, len(payload),  # type: ignore[arg-type]
-                                 parsed.group if parsed is not None else 0))
+        self._queue.put(accepted)  # type: ignore[arg-type]
 
     def _taken(self, key: str) -> None:
         with self._queued_lock:
@@ -307,6 +326,143 @@ class Inbox(Generic[M]):
     def undeclare(self) -> None:
         for subscriber in self._subscribers:
             subscriber.undeclare()
+
+
+class _PulledStream:
+    """One subscription of a ``PullInbox``: Zenoh's FIFO channel, and a waiter thread that blocks on it only while
+    the node's thread is idle (``armed``), so that the node wakes when a sample comes."""
+
+    def __init__(self, box: PullInbox[Any], session: zenoh.Session, key_expr: str, schema: type[WireMessage],
+                 capacity: int) -> None:
+        self.box = box
+        self.schema = schema
+        self.session = session
+        self.key_expr = key_expr
+        self.subscriber = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity))
+        self.armed = threading.Event()
+        self.armed.set()  # idle until the node first pulls: the waiter waits for it
+        self.closing = False
+        self.thread = threading.Thread(target=self._wait, name=f"pull {key_expr}", daemon=True)
+        self.thread.start()
+
+    def _wait(self) -> None:
+        while True:
+            self.armed.wait()
+            if self.closing:
+                return
+            self.armed.clear()
+            try:
+                sample = self.subscriber.recv()
+            except zenoh.ZError:  # the session closed under it
+                return
+            if self.closing:
+                return
+            self.box._woken.put((self, sample))
+
+    def close(self) -> None:
+        """Stop the waiter, then undeclare (a subscriber cannot be undeclared while a thread waits in its ``recv``):
+        a waiter blocked there is woken by an empty sample put to this session's own subscribers only."""
+        self.closing = True
+        self.armed.set()
+        if self.thread.is_alive():
+            wake = "/".join("_wake" if chunk in ("*", "**") else chunk for chunk in self.key_expr.split("/"))
+            self.session.put(wake, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+            self.thread.join(timeout=5.0)
+        self.subscriber.undeclare()
+
+
+class PullInbox(Generic[M]):
+    """An inbox the node's own thread pulls from Zenoh's FIFO channels: no Python callback, and no hand-over
+    between threads, per message while the node is busy.
+
+    With ``Inbox`` every sample is decoded on a Zenoh callback thread and handed to the node's thread: two
+    threads take the GIL in turn per message, which costs more than the message's own Python (``bench/
+    scale_out.py``). Here a stream is either *pulled* (the node takes its samples with ``try_recv``) or
+    *armed* (the node is idle and the stream's waiter thread blocks in ``recv`` for it: the first sample
+    wakes the node, and the stream is pulled again). Each stream's samples are taken in the order they came;
+    across streams, in turn. The same checks as ``Inbox`` refuse what is bad, in the node's thread. A full
+    channel (``capacity`` samples waiting) holds Zenoh back instead of dropping: a flood slows its link down."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str, schema: type[M], bad: BadInputLog, run: str,
+                 capacity: int = INBOX_MAX_PER_KEY) -> None:
+        self.session = session
+        self.bad = bad
+        self.run = run
+        self.capacity = capacity
+        self._woken: queue.SimpleQueue[tuple[_PulledStream, zenoh.Sample]] = queue.SimpleQueue()
+        self._streams: list[_PulledStream] = []
+        self._pulled: list[_PulledStream] = []
+        self._turn = 0
+        self.also(key_expr, schema)
+
+    def also(self, key_expr: str, schema: type[WireMessage]) -> PullInbox[M]:
+        """Take messages of ``schema`` on ``key_expr`` into this inbox too."""
+        self._streams.append(_PulledStream(self, self.session, key_expr, schema, self.capacity))
+        return self
+
+    def _next_sample(self) -> tuple[_PulledStream, zenoh.Sample] | None:
+        """A sample that waits, without blocking: first those the waiters took (each its stream's oldest)."""
+        try:
+            stream, sample = self._woken.get_nowait()
+        except queue.Empty:
+            pass
+        else:
+            self._pulled.append(stream)
+            return stream, sample
+        pulled = self._pulled
+        for k in range(len(pulled)):
+            stream = pulled[(self._turn + k) % len(pulled)]
+            sample = stream.subscriber.try_recv()
+            if sample is not None:
+                self._turn = (self._turn + k + 1) % len(pulled)
+                return stream, sample
+        return None
+
+    def _arm(self) -> None:
+        """Nothing waits: hand every pulled stream to its waiter."""
+        for stream in self._pulled:
+            stream.armed.set()
+        self._pulled.clear()
+
+    def get(self, timeout: float | None = None) -> Received[M] | None:
+        """The next valid message, or None after ``timeout`` seconds."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            got = self._next_sample()
+            if got is None:
+                self._arm()
+                left = None if deadline is None else max(0.0, deadline - time.monotonic())
+                try:
+                    got = self._woken.get(timeout=left)
+                except queue.Empty:
+                    return None
+                self._pulled.append(got[0])
+            accepted = accept_sample(got[1], got[0].schema, self.run, self.bad)
+            if accepted is not None:
+                return accepted  # type: ignore[return-value]
+
+    def drain(self, limit: int | None = None) -> list[Received[M]]:
+        """What waits now (at most ``limit`` valid messages), without blocking."""
+        out: list[Received[M]] = []
+        while limit is None or len(out) < limit:
+            got = self._next_sample()
+            if got is None:
+                return out
+            accepted = accept_sample(got[1], got[0].schema, self.run, self.bad)
+            if accepted is not None:
+                out.append(accepted)  # type: ignore[arg-type]
+        return out
+
+    def wait_quiet(self, timeout: float) -> list[Received[M]]:
+        """Everything that arrives until nothing has come for ``timeout`` seconds."""
+        out = []
+        while (got := self.get(timeout=timeout)) is not None:
+            out.append(got)
+        return out
+
+    def undeclare(self) -> None:
+        for stream in self._streams:
+            stream.close()
 
 
 def serve(session: zenoh.Session, key: str, answer: Callable[[], WireMessage]) -> zenoh.Queryable:

@@ -31,6 +31,7 @@ from protocol.bus import (
     Inbox,
     Liveliness,
     MeteredPublisher,
+    PullInbox,
     declare_alive,
     open_session,
 )
@@ -149,15 +150,18 @@ class NodeRuntime:
         return pub
 
     def inbox(self, stream: Stream, entity_id: str = "*", *more: tuple[Stream, str],
-              maxsize: int = INBOX_MAX, groups: tuple[int, ...] | range = (0,)) -> Inbox[Any]:
+              maxsize: int = INBOX_MAX, groups: tuple[int, ...] | range = (0,),
+              pull: bool = False) -> Inbox[Any] | PullInbox[Any]:
         """Subscribe to ``stream`` of one entity (or of all: ``*``), plus ``more`` streams,
         into one queue that keeps their arrival order. A grouped stream (``Stream.grouped``) is
         subscribed for each of ``groups`` (``Received.group`` tells them apart); any other once."""
         # The meter counts what this node sends; what it receives is counted by its senders.
-        box: Inbox[Any] | None = None
+        box: Inbox[Any] | PullInbox[Any] | None = None
         for one, one_id in ((stream, entity_id), *more):
             for group in (groups if one.grouped else (0,)):
-                if box is None:
+                if box is None and pull:
+                    box = PullInbox(self.session, self._key_expr(one, one_id, group), one.schema, self.bad, self.run)
+                elif box is None:
                     box = Inbox(self.session, self._key_expr(one, one_id, group), one.schema, self.bad,
                                 self.run, None, maxsize)
                 else:

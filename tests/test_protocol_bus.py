@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import threading
+import time
+
 import numpy as np
 import pytest
 
@@ -13,6 +16,7 @@ from protocol.bus import (
     Inbox,
     Liveliness,
     MeteredPublisher,
+    PullInbox,
     declare_alive,
     open_session,
     zenoh_config,
@@ -73,10 +77,16 @@ def test_every_message_type_arrives_intact_and_meter_counts_sent_bytes(sessions)
     assert sent_meter.total_bytes() == received_meter.total_bytes() == sum(sent_bytes.values())
 
 
-def test_hostile_payloads_are_counted_and_dropped(sessions) -> None:
+INBOXES = [Inbox, PullInbox]
+"""Both ways a node takes messages in: decoded on Zenoh's callback threads (``Inbox``) or in its own (``PullInbox``,
+the critic's)."""
+
+
+@pytest.mark.parametrize("inbox_kind", INBOXES)
+def test_hostile_payloads_are_counted_and_dropped(sessions, inbox_kind) -> None:
     sender, receiver = sessions
     bad = BadInputLog("test")
-    inbox = Inbox(receiver, keys.stream_wildcard(RUN, keys.STATE), StateMessage, bad, RUN)
+    inbox = inbox_kind(receiver, keys.stream_wildcard(RUN, keys.STATE), StateMessage, bad, RUN)
     key = keys.data_key(RUN, keys.STATE, "uav1")
     publisher = MeteredPublisher(sender, key)
     assert publisher.wait_matched(10)
@@ -93,11 +103,12 @@ def test_hostile_payloads_are_counted_and_dropped(sessions) -> None:
     assert bad.counts["wrong_run"] == 1 and bad.counts["truncated"] == 2  # empty and cut short
 
 
-def test_a_grouped_inbox_tells_groups_apart_and_drops_hostile_input_on_any_groups_key(sessions) -> None:
+@pytest.mark.parametrize("inbox_kind", INBOXES)
+def test_a_grouped_inbox_tells_groups_apart_and_drops_hostile_input_on_any_groups_key(sessions, inbox_kind) -> None:
     """What a critic of two rollout groups subscribes to: every agent's observations of groups 0 and 1."""
     sender, receiver = sessions
     bad = BadInputLog("test")
-    inbox = Inbox(receiver, keys.stream_wildcard(RUN, keys.OBSERVATION), ObservationMessage, bad, RUN)
+    inbox = inbox_kind(receiver, keys.stream_wildcard(RUN, keys.OBSERVATION), ObservationMessage, bad, RUN)
     inbox.also(keys.stream_wildcard(RUN, keys.OBSERVATION, group=1), ObservationMessage)
 
     def observation(sender_name: str, step: int) -> ObservationMessage:
@@ -120,6 +131,66 @@ def test_a_grouped_inbox_tells_groups_apart_and_drops_hostile_input_on_any_group
     assert bad.total == 4 and bad.counts["sender_mismatch"] == 1
     raw.undeclare()
     impostor.undeclare()
+
+
+def _observation(step: int, sender_name: str = "uav1") -> ObservationMessage:
+    return ObservationMessage(run=RUN, sender=sender_name, episode=0, step=step, epoch=1,
+                              observation=np.full(4, step, np.float32), previous_action=np.zeros(0, np.float32))
+
+
+def test_a_pulled_inbox_keeps_each_keys_order_and_loses_nothing_beyond_its_capacity(sessions) -> None:
+    """Two senders' bursts, each five times what a channel holds, while the node does not read: Zenoh is held back
+    (the senders' puts wait), then every message comes, each key's in the order sent, interleaved with the other's."""
+    sender, receiver = sessions
+    bad = BadInputLog("test")
+    inbox = PullInbox(receiver, keys.stream_wildcard(RUN, keys.OBSERVATION), ObservationMessage, bad, RUN,
+                      capacity=64)
+    inbox.also(keys.data_key(RUN, keys.STATE, "uav1"), StateMessage)
+    observations = MeteredPublisher(sender, keys.data_key(RUN, keys.OBSERVATION, "uav1"))
+    states = MeteredPublisher(sender, keys.data_key(RUN, keys.STATE, "uav1"))
+    assert observations.wait_matched(10) and states.wait_matched(10)
+    assert inbox.get(timeout=0.2) is None  # nothing yet: it waits the time it is given, no more
+    n = 320
+
+    def send() -> None:
+        for step in range(n):
+            observations.put(_observation(step))
+            states.put(StateMessage(run=RUN, sender="sim", episode=0, step=step, vector=np.zeros(12, np.float32)))
+
+    senders = threading.Thread(target=send)
+    senders.start()
+    time.sleep(1.0)  # the node busy elsewhere: the channels fill and hold Zenoh back
+    got = []
+    while len(got) < 2 * n and (one := inbox.get(timeout=10)) is not None:
+        got.append(one)
+    senders.join(timeout=10)
+    assert not senders.is_alive() and bad.total == 0
+    assert [g.message.step for g in got if isinstance(g.message, ObservationMessage)] == list(range(n))
+    assert [g.message.step for g in got if isinstance(g.message, StateMessage)] == list(range(n))
+    kinds = [type(g.message) for g in got[: n // 2]]
+    assert StateMessage in kinds and ObservationMessage in kinds  # taken in turn, not one key after the other
+    assert inbox.drain() == [] and inbox.get(timeout=0.1) is None
+    inbox.undeclare()
+
+
+def test_a_pulled_inbox_wakes_for_a_message_after_idling_and_undeclares_while_waiting(sessions) -> None:
+    sender, receiver = sessions
+    inbox = PullInbox(receiver, keys.stream_wildcard(RUN, keys.OBSERVATION), ObservationMessage, BadInputLog("t"),
+                      RUN)
+    publisher = MeteredPublisher(sender, keys.data_key(RUN, keys.OBSERVATION, "uav2"))
+    assert publisher.wait_matched(10)
+    for step in range(3):  # idle, then one message: each wakes the node
+        assert inbox.get(timeout=0.05) is None
+        threading.Timer(0.1, publisher.put, args=(_observation(step, "uav2"),)).start()
+        got = inbox.get(timeout=10)
+        assert got is not None and got.message.step == step and "/uav2/" in got.key
+    assert inbox.get(timeout=0.05) is None  # idle again: its waiter now blocks in Zenoh's recv
+    waiters = [t for t in threading.enumerate() if t.name == f"pull {keys.stream_wildcard(RUN, keys.OBSERVATION)}"]
+    assert len(waiters) == 1 and waiters[0].is_alive()
+    began = time.monotonic()
+    inbox.undeclare()
+    assert time.monotonic() - began < 2.0 and not any(t.is_alive() for t in waiters)
+    publisher.put(_observation(9, "uav2"))  # nobody listens now: nothing breaks
 
 
 def test_liveliness_tracks_roles_coming_and_going(sessions) -> None:
