@@ -55,6 +55,9 @@ COMMAND_WINDOW = 2
 """Early commands are kept for at most this many steps ahead (an agent acts only on a step
 the simulator has published, so a real command is never early): pending ones stay bounded."""
 
+STEP_IDS_RESERVED = 1_000
+"""Step ids the counters file reserves at a time (``SimNode._reserve_ids``)."""
+
 
 @dataclass
 class SimNodeConfig:
@@ -152,6 +155,9 @@ class SimNode:
         """This simulator's lifetime: a restarted simulator has a larger one (``protocol.trust.EpochGate``);
         its step and episode counters still continue the earlier lifetime's (``state_path``)."""
         self._logged_missing = False
+        self._ids_reserved_until = 0
+        """The first step id the counters file does not cover yet (``_reserve_ids``)."""
+        self._episode_reserved = -1
         self._recorder: EpisodeRecorder | None = None
 
     # -- helpers ----------------------------------------------------------------------
@@ -379,6 +385,7 @@ class SimNode:
         self._last_publish = ((states, images, outcome_pub, observations, step, episode, reward, terminated,
                                truncated, infos),
                               {"episode_start": episode_start, "commands_missing": commands_missing})
+        self._reserve_ids(step, episode)  # before the step is sent: a restart never sends its id again
         head = {"run": self.config.run, "sender": SENDER, "episode": episode, "step": step, "epoch": self.epoch}
         for agent in self.agents:
             vector, image = self._split(observations[agent])
@@ -392,12 +399,11 @@ class SimNode:
             truncated=truncated, distance=float(info["distance"]), success=bool(info["success"]),
             collision=info["collision"], reason=info["reason"], commands_missing=commands_missing, **head,
         ))
-        self._save_counters(step, episode)
 
     # -- counters across restarts -----------------------------------------------------
     def _load_counters(self) -> tuple[int, int]:
-        """(first step id, first episode id): after the last ones published by an earlier run of this
-        simulator (a restart or --resume starts a fresh episode), else (0, 0)."""
+        """(first step id, first episode id): after the last ones an earlier run of this simulator reserved
+        (``_reserve_ids``; a restart or --resume starts a fresh episode), else (0, 0)."""
         path = Path(self.config.state_path) if self.config.state_path else None
         if path is None or not path.exists():
             return 0, 0
@@ -409,14 +415,23 @@ class SimNode:
         log.info("sim: continuing after step %d, episode %d (%s)", step, episode, path)
         return step + 1, episode + 1
 
-    def _save_counters(self, step: int, episode: int) -> None:
-        if not self.config.state_path:
+    def _reserve_ids(self, step: int, episode: int) -> None:
+        """Make sure the counters file covers ``step`` and ``episode`` before they are sent.
+
+        It holds the last step id reserved, ``STEP_IDS_RESERVED`` ahead, and the episode. So it is rewritten once
+        per that many steps and once per episode, not every step (an atomic rewrite per step was the largest part
+        of the simulator's CPU in lockstep on the ground-truth task, by py-spy), and a restarted simulator skips
+        the ids its predecessor did not use. Step ids may jump at a restart (a fresh episode, of a new epoch),
+        never repeat."""
+        if not self.config.state_path or (step < self._ids_reserved_until and episode == self._episode_reserved):
             return
+        last = step + STEP_IDS_RESERVED - 1
         path = Path(self.config.state_path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"step": step, "episode": episode}))
+        tmp.write_text(json.dumps({"step": last, "episode": episode}))
         tmp.replace(path)
+        self._ids_reserved_until, self._episode_reserved = last + 1, episode
 
     def _metrics(self, node: NodeRuntime, publisher: Any, step: int, episode: int,
                  started: float) -> None:

@@ -12,9 +12,11 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import json  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 from contextlib import contextmanager  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -41,7 +43,7 @@ from protocol.schemas import (  # noqa: E402
     StateMessage,
 )
 from simulator import SimConfig  # noqa: E402
-from simulator.node import SimNode, SimNodeConfig  # noqa: E402
+from simulator.node import STEP_IDS_RESERVED, SimNode, SimNodeConfig  # noqa: E402
 
 RUN = "simtest"
 pytestmark = pytest.mark.timeout(120)
@@ -274,5 +276,6 @@ def test_a_restarted_simulator_continues_its_step_and_episode_ids(tmp_path):
         assert agents.outcome().step == 1
     with sim_and_agents(timeout_s=5.0, state_path=state, sim={"observation": "ground_truth"}) as (_, agents, _s):
         out = agents.outcome()
-    # A fresh episode after the last step published: no step id or episode id is reused.
-    assert (out.step, out.episode, out.episode_start) == (2, 1, True)
+    # A fresh episode after the ids the first run reserved: no step id or episode id is reused.
+    assert (out.step, out.episode, out.episode_start) == (STEP_IDS_RESERVED, 1, True)
+    assert json.loads(Path(state).read_text()) == {"step": 2 * STEP_IDS_RESERVED - 1, "episode": 1}
