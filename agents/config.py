@@ -119,8 +119,16 @@ class AgentConfig:
     mean images it is compared with are shifted with it. 0: none. Only the autoencoder's updates
     see shifted images; the features sent to the critic never do (the replay holds features)."""
 
+    acting_statistics: str = "own"
+    """With the actors trained at the critic (``TrainConfig.actors_learn_at``), the running input statistics the
+    agent acts with: 'own' (its own, updated as it acts, with the parameters last sent: with weights every
+    transition as float32 the paper's round bit for bit) or 'sent' (those that came with the parameters, unchanged
+    until the next sending: the parameters with the statistics they were trained with, both up to
+    actor_sync_every transitions old)."""
+
     def __post_init__(self) -> None:
         for name, allowed in (("encoder", ("conv", "keypoints")), ("decoder", ("deconv", "upsample")),
+                              ("acting_statistics", ("own", "sent")),
                               ("encoder_norm", ("batch", "group", "none")),
                               ("reconstruction", ("mse", "foreground"))):
             v = getattr(self, name)

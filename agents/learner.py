@@ -142,6 +142,8 @@ class AgentLearner:
         torch.random.set_rng_state(gen_state)
         self._scratch_actor: ActorHead | None = None  # where sent weights are checked before they are used
         self._norm_rows: list[np.ndarray] = []  # the critic's copy: observations not yet in its statistics
+        self.statistics_sent = False
+        """Acting with the statistics that came with the critic's weights (``AgentConfig.acting_statistics``)."""
         self.actor_updates = 0
         self.encoder_updates = 0
 
@@ -193,7 +195,7 @@ class AgentLearner:
         if self.actor is None:
             return np.zeros((len(obs), 0), dtype=np.float32)
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).reshape(len(obs), -1).to(self.device)
-        if explore and self.actor.norm is not None:  # also with the actors at the critic: see load_actor_weights
+        if explore and self.actor.norm is not None and not self.statistics_sent:  # see load_actor_weights
             self.actor.norm.update(o[:, : self.spec.vector_dim])
         a = self.actor(o)[0].cpu().numpy().copy()
         if explore:
@@ -302,7 +304,10 @@ class AgentLearner:
         The agent keeps its own running statistics, updated as it acts: the copy's take in the same observations
         (``observe_for_norm``: what this agent acts on), so the sent ones are the same, only older by the lag, and
         rounded by the wire. So the statistics never lag, and with weights every transition as float32 the agent acts
-        as the paper's round would have it act, bit for bit."""
+        as the paper's round would have it act, bit for bit.
+
+        With ``AgentConfig.acting_statistics = "sent"`` it acts with the sent statistics instead, left as they came
+        until the next sending: the parameters with the statistics they were trained with."""
         if self.actor is None:
             return
         if self._scratch_actor is None:
@@ -315,7 +320,8 @@ class AgentLearner:
             if scratch.norm is not None:
                 if float(scratch.norm.var.min()) < 0 or float(scratch.norm.count) <= 0:
                     raise ValueError("running statistics with a negative variance or count")
-                scratch.norm.load_state_dict(self.actor.norm.state_dict())  # what the agent will act with
+                if self.config.acting_statistics == "own":
+                    scratch.norm.load_state_dict(self.actor.norm.state_dict())  # what the agent will act with
             # Zeros and a fixed spread in [-1, 1]: no draw from torch's generator, which the learners share.
             probe = torch.stack([torch.zeros(self.spec.obs_dim), torch.linspace(-1.0, 1.0, self.spec.obs_dim)])
             probe = probe.to(self.device)
@@ -323,6 +329,9 @@ class AgentLearner:
                 raise ValueError("actions that are not finite")
             for mine, sent in zip(self.actor.parameters(), scratch.parameters(), strict=True):
                 mine.copy_(sent)
+            if scratch.norm is not None and self.config.acting_statistics == "sent":
+                self.actor.norm.load_state_dict(scratch.norm.state_dict())
+                self.statistics_sent = True
 
     # --------------------------------------------------------------- autoencoder
     def observe_image(self, image: np.ndarray) -> None:

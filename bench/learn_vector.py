@@ -51,7 +51,7 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
                  run_dir=str(ROOT / "runs" / "learn_vector" / f"{args.tag}{reward}_s{seed}"),
                  checkpoint_every=args.eval_every, resume=True, progress=False,
                  agent=dict(hidden=args.hidden, message_size=args.message_size,
-                            noise_decay_steps=args.noise_decay),
+                            noise_decay_steps=args.noise_decay, acting_statistics=args.acting_statistics),
                  critic=dict(hidden=args.hidden, batch_size=args.batch,
                              gamma=args.gamma, n_step=args.n_step))
     t0 = time.time()
@@ -193,6 +193,9 @@ def main() -> None:
                         "their weights every --actor-sync-every transitions (TrainConfig.actors_learn_at)")
     p.add_argument("--actor-sync-every", type=int, default=1000,
                    help="with --actors-learn-at critic: transitions between two weight sendings")
+    p.add_argument("--acting-statistics", choices=("own", "sent"), default="own",
+                   help="with --actors-learn-at critic: the input statistics the agents act with "
+                        "(AgentConfig.acting_statistics)")
     p.add_argument("--tag", default="", help="prefix of result files (variants)")
     p.add_argument("--aggregate", action="store_true", help="only aggregate finished runs")
     args = p.parse_args()
