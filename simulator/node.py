@@ -42,7 +42,7 @@ from protocol.keys import Role
 from protocol.layout import IMAGE, STATE
 from protocol.node import NodeRuntime
 from protocol.schemas import ImageMessage, OutcomeMessage, SpacesMessage, StateMessage
-from protocol.trust import in_window
+from protocol.trust import STEP_WINDOW, in_window
 from simulator.config import SimConfig
 from simulator.env import UrbanSearchEnv
 from simulator.recorder import EpisodeRecorder
@@ -55,8 +55,9 @@ COMMAND_WINDOW = 2
 """Early commands are kept for at most this many steps ahead (an agent acts only on a step
 the simulator has published, so a real command is never early): pending ones stay bounded."""
 
-STEP_IDS_RESERVED = 1_000
-"""Step ids the counters file reserves at a time (``SimNode._reserve_ids``)."""
+STEP_IDS_RESERVED = STEP_WINDOW // 2
+"""Step ids the counters file reserves at a time (``SimNode._reserve_ids``): well within the step window, since a
+resumed critic or agent judges the restarted simulator's first step against the last one it stored."""
 
 
 @dataclass
