@@ -151,6 +151,45 @@ def test_actors_at_the_critic_start_as_the_agents_and_reach_them_every_k_steps(t
         assert not np.array_equal(agent.actor_weights(), before)
 
 
+def test_agents_acting_with_the_sent_statistics_keep_them_as_sent_until_the_next_sending(tmp_path):
+    """``acting_statistics="sent"``: between two sendings an agent acts with the parameters and the running statistics
+    of the copy at the last sending, both as the wire carried them, and its acting does not move those statistics."""
+    import copy as copying
+
+    from common.nn import load_flat_weights
+    from protocol.codec import wire_rounded
+
+    def statistics(actor) -> dict:
+        return {name: value.clone() for name, value in actor.norm.state_dict().items()}
+
+    def as_sent(learner) -> dict:
+        received = copying.deepcopy(learner.actor)
+        load_flat_weights(received, wire_rounded(learner.actor_weights(), "float16"))
+        return statistics(received)
+
+    cfg = _cfg(tmp_path, eval_every=0, checkpoint_every=0, actors_learn_at="critic", actor_sync_every=25,
+               total_steps=70, update_wire_dtype="float16",
+               agent=dict(message_size=2, hidden=16, acting_statistics="sent"))
+    tr = SerialTrainer(cfg)
+    acting = [a for a in tr.agents if a.actor is not None]
+    copies = [c for c in tr.copies if c.actor is not None]
+    sent, acted = {}, {}
+    while tr.env_step < 70:  # sendings right after the rounds of transitions 30 and 55
+        tr.collect_step()
+        step = tr.env_step
+        if step in (55, 70):  # acted on with the sending of step 30 (then 55) since
+            acted[step] = [statistics(a.actor) for a in acting]
+        tr.learn_step(step)
+        if step in (30, 55):
+            sent[step] = [as_sent(c) for c in copies]
+    assert all(a.statistics_sent and a.actor_updates == 0 for a in acting)
+    for sending, until in ((30, 55), (55, 70)):
+        for mine, theirs in zip(acted[until], sent[sending], strict=True):
+            for name in mine:
+                torch.testing.assert_close(mine[name], theirs[name], rtol=0, atol=0)
+    assert float(sent[55][-1]["count"]) > float(sent[30][-1]["count"])  # the copies' statistics moved on
+
+
 def test_actors_at_the_critic_with_weights_every_transition_as_float32_are_the_papers_round(tmp_path):
     """With weights sent after every transition, unrounded, the actors at the critic learn exactly what the paper's
     round teaches the agents' own actors: same actions stored, same actor and critic parameters, bit for bit. So
