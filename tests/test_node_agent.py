@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import time
 
 import numpy as np
 import pytest
@@ -369,6 +370,11 @@ def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_s
     expect(sent["command"], 2)
     np.testing.assert_array_equal(parameters(learner.actor), parameters(trained))
     counts = agent.runtime.bad.counts
+    # The request and the Q-gradient come on keys of their own, each through its own Zenoh callback thread: under
+    # load the second may be counted after the agent has acted on step 2. Wait for it (a bounded wait: it must come).
+    deadline = time.monotonic() + 10.0
+    while counts["update_round_unexpected"] < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert (counts["weights_bad_size"], counts["weights_old"], counts["weights_bad_values"],
             counts["update_round_unexpected"]) == (1, 1, 2, 2), counts
     assert sent["reply"].get(timeout=0) is None and learner.actor_updates == 0
