@@ -122,13 +122,13 @@ class AgentConfig:
     acting_statistics: str = "own"
     """With the actors trained at the critic (``TrainConfig.actors_learn_at``), the running input statistics the
     agent acts with: 'own' (its own, updated as it acts, with the parameters last sent: with weights every
-    transition as float32 the paper's round bit for bit) or 'sent' (those that came with the parameters, unchanged
-    until the next sending: the parameters with the statistics they were trained with, both up to
-    actor_sync_every transitions old)."""
+    transition as float32 the paper's round bit for bit) or 'at_sending' (its own as they were when the
+    parameters came, unchanged until the next sending: the parameters with the statistics they were trained with,
+    both up to actor_sync_every transitions old, and exact, not rounded by the wire)."""
 
     def __post_init__(self) -> None:
         for name, allowed in (("encoder", ("conv", "keypoints")), ("decoder", ("deconv", "upsample")),
-                              ("acting_statistics", ("own", "sent")),
+                              ("acting_statistics", ("own", "at_sending")),
                               ("encoder_norm", ("batch", "group", "none")),
                               ("reconstruction", ("mse", "foreground"))):
             v = getattr(self, name)

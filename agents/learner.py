@@ -46,7 +46,7 @@ from agents.networks import (
 )
 from agents.schedules import linear_decay
 from common.device import CPU, to_cpu
-from common.nn import flat_size, flat_weights, load_flat_weights, soft_update
+from common.nn import RunningNorm, flat_size, flat_weights, load_flat_weights, soft_update
 from common.schedules import step_size_factor
 from protocol.layout import AgentLayout
 
@@ -142,8 +142,9 @@ class AgentLearner:
         torch.random.set_rng_state(gen_state)
         self._scratch_actor: ActorHead | None = None  # where sent weights are checked before they are used
         self._norm_rows: list[np.ndarray] = []  # the critic's copy: observations not yet in its statistics
-        self.statistics_sent = False
-        """Acting with the statistics that came with the critic's weights (``AgentConfig.acting_statistics``)."""
+        self.own_norm: RunningNorm | None = None
+        """With ``AgentConfig.acting_statistics = "at_sending"``, once weights came: the statistics of what the agent
+        acts on, kept up to date beside the actor's own, which stay as they were at the last sending."""
         self.actor_updates = 0
         self.encoder_updates = 0
 
@@ -195,8 +196,8 @@ class AgentLearner:
         if self.actor is None:
             return np.zeros((len(obs), 0), dtype=np.float32)
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).reshape(len(obs), -1).to(self.device)
-        if explore and self.actor.norm is not None and not self.statistics_sent:  # see load_actor_weights
-            self.actor.norm.update(o[:, : self.spec.vector_dim])
+        if explore and self.actor.norm is not None:  # also with the actors at the critic: see load_actor_weights
+            (self.actor.norm if self.own_norm is None else self.own_norm).update(o[:, : self.spec.vector_dim])
         a = self.actor(o)[0].cpu().numpy().copy()
         if explore:
             k = self.spec.action_dim
@@ -306,8 +307,10 @@ class AgentLearner:
         rounded by the wire. So the statistics never lag, and with weights every transition as float32 the agent acts
         as the paper's round would have it act, bit for bit.
 
-        With ``AgentConfig.acting_statistics = "sent"`` it acts with the sent statistics instead, left as they came
-        until the next sending: the parameters with the statistics they were trained with."""
+        With ``AgentConfig.acting_statistics = "at_sending"`` it acts until the next sending with its own statistics
+        as they are now, when the parameters come (``own_norm`` takes in what it acts on meanwhile): the parameters
+        with the statistics they were trained with, exact, where the sent ones are rounded by the wire (a float16
+        mean can be off a near-constant input by many of its standard deviations)."""
         if self.actor is None:
             return
         if self._scratch_actor is None:
@@ -320,8 +323,7 @@ class AgentLearner:
             if scratch.norm is not None:
                 if float(scratch.norm.var.min()) < 0 or float(scratch.norm.count) <= 0:
                     raise ValueError("running statistics with a negative variance or count")
-                if self.config.acting_statistics == "own":
-                    scratch.norm.load_state_dict(self.actor.norm.state_dict())  # what the agent will act with
+                scratch.norm.load_state_dict(self.actor.norm.state_dict())  # what the agent will act with
             # Zeros and a fixed spread in [-1, 1]: no draw from torch's generator, which the learners share.
             probe = torch.stack([torch.zeros(self.spec.obs_dim), torch.linspace(-1.0, 1.0, self.spec.obs_dim)])
             probe = probe.to(self.device)
@@ -329,9 +331,10 @@ class AgentLearner:
                 raise ValueError("actions that are not finite")
             for mine, sent in zip(self.actor.parameters(), scratch.parameters(), strict=True):
                 mine.copy_(sent)
-            if scratch.norm is not None and self.config.acting_statistics == "sent":
-                self.actor.norm.load_state_dict(scratch.norm.state_dict())
-                self.statistics_sent = True
+            if self.actor.norm is not None and self.config.acting_statistics == "at_sending":
+                if self.own_norm is None:
+                    self.own_norm = copy.deepcopy(self.actor.norm)
+                self.actor.norm.load_state_dict(self.own_norm.state_dict())
 
     # --------------------------------------------------------------- autoencoder
     def observe_image(self, image: np.ndarray) -> None:

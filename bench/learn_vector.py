@@ -193,7 +193,7 @@ def main() -> None:
                         "their weights every --actor-sync-every transitions (TrainConfig.actors_learn_at)")
     p.add_argument("--actor-sync-every", type=int, default=1000,
                    help="with --actors-learn-at critic: transitions between two weight sendings")
-    p.add_argument("--acting-statistics", choices=("own", "sent"), default="own",
+    p.add_argument("--acting-statistics", choices=("own", "at_sending"), default="own",
                    help="with --actors-learn-at critic: the input statistics the agents act with "
                         "(AgentConfig.acting_statistics)")
     p.add_argument("--tag", default="", help="prefix of result files (variants)")

@@ -151,43 +151,36 @@ def test_actors_at_the_critic_start_as_the_agents_and_reach_them_every_k_steps(t
         assert not np.array_equal(agent.actor_weights(), before)
 
 
-def test_agents_acting_with_the_sent_statistics_keep_them_as_sent_until_the_next_sending(tmp_path):
-    """``acting_statistics="sent"``: between two sendings an agent acts with the parameters and the running statistics
-    of the copy at the last sending, both as the wire carried them, and its acting does not move those statistics."""
-    import copy as copying
+def test_agents_acting_with_their_statistics_at_the_sending_keep_them_until_the_next(tmp_path):
+    """``acting_statistics="at_sending"``: between two sendings an agent acts with the parameters sent and with its own
+    running statistics as they were when the parameters came, exact; what it acts on meanwhile goes into ``own_norm``,
+    which from the next sending on is what it acts with."""
 
-    from common.nn import load_flat_weights
-    from protocol.codec import wire_rounded
-
-    def statistics(actor) -> dict:
-        return {name: value.clone() for name, value in actor.norm.state_dict().items()}
-
-    def as_sent(learner) -> dict:
-        received = copying.deepcopy(learner.actor)
-        load_flat_weights(received, wire_rounded(learner.actor_weights(), "float16"))
-        return statistics(received)
+    def statistics(norm) -> dict:
+        return {name: value.clone() for name, value in norm.state_dict().items()}
 
     cfg = _cfg(tmp_path, eval_every=0, checkpoint_every=0, actors_learn_at="critic", actor_sync_every=25,
                total_steps=70, update_wire_dtype="float16",
-               agent=dict(message_size=2, hidden=16, acting_statistics="sent"))
+               agent=dict(message_size=2, hidden=16, acting_statistics="at_sending"))
     tr = SerialTrainer(cfg)
     acting = [a for a in tr.agents if a.actor is not None]
-    copies = [c for c in tr.copies if c.actor is not None]
-    sent, acted = {}, {}
+    at_sending, acted = {}, {}
     while tr.env_step < 70:  # sendings right after the rounds of transitions 30 and 55
         tr.collect_step()
         step = tr.env_step
         if step in (55, 70):  # acted on with the sending of step 30 (then 55) since
-            acted[step] = [statistics(a.actor) for a in acting]
+            acted[step] = [statistics(a.actor.norm) for a in acting]
         tr.learn_step(step)
         if step in (30, 55):
-            sent[step] = [as_sent(c) for c in copies]
-    assert all(a.statistics_sent and a.actor_updates == 0 for a in acting)
+            at_sending[step] = [statistics(a.own_norm) for a in acting]
     for sending, until in ((30, 55), (55, 70)):
-        for mine, theirs in zip(acted[until], sent[sending], strict=True):
+        for mine, then in zip(acted[until], at_sending[sending], strict=True):
             for name in mine:
-                torch.testing.assert_close(mine[name], theirs[name], rtol=0, atol=0)
-    assert float(sent[55][-1]["count"]) > float(sent[30][-1]["count"])  # the copies' statistics moved on
+                torch.testing.assert_close(mine[name], then[name], rtol=0, atol=0)
+    for agent in acting:
+        assert agent.actor_updates == 0
+        assert float(agent.own_norm.count) == pytest.approx(float(at_sending[55][0]["count"]) + 15)  # steps 56-70
+    assert float(at_sending[55][0]["count"]) == pytest.approx(float(at_sending[30][0]["count"]) + 25)
 
 
 def test_actors_at_the_critic_with_weights_every_transition_as_float32_are_the_papers_round(tmp_path):
