@@ -309,8 +309,7 @@ class AgentLearner:
 
         With ``AgentConfig.acting_statistics = "at_sending"`` it acts until the next sending with its own statistics
         as they are now, when the parameters come (``own_norm`` takes in what it acts on meanwhile): the parameters
-        with the statistics they were trained with, exact, where the sent ones are rounded by the wire (a float16
-        mean can be off a near-constant input by many of its standard deviations)."""
+        with the statistics they were trained with, exact, where the sent ones are rounded by the wire."""
         if self.actor is None:
             return
         if self._scratch_actor is None:
