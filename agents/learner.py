@@ -491,6 +491,8 @@ class AgentLearner:
             s.update(actor=self.actor.state_dict(), target_actor=self.target_actor.state_dict(),
                      actor_opt=self.actor_opt.state_dict(),
                      actor_sched=self.actor_sched.state_dict())
+            if self.own_norm is not None:  # acting with the statistics at the last sending: the running ones too
+                s["own_norm"] = self.own_norm.state_dict()
         if self.encoder is not None:
             s.update(encoder=self.encoder.state_dict(), decoder=self.decoder.state_dict(),
                      ae_opt=self.ae_opt.state_dict(), ae_sched=self.ae_sched.state_dict(),
@@ -508,6 +510,10 @@ class AgentLearner:
             self.target_actor.load_state_dict(s["target_actor"])
             self.actor_opt.load_state_dict(s["actor_opt"])
             self.actor_sched.load_state_dict(s["actor_sched"])
+            self.own_norm = None
+            if "own_norm" in s and self.actor.norm is not None:
+                self.own_norm = copy.deepcopy(self.actor.norm)
+                self.own_norm.load_state_dict(s["own_norm"])
         if self.encoder is not None:
             self.encoder.load_state_dict(s["encoder"])
             if self.feature_encoder is not self.encoder:  # a checkpoint without one: start from the encoder

@@ -360,15 +360,36 @@ class _PulledStream:
             self.box._woken.put((self, sample))
 
     def close(self) -> None:
-        """Stop the waiter, then undeclare (a subscriber cannot be undeclared while a thread waits in its ``recv``):
-        a waiter blocked there is woken by an empty sample put to this session's own subscribers only."""
+        """Stop the waiter, then undeclare (a subscriber cannot be undeclared while a thread waits in its ``recv``).
+
+        A waiter blocked there is woken by an empty sample put to this session's own subscribers only, from a thread
+        of its own: into a full channel that put would block until there is room, so this thread meanwhile empties
+        the channel of what nobody will read, and it does so once more before undeclaring (Zenoh may wait to push)."""
         self.closing = True
         self.armed.set()
+        self.thread.join(timeout=0.05)  # a waiter idle in ``armed.wait`` leaves at once
         if self.thread.is_alive():
-            wake = "/".join("_wake" if chunk in ("*", "**") else chunk for chunk in self.key_expr.split("/"))
-            self.session.put(wake, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
-            self.thread.join(timeout=5.0)
+            threading.Thread(target=self._wake, name=f"wake {self.key_expr}", daemon=True).start()
+            deadline = time.monotonic() + 5.0
+            while self.thread.is_alive() and time.monotonic() < deadline:
+                self._discard_waiting()
+                self.thread.join(timeout=0.01)
+        self._discard_waiting()
         self.subscriber.undeclare()
+
+    def _wake(self) -> None:
+        wake = "/".join("_wake" if chunk in ("*", "**") else chunk for chunk in self.key_expr.split("/"))
+        try:
+            self.session.put(wake, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        except zenoh.ZError:  # the session closed first: its end ends the waiter's recv too
+            pass
+
+    def _discard_waiting(self) -> None:
+        try:
+            while self.subscriber.try_recv() is not None:
+                pass
+        except zenoh.ZError:
+            pass
 
 
 class PullInbox(Generic[M]):
@@ -381,7 +402,10 @@ class PullInbox(Generic[M]):
     *armed* (the node is idle and the stream's waiter thread blocks in ``recv`` for it: the first sample
     wakes the node, and the stream is pulled again). Each stream's samples are taken in the order they came;
     across streams, in turn. The same checks as ``Inbox`` refuse what is bad, in the node's thread. A full
-    channel (``capacity`` samples waiting) holds Zenoh back instead of dropping: a flood slows its link down."""
+    channel (``capacity`` samples waiting) holds Zenoh back instead of refusing (``Inbox`` counts ``inbox_full``):
+    a flood is not dropped unread but slows its link down, and Zenoh's receive thread of that link waits while
+    the node works through it (the critic takes in tens of thousands of messages a second, so a flood costs it
+    time, as with ``Inbox``, whose callbacks decode every message too)."""
 
     def __init__(self, session: zenoh.Session, key_expr: str, schema: type[M], bad: BadInputLog, run: str,
                  capacity: int = INBOX_MAX_PER_KEY) -> None:
@@ -462,7 +486,10 @@ class PullInbox(Generic[M]):
 
     def undeclare(self) -> None:
         for stream in self._streams:
-            stream.close()
+            try:
+                stream.close()
+            except zenoh.ZError:  # the session is gone already: nothing left to undeclare
+                log.debug("closing %s failed", stream.key_expr, exc_info=True)
 
 
 def serve(session: zenoh.Session, key: str, answer: Callable[[], WireMessage]) -> zenoh.Queryable:

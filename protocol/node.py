@@ -154,7 +154,11 @@ class NodeRuntime:
               pull: bool = False) -> Inbox[Any] | PullInbox[Any]:
         """Subscribe to ``stream`` of one entity (or of all: ``*``), plus ``more`` streams,
         into one queue that keeps their arrival order. A grouped stream (``Stream.grouped``) is
-        subscribed for each of ``groups`` (``Received.group`` tells them apart); any other once."""
+        subscribed for each of ``groups`` (``Received.group`` tells them apart); any other once.
+
+        ``pull``: a ``PullInbox`` instead, for a node that takes in thousands of messages a second and joins
+        them by step id, not by arrival (the critic): each key's messages keep their order, the keys are
+        taken in turn, and ``maxsize`` does not apply (a full channel holds Zenoh back instead)."""
         # The meter counts what this node sends; what it receives is counted by its senders.
         box: Inbox[Any] | PullInbox[Any] | None = None
         for one, one_id in ((stream, entity_id), *more):

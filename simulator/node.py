@@ -56,8 +56,8 @@ COMMAND_WINDOW = 2
 the simulator has published, so a real command is never early): pending ones stay bounded."""
 
 STEP_IDS_RESERVED = STEP_WINDOW // 2
-"""Step ids the counters file reserves at a time (``SimNode._reserve_ids``): well within the step window, since a
-resumed critic or agent judges the restarted simulator's first step against the last one it stored."""
+"""Step ids the counters file reserves at a time (``SimNode._reserve_ids``): a restarted simulator's first step is at
+most this far past the last one its peers stored, well within their step window (``protocol.trust.STEP_WINDOW``)."""
 
 
 @dataclass
@@ -160,6 +160,8 @@ class SimNode:
         """The first step id the counters file does not cover yet (``_reserve_ids``)."""
         self._episode_reserved = -1
         self._recorder: EpisodeRecorder | None = None
+        self._first = (0, 0)
+        """(first step id, first episode id) of this run (``_load_counters``)."""
 
     # -- helpers ----------------------------------------------------------------------
     def _spaces_message(self, agent: str) -> SpacesMessage:
@@ -200,6 +202,10 @@ class SimNode:
             # Metrics may be dropped under congestion: they must never stall the lockstep.
             metrics_pub = node.publisher(keys.SIM_METRICS, keys.ENV_ID, must_arrive=False, group=g)
             commands = node.inbox(keys.COMMAND, "*", groups=(g,))
+            # Before the spaces are served: they tell resumed peers the step the run goes on from, which anchors
+            # their step windows (a resumed agent or critic judges the first step by it, not by its checkpoint).
+            self._first = self._load_counters()
+            self.stats.steps = self._first[0]
             queryables = [
                 serve(node.session, keys.data_key(c.run, keys.SPACES, a, g),
                       lambda a=a: self._spaces_message(a))
@@ -230,7 +236,7 @@ class SimNode:
               metrics_pub: Any, commands: Any) -> None:
         c = self.config
         dt = c.sim.decision_dt_s
-        first_step, episode = self._load_counters()
+        first_step, episode = self._first
         step = first_step
         tally = self.stats.tally
         observations, infos = self.env.reset(seed=self.episode_seed(c.sim.seed, episode))

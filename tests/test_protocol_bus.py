@@ -193,6 +193,39 @@ def test_a_pulled_inbox_wakes_for_a_message_after_idling_and_undeclares_while_wa
     publisher.put(_observation(9, "uav2"))  # nobody listens now: nothing breaks
 
 
+def test_a_pulled_inbox_closes_promptly_with_its_channel_full(sessions) -> None:
+    """Undeclared while a sender keeps its channel full and nobody reads: the waiter is woken all the same, and
+    neither the node nor the sender is left blocked."""
+    sender, receiver = sessions
+    before = set(threading.enumerate())
+    inbox = PullInbox(receiver, keys.stream_wildcard(RUN, keys.OBSERVATION), ObservationMessage, BadInputLog("t"),
+                      RUN, capacity=8)
+    waiters = [t for t in threading.enumerate() if t not in before and t.name.startswith("pull ")]
+    assert len(waiters) == 1
+    publisher = MeteredPublisher(sender, keys.data_key(RUN, keys.OBSERVATION, "uav1"))
+    assert publisher.wait_matched(10)
+    assert inbox.get(timeout=0.05) is None  # idle: the waiter blocks in recv
+    flooding = threading.Event()
+
+    def flood() -> None:
+        step = 0
+        while not flooding.is_set():
+            publisher.put(_observation(step))
+            step += 1
+
+    flooder = threading.Thread(target=flood, daemon=True)
+    flooder.start()
+    try:
+        time.sleep(0.5)  # the waiter took one sample and parked; the channel is full behind it
+        began = time.monotonic()
+        inbox.undeclare()
+        assert time.monotonic() - began < 3.0 and not waiters[0].is_alive()
+    finally:
+        flooding.set()
+        flooder.join(timeout=5)
+    assert not flooder.is_alive()
+
+
 def test_liveliness_tracks_roles_coming_and_going(sessions) -> None:
     sender, receiver = sessions
     live = Liveliness(receiver, RUN)

@@ -279,3 +279,16 @@ def test_a_restarted_simulator_continues_its_step_and_episode_ids(tmp_path):
     # A fresh episode after the ids the first run reserved: no step id or episode id is reused.
     assert (out.step, out.episode, out.episode_start) == (STEP_IDS_RESERVED, 1, True)
     assert json.loads(Path(state).read_text()) == {"step": 2 * STEP_IDS_RESERVED - 1, "episode": 1}
+
+
+def test_a_resumed_simulator_tells_its_peers_the_step_it_goes_on_from(tmp_path):
+    """Resumed agents and critic anchor their step windows on the step the spaces name: a long first run's next step
+    ids (here 5,000) would otherwise lie beyond the window of an anchor at 0 and be refused for ever."""
+    state = tmp_path / "sim.json"
+    state.write_text(json.dumps({"step": 4_999, "episode": 41}))
+    with sim_and_agents(timeout_s=5.0, state_path=str(state), sim={"observation": "ground_truth"}) as (_, agents,
+                                                                                                      session):
+        spaces = ask(session, keys.data_key(RUN, keys.SPACES, "uav1"), SpacesMessage, agents.bad, RUN)
+        out = agents.outcome()
+    assert spaces is not None and spaces.step == 5_000
+    assert (out.step, out.episode, out.episode_start) == (5_000, 42, True)

@@ -181,6 +181,15 @@ def test_agents_acting_with_their_statistics_at_the_sending_keep_them_until_the_
         assert agent.actor_updates == 0
         assert float(agent.own_norm.count) == pytest.approx(float(at_sending[55][0]["count"]) + 15)  # steps 56-70
     assert float(at_sending[55][0]["count"]) == pytest.approx(float(at_sending[30][0]["count"]) + 25)
+    # A checkpoint keeps both: restored, the agent acts with the frozen ones and goes on counting in the running ones.
+    restored = SerialTrainer(cfg)
+    restored.load_state_dict(tr.state_dict())
+    for mine, theirs in zip([a for a in restored.agents if a.actor is not None], acting, strict=True):
+        assert mine.own_norm is not None
+        for name, value in theirs.own_norm.state_dict().items():
+            torch.testing.assert_close(mine.own_norm.state_dict()[name], value, rtol=0, atol=0)
+        for name, value in theirs.actor.norm.state_dict().items():
+            torch.testing.assert_close(mine.actor.norm.state_dict()[name], value, rtol=0, atol=0)
 
 
 def test_actors_at_the_critic_with_weights_every_transition_as_float32_are_the_papers_round(tmp_path):
