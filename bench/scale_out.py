@@ -154,7 +154,7 @@ def ingest_bus(transitions: int, runs: Path, encode_live: bool = False) -> dict:
 
     The feed's messages are encoded before the clock starts, so that on these 2 cores the fake publisher (which
     stands in for senders on other hosts) takes as little of the critic's CPU as it can; ``encode_live``: encoded
-    as they are sent, as the runs before 2026-12-15's last one did (the feeder then used ~0.7 of a core)."""
+    as they are sent, as the runs before 2026-12-15's last one did."""
     port = free_port()
     command = [sys.executable, "-m", "deploy.cli", "critic", "--run", RUN, "--team", *TEAM, "--no-lockstep",
                "--run-dir", str(runs / "ingest"), "--checkpoint-every", "0", "--train-learning-starts", "1000000000",
@@ -179,18 +179,16 @@ def ingest_bus(transitions: int, runs: Path, encode_live: bool = False) -> dict:
             rng = np.random.default_rng(0)
             steps = int(transitions * EPISODE / (EPISODE - 1)) + 2
             made = [_step_messages(t, rng, epoch) for t in range(steps)]  # before the clock starts
-            messages = [[(pubs[m.sender], m if encode_live else encode(m)) for m in step] for step in made]
+            messages = [[(pubs[m.sender].put, m) if encode_live else (pubs[m.sender].put_encoded, encode(m))
+                         for m in step] for step in made]
             acked, t, stored, refused = -1, 0, 0, 0
             began = cpu_began = None  # timed from the first progress: the critic's start-up is not ingest
             while t < steps:
                 if began is None and acked >= 0:
                     began, cpu_began, first = time.perf_counter(), _cpu_s(critic.pid), stored
                 while t < steps and t - acked <= WINDOW:
-                    for pub, message in messages[t]:
-                        if encode_live:
-                            pub.put(message)
-                        else:
-                            pub.put_encoded(message)
+                    for send, message in messages[t]:
+                        send(message)
                     t += 1
                 got = progress.get(timeout=60)
                 if got is None:

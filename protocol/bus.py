@@ -228,7 +228,21 @@ def accept_sample(sample: zenoh.Sample, schema: type[WireMessage], run: str, bad
     return Received(key, message, len(payload), parsed.group if parsed is not None else 0)
 
 
-class Inbox(Generic[M]):
+class _Reading(Generic[M]):
+    """What both inboxes offer on top of their ``get``."""
+
+    def get(self, timeout: float | None = None) -> Received[M] | None:
+        raise NotImplementedError
+
+    def wait_quiet(self, timeout: float) -> list[Received[M]]:
+        """Everything that arrives until nothing has come for ``timeout`` seconds."""
+        out = []
+        while (got := self.get(timeout=timeout)) is not None:
+            out.append(got)
+        return out
+
+
+class Inbox(_Reading[M]):
     """Subscribers whose callbacks only decode, check and enqueue, into one queue.
 
     Hostile or malformed payloads are counted in ``bad`` and dropped, never raised, and so
@@ -303,13 +317,6 @@ class Inbox(Generic[M]):
             return None
         self._taken(got.key)
         return got
-
-    def wait_quiet(self, timeout: float) -> list[Received[M]]:
-        """Everything that arrives until nothing has come for ``timeout`` seconds."""
-        out = []
-        while (got := self.get(timeout=timeout)) is not None:
-            out.append(got)
-        return out
 
     def drain(self, limit: int | None = None) -> list[Received[M]]:
         """What waits now (at most ``limit`` messages), without blocking."""
@@ -392,7 +399,7 @@ class _PulledStream:
             pass
 
 
-class PullInbox(Generic[M]):
+class PullInbox(_Reading[M]):
     """An inbox the node's own thread pulls from Zenoh's FIFO channels: no Python callback, and no hand-over
     between threads, per message while the node is busy.
 
@@ -424,8 +431,10 @@ class PullInbox(Generic[M]):
         self._streams.append(_PulledStream(self, self.session, key_expr, schema, self.capacity))
         return self
 
-    def _next_sample(self) -> tuple[_PulledStream, zenoh.Sample] | None:
-        """A sample that waits, without blocking: first those the waiters took (each its stream's oldest)."""
+    def _next_sample(self, block: bool = False,
+                     timeout: float | None = None) -> tuple[_PulledStream, zenoh.Sample] | None:
+        """A sample that waits: first those the waiters took (each its stream's oldest), then the pulled streams' in
+        turn. If none waits and ``block``: hand every stream to its waiter and wait up to ``timeout`` for one."""
         try:
             stream, sample = self._woken.get_nowait()
         except queue.Empty:
@@ -440,47 +449,37 @@ class PullInbox(Generic[M]):
             if sample is not None:
                 self._turn = (self._turn + k + 1) % len(pulled)
                 return stream, sample
-        return None
-
-    def _arm(self) -> None:
-        """Nothing waits: hand every pulled stream to its waiter."""
-        for stream in self._pulled:
+        if not block:
+            return None
+        for stream in pulled:
             stream.armed.set()
-        self._pulled.clear()
+        pulled.clear()
+        try:
+            stream, sample = self._woken.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        pulled.append(stream)
+        return stream, sample
+
+    def _next_valid(self, block: bool, deadline: float | None = None) -> Received[M] | None:
+        """The next sample that passes the checks (the others are counted in ``bad``), or None: none waits (and,
+        with ``block``, none came by ``deadline``)."""
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            got = self._next_sample(block, left)
+            if got is None:
+                return None
+            if (accepted := accept_sample(got[1], got[0].schema, self.run, self.bad)) is not None:
+                return accepted  # type: ignore[return-value]
 
     def get(self, timeout: float | None = None) -> Received[M] | None:
         """The next valid message, or None after ``timeout`` seconds."""
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            got = self._next_sample()
-            if got is None:
-                self._arm()
-                left = None if deadline is None else max(0.0, deadline - time.monotonic())
-                try:
-                    got = self._woken.get(timeout=left)
-                except queue.Empty:
-                    return None
-                self._pulled.append(got[0])
-            accepted = accept_sample(got[1], got[0].schema, self.run, self.bad)
-            if accepted is not None:
-                return accepted  # type: ignore[return-value]
+        return self._next_valid(True, None if timeout is None else time.monotonic() + timeout)
 
     def drain(self, limit: int | None = None) -> list[Received[M]]:
         """What waits now (at most ``limit`` valid messages), without blocking."""
         out: list[Received[M]] = []
-        while limit is None or len(out) < limit:
-            got = self._next_sample()
-            if got is None:
-                return out
-            accepted = accept_sample(got[1], got[0].schema, self.run, self.bad)
-            if accepted is not None:
-                out.append(accepted)  # type: ignore[arg-type]
-        return out
-
-    def wait_quiet(self, timeout: float) -> list[Received[M]]:
-        """Everything that arrives until nothing has come for ``timeout`` seconds."""
-        out = []
-        while (got := self.get(timeout=timeout)) is not None:
+        while (limit is None or len(out) < limit) and (got := self._next_valid(False)) is not None:
             out.append(got)
         return out
 
