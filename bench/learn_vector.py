@@ -51,7 +51,8 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
                  run_dir=str(ROOT / "runs" / "learn_vector" / f"{args.tag}{reward}_s{seed}"),
                  checkpoint_every=args.eval_every, resume=True, progress=False,
                  agent=dict(hidden=args.hidden, message_size=args.message_size,
-                            noise_decay_steps=args.noise_decay, acting_statistics=args.acting_statistics),
+                            noise_decay_steps=args.noise_decay, acting_statistics=args.acting_statistics,
+                            **({} if args.action_l2 is None else {"action_l2": args.action_l2})),
                  critic=dict(hidden=args.hidden, batch_size=args.batch,
                              gamma=args.gamma, n_step=args.n_step))
     t0 = time.time()
@@ -196,6 +197,9 @@ def main() -> None:
     p.add_argument("--acting-statistics", choices=("own", "at_sending"), default="own",
                    help="with --actors-learn-at critic: the input statistics the agents act with "
                         "(AgentConfig.acting_statistics)")
+    p.add_argument("--action-l2", type=float, default=None,
+                   help="weight of the L2 penalty on the actors' pre-tanh outputs (AgentConfig.action_l2); "
+                        "default: the preset's")
     p.add_argument("--tag", default="", help="prefix of result files (variants)")
     p.add_argument("--aggregate", action="store_true", help="only aggregate finished runs")
     args = p.parse_args()
