@@ -84,6 +84,9 @@ MAX_ACTOR_WEIGHT = 1e4
 NORM_ROWS_MAX = 256
 """Observations the critic's copy of an actor queues at most before folding them into its statistics."""
 
+SATURATED = 0.99
+"""An action entry beyond this magnitude counts as saturated in ``actor_saturated_fraction`` (tanh' < 0.02)."""
+
 
 class AgentLearner:
     """Actor-encoder of one agent with its optimisers, schedules and local image buffer."""
@@ -249,8 +252,11 @@ class AgentLearner:
         self.actor_opt.step()
         self.actor_sched.step()
         self.actor_updates += 1
+        # A saturated tanh passes no gradient, so an actor pinned at its bounds stays there (action_l2 pulls it back)
         return {"actor_grad_norm": float(gnorm), "actor_lr": lr,
-                "dq_da_abs_mean": float(dq_da.abs().mean())}
+                "dq_da_abs_mean": float(dq_da.abs().mean()),
+                "actor_pre_tanh_abs_mean": float(pre.detach().abs().mean()),
+                "actor_saturated_fraction": float((act.detach().abs() > SATURATED).float().mean())}
 
     def soft_update_target(self) -> None:
         """theta' <- tau*theta + (1-tau)*theta' (running-norm buffers are copied)."""

@@ -86,3 +86,22 @@ def test_td_target_uses_the_target_actors_actions_at_next_obs():
                        else torch.zeros(32, 0) for i, ag in enumerate(agents)], 1)
         q = torch.min(critic.target_qs[0](x), critic.target_qs[1](x))
     torch.testing.assert_close(y, rew + disc * q)
+
+
+@pytest.mark.parametrize("action_l2", [0.0, 1e-2])
+def test_the_pre_tanh_penalty_pulls_a_saturated_actor_back_within_reach_of_its_gradient(action_l2):
+    """An actor pinned at its bounds gets no gradient through tanh and stays there; action_l2 pulls it back."""
+    spec = AgentSpec("uav1", vector_dim=6, image_shape=None, action_dim=2, received_dim=3, message_dim=3,
+                     feature_dim=0)
+    agent = AgentLearner(spec, AgentConfig(hidden=16, action_l2=action_l2, actor_lr=1e-3), seed=0)
+    with torch.no_grad():
+        agent.actor.out.bias.fill_(13.0)  # every action entry at +1, tanh' ~ 1e-11
+    obs = torch.randn(64, spec.obs_dim, generator=torch.Generator().manual_seed(1))
+    push_out = torch.ones(64, spec.ext_action_dim)  # the critic keeps asking for more
+    metrics = [agent.policy_gradient_step(obs, push_out) for _ in range(300)]
+    assert metrics[0]["actor_saturated_fraction"] == 1.0
+    if action_l2 == 0:
+        assert metrics[-1]["actor_pre_tanh_abs_mean"] > 12.5
+        assert metrics[-1]["actor_saturated_fraction"] == 1.0
+    else:
+        assert metrics[-1]["actor_pre_tanh_abs_mean"] < 6.0
