@@ -23,29 +23,24 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from agents.learner import SATURATED  # noqa: E402
-from agents.networks import ActorHead  # noqa: E402
-
-
-def actor_of(weights: dict[str, torch.Tensor]) -> ActorHead:
-    """The actor these weights belong to, its sizes read off them (2 x hidden layers, normalised vector part)."""
-    hidden, obs_dim = weights["body.0.weight"].shape
-    layers = sum(1 for k in weights if k.startswith("body.") and k.endswith(".weight"))
-    head = ActorHead(obs_dim, weights["norm.mean"].shape[0], weights["out.weight"].shape[0], hidden, layers)
-    head.load_state_dict(weights)
-    return head.eval()
+from common.checkpoint import safe_load  # noqa: E402
+from deploy.evaluation import load_team  # noqa: E402
 
 
 def saturation(path: Path, frames: int) -> dict:
-    state = torch.load(path, weights_only=False, map_location="cpu")
-    replay = state["replay"]
+    team = load_team(path)  # the actors as l2c eval builds them from the checkpoint's config
+    replay = safe_load(path)["replay"]
     last = np.arange(max(0, replay["filled"] - frames), replay["filled"])
-    out: dict = {"checkpoint": str(path), "env_step": int(state["env_step"]), "agents": []}
-    for i, agent in enumerate(state["agents"]):
+    out: dict = {"checkpoint": str(path), "env_step": team.env_steps, "agents": []}
+    for i, learner in enumerate(team.policy.learners):
+        if learner.actor is None:
+            continue
         segments = sorted((k for k in replay if k.startswith(f"obs_{i}_")), key=lambda k: int(k.split("_")[2]))
         obs = torch.from_numpy(np.concatenate([replay[k][last] for k in segments], 1)).float()
         with torch.no_grad():
-            action, pre = actor_of(agent["actor"])(obs)
+            action, pre = learner.actor(obs)
         out["agents"].append({
+            "index": i,
             "pre_tanh_abs_mean_per_entry": [round(float(v), 2) for v in pre.abs().mean(0)],
             "saturated_fraction_per_entry": [round(float(v), 2) for v in (action.abs() > SATURATED).float().mean(0)],
             "saturated_fraction": round(float((action.abs() > SATURATED).float().mean()), 3)})
@@ -62,8 +57,8 @@ def main() -> None:
         row = saturation(path, args.frames)
         rows.append(row)
         print(f"{path.parent.name} @ {row['env_step']}")
-        for i, a in enumerate(row["agents"]):
-            print(f"  agent {i}: |pre-tanh| {a['pre_tanh_abs_mean_per_entry']}  "
+        for a in row["agents"]:
+            print(f"  agent {a['index']}: |pre-tanh| {a['pre_tanh_abs_mean_per_entry']}  "
                   f"saturated {a['saturated_fraction_per_entry']}  (all: {a['saturated_fraction']})")
     print(json.dumps({"bench": "actor_saturation", "runs": [
         {"run": Path(r["checkpoint"]).parent.name, "env_step": r["env_step"],
