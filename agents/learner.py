@@ -225,6 +225,14 @@ class AgentLearner:
             return torch.zeros(obs.shape[0], 0)
         return self.actor(obs.to(self.device).float())[0].cpu()
 
+    def differentiable_actions(self, obs: torch.Tensor) -> torch.Tensor:
+        """mu_i(o_i) for a batch (M, obs_dim) -> (M, ext_action_dim) on ``device``, differentiable in ``obs`` (the
+        critic's copy: ``critic.rounds.listener_message_gradients`` follows a message through this listener)."""
+        if self.actor is None:
+            return torch.zeros(obs.shape[0], 0, device=self.device)
+        self._fold_norm()
+        return self.actor(obs.to(self.device).float())[0]
+
     @torch.no_grad()
     def target_actions(self, next_obs: torch.Tensor) -> torch.Tensor:
         """mu'_i(o'_i) of the target actor for a batch (M, obs_dim) -> (M, ext_action_dim)."""

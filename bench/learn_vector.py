@@ -54,7 +54,7 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
                             noise_decay_steps=args.noise_decay, acting_statistics=args.acting_statistics,
                             **({} if args.action_l2 is None else {"action_l2": args.action_l2})),
                  critic=dict(hidden=args.hidden, batch_size=args.batch,
-                             gamma=args.gamma, n_step=args.n_step))
+                             gamma=args.gamma, n_step=args.n_step, message_gradient=args.message_gradient))
     t0 = time.time()
     tr = SerialTrainer(cfg)
 
@@ -197,6 +197,9 @@ def main() -> None:
     p.add_argument("--acting-statistics", choices=("own", "at_sending"), default="own",
                    help="with --actors-learn-at critic: the input statistics the agents act with "
                         "(AgentConfig.acting_statistics)")
+    p.add_argument("--message-gradient", choices=("critic", "listeners"), default="critic",
+                   help="how the messages learn (CriticConfig.message_gradient): critic, dQ/dm where sent (the paper); "
+                        "listeners, through the listeners' actors at the next step (needs --actors-learn-at critic)")
     p.add_argument("--action-l2", type=float, default=None,
                    help="weight of the L2 penalty on the actors' pre-tanh outputs (AgentConfig.action_l2); "
                         "default: the preset's")

@@ -5,6 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 
+MESSAGE_GRADIENTS = ("critic", "listeners")
+"""The values of ``CriticConfig.message_gradient``."""
+
+
 def _check(cond: bool, field: str, value: object, why: str) -> None:
     if not cond:
         raise ValueError(f"CriticConfig.{field}={value!r}: {why}")
@@ -62,6 +66,13 @@ class CriticConfig:
     normalize_obs: bool = True
     """Normalise the critic's vector-observation inputs by running mean/std (updated on add)."""
 
+    message_gradient: str = "critic"
+    """How a speaker's message learns. critic: dQ/dm at the step it was sent, as for the actuators (the paper).
+    listeners: through the listeners, d/dm of Q(o', mu(o')) at the next step, where the message is in every
+    listener's observation and moves its action (``critic.rounds.listener_message_gradients``): the message
+    acts on nothing else, so this is the same derivative with the critic's guess at the channel replaced by the
+    channel itself. Needs the actors at the critic (``TrainConfig.actors_learn_at``) and one-step TD."""
+
     def __post_init__(self) -> None:
         _check(self.hidden >= 1, "hidden", self.hidden, "must be >= 1")
         _check(self.hidden_layers >= 1, "hidden_layers", self.hidden_layers, "must be >= 1")
@@ -78,5 +89,9 @@ class CriticConfig:
         _check(self.policy_delay >= 1, "policy_delay", self.policy_delay, "must be >= 1")
         _check(self.n_step >= 1, "n_step", self.n_step, "must be >= 1")
         _check(self.batch_size >= 1, "batch_size", self.batch_size, "must be >= 1")
+        _check(self.message_gradient in MESSAGE_GRADIENTS, "message_gradient", self.message_gradient,
+               f"must be one of {', '.join(MESSAGE_GRADIENTS)}")
+        _check(self.message_gradient == "critic" or self.n_step == 1, "message_gradient", self.message_gradient,
+               "listeners needs n_step = 1 (the message of o must be in o')")
         _check(self.replay_capacity >= 2, "replay_capacity", self.replay_capacity,
                "must be >= 2")

@@ -28,6 +28,7 @@ import torch
 from critic.config import CriticConfig
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer, TransitionBatch
+from protocol.layout import AgentLayout, message_slots
 
 
 def sample_batch(replay: ReplayBuffer, config: CriticConfig, rng: np.random.Generator) -> TransitionBatch:
@@ -87,6 +88,10 @@ class ActorCopy(Protocol):
     """The critic's copy of one agent's actor (``agents.learner.AgentLearner(actor_only=True)``, built by
     ``deploy.roles``: the critic imports no agent code)."""
 
+    spec: AgentLayout
+
+    def differentiable_actions(self, obs: torch.Tensor) -> torch.Tensor: ...
+
     def round_actions(self, next_obs: torch.Tensor, obs: torch.Tensor | None = None
                       ) -> tuple[torch.Tensor, torch.Tensor | None]: ...
 
@@ -105,12 +110,53 @@ def local_round(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[
                 ) -> tuple[dict[str, float], list[dict[str, float]]]:
     """One update round with every actor at the critic: the copies' mu'(o') (and mu(o) when an actor round
     follows), ``critic_round``, then each copy's actor step down its dQ/da. Returns the critic's metrics and each
-    copy's (empty without an actor round). The same numbers as the round over the bus with float32 traffic."""
+    copy's (empty without an actor round). The same numbers as the round over the bus with float32 traffic.
+
+    With ``message_gradient = "listeners"`` the message part of each dQ/da is ``listener_message_gradients``'."""
     want = critic.next_update_has_actor_round()
     obs = [torch.from_numpy(x) for x in batch.obs]
     replies = [copy.round_actions(torch.from_numpy(batch.next_obs[i]), obs[i] if want else None)
                for i, copy in enumerate(copies)]
-    metrics, grads = critic_round(critic, batch, [t for t, _ in replies], [p for _, p in replies] if want else None)
+    policy = [p for _, p in replies] if want else None
+    metrics, grads = critic_round(critic, batch, [t for t, _ in replies], policy)
     if grads is None:
         return metrics, [{} for _ in copies]
+    if critic.config.message_gradient == "listeners":
+        heard = listener_message_gradients(critic, batch, copies, policy)
+        for j, g in heard.items():
+            k = copies[j].spec.action_dim
+            metrics[f"message_gradient_abs_mean/{copies[j].spec.name}"] = float(g.abs().mean())
+            metrics[f"critic_message_gradient_abs_mean/{copies[j].spec.name}"] = float(grads[j][:, k:].abs().mean())
+            grads[j] = torch.cat([grads[j][:, :k], g], 1)
     return metrics, [copy.apply_q_gradient(o, g) for copy, o, g in zip(copies, obs, grads, strict=True)]
+
+
+def listener_message_gradients(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[ActorCopy],
+                               policy_actions: Sequence[torch.Tensor]) -> dict[int, torch.Tensor]:
+    """For each speaker j: d/dm_j of discount * Q_1(o', mu(o')) at m_j = the message part of mu_j(o_j), where m_j
+    stands in every listener's o' for the message it heard (``protocol.layout.message_slots``) and the listeners
+    act on it with their current actors; each (M, message_dim_j).
+
+    A message acts on nothing but what the listeners hear next (the simulator never sees it and the reward does not
+    depend on it), so Q(o, a) = r + discount * Q(o', mu(o')) depends on m_j through o' alone: this is the derivative
+    dQ/dm_j that the critic's own gradient estimates, with the critic's guess at the channel replaced by the
+    channel, so a speaker learns from its listeners' response from the first round (the channel is known, as in
+    DIAL, Foerster et al. 2016). Needs one-step transitions: o' is the step after o."""
+    slots = message_slots([copy.spec for copy in copies])
+    discount = torch.from_numpy(batch.discount).to(critic.device).float()
+    next_obs = [torch.from_numpy(x).to(critic.device).float() for x in batch.next_obs]
+    with torch.no_grad():
+        next_actions = [copy.differentiable_actions(o) for copy, o in zip(copies, next_obs, strict=True)]
+    out: dict[int, torch.Tensor] = {}
+    for j in sorted({speaker for speaker, *_ in slots}):
+        k = copies[j].spec.action_dim
+        message = policy_actions[j][:, k:].detach().to(critic.device).float().clone().requires_grad_(True)
+        heard_obs, heard_actions = list(next_obs), list(next_actions)
+        for speaker, i, start, size in slots:
+            if speaker == j:
+                heard_obs[i] = torch.cat([heard_obs[i][:, :start], message, heard_obs[i][:, start + size:]], 1)
+                heard_actions[i] = copies[i].differentiable_actions(heard_obs[i])
+        q = critic.q_values(heard_obs, heard_actions)[0]
+        (g,) = torch.autograd.grad((discount * q).sum(), message)
+        out[j] = g.detach().cpu()
+    return out

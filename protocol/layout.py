@@ -11,6 +11,7 @@ observations use the keys ``STATE`` and ``IMAGE``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,3 +95,20 @@ class AgentLayout:
         return cls(name=message.sender, vector_dim=message.vector_dim, image_shape=image_shape_of(message.image_shape),
                    action_dim=message.action_dim, received_dim=message.received_dim,
                    message_dim=message.message_dim, feature_dim=message.feature_dim)
+
+
+def message_slots(layouts: Sequence[AgentLayout]) -> list[tuple[int, int, int, int]]:
+    """Where each message is heard: (speaker j, listener i, start, size) for every pair, j's message at
+    ``o_i[start:start + size]``. Listener i's received part holds its peers' messages in team order
+    (``agents.messages.received_messages``); ValueError for a layout whose received part is not that."""
+    slots = []
+    for i, listener in enumerate(layouts):
+        start = listener.vector_dim + listener.image_feature_dim
+        for j, speaker in enumerate(layouts):
+            if j != i and speaker.message_dim:
+                slots.append((j, i, start, speaker.message_dim))
+                start += speaker.message_dim
+        if start != listener.obs_dim:
+            raise ValueError(f"agent {listener.name}: received_dim {listener.received_dim} is not its peers' "
+                             f"messages ({start - listener.vector_dim - listener.image_feature_dim})")
+    return slots
