@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-
 MESSAGE_GRADIENTS = ("critic", "listeners")
 """The values of ``CriticConfig.message_gradient``."""
 

@@ -54,14 +54,14 @@ def _value_at_next_step(copies, critic, batch, speaker, messages):
     for j, i, start, size in message_slots(SPECS):
         if j == speaker:
             nxt[i][:, start:start + size] = messages
-    acts = [c.actor(o)[0] if c.actor is not None else torch.zeros(len(o), 0) for c, o in zip(copies, nxt)]
+    acts = [c.actor(o)[0] if c.actor is not None else torch.zeros(len(o), 0) for c, o in zip(copies, nxt, strict=True)]
     return torch.from_numpy(batch.discount) * critic.q_values(nxt, acts)[0]
 
 
 @pytest.mark.parametrize("speaker", [0, 1])
 def test_the_message_gradient_is_the_derivative_of_the_next_steps_value(speaker):
     copies, critic, batch = _setup()
-    policy = [c.policy_actions(torch.from_numpy(o)) for c, o in zip(copies, batch.obs)]
+    policy = [c.policy_actions(torch.from_numpy(o)) for c, o in zip(copies, batch.obs, strict=True)]
     grads = listener_message_gradients(critic, batch, copies, policy)
     assert sorted(grads) == [0, 1]  # the silent ugv has no message to learn
     k = SPECS[speaker].action_dim
@@ -87,7 +87,7 @@ def test_a_message_sent_at_an_episodes_end_learns_nothing():
     discount = np.full(16, 0.95, np.float32)
     discount[::2] = 0.0  # terminated: no next step heard it
     copies, critic, batch = _setup(discount=discount)
-    policy = [c.policy_actions(torch.from_numpy(o)) for c, o in zip(copies, batch.obs)]
+    policy = [c.policy_actions(torch.from_numpy(o)) for c, o in zip(copies, batch.obs, strict=True)]
     grads = listener_message_gradients(critic, batch, copies, policy)
     for g in grads.values():
         assert (g[::2] == 0).all() and (g[1::2] != 0).any()
@@ -103,9 +103,10 @@ def test_the_round_steps_the_speakers_message_down_the_listeners_gradient_and_it
     local_round(plain_critic, batch, plain_copies)
     assert metrics["message_gradient_abs_mean/uav2"] > 0 and "message_gradient_abs_mean/ugv" not in metrics
     # the silent ugv's actor learns the same either way; the speakers' differ
-    for a, b in zip(copies[2].actor.parameters(), plain_copies[2].actor.parameters()):
+    for a, b in zip(copies[2].actor.parameters(), plain_copies[2].actor.parameters(), strict=True):
         torch.testing.assert_close(a, b)
-    assert any(not torch.equal(a, b) for a, b in zip(copies[1].actor.parameters(), plain_copies[1].actor.parameters()))
+    speaker, plain_speaker = copies[1].actor.parameters(), plain_copies[1].actor.parameters()
+    assert any(not torch.equal(a, b) for a, b in zip(speaker, plain_speaker, strict=True))
 
 
 def test_the_listeners_gradient_is_refused_where_it_cannot_be_taken():
