@@ -58,18 +58,21 @@ CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GP
 
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=CUDA)])
-@pytest.mark.parametrize(("observation", "wire", "actors"), [
-    ("ground_truth", "float32", "agents"), ("camera", "float32", "agents"), ("ground_truth", "float16", "agents"),
-    ("ground_truth", "float16", "critic")])
+@pytest.mark.parametrize(("observation", "wire", "actors", "message_gradient"), [
+    ("ground_truth", "float32", "agents", "critic"), ("camera", "float32", "agents", "critic"),
+    ("ground_truth", "float16", "agents", "critic"), ("ground_truth", "float16", "critic", "critic"),
+    ("ground_truth", "float16", "critic", "listeners")])
 def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, wire: str, actors: str,
-                                                    device: str) -> None:
+                                                    message_gradient: str, device: str) -> None:
     """float16 on the wire: the serial trainer rounds actions and Q-gradients as the wire does, so the
     parameters still agree (without that rounding they drift apart after the first actor round). Actors
     trained at the critic: its copies learn what the serial trainer's learn, and the agents act with the weights
-    sent every 7 transitions, rounded as the wire rounds them."""
+    sent every 7 transitions, rounded as the wire rounds them; and so with the messages learning through their
+    listeners there."""
     config = training(observation)
     config.update_wire_dtype = wire
     config.actors_learn_at = actors
+    config.critic.message_gradient = message_gradient
     config.actor_sync_every = 7
     config.run_dir = str(tmp_path / "serial")
     config.device = device  # the serial trainer's; the roles get theirs as their commands give it
