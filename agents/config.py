@@ -55,6 +55,11 @@ class AgentConfig:
     action_l2: float = 0.0
     """Weight of an L2 penalty on the actor's pre-tanh outputs (>= 0; MADDPG used 1e-3)."""
 
+    message_l2: float = 0.0
+    """Weight of an L2 penalty on the message entries' pre-tanh outputs alone (>= 0), beside ``action_l2``: a message
+    pinned at +-1 says one bit per entry and passes no gradient, while the actuators may well be best at their
+    bounds."""
+
     noise_std: float = 0.3
     """Initial std of the Gaussian exploration noise on the actuator command (units of [-1,1])."""
 
@@ -152,7 +157,7 @@ class AgentConfig:
         for name in ("actor_lr", "encoder_lr"):
             v = getattr(self, name)
             _check(v > 0, name, v, "must be > 0")
-        for name in ("actor_lr_power", "encoder_lr_power", "action_l2", "noise_std",
+        for name in ("actor_lr_power", "encoder_lr_power", "action_l2", "message_l2", "noise_std",
                      "noise_std_final", "message_noise_std", "message_noise_std_final"):
             v = getattr(self, name)
             _check(v >= 0, name, v, "must be >= 0")

@@ -52,7 +52,8 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
                  checkpoint_every=args.eval_every, resume=True, progress=False,
                  agent=dict(hidden=args.hidden, message_size=args.message_size,
                             noise_decay_steps=args.noise_decay, acting_statistics=args.acting_statistics,
-                            **({} if args.action_l2 is None else {"action_l2": args.action_l2})),
+                            **({} if args.action_l2 is None else {"action_l2": args.action_l2}),
+                            **({} if args.message_l2 is None else {"message_l2": args.message_l2})),
                  critic=dict(hidden=args.hidden, batch_size=args.batch,
                              gamma=args.gamma, n_step=args.n_step, message_gradient=args.message_gradient))
     t0 = time.time()
@@ -202,6 +203,9 @@ def main() -> None:
                         "listeners, through the listeners' actors at the next step (needs --actors-learn-at critic)")
     p.add_argument("--action-l2", type=float, default=None,
                    help="weight of the L2 penalty on the actors' pre-tanh outputs (AgentConfig.action_l2); "
+                        "default: the preset's")
+    p.add_argument("--message-l2", type=float, default=None,
+                   help="weight of the L2 penalty on the messages' pre-tanh outputs alone (AgentConfig.message_l2); "
                         "default: the preset's")
     p.add_argument("--tag", default="", help="prefix of result files (variants)")
     p.add_argument("--aggregate", action="store_true", help="only aggregate finished runs")

@@ -105,3 +105,17 @@ def test_the_pre_tanh_penalty_pulls_a_saturated_actor_back_within_reach_of_its_g
         assert metrics[-1]["actor_saturated_fraction"] == 1.0
     else:
         assert metrics[-1]["actor_pre_tanh_abs_mean"] < 6.0
+
+
+def test_the_message_penalty_pulls_back_the_messages_and_leaves_the_actuators_at_their_bounds():
+    spec = AgentSpec("uav1", vector_dim=6, image_shape=None, action_dim=2, received_dim=3, message_dim=3,
+                     feature_dim=0)
+    agent = AgentLearner(spec, AgentConfig(hidden=16, message_l2=1e-2, actor_lr=1e-3), seed=0)
+    with torch.no_grad():
+        agent.actor.out.bias.fill_(13.0)
+    obs = torch.randn(64, spec.obs_dim, generator=torch.Generator().manual_seed(1))
+    for _ in range(300):
+        agent.policy_gradient_step(obs, torch.ones(64, spec.ext_action_dim))
+    _, pre = agent.actor(obs)
+    assert pre[:, :2].abs().min() > 12.5          # the actuators: no gradient through tanh, no penalty
+    assert pre[:, 2:].abs().mean() < 6.0          # the messages: pulled back within reach
