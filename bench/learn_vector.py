@@ -43,7 +43,8 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
     if out.exists():
         return json.loads(out.read_text())
     env_kwargs = json.dumps({"observation": "ground_truth", "reward": reward})
-    cfg = preset(args.preset, env="simulator:parallel_env", env_kwargs=env_kwargs,
+    env = "bench.informed_env:parallel_env" if args.informed else "simulator:parallel_env"
+    cfg = preset(args.preset, env=env, env_kwargs=env_kwargs,
                  total_steps=args.steps, seed=seed, eval_every=args.eval_every,
                  eval_episodes=args.eval_episodes, learning_starts=args.learning_starts,
                  updates_per_step=args.utd, update_wire_dtype=args.update_wire_dtype,
@@ -207,6 +208,9 @@ def main() -> None:
     p.add_argument("--message-l2", type=float, default=None,
                    help="weight of the L2 penalty on the messages' pre-tanh outputs alone (AgentConfig.message_l2); "
                         "default: the preset's")
+    p.add_argument("--informed", action="store_true",
+                   help="UAV 1 also observes where the person is (bench/informed_env.py): the control task alone, "
+                        "with what perfect messages could tell it")
     p.add_argument("--tag", default="", help="prefix of result files (variants)")
     p.add_argument("--aggregate", action="store_true", help="only aggregate finished runs")
     args = p.parse_args()
