@@ -56,7 +56,8 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
                             **({} if args.action_l2 is None else {"action_l2": args.action_l2}),
                             **({} if args.message_l2 is None else {"message_l2": args.message_l2})),
                  critic=dict(hidden=args.hidden, batch_size=args.batch,
-                             gamma=args.gamma, n_step=args.n_step, message_gradient=args.message_gradient))
+                             gamma=args.gamma, n_step=args.n_step, message_gradient=args.message_gradient,
+                             layer_norm=args.critic_layer_norm))
     t0 = time.time()
     tr = SerialTrainer(cfg)
 
@@ -208,6 +209,8 @@ def main() -> None:
     p.add_argument("--message-l2", type=float, default=None,
                    help="weight of the L2 penalty on the messages' pre-tanh outputs alone (AgentConfig.message_l2); "
                         "default: the preset's")
+    p.add_argument("--critic-layer-norm", action="store_true",
+                   help="a LayerNorm after each hidden layer of the critic's Q networks (CriticConfig.layer_norm)")
     p.add_argument("--informed", action="store_true",
                    help="UAV 1 also observes where the person is (bench/informed_env.py): the control task alone, "
                         "with what perfect messages could tell it")

@@ -23,6 +23,10 @@ class CriticConfig:
     hidden_layers: int = 2
     """Number of hidden layers of the critic (>= 1)."""
 
+    layer_norm: bool = False
+    """A LayerNorm after each hidden layer of the Q networks, before its ReLU (keeps Q's features at one scale
+    while the targets move; RLPD, Ball et al. 2023)."""
+
     critic_lr: float = 1e-3
     """Initial critic step size epsilon_1(0) (Adam learning rate; fastest time scale, > 0)."""
 

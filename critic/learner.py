@@ -51,7 +51,7 @@ class CentralCritic:
         in_dim = sum(self.obs_dims) + sum(self.action_dims)
         n_q = 2 if config.twin_q else 1
         self.qs = torch.nn.ModuleList(
-            QNetwork(in_dim, config.hidden, config.hidden_layers) for _ in range(n_q)).to(device)
+            QNetwork(in_dim, config.hidden, config.hidden_layers, config.layer_norm) for _ in range(n_q)).to(device)
         self.target_qs = copy.deepcopy(self.qs)
         for p in self.target_qs.parameters():
             p.requires_grad_(False)

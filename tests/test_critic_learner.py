@@ -151,3 +151,16 @@ def test_queued_observations_fold_bit_for_bit_as_one_update_each():
     c.fold_observed()
     for name in ("mean", "var", "count"):
         assert torch.equal(getattr(c.norm, name), getattr(reference, name)), name
+
+
+def test_layer_norm_puts_each_hidden_layer_of_both_q_networks_at_one_scale():
+    critic = CentralCritic([5, 3], [2, 1], CriticConfig(hidden=16, layer_norm=True), seed=0)
+    x = torch.randn(32, 11) * 50.0  # inputs far from unit scale
+    for q in critic.qs:
+        norms = [m for m in q.net if isinstance(m, torch.nn.LayerNorm)]
+        assert len(norms) == critic.config.hidden_layers
+        first = q.net[1](q.net[0](x))  # Linear then LayerNorm, before the ReLU
+        torch.testing.assert_close(first.mean(1), torch.zeros(32), atol=1e-4, rtol=0)
+        torch.testing.assert_close(first.std(1, unbiased=False), torch.ones(32), atol=1e-3, rtol=0)
+    plain = CentralCritic([5, 3], [2, 1], CriticConfig(hidden=16), seed=0)
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in plain.qs.modules())
