@@ -55,6 +55,12 @@ class AgentConfig:
     action_l2: float = 0.0
     """Weight of an L2 penalty on the actor's pre-tanh outputs (>= 0; MADDPG used 1e-3)."""
 
+    pre_tanh_bound: float = 0.0
+    """Where the pre-tanh outputs stop (> 0; 0: nowhere): a penalty (|pre| - bound)^2 beyond it, with weight 1, so
+    strong that it is a bound, and nothing within it. Adam moves each weight by about the step size whatever the
+    gradient's scale, so an actor that the critic keeps pushing one way is at |pre| ~ 13 within a few hundred updates,
+    and needs as many to come back when the push turns; at a bound of 3 (|action| <= 0.995) it comes back in tens."""
+
     message_l2: float = 0.0
     """Weight of an L2 penalty on the message entries' pre-tanh outputs alone (>= 0), beside ``action_l2``: a message
     pinned at +-1 says one bit per entry and passes no gradient, while the actuators may well be best at their
@@ -157,7 +163,7 @@ class AgentConfig:
         for name in ("actor_lr", "encoder_lr"):
             v = getattr(self, name)
             _check(v > 0, name, v, "must be > 0")
-        for name in ("actor_lr_power", "encoder_lr_power", "action_l2", "message_l2", "noise_std",
+        for name in ("actor_lr_power", "encoder_lr_power", "action_l2", "message_l2", "pre_tanh_bound", "noise_std",
                      "noise_std_final", "message_noise_std", "message_noise_std_final"):
             v = getattr(self, name)
             _check(v >= 0, name, v, "must be >= 0")

@@ -253,6 +253,8 @@ class AgentLearner:
         loss = -(act * dq_da).sum(1).mean()
         if self.config.action_l2 > 0:
             loss = loss + self.config.action_l2 * (pre**2).mean()
+        if self.config.pre_tanh_bound > 0:
+            loss = loss + (torch.relu(pre.abs() - self.config.pre_tanh_bound) ** 2).mean()
         if self.config.message_l2 > 0 and self.spec.message_dim:
             loss = loss + self.config.message_l2 * (pre[:, self.spec.action_dim:] ** 2).mean()
         self.actor_opt.zero_grad(set_to_none=True)

@@ -54,7 +54,8 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
                  agent=dict(hidden=args.hidden, message_size=args.message_size,
                             noise_decay_steps=args.noise_decay, acting_statistics=args.acting_statistics,
                             **({} if args.action_l2 is None else {"action_l2": args.action_l2}),
-                            **({} if args.message_l2 is None else {"message_l2": args.message_l2})),
+                            **({} if args.message_l2 is None else {"message_l2": args.message_l2}),
+                            **({} if args.pre_tanh_bound is None else {"pre_tanh_bound": args.pre_tanh_bound})),
                  critic=dict(hidden=args.hidden, batch_size=args.batch,
                              gamma=args.gamma, n_step=args.n_step, message_gradient=args.message_gradient,
                              layer_norm=args.critic_layer_norm))
@@ -214,6 +215,8 @@ def main() -> None:
     p.add_argument("--informed", action="store_true",
                    help="UAV 1 also observes where the person is (bench/informed_env.py): the control task alone, "
                         "with what perfect messages could tell it")
+    p.add_argument("--pre-tanh-bound", type=float, default=None,
+                   help="where the actors' pre-tanh outputs stop (AgentConfig.pre_tanh_bound); default: the preset's")
     p.add_argument("--tag", default="", help="prefix of result files (variants)")
     p.add_argument("--aggregate", action="store_true", help="only aggregate finished runs")
     args = p.parse_args()

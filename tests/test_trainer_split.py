@@ -119,3 +119,24 @@ def test_the_message_penalty_pulls_back_the_messages_and_leaves_the_actuators_at
     _, pre = agent.actor(obs)
     assert pre[:, :2].abs().min() > 12.5          # the actuators: no gradient through tanh, no penalty
     assert pre[:, 2:].abs().mean() < 6.0          # the messages: pulled back within reach
+
+
+def test_the_pre_tanh_bound_stops_an_actor_pushed_one_way_near_the_bound_and_lets_it_turn_back_fast():
+    spec = AgentSpec("uav1", vector_dim=6, image_shape=None, action_dim=2, received_dim=3, message_dim=3,
+                     feature_dim=0)
+    obs = torch.randn(64, spec.obs_dim, generator=torch.Generator().manual_seed(1))
+    turns = {}
+    for bound in (0.0, 3.0):
+        agent = AgentLearner(spec, AgentConfig(hidden=16, pre_tanh_bound=bound, actor_lr=1e-3), seed=0)
+        for _ in range(1000):  # the critic keeps asking for more
+            metrics = agent.policy_gradient_step(obs, torch.ones(64, spec.ext_action_dim))
+        if bound:
+            assert metrics["actor_pre_tanh_abs_mean"] < bound + 0.1
+        else:
+            assert metrics["actor_pre_tanh_abs_mean"] > 4.5
+        steps = 0
+        while float(agent.actor(obs)[0].detach().mean()) > 0 and steps < 3000:  # then the other way
+            agent.policy_gradient_step(obs, -torch.ones(64, spec.ext_action_dim))
+            steps += 1
+        turns[bound] = steps
+    assert turns[3.0] * 2 < turns[0.0]
