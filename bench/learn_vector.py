@@ -81,10 +81,18 @@ LOG_LINE = re.compile(r"^\[(\w+) s(\d+)\] step\s+(\d+)\s+success ([\d.]+)\s+zero
                       r"([\d.na]+)\s+return\s+(-?[\d.]+)")
 
 
+def own_files(tag: str, suffix: str) -> list[Path]:
+    """The per-run results of ``tag``, learn_vector_<tag><reward>_s<seed>.json (or .log; a log may hold several seeds,
+    learn_vector_<tag><reward>.log), and not those of a longer tag that starts with this one."""
+    seed = r"_s\d+" if suffix == "json" else r"(_s\d+)?"
+    own = re.compile(rf"learn_vector_{re.escape(tag)}(shaped|paper|potential){seed}\.{suffix}")
+    return [p for p in sorted(RESULTS.glob(f"learn_vector_{tag}*.{suffix}")) if own.fullmatch(p.name)]
+
+
 def partial_runs(tag: str, done: set) -> list[dict]:
     """Curves of unfinished runs, parsed from the bench logs (learn_vector_<tag><reward>.log)."""
     curves: dict = {}
-    for log in sorted(RESULTS.glob(f"learn_vector_{tag}*.log")):
+    for log in own_files(tag, "log"):
         for line in log.read_text().splitlines():
             m = LOG_LINE.match(line)
             if not m or (m[1], int(m[2])) in done:
@@ -103,8 +111,7 @@ def aggregate(args: argparse.Namespace) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = [json.loads(p.read_text())
-            for p in sorted(RESULTS.glob(f"learn_vector_{args.tag}*_s*.json"))]
+    runs = [json.loads(p.read_text()) for p in own_files(args.tag, "json")]
     runs += partial_runs(args.tag, {(r["reward"], r["seed"]) for r in runs})
     summary: dict = {"bench": "learn_vector", "tag": args.tag or "main"}
     rewards = [reward for reward in ("shaped", "paper") if any(r["reward"] == reward for r in runs)] or ["paper"]
