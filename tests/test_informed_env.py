@@ -1,0 +1,39 @@
+"""bench/informed_env.py: the vector task with UAV 1 also told where the person is (``learn_vector --informed``)."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.informed_env import parallel_env  # noqa: E402
+from deploy.run_config import preset  # noqa: E402
+from deploy.serial_trainer import SerialTrainer  # noqa: E402
+from simulator import parallel_env as urban_env  # noqa: E402
+
+
+def test_uav1_observes_its_state_and_where_the_person_is_and_the_rest_is_the_task():
+    informed = parallel_env(reward="paper")
+    plain = urban_env(observation="ground_truth", reward="paper")
+    obs, _ = informed.reset(seed=5)
+    ref, _ = plain.reset(seed=5)
+    assert informed.observation_space("uav1").shape == (38,)
+    np.testing.assert_array_equal(obs["uav1"][:36], ref["uav1"])
+    np.testing.assert_array_equal(obs["uav1"][36:], ref["uav2"][:2])  # UAV 2 sees the person's x, y first
+    for _ in range(5):
+        step = informed.step({"uav1": np.array([1.0, 0.3], np.float32), "uav2": np.zeros(0, np.float32)})
+        ref_step = plain.step({"uav1": np.array([1.0, 0.3], np.float32), "uav2": np.zeros(0, np.float32)})
+        np.testing.assert_array_equal(step[0]["uav1"][:36], ref_step[0]["uav1"])
+        assert step[1] == ref_step[1]
+    with pytest.raises(ValueError, match="ground-truth"):
+        parallel_env(observation="camera")
+
+
+def test_the_serial_trainer_trains_on_it():
+    cfg = preset("default", env="bench.informed_env:parallel_env", env_kwargs=json.dumps({"reward": "paper"}),
+                 total_steps=60, learning_starts=30, eval_every=0, checkpoint_every=0, progress=False)
+    trainer = SerialTrainer(cfg)
+    assert trainer.agents[0].spec.vector_dim == 38
+    trainer.train()
