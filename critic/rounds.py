@@ -112,7 +112,7 @@ def local_round(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[
     follows), ``critic_round``, then each copy's actor step down its dQ/da. Returns the critic's metrics and each
     copy's (empty without an actor round). The same numbers as the round over the bus with float32 traffic.
 
-    With ``message_gradient = "listeners"`` the message part of each dQ/da is ``listener_message_gradients``'."""
+    With ``message_gradient = "listeners"`` the message part of each dQ/da is that of ``listener_message_gradients``."""
     want = critic.next_update_has_actor_round()
     obs = [torch.from_numpy(x) for x in batch.obs]
     replies = [copy.round_actions(torch.from_numpy(batch.next_obs[i]), obs[i] if want else None)
