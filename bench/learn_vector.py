@@ -55,7 +55,9 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
                             noise_decay_steps=args.noise_decay, acting_statistics=args.acting_statistics,
                             **({} if args.action_l2 is None else {"action_l2": args.action_l2}),
                             **({} if args.message_l2 is None else {"message_l2": args.message_l2}),
-                            **({} if args.pre_tanh_bound is None else {"pre_tanh_bound": args.pre_tanh_bound})),
+                            **({} if args.pre_tanh_bound is None else {"pre_tanh_bound": args.pre_tanh_bound}),
+                            **({} if args.message_noise is None else dict(zip(
+                                ("message_noise_std", "message_noise_std_final"), args.message_noise, strict=True)))),
                  critic=dict(hidden=args.hidden, batch_size=args.batch,
                              gamma=args.gamma, n_step=args.n_step, message_gradient=args.message_gradient,
                              layer_norm=args.critic_layer_norm))
@@ -224,6 +226,9 @@ def main() -> None:
                         "with what perfect messages could tell it")
     p.add_argument("--pre-tanh-bound", type=float, default=None,
                    help="where the actors' pre-tanh outputs stop (AgentConfig.pre_tanh_bound); default: the preset's")
+    p.add_argument("--message-noise", type=float, nargs=2, metavar=("START", "FINAL"), default=None,
+                   help="std of the exploration noise on the messages, at the start and after --noise-decay steps "
+                        "(AgentConfig.message_noise_std, message_noise_std_final); default: the preset's")
     p.add_argument("--tag", default="", help="prefix of result files (variants)")
     p.add_argument("--aggregate", action="store_true", help="only aggregate finished runs")
     args = p.parse_args()
