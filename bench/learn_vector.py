@@ -31,11 +31,20 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
+from critic.config import MESSAGE_GRADIENTS  # noqa: E402
 from deploy.run_config import preset  # noqa: E402
 from deploy.serial_trainer import SerialTrainer, first_step_reaching  # noqa: E402
 from deploy.stats import nan_to_none  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
+
+
+def agent_overrides(args: argparse.Namespace) -> dict:
+    """The AgentConfig fields whose flags were given; the others stay the preset's."""
+    start, final = args.message_noise or (None, None)
+    given = {"action_l2": args.action_l2, "message_l2": args.message_l2, "pre_tanh_bound": args.pre_tanh_bound,
+             "message_noise_std": start, "message_noise_std_final": final}
+    return {name: value for name, value in given.items() if value is not None}
 
 
 def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
@@ -53,11 +62,7 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
                  checkpoint_every=args.eval_every, resume=True, progress=False,
                  agent=dict(hidden=args.hidden, message_size=args.message_size,
                             noise_decay_steps=args.noise_decay, acting_statistics=args.acting_statistics,
-                            **({} if args.action_l2 is None else {"action_l2": args.action_l2}),
-                            **({} if args.message_l2 is None else {"message_l2": args.message_l2}),
-                            **({} if args.pre_tanh_bound is None else {"pre_tanh_bound": args.pre_tanh_bound}),
-                            **({} if args.message_noise is None else dict(zip(
-                                ("message_noise_std", "message_noise_std_final"), args.message_noise, strict=True)))),
+                            **agent_overrides(args)),
                  critic=dict(hidden=args.hidden, batch_size=args.batch,
                              gamma=args.gamma, n_step=args.n_step, message_gradient=args.message_gradient,
                              layer_norm=args.critic_layer_norm))
@@ -210,7 +215,7 @@ def main() -> None:
     p.add_argument("--acting-statistics", choices=("own", "at_sending"), default="own",
                    help="with --actors-learn-at critic: the input statistics the agents act with "
                         "(AgentConfig.acting_statistics)")
-    p.add_argument("--message-gradient", choices=("critic", "listeners"), default="critic",
+    p.add_argument("--message-gradient", choices=MESSAGE_GRADIENTS, default="critic",
                    help="how the messages learn (CriticConfig.message_gradient): critic, dQ/dm where sent (the paper); "
                         "listeners, through the listeners' actors at the next step (needs --actors-learn-at critic)")
     p.add_argument("--action-l2", type=float, default=None,
