@@ -66,6 +66,14 @@ class AgentConfig:
     pinned at +-1 says one bit per entry and passes no gradient, while the actuators may well be best at their
     bounds."""
 
+    message_reconstruction: float = 0.0
+    """Weight of an auxiliary loss that makes each message a code of what its speaker observes (>= 0; 0: off): a
+    linear decoder, trained with it, maps the message mu(o) back to the speaker's own part of o (the normalised
+    vector observation and the image features, not the messages it received), and the mean squared error also steps
+    the actor. The critic's dQ/dm rewards a message only once a listener acts on it, and a listener learns to act
+    on a message only once it says something: this starts the code from the first update. Linear, so that the code
+    is as easy for a listener's network to read as the observation itself."""
+
     noise_std: float = 0.3
     """Initial std of the Gaussian exploration noise on the actuator command (units of [-1,1])."""
 
@@ -163,7 +171,8 @@ class AgentConfig:
         for name in ("actor_lr", "encoder_lr"):
             v = getattr(self, name)
             _check(v > 0, name, v, "must be > 0")
-        for name in ("actor_lr_power", "encoder_lr_power", "action_l2", "message_l2", "pre_tanh_bound", "noise_std",
+        for name in ("actor_lr_power", "encoder_lr_power", "action_l2", "message_l2", "pre_tanh_bound",
+                     "message_reconstruction", "noise_std",
                      "noise_std_final", "message_noise_std", "message_noise_std_final"):
             v = getattr(self, name)
             _check(v >= 0, name, v, "must be >= 0")

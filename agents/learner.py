@@ -142,6 +142,13 @@ class AgentLearner:
             self.actor_sched = torch.optim.lr_scheduler.LambdaLR(
                 self.actor_opt, lambda t: step_size_factor(t, config.lr_decay_steps,
                                                            config.actor_lr_power))
+        self.message_decoder = None
+        own_dim = spec.vector_dim + spec.image_feature_dim
+        if config.message_reconstruction > 0 and spec.message_dim and own_dim:
+            # Built after the actor, so the actor's initial weights do not depend on it; not part of the actor,
+            # so nothing of it crosses the wire (actor_weights).
+            self.message_decoder = torch.nn.Linear(spec.message_dim, own_dim).to(device)
+            self.message_decoder_opt = torch.optim.Adam(self.message_decoder.parameters(), lr=config.actor_lr)
         torch.random.set_rng_state(gen_state)
         self._scratch_actor: ActorHead | None = None  # where sent weights are checked before they are used
         self._norm_rows: list[np.ndarray] = []  # the critic's copy: observations not yet in its statistics
@@ -257,18 +264,33 @@ class AgentLearner:
             loss = loss + (torch.relu(pre.abs() - self.config.pre_tanh_bound) ** 2).mean()
         if self.config.message_l2 > 0 and self.spec.message_dim:
             loss = loss + self.config.message_l2 * (pre[:, self.spec.action_dim:] ** 2).mean()
+        extra: dict[str, float] = {}
+        if self.message_decoder is not None:
+            error = self.message_reconstruction_error(obs, act)
+            loss = loss + self.config.message_reconstruction * error
+            self.message_decoder_opt.zero_grad(set_to_none=True)
+            extra["message_reconstruction_error"] = float(error.detach())
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.sqrt(sum((p.grad**2).sum() for p in self.actor.parameters()))
         lr = self.actor_opt.param_groups[0]["lr"]
         self.actor_opt.step()
         self.actor_sched.step()
+        if self.message_decoder is not None:
+            self.message_decoder_opt.step()
         self.actor_updates += 1
         # A saturated tanh passes no gradient, so an actor pinned at its bounds stays there (action_l2 pulls it back)
-        return {"actor_grad_norm": float(gnorm), "actor_lr": lr,
+        return {**extra, "actor_grad_norm": float(gnorm), "actor_lr": lr,
                 "dq_da_abs_mean": float(dq_da.abs().mean()),
                 "actor_pre_tanh_abs_mean": float(pre.detach().abs().mean()),
                 "actor_saturated_fraction": float((act.detach().abs() > SATURATED).float().mean())}
+
+    def message_reconstruction_error(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Mean squared error of the message decoder's reading of the messages in ``actions`` (M, ext_action_dim)
+        against the speaker's own part of ``obs`` (M, obs_dim), normalised as the actor sees it; differentiable in
+        the messages and the decoder (``AgentConfig.message_reconstruction``)."""
+        own = self.actor.normalize(obs)[:, : self.spec.vector_dim + self.spec.image_feature_dim].detach()
+        return ((self.message_decoder(actions[:, self.spec.action_dim:]) - own) ** 2).mean()
 
     def soft_update_target(self) -> None:
         """theta' <- tau*theta + (1-tau)*theta' (running-norm buffers are copied)."""
@@ -511,6 +533,9 @@ class AgentLearner:
                      actor_sched=self.actor_sched.state_dict())
             if self.own_norm is not None:  # acting with the statistics at the last sending: the running ones too
                 s["own_norm"] = self.own_norm.state_dict()
+        if self.message_decoder is not None:
+            s.update(message_decoder=self.message_decoder.state_dict(),
+                     message_decoder_opt=self.message_decoder_opt.state_dict())
         if self.encoder is not None:
             s.update(encoder=self.encoder.state_dict(), decoder=self.decoder.state_dict(),
                      ae_opt=self.ae_opt.state_dict(), ae_sched=self.ae_sched.state_dict(),
@@ -532,6 +557,12 @@ class AgentLearner:
             if "own_norm" in s and self.actor.norm is not None:
                 self.own_norm = copy.deepcopy(self.actor.norm)
                 self.own_norm.load_state_dict(s["own_norm"])
+        if self.message_decoder is not None:
+            if "message_decoder" not in s:
+                raise ValueError("the checkpoint has no message decoder: it was made without "
+                                 "AgentConfig.message_reconstruction")
+            self.message_decoder.load_state_dict(s["message_decoder"])
+            self.message_decoder_opt.load_state_dict(s["message_decoder_opt"])
         if self.encoder is not None:
             self.encoder.load_state_dict(s["encoder"])
             if self.feature_encoder is not self.encoder:  # a checkpoint without one: start from the encoder

@@ -43,6 +43,7 @@ def agent_overrides(args: argparse.Namespace) -> dict:
     """The AgentConfig fields whose flags were given; the others stay the preset's."""
     start, final = args.message_noise or (None, None)
     given = {"action_l2": args.action_l2, "message_l2": args.message_l2, "pre_tanh_bound": args.pre_tanh_bound,
+             "message_reconstruction": args.message_reconstruction,
              "message_noise_std": start, "message_noise_std_final": final}
     return {name: value for name, value in given.items() if value is not None}
 
@@ -224,6 +225,9 @@ def main() -> None:
     p.add_argument("--message-l2", type=float, default=None,
                    help="weight of the L2 penalty on the messages' pre-tanh outputs alone (AgentConfig.message_l2); "
                         "default: the preset's")
+    p.add_argument("--message-reconstruction", type=float, default=None,
+                   help="weight of the loss that makes each message a linear code of its speaker's own observation "
+                        "(AgentConfig.message_reconstruction); default: the preset's")
     p.add_argument("--critic-layer-norm", action="store_true",
                    help="a LayerNorm after each hidden layer of the critic's Q networks (CriticConfig.layer_norm)")
     p.add_argument("--informed", action="store_true",
