@@ -66,7 +66,7 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
                             **agent_overrides(args)),
                  critic=dict(hidden=args.hidden, batch_size=args.batch,
                              gamma=args.gamma, n_step=args.n_step, message_gradient=args.message_gradient,
-                             layer_norm=args.critic_layer_norm,
+                             layer_norm=args.critic_layer_norm, relabel_messages=args.relabel_messages,
                              **({} if args.replay_capacity is None else {"replay_capacity": args.replay_capacity})))
     t0 = time.time()
     tr = SerialTrainer(cfg)
@@ -231,6 +231,9 @@ def main() -> None:
                         "(AgentConfig.message_reconstruction); default: the preset's")
     p.add_argument("--replay-capacity", type=int, default=None,
                    help="transitions the critic's replay keeps (CriticConfig.replay_capacity); default: the preset's")
+    p.add_argument("--relabel-messages", action="store_true",
+                   help="every sampled message as the speakers' current actors would send it "
+                        "(CriticConfig.relabel_messages; needs --actors-learn-at critic)")
     p.add_argument("--critic-layer-norm", action="store_true",
                    help="a LayerNorm after each hidden layer of the critic's Q networks (CriticConfig.layer_norm)")
     p.add_argument("--informed", action="store_true",

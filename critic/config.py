@@ -76,6 +76,14 @@ class CriticConfig:
     acts on nothing else, so this is the same derivative with the critic's guess at the channel replaced by the
     channel itself. Needs the actors at the critic (``TrainConfig.actors_learn_at``) and one-step TD."""
 
+    relabel_messages: bool = False
+    """Rewrite every message in a sampled batch as the speakers' current actors would send it: in the stored
+    actions, in what each listener heard in o (from the speaker's observation one step before) and in o' (from the
+    speaker's o). A replay of a million steps keeps the messages of every code the speakers have had, so a listener
+    would learn from messages that meant something else when they were sent; relabelled, the replay speaks today's
+    code. The messages' exploration noise is not in the relabelled ones (use it with message noise 0). Needs the
+    actors at the critic (``TrainConfig.actors_learn_at``) and one-step TD."""
+
     def __post_init__(self) -> None:
         _check(self.hidden >= 1, "hidden", self.hidden, "must be >= 1")
         _check(self.hidden_layers >= 1, "hidden_layers", self.hidden_layers, "must be >= 1")
@@ -96,5 +104,7 @@ class CriticConfig:
                f"must be one of {', '.join(MESSAGE_GRADIENTS)}")
         _check(self.message_gradient == "critic" or self.n_step == 1, "message_gradient", self.message_gradient,
                "listeners needs n_step = 1 (the message of o must be in o')")
+        _check(not self.relabel_messages or self.n_step == 1, "relabel_messages", self.relabel_messages,
+               "needs n_step = 1 (the message heard in o' is the one sent with o)")
         _check(self.replay_capacity >= 2, "replay_capacity", self.replay_capacity,
                "must be >= 2")

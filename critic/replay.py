@@ -44,6 +44,11 @@ class TransitionBatch:
     """(M,) frame indices of o (agents may keep what they sent and look these up)."""
     next_index: np.ndarray | None = None
     """(M,) frame indices of o' (k frames after ``index`` for k-step returns, fewer at an episode's end)."""
+    previous_obs: list[np.ndarray] | None = None
+    """With ``gather(..., previous=True)``: per agent i, the observation one step before o_i (zeros where
+    ``has_previous`` is False), shape (M, obs_dim_i)."""
+    has_previous: np.ndarray | None = None
+    """(M,) bool: o is not its episode's first observation and the one before it is still stored."""
 
 
 Segments = Sequence[tuple[int, str]]
@@ -67,6 +72,9 @@ class ReplayBuffer:
         self.valid = np.zeros(c, dtype=bool)
         self.next = ((np.arange(c, dtype=np.int64) + 1) % c).astype(np.int32)
         """Frame k's o' (where ``valid[k]``): the frame its stream wrote next."""
+        self.prev = np.full(c, -1, dtype=np.int32)
+        """Frame k's predecessor in its episode as written (-1: none); derived from ``next`` and ``valid``
+        (``rebuild_previous``), so neither checkpoints nor the journal keep it. Trust it through ``previous``."""
         self.head = 0          # next frame slot to write
         self.filled = 0        # frames written so far (<= capacity)
         self.open: dict[int, int] = {}
@@ -119,7 +127,9 @@ class ReplayBuffer:
 
     def start_episode(self, obs: Sequence[np.ndarray], stream: int = 0) -> None:
         """Store the first observation o_0 of a new episode (per agent) of ``stream``."""
-        self._set_open(stream, self._write_frame(obs))
+        k = self._write_frame(obs)
+        self.prev[k] = -1
+        self._set_open(stream, k)
 
     def add(self, actions: Sequence[np.ndarray], reward: float, terminated: bool,
             next_obs: Sequence[np.ndarray], stream: int = 0) -> None:
@@ -137,8 +147,22 @@ class ReplayBuffer:
         k = self._write_frame(next_obs)
         self._set_open(stream, k)
         self.next[p] = k
+        self.prev[k] = p
         self.valid[p] = True
         self.num_valid += 1
+
+    def previous(self, idx: np.ndarray) -> np.ndarray:
+        """The frame before each of the frames ``idx`` in its episode, -1 for an episode's first frame or one whose
+        predecessor was overwritten since (its transition no longer leads to the frame)."""
+        p = self.prev[np.asarray(idx, dtype=np.int64)].astype(np.int64)
+        linked = (p >= 0) & self.valid[np.maximum(p, 0)] & (self.next[np.maximum(p, 0)] == idx)
+        return np.where(linked, p, -1)
+
+    def rebuild_previous(self) -> None:
+        """``prev`` from ``next`` and ``valid``, after the arrays were restored (a checkpoint, the journal)."""
+        self.prev[:] = -1
+        linked = np.flatnonzero(self.valid[: self.filled])
+        self.prev[self.next[linked]] = linked
 
     def __len__(self) -> int:
         """Number of transitions that can be sampled."""
@@ -160,12 +184,14 @@ class ReplayBuffer:
         return out[:batch_size]
 
     def sample(self, batch_size: int, rng: np.random.Generator, n_step: int = 1,
-               gamma: float = 0.99) -> TransitionBatch:
+               gamma: float = 0.99, previous: bool = False) -> TransitionBatch:
         idx = self.sample_indices(batch_size, rng)
-        return self.gather(idx, n_step, gamma)
+        return self.gather(idx, n_step, gamma, previous)
 
-    def gather(self, idx: np.ndarray, n_step: int = 1, gamma: float = 0.99) -> TransitionBatch:
-        """The (n-step) transitions starting at frame indices ``idx`` (all must be valid)."""
+    def gather(self, idx: np.ndarray, n_step: int = 1, gamma: float = 0.99, previous: bool = False
+               ) -> TransitionBatch:
+        """The (n-step) transitions starting at frame indices ``idx`` (all must be valid); with ``previous``, also
+        the observations one step before (``TransitionBatch.previous_obs``)."""
         idx = np.asarray(idx, dtype=np.int64)
         m = idx.size
         ret = np.zeros(m, dtype=np.float64)
@@ -184,7 +210,7 @@ class ReplayBuffer:
             alive = alive & ~term & self.valid[nxt]
             cur = np.where(alive, nxt, cur)
         nxt_frame = self.next[last]
-        return TransitionBatch(
+        batch = TransitionBatch(
             obs=self._gather_obs(idx),
             actions=[a[idx].astype(np.float32) for a in self.actions],
             reward=ret.astype(np.float32),
@@ -192,12 +218,18 @@ class ReplayBuffer:
             next_obs=self._gather_obs(nxt_frame),
             index=idx,
             next_index=nxt_frame)
+        if previous:
+            before = self.previous(idx)
+            batch.has_previous = before >= 0
+            batch.previous_obs = [np.where(batch.has_previous[:, None], o, 0.0).astype(np.float32)
+                                  for o in self._gather_obs(np.maximum(before, 0))]
+        return batch
 
     # ----------------------------------------------------------------- state
     def nbytes(self) -> int:
         """Bytes held by the preallocated arrays."""
         arrs = [a for segs in self.obs for a in segs] + self.actions + [
-            self.reward, self.terminated, self.valid, self.next]
+            self.reward, self.terminated, self.valid, self.next, self.prev]
         return int(sum(a.nbytes for a in arrs))
 
     def state_dict(self) -> dict:
@@ -232,3 +264,4 @@ class ReplayBuffer:
         for a, key in arrays:
             a[:] = 0
             a[:n] = s[key][:n]
+        self.rebuild_previous()

@@ -181,6 +181,7 @@ class ReplayStore:
             return None
         replay.head, replay.filled = int(counters["head"]), int(counters["filled"])
         replay.num_valid = int(replay.valid[:replay.filled].sum())
+        replay.rebuild_previous()
         replay.open = {}  # no stream's episode in flight is continued
         self.compacted = max((_end(p) for p in self.folder.glob("inc-*.npz")), default=0)
         if len(journal_slots):  # the journal held steps: saved as an increment, and a fresh journal started

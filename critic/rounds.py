@@ -18,6 +18,7 @@ the network: ``local_round`` is the whole round, and every ``actor_sync_every`` 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -33,7 +34,7 @@ from protocol.layout import AgentLayout, message_slots
 
 def sample_batch(replay: ReplayBuffer, config: CriticConfig, rng: np.random.Generator) -> TransitionBatch:
     """The round's mini-batch: ``config.batch_size`` transitions, ``n_step`` returns at ``gamma``."""
-    return replay.sample(config.batch_size, rng, config.n_step, config.gamma)
+    return replay.sample(config.batch_size, rng, config.n_step, config.gamma, previous=config.relabel_messages)
 
 
 def critic_round(critic: CentralCritic, batch: TransitionBatch, target_actions: Sequence[torch.Tensor],
@@ -113,6 +114,8 @@ def local_round(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[
     copy's (empty without an actor round). The same numbers as the round over the bus with float32 traffic.
 
     With ``message_gradient = "listeners"`` the message part of each dQ/da is that of ``listener_message_gradients``."""
+    if critic.config.relabel_messages:
+        batch = relabel_messages(batch, copies)
     want = critic.next_update_has_actor_round()
     obs = [torch.from_numpy(x) for x in batch.obs]
     replies = [copy.round_actions(torch.from_numpy(batch.next_obs[i]), obs[i] if want else None)
@@ -129,6 +132,28 @@ def local_round(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[
             metrics[f"critic_message_gradient_abs_mean/{copies[j].spec.name}"] = float(grads[j][:, k:].abs().mean())
             grads[j] = torch.cat([grads[j][:, :k], g], 1)
     return metrics, [copy.apply_q_gradient(o, g) for copy, o, g in zip(copies, obs, grads, strict=True)]
+
+
+def relabel_messages(batch: TransitionBatch, copies: Sequence[ActorCopy]) -> TransitionBatch:
+    """``batch`` with every message as the copies' current actors would send it (``CriticConfig.relabel_messages``):
+    speaker j's in its stored action and in each listener's o' is the message part of mu_j(o_j), and in each
+    listener's o the message part of mu_j at j's observation one step before (``batch.previous_obs``); at an
+    episode's first step, where nothing was heard yet, o keeps what it holds. One-step transitions."""
+    slots = message_slots([copy.spec for copy in copies])
+    obs, next_obs = [o.copy() for o in batch.obs], [o.copy() for o in batch.next_obs]
+    actions = [a.copy() for a in batch.actions]
+    heard_before = batch.has_previous[:, None]
+    for j in sorted({speaker for speaker, *_ in slots}):
+        k = copies[j].spec.action_dim
+        with torch.no_grad():
+            now, before = (copies[j].differentiable_actions(torch.from_numpy(o))[:, k:].cpu().numpy()
+                           for o in (batch.obs[j], batch.previous_obs[j]))
+        actions[j][:, k:] = now
+        for speaker, i, start, size in slots:
+            if speaker == j:
+                next_obs[i][:, start:start + size] = now
+                obs[i][:, start:start + size] = np.where(heard_before, before, obs[i][:, start:start + size])
+    return dataclasses.replace(batch, obs=obs, next_obs=next_obs, actions=actions)
 
 
 def listener_message_gradients(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[ActorCopy],

@@ -117,8 +117,8 @@ def test_save_restore_round_trip_gives_identical_samples():
 
 def test_memory_is_preallocated_and_compact():
     buf = _make(1000)
-    # float32 x2 + float16 + float16 + float32 action + float32 reward + 2 bools + int32 next frame
-    assert buf.nbytes() == 1000 * (8 + 2 + 2 + 4 + 4 + 2 + 4)
+    # float32 x2 + float16 + float16 + float32 action + float32 reward + 2 bools + int32 next and previous frames
+    assert buf.nbytes() == 1000 * (8 + 2 + 2 + 4 + 4 + 2 + 4 + 4)
     assert buf.obs[0][1].dtype == np.float16
 
 
@@ -164,3 +164,31 @@ def test_a_stream_whose_open_frame_is_overwritten_is_closed() -> None:
     assert buf.open_frame(1) == -1 and buf.open_frame(0) >= 0  # group 1 paused for a whole capacity
     with pytest.raises(RuntimeError, match="stream 1"):
         buf.add([np.zeros(1)], 0.0, False, [np.ones(1)], stream=1)
+
+
+def test_each_frame_knows_the_one_before_it_in_its_own_episode() -> None:
+    """Two interleaved groups, as above: a transition's previous observation is its own group's, none at an
+    episode's first frame, none once the frame before was overwritten, and the same after a checkpoint."""
+    buf = ReplayBuffer(12, [[(1, "float32")]], [1])
+    where = {}
+    for t in range(5):
+        for g in (0, 1):
+            obs = [np.array([100.0 * g + t])]
+            if t == 0 or (g == 1 and t == 3):
+                buf.start_episode(obs, stream=g)
+            else:
+                buf.add([np.zeros(1)], 0.0, False, obs, stream=g)
+            where[100 * g + t] = buf.open_frame(g)
+    batch = buf.gather(np.flatnonzero(buf.valid), previous=True)
+    got = {int(o): (int(p) if has else None)
+           for o, p, has in zip(batch.obs[0][:, 0], batch.previous_obs[0][:, 0], batch.has_previous, strict=True)}
+    assert got == {0: None, 1: 0, 2: 1, 3: 2, 100: None, 101: 100, 103: None}
+    again = ReplayBuffer(12, [[(1, "float32")]], [1])
+    again.load_state_dict(buf.state_dict())
+    frames = np.arange(12)
+    np.testing.assert_array_equal(again.previous(frames), buf.previous(frames))
+    for t in range(5, 10):  # group 0 goes on into the two free frames, then over the oldest three
+        buf.add([np.zeros(1)], 0.0, False, [np.array([float(t)])], stream=0)
+    assert buf.open_frame(0) == where[1]  # group 0's step 1's frame now holds its step 9
+    assert buf.previous(np.array([where[2]]))[0] == -1
+    assert buf.previous(np.array([where[3]]))[0] == where[2]

@@ -58,21 +58,27 @@ CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GP
 
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=CUDA)])
-@pytest.mark.parametrize(("observation", "wire", "actors", "message_gradient", "reconstruction"), [
-    ("ground_truth", "float32", "agents", "critic", 0.0), ("camera", "float32", "agents", "critic", 0.0),
-    ("ground_truth", "float16", "agents", "critic", 0.0), ("ground_truth", "float16", "critic", "critic", 0.0),
-    ("ground_truth", "float16", "critic", "listeners", 0.0), ("ground_truth", "float32", "agents", "critic", 10.0)])
+@pytest.mark.parametrize(("observation", "wire", "actors", "message_gradient", "reconstruction", "relabel"), [
+    ("ground_truth", "float32", "agents", "critic", 0.0, False), ("camera", "float32", "agents", "critic", 0.0, False),
+    ("ground_truth", "float16", "agents", "critic", 0.0, False),
+    ("ground_truth", "float16", "critic", "critic", 0.0, False),
+    ("ground_truth", "float16", "critic", "listeners", 0.0, False),
+    ("ground_truth", "float32", "agents", "critic", 10.0, False),
+    ("ground_truth", "float16", "critic", "critic", 10.0, True)])
 def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, wire: str, actors: str,
-                                                    message_gradient: str, reconstruction: float, device: str) -> None:
+                                                    message_gradient: str, reconstruction: float, relabel: bool,
+                                                    device: str) -> None:
     """float16 on the wire: the serial trainer rounds actions and Q-gradients as the wire does, so the
     parameters still agree (without that rounding they drift apart after the first actor round). Actors
     trained at the critic: its copies learn what the serial trainer's learn, and the agents act with the weights
     sent every 7 transitions, rounded as the wire rounds them; and so with the messages learning through their
-    listeners there, and with the messages coding their speakers' observations at the agents."""
+    listeners there, with the messages coding their speakers' observations (at the agents, and at the critic
+    with the replay's messages relabelled)."""
     config = training(observation)
     config.update_wire_dtype = wire
     config.actors_learn_at = actors
     config.critic.message_gradient = message_gradient
+    config.critic.relabel_messages = relabel
     config.agent.message_reconstruction = reconstruction
     config.actor_sync_every = 7
     config.run_dir = str(tmp_path / "serial")

@@ -38,6 +38,8 @@ def _assert_same(got: ReplayBuffer, expected: ReplayBuffer) -> None:
     for key, value in want.items():
         if key not in ("current", "open"):  # the episode in flight is not continued
             np.testing.assert_array_equal(have[key], value, err_msg=key)
+    frames = np.arange(expected.filled)  # and each frame's predecessor, which neither keeps on disk
+    np.testing.assert_array_equal(got.previous(frames), expected.previous(frames))
 
 
 def _filled(tmp_path, seed: int, steps_to_write: int, checkpoint_every: int = 0
