@@ -98,7 +98,7 @@ def make_critic(config: TrainConfig, layouts: Sequence[AgentLayout], device: tor
     """The central critic on ``device`` and its replay buffer (CPU numpy) for the agents' layouts (in team order)."""
     segments, mask = replay_layout(config, layouts)
     action_dims = [layout.ext_action_dim for layout in layouts]
-    frame = sum(d * np.dtype(t).itemsize for segs in segments for d, t in segs) + 4 * sum(action_dims) + 10
+    frame = sum(d * np.dtype(t).itemsize for segs in segments for d, t in segs) + 4 * sum(action_dims) + 14
     check_fits("critic.replay_capacity", config.critic.replay_capacity, config.critic.replay_capacity * frame)
     replay = ReplayBuffer(config.critic.replay_capacity, segments, action_dims)
     critic = CentralCritic([layout.obs_dim for layout in layouts], action_dims, config.critic,
