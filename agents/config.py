@@ -72,7 +72,8 @@ class AgentConfig:
     vector observation and the image features, not the messages it received), and the mean squared error also steps
     the actor. The critic's dQ/dm rewards a message only once a listener acts on it, and a listener learns to act
     on a message only once it says something: this starts the code from the first update. Linear, so that the code
-    is as easy for a listener's network to read as the observation itself."""
+    is as easy for a listener's network to read as the observation itself. The decoder steps at actor_lr without
+    decay, so that it keeps up with the code the actor makes."""
 
     noise_std: float = 0.3
     """Initial std of the Gaussian exploration noise on the actuator command (units of [-1,1])."""
