@@ -143,11 +143,10 @@ class AgentLearner:
                 self.actor_opt, lambda t: step_size_factor(t, config.lr_decay_steps,
                                                            config.actor_lr_power))
         self.message_decoder = None
-        own_dim = spec.vector_dim + spec.image_feature_dim
-        if config.message_reconstruction > 0 and spec.message_dim and own_dim:
+        if config.message_reconstruction > 0 and spec.message_dim and spec.own_obs_dim:
             # Built after the actor, so the actor's initial weights do not depend on it; not part of the actor,
             # so nothing of it crosses the wire (actor_weights).
-            self.message_decoder = torch.nn.Linear(spec.message_dim, own_dim).to(device)
+            self.message_decoder = torch.nn.Linear(spec.message_dim, spec.own_obs_dim).to(device)
             self.message_decoder_opt = torch.optim.Adam(self.message_decoder.parameters(), lr=config.actor_lr)
         torch.random.set_rng_state(gen_state)
         self._scratch_actor: ActorHead | None = None  # where sent weights are checked before they are used
@@ -289,7 +288,7 @@ class AgentLearner:
         """Mean squared error of the message decoder's reading of the messages in ``actions`` (M, ext_action_dim)
         against the speaker's own part of ``obs`` (M, obs_dim), normalised as the actor sees it; differentiable in
         the messages and the decoder (``AgentConfig.message_reconstruction``)."""
-        own = self.actor.normalize(obs)[:, : self.spec.vector_dim + self.spec.image_feature_dim].detach()
+        own = self.actor.normalize(obs)[:, : self.spec.own_obs_dim].detach()
         return ((self.message_decoder(actions[:, self.spec.action_dim:]) - own) ** 2).mean()
 
     def soft_update_target(self) -> None:

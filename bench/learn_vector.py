@@ -39,13 +39,17 @@ from deploy.stats import nan_to_none  # noqa: E402
 RESULTS = ROOT / "bench" / "results"
 
 
+def given(**values: object) -> dict:
+    """The config fields whose flags were given (not None); the others stay the preset's."""
+    return {name: value for name, value in values.items() if value is not None}
+
+
 def agent_overrides(args: argparse.Namespace) -> dict:
-    """The AgentConfig fields whose flags were given; the others stay the preset's."""
+    """The AgentConfig fields whose flags were given."""
     start, final = args.message_noise or (None, None)
-    given = {"action_l2": args.action_l2, "message_l2": args.message_l2, "pre_tanh_bound": args.pre_tanh_bound,
-             "message_reconstruction": args.message_reconstruction,
-             "message_noise_std": start, "message_noise_std_final": final}
-    return {name: value for name, value in given.items() if value is not None}
+    return given(action_l2=args.action_l2, message_l2=args.message_l2, pre_tanh_bound=args.pre_tanh_bound,
+                 message_reconstruction=args.message_reconstruction,
+                 message_noise_std=start, message_noise_std_final=final)
 
 
 def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
@@ -67,7 +71,7 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
                  critic=dict(hidden=args.hidden, batch_size=args.batch,
                              gamma=args.gamma, n_step=args.n_step, message_gradient=args.message_gradient,
                              layer_norm=args.critic_layer_norm, relabel_messages=args.relabel_messages,
-                             **({} if args.replay_capacity is None else {"replay_capacity": args.replay_capacity})))
+                             **given(replay_capacity=args.replay_capacity)))
     t0 = time.time()
     tr = SerialTrainer(cfg)
 

@@ -155,8 +155,8 @@ class ReplayBuffer:
         """The frame before each of the frames ``idx`` in its episode, -1 for an episode's first frame or one whose
         predecessor was overwritten since (its transition no longer leads to the frame)."""
         p = self.prev[np.asarray(idx, dtype=np.int64)].astype(np.int64)
-        linked = (p >= 0) & self.valid[np.maximum(p, 0)] & (self.next[np.maximum(p, 0)] == idx)
-        return np.where(linked, p, -1)
+        slot = np.maximum(p, 0)
+        return np.where((p >= 0) & self.valid[slot] & (self.next[slot] == idx), p, -1)
 
     def rebuild_previous(self) -> None:
         """``prev`` from ``next`` and ``valid``, after the arrays were restored (a checkpoint, the journal)."""

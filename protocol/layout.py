@@ -63,6 +63,11 @@ class AgentLayout:
         return self.vector_dim, self.image_feature_dim, self.received_dim
 
     @property
+    def own_obs_dim(self) -> int:
+        """Size of what the agent observes itself, o_i without the received messages (vector, image features)."""
+        return self.vector_dim + self.image_feature_dim
+
+    @property
     def obs_dim(self) -> int:
         """Size of the abstract observation o_i = (vector, f(v), received messages)."""
         return sum(self.obs_parts)
@@ -103,12 +108,12 @@ def message_slots(layouts: Sequence[AgentLayout]) -> list[tuple[int, int, int, i
     (``agents.messages.received_messages``); ValueError for a layout whose received part is not that."""
     slots = []
     for i, listener in enumerate(layouts):
-        start = listener.vector_dim + listener.image_feature_dim
+        start = listener.own_obs_dim
         for j, speaker in enumerate(layouts):
             if j != i and speaker.message_dim:
                 slots.append((j, i, start, speaker.message_dim))
                 start += speaker.message_dim
         if start != listener.obs_dim:
             raise ValueError(f"agent {listener.name}: received_dim {listener.received_dim} is not its peers' "
-                             f"messages ({start - listener.vector_dim - listener.image_feature_dim})")
+                             f"messages ({start - listener.own_obs_dim})")
     return slots

@@ -130,18 +130,27 @@ def test_sampling_empty_buffer_raises_and_add_needs_episode():
         buf.add([np.zeros(1), np.zeros(0)], 0.0, False, _obs(0))
 
 
+def _two_groups(buf: ReplayBuffer, steps: int, restart: int, terminate: int | None = None) -> dict[int, int]:
+    """Two rollout groups writing into ``buf``, interleaved: group g's observation at its step t is 100 * g + t,
+    rewards likewise; group 1 starts a new episode at step ``restart``, its step ``terminate`` ending the one before.
+    Returns the frame each observation went to."""
+    where = {}
+    for t in range(steps):
+        for g in (0, 1):
+            obs = [np.array([100.0 * g + t])]
+            if t == 0 or (g == 1 and t == restart):
+                buf.start_episode(obs, stream=g)
+            else:
+                buf.add([np.zeros(1)], 100.0 * g + t, g == 1 and t == terminate, obs, stream=g)
+            where[100 * g + t] = buf.open_frame(g)
+    return where
+
+
 def test_interleaved_streams_keep_their_own_episodes() -> None:
     """Two rollout groups writing into one replay, interleaved: each o' is its own group's next
     observation, episode ends are per group, and n-step returns never cross into the other group."""
     buf = ReplayBuffer(64, [[(1, "float32")]], [1])
-    # group g's observation at its step t is 100 * g + t; rewards likewise; group 1's episode ends after 3 steps.
-    for t in range(6):
-        for g in (0, 1):
-            obs = [np.array([100.0 * g + t])]
-            if t == 0 or (g == 1 and t == 4):
-                buf.start_episode(obs, stream=g)
-            else:
-                buf.add([np.zeros(1)], 100.0 * g + t, g == 1 and t == 3, obs, stream=g)
+    _two_groups(buf, steps=6, restart=4, terminate=3)  # group 1's episode ends after 3 steps
     assert len(buf) == 5 + 4  # group 0: 5 transitions; group 1: 3, its new episode's first frame, then 1
     batch = buf.gather(np.flatnonzero(buf.valid))
     got = sorted(zip(batch.obs[0][:, 0], batch.next_obs[0][:, 0], batch.reward, batch.discount, strict=True))
@@ -170,15 +179,7 @@ def test_each_frame_knows_the_one_before_it_in_its_own_episode() -> None:
     """Two interleaved groups, as above: a transition's previous observation is its own group's, none at an
     episode's first frame, none once the frame before was overwritten, and the same after a checkpoint."""
     buf = ReplayBuffer(12, [[(1, "float32")]], [1])
-    where = {}
-    for t in range(5):
-        for g in (0, 1):
-            obs = [np.array([100.0 * g + t])]
-            if t == 0 or (g == 1 and t == 3):
-                buf.start_episode(obs, stream=g)
-            else:
-                buf.add([np.zeros(1)], 0.0, False, obs, stream=g)
-            where[100 * g + t] = buf.open_frame(g)
+    where = _two_groups(buf, steps=5, restart=3)
     batch = buf.gather(np.flatnonzero(buf.valid), previous=True)
     got = {int(o): (int(p) if has else None)
            for o, p, has in zip(batch.obs[0][:, 0], batch.previous_obs[0][:, 0], batch.has_previous, strict=True)}
