@@ -75,6 +75,12 @@ class AgentConfig:
     is as easy for a listener's network to read as the observation itself. The decoder steps at actor_lr without
     decay, so that it keeps up with the code the actor makes."""
 
+    message_q_weight: float = 1.0
+    """Scale of the critic's dQ/dm on the message entries in the actor's step (>= 0; 1: the paper, the message
+    learns what the critic credits it with). 0 with ``message_reconstruction``: the message learns only to code what
+    its speaker observes, so the code settles once it is lossless instead of moving with every change of the
+    critic's guess at what a listener makes of it; the listener then learns to read a code that stands still."""
+
     noise_std: float = 0.3
     """Initial std of the Gaussian exploration noise on the actuator command (units of [-1,1])."""
 
@@ -173,10 +179,12 @@ class AgentConfig:
             v = getattr(self, name)
             _check(v > 0, name, v, "must be > 0")
         for name in ("actor_lr_power", "encoder_lr_power", "action_l2", "message_l2", "pre_tanh_bound",
-                     "message_reconstruction", "noise_std",
+                     "message_reconstruction", "message_q_weight", "noise_std",
                      "noise_std_final", "message_noise_std", "message_noise_std_final"):
             v = getattr(self, name)
             _check(v >= 0, name, v, "must be >= 0")
+        _check(self.message_q_weight > 0 or self.message_reconstruction > 0, "message_q_weight",
+               self.message_q_weight, "0 needs message_reconstruction > 0 (else nothing trains the messages)")
         _check(self.lr_decay_steps >= 1, "lr_decay_steps", self.lr_decay_steps, "must be >= 1")
         _check(0 < self.tau <= 1, "tau", self.tau, "must be in (0, 1]")
         _check(self.noise_decay_steps >= 1, "noise_decay_steps", self.noise_decay_steps,

@@ -255,8 +255,12 @@ class AgentLearner:
         if self.actor is None:
             return {}
         obs, dq_da = obs.to(self.device).float(), dq_da.detach().to(self.device).float()
+        pushed = dq_da
+        if self.config.message_q_weight != 1.0 and self.spec.message_dim:
+            pushed = dq_da.clone()
+            pushed[:, self.spec.action_dim:] *= self.config.message_q_weight
         act, pre = self.actor(obs)
-        loss = -(act * dq_da).sum(1).mean()
+        loss = -(act * pushed).sum(1).mean()
         if self.config.action_l2 > 0:
             loss = loss + self.config.action_l2 * (pre**2).mean()
         if self.config.pre_tanh_bound > 0:

@@ -48,7 +48,7 @@ def agent_overrides(args: argparse.Namespace) -> dict:
     """The AgentConfig fields whose flags were given."""
     start, final = args.message_noise or (None, None)
     return given(action_l2=args.action_l2, message_l2=args.message_l2, pre_tanh_bound=args.pre_tanh_bound,
-                 message_reconstruction=args.message_reconstruction,
+                 message_reconstruction=args.message_reconstruction, message_q_weight=args.message_q_weight,
                  message_noise_std=start, message_noise_std_final=final)
 
 
@@ -233,6 +233,11 @@ def main() -> None:
     p.add_argument("--message-reconstruction", type=float, default=None,
                    help="weight of the loss that makes each message a linear code of its speaker's own observation "
                         "(AgentConfig.message_reconstruction); default: the preset's")
+    p.add_argument("--message-q-weight", type=float, default=None,
+                   help="scale of the critic's dQ/dm on the messages in the actors' step "
+                        "(AgentConfig.message_q_weight; 0 with --message-reconstruction: the messages learn only to "
+                        "code what their speaker sees); "
+                        "default: the preset's")
     p.add_argument("--replay-capacity", type=int, default=None,
                    help="transitions the critic's replay keeps (CriticConfig.replay_capacity); default: the preset's")
     p.add_argument("--relabel-messages", action="store_true",
