@@ -75,3 +75,28 @@ def test_the_message_decoder_is_checkpointed():
 def test_a_negative_weight_is_refused_by_name():
     with pytest.raises(ValueError, match="message_reconstruction"):
         AgentConfig(message_reconstruction=-0.1)
+
+
+def test_with_no_weight_on_the_critics_push_a_message_learns_only_its_code_and_the_actuators_still_learn():
+    obs = _observations(MOVER)
+    push = torch.ones(len(obs), MOVER.ext_action_dim)  # the critic asks for more of every entry
+    heard_nothing = push.clone()
+    heard_nothing[:, MOVER.action_dim:] = 0
+    runs = {}
+    for name, q_weight, dq_da in (("deaf", 0.0, push), ("as_if_zero", 1.0, heard_nothing), ("paper", 1.0, push)):
+        agent = AgentLearner(MOVER, AgentConfig(hidden=16, message_reconstruction=1.0, message_q_weight=q_weight,
+                                                actor_lr=1e-3), seed=5)
+        metrics = [agent.policy_gradient_step(obs, dq_da) for _ in range(50)]
+        runs[name] = (agent.policy_actions(obs), metrics[-1])
+    deaf, as_if_zero, paper = (runs[n][0] for n in ("deaf", "as_if_zero", "paper"))
+    torch.testing.assert_close(deaf, as_if_zero, rtol=0, atol=0)  # the push on the messages does nothing
+    assert (paper[:, MOVER.action_dim:] - deaf[:, MOVER.action_dim:]).abs().mean() > 0.05  # where it did
+    assert deaf[:, : MOVER.action_dim].mean() > 0.5  # the actuators go where the critic pushes them
+    assert runs["deaf"][1]["dq_da_abs_mean"] == 1.0  # the critic's gradient as it came, not as scaled
+
+
+def test_no_weight_on_the_critics_push_without_a_code_to_learn_is_refused():
+    with pytest.raises(ValueError, match="message_q_weight"):
+        AgentConfig(message_q_weight=0.0)
+    with pytest.raises(ValueError, match="message_q_weight"):
+        AgentConfig(message_q_weight=-1.0, message_reconstruction=1.0)
