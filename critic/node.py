@@ -101,7 +101,8 @@ class CriticNodeSettings:
     update_wire_dtype: str = "float32"
     """How Q-gradients and observation slices travel (``TrainConfig.update_wire_dtype``): float32 or float16."""
     checkpoint_path: str = ""
-    """Critic and counters are saved here on exit and every ``checkpoint_every`` transitions; the replay goes
+    """Critic and counters are saved here on exit and every ``checkpoint_every`` transitions, once that step is done
+    (its rounds in lockstep, its weights sent, the copies' statistics updated); the replay goes
     beside it (``<path>.replay/``, ``critic.replay_journal``): journaled before each progress report, compacted at
     each checkpoint, so a killed critic loses only the steps it had not yet reported."""
     checkpoint_every: int = 0
@@ -181,6 +182,8 @@ class CriticNode:
         """The actors' weights are due once the rounds of the step stored last are done."""
         self.acted_on: list[np.ndarray] | None = None
         """Observations of the step being stored that the agents will act on (``_copies_observe``)."""
+        self.checkpoint_due = False
+        """A checkpoint is due once the step stored last is done: saved then, it holds no half-done step."""
         self.rng = np.random.default_rng(settings.seed)
         self.credit = UpdateCredit(settings.learning_starts, settings.updates_per_step)
         self.transitions = 0
@@ -396,6 +399,9 @@ class CriticNode:
                 self._copies_observe()
                 self._report(self.lines[self.current_group], self.current_step, urgent=weights_sent)
                 self.current_step = None
+                if self.checkpoint_due:  # once the step is done: its rounds, its sending, what the agents act on
+                    self.checkpoint_due = False
+                    self._save_checkpoint()
                 if self.s.max_transitions and self.transitions >= self.s.max_transitions:
                     self._publish_metrics(0)
                     self.finished = True
@@ -519,8 +525,7 @@ class CriticNode:
             self.rounds_left += self.credit.rounds_after(self.transitions)
             self.sync_pending = bool(self.copies) and sync_due(self.transitions, self.s.learning_starts,
                                                                self.s.actor_sync_every)
-            if self.s.checkpoint_every and self.transitions % self.s.checkpoint_every == 0:
-                self._save_checkpoint()
+            self.checkpoint_due = bool(self.s.checkpoint_every) and self.transitions % self.s.checkpoint_every == 0
         self.critic.observe([o[None] for o in observations])
         if self.copies and not ended and self.transitions >= self.s.learning_starts:
             self.acted_on = observations  # the agents act on these next (never on an episode's last observation)
@@ -664,7 +669,8 @@ class CriticNode:
         path = save_checkpoint(self.s.checkpoint_path, {
             "critic": self.critic.state_dict(), "rng": self.rng.bit_generator.state, "transitions": self.transitions,
             "actor_copies": [copy.state_dict() for copy in self.copies],
-            "update_credit": self.credit.credit, "batch_id": self.batch_id, "gradients_sent": self.gradients_sent,
+            "update_credit": self.credit.credit, "rounds_left": self.rounds_left, "batch_id": self.batch_id,
+            "gradients_sent": self.gradients_sent,
             "group_restarts": [line.restarts for line in self.lines], "layouts": self._layouts_record()})
         log.info("critic: checkpoint saved to %s (%d transitions, %d in replay)", path, self.transitions,
                  len(self.replay))
@@ -712,6 +718,7 @@ class CriticNode:
         self.rng.bit_generator.state = state["rng"]
         self.transitions = self.started_transitions = int(state["transitions"])
         self.credit.credit = float(state["update_credit"])
+        self.rounds_left = int(state.get("rounds_left", 0))  # free-running: the rounds owed when it was saved
         self.batch_id = int(state["batch_id"])
         self.gradients_sent = int(state["gradients_sent"])
         for line, restarts in zip(self.lines, state["group_restarts"], strict=False):

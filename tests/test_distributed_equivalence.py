@@ -9,16 +9,22 @@ from __future__ import annotations
 
 import json
 import threading
+from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 import torch
 from fakes import RUN, NodeThread
 
 from agents.config import AgentConfig
 from agents.node import AgentNode, AgentNodeSettings
+from common.checkpoint import load_checkpoint
 from common.device import resolve_device
+from critic import node as critic_node
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
+from deploy import serial_trainer
 from deploy.roles import actor_copies, make_agent_learner, make_critic, make_sent_store
 from deploy.run_config import TrainConfig
 from deploy.seeds import episode_seed
@@ -34,6 +40,8 @@ TEAM = ["uav1", "uav2"]
 K = 60
 EPISODES = {"max_episode_steps": 25, "success_radius_m": 9.0, "min_start_distance_m": 9.5}
 """Short episodes with a wide success radius: the K steps cross a truncation (step 25) and a termination."""
+CHECKPOINT_AT = 31
+"""Mid-episode, at a weight sending of the actors at the critic (10, 17, 24, 31, ...)."""
 
 
 def training(observation: str) -> TrainConfig:
@@ -57,6 +65,32 @@ def training(observation: str) -> TrainConfig:
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 
 
+def _keep_each_checkpoint(monkeypatch: pytest.MonkeyPatch, module: Any, counter: str) -> None:
+    """``module``'s checkpoints go to ``<path>.<state[counter]>``, so a later one does not overwrite them."""
+    save = module.save_checkpoint
+    monkeypatch.setattr(module, "save_checkpoint", lambda path, state: save(f"{path}.{state[counter]}", state))
+
+
+def _assert_states_close(mine: Any, theirs: Any, where: str = "", skip: tuple[str, ...] = (), **tolerance) -> None:
+    """Two checkpointed states (nested dicts and lists of tensors, arrays and numbers) agree, but for ``skip``."""
+    if where.endswith(skip):
+        return
+    if isinstance(mine, dict):
+        assert mine.keys() == theirs.keys(), where
+        for k in mine:
+            _assert_states_close(mine[k], theirs[k], f"{where}.{k}", skip, **tolerance)
+    elif isinstance(mine, list | tuple):
+        assert len(mine) == len(theirs), where
+        for i, (a, b) in enumerate(zip(mine, theirs, strict=True)):
+            _assert_states_close(a, b, f"{where}[{i}]", skip, **tolerance)
+    elif isinstance(mine, torch.Tensor):
+        torch.testing.assert_close(mine, theirs, **tolerance, msg=lambda m: f"{where}: {m}")
+    elif isinstance(mine, np.ndarray):
+        np.testing.assert_allclose(mine, theirs, err_msg=where, **tolerance)
+    else:
+        assert mine == theirs, where
+
+
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=CUDA)])
 @pytest.mark.parametrize(("observation", "wire", "actors", "message_gradient", "reconstruction", "relabel"), [
     ("ground_truth", "float32", "agents", "critic", 0.0, False), ("camera", "float32", "agents", "critic", 0.0, False),
@@ -65,7 +99,7 @@ CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GP
     ("ground_truth", "float16", "critic", "listeners", 0.0, False),
     ("ground_truth", "float32", "agents", "critic", 10.0, False),
     ("ground_truth", "float16", "critic", "critic", 10.0, True)])
-def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, wire: str, actors: str,
+def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, observation: str, wire: str, actors: str,
                                                     message_gradient: str, reconstruction: float, relabel: bool,
                                                     device: str) -> None:
     """float16 on the wire: the serial trainer rounds actions and Q-gradients as the wire does, so the
@@ -73,7 +107,8 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, 
     trained at the critic: its copies learn what the serial trainer's learn, and the agents act with the weights
     sent every 7 transitions, rounded as the wire rounds them; and so with the messages learning through their
     listeners there, with the messages coding their speakers' observations (at the agents, and at the critic
-    with the replay's messages relabelled)."""
+    with the replay's messages relabelled). The critic's checkpoint mid-run holds the serial trainer's state after
+    the same step: it is saved once the step is done, never halfway."""
     config = training(observation)
     config.update_wire_dtype = wire
     config.actors_learn_at = actors
@@ -83,6 +118,9 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, 
     config.actor_sync_every = 7
     config.run_dir = str(tmp_path / "serial")
     config.device = device  # the serial trainer's; the roles get theirs as their commands give it
+    config.checkpoint_every = CHECKPOINT_AT
+    _keep_each_checkpoint(monkeypatch, serial_trainer, "env_step")
+    _keep_each_checkpoint(monkeypatch, critic_node, "transitions")
     on = resolve_device(device)
     # GPU kernels may sum in another order from one call to the next: a little more slack there.
     tolerance = {"rtol": 1e-5, "atol": 1e-6} if device == "cpu" else {"rtol": 1e-4, "atol": 1e-5}
@@ -134,6 +172,8 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, 
         update_wire_dtype=config.update_wire_dtype,
         actors_learn_at=actors,
         actor_sync_every=config.actor_sync_every,
+        checkpoint_path=str(tmp_path / "critic.pt"),
+        checkpoint_every=CHECKPOINT_AT,
     )
     sim_stop = threading.Event()
     sim = SimNode(
@@ -209,6 +249,18 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, 
             values = critic.node.copies[TEAM.index(rates.key.split("/")[3])].actor_weights_size()
             assert values * bytes_per_value < rates.size_mean < values * bytes_per_value + 160, rates
     assert critic.node.critic.updates == serial.critic.updates > 0
+    node_saved = load_checkpoint(tmp_path / f"critic.pt.{CHECKPOINT_AT}")
+    serial_saved = load_checkpoint(Path(config.run_dir) / f"checkpoint.pt.{CHECKPOINT_AT}")
+    assert node_saved["transitions"] == CHECKPOINT_AT and node_saved["rounds_left"] == 0
+    _assert_states_close(node_saved["critic"], serial_saved["critic"], "critic", **tolerance)
+    if actors == "critic":
+        # The copies have also taken in what the agents act on next, which the serial trainer's take in as it acts.
+        norm = ("actor.norm.mean", "actor.norm.var", "actor.norm.count")
+        _assert_states_close(node_saved["actor_copies"], serial_saved["actor_copies"], "copies", skip=norm,
+                             **tolerance)
+        for mine, theirs in zip(node_saved["actor_copies"], serial_saved["actor_copies"], strict=True):
+            if "norm.count" in mine["actor"]:
+                assert mine["actor"]["norm.count"] == theirs["actor"]["norm.count"] + 1
     for mine, theirs in zip(critic.node.critic.qs.parameters(), serial.critic.qs.parameters(), strict=True):
         torch.testing.assert_close(mine, theirs, **tolerance)
     if actors == "critic":
@@ -218,9 +270,13 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, observation: str, 
         for i, agent in enumerate(TEAM):
             copy, reference = critic.node.copies[i], serial.copies[i]
             assert copy.actor_updates == reference.actor_updates > 0
-            for mine, theirs in ((copy.actor, reference.actor), (copy.target_actor, reference.target_actor)):
-                for a, b in zip(mine.state_dict().values(), theirs.state_dict().values(), strict=True):
-                    torch.testing.assert_close(a, b, **tolerance)
+            # The copy has taken in the observation the agents act on next too (the serial copy will as it acts).
+            _assert_states_close(copy.actor.state_dict(), reference.actor.state_dict(), "actor",
+                                 skip=("norm.mean", "norm.var", "norm.count"), **tolerance)
+            _assert_states_close(copy.target_actor.state_dict(), reference.target_actor.state_dict(), "target",
+                                 **tolerance)
+            if copy.actor.norm is not None:
+                assert copy.state_dict()["actor"]["norm.count"] == reference.state_dict()["actor"]["norm.count"] + 1
             acting, serial_acting = agents[agent].node.learner, serial.agents[i]
             assert acting.actor_updates == 0
             # The parameters are the last sending's; the running statistics are the agent's own, which also took in
