@@ -53,8 +53,8 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
                              help="TOML file with values for the flags below; flags override it")
             if hasattr(module, "PRESET_SECTION"):
                 sub.add_argument("--preset", metavar="NAME", default=None,
-                                 help="learning preset deploy/presets/NAME.toml (default, paper), under --config "
-                                 "and the flags")
+                                 help="learning preset deploy/presets/NAME.toml (default, paper, lean), under "
+                                 "--config and the flags")
             for name, text in getattr(module, "POSITIONALS", ()):
                 sub.add_argument(name, nargs="?", default=argparse.SUPPRESS, help=text)
             add_arguments(sub, module.Config, hidden=frozenset(getattr(module, "NOT_USED", {})))

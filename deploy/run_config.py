@@ -169,6 +169,9 @@ def preset(name: str = "default", **overrides: Any) -> TrainConfig:
     - ``"default"``: the stabilised variant our measurements chose (see DESIGN.md and
       bench/results/learn_vector.md): TD3-style twin critics with target smoothing and delayed
       actor updates, exploration noise on messages, gamma 0.95.
+    - ``"lean"``: the default with the actors trained at the critic (weights every 200 transitions as float16,
+      105.4x fewer network bytes than the camera images) and the messages as codes of what their speakers see,
+      relabelled in the replay (bench/results/learn_vector.md).
     The values are the files deploy/presets/<name>.toml. Keyword overrides go to TrainConfig;
     ``agent={...}`` / ``critic={...}`` update sub-configs.
     """
@@ -182,4 +185,4 @@ def preset(name: str = "default", **overrides: Any) -> TrainConfig:
     return TrainConfig(agent=AgentConfig(**a), critic=CriticConfig(**c), **{**base, **overrides})
 
 
-PRESETS = ("default", "paper")
+PRESETS = ("default", "paper", "lean")

@@ -3,7 +3,7 @@
 The CLI builds ``Config`` from command-line flags (help text from the field docstrings; the
 fields ``agent`` and ``critic`` are nested dataclasses ``AgentConfig`` and ``CriticConfig``)
 and calls ``run(config)``. ``preset(name)`` gives the named starting points ("default",
-"paper"); ``PRESETS`` lists them.
+"paper", "lean"); ``PRESETS`` lists them.
 """
 
 from __future__ import annotations

@@ -12,8 +12,25 @@ from deploy.up_command import UpConfig
 
 
 def test_default_preset_file_is_the_dataclass_defaults() -> None:
-    assert presets.names() == ["default", "paper"]
+    assert presets.names() == ["default", "lean", "paper"]
     assert preset("default") == TrainConfig()
+
+
+def test_lean_preset_is_the_default_with_the_settings_its_figures_were_measured_with() -> None:
+    """bench/results/learn_vector.md ("A code that stands still") ran the default preset with these flags."""
+    measured = preset("default", actors_learn_at="critic", actor_sync_every=200, update_wire_dtype="float16",
+                      agent=dict(acting_statistics="at_sending", message_reconstruction=10.0, message_q_weight=0.0,
+                                 message_noise_std=0.0, message_noise_std_final=0.0),
+                      critic=dict(relabel_messages=True))
+    assert preset("lean") == measured
+    assert preset("lean", agent=dict(hidden=64)).agent.message_q_weight == 0.0  # overrides update, not replace
+
+
+def test_a_preset_based_on_itself_is_refused(tmp_path, monkeypatch) -> None:
+    (tmp_path / "loop.toml").write_text('base = "loop"\n')
+    monkeypatch.setattr(presets, "FOLDER", tmp_path)
+    with pytest.raises(ValueError, match="names itself"):
+        presets.values("loop")
 
 
 def test_paper_preset_is_the_plain_algorithm() -> None:

@@ -1,6 +1,6 @@
 """Named learning configurations as TOML files beside this module (TrainConfig values: top-level keys,
 [agent] and [critic] tables). ``l2c train|up|sweep --preset NAME`` applies one under the command's
-own config file and flags."""
+own config file and flags. A file with ``base = "OTHER"`` holds only what differs from preset OTHER."""
 
 from __future__ import annotations
 
@@ -21,4 +21,13 @@ def values(name: str) -> dict[str, Any]:
     if not path.exists():
         raise ValueError(f"preset {name!r} does not exist: choose one of {', '.join(names())} (deploy/presets/)")
     with open(path, "rb") as f:
-        return tomllib.load(f)
+        own = tomllib.load(f)
+    base = own.pop("base", None)
+    if base is None:
+        return own
+    if base == name:
+        raise ValueError(f"preset {name!r} names itself as its base (deploy/presets/{name}.toml)")
+    merged = values(base)
+    for key, value in own.items():  # the [agent] and [critic] tables update the base's, key by key
+        merged[key] = {**merged.get(key, {}), **value} if isinstance(value, dict) else value
+    return merged
