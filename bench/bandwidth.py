@@ -39,6 +39,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from deploy.run_config import PRESETS  # noqa: E402
 from deploy.smoke_command import free_port  # noqa: E402
 from simulator.config import SimConfig  # noqa: E402
 
@@ -88,7 +89,8 @@ def expected_image_bytes(preset: str) -> int:
 def measure(index: int, setting: WireSetting, args: argparse.Namespace, runs: Path) -> dict:
     # Every message carries the run id: the same short one for every setting, so they compare fairly.
     run = f"bw{index}"
-    command = ["-m", "deploy.cli", "up", "--run", run, "--runs-dir", "<tmp>", "--port", "<free>",
+    command = ["-m", "deploy.cli", "up", "--preset", args.learn_preset, "--run", run, "--runs-dir", "<tmp>",
+               "--port", "<free>",
                "--steps", str(args.steps), "--train-learning-starts", str(args.learning_starts),
                "--sim-preset", args.preset, "--train-update-wire-dtype", setting.wire,
                "--train-critic-batch-size", str(setting.batch),
@@ -159,6 +161,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=400, help="env steps per run")
     parser.add_argument("--learning-starts", type=int, default=100, help="env steps before update traffic begins")
     parser.add_argument("--preset", default="paper", choices=["default", "paper"], help="camera size preset")
+    parser.add_argument("--learn-preset", default="default", choices=PRESETS,
+                        help="learning preset of every run (l2c up --preset); the wire settings go on top of it")
     parser.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS),
                         help="wire settings as WIRE_DTYPE:BATCH:UPDATES_PER_STEP, e.g. float16:64:0.125")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results", help="results folder")
@@ -182,7 +186,7 @@ def main() -> None:
                   f"{row['learning_network_bytes_per_step']:,.0f} B/step "
                   f"({row['raw_images_to_learning_network_ratio']:.1f}x below raw images)", flush=True)
     best = max(rows, key=lambda r: r["raw_images_to_learning_network_ratio"])
-    figures = {"bench": "bandwidth", "preset": args.preset, "steps": args.steps,
+    figures = {"bench": "bandwidth", "preset": args.preset, "learn_preset": args.learn_preset, "steps": args.steps,
                "learning_starts": args.learning_starts, "expected_image_pixel_bytes_per_step": expected,
                "target_ratio": TARGET_RATIO,
                "command": " ".join(["python", "bench/bandwidth.py", *sys.argv[1:]]), "runs": rows,

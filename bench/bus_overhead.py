@@ -95,7 +95,8 @@ def distributed_rate(observation: str, preset: str, steps: int, learning_starts:
     """Env steps/s of ``l2c up`` (every role with ``threads`` torch threads) between env steps ``start`` and
     ``steps``, the CPU ms per env step of each of its processes over that span, and its end-of-run summary."""
     port = free_port()
-    command = [sys.executable, "-m", "deploy.cli", "up", "--run", "overhead", "--runs-dir", str(runs), "--port",
+    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "default",
+               "--run", "overhead", "--runs-dir", str(runs), "--port",
                str(port), "--steps", str(steps), "--train-learning-starts", str(learning_starts),
                "--sim-preset", preset, "--sim-observation", observation, "--status-every-s", "10",
                "--checkpoint-every", "0", "--eval-every", "0",  # as the serial loop: no evaluation, no checkpoints

@@ -166,7 +166,8 @@ def main() -> int:
     run = f"faults-{int(time.time())}"
     folder = Path(args.runs_dir) / run
     port = free_port()
-    command = [sys.executable, "-m", "deploy.cli", "up", "--run", run, "--runs-dir", args.runs_dir, "--port",
+    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "default",
+               "--run", run, "--runs-dir", args.runs_dir, "--port",
                str(port), "--steps", str(args.steps), "--sim-observation", args.observation,
                "--checkpoint-every", str(args.checkpoint_every), "--timeout-s", str(args.timeout_s),
                "--max-restarts", str(4 * args.kill_rounds + 2), "--eval-every", "0",

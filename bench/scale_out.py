@@ -227,7 +227,8 @@ def scale(groups: int, steps: int, learning_starts: int, runs: Path) -> dict:
     """env steps/s of ``l2c up --groups N`` (ground truth, lockstep) from 20% of ``steps`` to its end."""
     port = free_port()
     run = f"scale{groups}-{learning_starts}"
-    command = [sys.executable, "-m", "deploy.cli", "up", "--run", run, "--runs-dir", str(runs), "--port", str(port),
+    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "default",
+               "--run", run, "--runs-dir", str(runs), "--port", str(port),
                "--groups", str(groups), "--steps", str(steps), "--train-learning-starts", str(learning_starts),
                "--sim-observation", "ground_truth", "--status-every-s", "10", "--checkpoint-every", "0",
                "--eval-every", "0"]

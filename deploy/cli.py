@@ -13,6 +13,7 @@ import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from deploy.config import ConfigError, add_arguments, from_args, load_toml
 
@@ -51,19 +52,30 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
             module = importlib.import_module(module_name)
             sub.add_argument("--config", metavar="FILE", default=None,
                              help="TOML file with values for the flags below; flags override it")
+            defaults = None
             if hasattr(module, "PRESET_SECTION"):
+                default_preset = getattr(module, "DEFAULT_PRESET", None)
                 sub.add_argument("--preset", metavar="NAME", default=None,
                                  help="learning preset deploy/presets/NAME.toml (default, paper, lean), under "
-                                 "--config and the flags")
+                                 "--config and the flags" + (f" (default: {default_preset})" if default_preset else ""))
+                if default_preset:  # the help shows what a run without --preset gets
+                    defaults = from_args(module.Config, argparse.Namespace(), _preset_base(module, default_preset))
             for name, text in getattr(module, "POSITIONALS", ()):
                 sub.add_argument(name, nargs="?", default=argparse.SUPPRESS, help=text)
-            add_arguments(sub, module.Config, hidden=frozenset(getattr(module, "NOT_USED", {})))
+            add_arguments(sub, module.Config, defaults=defaults, hidden=frozenset(getattr(module, "NOT_USED", {})))
             sub.set_defaults(func=module)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    module, config = command_config(argv)
+    return int(module.run(config) or 0)
+
+
+def command_config(argv: Sequence[str]) -> tuple[Any, Any]:
+    """The chosen command's module and the Config its flags, --config file and preset make (exits with a message
+    naming the flag on a bad one)."""
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -74,12 +86,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         base = None
         if hasattr(module, "PRESET_SECTION"):
-            if args.preset:
-                from deploy import presets
-
-                base = presets.values(args.preset)
-                for part in reversed(module.PRESET_SECTION):
-                    base = {part: base}
+            name = args.preset or getattr(module, "DEFAULT_PRESET", None)
+            if name:
+                base = _preset_base(module, name)
             del args.preset
         _refuse_not_used(module, given, load_toml(args.config) if getattr(args, "config", None) else {})
         config = from_args(module.Config, args, base)
@@ -87,7 +96,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             config = module.resolve(config, given, from_file_or_preset)
     except (ConfigError, ValueError) as err:
         parser.exit(2, f"l2c {args.command}: error: {err}\n")
-    return int(module.run(config) or 0)
+    return module, config
+
+
+def _preset_base(module: object, name: str) -> dict:
+    """Preset ``name``'s values, nested where ``module``'s Config keeps its TrainConfig."""
+    from deploy import presets
+
+    base = presets.values(name)
+    for part in reversed(module.PRESET_SECTION):
+        base = {part: base}
+    return base
 
 
 def _refuse_not_used(module: object, given: set[str], from_file: dict) -> None:

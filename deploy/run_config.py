@@ -153,7 +153,8 @@ class TrainConfig:
         _check(self.critic.message_gradient == "critic" or self.actors_learn_at == "critic", "critic.message_gradient",
                self.critic.message_gradient, "listeners needs actors_learn_at = critic (the listeners' actors there)")
         _check(not self.critic.relabel_messages or self.actors_learn_at == "critic", "critic.relabel_messages",
-               self.critic.relabel_messages, "needs actors_learn_at = critic (the speakers' actors there)")
+               self.critic.relabel_messages, "needs actors_learn_at = critic (the speakers' actors there); the lean "
+               "preset, l2c train's and up's default, sets it: for the paper's round start from --preset default")
         _check(self.encoder_every > 0 or self.agent.encoder_pretrain_updates > 0, "encoder_every", self.encoder_every,
                "0 (frozen after the pre-training burst) needs agent.encoder_pretrain_updates > 0, or the encoder "
                "would never learn")

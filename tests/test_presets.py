@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from deploy import presets
-from deploy.cli import build_parser
+from deploy.cli import build_parser, command_config
 from deploy.config import from_args
 from deploy.run_config import TrainConfig, preset
 from deploy.up_command import UpConfig
@@ -24,6 +24,26 @@ def test_lean_preset_is_the_default_with_the_settings_its_figures_were_measured_
                       critic=dict(relabel_messages=True))
     assert preset("lean") == measured
     assert preset("lean", agent=dict(hidden=64)).agent.message_q_weight == 0.0  # overrides update, not replace
+
+
+@pytest.mark.parametrize("command", ["train", "up"])
+def test_without_a_preset_train_and_up_get_the_lean_one_and_their_help_says_so(command: str, capsys) -> None:
+    def train_config(argv: list[str]) -> TrainConfig:
+        config = command_config([command, *argv])[1]
+        return config if command == "train" else config.train
+
+    assert train_config([]) == preset("lean")
+    assert train_config(["--preset", "default"]) == TrainConfig()
+    prefix = "--train-" if command == "up" else "--"
+    assert train_config([f"{prefix}actor-sync-every", "500"]).actor_sync_every == 500  # a flag still goes on top
+    assert train_config(["--preset", "default", f"{prefix}actors-learn-at", "critic"]).critic.relabel_messages is False
+    with pytest.raises(SystemExit):  # the paper's round is not the lean preset with one flag changed: say so
+        command_config([command, f"{prefix}actors-learn-at", "agents"])
+    assert "--preset default" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        command_config([command, "--help"])
+    shown = " ".join(capsys.readouterr().out.split())
+    assert "(default: lean)" in shown and "(default: 'critic')" in shown and "(default: 'agents')" not in shown
 
 
 def test_a_preset_based_on_itself_is_refused(tmp_path, monkeypatch) -> None:
