@@ -229,7 +229,9 @@ def test_unshifted_augmentation_is_the_plain_loss_and_shifted_keypoints_still_tr
     moved = torch.full((32, 2), 0)
     assert not torch.allclose(shifted.reconstruction_loss(batch, shifts=moved), plain.reconstruction_loss(batch),
                               rtol=1e-3, atol=0)
-    for _ in range(200):
+    # Shifted inputs take longer to learn from, and how long depends on the CPU's float paths: on an AMD EPYC the
+    # error was 8.5 / 9.0 / 7.9 after 200 / 300 / 400 steps and 0.69 / 0.65 / 0.68 after 600 / 800 / 1,000.
+    for _ in range(800):
         shifted.encoder_step()
     f, g = shifted.encode(train), shifted.encode(test)
     w = np.linalg.lstsq(np.c_[f, np.ones(len(f))], train_xy, rcond=None)[0]
