@@ -46,9 +46,13 @@ def test_listener_learns_from_what_the_speaker_sees_in_its_image(tmp_path):
     background: success needs the keypoint encoder to find it, the speaker to say it and the
     listener to act on it. Zeroing the messages at evaluation must break the policy. After its
     pre-training burst the encoder learns every 8 steps at the default (slow) step size; at
-    lr 1e-3 its features drifted enough to hold the listener at 0.55 after 10k steps."""
+    lr 1e-3 its features drifted enough to hold the listener at 0.55 after 10k steps.
+
+    With the lean preset, every command's default: the speaker's message a code of its keypoints, relabelled in the
+    replay. On an AMD EPYC it succeeded 0.89 at 5k and 1.00 from 8k; the default preset's learner, which this test ran
+    until it failed on that CPU, ended at 0.71 / 0.28 / 0.94 / 0.45 after 10k / 12k / 14k / 18k steps."""
     steps = 10_000
-    cfg = preset("default", env="envs.speaker_listener:parallel_env",
+    cfg = preset("lean", env="envs.speaker_listener:parallel_env",
                  env_kwargs='{"speaker_image": "blob"}', total_steps=steps, learning_starts=500,
                  eval_every=1_000, eval_episodes=100, run_dir=str(tmp_path / "image"),
                  progress=False, checkpoint_every=0, seed=0, encoder_every=8,
