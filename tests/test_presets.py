@@ -46,11 +46,15 @@ def test_without_a_preset_train_and_up_get_the_lean_one_and_their_help_says_so(c
     assert "(default: lean)" in shown and "(default: 'critic')" in shown and "(default: 'agents')" not in shown
 
 
-def test_a_preset_based_on_itself_is_refused(tmp_path, monkeypatch) -> None:
+def test_a_preset_based_on_itself_is_refused_even_through_another(tmp_path, monkeypatch) -> None:
     (tmp_path / "loop.toml").write_text('base = "loop"\n')
+    (tmp_path / "a.toml").write_text('base = "b"\n')
+    (tmp_path / "b.toml").write_text('base = "a"\n')
     monkeypatch.setattr(presets, "FOLDER", tmp_path)
-    with pytest.raises(ValueError, match="names itself"):
+    with pytest.raises(ValueError, match="is its own base"):
         presets.values("loop")
+    with pytest.raises(ValueError, match="a -> b -> a"):
+        presets.values("a")
 
 
 def test_paper_preset_is_the_plain_algorithm() -> None:

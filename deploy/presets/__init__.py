@@ -15,7 +15,7 @@ def names() -> list[str]:
     return sorted(p.stem for p in FOLDER.glob("*.toml"))
 
 
-def values(name: str) -> dict[str, Any]:
+def values(name: str, _bases_of: tuple[str, ...] = ()) -> dict[str, Any]:
     """The preset's TrainConfig values as a nested dict."""
     path = FOLDER / f"{name}.toml"
     if not path.exists():
@@ -25,9 +25,10 @@ def values(name: str) -> dict[str, Any]:
     base = own.pop("base", None)
     if base is None:
         return own
-    if base == name:
-        raise ValueError(f"preset {name!r} names itself as its base (deploy/presets/{name}.toml)")
-    merged = values(base)
+    if base == name or base in _bases_of:
+        raise ValueError(f"preset {name!r} is its own base (deploy/presets/{name}.toml: "
+                         f"{' -> '.join((*_bases_of, name, base))})")
+    merged = values(base, (*_bases_of, name))
     for key, value in own.items():  # the [agent] and [critic] tables update the base's, key by key
         merged[key] = {**merged.get(key, {}), **value} if isinstance(value, dict) else value
     return merged
