@@ -55,9 +55,12 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
             defaults = None
             if hasattr(module, "PRESET_SECTION"):
                 default_preset = getattr(module, "DEFAULT_PRESET", None)
+                from deploy import presets
+
                 sub.add_argument("--preset", metavar="NAME", default=None,
-                                 help="learning preset deploy/presets/NAME.toml (default, paper, lean), under "
-                                 "--config and the flags" + (f" (default: {default_preset})" if default_preset else ""))
+                                 help=f"learning preset deploy/presets/NAME.toml ({', '.join(presets.names())}), "
+                                 "under --config and the flags" + (f" (default: {default_preset})" if default_preset
+                                                                   else ""))
                 if default_preset:  # the help shows what a run without --preset gets
                     defaults = from_args(module.Config, argparse.Namespace(), _preset_base(module, default_preset))
             for name, text in getattr(module, "POSITIONALS", ()):
