@@ -60,16 +60,15 @@ CONFIGS: dict[str, dict] = {
     "keypoints_shaped": dict(preset="default", encoder_every=0, feature_gradient_weight=1.0, agent=dict(
         encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="foreground",
         encoder_pretrain_updates=300, encoder_pretrain_step=1_000)),
-    # The frozen encoder with the lean preset: the actors trained at the critic (weights every 200 transitions as
-    # float16, 105.4x fewer network bytes than the images), messages that code what their speakers see, relabelled.
-    "keypoints_frozen_lean": dict(preset="lean", encoder_every=0, agent=dict(
-        encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="foreground",
-        encoder_pretrain_updates=300, encoder_pretrain_step=1_000)),
     # The paper's learner (Algorithm 1: one critic, no smoothing, actor every update, gamma
     # 0.99, encoder step every env step) with the paper's plain MSE conv autoencoder.
     "paper": dict(preset="paper", agent=dict(encoder="conv", decoder="deconv", encoder_norm="batch",
                                              reconstruction="mse")),
 }
+
+# The frozen encoder with the lean preset: the actors trained at the critic (weights every 200 transitions as float16,
+# 105.9x fewer network bytes than the images), messages that code what their speakers see, relabelled.
+CONFIGS["keypoints_frozen_lean"] = {**CONFIGS["keypoints_frozen"], "preset": "lean"}
 
 
 def result_path(name: str, seed: int) -> Path:

@@ -37,8 +37,6 @@ class AgentRunConfig(RoleConfig):
 Config = AgentRunConfig
 PRESET_SECTION: tuple[str, ...] = ("train",)
 """Where --preset puts its TrainConfig values in Config."""
-DEFAULT_PRESET = "lean"
-"""As ``l2c up``'s: roles started by hand learn what ``l2c up``'s would (deploy/presets/lean.toml)."""
 
 
 def run(config: AgentRunConfig) -> int:

@@ -15,6 +15,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from deploy import presets
 from deploy.config import ConfigError, add_arguments, from_args, load_toml
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -54,15 +55,12 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
                              help="TOML file with values for the flags below; flags override it")
             defaults = None
             if hasattr(module, "PRESET_SECTION"):
-                default_preset = getattr(module, "DEFAULT_PRESET", None)
-                from deploy import presets
-
                 sub.add_argument("--preset", metavar="NAME", default=None,
-                                 help=f"learning preset deploy/presets/NAME.toml ({', '.join(presets.names())}), "
-                                 "under --config and the flags" + (f" (default: {default_preset})" if default_preset
-                                                                   else ""))
-                if default_preset:  # the help shows what a run without --preset gets
-                    defaults = from_args(module.Config, argparse.Namespace(), _preset_base(module, default_preset))
+                                 help=f"learning preset deploy/presets/NAME.toml ({', '.join(presets.names())}), under "
+                                 f"--config and the flags (default: {presets.COMMANDS_DEFAULT})")
+                # the help shows what a run without --preset gets
+                defaults = from_args(module.Config, argparse.Namespace(),
+                                     _preset_base(module, presets.COMMANDS_DEFAULT))
             for name, text in getattr(module, "POSITIONALS", ()):
                 sub.add_argument(name, nargs="?", default=argparse.SUPPRESS, help=text)
             add_arguments(sub, module.Config, defaults=defaults, hidden=frozenset(getattr(module, "NOT_USED", {})))
@@ -89,9 +87,7 @@ def command_config(argv: Sequence[str]) -> tuple[Any, Any]:
     try:
         base = None
         if hasattr(module, "PRESET_SECTION"):
-            name = args.preset or getattr(module, "DEFAULT_PRESET", None)
-            if name:
-                base = _preset_base(module, name)
+            base = _preset_base(module, args.preset or presets.COMMANDS_DEFAULT)
             del args.preset
         _refuse_not_used(module, given, load_toml(args.config) if getattr(args, "config", None) else {})
         config = from_args(module.Config, args, base)
@@ -104,8 +100,6 @@ def command_config(argv: Sequence[str]) -> tuple[Any, Any]:
 
 def _preset_base(module: object, name: str) -> dict:
     """Preset ``name``'s values, nested where ``module``'s Config keeps its TrainConfig."""
-    from deploy import presets
-
     base = presets.values(name)
     for part in reversed(module.PRESET_SECTION):
         base = {part: base}

@@ -35,8 +35,6 @@ class CriticRunConfig(RoleConfig):
 Config = CriticRunConfig
 PRESET_SECTION: tuple[str, ...] = ("train",)
 """Where --preset puts its TrainConfig values in Config."""
-DEFAULT_PRESET = "lean"
-"""As ``l2c up``'s: roles started by hand learn what ``l2c up``'s would (deploy/presets/lean.toml)."""
 
 
 def run(config: CriticRunConfig) -> int:

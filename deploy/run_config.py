@@ -15,6 +15,7 @@ from agents.config import AgentConfig
 from common.device import DEVICE_NAMES, DeviceName
 from common.schedules import ACTOR_HOMES
 from critic.config import CriticConfig
+from deploy import presets
 from protocol.codec import WIRE_FLOAT_DTYPES
 
 
@@ -176,8 +177,6 @@ def preset(name: str = "default", **overrides: Any) -> TrainConfig:
     The values are the files deploy/presets/<name>.toml. Keyword overrides go to TrainConfig;
     ``agent={...}`` / ``critic={...}`` update sub-configs.
     """
-    from deploy import presets
-
     base = presets.values(name)
     a = dict(base.pop("agent", {}))
     c = dict(base.pop("critic", {}))
@@ -186,4 +185,5 @@ def preset(name: str = "default", **overrides: Any) -> TrainConfig:
     return TrainConfig(agent=AgentConfig(**a), critic=CriticConfig(**c), **{**base, **overrides})
 
 
-PRESETS = ("default", "paper", "lean")
+PRESETS = tuple(presets.names())
+"""The preset files there are (deploy/presets/*.toml)."""

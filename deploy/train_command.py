@@ -21,8 +21,6 @@ from deploy.train_report import tensorboard_note, write_report
 Config = TrainConfig
 PRESET_SECTION: tuple[str, ...] = ()
 """Where --preset puts its TrainConfig values in Config."""
-DEFAULT_PRESET = "lean"
-"""The preset without --preset: the fewest network bytes that met the learning bars (deploy/presets/lean.toml)."""
 
 __all__ = ["Config", "PRESETS", "preset", "run"]
 

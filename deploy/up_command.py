@@ -152,8 +152,6 @@ class UpConfig:
 Config = UpConfig
 PRESET_SECTION: tuple[str, ...] = ("train",)
 """Where --preset puts its TrainConfig values in Config."""
-DEFAULT_PRESET = "lean"
-"""The preset without --preset: the fewest network bytes that met the learning bars (deploy/presets/lean.toml)."""
 
 NOT_USED: dict[str, str] = {
     "train.env": "l2c up always runs the bundled simulator (its --sim-* flags)",

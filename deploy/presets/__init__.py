@@ -10,6 +10,10 @@ from typing import Any
 
 FOLDER = Path(__file__).parent
 
+COMMANDS_DEFAULT = "lean"
+"""What ``l2c train``, ``up``, ``critic`` and ``agent`` start from without --preset: the fewest network bytes that met
+the learning bars (lean.toml). The config dataclasses' own defaults are the ``default`` preset."""
+
 
 def names() -> list[str]:
     return sorted(p.stem for p in FOLDER.glob("*.toml"))
