@@ -39,8 +39,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from deploy.run_config import PRESETS  # noqa: E402
-from deploy.smoke_command import free_port  # noqa: E402
+from deploy.build.run_config import PRESETS  # noqa: E402
+from deploy.cli.smoke import free_port  # noqa: E402
 from simulator.config import SimConfig  # noqa: E402
 
 UPDATE_STREAMS = ("batch_request", "batch_reply", "q_gradient", "actor_weights")

@@ -35,9 +35,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from deploy.run_config import TrainConfig  # noqa: E402
-from deploy.serial_trainer import SerialTrainer  # noqa: E402
-from deploy.smoke_command import free_port  # noqa: E402
+from deploy.build.run_config import TrainConfig  # noqa: E402
+from deploy.cli.smoke import free_port  # noqa: E402
+from deploy.serial.trainer import SerialTrainer  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session  # noqa: E402
 from protocol.schemas import CriticProgress  # noqa: E402

@@ -39,7 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deploy.smoke_command import free_port  # noqa: E402
+from deploy.cli.smoke import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session  # noqa: E402
 from protocol.schemas import CriticProgress, OutcomeMessage  # noqa: E402

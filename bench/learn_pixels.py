@@ -35,10 +35,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from deploy.evaluation import export_policy  # noqa: E402
-from deploy.run_config import preset  # noqa: E402
-from deploy.serial_trainer import SerialTrainer, first_step_reaching  # noqa: E402
-from deploy.stats import nan_to_none  # noqa: E402
+from deploy.build.run_config import preset  # noqa: E402
+from deploy.report.evaluation import export_policy  # noqa: E402
+from deploy.report.stats import nan_to_none  # noqa: E402
+from deploy.serial.trainer import SerialTrainer, first_step_reaching  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
 

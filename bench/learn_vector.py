@@ -10,7 +10,7 @@ checkpoint. ``--aggregate`` prints the curves, writes the PNG and the summary JS
 
 Target: >= 95% success within 100k env steps.
 
-``--presets default paper`` compares whole presets (deploy/presets/*.toml, each as it is: only the
+``--presets default paper`` compares whole presets (deploy/build/presets/*.toml, each as it is: only the
 task, the budget and the evaluation are set here) through ``l2c sweep``: resumable runs under
 runs/presets_vector/, results in bench/results/presets_vector.{md,json,png} with 95% intervals.
 """
@@ -32,9 +32,9 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from critic.config import MESSAGE_GRADIENTS  # noqa: E402
-from deploy.run_config import preset  # noqa: E402
-from deploy.serial_trainer import SerialTrainer, first_step_reaching  # noqa: E402
-from deploy.stats import nan_to_none  # noqa: E402
+from deploy.build.run_config import preset  # noqa: E402
+from deploy.report.stats import nan_to_none  # noqa: E402
+from deploy.serial.trainer import SerialTrainer, first_step_reaching  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
 
@@ -179,10 +179,10 @@ def aggregate(args: argparse.Namespace) -> dict:
 
 
 def presets_vector(args: argparse.Namespace) -> int:
-    """Presets against each other on the vector task, through l2c sweep (deploy/sweep.py)."""
-    from deploy.run_config import TrainConfig
-    from deploy.sweep import SweepConfig
-    from deploy.sweep import run as sweep
+    """Presets against each other on the vector task, through l2c sweep (deploy/cli/sweep.py)."""
+    from deploy.build.run_config import TrainConfig
+    from deploy.cli.sweep import SweepConfig
+    from deploy.cli.sweep import run as sweep
 
     env_kwargs = json.dumps({"observation": "ground_truth", "reward": args.rewards[0]})
     train = TrainConfig(env="simulator:parallel_env", env_kwargs=env_kwargs, total_steps=args.steps,

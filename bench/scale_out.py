@@ -40,9 +40,9 @@ import torch  # noqa: E402
 
 from critic.config import CriticConfig  # noqa: E402
 from critic.node import CriticNode, CriticNodeSettings  # noqa: E402
-from deploy.roles import make_critic  # noqa: E402
-from deploy.run_config import TrainConfig  # noqa: E402
-from deploy.smoke_command import free_port  # noqa: E402
+from deploy.build.roles import make_critic  # noqa: E402
+from deploy.build.run_config import TrainConfig  # noqa: E402
+from deploy.cli.smoke import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import BadInputLog, BusConfig, Inbox, MeteredPublisher, declare_alive, open_session, serve  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402

@@ -44,8 +44,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from deploy.run_config import preset  # noqa: E402
-from deploy.serial_trainer import SerialTrainer  # noqa: E402
+from deploy.build.run_config import preset  # noqa: E402
+from deploy.serial.trainer import SerialTrainer  # noqa: E402
 
 PHASES = ("env_render", "encode", "critic_round", "actor_round", "encoder_update", "other")
 

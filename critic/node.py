@@ -84,7 +84,7 @@ class CriticNodeSettings:
     team: list[str]
     """Every agent of the team, in the order of the critic's inputs."""
     seed: int = 0
-    """Seed of the replay sampling (``deploy.seeds.sampling_seed``)."""
+    """Seed of the replay sampling (``deploy.build.seeds.sampling_seed``)."""
     learning_starts: int = 2_000
     """No updates until this many transitions were stored."""
     updates_per_step: float = 1.0

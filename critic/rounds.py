@@ -87,7 +87,7 @@ class UpdateCredit:
 # ------------------------------------------------------------- actors trained at the critic
 class ActorCopy(Protocol):
     """The critic's copy of one agent's actor (``agents.learner.AgentLearner(actor_only=True)``, built by
-    ``deploy.roles``: the critic imports no agent code)."""
+    ``deploy.build.roles``: the critic imports no agent code)."""
 
     spec: AgentLayout
 

@@ -156,7 +156,7 @@ class TrafficTotals:
         return out
 
     def meter(self, env_steps: int) -> BandwidthMeter:
-        """A meter of these totals (no window rates), for ``deploy.bandwidth_report``."""
+        """A meter of these totals (no window rates), for ``deploy.report.bandwidth``."""
         return BandwidthMeter.from_totals(self.totals(), env_steps)
 
 

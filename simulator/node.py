@@ -8,7 +8,7 @@ env and publishes t + 1. A command that does not come within the timeout is
 replaced by the safe fallback (zero: hover in place) and counted. When an
 episode ends it resets at once and publishes t + 1 as the next episode's first
 step. Episode e is reset with ``episode_seed(sim.seed, e)``, the rule the serial trainer
-uses (``deploy.seeds.episode_seed``, given by ``l2c sim``), so a distributed run sees the
+uses (``deploy.build.seeds.episode_seed``, given by ``l2c sim``), so a distributed run sees the
 same episodes as a serial one. With ``real_time``
 the steps follow a 10 Hz wall clock: commands are awaited until the next tick
 at most. ``record_every`` writes every N-th episode as an MP4.

@@ -6,7 +6,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from deploy.smoke_command import free_port
+from deploy.cli.smoke import free_port
 from protocol import keys
 from protocol.bus import (
     BadInputLog,

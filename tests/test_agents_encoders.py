@@ -125,7 +125,7 @@ def test_pretraining_burst_then_one_update_every_k_steps():
 
 def test_a_frozen_encoder_needs_its_pretraining_burst():
     from agents.config import AgentConfig
-    from deploy.run_config import TrainConfig
+    from deploy.build.run_config import TrainConfig
 
     assert TrainConfig(encoder_every=0).encoder_every == 0
     with pytest.raises(ValueError, match="would never learn"):

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.bandwidth_report import write_report
-from deploy.bw_command import TopicCounter
-from deploy.smoke_command import free_port
+from deploy.cli.bw import TopicCounter
+from deploy.cli.smoke import free_port
+from deploy.report.bandwidth import write_report
 from protocol import keys
 from protocol.bus import BusConfig, MeteredPublisher, open_session
 from protocol.meter import BandwidthMeter

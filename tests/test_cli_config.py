@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import subprocess
 import sys
 import tomllib
@@ -111,15 +110,25 @@ def test_cli_unknown_flag_and_bad_value_fail_with_a_message() -> None:
 
 @pytest.mark.parametrize("command", sorted(cli.SUBCOMMANDS))
 def test_every_subcommand_documents_every_flag(command: str, capsys: pytest.CaptureFixture[str]) -> None:
-    module = importlib.import_module(cli.SUBCOMMANDS[command][0])
     with pytest.raises(SystemExit) as info:
         cli.main([command, "--help"])
     assert info.value.code == 0
     text = capsys.readouterr().out
-    docs = field_docs(module.Config)
+    docs = field_docs(cli.load_command(command).config)
     assert docs, "the Config dataclass has no field docstrings"
     for flag_doc in docs.values():
         assert flag_doc.split()[0] in text
+
+
+@pytest.mark.parametrize("argv", [["--help"], *([name, "--help"] for name in sorted(cli.SUBCOMMANDS))])
+def test_help_of_l2c_and_of_every_command_prints_through_the_installed_entry_point(argv: list[str]) -> None:
+    # The entry point users run, in its own process: `l2c --help` once crashed on a literal % in a summary.
+    result = subprocess.run([str(Path(sys.executable).parent / "l2c"), *argv], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("usage: l2c") and "Traceback" not in result.stderr
+    if argv == ["--help"]:
+        assert all(name in result.stdout for name in cli.SUBCOMMANDS)
 
 
 def test_smoke_command_exchanges_every_type() -> None:
@@ -147,8 +156,8 @@ def test_a_section_keeps_its_factory_defaults_when_one_of_its_keys_is_set() -> N
 
 
 def test_role_bus_defaults_survive_a_partial_override() -> None:
-    from deploy.agent_command import AgentRunConfig
-    from deploy.role_config import HUB_ENDPOINT
+    from deploy.build.role_config import HUB_ENDPOINT
+    from deploy.cli.agent import AgentRunConfig
 
     config = build(AgentRunConfig, {"bus": {"listen": ["tcp/127.0.0.1:9999"]}})
     assert config.bus.connect == [HUB_ENDPOINT] and config.bus.listen == ["tcp/127.0.0.1:9999"]
@@ -158,18 +167,18 @@ def test_role_bus_defaults_survive_a_partial_override() -> None:
 def test_every_subcommand_config_builds_with_defaults_and_empty_sections(command: str) -> None:
     import dataclasses
 
-    module = importlib.import_module(cli.SUBCOMMANDS[command][0])
-    config = build(module.Config, {})
+    config_class = cli.load_command(command).config
+    config = build(config_class, {})
     sections = {f.name: {} for f in dataclasses.fields(config) if dataclasses.is_dataclass(getattr(config, f.name))}
-    assert build(module.Config, sections) is not None
-    assert build(module.Config, tomllib.loads(dump_toml(config))) is not None  # saved configs load back
+    assert build(config_class, sections) is not None
+    assert build(config_class, tomllib.loads(dump_toml(config))) is not None  # saved configs load back
 
 
 def test_a_preset_flag_derives_the_values_its_class_derives(tmp_path: Path) -> None:
     # The first wave's `l2c up --sim-preset paper` ran at the default image sizes: the section's default
     # instance had its sizes derived already, and they were merged under the preset flag.
-    from deploy.sim_command import Config as SimNodeConfig
-    from deploy.up_command import UpConfig, _role_configs
+    from deploy.cli.sim import Config as SimNodeConfig
+    from deploy.cli.up import UpConfig, _role_configs
 
     argv = ["up", "--sim-preset", "paper", "--run", "paper-sizes"]
     args = cli.build_parser(argv).parse_args(argv)

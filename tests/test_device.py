@@ -14,8 +14,8 @@ import torch
 
 from common.checkpoint import safe_load
 from common.device import CPU, DeviceUnavailable, resolve_device
-from deploy.run_config import TrainConfig, preset
-from deploy.serial_trainer import SerialTrainer
+from deploy.build.run_config import TrainConfig, preset
+from deploy.serial.trainer import SerialTrainer
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 DEVICES = ["cpu", pytest.param("cuda", marks=CUDA)]
@@ -58,14 +58,14 @@ def test_cpu_is_the_default_and_auto_takes_the_cpu_without_a_gpu(no_gpu: None) -
 
 def test_cuda_without_a_gpu_is_one_error_that_names_the_flag(no_gpu: None, tmp_path: Path,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
-    from deploy.agent_command import AgentRunConfig
-    from deploy.agent_command import run as run_agent
     from deploy.cli import main
-    from deploy.critic_command import CriticRunConfig
-    from deploy.critic_command import run as run_critic
-    from deploy.supervisor import FATAL_EXIT
-    from deploy.up_command import UpConfig
-    from deploy.up_command import run as run_up
+    from deploy.cli.agent import AgentRunConfig
+    from deploy.cli.agent import run as run_agent
+    from deploy.cli.critic import CriticRunConfig
+    from deploy.cli.critic import run as run_critic
+    from deploy.cli.up import UpConfig
+    from deploy.cli.up import run as run_up
+    from deploy.orchestrate.supervisor import FATAL_EXIT
 
     with pytest.raises(DeviceUnavailable, match=r"--train-device cuda: no CUDA device"):
         resolve_device("cuda", "--train-device")
@@ -86,8 +86,8 @@ def test_cuda_without_a_gpu_is_one_error_that_names_the_flag(no_gpu: None, tmp_p
 
 
 def test_a_resumed_up_run_may_change_its_device_and_nothing_else(tmp_path: Path) -> None:
+    from deploy.cli.up import UpConfig, resolve
     from deploy.config import save
-    from deploy.up_command import UpConfig, resolve
 
     save(UpConfig(run="r", runs_dir=str(tmp_path), checkpoint_every=7, train=TrainConfig(device="cuda", seed=4)),
          tmp_path / "r" / "config.toml")
@@ -102,7 +102,7 @@ def test_a_resumed_up_run_may_change_its_device_and_nothing_else(tmp_path: Path)
 @pytest.mark.parametrize("device", DEVICES)
 def test_serial_training_on_the_device_checkpoints_in_cpu_tensors_that_load_on_the_cpu(tmp_path: Path,
                                                                                        device: str) -> None:
-    from deploy import evaluation
+    from deploy.report import evaluation
 
     trainer = SerialTrainer(_config(tmp_path, device))
     trainer.train()

@@ -24,12 +24,12 @@ from common.device import resolve_device
 from critic import node as critic_node
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
-from deploy import serial_trainer
-from deploy.roles import actor_copies, make_agent_learner, make_critic, make_sent_store
-from deploy.run_config import TrainConfig
-from deploy.seeds import episode_seed
-from deploy.serial_trainer import SerialTrainer
-from deploy.smoke_command import free_port
+from deploy.build.roles import actor_copies, make_agent_learner, make_critic, make_sent_store
+from deploy.build.run_config import TrainConfig
+from deploy.build.seeds import episode_seed
+from deploy.cli.smoke import free_port
+from deploy.serial import trainer as serial_trainer
+from deploy.serial.trainer import SerialTrainer
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session
 from protocol.keys import Role

@@ -11,14 +11,23 @@ import numpy as np
 import pytest
 import torch
 
-from deploy import evaluation
+from deploy.build.run_config import preset
+from deploy.build.seeds import episode_seed, evaluation_episode_seed
 from deploy.cli import main
-from deploy.run_config import preset
-from deploy.seeds import episode_seed, evaluation_episode_seed
-from deploy.serial_trainer import SerialTrainer
-from deploy.smoke_command import free_port
-from deploy.stats import bootstrap_mean_ci, wilson_interval
-from deploy.video import BAR_HALF_HEIGHT, BAR_WIDTH, NEGATIVE, POSITIVE, H264Writer, bar_origin, compose, read_frames
+from deploy.cli.smoke import free_port
+from deploy.report import evaluation
+from deploy.report.stats import bootstrap_mean_ci, wilson_interval
+from deploy.report.video import (
+    BAR_HALF_HEIGHT,
+    BAR_WIDTH,
+    NEGATIVE,
+    POSITIVE,
+    H264Writer,
+    bar_origin,
+    compose,
+    read_frames,
+)
+from deploy.serial.trainer import SerialTrainer
 
 torch.set_num_threads(1)
 

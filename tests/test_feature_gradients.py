@@ -79,8 +79,8 @@ def test_the_feature_step_is_the_td_losss_gradient_through_the_encoder():
 def test_the_serial_trainer_steps_each_camera_encoder_on_the_images_behind_the_sampled_features(tmp_path):
     from envs.speaker_listener import parallel_env  # tests/ is on sys.path under pytest
 
-    from deploy.run_config import preset
-    from deploy.serial_trainer import SerialTrainer
+    from deploy.build.run_config import preset
+    from deploy.serial.trainer import SerialTrainer
 
     cfg = preset("default", env="envs.speaker_listener:parallel_env", env_kwargs='{"speaker_image": "blob"}',
                  total_steps=300, learning_starts=200, eval_every=0, run_dir=str(tmp_path), progress=False,
@@ -109,9 +109,9 @@ def test_the_serial_trainer_steps_each_camera_encoder_on_the_images_behind_the_s
 
 
 def test_the_bus_roles_refuse_task_shaped_features_by_name():
-    from deploy.role_config import RoleConfig
-    from deploy.run_config import TrainConfig
-    from deploy.up_command import UpConfig
+    from deploy.build.role_config import RoleConfig
+    from deploy.build.run_config import TrainConfig
+    from deploy.cli.up import UpConfig
 
     for make in (lambda t: RoleConfig(train=t), lambda t: UpConfig(train=t)):
         with pytest.raises(ValueError, match="feature_gradient_weight=0.5: task-shaped features run in the serial"):

@@ -23,11 +23,11 @@ from agents.node import AgentNode, AgentNodeSettings
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
 from critic.replay_journal import read_replay_folder
-from deploy import router_command
-from deploy.roles import make_agent_learner, make_critic, make_sent_store
-from deploy.run_config import TrainConfig
-from deploy.seeds import episode_seed
-from deploy.smoke_command import free_port
+from deploy.build.roles import make_agent_learner, make_critic, make_sent_store
+from deploy.build.run_config import TrainConfig
+from deploy.build.seeds import episode_seed
+from deploy.cli import router as router_command
+from deploy.cli.smoke import free_port
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session
 from protocol.keys import Role

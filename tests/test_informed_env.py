@@ -9,8 +9,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.informed_env import parallel_env  # noqa: E402
-from deploy.run_config import preset  # noqa: E402
-from deploy.serial_trainer import SerialTrainer  # noqa: E402
+from deploy.build.run_config import preset  # noqa: E402
+from deploy.serial.trainer import SerialTrainer  # noqa: E402
 from simulator import parallel_env as urban_env  # noqa: E402
 
 

@@ -14,7 +14,7 @@ from agents import AgentConfig, AgentLearner, AgentSpec
 from critic import CentralCritic, CriticConfig
 from critic.replay import TransitionBatch
 from critic.rounds import listener_message_gradients, local_round
-from deploy.run_config import TrainConfig
+from deploy.build.run_config import TrainConfig
 from protocol.layout import message_slots
 
 torch.set_num_threads(1)

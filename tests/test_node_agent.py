@@ -13,8 +13,8 @@ from fakes import RUN, FakePeers, NodeThread, expect
 from agents.config import AgentConfig
 from agents.node import AgentNode, AgentNodeSettings
 from common.nn import flat_weights
-from deploy.roles import make_agent_learner
-from deploy.run_config import TrainConfig
+from deploy.build.roles import make_agent_learner
+from deploy.build.run_config import TrainConfig
 from protocol import keys
 from protocol.keys import Link, Role
 from protocol.schemas import (

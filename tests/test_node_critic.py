@@ -8,8 +8,8 @@ from fakes import RUN, FakePeers, NodeThread, expect
 
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
-from deploy.roles import make_critic
-from deploy.run_config import TrainConfig
+from deploy.build.roles import make_critic
+from deploy.build.run_config import TrainConfig
 from protocol import keys
 from protocol.keys import Role
 from protocol.schemas import AgentSpecMessage, BatchReply, ObservationMessage, OutcomeMessage

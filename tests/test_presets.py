@@ -1,14 +1,14 @@
-"""Presets are files (deploy/presets/*.toml) that train, up and sweep load with --preset."""
+"""Presets are files (deploy/build/presets/*.toml) that train, up and sweep load with --preset."""
 
 from __future__ import annotations
 
 import pytest
 
-from deploy import presets
-from deploy.cli import build_parser, command_config
+from deploy.build import presets
+from deploy.build.run_config import TrainConfig, preset
+from deploy.cli import build_parser, command_config, load_command
+from deploy.cli.up import UpConfig
 from deploy.config import from_args
-from deploy.run_config import TrainConfig, preset
-from deploy.up_command import UpConfig
 
 
 def test_default_preset_file_is_the_dataclass_defaults() -> None:
@@ -70,12 +70,12 @@ def test_preset_flag_sits_under_the_flags(command: str) -> None:
     argv = [command, "--preset", "paper"]
     argv += ["--critic-gamma", "0.9"] if command == "train" else ["--train-critic-gamma", "0.9"]
     args = build_parser(argv).parse_args(argv)
-    module = args.func
+    chosen = load_command(args.command_name)
     base = presets.values(args.preset)
-    for part in reversed(module.PRESET_SECTION):
+    for part in reversed(chosen.preset_section):
         base = {part: base}
-    del args.preset, args.log_level
-    config = from_args(module.Config, args, base)
+    del args.preset, args.log_level, args.command, args.command_name
+    config = from_args(chosen.config, args, base)
     train = config if command == "train" else config.train
     assert isinstance(config, TrainConfig | UpConfig)
     assert train.critic.twin_q is False and train.critic.gamma == 0.9   # the preset, then the flag

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from deploy.smoke_command import free_port
+from deploy.cli.smoke import free_port
 from protocol import keys
 from protocol.bus import (
     BadInputLog,
@@ -256,8 +256,8 @@ def test_a_queryable_answers_specs_and_bad_replies_are_refused(sessions) -> None
 def test_clients_meet_through_a_router_session() -> None:
     import threading
 
-    from deploy.router_command import RouterConfig
-    from deploy.router_command import run as run_router
+    from deploy.cli.router import RouterConfig
+    from deploy.cli.router import run as run_router
 
     port = free_port()
     stop = threading.Event()
@@ -295,7 +295,7 @@ def test_a_fork_that_execs_at_once_is_not_reported_as_sharing_the_session(caplog
 
 
 def test_nodes_report_their_traffic_typed_and_the_watcher_refuses_forged_reports(tmp_path) -> None:
-    from deploy.up_command import RunWatcher
+    from deploy.cli.up import RunWatcher
     from protocol.node import NodeRuntime
     from protocol.schemas import AgentMessage, MetricsMessage, TrafficMessage
 

@@ -8,7 +8,7 @@ from agents import AgentConfig, AgentLearner, AgentSpec
 from critic.config import CriticConfig
 from critic.replay import ReplayBuffer
 from critic.rounds import relabel_messages
-from deploy.run_config import TrainConfig
+from deploy.build.run_config import TrainConfig
 
 torch.set_num_threads(1)
 

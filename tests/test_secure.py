@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from deploy.secure import config_path, make_credentials
-from deploy.smoke_command import free_port
-from deploy.up_command import UpConfig, role_buses
+from deploy.cli.smoke import free_port
+from deploy.cli.up import UpConfig, role_buses
+from deploy.orchestrate.secure import config_path, make_credentials
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, Liveliness, MeteredPublisher, declare_alive, open_session
 from protocol.keys import Role

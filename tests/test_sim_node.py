@@ -21,8 +21,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from deploy.seeds import episode_seed  # noqa: E402
-from deploy.smoke_command import free_port  # noqa: E402
+from deploy.build.seeds import episode_seed  # noqa: E402
+from deploy.cli.smoke import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import (  # noqa: E402
     BadInputLog,

@@ -37,9 +37,9 @@ def test_imports_run_one_way() -> None:
 
 
 def test_role_processes_load_no_trainer_code_and_no_gymnasium() -> None:
-    code = ("import sys, deploy.agent_command, deploy.critic_command; "
-            "print(sorted(m for m in sys.modules if m in ('gymnasium', 'pettingzoo', 'deploy.serial_trainer', "
-            "'deploy.env_adapter')))")
+    code = ("import sys, deploy.cli.agent, deploy.cli.critic; "
+            "print(sorted(m for m in sys.modules if m in ('gymnasium', 'pettingzoo', 'deploy.serial.trainer', "
+            "'deploy.serial.env_adapter')))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
@@ -47,7 +47,7 @@ def test_role_processes_load_no_trainer_code_and_no_gymnasium() -> None:
 
 def test_the_simulator_process_loads_no_torch() -> None:
     # l2c sim renders and steps; loading torch would cost it ~1.4 s and ~200 MB at every (re)start.
-    code = "import sys, deploy.sim_command; print('torch' in sys.modules)"
+    code = "import sys, deploy.cli.sim; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"

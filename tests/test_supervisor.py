@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from deploy.supervisor import RoleProcess, Supervisor
+from deploy.orchestrate.supervisor import RoleProcess, Supervisor
 
 
 def child(tmp_path: Path, name: str, code: str) -> RoleProcess:
@@ -109,7 +109,7 @@ def test_children_die_with_a_killed_supervisor(tmp_path: Path) -> None:
     code = f"""
 import sys, time
 from pathlib import Path
-from deploy.supervisor import RoleProcess, Supervisor
+from deploy.orchestrate.supervisor import RoleProcess, Supervisor
 sleeper = "import os, time; open({str(pid_file)!r}, 'w').write(str(os.getpid())); time.sleep(120)"
 role = RoleProcess("sleeper", [sys.executable, "-c", sleeper], Path({str(tmp_path / 'sleeper.log')!r}))
 Supervisor([role]).start_all()

@@ -9,8 +9,8 @@ import pytest
 import torch
 from envs.speaker_listener import parallel_env  # tests/ is on sys.path under pytest
 
-from deploy.run_config import preset
-from deploy.serial_trainer import SerialTrainer
+from deploy.build.run_config import preset
+from deploy.serial.trainer import SerialTrainer
 
 torch.set_num_threads(1)
 

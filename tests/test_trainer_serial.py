@@ -8,9 +8,9 @@ import pytest
 import torch
 from envs.speaker_listener import parallel_env  # tests/ is on sys.path under pytest
 
-from deploy.env_adapter import describe_agent
-from deploy.run_config import TrainConfig, preset
-from deploy.serial_trainer import SerialTrainer
+from deploy.build.run_config import TrainConfig, preset
+from deploy.serial.env_adapter import describe_agent
+from deploy.serial.trainer import SerialTrainer
 
 torch.set_num_threads(1)
 
@@ -112,7 +112,7 @@ def test_serial_env_parses_pettingzoo_api():
 
 
 def test_train_command_runs_the_serial_trainer(tmp_path, capsys):
-    from deploy import train_command
+    from deploy.cli import train as train_command
 
     assert train_command.Config is TrainConfig
     cfg = _cfg(tmp_path, total_steps=36, eval_every=36, progress=True)   # rich display on

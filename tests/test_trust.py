@@ -20,8 +20,8 @@ from agents.node import AgentNode, AgentNodeSettings
 from common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
-from deploy.roles import make_agent_learner, make_critic, make_sent_store
-from deploy.run_config import TrainConfig
+from deploy.build.roles import make_agent_learner, make_critic, make_sent_store
+from deploy.build.run_config import TrainConfig
 from protocol import keys
 from protocol.bus import BadInputLog, Inbox
 from protocol.codec import encode

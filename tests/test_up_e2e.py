@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from critic.replay_journal import read_replay_folder
-from deploy.smoke_command import free_port
+from deploy.cli.smoke import free_port
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, Liveliness, open_session
 from protocol.keys import Role

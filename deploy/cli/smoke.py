@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from deploy.cli.command import Command
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, MeteredPublisher, open_session
 from protocol.examples import example_messages
@@ -89,3 +90,7 @@ def run(config: SmokeConfig) -> int:
         "counts_match": counts_match, "dropped_bad_input": bad.total,
     }))
     return 0 if failures == 0 and counts_match else 1
+
+
+COMMAND = Command(config=Config, run=run)
+"""What `l2c smoke` is to the CLI."""

@@ -3,7 +3,7 @@
 ``describe_agent`` splits any agent's Box / Dict observation space into a float vector part
 and a uint8 (C,H,W) image part, and reads the Box action bounds; ``AgentIO`` then splits
 observations and scales [-1,1] actions to the env's bounds. The sizes it finds go into the
-layout contract (``deploy.roles.agent_layout``), as the simulator's ``SpacesMessage`` does
+layout contract (``deploy.build.roles.agent_layout``), as the simulator's ``SpacesMessage`` does
 for the distributed roles.
 """
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from deploy.run_config import TrainConfig
+from deploy.build.run_config import TrainConfig
 from protocol import keys
 from protocol.bus import BusConfig
 

@@ -21,11 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from deploy import presets
+from deploy.build import presets
+from deploy.build.run_config import TrainConfig
+from deploy.cli.command import Command
 from deploy.config import build
-from deploy.run_config import TrainConfig
-from deploy.stats import bootstrap_mean_ci, wilson_interval
-from deploy.train_report import evaluations
+from deploy.report.stats import bootstrap_mean_ci, wilson_interval
+from deploy.report.train import evaluations
 
 
 @dataclass
@@ -33,7 +34,7 @@ class SweepConfig:
     """Seeds x presets with the serial trainer (resumable), aggregated with 95% intervals."""
 
     preset: list[str] = field(default_factory=lambda: ["default", "paper"])
-    """Presets to compare (deploy/presets/NAME.toml)."""
+    """Presets to compare (deploy/build/presets/NAME.toml)."""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     """Training seeds of every preset."""
     out: str = "runs/sweep"
@@ -100,7 +101,7 @@ def _finished(run_dir: Path, total_steps: int) -> bool:
 
 
 def run(config: SweepConfig) -> int:
-    from deploy import train_command
+    from deploy.cli import train as train_command
 
     if not config.aggregate_only:
         for name in config.preset:
@@ -220,3 +221,7 @@ def _plot(result: dict[str, Any], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+COMMAND = Command(config=Config, run=run)
+"""What `l2c sweep` is to the CLI."""

@@ -141,7 +141,7 @@ def read_frames(path: str | Path) -> list[np.ndarray]:
 
 
 class EpisodeFilm:
-    """An evaluation observer (deploy.evaluation.Observer) that films one episode."""
+    """An evaluation observer (deploy.report.evaluation.Observer) that films one episode."""
 
     def __init__(self, path: str | Path, names: Sequence[str], message_dims: Sequence[int], mode: str,
                  fps: float = 10.0) -> None:

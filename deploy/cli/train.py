@@ -13,14 +13,13 @@ import sys
 import time
 from pathlib import Path
 
+from deploy.build.run_config import PRESETS, TrainConfig, preset
+from deploy.cli.command import Command
 from deploy.config import save
-from deploy.run_config import PRESETS, TrainConfig, preset
-from deploy.serial_trainer import SerialTrainer
-from deploy.train_report import tensorboard_note, write_report
+from deploy.report.train import tensorboard_note, write_report
+from deploy.serial.trainer import SerialTrainer
 
 Config = TrainConfig
-PRESET_SECTION: tuple[str, ...] = ()
-"""Where --preset puts its TrainConfig values in Config."""
 
 __all__ = ["Config", "PRESETS", "preset", "run"]
 
@@ -56,3 +55,7 @@ def run(config: TrainConfig) -> int:
     print(json.dumps({"command": "train", "status": summary["status"], "env_steps": trainer.env_step,
                       "episodes": trainer.episode, "run_dir": config.run_dir, "last_eval": last}))
     return code
+
+
+COMMAND = Command(config=Config, run=run, preset_section=())
+"""What `l2c train` is to the CLI."""

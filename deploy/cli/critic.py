@@ -11,10 +11,11 @@ import torch
 from common.checkpoint import CheckpointError
 from common.device import DeviceUnavailable, resolve_device
 from critic.node import CriticNode, CriticNodeSettings
-from deploy.role_config import RoleConfig
-from deploy.roles import actor_copies, make_critic
-from deploy.seeds import sampling_seed
-from deploy.supervisor import FATAL_EXIT
+from deploy.build.role_config import RoleConfig
+from deploy.build.roles import actor_copies, make_critic
+from deploy.build.seeds import sampling_seed
+from deploy.cli.command import Command
+from deploy.orchestrate.supervisor import FATAL_EXIT
 from protocol.keys import Role
 from protocol.node import NodeRuntime
 
@@ -33,8 +34,6 @@ class CriticRunConfig(RoleConfig):
 
 
 Config = CriticRunConfig
-PRESET_SECTION: tuple[str, ...] = ("train",)
-"""Where --preset puts its TrainConfig values in Config."""
 
 
 def run(config: CriticRunConfig) -> int:
@@ -67,3 +66,7 @@ def run(config: CriticRunConfig) -> int:
     except CheckpointError as err:
         logging.getLogger("l2c").error("%s: not restarting (fix or move the file away)", err)
         return FATAL_EXIT
+
+
+COMMAND = Command(config=Config, run=run, preset_section=("train",))
+"""What `l2c critic` is to the CLI."""

@@ -27,12 +27,12 @@ from common.device import CPU
 from common.memory import check_fits
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer
-from deploy.run_config import TrainConfig
-from deploy.seeds import agent_seed, critic_seed
+from deploy.build.run_config import TrainConfig
+from deploy.build.seeds import agent_seed, critic_seed
 from protocol.layout import AgentLayout, image_shape_of
 from protocol.schemas import SpacesMessage
 
-# Seeds live in deploy.seeds (no torch: the simulator process needs them).
+# Seeds live in deploy.build.seeds (no torch: the simulator process needs them).
 
 
 # ------------------------------------------------------------------------ layouts

@@ -15,6 +15,7 @@ import signal
 import threading
 from dataclasses import dataclass, field
 
+from deploy.cli.command import Command
 from protocol.bus import BusConfig, open_session
 
 log = logging.getLogger("l2c.router")
@@ -49,3 +50,7 @@ def run(config: RouterConfig, stop: threading.Event | None = None) -> int:
         stop.wait()
     log.info("router stopped")
     return 0
+
+
+COMMAND = Command(config=Config, run=run)
+"""What `l2c router` is to the CLI."""

@@ -2,7 +2,7 @@
 
 Runs the decentralised actors and encoders only (no critic, no exploration noise) on a fixed set of
 evaluation episodes whose seeds are disjoint from every training episode's
-(``deploy.seeds.evaluation_episode_seed``). Reads an ``l2c up`` run folder (config.toml and
+(``deploy.build.seeds.evaluation_episode_seed``). Reads an ``l2c up`` run folder (config.toml and
 checkpoints/agent-<id>.pt) or an ``l2c train`` run folder / checkpoint.pt.
 
 Prints the success rate with its 95% Wilson interval, mean return, final distance, collisions by
@@ -22,8 +22,9 @@ from typing import Any
 import torch
 
 from common.device import DEVICE_NAMES, DeviceName, DeviceUnavailable, resolve_device
-from deploy import evaluation
-from deploy.evaluation import MESSAGE_MODES
+from deploy.cli.command import Command
+from deploy.report import evaluation
+from deploy.report.evaluation import MESSAGE_MODES
 
 log = logging.getLogger("l2c.eval")
 
@@ -131,7 +132,7 @@ def run(config: EvalConfig) -> int:
             results = []
             recorder = None
             if config.analyse_messages and mode == "live":
-                from deploy.message_analysis import MessageRecorder
+                from deploy.report.messages import MessageRecorder
 
                 recorder = MessageRecorder()
             pool = evaluation.record_pool(env, team.policy, pool_seeds) if mode == "shuffle" else None
@@ -139,7 +140,7 @@ def run(config: EvalConfig) -> int:
             for k, seed in enumerate(seeds):
                 observers = []
                 if k < filmed:
-                    from deploy.video import EpisodeFilm
+                    from deploy.report.video import EpisodeFilm
 
                     path = Path(config.video) / f"eval-{mode}-{k:03d}-seed{seed}.mp4"
                     film_k = EpisodeFilm(path, team.policy.names, [s.message_dim for s in team.policy.specs], mode)
@@ -153,7 +154,7 @@ def run(config: EvalConfig) -> int:
                     videos.append(str(path))
             summary = evaluation.summarize(results)
             if recorder is not None:
-                from deploy.message_analysis import analyse
+                from deploy.report.messages import analyse
 
                 labels = [f"{n} m{c}" for n, s in zip(team.policy.names, team.policy.specs, strict=True)
                           for c in range(s.message_dim)]
@@ -178,3 +179,7 @@ def run(config: EvalConfig) -> int:
         Path(config.json_out).write_text(json.dumps(line, indent=2) + "\n")
     print(json.dumps(line))
     return 0
+
+
+COMMAND = Command(config=Config, run=run, positionals=POSITIONALS)
+"""What `l2c eval` is to the CLI."""

@@ -40,12 +40,12 @@ def evaluations(metrics_csv: Path) -> list[dict[str, Any]]:
 
 def write_report(run_dir: Path, status: str, env_steps: int, episodes: int, seconds: float) -> dict[str, Any]:
     """report/summary.json and report/learning_curve.png; returns the summary."""
-    from deploy.up_command import plot_learning_curve
+    from deploy.cli.up import plot_learning_curve
 
     report = run_dir / "report"
     report.mkdir(parents=True, exist_ok=True)
     history = evaluations(run_dir / "metrics.csv")
-    episodes_csv = run_dir / "episodes.csv"   # one row per training episode (deploy.metrics.EpisodeLog)
+    episodes_csv = run_dir / "episodes.csv"   # one row per training episode (deploy.report.metrics.EpisodeLog)
     if episodes_csv.exists():
         plot_learning_curve(episodes_csv, report / "learning_curve.png", evaluations=history)
     summary = {"command": "train", "status": status, "env_steps": env_steps, "episodes": episodes,

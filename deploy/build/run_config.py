@@ -15,7 +15,7 @@ from agents.config import AgentConfig
 from common.device import DEVICE_NAMES, DeviceName
 from common.schedules import ACTOR_HOMES
 from critic.config import CriticConfig
-from deploy import presets
+from deploy.build import presets
 from protocol.codec import WIRE_FLOAT_DTYPES
 
 
@@ -60,7 +60,7 @@ class TrainConfig:
     """Evaluate the deterministic policy every this many env steps (0 disables)."""
 
     eval_episodes: int = 100
-    """Evaluation episodes, the same fixed set each time (seeds from deploy.seeds.evaluation_episode_seed, >= 1)."""
+    """Evaluation episodes, the same fixed set each time (seeds from deploy.build.seeds.evaluation_episode_seed, >= 1)."""
 
     eval_seed: int = 1_000_000
     """First index of the evaluation set (odd reset seeds, disjoint from every training episode's)."""
@@ -174,7 +174,7 @@ def preset(name: str = "default", **overrides: Any) -> TrainConfig:
     - ``"lean"``: the default with the actors trained at the critic (weights every 200 transitions as float16,
       105.4x fewer network bytes than the camera images) and the messages as codes of what their speakers see,
       relabelled in the replay (bench/results/learn_vector.md).
-    The values are the files deploy/presets/<name>.toml. Keyword overrides go to TrainConfig;
+    The values are the files deploy/build/presets/<name>.toml. Keyword overrides go to TrainConfig;
     ``agent={...}`` / ``critic={...}`` update sub-configs.
     """
     base = presets.values(name)
@@ -186,4 +186,4 @@ def preset(name: str = "default", **overrides: Any) -> TrainConfig:
 
 
 PRESETS = tuple(presets.names())
-"""The preset files there are (deploy/presets/*.toml)."""
+"""The preset files there are (deploy/build/presets/*.toml)."""

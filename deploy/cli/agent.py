@@ -11,9 +11,10 @@ import torch
 from agents.node import AgentNode, AgentNodeSettings
 from common.checkpoint import CheckpointError
 from common.device import DeviceUnavailable, resolve_device
-from deploy.role_config import RoleConfig
-from deploy.roles import make_agent_learner, make_sent_store
-from deploy.supervisor import FATAL_EXIT
+from deploy.build.role_config import RoleConfig
+from deploy.build.roles import make_agent_learner, make_sent_store
+from deploy.cli.command import Command
+from deploy.orchestrate.supervisor import FATAL_EXIT
 from protocol.keys import Role, check_name
 from protocol.node import NodeRuntime
 
@@ -35,8 +36,6 @@ class AgentRunConfig(RoleConfig):
 
 
 Config = AgentRunConfig
-PRESET_SECTION: tuple[str, ...] = ("train",)
-"""Where --preset puts its TrainConfig values in Config."""
 
 
 def run(config: AgentRunConfig) -> int:
@@ -63,3 +62,7 @@ def run(config: AgentRunConfig) -> int:
     except CheckpointError as err:
         logging.getLogger("l2c").error("%s: not restarting (fix or move the file away)", err)
         return FATAL_EXIT
+
+
+COMMAND = Command(config=Config, run=run, preset_section=("train",))
+"""What `l2c agent` is to the CLI."""

@@ -33,9 +33,9 @@ from agents.learner import AgentLearner
 from agents.messages import peers_of, received_messages
 from common.checkpoint import safe_load
 from common.device import CPU
-from deploy import roles
-from deploy.seeds import evaluation_episode_seed
-from deploy.stats import wilson_interval
+from deploy.build import roles
+from deploy.build.seeds import evaluation_episode_seed
+from deploy.report.stats import wilson_interval
 
 MESSAGE_MODES = ("live", "zero", "shuffle")
 
@@ -45,7 +45,7 @@ class TeamPolicy:
     """The agents' actors and encoders with the message channel between them (deterministic)."""
 
     def __init__(self, io: Sequence[Any], learners: Sequence[AgentLearner]) -> None:
-        self.io = list(io)                 # deploy.env_adapter.AgentIO per agent (split, scale)
+        self.io = list(io)                 # deploy.serial.env_adapter.AgentIO per agent (split, scale)
         self.learners = list(learners)
         self.names = [x.name for x in self.io]
         self.specs = [ag.spec for ag in self.learners]
@@ -258,7 +258,7 @@ def _load_actor_encoder(learner: AgentLearner, state: dict) -> None:
 
 def _team(env: Any, names: Sequence[str], train_config: Any, device: torch.device
           ) -> tuple[list[Any], list[AgentLearner]]:
-    from deploy.env_adapter import describe_agent
+    from deploy.serial.env_adapter import describe_agent
 
     io = [describe_agent(n, env.observation_space(n), env.action_space(n)) for n in names]
     learners = [roles.agent_learner(train_config, names, roles.agent_layout(
@@ -296,8 +296,8 @@ def load_team(path: str | Path, require_consistent: bool = True, device: torch.d
 
 
 def _load_up(run_dir: Path, require_consistent: bool, device: torch.device) -> LoadedTeam:
+    from deploy.cli.up import UpConfig
     from deploy.config import build, load_toml
-    from deploy.up_command import UpConfig
     from simulator.env import UrbanSearchEnv
 
     if not (run_dir / "config.toml").exists():
@@ -328,9 +328,9 @@ def _load_up(run_dir: Path, require_consistent: bool, device: torch.device) -> L
 
 
 def _load_train(checkpoint: Path, run_dir: Path, device: torch.device) -> LoadedTeam:
+    from deploy.build.run_config import TrainConfig
     from deploy.config import build
-    from deploy.env_adapter import make_env_factory
-    from deploy.run_config import TrainConfig
+    from deploy.serial.env_adapter import make_env_factory
 
     state = safe_load(checkpoint)
     config = build(TrainConfig, dict(state["config"]))

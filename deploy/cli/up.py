@@ -7,7 +7,7 @@ simulators (rollout groups, each its own copy of the task with its own episodes,
 ``sim``, ``sim-g1``, ...): group 0's listens on the hub port and is started
 first, the others connect to it like every other role. ``--secure`` makes per-run
 certificates and gives every role TLS links with mutual authentication and the
-run's access-control rules (``deploy.secure``); ``--bus-*`` reach every role. The run folder collects the
+run's access-control rules (``deploy.orchestrate.secure``); ``--bus-*`` reach every role. The run folder collects the
 effective configs, one log per role, checkpoints, metrics and the
 end-of-run report (bandwidth per topic, learning curve).
 """
@@ -33,17 +33,18 @@ from rich.table import Table
 
 from common.device import DeviceUnavailable, resolve_device
 from common.tally import EpisodeTally
-from deploy.agent_command import AgentRunConfig
-from deploy.bandwidth_report import write_report
+from deploy.build.role_config import RoleConfig, refuse_serial_only
+from deploy.build.run_config import TrainConfig
+from deploy.cli.agent import AgentRunConfig
+from deploy.cli.command import Command
+from deploy.cli.critic import CriticRunConfig
+from deploy.cli.sim import Config as SimNodeConfig
 from deploy.config import build, load_toml, save
-from deploy.critic_command import CriticRunConfig
-from deploy.metrics import EpisodeLog, MetricsWriter
-from deploy.role_config import RoleConfig, refuse_serial_only
-from deploy.run_config import TrainConfig
-from deploy.secure import SUPERVISOR, config_path, make_credentials
-from deploy.sim_command import Config as SimNodeConfig
-from deploy.supervisor import RoleProcess, Supervisor
-from deploy.up_eval import UpEvaluator
+from deploy.orchestrate.in_run_eval import UpEvaluator
+from deploy.orchestrate.secure import SUPERVISOR, config_path, make_credentials
+from deploy.orchestrate.supervisor import RoleProcess, Supervisor
+from deploy.report.bandwidth import write_report
+from deploy.report.metrics import EpisodeLog, MetricsWriter
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Received
 from protocol.meter import BandwidthMeter, TrafficTotals
@@ -150,8 +151,6 @@ class UpConfig:
 
 
 Config = UpConfig
-PRESET_SECTION: tuple[str, ...] = ("train",)
-"""Where --preset puts its TrainConfig values in Config."""
 
 NOT_USED: dict[str, str] = {
     "train.env": "l2c up always runs the bundled simulator (its --sim-* flags)",
@@ -279,7 +278,7 @@ class RunWatcher:
             self.on_metrics(received.message)
 
     def on_eval(self, entry: dict) -> None:
-        """An evaluation of the agents' checkpoints (deploy.up_eval) into metrics.csv and the status."""
+        """An evaluation of the agents' checkpoints (deploy.orchestrate.in_run_eval) into metrics.csv and the status."""
         with self._lock:
             self.last_eval = entry
             self._metrics.write(int(entry["env_step"]), "eval",
@@ -585,3 +584,7 @@ def _plot_evaluations(ax1: object, ax2: object, evaluations: list[dict]) -> None
             ax2.plot(x, ret, "o-", color=colour, ms=4, label=label)
     ax1.legend(fontsize=8)
     ax2.legend(fontsize=8)
+
+
+COMMAND = Command(config=Config, run=run, preset_section=("train",), resolve=resolve, not_used=NOT_USED)
+"""What `l2c up` is to the CLI."""

@@ -22,7 +22,8 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from deploy.bandwidth_report import report_figures, write_report
+from deploy.cli.command import Command
+from deploy.report.bandwidth import report_figures, write_report
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, open_session
 from protocol.codec import decode
@@ -149,3 +150,7 @@ def run(config: BwConfig) -> int:
         log.info("report written to %s (raw images / network = %.1fx)", config.report_dir,
                  figures["raw_images_to_network_ratio"])
     return 0
+
+
+COMMAND = Command(config=Config, run=run)
+"""What `l2c bw` is to the CLI."""

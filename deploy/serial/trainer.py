@@ -6,10 +6,10 @@ actions (possibly of shape (0,)), and adds the message channel on top of it: the
 of agent j's extended action at step t is part of every other agent's observation at t+1
 (zeros at the start of an episode; ``agents.messages``).
 
-Everything is built by ``deploy.roles`` and every update round is ``critic.rounds`` plus the
+Everything is built by ``deploy.build.roles`` and every update round is ``critic.rounds`` plus the
 agents' ``round_actions`` / ``apply_q_gradient``, exactly as the critic and agent nodes run
-them over the bus (``tests/test_distributed_equivalence.py``). Settings: ``deploy.run_config``;
-env: ``deploy.env_adapter``; figures: ``deploy.metrics``.
+them over the bus (``tests/test_distributed_equivalence.py``). Settings: ``deploy.build.run_config``;
+env: ``deploy.serial.env_adapter``; figures: ``deploy.report.metrics``.
 
 Checkpoints hold all networks, optimisers, schedules, replay, image buffers, counters and RNG
 states; the environment itself is not checkpointed, so a resumed run starts a new episode.
@@ -33,10 +33,11 @@ from common.device import resolve_device
 from common.schedules import sync_due
 from common.tally import EpisodeTally, MetricMeans
 from critic.rounds import UpdateCredit, critic_round, local_round, sample_batch
-from deploy import evaluation, roles, seeds
-from deploy.env_adapter import describe_agent, make_env_factory
-from deploy.metrics import EpisodeLog, MetricsWriter
-from deploy.run_config import TrainConfig
+from deploy.build import roles, seeds
+from deploy.build.run_config import TrainConfig
+from deploy.report import evaluation
+from deploy.report.metrics import EpisodeLog, MetricsWriter
+from deploy.serial.env_adapter import describe_agent, make_env_factory
 from protocol.codec import wire_rounded
 
 SOURCE = "train"
@@ -225,7 +226,7 @@ class SerialTrainer:
     # --------------------------------------------------------------- evaluation
     def evaluate(self, episodes: int | None = None, seed: int | None = None,
                  zero_messages: bool = False) -> dict[str, float]:
-        """Deterministic policy on the fixed evaluation set (deploy.evaluation); messages optionally
+        """Deterministic policy on the fixed evaluation set (deploy.report.evaluation); messages optionally
         zeroed. success_rate (with its 95% Wilson interval) only where the env reports success."""
         c = self.config
         episodes = episodes or c.eval_episodes

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from deploy.secure import identities, make_credentials
+from deploy.cli.command import Command
+from deploy.orchestrate.secure import identities, make_credentials
 from protocol import keys
 
 
@@ -41,3 +42,7 @@ def run(config: SecureConfig) -> int:
     for identity in identities(config.team):
         print(f"{identity}: --bus-zenoh-config-file {folder / (identity + '.json5')}")
     return 0
+
+
+COMMAND = Command(config=Config, run=run)
+"""What `l2c secure` is to the CLI."""

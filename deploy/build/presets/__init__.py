@@ -23,14 +23,14 @@ def values(name: str, _bases_of: tuple[str, ...] = ()) -> dict[str, Any]:
     """The preset's TrainConfig values as a nested dict."""
     path = FOLDER / f"{name}.toml"
     if not path.exists():
-        raise ValueError(f"preset {name!r} does not exist: choose one of {', '.join(names())} (deploy/presets/)")
+        raise ValueError(f"preset {name!r} does not exist: choose one of {', '.join(names())} (deploy/build/presets/)")
     with open(path, "rb") as f:
         own = tomllib.load(f)
     base = own.pop("base", None)
     if base is None:
         return own
     if base == name or base in _bases_of:
-        raise ValueError(f"preset {name!r} is its own base (deploy/presets/{name}.toml: "
+        raise ValueError(f"preset {name!r} is its own base (deploy/build/presets/{name}.toml: "
                          f"{' -> '.join((*_bases_of, name, base))})")
     merged = values(base, (*_bases_of, name))
     for key, value in own.items():  # the [agent] and [critic] tables update the base's, key by key

@@ -1,0 +1,36 @@
+"""What a subcommand of ``l2c`` gives the entry point: one small typed record per command module."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Command:
+    """A subcommand: its Config dataclass (whose field docstrings become its flags) and what runs it."""
+
+    config: type
+    """The dataclass the flags, ``--config FILE`` and the preset fill in."""
+
+    run: Callable[[Any], int]
+    """Runs the command with its Config; returns the exit status."""
+
+    preset_section: tuple[str, ...] | None = None
+    """Where ``--preset`` puts the learning settings in ``config`` (``("train",)`` for ``config.train``), or None
+    for a command that takes no preset."""
+
+    positionals: tuple[tuple[str, str], ...] = ()
+    """(field name, help) of the positional arguments, each also a field of ``config``."""
+
+    resolve: Callable[[Any, set[str], bool], Any] | None = None
+    """Turns the parsed Config into the one to run, given the flags that were set and whether a --config file or a
+    preset was named (``l2c up --resume`` reads the run's saved config here); raises ValueError naming a flag."""
+
+    not_used: Mapping[str, str] = field(default_factory=dict)
+    """Dotted Config fields this command ignores -> what to use instead: set by a flag or file, they are refused."""
+
+    @property
+    def takes_preset(self) -> bool:
+        return self.preset_section is not None
