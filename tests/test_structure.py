@@ -31,15 +31,15 @@ def imported_packages(path: Path) -> set[str]:
 
 def test_imports_run_one_way() -> None:
     for package, allowed in ALLOWED.items():
-        for path in sorted((ROOT / package).glob("*.py")):
+        for path in sorted((ROOT / package).rglob("*.py")):
             wrong = imported_packages(path) - allowed - {package}
             assert not wrong, f"{path.relative_to(ROOT)} imports {sorted(wrong)}"
 
 
 def test_role_processes_load_no_trainer_code_and_no_gymnasium() -> None:
     code = ("import sys, deploy.cli.agent, deploy.cli.critic; "
-            "print(sorted(m for m in sys.modules if m in ('gymnasium', 'pettingzoo', 'deploy.serial.trainer', "
-            "'deploy.serial.env_adapter')))")
+            "print(sorted(m for m in sys.modules if m in ('gymnasium', 'pettingzoo') or m.startswith('deploy.serial')"
+            " or m == 'deploy.build.env_adapter'))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
@@ -51,3 +51,50 @@ def test_the_simulator_process_loads_no_torch() -> None:
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+# deploy/'s subpackages, bottom to top: each may import itself, deploy.config and what is listed (cli: anything)
+DEPLOY_ALLOWED = {
+    "build": set(),
+    "report": {"build"},
+    "serial": {"build", "report"},
+    "orchestrate": {"build", "report"},
+    "cli": {"build", "report", "serial", "orchestrate"},
+}
+DEPLOY_TOP_LEVEL_MAX = 12
+"""Modules directly in deploy/ (the rest lives in the subpackages above)."""
+MODULE_LINES_MAX = 600
+"""No project module longer than this: a file that grows past it holds more than one job."""
+
+
+def project_modules() -> list[Path]:
+    return sorted(p for package in PROJECT for p in (ROOT / package).rglob("*.py"))
+
+
+def deploy_subpackages_imported(path: Path) -> set[str]:
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        modules = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                   else [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else [])
+        for module in modules:
+            parts = module.split(".")
+            if parts[0] == "deploy" and len(parts) > 1 and parts[1] in DEPLOY_ALLOWED:
+                names.add(parts[1])
+    return names
+
+
+def test_deploy_is_subpackages_that_import_downwards() -> None:
+    top_level = sorted(p.name for p in (ROOT / "deploy").glob("*.py"))
+    assert len(top_level) <= DEPLOY_TOP_LEVEL_MAX, top_level
+    for package, allowed in DEPLOY_ALLOWED.items():
+        folder = ROOT / "deploy" / package
+        assert (folder / "__init__.py").exists(), f"deploy/{package} is not a package"
+        for path in sorted(folder.rglob("*.py")):
+            wrong = deploy_subpackages_imported(path) - allowed - {package}
+            assert not wrong, f"{path.relative_to(ROOT)} imports deploy.{sorted(wrong)}"
+
+
+def test_no_module_is_a_god_module() -> None:
+    too_long = {str(p.relative_to(ROOT)): n for p in project_modules()
+                if (n := len(p.read_text().splitlines())) > MODULE_LINES_MAX}
+    assert not too_long, f"modules over {MODULE_LINES_MAX} lines: {too_long}"
