@@ -14,6 +14,7 @@ A node uses it as a context manager::
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -73,7 +74,9 @@ class NodeRuntime:
         self._handle_signals = handle_signals
         self._announce_on_enter = announce_on_enter
         self._token: Any = None
-        self._closers: list[Any] = []
+        self._declared = contextlib.ExitStack()
+        """The publishers, inboxes and queryables of this node, undeclared on exit in the reverse order."""
+        self._lifetimes = contextlib.ExitStack()
         self._traffic_pub: MeteredPublisher | None = None
         self._last_metrics_head = (0, 0)
 
@@ -82,34 +85,54 @@ class NodeRuntime:
         if self._handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: the terminal closed
                 signal.signal(sig, self._on_signal)
-        self._session_cm = open_session(self.bus)
-        self.session = self._session_cm.__enter__()
-        self.liveliness = Liveliness(self.session, self.run)
-        if self._announce_on_enter:
-            self.announce()
+        # Lifetimes end in the reverse order of these lines: the final traffic report, every declared topic,
+        # the liveliness token, the liveliness watch, the session, then the departure is logged.
+        with contextlib.ExitStack() as stack:
+            stack.callback(self._log_departure)
+            self.session = stack.enter_context(open_session(self.bus))
+            self.liveliness = Liveliness(self.session, self.run)
+            stack.callback(self.liveliness.undeclare)
+            stack.callback(self._undeclare_token)
+            stack.enter_context(self._declared)
+            stack.callback(self._final_traffic_report)
+            if self._announce_on_enter:
+                self.announce()
+            self._lifetimes = stack.pop_all()
         log.info("%s joined run %s (%s mode, listen %s, connect %s)", self.name, self.run, self.bus.mode,
                  self.bus.listen, self.bus.connect)
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
+        self._lifetimes.__exit__(exc_type, exc, tb)
+
+    def _final_traffic_report(self) -> None:
         if self._traffic_pub is not None:
             try:  # the final byte counts, so that the run's bandwidth report is complete
                 self.publish_traffic(*self._last_metrics_head)
             except Exception:
                 log.debug("final traffic report failed", exc_info=True)
-        for closer in reversed(self._closers):
-            try:
-                closer.undeclare()
-            except Exception:  # a closed transport must not hide the real exit reason
-                log.debug("undeclare failed", exc_info=True)
+
+    def _undeclare_token(self) -> None:
         if self._token is not None:
             self._token.undeclare()
-        self.liveliness.undeclare()
-        self._session_cm.__exit__(exc_type, exc, tb)
+
+    def _log_departure(self) -> None:
         if self.bad.total:
             log.warning("%s dropped %d bad messages: %s", self.name, self.bad.total, dict(self.bad.counts))
         log.info("%s left run %s", self.name, self.run)
+
+    def declared(self, thing: Any) -> Any:
+        """Undeclare ``thing`` (a publisher, inbox, queryable: anything with ``undeclare()``) when the node exits,
+        before the topics declared earlier; a closed transport must not hide the real exit reason."""
+        def undeclare() -> None:
+            try:
+                thing.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
+
+        self._declared.callback(undeclare)
+        return thing
 
     def announce(self) -> None:
         """Declare this role's liveliness token: peers that wait for it may start sending.
@@ -139,14 +162,12 @@ class NodeRuntime:
 
     # ------------------------------------------------------------------ topics
     def publisher(self, stream: Stream, entity_id: str, must_arrive: bool = True, group: int = 0) -> MeteredPublisher:
-        pub = MeteredPublisher(self.session, keys.data_key(self.run, stream, entity_id, group), self.meter,
-                               must_arrive)
-        self._closers.append(pub)
+        pub = self.declared(MeteredPublisher(self.session, keys.data_key(self.run, stream, entity_id, group),
+                                             self.meter, must_arrive))
         if stream.name == "metrics" and self.role in keys.TRAFFIC_OF_ROLE:
             # Must arrive (BLOCK): a report is small and rare, and the last one completes the run's totals.
-            self._traffic_pub = MeteredPublisher(
-                self.session, keys.data_key(self.run, keys.TRAFFIC_OF_ROLE[self.role], entity_id), self.meter)
-            self._closers.append(self._traffic_pub)
+            self._traffic_pub = self.declared(MeteredPublisher(
+                self.session, keys.data_key(self.run, keys.TRAFFIC_OF_ROLE[self.role], entity_id), self.meter))
         return pub
 
     def inbox(self, stream: Stream, entity_id: str = "*", *more: tuple[Stream, str],
@@ -171,8 +192,7 @@ class NodeRuntime:
                 else:
                     box.also(self._key_expr(one, one_id, group), one.schema)
         assert box is not None, "groups must name at least one group"
-        self._closers.append(box)
-        return box
+        return self.declared(box)
 
     def _key_expr(self, stream: Stream, entity_id: str, group: int = 0) -> str:
         if entity_id == "*":

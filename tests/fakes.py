@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -30,18 +31,31 @@ class FakePeers:
     """One session that publishes and listens on behalf of the faked roles."""
 
     def __init__(self, node_port: int) -> None:
-        self._cm = open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{node_port}"]))
-        self.session = self._cm.__enter__()
+        # Everything this session declares is undeclared by close(), newest first, then the session closes.
+        with contextlib.ExitStack() as stack:
+            self.session = stack.enter_context(open_session(BusConfig(listen=[],
+                                                                      connect=[f"tcp/127.0.0.1:{node_port}"])))
+            self.liveliness = Liveliness(self.session, RUN)
+            stack.callback(self.liveliness.undeclare)
+            self._lifetimes = stack.pop_all()
         self.bad = BadInputLog("fakes")
-        self.liveliness = Liveliness(self.session, RUN)
-        self._closers: list[Any] = []
         self._publishers: dict[str, MeteredPublisher] = {}
 
+    def _declared(self, thing: Any) -> Any:
+        self._lifetimes.callback(thing.undeclare)
+        return thing
+
+    def __enter__(self) -> FakePeers:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def alive(self, role: Role, entity_id: str) -> None:
-        self._closers.append(declare_alive(self.session, RUN, role, entity_id))
+        self._declared(declare_alive(self.session, RUN, role, entity_id))
 
     def serve(self, stream: Stream, entity_id: str, answer: Callable[[], WireMessage]) -> None:
-        self._closers.append(serve(self.session, keys.data_key(RUN, stream, entity_id), answer))
+        self._declared(serve(self.session, keys.data_key(RUN, stream, entity_id), answer))
 
     def ask(self, stream: Stream, entity_id: str, timeout: float = 10.0) -> Any:
         key = keys.data_key(RUN, stream, entity_id)
@@ -53,21 +67,19 @@ class FakePeers:
 
     def listen(self, stream: Stream, entity_id: str = "*") -> Inbox[Any]:
         key = keys.stream_wildcard(RUN, stream) if entity_id == "*" else keys.data_key(RUN, stream, entity_id)
-        inbox: Inbox[Any] = Inbox(self.session, key, stream.schema, self.bad, RUN)
-        self._closers.append(inbox)
-        return inbox
+        return self._declared(Inbox(self.session, key, stream.schema, self.bad, RUN))
 
     def record_keys(self) -> list[str]:
         """Every data key anyone publishes on in this run, as it arrives."""
         seen: list[str] = []
-        self._closers.append(self.session.declare_subscriber(keys.run_wildcard(RUN),
-                                                             lambda sample: seen.append(str(sample.key_expr))))
+        self._declared(self.session.declare_subscriber(keys.run_wildcard(RUN),
+                                                       lambda sample: seen.append(str(sample.key_expr))))
         return seen
 
     def publish(self, stream: Stream, entity_id: str, message: WireMessage) -> None:
         key = keys.data_key(RUN, stream, entity_id)
         if key not in self._publishers:
-            self._publishers[key] = MeteredPublisher(self.session, key)
+            self._publishers[key] = self._declared(MeteredPublisher(self.session, key))
             assert self._publishers[key].wait_matched(10), f"nobody subscribes to {key}"
         self._publishers[key].put(message)
 
@@ -75,12 +87,7 @@ class FakePeers:
         self.session.put(keys.data_key(RUN, stream, entity_id), payload)
 
     def close(self) -> None:
-        for closer in reversed(self._closers):
-            closer.undeclare()
-        for publisher in self._publishers.values():
-            publisher.undeclare()
-        self.liveliness.undeclare()
-        self._cm.__exit__(None, None, None)
+        self._lifetimes.close()
 
 
 def expect(inbox: Inbox[Any], step: int | None = None, timeout: float = 20.0) -> Any:
@@ -101,7 +108,8 @@ class NodeThread:
         self.port = free_port()
         bus = bus or BusConfig(listen=[f"tcp/127.0.0.1:{self.port}"], connect=connect or [])
         self.runtime = NodeRuntime(RUN, role, entity_id, bus, handle_signals=False, announce_on_enter=False)
-        self.runtime.__enter__()
+        self._lifetime = contextlib.ExitStack()
+        self._lifetime.enter_context(self.runtime)  # left by stop()
         self.node = make_node(self.runtime)
         self.result: list[int] = []
         self.error: list[BaseException] = []
@@ -120,7 +128,7 @@ class NodeThread:
     def stop(self) -> None:
         self.runtime.stop_event.set()
         self.thread.join(timeout=30)
-        self.runtime.__exit__(None, None, None)
+        self._lifetime.close()
         assert not self.thread.is_alive(), "node did not stop"
         if self.error:
             raise self.error[0]
