@@ -112,7 +112,7 @@ def run_one(name: str, seed: int, args: argparse.Namespace) -> dict:
 
     history = trainer.train(log)
     # The acting part (actors and encoders, a few MB): `l2c eval` reads it like the checkpoint.
-    export_policy(Path(cfg.run_dir) / "checkpoint.pt", RESULTS / f"learn_pixels_{name}_s{seed}_policy.pt")
+    export_policy(Path(cfg.run_dir) / "checkpoint.pt", RESULTS / "policies" / f"pixels_{name}_s{seed}.pt")
     return write(history, finished=True)
 
 

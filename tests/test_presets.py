@@ -17,7 +17,7 @@ def test_default_preset_file_is_the_dataclass_defaults() -> None:
 
 
 def test_lean_preset_is_the_default_with_the_settings_its_figures_were_measured_with() -> None:
-    """bench/results/learn_vector.md ("A code that stands still") ran the default preset with these flags."""
+    """bench/results/archive/learn_vector.md ("A code that stands still") ran the default preset with these flags."""
     measured = preset("default", actors_learn_at="critic", actor_sync_every=200, update_wire_dtype="float16",
                       agent=dict(acting_statistics="at_sending", message_reconstruction=10.0, message_q_weight=0.0,
                                  message_noise_std=0.0, message_noise_std_final=0.0),
