@@ -24,12 +24,10 @@ class AgentConfig:
     """Channels of every convolution layer of the image encoder (>= 1; the paper's preset: 32)."""
 
     conv_layers: int = 4
-    """Number of stride-2 3x3 convolution layers of the encoder (1-8); batch norm between them."""
+    """Number of stride-2 3x3 convolution layers of the encoder (1-8; encoder_norm between them)."""
 
     hidden: int = 128
-    """Width of the actor head's hidden layers (>= 1). 128: every learning figure that met its bar was measured at
-    2 x 128 (bench/results/learn_vector.md, learn_pixels.md); 2 x 256 reached 62-93% where 2 x 128 reached 95%
-    (presets_vector.md)."""
+    """Width of the actor head's hidden layers, units (>= 1)."""
 
     hidden_layers: int = 2
     """Number of hidden layers of the actor head (>= 1)."""
@@ -56,10 +54,9 @@ class AgentConfig:
     """Weight of an L2 penalty on the actor's pre-tanh outputs (>= 0; MADDPG used 1e-3)."""
 
     pre_tanh_bound: float = 0.0
-    """Where the pre-tanh outputs stop (> 0; 0: nowhere): a penalty (|pre| - bound)^2 beyond it, with weight 1, so
-    strong that it is a bound, and nothing within it. Adam moves each weight by about the step size whatever the
-    gradient's scale, so an actor that the critic keeps pushing one way is at |pre| ~ 13 within a few hundred updates,
-    and needs as many to come back when the push turns; at a bound of 3 (|action| <= 0.995) it comes back in tens."""
+    """Where the actor's pre-tanh outputs stop (>= 0; 0: nowhere): a penalty (|pre| - bound)^2 beyond it, with
+    weight 1, so strong that it is a bound, and nothing within it (3: |action| <= 0.995). It keeps an actor that the
+    critic pushed one way from saturating, so it can turn back quickly when the push turns."""
 
     message_l2: float = 0.0
     """Weight of an L2 penalty on the message entries' pre-tanh outputs alone (>= 0), beside ``action_l2``: a message
@@ -146,7 +143,7 @@ class AgentConfig:
     see shifted images; the features sent to the critic never do (the replay holds features)."""
 
     acting_statistics: str = "own"
-    """With the actors trained at the critic (``TrainConfig.actors_learn_at``), the running input statistics the
+    """With the actors trained at the critic (``LearnConfig.actors_learn_at``), the running input statistics the
     agent acts with: 'own' (its own, updated as it acts, with the parameters last sent: with weights every
     transition as float32 the paper's round bit for bit) or 'at_sending' (its own as they were when the
     parameters came, unchanged until the next sending: the parameters with the statistics they were trained with,

@@ -10,7 +10,7 @@ same calls with the tensors arriving from (and going to) the critic over the bus
 - ``soft_update_target()``; ``round_actions`` and ``apply_q_gradient`` (the step plus the soft
   update) are this agent's part of the update round of ``critic.rounds``
 - ``observe_image(v)`` and ``encoder_step()`` for the autoencoder;
-- with the actors trained at the critic (``TrainConfig.actors_learn_at``): the critic's copy
+- with the actors trained at the critic (``LearnConfig.actors_learn_at``): the critic's copy
   (``actor_only``) plays the update round's part at the critic and gives its ``actor_weights``;
   the agent acts with them (``load_actor_weights``).
 
@@ -93,7 +93,7 @@ class AgentLearner:
 
     def __init__(self, spec: AgentSpec, config: AgentConfig, seed: int = 0, device: torch.device = CPU,
                  actor_only: bool = False) -> None:
-        """``actor_only``: the critic's copy of the actor (``TrainConfig.actors_learn_at = "critic"``), without
+        """``actor_only``: the critic's copy of the actor (``LearnConfig.actors_learn_at = "critic"``), without
         autoencoder or images (the autoencoder is built and dropped all the same, so that the copy starts from this
         agent's weights)."""
         self.spec, self.config = spec, config

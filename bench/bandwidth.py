@@ -39,7 +39,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from deploy.build.run_config import PRESETS  # noqa: E402
+from deploy.build.learn_config import PRESETS  # noqa: E402
 from deploy.cli.smoke import free_port  # noqa: E402
 from simulator.config import SimConfig  # noqa: E402
 
@@ -52,14 +52,14 @@ class WireSetting:
     """One configuration of the update traffic."""
 
     wire: str
-    """``TrainConfig.update_wire_dtype``: float32 | float16."""
+    """``LearnConfig.update_wire_dtype``: float32 | float16."""
     batch: int
     """Critic mini-batch M."""
     updates_per_step: float
     """Update rounds per env step (update-to-data ratio)."""
     sync_every: int = 0
     """0: the actors learn at the agents (the paper's update round over the bus); K > 0: at the critic
-    (``TrainConfig.actors_learn_at = "critic"``), whose copies' weights go to the agents every K transitions."""
+    (``LearnConfig.actors_learn_at = "critic"``), whose copies' weights go to the agents every K transitions."""
 
     @property
     def name(self) -> str:
@@ -161,7 +161,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=400, help="env steps per run")
     parser.add_argument("--learning-starts", type=int, default=100, help="env steps before update traffic begins")
     parser.add_argument("--preset", default="paper", choices=["default", "paper"], help="camera size preset")
-    parser.add_argument("--learn-preset", default="default", choices=PRESETS,
+    parser.add_argument("--learn-preset", default="paper_td3", choices=PRESETS,
                         help="learning preset of every run (l2c up --preset); the wire settings go on top of it")
     parser.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS),
                         help="wire settings as WIRE_DTYPE:BATCH:UPDATES_PER_STEP, e.g. float16:64:0.125")

@@ -35,8 +35,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from deploy.build.run_config import TrainConfig  # noqa: E402
 from deploy.cli.smoke import free_port  # noqa: E402
+from deploy.serial.config import SerialConfig, serial_preset  # noqa: E402
 from deploy.serial.trainer import SerialTrainer  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session  # noqa: E402
@@ -71,7 +71,7 @@ def role_processes(up_pid: int) -> dict[str, int]:
     return found
 
 
-def serial_rate(config: TrainConfig, start: int, max_s: float) -> float:
+def serial_rate(config: SerialConfig, start: int, max_s: float) -> float:
     """Steps/s of the serial trainer from env step ``start`` to ``config.total_steps``, or to where it is after
     ``max_s`` seconds of that span (a thread count that stalls on a busy machine must not stall the bench).
 
@@ -95,7 +95,7 @@ def distributed_rate(observation: str, preset: str, steps: int, learning_starts:
     """Env steps/s of ``l2c up`` (every role with ``threads`` torch threads) between env steps ``start`` and
     ``steps``, the CPU ms per env step of each of its processes over that span, and its end-of-run summary."""
     port = free_port()
-    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "default",
+    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "paper_td3",
                "--run", "overhead", "--runs-dir", str(runs), "--port",
                str(port), "--steps", str(steps), "--train-learning-starts", str(learning_starts),
                "--sim-preset", preset, "--sim-observation", observation, "--status-every-s", "10",
@@ -141,11 +141,11 @@ def measure_once(observation: str, args: argparse.Namespace, threads_to_time: li
     # baseline is the faster of the two: the best this process does on these cores.
     by_threads: dict[int, float] = {}
     for threads in threads_to_time:
-        config = TrainConfig(env_kwargs=json.dumps(env), total_steps=steps, learning_starts=learning_starts,
-                             eval_every=0, checkpoint_every=0, progress=False, torch_threads=threads,
-                             run_dir=str(tmp / f"serial-{observation}-{threads}-{repeat}"),
-                             actors_learn_at=args.actors_learn_at, actor_sync_every=args.actor_sync_every,
-                             update_wire_dtype=args.update_wire_dtype)
+        config = serial_preset("paper_td3", env_kwargs=json.dumps(env), total_steps=steps,
+                               learning_starts=learning_starts, eval_every=0, checkpoint_every=0, progress=False,
+                               torch_threads=threads, run_dir=str(tmp / f"serial-{observation}-{threads}-{repeat}"),
+                               actors_learn_at=args.actors_learn_at, actor_sync_every=args.actor_sync_every,
+                               update_wire_dtype=args.update_wire_dtype)
         by_threads[threads] = serial_rate(config, start, args.serial_max_s)
         print(f"{observation} #{repeat}: serial      {by_threads[threads]:.2f} env steps/s (from step {start}, "
               f"learning, {threads} torch threads)", flush=True)
@@ -208,11 +208,11 @@ def main() -> None:
                         help="time each serial run for at most this many seconds after its timing starts")
     parser.add_argument("--preset", default="default", choices=["default", "paper"], help="camera sizes")
     parser.add_argument("--actors-learn-at", default="agents", choices=["agents", "critic"],
-                        help="TrainConfig.actors_learn_at, for both: agents (update rounds over the bus) or critic")
+                        help="LearnConfig.actors_learn_at, for both: agents (update rounds over the bus) or critic")
     parser.add_argument("--actor-sync-every", type=int, default=1000,
-                        help="TrainConfig.actor_sync_every (with --actors-learn-at critic)")
+                        help="LearnConfig.actor_sync_every (with --actors-learn-at critic)")
     parser.add_argument("--update-wire-dtype", default="float32", choices=["float32", "float16"],
-                        help="TrainConfig.update_wire_dtype, for both")
+                        help="LearnConfig.update_wire_dtype, for both")
     parser.add_argument("--critic-threads", type=int, default=0,
                         help="also time the distributed run with every role at 1 torch thread but the critic at this "
                              "many (l2c up --critic-torch-threads; 0: not)")

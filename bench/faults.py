@@ -166,7 +166,7 @@ def main() -> int:
     run = f"faults-{int(time.time())}"
     folder = Path(args.runs_dir) / run
     port = free_port()
-    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "default",
+    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "paper_td3",
                "--run", run, "--runs-dir", args.runs_dir, "--port",
                str(port), "--steps", str(args.steps), "--sim-observation", args.observation,
                "--checkpoint-every", str(args.checkpoint_every), "--timeout-s", str(args.timeout_s),

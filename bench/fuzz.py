@@ -248,7 +248,7 @@ def saved_replay(checkpoints: Path) -> dict[str, np.ndarray]:
 def one_run(mode: str, steps: int, flood_s: float, out_dir: Path, rng: random.Random) -> dict:
     run = f"fuzz-{mode}"
     port = free_port()
-    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "default",
+    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "paper_td3",
                "--run", run, "--runs-dir", str(out_dir), "--port",
                str(port), "--steps", str(steps), *SMALL] + (["--secure"] if mode == "secure" else [])
     started = time.monotonic()

@@ -35,9 +35,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from deploy.build.run_config import preset  # noqa: E402
 from deploy.report.evaluation import export_policy  # noqa: E402
 from deploy.report.stats import nan_to_none  # noqa: E402
+from deploy.serial.config import serial_preset  # noqa: E402
 from deploy.serial.trainer import SerialTrainer, first_step_reaching  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
@@ -48,16 +48,16 @@ RESULTS = ROOT / "bench" / "results"
 CONFIGS: dict[str, dict] = {
     # The encoder this project recommends: keypoints that track the person, pre-trained on the
     # warm-up images, then updated rarely (the slowest time scale), no BatchNorm drift.
-    "keypoints": dict(preset="default", encoder_every=32, agent=dict(
+    "keypoints": dict(preset="paper_td3", encoder_every=32, agent=dict(
         encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="foreground",
         encoder_pretrain_updates=300, encoder_pretrain_step=1_000)),
     # The same encoder frozen after its pre-training burst: the replay's features never drift.
-    "keypoints_frozen": dict(preset="default", encoder_every=0, agent=dict(
+    "keypoints_frozen": dict(preset="paper_td3", encoder_every=0, agent=dict(
         encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="foreground",
         encoder_pretrain_updates=300, encoder_pretrain_step=1_000)),
-    # The frozen encoder shaped by the task after its burst (TrainConfig.feature_gradient_weight): on every actor
+    # The frozen encoder shaped by the task after its burst (LearnConfig.feature_gradient_weight): on every actor
     # round the critic's dl_TD/df of the batch goes back through each camera agent's encoder, on its own images.
-    "keypoints_shaped": dict(preset="default", encoder_every=0, feature_gradient_weight=1.0, agent=dict(
+    "keypoints_shaped": dict(preset="paper_td3", encoder_every=0, feature_gradient_weight=1.0, agent=dict(
         encoder="keypoints", encoder_norm="group", conv_channels=16, reconstruction="foreground",
         encoder_pretrain_updates=300, encoder_pretrain_step=1_000)),
     # The paper's learner (Algorithm 1: one critic, no smoothing, actor every update, gamma
@@ -66,9 +66,10 @@ CONFIGS: dict[str, dict] = {
                                              reconstruction="mse")),
 }
 
-# The frozen encoder with the lean preset: the actors trained at the critic (weights every 200 transitions as float16,
-# 105.9x fewer network bytes than the images), messages that code what their speakers see, relabelled.
-CONFIGS["keypoints_frozen_lean"] = {**CONFIGS["keypoints_frozen"], "preset": "lean"}
+# The frozen encoder with the default preset (every command's; called lean when these runs were named): the actors
+# trained at the critic (weights every 200 transitions as float16), messages that code what their speakers see,
+# relabelled.
+CONFIGS["keypoints_frozen_lean"] = {**CONFIGS["keypoints_frozen"], "preset": "default"}
 
 
 def result_path(name: str, seed: int) -> Path:
@@ -82,13 +83,13 @@ def run_one(name: str, seed: int, args: argparse.Namespace) -> dict:
     spec = CONFIGS[name]
     agent = dict(hidden=args.hidden, **spec.get("agent", {}))
     extra = {k: v for k, v in spec.items() if k not in ("preset", "agent")}
-    cfg = preset(spec["preset"], env_kwargs=json.dumps({"observation": "camera", "reward": "shaped"}),
-                 total_steps=args.steps, seed=seed, eval_every=args.eval_every,
-                 eval_episodes=args.eval_episodes, learning_starts=args.learning_starts,
-                 run_dir=str(Path(args.runs_dir) / f"{name}_s{seed}"),
-                 checkpoint_every=args.checkpoint_every or args.eval_every,
-                 resume=True, progress=False, agent=agent,
-                 critic=dict(hidden=args.hidden, batch_size=args.batch), **extra)
+    cfg = serial_preset(spec["preset"], env_kwargs=json.dumps({"observation": "camera", "reward": "shaped"}),
+                        total_steps=args.steps, seed=seed, eval_every=args.eval_every,
+                        eval_episodes=args.eval_episodes, learning_starts=args.learning_starts,
+                        run_dir=str(Path(args.runs_dir) / f"{name}_s{seed}"),
+                        checkpoint_every=args.checkpoint_every or args.eval_every,
+                        resume=True, progress=False, agent=agent,
+                        critic=dict(hidden=args.hidden, batch_size=args.batch), **extra)
     t0 = time.time()
     trainer = SerialTrainer(cfg)
     command = " ".join(["bench/learn_pixels.py", "--configs", name, "--seeds", str(seed),

@@ -10,7 +10,7 @@ checkpoint. ``--aggregate`` prints the curves, writes the PNG and the summary JS
 
 Target: >= 95% success within 100k env steps.
 
-``--presets default paper`` compares whole presets (deploy/build/presets/*.toml, each as it is: only the
+``--presets paper_td3 paper`` compares whole presets (deploy/build/presets/*.toml, each as it is: only the
 task, the budget and the evaluation are set here) through ``l2c sweep``: resumable runs under
 runs/presets_vector/, results in bench/results/presets_vector.{md,json,png} with 95% intervals.
 """
@@ -32,8 +32,8 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from critic.config import MESSAGE_GRADIENTS  # noqa: E402
-from deploy.build.run_config import preset  # noqa: E402
 from deploy.report.stats import nan_to_none  # noqa: E402
+from deploy.serial.config import serial_preset  # noqa: E402
 from deploy.serial.trainer import SerialTrainer, first_step_reaching  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
@@ -58,16 +58,16 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
         return json.loads(out.read_text())
     env_kwargs = json.dumps({"observation": "ground_truth", "reward": reward})
     env = "bench.informed_env:parallel_env" if args.informed else "simulator:parallel_env"
-    cfg = preset(args.preset, env=env, env_kwargs=env_kwargs,
-                 total_steps=args.steps, seed=seed, eval_every=args.eval_every,
-                 eval_episodes=args.eval_episodes, learning_starts=args.learning_starts,
-                 updates_per_step=args.utd, update_wire_dtype=args.update_wire_dtype,
-                 actors_learn_at=args.actors_learn_at, actor_sync_every=args.actor_sync_every,
-                 run_dir=str(ROOT / "runs" / "learn_vector" / f"{args.tag}{reward}_s{seed}"),
-                 checkpoint_every=args.eval_every, resume=True, progress=False,
-                 agent=dict(hidden=args.hidden, message_size=args.message_size,
-                            noise_decay_steps=args.noise_decay, acting_statistics=args.acting_statistics,
-                            **agent_overrides(args)),
+    cfg = serial_preset(args.preset, env=env, env_kwargs=env_kwargs,
+                        total_steps=args.steps, seed=seed, eval_every=args.eval_every,
+                        eval_episodes=args.eval_episodes, learning_starts=args.learning_starts,
+                        updates_per_step=args.utd, update_wire_dtype=args.update_wire_dtype,
+                        actors_learn_at=args.actors_learn_at, actor_sync_every=args.actor_sync_every,
+                        run_dir=str(ROOT / "runs" / "learn_vector" / f"{args.tag}{reward}_s{seed}"),
+                        checkpoint_every=args.eval_every, resume=True, progress=False,
+                        agent=dict(hidden=args.hidden, message_size=args.message_size,
+                                   noise_decay_steps=args.noise_decay, acting_statistics=args.acting_statistics,
+                                   **agent_overrides(args)),
                  critic=dict(hidden=args.hidden, batch_size=args.batch,
                              gamma=args.gamma, n_step=args.n_step, message_gradient=args.message_gradient,
                              layer_norm=args.critic_layer_norm, relabel_messages=args.relabel_messages,
@@ -180,17 +180,15 @@ def aggregate(args: argparse.Namespace) -> dict:
 
 def presets_vector(args: argparse.Namespace) -> int:
     """Presets against each other on the vector task, through l2c sweep (deploy/cli/sweep.py)."""
-    from deploy.build.run_config import TrainConfig
     from deploy.cli.sweep import SweepConfig
     from deploy.cli.sweep import run as sweep
 
     env_kwargs = json.dumps({"observation": "ground_truth", "reward": args.rewards[0]})
-    train = TrainConfig(env="simulator:parallel_env", env_kwargs=env_kwargs, total_steps=args.steps,
-                        eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                        checkpoint_every=args.eval_every, progress=False)
-    return sweep(SweepConfig(preset=args.presets, seeds=args.seeds, out=str(ROOT / "runs" / "presets_vector"),
-                             results_dir=str(RESULTS), name="presets_vector", aggregate_only=args.aggregate,
-                             train=train))
+    return sweep(SweepConfig(env="simulator:parallel_env", env_kwargs=env_kwargs, total_steps=args.steps,
+                             eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                             checkpoint_every=args.eval_every, preset=args.presets, seeds=args.seeds,
+                             out=str(ROOT / "runs" / "presets_vector"), results_dir=str(RESULTS),
+                             name="presets_vector", aggregate_only=args.aggregate))
 
 
 def main() -> None:
@@ -212,10 +210,10 @@ def main() -> None:
     p.add_argument("--noise-decay", type=int, default=50_000)
     p.add_argument("--gamma", type=float, default=0.95)
     p.add_argument("--n-step", type=int, default=1)
-    p.add_argument("--preset", default="default")
+    p.add_argument("--preset", default="paper_td3")
     p.add_argument("--actors-learn-at", default="agents", choices=["agents", "critic"],
                    help="agents: the paper's update round; critic: the critic trains copies of the actors and sends "
-                        "their weights every --actor-sync-every transitions (TrainConfig.actors_learn_at)")
+                        "their weights every --actor-sync-every transitions (LearnConfig.actors_learn_at)")
     p.add_argument("--actor-sync-every", type=int, default=1000,
                    help="with --actors-learn-at critic: transitions between two weight sendings")
     p.add_argument("--acting-statistics", choices=("own", "at_sending"), default="own",

@@ -40,8 +40,8 @@ import torch  # noqa: E402
 
 from critic.config import CriticConfig  # noqa: E402
 from critic.node import CriticNode, CriticNodeSettings  # noqa: E402
+from deploy.build.learn_config import LearnConfig  # noqa: E402
 from deploy.build.roles import make_critic  # noqa: E402
-from deploy.build.run_config import TrainConfig  # noqa: E402
 from deploy.cli.smoke import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import BadInputLog, BusConfig, Inbox, MeteredPublisher, declare_alive, open_session, serve  # noqa: E402
@@ -69,8 +69,8 @@ WINDOW = 48
 once (``protocol.trust.MAX_PENDING_STEPS``), since the three streams of a burst need not arrive interleaved."""
 
 
-def _training() -> TrainConfig:
-    return TrainConfig(critic=CriticConfig(replay_capacity=200_000))
+def _training() -> LearnConfig:
+    return LearnConfig(critic=CriticConfig(replay_capacity=200_000))
 
 
 def _step_messages(t: int, rng: np.random.Generator, epoch: int) -> list[object]:
@@ -227,7 +227,7 @@ def scale(groups: int, steps: int, learning_starts: int, runs: Path) -> dict:
     """env steps/s of ``l2c up --groups N`` (ground truth, lockstep) from 20% of ``steps`` to its end."""
     port = free_port()
     run = f"scale{groups}-{learning_starts}"
-    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "default",
+    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "paper_td3",
                "--run", run, "--runs-dir", str(runs), "--port", str(port),
                "--groups", str(groups), "--steps", str(steps), "--train-learning-starts", str(learning_starts),
                "--sim-observation", "ground_truth", "--status-every-s", "10", "--checkpoint-every", "0",
@@ -267,7 +267,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="write <out>/<--name>.json")
     parser.add_argument("--name", default="scale_out", help="file name of the JSON under --out")
     args = parser.parse_args()
-    torch.set_num_threads(TrainConfig().torch_threads)
+    torch.set_num_threads(LearnConfig().torch_threads)
     figures: dict = {"bench": "scale_out", "command": " ".join(["python", "bench/scale_out.py", *sys.argv[1:]]),
                      "cpu_count": os.cpu_count(), "load_average_1min_at_start":
                      round(os.getloadavg()[0], 2)}

@@ -44,7 +44,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from deploy.build.run_config import preset  # noqa: E402
+from deploy.serial.config import serial_preset  # noqa: E402
 from deploy.serial.trainer import SerialTrainer  # noqa: E402
 
 PHASES = ("env_render", "encode", "critic_round", "actor_round", "encoder_update", "other")
@@ -91,7 +91,7 @@ def instrument(trainer: SerialTrainer, clock: PhaseClock) -> None:
 
 
 # Camera-task variants measured beside the default (each a lever, see the module docstring):
-# TrainConfig overrides, with "agent" holding AgentConfig overrides.
+# SerialConfig / LearnConfig overrides, with "agent" holding AgentConfig overrides.
 VARIANTS: dict[str, dict[str, Any]] = {
     "paper_autoencoder": dict(encoder_every=4, agent=dict(
         encoder="conv", decoder="deconv", encoder_norm="batch", conv_channels=32, reconstruction="mse",
@@ -111,10 +111,10 @@ class Task:
         agent = overrides.pop("agent", {})
         env_kwargs = json.dumps({"observation": observation, "reward": "shaped"})
         self.name = name
-        self.config = preset("default", env_kwargs=env_kwargs, total_steps=10**9, seed=args.seed,
-                             learning_starts=args.learning_starts, eval_every=0, progress=False,
-                             torch_threads=args.torch_threads, run_dir=str(ROOT / "runs" / "train_speed" / name),
-                             agent=agent, **overrides)
+        self.config = serial_preset("paper_td3", env_kwargs=env_kwargs, total_steps=10**9, seed=args.seed,
+                                    learning_starts=args.learning_starts, eval_every=0, progress=False,
+                                    torch_threads=args.torch_threads, run_dir=str(ROOT / "runs" / "train_speed" / name),
+                                    agent=agent, **overrides)
         self.trainer = SerialTrainer(self.config)
         self.clock = PhaseClock()
         instrument(self.trainer, self.clock)

@@ -14,7 +14,7 @@ def step_size_factor(t: int, decay_steps: int, power: float) -> float:
 
 
 ACTOR_HOMES = ("agents", "critic")
-"""Where the actors can learn (``TrainConfig.actors_learn_at``, and the node settings that carry it)."""
+"""Where the actors can learn (``LearnConfig.actors_learn_at``, and the node settings that carry it)."""
 
 
 def sync_due(transitions: int, learning_starts: int, every: int) -> bool:

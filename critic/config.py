@@ -18,7 +18,7 @@ class CriticConfig:
     """Hyper-parameters of the central critic Q(o, a_1..a_N) and its replay buffer."""
 
     hidden: int = 128
-    """Width of the critic's hidden layers (>= 1; 128 as the actors', see ``AgentConfig.hidden``)."""
+    """Width of the critic's hidden layers, units (>= 1)."""
 
     hidden_layers: int = 2
     """Number of hidden layers of the critic (>= 1)."""
@@ -61,7 +61,7 @@ class CriticConfig:
     """n-step returns: sum n rewards before bootstrapping (1 = the paper's one-step TD)."""
 
     batch_size: int = 128
-    """Transitions M per critic update (>= 1; 128, as in every learning figure that met its bar)."""
+    """Transitions M per critic update (>= 1)."""
 
     replay_capacity: int = 1_000_000
     """Observation frames kept in the replay buffer (transitions ~ frames minus episodes)."""
@@ -74,7 +74,7 @@ class CriticConfig:
     listeners: through the listeners, d/dm of Q(o', mu(o')) at the next step, where the message is in every
     listener's observation and moves its action (``critic.rounds.listener_message_gradients``): the message
     acts on nothing else, so this is the same derivative with the critic's guess at the channel replaced by the
-    channel itself. Needs the actors at the critic (``TrainConfig.actors_learn_at``) and one-step TD."""
+    channel itself. Needs the actors at the critic (``LearnConfig.actors_learn_at``) and one-step TD."""
 
     relabel_messages: bool = False
     """Rewrite every message in a sampled batch as the speakers' current actors would send it: in the stored
@@ -82,7 +82,7 @@ class CriticConfig:
     speaker's o). A replay of a million steps keeps the messages of every code the speakers have had, so a listener
     would learn from messages that meant something else when they were sent; relabelled, the replay speaks today's
     code. The messages' exploration noise is not in the relabelled ones (use it with message noise 0). Needs the
-    actors at the critic (``TrainConfig.actors_learn_at``) and one-step TD."""
+    actors at the critic (``LearnConfig.actors_learn_at``) and one-step TD."""
 
     def __post_init__(self) -> None:
         _check(self.hidden >= 1, "hidden", self.hidden, "must be >= 1")

@@ -10,7 +10,7 @@ One round (agent side in brackets; ``AgentLearner.round_actions`` / ``apply_q_gr
 ``UpdateCredit`` decides how many rounds follow each stored transition (the
 update-to-data ratio), the same way in one process and on the bus.
 
-With the actors trained at the critic (``TrainConfig.actors_learn_at = "critic"``) the agents' part
+With the actors trained at the critic (``LearnConfig.actors_learn_at = "critic"``) the agents' part
 of the round is played by the critic's copies of their actors (``ActorCopy``), so no round crosses
 the network: ``local_round`` is the whole round, and every ``actor_sync_every`` transitions
 (``common.schedules.sync_due``) the copies' weights go to the agents, which act with them.

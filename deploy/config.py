@@ -82,28 +82,24 @@ def _flag(path: tuple[str, ...]) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser, cls: type, path: tuple[str, ...] = (),
-                  description: str | None = None, defaults: Any = None,
-                  hidden: frozenset[str] = frozenset()) -> None:
+                  description: str | None = None, defaults: Any = None) -> None:
     """One flag per field (a nested dataclass becomes a group of prefixed flags).
 
     ``defaults`` is the nested section's default instance (its parent's default_factory),
-    whose values the help shows, rather than the section class's own defaults. Flags of the
-    dotted names in ``hidden`` are parsed (so that using one can be refused by name) but not shown."""
+    whose values the help shows, rather than the section class's own defaults."""
     docs = field_docs(cls)
     group: Any = parser.add_argument_group(f"--{'-'.join(path)}-* ({'.'.join(path)})", description) if path else parser
     for f, tp in _fields(cls):
         here = (*path, f.name)
         if _is_dataclass_type(tp):
             nested = getattr(defaults, f.name) if defaults is not None else _default_of(f)
-            add_arguments(parser, tp, here, docs.get(f.name), nested, hidden)
+            add_arguments(parser, tp, here, docs.get(f.name), nested)
             continue
         default = getattr(defaults, f.name) if defaults is not None else _default_of(f)
         help_text = docs.get(f.name, "")
         help_text += f" (default: {default!r})" if help_text else f"default: {default!r}"
         help_text = help_text.replace("%", "%%")
         dest = ".".join(here)
-        if dest in hidden:
-            help_text = argparse.SUPPRESS
         elem, is_list, optional = _scalar_type(tp)
         choices = typing.get_args(tp) if typing.get_origin(tp) is typing.Literal else None
         if elem is bool and not is_list:

@@ -48,7 +48,7 @@ _DTYPES = {name: np.dtype(name).newbyteorder("<")
            for name in ("uint8", "int32", "int64", "float16", "float32")}
 
 WIRE_FLOAT_DTYPES = ("float32", "float16")
-"""How update traffic's floats may travel (``TrainConfig.update_wire_dtype``)."""
+"""How update traffic's floats may travel (``LearnConfig.update_wire_dtype``)."""
 
 FLOAT16_MAX = float(np.finfo(np.float16).max)
 """65504: a float32 beyond it would become Inf as float16."""

@@ -35,7 +35,7 @@ The lockstep contract (step ids are a run-wide counter of published observations
    (o(t-1), a(t-1), r, o(t)); runs its update round(s), in which each agent
    gets a ``BATCH_REQUEST``, answers with a ``BATCH_REPLY`` and may get a
    ``Q_GRADIENT``; then publishes ``CRITIC_PROGRESS`` with step id ``t``. With the actors trained
-   at the critic (``TrainConfig.actors_learn_at``) the rounds cross no network: every
+   at the critic (``LearnConfig.actors_learn_at``) the rounds cross no network: every
    ``actor_sync_every`` transitions it sends each agent ``ACTOR_WEIGHTS`` before that progress.
 
 Rollout groups (``l2c up --groups N``): N simulators, each an independent copy of the task,

@@ -125,11 +125,11 @@ def test_pretraining_burst_then_one_update_every_k_steps():
 
 def test_a_frozen_encoder_needs_its_pretraining_burst():
     from agents.config import AgentConfig
-    from deploy.build.run_config import TrainConfig
+    from deploy.build.learn_config import LearnConfig
 
-    assert TrainConfig(encoder_every=0).encoder_every == 0
+    assert LearnConfig(encoder_every=0).encoder_every == 0
     with pytest.raises(ValueError, match="would never learn"):
-        TrainConfig(encoder_every=0, agent=AgentConfig(encoder_pretrain_updates=0))
+        LearnConfig(encoder_every=0, agent=AgentConfig(encoder_pretrain_updates=0))
 
 
 def test_feature_drift_is_zero_without_updates_and_positive_after():

@@ -178,33 +178,53 @@ def test_a_preset_flag_derives_the_values_its_class_derives(tmp_path: Path) -> N
     # The first wave's `l2c up --sim-preset paper` ran at the default image sizes: the section's default
     # instance had its sizes derived already, and they were merged under the preset flag.
     from deploy.cli.sim import Config as SimNodeConfig
-    from deploy.cli.up import UpConfig, _role_configs
+    from deploy.cli.up import UpConfig
+    from deploy.orchestrate.role_plan import role_configs
 
     argv = ["up", "--sim-preset", "paper", "--run", "paper-sizes"]
     args = cli.build_parser(argv).parse_args(argv)
     up = from_args(UpConfig, argparse.Namespace(**{k: v for k, v in vars(args).items() if "." in k or k == "run"}))
     assert (up.sim.front_height, up.sim.front_width, up.sim.top_height, up.sim.top_width) == (100, 200, 200, 200)
-    sim_role = _role_configs(up, tmp_path)["sim"]
+    sim_role = role_configs(up, tmp_path).roles["sim"]
     (tmp_path / "sim.toml").write_text(dump_toml(sim_role))
     written = build(SimNodeConfig, load_toml(tmp_path / "sim.toml"))  # what the simulator process reads
     assert (written.sim.front_width, written.sim.top_height) == (200, 200)
     assert build(UpConfig, {"sim": {"preset": "paper", "top_height": 150}}).sim.top_height == 150  # set wins
-    assert build(UpConfig, {"train": {"seed": 3}}).train.env_kwargs == "{}"  # the factory's own values stay
+    assert build(UpConfig, {"train": {"seed": 3}}).train.seed == 3
 
 
-def test_up_refuses_the_train_fields_only_l2c_train_reads(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_up_has_no_serial_run_fields(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # l2c up's train section is the learning settings alone: the serial run's fields are not flags or keys there
     with pytest.raises(SystemExit) as info:
-        cli.main(["up", "--train-total-steps", "5", "--train-eval-every", "7", "--run", "x", "--runs-dir",
-                  str(tmp_path)])
-    err = capsys.readouterr().err
-    assert info.value.code == 2 and "--train-total-steps is not used here: use --steps" in err
-    assert "--train-eval-every is not used here: use --eval-every" in err
+        cli.main(["up", "--train-total-steps", "5", "--run", "x", "--runs-dir", str(tmp_path)])
+    assert info.value.code == 2 and "unrecognized arguments: --train-total-steps 5" in capsys.readouterr().err
     (tmp_path / "up.toml").write_text("[train]\nprogress = false\n")
     with pytest.raises(SystemExit) as info:
         cli.main(["up", "--config", str(tmp_path / "up.toml"), "--run", "x", "--runs-dir", str(tmp_path)])
-    assert info.value.code == 2 and "--train-progress is not used here" in capsys.readouterr().err
+    assert info.value.code == 2 and "unknown config key(s) train.progress" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["up", "--help"])
     help_text = capsys.readouterr().out
-    assert "--train-total-steps" not in help_text and "--train-seed" in help_text
+    assert "--train-total-steps" not in help_text and "--train-seed" in help_text and "--eval-seed" in help_text
     assert not (tmp_path / "x").exists()  # refused before anything started
+
+
+def test_train_takes_the_learning_settings_as_train_flags_and_the_runs_as_its_own() -> None:
+    config = cli.command_config(["train", "--train-agent-hidden", "64", "--total-steps", "3000"])[1]
+    assert (config.train.agent.hidden, config.total_steps) == (64, 3000)
+    with pytest.raises(SystemExit):
+        cli.command_config(["train", "--agent-hidden", "64"])  # the flat flags of before the split
+
+
+def test_an_up_run_folder_written_before_the_split_still_loads(tmp_path: Path) -> None:
+    from deploy.orchestrate.up_config import UpConfig, saved_up_config
+
+    text = dump_toml(UpConfig(run="old", steps=9))
+    assert text.count("\neval_seed = 1000000\n") == 1 and text.count("\n[train]\n") == 1
+    serial_fields = ('env = "simulator:parallel_env"\nenv_kwargs = "{}"\ntotal_steps = 100000\neval_every = 5000\n'
+                     'eval_episodes = 100\neval_seed = 77\neval_zero_messages = true\nlog_every = 1000\n'
+                     'run_dir = "runs/train"\ncheckpoint_every = 25000\nresume = false\nprogress = true\n')
+    old = text.replace("\neval_seed = 1000000\n", "\n").replace("\n[train]\n", "\n[train]\n" + serial_fields)
+    assert tomllib.loads(old)["train"]["total_steps"] == 100_000 and "eval_seed" not in tomllib.loads(old)
+    (tmp_path / "config.toml").write_text(old)
+    assert saved_up_config(tmp_path / "config.toml") == UpConfig(run="old", steps=9, eval_seed=77)

@@ -14,7 +14,8 @@ import torch
 
 from common.checkpoint import safe_load
 from common.device import CPU, DeviceUnavailable, resolve_device
-from deploy.build.run_config import TrainConfig, preset
+from deploy.build.learn_config import LearnConfig
+from deploy.serial.config import SerialConfig, serial_preset
 from deploy.serial.trainer import SerialTrainer
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
@@ -31,7 +32,7 @@ def _tensors(tree: object) -> list[torch.Tensor]:
     return []
 
 
-def _config(run_dir: Path, device: str, **overrides: object) -> TrainConfig:
+def _config(run_dir: Path, device: str, **overrides: object) -> SerialConfig:
     """The speaker-listener task with a camera on the speaker: both learners and an encoder, small."""
     base = dict(env="envs.speaker_listener:parallel_env", env_kwargs=json.dumps({"speaker_image": True}),
                 total_steps=40, learning_starts=10, eval_every=0, run_dir=str(run_dir), progress=False,
@@ -40,7 +41,7 @@ def _config(run_dir: Path, device: str, **overrides: object) -> TrainConfig:
                            encoder_pretrain_updates=2, encoder_pretrain_step=12),
                 critic=dict(hidden=16, batch_size=16, replay_capacity=500))
     base.update(overrides)
-    return preset("default", **base)
+    return serial_preset("paper_td3", **base)
 
 
 @pytest.fixture
@@ -50,10 +51,10 @@ def no_gpu(monkeypatch: pytest.MonkeyPatch) -> None:
 
 # ------------------------------------------------------------------ the flag
 def test_cpu_is_the_default_and_auto_takes_the_cpu_without_a_gpu(no_gpu: None) -> None:
-    assert TrainConfig().device == "cpu"
+    assert LearnConfig().device == "cpu"
     assert resolve_device("cpu") == resolve_device("auto") == CPU
-    with pytest.raises(ValueError, match=r"TrainConfig.device='gpu'"):
-        TrainConfig(device="gpu")
+    with pytest.raises(ValueError, match=r"LearnConfig.device='gpu'"):
+        LearnConfig(device="gpu")
 
 
 def test_cuda_without_a_gpu_is_one_error_that_names_the_flag(no_gpu: None, tmp_path: Path,
@@ -69,30 +70,30 @@ def test_cuda_without_a_gpu_is_one_error_that_names_the_flag(no_gpu: None, tmp_p
 
     with pytest.raises(DeviceUnavailable, match=r"--train-device cuda: no CUDA device"):
         resolve_device("cuda", "--train-device")
-    assert main(["train", "--device", "cuda", "--run-dir", str(tmp_path / "train")]) == 2
+    assert main(["train", "--train-device", "cuda", "--run-dir", str(tmp_path / "train")]) == 2
     err = capsys.readouterr().err
-    assert "l2c train: error: --device cuda: no CUDA device" in err and "Traceback" not in err
+    assert "l2c train: error: --train-device cuda: no CUDA device" in err and "Traceback" not in err
     assert main(["eval", str(tmp_path / "nothing"), "--device", "cuda"]) == 2
     assert "l2c eval: error: --device cuda" in capsys.readouterr().err
     # Roles exit with the code l2c up never restarts, before they join the bus.
-    cuda = TrainConfig(device="cuda")
+    cuda = LearnConfig(device="cuda")
     assert run_agent(AgentRunConfig(train=cuda)) == FATAL_EXIT
     assert run_critic(CriticRunConfig(train=cuda)) == FATAL_EXIT
     # l2c up refuses before it makes a run folder or starts a role.
     assert run_up(UpConfig(run="gpu", runs_dir=str(tmp_path), train=cuda)) == 2
     assert not (tmp_path / "gpu").exists()
     with pytest.raises(SystemExit):
-        main(["train", "--device", "gpu"])  # not one of the choices
+        main(["train", "--train-device", "gpu"])  # not one of the choices
 
 
 def test_a_resumed_up_run_may_change_its_device_and_nothing_else(tmp_path: Path) -> None:
     from deploy.cli.up import UpConfig, resolve
     from deploy.config import save
 
-    save(UpConfig(run="r", runs_dir=str(tmp_path), checkpoint_every=7, train=TrainConfig(device="cuda", seed=4)),
+    save(UpConfig(run="r", runs_dir=str(tmp_path), checkpoint_every=7, train=LearnConfig(device="cuda", seed=4)),
          tmp_path / "r" / "config.toml")
     given = {"run", "runs_dir", "resume", "train.device", "train.torch_threads"}
-    asked = UpConfig(run="r", runs_dir=str(tmp_path), resume=True, train=TrainConfig(device="cpu", torch_threads=2))
+    asked = UpConfig(run="r", runs_dir=str(tmp_path), resume=True, train=LearnConfig(device="cpu", torch_threads=2))
     resumed = resolve(asked, given)
     assert (resumed.train.device, resumed.train.torch_threads) == ("cpu", 2)
     assert (resumed.checkpoint_every, resumed.train.seed) == (7, 4)  # the saved run's

@@ -19,16 +19,17 @@ from fakes import RUN, NodeThread
 
 from agents.config import AgentConfig
 from agents.node import AgentNode, AgentNodeSettings
+from common import checkpoint as common_checkpoint
 from common.checkpoint import load_checkpoint
 from common.device import resolve_device
-from critic import node as critic_node
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
+from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import actor_copies, make_agent_learner, make_critic, make_sent_store
-from deploy.build.run_config import TrainConfig
 from deploy.build.seeds import episode_seed
 from deploy.cli.smoke import free_port
 from deploy.serial import trainer as serial_trainer
+from deploy.serial.config import SerialConfig
 from deploy.serial.trainer import SerialTrainer
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session
@@ -44,21 +45,23 @@ CHECKPOINT_AT = 31
 """Mid-episode, at a weight sending of the actors at the critic (10, 17, 24, 31, ...)."""
 
 
-def training(observation: str) -> TrainConfig:
-    return TrainConfig(
+def training(observation: str) -> SerialConfig:
+    return SerialConfig(
         env_kwargs=json.dumps({"observation": observation, "reward": "shaped", **EPISODES}),
         total_steps=K,
-        learning_starts=10,
-        seed=3,
         eval_every=0,
         checkpoint_every=0,
         progress=False,
         log_every=1000,
-        encoder_every=4,
-        # the default keypoint encoder, its pre-training burst at step 20 and its later updates
-        agent=AgentConfig(hidden=32, hidden_layers=1, feature_dim=8, conv_channels=8, conv_layers=3, encoder_batch=8,
-                          encoder_pretrain_updates=3, encoder_pretrain_step=20),
-        critic=CriticConfig(hidden=32, hidden_layers=1, batch_size=16, replay_capacity=1000),
+        train=LearnConfig(
+            learning_starts=10,
+            seed=3,
+            encoder_every=4,
+            # the default keypoint encoder, its pre-training burst at step 20 and its later updates
+            agent=AgentConfig(hidden=32, hidden_layers=1, feature_dim=8, conv_channels=8, conv_layers=3,
+                              encoder_batch=8, encoder_pretrain_updates=3, encoder_pretrain_step=20),
+            critic=CriticConfig(hidden=32, hidden_layers=1, batch_size=16, replay_capacity=1000),
+        ),
     )
 
 
@@ -109,22 +112,23 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
     listeners there, with the messages coding their speakers' observations (at the agents, and at the critic
     with the replay's messages relabelled). The critic's checkpoint mid-run holds the serial trainer's state after
     the same step: it is saved once the step is done, never halfway."""
-    config = training(observation)
+    run = training(observation)
+    config = run.train  # the learning settings the serial trainer and every role share
     config.update_wire_dtype = wire
     config.actors_learn_at = actors
     config.critic.message_gradient = message_gradient
     config.critic.relabel_messages = relabel
     config.agent.message_reconstruction = reconstruction
     config.actor_sync_every = 7
-    config.run_dir = str(tmp_path / "serial")
+    run.run_dir = str(tmp_path / "serial")
     config.device = device  # the serial trainer's; the roles get theirs as their commands give it
-    config.checkpoint_every = CHECKPOINT_AT
+    run.checkpoint_every = CHECKPOINT_AT
     _keep_each_checkpoint(monkeypatch, serial_trainer, "env_step")
-    _keep_each_checkpoint(monkeypatch, critic_node, "transitions")
+    _keep_each_checkpoint(monkeypatch, common_checkpoint, "transitions")  # the critic's CheckpointFile
     on = resolve_device(device)
     # GPU kernels may sum in another order from one call to the next: a little more slack there.
     tolerance = {"rtol": 1e-5, "atol": 1e-6} if device == "cpu" else {"rtol": 1e-4, "atol": 1e-5}
-    serial = SerialTrainer(config)
+    serial = SerialTrainer(run)
     serial.train()
 
     hub = free_port()
@@ -250,7 +254,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
             assert values * bytes_per_value < rates.size_mean < values * bytes_per_value + 160, rates
     assert critic.node.critic.updates == serial.critic.updates > 0
     node_saved = load_checkpoint(tmp_path / f"critic.pt.{CHECKPOINT_AT}")
-    serial_saved = load_checkpoint(Path(config.run_dir) / f"checkpoint.pt.{CHECKPOINT_AT}")
+    serial_saved = load_checkpoint(Path(run.run_dir) / f"checkpoint.pt.{CHECKPOINT_AT}")
     assert node_saved["transitions"] == CHECKPOINT_AT and node_saved["rounds_left"] == 0
     _assert_states_close(node_saved["critic"], serial_saved["critic"], "critic", **tolerance)
     if actors == "critic":

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from deploy.build.run_config import preset
 from deploy.build.seeds import episode_seed, evaluation_episode_seed
 from deploy.cli import main
 from deploy.cli.smoke import free_port
+from deploy.config import build
 from deploy.report import evaluation
 from deploy.report.stats import bootstrap_mean_ci, wilson_interval
 from deploy.report.video import (
@@ -27,15 +27,17 @@ from deploy.report.video import (
     compose,
     read_frames,
 )
+from deploy.serial.config import SerialConfig
 from deploy.serial.trainer import SerialTrainer
 
 torch.set_num_threads(1)
 
 TINY = ["--env", "envs.speaker_listener:parallel_env", "--env-kwargs", '{"speaker_image": true}', "--total-steps",
-        "120", "--learning-starts", "30", "--eval-every", "60", "--eval-episodes", "3", "--no-progress",
-        "--checkpoint-every", "0", "--agent-message-size", "2", "--agent-hidden", "16", "--agent-feature-dim", "6",
-        "--agent-conv-channels", "4", "--agent-conv-layers", "2", "--agent-encoder-batch", "8",
-        "--critic-hidden", "16", "--critic-batch-size", "16", "--critic-replay-capacity", "500"]
+        "120", "--train-learning-starts", "30", "--eval-every", "60", "--eval-episodes", "3", "--no-progress",
+        "--checkpoint-every", "0", "--train-agent-message-size", "2", "--train-agent-hidden", "16",
+        "--train-agent-feature-dim", "6", "--train-agent-conv-channels", "4", "--train-agent-conv-layers", "2",
+        "--train-agent-encoder-batch", "8", "--train-critic-hidden", "16", "--train-critic-batch-size", "16",
+        "--train-critic-replay-capacity", "500"]
 
 
 def last_json(text: str) -> dict:
@@ -100,12 +102,12 @@ def test_eval_of_a_train_checkpoint_matches_the_trainers_own_evaluation(train_ru
     assert out["source"] == "train" and out["episodes"] == 12 and out["messages"] == "live"
     assert out["success_rate_ci95_low"] <= out["success_rate"] <= out["success_rate_ci95_high"]
     assert set(out["by_messages"]) == {"live", "zero", "shuffle"}
-    trainer = SerialTrainer(preset("default", **json.loads(json.dumps(_config_of(train_run)))))
-    trainer.load_checkpoint(train_run / "checkpoint.pt")
-    for mode, zero in (("live", False), ("zero", True)):
-        ref = trainer.evaluate(episodes=12, zero_messages=zero)
-        assert out["by_messages"][mode]["mean_return"] == pytest.approx(ref["mean_return"], abs=1e-6)
-        assert out["by_messages"][mode]["success_rate"] == ref["success_rate"]
+    with SerialTrainer(build(SerialConfig, _config_of(train_run))) as trainer:
+        trainer.load_checkpoint(train_run / "checkpoint.pt")
+        for mode, zero in (("live", False), ("zero", True)):
+            ref = trainer.evaluate(episodes=12, zero_messages=zero)
+            assert out["by_messages"][mode]["mean_return"] == pytest.approx(ref["mean_return"], abs=1e-6)
+            assert out["by_messages"][mode]["success_rate"] == ref["success_rate"]
 
 
 def test_an_exported_policy_evaluates_like_its_checkpoint(train_run: Path, tmp_path: Path, capsys) -> None:
@@ -116,6 +118,37 @@ def test_an_exported_policy_evaluates_like_its_checkpoint(train_run: Path, tmp_p
         assert main(["eval", str(path), "--episodes", "6"]) == 0
         outs.append(last_json(capsys.readouterr().out))
     assert outs[0]["mean_return"] == outs[1]["mean_return"] and outs[0]["env_steps"] == outs[1]["env_steps"]
+
+
+def test_a_policy_exported_before_the_config_split_still_evaluates(train_run: Path, tmp_path: Path, capsys) -> None:
+    # Policies written before the split embed one flat TrainConfig dict: the serial run's and the learning fields
+    state = torch.load(evaluation.export_policy(train_run / "checkpoint.pt", tmp_path / "new.pt"), weights_only=False)
+    nested = state["config"]
+    flat = {**{k: v for k, v in nested.items() if k != "train"}, **nested["train"]}
+    assert "agent" in flat and "total_steps" in flat and "train" not in flat
+    torch.save({**state, "config": flat}, tmp_path / "old.pt")
+    outs = []
+    for path in (tmp_path / "new.pt", tmp_path / "old.pt"):
+        assert main(["eval", str(path), "--episodes", "4"]) == 0
+        outs.append(last_json(capsys.readouterr().out))
+    assert outs[0]["mean_return"] == outs[1]["mean_return"]
+
+
+def test_eval_closes_the_env_it_evaluated_in(train_run: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    import envs.speaker_listener as task
+
+    closed = []
+    make = task.parallel_env
+
+    def recorded(**kwargs: object) -> object:
+        env = make(**kwargs)
+        close = env.close
+        env.close = lambda: (closed.append(env), close())[1]
+        return env
+
+    monkeypatch.setattr(task, "parallel_env", recorded)
+    assert main(["eval", str(train_run), "--episodes", "2"]) == 0
+    assert len(closed) == 2  # the one load_team reads the spaces of, and the one the episodes ran in
 
 
 def _config_of(run_dir: Path) -> dict:

@@ -79,10 +79,10 @@ def test_the_feature_step_is_the_td_losss_gradient_through_the_encoder():
 def test_the_serial_trainer_steps_each_camera_encoder_on_the_images_behind_the_sampled_features(tmp_path):
     from envs.speaker_listener import parallel_env  # tests/ is on sys.path under pytest
 
-    from deploy.build.run_config import preset
+    from deploy.serial.config import serial_preset
     from deploy.serial.trainer import SerialTrainer
 
-    cfg = preset("default", env="envs.speaker_listener:parallel_env", env_kwargs='{"speaker_image": "blob"}',
+    cfg = serial_preset("paper_td3", env="envs.speaker_listener:parallel_env", env_kwargs='{"speaker_image": "blob"}',
                  total_steps=300, learning_starts=200, eval_every=0, run_dir=str(tmp_path), progress=False,
                  checkpoint_every=0, seed=0, feature_gradient_weight=1.0,
                  agent=dict(message_size=1, hidden=16, encoder="keypoints", encoder_norm="group", conv_channels=4,
@@ -109,12 +109,12 @@ def test_the_serial_trainer_steps_each_camera_encoder_on_the_images_behind_the_s
 
 
 def test_the_bus_roles_refuse_task_shaped_features_by_name():
+    from deploy.build.learn_config import LearnConfig
     from deploy.build.role_config import RoleConfig
-    from deploy.build.run_config import TrainConfig
     from deploy.cli.up import UpConfig
 
     for make in (lambda t: RoleConfig(train=t), lambda t: UpConfig(train=t)):
         with pytest.raises(ValueError, match="feature_gradient_weight=0.5: task-shaped features run in the serial"):
-            make(TrainConfig(feature_gradient_weight=0.5))
+            make(LearnConfig(feature_gradient_weight=0.5))
     with pytest.raises(ValueError, match="feature_gradient_weight"):
-        TrainConfig(feature_gradient_weight=-1.0)
+        LearnConfig(feature_gradient_weight=-1.0)

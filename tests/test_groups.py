@@ -23,8 +23,8 @@ from agents.node import AgentNode, AgentNodeSettings
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
 from critic.replay_journal import read_replay_folder
+from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import make_agent_learner, make_critic, make_sent_store
-from deploy.build.run_config import TrainConfig
 from deploy.build.seeds import episode_seed
 from deploy.cli import router as router_command
 from deploy.cli.smoke import free_port
@@ -41,9 +41,9 @@ EPISODES = {"max_episode_steps": 12, "success_radius_m": 9.0, "min_start_distanc
 """Short episodes: each group crosses a few episode ends within K transitions."""
 
 
-def training() -> TrainConfig:
-    return TrainConfig(
-        env_kwargs=json.dumps({"observation": "ground_truth", **EPISODES}), learning_starts=10, seed=5,
+def training() -> LearnConfig:
+    return LearnConfig(
+        learning_starts=10, seed=5,
         agent=AgentConfig(hidden=16, hidden_layers=1),
         critic=CriticConfig(hidden=16, hidden_layers=1, batch_size=16, replay_capacity=1000))
 

@@ -9,7 +9,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.informed_env import parallel_env  # noqa: E402
-from deploy.build.run_config import preset  # noqa: E402
+from deploy.serial.config import serial_preset  # noqa: E402
 from deploy.serial.trainer import SerialTrainer  # noqa: E402
 from simulator import parallel_env as urban_env  # noqa: E402
 
@@ -32,7 +32,7 @@ def test_uav1_observes_its_state_and_where_the_person_is_and_the_rest_is_the_tas
 
 
 def test_the_serial_trainer_trains_on_it():
-    cfg = preset("default", env="bench.informed_env:parallel_env", env_kwargs=json.dumps({"reward": "paper"}),
+    cfg = serial_preset("paper_td3", env="bench.informed_env:parallel_env", env_kwargs=json.dumps({"reward": "paper"}),
                  total_steps=60, learning_starts=30, eval_every=0, checkpoint_every=0, progress=False)
     trainer = SerialTrainer(cfg)
     assert trainer.agents[0].spec.vector_dim == 38

@@ -4,8 +4,6 @@ The speaker's message gradient is d/dm of discount * Q_1(o', mu(o')) with m in e
 against finite differences of that composition built by hand, slot by slot, so a message put in the wrong slot,
 a listener not followed, or a discount left out fails."""
 
-import json
-
 import numpy as np
 import pytest
 import torch
@@ -14,7 +12,7 @@ from agents import AgentConfig, AgentLearner, AgentSpec
 from critic import CentralCritic, CriticConfig
 from critic.replay import TransitionBatch
 from critic.rounds import listener_message_gradients, local_round
-from deploy.build.run_config import TrainConfig
+from deploy.build.learn_config import LearnConfig
 from protocol.layout import message_slots
 
 torch.set_num_threads(1)
@@ -114,8 +112,6 @@ def test_the_listeners_gradient_is_refused_where_it_cannot_be_taken():
         CriticConfig(message_gradient="listeners", n_step=3)
     with pytest.raises(ValueError, match="must be one of"):
         CriticConfig(message_gradient="speaker")
-    env_kwargs = json.dumps({"observation": "ground_truth"})
     with pytest.raises(ValueError, match="actors_learn_at = critic"):
-        TrainConfig(env="simulator:parallel_env", env_kwargs=env_kwargs, critic={"message_gradient": "listeners"})
-    TrainConfig(env="simulator:parallel_env", env_kwargs=env_kwargs, actors_learn_at="critic",
-                critic={"message_gradient": "listeners"})
+        LearnConfig(critic={"message_gradient": "listeners"})
+    LearnConfig(actors_learn_at="critic", critic={"message_gradient": "listeners"})

@@ -13,8 +13,8 @@ from fakes import RUN, FakePeers, NodeThread, expect
 from agents.config import AgentConfig
 from agents.node import AgentNode, AgentNodeSettings
 from common.nn import flat_weights
+from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import make_agent_learner
-from deploy.build.run_config import TrainConfig
 from protocol import keys
 from protocol.keys import Link, Role
 from protocol.schemas import (
@@ -33,7 +33,7 @@ TEAM = ["uav1", "uav2"]
 IMAGE_SHAPE = (3, 16, 16)
 
 
-def small_training() -> TrainConfig:
+def small_training() -> LearnConfig:
     agent = AgentConfig(
         message_size=4,
         feature_dim=8,
@@ -44,7 +44,7 @@ def small_training() -> TrainConfig:
         image_buffer_size=64,
         encoder_batch=4,
     )
-    return TrainConfig(learning_starts=1, encoder_every=1, agent=agent)
+    return LearnConfig(learning_starts=1, encoder_every=1, agent=agent)
 
 
 def head(step: int, episode: int = 0, sender: str = "sim") -> dict:
@@ -76,7 +76,7 @@ def system(request):
     yield from _agent_against_fakes(small_training(), settings)
 
 
-def _agent_against_fakes(config: TrainConfig, settings: AgentNodeSettings):
+def _agent_against_fakes(config: LearnConfig, settings: AgentNodeSettings):
     """Agent uav1's node against a fake simulator, peer and critic: yields (agent, fakes, what it sent)."""
     spaces = SpacesMessage(vector_dim=36, image_shape=np.array(IMAGE_SHAPE), action_dim=2, **head(0))
     agent = NodeThread(

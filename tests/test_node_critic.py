@@ -8,8 +8,8 @@ from fakes import RUN, FakePeers, NodeThread, expect
 
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
+from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import make_critic
-from deploy.build.run_config import TrainConfig
 from protocol import keys
 from protocol.keys import Role
 from protocol.schemas import AgentSpecMessage, BatchReply, ObservationMessage, OutcomeMessage
@@ -32,7 +32,7 @@ def head(step: int, sender: str, episode: int = 0) -> dict:
 @pytest.fixture(params=[True], ids=["lockstep"])
 def system(request):
     lockstep = request.param
-    config = TrainConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
+    config = LearnConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
                                              replay_capacity=100))
     settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=2, updates_per_step=1.0,
                                   timeout_s=8.0, lockstep=lockstep)

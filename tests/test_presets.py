@@ -1,49 +1,60 @@
-"""Presets are files (deploy/build/presets/*.toml) that train, up and sweep load with --preset."""
+"""Presets are files (deploy/build/presets/*.toml) that every command loads into its train section with --preset."""
 
 from __future__ import annotations
 
 import pytest
 
 from deploy.build import presets
-from deploy.build.run_config import TrainConfig, preset
+from deploy.build.learn_config import LearnConfig, preset
 from deploy.cli import build_parser, command_config, load_command
 from deploy.cli.up import UpConfig
 from deploy.config import from_args
+from deploy.serial.config import SerialConfig
 
 
-def test_default_preset_file_is_the_dataclass_defaults() -> None:
-    assert presets.names() == ["default", "lean", "paper"]
-    assert preset("default") == TrainConfig()
+def test_paper_td3_preset_file_is_the_dataclass_defaults() -> None:
+    assert presets.names() == ["default", "paper", "paper_td3"]
+    assert preset("paper_td3") == LearnConfig()
 
 
-def test_lean_preset_is_the_default_with_the_settings_its_figures_were_measured_with() -> None:
-    """bench/results/archive/learn_vector.md ("A code that stands still") ran the default preset with these flags."""
-    measured = preset("default", actors_learn_at="critic", actor_sync_every=200, update_wire_dtype="float16",
+def test_the_commands_default_preset_is_paper_td3_with_the_settings_its_figures_were_measured_with() -> None:
+    """bench/results/archive/learn_vector.md ("A code that stands still") ran paper_td3 (then called default) with
+    these flags; the preset (then called lean) is exactly that."""
+    assert presets.COMMANDS_DEFAULT == "default"
+    measured = preset("paper_td3", actors_learn_at="critic", actor_sync_every=200, update_wire_dtype="float16",
                       agent=dict(acting_statistics="at_sending", message_reconstruction=10.0, message_q_weight=0.0,
                                  message_noise_std=0.0, message_noise_std_final=0.0),
                       critic=dict(relabel_messages=True))
-    assert preset("lean") == measured
-    assert preset("lean", agent=dict(hidden=64)).agent.message_q_weight == 0.0  # overrides update, not replace
+    assert preset("default") == measured
+    assert preset() == measured
+    assert preset("default", agent=dict(hidden=64)).agent.message_q_weight == 0.0  # overrides update, not replace
 
 
-@pytest.mark.parametrize("command", ["train", "up"])
-def test_without_a_preset_train_and_up_get_the_lean_one_and_their_help_says_so(command: str, capsys) -> None:
-    def train_config(argv: list[str]) -> TrainConfig:
-        config = command_config([command, *argv])[1]
-        return config if command == "train" else config.train
+@pytest.mark.parametrize("command", ["train", "up", "agent", "critic"])
+def test_an_old_or_unknown_preset_name_is_refused_with_the_names_there_are(command: str, capsys) -> None:
+    for name, says in (("lean", "preset 'lean' is now called 'default'"), ("nope", "preset 'nope' does not exist")):
+        with pytest.raises(SystemExit):
+            command_config([command, "--preset", name])
+        err = capsys.readouterr().err
+        assert says in err and "choose one of default, paper, paper_td3" in err
 
-    assert train_config([]) == preset("lean")
-    assert train_config(["--preset", "default"]) == TrainConfig()
-    prefix = "--train-" if command == "up" else "--"
-    assert train_config([f"{prefix}actor-sync-every", "500"]).actor_sync_every == 500  # a flag still goes on top
-    assert train_config(["--preset", "default", f"{prefix}actors-learn-at", "critic"]).critic.relabel_messages is False
-    with pytest.raises(SystemExit):  # the paper's round is not the lean preset with one flag changed: say so
-        command_config([command, f"{prefix}actors-learn-at", "agents"])
-    assert "--preset default" in capsys.readouterr().err
+
+@pytest.mark.parametrize("command", ["train", "up", "agent", "critic"])
+def test_without_a_preset_every_command_gets_the_default_one_and_its_help_says_so(command: str, capsys) -> None:
+    def train_config(argv: list[str]) -> LearnConfig:
+        return command_config([command, *argv])[1].train
+
+    assert train_config([]) == preset("default")
+    assert train_config(["--preset", "paper_td3"]) == LearnConfig()
+    assert train_config(["--train-actor-sync-every", "500"]).actor_sync_every == 500  # a flag still goes on top
+    assert train_config(["--preset", "paper_td3", "--train-actors-learn-at", "critic"]).critic.relabel_messages is False
+    with pytest.raises(SystemExit):  # the paper's round is not the default preset with one flag changed: say so
+        command_config([command, "--train-actors-learn-at", "agents"])
+    assert "--preset paper_td3" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         command_config([command, "--help"])
     shown = " ".join(capsys.readouterr().out.split())
-    assert "(default: lean)" in shown and "(default: 'critic')" in shown and "(default: 'agents')" not in shown
+    assert "(default: default)" in shown and "(default: 'critic')" in shown and "(default: 'agents')" not in shown
 
 
 def test_a_preset_based_on_itself_is_refused_even_through_another(tmp_path, monkeypatch) -> None:
@@ -58,17 +69,16 @@ def test_a_preset_based_on_itself_is_refused_even_through_another(tmp_path, monk
 
 
 def test_paper_preset_is_the_plain_algorithm() -> None:
-    p = preset("paper", total_steps=7)
+    p = preset("paper", seed=7)
     assert (p.critic.twin_q, p.critic.target_noise_std, p.critic.policy_delay, p.critic.gamma) == (False, 0.0, 1, 0.99)
-    assert (p.agent.message_noise_std, p.encoder_every, p.total_steps) == (0.0, 1, 7)
+    assert (p.agent.message_noise_std, p.encoder_every, p.seed) == (0.0, 1, 7)
     with pytest.raises(ValueError, match="does not exist"):
         preset("nope")
 
 
 @pytest.mark.parametrize("command", ["train", "up"])
 def test_preset_flag_sits_under_the_flags(command: str) -> None:
-    argv = [command, "--preset", "paper"]
-    argv += ["--critic-gamma", "0.9"] if command == "train" else ["--train-critic-gamma", "0.9"]
+    argv = [command, "--preset", "paper", "--train-critic-gamma", "0.9"]
     args = build_parser(argv).parse_args(argv)
     chosen = load_command(args.command_name)
     base = presets.values(args.preset)
@@ -76,9 +86,8 @@ def test_preset_flag_sits_under_the_flags(command: str) -> None:
         base = {part: base}
     del args.preset, args.log_level, args.command, args.command_name
     config = from_args(chosen.config, args, base)
-    train = config if command == "train" else config.train
-    assert isinstance(config, TrainConfig | UpConfig)
-    assert train.critic.twin_q is False and train.critic.gamma == 0.9   # the preset, then the flag
+    assert isinstance(config, SerialConfig | UpConfig)
+    assert config.train.critic.twin_q is False and config.train.critic.gamma == 0.9   # the preset, then the flag
 
 
 def test_sweep_runs_seeds_x_presets_resumably_and_aggregates(tmp_path, capsys) -> None:
@@ -87,10 +96,10 @@ def test_sweep_runs_seeds_x_presets_resumably_and_aggregates(tmp_path, capsys) -
     from deploy.cli import main
 
     argv = ["sweep", "--preset", "default", "paper", "--seeds", "0", "1", "--out", str(tmp_path), "--name", "tiny",
-            "--train-env", "envs.speaker_listener:parallel_env", "--train-total-steps", "40",
-            "--train-learning-starts", "20", "--train-eval-every", "20", "--train-eval-episodes", "3",
+            "--env", "envs.speaker_listener:parallel_env", "--total-steps", "40",
+            "--train-learning-starts", "20", "--eval-every", "20", "--eval-episodes", "3",
             "--train-agent-hidden", "16", "--train-critic-hidden", "16", "--train-critic-batch-size", "8",
-            "--train-critic-replay-capacity", "300", "--train-checkpoint-every", "0"]
+            "--train-critic-replay-capacity", "300", "--checkpoint-every", "0"]
     assert main(argv) == 0
     result = json.loads((tmp_path / "tiny.json").read_text())
     assert set(result["configs"]) == {"default", "paper"} and result["metric"] == "success_rate"
@@ -100,7 +109,9 @@ def test_sweep_runs_seeds_x_presets_resumably_and_aggregates(tmp_path, capsys) -
         assert c["final"]["pooled_episodes"] == 6
     assert (tmp_path / "tiny.png").exists() and "| paper |" in (tmp_path / "tiny.md").read_text()
     config = json.loads(json.dumps(result["train_overrides"]))
-    assert config["total_steps"] == 40 and "run_dir" not in config
+    assert config["total_steps"] == 40 and config["agent"] == {"hidden": 16} and "run_dir" not in config
+    saved = (tmp_path / "runs" / "default_s1" / "config.toml").read_text()
+    assert "seed = 1" in saved and "relabel_messages = true" in saved  # the preset, the seed, under [train]
     capsys.readouterr()
     assert main(argv) == 0   # everything finished: nothing is trained again
     assert capsys.readouterr().out.count("finished already") == 4

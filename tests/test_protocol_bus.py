@@ -295,7 +295,7 @@ def test_a_fork_that_execs_at_once_is_not_reported_as_sharing_the_session(caplog
 
 
 def test_nodes_report_their_traffic_typed_and_the_watcher_refuses_forged_reports(tmp_path) -> None:
-    from deploy.cli.up import RunWatcher
+    from deploy.orchestrate.watcher import RunWatcher
     from protocol.node import NodeRuntime
     from protocol.schemas import AgentMessage, MetricsMessage, TrafficMessage
 

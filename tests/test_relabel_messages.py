@@ -8,7 +8,7 @@ from agents import AgentConfig, AgentLearner, AgentSpec
 from critic.config import CriticConfig
 from critic.replay import ReplayBuffer
 from critic.rounds import relabel_messages
-from deploy.build.run_config import TrainConfig
+from deploy.build.learn_config import LearnConfig
 
 torch.set_num_threads(1)
 
@@ -72,4 +72,4 @@ def test_relabelling_is_refused_where_it_cannot_be_done() -> None:
     with pytest.raises(ValueError, match="relabel_messages"):
         CriticConfig(relabel_messages=True, n_step=3)
     with pytest.raises(ValueError, match="relabel_messages"):
-        TrainConfig(critic=CriticConfig(relabel_messages=True), actors_learn_at="agents")
+        LearnConfig(critic=CriticConfig(relabel_messages=True), actors_learn_at="agents")

@@ -12,7 +12,8 @@ import pytest
 import zenoh
 
 from deploy.cli.smoke import free_port
-from deploy.cli.up import UpConfig, role_buses
+from deploy.cli.up import UpConfig
+from deploy.orchestrate.role_plan import role_buses
 from deploy.orchestrate.secure import config_path, make_credentials
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, Liveliness, MeteredPublisher, declare_alive, open_session

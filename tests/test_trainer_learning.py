@@ -9,7 +9,7 @@ import pytest
 import torch
 from envs.speaker_listener import parallel_env  # tests/ is on sys.path under pytest
 
-from deploy.build.run_config import preset
+from deploy.serial.config import serial_preset
 from deploy.serial.trainer import SerialTrainer
 
 torch.set_num_threads(1)
@@ -18,7 +18,7 @@ STEPS = 10_000
 
 
 def _train(tmp_path, message_size):
-    cfg = preset("default", env="envs.speaker_listener:parallel_env", env_kwargs="{}",
+    cfg = serial_preset("paper_td3", env="envs.speaker_listener:parallel_env", env_kwargs="{}",
                  total_steps=STEPS, learning_starts=500, eval_every=1_000, eval_episodes=100,
                  run_dir=str(tmp_path / f"m{message_size}"), progress=False,
                  checkpoint_every=0, seed=0,
@@ -48,11 +48,11 @@ def test_listener_learns_from_what_the_speaker_sees_in_its_image(tmp_path):
     pre-training burst the encoder learns every 8 steps at the default (slow) step size; at
     lr 1e-3 its features drifted enough to hold the listener at 0.55 after 10k steps.
 
-    With the lean preset, every command's default: the speaker's message a code of its keypoints, relabelled in the
-    replay. On an AMD EPYC it succeeded 0.89 at 5k and 1.00 from 8k; the default preset's learner, which this test ran
-    until it failed on that CPU, ended at 0.71 / 0.28 / 0.94 / 0.45 after 10k / 12k / 14k / 18k steps."""
+    With the default preset, every command's default: the speaker's message a code of its keypoints, relabelled in
+    the replay. On an AMD EPYC it succeeded 0.89 at 5k and 1.00 from 8k; the paper_td3 preset's learner, which this
+    test ran until it failed on that CPU, ended at 0.71 / 0.28 / 0.94 / 0.45 after 10k / 12k / 14k / 18k steps."""
     steps = 10_000
-    cfg = preset("lean", env="envs.speaker_listener:parallel_env",
+    cfg = serial_preset("default", env="envs.speaker_listener:parallel_env",
                  env_kwargs='{"speaker_image": "blob"}', total_steps=steps, learning_starts=500,
                  eval_every=1_000, eval_episodes=100, run_dir=str(tmp_path / "image"),
                  progress=False, checkpoint_every=0, seed=0, encoder_every=8,

@@ -8,8 +8,9 @@ import pytest
 import torch
 from envs.speaker_listener import parallel_env  # tests/ is on sys.path under pytest
 
-from deploy.build.run_config import TrainConfig, preset
-from deploy.serial.env_adapter import describe_agent
+from deploy.build.env_adapter import describe_agent
+from deploy.build.learn_config import LearnConfig, preset
+from deploy.serial.config import SerialConfig, serial_preset
 from deploy.serial.trainer import SerialTrainer
 
 torch.set_num_threads(1)
@@ -25,7 +26,7 @@ def _cfg(tmp_path, **kw):
                            encoder_pretrain_step=20),
                 critic=dict(hidden=16, batch_size=16, replay_capacity=500))
     base.update(kw)
-    return preset("default", **base)
+    return serial_preset("paper_td3", **base)
 
 
 def test_dict_image_env_trains_and_writes_fixed_metric_names(tmp_path):
@@ -37,7 +38,7 @@ def test_dict_image_env_trains_and_writes_fixed_metric_names(tmp_path):
     hist = tr.train()
     assert [h["env_step"] for h in hist] == [60, 120]
     assert tr.agents[0].encoder_updates > 0 and tr.critic.updates == 120 - 30
-    assert tr.agents[1].actor_updates == tr.critic.updates // tr.config.critic.policy_delay
+    assert tr.agents[1].actor_updates == tr.critic.updates // tr.config.train.critic.policy_delay
     with open(tmp_path / "metrics.csv") as f:
         names = {row["name"] for row in csv.DictReader(f)}
     for name in ["train/episode_return", "train/success_rate", "critic/critic_loss", "critic/q_mean",
@@ -95,15 +96,41 @@ def test_action_scaling_and_space_parsing():
 
 def test_config_validation_and_presets():
     with pytest.raises(ValueError, match="env_kwargs"):
-        TrainConfig(env_kwargs="{not json")
-    with pytest.raises(ValueError, match="updates_per_step"):
-        TrainConfig(updates_per_step=0)
+        SerialConfig(env_kwargs="{not json")
+    with pytest.raises(ValueError, match="LearnConfig.updates_per_step"):
+        LearnConfig(updates_per_step=0)
     paper = preset("paper")
     assert not paper.critic.twin_q and paper.critic.policy_delay == 1
     assert paper.critic.target_noise_std == 0 and paper.agent.message_noise_std == 0
     assert paper.critic.critic_lr_power < paper.agent.actor_lr_power < paper.agent.encoder_lr_power
     with pytest.raises(ValueError, match="preset"):
         preset("nope")
+
+
+class _ClosingEnv:
+    """A speaker-listener env that records its close()."""
+
+    closed: list[object] = []
+
+    def __init__(self) -> None:
+        self.env = parallel_env(speaker_image=True)
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.env, name)
+
+    def close(self) -> None:
+        _ClosingEnv.closed.append(self)
+        self.env.close()
+
+
+def test_the_trainer_closes_its_training_and_evaluation_envs(tmp_path):
+    _ClosingEnv.closed = []
+    with SerialTrainer(_cfg(tmp_path, total_steps=20, learning_starts=10, eval_every=0), _ClosingEnv) as trainer:
+        trainer.train()
+        trainer.evaluate(episodes=1)
+        made = [trainer.env, trainer.eval_env]
+        assert _ClosingEnv.closed == []
+    assert sorted(map(id, _ClosingEnv.closed)) == sorted(map(id, made))
 
 
 def test_serial_env_parses_pettingzoo_api():
@@ -114,7 +141,7 @@ def test_serial_env_parses_pettingzoo_api():
 def test_train_command_runs_the_serial_trainer(tmp_path, capsys):
     from deploy.cli import train as train_command
 
-    assert train_command.Config is TrainConfig
+    assert train_command.Config is SerialConfig
     cfg = _cfg(tmp_path, total_steps=36, eval_every=36, progress=True)   # rich display on
     assert train_command.run(cfg) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -20,8 +20,8 @@ from agents.node import AgentNode, AgentNodeSettings
 from common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
+from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import make_agent_learner, make_critic, make_sent_store
-from deploy.build.run_config import TrainConfig
 from protocol import keys
 from protocol.bus import BadInputLog, Inbox
 from protocol.codec import encode
@@ -167,10 +167,10 @@ def test_inbox_is_bounded_in_all_too() -> None:
 
 
 # ------------------------------------------------------------------ the agent node
-def small_training() -> TrainConfig:
+def small_training() -> LearnConfig:
     agent = AgentConfig(message_size=4, feature_dim=8, conv_channels=4, conv_layers=2, hidden=16, hidden_layers=1,
                         image_buffer_size=64, encoder_batch=4)
-    return TrainConfig(learning_starts=1, encoder_every=1, agent=agent)
+    return LearnConfig(learning_starts=1, encoder_every=1, agent=agent)
 
 
 SPACES = SpacesMessage(vector_dim=36, image_shape=np.zeros(0, np.int64), action_dim=2, **head(0, "sim"))
@@ -387,7 +387,7 @@ LAYOUTS = [AgentLayout(name="uav1", vector_dim=4, image_shape=None, action_dim=2
 
 def make_critic_node(tmp_path: Path | None = None, layouts: list[AgentLayout] = LAYOUTS, groups: int = 1
                      ) -> CriticNode:
-    config = TrainConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
+    config = LearnConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
                                              replay_capacity=100))
     settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=1000, timeout_s=8.0, groups=groups,
                                   checkpoint_path=str(tmp_path / "critic.pt") if tmp_path else "")
@@ -597,7 +597,7 @@ def test_a_replay_capacity_beyond_the_machines_memory_is_refused_naming_the_fiel
     check_fits("critic.replay_capacity", 100, 100 * 64)
     with pytest.raises(ValueError, match="critic.replay_capacity=1,000,000,000 needs .* lower critic.replay_capacity"):
         check_fits("critic.replay_capacity", 10**9, 80 * 10**9, total=16 * 2**30)
-    huge = TrainConfig(critic=CriticConfig(replay_capacity=physical_memory_bytes() // 8))
+    huge = LearnConfig(critic=CriticConfig(replay_capacity=physical_memory_bytes() // 8))
     with pytest.raises(ValueError, match="critic.replay_capacity"):
         make_critic(huge, LAYOUTS)
 

@@ -1,10 +1,11 @@
-"""Settings every role process shares: run id, team, bus, run folder, learning config."""
+"""What the bus roles are configured with: ``RoleConfig`` (run id, team, bus, run folder, learning settings), shared by
+``AgentRunConfig`` (``l2c agent``) and ``CriticRunConfig`` (``l2c critic``), which ``l2c up`` writes for its roles."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from deploy.build.run_config import TrainConfig
+from deploy.build.learn_config import LearnConfig
 from protocol import keys
 from protocol.bus import BusConfig
 
@@ -38,8 +39,8 @@ class RoleConfig:
     message or the critic's batch replies are given up after a quarter of it, the critic's progress after half."""
     bus: BusConfig = field(default_factory=joining_bus)
     """How this process joins the Zenoh bus."""
-    train: TrainConfig = field(default_factory=TrainConfig)
-    """Learning hyper-parameters; every role of a run must use the same values."""
+    train: LearnConfig = field(default_factory=LearnConfig)
+    """Learning settings; every role of a run must use the same values."""
 
     def __post_init__(self) -> None:
         keys.check_name("run", self.run)
@@ -56,8 +57,35 @@ class RoleConfig:
         refuse_serial_only(self.train)
 
 
-def refuse_serial_only(train: TrainConfig) -> None:
+def refuse_serial_only(train: LearnConfig) -> None:
     """What the bus roles cannot do yet is refused by name, never ignored."""
     if train.feature_gradient_weight > 0:
         raise ValueError(f"train.feature_gradient_weight={train.feature_gradient_weight}: task-shaped features run in "
                          "the serial trainer only so far (l2c train); the bus roles do not carry them yet")
+
+
+@dataclass
+class AgentRunConfig(RoleConfig):
+    """An agent process."""
+
+    id: str = "uav1"
+    """This agent's id (one of --team)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        keys.check_name("id", self.id)
+        if self.id not in self.team:
+            raise ValueError(f"id {self.id!r} is not in team {self.team}")
+
+
+@dataclass
+class CriticRunConfig(RoleConfig):
+    """The critic process."""
+
+    max_transitions: int = 0
+    """Finish after this many transitions, with their updates done (0: run until stopped)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.max_transitions < 0:
+            raise ValueError(f"max_transitions must be >= 0, got {self.max_transitions}")

@@ -1,4 +1,4 @@
-"""One builder: how every role, and the serial trainer, makes its pieces from the run's ``TrainConfig``.
+"""One builder: how every role, and the serial trainer, makes its pieces from the run's ``LearnConfig``.
 
 The serial trainer and the distributed roles must build the same networks from the same
 seeds and see the same episodes (the equivalence test relies on it), so both build here:
@@ -27,7 +27,7 @@ from common.device import CPU
 from common.memory import check_fits
 from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer
-from deploy.build.run_config import TrainConfig
+from deploy.build.learn_config import LearnConfig
 from deploy.build.seeds import agent_seed, critic_seed
 from protocol.layout import AgentLayout, image_shape_of
 from protocol.schemas import SpacesMessage
@@ -36,7 +36,7 @@ from protocol.schemas import SpacesMessage
 
 
 # ------------------------------------------------------------------------ layouts
-def agent_layout(config: TrainConfig, team: Sequence[str], agent_id: str, vector_dim: int,
+def agent_layout(config: LearnConfig, team: Sequence[str], agent_id: str, vector_dim: int,
                  image_shape: tuple[int, int, int] | None, action_dim: int) -> AgentLayout:
     """Agent ``agent_id``'s layout from what the env provides it (vector, camera, actuators)."""
     message = config.agent.message_size
@@ -45,7 +45,7 @@ def agent_layout(config: TrainConfig, team: Sequence[str], agent_id: str, vector
                        feature_dim=config.agent.feature_dim)
 
 
-def replay_layout(config: TrainConfig, layouts: Sequence[AgentLayout]
+def replay_layout(config: LearnConfig, layouts: Sequence[AgentLayout]
                   ) -> tuple[list[list[tuple[int, str]]], np.ndarray]:
     """Replay segments (compact dtypes) per agent and the mask of the inputs the critic normalises."""
     segments = [layout.segments(config.feature_dtype) for layout in layouts]
@@ -54,7 +54,7 @@ def replay_layout(config: TrainConfig, layouts: Sequence[AgentLayout]
 
 
 # ------------------------------------------------------------------------ learners
-def agent_learner(config: TrainConfig, team: Sequence[str], layout: AgentLayout,
+def agent_learner(config: LearnConfig, team: Sequence[str], layout: AgentLayout,
                   device: torch.device = CPU) -> AgentLearner:
     """The learner of ``layout``'s agent on ``device``, once its image buffer is known to fit in memory.
 
@@ -67,7 +67,7 @@ def agent_learner(config: TrainConfig, team: Sequence[str], layout: AgentLayout,
                         device=device)
 
 
-def actor_copies(config: TrainConfig, team: Sequence[str], layouts: Sequence[AgentLayout],
+def actor_copies(config: LearnConfig, team: Sequence[str], layouts: Sequence[AgentLayout],
                  device: torch.device = CPU) -> list[AgentLearner]:
     """The critic's copies of the agents' actors (``actors_learn_at = "critic"``), in team order: each starts
     from its agent's initial weights (the same seed); no autoencoder, no images."""
@@ -75,7 +75,7 @@ def actor_copies(config: TrainConfig, team: Sequence[str], layouts: Sequence[Age
                          device=device, actor_only=True) for layout in layouts]
 
 
-def make_agent_learner(config: TrainConfig, team: Sequence[str], agent_id: str, spaces: SpacesMessage,
+def make_agent_learner(config: LearnConfig, team: Sequence[str], agent_id: str, spaces: SpacesMessage,
                        device: torch.device = CPU) -> AgentLearner:
     """Agent ``agent_id``'s learner on ``device`` for the sizes the simulator announced."""
     layout = agent_layout(config, team, agent_id, spaces.vector_dim, image_shape_of(spaces.image_shape),
@@ -83,7 +83,7 @@ def make_agent_learner(config: TrainConfig, team: Sequence[str], agent_id: str, 
     return agent_learner(config, team, layout, device)
 
 
-def make_sent_store(config: TrainConfig, learner: AgentLearner, groups: int = 1) -> SentObservations:
+def make_sent_store(config: LearnConfig, learner: AgentLearner, groups: int = 1) -> SentObservations:
     """The agent's store of what it sent, laid out like the critic's replay (a little longer than it; a multiple
     of ``groups``, so that the rollout groups' frames never share a slot: ``agents.sent_observations``)."""
     segments = learner.spec.segments(config.feature_dtype)
@@ -93,7 +93,7 @@ def make_sent_store(config: TrainConfig, learner: AgentLearner, groups: int = 1)
     return SentObservations(capacity, segments)
 
 
-def make_critic(config: TrainConfig, layouts: Sequence[AgentLayout], device: torch.device = CPU
+def make_critic(config: LearnConfig, layouts: Sequence[AgentLayout], device: torch.device = CPU
                 ) -> tuple[CentralCritic, ReplayBuffer]:
     """The central critic on ``device`` and its replay buffer (CPU numpy) for the agents' layouts (in team order)."""
     segments, mask = replay_layout(config, layouts)

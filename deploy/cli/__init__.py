@@ -17,7 +17,7 @@ from typing import Any
 
 from deploy.build import presets
 from deploy.cli.command import Command
-from deploy.config import ConfigError, add_arguments, from_args, load_toml
+from deploy.config import ConfigError, add_arguments, from_args
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "up": ("deploy.cli.up", "start every role of a run on this machine (supervised), with a live status"),
@@ -78,7 +78,7 @@ def _add_command_arguments(sub: argparse.ArgumentParser, command: Command) -> No
         defaults = from_args(command.config, argparse.Namespace(), _preset_base(command, presets.COMMANDS_DEFAULT))
     for name, text in command.positionals:
         sub.add_argument(name, nargs="?", default=argparse.SUPPRESS, help=text)
-    add_arguments(sub, command.config, defaults=defaults, hidden=frozenset(command.not_used))
+    add_arguments(sub, command.config, defaults=defaults)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -104,7 +104,6 @@ def command_config(argv: Sequence[str]) -> tuple[Command, Any]:
     from_file_or_preset = bool(args.config or preset_name)
     try:
         base = _preset_base(command, preset_name or presets.COMMANDS_DEFAULT) if command.takes_preset else None
-        _refuse_not_used(command, given, load_toml(args.config) if args.config else {})
         config = from_args(command.config, args, base)
         if command.resolve is not None:
             config = command.resolve(config, given, from_file_or_preset)
@@ -119,22 +118,6 @@ def _preset_base(command: Command, name: str) -> dict:
     for part in reversed(command.preset_section or ()):
         base = {part: base}
     return base
-
-
-def _refuse_not_used(command: Command, given: set[str], from_file: dict) -> None:
-    """A field this command does not use, set by a flag or the --config file: say which and what to use instead,
-    rather than run without it."""
-    named = sorted((given | set(_dotted(from_file))) & set(command.not_used))
-    if named:
-        raise ConfigError("; ".join(f"--{n.replace('.', '-').replace('_', '-')} is not used here: "
-                                    f"{command.not_used[n]}" for n in named))
-
-
-def _dotted(table: dict, prefix: str = "") -> list[str]:
-    out = []
-    for k, v in table.items():
-        out += _dotted(v, f"{prefix}{k}.") if isinstance(v, dict) else [f"{prefix}{k}"]
-    return out
 
 
 if __name__ == "__main__":

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -11,28 +10,14 @@ import torch
 from agents.node import AgentNode, AgentNodeSettings
 from common.checkpoint import CheckpointError
 from common.device import DeviceUnavailable, resolve_device
-from deploy.build.role_config import RoleConfig
+from deploy.build.role_config import AgentRunConfig
 from deploy.build.roles import make_agent_learner, make_sent_store
 from deploy.cli.command import Command
 from deploy.orchestrate.supervisor import FATAL_EXIT
-from protocol.keys import Role, check_name
+from protocol.keys import Role
 from protocol.node import NodeRuntime
 
 log = logging.getLogger("l2c.agent")
-
-
-@dataclass
-class AgentRunConfig(RoleConfig):
-    """An agent process."""
-
-    id: str = "uav1"
-    """This agent's id (one of --team)."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        check_name("id", self.id)
-        if self.id not in self.team:
-            raise ValueError(f"id {self.id!r} is not in team {self.team}")
 
 
 Config = AgentRunConfig

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 
@@ -27,9 +27,6 @@ class Command:
     resolve: Callable[[Any, set[str], bool], Any] | None = None
     """Turns the parsed Config into the one to run, given the flags that were set and whether a --config file or a
     preset was named (``l2c up --resume`` reads the run's saved config here); raises ValueError naming a flag."""
-
-    not_used: Mapping[str, str] = field(default_factory=dict)
-    """Dotted Config fields this command ignores -> what to use instead: set by a flag or file, they are refused."""
 
     @property
     def takes_preset(self) -> bool:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -11,27 +10,13 @@ import torch
 from common.checkpoint import CheckpointError
 from common.device import DeviceUnavailable, resolve_device
 from critic.node import CriticNode, CriticNodeSettings
-from deploy.build.role_config import RoleConfig
+from deploy.build.role_config import CriticRunConfig
 from deploy.build.roles import actor_copies, make_critic
 from deploy.build.seeds import sampling_seed
 from deploy.cli.command import Command
 from deploy.orchestrate.supervisor import FATAL_EXIT
 from protocol.keys import Role
 from protocol.node import NodeRuntime
-
-
-@dataclass
-class CriticRunConfig(RoleConfig):
-    """The critic process."""
-
-    max_transitions: int = 0
-    """Finish after this many transitions, with their updates done (0: run until stopped)."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.max_transitions < 0:
-            raise ValueError(f"max_transitions must be >= 0, got {self.max_transitions}")
-
 
 Config = CriticRunConfig
 

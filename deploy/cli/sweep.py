@@ -2,8 +2,9 @@
 
 Each (preset, seed) trains in ``<out>/runs/<preset>_s<seed>/`` (an ``l2c train`` run folder); a run
 whose summary says finished is skipped, an interrupted one resumes from its checkpoint, so running
-the same command again continues the sweep. Fields of ``--train-*`` that differ from the defaults
-override every preset. The aggregate (written after every run and with ``--aggregate-only``): per
+the same command again continues the sweep. Each run trains on the task and budget of the serial run's flags
+(``--env-kwargs``, ``--total-steps``, ``--eval-*``, as ``l2c train``'s); fields of ``--train-*`` that differ from the
+defaults override every preset. The aggregate (written after every run and with ``--aggregate-only``): per
 preset, the evaluation success curve as the mean over seeds with a 95% percentile-bootstrap band
 (messages live and zeroed), and the final success per seed, its mean with a bootstrap interval and
 the pooled Wilson interval over all final evaluation episodes; as ``<name>.png``, ``<name>.md`` and
@@ -22,18 +23,20 @@ from typing import Any
 import numpy as np
 
 from deploy.build import presets
-from deploy.build.run_config import TrainConfig
+from deploy.build.learn_config import LearnConfig
 from deploy.cli.command import Command
 from deploy.config import build
 from deploy.report.stats import bootstrap_mean_ci, wilson_interval
 from deploy.report.train import evaluations
+from deploy.serial.config import SerialConfig, SerialRun
 
 
 @dataclass
-class SweepConfig:
-    """Seeds x presets with the serial trainer (resumable), aggregated with 95% intervals."""
+class SweepConfig(SerialRun):
+    """Seeds x presets with the serial trainer (resumable), aggregated with 95% intervals. The serial run's fields
+    (env, total_steps, eval_*, ...) are every run's."""
 
-    preset: list[str] = field(default_factory=lambda: ["default", "paper"])
+    preset: list[str] = field(default_factory=lambda: ["paper_td3", "paper"])
     """Presets to compare (deploy/build/presets/NAME.toml)."""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     """Training seeds of every preset."""
@@ -45,10 +48,12 @@ class SweepConfig:
     """File stem of the aggregate results."""
     aggregate_only: bool = False
     """Only aggregate the runs already there (train nothing)."""
-    train: TrainConfig = field(default_factory=lambda: TrainConfig(progress=False))
-    """Training settings of every run; fields changed from the defaults override each preset."""
+    train: LearnConfig = field(default_factory=LearnConfig)
+    """Learning settings of every run; fields changed from the defaults override each preset (train.seed is
+    --seeds')."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if not self.preset:
             raise ValueError("preset must name at least one preset")
         for name in self.preset:
@@ -79,17 +84,24 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def learn_overrides(config: SweepConfig) -> dict[str, Any]:
+    """The --train-* values that differ from LearnConfig's defaults (they override every preset)."""
+    diff = _diff(dataclasses.asdict(config.train), dataclasses.asdict(LearnConfig()))
+    return {k: v for k, v in diff.items() if k != "seed"}
+
+
 def overrides(config: SweepConfig) -> dict[str, Any]:
-    """The --train-* values that differ from TrainConfig's defaults (they override every preset)."""
-    ignore = {"run_dir", "seed", "resume", "progress"}
-    diff = _diff(dataclasses.asdict(config.train), dataclasses.asdict(TrainConfig()))
-    return {k: v for k, v in diff.items() if k not in ignore}
+    """What every run of the sweep sets apart from the presets' and the defaults' values: the serial run's fields
+    and the --train-* ones that differ from the defaults (in one table, as the aggregate records them)."""
+    run = {f.name: getattr(config, f.name) for f in dataclasses.fields(SerialRun)}
+    return {**_diff(run, dataclasses.asdict(SerialRun())), **learn_overrides(config)}
 
 
-def run_config(config: SweepConfig, name: str, seed: int) -> TrainConfig:
-    values = _merge(presets.values(name), overrides(config))
-    values.update(run_dir=str(Path(config.out) / "runs" / f"{name}_s{seed}"), seed=seed, resume=True, progress=False)
-    return build(TrainConfig, values)
+def run_config(config: SweepConfig, name: str, seed: int) -> SerialConfig:
+    learning = {**_merge(presets.values(name), learn_overrides(config)), "seed": seed}
+    run = {f.name: getattr(config, f.name) for f in dataclasses.fields(SerialRun)}
+    return build(SerialConfig, {**run, "run_dir": str(Path(config.out) / "runs" / f"{name}_s{seed}"), "resume": True,
+                                "progress": False, "train": learning})
 
 
 def _finished(run_dir: Path, total_steps: int) -> bool:
@@ -157,7 +169,7 @@ def aggregate(config: SweepConfig) -> dict[str, Any]:
                 final = {"per_seed": finals, "mean": float(fm), "ci95_low": float(fl), "ci95_high": float(fh),
                          "env_step": [int(by_seed[s][-1]["env_step"]) for s in seeds if by_seed[s]]}
                 if metric == "success_rate":
-                    n = config.train.eval_episodes
+                    n = config.eval_episodes
                     k = int(round(sum(f * n for f in finals)))
                     final["pooled_episodes"] = n * len(finals)
                     final["pooled_wilson_ci95"] = list(wilson_interval(k, n * len(finals)))

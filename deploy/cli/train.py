@@ -1,9 +1,9 @@
 """`l2c train`: the one-process (serial) trainer behind the CLI.
 
-The CLI builds ``Config`` from command-line flags (help text from the field docstrings; the
-fields ``agent`` and ``critic`` are nested dataclasses ``AgentConfig`` and ``CriticConfig``)
-and calls ``run(config)``. ``preset(name)`` gives the named starting points ("default",
-"paper", "lean"); ``PRESETS`` lists them.
+The CLI builds ``Config`` (``deploy.serial.config.SerialConfig``) from command-line flags (help text from the field
+docstrings): the run's own settings (``--env``, ``--total-steps``, ``--eval-*``, ``--run-dir``, ...) and the learning
+settings in ``train`` (``--train-*``, the same as ``l2c up``'s), where ``--preset`` puts its values; then calls
+``run(config)``.
 """
 
 from __future__ import annotations
@@ -13,18 +13,18 @@ import sys
 import time
 from pathlib import Path
 
-from deploy.build.run_config import PRESETS, TrainConfig, preset
 from deploy.cli.command import Command
 from deploy.config import save
 from deploy.report.train import tensorboard_note, write_report
+from deploy.serial.config import SerialConfig
 from deploy.serial.trainer import SerialTrainer
 
-Config = TrainConfig
+Config = SerialConfig
 
-__all__ = ["Config", "PRESETS", "preset", "run"]
+__all__ = ["Config", "run"]
 
 
-def run(config: TrainConfig) -> int:
+def run(config: SerialConfig) -> int:
     """Train until config.total_steps; on Ctrl-C save a checkpoint (resume with resume=True).
 
     The run folder gets config.toml, metrics.csv, TensorBoard events, checkpoint.pt and report/
@@ -37,25 +37,26 @@ def run(config: TrainConfig) -> int:
     except (ValueError, ImportError, AttributeError, TypeError) as err:  # e.g. a discrete action space
         print(f"l2c train: error: {err}", file=sys.stderr)
         return 2
-    save(config, run_dir / "config.toml")
-    print(tensorboard_note(run_dir), file=sys.stderr)
-    started = time.monotonic()
-    status, code = "failed", 1
-    try:
-        history = trainer.train()
-        status, code = "finished", 0
-    except KeyboardInterrupt:
-        path = trainer.save_checkpoint()
-        print(f"interrupted at env step {trainer.env_step}; checkpoint saved to {path}")
-        status, code = "interrupted", 130
-        return code
-    finally:
-        summary = write_report(run_dir, status, trainer.env_step, trainer.episode, time.monotonic() - started)
+    with trainer:  # its envs are closed however the run ends
+        save(config, run_dir / "config.toml")
+        print(tensorboard_note(run_dir), file=sys.stderr)
+        started = time.monotonic()
+        status, code = "failed", 1
+        try:
+            history = trainer.train()
+            status, code = "finished", 0
+        except KeyboardInterrupt:
+            path = trainer.save_checkpoint()
+            print(f"interrupted at env step {trainer.env_step}; checkpoint saved to {path}")
+            status, code = "interrupted", 130
+            return code
+        finally:
+            summary = write_report(run_dir, status, trainer.env_step, trainer.episode, time.monotonic() - started)
     last = history[-1] if history else {}
     print(json.dumps({"command": "train", "status": summary["status"], "env_steps": trainer.env_step,
                       "episodes": trainer.episode, "run_dir": config.run_dir, "last_eval": last}))
     return code
 
 
-COMMAND = Command(config=Config, run=run, preset_section=())
+COMMAND = Command(config=Config, run=run, preset_section=("train",))
 """What `l2c train` is to the CLI."""

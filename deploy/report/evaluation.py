@@ -18,6 +18,7 @@ checkpoints/agent-<id>.pt) or an ``l2c train`` run folder / checkpoint.pt.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from collections import Counter
@@ -34,6 +35,7 @@ from agents.messages import peers_of, received_messages
 from common.checkpoint import safe_load
 from common.device import CPU
 from deploy.build import roles
+from deploy.build.learn_config import LearnConfig
 from deploy.build.seeds import evaluation_episode_seed
 from deploy.report.stats import wilson_interval
 
@@ -45,7 +47,7 @@ class TeamPolicy:
     """The agents' actors and encoders with the message channel between them (deterministic)."""
 
     def __init__(self, io: Sequence[Any], learners: Sequence[AgentLearner]) -> None:
-        self.io = list(io)                 # deploy.serial.env_adapter.AgentIO per agent (split, scale)
+        self.io = list(io)                 # deploy.build.env_adapter.AgentIO per agent (split, scale)
         self.learners = list(learners)
         self.names = [x.name for x in self.io]
         self.specs = [ag.spec for ag in self.learners]
@@ -240,7 +242,8 @@ class LoadedTeam:
     source: str
     """'up' or 'train'."""
     run_dir: Path
-    train_config: Any
+    train_config: LearnConfig
+    """The learning settings the team was trained with."""
     env_steps: int
     """Transitions (up) or env steps (train) the checkpoint was trained for."""
     details: dict = field(default_factory=dict)
@@ -256,9 +259,9 @@ def _load_actor_encoder(learner: AgentLearner, state: dict) -> None:
         learner.feature_encoder.eval()
 
 
-def _team(env: Any, names: Sequence[str], train_config: Any, device: torch.device
+def _team(env: Any, names: Sequence[str], train_config: LearnConfig, device: torch.device
           ) -> tuple[list[Any], list[AgentLearner]]:
-    from deploy.serial.env_adapter import describe_agent
+    from deploy.build.env_adapter import describe_agent
 
     io = [describe_agent(n, env.observation_space(n), env.action_space(n)) for n in names]
     learners = [roles.agent_learner(train_config, names, roles.agent_layout(
@@ -296,15 +299,20 @@ def load_team(path: str | Path, require_consistent: bool = True, device: torch.d
 
 
 def _load_up(run_dir: Path, require_consistent: bool, device: torch.device) -> LoadedTeam:
-    from deploy.cli.up import UpConfig
+    from deploy.build.learn_config import split_saved
     from deploy.config import build, load_toml
+    from simulator.config import SimConfig
     from simulator.env import UrbanSearchEnv
 
     if not (run_dir / "config.toml").exists():
         raise FileNotFoundError(f"{run_dir}/config.toml is missing: not an l2c up run folder")
-    up = build(UpConfig, load_toml(run_dir / "config.toml"))
+    saved = load_toml(run_dir / "config.toml")  # l2c up's UpConfig: only its team, task and learning are read here
+    learning, _ = split_saved(saved.get("train", {}))  # runs written before the split kept serial fields there
+    team = list(saved.get("team", ["uav1", "uav2"]))
+    sim = build(SimConfig, saved.get("sim", {}), "sim.")
+    train = build(LearnConfig, learning, "train.")
     states = {}
-    for agent in up.team:
+    for agent in team:
         p = run_dir / "checkpoints" / f"agent-{agent}.pt"
         if not p.exists():
             raise FileNotFoundError(f"{p} is missing (has agent {agent} saved a checkpoint yet?)")
@@ -316,41 +324,45 @@ def _load_up(run_dir: Path, require_consistent: bool, device: torch.device) -> L
                            f"{learned}, at transitions {transitions}); try again once every agent has saved")
 
     def make_env(render: bool = False) -> Any:
-        return UrbanSearchEnv(dataclasses.replace(up.sim, render_mode="rgb_array" if render else None))
+        return UrbanSearchEnv(dataclasses.replace(sim, render_mode="rgb_array" if render else None))
 
-    env = make_env()
-    io, learners = _team(env, up.team, up.train, device)
-    env.close()
-    for ag, agent in zip(learners, up.team, strict=True):
+    with contextlib.closing(make_env()) as env:
+        io, learners = _team(env, team, train, device)
+    for ag, agent in zip(learners, team, strict=True):
         _load_actor_encoder(ag, states[agent]["learner"])
-    return LoadedTeam(TeamPolicy(io, learners), make_env, "up", run_dir, up.train,
-                      min(transitions.values()), {"transitions": transitions, "sim": dataclasses.asdict(up.sim)})
+    return LoadedTeam(TeamPolicy(io, learners), make_env, "up", run_dir, train,
+                      min(transitions.values()), {"transitions": transitions, "sim": dataclasses.asdict(sim)})
 
 
 def _load_train(checkpoint: Path, run_dir: Path, device: torch.device) -> LoadedTeam:
-    from deploy.build.run_config import TrainConfig
+    from deploy.build.env_adapter import make_env_factory
+    from deploy.build.learn_config import split_saved
     from deploy.config import build
-    from deploy.serial.env_adapter import make_env_factory
 
     state = safe_load(checkpoint)
-    config = build(TrainConfig, dict(state["config"]))
-    factory = make_env_factory(config.env, config.env_kwargs)
-    kwargs = json.loads(config.env_kwargs)
+    # l2c train's SerialConfig, or the flat TrainConfig of checkpoints and policies written before the split
+    learning, run = split_saved(dict(state["config"]))
+    config = build(LearnConfig, learning, "train.")
+    env_spec, kwargs_json = str(run.get("env", "simulator:parallel_env")), str(run.get("env_kwargs", "{}"))
+    factory = make_env_factory(env_spec, kwargs_json)
+    kwargs = json.loads(kwargs_json)
 
     def make_env(render: bool = False) -> Any:
-        if render and config.env.startswith("simulator"):
-            return make_env_factory(config.env, json.dumps({**kwargs, "render_mode": "rgb_array"}))()
+        if render and env_spec.startswith("simulator"):
+            return make_env_factory(env_spec, json.dumps({**kwargs, "render_mode": "rgb_array"}))()
         return factory()
 
     env = make_env()
-    names = list(env.possible_agents)
-    io, learners = _team(env, names, config, device)
-    if hasattr(env, "close"):
-        env.close()
+    try:
+        names = list(env.possible_agents)
+        io, learners = _team(env, names, config, device)
+    finally:
+        if hasattr(env, "close"):
+            env.close()
     for ag, st in zip(learners, state["agents"], strict=True):
         _load_actor_encoder(ag, st)
     return LoadedTeam(TeamPolicy(io, learners), make_env, "train", run_dir, config, int(state["env_step"]),
-                      {"env": config.env, "env_kwargs": kwargs})
+                      {"env": env_spec, "env_kwargs": kwargs})
 
 
 def export_policy(checkpoint: str | Path, out: str | Path) -> Path:

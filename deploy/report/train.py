@@ -40,7 +40,7 @@ def evaluations(metrics_csv: Path) -> list[dict[str, Any]]:
 
 def write_report(run_dir: Path, status: str, env_steps: int, episodes: int, seconds: float) -> dict[str, Any]:
     """report/summary.json and report/learning_curve.png; returns the summary."""
-    from deploy.cli.up import plot_learning_curve
+    from deploy.report.curves import plot_learning_curve
 
     report = run_dir / "report"
     report.mkdir(parents=True, exist_ok=True)

@@ -8,8 +8,10 @@ of agent j's extended action at step t is part of every other agent's observatio
 
 Everything is built by ``deploy.build.roles`` and every update round is ``critic.rounds`` plus the
 agents' ``round_actions`` / ``apply_q_gradient``, exactly as the critic and agent nodes run
-them over the bus (``tests/test_distributed_equivalence.py``). Settings: ``deploy.build.run_config``;
-env: ``deploy.serial.env_adapter``; figures: ``deploy.report.metrics``.
+them over the bus (``tests/test_distributed_equivalence.py``). Settings: ``deploy.serial.config`` (the run) and
+``deploy.build.learn_config`` (the learning, in ``config.train``); env: ``deploy.build.env_adapter``; figures:
+``deploy.report.metrics``. The trainer owns its training and evaluation envs: ``close()`` (or a ``with`` block)
+closes both.
 
 Checkpoints hold all networks, optimisers, schedules, replay, image buffers, counters and RNG
 states; the environment itself is not checkpointed, so a resumed run starts a new episode.
@@ -17,6 +19,7 @@ states; the environment itself is not checkpointed, so a resumed run starts a ne
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import random
@@ -34,10 +37,10 @@ from common.schedules import sync_due
 from common.tally import EpisodeTally, MetricMeans
 from critic.rounds import UpdateCredit, critic_round, local_round, sample_batch
 from deploy.build import roles, seeds
-from deploy.build.run_config import TrainConfig
+from deploy.build.env_adapter import describe_agent, make_env_factory
 from deploy.report import evaluation
 from deploy.report.metrics import EpisodeLog, MetricsWriter
-from deploy.serial.env_adapter import describe_agent, make_env_factory
+from deploy.serial.config import SerialConfig
 from protocol.codec import wire_rounded
 
 SOURCE = "train"
@@ -47,13 +50,38 @@ SOURCE = "train"
 class SerialTrainer:
     """Runs environment, agents and critic in one process (see module docstring)."""
 
-    def __init__(self, config: TrainConfig, env_fn: Callable[[], Any] | None = None) -> None:
+    def __init__(self, config: SerialConfig, env_fn: Callable[[], Any] | None = None) -> None:
         self.config = c = config
-        torch.set_num_threads(c.torch_threads)
-        self.device = resolve_device(c.device, "--device")  # before the env: a bad flag fails fast
+        torch.set_num_threads(c.train.torch_threads)
+        self.device = resolve_device(c.train.device, "--train-device")  # before the env: a bad flag fails fast
         self.env_fn = env_fn or make_env_factory(c.env, c.env_kwargs)
-        self.env = self.env_fn()
-        self.eval_env = None
+        self._envs = contextlib.ExitStack()  # the training env, and the evaluation env once made: close() closes both
+        self.env = self._open_env()
+        self.eval_env: Any = None
+        try:
+            self._build(c)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open_env(self) -> Any:
+        env = self.env_fn()
+        if hasattr(env, "close"):
+            self._envs.enter_context(contextlib.closing(env))
+        return env
+
+    def close(self) -> None:
+        """Close the training and evaluation envs (the learners hold no other resource)."""
+        self._envs.close()
+
+    def __enter__(self) -> SerialTrainer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _build(self, config: SerialConfig) -> None:
+        c = config.train
         self.names = list(self.env.possible_agents)
         self.io = [describe_agent(n, self.env.observation_space(n), self.env.action_space(n))
                    for n in self.names]
@@ -71,7 +99,7 @@ class SerialTrainer:
         self.env_step = 0
         self.episode = 0
         self.credit = UpdateCredit(c.learning_starts, c.updates_per_step)
-        self.run_dir = Path(c.run_dir)
+        self.run_dir = Path(config.run_dir)
         self.history: list[dict[str, float]] = []   # evaluation results
         self.tally = EpisodeTally()
         self._obs: list[np.ndarray] | None = None
@@ -100,7 +128,7 @@ class SerialTrainer:
         return raw, messages, reward, terminated, truncated, success
 
     def _reset(self) -> None:
-        raw, _ = self.env.reset(seed=seeds.episode_seed(self.config.seed, self.episode))
+        raw, _ = self.env.reset(seed=seeds.episode_seed(self.config.train.seed, self.episode))
         self._messages = [np.zeros(s.message_dim, np.float32) for s in self.specs]
         self._obs = self._abstract(raw, self._received(self._messages), store_images=True)
         self.replay.start_episode(self._obs)
@@ -113,8 +141,7 @@ class SerialTrainer:
         """One env step with exploration; stores the transition. Returns episode stats at end."""
         if self._obs is None:
             self._reset()
-        c = self.config
-        if self.env_step < c.learning_starts:
+        if self.env_step < self.config.train.learning_starts:
             actions = [ag.random_action() for ag in self.agents]
         else:
             actions = [ag.act(o, self.env_step, explore=True)
@@ -160,7 +187,7 @@ class SerialTrainer:
             n = min(len(images), ag.config.encoder_batch)
             start = ag.spec.vector_dim
             dl_df = self._wire(grad[torch.from_numpy(held)][:n, start:start + ag.spec.image_feature_dim])
-            step = ag.feature_gradient_step(images[:n], dl_df, self.config.feature_gradient_weight)
+            step = ag.feature_gradient_step(images[:n], dl_df, self.config.train.feature_gradient_weight)
             m.update({f"agent/{ag.spec.name}/{k}": v for k, v in step.items()})
             m[f"agent/{ag.spec.name}/feature_gradient_rows"] = float(n)
         return m
@@ -170,7 +197,7 @@ class SerialTrainer:
 
         Actions and Q-gradients are rounded as the wire would round them (``update_wire_dtype``),
         so that this trainer learns what the distributed roles learn."""
-        batch = sample_batch(self.replay, self.config.critic, self.rng)
+        batch = sample_batch(self.replay, self.config.train.critic, self.rng)
         if self.copies:  # the whole round at the critic: nothing crosses a wire, nothing is rounded
             critic_metrics, actor_metrics = local_round(self.critic, batch, self.copies)
             m = {f"critic/{k}": v for k, v in critic_metrics.items()}
@@ -197,13 +224,13 @@ class SerialTrainer:
 
     def _wire(self, values: torch.Tensor) -> torch.Tensor:
         """``values`` as the receiving role decodes them (float32; rounded through float16 if the wire is)."""
-        return torch.from_numpy(wire_rounded(values.detach().numpy(), self.config.update_wire_dtype))
+        return torch.from_numpy(wire_rounded(values.detach().numpy(), self.config.train.update_wire_dtype))
 
     def encoder_round(self, step: int) -> dict[str, float]:
         """The autoencoder updates each agent's schedule calls for at env step ``step``."""
         m = {}
         for ag in self.agents:
-            for k, v in ag.scheduled_encoder_steps(step, self.config.encoder_every).items():
+            for k, v in ag.scheduled_encoder_steps(step, self.config.train.encoder_every).items():
                 m[f"agent/{ag.spec.name}/{k}"] = v
         return m
 
@@ -213,7 +240,7 @@ class SerialTrainer:
         means = MetricMeans()
         for _ in range(self.credit.rounds_after(step)):
             means.add(self.update_round())
-        if self.copies and sync_due(step, self.config.learning_starts, self.config.actor_sync_every):
+        if self.copies and sync_due(step, self.config.train.learning_starts, self.config.train.actor_sync_every):
             self.sync_actors()
         means.add(self.encoder_round(step))
         return means.pop()
@@ -221,7 +248,7 @@ class SerialTrainer:
     def sync_actors(self) -> None:
         """The agents act from now on with their critic copies' weights, as the wire carries them."""
         for ag, copy in zip(self.agents, self.copies, strict=True):
-            ag.load_actor_weights(wire_rounded(copy.actor_weights(), self.config.update_wire_dtype))
+            ag.load_actor_weights(wire_rounded(copy.actor_weights(), self.config.train.update_wire_dtype))
 
     # --------------------------------------------------------------- evaluation
     def evaluate(self, episodes: int | None = None, seed: int | None = None,
@@ -232,7 +259,7 @@ class SerialTrainer:
         episodes = episodes or c.eval_episodes
         seed = c.eval_seed if seed is None else seed
         if self.eval_env is None:
-            self.eval_env = self.env_fn()
+            self.eval_env = self._open_env()
         results = evaluation.evaluate(self.eval_env, self.team,
                                       evaluation.evaluation_seeds(seed, episodes),
                                       "zero" if zero_messages else "live")

@@ -84,7 +84,7 @@ def describe_agent(name: str, obs_space: spaces.Space, act_space: spaces.Space) 
 
 
 def make_env_factory(spec: str, kwargs_json: str) -> Callable[[], Any]:
-    """``TrainConfig.env`` ('module:function') and ``env_kwargs`` -> a function making the env."""
+    """``SerialConfig.env`` ('module:function') and ``env_kwargs`` -> a function making the env."""
     mod_name, fn_name = spec.split(":", 1)
     fn = getattr(importlib.import_module(mod_name), fn_name)
     kwargs = json.loads(kwargs_json)

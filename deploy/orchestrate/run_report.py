@@ -1,0 +1,50 @@
+"""The end of an ``l2c up`` run: the evaluation of its final checkpoints, and its report (report/summary.json with
+the bandwidth per topic, the learning curve, the evaluations)."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from deploy.orchestrate.in_run_eval import UpEvaluator
+from deploy.orchestrate.supervised_run import RunEnd
+from deploy.orchestrate.supervisor import RoleProcess, Supervisor
+from deploy.orchestrate.watcher import RunWatcher
+from deploy.report.bandwidth import write_report
+from deploy.report.curves import plot_learning_curve
+
+log = logging.getLogger("l2c.up")
+
+
+def final_evaluations(evaluator: UpEvaluator | None, watcher: RunWatcher, end: RunEnd, eval_every: int,
+                      episodes: int) -> list[dict[str, Any]]:
+    """Evaluate the checkpoints the roles saved on exit (unless the run failed or never reached ``eval_every``),
+    stop the evaluator, and return every evaluation of the run."""
+    if evaluator is None:
+        return []
+    if end.status != "failed" and watcher.env_steps >= eval_every:
+        log.info("evaluating the final checkpoints (%d episodes)", episodes)
+        for entry in evaluator.final():
+            watcher.on_eval(entry)
+    evaluator.stop()
+    return evaluator.history
+
+
+def write_run_report(folder: Path, end: RunEnd, watcher: RunWatcher, supervisor: Supervisor,
+                     roles: list[RoleProcess], history: list[dict[str, Any]]) -> dict[str, Any]:
+    """report/: the bandwidth figures, summary.json and learning_curve.png; returns the summary."""
+    figures = write_report(watcher.meter(), folder / "report")
+    summary: dict[str, Any] = {
+        "bench": "up", "status": end.status, "env_steps": watcher.env_steps, "episodes": watcher.episodes,
+        "env_steps_per_s": round(watcher.steps_per_s(), 2),
+        "network_bytes_per_step": round(figures["network_bytes_per_step"], 1),
+        "raw_images_to_network_ratio": round(figures["raw_images_to_network_ratio"], 2),
+        "restarts": {r.name: r.restarts for r in roles}, "run_dir": str(folder),
+        "final_eval": history[-1] if history else None, "eval": history}
+    if supervisor.failed:
+        summary["failure"] = supervisor.failed
+    (folder / "report" / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    plot_learning_curve(folder / "episodes.csv", folder / "report" / "learning_curve.png", evaluations=history)
+    return summary

@@ -1,0 +1,117 @@
+"""``l2c up``'s config: the whole run on this machine (simulators, one process per agent, critic, supervisor)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from deploy.build.learn_config import LearnConfig, split_saved
+from deploy.build.role_config import RoleConfig, refuse_serial_only
+from deploy.config import build, load_toml
+from protocol import keys
+from protocol.bus import BusConfig
+from simulator.config import SimConfig
+
+
+def _up_bus() -> BusConfig:
+    return BusConfig(listen=["tcp/127.0.0.1:0"], connect=[])
+
+
+@dataclass
+class UpConfig:
+    """A whole run on this machine: simulator, one process per agent, critic."""
+
+    run: str = ""
+    """Run id, also the run folder's name under --runs-dir (empty: run-<date>-<time>, a fresh run)."""
+    steps: int = 0
+    """Stop everything once the critic has stored and learned from this many env steps (0: run until Ctrl-C)."""
+    runs_dir: str = "runs"
+    """Parent folder of run folders."""
+    resume: bool = False
+    """Continue the run in an existing run folder from its checkpoints (otherwise an existing folder is refused)."""
+    port: int = 7447
+    """Loopback TCP port of the run's hub (group 0's simulator listens on it)."""
+    groups: int = 1
+    """Rollout groups: simulator processes, each an independent copy of the task with its own episodes (seeded
+    apart), all feeding the one critic; each agent process serves every group (one actor per agent)."""
+    team: list[str] = field(default_factory=lambda: ["uav1", "uav2"])
+    """Agent ids, in the critic's order; must be the simulator's agents."""
+    lockstep: bool = True
+    """Deterministic lockstep (agents wait for the critic's update round before acting); otherwise free-running:
+    agents act at once, waiting only to stay within 32 steps of what the critic has stored."""
+    max_restarts: int = 3
+    """Restart a crashed role at most this many times."""
+    checkpoint_every: int = 5_000
+    """Roles checkpoint every this many transitions, and on exit."""
+    status_every_s: float = 1.0
+    """Refresh period of the live status, seconds."""
+    timeout_s: float = 30.0
+    """The run's one timeout: the simulator's wait for each command before its fallback (hover, never stored);
+    every other wait on a peer is a fraction of it, and lost messages are sent again every timeout/20 s."""
+    eval_every: int = 10_000
+    """Evaluate the latest agent checkpoints every this many env steps, messages live and zeroed, and at the end
+    (0: never; evaluations happen at checkpoint steps, so let --checkpoint-every divide it)."""
+    eval_episodes: int = 20
+    """Episodes of each evaluation (fixed seeds, disjoint from training's; --eval-seed picks the set, >= 1)."""
+    eval_seed: int = 1_000_000
+    """First index of the evaluation set (odd reset seeds, disjoint from every training episode's), as l2c train's
+    --eval-seed."""
+    record_every: int = 0
+    """Film the first episode of every N-th evaluation as H.264 MP4 under videos/ (0: never)."""
+    secure: bool = False
+    """Per-run certificates (in <run folder>/secure/): TLS with mutual authentication between the roles, and an
+    access-control config that lets each role publish only its own keys and subscribe only to what it needs."""
+    bus: BusConfig = field(default_factory=_up_bus)
+    """How the roles join the bus: listen (every role but the simulator, which listens on the hub port), connect
+    (extra endpoints for every role, e.g. a router), mode, a Zenoh config file for every role (not with --secure)."""
+    sim: SimConfig = field(default_factory=SimConfig)
+    """The simulated task (its episodes are seeded from train.seed, as l2c train seeds them)."""
+    train: LearnConfig = field(default_factory=LearnConfig)
+    """Learning settings shared by the agents and the critic."""
+    critic_torch_threads: int = 0
+    """torch threads of the critic process alone (0: train.torch_threads, as every role). With the actors trained at
+    the critic (train.actors_learn_at = critic) nearly all the learning is the critic's: it may use a core the other
+    roles leave idle."""
+
+    def __post_init__(self) -> None:
+        if not self.run:
+            self.run = time.strftime("run-%Y%m%d-%H%M%S")
+        keys.check_name("run", self.run)
+        if self.steps < 0:
+            raise ValueError(f"steps must be >= 0, got {self.steps}")
+        if not 1 <= self.port <= 65535:
+            raise ValueError(f"port must be in 1..65535, got {self.port}")
+        if not 1 <= self.groups <= keys.MAX_GROUPS:
+            raise ValueError(f"groups must be in 1..{keys.MAX_GROUPS}, got {self.groups}")
+        if self.max_restarts < 0:
+            raise ValueError(f"max_restarts must be >= 0, got {self.max_restarts}")
+        if self.status_every_s <= 0:
+            raise ValueError(f"status_every_s must be > 0, got {self.status_every_s}")
+        if self.critic_torch_threads < 0:
+            raise ValueError(f"critic_torch_threads must be >= 0, got {self.critic_torch_threads}")
+        refuse_serial_only(self.train)
+        for name in ("eval_every", "record_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.eval_episodes < 1:
+            raise ValueError(f"eval_episodes must be >= 1, got {self.eval_episodes}")
+        RoleConfig(run=self.run, team=self.team)  # same checks as the roles will make
+        from simulator.env import AGENTS
+
+        if sorted(self.team) != sorted(AGENTS):  # otherwise the roles would wait for each other for ever
+            raise ValueError(f"team {self.team} must list the simulator's agents {list(AGENTS)} (in any order)")
+        if self.secure and self.bus.zenoh_config_file:
+            raise ValueError("secure and bus.zenoh_config_file exclude each other: --secure writes each role's "
+                             "Zenoh config itself")
+
+
+def saved_up_config(path: Path) -> UpConfig:
+    """A run folder's config.toml. Runs written before the learning settings were split from the serial run's kept
+    l2c train's fields in [train] too: those are dropped (l2c up never read them), and its train.eval_seed is
+    the run's eval_seed."""
+    values = load_toml(path)
+    learning, serial_only = split_saved(values.get("train", {}))
+    if "eval_seed" in serial_only:
+        values.setdefault("eval_seed", serial_only["eval_seed"])
+    return build(UpConfig, {**values, "train": learning})
