@@ -72,8 +72,8 @@ def _add_command_arguments(sub: argparse.ArgumentParser, command: Command) -> No
     defaults = None
     if command.takes_preset:
         sub.add_argument("--preset", metavar="NAME", default=None,
-                         help=f"learning preset deploy/build/presets/NAME.toml ({', '.join(presets.names())}), "
-                         f"under --config and the flags (default: {presets.COMMANDS_DEFAULT})")
+                         help=f"learning preset deploy/build/presets/NAME.toml ({', '.join(presets.names())}): the "
+                         f"--train-* values, under --config and the flags (default: {presets.COMMANDS_DEFAULT})")
         # the help shows what a run without --preset gets
         defaults = from_args(command.config, argparse.Namespace(), _preset_base(command, presets.COMMANDS_DEFAULT))
     for name, text in command.positionals:
