@@ -8,8 +8,9 @@ one made for other sizes (``checkpoint_problem``) and then never overwrites it.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -85,3 +86,36 @@ def checkpoint_problem(saved: Any, current: Any) -> str | None:
     if saved is None or saved == current:
         return None
     return f"made for {saved}, this run has {current}"
+
+
+class CheckpointFile:
+    """One role's checkpoint file: resumed from if there is one, saved over atomically, and once refused (it cannot
+    be read, or was made for other spaces or layouts) neither loaded nor ever overwritten: the role exits with the
+    ``CheckpointError`` (code 78, no restart) and the file stays for a person to look at."""
+
+    def __init__(self, path: str | Path | None) -> None:
+        self.path = str(path or "")
+        self.refused = False
+
+    @property
+    def writable(self) -> bool:
+        """A path is set and what is there was not refused."""
+        return bool(self.path) and not self.refused
+
+    @contextlib.contextmanager
+    def judging(self) -> Iterator[None]:
+        """A ``CheckpointError`` raised inside (reading the file, or what is saved beside it) refuses the file."""
+        try:
+            yield
+        except CheckpointError:
+            self.refused = True
+            raise
+
+    def load(self, apply: Callable[[dict[str, Any]], None]) -> dict[str, Any] | None:
+        """``restore`` the file into the role (``apply``); None when there is none."""
+        with self.judging():
+            return restore(self.path, apply)
+
+    def save(self, state: dict[str, Any]) -> Path | None:
+        """Write ``state`` unless there is no path or the file was refused (then None)."""
+        return save_checkpoint(self.path, state) if self.writable else None

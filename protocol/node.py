@@ -38,6 +38,7 @@ from protocol.bus import (
 )
 from protocol.keys import Role, Stream
 from protocol.meter import BandwidthMeter
+from protocol.outbox import Outgoing, PublishMetrics
 from protocol.schemas import MetricsMessage, TrafficField, TrafficMessage
 from protocol.trust import SENDER_OF_ROLE
 
@@ -236,3 +237,28 @@ class NodeRuntime:
             if deadline is not None and time.monotonic() > deadline:
                 return False
         return False
+
+
+class Publishers:
+    """A node's publishers by stream, entity and group, declared up front (before the node announces itself), that
+    put what its protocol state machine hands over (``protocol.outbox``), in order."""
+
+    def __init__(self, node: NodeRuntime) -> None:
+        self.node = node
+        self._by_topic: dict[tuple[str, str, int], MeteredPublisher] = {}
+        self._metrics: MeteredPublisher | None = None
+
+    def declare(self, stream: Stream, entity_id: str, group: int = 0) -> None:
+        self._by_topic[(stream.name, entity_id, group)] = self.node.publisher(stream, entity_id, group=group)
+
+    def declare_metrics(self, stream: Stream, entity_id: str) -> None:
+        """The node's metrics topic (dropped under congestion), and its traffic report beside it."""
+        self._metrics = self.node.publisher(stream, entity_id, must_arrive=False)
+
+    def put(self, outgoing: Outgoing) -> None:
+        for item in outgoing:
+            if isinstance(item, PublishMetrics):
+                assert self._metrics is not None, "this node declared no metrics topic"
+                self.node.publish_metrics(self._metrics, item.step, item.episode, item.values)
+            else:
+                self._by_topic[(item.stream.name, item.entity, item.group)].put(item.message)
