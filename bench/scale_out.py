@@ -1,7 +1,7 @@
 """Scale-out figures: how fast one critic takes in transitions, and env steps/s with N rollout groups.
 
 (a) **Critic ingest**, transitions/s, with updates off and on. Two ways:
-    - ``in_process``: the critic node's own code path (``CriticNode._dispatch`` / ``_advance``, every message
+    - ``in_process``: the critic's own code path (``critic.protocol.CriticProtocol.handle`` / ``advance``, every message
       decoded by the codec first, as the inbox does), with no bus: what the node's Python costs;
     - ``bus``: a real critic node on loopback Zenoh, fed by a fake publisher of outcome and observation messages
       (48 steps ahead of the critic's progress at most, so nothing is dropped): what a real critic takes in. The
@@ -29,7 +29,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -39,7 +38,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from critic.config import CriticConfig  # noqa: E402
-from critic.node import CriticNode, CriticNodeSettings  # noqa: E402
+from critic.node import CriticNodeSettings  # noqa: E402
+from critic.protocol import CriticProtocol  # noqa: E402
 from deploy.build.learn_config import LearnConfig  # noqa: E402
 from deploy.build.roles import make_critic  # noqa: E402
 from deploy.cli.smoke import free_port  # noqa: E402
@@ -87,32 +87,16 @@ def _step_messages(t: int, rng: np.random.Generator, epoch: int) -> list[object]
     return out
 
 
-class _Offline:
-    """What the critic node needs of ``NodeRuntime``, with no bus (publishers drop what they are given)."""
-
-    def __init__(self) -> None:
-        self.run, self.role, self.entity_id, self.bad, self.stopping = RUN, Role.CRITIC, "main", BadInputLog("c"), False
-
-    def inbox(self, *args: object, **kwargs: object) -> None:
-        return None
-
-    def publisher(self, *args: object, **kwargs: object) -> SimpleNamespace:
-        return SimpleNamespace(put=lambda message: None)
-
-    def publish_metrics(self, *args: object, **kwargs: object) -> None:
-        pass
-
-
-def _reply_all(node: CriticNode) -> None:
+def _reply_all(node: CriticProtocol) -> None:
     """Answer the round in flight as the agents would (zeros of the right shapes), through the codec."""
-    r = node.round
+    r = node.rounds.round
     m = len(r.batch.index)
     for layout in LAYOUTS:
         k = layout.ext_action_dim
-        reply = BatchReply(run=RUN, sender=layout.name, episode=0, step=0, epoch=node.epochs.epoch or 0,
+        reply = BatchReply(run=RUN, sender=layout.name, episode=0, step=0, epoch=node.lines[0].epochs.epoch or 0,
                            batch_id=r.batch_id, actions=np.zeros((m if r.want_policy_actions else 0, k), np.float32),
                            target_actions=np.zeros((m, k), np.float32))
-        node._dispatch(decode(encode(reply), BatchReply))
+        node.handle(decode(encode(reply), BatchReply))
 
 
 def ingest_in_process(transitions: int, updates: bool) -> tuple[float, float]:
@@ -121,8 +105,8 @@ def ingest_in_process(transitions: int, updates: bool) -> tuple[float, float]:
     config = _training()
     warm = 1_000 if updates else 0  # updates need something to sample: filled first, not timed
     settings = CriticNodeSettings(team=TEAM, learning_starts=warm if updates else 10**9)
-    node = CriticNode(_Offline(), settings, lambda layouts: make_critic(config, layouts))  # type: ignore[arg-type]
-    node._build(LAYOUTS)
+    critic, replay = make_critic(config, LAYOUTS)
+    node = CriticProtocol(settings, RUN, BadInputLog("critic"), LAYOUTS, critic, replay, [], [(None, None)])
     rng = np.random.default_rng(0)
     steps = int((warm + transitions) * EPISODE / (EPISODE - 1)) + 2
     payloads = [[(encode(m), type(m)) for m in _step_messages(t, rng, 1)] for t in range(steps)]
@@ -131,11 +115,11 @@ def ingest_in_process(transitions: int, updates: bool) -> tuple[float, float]:
         if first < 0 and node.transitions >= warm:
             began, cpu, first = time.perf_counter(), time.process_time(), node.transitions
         for payload, schema in parts:
-            node._dispatch(decode(payload, schema))
-        node._advance()
-        while node.round is not None:
+            node.handle(decode(payload, schema))
+        node.advance()
+        while node.rounds.round is not None:
             _reply_all(node)
-            node._advance()
+            node.advance()
         if first >= 0 and node.transitions - first >= transitions:
             break
     done = node.transitions - first

@@ -133,15 +133,15 @@ def test_two_groups_fill_one_replay_each_separated_at_its_episode_ends(topology:
     assert node.transitions == K and node.critic.updates > 0
     valid = np.flatnonzero(replay.valid)
     assert len(valid) == K  # every transition of both groups in the one replay (no overwrite at this size)
-    groups = node.frame_groups[valid]
+    groups = node.protocol.frames.groups[valid]
     per_group = {g: int((groups == g).sum()) for g in range(GROUPS)}
     assert min(per_group.values()) >= 10, per_group  # both groups fed it
     nxt = replay.next[valid]
-    assert (node.frame_groups[nxt] == groups).all()  # o' is always its own group's ...
-    assert (node.frame_steps[nxt] == node.frame_steps[valid] + 1).all()  # ... next step
+    assert (node.protocol.frames.groups[nxt] == groups).all()  # o' is always its own group's ...
+    assert (node.protocol.frames.steps[nxt] == node.protocol.frames.steps[valid] + 1).all()  # ... next step
     ends = 0
     for k, n, g in zip(valid, nxt, groups, strict=True):
-        before, after = outcomes[g][int(node.frame_steps[k])], outcomes[g][int(node.frame_steps[n])]
+        before, after = outcomes[g][int(node.protocol.frames.steps[k])], outcomes[g][int(node.protocol.frames.steps[n])]
         assert before.episode == after.episode and not after.episode_start  # never across an episode end
         assert not (before.terminated or before.truncated)  # nothing is stored out of a last observation
         assert np.isclose(replay.reward[k], after.reward)

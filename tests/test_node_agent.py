@@ -283,7 +283,7 @@ def test_agent_node_resynchronises_after_lost_messages(system) -> None:
     assert expect(sent["reply"]).batch_id == 1
     progress(fakes, 1, gradients=1)
     expect(sent["command"], 1, timeout=2.5)  # before the 5 s critic timeout
-    assert agent.node.counters["critic_timeouts"] == 0 and agent.node.gradients.lost == 1
+    assert agent.node.counters["critic_timeouts"] == 0 and agent.node.protocol.rounds.gradients.lost == 1
     # The next request counts that gradient: answered at once, and its reply again when asked again.
     request_batch(fakes, 2, 1, batch)
     first = expect(sent["reply"], timeout=2.0)

@@ -1,13 +1,15 @@
 """One test per trust rule (protocol/trust.py): a forged message in, its refusal counted, the node's state unchanged.
 
-The nodes run here without a bus (a stub runtime records what they would publish), so each
-rule is checked in milliseconds; tests/test_secure.py checks what only the bus can (mTLS, ACL).
+The roles' protocol state machines (``agents.protocol``, ``critic.protocol``) run here without a bus (what they
+hand over to send is recorded by topic), so each rule is checked in milliseconds; tests/test_secure.py checks what
+only the bus can (mTLS, ACL).
 """
 
 from __future__ import annotations
 
 import copy
 import pickle
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -16,10 +18,12 @@ import pytest
 import torch
 
 from agents.config import AgentConfig
-from agents.node import AgentNode, AgentNodeSettings
-from common.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from agents.node import AgentNodeSettings
+from agents.protocol import AgentProtocol
+from common.checkpoint import CheckpointError, CheckpointFile, load_checkpoint, save_checkpoint
 from critic.config import CriticConfig
-from critic.node import CriticNode, CriticNodeSettings
+from critic.node import CriticNodeSettings
+from critic.protocol import CriticProtocol
 from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import make_agent_learner, make_critic, make_sent_store
 from protocol import keys
@@ -65,6 +69,35 @@ class StubRuntime:
     def publisher(self, stream, entity_id, must_arrive=True, group=0):
         box = self.sent.setdefault(f"{stream.name}/{entity_id}" + (f"/g{group}" if group else ""), [])
         return SimpleNamespace(put=box.append)
+
+
+class Recorded:
+    """A role's protocol state machine with no bus: what it hands over to send is recorded by topic
+    (``<stream>/<entity>[/g<group>]``) in ``published``; everything else is the machine's own."""
+
+    def __init__(self, machine: AgentProtocol | CriticProtocol) -> None:
+        object.__setattr__(self, "machine", machine)
+        object.__setattr__(self, "published", {})
+
+    def _record(self, outgoing: list) -> None:
+        for item in outgoing:
+            if hasattr(item, "topic"):
+                self.published.setdefault(item.topic, []).append(item.message)
+
+    def handle(self, message: object, group: int = 0) -> None:
+        self._record(self.machine.handle(message, group))
+
+    def advance(self) -> None:
+        self._record(self.machine.advance())
+
+    def give_up_lost_gradients(self, now: float) -> None:
+        self._record(self.machine.give_up_lost_gradients(now))
+
+    def __getattr__(self, name: str):
+        return getattr(self.machine, name)
+
+    def __setattr__(self, name: str, value: object) -> None:
+        setattr(self.machine, name, value)
 
 
 def head(step: int, sender: str, episode: int = 0, epoch: int = EPOCH) -> dict:
@@ -177,28 +210,27 @@ SPACES = SpacesMessage(vector_dim=36, image_shape=np.zeros(0, np.int64), action_
 
 
 def make_agent(tmp_path: Path | None = None, spaces: SpacesMessage = SPACES, max_norm: float = 100.0,
-               lockstep: bool = True) -> AgentNode:
+               lockstep: bool = True) -> Recorded:
     config = small_training()
     settings = AgentNodeSettings(agent_id="uav1", team=TEAM, learning_starts=1, encoder_every=1,
                                  max_q_gradient_norm=max_norm, lockstep=lockstep,
                                  checkpoint_path=str(tmp_path / "agent.pt") if tmp_path else "")
-    agent = AgentNode(StubRuntime(Role.AGENT, "uav1"), settings,
-                      lambda s: make_agent_learner(config, TEAM, "uav1", s),
-                      lambda learner: make_sent_store(config, learner))
-    agent._build(spaces)
-    return agent
+    learner = make_agent_learner(config, TEAM, "uav1", spaces)
+    agent = AgentProtocol(settings, RUN, BadInputLog("uav1"), learner, make_sent_store(config, learner), [spaces])
+    agent.load_checkpoint()
+    return Recorded(agent)
 
 
-def feed_step(agent: AgentNode, step: int, start: bool = False) -> None:
+def feed_step(agent: Recorded, step: int, start: bool = False) -> None:
     """The simulator's step, the peer's message of the step before, then the critic's progress."""
     if not start:
-        agent._dispatch(AgentMessage(message=np.zeros(4, np.float32), **head(step - 1, "uav2")))
-    agent._dispatch(StateMessage(vector=np.zeros(36, np.float32), **head(step, "sim")))
-    agent._dispatch(outcome(step, start))
-    agent._advance()
-    agent._dispatch(CriticProgress(transitions=step, updates=0, gradients=0, **head(step, "critic")))
-    agent._advance()
-    assert agent.assembler.last_popped == step and agent.step is None
+        agent.handle(AgentMessage(message=np.zeros(4, np.float32), **head(step - 1, "uav2")))
+    agent.handle(StateMessage(vector=np.zeros(36, np.float32), **head(step, "sim")))
+    agent.handle(outcome(step, start))
+    agent.advance()
+    agent.handle(CriticProgress(transitions=step, updates=0, gradients=0, **head(step, "critic")))
+    agent.advance()
+    assert agent.assembler.last_popped == step and agent.groups[0].step is None
 
 
 def request(batch_id: int, width: int = 40, rows: int = 4, gradients_before: int = 0) -> BatchRequest:
@@ -208,12 +240,13 @@ def request(batch_id: int, width: int = 40, rows: int = 4, gradients_before: int
                         want_policy_actions=True, **head(0, "critic"))
 
 
-def snapshot(agent: AgentNode) -> dict:
+def snapshot(agent: Recorded) -> dict:
     return {"actor": [p.detach().clone() for p in agent.learner.actor.parameters()],
             "pending": copy.deepcopy(agent.assembler._pending), "last_popped": agent.assembler.last_popped,
-            "peer_messages": dict(agent.peer_messages), "progress": (agent.progress_step, agent.progress_gradients),
-            "batches": list(agent.batches), "waiting": len(agent.waiting_requests),
-            "sent_steps": agent.sent.steps.copy(), "replies": len(agent.node.sent.get("batch_reply/uav1", []))}
+            "peer_messages": dict(agent.groups[0].peer_messages),
+            "progress": (agent.groups[0].progress_step, agent.groups[0].progress_gradients),
+            "batches": list(agent.rounds.batches), "waiting": len(agent.rounds.waiting_requests),
+            "sent_steps": agent.sent.steps.copy(), "replies": len(agent.published.get("batch_reply/uav1", []))}
 
 
 def assert_unchanged(before: dict, after: dict) -> None:
@@ -225,12 +258,12 @@ def assert_unchanged(before: dict, after: dict) -> None:
 def test_agent_refuses_far_future_steps_and_keeps_its_live_step() -> None:
     agent = make_agent()
     feed_step(agent, 0, start=True)
-    agent._dispatch(StateMessage(vector=np.zeros(36, np.float32), **head(1, "sim")))  # live step 1, incomplete
+    agent.handle(StateMessage(vector=np.zeros(36, np.float32), **head(1, "sim")))  # live step 1, incomplete
     before = snapshot(agent)
     for i in range(70):
-        agent._dispatch(outcome(2**40 + i))
-    agent._dispatch(CriticProgress(transitions=0, updates=0, gradients=0, **head(5_000_000, "critic")))
-    assert agent.node.bad.counts["step_outside_window"] == 70 and agent.node.bad.counts["progress_ahead"] == 1
+        agent.handle(outcome(2**40 + i))
+    agent.handle(CriticProgress(transitions=0, updates=0, gradients=0, **head(5_000_000, "critic")))
+    assert agent.bad.counts["step_outside_window"] == 70 and agent.bad.counts["progress_ahead"] == 1
     assert_unchanged(before, snapshot(agent))
 
 
@@ -239,9 +272,9 @@ def test_agent_refuses_a_replayed_episode_start_of_an_older_epoch() -> None:
     for t in range(3):
         feed_step(agent, t, start=t == 0)
     before = snapshot(agent)
-    agent._dispatch(outcome(0, start=True, epoch=EPOCH - 1))  # a capture of the previous simulator
-    agent._dispatch(outcome(1, start=True))  # a capture of this one: a step already handled
-    assert agent.node.bad.counts["old_epoch"] == 1 and agent.node.bad.counts["step_stale"] == 1
+    agent.handle(outcome(0, start=True, epoch=EPOCH - 1))  # a capture of the previous simulator
+    agent.handle(outcome(1, start=True))  # a capture of this one: a step already handled
+    assert agent.bad.counts["old_epoch"] == 1 and agent.bad.counts["step_stale"] == 1
     assert_unchanged(before, snapshot(agent))  # no restart path: the sent-observation store is intact
 
 
@@ -250,20 +283,20 @@ def test_agent_takes_copies_sent_again_by_the_resynchronisation_for_what_they_ar
     agent = make_agent()
     for t in range(3):
         feed_step(agent, t, start=t == 0)
-    commands = len(agent.node.sent["command/uav1"])
-    agent._dispatch(StateMessage(vector=np.zeros(36, np.float32), **head(2, "sim")))  # the simulator republishes 2
-    agent._dispatch(outcome(2))
-    assert agent.node.bad.total == 0 and agent.counters["resends"] == 1
-    assert agent.node.sent["command/uav1"][-1].step == 2 and len(agent.node.sent["command/uav1"]) == commands + 1
-    agent._dispatch(AgentMessage(message=np.zeros(4, np.float32), **head(2, "uav2")))
-    agent._dispatch(AgentMessage(message=np.zeros(4, np.float32), **head(2, "uav2")))  # resent by uav2
-    agent._dispatch(StateMessage(vector=np.zeros(36, np.float32), **head(3, "sim")))  # step 3 waits for its outcome
-    agent._dispatch(StateMessage(vector=np.zeros(36, np.float32), **head(3, "sim")))  # republished
-    assert agent.node.bad.total == 0
-    agent._dispatch(StateMessage(vector=np.ones(36, np.float32), **head(3, "sim")))  # another state for step 3
-    agent._dispatch(AgentMessage(message=np.ones(4, np.float32), **head(2, "uav2")))  # another message of step 2
-    counts = agent.node.bad.counts
-    assert counts["duplicate_part"] == 1 and counts["duplicate_message"] == 1 and agent.node.bad.total == 2
+    commands = len(agent.published["command/uav1"])
+    agent.handle(StateMessage(vector=np.zeros(36, np.float32), **head(2, "sim")))  # the simulator republishes 2
+    agent.handle(outcome(2))
+    assert agent.bad.total == 0 and agent.counters["resends"] == 1
+    assert agent.published["command/uav1"][-1].step == 2 and len(agent.published["command/uav1"]) == commands + 1
+    agent.handle(AgentMessage(message=np.zeros(4, np.float32), **head(2, "uav2")))
+    agent.handle(AgentMessage(message=np.zeros(4, np.float32), **head(2, "uav2")))  # resent by uav2
+    agent.handle(StateMessage(vector=np.zeros(36, np.float32), **head(3, "sim")))  # step 3 waits for its outcome
+    agent.handle(StateMessage(vector=np.zeros(36, np.float32), **head(3, "sim")))  # republished
+    assert agent.bad.total == 0
+    agent.handle(StateMessage(vector=np.ones(36, np.float32), **head(3, "sim")))  # another state for step 3
+    agent.handle(AgentMessage(message=np.ones(4, np.float32), **head(2, "uav2")))  # another message of step 2
+    counts = agent.bad.counts
+    assert counts["duplicate_part"] == 1 and counts["duplicate_message"] == 1 and agent.bad.total == 2
     assert np.array_equal(agent.assembler.held(3, "state").vector, np.zeros(36, np.float32))  # the first stays
 
 
@@ -271,21 +304,21 @@ def test_agent_refuses_batch_slices_of_the_wrong_width_without_crashing() -> Non
     agent = make_agent()
     before = snapshot(agent)
     for batch_id in range(1, 4):
-        agent._dispatch(request(batch_id, width=41))
-    assert agent.node.bad.counts["batch_bad_shape"] == 3
+        agent.handle(request(batch_id, width=41))
+    assert agent.bad.counts["batch_bad_shape"] == 3
     assert_unchanged(before, snapshot(agent))
-    agent._dispatch(request(4))  # a right one is still answered
-    assert agent.node.sent["batch_reply/uav1"][-1].batch_id == 4
+    agent.handle(request(4))  # a right one is still answered
+    assert agent.published["batch_reply/uav1"][-1].batch_id == 4
 
 
 def test_agent_refuses_a_huge_q_gradient_and_still_applies_the_real_one() -> None:
     agent = make_agent()
-    agent._dispatch(request(1))
+    agent.handle(request(1))
     before = snapshot(agent)
-    agent._dispatch(QGradient(batch_id=1, dq_da=np.full((4, 6), 1e6, np.float32), **head(0, "critic")))
-    assert agent.node.bad.counts["gradient_too_large"] == 1
+    agent.handle(QGradient(batch_id=1, dq_da=np.full((4, 6), 1e6, np.float32), **head(0, "critic")))
+    assert agent.bad.counts["gradient_too_large"] == 1
     assert_unchanged(before, snapshot(agent))
-    agent._dispatch(QGradient(batch_id=1, dq_da=np.ones((4, 6), np.float32), **head(0, "critic")))
+    agent.handle(QGradient(batch_id=1, dq_da=np.ones((4, 6), np.float32), **head(0, "critic")))
     assert agent.gradients_applied == 1 and agent.counters["unknown_batches"] == 0
 
 
@@ -294,12 +327,12 @@ def test_agent_bounds_peer_messages_and_requests() -> None:
     feed_step(agent, 0, start=True)
     before = snapshot(agent)
     for step in range(1_000, 2_000):
-        agent._dispatch(AgentMessage(message=np.zeros(4, np.float32), **head(step, "uav2")))
-    agent._dispatch(AgentMessage(message=np.zeros(3, np.float32), **head(0, "uav2")))
-    agent._dispatch(AgentMessage(message=np.zeros(4, np.float32), **head(0, "uav2", epoch=EPOCH - 1)))
+        agent.handle(AgentMessage(message=np.zeros(4, np.float32), **head(step, "uav2")))
+    agent.handle(AgentMessage(message=np.zeros(3, np.float32), **head(0, "uav2")))
+    agent.handle(AgentMessage(message=np.zeros(4, np.float32), **head(0, "uav2", epoch=EPOCH - 1)))
     for i in range(100):  # requests that wait for gradients that will never come
-        agent._dispatch(request(10 + i, gradients_before=10_000))
-    counts = agent.node.bad.counts
+        agent.handle(request(10 + i, gradients_before=10_000))
+    counts = agent.bad.counts
     assert counts["message_outside_window"] == 1_000 and counts["message_bad_size"] == 1
     assert counts["other_epoch"] == 1 and counts["requests_full"] == 100 - MAX_WAITING_REQUESTS
     after = snapshot(agent)
@@ -311,32 +344,31 @@ def test_agent_is_answering_again_a_resend_interval_after_a_burst_of_lost_gradie
     # A flood that fills the inbox can drop dozens of the critic's Q-gradients in a row. The agent's count
     # then lags the critic's by any amount: the request waits, and a resend interval later it is answered.
     agent = make_agent()
-    agent._dispatch(request(1, gradients_before=0))
-    assert agent.node.sent["batch_reply/uav1"][-1].batch_id == 1 and agent.gradients_applied == 0
-    agent._dispatch(request(60, gradients_before=50))  # gradients 0..49 (batches 1..50) never came
-    assert agent.node.sent["batch_reply/uav1"][-1].batch_id == 1 and len(agent.waiting_requests) == 1
-    agent.waiting_requests = [(since - agent.timeouts.resend_s - 1, r) for since, r in agent.waiting_requests]
-    agent._give_up_lost_gradients()
-    assert agent.node.sent["batch_reply/uav1"][-1].batch_id == 60 and agent.gradients.lost == 50
+    agent.handle(request(1, gradients_before=0))
+    assert agent.published["batch_reply/uav1"][-1].batch_id == 1 and agent.gradients_applied == 0
+    agent.handle(request(60, gradients_before=50))  # gradients 0..49 (batches 1..50) never came
+    assert agent.published["batch_reply/uav1"][-1].batch_id == 1 and len(agent.rounds.waiting_requests) == 1
+    agent.give_up_lost_gradients(now=time.monotonic() + agent.timeouts.resend_s + 1)  # a resend interval later
+    assert agent.published["batch_reply/uav1"][-1].batch_id == 60 and agent.rounds.gradients.lost == 50
     # A gradient for a batch this agent no longer holds moves the count only when it is one the critic could send.
-    agent._dispatch(QGradient(batch_id=7, dq_da=np.full((4, 6), 1e6, np.float32), **head(0, "critic")))
-    assert agent.node.bad.counts["gradient_too_large"] == 1 and agent.gradients_applied == 50
-    agent._dispatch(QGradient(batch_id=7, dq_da=np.ones((4, 6), np.float32), **head(0, "critic")))
+    agent.handle(QGradient(batch_id=7, dq_da=np.full((4, 6), 1e6, np.float32), **head(0, "critic")))
+    assert agent.bad.counts["gradient_too_large"] == 1 and agent.gradients_applied == 50
+    agent.handle(QGradient(batch_id=7, dq_da=np.ones((4, 6), np.float32), **head(0, "critic")))
     assert agent.counters["unknown_batches"] == 1 and agent.gradients_applied == 51
 
 
 def test_agent_checkpoint_of_other_spaces_is_refused_and_never_overwritten(tmp_path: Path) -> None:
     agent = make_agent(tmp_path)
     agent.transitions = 7
-    agent._save_checkpoint()
+    agent.save_checkpoint()
     saved = (tmp_path / "agent.pt").read_bytes()
     other = SpacesMessage(vector_dim=12, image_shape=np.zeros(0, np.int64), action_dim=2, **head(0, "sim"))
     impostor = make_agent(spaces=other)
-    impostor.s.checkpoint_path = str(tmp_path / "agent.pt")
+    impostor.checkpoint = CheckpointFile(tmp_path / "agent.pt")
     with pytest.raises(CheckpointError, match="agent.pt does not fit"):  # joined a different run's spaces
-        impostor._load_checkpoint()  # the role exits on it (code 78, no restart)
-    assert impostor.checkpoint_refused and impostor.transitions == 0
-    impostor._save_checkpoint()
+        impostor.load_checkpoint()  # the role exits on it (code 78, no restart)
+    assert impostor.checkpoint.refused and impostor.transitions == 0
+    impostor.save_checkpoint()
     assert (tmp_path / "agent.pt").read_bytes() == saved
     assert make_agent(tmp_path).transitions == 7  # the right spaces still resume from it
 
@@ -348,15 +380,15 @@ def test_a_resumed_agent_counts_from_the_critics_transitions_once(tmp_path: Path
     (at most checkpoint_every + the free-running lead: 10 + 32 here), never backwards, and only once."""
     agent = make_agent(tmp_path)
     agent.transitions = 7
-    agent._save_checkpoint()
+    agent.save_checkpoint()
     again = make_agent(tmp_path)
     again.s.checkpoint_every = 10
-    again._dispatch(StateMessage(vector=np.zeros(36, np.float32), **head(0, "sim")))
-    again._dispatch(outcome(0, True))
-    again._advance()
-    again._dispatch(CriticProgress(transitions=critic_count, updates=0, gradients=0, **head(0, "critic")))
+    again.handle(StateMessage(vector=np.zeros(36, np.float32), **head(0, "sim")))
+    again.handle(outcome(0, True))
+    again.advance()
+    again.handle(CriticProgress(transitions=critic_count, updates=0, gradients=0, **head(0, "critic")))
     assert again.transitions == adopted
-    again._dispatch(CriticProgress(transitions=critic_count + 5, updates=0, gradients=0, **head(0, "critic")))
+    again.handle(CriticProgress(transitions=critic_count + 5, updates=0, gradients=0, **head(0, "critic")))
     assert again.transitions == adopted
 
 
@@ -386,33 +418,32 @@ LAYOUTS = [AgentLayout(name="uav1", vector_dim=4, image_shape=None, action_dim=2
 
 
 def make_critic_node(tmp_path: Path | None = None, layouts: list[AgentLayout] = LAYOUTS, groups: int = 1
-                     ) -> CriticNode:
+                     ) -> Recorded:
     config = LearnConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
                                              replay_capacity=100))
     settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=1000, timeout_s=8.0, groups=groups,
                                   checkpoint_path=str(tmp_path / "critic.pt") if tmp_path else "")
-    node = CriticNode(StubRuntime(Role.CRITIC, "main"), settings, lambda ls: make_critic(config, ls))
-    for line in node.lines:
-        line.epochs = EpochGate(EPOCH)
-        line.assembler.anchor = 0
-    node._build(layouts)
-    return node
+    critic, replay = make_critic(config, layouts)
+    node = CriticProtocol(settings, RUN, BadInputLog("critic"), layouts, critic, replay, [], [(EPOCH, 0)] * groups)
+    node.load_checkpoint()
+    return Recorded(node)
 
 
-def critic_step(node: CriticNode, t: int, start: bool = False, reward: float = 0.0, epoch: int = EPOCH,
+def critic_step(node: Recorded, t: int, start: bool = False, reward: float = 0.0, epoch: int = EPOCH,
                 obs_size: dict | None = None, group: int = 0) -> None:
-    node._dispatch(outcome(t, start, reward, epoch=epoch), group)
+    node.handle(outcome(t, start, reward, epoch=epoch), group)
     for layout in LAYOUTS:
         size = (obs_size or {}).get(layout.name, layout.obs_dim)
         action = np.zeros(0 if start else layout.ext_action_dim, np.float32)
-        node._dispatch(ObservationMessage(observation=np.zeros(size, np.float32), previous_action=action,
+        node.handle(ObservationMessage(observation=np.zeros(size, np.float32), previous_action=action,
                                           **head(t, layout.name, epoch=epoch)), group)
-    node._advance()
+    node.advance()
 
 
-def critic_state(node: CriticNode) -> tuple:
+def critic_state(node: Recorded) -> tuple:
     return (node.transitions, len(node.replay), float(node.replay.reward[: node.replay.filled].sum()), node.epoch,
-            node.assembler.last_popped, len(node.assembler._pending), len(node.node.sent["progress/main"]))
+            node.lines[0].assembler.last_popped, len(node.lines[0].assembler._pending),
+            len(node.published["progress/main"]))
 
 
 def test_critic_refuses_forged_far_future_steps_and_old_epochs() -> None:
@@ -424,7 +455,7 @@ def test_critic_refuses_forged_far_future_steps_and_old_epochs() -> None:
         critic_step(node, t, reward=12345.0)
     critic_step(node, 0, start=True, epoch=EPOCH - 1)  # a replayed episode start of an older simulator
     critic_step(node, 3, obs_size={"uav1": 5})  # wrong observation size: refused before it takes a slot
-    counts = node.node.bad.counts
+    counts = node.bad.counts
     assert counts["step_outside_window"] == 30 * 3 and counts["old_epoch"] == 3
     assert counts["observation_bad_size"] == 1
     assert critic_state(node)[:5] == before[:5]  # no transition, no reward, no restart
@@ -437,22 +468,22 @@ def test_critic_takes_republished_steps_and_resent_replies_for_copies() -> None:
     for t in range(4):
         critic_step(node, t, start=t == 0)
     before = critic_state(node)[:6]
-    node._dispatch(outcome(3))  # the simulator republishes the step it waits on: held already
-    assert node.node.bad.total == 0 and critic_state(node)[:6] == before
-    r = node.round
+    node.handle(outcome(3))  # the simulator republishes the step it waits on: held already
+    assert node.bad.total == 0 and critic_state(node)[:6] == before
+    r = node.rounds.round
     m = len(r.batch.index)
     good = BatchReply(batch_id=r.batch_id, actions=np.zeros((m if r.want_policy_actions else 0, 4), np.float32),
                       target_actions=np.zeros((m, 4), np.float32), **head(3, "uav1"))
-    node._dispatch(good)
-    node._dispatch(BatchReply(batch_id=r.batch_id, actions=good.actions, target_actions=good.target_actions,
+    node.handle(good)
+    node.handle(BatchReply(batch_id=r.batch_id, actions=good.actions, target_actions=good.target_actions,
                               **head(3, "uav1")))  # its copy, sent again from the agent's cache
-    assert node.node.bad.total == 0
-    stored = node.assembler.last_popped  # the update round of that step waits for its replies
-    node._dispatch(outcome(stored))  # a copy of the step stored last
-    assert node.node.bad.total == 0 and critic_state(node)[:6] == before
-    node._dispatch(outcome(3, reward=5.0))  # not a copy: a forgery of the step held
-    node._dispatch(outcome(stored, reward=5.0))  # and of the step stored
-    assert (node.node.bad.counts["duplicate_part"], node.node.bad.counts["step_stale"]) == (1, 1)
+    assert node.bad.total == 0
+    stored = node.lines[0].assembler.last_popped  # the update round of that step waits for its replies
+    node.handle(outcome(stored))  # a copy of the step stored last
+    assert node.bad.total == 0 and critic_state(node)[:6] == before
+    node.handle(outcome(3, reward=5.0))  # not a copy: a forgery of the step held
+    node.handle(outcome(stored, reward=5.0))  # and of the step stored
+    assert (node.bad.counts["duplicate_part"], node.bad.counts["step_stale"]) == (1, 1)
 
 
 def test_critic_refuses_replies_out_of_range_and_second_replies() -> None:
@@ -460,28 +491,28 @@ def test_critic_refuses_replies_out_of_range_and_second_replies() -> None:
     node.credit.learning_starts = 0
     for t in range(4):
         critic_step(node, t, start=t == 0)
-    assert node.round is not None
-    r = node.round
+    assert node.rounds.round is not None
+    r = node.rounds.round
     m = len(r.batch.index)
     good = {a.name: np.zeros((m, a.ext_action_dim), np.float32) for a in LAYOUTS}
     forged = BatchReply(batch_id=r.batch_id, actions=np.full((m if r.want_policy_actions else 0, 4), 9.0, np.float32),
                         target_actions=np.full((m, 4), 9.0, np.float32), **head(3, "uav1"))
-    node._dispatch(forged)
-    node._dispatch(BatchReply(batch_id=r.batch_id, actions=good["uav1"], target_actions=good["uav1"],
+    node.handle(forged)
+    node.handle(BatchReply(batch_id=r.batch_id, actions=good["uav1"], target_actions=good["uav1"],
                               **head(3, "uav1")))
-    assert node.node.bad.counts["duplicate_reply"] == 1
-    node._dispatch(BatchReply(batch_id=r.batch_id, actions=good["uav2"][: m if r.want_policy_actions else 0],
+    assert node.bad.counts["duplicate_reply"] == 1
+    node.handle(BatchReply(batch_id=r.batch_id, actions=good["uav2"][: m if r.want_policy_actions else 0],
                               target_actions=good["uav2"], **head(3, "uav2")))
     updates = node.critic.updates
-    node._advance()
-    assert node.node.bad.counts["reply_out_of_range"] == 1 and node.critic.updates == updates
+    node.advance()
+    assert node.bad.counts["reply_out_of_range"] == 1 and node.critic.updates == updates
 
 
 def test_critic_checkpoint_of_other_layouts_is_refused_and_never_overwritten(tmp_path: Path) -> None:
     node = make_critic_node(tmp_path)
     for t in range(3):
         critic_step(node, t, start=t == 0)
-    node._save_checkpoint()
+    node.save_checkpoint()
     saved = (tmp_path / "critic.pt").read_bytes()
     wider = [LAYOUTS[0], AgentLayout(name="uav2", vector_dim=9, image_shape=None, action_dim=0, received_dim=2,
                                      message_dim=2, feature_dim=0)]
@@ -492,11 +523,11 @@ def test_critic_checkpoint_of_other_layouts_is_refused_and_never_overwritten(tmp
         make_critic_node(tmp_path, layouts=wider)  # the replay on disk alone is judged by its sizes too
     (tmp_path / "critic.pt").write_bytes(saved)
     impostor = make_critic_node(layouts=wider)
-    impostor.s.checkpoint_path = str(tmp_path / "critic.pt")
+    impostor.checkpoint = CheckpointFile(tmp_path / "critic.pt")
     with pytest.raises(CheckpointError):
-        impostor._load_checkpoint()
-    assert impostor.checkpoint_refused
-    impostor._save_checkpoint()
+        impostor.load_checkpoint()
+    assert impostor.checkpoint.refused
+    impostor.save_checkpoint()
     assert (tmp_path / "critic.pt").read_bytes() == saved
 
 
@@ -506,17 +537,17 @@ def test_a_killed_critic_restarts_with_every_transition_it_stored(tmp_path: Path
     for t in range(12):
         critic_step(node, t, start=t == 0, reward=float(t))
         if t == 4:
-            node._save_checkpoint()  # a checkpoint, then 7 more steps journaled only
+            node.save_checkpoint()  # a checkpoint, then 7 more steps journaled only
     assert node.transitions == 11
-    node.store.close()  # SIGKILL: nothing more is written
+    node.frames.store.close()  # SIGKILL: nothing more is written
     again = make_critic_node(tmp_path)
     assert (again.transitions, len(again.replay)) == (11, 11)
     assert float(again.replay.reward[:again.replay.filled].sum()) == float(sum(range(1, 12)))
-    np.testing.assert_array_equal(again.frame_steps[:12], np.arange(12))
+    np.testing.assert_array_equal(again.frames.steps[:12], np.arange(12))
     assert again.replay.open == {}  # the episode in flight starts again: the next step opens one
-    written = again.frames_written
+    written = again.frames.written
     critic_step(again, 11, reward=11.0)  # the last stored step, sent again by its peers after the restart
-    assert (again.frames_written, again.transitions, again.node.bad.total) == (written, 11, 0)
+    assert (again.frames.written, again.transitions, again.bad.total) == (written, 11, 0)
     critic_step(again, 12, reward=12.0)
     assert again.transitions == 11 and again.counters["episode_breaks"] == 1
     critic_step(again, 13, reward=13.0)
@@ -531,22 +562,22 @@ def test_a_killed_critic_of_two_groups_gives_each_group_back_its_own_transitions
         for g in (0, 1):
             critic_step(node, t, start=t == 0, reward=100.0 * g + t, group=g)
         if t == 3:
-            node._save_checkpoint()
+            node.save_checkpoint()
     assert node.transitions == 14
-    node.store.close()  # SIGKILL
+    node.frames.store.close()  # SIGKILL
     again = make_critic_node(tmp_path, groups=2)
     assert (again.transitions, len(again.replay), again.replay.filled) == (14, 14, 16)
     filled = again.replay.filled
-    stored = {(int(g), int(t)) for g, t in zip(again.frame_groups[:filled], again.frame_steps[:filled], strict=True)}
+    stored = {(int(g), int(t)) for g, t in zip(again.frames.groups[:filled], again.frames.steps[:filled], strict=True)}
     assert stored == {(g, t) for g in (0, 1) for t in range(8)}
     valid = again.replay.valid[:filled]
     for g in (0, 1):  # every reward is stored under the group that earned it
-        mine = valid & (again.frame_groups[:filled] == g)
+        mine = valid & (again.frames.groups[:filled] == g)
         assert sorted(again.replay.reward[:filled][mine].tolist()) == [100.0 * g + t for t in range(1, 8)]
-    written = again.frames_written
+    written = again.frames.written
     for g in (0, 1):
         critic_step(again, 7, reward=100.0 * g + 7, group=g)  # each group's last stored step, resent
-    assert (again.frames_written, again.transitions, again.node.bad.total) == (written, 14, 0)
+    assert (again.frames.written, again.transitions, again.bad.total) == (written, 14, 0)
     for t in (8, 9):
         for g in (0, 1):
             critic_step(again, t, reward=100.0 * g + t, group=g)
@@ -557,7 +588,7 @@ def test_a_replay_folder_without_a_network_checkpoint_is_still_resumed(tmp_path:
     node = make_critic_node(tmp_path)
     for t in range(6):
         critic_step(node, t, start=t == 0)
-    node.store.close()  # killed before its first checkpoint
+    node.frames.store.close()  # killed before its first checkpoint
     assert not (tmp_path / "critic.pt").exists()
     assert make_critic_node(tmp_path).transitions == 5
 
@@ -632,27 +663,28 @@ def test_a_free_running_agent_stays_within_a_bounded_lead_of_the_critic() -> Non
 
     def step(t: int) -> None:
         if t:
-            agent._dispatch(AgentMessage(message=np.zeros(4, np.float32), **head(t - 1, "uav2")))
-        agent._dispatch(StateMessage(vector=np.zeros(36, np.float32), **head(t, "sim")))
-        agent._dispatch(outcome(t, start=t == 0))
-        agent._advance()
+            agent.handle(AgentMessage(message=np.zeros(4, np.float32), **head(t - 1, "uav2")))
+        agent.handle(StateMessage(vector=np.zeros(36, np.float32), **head(t, "sim")))
+        agent.handle(outcome(t, start=t == 0))
+        agent.advance()
 
     for t in range(10):  # no critic heard yet: nothing holds the team back
         step(t)
-    assert agent.step is None
-    agent._dispatch(CriticProgress(transitions=0, updates=0, gradients=0, **head(0, "critic")))
+    assert agent.groups[0].step is None
+    agent.handle(CriticProgress(transitions=0, updates=0, gradients=0, **head(0, "critic")))
     for t in range(10, FREE_RUN_LEAD + 1):
         step(t)
-        assert agent.step is None  # acted at once, no critic round awaited
+        assert agent.groups[0].step is None  # acted at once, no critic round awaited
     step(FREE_RUN_LEAD + 1)
-    assert agent.step is not None and agent.step[0] == FREE_RUN_LEAD + 1  # waits: the critic is too far behind
-    agent._dispatch(CriticProgress(transitions=1, updates=0, gradients=0, **head(1, "critic")))
-    agent._advance()
-    assert agent.step is None and agent.counters["critic_timeouts"] == 0
+    waiting = agent.groups[0].step
+    assert waiting is not None and waiting[0] == FREE_RUN_LEAD + 1  # waits: the critic is too far behind
+    agent.handle(CriticProgress(transitions=1, updates=0, gradients=0, **head(1, "critic")))
+    agent.advance()
+    assert agent.groups[0].step is None and agent.counters["critic_timeouts"] == 0
 
 
 def test_critic_progress_heard_before_the_first_observation_is_no_refusal() -> None:
     """A restarted agent hears the critic's (resent) progress before it has observed a step: not hostile."""
     agent = make_agent()
-    agent._dispatch(CriticProgress(transitions=999, updates=0, gradients=0, **head(1001, "critic")))
-    assert agent.node.bad.total == 0 and agent.progress_step < 0
+    agent.handle(CriticProgress(transitions=999, updates=0, gradients=0, **head(1001, "critic")))
+    assert agent.bad.total == 0 and agent.groups[0].progress_step < 0
