@@ -1,6 +1,6 @@
 """Zenoh helpers: config builder, session lifetime, metered publishers, safe subscribers.
 
-The rules DESIGN.md learned the hard way are built in: multicast scouting off
+The rules docs/architecture.md records, learned the hard way, are built in: multicast scouting off
 and endpoints on loopback by default; BLOCK congestion control for data that
 must arrive (DROP silently lost half a burst); callbacks only decode and
 enqueue; every session is closed; no fork after a session is open.

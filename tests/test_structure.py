@@ -65,6 +65,8 @@ DEPLOY_TOP_LEVEL_MAX = 12
 """Modules directly in deploy/ (the rest lives in the subpackages above)."""
 MODULE_LINES_MAX = 600
 """No project module longer than this: a file that grows past it holds more than one job."""
+INSTANCE_ATTRIBUTES_MAX = 25
+"""No class with more ``self.<name>`` attributes than this (the critic node once had 46)."""
 
 
 def project_modules() -> list[Path]:
@@ -98,3 +100,23 @@ def test_no_module_is_a_god_module() -> None:
     too_long = {str(p.relative_to(ROOT)): n for p in project_modules()
                 if (n := len(p.read_text().splitlines())) > MODULE_LINES_MAX}
     assert not too_long, f"modules over {MODULE_LINES_MAX} lines: {too_long}"
+
+
+def instance_attributes(cls: ast.ClassDef) -> set[str]:
+    names: set[str] = set()
+    for node in ast.walk(cls):
+        targets = (node.targets if isinstance(node, ast.Assign)
+                   else [node.target] if isinstance(node, ast.AnnAssign | ast.AugAssign) else [])
+        for target in targets:
+            names |= {e.attr for e in ast.walk(target)
+                      if isinstance(e, ast.Attribute) and isinstance(e.value, ast.Name) and e.value.id == "self"}
+    return names
+
+
+def test_no_class_holds_too_much_state() -> None:
+    crowded = {}
+    for path in project_modules():
+        for cls in (n for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.ClassDef)):
+            if len(attributes := instance_attributes(cls)) > INSTANCE_ATTRIBUTES_MAX:
+                crowded[f"{path.relative_to(ROOT)}:{cls.name}"] = len(attributes)
+    assert not crowded, f"classes over {INSTANCE_ATTRIBUTES_MAX} instance attributes: {crowded}"
