@@ -7,9 +7,10 @@ every ``--eval-every`` steps the deterministic policy is evaluated on ``--eval-e
 fixed episodes whose seeds no training episode uses, with messages live and zeroed.
 
 The bench is resumable: each run checkpoints under ``--runs-dir`` at every evaluation and
-rewrites ``bench/results/learn_pixels_<config>_s<seed>.json`` (its curve so far, with
+rewrites ``bench/results/archive/learn_pixels_<config>_s<seed>.json`` (its curve so far, with
 ``"finished": false`` until the last step); a finished run is skipped, an interrupted one
-resumes from its checkpoint. ``--aggregate`` plots every run's curve and writes the summary.
+resumes from its checkpoint. ``--aggregate`` plots every run's curve and writes the summary beside them
+(archive/learn_pixels_aggregate.*); ``bench/collect_results.py`` then writes the headline learn_pixels.json.
 
     .venv/bin/python bench/learn_pixels.py --configs keypoints --seeds 0 1 2
     .venv/bin/python bench/learn_pixels.py --configs paper --seeds 0
@@ -41,6 +42,8 @@ from deploy.serial.config import serial_preset  # noqa: E402
 from deploy.serial.trainer import SerialTrainer, first_step_reaching  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
+RUNS = RESULTS / "archive"
+"""Per-run curves and this script's own aggregates (the headline learn_pixels.json: bench/collect_results.py)."""
 
 # Every configuration uses the same task (camera observations, default image sizes, shaped
 # reward) and the same networks and batch as bench/learn_vector.py; they differ in the
@@ -73,7 +76,7 @@ CONFIGS["keypoints_frozen_lean"] = {**CONFIGS["keypoints_frozen"], "preset": "de
 
 
 def result_path(name: str, seed: int) -> Path:
-    return RESULTS / f"learn_pixels_{name}_s{seed}.json"
+    return RUNS / f"learn_pixels_{name}_s{seed}.json"
 
 
 def run_one(name: str, seed: int, args: argparse.Namespace) -> dict:
@@ -123,7 +126,7 @@ def aggregate() -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = [json.loads(p.read_text()) for p in sorted(RESULTS.glob("learn_pixels_*_s*.json"))]
+    runs = [json.loads(p.read_text()) for p in sorted(RUNS.glob("learn_pixels_*_s*.json"))]
     summary: dict = {"bench": "learn_pixels"}
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for k, r in enumerate(runs):
@@ -139,7 +142,7 @@ def aggregate() -> dict:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(RESULTS / "learn_pixels.png", dpi=110)
+    fig.savefig(RUNS / "learn_pixels_aggregate.png", dpi=110)
     for name in sorted({r["config"] for r in runs}):
         rs = sorted((r for r in runs if r["config"] == name), key=lambda r: r["seed"])
         summary[name] = {
@@ -156,9 +159,9 @@ def aggregate() -> dict:
             f"s{r['seed']} " + " ".join(f"{int(h['env_step']) // 1000}k:{h['eval/success_rate']:.2f}/"
                                         f"{h.get('eval_zero_messages/success_rate', math.nan):.2f}"
                                         for h in r["curve"]) for r in rs))
-    summary["png"] = "bench/results/learn_pixels.png"
+    summary["png"] = "bench/results/archive/learn_pixels_aggregate.png"
     summary = nan_to_none(summary)
-    (RESULTS / "learn_pixels.json").write_text(json.dumps(summary, indent=1))
+    (RUNS / "learn_pixels_aggregate.json").write_text(json.dumps(summary, indent=1))
     return summary
 
 

@@ -4,9 +4,10 @@ UAV 2 observes the person's and UAV 1's positions, UAV 1 only its own state, so 
 find the person only through UAV 2's messages. For each reward ('shaped', 'paper') and seed,
 trains with the serial trainer, evaluates the deterministic policy on 100 fixed-seed
 episodes (and again with all messages zeroed) every --eval-every env steps, and writes one
-JSON per run (bench/results/learn_vector_<reward>_s<seed>.json) as soon as it finishes, so
+JSON per run (bench/results/archive/learn_vector_<reward>_s<seed>.json) as soon as it finishes, so
 the bench is incremental: finished runs are skipped, an interrupted run resumes from its
-checkpoint. ``--aggregate`` prints the curves, writes the PNG and the summary JSON.
+checkpoint. ``--aggregate`` prints the curves, writes the PNG and the summary JSON beside them (archive/);
+``bench/collect_results.py`` writes the headline learn_vector.json.
 
 Target: >= 95% success within 100k env steps.
 
@@ -37,6 +38,8 @@ from deploy.serial.config import serial_preset  # noqa: E402
 from deploy.serial.trainer import SerialTrainer, first_step_reaching  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
+RUNS = RESULTS / "archive"
+"""Per-run curves and this script's own aggregates (the headline learn_vector.json: bench/collect_results.py)."""
 
 
 def given(**values: object) -> dict:
@@ -53,7 +56,7 @@ def agent_overrides(args: argparse.Namespace) -> dict:
 
 
 def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
-    out = RESULTS / f"learn_vector_{args.tag}{reward}_s{seed}.json"
+    out = RUNS / f"learn_vector_{args.tag}{reward}_s{seed}.json"
     if out.exists():
         return json.loads(out.read_text())
     env_kwargs = json.dumps({"observation": "ground_truth", "reward": reward})
@@ -99,7 +102,7 @@ def own_files(tag: str, suffix: str) -> list[Path]:
     learn_vector_<tag><reward>.log), and not those of a longer tag that starts with this one."""
     seed = r"_s\d+" if suffix == "json" else r"(_s\d+)?"
     own = re.compile(rf"learn_vector_{re.escape(tag)}(shaped|paper|potential){seed}\.{suffix}")
-    return [p for p in sorted(RESULTS.glob(f"learn_vector_{tag}*.{suffix}")) if own.fullmatch(p.name)]
+    return [p for p in sorted(RUNS.glob(f"learn_vector_{tag}*.{suffix}")) if own.fullmatch(p.name)]
 
 
 def partial_runs(tag: str, done: set) -> list[dict]:
@@ -169,11 +172,11 @@ def aggregate(args: argparse.Namespace) -> dict:
             summary[f"{reward}_unfinished_seeds"] = [r["seed"] for r in rs if r.get("partial")]
     axes[0].set_ylabel("success rate (100 fixed-seed episodes)")
     fig.tight_layout()
-    png = RESULTS / f"learn_vector{('_' + args.tag.rstrip('_')) if args.tag else ''}.png"
+    png = RUNS / f"learn_vector_{args.tag.rstrip('_') or 'main'}_aggregate.png"
     fig.savefig(png, dpi=110)
     summary["png"] = str(png.relative_to(ROOT))
     summary = nan_to_none(summary)
-    (RESULTS / f"learn_vector{('_' + args.tag.rstrip('_')) if args.tag else ''}.json"
+    (RUNS / f"learn_vector_{args.tag.rstrip('_') or 'main'}_aggregate.json"
      ).write_text(json.dumps(summary, indent=1))
     return summary
 
