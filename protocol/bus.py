@@ -282,11 +282,12 @@ class Inbox(_Reading[M]):
     def also(self, key_expr: str, schema: type[WireMessage]) -> Inbox[M]:
         """Feed messages of ``schema`` on ``key_expr`` into this inbox too."""
         self._subscribers.append(
-            self.session.declare_subscriber(key_expr, lambda sample: self._on_sample(sample, schema))
+            self.session.declare_subscriber(key_expr, lambda sample: self.offer(sample, schema))
         )
         return self
 
-    def _on_sample(self, sample: zenoh.Sample, schema: type[WireMessage]) -> None:
+    def offer(self, sample: zenoh.Sample, schema: type[WireMessage]) -> None:
+        """Take ``sample`` in as a subscriber of ``schema`` hands it over: decoded, checked, queued or refused."""
         accepted = accept_sample(sample, schema, self.run, self.bad, self.meter)
         if accepted is None:
             return
@@ -301,6 +302,12 @@ class Inbox(_Reading[M]):
             self.bad.refuse(key, "inbox_full", f"{waiting} messages waiting")
             return
         self._queue.put(accepted)  # type: ignore[arg-type]
+
+    @property
+    def queued_per_key(self) -> dict[str, int]:
+        """Messages waiting per key (a copy; a key with none waiting is not named)."""
+        with self._queued_lock:
+            return dict(self._queued)
 
     def _taken(self, key: str) -> None:
         with self._queued_lock:

@@ -61,6 +61,15 @@ class StepAssembler:
         self._pending.setdefault(step, {})[part] = message
         return None
 
+    @property
+    def pending_steps(self) -> tuple[int, ...]:
+        """The step ids held while they wait for their other parts, in increasing order."""
+        return tuple(sorted(self._pending))
+
+    def parts(self, step: int) -> dict[str, Any]:
+        """The parts of ``step`` held so far (a copy: empty if none)."""
+        return dict(self._pending.get(step, {}))
+
     def held(self, step: int, part: str) -> Any | None:
         """The ``part`` of ``step`` held while that step waits for its other parts (None: not held)."""
         return self._pending.get(step, {}).get(part)

@@ -56,6 +56,10 @@ class ProtocolState:
         self._outbox: Outgoing = []
         self._handlers: dict[type, Callable[[Any, int], None]] = {}
 
+    def on(self, message_type: type, handler: Callable[[Any, int], None]) -> None:
+        """Hand every message of ``message_type`` to ``handler(message, group)`` (``handle``)."""
+        self._handlers[message_type] = handler
+
     def handle(self, message: WireMessage, group: int = 0) -> Outgoing:
         """Take one decoded message of rollout ``group`` (the group its key names; ungrouped streams: 0) and
         return what it makes this role send. A type the role does not handle changes nothing."""

@@ -44,7 +44,7 @@ def test_a_line_refuses_an_older_lifetime_follows_a_newer_one_and_says_so(caplog
 def test_a_state_machine_dispatches_by_type_and_hands_over_what_it_sent_once() -> None:
     state = ProtocolState(RUN, BadInputLog("test"))
     heard: list[tuple[object, int]] = []
-    state._handlers = {StateMessage: lambda message, group: heard.append((message, group))}
+    state.on(StateMessage, lambda message, group: heard.append((message, group)))
     message = StateMessage(vector=np.zeros(3, np.float32), **head(4, "sim"))
     assert state.handle(message, 2) == [] and heard == [(message, 2)]
     assert state.handle(outcome(4)) == [] and state.bad.total == 0  # a type it has no handler for: nothing

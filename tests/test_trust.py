@@ -7,7 +7,6 @@ only the bus can (mTLS, ACL).
 
 from __future__ import annotations
 
-import copy
 import pickle
 import time
 from pathlib import Path
@@ -136,7 +135,7 @@ def test_assembler_refuses_far_future_steps_and_never_evicts_the_live_step() -> 
     assert {assembler.add(2**40 + i, "outcome", "forged") for i in range(70)} == {"step_outside_window"}
     # A flood inside the window: bounded, the furthest future goes first, the live step 0 stays.
     reasons = [assembler.add(step, "outcome", "forged") for step in range(1, 60)]
-    assert len(assembler._pending) == 8 and 0 in assembler._pending
+    assert len(assembler.pending_steps) == 8 and 0 in assembler.pending_steps
     assert "pending_full" in reasons
     assert assembler.add(0, "state", "replayed") == "duplicate_part"
     assert assembler.add(0, "outcome", "real") is None
@@ -164,9 +163,9 @@ def test_inbox_refuses_a_sender_field_that_is_not_the_keys_owner() -> None:
     bad = BadInputLog("test")
     inbox = _offline_inbox(bad)
     command = CommandMessage(command=np.zeros(2, np.float32), **head(3, "uav1"))
-    inbox._on_sample(_sample(keys.data_key(RUN, keys.COMMAND, "uav2"), command), CommandMessage)
+    inbox.offer(_sample(keys.data_key(RUN, keys.COMMAND, "uav2"), command), CommandMessage)
     assert bad.counts["sender_mismatch"] == 1 and inbox.get(timeout=0) is None
-    inbox._on_sample(_sample(keys.data_key(RUN, keys.COMMAND, "uav1"), command), CommandMessage)
+    inbox.offer(_sample(keys.data_key(RUN, keys.COMMAND, "uav1"), command), CommandMessage)
     assert inbox.get(timeout=0).message == command
 
 
@@ -175,14 +174,14 @@ def test_inbox_is_bounded_per_key_so_a_flood_cannot_crowd_out_other_keys() -> No
     inbox = _offline_inbox(bad, maxsize=100, per_key=10)
     flood = keys.data_key(RUN, keys.COMMAND, "uav2")
     for step in range(1000):
-        inbox._on_sample(_sample(flood, CommandMessage(command=np.zeros(2, np.float32), **head(step, "uav2"))),
-                         CommandMessage)
+        inbox.offer(_sample(flood, CommandMessage(command=np.zeros(2, np.float32), **head(step, "uav2"))),
+                    CommandMessage)
     assert bad.counts["inbox_full"] == 990
     real = CommandMessage(command=np.zeros(2, np.float32), **head(0, "uav1"))
-    inbox._on_sample(_sample(keys.data_key(RUN, keys.COMMAND, "uav1"), real), CommandMessage)
+    inbox.offer(_sample(keys.data_key(RUN, keys.COMMAND, "uav1"), real), CommandMessage)
     got = inbox.drain()
     assert len(got) == 11 and got[-1].message == real
-    assert not inbox._queued  # the per-key counts go back to zero as messages are taken
+    assert inbox.queued_per_key == {}  # the per-key counts go back to zero as messages are taken
 
 
 def test_inbox_is_bounded_in_all_too() -> None:
@@ -190,12 +189,12 @@ def test_inbox_is_bounded_in_all_too() -> None:
     inbox = _offline_inbox(bad, maxsize=15, per_key=10)
     for agent in ("uav1", "uav2"):
         for step in range(20):
-            inbox._on_sample(_sample(keys.data_key(RUN, keys.COMMAND, agent),
-                                     CommandMessage(command=np.zeros(2, np.float32), **head(step, agent))),
-                             CommandMessage)
+            inbox.offer(_sample(keys.data_key(RUN, keys.COMMAND, agent),
+                                CommandMessage(command=np.zeros(2, np.float32), **head(step, agent))),
+                        CommandMessage)
     assert bad.counts["inbox_full"] == 25 and len(inbox.drain()) == 15
-    inbox._on_sample(_sample(keys.data_key(RUN, keys.COMMAND, "uav1"),
-                             CommandMessage(command=np.zeros(2, np.float32), **head(99, "uav1"))), CommandMessage)
+    inbox.offer(_sample(keys.data_key(RUN, keys.COMMAND, "uav1"),
+                        CommandMessage(command=np.zeros(2, np.float32), **head(99, "uav1"))), CommandMessage)
     assert inbox.get(timeout=0).message.step == 99  # room again once taken
 
 
@@ -242,7 +241,9 @@ def request(batch_id: int, width: int = 40, rows: int = 4, gradients_before: int
 
 def snapshot(agent: Recorded) -> dict:
     return {"actor": [p.detach().clone() for p in agent.learner.actor.parameters()],
-            "pending": copy.deepcopy(agent.assembler._pending), "last_popped": agent.assembler.last_popped,
+            # The very messages held (messages compare by identity): a replaced or added part shows.
+            "pending": {s: agent.assembler.parts(s) for s in agent.assembler.pending_steps},
+            "last_popped": agent.assembler.last_popped,
             "peer_messages": dict(agent.groups[0].peer_messages),
             "progress": (agent.groups[0].progress_step, agent.groups[0].progress_gradients),
             "batches": list(agent.rounds.batches), "waiting": len(agent.rounds.waiting_requests),
@@ -442,7 +443,7 @@ def critic_step(node: Recorded, t: int, start: bool = False, reward: float = 0.0
 
 def critic_state(node: Recorded) -> tuple:
     return (node.transitions, len(node.replay), float(node.replay.reward[: node.replay.filled].sum()), node.epoch,
-            node.lines[0].assembler.last_popped, len(node.lines[0].assembler._pending),
+            node.lines[0].assembler.last_popped, len(node.lines[0].assembler.pending_steps),
             len(node.published["progress/main"]))
 
 
