@@ -16,17 +16,20 @@ at most. ``record_every`` writes every N-th episode as an MP4.
 Bad input never stops the node: undecodable payloads are dropped by the inbox,
 and commands for the wrong agent, with a wrong size, from a wrong sender, of another
 epoch (``protocol.trust``: every message of this simulator's lifetime carries its epoch,
-its start time in ns), for a past step or for a step more than ``COMMAND_WINDOW`` ahead
+its start time in ns), for a past step or for a step more than ``simulator.protocol.COMMAND_WINDOW`` ahead
 are counted, logged once per kind and dropped.
+
+What the node keeps of the protocol (the step in flight, the commands for it, the trust checks, republishing
+while it waits, the fallback) is the state machine ``simulator.protocol.SimProtocol`` (steps and commands in, what
+to send out); the counters file is ``simulator.counters``. This node steps the env, records, and moves messages
+between the machine and the bus.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
-from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,30 +37,23 @@ from typing import Any
 
 import numpy as np
 
-from common.tally import EpisodeTally
 from protocol import keys
-from protocol.bus import BusConfig, serve
+from protocol.bus import BusConfig, Inbox, MeteredPublisher, serve
 from protocol.faults import Timeouts
 from protocol.keys import Role
 from protocol.layout import IMAGE, STATE
 from protocol.node import NodeRuntime
-from protocol.schemas import ImageMessage, OutcomeMessage, SpacesMessage, StateMessage
-from protocol.trust import STEP_WINDOW, in_window
+from protocol.outbox import Outgoing, PublishMetrics
+from protocol.schemas import SpacesMessage
 from simulator.config import SimConfig
+from simulator.counters import StepCounters
 from simulator.env import UrbanSearchEnv
+from simulator.protocol import SENDER, SimProtocol, SimStats
 from simulator.recorder import EpisodeRecorder
 
 log = logging.getLogger("l2c.sim")
 
-SENDER = "sim"
-
-COMMAND_WINDOW = 2
-"""Early commands are kept for at most this many steps ahead (an agent acts only on a step
-the simulator has published, so a real command is never early): pending ones stay bounded."""
-
-STEP_IDS_RESERVED = STEP_WINDOW // 2
-"""Step ids the counters file reserves at a time (``SimNode._reserve_ids``): a restarted simulator's first step is at
-most this far past the last one its peers stored, well within their step window (``protocol.trust.STEP_WINDOW``)."""
+__all__ = ["SimNode", "SimNodeConfig", "SimStats"]
 
 
 @dataclass
@@ -112,32 +108,11 @@ class SimNodeConfig:
             raise ValueError(f"metrics_every={self.metrics_every!r} must be >= 1")
 
 
-@dataclass
-class SimStats:
-    """What the node counts; also the source of its metrics messages."""
-
-    steps: int = 0
-    missing_commands: int = 0
-    resends: int = 0
-    """Times the step in flight was republished while waiting for its commands."""
-    dropped_commands: Counter[str] = field(default_factory=Counter)
-    tally: EpisodeTally = field(default_factory=EpisodeTally)
-    """Return, length and success of the episode in flight and of the finished ones."""
-
-    @property
-    def episodes(self) -> int:
-        return self.tally.episodes
-
-    @property
-    def successes(self) -> int:
-        return self.tally.successes
-
-    @property
-    def last_return(self) -> float:
-        return self.tally.last.ret if self.tally.last is not None else 0.0
 
 
 class SimNode:
+    """The simulator's process: the env and its recorder around a ``SimProtocol``, on the bus."""
+
     def __init__(self, config: SimNodeConfig, stop: threading.Event | None = None, *,
                  episode_seed: Callable[[int, int], int]) -> None:
         self.config = config
@@ -146,29 +121,27 @@ class SimNode:
         self.stop = stop or threading.Event()
         self.env = UrbanSearchEnv(config.sim)
         self.agents = list(self.env.possible_agents)
-        self.actuated = [a for a in self.agents if self.env.action_space(a).shape[0] > 0]
         self.stats = SimStats()
-        self._pending: dict[tuple[str, int], np.ndarray] = {}
         self.timeouts = Timeouts(config.timeout_s)
-        self._last_publish: tuple | None = None
-        self._commands_missing = False
         self.epoch = time.time_ns()
         """This simulator's lifetime: a restarted simulator has a larger one (``protocol.trust.EpochGate``);
         its step and episode counters still continue the earlier lifetime's (``state_path``)."""
-        self._logged_missing = False
-        self._ids_reserved_until = 0
-        """The first step id the counters file does not cover yet (``_reserve_ids``)."""
-        self._episode_reserved = -1
+        self.counters = StepCounters(config.state_path)
+        self.protocol: SimProtocol | None = None
+        """Built by run() with the node's bad-input log (the inbox's refusals and the machine's are counted as one)."""
         self._recorder: EpisodeRecorder | None = None
         self._first = (0, 0)
-        """(first step id, first episode id) of this run (``_load_counters``)."""
+        """(first step id, first episode id) of this run (``StepCounters.load``)."""
 
     # -- helpers ----------------------------------------------------------------------
-    def _spaces_message(self, agent: str) -> SpacesMessage:
+    def _space_parts(self, agent: str) -> tuple[Any, Any]:
+        """(vector space, image space) of ``agent``'s observation (None: it has no such part)."""
         space = self.env.observation_space(agent)
         parts = dict(space.spaces) if hasattr(space, "spaces") else {STATE: space}
-        vector = parts.get(STATE)
-        image = parts.get(IMAGE)
+        return parts.get(STATE), parts.get(IMAGE)
+
+    def _spaces_message(self, agent: str) -> SpacesMessage:
+        vector, image = self._space_parts(agent)
         return SpacesMessage(
             run=self.config.run, sender=SENDER, episode=self.stats.episodes, step=self.stats.steps, epoch=self.epoch,
             vector_dim=int(vector.shape[0]) if vector is not None else 0,
@@ -176,14 +149,14 @@ class SimNode:
             action_dim=int(self.env.action_space(agent).shape[0]),
         )
 
-    def _split(self, observation: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
-        if isinstance(observation, dict):
-            return observation.get(STATE), observation.get(IMAGE)
-        return observation, None
-
-    def _drop(self, node: NodeRuntime, key: str, reason: str, detail: str) -> None:
-        self.stats.dropped_commands[reason] += 1
-        node.bad.refuse(key, reason, detail)
+    def build(self, node: NodeRuntime) -> SimProtocol:
+        """The protocol state of this lifetime, counting its refusals in ``node``'s bad-input log."""
+        cameras = [a for a in self.agents if self._space_parts(a)[1] is not None]
+        self.protocol = SimProtocol(
+            self.config.run, node.bad, epoch=self.epoch, group=self.config.group, timeouts=self.timeouts,
+            action_shapes={a: tuple(self.env.action_space(a).shape) for a in self.agents}, cameras=cameras,
+            counters=self.counters, stats=self.stats)
+        return self.protocol
 
     # -- the loop ---------------------------------------------------------------------
     def run(self) -> int:
@@ -193,18 +166,28 @@ class SimNode:
             if node.stop_event is not self.stop:
                 # One stop flag: signals (NodeRuntime) and callers (tests) both end the loop.
                 node.stop_event = self.stop
+            machine = self.build(node)
             # Every agent gets a state each step (an empty vector if it has none): it is
             # also the agent's signal that step t's observation is complete.
-            states = {a: node.publisher(keys.STATE, a, group=g) for a in self.agents}
-            images = {a: node.publisher(keys.IMAGE, a, group=g) for a in self.agents
-                      if len(self._spaces_message(a).image_shape)}
-            outcome_pub = node.publisher(keys.OUTCOME, keys.ENV_ID, group=g)
+            topics = [(keys.STATE, a) for a in self.agents] + [
+                (keys.IMAGE, a) for a in self.agents if a in machine.cameras] + [(keys.OUTCOME, keys.ENV_ID)]
+            publishers: dict[tuple[str, str], MeteredPublisher] = {
+                (stream.name, entity): node.publisher(stream, entity, group=g) for stream, entity in topics}
             # Metrics may be dropped under congestion: they must never stall the lockstep.
             metrics_pub = node.publisher(keys.SIM_METRICS, keys.ENV_ID, must_arrive=False, group=g)
             commands = node.inbox(keys.COMMAND, "*", groups=(g,))
+
+            def put(outgoing: Outgoing) -> None:
+                """Put what the machine hands over, in order (``protocol.node.Publishers``, for one group)."""
+                for item in outgoing:
+                    if isinstance(item, PublishMetrics):
+                        node.publish_metrics(metrics_pub, item.step, item.episode, item.values)
+                    else:
+                        publishers[(item.stream.name, item.entity)].put(item.message)
+
             # Before the spaces are served: they tell resumed peers the step the run goes on from, which anchors
             # their step windows (a resumed agent or critic judges the first step by it, not by its checkpoint).
-            self._first = self._load_counters()
+            self._first = self.counters.load()
             self.stats.steps = self._first[0]
             queryables = [
                 serve(node.session, keys.data_key(c.run, keys.SPACES, a, g),
@@ -219,9 +202,9 @@ class SimNode:
                         return 0
                     log.error("agents %s did not come up; stopping", sorted(a for _, a in wanted))
                     return 1
-                for pub in [*states.values(), *images.values(), outcome_pub]:
+                for pub in publishers.values():
                     pub.wait_matched(timeout=self.timeouts.command_s)
-                self._loop(node, states, images, outcome_pub, metrics_pub, commands)
+                self._loop(node, machine, put, commands)
             finally:
                 self._stop_recording()
                 for queryable in queryables:
@@ -232,8 +215,8 @@ class SimNode:
                  self.stats.missing_commands, dict(self.stats.dropped_commands))
         return 0
 
-    def _loop(self, node: NodeRuntime, states: dict, images: dict, outcome_pub: Any,
-              metrics_pub: Any, commands: Any) -> None:
+    def _loop(self, node: NodeRuntime, machine: SimProtocol, put: Callable[[Outgoing], None],
+              commands: Inbox) -> None:
         c = self.config
         dt = c.sim.decision_dt_s
         first_step, episode = self._first
@@ -242,15 +225,14 @@ class SimNode:
         observations, infos = self.env.reset(seed=self.episode_seed(c.sim.seed, episode))
         started = time.monotonic()
         tick = started
-        self._publish(states, images, outcome_pub, observations, step, episode, 0.0,
-                      False, False, infos, episode_start=True)
+        put(machine.publish(step, episode, observations, infos, episode_start=True))
         self._start_recording(episode, infos)
         while not self.stop.is_set():
             if c.max_steps and step - first_step + 1 >= c.max_steps:
                 break
             tick += dt
             deadline = tick if c.real_time else time.monotonic() + self.timeouts.command_s
-            actions = self._collect(node, commands, step, episode, deadline)
+            actions = self._collect(machine, put, commands, deadline)
             if actions is None:  # stopped while waiting: no step, no fallback counted
                 break
             if c.real_time:
@@ -261,15 +243,14 @@ class SimNode:
             reward = float(rewards[self.agents[0]])
             ended = any(terms.values()) or any(truncs.values())
             finished = tally.step(reward, ended, bool(infos[self.agents[0]]["success"]))
-            self._publish(states, images, outcome_pub, observations, step, episode, reward,
-                          any(terms.values()), any(truncs.values()), infos, episode_start=False,
-                          commands_missing=self._commands_missing)
+            put(machine.publish(step, episode, observations, infos, reward=reward, terminated=any(terms.values()),
+                                truncated=any(truncs.values())))
             self.stats.steps = step
             if self._recorder is not None:
                 self._capture(infos, tally.ret if finished is None else finished.ret)
             if finished is not None:
                 self._stop_recording()
-                self._metrics(node, metrics_pub, step, episode, started)
+                put(machine.metrics(step, episode, time.monotonic() - started))
                 if c.max_episodes and tally.episodes >= c.max_episodes:
                     break
                 if c.max_steps and step - first_step + 1 >= c.max_steps:
@@ -280,12 +261,29 @@ class SimNode:
                 if c.real_time:
                     tick += dt
                     time.sleep(max(0.0, tick - time.monotonic()))
-                self._publish(states, images, outcome_pub, observations, step, episode, 0.0,
-                              False, False, infos, episode_start=True)
+                put(machine.publish(step, episode, observations, infos, episode_start=True))
                 self.stats.steps = step
                 self._start_recording(episode, infos)
             elif step % c.metrics_every == 0:
-                self._metrics(node, metrics_pub, step, episode, started)
+                put(machine.metrics(step, episode, time.monotonic() - started))
+
+    def _collect(self, machine: SimProtocol, put: Callable[[Outgoing], None], commands: Inbox,
+                 deadline: float) -> dict[str, np.ndarray] | None:
+        """Commands of the step in flight from every actuated agent, or the fallback after `deadline`;
+        None if the node was stopped meanwhile."""
+        machine.await_commands(time.monotonic())
+        while not machine.complete and not self.stop.is_set():
+            now = time.monotonic()
+            remaining = deadline - now
+            if remaining <= 0:
+                break
+            put(machine.tick(now))  # the step again, if a resend interval has passed
+            received = commands.get(timeout=max(0.0, min(remaining, machine.resend_at - now, 0.5)))
+            if received is not None:
+                put(machine.on_command(received.key, received.message))
+        if self.stop.is_set():
+            return None
+        return machine.take_actions()
 
     # -- recording ------------------------------------------------------------------
     def _start_recording(self, episode: int, infos: dict) -> None:
@@ -309,148 +307,3 @@ class SimNode:
             self._recorder.close()
             log.info("sim: recorded %s (%d frames)", self._recorder.path, self._recorder.frames)
             self._recorder = None
-
-    def _collect(self, node: NodeRuntime, commands: Any, step: int, episode: int,
-                 deadline: float) -> dict[str, np.ndarray] | None:
-        """Commands of `step` from every actuated agent, or the fallback after `deadline`;
-        None if the node was stopped meanwhile."""
-        actions: dict[str, np.ndarray] = {}
-        for agent in self.actuated:
-            pending = self._pending.pop((agent, step), None)
-            if pending is not None:
-                actions[agent] = pending
-        self._pending = {k: v for k, v in self._pending.items() if k[1] > step}
-        resend_at = time.monotonic() + self.timeouts.resend_s
-        while len(actions) < len(self.actuated) and not self.stop.is_set():
-            now = time.monotonic()
-            remaining = deadline - now
-            if remaining <= 0:
-                break
-            if now >= resend_at and self._last_publish is not None:
-                # A peer may have missed this step (or restarted): publish it again; agents that had
-                # already acted on it answer by resending their commands and messages.
-                self._publish(*self._last_publish[0], **self._last_publish[1])
-                self.stats.resends += 1
-                resend_at = now + self.timeouts.resend_s
-            received = commands.get(timeout=max(0.0, min(remaining, resend_at - now, 0.5)))
-            if received is None:
-                continue
-            self._accept(node, received, step, episode, actions)
-        if self.stop.is_set():
-            return None
-        self._commands_missing = False
-        for agent in self.actuated:
-            if agent not in actions:
-                self._commands_missing = True
-                self.stats.missing_commands += 1
-                if not self._logged_missing:
-                    self._logged_missing = True
-                    log.warning("sim: no command from %s for step %d within the timeout; "
-                                "hovering (further misses are counted silently)", agent, step)
-                actions[agent] = np.zeros(self.env.action_space(agent).shape, np.float32)
-        return actions
-
-    def _accept(self, node: NodeRuntime, received: Any, step: int, episode: int,
-                actions: dict[str, np.ndarray]) -> None:
-        parsed = keys.parse_data_key(received.key)
-        message = received.message
-        agent = parsed.entity_id if parsed else ""
-        if agent not in self.actuated:
-            self._drop(node, received.key, "command_for_unknown_agent", f"agent {agent!r}")
-            return
-        if message.sender != agent:
-            self._drop(node, received.key, "command_sender_mismatch",
-                       f"sender {message.sender!r} on {agent!r}'s key")
-            return
-        shape = self.env.action_space(agent).shape
-        if message.command.shape != shape:
-            self._drop(node, received.key, "command_bad_size",
-                       f"shape {message.command.shape}, expected {shape}")
-            return
-        if message.epoch != self.epoch:
-            self._drop(node, received.key, "command_other_epoch", f"epoch {message.epoch}, now {self.epoch}")
-            return
-        if message.step < step or (message.step == step and message.episode != episode):
-            self._drop(node, received.key, "command_stale",
-                       f"step {message.step} episode {message.episode}, now {step}/{episode}")
-            return
-        if not in_window(message.step, step, COMMAND_WINDOW) or (agent, message.step) in self._pending:
-            self._drop(node, received.key, "command_future", f"step {message.step}, now {step}")
-            return
-        command = np.clip(message.command, -1.0, 1.0)
-        if message.step > step:
-            self._pending[(agent, message.step)] = command  # early: keep for its step
-        elif agent in actions:  # the first command of a step is the one executed; a resent copy is no news
-            if not np.array_equal(actions[agent], command):
-                self._drop(node, received.key, "command_duplicate", f"a second, different command for step {step}")
-        else:
-            actions[agent] = command
-
-    def _publish(self, states: dict, images: dict, outcome_pub: Any, observations: dict,
-                 step: int, episode: int, reward: float, terminated: bool, truncated: bool,
-                 infos: dict, episode_start: bool, commands_missing: bool = False) -> None:
-        self._last_publish = ((states, images, outcome_pub, observations, step, episode, reward, terminated,
-                               truncated, infos),
-                              {"episode_start": episode_start, "commands_missing": commands_missing})
-        self._reserve_ids(step, episode)  # before the step is sent: a restart never sends its id again
-        head = {"run": self.config.run, "sender": SENDER, "episode": episode, "step": step, "epoch": self.epoch}
-        for agent in self.agents:
-            vector, image = self._split(observations[agent])
-            vector = np.zeros(0, np.float32) if vector is None else np.asarray(vector, np.float32)
-            states[agent].put(StateMessage(vector=vector, **head))
-            if image is not None and agent in images:
-                images[agent].put(ImageMessage(image=image, **head))
-        info = infos[self.agents[0]]
-        outcome_pub.put(OutcomeMessage(
-            episode_start=episode_start, reward=reward, terminated=terminated,
-            truncated=truncated, distance=float(info["distance"]), success=bool(info["success"]),
-            collision=info["collision"], reason=info["reason"], commands_missing=commands_missing, **head,
-        ))
-
-    # -- counters across restarts -----------------------------------------------------
-    def _load_counters(self) -> tuple[int, int]:
-        """(first step id, first episode id): after the last ones an earlier run of this simulator reserved
-        (``_reserve_ids``; a restart or --resume starts a fresh episode), else (0, 0)."""
-        path = Path(self.config.state_path) if self.config.state_path else None
-        if path is None or not path.exists():
-            return 0, 0
-        try:
-            saved = json.loads(path.read_text())
-            step, episode = int(saved["step"]), int(saved["episode"])
-        except (ValueError, KeyError, TypeError) as err:
-            raise SystemExit(f"sim: cannot read the counters file {path}: {err} (delete it to restart at 0)") from None
-        log.info("sim: continuing after step %d, episode %d (%s)", step, episode, path)
-        return step + 1, episode + 1
-
-    def _reserve_ids(self, step: int, episode: int) -> None:
-        """Make sure the counters file covers ``step`` and ``episode`` before they are sent.
-
-        It holds the last step id reserved, ``STEP_IDS_RESERVED`` ahead, and the episode. So it is rewritten once
-        per that many steps and once per episode, not every step (an atomic rewrite per step was the largest part
-        of the simulator's CPU in lockstep on the ground-truth task, by py-spy), and a restarted simulator skips
-        the ids its predecessor did not use. Step ids may jump at a restart (a fresh episode, of a new epoch),
-        never repeat."""
-        if not self.config.state_path or (step < self._ids_reserved_until and episode == self._episode_reserved):
-            return
-        last = step + STEP_IDS_RESERVED - 1
-        path = Path(self.config.state_path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"step": last, "episode": episode}))
-        tmp.replace(path)
-        self._ids_reserved_until, self._episode_reserved = last + 1, episode
-
-    def _metrics(self, node: NodeRuntime, publisher: Any, step: int, episode: int,
-                 started: float) -> None:
-        s = self.stats
-        elapsed = max(time.monotonic() - started, 1e-9)
-        node.publish_metrics(publisher, step, episode, {
-            "env/steps_per_s": step / elapsed,
-            "env/episodes": s.episodes,
-            "env/success_rate": s.successes / s.episodes if s.episodes else 0.0,
-            "env/last_return": s.last_return,
-            "env/missing_commands": s.missing_commands,
-            "env/resends": s.resends,
-            "env/dropped_commands": sum(s.dropped_commands.values()),
-            "env/bad_inputs": node.bad.total,
-        })

@@ -43,7 +43,8 @@ from protocol.schemas import (  # noqa: E402
     StateMessage,
 )
 from simulator import SimConfig  # noqa: E402
-from simulator.node import STEP_IDS_RESERVED, SimNode, SimNodeConfig  # noqa: E402
+from simulator.counters import STEP_IDS_RESERVED  # noqa: E402
+from simulator.node import SimNode, SimNodeConfig  # noqa: E402
 
 RUN = "simtest"
 pytestmark = pytest.mark.timeout(120)

@@ -11,6 +11,7 @@ import pickle
 import time
 from pathlib import Path
 from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -28,6 +29,7 @@ from deploy.build.roles import make_agent_learner, make_critic, make_sent_store
 from protocol import keys
 from protocol.bus import BadInputLog, Inbox
 from protocol.codec import encode
+from protocol.faults import Timeouts
 from protocol.keys import Role
 from protocol.layout import AgentLayout
 from protocol.lockstep import StepAssembler
@@ -44,6 +46,9 @@ from protocol.schemas import (
     StateMessage,
 )
 from protocol.trust import MAX_WAITING_REQUESTS, EpochGate, gradient_problem, in_window, key_sender
+
+if TYPE_CHECKING:
+    from simulator.protocol import SimProtocol
 
 RUN = "trust"
 EPOCH = 1_000
@@ -594,32 +599,59 @@ def test_a_replay_folder_without_a_network_checkpoint_is_still_resumed(tmp_path:
     assert make_critic_node(tmp_path).transitions == 5
 
 
-# ------------------------------------------------------------------ the simulator node
+# ------------------------------------------------------------------ the simulator
+def make_sim(timeout_s: float = 2.0) -> SimProtocol:
+    """A simulator's protocol state with no env and no bus: uav1 flies (a command of 2), uav2 only looks."""
+    from simulator.protocol import SimProtocol  # here: the simulator package loads MuJoCo
+
+    return SimProtocol(RUN, BadInputLog("sim/env"), epoch=EPOCH, action_shapes={"uav1": (2,), "uav2": (0,)},
+                       cameras=["uav2"], timeouts=Timeouts(timeout_s))
+
+
+def sim_step(sim: SimProtocol, step: int, episode: int = 0, start: bool = False, reward: float = 0.0) -> list:
+    """What ``sim`` sends for step ``step``, now in flight, and the wait for its commands begun (at time 0)."""
+    observations = {"uav1": np.zeros(36, np.float32), "uav2": {"image": np.zeros((3, 4, 4), np.uint8)}}
+    infos = {a: {"distance": 5.0, "success": False, "collision": None, "reason": None} for a in TEAM}
+    sent = sim.publish(step, episode, observations, infos, reward=reward, episode_start=start)
+    sim.await_commands(0.0)
+    return sent
+
+
+def command(step: int, value: float = 1.0, episode: int = 0, epoch: int = EPOCH) -> CommandMessage:
+    return CommandMessage(command=np.full(2, value, np.float32), **head(step, "uav1", episode, epoch))
+
+
+UAV1_COMMANDS = keys.data_key(RUN, keys.COMMAND, "uav1")
+
+
 def test_simulator_refuses_future_and_other_epoch_commands() -> None:
-    from simulator import SimConfig
-    from simulator.node import SimNode, SimNodeConfig
-
-    sim = SimNode(SimNodeConfig(run=RUN, sim=SimConfig(observation="ground_truth")), episode_seed=lambda s, e: e)
-    stub = StubRuntime(Role.SIM, keys.ENV_ID)
-    key = keys.data_key(RUN, keys.COMMAND, "uav1")
-
-    def command(step: int, epoch: int) -> SimpleNamespace:
-        message = CommandMessage(command=np.ones(2, np.float32), **head(step, "uav1", epoch=epoch))
-        return SimpleNamespace(key=key, message=message)
-
-    actions: dict = {}
+    sim = make_sim()
+    sim_step(sim, 5, start=True)
     for step in range(10, 150):  # the issue's 150 forged steps ahead
-        sim._accept(stub, command(step, sim.epoch), 5, 0, actions)
-    sim._accept(stub, command(5, sim.epoch - 1), 5, 0, actions)  # a replay of an older lifetime
+        sim.on_command(UAV1_COMMANDS, command(step))
+    sim.on_command(UAV1_COMMANDS, command(5, epoch=EPOCH - 1))  # a replay of an older lifetime
     assert sim.stats.dropped_commands["command_future"] == 140
     assert sim.stats.dropped_commands["command_other_epoch"] == 1
-    assert actions == {} and sim._pending == {}
-    sim._accept(stub, command(5, sim.epoch), 5, 0, actions)
-    sim._accept(stub, command(5, sim.epoch), 5, 0, actions)  # resent by the agent (protocol.faults): no news
-    other = CommandMessage(command=-np.ones(2, np.float32), **head(5, "uav1", epoch=sim.epoch))
-    sim._accept(stub, SimpleNamespace(key=key, message=other), 5, 0, actions)  # a different one: refused
-    assert np.array_equal(actions["uav1"], np.ones(2)) and sim.stats.dropped_commands["command_duplicate"] == 1
-    sim.env.close()
+    assert sim.bad.counts == sim.stats.dropped_commands  # counted in the node's bad-input log too
+    assert sim.actions == {} and sim.early_steps == [] and not sim.complete
+    sim.on_command(UAV1_COMMANDS, command(5))
+    sim.on_command(UAV1_COMMANDS, command(5))  # resent by the agent (protocol.faults): no news
+    assert sim.stats.dropped_commands["command_duplicate"] == 0
+    sim.on_command(UAV1_COMMANDS, command(5, value=-1.0))  # a different one: refused, the first one stays
+    assert np.array_equal(sim.actions["uav1"], np.ones(2)) and sim.stats.dropped_commands["command_duplicate"] == 1
+    assert sim.complete
+
+
+def test_simulator_judges_a_command_by_its_key() -> None:
+    sim = make_sim()
+    sim_step(sim, 0, start=True)
+    uav2 = keys.data_key(RUN, keys.COMMAND, "uav2")
+    assert sim.on_command(uav2, CommandMessage(command=np.zeros(0, np.float32), **head(0, "uav2"))) == []
+    sim.on_command(UAV1_COMMANDS, CommandMessage(command=np.zeros(2, np.float32), **head(0, "uav2")))
+    sim.on_command(UAV1_COMMANDS, CommandMessage(command=np.zeros(3, np.float32), **head(0, "uav1")))
+    assert dict(sim.stats.dropped_commands) == {"command_for_unknown_agent": 1, "command_sender_mismatch": 1,
+                                                "command_bad_size": 1}
+    assert sim.actions == {}
 
 
 # ------------------------------------------------------------------ memory bounds
