@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 from pathlib import Path
 
@@ -99,8 +100,15 @@ def learn_pixels() -> dict:
     return out
 
 
+SCRATCH = re.compile(r"--out /\S+")
+"""A run's scratch folder in its recorded command: a path on the machine that ran it, not in this repository."""
+
+
 def copied(name: str) -> dict:
-    return {**json.loads((ARCHIVE / name).read_text()), "source": rel(ARCHIVE / name)}
+    figures = json.loads((ARCHIVE / name).read_text())
+    if isinstance(figures.get("command"), str):
+        figures["command"] = SCRATCH.sub("--out <scratch folder>", figures["command"])
+    return {**figures, "source": rel(ARCHIVE / name)}
 
 
 def actor_saturation() -> dict:

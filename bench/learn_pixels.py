@@ -10,7 +10,7 @@ The bench is resumable: each run checkpoints under ``--runs-dir`` at every evalu
 rewrites ``bench/results/archive/learn_pixels_<config>_s<seed>.json`` (its curve so far, with
 ``"finished": false`` until the last step); a finished run is skipped, an interrupted one
 resumes from its checkpoint. ``--aggregate`` plots every run's curve and writes the summary beside them
-(archive/learn_pixels_aggregate.*); ``bench/collect_results.py`` then writes the headline learn_pixels.json.
+(archive/learn_pixels.json|png); ``bench/collect_results.py`` then writes the headline learn_pixels.json.
 
     .venv/bin/python bench/learn_pixels.py --configs keypoints --seeds 0 1 2
     .venv/bin/python bench/learn_pixels.py --configs paper --seeds 0
@@ -72,7 +72,7 @@ CONFIGS: dict[str, dict] = {
 # The frozen encoder with the default preset (every command's; called lean when these runs were named): the actors
 # trained at the critic (weights every 200 transitions as float16), messages that code what their speakers see,
 # relabelled.
-CONFIGS["keypoints_frozen_lean"] = {**CONFIGS["keypoints_frozen"], "preset": "default"}
+CONFIGS["keypoints_frozen_default"] = {**CONFIGS["keypoints_frozen"], "preset": "default"}
 
 
 def result_path(name: str, seed: int) -> Path:
@@ -142,7 +142,7 @@ def aggregate() -> dict:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(RUNS / "learn_pixels_aggregate.png", dpi=110)
+    fig.savefig(RUNS / "learn_pixels.png", dpi=110)
     for name in sorted({r["config"] for r in runs}):
         rs = sorted((r for r in runs if r["config"] == name), key=lambda r: r["seed"])
         summary[name] = {
@@ -159,9 +159,9 @@ def aggregate() -> dict:
             f"s{r['seed']} " + " ".join(f"{int(h['env_step']) // 1000}k:{h['eval/success_rate']:.2f}/"
                                         f"{h.get('eval_zero_messages/success_rate', math.nan):.2f}"
                                         for h in r["curve"]) for r in rs))
-    summary["png"] = "bench/results/archive/learn_pixels_aggregate.png"
+    summary["png"] = "bench/results/archive/learn_pixels.png"
     summary = nan_to_none(summary)
-    (RUNS / "learn_pixels_aggregate.json").write_text(json.dumps(summary, indent=1))
+    (RUNS / "learn_pixels.json").write_text(json.dumps(summary, indent=1))
     return summary
 
 

@@ -13,7 +13,7 @@ Target: >= 95% success within 100k env steps.
 
 ``--presets paper_td3 paper`` compares whole presets (deploy/build/presets/*.toml, each as it is: only the
 task, the budget and the evaluation are set here) through ``l2c sweep``: resumable runs under
-runs/presets_vector/, results in bench/results/presets_vector.{md,json,png} with 95% intervals.
+runs/presets_vector/, results in bench/results/archive/presets_vector.{md,json,png} with 95% intervals.
 """
 
 from __future__ import annotations
@@ -172,11 +172,11 @@ def aggregate(args: argparse.Namespace) -> dict:
             summary[f"{reward}_unfinished_seeds"] = [r["seed"] for r in rs if r.get("partial")]
     axes[0].set_ylabel("success rate (100 fixed-seed episodes)")
     fig.tight_layout()
-    png = RUNS / f"learn_vector_{args.tag.rstrip('_') or 'main'}_aggregate.png"
+    png = RUNS / f"learn_vector{('_' + args.tag.rstrip('_')) if args.tag else ''}.png"
     fig.savefig(png, dpi=110)
     summary["png"] = str(png.relative_to(ROOT))
     summary = nan_to_none(summary)
-    (RUNS / f"learn_vector_{args.tag.rstrip('_') or 'main'}_aggregate.json"
+    (RUNS / f"learn_vector{('_' + args.tag.rstrip('_')) if args.tag else ''}.json"
      ).write_text(json.dumps(summary, indent=1))
     return summary
 
@@ -190,7 +190,7 @@ def presets_vector(args: argparse.Namespace) -> int:
     return sweep(SweepConfig(env="simulator:parallel_env", env_kwargs=env_kwargs, total_steps=args.steps,
                              eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                              checkpoint_every=args.eval_every, preset=args.presets, seeds=args.seeds,
-                             out=str(ROOT / "runs" / "presets_vector"), results_dir=str(RESULTS),
+                             out=str(ROOT / "runs" / "presets_vector"), results_dir=str(RUNS),
                              name="presets_vector", aggregate_only=args.aggregate))
 
 
