@@ -24,7 +24,7 @@ import torch  # noqa: E402
 
 from agents.learner import SATURATED  # noqa: E402
 from common.checkpoint import safe_load  # noqa: E402
-from deploy.report.evaluation import load_team  # noqa: E402
+from deploy.build.policies import load_team  # noqa: E402
 
 
 def saturation(path: Path, frames: int) -> dict:

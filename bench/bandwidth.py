@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from deploy.build.learn_config import PRESETS  # noqa: E402
-from deploy.cli.smoke import free_port  # noqa: E402
+from protocol.ports import free_port  # noqa: E402
 from simulator.config import SimConfig  # noqa: E402
 
 UPDATE_STREAMS = ("batch_request", "batch_reply", "q_gradient", "actor_weights")

@@ -35,11 +35,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from deploy.cli.smoke import free_port  # noqa: E402
 from deploy.serial.config import SerialConfig, serial_preset  # noqa: E402
 from deploy.serial.trainer import SerialTrainer  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session  # noqa: E402
+from protocol.ports import free_port  # noqa: E402
 from protocol.schemas import CriticProgress  # noqa: E402
 
 TASKS = ("ground_truth", "camera")

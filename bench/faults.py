@@ -39,9 +39,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deploy.cli.smoke import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session  # noqa: E402
+from protocol.ports import free_port  # noqa: E402
 from protocol.schemas import CriticProgress, OutcomeMessage  # noqa: E402
 
 ROLES = ("sim", "critic", "agent-uav1", "agent-uav2")

@@ -42,10 +42,10 @@ import zenoh  # noqa: E402
 
 from common.checkpoint import load_checkpoint  # noqa: E402
 from critic.replay_journal import read_replay_folder  # noqa: E402
-from deploy.cli.smoke import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
 from protocol.errors import DecodeError  # noqa: E402
+from protocol.ports import free_port  # noqa: E402
 from protocol.schemas import (  # noqa: E402
     AgentMessage,
     BatchReply,

@@ -36,7 +36,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from deploy.report.evaluation import export_policy  # noqa: E402
+from deploy.build.policies import export_policy  # noqa: E402
 from deploy.report.stats import nan_to_none  # noqa: E402
 from deploy.serial.config import serial_preset  # noqa: E402
 from deploy.serial.trainer import SerialTrainer, first_step_reaching  # noqa: E402

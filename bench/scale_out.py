@@ -42,12 +42,12 @@ from critic.node import CriticNodeSettings  # noqa: E402
 from critic.protocol import CriticProtocol  # noqa: E402
 from deploy.build.learn_config import LearnConfig  # noqa: E402
 from deploy.build.roles import make_critic  # noqa: E402
-from deploy.cli.smoke import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import BadInputLog, BusConfig, Inbox, MeteredPublisher, declare_alive, open_session, serve  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
 from protocol.keys import Role  # noqa: E402
 from protocol.layout import AgentLayout  # noqa: E402
+from protocol.ports import free_port  # noqa: E402
 from protocol.schemas import (  # noqa: E402
     BatchReply,
     CriticProgress,

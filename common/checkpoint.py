@@ -32,6 +32,11 @@ class CheckpointError(Exception):
     """A checkpoint that cannot be used (truncated, corrupt, or of another run's sizes); names the file."""
 
 
+FATAL_EXIT = 78
+"""Exit code of a role that would fail the same way on every restart (EX_CONFIG), a ``CheckpointError`` for one:
+the supervisor does not restart it."""
+
+
 def _numpy_globals() -> list[Any]:
     """What pickled numpy arrays and RNG states need, and nothing that can run code."""
     reconstruct = np._core.multiarray._reconstruct if hasattr(np, "_core") else np.core.multiarray._reconstruct

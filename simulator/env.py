@@ -92,6 +92,12 @@ class UrbanSearchEnv(ParallelEnv):
         return self._action_spaces[agent]
 
     @property
+    def has_cameras(self) -> bool:
+        """Whether this env holds cameras (and their GL context) now: made on the first render or camera
+        observation, released by ``close``."""
+        return self._cameras is not None
+
+    @property
     def cameras(self) -> Any:
         if self._cameras is None:
             from simulator.cameras import Cameras  # only envs that render need a GL context

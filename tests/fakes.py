@@ -7,7 +7,6 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from deploy.cli.smoke import free_port
 from protocol import keys
 from protocol.bus import (
     BadInputLog,
@@ -22,6 +21,7 @@ from protocol.bus import (
 )
 from protocol.keys import Role, Stream
 from protocol.node import NodeRuntime
+from protocol.ports import free_port
 from protocol.schemas import WireMessage
 
 RUN = "node-test"

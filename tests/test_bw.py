@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 
 from deploy.cli.bw import TopicCounter
-from deploy.cli.smoke import free_port
 from deploy.report.bandwidth import write_report
 from protocol import keys
 from protocol.bus import BusConfig, MeteredPublisher, open_session
 from protocol.meter import BandwidthMeter
+from protocol.ports import free_port
 from protocol.schemas import ImageMessage, ObservationMessage, OutcomeMessage, TrafficMessage
 
 RUN = "bw-test"

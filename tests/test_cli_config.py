@@ -156,8 +156,7 @@ def test_a_section_keeps_its_factory_defaults_when_one_of_its_keys_is_set() -> N
 
 
 def test_role_bus_defaults_survive_a_partial_override() -> None:
-    from deploy.build.role_config import HUB_ENDPOINT
-    from deploy.cli.agent import AgentRunConfig
+    from deploy.build.role_config import HUB_ENDPOINT, AgentRunConfig
 
     config = build(AgentRunConfig, {"bus": {"listen": ["tcp/127.0.0.1:9999"]}})
     assert config.bus.connect == [HUB_ENDPOINT] and config.bus.listen == ["tcp/127.0.0.1:9999"]
@@ -177,9 +176,9 @@ def test_every_subcommand_config_builds_with_defaults_and_empty_sections(command
 def test_a_preset_flag_derives_the_values_its_class_derives(tmp_path: Path) -> None:
     # The first wave's `l2c up --sim-preset paper` ran at the default image sizes: the section's default
     # instance had its sizes derived already, and they were merged under the preset flag.
-    from deploy.cli.sim import Config as SimNodeConfig
-    from deploy.cli.up import UpConfig
     from deploy.orchestrate.role_plan import role_configs
+    from deploy.orchestrate.up_config import UpConfig
+    from simulator.node import SimNodeConfig
 
     argv = ["up", "--sim-preset", "paper", "--run", "paper-sizes"]
     args = cli.build_parser(argv).parse_args(argv)

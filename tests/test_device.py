@@ -59,14 +59,13 @@ def test_cpu_is_the_default_and_auto_takes_the_cpu_without_a_gpu(no_gpu: None) -
 
 def test_cuda_without_a_gpu_is_one_error_that_names_the_flag(no_gpu: None, tmp_path: Path,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    from common.checkpoint import FATAL_EXIT
+    from deploy.build.role_config import AgentRunConfig, CriticRunConfig
     from deploy.cli import main
-    from deploy.cli.agent import AgentRunConfig
     from deploy.cli.agent import run as run_agent
-    from deploy.cli.critic import CriticRunConfig
     from deploy.cli.critic import run as run_critic
-    from deploy.cli.up import UpConfig
     from deploy.cli.up import run as run_up
-    from deploy.orchestrate.supervisor import FATAL_EXIT
+    from deploy.orchestrate.up_config import UpConfig
 
     with pytest.raises(DeviceUnavailable, match=r"--train-device cuda: no CUDA device"):
         resolve_device("cuda", "--train-device")
@@ -87,8 +86,8 @@ def test_cuda_without_a_gpu_is_one_error_that_names_the_flag(no_gpu: None, tmp_p
 
 
 def test_a_resumed_up_run_may_change_its_device_and_nothing_else(tmp_path: Path) -> None:
-    from deploy.cli.up import UpConfig, resolve
     from deploy.config import save
+    from deploy.orchestrate.up_config import UpConfig, resolve
 
     save(UpConfig(run="r", runs_dir=str(tmp_path), checkpoint_every=7, train=LearnConfig(device="cuda", seed=4)),
          tmp_path / "r" / "config.toml")
@@ -103,6 +102,7 @@ def test_a_resumed_up_run_may_change_its_device_and_nothing_else(tmp_path: Path)
 @pytest.mark.parametrize("device", DEVICES)
 def test_serial_training_on_the_device_checkpoints_in_cpu_tensors_that_load_on_the_cpu(tmp_path: Path,
                                                                                        device: str) -> None:
+    from deploy.build.policies import load_team
     from deploy.report import evaluation
 
     trainer = SerialTrainer(_config(tmp_path, device))
@@ -123,7 +123,7 @@ def test_serial_training_on_the_device_checkpoints_in_cpu_tensors_that_load_on_t
     for mine, theirs in zip(again.agents[0].encoder.parameters(), speaker.encoder.parameters(), strict=True):
         torch.testing.assert_close(mine, theirs.cpu(), rtol=0, atol=0)
     # ... and evaluates it (l2c eval's loader, on the CPU).
-    team = evaluation.load_team(tmp_path / "checkpoint.pt", device=CPU)
+    team = load_team(tmp_path / "checkpoint.pt", device=CPU)
     results = evaluation.evaluate(team.make_env(), team.policy, evaluation.evaluation_seeds(0, 2))
     assert len(results) == 2
 

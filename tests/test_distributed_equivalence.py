@@ -27,13 +27,13 @@ from critic.node import CriticNode, CriticNodeSettings
 from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import actor_copies, make_agent_learner, make_critic, make_sent_store
 from deploy.build.seeds import episode_seed
-from deploy.cli.smoke import free_port
 from deploy.serial import trainer as serial_trainer
 from deploy.serial.config import SerialConfig
 from deploy.serial.trainer import SerialTrainer
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session
 from protocol.keys import Role
+from protocol.ports import free_port
 from simulator.config import SimConfig
 from simulator.node import SimNode, SimNodeConfig
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
+from deploy.build.policies import export_policy
 from deploy.build.seeds import episode_seed, evaluation_episode_seed
 from deploy.cli import main
-from deploy.cli.smoke import free_port
 from deploy.config import build
 from deploy.report import evaluation
 from deploy.report.stats import bootstrap_mean_ci, wilson_interval
@@ -29,6 +29,7 @@ from deploy.report.video import (
 )
 from deploy.serial.config import SerialConfig
 from deploy.serial.trainer import SerialTrainer
+from protocol.ports import free_port
 
 torch.set_num_threads(1)
 
@@ -111,7 +112,7 @@ def test_eval_of_a_train_checkpoint_matches_the_trainers_own_evaluation(train_ru
 
 
 def test_an_exported_policy_evaluates_like_its_checkpoint(train_run: Path, tmp_path: Path, capsys) -> None:
-    policy = evaluation.export_policy(train_run / "checkpoint.pt", tmp_path / "policy.pt")
+    policy = export_policy(train_run / "checkpoint.pt", tmp_path / "policy.pt")
     assert policy.stat().st_size < (train_run / "checkpoint.pt").stat().st_size / 3
     outs = []
     for path in (train_run / "checkpoint.pt", policy):
@@ -122,7 +123,7 @@ def test_an_exported_policy_evaluates_like_its_checkpoint(train_run: Path, tmp_p
 
 def test_a_policy_exported_before_the_config_split_still_evaluates(train_run: Path, tmp_path: Path, capsys) -> None:
     # Policies written before the split embed one flat TrainConfig dict: the serial run's and the learning fields
-    state = torch.load(evaluation.export_policy(train_run / "checkpoint.pt", tmp_path / "new.pt"), weights_only=False)
+    state = torch.load(export_policy(train_run / "checkpoint.pt", tmp_path / "new.pt"), weights_only=False)
     nested = state["config"]
     flat = {**{k: v for k, v in nested.items() if k != "train"}, **nested["train"]}
     assert "agent" in flat and "total_steps" in flat and "train" not in flat

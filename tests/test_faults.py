@@ -43,7 +43,7 @@ def test_a_transition_is_stored_only_when_it_happened_as_reported() -> None:
 
 
 def test_the_supervisor_counts_a_republished_step_once(tmp_path) -> None:
-    from deploy.cli.up import RunWatcher
+    from deploy.orchestrate.watcher import RunWatcher
     from protocol.schemas import OutcomeMessage
 
     def outcome(step: int, episode: int = 0, start: bool = False, end: bool = False) -> OutcomeMessage:
@@ -64,8 +64,8 @@ def test_the_supervisor_counts_a_republished_step_once(tmp_path) -> None:
 
 def test_resume_keeps_the_saved_config_and_refuses_conflicting_flags_by_name(tmp_path, capsys) -> None:
     from deploy.cli import main
-    from deploy.cli.up import UpConfig, resolve
     from deploy.config import save
+    from deploy.orchestrate.up_config import UpConfig, resolve
     from protocol.bus import BusConfig
     from simulator.config import SimConfig
 
@@ -105,7 +105,7 @@ def test_a_corrupt_or_foreign_checkpoint_is_one_error_that_names_the_file(tmp_pa
 
 
 def test_up_refuses_a_team_that_is_not_the_simulators() -> None:
-    from deploy.cli.up import UpConfig
+    from deploy.orchestrate.up_config import UpConfig
 
     with pytest.raises(ValueError, match=r"team \['uav1', 'uav3'\] must list the simulator's agents"):
         UpConfig(run="r", team=["uav1", "uav3"])
@@ -121,7 +121,7 @@ def test_a_role_busy_when_told_to_stop_exits_after_the_grace_period() -> None:
     code = (
         "import os, signal, time\n"
         "import protocol.node as node\n"
-        "from deploy.cli.smoke import free_port\n"
+        "from protocol.ports import free_port\n"
         "from protocol.bus import BusConfig\n"
         "from protocol.keys import Role\n"
         "node.STOP_GRACE_S = 1.0\n"

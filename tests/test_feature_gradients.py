@@ -111,7 +111,7 @@ def test_the_serial_trainer_steps_each_camera_encoder_on_the_images_behind_the_s
 def test_the_bus_roles_refuse_task_shaped_features_by_name():
     from deploy.build.learn_config import LearnConfig
     from deploy.build.role_config import RoleConfig
-    from deploy.cli.up import UpConfig
+    from deploy.orchestrate.up_config import UpConfig
 
     for make in (lambda t: RoleConfig(train=t), lambda t: UpConfig(train=t)):
         with pytest.raises(ValueError, match="feature_gradient_weight=0.5: task-shaped features run in the serial"):

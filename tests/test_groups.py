@@ -27,10 +27,10 @@ from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import make_agent_learner, make_critic, make_sent_store
 from deploy.build.seeds import episode_seed
 from deploy.cli import router as router_command
-from deploy.cli.smoke import free_port
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, open_session
 from protocol.keys import Role
+from protocol.ports import free_port
 from simulator.config import SimConfig
 from simulator.node import SimNode, SimNodeConfig
 

@@ -7,8 +7,8 @@ import pytest
 from deploy.build import presets
 from deploy.build.learn_config import LearnConfig, preset
 from deploy.cli import build_parser, command_config, load_command
-from deploy.cli.up import UpConfig
 from deploy.config import from_args
+from deploy.orchestrate.up_config import UpConfig
 from deploy.serial.config import SerialConfig
 
 

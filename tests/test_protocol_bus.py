@@ -8,7 +8,6 @@ import time
 import numpy as np
 import pytest
 
-from deploy.cli.smoke import free_port
 from protocol import keys
 from protocol.bus import (
     BadInputLog,
@@ -25,6 +24,7 @@ from protocol.codec import encode
 from protocol.examples import example_messages
 from protocol.keys import Role
 from protocol.meter import BandwidthMeter
+from protocol.ports import free_port
 from protocol.schemas import ObservationMessage, StateMessage
 
 RUN = "bus-test"

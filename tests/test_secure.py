@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from deploy.cli.smoke import free_port
-from deploy.cli.up import UpConfig
 from deploy.orchestrate.role_plan import role_buses
 from deploy.orchestrate.secure import config_path, make_credentials
+from deploy.orchestrate.up_config import UpConfig
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, Liveliness, MeteredPublisher, declare_alive, open_session
 from protocol.keys import Role
+from protocol.ports import free_port
 from protocol.schemas import CommandMessage
 
 RUN = "sectest"

@@ -93,7 +93,7 @@ def test_seeding_reproduces_observations_bit_for_bit():
 def test_ground_truth_mode_renders_nothing_and_reports_positions():
     env = parallel_env(observation="ground_truth")
     obs, infos = env.reset(seed=3)
-    assert env._cameras is None  # no GL context, no render
+    assert not env.has_cameras  # no GL context, no render
     assert env.observation_space("uav1").shape == (36,)
     assert env.observation_space("uav2").shape == (4,)
     person, uav = env.world.person_xy, env.world.uav_xy()
@@ -101,7 +101,7 @@ def test_ground_truth_mode_renders_nothing_and_reports_positions():
     assert obs["uav1"].dtype == np.float32 and obs["uav2"].dtype == np.float32
     assert infos["uav1"]["distance"] == pytest.approx(np.hypot(*(person - uav)))
     obs, *_ = env.step({"uav1": np.array([1.0, 0.0], np.float32)})
-    assert env._cameras is None
+    assert not env.has_cameras
 
 
 def test_state_stack_is_oldest_first():

@@ -22,7 +22,6 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from deploy.build.seeds import episode_seed  # noqa: E402
-from deploy.cli.smoke import free_port  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.bus import (  # noqa: E402
     BadInputLog,
@@ -34,6 +33,7 @@ from protocol.bus import (  # noqa: E402
     open_session,
 )
 from protocol.keys import Role  # noqa: E402
+from protocol.ports import free_port  # noqa: E402
 from protocol.schemas import (  # noqa: E402
     CommandMessage,
     ImageMessage,

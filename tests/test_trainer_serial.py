@@ -31,11 +31,11 @@ def _cfg(tmp_path, **kw):
 
 def test_dict_image_env_trains_and_writes_fixed_metric_names(tmp_path):
     cfg = _cfg(tmp_path, env_kwargs=json.dumps({"speaker_image": True}))
-    tr = SerialTrainer(cfg)
-    spk, lst = tr.specs
-    assert spk.image_shape == (1, 8, 16) and spk.vector_dim == 1 and spk.action_dim == 0
-    assert spk.obs_dim == 1 + 6 + 2 and lst.obs_dim == 2 + 2 and lst.ext_action_dim == 1 + 2
-    hist = tr.train()
+    with SerialTrainer(cfg) as tr:
+        spk, lst = tr.specs
+        assert spk.image_shape == (1, 8, 16) and spk.vector_dim == 1 and spk.action_dim == 0
+        assert spk.obs_dim == 1 + 6 + 2 and lst.obs_dim == 2 + 2 and lst.ext_action_dim == 1 + 2
+        hist = tr.train()
     assert [h["env_step"] for h in hist] == [60, 120]
     assert tr.agents[0].encoder_updates > 0 and tr.critic.updates == 120 - 30
     assert tr.agents[1].actor_updates == tr.critic.updates // tr.config.train.critic.policy_delay
@@ -52,28 +52,30 @@ def test_dict_image_env_trains_and_writes_fixed_metric_names(tmp_path):
 
 
 def test_messages_arrive_one_step_later(tmp_path):
-    tr = SerialTrainer(_cfg(tmp_path))
-    tr._reset()
-    spk = tr.specs[0]
-    np.testing.assert_array_equal(tr._obs[1][2:], [0.0, 0.0])   # nothing received at t=0
-    forced = [np.array([0.25, -0.5], np.float32), np.array([0.0, 0.75, 0.125], np.float32)]
-    raw, messages, *_ = tr._env_step(tr.env, forced)
-    nxt = tr._abstract(raw, tr._received(messages), store_images=False)
-    np.testing.assert_array_equal(nxt[1][2:], [0.25, -0.5])    # listener hears the speaker
-    np.testing.assert_array_equal(nxt[0][spk.vector_dim:], [0.75, 0.125])
-    zero = tr._abstract(raw, tr._received(messages, zero=True), store_images=False)
-    np.testing.assert_array_equal(zero[1][2:], [0.0, 0.0])
+    with SerialTrainer(_cfg(tmp_path)) as tr:
+        team, env, spk = tr.team, tr.env, tr.specs[0]
+        raw, _ = env.reset(seed=0)
+        obs = team.observe(raw, team.received(team.initial_messages()))
+        np.testing.assert_array_equal(obs[1][2:], [0.0, 0.0])   # nothing received at t=0
+        forced = [np.array([0.25, -0.5], np.float32), np.array([0.0, 0.75, 0.125], np.float32)]
+        env_actions, messages = team.split(forced, env.agents)
+        raw, *_ = env.step(env_actions)
+        nxt = team.observe(raw, team.received(messages))
+        np.testing.assert_array_equal(nxt[1][2:], [0.25, -0.5])    # listener hears the speaker
+        np.testing.assert_array_equal(nxt[0][spk.vector_dim:], [0.75, 0.125])
+        zero = team.observe(raw, team.received(messages, zero=True))
+        np.testing.assert_array_equal(zero[1][2:], [0.0, 0.0])
 
 
 @pytest.mark.parametrize("actors", ["agents", "critic"])
 def test_resume_from_checkpoint_continues_bit_identically(tmp_path, actors):
     mode = dict(actors_learn_at=actors, actor_sync_every=7)
-    straight = SerialTrainer(_cfg(tmp_path / "a", eval_every=0, **mode))
-    straight.train()
-    first = SerialTrainer(_cfg(tmp_path / "b", eval_every=0, total_steps=60, **mode))
-    first.train()                                   # episodes are 6 steps: 60 is a boundary
-    resumed = SerialTrainer(_cfg(tmp_path / "b", eval_every=0, resume=True, **mode))
-    resumed.train()
+    with SerialTrainer(_cfg(tmp_path / "a", eval_every=0, **mode)) as straight:
+        straight.train()
+    with SerialTrainer(_cfg(tmp_path / "b", eval_every=0, total_steps=60, **mode)) as first:
+        first.train()                               # episodes are 6 steps: 60 is a boundary
+    with SerialTrainer(_cfg(tmp_path / "b", eval_every=0, resume=True, **mode)) as resumed:
+        resumed.train()
     assert resumed.env_step == straight.env_step == 120
     for a, b in zip([*straight.agents, *straight.copies], [*resumed.agents, *resumed.copies], strict=True):
         if a.actor is not None:
@@ -141,7 +143,7 @@ def test_serial_env_parses_pettingzoo_api():
 def test_train_command_runs_the_serial_trainer(tmp_path, capsys):
     from deploy.cli import train as train_command
 
-    assert train_command.Config is SerialConfig
+    assert train_command.COMMAND.config is SerialConfig
     cfg = _cfg(tmp_path, total_steps=36, eval_every=36, progress=True)   # rich display on
     assert train_command.run(cfg) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -157,14 +159,14 @@ def test_actors_at_the_critic_start_as_the_agents_and_reach_them_every_k_steps(t
 
     cfg = _cfg(tmp_path, env_kwargs=json.dumps({"speaker_image": True}), eval_every=0, actors_learn_at="critic",
                actor_sync_every=25, total_steps=80, update_wire_dtype="float16")
-    tr = SerialTrainer(cfg)
-    initial = []
-    for agent, copy in zip(tr.agents, tr.copies, strict=True):
-        assert copy.encoder is None and copy.image_buffer is None
-        np.testing.assert_array_equal(agent.actor_weights(), copy.actor_weights())
-        initial.append(agent.actor_weights())
-    assert [t for t in range(1, 81) if sync_due(t, 30, 25)] == [30, 55, 80]
-    tr.train()  # the last sending: right after the rounds of transition 80
+    with SerialTrainer(cfg) as tr:
+        initial = []
+        for agent, copy in zip(tr.agents, tr.copies, strict=True):
+            assert copy.encoder is None and copy.image_buffer is None
+            np.testing.assert_array_equal(agent.actor_weights(), copy.actor_weights())
+            initial.append(agent.actor_weights())
+        assert [t for t in range(1, 81) if sync_due(t, 30, 25)] == [30, 55, 80]
+        tr.train()  # the last sending: right after the rounds of transition 80
     for agent, copy, before in zip(tr.agents, tr.copies, initial, strict=True):
         if copy.actor is None:
             continue
@@ -189,17 +191,17 @@ def test_agents_acting_with_their_statistics_at_the_sending_keep_them_until_the_
     cfg = _cfg(tmp_path, eval_every=0, checkpoint_every=0, actors_learn_at="critic", actor_sync_every=25,
                total_steps=70, update_wire_dtype="float16",
                agent=dict(message_size=2, hidden=16, acting_statistics="at_sending"))
-    tr = SerialTrainer(cfg)
-    acting = [a for a in tr.agents if a.actor is not None]
-    at_sending, acted = {}, {}
-    while tr.env_step < 70:  # sendings right after the rounds of transitions 30 and 55
-        tr.collect_step()
-        step = tr.env_step
-        if step in (55, 70):  # acted on with the sending of step 30 (then 55) since
-            acted[step] = [statistics(a.actor.norm) for a in acting]
-        tr.learn_step(step)
-        if step in (30, 55):
-            at_sending[step] = [statistics(a.own_norm) for a in acting]
+    with SerialTrainer(cfg) as tr:
+        acting = [a for a in tr.agents if a.actor is not None]
+        at_sending, acted = {}, {}
+        while tr.env_step < 70:  # sendings right after the rounds of transitions 30 and 55
+            tr.collect_step()
+            step = tr.env_step
+            if step in (55, 70):  # acted on with the sending of step 30 (then 55) since
+                acted[step] = [statistics(a.actor.norm) for a in acting]
+            tr.learn_step(step)
+            if step in (30, 55):
+                at_sending[step] = [statistics(a.own_norm) for a in acting]
     for sending, until in ((30, 55), (55, 70)):
         for mine, then in zip(acted[until], at_sending[sending], strict=True):
             for name in mine:
@@ -209,8 +211,8 @@ def test_agents_acting_with_their_statistics_at_the_sending_keep_them_until_the_
         assert float(agent.own_norm.count) == pytest.approx(float(at_sending[55][0]["count"]) + 15)  # steps 56-70
     assert float(at_sending[55][0]["count"]) == pytest.approx(float(at_sending[30][0]["count"]) + 25)
     # A checkpoint keeps both: restored, the agent acts with the frozen ones and goes on counting in the running ones.
-    restored = SerialTrainer(cfg)
-    restored.load_state_dict(tr.state_dict())
+    with SerialTrainer(cfg) as restored:
+        restored.load_state_dict(tr.state_dict())
     for mine, theirs in zip([a for a in restored.agents if a.actor is not None], acting, strict=True):
         assert mine.own_norm is not None
         for name, value in theirs.own_norm.state_dict().items():
@@ -227,8 +229,9 @@ def test_actors_at_the_critic_with_weights_every_transition_as_float32_are_the_p
     for mode in ("agents", "critic"):
         cfg = _cfg(tmp_path / mode, eval_every=0, checkpoint_every=0, total_steps=150, actors_learn_at=mode,
                    actor_sync_every=1, update_wire_dtype="float32")
-        runs[mode] = SerialTrainer(cfg)
-        runs[mode].train()
+        with SerialTrainer(cfg) as trainer:
+            trainer.train()
+        runs[mode] = trainer
     paper, at_critic = runs["agents"], runs["critic"]
     for agent, copy in zip(paper.agents, at_critic.copies, strict=True):
         if agent.actor is None:

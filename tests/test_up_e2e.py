@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -14,10 +15,10 @@ import pytest
 import torch
 
 from critic.replay_journal import read_replay_folder
-from deploy.cli.smoke import free_port
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, Liveliness, open_session
 from protocol.keys import Role
+from protocol.ports import free_port
 from protocol.schemas import CriticProgress
 
 SMALL = [
@@ -86,14 +87,19 @@ class WatchedRun:
 
     def __enter__(self) -> WatchedRun:
         self.process = subprocess.Popen(self.command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        # Closed in reverse on leaving: the subscriptions are undeclared, the session closed, then the run stopped.
+        self._held = contextlib.ExitStack()
+        self._held.callback(self._stop)
         try:
-            self._session = open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{self.port}"]))
-            session = self._session.__enter__()
+            session = self._held.enter_context(
+                open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{self.port}"])))
             self.live = Liveliness(session, self.run)
+            self._held.callback(self.live.undeclare)
             self.progress = Inbox(session, keys.data_key(self.run, keys.CRITIC_PROGRESS, "main"), CriticProgress,
                                   BadInputLog("test"), self.run)
+            self._held.callback(self.progress.undeclare)
         except BaseException:
-            self._stop()
+            self._held.close()
             raise
         return self
 
@@ -113,10 +119,7 @@ class WatchedRun:
         self.returncode = self.process.returncode
 
     def __exit__(self, *exc: object) -> None:
-        try:
-            self._session.__exit__(*exc)
-        finally:
-            self._stop()
+        self._held.close()
 
 
 def test_up_restarts_a_killed_critic_and_stops_everything_on_sighup(tmp_path: Path) -> None:

@@ -8,19 +8,15 @@ from pathlib import Path
 import torch
 
 from agents.node import AgentNode, AgentNodeSettings
-from common.checkpoint import CheckpointError
+from common.checkpoint import FATAL_EXIT, CheckpointError
 from common.device import DeviceUnavailable, resolve_device
 from deploy.build.role_config import AgentRunConfig
 from deploy.build.roles import make_agent_learner, make_sent_store
 from deploy.cli.command import Command
-from deploy.orchestrate.supervisor import FATAL_EXIT
 from protocol.keys import Role
 from protocol.node import NodeRuntime
 
 log = logging.getLogger("l2c.agent")
-
-
-Config = AgentRunConfig
 
 
 def run(config: AgentRunConfig) -> int:
@@ -49,5 +45,5 @@ def run(config: AgentRunConfig) -> int:
         return FATAL_EXIT
 
 
-COMMAND = Command(config=Config, run=run, preset_section=("train",))
+COMMAND = Command(config=AgentRunConfig, run=run, preset_section=("train",))
 """What `l2c agent` is to the CLI."""

@@ -61,9 +61,6 @@ class BwConfig:
             raise ValueError(f"duration_s must be >= 0, got {self.duration_s}")
 
 
-Config = BwConfig
-
-
 class TopicCounter:
     """Subscriber callback: counts bytes per key; one outcome message = one env step; takes the roles'
     traffic reports into ``reported`` (totals since each sender started)."""
@@ -152,5 +149,5 @@ def run(config: BwConfig) -> int:
     return 0
 
 
-COMMAND = Command(config=Config, run=run)
+COMMAND = Command(config=BwConfig, run=run)
 """What `l2c bw` is to the CLI."""

@@ -7,18 +7,15 @@ from pathlib import Path
 
 import torch
 
-from common.checkpoint import CheckpointError
+from common.checkpoint import FATAL_EXIT, CheckpointError
 from common.device import DeviceUnavailable, resolve_device
 from critic.node import CriticNode, CriticNodeSettings
 from deploy.build.role_config import CriticRunConfig
 from deploy.build.roles import actor_copies, make_critic
 from deploy.build.seeds import sampling_seed
 from deploy.cli.command import Command
-from deploy.orchestrate.supervisor import FATAL_EXIT
 from protocol.keys import Role
 from protocol.node import NodeRuntime
-
-Config = CriticRunConfig
 
 
 def run(config: CriticRunConfig) -> int:
@@ -53,5 +50,5 @@ def run(config: CriticRunConfig) -> int:
         return FATAL_EXIT
 
 
-COMMAND = Command(config=Config, run=run, preset_section=("train",))
+COMMAND = Command(config=CriticRunConfig, run=run, preset_section=("train",))
 """What `l2c critic` is to the CLI."""

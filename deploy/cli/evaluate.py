@@ -22,6 +22,7 @@ from typing import Any
 import torch
 
 from common.device import DEVICE_NAMES, DeviceName, DeviceUnavailable, resolve_device
+from deploy.build.policies import load_team
 from deploy.cli.command import Command
 from deploy.report import evaluation
 from deploy.report.evaluation import MESSAGE_MODES
@@ -29,7 +30,7 @@ from deploy.report.evaluation import MESSAGE_MODES
 log = logging.getLogger("l2c.eval")
 
 POSITIONALS = (("checkpoint", "an l2c up run folder, or an l2c train run folder or checkpoint.pt"),)
-"""Positional arguments of this command (cli.py adds them), each also a field of Config."""
+"""Positional arguments of this command (cli.py adds them), each also a field of EvalConfig."""
 
 
 @dataclass
@@ -78,9 +79,6 @@ class EvalConfig:
         return [m.strip() for m in self.messages.split(",") if m.strip()]
 
 
-Config = EvalConfig
-
-
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}%"
 
@@ -112,7 +110,7 @@ def run(config: EvalConfig) -> int:
         return 2
     try:
         device = resolve_device(config.device, "--device")
-        team = evaluation.load_team(config.checkpoint, device=device)
+        team = load_team(config.checkpoint, device=device)
     except (DeviceUnavailable, FileNotFoundError, ImportError, RuntimeError, ValueError, KeyError) as err:
         print(f"l2c eval: error: {err}", file=sys.stderr)
         return 2
@@ -181,5 +179,5 @@ def run(config: EvalConfig) -> int:
     return 0
 
 
-COMMAND = Command(config=Config, run=run, positionals=POSITIONALS)
+COMMAND = Command(config=EvalConfig, run=run, positionals=POSITIONALS)
 """What `l2c eval` is to the CLI."""

@@ -37,9 +37,6 @@ class RouterConfig:
             raise ValueError(f"bus.mode must be router for l2c router, got {self.bus.mode!r}")
 
 
-Config = RouterConfig
-
-
 def run(config: RouterConfig, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
@@ -52,5 +49,5 @@ def run(config: RouterConfig, stop: threading.Event | None = None) -> int:
     return 0
 
 
-COMMAND = Command(config=Config, run=run)
+COMMAND = Command(config=RouterConfig, run=run)
 """What `l2c router` is to the CLI."""

@@ -34,9 +34,6 @@ class SecureConfig:
             keys.check_name("team agent id", agent)
 
 
-Config = SecureConfig
-
-
 def run(config: SecureConfig) -> int:
     folder = make_credentials(config.out, config.run, config.team)
     for identity in identities(config.team):
@@ -44,5 +41,5 @@ def run(config: SecureConfig) -> int:
     return 0
 
 
-COMMAND = Command(config=Config, run=run)
+COMMAND = Command(config=SecureConfig, run=run)
 """What `l2c secure` is to the CLI."""

@@ -12,14 +12,10 @@ from deploy.build.seeds import episode_seed
 from deploy.cli.command import Command
 from simulator.node import SimNode, SimNodeConfig
 
-Config = SimNodeConfig
-
-__all__ = ["Config", "run"]
-
 
 def run(config: SimNodeConfig, stop: threading.Event | None = None) -> int:
     return SimNode(config, stop, episode_seed=lambda seed, episode: episode_seed(seed, episode, config.group)).run()
 
 
-COMMAND = Command(config=Config, run=run)
+COMMAND = Command(config=SimNodeConfig, run=run)
 """What `l2c sim` is to the CLI."""

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import logging
-import socket
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +17,7 @@ from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, MeteredPublisher, open_session
 from protocol.examples import example_messages
 from protocol.meter import BandwidthMeter, format_table
+from protocol.ports import free_port
 
 log = logging.getLogger("l2c.smoke")
 
@@ -41,15 +41,6 @@ class SmokeConfig:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
         if not 0 <= self.port < 65536:
             raise ValueError(f"port must be in 0..65535, got {self.port}")
-
-
-Config = SmokeConfig
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def run(config: SmokeConfig) -> int:
@@ -92,5 +83,5 @@ def run(config: SmokeConfig) -> int:
     return 0 if failures == 0 and counts_match else 1
 
 
-COMMAND = Command(config=Config, run=run)
+COMMAND = Command(config=SmokeConfig, run=run)
 """What `l2c smoke` is to the CLI."""

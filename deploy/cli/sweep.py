@@ -62,9 +62,6 @@ class SweepConfig(SerialRun):
             raise ValueError(f"seeds must be distinct and not empty, got {self.seeds}")
 
 
-Config = SweepConfig
-
-
 def _diff(value: dict[str, Any], default: dict[str, Any]) -> dict[str, Any]:
     out = {}
     for k, v in value.items():
@@ -235,5 +232,5 @@ def _plot(result: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-COMMAND = Command(config=Config, run=run)
+COMMAND = Command(config=SweepConfig, run=run)
 """What `l2c sweep` is to the CLI."""

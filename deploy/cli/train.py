@@ -1,6 +1,6 @@
 """`l2c train`: the one-process (serial) trainer behind the CLI.
 
-The CLI builds ``Config`` (``deploy.serial.config.SerialConfig``) from command-line flags (help text from the field
+The CLI builds ``deploy.serial.config.SerialConfig`` from command-line flags (help text from the field
 docstrings): the run's own settings (``--env``, ``--total-steps``, ``--eval-*``, ``--run-dir``, ...) and the learning
 settings in ``train`` (``--train-*``, the same as ``l2c up``'s), where ``--preset`` puts its values; then calls
 ``run(config)``.
@@ -18,10 +18,6 @@ from deploy.config import save
 from deploy.report.train import tensorboard_note, write_report
 from deploy.serial.config import SerialConfig
 from deploy.serial.trainer import SerialTrainer
-
-Config = SerialConfig
-
-__all__ = ["Config", "run"]
 
 
 def run(config: SerialConfig) -> int:
@@ -58,5 +54,5 @@ def run(config: SerialConfig) -> int:
     return code
 
 
-COMMAND = Command(config=Config, run=run, preset_section=("train",))
+COMMAND = Command(config=SerialConfig, run=run, preset_section=("train",))
 """What `l2c train` is to the CLI."""

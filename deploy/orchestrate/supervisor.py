@@ -28,12 +28,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.checkpoint import FATAL_EXIT
 from protocol.bus import exec_follows
 
 log = logging.getLogger("l2c.supervisor")
-
-FATAL_EXIT = 78
-"""Exit code of a role that would fail the same way on every restart (EX_CONFIG): not restarted."""
 
 STARTUP_S = 60.0
 """A child that exits within this long of its start failed at start-up."""

@@ -1,11 +1,15 @@
-"""``l2c up``'s config: the whole run on this machine (simulators, one process per agent, critic, supervisor)."""
+"""``l2c up``'s config: the whole run on this machine (simulators, one process per agent, critic, supervisor), and
+its policy: what ``--resume`` reads from the run's saved config and what it lets the flags change (``resolve``), and
+why a run cannot start (``refusal_to_start``)."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.device import DeviceUnavailable, resolve_device
 from deploy.build.learn_config import LearnConfig, split_saved
 from deploy.build.role_config import RoleConfig, refuse_serial_only
 from deploy.config import build, load_toml
@@ -115,3 +119,63 @@ def saved_up_config(path: Path) -> UpConfig:
     if "eval_seed" in serial_only:
         values.setdefault("eval_seed", serial_only["eval_seed"])
     return build(UpConfig, {**values, "train": learning})
+
+
+RESUME_MAY_CHANGE = frozenset({"steps", "resume", "run", "runs_dir", "port", "max_restarts", "status_every_s",
+                               "timeout_s", "eval_every", "eval_episodes", "record_every", "bus",
+                               "critic_torch_threads"})
+"""What a resumed run may change (its budget, how it is watched, how its roles reach each other: a run
+moved to other hosts or behind a router, the critic's threads); everything else is the saved config's."""
+
+RESUME_MAY_CHANGE_HARDWARE = frozenset({"train.device", "train.torch_threads"})
+"""Per-process hardware a resumed run may change too: checkpoints are CPU tensors, whatever device wrote them."""
+
+
+def resolve(config: UpConfig, given: set[str], from_file_or_preset: bool = False) -> UpConfig:
+    """With --resume: the run's saved ``config.toml``, where the flags ``given`` may change only
+    ``RESUME_MAY_CHANGE``; a flag that conflicts with the saved run is refused, by name."""
+    if not config.resume:
+        return config
+    if "run" not in given:
+        raise ValueError("--resume needs --run <the run to continue>")
+    folder = Path(config.runs_dir) / config.run
+    saved_path = folder / "config.toml"
+    if not saved_path.exists():
+        raise ValueError(f"--resume: there is no run to continue in {folder} (no {saved_path.name}); "
+                         "leave out --resume to start it")
+    if from_file_or_preset:
+        raise ValueError(f"--resume continues the run with its saved {saved_path}: leave out --preset and --config")
+    saved = saved_up_config(saved_path)
+    conflicts = []
+    for name in sorted(given):
+        if name.split(".")[0] in RESUME_MAY_CHANGE or name in RESUME_MAY_CHANGE_HARDWARE:
+            continue
+        mine, theirs = _get(config, name), _get(saved, name)
+        if mine != theirs:
+            conflicts.append(f"--{name.replace('.', '-').replace('_', '-')} {mine!r} (the run has {theirs!r})")
+    if conflicts:
+        raise ValueError("--resume: these flags differ from the run's saved config, which the resumed run keeps: "
+                         + "; ".join(conflicts) + " (leave them out, or start a new --run)")
+    changed = ({name.split(".")[0] for name in given} & RESUME_MAY_CHANGE) | {"resume", "run", "runs_dir"}
+    resumed = dataclasses.replace(saved, **{name: getattr(config, name) for name in changed})
+    hardware = {name.split(".")[1]: _get(config, name) for name in given & RESUME_MAY_CHANGE_HARDWARE}
+    return dataclasses.replace(resumed, train=dataclasses.replace(resumed.train, **hardware)) if hardware else resumed
+
+
+def _get(config: object, dotted: str) -> object:
+    for part in dotted.split("."):
+        config = getattr(config, part)
+    return config
+
+
+def refusal_to_start(config: UpConfig, folder: Path) -> str | None:
+    """Why the run cannot start, in one line (rather than roles that fail one by one), or None."""
+    if folder.exists() and any(folder.iterdir()) and not config.resume:
+        return f"run folder {folder} exists: add --resume to continue it from its checkpoints, or choose another --run"
+    if config.resume and not (folder / "config.toml").exists():
+        return f"--resume: there is no run to continue in {folder}; leave out --resume to start it"
+    try:
+        resolve_device(config.train.device, "--train-device")
+    except DeviceUnavailable as err:
+        return str(err)
+    return None

@@ -2,7 +2,7 @@
 
 No critic, no learning, no exploration noise: each agent encodes its own observation, reads the
 messages the others sent one step earlier, and acts with its deterministic actor. The message
-channel is the serial trainer's (zeros at an episode start), with three modes:
+channel is the serial trainer's (``TeamPolicy``; zeros at an episode start), with three modes:
 
 - ``live``: the messages as sent;
 - ``zero``: every received message replaced by zeros;
@@ -11,83 +11,24 @@ channel is the serial trainer's (zeros at an episode start), with three modes:
   distribution but lose their link to this episode.
 
 ``evaluate(env, policy, seeds)`` -> one ``EpisodeResult`` per seed; ``summarize`` turns them into the
-reported figures (success rate with its 95% Wilson interval only where the env reports success).
-``load_team(path)`` reads either checkpoint layout: an ``l2c up`` run folder (config.toml and
-checkpoints/agent-<id>.pt) or an ``l2c train`` run folder / checkpoint.pt.
+reported figures (success rate with its 95% Wilson interval only where the env reports success). The team
+(``deploy.build.team.TeamPolicy``) comes from the serial trainer or from disk (``deploy.build.policies.load_team``).
 """
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
-import json
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
-from agents.learner import AgentLearner
-from agents.messages import peers_of, received_messages
-from common.checkpoint import safe_load
-from common.device import CPU
-from deploy.build import roles
-from deploy.build.learn_config import LearnConfig
 from deploy.build.seeds import evaluation_episode_seed
+from deploy.build.team import TeamPolicy
 from deploy.report.stats import wilson_interval
 
 MESSAGE_MODES = ("live", "zero", "shuffle")
-
-
-# ------------------------------------------------------------------------------ the team
-class TeamPolicy:
-    """The agents' actors and encoders with the message channel between them (deterministic)."""
-
-    def __init__(self, io: Sequence[Any], learners: Sequence[AgentLearner]) -> None:
-        self.io = list(io)                 # deploy.build.env_adapter.AgentIO per agent (split, scale)
-        self.learners = list(learners)
-        self.names = [x.name for x in self.io]
-        self.specs = [ag.spec for ag in self.learners]
-
-    def initial_messages(self) -> list[np.ndarray]:
-        return [np.zeros(s.message_dim, np.float32) for s in self.specs]
-
-    def received(self, messages: Sequence[np.ndarray], zero: bool = False) -> list[np.ndarray]:
-        """What each agent hears: the others' messages in team order (all zeros with ``zero``)."""
-        heard = {} if zero else dict(zip(self.names, messages, strict=True))
-        return [received_messages(peers_of(self.names, s.name), heard, s.message_dim) for s in self.specs]
-
-    def observe(self, raw: dict, received: Sequence[np.ndarray], prev: list[np.ndarray] | None = None,
-                store_images: bool = False) -> list[np.ndarray]:
-        """Each agent's abstract observation; ``store_images`` also keeps the images in the agents'
-        local buffers (training does, evaluation does not)."""
-        obs = []
-        for i, (io, ag) in enumerate(zip(self.io, self.learners, strict=True)):
-            if io.name not in raw:      # agent left the env: keep its last observation
-                obs.append(prev[i] if prev is not None else np.zeros(ag.spec.obs_dim, np.float32))
-                continue
-            vec, img = io.split(raw[io.name])
-            if store_images and img is not None:
-                ag.observe_image(img)
-            obs.append(ag.abstract_observation(vec, img, received[i]))
-        return obs
-
-    def act(self, obs: Sequence[np.ndarray]) -> list[np.ndarray]:
-        return [ag.act(o, explore=False) for ag, o in zip(self.learners, obs, strict=True)]
-
-    def split(self, actions: Sequence[np.ndarray], live_agents: Sequence[str]
-              ) -> tuple[dict[str, np.ndarray], list[np.ndarray]]:
-        """Extended actions -> (the env's actions for the agents still in it, each agent's message)."""
-        env_actions, messages = {}, []
-        for i, a in enumerate(actions):
-            k = self.specs[i].action_dim
-            if self.names[i] in live_agents:
-                env_actions[self.names[i]] = self.io[i].scale(a[:k])
-            messages.append(np.asarray(a[k:], np.float32))
-        return env_actions, messages
 
 
 # ------------------------------------------------------------------------------ episodes
@@ -229,149 +170,3 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
     if reasons:
         out["reasons"] = dict(sorted(reasons.items()))
     return out
-
-
-# ------------------------------------------------------------------------------ loading
-@dataclass
-class LoadedTeam:
-    """A trained team and how to make its task, from either checkpoint layout."""
-
-    policy: TeamPolicy
-    make_env: Callable[..., Any]
-    """make_env(render=False) -> a fresh env of the run's task."""
-    source: str
-    """'up' or 'train'."""
-    run_dir: Path
-    train_config: LearnConfig
-    """The learning settings the team was trained with."""
-    env_steps: int
-    """Transitions (up) or env steps (train) the checkpoint was trained for."""
-    details: dict = field(default_factory=dict)
-
-
-def _load_actor_encoder(learner: AgentLearner, state: dict) -> None:
-    """Only what acting needs (actor and encoder); optimisers and buffers stay behind."""
-    if learner.actor is not None:
-        learner.actor.load_state_dict(state["actor"])
-        learner.actor.eval()
-    if learner.encoder is not None:  # what acts is the feature encoder (the encoder, or its moving average)
-        learner.feature_encoder.load_state_dict(state.get("feature_encoder", state["encoder"]))
-        learner.feature_encoder.eval()
-
-
-def _team(env: Any, names: Sequence[str], train_config: LearnConfig, device: torch.device
-          ) -> tuple[list[Any], list[AgentLearner]]:
-    from deploy.build.env_adapter import describe_agent
-
-    io = [describe_agent(n, env.observation_space(n), env.action_space(n)) for n in names]
-    learners = [roles.agent_learner(train_config, names, roles.agent_layout(
-        train_config, names, x.name, x.vector_dim, x.image_shape, x.action_dim), device) for x in io]
-    return io, learners
-
-
-def _run_dir_of(path: Path) -> Path:
-    if path.is_file():
-        return path.parent.parent if path.parent.name == "checkpoints" else path.parent
-    if path.name == "checkpoints":
-        return path.parent
-    return path
-
-
-def load_team(path: str | Path, require_consistent: bool = True, device: torch.device = CPU) -> LoadedTeam:
-    """Read an ``l2c up`` run folder (or one of its agent checkpoints) or an ``l2c train`` run folder
-    (or its checkpoint.pt). ``require_consistent``: refuse up checkpoints whose policies are from different update
-    rounds (one agent saved, the other not yet): their Q-gradients (or weight sendings) applied differ. Their
-    transition counts may differ by what one agent observed and the other not yet when the run stopped, which
-    changes no policy. The actors and encoders run on ``device``, whatever device trained them (checkpoints are
-    CPU tensors)."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path} does not exist")
-    run_dir = _run_dir_of(path)
-    if path.is_file() and path.parent.name != "checkpoints":
-        return _load_train(path, run_dir, device)
-    if (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").glob("agent-*.pt")):
-        return _load_up(run_dir, require_consistent, device)
-    if (run_dir / "checkpoint.pt").exists():
-        return _load_train(run_dir / "checkpoint.pt", run_dir, device)
-    raise FileNotFoundError(f"{path}: neither an l2c up run folder (checkpoints/agent-*.pt) nor an l2c train "
-                            "checkpoint (checkpoint.pt)")
-
-
-def _load_up(run_dir: Path, require_consistent: bool, device: torch.device) -> LoadedTeam:
-    from deploy.build.learn_config import split_saved
-    from deploy.config import build, load_toml
-    from simulator.config import SimConfig
-    from simulator.env import UrbanSearchEnv
-
-    if not (run_dir / "config.toml").exists():
-        raise FileNotFoundError(f"{run_dir}/config.toml is missing: not an l2c up run folder")
-    saved = load_toml(run_dir / "config.toml")  # l2c up's UpConfig: only its team, task and learning are read here
-    learning, _ = split_saved(saved.get("train", {}))  # runs written before the split kept serial fields there
-    team = list(saved.get("team", ["uav1", "uav2"]))
-    sim = build(SimConfig, saved.get("sim", {}), "sim.")
-    train = build(LearnConfig, learning, "train.")
-    states = {}
-    for agent in team:
-        p = run_dir / "checkpoints" / f"agent-{agent}.pt"
-        if not p.exists():
-            raise FileNotFoundError(f"{p} is missing (has agent {agent} saved a checkpoint yet?)")
-        states[agent] = safe_load(p)
-    transitions = {a: int(s["transitions"]) for a, s in states.items()}
-    learned = {a: int(s.get("gradients_applied") or 0) for a, s in states.items()}
-    if require_consistent and len(set(learned.values())) > 1:
-        raise RuntimeError(f"agent checkpoints of {run_dir} are from different update rounds (updates applied "
-                           f"{learned}, at transitions {transitions}); try again once every agent has saved")
-
-    def make_env(render: bool = False) -> Any:
-        return UrbanSearchEnv(dataclasses.replace(sim, render_mode="rgb_array" if render else None))
-
-    with contextlib.closing(make_env()) as env:
-        io, learners = _team(env, team, train, device)
-    for ag, agent in zip(learners, team, strict=True):
-        _load_actor_encoder(ag, states[agent]["learner"])
-    return LoadedTeam(TeamPolicy(io, learners), make_env, "up", run_dir, train,
-                      min(transitions.values()), {"transitions": transitions, "sim": dataclasses.asdict(sim)})
-
-
-def _load_train(checkpoint: Path, run_dir: Path, device: torch.device) -> LoadedTeam:
-    from deploy.build.env_adapter import make_env_factory
-    from deploy.build.learn_config import split_saved
-    from deploy.config import build
-
-    state = safe_load(checkpoint)
-    # l2c train's SerialConfig, or the flat TrainConfig of checkpoints and policies written before the split
-    learning, run = split_saved(dict(state["config"]))
-    config = build(LearnConfig, learning, "train.")
-    env_spec, kwargs_json = str(run.get("env", "simulator:parallel_env")), str(run.get("env_kwargs", "{}"))
-    factory = make_env_factory(env_spec, kwargs_json)
-    kwargs = json.loads(kwargs_json)
-
-    def make_env(render: bool = False) -> Any:
-        if render and env_spec.startswith("simulator"):
-            return make_env_factory(env_spec, json.dumps({**kwargs, "render_mode": "rgb_array"}))()
-        return factory()
-
-    env = make_env()
-    try:
-        names = list(env.possible_agents)
-        io, learners = _team(env, names, config, device)
-    finally:
-        if hasattr(env, "close"):
-            env.close()
-    for ag, st in zip(learners, state["agents"], strict=True):
-        _load_actor_encoder(ag, st)
-    return LoadedTeam(TeamPolicy(io, learners), make_env, "train", run_dir, config, int(state["env_step"]),
-                      {"env": env_spec, "env_kwargs": kwargs})
-
-
-def export_policy(checkpoint: str | Path, out: str | Path) -> Path:
-    """Write the acting part of an ``l2c train`` checkpoint (config, each agent's actor and encoder,
-    the env step) to ``out``: a few MB that ``l2c eval out`` reads like the full checkpoint."""
-    from common.checkpoint import save_checkpoint
-
-    state = safe_load(Path(checkpoint))
-    acting = ("actor", "encoder", "feature_encoder")
-    agents = [{k: v for k, v in agent.items() if k in acting} for agent in state["agents"]]
-    return save_checkpoint(Path(out), {"config": state["config"], "agents": agents,
-                                       "env_step": state["env_step"]})

@@ -38,6 +38,7 @@ from common.tally import EpisodeTally, MetricMeans
 from critic.rounds import UpdateCredit, critic_round, local_round, sample_batch
 from deploy.build import roles, seeds
 from deploy.build.env_adapter import describe_agent, make_env_factory
+from deploy.build.team import TeamPolicy
 from deploy.report import evaluation
 from deploy.report.metrics import EpisodeLog, MetricsWriter
 from deploy.serial.config import SerialConfig
@@ -88,7 +89,7 @@ class SerialTrainer:
         self.specs = [roles.agent_layout(c, self.names, io.name, io.vector_dim, io.image_shape, io.action_dim)
                       for io in self.io]
         self.agents = [roles.agent_learner(c, self.names, s, self.device) for s in self.specs]
-        self.team = evaluation.TeamPolicy(self.io, self.agents)   # the message channel and env wiring
+        self.team = TeamPolicy(self.io, self.agents)   # the message channel and env wiring
         self.critic, self.replay = roles.make_critic(c, self.specs, self.device)
         # Actors trained at the critic: its copies learn, the agents act with the weights last sent to them.
         self.copies = (roles.actor_copies(c, self.names, self.specs, self.device)
@@ -111,13 +112,6 @@ class SerialTrainer:
                              if c.feature_gradient_weight > 0 and self._camera_images else None)
 
     # ------------------------------------------------------------ env helpers
-    def _received(self, messages: list[np.ndarray], zero: bool = False) -> list[np.ndarray]:
-        return self.team.received(messages, zero)
-
-    def _abstract(self, raw: dict, received: list[np.ndarray], store_images: bool,
-                  prev: list[np.ndarray] | None = None) -> list[np.ndarray]:
-        return self.team.observe(raw, received, prev, store_images)
-
     def _env_step(self, env: Any, actions: list[np.ndarray]):
         env_actions, messages = self.team.split(actions, env.agents)
         raw, rew, term, trunc, infos = env.step(env_actions)
@@ -130,7 +124,7 @@ class SerialTrainer:
     def _reset(self) -> None:
         raw, _ = self.env.reset(seed=seeds.episode_seed(self.config.train.seed, self.episode))
         self._messages = [np.zeros(s.message_dim, np.float32) for s in self.specs]
-        self._obs = self._abstract(raw, self._received(self._messages), store_images=True)
+        self._obs = self.team.observe(raw, self.team.received(self._messages), store_images=True)
         self.replay.start_episode(self._obs)
         self._frame_written()
         self._critic_observes(self._obs)
@@ -150,8 +144,7 @@ class SerialTrainer:
                 copy.observe_for_norm(o)  # what the agent's own actor would have taken into its statistics
         raw, messages, reward, terminated, truncated, success = self._env_step(self.env, actions)
         self._messages = messages
-        next_obs = self._abstract(raw, self._received(messages), store_images=True,
-                                  prev=self._obs)
+        next_obs = self.team.observe(raw, self.team.received(messages), self._obs, store_images=True)
         self.replay.add(actions, reward, terminated, next_obs)
         self._frame_written()
         self._critic_observes(next_obs)

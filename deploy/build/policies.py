@@ -1,0 +1,162 @@
+"""Trained teams from disk, and the acting part of a checkpoint to keep.
+
+``load_team(path)`` reads either checkpoint layout: an ``l2c up`` run folder (config.toml and
+checkpoints/agent-<id>.pt) or an ``l2c train`` run folder / checkpoint.pt (or a policy ``export_policy`` wrote),
+and gives a ``TeamPolicy`` with only what acting needs loaded, and how to make the run's task.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from agents.learner import AgentLearner
+from common.checkpoint import safe_load, save_checkpoint
+from common.device import CPU
+from deploy.build import roles
+from deploy.build.env_adapter import describe_agent, make_env_factory
+from deploy.build.learn_config import LearnConfig, split_saved
+from deploy.build.team import TeamPolicy
+from deploy.config import build, load_toml
+from simulator.config import SimConfig
+
+
+@dataclass
+class LoadedTeam:
+    """A trained team and how to make its task, from either checkpoint layout."""
+
+    policy: TeamPolicy
+    make_env: Callable[..., Any]
+    """make_env(render=False) -> a fresh env of the run's task."""
+    source: str
+    """'up' or 'train'."""
+    run_dir: Path
+    train_config: LearnConfig
+    """The learning settings the team was trained with."""
+    env_steps: int
+    """Transitions (up) or env steps (train) the checkpoint was trained for."""
+    details: dict = field(default_factory=dict)
+
+
+def _load_actor_encoder(learner: AgentLearner, state: dict) -> None:
+    """Only what acting needs (actor and encoder); optimisers and buffers stay behind."""
+    if learner.actor is not None:
+        learner.actor.load_state_dict(state["actor"])
+        learner.actor.eval()
+    if learner.encoder is not None:  # what acts is the feature encoder (the encoder, or its moving average)
+        learner.feature_encoder.load_state_dict(state.get("feature_encoder", state["encoder"]))
+        learner.feature_encoder.eval()
+
+
+def _team(env: Any, names: Sequence[str], train_config: LearnConfig, device: torch.device
+          ) -> tuple[list[Any], list[AgentLearner]]:
+    io = [describe_agent(n, env.observation_space(n), env.action_space(n)) for n in names]
+    learners = [roles.agent_learner(train_config, names, roles.agent_layout(
+        train_config, names, x.name, x.vector_dim, x.image_shape, x.action_dim), device) for x in io]
+    return io, learners
+
+
+def _run_dir_of(path: Path) -> Path:
+    if path.is_file():
+        return path.parent.parent if path.parent.name == "checkpoints" else path.parent
+    if path.name == "checkpoints":
+        return path.parent
+    return path
+
+
+def load_team(path: str | Path, require_consistent: bool = True, device: torch.device = CPU) -> LoadedTeam:
+    """Read an ``l2c up`` run folder (or one of its agent checkpoints) or an ``l2c train`` run folder
+    (or its checkpoint.pt). ``require_consistent``: refuse up checkpoints whose policies are from different update
+    rounds (one agent saved, the other not yet): their Q-gradients (or weight sendings) applied differ. Their
+    transition counts may differ by what one agent observed and the other not yet when the run stopped, which
+    changes no policy. The actors and encoders run on ``device``, whatever device trained them (checkpoints are
+    CPU tensors)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    run_dir = _run_dir_of(path)
+    if path.is_file() and path.parent.name != "checkpoints":
+        return _load_train(path, run_dir, device)
+    if (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").glob("agent-*.pt")):
+        return _load_up(run_dir, require_consistent, device)
+    if (run_dir / "checkpoint.pt").exists():
+        return _load_train(run_dir / "checkpoint.pt", run_dir, device)
+    raise FileNotFoundError(f"{path}: neither an l2c up run folder (checkpoints/agent-*.pt) nor an l2c train "
+                            "checkpoint (checkpoint.pt)")
+
+
+def _load_up(run_dir: Path, require_consistent: bool, device: torch.device) -> LoadedTeam:
+    from simulator.env import UrbanSearchEnv  # MuJoCo: only an l2c up run's task needs it
+
+    if not (run_dir / "config.toml").exists():
+        raise FileNotFoundError(f"{run_dir}/config.toml is missing: not an l2c up run folder")
+    saved = load_toml(run_dir / "config.toml")  # l2c up's UpConfig: only its team, task and learning are read here
+    learning, _ = split_saved(saved.get("train", {}))  # runs written before the split kept serial fields there
+    team = list(saved.get("team", ["uav1", "uav2"]))
+    sim = build(SimConfig, saved.get("sim", {}), "sim.")
+    train = build(LearnConfig, learning, "train.")
+    states = {}
+    for agent in team:
+        p = run_dir / "checkpoints" / f"agent-{agent}.pt"
+        if not p.exists():
+            raise FileNotFoundError(f"{p} is missing (has agent {agent} saved a checkpoint yet?)")
+        states[agent] = safe_load(p)
+    transitions = {a: int(s["transitions"]) for a, s in states.items()}
+    learned = {a: int(s.get("gradients_applied") or 0) for a, s in states.items()}
+    if require_consistent and len(set(learned.values())) > 1:
+        raise RuntimeError(f"agent checkpoints of {run_dir} are from different update rounds (updates applied "
+                           f"{learned}, at transitions {transitions}); try again once every agent has saved")
+
+    def make_env(render: bool = False) -> Any:
+        return UrbanSearchEnv(dataclasses.replace(sim, render_mode="rgb_array" if render else None))
+
+    with contextlib.closing(make_env()) as env:
+        io, learners = _team(env, team, train, device)
+    for ag, agent in zip(learners, team, strict=True):
+        _load_actor_encoder(ag, states[agent]["learner"])
+    return LoadedTeam(TeamPolicy(io, learners), make_env, "up", run_dir, train,
+                      min(transitions.values()), {"transitions": transitions, "sim": dataclasses.asdict(sim)})
+
+
+def _load_train(checkpoint: Path, run_dir: Path, device: torch.device) -> LoadedTeam:
+    state = safe_load(checkpoint)
+    # l2c train's SerialConfig, or the flat TrainConfig of checkpoints and policies written before the split
+    learning, run = split_saved(dict(state["config"]))
+    config = build(LearnConfig, learning, "train.")
+    env_spec, kwargs_json = str(run.get("env", "simulator:parallel_env")), str(run.get("env_kwargs", "{}"))
+    factory = make_env_factory(env_spec, kwargs_json)
+    kwargs = json.loads(kwargs_json)
+
+    def make_env(render: bool = False) -> Any:
+        if render and env_spec.startswith("simulator"):
+            return make_env_factory(env_spec, json.dumps({**kwargs, "render_mode": "rgb_array"}))()
+        return factory()
+
+    env = make_env()
+    try:
+        names = list(env.possible_agents)
+        io, learners = _team(env, names, config, device)
+    finally:
+        if hasattr(env, "close"):
+            env.close()
+    for ag, st in zip(learners, state["agents"], strict=True):
+        _load_actor_encoder(ag, st)
+    return LoadedTeam(TeamPolicy(io, learners), make_env, "train", run_dir, config, int(state["env_step"]),
+                      {"env": env_spec, "env_kwargs": kwargs})
+
+
+def export_policy(checkpoint: str | Path, out: str | Path) -> Path:
+    """Write the acting part of an ``l2c train`` checkpoint (config, each agent's actor and encoder,
+    the env step) to ``out``: a few MB that ``l2c eval out`` reads like the full checkpoint."""
+    state = safe_load(Path(checkpoint))
+    acting = ("actor", "encoder", "feature_encoder")
+    agents = [{k: v for k, v in agent.items() if k in acting} for agent in state["agents"]]
+    return save_checkpoint(Path(out), {"config": state["config"], "agents": agents,
+                                       "env_step": state["env_step"]})
