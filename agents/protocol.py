@@ -26,7 +26,6 @@ from common.checkpoint import CheckpointFile, checkpoint_problem, layout_record
 from common.schedules import sync_due
 from common.tally import MetricMeans
 from protocol import keys
-from protocol.bus import BadInputLog
 from protocol.faults import FREE_RUN_LEAD, Timeouts
 from protocol.follower import Lifetime
 from protocol.layout import IMAGE, STATE
@@ -45,12 +44,13 @@ from protocol.schemas import (
     SpacesMessage,
     StateMessage,
 )
-from protocol.trust import EpochGate, Refusal, in_window, repeats
+from protocol.trust import BadInputLog, EpochGate, Refusal, in_window, repeats
 
 if TYPE_CHECKING:
     from agents.node import AgentNodeSettings
 
 log = logging.getLogger("l2c.agent")
+
 
 class AgentProtocol(ProtocolState):
     """One agent's lockstep in every group around its ``AgentLearner``."""
@@ -79,10 +79,13 @@ class AgentProtocol(ProtocolState):
         self.resumed_behind = False
         """Resumed from a checkpoint and not yet heard the critic's count (``_catch_up``)."""
         self.checkpoint = CheckpointFile(settings.checkpoint_path)
-        self._handlers = {StateMessage: self._on_part, ImageMessage: self._on_part, OutcomeMessage: self._on_part,
-                          AgentMessage: self._on_peer_message, CriticProgress: self._on_progress,
-                          ActorWeights: self._on_weights, BatchRequest: self._on_update_round,
-                          QGradient: self._on_update_round}
+        for part in (StateMessage, ImageMessage, OutcomeMessage):
+            self.on(part, self._on_part)
+        self.on(AgentMessage, self._on_peer_message)
+        self.on(CriticProgress, self._on_progress)
+        self.on(ActorWeights, self._on_weights)
+        self.on(BatchRequest, self._on_update_round)
+        self.on(QGradient, self._on_update_round)
 
     # ------------------------------------------------- group 0 (a one-group run's lockstep)
     @property

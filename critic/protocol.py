@@ -26,14 +26,13 @@ from critic.replay import ReplayBuffer
 from critic.rounds import ActorCopy, UpdateCredit
 from critic.update_round import RoundHead, UpdateRounds
 from protocol import keys
-from protocol.bus import BadInputLog
 from protocol.faults import PROGRESS_BATCH_S, PROGRESS_BATCH_STEPS, Timeouts, transition_continues
 from protocol.follower import Lifetime, SimulatorLine
 from protocol.layout import AgentLayout
 from protocol.lockstep import StepAssembler
 from protocol.outbox import Outgoing, ProtocolState
 from protocol.schemas import BatchReply, CriticProgress, ObservationMessage, OutcomeMessage
-from protocol.trust import EpochGate, Refusal, repeats
+from protocol.trust import BadInputLog, EpochGate, Refusal, repeats
 
 if TYPE_CHECKING:
     from critic.node import CriticNodeSettings
@@ -102,8 +101,9 @@ class CriticProtocol(ProtocolState):
         """A checkpoint is due once the step stored last is done: saved then, it holds no half-done step."""
         self.finished = False
         self.checkpoint = CheckpointFile(settings.checkpoint_path)
-        self._handlers = {OutcomeMessage: self._on_part, ObservationMessage: self._on_part,
-                          BatchReply: self._on_reply}
+        self.on(OutcomeMessage, self._on_part)
+        self.on(ObservationMessage, self._on_part)
+        self.on(BatchReply, self._on_reply)
 
     # ------------------------------------------------------------ what tests and reports read
     @property
@@ -119,7 +119,7 @@ class CriticProtocol(ProtocolState):
         return self.rounds.copies
 
     @property
-    def epoch(self) -> int:
+    def restarts(self) -> int:
         """Restarts of group 0's simulator seen."""
         return self.lines[0].restarts
 

@@ -34,7 +34,7 @@ from protocol.errors import DecodeError
 from protocol.keys import Role, alive_key, alive_wildcard, parse_alive_key, parse_data_key
 from protocol.meter import BandwidthMeter
 from protocol.schemas import WireMessage
-from protocol.trust import sender_problem
+from protocol.trust import BadInputLog, sender_problem
 
 log = logging.getLogger(__name__)
 
@@ -171,27 +171,6 @@ class MeteredPublisher:
     def undeclare(self) -> None:
         self._listener.undeclare()
         self._publisher.undeclare()
-
-
-class BadInputLog:
-    """Counts refused messages per kind and logs the first of each kind only."""
-
-    def __init__(self, node: str) -> None:
-        self.node = node
-        self.counts: Counter[str] = Counter()
-        self._lock = threading.Lock()
-
-    def refuse(self, key: str, reason: str, detail: str) -> None:
-        with self._lock:
-            self.counts[reason] += 1
-            first = self.counts[reason] == 1
-        if first:
-            log.warning("%s: dropped a message on %s (%s: %s); counting further ones silently",
-                        self.node, key, reason, detail)
-
-    @property
-    def total(self) -> int:
-        return sum(self.counts.values())
 
 
 @dataclass(frozen=True)

@@ -13,10 +13,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from protocol.bus import BadInputLog
 from protocol.keys import Stream
 from protocol.schemas import WireMessage
-from protocol.trust import Refusal
+from protocol.trust import BadInputLog, Refusal
 
 
 @dataclass(frozen=True)

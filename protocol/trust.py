@@ -2,7 +2,8 @@
 
 The codec (``protocol.codec``) refuses what is malformed; these rules refuse what is
 well-formed but cannot be true in this run. Every node applies them and counts each
-refusal by its reason (``BadInputLog``), and leaves its state as it was.
+refusal by its reason (``BadInputLog``, kept here so that the protocol machines load no Zenoh), and leaves its
+state as it was.
 
 - **Identity comes from the key**, never from a field the sender writes: a message on
   ``l2c/<run>/agent/uav1/...`` is uav1's (``key_sender``), and one whose ``sender``
@@ -34,12 +35,18 @@ same bytes on the wire) from a second, different message for the same slot, whic
 
 from __future__ import annotations
 
+import logging
+import threading
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
 
 from protocol.codec import encode
 from protocol.keys import PREFIX, Role, parse_data_key
+
+# The name its refusal warnings have always carried (the log line of a refusal is unchanged since it moved here).
+log = logging.getLogger("protocol.bus")
 
 STEP_WINDOW = 256
 """How far ahead of a node's current step a step id may be (the simulator, waiting for
@@ -124,6 +131,27 @@ class Refusal:
 
     reason: str
     detail: str
+
+
+class BadInputLog:
+    """Counts refused messages per kind and logs the first of each kind only."""
+
+    def __init__(self, node: str) -> None:
+        self.node = node
+        self.counts: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    def refuse(self, key: str, reason: str, detail: str) -> None:
+        with self._lock:
+            self.counts[reason] += 1
+            first = self.counts[reason] == 1
+        if first:
+            log.warning("%s: dropped a message on %s (%s: %s); counting further ones silently",
+                        self.node, key, reason, detail)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
 
 
 def batch_request_problem(steps: np.ndarray, next_steps: np.ndarray, observations: np.ndarray,

@@ -26,12 +26,11 @@ import numpy as np
 
 from common.tally import EpisodeTally
 from protocol import keys
-from protocol.bus import BadInputLog
 from protocol.faults import Timeouts
 from protocol.layout import IMAGE, STATE
 from protocol.outbox import Outgoing, ProtocolState
 from protocol.schemas import CommandMessage, ImageMessage, OutcomeMessage, StateMessage
-from protocol.trust import in_window
+from protocol.trust import BadInputLog, in_window
 from simulator.counters import StepCounters
 
 log = logging.getLogger("l2c.sim")

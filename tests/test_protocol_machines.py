@@ -29,7 +29,6 @@ from test_trust import (
 
 from common.checkpoint import CheckpointError, CheckpointFile
 from protocol import keys
-from protocol.bus import BadInputLog
 from protocol.follower import Lifetime, SimulatorLine
 from protocol.lockstep import StepAssembler
 from protocol.outbox import ProtocolState, PublishMetrics, Send
@@ -42,7 +41,7 @@ from protocol.schemas import (
     OutcomeMessage,
     StateMessage,
 )
-from protocol.trust import EpochGate, Refusal
+from protocol.trust import BadInputLog, EpochGate, Refusal
 
 
 def test_a_line_refuses_an_older_lifetime_follows_a_newer_one_and_says_so(caplog: pytest.LogCaptureFixture) -> None:

@@ -27,7 +27,7 @@ from critic.protocol import CriticProtocol
 from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import make_agent_learner, make_critic, make_sent_store
 from protocol import keys
-from protocol.bus import BadInputLog, Inbox
+from protocol.bus import Inbox
 from protocol.codec import encode
 from protocol.faults import Timeouts
 from protocol.keys import Role
@@ -45,7 +45,7 @@ from protocol.schemas import (
     SpacesMessage,
     StateMessage,
 )
-from protocol.trust import MAX_WAITING_REQUESTS, EpochGate, gradient_problem, in_window, key_sender
+from protocol.trust import MAX_WAITING_REQUESTS, BadInputLog, EpochGate, gradient_problem, in_window, key_sender
 
 if TYPE_CHECKING:
     from simulator.protocol import SimProtocol
@@ -447,7 +447,7 @@ def critic_step(node: Recorded, t: int, start: bool = False, reward: float = 0.0
 
 
 def critic_state(node: Recorded) -> tuple:
-    return (node.transitions, len(node.replay), float(node.replay.reward[: node.replay.filled].sum()), node.epoch,
+    return (node.transitions, len(node.replay), float(node.replay.reward[: node.replay.filled].sum()), node.restarts,
             node.lines[0].assembler.last_popped, len(node.lines[0].assembler.pending_steps),
             len(node.published["progress/main"]))
 
