@@ -27,7 +27,6 @@ from typing import Any
 from protocol import keys
 from protocol.bus import (
     INBOX_MAX,
-    BadInputLog,
     BusConfig,
     Inbox,
     Liveliness,
@@ -40,7 +39,7 @@ from protocol.keys import Role, Stream
 from protocol.meter import BandwidthMeter
 from protocol.outbox import Outgoing, PublishMetrics
 from protocol.schemas import MetricsMessage, TrafficField, TrafficMessage
-from protocol.trust import SENDER_OF_ROLE
+from protocol.trust import SENDER_OF_ROLE, BadInputLog
 
 log = logging.getLogger(__name__)
 
@@ -166,9 +165,10 @@ class NodeRuntime:
         pub = self.declared(MeteredPublisher(self.session, keys.data_key(self.run, stream, entity_id, group),
                                              self.meter, must_arrive))
         if stream.name == "metrics" and self.role in keys.TRAFFIC_OF_ROLE:
-            # Must arrive (BLOCK): a report is small and rare, and the last one completes the run's totals.
+            # Must arrive (BLOCK): a report is small and rare, and the last one completes the run's totals. In the
+            # metrics topic's group: group k's simulator reports on its own key, not on group 0's.
             self._traffic_pub = self.declared(MeteredPublisher(
-                self.session, keys.data_key(self.run, keys.TRAFFIC_OF_ROLE[self.role], entity_id), self.meter))
+                self.session, keys.data_key(self.run, keys.TRAFFIC_OF_ROLE[self.role], entity_id, group), self.meter))
         return pub
 
     def inbox(self, stream: Stream, entity_id: str = "*", *more: tuple[Stream, str],
@@ -251,9 +251,15 @@ class Publishers:
     def declare(self, stream: Stream, entity_id: str, group: int = 0) -> None:
         self._by_topic[(stream.name, entity_id, group)] = self.node.publisher(stream, entity_id, group=group)
 
-    def declare_metrics(self, stream: Stream, entity_id: str) -> None:
-        """The node's metrics topic (dropped under congestion), and its traffic report beside it."""
-        self._metrics = self.node.publisher(stream, entity_id, must_arrive=False)
+    def declare_metrics(self, stream: Stream, entity_id: str, group: int = 0) -> None:
+        """The node's metrics topic (dropped under congestion: metrics must never stall the lockstep), and its
+        traffic report beside it."""
+        self._metrics = self.node.publisher(stream, entity_id, must_arrive=False, group=group)
+
+    def wait_matched(self, timeout: float | None = None) -> None:
+        """Block until some subscriber matches each declared topic (the metrics topic aside), ``timeout`` each."""
+        for publisher in self._by_topic.values():
+            publisher.wait_matched(timeout=timeout)
 
     def put(self, outgoing: Outgoing) -> None:
         for item in outgoing:

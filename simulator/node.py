@@ -38,12 +38,12 @@ from typing import Any
 import numpy as np
 
 from protocol import keys
-from protocol.bus import BusConfig, Inbox, MeteredPublisher, serve
+from protocol.bus import BusConfig, Inbox, serve
 from protocol.faults import Timeouts
 from protocol.keys import Role
 from protocol.layout import IMAGE, STATE
-from protocol.node import NodeRuntime
-from protocol.outbox import Outgoing, PublishMetrics
+from protocol.node import NodeRuntime, Publishers
+from protocol.outbox import Outgoing
 from protocol.schemas import SpacesMessage
 from simulator.config import SimConfig
 from simulator.counters import StepCounters
@@ -96,18 +96,13 @@ class SimNodeConfig:
         keys.check_group(self.group)
         if not self.timeout_s > 0:
             raise ValueError(f"timeout_s={self.timeout_s!r} must be > 0")
-        for name in ("start_timeout_s",):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name}={getattr(self, name)!r} must be >= 0")
-        for name in ("max_steps", "max_episodes"):
+        for name in ("start_timeout_s", "max_steps", "max_episodes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be >= 0")
         if self.record_every < 0:
             raise ValueError(f"record_every={self.record_every!r} must be >= 0")
         if self.metrics_every < 1:
             raise ValueError(f"metrics_every={self.metrics_every!r} must be >= 1")
-
-
 
 
 class SimNode:
@@ -171,19 +166,11 @@ class SimNode:
             # also the agent's signal that step t's observation is complete.
             topics = [(keys.STATE, a) for a in self.agents] + [
                 (keys.IMAGE, a) for a in self.agents if a in machine.cameras] + [(keys.OUTCOME, keys.ENV_ID)]
-            publishers: dict[tuple[str, str], MeteredPublisher] = {
-                (stream.name, entity): node.publisher(stream, entity, group=g) for stream, entity in topics}
-            # Metrics may be dropped under congestion: they must never stall the lockstep.
-            metrics_pub = node.publisher(keys.SIM_METRICS, keys.ENV_ID, must_arrive=False, group=g)
+            publishers = Publishers(node)
+            for stream, entity in topics:
+                publishers.declare(stream, entity, group=g)
+            publishers.declare_metrics(keys.SIM_METRICS, keys.ENV_ID, group=g)
             commands = node.inbox(keys.COMMAND, "*", groups=(g,))
-
-            def put(outgoing: Outgoing) -> None:
-                """Put what the machine hands over, in order (``protocol.node.Publishers``, for one group)."""
-                for item in outgoing:
-                    if isinstance(item, PublishMetrics):
-                        node.publish_metrics(metrics_pub, item.step, item.episode, item.values)
-                    else:
-                        publishers[(item.stream.name, item.entity)].put(item.message)
 
             # Before the spaces are served: they tell resumed peers the step the run goes on from, which anchors
             # their step windows (a resumed agent or critic judges the first step by it, not by its checkpoint).
@@ -202,9 +189,8 @@ class SimNode:
                         return 0
                     log.error("agents %s did not come up; stopping", sorted(a for _, a in wanted))
                     return 1
-                for pub in publishers.values():
-                    pub.wait_matched(timeout=self.timeouts.command_s)
-                self._loop(node, machine, put, commands)
+                publishers.wait_matched(timeout=self.timeouts.command_s)
+                self._loop(node, machine, publishers.put, commands)
             finally:
                 self._stop_recording()
                 for queryable in queryables:
