@@ -59,6 +59,7 @@ class AgentNodeSettings:
     """What the agent node needs besides its learner (filled in by ``l2c agent``)."""
 
     agent_id: str
+    """This agent's id (one of ``team``): the entity chunk of its keys and the sender of its messages."""
     team: list[str]
     """Every agent of the team in a fixed order; received messages are concatenated in it."""
     lockstep: bool = True

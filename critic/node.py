@@ -87,7 +87,9 @@ class CriticNodeSettings:
     beside it (``<path>.replay/``, ``critic.replay_journal``): journaled before each progress report, compacted at
     each checkpoint, so a killed critic loses only the steps it had not yet reported."""
     checkpoint_every: int = 0
+    """Save every this many transitions (0: only on exit)."""
     metrics_every: int = 100
+    """Publish metrics at each step id of group 0 that is a multiple of this."""
     max_transitions: int = 0
     """Finish (checkpoint and exit) once this many transitions are stored and updated on (0: never)."""
     groups: int = 1
