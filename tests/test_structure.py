@@ -53,6 +53,15 @@ def test_the_simulator_process_loads_no_torch() -> None:
     assert out.stdout.strip() == "False"
 
 
+def test_the_protocol_machines_load_no_zenoh() -> None:
+    # The state machines are pure (docs/architecture.md): tests drive them without a bus, so none may load Zenoh.
+    code = ("import sys, agents.protocol, critic.protocol, simulator.protocol, protocol.outbox, agents.update_round, "
+            "critic.update_round; print('zenoh' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+
+
 # deploy/'s subpackages, bottom to top: each may import itself, deploy.config and what is listed (cli: anything)
 DEPLOY_ALLOWED = {
     "build": set(),
@@ -66,7 +75,11 @@ DEPLOY_TOP_LEVEL_MAX = 12
 MODULE_LINES_MAX = 600
 """No project module longer than this: a file that grows past it holds more than one job."""
 INSTANCE_ATTRIBUTES_MAX = 25
-"""No class with more ``self.<name>`` attributes than this (the critic node once had 46)."""
+"""No class with more instance attributes than this (the critic node once had 46): its ``self.<name>`` attributes
+and its dataclass fields, those of its project bases included."""
+FLAT_CONFIG_RECORDS = {"simulator/config.py:SimConfig", "agents/config.py:AgentConfig"}
+"""Settings records whose every field is one flag and one TOML key of a role (``deploy.config``): they hold no state
+of a running node, and splitting them would rename the flags and the keys of every saved run config."""
 
 
 def project_modules() -> list[Path]:
@@ -113,10 +126,45 @@ def instance_attributes(cls: ast.ClassDef) -> set[str]:
     return names
 
 
-def test_no_class_holds_too_much_state() -> None:
-    crowded = {}
+def is_dataclass(cls: ast.ClassDef) -> bool:
+    for decorator in cls.decorator_list:
+        call = decorator.func if isinstance(decorator, ast.Call) else decorator
+        if (call.attr if isinstance(call, ast.Attribute) else getattr(call, "id", "")) == "dataclass":
+            return True
+    return False
+
+
+def dataclass_fields(cls: ast.ClassDef, classes: dict[str, list[ast.ClassDef]]) -> set[str]:
+    """The annotated class-level fields of ``cls`` if it is a dataclass, and of its project bases that are."""
+    names = {node.target.id for node in cls.body
+             if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+             and "ClassVar" not in ast.unparse(node.annotation)} if is_dataclass(cls) else set()
+    for base in cls.bases:
+        name = base.attr if isinstance(base, ast.Attribute) else base.id if isinstance(base, ast.Name) else ""
+        for base_cls in classes.get(name, []):  # a name two modules define counts both: stricter, never looser
+            names |= dataclass_fields(base_cls, classes)
+    return names
+
+
+def project_classes() -> tuple[dict[str, ast.ClassDef], dict[str, list[ast.ClassDef]]]:
+    """Every class of the project by ``<module path>:<name>``, and by name alone (how a base class is named)."""
+    where: dict[str, ast.ClassDef] = {}
+    by_name: dict[str, list[ast.ClassDef]] = {}
     for path in project_modules():
         for cls in (n for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.ClassDef)):
-            if len(attributes := instance_attributes(cls)) > INSTANCE_ATTRIBUTES_MAX:
-                crowded[f"{path.relative_to(ROOT)}:{cls.name}"] = len(attributes)
+            where[f"{path.relative_to(ROOT)}:{cls.name}"] = cls
+            by_name.setdefault(cls.name, []).append(cls)
+    return where, by_name
+
+
+def test_no_class_holds_too_much_state() -> None:
+    where, by_name = project_classes()
+    crowded = {name: n for name, cls in where.items() if name not in FLAT_CONFIG_RECORDS
+               and (n := len(instance_attributes(cls) | dataclass_fields(cls, by_name))) > INSTANCE_ATTRIBUTES_MAX}
     assert not crowded, f"classes over {INSTANCE_ATTRIBUTES_MAX} instance attributes: {crowded}"
+
+
+def test_the_flat_config_records_still_need_their_exemption() -> None:
+    where, by_name = project_classes()
+    for name in FLAT_CONFIG_RECORDS:
+        assert len(dataclass_fields(where[name], by_name)) > INSTANCE_ATTRIBUTES_MAX, f"{name} needs no exemption"
