@@ -19,6 +19,7 @@ import textwrap
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -226,10 +227,14 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"config file {path} is not valid TOML: {err}") from err
 
 
-def from_args(cls: type[C], args: argparse.Namespace, base: dict[str, Any] | None = None) -> C:
-    """Defaults < ``base`` (e.g. a preset) < ``args.config`` TOML file < the flags given on the command line."""
+def from_args(cls: type[C], args: argparse.Namespace, base: dict[str, Any] | None = None,
+              read_file: Callable[[dict[str, Any]], dict[str, Any]] | None = None) -> C:
+    """Defaults < ``base`` (e.g. a preset) < ``args.config`` TOML file < the flags given on the command line.
+    ``read_file`` maps the file's values first (an older layout read as the current one)."""
     flat = {k: v for k, v in vars(args).items() if k not in ("config", "command", "func")}
     values = load_toml(args.config) if getattr(args, "config", None) else {}
+    if read_file is not None:
+        values = read_file(values)
     values = _merge(base or {}, values)
     return build(cls, _merge(values, _unflatten(flat)))
 

@@ -220,10 +220,56 @@ def test_an_up_run_folder_written_before_the_split_still_loads(tmp_path: Path) -
 
     text = dump_toml(UpConfig(run="old", steps=9))
     assert text.count("\neval_seed = 1000000\n") == 1 and text.count("\n[train]\n") == 1
-    serial_fields = ('env = "simulator:parallel_env"\nenv_kwargs = "{}"\ntotal_steps = 100000\neval_every = 5000\n'
-                     'eval_episodes = 100\neval_seed = 77\neval_zero_messages = true\nlog_every = 1000\n'
-                     'run_dir = "runs/train"\ncheckpoint_every = 25000\nresume = false\nprogress = true\n')
-    old = text.replace("\neval_seed = 1000000\n", "\n").replace("\n[train]\n", "\n[train]\n" + serial_fields)
+    old = text.replace("\neval_seed = 1000000\n", "\n").replace("\n[train]\n", "\n[train]\n" + SERIAL_FIELDS_OF_THEN)
     assert tomllib.loads(old)["train"]["total_steps"] == 100_000 and "eval_seed" not in tomllib.loads(old)
     (tmp_path / "config.toml").write_text(old)
     assert saved_up_config(tmp_path / "config.toml") == UpConfig(run="old", steps=9, eval_seed=77)
+
+
+SERIAL_FIELDS_OF_THEN = ('env = "simulator:parallel_env"\nenv_kwargs = "{}"\ntotal_steps = 100000\neval_every = 5000\n'
+                         'eval_episodes = 100\neval_seed = 77\neval_zero_messages = true\nlog_every = 1000\n'
+                         'run_dir = "runs/train"\ncheckpoint_every = 25000\nresume = false\nprogress = true\n')
+"""The serial run's fields the flat TrainConfig of files written before 2026-12-20 held beside the learning ones."""
+
+
+def test_the_pre_split_run_fields_are_the_serial_runs() -> None:
+    import dataclasses
+
+    from deploy.build.learn_config import PRE_SPLIT_RUN_FIELDS
+    from deploy.serial.config import SerialConfig
+
+    assert PRE_SPLIT_RUN_FIELDS == {f.name for f in dataclasses.fields(SerialConfig)} - {"train"}
+    assert PRE_SPLIT_RUN_FIELDS == set(tomllib.loads(SERIAL_FIELDS_OF_THEN))
+
+
+@pytest.mark.parametrize("role", ["agent", "critic"])
+def test_a_role_file_written_before_the_split_still_reads(tmp_path: Path, role: str, capsys) -> None:
+    from deploy.build.learn_config import LearnConfig
+    from deploy.build.role_config import AgentRunConfig, CriticRunConfig
+
+    # l2c up wrote roles/<role>.toml with the flat TrainConfig in [train]: the serial fields are dropped
+    made = (AgentRunConfig if role == "agent" else CriticRunConfig)(run="old", train=LearnConfig(seed=5))
+    old = dump_toml(made).replace("\n[train]\n", "\n[train]\n" + SERIAL_FIELDS_OF_THEN)
+    assert tomllib.loads(old)["train"]["total_steps"] == 100_000
+    (tmp_path / f"{role}.toml").write_text(old)
+    assert cli.command_config([role, "--config", str(tmp_path / f"{role}.toml")])[1] == made
+    # a hand-written [train] with a serial field is no such file: still refused by name
+    (tmp_path / "mine.toml").write_text("[train]\nprogress = false\n")
+    with pytest.raises(SystemExit):
+        cli.command_config([role, "--config", str(tmp_path / "mine.toml")])
+    assert "unknown config key(s) train.progress" in capsys.readouterr().err
+
+
+def test_a_train_config_written_before_the_split_still_reads(tmp_path: Path) -> None:
+    from deploy.build.learn_config import LearnConfig
+    from deploy.serial.config import SerialConfig
+
+    # l2c train wrote the flat TrainConfig: the run's and the learning fields side by side, [agent] and [critic]
+    made = SerialConfig(total_steps=77, eval_seed=9, run_dir=str(tmp_path / "run"), train=LearnConfig(seed=5))
+    text = dump_toml(made)
+    flat = text.replace("\n[train]\n", "\n").replace("[train.agent]", "[agent]").replace("[train.critic]", "[critic]")
+    assert "train" not in tomllib.loads(flat) and tomllib.loads(flat)["seed"] == 5
+    (tmp_path / "config.toml").write_text(flat)
+    assert cli.command_config(["train", "--config", str(tmp_path / "config.toml")])[1] == made
+    (tmp_path / "now.toml").write_text(text)  # and one written now reads as it is
+    assert cli.command_config(["train", "--config", str(tmp_path / "now.toml")])[1] == made

@@ -128,6 +128,20 @@ PRESETS = tuple(presets.names())
 """The preset files there are (deploy/build/presets/*.toml)."""
 
 
+PRE_SPLIT_RUN_FIELDS = frozenset({"env", "env_kwargs", "total_steps", "eval_every", "eval_episodes", "eval_seed",
+                                  "eval_zero_messages", "log_every", "checkpoint_every", "run_dir", "resume",
+                                  "progress"})
+"""The serial run's fields that the flat ``TrainConfig`` of files written before 2026-12-20 held beside the learning
+settings: ``SerialConfig``'s own fields (tests/test_cli_config.py keeps the two the same)."""
+
+
+def written_before_the_split(table: dict[str, Any]) -> bool:
+    """Whether ``table`` is the flat ``TrainConfig`` of a file written before 2026-12-20: its writer saved every
+    field, total_steps (no LearnConfig has one) and the agent table among them. A hand-written table is not taken
+    for one, so a serial field in it is still refused by name."""
+    return "total_steps" in table and isinstance(table.get("agent"), dict)
+
+
 def split_saved(values: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """(LearnConfig values, the run's other values) of a saved config: the nested layout (the learning settings
     under "train") or the flat one of runs and policies written before the split, where one ``TrainConfig`` held

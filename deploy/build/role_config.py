@@ -3,9 +3,11 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
+from typing import Any
 
-from deploy.build.learn_config import LearnConfig
+from deploy.build.learn_config import PRE_SPLIT_RUN_FIELDS, LearnConfig, written_before_the_split
 from protocol import keys
 from protocol.bus import BusConfig
 
@@ -55,6 +57,17 @@ class RoleConfig:
         if self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
         refuse_serial_only(self.train)
+
+
+def read_role_file(values: dict[str, Any]) -> dict[str, Any]:
+    """A role's ``--config`` file as it would be written now: the roles/*.toml of runs written before 2026-12-20
+    kept the flat ``TrainConfig`` in [train], whose serial run fields (``PRE_SPLIT_RUN_FIELDS``) no role reads:
+    they are dropped."""
+    train = values.get("train")
+    if not isinstance(train, dict) or not written_before_the_split(train):
+        return values
+    logging.getLogger("l2c").info("--config: [train] written before 2026-12-20; its serial run fields are dropped")
+    return {**values, "train": {k: v for k, v in train.items() if k not in PRE_SPLIT_RUN_FIELDS}}
 
 
 def refuse_serial_only(train: LearnConfig) -> None:

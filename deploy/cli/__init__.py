@@ -104,7 +104,7 @@ def command_config(argv: Sequence[str]) -> tuple[Command, Any]:
     from_file_or_preset = bool(args.config or preset_name)
     try:
         base = _preset_base(command, preset_name or presets.COMMANDS_DEFAULT) if command.takes_preset else None
-        config = from_args(command.config, args, base)
+        config = from_args(command.config, args, base, command.read_config)
         if command.resolve is not None:
             config = command.resolve(config, given, from_file_or_preset)
     except (ConfigError, ValueError) as err:

@@ -10,7 +10,7 @@ import torch
 from agents.node import AgentNode, AgentNodeSettings
 from common.checkpoint import FATAL_EXIT, CheckpointError
 from common.device import DeviceUnavailable, resolve_device
-from deploy.build.role_config import AgentRunConfig
+from deploy.build.role_config import AgentRunConfig, read_role_file
 from deploy.build.roles import make_agent_learner, make_sent_store
 from deploy.cli.command import Command
 from protocol.keys import Role
@@ -45,5 +45,5 @@ def run(config: AgentRunConfig) -> int:
         return FATAL_EXIT
 
 
-COMMAND = Command(config=AgentRunConfig, run=run, preset_section=("train",))
+COMMAND = Command(config=AgentRunConfig, run=run, preset_section=("train",), read_config=read_role_file)
 """What `l2c agent` is to the CLI."""

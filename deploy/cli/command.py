@@ -28,6 +28,10 @@ class Command:
     """Turns the parsed Config into the one to run, given the flags that were set and whether a --config file or a
     preset was named (``l2c up --resume`` reads the run's saved config here); raises ValueError naming a flag."""
 
+    read_config: Callable[[dict[str, Any]], dict[str, Any]] | None = None
+    """Maps the values of a ``--config`` file before they are built, or None: a file written before the learning
+    settings were split from the serial run's (2026-12-20) reads as it would be written now."""
+
     @property
     def takes_preset(self) -> bool:
         return self.preset_section is not None

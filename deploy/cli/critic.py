@@ -10,7 +10,7 @@ import torch
 from common.checkpoint import FATAL_EXIT, CheckpointError
 from common.device import DeviceUnavailable, resolve_device
 from critic.node import CriticNode, CriticNodeSettings
-from deploy.build.role_config import CriticRunConfig
+from deploy.build.role_config import CriticRunConfig, read_role_file
 from deploy.build.roles import actor_copies, make_critic
 from deploy.build.seeds import sampling_seed
 from deploy.cli.command import Command
@@ -50,5 +50,5 @@ def run(config: CriticRunConfig) -> int:
         return FATAL_EXIT
 
 
-COMMAND = Command(config=CriticRunConfig, run=run, preset_section=("train",))
+COMMAND = Command(config=CriticRunConfig, run=run, preset_section=("train",), read_config=read_role_file)
 """What `l2c critic` is to the CLI."""

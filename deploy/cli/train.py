@@ -16,7 +16,7 @@ from pathlib import Path
 from deploy.cli.command import Command
 from deploy.config import save
 from deploy.report.train import tensorboard_note, write_report
-from deploy.serial.config import SerialConfig
+from deploy.serial.config import SerialConfig, read_serial_file
 from deploy.serial.trainer import SerialTrainer
 
 
@@ -54,5 +54,5 @@ def run(config: SerialConfig) -> int:
     return code
 
 
-COMMAND = Command(config=SerialConfig, run=run, preset_section=("train",))
+COMMAND = Command(config=SerialConfig, run=run, preset_section=("train",), read_config=read_serial_file)
 """What `l2c train` is to the CLI."""

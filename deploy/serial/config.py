@@ -4,10 +4,11 @@ learning settings every role shares in ``train`` (``deploy.build.learn_config.Le
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from deploy.build.learn_config import LearnConfig, preset
+from deploy.build.learn_config import PRE_SPLIT_RUN_FIELDS, LearnConfig, preset, written_before_the_split
 
 
 def _check(config: object, cond: bool, name: str, why: str) -> None:
@@ -78,6 +79,18 @@ class SerialConfig(SerialRun):
     train: LearnConfig = field(default_factory=LearnConfig)
     """Learning settings (the same as l2c up's, agent's and critic's --train-*)."""
 
+
+
+def read_serial_file(values: dict[str, Any]) -> dict[str, Any]:
+    """``l2c train``'s ``--config`` file as it would be written now: a config.toml written before 2026-12-20 was the
+    flat ``TrainConfig``, the learning settings beside the run's fields; they move under [train] (a key of neither
+    kind goes there too, and is refused there by name)."""
+    if "train" in values or not written_before_the_split(values):
+        return values
+    logging.getLogger("l2c").info("--config: a flat l2c train config written before 2026-12-20; read with its "
+                                  "learning settings under [train]")
+    return {**{k: v for k, v in values.items() if k in PRE_SPLIT_RUN_FIELDS},
+            "train": {k: v for k, v in values.items() if k not in PRE_SPLIT_RUN_FIELDS}}
 
 
 def serial_preset(name: str, **overrides: Any) -> SerialConfig:
