@@ -76,17 +76,17 @@ def serial_rate(config: SerialConfig, start: int, max_s: float) -> float:
     ``max_s`` seconds of that span (a thread count that stalls on a busy machine must not stall the bench).
 
     The loop is ``SerialTrainer.train``'s, minus evaluation, logging and checkpoints."""
-    trainer = SerialTrainer(config)
-    began = None
-    while trainer.env_step < config.total_steps:
-        trainer.collect_step()
-        step = trainer.env_step
-        if step == start:
-            began = time.perf_counter()
-        trainer.learn_step(step)
-        if began is not None and step > start and time.perf_counter() - began > max_s:
-            break
-    return (trainer.env_step - start) / (time.perf_counter() - began)
+    with SerialTrainer(config) as trainer:
+        began = None
+        while trainer.env_step < config.total_steps:
+            trainer.collect_step()
+            step = trainer.env_step
+            if step == start:
+                began = time.perf_counter()
+            trainer.learn_step(step)
+            if began is not None and step > start and time.perf_counter() - began > max_s:
+                break
+        return (trainer.env_step - start) / (time.perf_counter() - began)
 
 
 def distributed_rate(observation: str, preset: str, steps: int, learning_starts: int, runs: Path, start: int,

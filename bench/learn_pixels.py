@@ -94,7 +94,6 @@ def run_one(name: str, seed: int, args: argparse.Namespace) -> dict:
                         resume=True, progress=False, agent=agent,
                         critic=dict(hidden=args.hidden, batch_size=args.batch), **extra)
     t0 = time.time()
-    trainer = SerialTrainer(cfg)
     command = " ".join(["bench/learn_pixels.py", "--configs", name, "--seeds", str(seed),
                         "--steps", str(args.steps), "--eval-every", str(args.eval_every),
                         "--eval-episodes", str(args.eval_episodes)]
@@ -114,7 +113,8 @@ def run_one(name: str, seed: int, args: argparse.Namespace) -> dict:
               f"return {ev['eval/mean_return']:8.2f}  ({time.time() - t0:6.0f} s)", flush=True)
         write(tr.history, finished=False)
 
-    history = trainer.train(log)
+    with SerialTrainer(cfg) as trainer:  # its envs are closed however the run ends
+        history = trainer.train(log)
     # The acting part (actors and encoders, a few MB): `l2c eval` reads it like the checkpoint.
     export_policy(Path(cfg.run_dir) / "checkpoint.pt", RESULTS / "policies" / f"pixels_{name}_s{seed}.pt")
     return write(history, finished=True)

@@ -76,7 +76,6 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
                              layer_norm=args.critic_layer_norm, relabel_messages=args.relabel_messages,
                              **given(replay_capacity=args.replay_capacity)))
     t0 = time.time()
-    tr = SerialTrainer(cfg)
 
     def log(tr: SerialTrainer, ev: dict) -> None:
         print(f"[{reward} s{seed}] step {int(ev['env_step']):6d}  "
@@ -84,7 +83,8 @@ def run_one(reward: str, seed: int, args: argparse.Namespace) -> dict:
               f"{ev.get('eval_zero_messages/success_rate', float('nan')):.2f}  "
               f"return {ev['eval/mean_return']:8.2f}  ({time.time() - t0:5.0f} s)", flush=True)
 
-    hist = tr.train(log)
+    with SerialTrainer(cfg) as tr:  # its envs are closed however the run ends
+        hist = tr.train(log)
     res = {"reward": reward, "seed": seed, "steps": args.steps, "preset": args.preset,
            "curve": hist, "wall_s": time.time() - t0,
            "first_step_95pct": first_step_reaching(hist, "eval/success_rate", 0.95),
