@@ -165,7 +165,8 @@ def main() -> None:
                         help="learning preset of every run (l2c up --preset); the wire settings go on top of it")
     parser.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS),
                         help="wire settings as WIRE_DTYPE:BATCH:UPDATES_PER_STEP, e.g. float16:64:0.125")
-    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results", help="results folder")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "archive",
+                        help="results folder (the headline bench/results/bandwidth.json: bench/collect_results.py)")
     parser.add_argument("--keep", action="store_true", help="copy each run's table and PNG into --out")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
