@@ -349,3 +349,27 @@ def test_nodes_report_their_traffic_typed_and_the_watcher_refuses_forged_reports
         assert watcher.traffic.totals()[message_key] == sent[message_key]
         reports.undeclare()
         watcher.close()
+
+
+def test_a_grouped_simulator_reports_its_traffic_on_its_own_groups_key() -> None:
+    # Group k's simulator once reported on group 0's traffic key, so two simulators' totals of that key
+    # overwrote each other in the supervisor's tally.
+    from protocol.node import NodeRuntime
+    from protocol.schemas import TrafficMessage
+
+    port = free_port()
+    with open_session(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])) as supervisor:
+        bad = BadInputLog("supervisor")
+        reports = Inbox(supervisor, keys.stream_wildcard(RUN, keys.SIM_TRAFFIC), TrafficMessage, bad, RUN)
+        reports.also(keys.stream_wildcard(RUN, keys.SIM_TRAFFIC, group=1), TrafficMessage)
+        with NodeRuntime(RUN, Role.SIM, keys.ENV_ID, BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"]),
+                         handle_signals=False, group=1) as node:
+            metrics = node.publisher(keys.SIM_METRICS, keys.ENV_ID, must_arrive=False, group=1)  # + the traffic key
+            got = None
+            for _ in range(50):  # until the supervisor's subscription has matched the new traffic key
+                node.publish_metrics(metrics, step=1, episode=0, values={"env/steps": 1.0})  # then its traffic
+                if (got := reports.get(timeout=0.2)) is not None:
+                    break
+        assert got is not None and got.group == 1
+        assert got.key == keys.data_key(RUN, keys.SIM_TRAFFIC, keys.ENV_ID, 1)
+        reports.undeclare()
