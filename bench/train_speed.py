@@ -123,7 +123,7 @@ class Task:
         self.timed_steps = 0
 
     def run(self, steps: int, timed: bool) -> None:
-        c, trainer = self.config.agent, self.trainer
+        c, trainer = self.config.train.agent, self.trainer
         self.clock.on = timed
         began = time.perf_counter()
         for _ in range(steps):
@@ -142,9 +142,9 @@ class Task:
         n = self.timed_steps
         per_step_ms = {k: 1000 * self.clock.seconds[k] / n for k in PHASES[:-1]}
         per_step_ms["other"] = 1000 * self.timed_s / n - sum(per_step_ms.values())
-        a = self.config.agent
+        a = self.config.train.agent
         return {"steps_per_s": n / self.timed_s, "ms_per_step": {k: round(v, 2) for k, v in per_step_ms.items()},
-                "pretrain_s": self.pretrain_s, "encoder_every": self.config.encoder_every,
+                "pretrain_s": self.pretrain_s, "encoder_every": self.config.train.encoder_every,
                 "agent": {k: getattr(a, k) for k in ("encoder", "decoder", "encoder_norm", "conv_channels",
                                                      "reconstruction", "encoder_batch", "encoder_pretrain_updates")}}
 
