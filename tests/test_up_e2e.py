@@ -38,7 +38,9 @@ def summary_of(stdout: str) -> dict:
 
 
 def test_up_runs_a_budget_then_resumes_it(tmp_path: Path) -> None:
-    first = subprocess.run(l2c_up(tmp_path, "e2e", "--steps", "40"), capture_output=True, text=True, timeout=240)
+    short = ("--sim-max-episode-steps", "15")  # episodes end in both parts of the run
+    first = subprocess.run(l2c_up(tmp_path, "e2e", "--steps", "40", *short), capture_output=True, text=True,
+                           timeout=240)
     assert first.returncode == 0, first.stderr[-3000:]
     folder = tmp_path / "e2e"
     for name in ("config.toml", "roles/critic.toml", "logs/sim.log", "logs/agent-uav1.log", "episodes.csv",
@@ -60,8 +62,8 @@ def test_up_runs_a_budget_then_resumes_it(tmp_path: Path) -> None:
     assert again.returncode == 2 and "--resume" in again.stderr  # an existing run is never overwritten
     episodes = (folder / "episodes.csv").read_text().splitlines()[1:]
 
-    resumed = subprocess.run(l2c_up(tmp_path, "e2e", "--steps", "80", "--resume"), capture_output=True, text=True,
-                             timeout=240)
+    resumed = subprocess.run(l2c_up(tmp_path, "e2e", "--steps", "80", "--resume", *short), capture_output=True,
+                             text=True, timeout=240)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     critic = torch.load(folder / "checkpoints" / "critic.pt", weights_only=False)
     assert critic["transitions"] == 80
@@ -71,6 +73,10 @@ def test_up_runs_a_budget_then_resumes_it(tmp_path: Path) -> None:
     # Counters continue: env steps and episode ids of the resumed part follow those of the first.
     rows = [line.split(",") for line in (folder / "episodes.csv").read_text().splitlines()[1:]]
     first, later = rows[:len(episodes)], rows[len(episodes):]
+    # The report covers the whole run, the earlier part's episodes too (a resumed run once reported only its own).
+    summary = summary_of(resumed.stdout)
+    assert first and later and summary["episodes"] == len(rows)
+    assert json.loads((folder / "report" / "summary.json").read_text())["episodes"] == len(rows)
     if first and later:
         assert int(later[0][0]) > int(first[-1][0]) and int(later[0][1]) > int(first[-1][1])
 

@@ -37,6 +37,27 @@ def entry_of(result: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _index(path: Path) -> int:
+    try:
+        return int(path.stem.removeprefix("eval-"))
+    except ValueError:
+        return 0
+
+
+def earlier_evaluations(paths: list[Path]) -> list[dict[str, Any]]:
+    """The entries of the evaluation files an earlier part of the run left (one that cannot be read is skipped: a
+    part killed while an evaluation wrote it), in the order of their env steps, each step once."""
+    entries: dict[int, dict[str, Any]] = {}
+    for path in paths:
+        try:
+            entry = entry_of(json.loads(path.read_text()))
+        except (OSError, ValueError, KeyError, TypeError):
+            log.warning("evaluation file %s cannot be read; left out of the run's history", path)
+            continue
+        entries[entry["env_step"]] = entry
+    return [entries[step] for step in sorted(entries)]
+
+
 class UpEvaluator:
     """Starts evaluations of the run folder's checkpoints as child processes and collects their results."""
 
@@ -44,15 +65,19 @@ class UpEvaluator:
                  record_every: int = 0) -> None:
         self.folder, self.team = folder, team
         self.every, self.episodes, self.seed, self.record_every = every, episodes, seed, record_every
-        self.history: list[dict[str, Any]] = []
-        self.next_due = every
+        (folder / "eval").mkdir(parents=True, exist_ok=True)
+        (folder / "logs").mkdir(parents=True, exist_ok=True)
+        # A resumed run goes on from its earlier parts' evaluations: its report covers the whole run, and the
+        # next evaluation neither repeats a step evaluated already nor overwrites an earlier part's file.
+        earlier = sorted(folder.glob("eval/eval-*.json"))
+        self.history: list[dict[str, Any]] = earlier_evaluations(earlier)
+        self.next_due = self.history[-1]["env_step"] + every if self.history else every
         self.process: subprocess.Popen | None = None
         self._json: Path | None = None
         self._seen: tuple[float, ...] = ()
         self._last_poll = 0.0
-        self.launched = 0
-        (folder / "eval").mkdir(parents=True, exist_ok=True)
-        (folder / "logs").mkdir(parents=True, exist_ok=True)
+        self.launched = max((_index(path) for path in earlier), default=0)
+        """Evaluations started in this run folder so far (its files are eval/eval-<n>.json)."""
 
     def _mtimes(self) -> tuple[float, ...] | None:
         try:

@@ -37,7 +37,8 @@ def write_run_report(folder: Path, end: RunEnd, watcher: RunWatcher, supervisor:
     """report/: the bandwidth figures, summary.json and learning_curve.png; returns the summary."""
     figures = write_report(watcher.meter(), folder / "report")
     summary: dict[str, Any] = {
-        "bench": "up", "status": end.status, "env_steps": watcher.env_steps, "episodes": watcher.episodes,
+        "bench": "up", "status": end.status, "env_steps": watcher.env_steps,
+        "episodes": watcher.started_episodes + watcher.episodes,  # the whole run's, a resumed one's earlier parts too
         "env_steps_per_s": round(watcher.steps_per_s(), 2),
         "network_bytes_per_step": round(figures["network_bytes_per_step"], 1),
         "raw_images_to_network_ratio": round(figures["raw_images_to_network_ratio"], 2),

@@ -30,6 +30,8 @@ class RunWatcher:
         """Key -> (bytes, messages), as each key's sender reported them (``TrafficMessage``)."""
         self.env_steps = 0
         self.started_steps = 0
+        self.started_episodes = 0
+        """Episodes the run's earlier parts finished (a resumed run): ``episodes.csv`` holds them, and this part's."""
         self._last_outcome: dict[int, tuple[int, int]] = {}  # per rollout group: its last (step, episode)
         self.tally = EpisodeTally(window=50)
         self.metrics: dict[str, float] = {}
@@ -121,6 +123,15 @@ class RunWatcher:
     def close(self) -> None:
         self._episodes.close()
         self._metrics.close()
+
+
+def episodes_so_far(folder: Path) -> int:
+    """Episodes of a run's earlier parts: the rows of its episodes.csv."""
+    episodes = folder / "episodes.csv"
+    if not episodes.exists():
+        return 0
+    with open(episodes) as f:
+        return sum(1 for _ in csv.DictReader(f))
 
 
 def env_steps_so_far(folder: Path) -> int:
