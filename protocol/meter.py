@@ -147,6 +147,14 @@ class TrafficTotals:
             self._last[key] = (nbytes, messages)
         return None
 
+    def carry(self, earlier: dict[str, tuple[int, int]]) -> None:
+        """Count ``earlier`` (key -> (bytes, messages): a resumed run's earlier parts) in every total: the roles'
+        meters start from zero in each part."""
+        for key, (nbytes, messages) in earlier.items():
+            base = self._base.get(key, (0, 0))
+            self._base[key] = (base[0] + nbytes, base[1] + messages)
+            self._last.setdefault(key, (0, 0))
+
     def totals(self) -> dict[str, tuple[int, int]]:
         """Key -> (bytes, messages) over every lifetime of its sender."""
         out = {}

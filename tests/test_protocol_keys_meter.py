@@ -131,3 +131,14 @@ def test_group_chunks_parse_only_in_their_one_spelling_and_only_on_grouped_strea
     for groups in (1, 2, 5):
         for group in range(groups):
             assert keys.frame_group_step(keys.frame_key(group, 1234, groups), groups) == (group, 1234)
+
+
+def test_traffic_totals_carry_a_resumed_runs_earlier_parts() -> None:
+    from protocol.meter import TrafficTotals
+
+    totals = TrafficTotals("r1")
+    totals.carry({"l2c/r1/agent/uav1/message": (1000, 10), "l2c/r1/agent/uav1/metrics": (50, 1)})
+    assert totals.add("uav1", {"agent/uav1/message": (300, 3)}) is None
+    assert totals.totals() == {"l2c/r1/agent/uav1/message": (1300, 13), "l2c/r1/agent/uav1/metrics": (50, 1)}
+    assert totals.add("uav1", {"agent/uav1/message": (100, 1)}) is None  # the sender restarted once more
+    assert totals.totals()["l2c/r1/agent/uav1/message"] == (1400, 14)

@@ -32,7 +32,7 @@ from deploy.orchestrate.run_report import final_evaluations, write_run_report
 from deploy.orchestrate.supervised_run import ROLE_ENV, supervise
 from deploy.orchestrate.supervisor import Supervisor
 from deploy.orchestrate.up_config import UpConfig, refusal_to_start, resolve
-from deploy.orchestrate.watcher import RunWatcher, env_steps_so_far, episodes_so_far
+from deploy.orchestrate.watcher import RunWatcher, env_steps_so_far, episodes_so_far, traffic_so_far
 
 log = logging.getLogger("l2c.up")
 
@@ -54,6 +54,7 @@ def run(config: UpConfig) -> int:
     if config.resume:  # env steps and episodes count on from the run's earlier parts
         watcher.env_steps = watcher.started_steps = env_steps_so_far(folder)
         watcher.started_episodes = episodes_so_far(folder)
+        watcher.traffic.carry(traffic_so_far(folder))
     evaluator = (UpEvaluator(folder, config.team, config.eval_every, config.eval_episodes, config.eval_seed,
                              config.record_every) if config.eval_every else None)
     end = supervise(config.run, config.groups, plan.supervisor_bus, roles, supervisor, watcher, evaluator,

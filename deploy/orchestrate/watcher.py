@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
+import logging
 import threading
 import time
 from pathlib import Path
@@ -20,6 +21,8 @@ from protocol.bus import BadInputLog, Received
 from protocol.meter import BandwidthMeter, TrafficTotals
 from protocol.schemas import MetricsMessage, OutcomeMessage, TrafficMessage
 from protocol.trust import Refusal
+
+log = logging.getLogger("l2c.up")
 
 
 class RunWatcher:
@@ -123,6 +126,19 @@ class RunWatcher:
     def close(self) -> None:
         self._episodes.close()
         self._metrics.close()
+
+
+def traffic_so_far(folder: Path) -> dict[str, tuple[int, int]]:
+    """Key -> (bytes, messages) the run's earlier parts sent: the totals of its last bandwidth report."""
+    report = folder / "report" / "bandwidth.json"
+    if not report.exists():
+        return {}
+    try:
+        topics = json.loads(report.read_text())["topics"]
+        return {key: (int(t["total_bytes"]), int(t["messages"])) for key, t in topics.items()}
+    except (ValueError, KeyError, TypeError):
+        log.warning("%s cannot be read: the report counts only this part's bytes", report)
+        return {}
 
 
 def episodes_so_far(folder: Path) -> int:
