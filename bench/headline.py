@@ -28,8 +28,9 @@ A smoke run (checkpoints must fall on the evaluation steps, hence --checkpoint-e
     MUJOCO_GL=egl .venv/bin/python bench/headline.py --seeds 0 --steps 1200 --eval-every 600 \\
         --checkpoint-every 600 --eval-episodes 3 --final-episodes 3 --runs-dir /tmp/hs/runs --out /tmp/hs
 
-For a resumed seed, env steps/s and network bytes per step are those of ``l2c up``'s last part (its
-report/summary.json covers that part only); every part's figures are under ``per_seed[i].parts``.
+For a resumed seed, env steps/s is that of ``l2c up``'s last part, and network bytes per step the whole run's (its
+report/summary.json carries the earlier parts' bytes, episodes and evaluations); every part's figures are under
+``per_seed[i].parts``.
 
 Times ("wall_s") are seconds of the runs' own wall clock, counted from the moment this bench started ``l2c up``
 (start-up included), summed over a resumed run's parts. ``wall_s_to_90pct`` is when the run had made the env
@@ -313,7 +314,7 @@ def run_up(args: argparse.Namespace, paths: SeedPaths, record: dict[str, Any], p
         part["end_unix"] = time.time()
         part["exit_code"] = process.poll()
         part["rss_samples"] = sampler.samples
-        # Each part's own summary: a resumed part rewrites report/summary.json with its figures alone.
+        # Each part's summary as l2c up wrote it at the part's end (a resumed part's covers the run so far).
         summary = read_summary(paths.folder) or {}
         part["summary"] = {k: summary.get(k) for k in ("status", "env_steps", "env_steps_per_s",
                                                        "network_bytes_per_step", "raw_images_to_network_ratio")}
@@ -406,9 +407,9 @@ def metric_rows(folder: Path) -> Iterator[dict[str, str]]:
 
 
 def eval_curve(folder: Path, parts: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The in-run evaluations from metrics.csv (source ``eval``), which every part of a resumed run appends to (its
-    report/summary.json holds only the last part's). Each point: env step, success live and zeroed, the run's
-    seconds when it had made those env steps and when the evaluation's result came in."""
+    """The in-run evaluations from metrics.csv (source ``eval``), which every part of a resumed run appends to.
+    Each point: env step, success live and zeroed, the run's seconds when it had made those env steps and when the
+    evaluation's result came in."""
     evaluations: dict[int, dict[str, Any]] = {}
     reached: list[tuple[int, float]] = []  # (env steps, unix time) of every other role's rows: the run's progress
     for row in metric_rows(folder):
