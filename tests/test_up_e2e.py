@@ -80,8 +80,7 @@ def test_up_runs_a_budget_then_resumes_it(tmp_path: Path) -> None:
     again_report = json.loads((folder / "report" / "bandwidth.json").read_text())
     assert again_report["topics"]["l2c/e2e/agent/uav1/observation"]["messages"] >= observations["messages"] + 40
     assert json.loads((folder / "report" / "summary.json").read_text())["episodes"] == len(rows)
-    if first and later:
-        assert int(later[0][0]) > int(first[-1][0]) and int(later[0][1]) > int(first[-1][1])
+    assert int(later[0][0]) > int(first[-1][0]) and int(later[0][1]) > int(first[-1][1])
 
 
 class WatchedRun:

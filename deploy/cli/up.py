@@ -29,10 +29,10 @@ from deploy.config import save
 from deploy.orchestrate.in_run_eval import UpEvaluator
 from deploy.orchestrate.role_plan import role_configs, role_processes
 from deploy.orchestrate.run_report import final_evaluations, write_run_report
-from deploy.orchestrate.supervised_run import ROLE_ENV, supervise
-from deploy.orchestrate.supervisor import Supervisor
+from deploy.orchestrate.supervised_run import supervise
+from deploy.orchestrate.supervisor import ROLE_ENV, Supervisor
 from deploy.orchestrate.up_config import UpConfig, refusal_to_start, resolve
-from deploy.orchestrate.watcher import RunWatcher, env_steps_so_far, episodes_so_far, traffic_so_far
+from deploy.orchestrate.watcher import RunWatcher
 
 log = logging.getLogger("l2c.up")
 
@@ -51,15 +51,13 @@ def run(config: UpConfig) -> int:
     roles = role_processes(plan, folder)
     supervisor = Supervisor(roles, max_restarts=config.max_restarts, env=ROLE_ENV)
     watcher = RunWatcher(folder, config.run)
-    if config.resume:  # env steps and episodes count on from the run's earlier parts
-        watcher.env_steps = watcher.started_steps = env_steps_so_far(folder)
-        watcher.started_episodes = episodes_so_far(folder)
-        watcher.traffic.carry(traffic_so_far(folder))
+    if config.resume:
+        watcher.go_on_from_earlier_parts(folder)
     evaluator = (UpEvaluator(folder, config.team, config.eval_every, config.eval_episodes, config.eval_seed,
                              config.record_every) if config.eval_every else None)
     end = supervise(config.run, config.groups, plan.supervisor_bus, roles, supervisor, watcher, evaluator,
                     config.status_every_s)
-    history = final_evaluations(evaluator, watcher, end, config.eval_every, config.eval_episodes)
+    history = final_evaluations(evaluator, watcher, end)
     watcher.close()
     summary = write_run_report(folder, end, watcher, supervisor, roles, history)
     with contextlib.suppress(OSError):

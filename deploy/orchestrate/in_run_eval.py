@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from deploy.orchestrate.supervisor import ROLE_ENV
+
 log = logging.getLogger("l2c.up")
 
 KEYS = ("success_rate", "success_rate_ci95_low", "success_rate_ci95_high", "mean_return", "mean_final_distance",
@@ -71,13 +73,17 @@ class UpEvaluator:
         # next evaluation neither repeats a step evaluated already nor overwrites an earlier part's file.
         earlier = sorted(folder.glob("eval/eval-*.json"))
         self.history: list[dict[str, Any]] = earlier_evaluations(earlier)
-        self.next_due = self.history[-1]["env_step"] + every if self.history else every
         self.process: subprocess.Popen | None = None
         self._json: Path | None = None
         self._seen: tuple[float, ...] = ()
         self._last_poll = 0.0
         self.launched = max((_index(path) for path in earlier), default=0)
         """Evaluations started in this run folder so far (its files are eval/eval-<n>.json)."""
+
+    @property
+    def next_due(self) -> int:
+        """The env step the next evaluation waits for: ``every`` after the last one evaluated."""
+        return (self.history[-1]["env_step"] if self.history else 0) + self.every
 
     def _mtimes(self) -> tuple[float, ...] | None:
         try:
@@ -92,7 +98,7 @@ class UpEvaluator:
                    "--seed", str(self.seed), "--messages", "live,zero", "--json-out", str(self._json)]
         if self.record_every and len(self.history) % self.record_every == 0:
             command += ["--video", str(self.folder / "videos"), "--record", "1"]
-        env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+        env = {**os.environ, **ROLE_ENV}
         with open(self.folder / "logs" / "eval.log", "a") as logfile:
             self.process = subprocess.Popen(command, stdout=logfile, stderr=subprocess.STDOUT, env=env)
 
@@ -107,7 +113,6 @@ class UpEvaluator:
         if self.history and entry["env_step"] <= self.history[-1]["env_step"]:
             return None  # the same checkpoints again
         self.history.append(entry)
-        self.next_due = entry["env_step"] + self.every
         return entry
 
     def poll(self, env_steps: int) -> dict[str, Any] | None:

@@ -18,14 +18,13 @@ from deploy.report.curves import plot_learning_curve
 log = logging.getLogger("l2c.up")
 
 
-def final_evaluations(evaluator: UpEvaluator | None, watcher: RunWatcher, end: RunEnd, eval_every: int,
-                      episodes: int) -> list[dict[str, Any]]:
-    """Evaluate the checkpoints the roles saved on exit (unless the run failed or never reached ``eval_every``),
-    stop the evaluator, and return every evaluation of the run."""
+def final_evaluations(evaluator: UpEvaluator | None, watcher: RunWatcher, end: RunEnd) -> list[dict[str, Any]]:
+    """Evaluate the checkpoints the roles saved on exit (unless the run failed or never reached the evaluator's first
+    step), stop the evaluator, and return every evaluation of the run."""
     if evaluator is None:
         return []
-    if end.status != "failed" and watcher.env_steps >= eval_every:
-        log.info("evaluating the final checkpoints (%d episodes)", episodes)
+    if end.status != "failed" and watcher.env_steps >= evaluator.every:
+        log.info("evaluating the final checkpoints (%d episodes)", evaluator.episodes)
         for entry in evaluator.final():
             watcher.on_eval(entry)
     evaluator.stop()
@@ -38,7 +37,7 @@ def write_run_report(folder: Path, end: RunEnd, watcher: RunWatcher, supervisor:
     figures = write_report(watcher.meter(), folder / "report")
     summary: dict[str, Any] = {
         "bench": "up", "status": end.status, "env_steps": watcher.env_steps,
-        "episodes": watcher.started_episodes + watcher.episodes,  # the whole run's, a resumed one's earlier parts too
+        "episodes": watcher.run_episodes,
         "env_steps_per_s": round(watcher.steps_per_s(), 2),
         "network_bytes_per_step": round(figures["network_bytes_per_step"], 1),
         "raw_images_to_network_ratio": round(figures["raw_images_to_network_ratio"], 2),

@@ -28,8 +28,6 @@ WATCH_PERIOD_S = 0.25
 put a fifth process into every lockstep step, competing for the cores at the moment the agents take their states;
 a batch every 0.25 s costs next to nothing."""
 
-ROLE_ENV = {"MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-"""Environment of every role process."""
 
 
 @dataclass

@@ -56,6 +56,10 @@ def log_tail(path: Path, lines: int = 6) -> list[str]:
     return [line for line in text.splitlines() if line.strip()][-lines:]
 
 
+ROLE_ENV = {"MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+"""Environment of every role process (and of the in-run evaluations)."""
+
+
 @dataclass
 class RoleProcess:
     """One role to keep running."""

@@ -46,7 +46,13 @@ class RunWatcher:
 
     @property
     def episodes(self) -> int:
+        """Episodes this part of the run finished."""
         return self.tally.episodes
+
+    @property
+    def run_episodes(self) -> int:
+        """Episodes the whole run finished, a resumed run's earlier parts included."""
+        return self.started_episodes + self.tally.episodes
 
     def on_outcome(self, outcome: OutcomeMessage, group: int = 0) -> None:
         """An outcome of rollout ``group`` (env steps count every group's)."""
@@ -123,47 +129,41 @@ class RunWatcher:
             processes.add_row(role.name, str(role.process.pid if role.process else "-"), state, str(role.restarts))
         return Group(summary, processes)
 
+    def go_on_from_earlier_parts(self, folder: Path) -> None:
+        """A resumed run: env steps, episodes and bytes count on from its earlier parts (``earlier_parts``)."""
+        steps, episodes, sent = earlier_parts(folder)
+        self.env_steps = self.started_steps = steps
+        self.started_episodes = episodes
+        self.traffic.carry(sent)
+
     def close(self) -> None:
         self._episodes.close()
         self._metrics.close()
 
 
-def traffic_so_far(folder: Path) -> dict[str, tuple[int, int]]:
-    """Key -> (bytes, messages) the run's earlier parts sent: the totals of its last bandwidth report."""
-    report = folder / "report" / "bandwidth.json"
-    if not report.exists():
-        return {}
-    try:
-        topics = json.loads(report.read_text())["topics"]
-        return {key: (int(t["total_bytes"]), int(t["messages"])) for key, t in topics.items()}
-    except (ValueError, KeyError, TypeError):
-        log.warning("%s cannot be read: the report counts only this part's bytes", report)
-        return {}
-
-
-def episodes_so_far(folder: Path) -> int:
-    """Episodes of a run's earlier parts: the rows of its episodes.csv."""
-    episodes = folder / "episodes.csv"
-    if not episodes.exists():
-        return 0
-    with open(episodes) as f:
-        return sum(1 for _ in csv.DictReader(f))
-
-
-def env_steps_so_far(folder: Path) -> int:
-    """Env steps of a run's earlier parts: its last summary's count, or its last finished episode's."""
+def earlier_parts(folder: Path) -> tuple[int, int, dict[str, tuple[int, int]]]:
+    """What a resumed run's earlier parts left: (env steps, episodes, key -> (bytes, messages) sent). Env steps are
+    the last summary's count or the last finished episode's, episodes the rows of episodes.csv, the bytes the
+    totals of the last bandwidth report."""
     steps = 0
     summary = folder / "report" / "summary.json"
     if summary.exists():
         with contextlib.suppress(ValueError, KeyError, TypeError):
             steps = int(json.loads(summary.read_text())["env_steps"])
-    episodes = folder / "episodes.csv"
-    if episodes.exists():
+    rows: list[dict[str, str]] = []
+    if (episodes := folder / "episodes.csv").exists():
         with open(episodes) as f:
             rows = list(csv.DictReader(f))
-        if rows:
-            steps = max(steps, int(rows[-1]["env_step"]))
-    return steps
+    if rows:
+        steps = max(steps, int(rows[-1]["env_step"]))
+    sent: dict[str, tuple[int, int]] = {}
+    if (report := folder / "report" / "bandwidth.json").exists():
+        try:
+            sent = {key: (int(t["total_bytes"]), int(t["messages"]))
+                    for key, t in json.loads(report.read_text())["topics"].items()}
+        except (ValueError, KeyError, TypeError):
+            log.warning("%s cannot be read: the report counts only this part's bytes", report)
+    return steps, len(rows), sent
 
 
 def _eval_text(entry: dict) -> str:
