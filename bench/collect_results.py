@@ -19,10 +19,13 @@ Reads only JSON and text (no torch); changes no figure. ``python bench/collect_r
 from __future__ import annotations
 
 import json
-import math
 import re
 import shutil
+import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from deploy.report.stats import wilson_interval  # noqa: E402  (numpy only: no torch)
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
@@ -36,14 +39,6 @@ LEARN_VECTOR_COMMAND = (
     "--relabel-messages --message-q-weight 0 --tag critic_f16_k200_atsending_rec10_nonoise_relabel_q0   # S = 0 ... 4")
 
 
-def wilson(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
-    """The 95% Wilson score interval of a success rate (as deploy/report/stats.py computes it)."""
-    p = successes / trials
-    centre = (p + z * z / (2 * trials)) / (1 + z * z / trials)
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / (1 + z * z / trials)
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
 def rel(path: Path) -> str:
     return str(path.relative_to(ROOT))
 
@@ -55,7 +50,7 @@ def learn_vector() -> dict:
     episodes = runs[0]["config"]["eval_episodes"]
     finals = [r["curve"][-1] for r in runs]
     successes = sum(round(f["eval/success_rate"] * episodes) for f in finals)
-    low, high = wilson(successes, episodes * len(runs))
+    low, high = wilson_interval(successes, episodes * len(runs))
     out = {k: v for k, v in aggregate.items() if k != "png"}
     out.update({
         "preset": "default (the commands' default; called lean before 2026-12-20)",

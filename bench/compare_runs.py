@@ -11,8 +11,9 @@ that it left the learning unchanged:
         --port 7602); wait
     .venv/bin/python bench/compare_runs.py /tmp/cmp/cmp-old /tmp/cmp/cmp-new
 
-Compared: every tensor of every `checkpoints/*.pt`, `episodes.csv` byte for byte, and every array of the critic's
-replay increments except the simulator's epoch (its start time). Ends with one JSON line.
+Compared: every tensor of every `checkpoints/*.pt` (both runs must hold the same, and some), `episodes.csv` byte for
+byte, and the critic's replay as its files hold it (increments and journal: every array and counter but the
+simulator's epoch, its start time). Ends with one JSON line.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from common.checkpoint import safe_load  # noqa: E402
+from critic.replay_journal import read_replay_folder  # noqa: E402
 
 NOT_COMPARED_COUNTERS = ("sim_epoch",)
 """Replay counters that differ between any two runs: the simulator's epoch is its start time."""
@@ -65,24 +67,14 @@ def compare_checkpoint(a: Path, b: Path) -> dict[str, Any]:
 
 
 def compare_replay(a: Path, b: Path) -> dict[str, Any]:
-    files = sorted(p.name for p in a.glob("*.npz"))
-    differing = []
-    for name in files:
-        if not (b / name).exists():
-            differing.append(f"{name}: only in {a}")
-            continue
-        with np.load(a / name) as left, np.load(b / name) as right:
-            for key in sorted(set(left.files) | set(right.files)):
-                if key not in left.files or key not in right.files:
-                    differing.append(f"{name}:{key}")
-                elif key == "counter_values":
-                    names = list(left["counter_names"])
-                    keep = [i for i, n in enumerate(names) if not str(n).startswith(NOT_COMPARED_COUNTERS)]
-                    if not same(left[key][keep], right[key][keep]):
-                        differing.append(f"{name}:{key}")
-                elif not same(left[key], right[key]):
-                    differing.append(f"{name}:{key}")
-    return {"increments": len(files), "differing": differing}
+    """The two replays as the files hold them, increments and journal (``critic.replay_journal``)."""
+    (left, left_counters), (right, right_counters) = read_replay_folder(a), read_replay_folder(b)
+    differing = sorted(k for k in set(left) | set(right)
+                       if k not in left or k not in right or not same(left[k], right[k]))
+    left_counters, right_counters = left_counters or {}, right_counters or {}
+    counters = {k for k in set(left_counters) | set(right_counters) if not k.startswith(NOT_COMPARED_COUNTERS)}
+    differing += sorted(f"counter {k}" for k in counters if left_counters.get(k) != right_counters.get(k))
+    return {"arrays": len(left), "differing": differing}
 
 
 def main() -> None:
@@ -90,14 +82,18 @@ def main() -> None:
     parser.add_argument("run_a", type=Path, help="one l2c up run folder")
     parser.add_argument("run_b", type=Path, help="the other")
     args = parser.parse_args()
-    checkpoints = {p.name: compare_checkpoint(p, args.run_b / "checkpoints" / p.name)
-                   for p in sorted((args.run_a / "checkpoints").glob("*.pt"))}
+    names = {p.name for p in (args.run_a / "checkpoints").glob("*.pt")}
+    if not names or names != {p.name for p in (args.run_b / "checkpoints").glob("*.pt")}:
+        parser.exit(2, f"compare_runs: the runs hold different checkpoints, or none: {sorted(names)} against "
+                       f"{sorted(p.name for p in (args.run_b / 'checkpoints').glob('*.pt'))}\n")
+    checkpoints = {name: compare_checkpoint(args.run_a / "checkpoints" / name, args.run_b / "checkpoints" / name)
+                   for name in sorted(names)}
     replay = compare_replay(args.run_a / "checkpoints" / "critic.replay", args.run_b / "checkpoints" / "critic.replay")
     episodes_same = (args.run_a / "episodes.csv").read_bytes() == (args.run_b / "episodes.csv").read_bytes()
     for name, result in checkpoints.items():
         print(f"{name}: {result['tensors_identical']}/{result['tensors']} tensors identical"
               + (f"; differing {result['differing']}" if result["differing"] else ""))
-    print(f"replay: {replay['increments']} increments, differing arrays {replay['differing'] or 'none'}; "
+    print(f"replay: {replay['arrays']} arrays, differing {replay['differing'] or 'none'}; "
           f"episodes.csv {'identical' if episodes_same else 'differs'}")
     identical = episodes_same and not replay["differing"] and all(not r["differing"] for r in checkpoints.values())
     print(json.dumps({"bench": "compare_runs", "identical": identical, "episodes_csv_identical": episodes_same,
