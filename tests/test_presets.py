@@ -6,8 +6,7 @@ import pytest
 
 from deploy.build import presets
 from deploy.build.learn_config import LearnConfig, preset
-from deploy.cli import build_parser, command_config, load_command
-from deploy.config import from_args
+from deploy.cli import command_config
 from deploy.orchestrate.up_config import UpConfig
 from deploy.serial.config import SerialConfig
 
@@ -79,13 +78,7 @@ def test_paper_preset_is_the_plain_algorithm() -> None:
 @pytest.mark.parametrize("command", ["train", "up"])
 def test_preset_flag_sits_under_the_flags(command: str) -> None:
     argv = [command, "--preset", "paper", "--train-critic-gamma", "0.9"]
-    args = build_parser(argv).parse_args(argv)
-    chosen = load_command(args.command_name)
-    base = presets.values(args.preset)
-    for part in reversed(chosen.preset_section):
-        base = {part: base}
-    del args.preset, args.log_level, args.command, args.command_name
-    config = from_args(chosen.config, args, base)
+    config = command_config(argv)[1]
     assert isinstance(config, SerialConfig | UpConfig)
     assert config.train.critic.twin_q is False and config.train.critic.gamma == 0.9   # the preset, then the flag
 

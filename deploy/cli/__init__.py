@@ -61,8 +61,9 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
         # argparse %-formats every help text: a literal % must be doubled
         sub = commands.add_parser(name, help=summary.replace("%", "%%"), description=summary)
         if name == chosen:
-            _add_command_arguments(sub, load_command(name))
-            sub.set_defaults(command_name=name)
+            command = load_command(name)
+            _add_command_arguments(sub, command)
+            sub.set_defaults(chosen_command=command)
     return parser
 
 
@@ -93,9 +94,8 @@ def command_config(argv: Sequence[str]) -> tuple[Command, Any]:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    name = args.command_name
-    command = load_command(name)
-    for parsed_only in ("log_level", "command", "command_name"):
+    name, command = args.command, args.chosen_command
+    for parsed_only in ("log_level", "command", "chosen_command"):
         delattr(args, parsed_only)
     preset_name = getattr(args, "preset", None)
     if command.takes_preset:
