@@ -84,8 +84,8 @@ class AgentProtocol(ProtocolState):
         self.on(AgentMessage, self._on_peer_message)
         self.on(CriticProgress, self._on_progress)
         self.on(ActorWeights, self._on_weights)
-        self.on(BatchRequest, self._on_update_round)
-        self.on(QGradient, self._on_update_round)
+        self.on(BatchRequest, self._on_request)
+        self.on(QGradient, self._on_gradient)
 
     # ------------------------------------------------- group 0 (a one-group run's lockstep)
     @property
@@ -151,14 +151,20 @@ class AgentProtocol(ProtocolState):
         else:
             g.peer_messages[key] = message.message
 
-    def _on_update_round(self, message: BatchRequest | QGradient, group: int) -> None:
+    def _round_allowed(self, message: BatchRequest | QGradient) -> bool:
+        """A message of the update round is taken only where this agent's actor learns, and of group 0's epoch."""
         if self.s.actors_learn_at == "critic":
             self.refuse(message, "update_round_unexpected", "this run's actors learn at the critic")
-        elif not self.refuse(message, self.groups[0].other_epoch(message)):  # the round follows group 0's epoch
-            if isinstance(message, BatchRequest):
-                self.rounds.on_request(message)
-            else:
-                self.rounds.on_gradient(message)
+            return False
+        return not self.refuse(message, self.groups[0].other_epoch(message))  # the round follows group 0's epoch
+
+    def _on_request(self, request: BatchRequest, group: int) -> None:
+        if self._round_allowed(request):
+            self.rounds.on_request(request)
+
+    def _on_gradient(self, gradient: QGradient, group: int) -> None:
+        if self._round_allowed(gradient):
+            self.rounds.on_gradient(gradient)
 
     def _on_weights(self, message: ActorWeights, group: int) -> None:
         if self.refuse(message, self.groups[0].other_epoch(message)):

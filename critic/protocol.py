@@ -163,7 +163,7 @@ class CriticProtocol(ProtocolState):
         self.refuse(message, line.take(part, message))
 
     def _on_reply(self, message: BatchReply, group: int) -> None:
-        self.rounds.on_reply(message, self._head(), len(self.lines))
+        self.rounds.on_reply(message, self._head())
 
     # ------------------------------------------------------------ step logic
     def advance(self) -> Outgoing:
@@ -254,7 +254,7 @@ class CriticProtocol(ProtocolState):
         now = time.monotonic()
         if self.rounds.round is not None:
             if now - self.rounds.round.sent > self.timeouts.resend_s:
-                self.rounds.resend(now, self._head(), len(self.lines))
+                self.rounds.resend(now, self._head())
         else:
             for line in self.lines:
                 if line.last_progress is not None and now - line.last_progress_sent > self.timeouts.resend_s:

@@ -38,6 +38,9 @@ class _Round:
     started: float
     replies: dict[str, BatchReply]
     want_policy_actions: bool
+    steps: np.ndarray
+    """The batch's frames as the wire names them (``ReplayFrames.frame_keys``), the same in every agent's request."""
+    next_steps: np.ndarray
     sent: float = 0.0
     """When the requests were last sent (they are sent again to the agents that have not replied)."""
     with_slices: frozenset[str] = frozenset()
@@ -90,10 +93,12 @@ class UpdateRounds:
             return
         self.batch_id += 1
         self.round = _Round(self.batch_id, batch, time.monotonic(), {}, self.critic.next_update_has_actor_round(),
+                            steps=wire_ids(self.frames.frame_keys(batch.index, groups)),
+                            next_steps=wire_ids(self.frames.frame_keys(batch.next_index, groups)),
                             sent=time.monotonic())
         stale = self.frames.stale(batch, restarts)
         for agent in self.team:
-            self._request(agent, self.send_slices or bool(stale), head, groups)
+            self._request(agent, self.send_slices or bool(stale), head)
 
     def copies_observe(self) -> None:
         """The actor copies take into their running statistics what the agents act on, after the step's rounds and
@@ -113,7 +118,7 @@ class UpdateRounds:
                 run=self.state.run, sender="critic", episode=0, step=head.step, epoch=head.epoch,
                 version=self.gradients_sent, weights=wire_floats(copy.actor_weights(), self.wire_dtype)))
 
-    def _request(self, agent: str, with_slices: bool, head: RoundHead, groups: int) -> None:
+    def _request(self, agent: str, with_slices: bool, head: RoundHead) -> None:
         r, i = self.round, self.team.index(agent)
         m = len(r.batch.index)
         none = np.zeros((0, self.obs_dims[i]), np.float32)
@@ -121,8 +126,7 @@ class UpdateRounds:
         self.state.send(keys.BATCH_REQUEST, agent, BatchRequest(
             run=self.state.run, sender="critic", episode=0, step=head.step, batch_id=r.batch_id,
             epoch=head.epoch, gradients_before=self.gradients_sent,
-            steps=wire_ids(self.frames.frame_keys(r.batch.index, groups)),
-            next_steps=wire_ids(self.frames.frame_keys(r.batch.next_index, groups)),
+            steps=r.steps, next_steps=r.next_steps,
             observations=wire_floats(r.batch.obs[i] if with_slices else none, wire),
             next_observations=wire_floats(r.batch.next_obs[i] if with_slices else none, wire),
             want_policy_actions=r.want_policy_actions))
@@ -130,7 +134,7 @@ class UpdateRounds:
             self.counters["slices_sent"] += 1
             r.with_slices = r.with_slices | {agent}
 
-    def on_reply(self, message: BatchReply, head: RoundHead, groups: int) -> None:
+    def on_reply(self, message: BatchReply, head: RoundHead) -> None:
         r = self.round
         if r is None or message.batch_id != r.batch_id or message.sender not in self.team:
             return
@@ -140,7 +144,7 @@ class UpdateRounds:
                 self.state.refuse(message, "duplicate_reply", f"batch {message.batch_id}")
         elif empty:
             if message.sender not in r.with_slices:
-                self._request(message.sender, True, head, groups)  # it no longer holds them: send them
+                self._request(message.sender, True, head)  # it no longer holds them: send them
             # else: once per agent and round (an answer to a request sent again, or a forgery)
         else:
             r.replies[message.sender] = message
@@ -180,11 +184,11 @@ class UpdateRounds:
             self.gradients_sent += 1
         return True
 
-    def resend(self, now: float, head: RoundHead, groups: int) -> None:
+    def resend(self, now: float, head: RoundHead) -> None:
         """The requests of the round in flight, again, to the agents that have not replied (``protocol.faults``)."""
         r = self.round
         for agent in self.team:
             if agent not in r.replies:
                 self.counters["requests_resent"] += 1
-                self._request(agent, agent in r.with_slices, head, groups)
+                self._request(agent, agent in r.with_slices, head)
         r.sent = now

@@ -266,7 +266,7 @@ class SimNode:
             put(machine.tick(now))  # the step again, if a resend interval has passed
             received = commands.get(timeout=max(0.0, min(remaining, machine.resend_at - now, 0.5)))
             if received is not None:
-                put(machine.on_command(received.key, received.message))
+                machine.on_command(received.key, received.message)
         if self.stop.is_set():
             return None
         return machine.take_actions()

@@ -177,30 +177,31 @@ class SimProtocol(ProtocolState):
         """(agent, step) of the commands kept for a later step."""
         return sorted(self._early)
 
-    def on_command(self, key: str, message: CommandMessage) -> Outgoing:
-        """Judge one command that came on ``key`` (identity comes from the key) against the step in flight."""
+    def on_command(self, key: str, message: CommandMessage) -> None:
+        """Judge one command that came on ``key`` (identity comes from the key) against the step in flight: kept for
+        the step in flight or an early one, or refused and counted. A command makes the simulator send nothing."""
         parsed = keys.parse_data_key(key)
         agent = parsed.entity_id if parsed else ""
         step, episode = self.step, self.episode
         if agent not in self.actuated:
             self._drop(key, "command_for_unknown_agent", f"agent {agent!r}")
-            return []
+            return
         if message.sender != agent:
             self._drop(key, "command_sender_mismatch", f"sender {message.sender!r} on {agent!r}'s key")
-            return []
+            return
         shape = self.action_shapes[agent]
         if message.command.shape != shape:
             self._drop(key, "command_bad_size", f"shape {message.command.shape}, expected {shape}")
-            return []
+            return
         if message.epoch != self.epoch:
             self._drop(key, "command_other_epoch", f"epoch {message.epoch}, now {self.epoch}")
-            return []
+            return
         if message.step < step or (message.step == step and message.episode != episode):
             self._drop(key, "command_stale", f"step {message.step} episode {message.episode}, now {step}/{episode}")
-            return []
+            return
         if not in_window(message.step, step, COMMAND_WINDOW) or (agent, message.step) in self._early:
             self._drop(key, "command_future", f"step {message.step}, now {step}")
-            return []
+            return
         command = np.clip(message.command, -1.0, 1.0)
         if message.step > step:
             self._early[(agent, message.step)] = command  # early: keep for its step
@@ -209,7 +210,6 @@ class SimProtocol(ProtocolState):
                 self._drop(key, "command_duplicate", f"a second, different command for step {step}")
         else:
             self.actions[agent] = command
-        return []
 
     def take_actions(self) -> dict[str, np.ndarray]:
         """The commands of the step in flight, the wait over: the fallback (zero: hover in place) for every

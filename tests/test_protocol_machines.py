@@ -130,7 +130,8 @@ def test_the_simulator_machine_sends_a_step_and_takes_its_commands() -> None:
     assert sent[1].message.vector.shape == (0,)  # uav2 has no vector: an empty state still tells it the step
     assert sent[-1].message.episode_start and not sent[-1].message.commands_missing
     assert not sim.complete
-    assert sim.on_command(UAV1_COMMANDS, command(0, value=3.0)) == [] and sim.complete
+    sim.on_command(UAV1_COMMANDS, command(0, value=3.0))
+    assert sim.complete
     assert np.array_equal(sim.take_actions()["uav1"], np.ones(2))  # clipped to [-1, 1]
     sent = sim_step(sim, 1, reward=2.0)
     assert (sent[-1].message.reward, sent[-1].message.commands_missing) == (2.0, False)

@@ -30,7 +30,6 @@ from protocol import keys
 from protocol.bus import Inbox
 from protocol.codec import encode
 from protocol.faults import Timeouts
-from protocol.keys import Role
 from protocol.layout import AgentLayout
 from protocol.lockstep import StepAssembler
 from protocol.schemas import (
@@ -53,26 +52,6 @@ if TYPE_CHECKING:
 RUN = "trust"
 EPOCH = 1_000
 TEAM = ["uav1", "uav2"]
-
-
-class StubRuntime:
-    """What a node needs of NodeRuntime, with no bus: publishers record what they are given."""
-
-    def __init__(self, role: Role, entity_id: str) -> None:
-        self.run, self.role, self.entity_id = RUN, role, entity_id
-        self.bad = BadInputLog(entity_id)
-        self.sent: dict[str, list] = {}
-        self.stopping = False
-
-    def inbox(self, *args, **kwargs) -> None:
-        return None
-
-    def publish_metrics(self, *args, **kwargs) -> None:
-        pass
-
-    def publisher(self, stream, entity_id, must_arrive=True, group=0):
-        box = self.sent.setdefault(f"{stream.name}/{entity_id}" + (f"/g{group}" if group else ""), [])
-        return SimpleNamespace(put=box.append)
 
 
 class Recorded:
@@ -646,7 +625,7 @@ def test_simulator_judges_a_command_by_its_key() -> None:
     sim = make_sim()
     sim_step(sim, 0, start=True)
     uav2 = keys.data_key(RUN, keys.COMMAND, "uav2")
-    assert sim.on_command(uav2, CommandMessage(command=np.zeros(0, np.float32), **head(0, "uav2"))) == []
+    sim.on_command(uav2, CommandMessage(command=np.zeros(0, np.float32), **head(0, "uav2")))
     sim.on_command(UAV1_COMMANDS, CommandMessage(command=np.zeros(2, np.float32), **head(0, "uav2")))
     sim.on_command(UAV1_COMMANDS, CommandMessage(command=np.zeros(3, np.float32), **head(0, "uav1")))
     assert dict(sim.stats.dropped_commands) == {"command_for_unknown_agent": 1, "command_sender_mismatch": 1,
