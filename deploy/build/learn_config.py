@@ -149,6 +149,7 @@ def split_saved(values: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]
     if "train" in values and isinstance(values["train"], dict):
         run = {k: v for k, v in values.items() if k != "train"}
         return dict(values["train"]), run
-    learning = set(LearnConfig.__dataclass_fields__)
-    return ({k: v for k, v in values.items() if k in learning},
-            {k: v for k, v in values.items() if k not in learning})
+    # The flat layout: the serial run's fields are PRE_SPLIT_RUN_FIELDS; everything else is learning (so a key of
+    # neither kind is refused by name where LearnConfig is built).
+    return ({k: v for k, v in values.items() if k not in PRE_SPLIT_RUN_FIELDS},
+            {k: v for k, v in values.items() if k in PRE_SPLIT_RUN_FIELDS})

@@ -7,7 +7,7 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any
 
-from deploy.build.learn_config import PRE_SPLIT_RUN_FIELDS, LearnConfig, written_before_the_split
+from deploy.build.learn_config import LearnConfig, split_saved, written_before_the_split
 from protocol import keys
 from protocol.bus import BusConfig
 
@@ -67,7 +67,8 @@ def read_role_file(values: dict[str, Any]) -> dict[str, Any]:
     if not isinstance(train, dict) or not written_before_the_split(train):
         return values
     logging.getLogger("l2c").info("--config: [train] written before 2026-12-20; its serial run fields are dropped")
-    return {**values, "train": {k: v for k, v in train.items() if k not in PRE_SPLIT_RUN_FIELDS}}
+    learning, _ = split_saved(train)
+    return {**values, "train": learning}
 
 
 def refuse_serial_only(train: LearnConfig) -> None:

@@ -8,7 +8,7 @@ import logging
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from deploy.build.learn_config import PRE_SPLIT_RUN_FIELDS, LearnConfig, preset, written_before_the_split
+from deploy.build.learn_config import LearnConfig, preset, split_saved, written_before_the_split
 
 
 def _check(config: object, cond: bool, name: str, why: str) -> None:
@@ -89,8 +89,8 @@ def read_serial_file(values: dict[str, Any]) -> dict[str, Any]:
         return values
     logging.getLogger("l2c").info("--config: a flat l2c train config written before 2026-12-20; read with its "
                                   "learning settings under [train]")
-    return {**{k: v for k, v in values.items() if k in PRE_SPLIT_RUN_FIELDS},
-            "train": {k: v for k, v in values.items() if k not in PRE_SPLIT_RUN_FIELDS}}
+    learning, run = split_saved(values)
+    return {**run, "train": learning}
 
 
 def serial_preset(name: str, **overrides: Any) -> SerialConfig:
