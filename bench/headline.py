@@ -46,7 +46,6 @@ import json
 import math
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -62,6 +61,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from deploy.report.stats import nan_to_none, wilson_interval  # noqa: E402
+from protocol.ports import free_port  # noqa: E402
 
 L2C = ROOT / ".venv" / "bin" / "l2c"
 TARGET_SUCCESS = 0.90
@@ -199,23 +199,6 @@ def stop_process_group(process: subprocess.Popen[bytes]) -> None:
             continue
 
 
-def port_is_free(port: int) -> bool:
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def free_port_from(first: int) -> int:
-    """``first`` if nothing listens on it, else the next port that is free (another run or bench holds it)."""
-    port = first
-    while not port_is_free(port):
-        port += 1
-    return port
-
-
 def child_env() -> dict[str, str]:
     return {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONUNBUFFERED": "1"}
 
@@ -327,38 +310,29 @@ def run_up(args: argparse.Namespace, paths: SeedPaths, record: dict[str, Any], p
     return code
 
 
-def last_json_line(text: str) -> dict[str, Any] | None:
-    for line in reversed(text.splitlines()):
-        line = line.strip()
-        if line.startswith("{"):
-            try:
-                return json.loads(line)
-            except ValueError:
-                continue
-    return None
-
-
 def final_evaluation(args: argparse.Namespace, paths: SeedPaths) -> dict[str, Any]:
-    command = [str(L2C), "eval", str(paths.folder), "--episodes", str(args.final_episodes), "--messages", "live,zero"]
+    result_path = paths.runs_dir / f"{paths.run}.eval.json"
+    command = [str(L2C), "eval", str(paths.folder), "--episodes", str(args.final_episodes), "--messages", "live,zero",
+               "--json-out", str(result_path)]
     progress(f"seed {paths.seed}: evaluating the final checkpoints on {args.final_episodes} episodes")
     started = time.monotonic()
+    result_path.unlink(missing_ok=True)
     with open(paths.eval_log, "ab") as log:
-        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=log, env=child_env(),
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=child_env(),
                                    start_new_session=True)
         try:
-            out, _ = process.communicate()
+            process.wait()
         except BaseException:
             stop_process_group(process)
             raise
-        log.write(out)
-    result = last_json_line(out.decode(errors="replace"))
-    if process.returncode != 0 or result is None:
+    if process.returncode != 0 or not result_path.exists():
         raise RuntimeError(f"seed {paths.seed}: {' '.join(command)} exited with {process.returncode} "
-                           f"and no JSON line (see {paths.eval_log})")
-    return {"command": " ".join(command), "wall_s": round(time.monotonic() - started, 1), "result": result}
+                           f"and wrote no {result_path} (see {paths.eval_log})")
+    return {"command": " ".join(command), "wall_s": round(time.monotonic() - started, 1),
+            "result": json.loads(result_path.read_text())}
 
 
-def run_seed(args: argparse.Namespace, seed: int, port: int) -> dict[str, Any]:
+def run_seed(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     """Train (or resume) and evaluate one seed unless its record says it is done; returns the record."""
     paths = SeedPaths(Path(args.runs_dir), seed)
     paths.runs_dir.mkdir(parents=True, exist_ok=True)
@@ -370,7 +344,7 @@ def run_seed(args: argparse.Namespace, seed: int, port: int) -> dict[str, Any]:
     for attempt in range(1, args.max_attempts + 1):
         if training_done(paths.folder, args.steps):
             break
-        code = run_up(args, paths, record, free_port_from(port))
+        code = run_up(args, paths, record, free_port())  # each part's hub on a port no one holds
         if training_done(paths.folder, args.steps):
             break
         summary = read_summary(paths.folder) or {}
@@ -520,8 +494,8 @@ def git_commit() -> str:
         return "unknown"
 
 
-def aggregate(args: argparse.Namespace, records: list[dict[str, Any]]) -> dict[str, Any]:
-    per_seed = [seed_figures(args, r) for r in records]
+def aggregate(args: argparse.Namespace, per_seed: list[dict[str, Any]]) -> dict[str, Any]:
+    """The bench's figures from every seed's ``seed_figures``."""
     rss_roles: dict[str, float] = {}
     for s in per_seed:
         for role, mb in s["rss_mb_max_per_role"].items():
@@ -633,8 +607,6 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--final-episodes", type=int, default=100,
                         help="episodes of the evaluation after each run (l2c eval --episodes)")
     parser.add_argument("--runs-dir", default="runs/headline", help="one run folder per seed: <runs-dir>/seed<S>")
-    parser.add_argument("--port", type=int, default=7547,
-                        help="hub port of seed S's run: PORT + S (the next free port if that one is taken)")
     parser.add_argument("--max-attempts", type=int, default=3,
                         help="l2c up parts per seed before giving up (a failed part is resumed)")
     parser.add_argument("--out", default=str(ROOT / "bench" / "results"), help="folder of headline.json|md")
@@ -651,13 +623,11 @@ def main() -> int:
         return 2
     # SIGTERM as Ctrl-C: the run's processes are stopped in order either way.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
-    records = []
+    per_seed = []
     try:
         for seed in args.seeds:
             started = time.monotonic()
-            record = run_seed(args, seed, args.port + seed)
-            records.append(record)
-            s = seed_figures(args, record)
+            per_seed.append(s := seed_figures(args, run_seed(args, seed)))
             progress(f"seed {seed}: {s['env_steps']} env steps ({s['env_steps_per_s']}/s), final "
                      f"{s['final_live']['success_rate']:.2f} live / {s['final_zero']['success_rate']:.2f} zeroed on "
                      f"{s['final_live']['episodes']} episodes, first >= 90%: {fmt(s['first_env_steps_to_90pct'])} "
@@ -666,7 +636,7 @@ def main() -> int:
     except KeyboardInterrupt:
         progress("interrupted; run the same command again to resume")
         return 130
-    result = aggregate(args, records)
+    result = aggregate(args, per_seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "headline.json").write_text(json.dumps(nan_to_none(result), indent=2) + "\n")
