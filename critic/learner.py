@@ -27,6 +27,7 @@ import torch.nn.functional as F
 
 from common.device import CPU, to_cpu
 from common.nn import RunningNorm, soft_update
+from common.optim import Adam, LambdaSchedule
 from common.schedules import step_size_factor
 from critic.config import CriticConfig
 from critic.networks import QNetwork
@@ -60,8 +61,8 @@ class CentralCritic:
         if norm_mask is not None and config.normalize_obs:
             mask = torch.as_tensor(np.asarray(norm_mask, dtype=bool))
         self.norm = RunningNorm(mask.numel(), mask=mask).to(device)
-        self.opt = torch.optim.Adam(self.qs.parameters(), lr=config.critic_lr, foreach=True)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(
+        self.opt = Adam(self.qs.parameters(), lr=config.critic_lr, foreach=True)
+        self.sched = LambdaSchedule(
             self.opt, lambda t: step_size_factor(t, config.lr_decay_steps, config.critic_lr_power))
         self.noise_gen = torch.Generator().manual_seed(seed + 7919)
         self.updates = 0
