@@ -4,12 +4,20 @@ checkpoints hold allowed, so a file planted in a run folder cannot execute anyth
 
 A checkpoint also records the layout it was made for (``layout_record``); a role refuses
 one made for other sizes (``checkpoint_problem``) and then never overwrites it.
+
+A role may also keep its last few saves, each named by the transitions it was saved at
+(``<stem>@<transitions>.pt`` beside ``<stem>.pt``, which is a hard link to the newest): the agents
+do, so that the team's checkpoints of one step exist on disk, though each agent saves at its own
+moment (``kept_checkpoints``; ``deploy.build.policies`` evaluates the newest such set).
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import glob
+import os
+import shutil
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -17,14 +25,62 @@ from typing import Any
 import numpy as np
 import torch
 
+KEPT_MARK = "@"
+"""Between a checkpoint's stem and the transitions of a kept save (no role id may hold it: ``NAME_PATTERN``)."""
+KEPT_SAVES = 2
+"""How many saves a role that keeps them keeps (the agents: a team's set of one step exists though one agent has
+saved the next step already and the other not yet)."""
 
-def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
-    """Write ``state`` with ``torch.save`` to a temporary file beside ``path``, then rename it."""
+
+def kept_path(path: str | Path, transitions: int) -> Path:
+    """Where the save of ``path`` made after ``transitions`` transitions is kept: ``<stem>@<transitions>.pt``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    return path.with_name(f"{path.stem}{KEPT_MARK}{int(transitions)}{path.suffix}")
+
+
+def kept_checkpoints(path: str | Path) -> dict[int, Path]:
+    """The kept saves of ``path`` by their transitions (none for a checkpoint written before saves were kept)."""
+    path = Path(path)
+    found = {}
+    for kept in path.parent.glob(f"{glob.escape(path.stem + KEPT_MARK)}*{path.suffix}"):
+        tail = kept.stem[len(path.stem) + len(KEPT_MARK):]
+        if tail.isdigit():
+            found[int(tail)] = kept
+    return found
+
+
+def _write(path: Path, state: dict[str, Any]) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
     tmp.replace(path)
+
+
+def _link(source: Path, path: Path) -> None:
+    """``path`` becomes the file ``source`` is, atomically (a hard link, or a copy where links fail)."""
+    tmp = path.with_suffix(".tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(source, tmp)
+    except OSError:
+        shutil.copyfile(source, tmp)
+    tmp.replace(path)
+
+
+def save_checkpoint(path: str | Path, state: dict[str, Any], keep: int = 0) -> Path:
+    """Write ``state`` with ``torch.save`` to a temporary file beside ``path``, then rename it. ``keep`` > 0: the
+    state is saved as ``kept_path(path, state["transitions"])``, ``path`` is made a hard link to it (the same
+    bytes, written once), and only the ``keep`` newest kept saves stay. Returns ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if keep <= 0:
+        _write(path, state)
+        return path
+    kept = kept_path(path, state["transitions"])
+    _write(kept, state)
+    _link(kept, path)
+    for _, old in sorted(kept_checkpoints(path).items())[:-keep]:
+        if old != kept:
+            old.unlink(missing_ok=True)
     return path
 
 
@@ -98,9 +154,11 @@ class CheckpointFile:
     be read, or was made for other spaces or layouts) neither loaded nor ever overwritten: the role exits with the
     ``CheckpointError`` (code 78, no restart) and the file stays for a person to look at."""
 
-    def __init__(self, path: str | Path | None) -> None:
+    def __init__(self, path: str | Path | None, keep: int = 0) -> None:
         self.path = str(path or "")
         self.refused = False
+        self.keep = keep
+        """Also keep the last ``keep`` saves, by the state's ``transitions`` (``save_checkpoint``); 0: none."""
 
     @property
     def writable(self) -> bool:
@@ -123,4 +181,4 @@ class CheckpointFile:
 
     def save(self, state: dict[str, Any]) -> Path | None:
         """Write ``state`` unless there is no path or the file was refused (then None)."""
-        return save_checkpoint(self.path, state) if self.writable else None
+        return save_checkpoint(self.path, state, self.keep) if self.writable else None

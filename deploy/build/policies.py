@@ -1,7 +1,8 @@
 """Trained teams from disk, and the acting part of a checkpoint to keep.
 
 ``load_team(path)`` reads either checkpoint layout: an ``l2c up`` run folder (config.toml and
-checkpoints/agent-<id>.pt) or an ``l2c train`` run folder / checkpoint.pt (or a policy ``export_policy`` wrote),
+checkpoints/agent-<id>.pt, with the agents' kept saves agent-<id>@<transitions>.pt: the newest set of one step and
+update round is the team) or an ``l2c train`` run folder / checkpoint.pt (or a policy ``export_policy`` wrote),
 and gives a ``TeamPolicy`` with only what acting needs loaded, and how to make the run's task.
 """
 
@@ -18,7 +19,7 @@ from typing import Any
 import torch
 
 from agents.learner import AgentLearner
-from common.checkpoint import safe_load, save_checkpoint
+from common.checkpoint import KEPT_MARK, kept_checkpoints, safe_load, save_checkpoint
 from common.device import CPU
 from deploy.build import roles
 from deploy.build.env_adapter import describe_agent, make_env_factory
@@ -73,11 +74,10 @@ def _run_dir_of(path: Path) -> Path:
 
 def load_team(path: str | Path, require_consistent: bool = True, device: torch.device = CPU) -> LoadedTeam:
     """Read an ``l2c up`` run folder (or one of its agent checkpoints) or an ``l2c train`` run folder
-    (or its checkpoint.pt). ``require_consistent``: refuse up checkpoints whose policies are from different update
-    rounds (one agent saved, the other not yet): their Q-gradients (or weight sendings) applied differ. Their
-    transition counts may differ by what one agent observed and the other not yet when the run stopped, which
-    changes no policy. The actors and encoders run on ``device``, whatever device trained them (checkpoints are
-    CPU tensors)."""
+    (or its checkpoint.pt). An up run's team is the newest set of agent checkpoints of one step
+    (``team_checkpoints``); a kept save (``checkpoints/agent-<id>@<transitions>.pt``) names the step whose set to
+    read. ``require_consistent=False``: each agent's newest checkpoint, whatever its update round. The actors and
+    encoders run on ``device``, whatever device trained them (checkpoints are CPU tensors)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist")
@@ -85,14 +85,60 @@ def load_team(path: str | Path, require_consistent: bool = True, device: torch.d
     if path.is_file() and path.parent.name != "checkpoints":
         return _load_train(path, run_dir, device)
     if (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").glob("agent-*.pt")):
-        return _load_up(run_dir, require_consistent, device)
+        return _load_up(run_dir, require_consistent, device, _kept_step(path))
     if (run_dir / "checkpoint.pt").exists():
         return _load_train(run_dir / "checkpoint.pt", run_dir, device)
     raise FileNotFoundError(f"{path}: neither an l2c up run folder (checkpoints/agent-*.pt) nor an l2c train "
                             "checkpoint (checkpoint.pt)")
 
 
-def _load_up(run_dir: Path, require_consistent: bool, device: torch.device) -> LoadedTeam:
+def _kept_step(path: Path) -> int | None:
+    """The transitions a kept save's name gives (``common.checkpoint.kept_path``), else None."""
+    if not path.is_file():
+        return None
+    _, mark, tail = path.stem.rpartition(KEPT_MARK)
+    return int(tail) if mark and tail.isdigit() else None
+
+
+def _rounds(states: dict[str, dict]) -> dict[str, int]:
+    return {a: int(s.get("gradients_applied") or 0) for a, s in states.items()}
+
+
+def team_checkpoints(folder: Path, team: Sequence[str], step: int | None = None) -> dict[str, dict]:
+    """The agents' checkpoint states (by agent) of the newest step at which every agent kept a save and all had
+    applied the same update rounds (Q-gradients, or the critic's weight sendings): one team, its actors of one
+    round. Agents save each at its own moment, so the newest files may be a round apart (one has saved step N, the
+    other not yet): then the set of the step before is the team's. ``step``: that step's set or none.
+
+    Where no kept set is of one round (a run written before saves were kept, or one saved only on exit, when the
+    agents stopped a few steps apart), the newest files are the team if their update rounds agree: their transition
+    counts may differ by what one agent observed and the other not yet when the run stopped. Otherwise
+    ``RuntimeError`` says what each agent holds."""
+    current = {a: _existing(folder / f"agent-{a}.pt", a) for a in team}
+    kept = {a: kept_checkpoints(p) for a, p in current.items()}
+    steps = sorted(set.intersection(*(set(k) for k in kept.values())), reverse=True)
+    if step is not None:
+        if step not in steps:
+            raise FileNotFoundError(f"{folder} holds no checkpoint of step {step} for every agent (kept: "
+                                    + ", ".join(f"{a} {sorted(k)}" for a, k in kept.items()) + ")")
+        steps = [step]
+    rejected = []
+    for at in steps:
+        states = {a: safe_load(kept[a][at]) for a in team}
+        if len(set(_rounds(states).values())) == 1:
+            return states
+        rejected.append(f"at {at} transitions updates applied {_rounds(states)}")
+    if step is None:
+        states = {a: safe_load(p) for a, p in current.items()}
+        if len(set(_rounds(states).values())) == 1:
+            return states
+        transitions = {a: int(s["transitions"]) for a, s in states.items()}
+        rejected.append(f"the newest: updates applied {_rounds(states)} at transitions {transitions}")
+    raise RuntimeError(f"agent checkpoints of {folder} hold no set from one update round ("
+                       + "; ".join(rejected) + "); try again once every agent has saved")
+
+
+def _load_up(run_dir: Path, require_consistent: bool, device: torch.device, step: int | None = None) -> LoadedTeam:
     from simulator.env import UrbanSearchEnv  # MuJoCo: only an l2c up run's task needs it
 
     if not (run_dir / "config.toml").exists():
@@ -102,17 +148,12 @@ def _load_up(run_dir: Path, require_consistent: bool, device: torch.device) -> L
     team = list(saved.get("team", ["uav1", "uav2"]))
     sim = build(SimConfig, saved.get("sim", {}), "sim.")
     train = build(LearnConfig, learning, "train.")
-    states = {}
-    for agent in team:
-        p = run_dir / "checkpoints" / f"agent-{agent}.pt"
-        if not p.exists():
-            raise FileNotFoundError(f"{p} is missing (has agent {agent} saved a checkpoint yet?)")
-        states[agent] = safe_load(p)
+    folder = run_dir / "checkpoints"
+    if require_consistent or step is not None:
+        states = team_checkpoints(folder, team, step)
+    else:
+        states = {a: safe_load(_existing(folder / f"agent-{a}.pt", a)) for a in team}
     transitions = {a: int(s["transitions"]) for a, s in states.items()}
-    learned = {a: int(s.get("gradients_applied") or 0) for a, s in states.items()}
-    if require_consistent and len(set(learned.values())) > 1:
-        raise RuntimeError(f"agent checkpoints of {run_dir} are from different update rounds (updates applied "
-                           f"{learned}, at transitions {transitions}); try again once every agent has saved")
 
     def make_env(render: bool = False) -> Any:
         return UrbanSearchEnv(dataclasses.replace(sim, render_mode="rgb_array" if render else None))
@@ -123,6 +164,12 @@ def _load_up(run_dir: Path, require_consistent: bool, device: torch.device) -> L
         _load_actor_encoder(ag, states[agent]["learner"])
     return LoadedTeam(TeamPolicy(io, learners), make_env, "up", run_dir, train,
                       min(transitions.values()), {"transitions": transitions, "sim": dataclasses.asdict(sim)})
+
+
+def _existing(path: Path, agent: str) -> Path:
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing (has agent {agent} saved a checkpoint yet?)")
+    return path
 
 
 def _load_train(checkpoint: Path, run_dir: Path, device: torch.device) -> LoadedTeam:
