@@ -25,6 +25,7 @@ Last line: one JSON object. Results: ``bench/results/faults.{md,json}``.
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
 import random
@@ -113,6 +114,12 @@ def lost_at(samples: list[tuple[float, int]], at: float, count: int) -> int:
                 break
             lowest = min(lowest, n)
     return count - lowest
+
+
+def wall_clock(monotonic: float) -> str:
+    """A ``time.monotonic()`` moment as the roles' logs write their times."""
+    moment = datetime.datetime.now() - datetime.timedelta(seconds=time.monotonic() - monotonic)
+    return moment.isoformat(sep=" ", timespec="milliseconds")
 
 
 def audit(folder: Path, fallback_steps: set[int]) -> dict[str, int]:
@@ -207,7 +214,8 @@ def main() -> int:
                     recovered = now - at - (args.stop_s if kind == "stop" else 0.0)
                     break
             faults.append({"fault": kind, "role": role, "at_transitions": count, "rate_before": round(before_rate, 1),
-                           "recovery_s": None if recovered is None else round(recovered, 1)})
+                           "recovery_s": None if recovered is None else round(recovered, 1),
+                           "at": wall_clock(at)})  # to find the fault in the roles' logs
             if role == "critic":
                 critic_kills.append((at, count))
             print(json.dumps(faults[-1]), flush=True)
@@ -226,7 +234,7 @@ def main() -> int:
               "fallback_steps_seen": len(progress.fallback_steps), "outcomes_seen": len(progress.outcomes_seen),
               "unexecuted_skipped": critic_counter(folder, "unexecuted_skipped"),
               "unheard_skipped": critic_counter(folder, "unheard_skipped"),
-              "wall_s": round(time.monotonic() - started, 1), "command": " ".join(sys.argv),
+              "wall_s": round(time.monotonic() - started, 1), "command": " ".join(sys.argv), "run_dir": str(folder),
               "faults": faults}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
