@@ -1,10 +1,14 @@
 """msgpack codec for the schemas: ``encode(msg) -> bytes``, ``decode(bytes) -> msg``.
 
-Wire layout: a msgpack map ``{"v": version, "t": type, <header and fields>}``;
-an array travels as ``[dtype, shape, raw little-endian bytes]``. ``decode``
-checks everything a hostile sender could get wrong (size, version, type, field
-set, scalar types and ranges, dtype whitelist, shape caps and byte count,
-finiteness) and raises only ``DecodeError``.
+Wire layout (schema version 6, ``docs/protocol.md``): one msgpack array
+``[version, type code, run, sender, episode, step, epoch, <fields>]``, every field by its
+position in the schema (``WireMessage.rules``), no string keys. An array field travels as
+``[dtype code, *shape, raw little-endian bytes]`` (``DTYPE_CODES``); a float32 array whose last
+values are exactly float16 numbers (bounded features and messages rounded by their sender)
+travels as ``[SPLIT, *shape, head, bytes]``: its first ``head`` values as float32, the rest as
+float16, and decodes to the very same float32 values. ``decode`` checks everything a hostile
+sender could get wrong (size, version, type, field count, scalar types and ranges, dtype
+whitelist, shape caps and byte count, finiteness) and raises only ``DecodeError``.
 
 Update traffic may travel compact: ``wire_floats`` gives float16 for a float32 array when the run
 asks for it (and every value fits), ``wire_ids`` int32 for step ids that fit; fields that allow it
@@ -25,7 +29,7 @@ import numpy as np
 
 from protocol.errors import DecodeError, DecodeErrorKind
 from protocol.schemas import (
-    MESSAGE_TYPES,
+    MESSAGE_CODES,
     METRIC_NAME,
     SCHEMA_VERSION,
     TOPIC_NAME,
@@ -43,9 +47,19 @@ from protocol.schemas import (
 MAX_PAYLOAD_BYTES = 32 * 2**20
 """Payloads above this are refused before any parsing."""
 
-_VERSION_KEY, _TYPE_KEY = "v", "t"
 _DTYPES = {name: np.dtype(name).newbyteorder("<")
            for name in ("uint8", "int32", "int64", "float16", "float32")}
+
+DTYPE_CODES = {0: "uint8", 1: "int32", 2: "int64", 3: "float16", 4: "float32"}
+"""An array's dtype on the wire: code -> name (the whitelist; a field allows those of ``ArrayField.dtypes``)."""
+_CODE_OF = {name: code for code, name in DTYPE_CODES.items()}
+
+SPLIT = 5
+"""The dtype code of a float32 array sent as a float32 head and a float16 tail (lossless: the tail's values are
+float16 numbers); allowed wherever float32 is."""
+
+_HEADER = 2
+"""Entries before the fields: the version and the type code."""
 
 WIRE_FLOAT_DTYPES = ("float32", "float16")
 """How update traffic's floats may travel (``LearnConfig.update_wire_dtype``)."""
@@ -81,12 +95,22 @@ def wire_ids(ids: np.ndarray) -> np.ndarray:
     return ids
 
 
+def float16_tail(values: np.ndarray) -> int:
+    """How many of ``values``' last entries (flattened, float32) are float16 numbers, i.e. survive a round trip
+    through float16 bit for bit (what the SPLIT form sends at 2 bytes a value)."""
+    flat = values.reshape(-1)
+    with np.errstate(over="ignore"):
+        back = flat.astype(np.float16).astype(np.float32)
+    inexact = np.flatnonzero(back.view(np.uint32) != flat.view(np.uint32))
+    return flat.size - (int(inexact[-1]) + 1 if inexact.size else 0)
+
+
 def encode(message: WireMessage) -> bytes:
     """Serialise a message; raises ``ValueError`` if it breaks its own schema."""
-    body: dict[str, Any] = {_VERSION_KEY: SCHEMA_VERSION, _TYPE_KEY: message.TYPE}
+    body: list[Any] = [SCHEMA_VERSION, message.CODE]
     for name, spec in type(message).rules().items():
         value = getattr(message, name)
-        body[name] = _encode_array(name, value, spec) if isinstance(spec, ArrayField) else value
+        body.append(_encode_array(name, value, spec) if isinstance(spec, ArrayField) else value)
     payload = msgpack.packb(body, use_bin_type=True)
     # Validate what we send with the same rules we apply to what we receive.
     try:
@@ -101,35 +125,35 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = N
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise DecodeError(DecodeErrorKind.OVERSIZE, f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
     body = _unpack(bytes(payload))
-    if not isinstance(body, dict):
-        raise DecodeError(DecodeErrorKind.MALFORMED, f"top level is {type(body).__name__}, not map")
-    version = body.pop(_VERSION_KEY, None)
-    if version != SCHEMA_VERSION or isinstance(version, bool):
+    if type(body) is not list:
+        if isinstance(body, dict):  # the layout of schema versions <= 5: a map with "v" and "t"
+            raise DecodeError(DecodeErrorKind.WRONG_VERSION, f"version {body.get('v')!r} != {SCHEMA_VERSION}")
+        raise DecodeError(DecodeErrorKind.MALFORMED, f"top level is {type(body).__name__}, not array")
+    version = body[0] if body else None
+    if type(version) is not int or version != SCHEMA_VERSION:
         raise DecodeError(DecodeErrorKind.WRONG_VERSION, f"version {version!r} != {SCHEMA_VERSION}")
-    type_name = body.pop(_TYPE_KEY, None)
-    cls = MESSAGE_TYPES.get(type_name) if isinstance(type_name, str) else None
+    code = body[1] if len(body) > 1 else None
+    cls = MESSAGE_CODES.get(code) if type(code) is int else None
     if cls is None:
-        raise DecodeError(DecodeErrorKind.WRONG_TYPE, f"unknown message type {type_name!r}")
+        raise DecodeError(DecodeErrorKind.WRONG_TYPE, f"unknown message type {code!r}")
     if expected is not None and cls is not expected:
         raise DecodeError(DecodeErrorKind.WRONG_TYPE, f"got {cls.TYPE}, expected {expected.TYPE}")
     checkers = _CHECKERS.get(cls) or _compile_checkers(cls)
-    if body.keys() - checkers.keys():
-        unknown = sorted(str(k) for k in body if k not in checkers)
-        raise DecodeError(DecodeErrorKind.UNKNOWN_FIELD, f"{cls.TYPE}: unknown fields {unknown}")
-    values = {}
-    for name, check in checkers.items():
-        if name not in body:
-            raise DecodeError(DecodeErrorKind.MISSING_FIELD, f"{cls.TYPE}.{name} missing")
-        values[name] = check(body[name])
-    return cls(**values)  # type: ignore[return-value]
+    count = len(body) - _HEADER
+    if count != len(checkers):
+        if count < len(checkers):
+            raise DecodeError(DecodeErrorKind.MISSING_FIELD, f"{cls.TYPE}.{checkers[count][0]} missing")
+        raise DecodeError(DecodeErrorKind.UNKNOWN_FIELD,
+                          f"{cls.TYPE}: {count - len(checkers)} values beyond its {len(checkers)} fields")
+    return cls(**{name: check(value) for (name, check), value in zip(checkers, body[_HEADER:], strict=True)})
 
 
-_CHECKERS: dict[type, dict[str, Callable[[Any], Any]]] = {}
-"""Per message class, field name -> its check (``_field_checker``), made at its first decode."""
+_CHECKERS: dict[type, list[tuple[str, Callable[[Any], Any]]]] = {}
+"""Per message class, its fields in wire order with their checks (``_field_checker``), made at its first decode."""
 
 
-def _compile_checkers(cls: type[WireMessage]) -> dict[str, Callable[[Any], Any]]:
-    checkers = {name: _field_checker(f"{cls.TYPE}.{name}", spec) for name, spec in cls.rules().items()}
+def _compile_checkers(cls: type[WireMessage]) -> list[tuple[str, Callable[[Any], Any]]]:
+    checkers = [(name, _field_checker(f"{cls.TYPE}.{name}", spec)) for name, spec in cls.rules().items()]
     _CHECKERS[cls] = checkers
     return checkers
 
@@ -175,30 +199,54 @@ def _field_checker(where: str, spec: FieldRule) -> Callable[[Any], Any]:
     return lambda value: _check(where, value, spec)
 
 
+_F32, _F16 = _DTYPES["float32"], _DTYPES["float16"]
+
+
+def _split_values(data: bytes, count: int, head: int) -> np.ndarray:
+    """The float32 values of a SPLIT array's bytes: ``head`` float32, then ``count - head`` float16."""
+    out = np.empty(count, np.float32)
+    out[:head] = np.frombuffer(data, dtype=_F32, count=head)
+    out[head:] = np.frombuffer(data, dtype=_F16, offset=4 * head)
+    return out
+
+
 def _array_checker(where: str, spec: ArrayField) -> Callable[[Any], np.ndarray]:
     """``_check_array`` for one field: a well-formed array is taken in one pass of cheap tests; anything
     else goes to ``_check_array``, which finds what is wrong and says it the same way."""
-    wire = {name: (_DTYPES[name], np.dtype(spec.decoded_dtype or _DTYPES[name].newbyteorder("=")))
+    wire = {_CODE_OF[name]: (_DTYPES[name], np.dtype(spec.decoded_dtype or _DTYPES[name].newbyteorder("=")))
             for name in spec.dtypes}
+    split = "float32" in spec.dtypes
     ndim, max_dims, max_bytes = spec.ndim, spec.max_dims, spec.max_bytes
+    plain_len, split_len = ndim + 2, ndim + 3
 
     def check_array(value: Any) -> np.ndarray:
-        if type(value) is list and len(value) == 3:
-            dtype_name, shape, data = value
-            dtypes = wire.get(dtype_name) if type(dtype_name) is str else None
-            if dtypes is not None and type(shape) is list and len(shape) == ndim and type(data) is bytes:
+        if type(value) is list:
+            size, data = len(value), value[-1] if value else None
+            code = value[0] if size else None
+            dtypes = wire.get(code) if type(code) is int else None
+            if type(data) is bytes and ((dtypes is not None and size == plain_len)
+                                        or (split and type(code) is int and code == SPLIT and size == split_len)):
                 count = 1
-                for d, cap in zip(shape, max_dims, strict=True):
+                for d, cap in zip(value[1:ndim + 1], max_dims, strict=True):
                     if type(d) is not int or not 0 <= d <= cap:
                         break
                     count *= d
                 else:
-                    dtype, decoded = dtypes
-                    nbytes = count * dtype.itemsize
-                    if nbytes <= max_bytes and len(data) == nbytes:
-                        array = np.frombuffer(data, dtype=dtype).reshape(shape).astype(decoded)
-                        if decoded.kind != "f" or np.isfinite(array).all():
-                            return array
+                    shape = value[1:ndim + 1]
+                    if dtypes is not None:
+                        dtype, decoded = dtypes
+                        nbytes = count * dtype.itemsize
+                        if nbytes <= max_bytes and len(data) == nbytes:
+                            array = np.frombuffer(data, dtype=dtype).reshape(shape).astype(decoded)
+                            if decoded.kind != "f" or np.isfinite(array).all():
+                                return array
+                    else:
+                        head = value[ndim + 1]
+                        if (type(head) is int and 0 <= head <= count and 4 * count <= max_bytes
+                                and len(data) == 2 * count + 2 * head):
+                            array = _split_values(data, count, head).reshape(shape)
+                            if np.isfinite(array).all():
+                                return array
         return _check_array(where, value, spec)
     return check_array
 
@@ -230,7 +278,12 @@ def _encode_array(name: str, value: Any, spec: ArrayField) -> list[Any]:
     if value.dtype.name not in _DTYPES:
         raise ValueError(f"field {name}: dtype {value.dtype} not in {spec.dtypes}")
     wire = np.ascontiguousarray(value, dtype=_DTYPES[value.dtype.name])
-    return [value.dtype.name, list(value.shape), wire.tobytes()]
+    if wire.dtype.name == "float32" and (tail := float16_tail(wire)):
+        head = wire.size - tail
+        flat = wire.reshape(-1)
+        data = flat[:head].tobytes() + flat[head:].astype(_F16).tobytes()
+        return [SPLIT, *value.shape, head, data]
+    return [_CODE_OF[value.dtype.name], *value.shape, wire.tobytes()]
 
 
 def _check(where: str, value: Any, spec: FieldRule) -> Any:
@@ -290,27 +343,39 @@ def _check_traffic(where: str, value: Any, spec: TrafficField) -> dict[str, tupl
 
 
 def _check_array(where: str, value: Any, spec: ArrayField) -> np.ndarray:
-    if not (isinstance(value, list) and len(value) == 3):
-        raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be [dtype, shape, bytes]")
-    dtype_name, shape, data = value
-    if not isinstance(dtype_name, str) or dtype_name not in spec.dtypes:
-        raise DecodeError(DecodeErrorKind.BAD_DTYPE, f"{where} dtype {dtype_name!r} not in {spec.dtypes}")
+    form = f"[dtype, *{spec.ndim} dims, bytes]"
+    if not (isinstance(value, list) and len(value) >= 2):
+        raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be {form}")
+    code, data = value[0], value[-1]
+    split = code == SPLIT and isinstance(code, int) and not isinstance(code, bool) and "float32" in spec.dtypes
+    dtype_name = DTYPE_CODES.get(code) if isinstance(code, int) and not isinstance(code, bool) else None
+    if not split and dtype_name not in spec.dtypes:
+        allowed = {c: n for c, n in DTYPE_CODES.items() if n in spec.dtypes}
+        raise DecodeError(DecodeErrorKind.BAD_DTYPE, f"{where} dtype code {code!r} not in {allowed}")
+    shape = value[1:spec.ndim + 1]
     if not (
-        isinstance(shape, list)
-        and len(shape) == spec.ndim
+        len(value) == spec.ndim + (3 if split else 2)
         and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)
     ):
-        raise DecodeError(DecodeErrorKind.BAD_SHAPE, f"{where} shape {shape!r} is not rank {spec.ndim}")
+        raise DecodeError(DecodeErrorKind.BAD_SHAPE, f"{where} {value[1:-1]!r} is not a rank-{spec.ndim} shape")
     if any(d > cap for d, cap in zip(shape, spec.max_dims, strict=True)):
         raise DecodeError(DecodeErrorKind.OVERSIZE, f"{where} shape {shape} exceeds {spec.max_dims}")
-    dtype = _DTYPES[dtype_name]
-    nbytes = math.prod(shape) * dtype.itemsize
-    if nbytes > spec.max_bytes:
-        raise DecodeError(DecodeErrorKind.OVERSIZE, f"{where} is {nbytes} bytes > {spec.max_bytes}")
+    count = math.prod(shape)
+    itemsize = 4 if split else _DTYPES[dtype_name].itemsize
+    if count * itemsize > spec.max_bytes:
+        raise DecodeError(DecodeErrorKind.OVERSIZE, f"{where} is {count * itemsize} bytes > {spec.max_bytes}")
+    head = value[spec.ndim + 1] if split else count
+    if split and not (isinstance(head, int) and not isinstance(head, bool) and 0 <= head <= count):
+        raise DecodeError(DecodeErrorKind.BAD_SHAPE, f"{where}: float32 head {head!r} of {count} values")
+    nbytes = 4 * head + 2 * (count - head) if split else count * itemsize
     if not isinstance(data, bytes) or len(data) != nbytes:
         got = len(data) if isinstance(data, bytes) else type(data).__name__
         raise DecodeError(DecodeErrorKind.BAD_SHAPE, f"{where}: {got} bytes for shape {shape}")
-    array = np.frombuffer(data, dtype=dtype).reshape(shape).astype(spec.decoded_dtype or dtype.newbyteorder("="))
+    if split:
+        array = _split_values(data, count, head).reshape(shape)
+    else:
+        dtype = _DTYPES[dtype_name]
+        array = np.frombuffer(data, dtype=dtype).reshape(shape).astype(spec.decoded_dtype or dtype.newbyteorder("="))
     if array.dtype.kind == "f" and not np.isfinite(array).all():
         raise DecodeError(DecodeErrorKind.NON_FINITE, f"{where} holds NaN or Inf")
     return array

@@ -1,7 +1,9 @@
 """Typed, versioned messages: one dataclass per stream, with the rules its fields obey.
 
-Every message carries the same header (run id, sender, episode id, step id);
-the codec adds the schema version and the message type on the wire. Field rules
+Every message carries the same header (run id, sender, episode id, step id, epoch);
+the codec adds the schema version and the message type's ``CODE`` on the wire, and sends the
+fields by position in the order declared here (``WireMessage.rules``): reordering, adding or
+removing a field changes the wire and needs a new ``SCHEMA_VERSION``. Field rules
 (`IntField`, `ArrayField`, ...) are declared once here and enforced by the codec
 on every decode, so a node never sees an out-of-spec value.
 """
@@ -15,10 +17,13 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-SCHEMA_VERSION = 5
-"""Bumped on any change to a schema below; decoders refuse other versions (3: the header's ``epoch``; the
-``commands_missing`` / ``heard_all`` marks of outcomes / observations. 4: update traffic may travel as float16
-and step ids as int32; the typed ``TrafficMessage`` replaces byte counts in metric names. 5: ``ActorWeights``)."""
+SCHEMA_VERSION = 6
+"""Bumped on any change to a schema below or to the wire layout; decoders refuse other versions (3: the header's
+``epoch``; the ``commands_missing`` / ``heard_all`` marks of outcomes / observations. 4: update traffic may travel as
+float16 and step ids as int32; the typed ``TrafficMessage`` replaces byte counts in metric names. 5: ``ActorWeights``.
+6: the compact envelope: a positional msgpack array with the type as a small int (``CODE``) and arrays as
+``[dtype code, *shape, bytes]`` instead of a map with string keys, float32 arrays with a float16-exact tail sent
+half-size; ``protocol.codec``)."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 """Run ids, sender ids and agent ids: safe as Zenoh key chunks and in file names."""
@@ -107,6 +112,9 @@ class WireMessage:
     """The header every message carries."""
 
     TYPE: ClassVar[str] = ""
+    """The type's name (logs, errors, ``MESSAGE_TYPES``)."""
+    CODE: ClassVar[int] = -1
+    """The type on the wire (``MESSAGE_CODES``): fixed for good, a new type takes a new code."""
 
     run: str = rule(StrField(pattern=NAME_PATTERN))
     """Run id: messages of another run are never mixed in."""
@@ -170,6 +178,7 @@ class StateMessage(WireMessage):
     """Onboard link, simulator -> agent: the vehicle's rigid-body state this step."""
 
     TYPE: ClassVar[str] = "state"
+    CODE: ClassVar[int] = 0
     vector: np.ndarray = rule(_vector(1024))
     """State vector (UAV: position, velocity, roll-pitch-yaw, angular rates)."""
 
@@ -179,6 +188,7 @@ class ImageMessage(WireMessage):
     """Onboard link, simulator -> agent: a camera image, channels first."""
 
     TYPE: ClassVar[str] = "image"
+    CODE: ClassVar[int] = 1
     image: np.ndarray = rule(ArrayField(dtypes=("uint8",), ndim=3, max_dims=(16, 2048, 2048)))
     """uint8 image (C, H, W): stacked grayscale frames or colour channels."""
 
@@ -188,6 +198,7 @@ class OutcomeMessage(WireMessage):
     """Network, simulator -> critic and agents: team reward, episode end and info."""
 
     TYPE: ClassVar[str] = "outcome"
+    CODE: ClassVar[int] = 2
     episode_start: bool = rule(BoolField())
     """This step is the first observation of an episode (right after a reset; reward 0)."""
     reward: float = rule(FloatField())
@@ -214,6 +225,7 @@ class CommandMessage(WireMessage):
     """Onboard link, agent -> simulator: the actuator command for step ``step``."""
 
     TYPE: ClassVar[str] = "command"
+    CODE: ClassVar[int] = 3
     command: np.ndarray = rule(_vector(64))
     """Normalised actuator command in [-1, 1] (UAV 1: forward speed, yaw rate)."""
 
@@ -226,6 +238,7 @@ class AgentMessage(WireMessage):
     """
 
     TYPE: ClassVar[str] = "message"
+    CODE: ClassVar[int] = 4
     message: np.ndarray = rule(_vector(256))
     """The message head's output, bounded to [-1, 1]."""
 
@@ -239,6 +252,7 @@ class ObservationMessage(WireMessage):
     """
 
     TYPE: ClassVar[str] = "observation"
+    CODE: ClassVar[int] = 5
     observation: np.ndarray = rule(_vector(MAX_VECTOR))
     """Concatenated state vector, encoded image features and received messages."""
     previous_action: np.ndarray = rule(_vector(512))
@@ -253,6 +267,7 @@ class BatchRequest(WireMessage):
     """Network, critic -> one agent: that agent's slice of a sampled mini-batch."""
 
     TYPE: ClassVar[str] = "batch_request"
+    CODE: ClassVar[int] = 6
     batch_id: int = rule(IntField())
     """Matches replies and Q-gradients to this request."""
     gradients_before: int = rule(IntField())
@@ -278,6 +293,7 @@ class BatchReply(WireMessage):
     """Network, agent -> critic: the actor's and target actor's actions on a batch."""
 
     TYPE: ClassVar[str] = "batch_reply"
+    CODE: ClassVar[int] = 7
     batch_id: int = rule(IntField())
     """The request this answers."""
     actions: np.ndarray = rule(_update_matrix(MAX_BATCH, 512))
@@ -294,6 +310,7 @@ class QGradient(WireMessage):
     """Network, critic -> one agent: dQ/da_i at (o, mu_i(o_i), a_-i stored)."""
 
     TYPE: ClassVar[str] = "q_gradient"
+    CODE: ClassVar[int] = 8
     batch_id: int = rule(IntField())
     """The request whose actions this gradient is taken at."""
     dq_da: np.ndarray = rule(_update_matrix(MAX_BATCH, 512))
@@ -313,6 +330,7 @@ class ActorWeights(WireMessage):
     """
 
     TYPE: ClassVar[str] = "actor_weights"
+    CODE: ClassVar[int] = 9
     version: int = rule(IntField())
     """Sendings of weights so far, this one included (the critic's progress counts them as ``gradients``)."""
     weights: np.ndarray = rule(ArrayField(dtypes=("float32", "float16"), ndim=1, max_dims=(MAX_WEIGHTS,),
@@ -329,6 +347,7 @@ class CriticProgress(WireMessage):
     """
 
     TYPE: ClassVar[str] = "critic_progress"
+    CODE: ClassVar[int] = 10
     transitions: int = rule(IntField())
     """Transitions stored in the replay buffer so far."""
     updates: int = rule(IntField())
@@ -342,6 +361,7 @@ class MetricsMessage(WireMessage):
     """Network, any role -> supervisor: named figures for the live status and logs."""
 
     TYPE: ClassVar[str] = "metrics"
+    CODE: ClassVar[int] = 11
     values: dict[str, float] = rule(MetricsField())
     """Metric name -> value, names as in the CSV logs (e.g. ``critic/loss``)."""
 
@@ -355,6 +375,7 @@ class TrafficMessage(WireMessage):
     started; a sender reports only topics it owns (``protocol.trust.traffic_problem``)."""
 
     TYPE: ClassVar[str] = "traffic"
+    CODE: ClassVar[int] = 12
     sent: dict[str, tuple[int, int]] = rule(TrafficField())
     """Topic ``<role>/<id>/<stream>`` -> (payload bytes, messages) published on it since the sender started."""
 
@@ -364,6 +385,7 @@ class SpacesMessage(WireMessage):
     """Network, simulator -> agent, on request: one agent's observation and action sizes."""
 
     TYPE: ClassVar[str] = "spaces"
+    CODE: ClassVar[int] = 13
     vector_dim: int = rule(IntField(high=MAX_VECTOR))
     """Size of the vector observation published on ``state`` (0: none)."""
     image_shape: np.ndarray = rule(_vector(3, dtypes=("int64", "int32")))
@@ -379,6 +401,7 @@ class AgentSpecMessage(WireMessage):
     The wire form of ``protocol.layout.AgentLayout`` (build it with ``AgentLayout.spec_message``)."""
 
     TYPE: ClassVar[str] = "agent_spec"
+    CODE: ClassVar[int] = 14
     vector_dim: int = rule(IntField(high=MAX_VECTOR))
     """Leading part of o_i: the vector observation (stored as float32, normalised)."""
     image_shape: np.ndarray = rule(_vector(3, dtypes=("int64", "int32")))
@@ -413,4 +436,8 @@ MESSAGE_TYPES: dict[str, type[WireMessage]] = {
         AgentSpecMessage,
     )
 }
-"""Wire type name -> schema; the codec refuses any other type."""
+"""Type name -> schema."""
+
+MESSAGE_CODES: dict[int, type[WireMessage]] = {cls.CODE: cls for cls in MESSAGE_TYPES.values()}
+"""Wire type code -> schema; the codec refuses any other type."""
+assert len(MESSAGE_CODES) == len(MESSAGE_TYPES) and -1 not in MESSAGE_CODES, "every message type needs its own CODE"

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from protocol import keys
-from protocol.codec import MAX_PAYLOAD_BYTES, decode, encode, wire_floats, wire_ids, wire_rounded
+from protocol.codec import DTYPE_CODES, MAX_PAYLOAD_BYTES, SPLIT, decode, encode, wire_floats, wire_ids, wire_rounded
 from protocol.errors import DecodeError, DecodeErrorKind
 from protocol.examples import example_messages
 from protocol.schemas import (
@@ -31,6 +31,7 @@ from protocol.schemas import (
 )
 
 names = st.from_regex(NAME_PATTERN, fullmatch=True)
+DTYPE_CODES_BY_NAME = {name: code for code, name in DTYPE_CODES.items()}
 
 
 def strategy_for(rule) -> st.SearchStrategy:
@@ -102,12 +103,23 @@ def test_every_schema_round_trips(type_name: str) -> None:
     check()
 
 
-def _valid_body() -> dict:
-    message = StateMessage(run="r", sender="sim", episode=1, step=2, vector=np.zeros(12, np.float32))
+def _valid_body() -> list:
+    message = StateMessage(run="r", sender="sim", episode=1, step=2, vector=np.arange(12, dtype=np.float32) + 0.1)
     return msgpack.unpackb(encode(message))
 
 
-def _pack(body: dict) -> bytes:
+def _at(cls, name: str) -> int:
+    """Where field ``name`` of ``cls`` sits in the positional wire array (after the version and the type code)."""
+    return 2 + list(cls.rules()).index(name)
+
+
+def _with(body: list, name: str, value, cls=StateMessage) -> list:
+    body = list(body)
+    body[_at(cls, name)] = value
+    return body
+
+
+def _pack(body) -> bytes:
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -117,75 +129,84 @@ def _expect(kind: DecodeErrorKind, payload: bytes, expected=StateMessage) -> Non
     assert info.value.kind is kind, str(info.value)
 
 
+def test_the_wire_is_a_positional_array_with_no_string_keys() -> None:
+    body = _valid_body()
+    assert body[:2] == [SCHEMA_VERSION, StateMessage.CODE]
+    assert body[2:7] == ["r", "sim", 1, 2, 0]  # run, sender, episode, step, epoch
+    code, length, data = body[_at(StateMessage, "vector")]
+    assert (code, length, len(data)) == (DTYPE_CODES_BY_NAME["float32"], 12, 48)
+
+
 def test_truncated() -> None:
-    payload = encode(StateMessage(run="r", sender="s", episode=0, step=0, vector=np.ones(12, np.float32)))
+    payload = encode(StateMessage(run="r", sender="s", episode=0, step=0, vector=np.ones(12, np.float32) / 3))
     for cut in (1, len(payload) // 2, len(payload) - 1):
         _expect(DecodeErrorKind.TRUNCATED, payload[:cut])
 
 
-def test_malformed_not_a_map_or_trailing_bytes() -> None:
-    _expect(DecodeErrorKind.MALFORMED, _pack([1, 2, 3]))
+def test_malformed_not_an_array_or_trailing_bytes() -> None:
+    _expect(DecodeErrorKind.MALFORMED, _pack("a string"))
+    _expect(DecodeErrorKind.MALFORMED, _pack(7))
     _expect(DecodeErrorKind.MALFORMED, b"\xc1")  # a byte msgpack never uses
     _expect(DecodeErrorKind.MALFORMED, _pack(_valid_body()) + b"\x00")
 
 
 def test_wrong_version() -> None:
-    for version in (SCHEMA_VERSION + 1, 0, "1", None, True):
-        body = _valid_body() | {"v": version}
-        _expect(DecodeErrorKind.WRONG_VERSION, _pack(body))
+    for version in (SCHEMA_VERSION + 1, 0, "1", None, True, 6.0):
+        _expect(DecodeErrorKind.WRONG_VERSION, _pack([version, *_valid_body()[1:]]))
+    _expect(DecodeErrorKind.WRONG_VERSION, _pack([]))
+    # The layout of schema version 5 and before: a map with string keys.
+    _expect(DecodeErrorKind.WRONG_VERSION, _pack({"v": 5, "t": "state", "run": "r", "sender": "sim"}))
 
 
 def test_wrong_type() -> None:
-    _expect(DecodeErrorKind.WRONG_TYPE, _pack(_valid_body() | {"t": "no_such_type"}))
-    _expect(DecodeErrorKind.WRONG_TYPE, _pack(_valid_body() | {"t": 7}))
+    for code in (99, -1, "state", None, True, 1.0):
+        _expect(DecodeErrorKind.WRONG_TYPE, _pack([SCHEMA_VERSION, code, *_valid_body()[2:]]))
+    _expect(DecodeErrorKind.WRONG_TYPE, _pack([SCHEMA_VERSION]))
     image = example_messages("r", 0, np.random.default_rng(0))[1][2]
     _expect(DecodeErrorKind.WRONG_TYPE, encode(image), StateMessage)
 
 
 def test_unknown_and_missing_fields() -> None:
-    _expect(DecodeErrorKind.UNKNOWN_FIELD, _pack(_valid_body() | {"extra": 1}))
-    body = _valid_body()
-    del body["step"]
-    _expect(DecodeErrorKind.MISSING_FIELD, _pack(body))
+    _expect(DecodeErrorKind.UNKNOWN_FIELD, _pack([*_valid_body(), 1]))
+    _expect(DecodeErrorKind.MISSING_FIELD, _pack(_valid_body()[:-1]))
+    _expect(DecodeErrorKind.MISSING_FIELD, _pack(_valid_body()[:2]))
 
 
 @pytest.mark.parametrize(
     "field,value",
     [("step", -1), ("step", 1.5), ("step", True), ("run", "a/b"), ("run", ""), ("sender", "x" * 65),
-     ("sender", None), ("episode", "3"), ("vector", "not an array"), ("vector", [1, 2])],
+     ("sender", None), ("episode", "3"), ("epoch", -1), ("vector", "not an array"), ("vector", [1]),
+     ("vector", {"a": 1.0})],
 )
 def test_bad_scalar_fields(field: str, value) -> None:
-    _expect(DecodeErrorKind.BAD_FIELD, _pack(_valid_body() | {field: value}))
+    _expect(DecodeErrorKind.BAD_FIELD, _pack(_with(_valid_body(), field, value)))
 
 
 def test_bad_dtype() -> None:
-    for dtype in ("float64", "uint8", "object", "<f4", 3):
-        body = _valid_body()
-        body["vector"][0] = dtype
-        _expect(DecodeErrorKind.BAD_DTYPE, _pack(body))
+    for code in (99, -1, DTYPE_CODES_BY_NAME["uint8"], DTYPE_CODES_BY_NAME["float16"], "float32", "<f4", None, True,
+                 4.0):
+        vector = list(_valid_body()[_at(StateMessage, "vector")])
+        vector[0] = code
+        _expect(DecodeErrorKind.BAD_DTYPE, _pack(_with(_valid_body(), "vector", vector)))
 
 
 def test_bad_shape() -> None:
-    body = _valid_body()
-    body["vector"][1] = [3, 4]  # rank 2 for a vector
-    _expect(DecodeErrorKind.BAD_SHAPE, _pack(body))
-    body = _valid_body()
-    body["vector"][1] = [13]  # byte count does not match
-    _expect(DecodeErrorKind.BAD_SHAPE, _pack(body))
-    body = _valid_body()
-    body["vector"][1] = [-12]
-    _expect(DecodeErrorKind.BAD_SHAPE, _pack(body))
+    code, _, data = _valid_body()[_at(StateMessage, "vector")]
+    for vector in ([code, 3, 4, data],  # rank 2 for a vector
+                   [code, 13, data],  # byte count does not match
+                   [code, -12, data], [code, True, data], [code, 12.0, data], [code, None, data],
+                   [code, 12, data[:-1]], [code, 12, "text"], [code, 12, None]):
+        _expect(DecodeErrorKind.BAD_SHAPE, _pack(_with(_valid_body(), "vector", vector)))
 
 
 def test_non_finite() -> None:
     for bad in (np.nan, np.inf, -np.inf):
         vector = np.zeros(12, np.float32)
         vector[3] = bad
-        body = _valid_body()
-        body["vector"][2] = vector.tobytes()
-        _expect(DecodeErrorKind.NON_FINITE, _pack(body))
+        _expect(DecodeErrorKind.NON_FINITE,
+                _pack(_with(_valid_body(), "vector", [DTYPE_CODES_BY_NAME["float32"], 12, vector.tobytes()])))
     outcome = example_messages("r", 0, np.random.default_rng(0))[2][2]
-    body = msgpack.unpackb(encode(outcome)) | {"reward": float("nan")}
+    body = _with(msgpack.unpackb(encode(outcome)), "reward", float("nan"), type(outcome))
     _expect(DecodeErrorKind.NON_FINITE, _pack(body), type(outcome))
 
 
@@ -193,15 +214,15 @@ def test_bad_metrics_map() -> None:
     metrics = next(m for s, _, m in example_messages("r", 0, np.random.default_rng(0)) if s is keys.CRITIC_METRICS)
     body = msgpack.unpackb(encode(metrics))
     for values in ({"a b": 1.0}, {"x": "1"}, [1.0], {f"m{i}": 1.0 for i in range(49)}):
-        _expect(DecodeErrorKind.BAD_FIELD, _pack(body | {"values": values}), type(metrics))
-    _expect(DecodeErrorKind.NON_FINITE, _pack(body | {"values": {"x": float("inf")}}), type(metrics))
+        _expect(DecodeErrorKind.BAD_FIELD, _pack(_with(body, "values", values, type(metrics))), type(metrics))
+    _expect(DecodeErrorKind.NON_FINITE, _pack(_with(body, "values", {"x": float("inf")}, type(metrics))),
+            type(metrics))
 
 
 def test_oversize() -> None:
     _expect(DecodeErrorKind.OVERSIZE, b"\x00" * (MAX_PAYLOAD_BYTES + 1))
-    body = _valid_body()
-    body["vector"][1] = [10**9]  # claims a huge array: refused before allocating
-    _expect(DecodeErrorKind.OVERSIZE, _pack(body))
+    code, _, data = _valid_body()[_at(StateMessage, "vector")]
+    _expect(DecodeErrorKind.OVERSIZE, _pack(_with(_valid_body(), "vector", [code, 10**9, data])))  # before allocating
 
 
 def test_encode_refuses_what_decode_would_refuse() -> None:
@@ -257,7 +278,7 @@ def test_a_value_beyond_float16_travels_as_float32_never_as_inf() -> None:
     assert wire_floats(values, "float16").dtype == np.float32
     np.testing.assert_array_equal(decode(encode(_reply(wire_floats(values, "float16"))), BatchReply).actions, values)
     body = msgpack.unpackb(encode(_reply(wire_floats(np.ones((1, 2), np.float32), "float16"))))
-    body["actions"][2] = np.array([[1.0, np.inf]], np.float16).tobytes()  # a sender that overflowed anyway
+    body[_at(BatchReply, "actions")][-1] = np.array([[1.0, np.inf]], np.float16).tobytes()  # it overflowed anyway
     _expect(DecodeErrorKind.NON_FINITE, _pack(body), BatchReply)
     with pytest.raises(ValueError, match="wire dtype"):
         wire_floats(values, "bfloat16")
@@ -286,25 +307,31 @@ def test_bad_traffic_map() -> None:
     body = msgpack.unpackb(encode(traffic))
     for sent in ({"agent/uav1": [1, 1]}, {"agent/uav 1/x": [1, 1]}, {"agent/uav1/x": [1]},
                  {"agent/uav1/x": [-1, 1]}, {"agent/uav1/x": [1.5, 1]}, {"agent/uav1/x": "1,1"}, [1, 1]):
-        _expect(DecodeErrorKind.BAD_FIELD, _pack(body | {"sent": sent}), type(traffic))
+        _expect(DecodeErrorKind.BAD_FIELD, _pack(_with(body, "sent", sent, type(traffic))), type(traffic))
     too_many = {f"agent/uav1/s{i}": [1, 1] for i in range(65)}  # msgpack's own map cap refuses it first
-    _expect(DecodeErrorKind.MALFORMED, _pack(body | {"sent": too_many}), type(traffic))
+    _expect(DecodeErrorKind.MALFORMED, _pack(_with(body, "sent", too_many, type(traffic))), type(traffic))
 
 
+U8, I32, I64, F16, F32 = (DTYPE_CODES_BY_NAME[n] for n in ("uint8", "int32", "int64", "float16", "float32"))
 HOSTILE_VALUES = [True, False, None, 0, -1, 1, 2**62, 2**62 + 1, 2**63, 1.5, -0.0, float("nan"), float("inf"), "",
-                  "x", "a/b", "é" * 70, b"raw", [], [1, 2], {}, {"a": 1.0}, ["float32", [2], b"\0" * 8],
-                  ["float32", [2], b"\0" * 7], ["float64", [1], b"\0" * 8], ["float32", [True], b""],
-                  ["float32", [-1], b""], ["float32", [1, 1], b"\0" * 4], ["int64", [1], b"\0" * 8],
-                  ["float32", [1], np.float32(np.nan).tobytes()], ["float16", [2], b"\0\x7c" * 2],
-                  ["uint8", [1, 2, 2], b"\0" * 4], ["float32", [0], b""], ["int32", [2], b"\1\0\0\0" * 2]]
+                  "x", "a/b", "é" * 70, b"raw", [], [1, 2], {}, {"a": 1.0}, [F32, 2, b"\0" * 8],
+                  [F32, 2, b"\0" * 7], [7, 1, b"\0" * 8], [F32, True, b""], [True, 1, b"\0" * 4],
+                  [F32, -1, b""], [F32, 1, 1, b"\0" * 4], [I64, 1, b"\0" * 8], [F32, 1.0, b"\0" * 4],
+                  [F32, 1, np.float32(np.nan).tobytes()], [F16, 2, b"\0\x7c" * 2], [F16, 1, 1, b"\0\x7c"],
+                  [U8, 1, 2, 2, b"\0" * 4], [F32, 0, b""], [I32, 2, b"\1\0\0\0" * 2], [I32, 1, 2, b"\1\0" * 4],
+                  [SPLIT, 2, 1, b"\0" * 6], [SPLIT, 2, 0, b"\0" * 4], [SPLIT, 2, 3, b"\0" * 10], [SPLIT, 2, -1, b""],
+                  [SPLIT, 2, True, b"\0" * 6], [SPLIT, 2, 1.0, b"\0" * 6], [SPLIT, 2, 1, b"\0" * 5],
+                  [SPLIT, 2, b"\0" * 6], [SPLIT, 1, 2, 1, b"\0" * 6], [SPLIT, 1, 2, 0, b"\0" * 4],
+                  [SPLIT, 2, 1, b"\0" * 4 + b"\0\x7c"], [SPLIT, 2, 2, np.float32([1, np.inf]).tobytes()],
+                  [SPLIT, 10**9, 0, b""], [float(SPLIT), 2, 1, b"\0" * 6], [float(F32), 2, b"\0" * 8]]
 
 
 def _general_decode(payload: bytes, cls):
     """The rules applied by the general ``_check`` alone: what the compiled checks must agree with."""
     from protocol.codec import _check
     body = msgpack.unpackb(payload, raw=False)
-    body.pop("v"), body.pop("t")
-    return cls(**{name: _check(f"{cls.TYPE}.{name}", body[name], spec) for name, spec in cls.rules().items()})
+    return cls(**{name: _check(f"{cls.TYPE}.{name}", value, spec)
+                  for (name, spec), value in zip(cls.rules().items(), body[2:], strict=True)})
 
 
 @pytest.mark.parametrize("type_name", sorted(MESSAGE_TYPES))
@@ -314,7 +341,7 @@ def test_compiled_field_checks_take_and_refuse_exactly_what_the_general_rules_do
     body = msgpack.unpackb(encode(message), raw=False)
     for name in cls.rules():
         for value in HOSTILE_VALUES:
-            payload = _pack({**body, name: value})
+            payload = _pack(_with(body, name, value, cls))
             try:
                 expected = _general_decode(payload, cls)
             except DecodeError as err:
