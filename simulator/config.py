@@ -25,6 +25,16 @@ REWARDS = ("shaped", "paper", "potential")
 OBSERVATIONS = ("camera", "ground_truth")
 RENDER_MODES = (None, "rgb_array")
 MAX_IMAGE_SIDE = 1024
+EVALUATION_CITIES = range(0, 1000)
+"""Layout seeds kept for evaluation: no episode under ``random_cities`` is in one of these cities."""
+
+
+def drawn_city(reset_seed: int) -> int:
+    """The city (layout seed) of an episode reset with ``reset_seed`` under ``random_cities``: deterministic, so a
+    distributed run and the serial one see the same cities, and never an evaluation city."""
+    if int(reset_seed) < 0:
+        raise ValueError(f"reset seed {reset_seed} is negative: no city is drawn for it")
+    return EVALUATION_CITIES.stop + int(reset_seed)
 
 
 @dataclass(frozen=True)
@@ -97,7 +107,12 @@ class SimConfig:
     spawn_clearance_m: float = 1.0
     """Smallest start distance in metres from UAV 1 to any obstacle footprint."""
     layout_seed: int = 0
-    """Seed of the city layout (building sizes, car, sign and pole placement); fixed per env."""
+    """Seed of the city layout (building sizes, car, sign and pole placement); fixed per env. Cities 0-999 are
+    the evaluation cities: random_cities never draws them."""
+    random_cities: bool = False
+    """Draw each episode's city at random: layout seed 1000 + the episode's reset seed (never an evaluation city
+    0-999), with its lighting and its ground, sidewalk and asphalt colours; the scene is repainted in place.
+    False: every episode in city layout_seed, in the fixed city's light."""
     road_width_m: float = 10.0
     """Width of each of the two crossing roads, metres."""
     sidewalk_width_m: float = 2.0
@@ -148,6 +163,8 @@ class SimConfig:
             _bad("reward", self.reward, f"one of {REWARDS}")
         if self.render_mode not in RENDER_MODES:
             _bad("render_mode", self.render_mode, f"one of {RENDER_MODES}")
+        if not isinstance(self.random_cities, bool):
+            _bad("random_cities", self.random_cities, "true or false")
         for name in ("seed", "layout_seed"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:

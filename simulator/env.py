@@ -30,7 +30,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from protocol.layout import IMAGE, STATE
-from simulator.config import SimConfig
+from simulator.config import SimConfig, drawn_city
 from simulator.rewards import Outcome, judge, team_reward
 from simulator.scene import Footprint
 from simulator.world import World
@@ -92,6 +92,11 @@ class UrbanSearchEnv(ParallelEnv):
         return self._action_spaces[agent]
 
     @property
+    def layout_seed(self) -> int:
+        """The city of the current episode (``config.layout_seed`` unless ``random_cities`` drew another)."""
+        return self.world.layout_seed
+
+    @property
     def has_cameras(self) -> bool:
         """Whether this env holds cameras (and their GL context) now: made on the first render or camera
         observation, released by ``close``."""
@@ -109,9 +114,13 @@ class UrbanSearchEnv(ParallelEnv):
     def reset(self, seed: int | None = None,
               options: dict | None = None) -> tuple[dict[str, Any], dict[str, dict]]:
         """Start an episode. `options` may pin the start (tests, demos): "person_xy",
-        "person_yaw", "uav_xy", "uav_yaw" (metres, rad); the rest is drawn as usual."""
+        "person_yaw", "uav_xy", "uav_yaw" (metres, rad); the rest is drawn as usual. Under
+        ``random_cities`` the episode's city is ``drawn_city(seed)`` (without a seed: drawn from the
+        episode generator), repainted before the start is drawn on its roads."""
         if seed is not None:
             self._rng = np.random.default_rng(seed)
+        if self.config.random_cities:
+            self.world.set_city(drawn_city(seed if seed is not None else int(self._rng.integers(2**62))))
         person_xy, uav_xy = self._sample_start()
         person_yaw = float(self._rng.uniform(-math.pi, math.pi))
         uav_yaw = float(self._rng.uniform(-math.pi, math.pi))
@@ -173,7 +182,7 @@ class UrbanSearchEnv(ParallelEnv):
     def _sample_start(self) -> tuple[np.ndarray, np.ndarray]:
         """Person and UAV 1 uniformly on the road cross, clear of obstacles and apart."""
         c = self.config
-        footprints = self.world.scene.footprints
+        footprints = self.world.scene.footprints  # this episode's city's
         person = self._sample_on_roads(footprints, PERSON_CLEARANCE_M)
         for _ in range(10_000):
             uav = self._sample_on_roads(footprints, c.spawn_clearance_m)

@@ -1,7 +1,11 @@
 """The MuJoCo world: UAV 1's free body under the PID controller, the person, contacts.
 
 No episode logic and no rendering here: `World` places bodies, advances one
-decision (several physics steps) and reports what UAV 1 touched.
+decision (several physics steps) and reports what UAV 1 touched. Under
+``random_cities`` it also repaints its one compiled model as another city
+(``set_city``): geom positions, sizes and colours, contact flags, bounding
+volumes and lights are written in place, so nothing is recompiled and the
+cameras keep their GL contexts.
 """
 
 from __future__ import annotations
@@ -17,7 +21,19 @@ import numpy as np  # noqa: E402
 
 from simulator.config import SimConfig  # noqa: E402
 from simulator.pid import RigidBodyState, VelocityController, rpy_from_quaternion  # noqa: E402
-from simulator.scene import PERSON_BODY, UAV1_BODY, UAV1_GEOM, Scene, build_scene  # noqa: E402
+from simulator.scene import (  # noqa: E402
+    PARKED_POS,
+    PARKED_SIZE,
+    PERSON_BODY,
+    SUN_LIGHT,
+    UAV1_BODY,
+    UAV1_GEOM,
+    City,
+    Part,
+    Scene,
+    build_scene,
+    draw_city,
+)
 
 # Contact priority when several kinds touch in one decision: the person last,
 # because touching the person is not a failure (it is inside the success radius).
@@ -46,6 +62,22 @@ class World:
             altitude_m=config.uav1_altitude_m,
         )
         self.person_xy = np.zeros(2)
+        self.layout_seed = config.layout_seed
+        """The city shown now (``set_city`` changes it)."""
+        self._pool = CityPool(self.model, self.scene.pool) if self.scene.pool else None
+        if self._pool is not None and self.scene.city is not None:
+            self._pool.paint(self.scene.city)  # parks the empty slots out of contact
+
+    # -- cities ---------------------------------------------------------------------
+    def set_city(self, layout_seed: int) -> None:
+        """Repaint the model as city ``layout_seed`` with its visuals (``random_cities`` only); takes effect at
+        the next ``reset``."""
+        if self._pool is None:
+            raise RuntimeError("set_city needs a world built with random_cities (a pool of geoms to repaint)")
+        city = draw_city(self.config, layout_seed, visuals=True)
+        self._pool.paint(city)
+        self.scene.city, self.scene.footprints = city, list(city.footprints)
+        self.layout_seed = layout_seed
 
     # -- placement ------------------------------------------------------------------
     def reset(self, uav_xy: np.ndarray, uav_yaw: float, person_xy: np.ndarray,
@@ -114,3 +146,90 @@ class World:
     def distance(self) -> float:
         """Horizontal distance from UAV 1 to the person, metres."""
         return float(np.hypot(*(self.data.qpos[0:2] - self.person_xy)))
+
+
+class CityPool:
+    """The static geoms of a ``random_cities`` model, one per slot, and how to repaint them as any city.
+
+    What MuJoCo derives from a geom at compile time and reads again when it collides is rewritten with it: the
+    bounding sphere and box (``geom_rbound``, ``geom_aabb``) and the world body's bounding volume hierarchy
+    (``bvh_aabb``, refitted bottom-up over the compiled tree: any tree whose boxes hold their children's is
+    correct). An empty slot is parked under the ground, transparent and out of contact."""
+
+    def __init__(self, model: mujoco.MjModel, pool: tuple[Part, ...]) -> None:
+        self.model = model
+        self.slots = [p.slot for p in pool]
+        self.types = [p.type for p in pool]
+        self.kinds = [p.kind for p in pool]
+        self.ids = np.array([model.geom(p.slot).id for p in pool])
+        if not np.allclose(model.geom_quat[self.ids], (1, 0, 0, 0)) or model.geom_bodyid[self.ids].any():
+            raise ValueError("a city's geoms must be axis-aligned geoms of the world body")
+        self.solid = np.array([t != "plane" for t in self.types])
+        self.cylinder = np.array([t == "cylinder" for t in self.types])
+        self.sphere = np.array([t == "sphere" for t in self.types])
+        self.sun = model.light(SUN_LIGHT).id
+        first, count = int(model.body_bvhadr[0]), int(model.body_bvhnum[0])
+        self.nodes = np.arange(first, first + count)
+        children = model.bvh_child[self.nodes]
+        self.leaf = (children < 0).all(axis=1)
+        # Internal nodes deepest first: each level's boxes are their children's, computed the level before.
+        depth = model.bvh_depth[self.nodes]
+        self.levels = [self.nodes[(depth == d) & ~self.leaf] for d in sorted(set(depth[~self.leaf]), reverse=True)]
+
+    def paint(self, city: City) -> None:
+        m = self.model
+        parts = {p.slot: p for p in city.parts}
+        unknown = set(parts) - set(self.slots)
+        if unknown:
+            raise ValueError(f"city {city.layout_seed} has parts the pool has no slot for: {sorted(unknown)}")
+        chosen = [parts.get(slot) or Part(slot, kind, type_, PARKED_POS, PARKED_SIZE[type_], (0.0, 0.0, 0.0),
+                                          shown=False)
+                  for slot, kind, type_ in zip(self.slots, self.kinds, self.types, strict=True)]
+        ids, solid = self.ids, self.solid
+        # Numbers as the MJCF writes them (4 significant digits), so a repainted city is the compiled one.
+        m.geom_rgba[ids] = _as_written([(*p.rgb, 1.0 if p.shown else 0.0) for p in chosen])
+        contact = [1 if p.kind and p.shown else 0 for p in chosen]
+        m.geom_contype[ids] = contact
+        m.geom_conaffinity[ids] = contact
+        size = _as_written([(*p.size, 0.0, 0.0)[:3] for p in chosen])
+        half = size.copy()  # half extents of each geom's box, in its own frame
+        half[self.cylinder] = size[self.cylinder][:, [0, 0, 1]]
+        half[self.sphere] = size[self.sphere][:, [0, 0, 0]]
+        rbound = np.linalg.norm(half, axis=1)
+        rbound[self.cylinder] = np.hypot(size[self.cylinder, 0], size[self.cylinder, 1])
+        rbound[self.sphere] = size[self.sphere, 0]
+        g = ids[solid]  # the ground plane keeps its infinite bounds; it is only recoloured
+        m.geom_pos[g] = _as_written([p.pos for p in chosen])[solid]
+        m.geom_size[g] = size[solid]
+        m.geom_aabb[g, :3] = 0.0
+        m.geom_aabb[g, 3:] = half[solid]
+        m.geom_rbound[g] = rbound[solid]
+        looks = city.visuals
+        sun = _as_written([looks.sun_dir])[0]
+        m.light_dir[self.sun] = sun / np.linalg.norm(sun)
+        m.light_diffuse[self.sun] = _as_written([[looks.sun_diffuse]])[0, 0]
+        m.vis.headlight.ambient[:] = _as_written([[looks.ambient]])[0, 0]
+        m.vis.headlight.diffuse[:] = _as_written([[looks.headlight]])[0, 0]
+        self._refit()
+
+    def _refit(self) -> None:
+        """Every node's box of the world body's tree from the geoms' boxes up (the world frame is the world
+        body's inertial frame: no transform)."""
+        m = self.model
+        leaves = self.nodes[self.leaf]
+        geoms = m.bvh_nodeid[leaves]
+        m.bvh_aabb[leaves, :3] = m.geom_pos[geoms] + m.geom_aabb[geoms, :3]
+        m.bvh_aabb[leaves, 3:] = m.geom_aabb[geoms, 3:]
+        for nodes in self.levels:
+            children = m.bvh_child[nodes]
+            children = np.where(children < 0, children[:, ::-1], children) + self.nodes[0]  # a lone child twice
+            a, b = m.bvh_aabb[children].transpose(1, 0, 2)
+            low = np.minimum(a[:, :3] - a[:, 3:], b[:, :3] - b[:, 3:])
+            high = np.maximum(a[:, :3] + a[:, 3:], b[:, :3] + b[:, 3:])
+            m.bvh_aabb[nodes, :3] = (low + high) / 2
+            m.bvh_aabb[nodes, 3:] = (high - low) / 2
+
+
+def _as_written(rows: list) -> np.ndarray:
+    """Numbers as the scene's MJCF writes them (``simulator.scene._f``: 4 significant digits)."""
+    return np.array([[float(f"{v:.4g}") for v in row] for row in rows])
