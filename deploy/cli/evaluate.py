@@ -7,6 +7,11 @@ checkpoints/agent-<id>.pt) or an ``l2c train`` run folder / checkpoint.pt.
 
 Prints the success rate with its 95% Wilson interval, mean return, final distance, collisions by
 kind and episode length, and, as its last line, one JSON object with the same figures.
+
+The task is the one the team trained on, with every ``--sim-*`` flag given replacing its setting
+(``deploy.report.evaluation.task_env``): ``--sim-layout-seed N`` evaluates every episode in city N, and
+``--cities 0-9`` every city of a list in turn (the same episode seeds in each), with the figures of each city
+and pooled over all (one Wilson interval over every episode).
 """
 
 from __future__ import annotations
@@ -15,9 +20,9 @@ import json
 import logging
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 
@@ -26,6 +31,7 @@ from deploy.build.policies import load_team
 from deploy.cli.command import Command
 from deploy.report import evaluation
 from deploy.report.evaluation import MESSAGE_MODES
+from simulator.config import SimConfig
 
 log = logging.getLogger("l2c.eval")
 
@@ -60,6 +66,16 @@ class EvalConfig:
     device: DeviceName = "cpu"
     """Where the actors and encoders run: cpu, cuda, or auto (cuda where there is one); any device reads any
     run's checkpoints, whatever device trained it."""
+    cities: str = ""
+    """Evaluate in each of these cities (layout seeds) in turn, --episodes in each on the same episode seeds, and
+    report each city and all pooled: e.g. 0-9 or 0,3,7 (0-999 are the held-out cities that training with
+    --sim-random-cities never draws). Empty: the policy's own city, or --sim-layout-seed's."""
+    sim: SimConfig = field(default_factory=SimConfig)
+    """The task: each --sim-* flag given replaces the setting the team was trained with (e.g. --sim-layout-seed N:
+    every episode in city N); the others stay the team's own."""
+    sim_flags: ClassVar[tuple[str, ...]] = ()
+    """The SimConfig fields whose --sim-* flag was given (set on the instance from the command line; not a field,
+    so not a flag or a TOML key)."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -73,10 +89,41 @@ class EvalConfig:
         for mode in self.modes:
             if mode not in MESSAGE_MODES:
                 raise ValueError(f"messages={self.messages!r}: each must be one of {', '.join(MESSAGE_MODES)}")
+        if self.cities:
+            evaluation.parse_cities(self.cities)
 
     @property
     def modes(self) -> list[str]:
         return [m.strip() for m in self.messages.split(",") if m.strip()]
+
+    @property
+    def city_list(self) -> list[int | None]:
+        """The cities to evaluate in, one after another ([None]: the task's own)."""
+        return list(evaluation.parse_cities(self.cities)) if self.cities else [None]
+
+    def sim_overrides(self) -> dict[str, Any]:
+        """The SimConfig fields to replace in the team's task: those whose flag was given, and any other that
+        differs from the default (a --config file's). A fixed city (--sim-layout-seed or --cities) turns the
+        team's --sim-random-cities off; both together are refused."""
+        plain = SimConfig()
+        chosen = {f.name: getattr(self.sim, f.name) for f in fields(SimConfig)
+                  if f.name in self.sim_flags or getattr(self.sim, f.name) != getattr(plain, f.name)}
+        fixed_city = "layout_seed" in chosen or bool(self.cities)
+        if self.cities and "layout_seed" in chosen:
+            raise ValueError("--cities and --sim-layout-seed both choose the city: give one")
+        if fixed_city and chosen.get("random_cities"):
+            raise ValueError("--sim-random-cities draws every episode's city: it cannot go with --sim-layout-seed "
+                             "or --cities")
+        if fixed_city:
+            chosen["random_cities"] = False
+        return chosen
+
+
+def _resolve(config: EvalConfig, given: set[str], from_file_or_preset: bool) -> EvalConfig:
+    """Keeps which --sim-* flags were given: only they (and a --config file's) replace the team's settings."""
+    config.sim_flags = tuple(sorted(k.split(".", 1)[1] for k in given if k.startswith("sim.")))
+    config.sim_overrides()  # refuses a contradiction before anything loads
+    return config
 
 
 def _pct(x: float) -> str:
@@ -102,6 +149,17 @@ def describe(summary: dict[str, Any], mode: str) -> list[str]:
     return lines
 
 
+def _describe_city(city: int, by_mode: dict[str, dict[str, Any]]) -> str:
+    parts = []
+    for mode, summary in by_mode.items():
+        if "success_rate" in summary:
+            parts.append(f"{mode} {summary['successes']}/{summary['episodes']} = {_pct(summary['success_rate'])} "
+                         f"({_pct(summary['success_rate_ci95_low'])} - {_pct(summary['success_rate_ci95_high'])})")
+        else:
+            parts.append(f"{mode} return {summary['mean_return']:.2f} over {summary['episodes']} episodes")
+    return f"city {city}: " + ", ".join(parts)
+
+
 def run(config: EvalConfig) -> int:
     torch.set_num_threads(config.torch_threads)
     if not config.checkpoint:
@@ -109,69 +167,86 @@ def run(config: EvalConfig) -> int:
               file=sys.stderr)
         return 2
     try:
+        overrides = config.sim_overrides()
         device = resolve_device(config.device, "--device")
         team = load_team(config.checkpoint, device=device)
+        if overrides and team.source == "train" and not str(team.details.get("env", "")).startswith("simulator"):
+            raise ValueError(f"--sim-* flags and --cities set the urban task's settings; this team was trained "
+                             f"on {team.details.get('env')}")
     except (DeviceUnavailable, FileNotFoundError, ImportError, RuntimeError, ValueError, KeyError) as err:
         print(f"l2c eval: error: {err}", file=sys.stderr)
         return 2
     seeds = evaluation.evaluation_seeds(config.seed, config.episodes)
     # The shuffle pool comes from live episodes right after the evaluation set: disjoint from it and from training.
     pool_seeds = evaluation.evaluation_seeds(config.seed + config.episodes, min(config.episodes, 20))
+    cities = config.city_list
+    where = f" in each of {len(cities)} cities ({config.cities})" if config.cities else ""
     print(f"l2c eval {config.checkpoint}: l2c {team.source} checkpoint after {team.env_steps:,} env steps; "
-          f"{config.episodes} episodes, seeds {seeds[0]}, {seeds[1] if len(seeds) > 1 else ''}...")
+          f"{config.episodes} episodes{where}, seeds {seeds[0]}, {seeds[1] if len(seeds) > 1 else ''}..."
+          + (f"; task settings {overrides}" if overrides else ""))
     film = bool(config.video)
-    env = team.make_env(render=film or config.analyse_messages)
     out_dir = Path(config.out) if config.out else team.run_dir / "eval"
-    by_mode: dict[str, dict[str, Any]] = {}
+    results: dict[str, list[evaluation.EpisodeResult]] = {mode: [] for mode in config.modes}
     videos: list[str] = []
+    recorder = None
+    if config.analyse_messages and "live" in config.modes:
+        from deploy.report.messages import MessageRecorder
+
+        recorder = MessageRecorder()
     started = time.monotonic()
-    try:
-        for mode in config.modes:
-            results = []
-            recorder = None
-            if config.analyse_messages and mode == "live":
-                from deploy.report.messages import MessageRecorder
+    for c, city in enumerate(cities):
+        city_overrides = overrides if city is None else {**overrides, "layout_seed": city}
+        env = evaluation.task_env(team, city_overrides, render=film or config.analyse_messages)
+        try:
+            for mode in config.modes:
+                pool = evaluation.record_pool(env, team.policy, pool_seeds) if mode == "shuffle" else None
+                filmed = config.record if film and c == 0 else 0
+                for k, seed in enumerate(seeds):
+                    observers = []
+                    if k < filmed:
+                        from deploy.report.video import EpisodeFilm
 
-                recorder = MessageRecorder()
-            pool = evaluation.record_pool(env, team.policy, pool_seeds) if mode == "shuffle" else None
-            filmed = config.record if film else 0
-            for k, seed in enumerate(seeds):
-                observers = []
-                if k < filmed:
-                    from deploy.report.video import EpisodeFilm
+                        name = f"eval-{mode}-{k:03d}-seed{seed}" + ("" if city is None else f"-city{city}")
+                        path = Path(config.video) / f"{name}.mp4"
+                        film_k = EpisodeFilm(path, team.policy.names, [s.message_dim for s in team.policy.specs],
+                                             mode)
+                        observers.append(film_k)
+                    if recorder is not None and mode == "live":
+                        observers.append(recorder)
+                    observer = (lambda env_, rec, obs=observers: [o(env_, rec) for o in obs]) if observers else None
+                    results[mode] += evaluation.evaluate(env, team.policy, [seed], mode, observer=observer, pool=pool)
+                    if k < filmed:
+                        film_k.close()
+                        videos.append(str(path))
+        finally:
+            if hasattr(env, "close"):
+                env.close()
+        if city is not None:
+            print(_describe_city(city, {m: evaluation.summarize([r for r in rs if r.layout_seed == city])
+                                        for m, rs in results.items()}))
+    by_mode: dict[str, dict[str, Any]] = {}
+    for mode in config.modes:
+        summary = evaluation.summarize_by_city(results[mode]) if config.cities else evaluation.summarize(results[mode])
+        if recorder is not None and mode == "live":
+            from deploy.report.messages import analyse
 
-                    path = Path(config.video) / f"eval-{mode}-{k:03d}-seed{seed}.mp4"
-                    film_k = EpisodeFilm(path, team.policy.names, [s.message_dim for s in team.policy.specs], mode)
-                    observers.append(film_k)
-                if recorder is not None:
-                    observers.append(recorder)
-                observer = (lambda env_, rec, obs=observers: [o(env_, rec) for o in obs]) if observers else None
-                results += evaluation.evaluate(env, team.policy, [seed], mode, observer=observer, pool=pool)
-                if k < filmed:
-                    film_k.close()
-                    videos.append(str(path))
-            summary = evaluation.summarize(results)
-            if recorder is not None:
-                from deploy.report.messages import analyse
-
-                labels = [f"{n} m{c}" for n, s in zip(team.policy.names, team.policy.specs, strict=True)
-                          for c in range(s.message_dim)]
-                summary.update(analyse(recorder, labels, out_dir / "messages.png"))
-            by_mode[mode] = summary
-            for line in describe(summary, mode):
-                print(line)
-            if "probe_r2_live" in summary:
-                print(f"  message probe  person's offset from UAV 1: R^2 {summary['probe_r2_live']:.2f}, "
-                      f"error {summary['probe_error_m_live']:.2f} m live; R^2 {summary['probe_r2_shuffled']:.2f}, "
-                      f"error {summary['probe_error_m_shuffled']:.2f} m shuffled "
-                      f"(mean guess {summary['probe_error_m_mean_guess']:.2f} m); {summary['message_analysis_png']}")
-    finally:
-        if hasattr(env, "close"):
-            env.close()
+            labels = [f"{n} m{c}" for n, s in zip(team.policy.names, team.policy.specs, strict=True)
+                      for c in range(s.message_dim)]
+            summary.update(analyse(recorder, labels, out_dir / "messages.png"))
+        by_mode[mode] = summary
+        for line in describe(summary, mode if not config.cities else f"{mode}, pooled over {len(cities)} cities"):
+            print(line)
+        if "probe_r2_live" in summary:
+            print(f"  message probe  person's offset from UAV 1: R^2 {summary['probe_r2_live']:.2f}, "
+                  f"error {summary['probe_error_m_live']:.2f} m live; R^2 {summary['probe_r2_shuffled']:.2f}, "
+                  f"error {summary['probe_error_m_shuffled']:.2f} m shuffled "
+                  f"(mean guess {summary['probe_error_m_mean_guess']:.2f} m); {summary['message_analysis_png']}")
     first = by_mode[config.modes[0]]
+    layouts = sorted({r.layout_seed for rs in results.values() for r in rs if r.layout_seed is not None})
     line = {"command": "eval", "checkpoint": config.checkpoint, "source": team.source, "env_steps": team.env_steps,
             "messages": config.modes[0], "seed": config.seed, "seconds": round(time.monotonic() - started, 2),
-            **first, "by_messages": by_mode, "videos": videos}
+            **first, "by_messages": by_mode, "videos": videos, "sim_overrides": overrides,
+            "cities": [c for c in cities if c is not None], "layout_seeds": layouts}
     if config.json_out:
         Path(config.json_out).parent.mkdir(parents=True, exist_ok=True)
         Path(config.json_out).write_text(json.dumps(line, indent=2) + "\n")
@@ -179,5 +254,5 @@ def run(config: EvalConfig) -> int:
     return 0
 
 
-COMMAND = Command(config=EvalConfig, run=run, positionals=POSITIONALS)
+COMMAND = Command(config=EvalConfig, run=run, positionals=POSITIONALS, resolve=_resolve)
 """What `l2c eval` is to the CLI."""

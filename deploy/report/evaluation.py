@@ -11,24 +11,51 @@ channel is the serial trainer's (``TeamPolicy``; zeros at an episode start), wit
   distribution but lose their link to this episode.
 
 ``evaluate(env, policy, seeds)`` -> one ``EpisodeResult`` per seed; ``summarize`` turns them into the
-reported figures (success rate with its 95% Wilson interval only where the env reports success). The team
+reported figures (success rate with its 95% Wilson interval only where the env reports success), and
+``summarize_by_city`` into the figures of each city (layout seed) beside the pooled ones (``parse_cities``
+reads ``l2c eval --cities``). The team
 (``deploy.build.team.TeamPolicy``) comes from the serial trainer or from disk (``deploy.build.policies.load_team``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from deploy.build.env_adapter import make_env_factory
 from deploy.build.seeds import evaluation_episode_seed
 from deploy.build.team import TeamPolicy
 from deploy.report.stats import wilson_interval
 
+if TYPE_CHECKING:
+    from deploy.build.policies import LoadedTeam
+
 MESSAGE_MODES = ("live", "zero", "shuffle")
+
+
+# ------------------------------------------------------------------------------ the task
+def task_env(team: LoadedTeam, sim: dict[str, Any], render: bool = False) -> Any:
+    """The team's task with the ``SimConfig`` fields in ``sim`` replacing those it was trained with (``l2c eval
+    --sim-*``: a city, an episode length, ...); with an empty ``sim`` it is ``team.make_env(render)``. Raises
+    ValueError for a team trained on another env than the urban task."""
+    if not sim:
+        return team.make_env(render=render)
+    settings = {**sim, "render_mode": "rgb_array" if render else None}
+    if team.source == "up":
+        from simulator.config import SimConfig  # the urban task's settings, from the run's config.toml
+        from simulator.env import UrbanSearchEnv  # MuJoCo: only the urban task needs it
+
+        return UrbanSearchEnv(dataclasses.replace(SimConfig(**team.details["sim"]), **settings))
+    spec = str(team.details.get("env", ""))
+    if not spec.startswith("simulator"):
+        raise ValueError(f"--sim-* flags set the urban task's settings; this team was trained on {spec}")
+    return make_env_factory(spec, json.dumps({**team.details["env_kwargs"], **settings}))()
 
 
 # ------------------------------------------------------------------------------ episodes
@@ -58,6 +85,8 @@ class EpisodeResult:
     """The env's last ``distance`` info, where it has one."""
     collision: str | None
     reason: str | None
+    layout_seed: int | None = None
+    """The city the episode ran in, where the env has one (``layout_seed``)."""
 
 
 Observer = Callable[[Any, StepRecord], None]
@@ -85,6 +114,7 @@ def run_episode(env: Any, policy: TeamPolicy, seed: int, messages: str = "live",
         return policy.received(msgs)
 
     raw, infos = env.reset(seed=int(seed))
+    city = getattr(env, "layout_seed", None)
     msgs = policy.initial_messages()
     received = policy.received(msgs)     # zeros at an episode start, in every mode
     obs = policy.observe(raw, received)
@@ -116,7 +146,8 @@ def run_episode(env: Any, policy: TeamPolicy, seed: int, messages: str = "live",
     result = EpisodeResult(seed=int(seed), return_=ret, length=length,
                            success=success if reports_success else None,
                            final_distance=float(distance) if distance is not None else None,
-                           collision=collision, reason=info.get("reason"))
+                           collision=collision, reason=info.get("reason"),
+                           layout_seed=int(city) if city is not None else None)
     return result, sent
 
 
@@ -170,3 +201,32 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
     if reasons:
         out["reasons"] = dict(sorted(reasons.items()))
     return out
+
+
+def summarize_by_city(results: Sequence[EpisodeResult]) -> dict[str, Any]:
+    """``summarize`` of all ``results`` (pooled: one Wilson interval over every episode of every city), with
+    ``by_city``: ``summarize`` of each city's episodes, keyed by its layout seed (as text, for JSON)."""
+    out = summarize(results)
+    cities = sorted({r.layout_seed for r in results if r.layout_seed is not None})
+    out["by_city"] = {str(c): summarize([r for r in results if r.layout_seed == c]) for c in cities}
+    return out
+
+
+def parse_cities(text: str) -> list[int]:
+    """Layout seeds from ``l2c eval --cities``: numbers and ranges separated by commas ("0-9", "0,3,7",
+    "0-4,10"), in the order given, each once."""
+    cities: list[int] = []
+    for chunk in (c.strip() for c in text.split(",")):
+        if not chunk:
+            continue
+        low, dash, high = chunk.partition("-")
+        try:
+            span = range(int(low), int(high) + 1) if dash else range(int(low), int(low) + 1)
+        except ValueError:
+            raise ValueError(f"cities={text!r}: {chunk!r} is neither a layout seed nor a range like 0-9") from None
+        if not span or span.start < 0:
+            raise ValueError(f"cities={text!r}: {chunk!r} must be a non-negative seed or a range low-high")
+        cities += [c for c in span if c not in cities]
+    if not cities:
+        raise ValueError(f"cities={text!r}: no layout seed in it (e.g. 0-9 or 0,3,7)")
+    return cities
