@@ -8,11 +8,12 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from deploy.config import load_toml
 from deploy.orchestrate.in_run_eval import UpEvaluator
 from deploy.orchestrate.supervised_run import RunEnd
 from deploy.orchestrate.supervisor import RoleProcess, Supervisor
 from deploy.orchestrate.watcher import RunWatcher
-from deploy.report.bandwidth import write_report
+from deploy.report.bandwidth import ImageSizes, run_image_sizes, write_report
 from deploy.report.curves import plot_learning_curve
 
 log = logging.getLogger("l2c.up")
@@ -31,16 +32,29 @@ def final_evaluations(evaluator: UpEvaluator | None, watcher: RunWatcher, end: R
     return evaluator.history
 
 
+def saved_image_sizes(folder: Path) -> ImageSizes | None:
+    """The run's camera sizes, from the config.toml ``l2c up`` saved in its folder (None: no camera, or no file)."""
+    try:
+        return run_image_sizes(load_toml(folder / "config.toml").get("sim", {}))
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        log.warning("no image sizes for the bandwidth report: %s", err)
+        return None
+
+
 def write_run_report(folder: Path, end: RunEnd, watcher: RunWatcher, supervisor: Supervisor,
                      roles: list[RoleProcess], history: list[dict[str, Any]]) -> dict[str, Any]:
     """report/: the bandwidth figures, summary.json and learning_curve.png; returns the summary."""
-    figures = write_report(watcher.meter(), folder / "report")
+    figures = write_report(watcher.meter(), folder / "report", image_sizes=saved_image_sizes(folder))
+    at_paper = figures["raw_images_to_network_ratio_at_paper_sizes"]
     summary: dict[str, Any] = {
         "bench": "up", "status": end.status, "env_steps": watcher.env_steps,
         "episodes": watcher.run_episodes,
         "env_steps_per_s": round(watcher.steps_per_s(), 2),
         "network_bytes_per_step": round(figures["network_bytes_per_step"], 1),
         "raw_images_to_network_ratio": round(figures["raw_images_to_network_ratio"], 2),
+        "image_sizes": figures["image_sizes"],
+        "raw_images_to_network_ratio_at_paper_sizes": round(at_paper, 2) if at_paper is not None else None,
+        "paper_image_sizes": figures["paper_image_sizes"],
         "restarts": {r.name: r.restarts for r in roles}, "run_dir": str(folder),
         "final_eval": history[-1] if history else None, "eval": history}
     if supervisor.failed:
