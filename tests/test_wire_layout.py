@@ -200,3 +200,19 @@ def test_the_layout_before_version_6_is_refused_as_another_version() -> None:
     _refused(old, DecodeErrorKind.WRONG_VERSION)
     _refused([SCHEMA_VERSION - 1, *_state_body()[1:]], DecodeErrorKind.WRONG_VERSION)
     _refused([SCHEMA_VERSION, "state", *_state_body()[2:]], DecodeErrorKind.WRONG_TYPE)
+
+
+def test_nothing_on_disk_is_in_the_wire_format() -> None:
+    """What a run writes (the replay journal and increments, checkpoints, recordings, reports) is not encoded by the
+    codec, so a change of the wire layout leaves every older run folder readable."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    writers = ["critic/replay_journal.py", "critic/frames.py", "common/checkpoint.py", "simulator/recorder.py",
+               "simulator/counters.py", "deploy/report/metrics.py"]
+    for path in writers:
+        tree = ast.parse((root / path).read_text())
+        modules = {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
+        modules |= {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module}
+        assert not modules & {"protocol.codec", "msgpack"}, path
