@@ -16,10 +16,13 @@ progress on the bus and reports:
   unexecuted_actions (stored transitions into a step whose outcome, heard by this bench on the
   bus, says the simulator ran its fallback instead of the agents' commands).
 
-Last line: one JSON object. Results: ``bench/results/faults.{md,json}``.
+``--repeat N`` makes N such runs one after the other (other fault moments each), written together. Each run
+prints its figures as a JSON line; the last line is one JSON object over all runs (its ``--out`` .json also
+holds each run's faults). Results: ``bench/results/faults.{md,json}``.
 
     python bench/faults.py --steps 3000 --kill-rounds 2 --stop-s 40      # ground truth, lockstep
     python bench/faults.py --observation camera --no-lockstep
+    python bench/faults.py --repeat 3 --steps 6000 --kill-rounds 1 --stop-s 40 --up-flags --preset default
 """
 
 from __future__ import annotations
@@ -150,7 +153,7 @@ def critic_counter(folder: Path, name: str) -> int:
     return value
 
 
-def main() -> int:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--observation", default="ground_truth", choices=["ground_truth", "camera"])
@@ -162,6 +165,8 @@ def main() -> int:
     parser.add_argument("--window-s", type=float, default=5.0)
     parser.add_argument("--recovered-fraction", type=float, default=0.5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="runs, one after the other (seeds --seed, --seed + 1, ...), in one JSON and md")
     parser.add_argument("--max-wall-s", type=float, default=1800.0)
     parser.add_argument("--up-flags", nargs=argparse.REMAINDER, default=[],
                         help="more l2c up flags, last on the command line (e.g. --train-actors-learn-at critic "
@@ -169,7 +174,14 @@ def main() -> int:
     parser.add_argument("--runs-dir", default=str(ROOT / "runs" / "bench-faults"))
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "faults"))
     args = parser.parse_args()
-    rng = random.Random(args.seed)
+    if args.repeat < 1:
+        parser.error("--repeat must be >= 1")
+    return args
+
+
+def run_once(args: argparse.Namespace, seed: int) -> dict:
+    """One ``l2c up`` run with its faults; its figures."""
+    rng = random.Random(seed)
     run = f"faults-{int(time.time())}"
     folder = Path(args.runs_dir) / run
     port = free_port()
@@ -227,26 +239,50 @@ def main() -> int:
     stdout, _ = up.communicate(timeout=300)
     summary = next((json.loads(line) for line in reversed(stdout.splitlines()) if line.startswith('{"bench": "up"')),
                    {})
-    result = {"bench": "faults", "observation": args.observation, "lockstep": args.lockstep, "steps": args.steps,
-              "budget_reached": summary.get("status") == "finished", "transitions_lost": lost,
-              "max_recovery_s": max((f["recovery_s"] or float("inf") for f in faults), default=0.0),
-              **audit(folder, progress.fallback_steps),
-              "fallback_steps_seen": len(progress.fallback_steps), "outcomes_seen": len(progress.outcomes_seen),
-              "unexecuted_skipped": critic_counter(folder, "unexecuted_skipped"),
-              "unheard_skipped": critic_counter(folder, "unheard_skipped"),
-              "wall_s": round(time.monotonic() - started, 1), "command": " ".join(sys.argv), "run_dir": str(folder),
-              "faults": faults}
+    return {"seed": seed, "observation": args.observation, "lockstep": args.lockstep, "steps": args.steps,
+            "budget_reached": summary.get("status") == "finished", "transitions_lost": lost,
+            "max_recovery_s": max((f["recovery_s"] or float("inf") for f in faults), default=0.0),
+            **audit(folder, progress.fallback_steps),
+            "fallback_steps_seen": len(progress.fallback_steps), "outcomes_seen": len(progress.outcomes_seen),
+            "unexecuted_skipped": critic_counter(folder, "unexecuted_skipped"),
+            "unheard_skipped": critic_counter(folder, "unheard_skipped"),
+            "wall_s": round(time.monotonic() - started, 1), "run_dir": str(folder), "faults": faults}
+
+
+def summary_line(run: dict) -> str:
+    return (f"budget reached {run['budget_reached']}, transitions lost {run['transitions_lost']}, replay gaps "
+            f"{run['replay_gaps']}, duplicates {run['replay_duplicates']}, unexecuted actions stored "
+            f"{run['unexecuted_actions']} (the simulator's fallback ran at {run['fallback_steps_seen']} of the "
+            f"{run['outcomes_seen']} steps it reported; the critic skipped {run['unexecuted_skipped']}), "
+            f"max recovery {run['max_recovery_s']} s, {run['wall_s']} s")
+
+
+def main() -> int:
+    args = parse_args()
+    runs = []
+    for k in range(args.repeat):
+        runs.append(run_once(args, args.seed + k))
+        print(json.dumps({k: v for k, v in runs[-1].items() if k != "faults"}), flush=True)
+    result = {"bench": "faults", "command": " ".join(sys.argv), "runs_count": len(runs),
+              "max_recovery_s": max(r["max_recovery_s"] for r in runs),
+              "max_recovery_s_per_run": [r["max_recovery_s"] for r in runs],
+              "transitions_lost": sum(r["transitions_lost"] for r in runs),
+              **{k: sum(r[k] for r in runs) for k in ("replay_gaps", "replay_duplicates", "unexecuted_actions")},
+              "budget_reached": all(r["budget_reached"] for r in runs), "runs": runs}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
-    rows = "\n".join(f"| {f['fault']} | {f['role']} | {f['at_transitions']} | {f['recovery_s']} |" for f in faults)
+    sections = []
+    for k, run in enumerate(runs, 1):
+        rows = "\n".join(f"| {f['fault']} | {f['role']} | {f['at_transitions']} | {f['recovery_s']} |"
+                         for f in run["faults"])
+        sections.append(f"## Run {k} (seed {run['seed']})\n\n| fault | role | at transitions | recovery s |\n"
+                        f"|---|---|---|---|\n{rows}\n\n{summary_line(run)}\n")
     out.with_suffix(".md").write_text(
-        f"# Faults without loss\n\n`{result['command']}`\n\n| fault | role | at transitions | recovery s |\n"
-        f"|---|---|---|---|\n{rows}\n\nbudget reached {result['budget_reached']}, transitions lost {lost}, "
-        f"replay gaps {result['replay_gaps']}, duplicates {result['replay_duplicates']}, unexecuted actions stored "
-        f"{result['unexecuted_actions']} (the simulator's fallback ran at {result['fallback_steps_seen']} of the "
-        f"{result['outcomes_seen']} steps it reported; the critic skipped {result['unexecuted_skipped']})\n")
-    print(json.dumps({k: v for k, v in result.items() if k != "faults"}))
+        f"# Faults without loss\n\n`{result['command']}`\n\nmax recovery per run "
+        f"{result['max_recovery_s_per_run']} s, transitions lost {result['transitions_lost']}, budget reached "
+        f"{result['budget_reached']}\n\n" + "\n".join(sections))
+    print(json.dumps({k: v for k, v in result.items() if k != "runs"}))
     return 0
 
 

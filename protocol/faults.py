@@ -14,7 +14,9 @@ again what its peers may have missed, so that one lost message costs about
   republishes its last progress while it waits for the next step;
 - an agent answers a request it has answered before from its cache, and adopts the
   critic's Q-gradient count when a gradient it waits for does not come
-  (``GradientCount``).
+  (``GradientCount``);
+- a peer's message that a later one from the same peer has overtaken is lost, and
+  waited for no longer (``peer_message_lost``).
 
 What cannot be recovered is marked, never stored as if it happened
 (``transition_continues``).
@@ -22,6 +24,7 @@ What cannot be recovered is marked, never stored as if it happened
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 FREE_RUN_LEAD = 32
@@ -129,6 +132,15 @@ class GradientCount:
         if critic_count > applied:
             self.lost += critic_count - applied
             self.applied = critic_count
+
+
+def peer_message_lost(step: int, heard_steps: Iterable[int]) -> bool:
+    """Whether a peer's message of ``step``, not heard, will never come: one of a later step from the same peer has
+    been heard. Zenoh keeps order per key, so the earlier one was lost on the way (the transport of a paused peer
+    closes after its lease with what was sent to it) or refused, and a resend brings only a peer's latest
+    messages. An agent waits no longer for it than for one ``Timeouts.message_s`` has given up (zeros, marked
+    unheard): back from a pause, it catches up with its backlog of steps at once, not ``message_s`` per step."""
+    return any(heard > step for heard in heard_steps)
 
 
 def transition_continues(*, episode_start: bool, open_episode: bool, step: int, previous_step: int | None,

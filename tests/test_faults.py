@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from protocol.faults import GradientCount, Timeouts, transition_continues
+from protocol.faults import GradientCount, Timeouts, peer_message_lost, transition_continues
 
 
 def test_every_wait_derives_from_one_timeout_and_nests_inside_the_simulators() -> None:
@@ -15,6 +15,14 @@ def test_every_wait_derives_from_one_timeout_and_nests_inside_the_simulators() -
     assert t.resend_s < t.message_s and Timeouts(2.0).resend_s == 0.5 and Timeouts(600).resend_s == 5.0
     with pytest.raises(ValueError, match="timeout_s"):
         Timeouts(0)
+
+
+def test_a_peer_message_overtaken_by_a_later_one_of_the_same_peer_is_lost() -> None:
+    # Back from a 40 s SIGSTOP, an agent found the states of the steps sent before its transport closed but not
+    # its peer's messages of them, and waited message_s for each: 10 s before it caught up (bench/faults.py).
+    assert peer_message_lost(4404, [4419, 4420])  # the peer's resend of its latest came: 4404 never will
+    assert not peer_message_lost(4404, [])  # nothing later: it may still come (wait, up to message_s)
+    assert not peer_message_lost(4404, [4403, 4404])  # only earlier ones (or this one, held elsewhere)
 
 
 def test_gradient_count_adopts_the_critics_count_after_a_loss_or_a_restart() -> None:
