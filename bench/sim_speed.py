@@ -1,4 +1,4 @@
-"""Env steps per second vs the bare MuJoCo floor, on one core.
+"""Env steps per second vs the bare MuJoCo floor, on one core; and with a fixed city vs random cities.
 
 The floor is what a step cannot avoid: the same 6 `mj_step` calls and the same
 two camera renders (front at the front size, top at the top size) on the same
@@ -7,7 +7,14 @@ replays the env's own trajectory (the recorded wrenches and resets), because
 render time depends on what the cameras see. Env and floor run in alternating
 blocks so that load from other jobs hits both alike; figures are block medians.
 
-Usage: .venv/bin/python bench/sim_speed.py [--blocks 40] [--steps 25] [--out bench/results]
+Random cities (``--sim-random-cities``): the default preset's env with a fixed city and with a city drawn
+and repainted at every reset, in alternating blocks of one short episode each (``--city-episode-steps``
+steps of random actions after a reset with a training episode's seed, so every block of the random env is
+another city). Steps/s are totals over the blocks, resets included; the ratio is random over fixed. Short
+episodes are the hard case: the repainting is paid once per episode.
+
+Usage: .venv/bin/python bench/sim_speed.py [--blocks 40] [--steps 25] [--city-blocks 60]
+       [--city-episode-steps 30] [--out bench/results]
 Ends with one line of JSON.
 """
 
@@ -35,6 +42,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from simulator import parallel_env  # noqa: E402
+from simulator.config import drawn_city  # noqa: E402
 from simulator.scene import FRONT_CAMERA, TOP_CAMERA  # noqa: E402
 
 # CPU time of this process, not wall time: the machine is shared, and a block
@@ -177,6 +185,59 @@ def measure(preset: str, blocks: int, steps: int) -> dict[str, float]:
     }
 
 
+def measure_cities(blocks: int, episode_steps: int, count: int) -> dict[str, float]:
+    """Env steps/s with a fixed city, with random cities, and with those cities each compiled once."""
+    cities = [drawn_city(2 * k) for k in range(count)]  # the random env's cities: block b resets with seed 2(b % n)
+    envs = {"fixed": parallel_env(), "random": parallel_env(random_cities=True)}
+    compiled = {city: parallel_env(layout_seed=city) for city in cities}
+    for env in [*envs.values(), *compiled.values()]:
+        env.reset(seed=0)
+        _env_block(env, 10, np.random.default_rng(0))  # warm-up: GL contexts, caches
+    names = ("fixed", "random", "compiled")
+    steps = dict.fromkeys(names, 0)
+    seconds = dict.fromkeys(names, 0.0)
+    resets: dict[str, list[float]] = {name: [] for name in names}
+    for block in range(blocks):
+        seed = 2 * (block % count)  # a training episode's seed: the random env repaints city 1000 + seed
+        runs = [("fixed", envs["fixed"]), ("random", envs["random"]), ("compiled", compiled[drawn_city(seed)])]
+        for name, env in runs[block % 3:] + runs[:block % 3]:  # none always runs first
+            rng = np.random.default_rng(block)  # the same actions for all
+            start = CLOCK()
+            env.reset(seed=seed)
+            resets[name].append(CLOCK() - start)
+            n = 0
+            while n < episode_steps and env.agents:
+                action = rng.uniform(-1, 1, size=2).astype(np.float32)
+                env.step({"uav1": action, "uav2": np.zeros(0, np.float32)})
+                n += 1
+            steps[name] += n
+            seconds[name] += CLOCK() - start
+    world = envs["random"].world
+    repaint = []
+    for k in range(200):  # the repainting alone: draw the city, write it into the model
+        start = CLOCK()
+        world.set_city(drawn_city(2 * k + 1))
+        repaint.append(CLOCK() - start)
+    for env in [*envs.values(), *compiled.values()]:
+        env.close()
+    rate = {name: steps[name] / seconds[name] for name in names}
+    return {
+        "blocks": blocks,
+        "episode_steps": episode_steps,
+        "cities": cities,
+        "fixed_city_steps_per_s": round(rate["fixed"], 1),
+        "random_cities_steps_per_s": round(rate["random"], 1),
+        "same_cities_compiled_steps_per_s": round(rate["compiled"], 1),
+        "random_cities_ratio": round(rate["random"] / rate["fixed"], 3),
+        "repainting_ratio": round(rate["random"] / rate["compiled"], 3),
+        "fixed_city_reset_ms": round(1e3 * statistics.median(resets["fixed"]), 2),
+        "random_cities_reset_ms": round(1e3 * statistics.median(resets["random"]), 2),
+        "same_cities_compiled_reset_ms": round(1e3 * statistics.median(resets["compiled"]), 2),
+        "set_city_ms": round(1e3 * statistics.median(repaint), 2),
+        "mean_episode_steps": {name: round(steps[name] / blocks, 1) for name in names},
+    }
+
+
 def measure_ground_truth(steps: int) -> float:
     env = parallel_env(observation="ground_truth")
     env.reset(seed=0)
@@ -191,6 +252,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--blocks", type=int, default=40, help="alternating blocks per preset")
     parser.add_argument("--steps", type=int, default=25, help="steps per block")
+    parser.add_argument("--city-blocks", type=int, default=120,
+                        help="alternating one-episode blocks per env of the fixed vs random cities comparison")
+    parser.add_argument("--city-count", type=int, default=12,
+                        help="how many cities the random env cycles through (each also compiled once)")
+    parser.add_argument("--city-episode-steps", type=int, default=30,
+                        help="steps of each episode of that comparison (fewer if it ends sooner)")
     parser.add_argument("--cpu", type=int, default=None, help="CPU to pin to (default: the last)")
     parser.add_argument("--out", type=Path, default=None,
                         help="folder for sim_speed.json and sim_speed.md (sim_speed_wall.* with --clock wall)")
@@ -203,6 +270,7 @@ def main() -> int:
     os.sched_setaffinity(0, {cpu})
 
     results = {preset: measure(preset, args.blocks, args.steps) for preset in ("default", "paper")}
+    cities = measure_cities(args.city_blocks, args.city_episode_steps, args.city_count)
     gt_sps = measure_ground_truth(1000)
     summary = {
         "bench": "sim_speed",
@@ -215,6 +283,12 @@ def main() -> int:
         "paper_floor_steps_per_s": results["paper"]["floor_steps_per_s"],
         "paper_ratio_to_floor": results["paper"]["ratio_to_floor"],
         "ground_truth_steps_per_s": gt_sps,
+        "fixed_city_steps_per_s": cities["fixed_city_steps_per_s"],
+        "random_cities_steps_per_s": cities["random_cities_steps_per_s"],
+        "random_cities_ratio": cities["random_cities_ratio"],
+        "same_cities_compiled_steps_per_s": cities["same_cities_compiled_steps_per_s"],
+        "repainting_ratio": cities["repainting_ratio"],
+        "set_city_ms": cities["set_city_ms"],
         "cpus_used": 1,
         "clock": args.clock,
     }
@@ -223,10 +297,15 @@ def main() -> int:
               f"{r['steps_per_s']:7.1f} env steps/s, floor {r['floor_steps_per_s']:7.1f}, "
               f"ratio {r['ratio_to_floor']:.3f}")
     print(f"ground_truth (no rendering): {gt_sps:.1f} env steps/s")
+    c = cities
+    print(f"default preset, {c['episode_steps']}-step episodes: fixed city {c['fixed_city_steps_per_s']:.1f} env "
+          f"steps/s, random cities {c['random_cities_steps_per_s']:.1f} (ratio {c['random_cities_ratio']:.3f}), "
+          f"the same {len(c['cities'])} cities compiled once each {c['same_cities_compiled_steps_per_s']:.1f} "
+          f"(ratio {c['repainting_ratio']:.3f}); repainting {c['set_city_ms']:.2f} ms per episode")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         command = "python " + " ".join(["bench/sim_speed.py", *sys.argv[1:]])
-        record = {**summary, "presets": results, "command": command,
+        record = {**summary, "presets": results, "random_cities": cities, "command": command,
                   "mujoco": mujoco.__version__, "machine": platform.machine(),
                   "cpu_count": os.cpu_count(), "loadavg_1min": round(os.getloadavg()[0], 2),
                   "date_utc": time.strftime("%Y-%m-%dT%H:%MZ",
@@ -243,13 +322,35 @@ def main() -> int:
         ]
         lines += [f"| {p} | {r['front_hw']} | {r['top_hw']} | {r['steps_per_s']} | "
                   f"{r['floor_steps_per_s']} | {r['ratio_to_floor']} |" for p, r in results.items()]
+        c = cities
         lines += ["", f"Ground-truth observations (no rendering): {gt_sps} env steps/s.", "",
                   "Targets: ratio to floor >= 0.9; >= 30 env steps/s at the paper preset on one "
                   f"core. Load average (1 min) at the end: {record['loadavg_1min']} on "
                   f"{record['cpu_count']} CPUs (other jobs were running).", "",
                   "Floor: the same 6 mj_step calls and the same two camera renders per step on "
                   "the same model, replaying the env's trajectory (recorded wrenches and resets), "
-                  "without env logic. Medians of alternating blocks; random actions.", ""]
+                  "without env logic. Medians of alternating blocks; random actions.", "",
+                  "## Fixed city vs random cities (`--sim-random-cities`)", "",
+                  f"Default preset, cameras. Blocks of one episode each: a reset with a training episode's seed, "
+                  f"then up to {c['episode_steps']} steps of random actions, the three envs in turn ({c['blocks']} "
+                  f"blocks each). The random env repaints its model at every reset and cycles through "
+                  f"{len(c['cities'])} cities ({c['cities'][0]}, {c['cities'][1]}, ..., {c['cities'][-1]}); the third "
+                  "env is one env per city of those, each compiled once with that city's layout (in the fixed "
+                  "city's light), so it shows the same buildings without repainting anything. Totals over the "
+                  "blocks, resets included.", "",
+                  "| env | env steps/s | reset ms (median) | steps per episode |", "|---|---|---|---|",
+                  *[f"| {label} | {c[key + '_steps_per_s']} | {c[key + '_reset_ms']} | "
+                    f"{c['mean_episode_steps'][name]} |"
+                    for label, key, name in (("fixed city (`layout_seed` 0)", "fixed_city", "fixed"),
+                                             ("random cities, repainted at each reset", "random_cities", "random"),
+                                             ("the same cities, compiled once each", "same_cities_compiled",
+                                              "compiled"))],
+                  "",
+                  f"Random cities / fixed city: {c['random_cities_ratio']}; random cities / the same cities compiled: "
+                  f"{c['repainting_ratio']} (the cost of repainting; target >= 0.9 for both). Drawing and "
+                  f"repainting one city (`World.set_city`) alone: {c['set_city_ms']} ms (median of 200). The first "
+                  "ratio also holds what the cities show: another city's buildings take another time to render "
+                  "than city 0's.", ""]
         (args.out / f"sim_speed{suffix}.md").write_text("\n".join(lines))
     print(json.dumps(summary))
     return 0
