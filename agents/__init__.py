@@ -1,12 +1,24 @@
 """Agent side of learn2comm: actor-encoders, autoencoder, image buffer, exploration.
 
 Pure modules (no bus import); an agent node wires bus topics to ``AgentLearner``.
+
+The names below load on first use, so that a process that reads only ``agents.config`` (the supervisor of
+``l2c up``, a CLI's --help) does not import torch.
 """
 
-from agents.config import AgentConfig
-from agents.image_buffer import ImageBuffer
-from agents.learner import AgentLearner, AgentSpec
-from agents.networks import ActorHead, ConvDecoder, ConvEncoder
+from __future__ import annotations
 
-__all__ = ["AgentConfig", "AgentLearner", "AgentSpec", "ActorHead", "ConvDecoder", "ConvEncoder",
-           "ImageBuffer"]
+import importlib
+from typing import Any
+
+_HOMES = {"AgentConfig": "agents.config", "ImageBuffer": "agents.image_buffer", "AgentLearner": "agents.learner",
+          "AgentSpec": "agents.learner", "ActorHead": "agents.networks", "ConvDecoder": "agents.networks",
+          "ConvEncoder": "agents.networks"}
+
+__all__ = sorted(_HOMES)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOMES:
+        raise AttributeError(f"module 'agents' has no attribute {name!r}")
+    return getattr(importlib.import_module(_HOMES[name]), name)

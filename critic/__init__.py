@@ -2,10 +2,22 @@
 
 Pure modules (no bus import); a critic node wires bus topics to ``CentralCritic`` and
 ``ReplayBuffer``.
+
+The names below load on first use, so that a process that reads only ``critic.config`` does not import torch.
 """
 
-from critic.config import CriticConfig
-from critic.learner import CentralCritic
-from critic.replay import ReplayBuffer, TransitionBatch
+from __future__ import annotations
 
-__all__ = ["CentralCritic", "CriticConfig", "ReplayBuffer", "TransitionBatch"]
+import importlib
+from typing import Any
+
+_HOMES = {"CriticConfig": "critic.config", "CentralCritic": "critic.learner", "ReplayBuffer": "critic.replay",
+          "TransitionBatch": "critic.replay"}
+
+__all__ = sorted(_HOMES)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOMES:
+        raise AttributeError(f"module 'critic' has no attribute {name!r}")
+    return getattr(importlib.import_module(_HOMES[name]), name)

@@ -2,15 +2,27 @@
 
 `parallel_env(**kwargs)` returns the PettingZoo ParallelEnv; kwargs are
 `SimConfig` fields.
+
+The names below load on first use, so that a process that reads only ``simulator.config`` (the supervisor
+of ``l2c up``) does not import MuJoCo.
 """
 
+from __future__ import annotations
+
+import importlib
 import os
+from typing import Any
 
 # MuJoCo picks its GL backend when first imported; EGL is the one that works
 # offscreen on this CPU-only machine (osmesa and glfw fail).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from simulator.config import SimConfig  # noqa: E402
-from simulator.env import UrbanSearchEnv, parallel_env  # noqa: E402
+_HOMES = {"SimConfig": "simulator.config", "UrbanSearchEnv": "simulator.env", "parallel_env": "simulator.env"}
 
-__all__ = ["SimConfig", "UrbanSearchEnv", "parallel_env"]
+__all__ = sorted(_HOMES)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOMES:
+        raise AttributeError(f"module 'simulator' has no attribute {name!r}")
+    return getattr(importlib.import_module(_HOMES[name]), name)

@@ -15,7 +15,7 @@ from deploy.orchestrate.secure import SUPERVISOR, config_path, make_credentials
 from deploy.orchestrate.supervisor import RoleProcess
 from deploy.orchestrate.up_config import UpConfig
 from protocol.bus import BusConfig
-from simulator.node import SimNodeConfig
+from simulator.node_config import SimNodeConfig
 
 log = logging.getLogger("l2c.up")
 
