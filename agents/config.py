@@ -130,6 +130,13 @@ class AgentConfig:
     encoder_pretrain_step: int = 1_000
     """Env step of the pre-training burst; no encoder updates before it (>= 1)."""
 
+    encoder_pretrain_lag: int = 1_000
+    """Env steps from the start of the pre-training burst to the step from which the agent encodes with its
+    result (>= 0). The burst runs on a thread meanwhile, on the images seen up to its start, and the agent (and
+    its peers, in a lockstep run) keeps stepping with the encoder it had, waiting at a step only while the thread
+    is behind a steady pace (n/lag of the updates after n steps). 0: the burst is done at once, and the agent
+    (with its peers) waits for the whole of it."""
+
     encoder_ema: float = 0.0
     """Rate of the feature encoder, what makes the features sent to the critic and read by the actor:
     0 = the trained encoder itself; in (0, 1], an exponential moving average of it,
@@ -162,6 +169,7 @@ class AgentConfig:
         _check(self.foreground_weight >= 0, "foreground_weight", self.foreground_weight, "must be >= 0")
         _check(self.encoder_pretrain_updates >= 0, "encoder_pretrain_updates",
                self.encoder_pretrain_updates, "must be >= 0")
+        _check(self.encoder_pretrain_lag >= 0, "encoder_pretrain_lag", self.encoder_pretrain_lag, "must be >= 0")
         _check(self.encoder_pretrain_step >= 1, "encoder_pretrain_step", self.encoder_pretrain_step,
                "must be >= 1")
         _check(0 <= self.encoder_ema <= 1, "encoder_ema", self.encoder_ema, "must be in [0, 1]")

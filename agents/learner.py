@@ -18,12 +18,10 @@ Device: the networks, optimiser state and update tensors live on ``device`` (see
 ``common.device``); every call takes CPU tensors / ndarrays (or tensors on any device) and returns
 CPU ones, and ``state_dict`` is all CPU, so nodes and checkpoints never see the device.
 
-Design choice (documented in README/DESIGN): the replay buffer holds the features f(v)
-computed at collection time, never images, so the policy gradient trains the actor head on
-top of features; the shared convolution layers are trained only by reconstruction on the
-agent's local image buffer, at the slowest time scale (smallest, fastest-decaying step size
-and/or every k env steps). Stored features therefore lag the current encoder; the slow time
-scale keeps that drift small relative to the critic's tracking.
+Design choice (docs/architecture.md): the replay holds the features f(v) computed at collection time, never
+images, so the policy gradient trains the actor head on top of features; the encoder learns by reconstruction
+on the local image buffer at the slowest time scale (or is frozen after a pre-training burst,
+``agents.pretraining``), which keeps the stored features' lag behind the current encoder small.
 """
 
 from __future__ import annotations
@@ -44,9 +42,11 @@ from agents.networks import (
     as_float_image,
     random_shift,
 )
+from agents.pretraining import PretrainingBurst
 from agents.schedules import linear_decay
 from common.device import CPU, to_cpu
 from common.nn import RunningNorm, flat_size, flat_weights, load_flat_weights, soft_update
+from common.optim import Adam, LambdaSchedule
 from common.schedules import step_size_factor
 from protocol.layout import AgentLayout
 
@@ -65,12 +65,12 @@ def foreground_weighted_mean(error: torch.Tensor, target: torch.Tensor, backgrou
     return (weight * error).mean() / weight.mean()
 
 
-def make_autoencoder(image_shape: tuple[int, int, int], feature_dim: int, config: AgentConfig
-                     ) -> tuple[torch.nn.Module, torch.nn.Module]:
+def make_autoencoder(image_shape: tuple[int, int, int], feature_dim: int,
+                     config: AgentConfig) -> tuple[torch.nn.Module, torch.nn.Module]:
     """The encoder and decoder that ``config.encoder`` names (see ``agents.networks``)."""
     if config.encoder == "keypoints":
-        encoder = KeypointEncoder(image_shape, feature_dim, config.conv_channels,
-                                  config.conv_layers, config.encoder_norm)
+        encoder = KeypointEncoder(image_shape, feature_dim, config.conv_channels, config.conv_layers,
+                                  config.encoder_norm)
         return encoder, KeypointDecoder(encoder, image_shape, config.conv_channels)
     encoder = ConvEncoder(image_shape, feature_dim, config.conv_channels, config.conv_layers,
                           config.encoder_norm)
@@ -92,10 +92,11 @@ class AgentLearner:
     """Actor-encoder of one agent with its optimisers, schedules and local image buffer."""
 
     def __init__(self, spec: AgentSpec, config: AgentConfig, seed: int = 0, device: torch.device = CPU,
-                 actor_only: bool = False) -> None:
+                 actor_only: bool = False, keeps_images: bool = True) -> None:
         """``actor_only``: the critic's copy of the actor (``LearnConfig.actors_learn_at = "critic"``), without
         autoencoder or images (the autoencoder is built and dropped all the same, so that the copy starts from this
-        agent's weights)."""
+        agent's weights). ``keeps_images`` False: nothing reads the images after the pre-training burst (a frozen
+        encoder), so the buffer is freed when it starts."""
         self.spec, self.config = spec, config
         self.device = device
         self.rng = np.random.default_rng(seed)
@@ -103,6 +104,8 @@ class AgentLearner:
         torch.manual_seed(seed)
         self.encoder = self.decoder = self.feature_encoder = None
         self.image_buffer = None
+        self.keeps_images = keeps_images
+        self.pretraining: PretrainingBurst | None = None  # while its thread runs (agents.pretraining)
         if spec.image_shape is not None and actor_only:
             make_autoencoder(spec.image_shape, spec.feature_dim, config)  # the same draws before the actor's
         elif spec.image_shape is not None:
@@ -118,18 +121,14 @@ class AgentLearner:
                 self.feature_encoder = copy.deepcopy(self.encoder)
                 for p in self.feature_encoder.parameters():
                     p.requires_grad_(False)
-            self.ae_opt = torch.optim.Adam(
-                list(self.encoder.parameters()) + list(self.decoder.parameters()),
-                lr=config.encoder_lr)
-            self.ae_sched = torch.optim.lr_scheduler.LambdaLR(
-                self.ae_opt, lambda t: step_size_factor(t, config.lr_decay_steps,
-                                                        config.encoder_lr_power))
+            self.ae_opt = Adam(list(self.encoder.parameters()) + list(self.decoder.parameters()), lr=config.encoder_lr)
+            self.ae_sched = LambdaSchedule(
+                self.ae_opt, lambda t: step_size_factor(t, config.lr_decay_steps, config.encoder_lr_power))
             self.image_buffer = ImageBuffer(config.image_buffer_size, spec.image_shape)
             # Running mean of the reconstruction targets: the "background" that the
             # foreground-weighted loss measures pixels against.
             self.target_mean = torch.zeros(0, device=device)
-            self._drift_images: np.ndarray | None = None
-            self._drift_features: np.ndarray | None = None
+            self._drift: dict[str, np.ndarray] = {}  # feature_drift's fixed "images" and their last "features"
         self.actor = self.target_actor = None
         if spec.ext_action_dim > 0:
             self.actor = ActorHead(spec.obs_dim, spec.vector_dim, spec.ext_action_dim,
@@ -137,17 +136,15 @@ class AgentLearner:
             self.target_actor = copy.deepcopy(self.actor)
             for p in self.target_actor.parameters():
                 p.requires_grad_(False)
-            self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr,
-                                              foreach=True)
-            self.actor_sched = torch.optim.lr_scheduler.LambdaLR(
-                self.actor_opt, lambda t: step_size_factor(t, config.lr_decay_steps,
-                                                           config.actor_lr_power))
+            self.actor_opt = Adam(self.actor.parameters(), lr=config.actor_lr, foreach=True)
+            self.actor_sched = LambdaSchedule(
+                self.actor_opt, lambda t: step_size_factor(t, config.lr_decay_steps, config.actor_lr_power))
         self.message_decoder = None
         if config.message_reconstruction > 0 and spec.message_dim and spec.own_obs_dim:
             # Built after the actor, so the actor's initial weights do not depend on it; not part of the actor,
             # so nothing of it crosses the wire (actor_weights).
             self.message_decoder = torch.nn.Linear(spec.message_dim, spec.own_obs_dim).to(device)
-            self.message_decoder_opt = torch.optim.Adam(self.message_decoder.parameters(), lr=config.actor_lr)
+            self.message_decoder_opt = Adam(self.message_decoder.parameters(), lr=config.actor_lr)
         torch.random.set_rng_state(gen_state)
         self._scratch_actor: ActorHead | None = None  # where sent weights are checked before they are used
         self._norm_rows: list[np.ndarray] = []  # the critic's copy: observations not yet in its statistics
@@ -437,41 +434,63 @@ class AgentLearner:
     def scheduled_encoder_steps(self, step: int, every: int) -> dict[str, float]:
         """The autoencoder updates that env step ``step`` (1-based) calls for.
 
-        Without pre-training: one update every ``every`` steps. With
-        ``encoder_pretrain_updates`` N > 0: none before ``encoder_pretrain_step``, N at once
-        on the images of the warm-up (random actions) when it is reached, then one every
-        ``every`` steps (the slowest time scale), or none with ``every`` 0 (frozen after the burst)."""
+        Without pre-training: one update every ``every`` steps. With ``encoder_pretrain_updates`` N > 0: none
+        before ``encoder_pretrain_step``; there, N updates on the images of the warm-up (random actions), at once
+        with ``encoder_pretrain_lag`` 0, else on a thread, taken ``encoder_pretrain_lag`` steps later
+        (``agents.pretraining``); then one every ``every`` steps, or none with ``every`` 0 (frozen)."""
         c = self.config
-        if self.encoder is None:
+        if self.encoder is None or (c.encoder_pretrain_updates > 0 and step < c.encoder_pretrain_step):
             return {}
-        if c.encoder_pretrain_updates > 0:
-            if step < c.encoder_pretrain_step:
-                return {}
-            if self.encoder_updates == 0:  # reached (or passed, by an agent catching up after a restart)
-                metrics: dict[str, float] = {}
-                for _ in range(c.encoder_pretrain_updates):
-                    metrics = self.encoder_step()
-                return {f"pretrain_{k}": v for k, v in metrics.items()}
+        if c.encoder_pretrain_updates > 0 and self.encoder_updates == 0:  # or passed, catching up after a restart
+            return {f"pretrain_{k}": v for k, v in self._pretraining_steps(step).items()}
         if every == 0 or step % every:
             return {}
         return self.encoder_step()
+
+    def _pretraining_steps(self, step: int) -> dict[str, float]:
+        """The burst: at once (lag 0), or started on a thread and taken when due (``agents.pretraining``)."""
+        c = self.config
+        if c.encoder_pretrain_lag == 0:
+            metrics: dict[str, float] = {}
+            for _ in range(c.encoder_pretrain_updates):
+                metrics = self.encoder_step()
+            self._release_images()
+            return metrics
+        if self.pretraining is None:  # on a copy of the images seen so far, with a seed drawn now
+            self.pretraining = PretrainingBurst(self, self.image_buffer.copy(), int(self.rng.integers(2**63)))
+            self._release_images()
+        if step < c.encoder_pretrain_step + c.encoder_pretrain_lag:
+            self.pretraining.keep_pace((step - c.encoder_pretrain_step) / c.encoder_pretrain_lag)
+            return {}
+        metrics, self.pretraining = self.pretraining.finish(self), None
+        return metrics
+
+    def _release_images(self) -> None:
+        """Keep the drift images; free the buffer if nothing reads it after the burst (``keeps_images``)."""
+        self._drift_images()
+        if not self.keeps_images:
+            self.image_buffer.close()
 
     def feature_drift(self) -> dict[str, float]:
         """How far the features of a fixed image set moved since the last call.
 
         The set is the first 64 images of the local buffer, fixed at the first call; the
         figure is the mean L2 norm of f_now(v) - f_then(v), next to the mean feature norm."""
-        if self.encoder is None or len(self.image_buffer) == 0:
+        images = self._drift_images() if self.encoder is not None else None
+        if images is None:
             return {}
-        if self._drift_images is None:
-            self._drift_images = self.image_buffer.images[: min(64, len(self.image_buffer))].copy()
-        features = self.encode(self._drift_images)
+        features = self.encode(images)
         out = {"feature_norm": float(np.linalg.norm(features, axis=1).mean())}
-        if self._drift_features is not None:
-            out["feature_drift"] = float(np.linalg.norm(features - self._drift_features,
-                                                        axis=1).mean())
-        self._drift_features = features
+        if "features" in self._drift:
+            out["feature_drift"] = float(np.linalg.norm(features - self._drift["features"], axis=1).mean())
+        self._drift["features"] = features
         return out
+
+    def _drift_images(self) -> np.ndarray | None:
+        """feature_drift's image set: the buffer's first 64 images, fixed once there are any."""
+        if "images" not in self._drift and len(self.image_buffer):
+            self._drift["images"] = self.image_buffer.images[: min(64, len(self.image_buffer))].copy()
+        return self._drift.get("images")
 
     def encoder_step(self, images: np.ndarray | None = None) -> dict[str, float]:
         """One autoencoder step on a batch from the image buffer (or the given images)."""
@@ -545,6 +564,8 @@ class AgentLearner:
                      image_buffer=self.image_buffer.state_dict(), target_mean=self.target_mean)
             if self.feature_encoder is not self.encoder:
                 s["feature_encoder"] = self.feature_encoder.state_dict()
+            if self.pretraining is not None:
+                s["pretraining"] = self.pretraining.state_dict()
         return to_cpu(s)
 
     def load_state_dict(self, s: dict) -> None:
@@ -575,3 +596,5 @@ class AgentLearner:
             self.ae_sched.load_state_dict(s["ae_sched"])
             self.image_buffer.load_state_dict(s["image_buffer"])
             self.target_mean = s.get("target_mean", torch.zeros(0)).clone().to(self.device)
+            # Last: the burst's thread starts from the autoencoder as loaded.
+            self.pretraining = PretrainingBurst.resume(self, s["pretraining"]) if "pretraining" in s else None

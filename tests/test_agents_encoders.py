@@ -23,7 +23,7 @@ def _blob_images(n, rng, shape=(3, 32, 32), size=4):
 
 
 def _learner(shape=(3, 32, 32), feature_dim=8, **kw):
-    kw = {"encoder_lr": 2e-3, **kw}
+    kw = {"encoder_lr": 2e-3, "encoder_pretrain_lag": 0, **kw}  # the burst at once (on a thread: test_pretraining)
     config = AgentConfig(feature_dim=feature_dim, conv_channels=16, conv_layers=3,
                          image_buffer_size=512, **kw)
     spec = AgentSpec("cam", 0, shape, 0, 0, 0, feature_dim)

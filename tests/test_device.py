@@ -38,7 +38,8 @@ def _config(run_dir: Path, device: str, **overrides: object) -> SerialConfig:
                 total_steps=40, learning_starts=10, eval_every=0, run_dir=str(run_dir), progress=False,
                 checkpoint_every=0, log_every=20, encoder_every=2, device=device,
                 agent=dict(message_size=2, hidden=16, feature_dim=6, conv_channels=4, conv_layers=2, encoder_batch=8,
-                           encoder_pretrain_updates=2, encoder_pretrain_step=12),
+                           encoder_pretrain_updates=2, encoder_pretrain_step=12,
+                           encoder_pretrain_lag=0),
                 critic=dict(hidden=16, batch_size=16, replay_capacity=500))
     base.update(overrides)
     return serial_preset("paper_td3", **base)

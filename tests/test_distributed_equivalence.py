@@ -57,9 +57,11 @@ def training(observation: str) -> SerialConfig:
             learning_starts=10,
             seed=3,
             encoder_every=4,
-            # the default keypoint encoder, its pre-training burst at step 20 and its later updates
+            # the default keypoint encoder, its pre-training burst from step 20 (on a thread, in use from step 30)
+            # and its later updates
             agent=AgentConfig(hidden=32, hidden_layers=1, feature_dim=8, conv_channels=8, conv_layers=3,
-                              encoder_batch=8, encoder_pretrain_updates=3, encoder_pretrain_step=20),
+                              encoder_batch=8, encoder_pretrain_updates=3, encoder_pretrain_step=20,
+                              encoder_pretrain_lag=10),
             critic=CriticConfig(hidden=32, hidden_layers=1, batch_size=16, replay_capacity=1000),
         ),
     )

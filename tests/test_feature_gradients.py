@@ -86,7 +86,8 @@ def test_the_serial_trainer_steps_each_camera_encoder_on_the_images_behind_the_s
                  total_steps=300, learning_starts=200, eval_every=0, run_dir=str(tmp_path), progress=False,
                  checkpoint_every=0, seed=0, feature_gradient_weight=1.0,
                  agent=dict(message_size=1, hidden=16, encoder="keypoints", encoder_norm="group", conv_channels=4,
-                            conv_layers=3, feature_dim=4, encoder_pretrain_updates=5, encoder_pretrain_step=20),
+                            conv_layers=3, feature_dim=4, encoder_pretrain_updates=5, encoder_pretrain_step=20,
+                            encoder_pretrain_lag=20),
                  critic=dict(hidden=16, batch_size=32, replay_capacity=1000))
     trainer = SerialTrainer(cfg, env_fn=lambda: parallel_env(speaker_image="blob"))
     speaker = trainer.agents[0]

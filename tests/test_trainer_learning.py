@@ -60,7 +60,7 @@ def test_listener_learns_from_what_the_speaker_sees_in_its_image(tmp_path):
                             encoder="keypoints", encoder_norm="group", conv_channels=16,
                             conv_layers=3, feature_dim=8, reconstruction="foreground",
                             encoder_pretrain_updates=150,
-                            encoder_pretrain_step=400),
+                            encoder_pretrain_step=400, encoder_pretrain_lag=0),
                  critic=dict(hidden=64, batch_size=128, replay_capacity=20_000))
     trainer = SerialTrainer(cfg, env_fn=lambda: parallel_env(speaker_image="blob"))
     history = trainer.train()

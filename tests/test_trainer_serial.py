@@ -23,7 +23,7 @@ def _cfg(tmp_path, **kw):
                 encoder_every=2,
                 agent=dict(message_size=2, hidden=16, feature_dim=6, conv_channels=4,
                            conv_layers=2, encoder_batch=8, encoder_pretrain_updates=2,
-                           encoder_pretrain_step=20),
+                           encoder_pretrain_step=20, encoder_pretrain_lag=20),
                 critic=dict(hidden=16, batch_size=16, replay_capacity=500))
     base.update(kw)
     return serial_preset("paper_td3", **base)

@@ -64,7 +64,15 @@ def agent_learner(config: LearnConfig, team: Sequence[str], layout: AgentLayout,
         size = config.agent.image_buffer_size
         check_fits("agent.image_buffer_size", size, size * int(np.prod(layout.image_shape)))
     return AgentLearner(layout, config.agent, seed=agent_seed(config.seed, list(team).index(layout.name)),
-                        device=device)
+                        device=device, keeps_images=images_read_after_pretraining(config))
+
+
+def images_read_after_pretraining(config: LearnConfig) -> bool:
+    """Whether anything reads an agent's images after its encoder's pre-training burst: the encoder's own
+    updates (``encoder_every``) or its steps down the critic's loss (``feature_gradient_weight``). Not with a
+    frozen encoder, the default: then the image buffer is freed when the burst starts."""
+    return (config.agent.encoder_pretrain_updates == 0 or config.encoder_every > 0
+            or config.feature_gradient_weight > 0)
 
 
 def actor_copies(config: LearnConfig, team: Sequence[str], layouts: Sequence[AgentLayout],
