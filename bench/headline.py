@@ -408,6 +408,23 @@ def eval_curve(folder: Path, parts: list[dict[str, Any]]) -> list[dict[str, Any]
     return curve
 
 
+def unheard_messages(folder: Path) -> dict[str, int]:
+    """The run's messages that did not arrive in time (an agent stepped on zeros: ``agent/<id>/message_timeouts``)
+    and the transitions the critic left out for it (``critic/unheard_skipped``), from metrics.csv. Each is a
+    process's running count, which a restart begins again at 0: the total adds up its increments."""
+    totals: dict[str, int] = {}
+    last: dict[tuple[str, str], float] = {}
+    for row in metric_rows(folder):
+        name = row["name"]
+        if not (name.endswith("/message_timeouts") or name == "critic/unheard_skipped"):
+            continue
+        value, key = float(row["value"]), (row["source"], name)
+        before = last.get(key, 0.0)
+        totals[name] = totals.get(name, 0) + int(value - before if value >= before else value)
+        last[key] = value
+    return dict(sorted(totals.items()))
+
+
 def image_sizes(folder: Path) -> dict[str, Any]:
     with open(folder / "config.toml", "rb") as f:
         sim = tomllib.load(f).get("sim", {})
@@ -445,6 +462,7 @@ def seed_figures(args: argparse.Namespace, record: dict[str, Any]) -> dict[str, 
         "eval_curve": curve, "rss_mb_max_per_role": record["rss_mb_max_per_role"],
         "rss_mb_total_max": record["rss_mb_total_max"],
         "rss_mb_learning_roles_total_max": record["rss_mb_learning_roles_total_max"],
+        "unheard_messages": unheard_messages(paths.folder),
         "image_sizes": image_sizes(paths.folder), "up_commands": record["up_commands"],
         "final_eval_command": record["final_eval"]["command"],
     }
@@ -517,6 +535,7 @@ def aggregate(args: argparse.Namespace, per_seed: list[dict[str, Any]]) -> dict[
         "wall_s_to_90pct_per_seed": [s["wall_s_to_90pct"] for s in per_seed],
         "wall_s_to_90pct_known_per_seed": [s["wall_s_to_90pct_known"] for s in per_seed],
         "env_steps_per_s_per_seed": [s["env_steps_per_s"] for s in per_seed],
+        "unheard_messages_per_seed": [sum(s["unheard_messages"].values()) for s in per_seed],
         "rss_mb_total_max": rss_total,
         "rss_mb_learning_roles_total_max": max((s["rss_mb_learning_roles_total_max"] for s in per_seed), default=0.0),
         "rss_mb_max_per_role": dict(sorted(rss_roles.items())),
@@ -551,8 +570,8 @@ def markdown(result: dict[str, Any]) -> str:
         f"Images: front {sizes.get('front_hw')}, top {sizes.get('top_hw')} (sim preset `{sizes.get('sim_preset')}`).",
         "", "```", result["command"], "```", "",
         "| seed | final success [Wilson 95%] | messages zeroed | first >= 90% at | wall s to 90% (known) "
-        "| env steps/s | network B/step | RSS total max MB |",
-        "|---|---|---|---|---|---|---|---|",
+        "| env steps/s | network B/step | RSS total max MB | unheard messages |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for s in result["per_seed"]:
         live, zero = s["final_live"], s["final_zero"]
@@ -561,7 +580,7 @@ def markdown(result: dict[str, Any]) -> str:
             f"| {zero['success_rate']:.2f} [{zero['ci95'][0]:.3f}-{zero['ci95'][1]:.3f}] "
             f"| {fmt(s['first_env_steps_to_90pct'], ',')} | {fmt(s['wall_s_to_90pct'])} "
             f"({fmt(s['wall_s_to_90pct_known'])}) | {fmt(s['env_steps_per_s'])} | {fmt(s['network_bytes_per_step'])} "
-            f"| {s['rss_mb_total_max']:,.0f} |")
+            f"| {s['rss_mb_total_max']:,.0f} | {sum(s['unheard_messages'].values())} |")
     live, zero = result["final_success_rate_pooled"], result["final_success_rate_zero_messages_pooled"]
     lines += ["", f"Pooled: {live['successes']}/{live['episodes']} live, Wilson {live['ci95'][0]:.3f}-"
               f"{live['ci95'][1]:.3f}; {zero['successes']}/{zero['episodes']} messages zeroed, Wilson "
@@ -586,7 +605,7 @@ def one_line(result: dict[str, Any]) -> dict[str, Any]:
     keys = ("bench", "runner", "commit", "seeds", "eval_episodes", "final_success_rate_per_seed",
             "final_success_rate_zero_messages_per_seed", "first_env_steps_to_90pct_per_seed",
             "wall_s_to_90pct_per_seed", "env_steps_per_s_per_seed", "rss_mb_total_max", "rss_mb_max_per_role",
-            "network_bytes_per_step")
+            "network_bytes_per_step", "unheard_messages_per_seed")
     line = {k: result[k] for k in keys}
     line["targets_passed"] = sum(t["pass"] for t in result["targets"])
     line["targets_total"] = len(result["targets"])
