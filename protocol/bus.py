@@ -31,6 +31,7 @@ import zenoh
 
 from protocol.codec import decode, encode
 from protocol.errors import DecodeError
+from protocol.faults import RECONNECT_RETRY_MS
 from protocol.keys import Role, alive_key, alive_wildcard, parse_alive_key, parse_data_key
 from protocol.meter import BandwidthMeter
 from protocol.schemas import WireMessage
@@ -82,6 +83,8 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
     config.insert_json5("listen/endpoints", json.dumps(bus.listen))
     config.insert_json5("connect/endpoints", json.dumps(bus.connect))
     config.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    if json.loads(config.get_json("connect/retry")) is None:  # a config file's own retry rules stay
+        config.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY_MS))
     if bus.mode == "client":
         # A client cannot open without its router: wait for it instead of failing at once.
         config.insert_json5("connect/timeout_ms", "-1")

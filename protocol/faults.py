@@ -33,6 +33,12 @@ many steps behind its own: a critic slower than the simulator, or one restarting
 otherwise fall out of its step window (``protocol.trust.STEP_WINDOW``) and its bounded pending steps,
 refuse every later step as too far ahead, and never store again."""
 
+RECONNECT_RETRY_MS = {"period_init_ms": 100, "period_max_ms": 1_000, "period_increase_factor": 2}
+"""How often a session retries a connect endpoint that is gone (Zenoh's ``connect/retry``): every role connects to
+the simulator's hub, so a restarted simulator is only heard again once each role retries. Zenoh's own back-off
+(1 s growing to 4 s) added 1.5-3 s to a simulator's restart (``bench/faults.py``); on loopback a retry costs
+nothing."""
+
 PROGRESS_BATCH_STEPS = 8
 """Free-running, the critic reports its progress after this many stored steps (well below ``FREE_RUN_LEAD``),
 or once it has caught up with its inbox and ``PROGRESS_BATCH_S`` has passed since its last report: one

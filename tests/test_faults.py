@@ -142,3 +142,19 @@ def test_a_role_busy_when_told_to_stop_exits_after_the_grace_period() -> None:
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 75, done.stderr[-2000:]
     assert time.monotonic() - started < 30 and "still running 1 s after the stop signal" in done.stderr
+
+
+def test_a_session_retries_a_lost_hub_within_a_second_unless_its_config_file_says_otherwise(tmp_path) -> None:
+    # Every role connects to the simulator's hub: after a restart of the simulator, Zenoh's own back-off (1 s
+    # growing to 4 s) let the roles hear it again only 1.5-3 s after it was back.
+    import json
+
+    from protocol.bus import BusConfig, zenoh_config
+    from protocol.faults import RECONNECT_RETRY_MS
+
+    retry = json.loads(zenoh_config(BusConfig()).get_json("connect/retry"))
+    assert retry["period_max_ms"] <= 1_000 and retry == {**RECONNECT_RETRY_MS, "period_increase_factor": 2.0}
+    own = tmp_path / "zenoh.json5"
+    own.write_text('{connect: {retry: {period_init_ms: 2000, period_max_ms: 8000, period_increase_factor: 2}}}')
+    assert json.loads(zenoh_config(BusConfig(zenoh_config_file=str(own))).get_json("connect/retry"))[
+        "period_max_ms"] == 8000
