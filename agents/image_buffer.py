@@ -47,6 +47,15 @@ class ImageBuffer:
         other.images = self.images[: self.size].copy() if self.size < self.capacity else self.images.copy()
         return other
 
+    @classmethod
+    def closed_like(cls, buffer: ImageBuffer) -> ImageBuffer:
+        """A closed buffer (``close``) that goes on counting from ``buffer``'s ``added``; ``buffer`` is left as it
+        was, for whoever still reads it (the pre-training burst)."""
+        other = cls.__new__(cls)
+        other.__dict__.update(buffer.__dict__)
+        other.close()
+        return other
+
     def close(self) -> None:
         """Free the images and keep none from now on; ``added`` goes on counting."""
         self.images = np.zeros((0, *self.images.shape[1:]), dtype=np.uint8)

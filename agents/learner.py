@@ -456,8 +456,9 @@ class AgentLearner:
                 metrics = self.encoder_step()
             self._release_images()
             return metrics
-        if self.pretraining is None:  # on a copy of the images seen so far, with a seed drawn now
-            self.pretraining = PretrainingBurst(self, self.image_buffer.copy(), int(self.rng.integers(2**63)))
+        if self.pretraining is None:  # on the images seen so far, with a seed drawn now
+            images = self.image_buffer.copy() if self.keeps_images else self.image_buffer  # else read by none after
+            self.pretraining = PretrainingBurst(self, images, int(self.rng.integers(2**63)))
             self._release_images()
         if step < c.encoder_pretrain_step + c.encoder_pretrain_lag:
             self.pretraining.keep_pace((step - c.encoder_pretrain_step) / c.encoder_pretrain_lag)
@@ -465,11 +466,10 @@ class AgentLearner:
         metrics, self.pretraining = self.pretraining.finish(self), None
         return metrics
 
-    def _release_images(self) -> None:
-        """Keep the drift images; free the buffer if nothing reads it after the burst (``keeps_images``)."""
+    def _release_images(self) -> None:  # keep the drift images; free the buffer if nothing reads it after the burst
         self._drift_images()
         if not self.keeps_images:
-            self.image_buffer.close()
+            self.image_buffer = ImageBuffer.closed_like(self.image_buffer)
 
     def feature_drift(self) -> dict[str, float]:
         """How far the features of a fixed image set moved since the last call.

@@ -34,8 +34,10 @@ def _rss_mb(pid: int) -> float | None:
     return int(text.split("VmRSS:")[1].split()[0]) / 1024
 
 
-def _agent_pids() -> list[int]:
-    out = subprocess.run(["pgrep", "-f", "deploy.cli agent --config"], capture_output=True, text=True)
+def _agent_pids(run_dir: Path) -> list[int]:
+    """This run's agent processes (their role files are in its folder)."""
+    out = subprocess.run(["pgrep", "-f", f"deploy.cli agent --config {run_dir}/roles/"], capture_output=True,
+                         text=True)
     return [int(p) for p in out.stdout.split()]
 
 
@@ -53,7 +55,7 @@ def test_burst_on_a_thread_leaves_no_message_unheard(tmp_path: Path) -> None:
 
     def sample() -> None:  # the agents' resident memory, every half second, through the run
         while not done.wait(0.5):
-            for pid in _agent_pids():
+            for pid in _agent_pids(tmp_path / "burst"):
                 mb = _rss_mb(pid)
                 if mb is not None:
                     peak[pid] = max(peak.get(pid, 0.0), mb)
