@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 KEPT_MARK = "@"
 """Between a checkpoint's stem and the transitions of a kept save (no role id may hold it: ``NAME_PATTERN``)."""
@@ -50,6 +49,8 @@ def kept_checkpoints(path: str | Path) -> dict[int, Path]:
 
 
 def _write(path: Path, state: dict[str, Any]) -> None:
+    import torch  # here, not at the top: the supervisor reads this module's names and runs no torch
+
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
     tmp.replace(path)
@@ -104,6 +105,7 @@ def _numpy_globals() -> list[Any]:
 
 def safe_load(path: str | Path) -> Any:
     """``torch.load`` that cannot run code (weights_only) but reads our numpy arrays and RNG states."""
+    import torch
     with torch.serialization.safe_globals(_numpy_globals()):
         return torch.load(path, weights_only=True, map_location="cpu")
 

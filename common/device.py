@@ -7,14 +7,14 @@ is CPU numpy or CPU tensors, so a run trained on a GPU evaluates or resumes on a
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 import torch
 
-DeviceName = Literal["cpu", "cuda", "auto"]
-"""What a ``--device`` flag accepts: ``auto`` is cuda when available, else cpu."""
+from common.device_names import DEVICE_NAMES, DeviceName
 
-DEVICE_NAMES: tuple[str, ...] = ("cpu", "cuda", "auto")
+__all__ = ["CPU", "DEVICE_NAMES", "DeviceName", "DeviceUnavailable", "resolve_device", "to_cpu"]
+
 CPU = torch.device("cpu")
 
 

@@ -62,6 +62,15 @@ def test_the_protocol_machines_load_no_zenoh() -> None:
     assert out.stdout.strip() == "False"
 
 
+def test_the_supervisor_of_l2c_up_loads_neither_torch_nor_mujoco() -> None:
+    # It starts and watches processes (its in-run evaluations are children): torch would cost it ~220 MB resident,
+    # MuJoCo ~60 MB, in a run whose memory issue 27 counts.
+    code = "import sys, deploy.cli.up; print(sorted(m for m in ('torch', 'mujoco', 'cv2') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
 # deploy/'s subpackages, bottom to top: each may import itself, deploy.config and what is listed (cli: anything)
 DEPLOY_ALLOWED = {
     "build": set(),

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from agents.config import AgentConfig
-from common.device import DEVICE_NAMES, DeviceName
+from common.device_names import DEVICE_NAMES, DeviceName
 from common.schedules import ACTOR_HOMES
 from critic.config import CriticConfig
 from deploy.build import presets

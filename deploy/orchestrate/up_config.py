@@ -9,7 +9,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.device import DeviceUnavailable, resolve_device
 from deploy.build.learn_config import LearnConfig, split_saved
 from deploy.build.role_config import RoleConfig, refuse_serial_only
 from deploy.config import build, load_toml
@@ -174,8 +173,11 @@ def refusal_to_start(config: UpConfig, folder: Path) -> str | None:
         return f"run folder {folder} exists: add --resume to continue it from its checkpoints, or choose another --run"
     if config.resume and not (folder / "config.toml").exists():
         return f"--resume: there is no run to continue in {folder}; leave out --resume to start it"
-    try:
-        resolve_device(config.train.device, "--train-device")
-    except DeviceUnavailable as err:
-        return str(err)
+    if config.train.device != "cpu":  # only a GPU needs torch asked, which would cost the supervisor its import
+        from common.device import DeviceUnavailable, resolve_device
+
+        try:
+            resolve_device(config.train.device, "--train-device")
+        except DeviceUnavailable as err:
+            return str(err)
     return None
