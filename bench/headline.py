@@ -512,6 +512,27 @@ def git_commit() -> str:
         return "unknown"
 
 
+CRITIC_FRAME_IDS_BYTES = 8 + 4 + 8
+"""What the critic keeps per replay frame beside the buffer's arrays: its step (int64), epoch (int32) and rollout
+group (int64), as bench/replay_memory.py's journal timing lays them out."""
+
+
+def rss_at_full_replay(rss_roles: dict[str, float], env_steps: int) -> dict[str, Any]:
+    """Each role's RSS once the critic's replay holds 10^6 transitions, estimated: only the critic's replay grows
+    with transitions (an agent's image buffer is freed with its burst, and with the actors at the critic it keeps
+    nothing per step), so every other role keeps its maximum of this run, and the critic adds the resident bytes
+    per frame that bench/results/replay_memory.json measured on a full 10^6-transition buffer, plus its per-frame
+    ids, for the frames this run did not reach."""
+    measured = json.loads((ROOT / "bench" / "results" / "replay_memory.json").read_text())
+    per_frame = measured["resident_bytes"] / measured["frames"] + CRITIC_FRAME_IDS_BYTES
+    capacity = 1_000_000  # CriticConfig.replay_capacity, the default's: frames, ~ transitions
+    estimate = {role: mb for role, mb in rss_roles.items() if role != "eval"}
+    if "critic" in estimate:
+        estimate["critic"] = round(estimate["critic"] + max(0, capacity - env_steps) * per_frame / 2**20, 1)
+    return {"transitions": capacity, "resident_bytes_per_frame": round(per_frame, 1), "rss_mb_per_role": estimate,
+            "rss_mb_total": round(sum(estimate.values()) + rss_roles.get("eval", 0.0), 1)}
+
+
 def aggregate(args: argparse.Namespace, per_seed: list[dict[str, Any]]) -> dict[str, Any]:
     """The bench's figures from every seed's ``seed_figures``."""
     rss_roles: dict[str, float] = {}
@@ -539,6 +560,7 @@ def aggregate(args: argparse.Namespace, per_seed: list[dict[str, Any]]) -> dict[
         "rss_mb_total_max": rss_total,
         "rss_mb_learning_roles_total_max": max((s["rss_mb_learning_roles_total_max"] for s in per_seed), default=0.0),
         "rss_mb_max_per_role": dict(sorted(rss_roles.items())),
+        "rss_at_full_replay_estimate": rss_at_full_replay(rss_roles, args.steps),
         "network_bytes_per_step": statistics.median(bytes_per_step) if bytes_per_step else None,
         "network_bytes_per_step_per_seed": [s["network_bytes_per_step"] for s in per_seed],
         "raw_images_to_network_ratio_per_seed": [s["raw_images_to_network_ratio"] for s in per_seed],
@@ -595,6 +617,12 @@ def markdown(result: dict[str, Any]) -> str:
               + ", ".join(f"{role} {mb:,.0f}" for role, mb in result["rss_mb_max_per_role"].items())
               + f"; all processes together {result['rss_mb_total_max']:,.0f} (without the in-run evaluation "
               f"{result['rss_mb_learning_roles_total_max']:,.0f}).", "",
+              "At 10^6 transitions in the critic's replay (an estimate: only the critic grows with transitions; it "
+              f"adds {result['rss_at_full_replay_estimate']['resident_bytes_per_frame']:.0f} B per frame, "
+              "`replay_memory.json`): " + ", ".join(
+                  f"{role} {mb:,.0f}" for role, mb in result["rss_at_full_replay_estimate"]["rss_mb_per_role"].items())
+              + f"; with an in-run evaluation {result['rss_at_full_replay_estimate']['rss_mb_total']:,.0f} MB in all.",
+              "",
               "| target (issue 27) | figure | pass |", "|---|---|---|"]
     for t in result["targets"]:
         lines.append(f"| {t['target']} | {fmt(t['figure'])} | {'yes' if t['pass'] else 'no'} |")
