@@ -177,6 +177,7 @@ class CityPool:
         self.levels = [self.nodes[(depth == d) & ~self.leaf] for d in sorted(set(depth[~self.leaf]), reverse=True)]
 
     def paint(self, city: City) -> None:
+        """Write ``city`` into the model: every slot its part or parked, the lights, the bounding volumes."""
         m = self.model
         parts = {p.slot: p for p in city.parts}
         unknown = set(parts) - set(self.slots)
