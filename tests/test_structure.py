@@ -65,7 +65,10 @@ def test_the_protocol_machines_load_no_zenoh() -> None:
 def test_the_supervisor_of_l2c_up_loads_neither_torch_nor_mujoco() -> None:
     # It starts and watches processes (its in-run evaluations are children): torch would cost it ~220 MB resident,
     # MuJoCo ~60 MB, in a run whose memory issue 27 counts.
-    code = "import sys, deploy.cli.up; print(sorted(m for m in ('torch', 'mujoco', 'cv2') if m in sys.modules))"
+    code = ("import sys, tempfile, deploy.cli.up\n"
+            "from deploy.report.metrics import MetricsWriter\n"  # what it keeps while the run goes, TensorBoard too
+            "w = MetricsWriter(tempfile.mkdtemp()); w.write(1, 'critic', {'critic/loss': 1.0}); w.close()\n"
+            "print(sorted(m for m in ('torch', 'mujoco', 'cv2') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"

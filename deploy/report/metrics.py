@@ -33,27 +33,48 @@ def _open_csv(path: Path, columns: list[str]):  # noqa: ANN202
     return file, writer
 
 
+class ScalarEvents:
+    """TensorBoard event files of scalars, written with the tensorboard package alone: torch's SummaryWriter
+    would make every process that keeps metrics (the supervisor of ``l2c up`` among them) import torch, ~220 MB."""
+
+    def __init__(self, folder: Path) -> None:
+        from tensorboard.compat.proto.event_pb2 import Event
+        from tensorboard.compat.proto.summary_pb2 import Summary
+        from tensorboard.summary.writer.event_file_writer import EventFileWriter
+
+        self._event, self._summary = Event, Summary
+        self._writer = EventFileWriter(str(folder))
+
+    @classmethod
+    def open(cls, folder: Path) -> ScalarEvents | None:
+        """The writer, or None where tensorboard is not installed."""
+        try:
+            return cls(folder)
+        except ImportError:
+            return None
+
+    def add(self, step: int, wall_time: float, values: dict[str, float]) -> None:
+        summary = self._summary(value=[self._summary.Value(tag=k, simple_value=float(v)) for k, v in values.items()])
+        self._writer.add_event(self._event(wall_time=wall_time, step=int(step), summary=summary))
+
+    def close(self) -> None:
+        self._writer.close()
+
+
 class MetricsWriter:
     """``metrics.csv`` (and TensorBoard) of a run folder; see the module docstring for the columns."""
 
     def __init__(self, run_dir: Path, tensorboard: bool = True) -> None:
         self.path = Path(run_dir) / "metrics.csv"
         self.file, self.csv = _open_csv(self.path, METRICS_COLUMNS)
-        self.tb = None
-        if tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-
-                self.tb = SummaryWriter(str(Path(run_dir) / "tb"))
-            except ImportError:
-                self.tb = None
+        self.tb = ScalarEvents.open(Path(run_dir) / "tb") if tensorboard else None
 
     def write(self, step: int, source: str, values: dict[str, float]) -> None:
         t = time.time()
         for k, v in values.items():
             self.csv.writerow([step, source, k, f"{float(v):.6g}", f"{t:.3f}"])
-            if self.tb is not None:
-                self.tb.add_scalar(k, float(v), step)
+        if self.tb is not None:
+            self.tb.add(step, t, values)
         self.file.flush()
 
     def close(self) -> None:
