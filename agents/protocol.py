@@ -26,7 +26,7 @@ from common.checkpoint import CheckpointFile, checkpoint_problem, layout_record
 from common.schedules import sync_due
 from common.tally import MetricMeans
 from protocol import keys
-from protocol.faults import FREE_RUN_LEAD, Timeouts
+from protocol.faults import FREE_RUN_LEAD, Timeouts, peer_message_lost
 from protocol.follower import Lifetime
 from protocol.layout import IMAGE, STATE
 from protocol.lockstep import StepAssembler
@@ -318,7 +318,9 @@ class AgentProtocol(ProtocolState):
         heard = {p: g.peer_messages[(p, t - 1)] for p in self.peers if (p, t - 1) in g.peer_messages}
         missing = [p for p in self.peers if p not in heard]
         if missing:
-            if time.monotonic() - g.waiting_since < self.timeouts.message_s:
+            # A message a later one of the same peer overtook never comes (protocol.faults.peer_message_lost).
+            lost = all(peer_message_lost(t - 1, [s for q, s in g.peer_messages if q == p]) for p in missing)
+            if not lost and time.monotonic() - g.waiting_since < self.timeouts.message_s:
                 return None
             self.counters["message_timeouts"] += 1
             g.heard_all = False  # the critic stores no transition through this observation

@@ -700,3 +700,28 @@ def test_critic_progress_heard_before_the_first_observation_is_no_refusal() -> N
     agent = make_agent()
     agent.handle(CriticProgress(transitions=999, updates=0, gradients=0, **head(1001, "critic")))
     assert agent.bad.total == 0 and agent.groups[0].progress_step < 0
+
+
+def test_an_agent_catching_up_does_not_wait_for_messages_a_later_one_overtook() -> None:
+    """Back from a pause, an agent's backlog of steps may miss the peer's messages its transport lost; once a
+    later message of that peer has come (Zenoh keeps order per key), the earlier ones never will: it steps on
+    zeros at once (counted, marked unheard), not after message_s per step. Without a later one it still waits."""
+    agent = make_agent()
+    feed_step(agent, 0, start=True)
+    for step in (1, 2, 3):
+        agent.handle(StateMessage(vector=np.zeros(36, np.float32), **head(step, "sim")))
+        agent.handle(outcome(step))
+    agent.handle(AgentMessage(message=np.zeros(4, np.float32), **head(9, "uav2")))
+    start = time.monotonic()
+    for step in (1, 2, 3):
+        agent.advance()
+        agent.handle(CriticProgress(transitions=step, updates=0, gradients=0, **head(step, "critic")))
+        agent.advance()
+    assert agent.assembler.last_popped == 3 and agent.counters["message_timeouts"] == 3
+    assert time.monotonic() - start < agent.timeouts.message_s  # no wait for any of the three
+    waiting = make_agent()
+    feed_step(waiting, 0, start=True)
+    waiting.handle(StateMessage(vector=np.zeros(36, np.float32), **head(1, "sim")))
+    waiting.handle(outcome(1))
+    waiting.advance()
+    assert waiting.groups[0].step is not None and waiting.counters["message_timeouts"] == 0  # still waiting
