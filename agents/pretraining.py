@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agents.image_buffer import ImageBuffer
+from common.memory import release_freed_memory
 
 if TYPE_CHECKING:
     from agents.learner import AgentLearner
@@ -98,6 +99,8 @@ class PretrainingBurst:
         for name in AUTOENCODER_PARTS:
             setattr(learner, name, getattr(self._copy, name))
         learner.encoder_updates += self.updates
+        self._copy, self.images = None, ImageBuffer.closed_like(self.images)  # its images and working memory go,
+        release_freed_memory()  # and are handed back to the system
         log.info("%s: the encoder's pre-training ran %.1f s beside the steps; the agent waited %.1f s for it to "
                  "keep pace", learner.spec.name, self.seconds, self.waited_s)
         return {**self.metrics, "s": self.seconds, "wait_s": self.waited_s}

@@ -31,22 +31,15 @@ def check_fits(field: str, value: int, nbytes: int, share: float = MAX_SHARE, to
                          f"machine's {total / 2**30:,.1f} GiB of memory; lower {field}")
 
 
-M_MMAP_THRESHOLD = -3
-"""glibc's mallopt parameter: allocations of at least this many bytes get their own mapping."""
 
-MMAP_THRESHOLD_BYTES = 256 * 1024
-
-
-def give_back_large_frees() -> bool:
-    """Make glibc map every allocation of 256 KB or more on its own, so that freeing it returns the memory.
-
-    Otherwise glibc raises its threshold as large blocks are freed (up to 32 MB), keeps them in its heap, and a
-    process keeps the peak of its past work resident: an agent held ~120 MB more after its encoder's
-    pre-training burst (380 MB against 257 MB). Small allocations (a step's tensors) stay in the heap, so
-    steps pay no extra mapping. False where there is no glibc (the setting is then left alone)."""
+def release_freed_memory() -> bool:
+    """Hand the memory glibc holds freed back to the system (``malloc_trim``), after a burst of work whose
+    buffers are gone: an agent held ~120 MB more after its encoder's pre-training burst (380 MB against 255 MB
+    trimmed). Mapping large allocations on their own instead (``mallopt``) returned it too, but made each of the
+    burst's updates twice as slow. False where there is no glibc."""
     name = ctypes.util.find_library("c")
     try:
         libc = ctypes.CDLL(name) if name else None
-        return bool(libc is not None and libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
+        return bool(libc is not None and libc.malloc_trim(0))
     except (OSError, AttributeError):
         return False

@@ -15,7 +15,6 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from common.memory import give_back_large_frees
 from deploy.build import presets
 from deploy.cli.command import Command
 from deploy.config import ConfigError, add_arguments, from_args
@@ -86,7 +85,6 @@ def _add_command_arguments(sub: argparse.ArgumentParser, command: Command) -> No
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command, config = command_config(argv)
-    give_back_large_frees()  # each role's resident memory follows what it holds now, not its past peak
     return int(command.run(config) or 0)
 
 
