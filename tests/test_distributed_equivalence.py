@@ -73,7 +73,8 @@ CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GP
 def _keep_each_checkpoint(monkeypatch: pytest.MonkeyPatch, module: Any, counter: str) -> None:
     """``module``'s checkpoints go to ``<path>.<state[counter]>``, so a later one does not overwrite them."""
     save = module.save_checkpoint
-    monkeypatch.setattr(module, "save_checkpoint", lambda path, state: save(f"{path}.{state[counter]}", state))
+    monkeypatch.setattr(module, "save_checkpoint",
+                        lambda path, state, *rest: save(f"{path}.{state[counter]}", state, *rest))
 
 
 def _assert_states_close(mine: Any, theirs: Any, where: str = "", skip: tuple[str, ...] = (), **tolerance) -> None:
