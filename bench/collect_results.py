@@ -9,7 +9,7 @@ measures it. Most benches write that file themselves; for these five it is colle
   aggregate's plot of that tag.
 - ``learn_pixels.json``: the default preset from the cameras (``keypoints_frozen_lean``) as the headline, beside the
   other configs of ``bench/learn_pixels.py``, each with its curve's intervals.
-- ``bandwidth.json``: ``bandwidth_lean.json`` (``bench/bandwidth.py --learn-preset lean ...``).
+- ``bandwidth.json``: ``bandwidth_default.json`` (``bench/bandwidth.py --learn-preset default ...``, schema 6).
 - ``bus_overhead.json``: ``bus_overhead_interleaved.json`` (the latest interleaved run).
 - ``actor_saturation.json``: the last JSON line of each ``actor_saturation_*.log``.
 
@@ -119,7 +119,7 @@ def actor_saturation() -> dict:
 
 def main() -> None:
     built = {"learn_vector": learn_vector(), "learn_pixels": learn_pixels(),
-             "bandwidth": copied("bandwidth_lean.json"), "bus_overhead": copied("bus_overhead_interleaved.json"),
+             "bandwidth": copied("bandwidth_default.json"), "bus_overhead": copied("bus_overhead_interleaved.json"),
              "actor_saturation": actor_saturation()}
     for name, figures in built.items():
         (RESULTS / f"{name}.json").write_text(json.dumps(figures, indent=1) + "\n")
