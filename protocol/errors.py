@@ -13,7 +13,7 @@ class DecodeErrorKind(StrEnum):
     TRUNCATED = "truncated"
     """The payload ends before the msgpack value does."""
     MALFORMED = "malformed"
-    """Not msgpack, trailing bytes, or not a map at the top."""
+    """Not msgpack, trailing bytes, or not an array at the top (schema 6: a message is a positional msgpack array)."""
     WRONG_VERSION = "wrong_version"
     """A schema version this build does not speak."""
     WRONG_TYPE = "wrong_type"
