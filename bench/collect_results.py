@@ -107,13 +107,15 @@ def copied(name: str) -> dict:
 
 
 def actor_saturation() -> dict:
-    out: dict = {"bench": "actor_saturation",
-                 "command": ".venv/bin/python bench/actor_saturation.py "
-                            "runs/learn_vector/<TAG>paper_s<S>/checkpoint.pt ...",
+    """Each group's log's last line, with the exact command that wrote the log (its runs, in the log's order)."""
+    out: dict = {"bench": "actor_saturation", "command": [],
                  "measured": "not the commands' default: the learn_vector runs of 2026-12-15 (archive/learn_vector.md)"}
     for log in sorted(ARCHIVE.glob("actor_saturation_*.log")):
         last = json.loads(log.read_text().strip().splitlines()[-1])
-        out[log.stem.removeprefix("actor_saturation_")] = {"source": rel(log), "runs": last["runs"]}
+        checkpoints = " ".join(f"runs/learn_vector/{run['run']}/checkpoint.pt" for run in last["runs"])
+        command = f".venv/bin/python bench/actor_saturation.py {checkpoints} > archive/{log.name}"
+        out["command"].append(command)
+        out[log.stem.removeprefix("actor_saturation_")] = {"source": rel(log), "command": command, "runs": last["runs"]}
     return out
 
 
