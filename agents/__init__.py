@@ -8,8 +8,7 @@ The names below load on first use, so that a process that reads only ``agents.co
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from common.lazy import lazy_names
 
 _HOMES = {"AgentConfig": "agents.config", "ImageBuffer": "agents.image_buffer", "AgentLearner": "agents.learner",
           "AgentSpec": "agents.learner", "ActorHead": "agents.networks", "ConvDecoder": "agents.networks",
@@ -17,8 +16,4 @@ _HOMES = {"AgentConfig": "agents.config", "ImageBuffer": "agents.image_buffer", 
 
 __all__ = sorted(_HOMES)
 
-
-def __getattr__(name: str) -> Any:
-    if name not in _HOMES:
-        raise AttributeError(f"module 'agents' has no attribute {name!r}")
-    return getattr(importlib.import_module(_HOMES[name]), name)
+__getattr__ = lazy_names(__name__, _HOMES)

@@ -44,7 +44,6 @@ from dataclasses import dataclass
 from agents.learner import AgentLearner
 from agents.protocol import AgentProtocol
 from agents.sent_observations import SentObservations
-from common.checkpoint import KEPT_SAVES
 from common.schedules import ACTOR_HOMES
 from protocol import keys
 from protocol.bus import ask, serve
@@ -165,8 +164,6 @@ class AgentNode:
         learner = self.make_learner(spaces)
         sent = self.make_store(learner) if self.make_store else None
         self.protocol = AgentProtocol(self.s, self.node.run, self.node.bad, learner, sent, every)
-        # Its last saves stay, by transitions, so that the team's set of one step exists (deploy.build.policies).
-        self.protocol.checkpoint.keep = KEPT_SAVES
         self.protocol.load_checkpoint()
         return self.protocol
 

@@ -22,7 +22,7 @@ from agents.lines import OUTCOME, PART_OF, AgentLine, Phase
 from agents.messages import peers_of, received_messages
 from agents.sent_observations import SentObservations
 from agents.update_round import RoundServer
-from common.checkpoint import CheckpointFile, checkpoint_problem, layout_record
+from common.checkpoint import KEPT_SAVES, CheckpointFile, checkpoint_problem, layout_record
 from common.schedules import sync_due
 from common.tally import MetricMeans
 from protocol import keys
@@ -78,7 +78,8 @@ class AgentProtocol(ProtocolState):
         """Transitions of every group (the schedules and the warm-up count them all, as the critic does)."""
         self.resumed_behind = False
         """Resumed from a checkpoint and not yet heard the critic's count (``_catch_up``)."""
-        self.checkpoint = CheckpointFile(settings.checkpoint_path)
+        # Its last saves stay, by transitions, so that the team's set of one step exists (deploy.build.policies).
+        self.checkpoint = CheckpointFile(settings.checkpoint_path, keep=KEPT_SAVES)
         for part in (StateMessage, ImageMessage, OutcomeMessage):
             self.on(part, self._on_part)
         self.on(AgentMessage, self._on_peer_message)

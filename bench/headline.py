@@ -60,6 +60,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from critic.config import CriticConfig  # noqa: E402
 from deploy.report.stats import nan_to_none, wilson_interval  # noqa: E402
 from protocol.ports import free_port  # noqa: E402
 
@@ -525,7 +526,7 @@ def rss_at_full_replay(rss_roles: dict[str, float], env_steps: int) -> dict[str,
     ids, for the frames this run did not reach."""
     measured = json.loads((ROOT / "bench" / "results" / "replay_memory.json").read_text())
     per_frame = measured["resident_bytes"] / measured["frames"] + CRITIC_FRAME_IDS_BYTES
-    capacity = 1_000_000  # CriticConfig.replay_capacity, the default's: frames, ~ transitions
+    capacity = CriticConfig().replay_capacity  # the default's frames, ~ transitions
     estimate = {role: mb for role, mb in rss_roles.items() if role != "eval"}
     if "critic" in estimate:
         estimate["critic"] = round(estimate["critic"] + max(0, capacity - env_steps) * per_frame / 2**20, 1)

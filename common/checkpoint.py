@@ -56,7 +56,7 @@ def _write(path: Path, state: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-def _link(source: Path, path: Path) -> None:
+def link_or_copy(source: Path, path: Path) -> None:
     """``path`` becomes the file ``source`` is, atomically (a hard link, or a copy where links fail)."""
     tmp = path.with_suffix(".tmp")
     tmp.unlink(missing_ok=True)
@@ -78,7 +78,7 @@ def save_checkpoint(path: str | Path, state: dict[str, Any], keep: int = 0) -> P
         return path
     kept = kept_path(path, state["transitions"])
     _write(kept, state)
-    _link(kept, path)
+    link_or_copy(kept, path)
     for _, old in sorted(kept_checkpoints(path).items())[:-keep]:
         if old != kept:
             old.unlink(missing_ok=True)

@@ -31,7 +31,6 @@ def check_fits(field: str, value: int, nbytes: int, share: float = MAX_SHARE, to
                          f"machine's {total / 2**30:,.1f} GiB of memory; lower {field}")
 
 
-
 def release_freed_memory() -> bool:
     """Hand the memory glibc holds freed back to the system (``malloc_trim``), after a burst of work whose
     buffers are gone: an agent held ~120 MB more after its encoder's pre-training burst (380 MB against 255 MB

@@ -8,16 +8,11 @@ The names below load on first use, so that a process that reads only ``critic.co
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from common.lazy import lazy_names
 
 _HOMES = {"CriticConfig": "critic.config", "CentralCritic": "critic.learner", "ReplayBuffer": "critic.replay",
           "TransitionBatch": "critic.replay"}
 
 __all__ = sorted(_HOMES)
 
-
-def __getattr__(name: str) -> Any:
-    if name not in _HOMES:
-        raise AttributeError(f"module 'critic' has no attribute {name!r}")
-    return getattr(importlib.import_module(_HOMES[name]), name)
+__getattr__ = lazy_names(__name__, _HOMES)

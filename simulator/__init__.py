@@ -9,9 +9,9 @@ of ``l2c up``) does not import MuJoCo.
 
 from __future__ import annotations
 
-import importlib
 import os
-from typing import Any
+
+from common.lazy import lazy_names
 
 # MuJoCo picks its GL backend when first imported; EGL is the one that works
 # offscreen on this CPU-only machine (osmesa and glfw fail).
@@ -21,8 +21,4 @@ _HOMES = {"SimConfig": "simulator.config", "UrbanSearchEnv": "simulator.env", "p
 
 __all__ = sorted(_HOMES)
 
-
-def __getattr__(name: str) -> Any:
-    if name not in _HOMES:
-        raise AttributeError(f"module 'simulator' has no attribute {name!r}")
-    return getattr(importlib.import_module(_HOMES[name]), name)
+__getattr__ = lazy_names(__name__, _HOMES)

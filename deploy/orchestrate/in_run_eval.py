@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common.checkpoint import kept_checkpoints
+from common.checkpoint import kept_checkpoints, link_or_copy
 from deploy.orchestrate.supervisor import ROLE_ENV
 
 log = logging.getLogger("l2c.up")
@@ -62,15 +62,6 @@ def earlier_evaluations(paths: list[Path]) -> list[dict[str, Any]]:
             continue
         entries[entry["env_step"]] = entry
     return [entries[step] for step in sorted(entries)]
-
-
-def _link_or_copy(source: Path, target: Path) -> None:
-    try:
-        os.link(source, target)
-    except FileNotFoundError:
-        raise
-    except OSError:  # a file system without hard links
-        shutil.copyfile(source, target)
 
 
 class UpEvaluator:
@@ -133,7 +124,7 @@ class UpEvaluator:
                 if source is None:
                     raise FileNotFoundError(f"agent {agent}'s checkpoint of step {step}")
                 for name in (source.name, self._checkpoint(agent).name):
-                    _link_or_copy(source, held / "checkpoints" / name)
+                    link_or_copy(source, held / "checkpoints" / name)
         except FileNotFoundError as err:
             log.info("evaluation of step %d not started: %s went meanwhile", step, err.filename or err)
             shutil.rmtree(held, ignore_errors=True)
