@@ -81,6 +81,10 @@ class AgentNodeSettings:
     """Refuse a Q-gradient with a per-sample norm above this (a forged or broken one)."""
     update_wire_dtype: str = "float32"
     """How the batch replies' actions travel (``LearnConfig.update_wire_dtype``): float32 or float16."""
+    feature_dtype: str = "float16"
+    """``LearnConfig.feature_dtype``: the observations sent to the critic carry their image features and heard
+    messages rounded to it, as its replay stores them (the replay holds the same values; float16 travels at
+    2 bytes a value)."""
 
     groups: int = 1
     """Rollout groups (simulators) this agent serves, each with its own lockstep; one learner for all."""

@@ -303,7 +303,8 @@ class AgentProtocol(ProtocolState):
         g.count = self.transitions
         g.observation_message = ObservationMessage(
             run=self.run, sender=self.me, episode=outcome.episode, step=t, epoch=outcome.epoch,
-            observation=g.observation.astype(np.float32), previous_action=g.previous_action,
+            observation=self.learner.spec.as_stored(g.observation, self.s.feature_dtype),
+            previous_action=g.previous_action,
             heard_all=g.heard_all)
         self.send(keys.OBSERVATION, self.me, g.observation_message, g.index)
         for key in [k for k in g.peer_messages if k[1] < t]:

@@ -83,6 +83,19 @@ class AgentLayout:
         parts = zip(self.obs_parts, ("float32", compact_dtype, compact_dtype), strict=True)
         return [(d, t) for d, t in parts if d > 0]
 
+    def as_stored(self, observation: np.ndarray, compact_dtype: str = "float16") -> np.ndarray:
+        """o_i (float32) with each part rounded to the dtype the critic's replay stores it in (``segments``).
+
+        What an agent sends the critic: the replay keeps the very same values, and the codec sends the float16
+        tail at 2 bytes a value (``protocol.codec.SPLIT``)."""
+        stored = np.asarray(observation, np.float32).copy()
+        start = 0
+        for size, dtype in self.segments(compact_dtype):
+            if dtype != "float32":
+                stored[start:start + size] = stored[start:start + size].astype(dtype)
+            start += size
+        return stored
+
     def norm_mask(self) -> np.ndarray:
         """Which entries of o_i the critic normalises: the vector part only."""
         return np.array([True] * self.vector_dim + [False] * (self.image_feature_dim + self.received_dim), bool)

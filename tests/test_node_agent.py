@@ -138,7 +138,8 @@ def test_agent_node_follows_the_lockstep_contract(system) -> None:
     fakes.publish(keys.MESSAGE, "uav2", AgentMessage(message=peer_message, **head(0, 0, "uav2")))
     publish_step(fakes, 1, rng, reward=1.0)
     obs1 = expect(sent["observation"], 1)
-    np.testing.assert_array_equal(obs1.observation[-4:], peer_message)
+    # Sent to the critic rounded to float16, as its replay stores heard messages (AgentLayout.as_stored).
+    np.testing.assert_array_equal(obs1.observation[-4:], peer_message.astype(np.float16))
     np.testing.assert_array_equal(obs1.previous_action, np.concatenate([command0.command, message0.message]))
 
     # The critic's update round: a batch request is answered with mu(o) and mu'(o'), a Q-gradient moves the actor.

@@ -13,8 +13,10 @@ import msgpack
 import numpy as np
 import pytest
 
+from critic.replay import ReplayBuffer
 from protocol.codec import DTYPE_CODES, SPLIT, decode, encode, float16_tail
 from protocol.errors import DecodeError, DecodeErrorKind
+from protocol.layout import AgentLayout
 from protocol.schemas import (
     SCHEMA_VERSION,
     AgentMessage,
@@ -87,6 +89,30 @@ def test_an_observation_whose_features_and_messages_are_float16_numbers_sends_th
     payload = encode(message)
     assert len(payload) <= _envelope("uav1", 3) + _vector(4 * 36 + 2 * 36, split=True) + _vector(4 * 6) + BOOL
     assert decode(payload, ObservationMessage) == message
+
+
+def test_what_an_agent_sends_is_what_the_replay_stores_at_2_bytes_a_feature() -> None:
+    # An agent sends o_i with its features and heard messages rounded as the critic's replay stores them
+    # (AgentLayout.as_stored): the replay row is bit for bit the row of the unrounded observation, the vector
+    # part travels exact, and the rounded parts go at 2 bytes a value.
+    layout = AgentLayout(name="uav1", vector_dim=36, image_shape=(3, 48, 64), action_dim=2, received_dim=4,
+                         message_dim=4, feature_dim=32)
+    rng = np.random.default_rng(7)
+    observation = np.concatenate([rng.normal(0, 50, 36), rng.uniform(-1, 1, 36)]).astype(np.float32)
+    sent = layout.as_stored(observation)
+    np.testing.assert_array_equal(sent[:36], observation[:36])
+    assert not np.array_equal(sent[36:], observation[36:])  # the features were not float16 numbers before
+    rows = []
+    for stored in (observation, sent):
+        replay = ReplayBuffer(4, [layout.segments()], [layout.ext_action_dim])
+        replay.start_episode([stored])
+        rows.append([part[0].copy() for part in replay.obs[0]])
+    for raw_part, sent_part in zip(*rows, strict=True):
+        assert raw_part.tobytes() == sent_part.tobytes()
+    raw = ObservationMessage(sender="uav1", observation=observation, previous_action=_floats(6, 1), **HEAD)
+    compact = ObservationMessage(sender="uav1", observation=sent, previous_action=_floats(6, 1), **HEAD)
+    assert len(encode(raw)) - len(encode(compact)) >= 2 * 36 - 4  # 2 bytes saved a value, less the split header
+    np.testing.assert_array_equal(layout.as_stored(observation, "float32"), observation)
 
 
 def test_the_other_per_step_messages_stay_small() -> None:

@@ -32,6 +32,7 @@ def run(config: AgentRunConfig) -> int:
         timeout_s=config.timeout_s, groups=config.groups,
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / f"agent-{config.id}.pt"),
         checkpoint_every=config.checkpoint_every, update_wire_dtype=config.train.update_wire_dtype,
+        feature_dtype=config.train.feature_dtype,
         actors_learn_at=config.train.actors_learn_at, actor_sync_every=config.train.actor_sync_every)
     try:
         with NodeRuntime(config.run, Role.AGENT, config.id, config.bus, announce_on_enter=False) as node:

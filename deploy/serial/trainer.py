@@ -160,9 +160,12 @@ class SerialTrainer:
         return None
 
     def _critic_observes(self, observations: list[np.ndarray]) -> None:
-        """What the critic does with every observation it stores: its input statistics. (Its actor copies take in
-        only what the agents act on, in ``collect_step``, as the agents' own actors do.)"""
-        self.critic.observe([o[None] for o in observations])
+        """What the critic does with every observation it stores: its input statistics, of the observations as
+        the agents send them (``AgentLayout.as_stored``; the rounded parts' statistics go unused, the mask leaves
+        them out, but a checkpoint holds them). (Its actor copies take in only what the agents act on, in
+        ``collect_step``, as the agents' own actors do.)"""
+        dtype = self.config.train.feature_dtype
+        self.critic.observe([spec.as_stored(o, dtype)[None] for spec, o in zip(self.specs, observations, strict=True)])
 
     def _frame_written(self) -> None:
         if self.frame_images is not None:
