@@ -16,7 +16,12 @@ With ``--repeats R`` each task runs R serial-then-distributed pairs back to back
 pairs' ratios: this machine's speed drifts by up to 2x between runs minutes apart, so a ratio is only fair
 between neighbours.
 
-Target: distributed / serial >= 0.8 on the ground-truth task. Ends with one line of JSON.
+``--learn-preset NAME`` (default: the commands' default, ``default``) runs both sides with preset NAME's learning
+settings and its own update traffic settings; ``--actors-learn-at``, ``--actor-sync-every`` and
+``--update-wire-dtype`` override those for both.
+
+Target (issue 27): distributed / serial >= 1.0 on the ground-truth task, since the roles run in parallel. Ends with
+one line of JSON.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from deploy.build import presets  # noqa: E402
 from deploy.serial.config import SerialConfig, serial_preset  # noqa: E402
 from deploy.serial.trainer import SerialTrainer  # noqa: E402
 from protocol import keys  # noqa: E402
@@ -90,12 +96,12 @@ def serial_rate(config: SerialConfig, start: int, max_s: float) -> float:
 
 
 def distributed_rate(observation: str, preset: str, steps: int, learning_starts: int, runs: Path, start: int,
-                     threads: int = 1, extra: list[str] | None = None, critic_threads: int = 0
-                     ) -> tuple[float, dict[str, float], dict]:
+                     threads: int = 1, extra: list[str] | None = None, critic_threads: int = 0,
+                     learn_preset: str = "default") -> tuple[float, dict[str, float], dict]:
     """Env steps/s of ``l2c up`` (every role with ``threads`` torch threads) between env steps ``start`` and
     ``steps``, the CPU ms per env step of each of its processes over that span, and its end-of-run summary."""
     port = free_port()
-    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "paper_td3",
+    command = [sys.executable, "-m", "deploy.cli", "up", "--preset", learn_preset,
                "--run", "overhead", "--runs-dir", str(runs), "--port",
                str(port), "--steps", str(steps), "--train-learning-starts", str(learning_starts),
                "--sim-preset", preset, "--sim-observation", observation, "--status-every-s", "10",
@@ -124,10 +130,19 @@ def distributed_rate(observation: str, preset: str, steps: int, learning_starts:
     return (last_n - first_n) / (last_t - first_t), cpu_ms, summary
 
 
+WIRE_SETTINGS = ("actors_learn_at", "actor_sync_every", "update_wire_dtype")
+"""The update traffic settings a flag of this bench may set for both sides; unset, the preset's own."""
+
+
+def wire_settings(args: argparse.Namespace) -> dict[str, str | int]:
+    """The update traffic settings given by flag (the serial trainer and ``l2c up`` get the same values)."""
+    return {name: getattr(args, name) for name in WIRE_SETTINGS if getattr(args, name) is not None}
+
+
 def wire_flags(args: argparse.Namespace) -> list[str]:
-    """The ``l2c up`` flags of the update traffic settings (the serial trainer gets the same values)."""
-    return ["--train-actors-learn-at", args.actors_learn_at, "--train-actor-sync-every", str(args.actor_sync_every),
-            "--train-update-wire-dtype", args.update_wire_dtype]
+    """``wire_settings`` as ``l2c up`` flags."""
+    return [flag for name, value in wire_settings(args).items()
+            for flag in (f"--train-{name.replace('_', '-')}", str(value))]
 
 
 def measure_once(observation: str, args: argparse.Namespace, threads_to_time: list[int], tmp: Path,
@@ -141,11 +156,10 @@ def measure_once(observation: str, args: argparse.Namespace, threads_to_time: li
     # baseline is the faster of the two: the best this process does on these cores.
     by_threads: dict[int, float] = {}
     for threads in threads_to_time:
-        config = serial_preset("paper_td3", env_kwargs=json.dumps(env), total_steps=steps,
+        config = serial_preset(args.learn_preset, env_kwargs=json.dumps(env), total_steps=steps,
                                learning_starts=learning_starts, eval_every=0, checkpoint_every=0, progress=False,
                                torch_threads=threads, run_dir=str(tmp / f"serial-{observation}-{threads}-{repeat}"),
-                               actors_learn_at=args.actors_learn_at, actor_sync_every=args.actor_sync_every,
-                               update_wire_dtype=args.update_wire_dtype)
+                               **wire_settings(args))
         by_threads[threads] = serial_rate(config, start, args.serial_max_s)
         print(f"{observation} #{repeat}: serial      {by_threads[threads]:.2f} env steps/s (from step {start}, "
               f"learning, {threads} torch threads)", flush=True)
@@ -161,7 +175,7 @@ def measure_once(observation: str, args: argparse.Namespace, threads_to_time: li
         label = f"1+{critic_threads}" if critic_threads else str(threads)
         runs[label] = distributed_rate(observation, args.preset, steps, learning_starts,
                                        tmp / f"up-{observation}-{label}-{repeat}", start, threads, wire_flags(args),
-                                       critic_threads)
+                                       critic_threads, args.learn_preset)
         print(f"{observation} #{repeat}: distributed {runs[label][0]:.2f} env steps/s (4 roles over loopback Zenoh, "
               f"lockstep, torch threads {label} each); CPU ms per env step {runs[label][1]}", flush=True)
     role_threads = max(runs, key=lambda t: runs[t][0])
@@ -207,12 +221,16 @@ def main() -> None:
     parser.add_argument("--serial-max-s", type=float, default=150.0,
                         help="time each serial run for at most this many seconds after its timing starts")
     parser.add_argument("--preset", default="default", choices=["default", "paper"], help="camera sizes")
-    parser.add_argument("--actors-learn-at", default="agents", choices=["agents", "critic"],
-                        help="LearnConfig.actors_learn_at, for both: agents (update rounds over the bus) or critic")
-    parser.add_argument("--actor-sync-every", type=int, default=1000,
-                        help="LearnConfig.actor_sync_every (with --actors-learn-at critic)")
-    parser.add_argument("--update-wire-dtype", default="float32", choices=["float32", "float16"],
-                        help="LearnConfig.update_wire_dtype, for both")
+    parser.add_argument("--learn-preset", default="default", choices=presets.names(),
+                        help="learning preset of both sides (l2c up --preset; the serial trainer the same), with its "
+                             "own update traffic settings unless the three flags below are given")
+    parser.add_argument("--actors-learn-at", default=None, choices=["agents", "critic"],
+                        help="LearnConfig.actors_learn_at, for both: agents (update rounds over the bus) or critic "
+                             "(default: the preset's)")
+    parser.add_argument("--actor-sync-every", type=int, default=None,
+                        help="LearnConfig.actor_sync_every (with the actors at the critic; default: the preset's)")
+    parser.add_argument("--update-wire-dtype", default=None, choices=["float32", "float16"],
+                        help="LearnConfig.update_wire_dtype, for both (default: the preset's)")
     parser.add_argument("--critic-threads", type=int, default=0,
                         help="also time the distributed run with every role at 1 torch thread but the critic at this "
                              "many (l2c up --critic-torch-threads; 0: not)")
@@ -227,10 +245,12 @@ def main() -> None:
     cores = cores_available()
     with tempfile.TemporaryDirectory() as tmp:
         tasks = {task: measure_task(task, args, cores, Path(tmp)) for task in args.tasks}
-    figures = {"bench": "bus_overhead", "preset": args.preset, "cores": cores,
+    learning = serial_preset(args.learn_preset, **wire_settings(args)).train
+    figures = {"bench": "bus_overhead", "preset": args.preset, "learn_preset": args.learn_preset, "cores": cores,
                "load_average_1min": round(os.getloadavg()[0], 2),
-               "target_ratio_ground_truth": 0.8, "actors_learn_at": args.actors_learn_at,
-               "actor_sync_every": args.actor_sync_every, "update_wire_dtype": args.update_wire_dtype,
+               "target_ratio_ground_truth": 1.0, "actors_learn_at": learning.actors_learn_at,
+               "actor_sync_every": learning.actor_sync_every, "update_wire_dtype": learning.update_wire_dtype,
+               "wire_from_preset": not wire_settings(args),
                "repeats": args.repeats,
                "command": " ".join(["python", "bench/bus_overhead.py", *sys.argv[1:]]), "tasks": tasks}
     if args.out:
