@@ -118,10 +118,16 @@ class AgentConfig:
 
     reconstruction: str = "foreground"
     """Autoencoder loss: 'foreground' (pixels that differ from the running mean image weigh
-    1 + foreground_weight times more) or 'mse' (the paper's plain mean squared error)."""
+    1 + foreground_weight times more), 'rare' (pixels whose colour covers less than rare_share of their
+    own image weigh 1 + foreground_weight times more: no mean image, so it means the same in any city)
+    or 'mse' (the paper's plain mean squared error)."""
 
     foreground_weight: float = 20.0
-    """Extra weight of foreground pixels with reconstruction='foreground' (>= 0)."""
+    """Extra weight of foreground pixels with reconstruction='foreground' or 'rare' (>= 0)."""
+
+    rare_share: float = 0.005
+    """reconstruction='rare': a pixel is rare when the pixels of its colour (8 levels per channel) cover less
+    than this share of its image (in (0, 1]; the person from above is ~0.1%, a roof several %)."""
 
     encoder_pretrain_updates: int = 300
     """Autoencoder updates done at once at env step encoder_pretrain_step on the warm-up images
@@ -160,13 +166,14 @@ class AgentConfig:
         for name, allowed in (("encoder", ("conv", "keypoints")), ("decoder", ("deconv", "upsample")),
                               ("acting_statistics", ("own", "at_sending")),
                               ("encoder_norm", ("batch", "group", "none")),
-                              ("reconstruction", ("mse", "foreground"))):
+                              ("reconstruction", ("mse", "foreground", "rare"))):
             v = getattr(self, name)
             _check(v in allowed, name, v, f"must be one of {allowed}")
         if self.encoder == "keypoints":
             _check(self.feature_dim % 2 == 0, "feature_dim", self.feature_dim,
                    "must be even with encoder='keypoints' (an x and a y per keypoint)")
         _check(self.foreground_weight >= 0, "foreground_weight", self.foreground_weight, "must be >= 0")
+        _check(0 < self.rare_share <= 1, "rare_share", self.rare_share, "must be in (0, 1]")
         _check(self.encoder_pretrain_updates >= 0, "encoder_pretrain_updates",
                self.encoder_pretrain_updates, "must be >= 0")
         _check(self.encoder_pretrain_lag >= 0, "encoder_pretrain_lag", self.encoder_pretrain_lag, "must be >= 0")

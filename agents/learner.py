@@ -43,6 +43,7 @@ from agents.networks import (
     random_shift,
 )
 from agents.pretraining import PretrainingBurst
+from agents.reconstruction import foreground_weighted_mean, rare_colour_weighted_mean
 from agents.schedules import linear_decay
 from common.device import CPU, to_cpu
 from common.nn import RunningNorm, flat_size, flat_weights, load_flat_weights, soft_update
@@ -52,17 +53,6 @@ from protocol.layout import AgentLayout
 
 AgentSpec = AgentLayout
 """The agent side's name for the layout contract ``protocol.layout.AgentLayout``."""
-
-
-def foreground_weighted_mean(error: torch.Tensor, target: torch.Tensor, background: torch.Tensor,
-                             foreground_weight: float) -> torch.Tensor:
-    """Mean of ``error`` (B,C,H,W) where pixels whose target differs from the background image
-    by 0.1 or more (any channel) weigh 1 + foreground_weight, ramping up from no difference;
-    normalised by the mean weight, so the loss keeps the scale of a plain mean."""
-    with torch.no_grad():
-        difference = (target - background).abs().amax(1, keepdim=True)
-        weight = 1.0 + foreground_weight * (difference / 0.1).clamp(0.0, 1.0)
-    return (weight * error).mean() / weight.mean()
 
 
 def make_autoencoder(image_shape: tuple[int, int, int], feature_dim: int,
@@ -387,7 +377,8 @@ class AgentLearner:
 
         ``reconstruction="mse"``: the plain mean. ``"foreground"``: pixels that differ from
         the running mean image (what is not background: the person, the other UAV) weigh
-        ``1 + foreground_weight`` times more, so a few-pixel target is not ignored.
+        ``1 + foreground_weight`` times more, so a few-pixel target is not ignored. ``"rare"``: the same for
+        pixels of a rare colour in their own image (``rare_pixels``), with no mean image of one city.
 
         ``shifts`` (B, 2), with ``augment_shift`` > 0: the images are randomly shifted first
         (``agents.networks.random_shift``), and so are the mean images they are compared with,
@@ -403,6 +394,8 @@ class AgentLearner:
         error = (self.decoder(features) - target) ** 2
         if track_background:
             self._track_background(images, self.decoder.target(images) if pad else target)
+        if self.config.reconstruction == "rare":
+            return rare_colour_weighted_mean(error, target, self.config.foreground_weight, self.config.rare_share)
         if self.config.reconstruction == "mse" or self.target_mean.shape != target.shape[1:]:
             return error.mean()
         background = self.target_mean

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from agents import AgentConfig, AgentLearner, AgentSpec
-from agents.learner import foreground_weighted_mean
 from agents.networks import ConvDecoder, ConvEncoder, KeypointDecoder, KeypointEncoder
+from agents.reconstruction import foreground_weighted_mean, rare_colour_weighted_mean, rare_pixels
 
 torch.set_num_threads(1)
 
@@ -90,6 +90,39 @@ def test_foreground_loss_weighs_what_differs_from_the_mean_image():
         plain = torch.nn.functional.mse_loss(learner.decoder(learner.encoder(t)),
                                              learner.decoder.target(t))
         assert float(learner.reconstruction_loss(t)) == pytest.approx(float(plain), rel=1e-5)
+
+
+def _city(rng: np.random.Generator, size: int = 32) -> torch.Tensor:
+    """A (3, size, size) image in [0, 1] of four 'roofs' of random colours, one per quarter: a city."""
+    image = torch.empty(3, size, size)
+    half = size // 2
+    for r in (0, half):
+        for c in (0, half):
+            image[:, r:r + half, c:c + half] = torch.as_tensor(rng.uniform(0.0, 0.8, 3), dtype=torch.float32)[:, None,
+                                                                                                           None]
+    return image
+
+
+def test_rare_pixels_are_the_small_target_in_any_city_and_weigh_more():
+    rng = np.random.default_rng(3)
+    cities = torch.stack([_city(rng) for _ in range(4)])    # four cities no image of which was seen before
+    cities[:, :, 10:12, 20:22] = torch.tensor([1.0, 0.0, 1.0])[:, None, None]  # the magenta person, 4 of 1,024 px
+    rare = rare_pixels(cities, rare_share=0.005)
+    expected = torch.zeros_like(rare)
+    expected[:, :, 10:12, 20:22] = True
+    assert torch.equal(rare, expected)
+    assert not rare_pixels(cities, rare_share=0.003).any()   # 4 px is 0.39% of an image: not rarer than 0.3%
+    on_person = torch.zeros_like(cities)
+    on_person[:, :, 10:12, 20:22] = 1.0
+    off_person = torch.zeros_like(cities)
+    off_person[:, :, 0:2, 0:2] = 1.0
+    w = 20.0
+    assert float(rare_colour_weighted_mean(on_person, cities, w, 0.005)) == pytest.approx(
+        float(on_person.mean()) * (1 + w) / (1 + w * 4 / 1024))
+    assert float(rare_colour_weighted_mean(off_person, cities, w, 0.005)) < float(off_person.mean())
+    learner = _learner(encoder="keypoints", encoder_norm="group", reconstruction="rare", subtract_mean_image=False)
+    t = torch.as_tensor(_blob_images(8, rng)[0])
+    assert float(learner.reconstruction_loss(t)) > 0
 
 
 def test_pretraining_burst_then_one_update_every_k_steps():

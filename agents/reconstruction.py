@@ -1,0 +1,50 @@
+"""The autoencoder's reconstruction losses that weigh a few pixels more than the rest (pure torch).
+
+A 10-pixel person in a 96x96 image is 0.1% of a plain mean squared error: an autoencoder that paints the
+background and forgets the person loses almost nothing. Both weightings here make such pixels count:
+``foreground_weighted_mean`` those unlike the running mean image of the agent's buffer (one city's background),
+``rare_colour_weighted_mean`` those whose colour is rare in their own image (no background of any one city).
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def foreground_weighted_mean(error: torch.Tensor, target: torch.Tensor, background: torch.Tensor,
+                             foreground_weight: float) -> torch.Tensor:
+    """Mean of ``error`` (B,C,H,W) where pixels whose target differs from the background image
+    by 0.1 or more (any channel) weigh 1 + foreground_weight, ramping up from no difference;
+    normalised by the mean weight, so the loss keeps the scale of a plain mean."""
+    with torch.no_grad():
+        difference = (target - background).abs().amax(1, keepdim=True)
+        weight = 1.0 + foreground_weight * (difference / 0.1).clamp(0.0, 1.0)
+    return (weight * error).mean() / weight.mean()
+
+
+COLOUR_LEVELS = 8
+"""Levels per channel of the colours ``rare_pixels`` counts."""
+
+
+def rare_pixels(target: torch.Tensor, rare_share: float) -> torch.Tensor:
+    """(B,1,H,W) True where a pixel's colour (each channel at ``COLOUR_LEVELS`` levels) covers less than
+    ``rare_share`` of its own image: what is small and unlike its surroundings (the person, the other UAV),
+    whatever the city, since no mean image of any one city is involved."""
+    b, c, h, w = target.shape
+    levels = (target.clamp(0.0, 1.0) * (COLOUR_LEVELS - 1)).round().long()
+    places = COLOUR_LEVELS ** torch.arange(c, device=target.device).view(1, c, 1, 1)
+    colour = (levels * places).sum(1).view(b, -1)                     # (B, H*W) bin of each pixel
+    bins = COLOUR_LEVELS ** c
+    offsets = torch.arange(b, device=target.device).view(b, 1) * bins
+    counts = torch.bincount((colour + offsets).view(-1), minlength=b * bins).view(b, bins)
+    share = counts.gather(1, colour).float() / (h * w)
+    return (share < rare_share).view(b, 1, h, w)
+
+
+def rare_colour_weighted_mean(error: torch.Tensor, target: torch.Tensor, foreground_weight: float,
+                              rare_share: float) -> torch.Tensor:
+    """Mean of ``error`` (B,C,H,W) where rare pixels (``rare_pixels``) weigh 1 + foreground_weight; normalised by
+    the mean weight, so the loss keeps the scale of a plain mean."""
+    with torch.no_grad():
+        weight = 1.0 + foreground_weight * rare_pixels(target, rare_share).float()
+    return (weight * error).mean() / weight.mean()
