@@ -168,7 +168,8 @@ class AgentNode:
         return self.protocol
 
     def _spec(self) -> AgentSpecMessage:
-        # Epoch and current step (group 0's) tell a (re)starting critic where the run is.
+        # The header carries where this agent is (group 0's epoch and step); the critic does not believe it: it asks
+        # the simulator where the run is, and takes no epoch from an agent (protocol.follower).
         machine = self.protocol
         return dataclasses.replace(machine.learner.spec.spec_message(self.node.run), epoch=machine.epochs.epoch or 0,
                                    step=max(machine.assembler.current or 0, 0))

@@ -168,7 +168,7 @@ class CriticNode:
 
     # ----------------------------------------------------------------- set-up
     def _ask_layouts(self) -> tuple[list[AgentLayout], list[tuple[int | None, int | None]]] | None:
-        """Every agent's layout, and each group's simulator epoch and current step."""
+        """Every agent's layout, and each group's simulator epoch and current step (asked of the simulator)."""
         specs: dict[str, AgentSpecMessage] = {}
         while not self.node.stopping and len(specs) < len(self.team):
             for agent in self.team:
@@ -181,10 +181,10 @@ class CriticNode:
                 log.info("critic: waiting for the specs of %s", sorted(set(self.team) - set(specs)))
         if len(specs) < len(self.team):
             return None
-        # Where the run is (the agents heard it from the simulator): the epoch and the step window's anchor.
-        starts: list[tuple[int | None, int | None]] = [(max(spec.epoch for spec in specs.values()),
-                                                        max(spec.step for spec in specs.values()))]
-        for g in range(1, self.s.groups):  # the other groups': asked of their simulators (the specs tell group 0's)
+        # Where the run is, each group's epoch and the step window's anchor: asked of its simulator, never taken from
+        # an agent's spec (only the simulator's own messages may set an epoch: protocol.follower).
+        starts: list[tuple[int | None, int | None]] = []
+        for g in range(self.s.groups):
             key = keys.data_key(self.node.run, keys.SPACES, self.team[0], g)
             spaces = None
             while spaces is None and not self.node.stopping:

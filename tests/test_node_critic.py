@@ -12,7 +12,7 @@ from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import make_critic
 from protocol import keys
 from protocol.keys import Role
-from protocol.schemas import AgentSpecMessage, BatchReply, ObservationMessage, OutcomeMessage
+from protocol.schemas import AgentSpecMessage, BatchReply, ObservationMessage, OutcomeMessage, SpacesMessage
 
 TEAM = ["uav1", "uav2"]
 SPECS = {
@@ -43,6 +43,8 @@ def system(request):
         spec = AgentSpecMessage(**SPECS[agent], **head(0, agent))
         fakes.serve(keys.AGENT_SPEC, agent, lambda spec=spec: spec)
         fakes.alive(Role.AGENT, agent)
+    spaces = SpacesMessage(vector_dim=4, image_shape=np.zeros(0, np.int64), action_dim=2, **head(0, "sim"))
+    fakes.serve(keys.SPACES, TEAM[0], lambda: spaces)  # where the run is: asked of the simulator
     fakes.alive(Role.SIM, keys.ENV_ID)
     inboxes = {
         "request": {a: fakes.listen(keys.BATCH_REQUEST, a) for a in TEAM},

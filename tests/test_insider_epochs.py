@@ -1,0 +1,178 @@
+"""Issue 31, finding 3: a certified insider cannot move an epoch.
+
+Only the simulator's own messages move an epoch (``protocol.follower``): an agent's observation or a spec answer
+that carries another epoch is refused by name, and the run goes on.
+
+Real loopback Zenoh sessions; the faked peers (the simulator, the agents, the impostors) are plain sessions.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from fakes import RUN, FakePeers, NodeThread
+from test_trust import EPOCH, critic_step, feed_step, make_agent, make_critic_node
+from test_trust import head as machine_head
+
+from critic.config import CriticConfig
+from critic.node import CriticNode, CriticNodeSettings
+from deploy.build.learn_config import LearnConfig
+from deploy.build.roles import make_critic
+from protocol import keys
+from protocol.keys import Role
+from protocol.schemas import (
+    AgentMessage,
+    AgentSpecMessage,
+    CriticProgress,
+    ObservationMessage,
+    OutcomeMessage,
+    SpacesMessage,
+    StateMessage,
+)
+
+pytestmark = pytest.mark.timeout(120)
+
+TEAM = ["uav1", "uav2"]
+SIM_EPOCH = 1_700_000_000_000_000_000
+"""The simulator's lifetime in these runs (a start time in ns, as the real one's)."""
+SPECS = {
+    "uav1": dict(vector_dim=4, image_shape=np.zeros(0, np.int64), feature_dim=0, received_dim=2, action_dim=2,
+                 message_dim=2),
+    "uav2": dict(vector_dim=3, image_shape=np.zeros(0, np.int64), feature_dim=0, received_dim=2, action_dim=0,
+                 message_dim=2),
+}
+OBS = {"uav1": 6, "uav2": 5}
+ACT = {"uav1": 4, "uav2": 2}
+
+
+def head(step: int, sender: str, epoch: int = SIM_EPOCH) -> dict:
+    return {"run": RUN, "sender": sender, "episode": 0, "step": step, "epoch": epoch}
+
+
+# ------------------------------------------------------------------ the critic node, against fake peers
+@pytest.fixture
+def critic_with():
+    """``critic_with(spec_epochs)``: a critic node whose fake agents answer their specs with these epochs (default:
+    the simulator's), beside a fake simulator that answers the spaces query with ``SIM_EPOCH``."""
+    started: list[tuple[NodeThread, FakePeers]] = []
+
+    def start(spec_epochs: dict[str, int] | None = None) -> tuple[NodeThread, FakePeers, object]:
+        config = LearnConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
+                                                 replay_capacity=100))
+        settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=1000, timeout_s=8.0)
+        critic = NodeThread(Role.CRITIC, "main", lambda runtime: CriticNode(
+            runtime, settings, lambda layouts: make_critic(config, layouts)))
+        fakes = FakePeers(critic.port)
+        started.append((critic, fakes))
+        for agent in TEAM:
+            epoch = (spec_epochs or {}).get(agent, SIM_EPOCH)
+            spec = AgentSpecMessage(**SPECS[agent], **head(5, agent, epoch))
+            fakes.serve(keys.AGENT_SPEC, agent, lambda spec=spec: spec)
+            fakes.alive(Role.AGENT, agent)
+        spaces = SpacesMessage(vector_dim=4, image_shape=np.zeros(0, np.int64), action_dim=2, **head(0, "sim"))
+        fakes.serve(keys.SPACES, TEAM[0], lambda: spaces)
+        fakes.alive(Role.SIM, keys.ENV_ID)
+        progress = fakes.listen(keys.CRITIC_PROGRESS, "main")
+        critic.start()
+        assert fakes.liveliness.wait_for({(Role.CRITIC, "main")}, timeout=60)
+        return critic, fakes, progress
+
+    yield start
+    for critic, fakes in started:
+        critic.stop()
+        fakes.close()
+
+
+def publish_outcome(fakes: FakePeers, t: int) -> None:
+    fakes.publish(keys.OUTCOME, keys.ENV_ID, OutcomeMessage(
+        episode_start=t == 0, reward=1.0, terminated=False, truncated=False, distance=1.0, success=False,
+        collision=None, reason=None, **head(t, "sim")))
+
+
+def observation(t: int, agent: str, epoch: int = SIM_EPOCH) -> ObservationMessage:
+    previous = np.zeros(0 if t == 0 else ACT[agent], np.float32)
+    return ObservationMessage(observation=np.zeros(OBS[agent], np.float32), previous_action=previous,
+                              **head(t, agent, epoch))
+
+
+def progress_of(inbox, t: int, within_s: float = 20.0) -> CriticProgress:
+    """The critic's progress of step ``t`` (its progress of earlier steps, resent while it waits, skipped)."""
+    deadline = time.monotonic() + within_s
+    while (left := deadline - time.monotonic()) > 0:
+        got = inbox.get(timeout=left)
+        if got is not None and got.message.step == t:
+            return got.message
+    raise AssertionError(f"no progress of step {t} within {within_s} s: the critic stalled")
+
+
+def step(fakes: FakePeers, t: int) -> None:
+    publish_outcome(fakes, t)
+    for agent in TEAM:
+        fakes.publish(keys.OBSERVATION, agent, observation(t, agent))
+
+
+def test_an_agents_observation_with_the_next_epoch_is_refused_and_the_run_goes_on(critic_with) -> None:
+    # The issue: uav1's certificate sent one observation with the simulator's epoch + 1; the critic logged
+    # "simulator restarted", refused every real outcome as of an old epoch and stalled for good.
+    critic, fakes, progress = critic_with()
+    for t in range(2):
+        step(fakes, t)
+        assert progress_of(progress, t).epoch == SIM_EPOCH
+    publish_outcome(fakes, 2)
+    # Before the real one on the same key (Zenoh keeps a key's order): handled while step 2 is being put together.
+    fakes.publish(keys.OBSERVATION, "uav1", observation(2, "uav1", epoch=SIM_EPOCH + 1))
+    for agent in TEAM:
+        fakes.publish(keys.OBSERVATION, agent, observation(2, agent))
+    assert progress_of(progress, 2, within_s=10).transitions == 2  # stored: no restart was taken
+    step(fakes, 3)
+    reported = progress_of(progress, 3, within_s=10)
+    assert (reported.transitions, reported.epoch) == (3, SIM_EPOCH)
+    assert critic.runtime.bad.counts["epoch_ahead_of_simulator"] == 1
+    assert critic.node.protocol.restarts == 0 and critic.node.protocol.lines[0].epochs.epoch == SIM_EPOCH
+
+
+def test_the_critic_takes_the_epoch_from_the_simulator_not_from_an_agents_spec(critic_with) -> None:
+    # The issue: at start-up an agent's spec answer carried epoch 2^61; the critic adopted it and refused every
+    # real step from then on. Where the run is, it now asks of the simulator alone.
+    critic, fakes, progress = critic_with({"uav2": 2**61})
+    for t in range(3):
+        step(fakes, t)
+        reported = progress_of(progress, t, within_s=10)
+        assert (reported.transitions, reported.epoch) == (t, SIM_EPOCH)
+    assert critic.node.protocol.lines[0].epochs.epoch == SIM_EPOCH and critic.node.protocol.restarts == 0
+
+
+# ------------------------------------------------------------------ the protocol machines (no bus)
+def test_a_restarted_simulator_is_followed_and_an_agents_part_never_announces_it() -> None:
+    node = make_critic_node()
+    for t in range(3):
+        critic_step(node, t, start=t == 0)
+    # An observation of the next lifetime that overtook the simulator's own outcome (or a forged one): refused, the
+    # line keeps following the simulator it follows.
+    early = ObservationMessage(observation=np.zeros(6, np.float32), previous_action=np.zeros(0, np.float32),
+                               **machine_head(3, "uav1", epoch=EPOCH + 1))
+    node.handle(early)
+    assert node.bad.counts["epoch_ahead_of_simulator"] == 1
+    assert (node.restarts, node.lines[0].epochs.epoch) == (0, EPOCH)
+    # The simulator restarts: its own outcome moves the epoch; the agents follow it, and the one refused is resent.
+    critic_step(node, 3, start=True, epoch=EPOCH + 1)
+    node.handle(early)  # the agent's resend (protocol.faults): a copy of the part held, no refusal
+    assert (node.restarts, node.lines[0].epochs.epoch, node.lines[0].assembler.last_popped) == (1, EPOCH + 1, 3)
+    critic_step(node, 4, epoch=EPOCH + 1)
+    assert node.transitions == 3 and node.bad.counts["old_epoch"] == 0
+    assert node.bad.total == 1  # only the early part
+
+
+def test_only_the_simulators_parts_move_an_agents_epoch() -> None:
+    agent = make_agent()
+    for t in range(2):
+        feed_step(agent, t, start=t == 0)
+    ahead = EPOCH + 1
+    agent.handle(CriticProgress(transitions=1, updates=0, gradients=0, **machine_head(1, "critic", epoch=ahead)))
+    agent.handle(AgentMessage(message=np.zeros(4, np.float32), **machine_head(1, "uav2", epoch=ahead)))
+    assert agent.bad.counts["epoch_ahead_of_simulator"] == 2
+    assert (agent.epochs.epoch, agent.groups[0].restarts) == (EPOCH, 0)
+    agent.handle(StateMessage(vector=np.zeros(36, np.float32), **machine_head(0, "sim", epoch=ahead)))
+    assert (agent.epochs.epoch, agent.groups[0].restarts) == (ahead, 1)  # the simulator's own: it restarted
