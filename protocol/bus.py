@@ -13,7 +13,6 @@ FIFO channels while it is busy: no GIL hand-over per message.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import os
@@ -489,25 +488,44 @@ def serve(session: zenoh.Session, key: str, answer: Callable[[], WireMessage]) -
     return session.declare_queryable(key, on_query)
 
 
+MAX_REPLIES = 64
+"""Replies one query reads at most: more than any honest run gives (one queryable per key, a copy per path)."""
+
+
 def ask(session: zenoh.Session, key: str, schema: type[M], bad: BadInputLog, run: str,
         timeout: float = 2.0) -> M | None:
-    """Query ``key`` once a queryable answers it; the valid reply of ``schema`` for ``run``, or None (also when
-    valid replies disagree: an impostor answers beside the real role).
+    """Query ``key`` once a queryable answers it; the valid reply of ``schema`` for ``run``, or None.
+
+    Every queryable is asked and every reply read (``QueryTarget.ALL``, ``ConsolidationMode.NONE``): Zenoh's default
+    hands over one reply per key, so an impostor answering beside the real role (a late one won) went unseen. Copies
+    of one reply (the same bytes, e.g. through two paths) are one answer; replies that differ in anything are a
+    conflict, refused by name (``conflicting_replies``: counted, logged once) with None, so that the caller asks
+    again rather than believe either. So are more than ``MAX_REPLIES`` replies (``too_many_replies``).
 
     A query sent before the queryable's declaration has reached this session finds nobody and
     ends at once, so wait (up to ``timeout``) until the querier matches one."""
-    querier = session.declare_querier(key, timeout=timeout)
+    querier = session.declare_querier(key, target=zenoh.QueryTarget.ALL,
+                                      consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
     matched = threading.Event()
     listener = querier.declare_matching_listener(lambda status: matched.set() if status.matching else None)
     try:
         if not (querier.matching_status.matching or matched.wait(timeout)):
             return None
-        answers: list[M] = []
+        answers: dict[bytes, M] = {}  # by the bytes on the wire: a copy is the same answer
+        replies = 0
         for reply in querier.get():
             if reply.ok is None:
                 continue
+            replies += 1
+            if replies > MAX_REPLIES:
+                bad.refuse(key, "too_many_replies", f"more than {MAX_REPLIES} replies to one query")
+                return None
+            if (reply_key := str(reply.ok.key_expr)) != key:
+                bad.refuse(key, "reply_other_key", f"a reply on {reply_key}")
+                continue
+            payload = reply.ok.payload.to_bytes()
             try:
-                message = decode(reply.ok.payload.to_bytes(), schema)
+                message = decode(payload, schema)
             except DecodeError as err:
                 bad.refuse(key, err.kind.value, err.detail)
                 continue
@@ -516,13 +534,12 @@ def ask(session: zenoh.Session, key: str, schema: type[M], bad: BadInputLog, run
             elif (problem := sender_problem(key, message.sender)) is not None:
                 bad.refuse(key, problem, f"sender {message.sender!r} on {key}")
             else:
-                answers.append(message)
-        # Two answers that disagree (beyond the header): one is an impostor, believe neither and ask again.
-        bodies = {encode(dataclasses.replace(m, episode=0, step=0)) for m in answers}
-        if len(bodies) > 1:
-            bad.refuse(key, "conflicting_replies", f"{len(bodies)} different answers")
+                answers.setdefault(payload, message)
+        if len(answers) > 1:  # one of them is an impostor's: believe neither, and ask again
+            detail = "; ".join(f"epoch {m.epoch} step {m.step}" for m in answers.values())
+            bad.refuse(key, "conflicting_replies", f"{len(answers)} different answers ({detail})")
             return None
-        return answers[0] if answers else None
+        return next(iter(answers.values()), None)
     finally:
         listener.undeclare()
         querier.undeclare()

@@ -1,17 +1,21 @@
-"""Issue 31, finding 3: a certified insider cannot move an epoch.
+"""Issue 31, findings 3 and 4: a certified insider can neither move an epoch nor win a query.
 
 Only the simulator's own messages move an epoch (``protocol.follower``): an agent's observation or a spec answer
-that carries another epoch is refused by name, and the run goes on.
+that carries another epoch is refused by name, and the run goes on. Queries read every reply (``protocol.bus.ask``):
+an impostor answering beside the real role is a conflict, refused by name, whenever it answers.
 
 Real loopback Zenoh sessions; the faked peers (the simulator, the agents, the impostors) are plain sessions.
 """
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
 
 import numpy as np
 import pytest
+import zenoh
 from fakes import RUN, FakePeers, NodeThread
 from test_trust import EPOCH, critic_step, feed_step, make_agent, make_critic_node
 from test_trust import head as machine_head
@@ -21,7 +25,10 @@ from critic.node import CriticNode, CriticNodeSettings
 from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import make_critic
 from protocol import keys
+from protocol.bus import BadInputLog, BusConfig, Liveliness, ask, declare_alive, open_session, serve
+from protocol.codec import encode
 from protocol.keys import Role
+from protocol.ports import free_port
 from protocol.schemas import (
     AgentMessage,
     AgentSpecMessage,
@@ -176,3 +183,77 @@ def test_only_the_simulators_parts_move_an_agents_epoch() -> None:
     assert (agent.epochs.epoch, agent.groups[0].restarts) == (EPOCH, 0)
     agent.handle(StateMessage(vector=np.zeros(36, np.float32), **machine_head(0, "sim", epoch=ahead)))
     assert (agent.epochs.epoch, agent.groups[0].restarts) == (ahead, 1)  # the simulator's own: it restarted
+
+
+# ------------------------------------------------------------------ queries, between real sessions
+@pytest.fixture
+def hub():
+    """An asking session that listens, and ``join(name, answers)``: a peer session that connects to it and answers
+    the spaces query with each of ``answers`` (``(message, delay_s, complete)``), then declares a liveliness token, so
+    that once the asker sees the token it knows every queryable of that peer (one link keeps their order)."""
+    port = free_port()
+    with contextlib.ExitStack() as stack:
+        asker = stack.enter_context(open_session(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])))
+        live = Liveliness(asker, RUN)
+        stack.callback(live.undeclare)
+
+        def join(name: str, answers: list[tuple[SpacesMessage, float, bool]]) -> None:
+            peer = stack.enter_context(open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])))
+            for message, delay_s, complete in answers:
+                payload = encode(message)
+
+                def on_query(query: zenoh.Query, payload: bytes = payload, delay_s: float = delay_s) -> None:
+                    if delay_s:  # a late answer: the query stays open while the timer holds it
+                        threading.Timer(delay_s, lambda: query.reply(SPACES_KEY, payload)).start()
+                    else:
+                        query.reply(SPACES_KEY, payload)
+
+                stack.callback(peer.declare_queryable(SPACES_KEY, on_query, complete=complete).undeclare)
+            stack.callback(declare_alive(peer, RUN, Role.SUPERVISOR, name).undeclare)
+            assert live.wait_for({(Role.SUPERVISOR, name)}, timeout=20)
+
+        yield asker, join
+
+
+SPACES_KEY = keys.data_key(RUN, keys.SPACES, "uav1")
+REAL = SpacesMessage(vector_dim=36, image_shape=np.zeros(0, np.int64), action_dim=2, **head(4, "sim"))
+IMPOSTOR = SpacesMessage(vector_dim=36, image_shape=np.zeros(0, np.int64), action_dim=2, **head(4, "sim", 2**61))
+
+
+def test_a_late_impostors_answer_is_a_conflict_refused_by_name(hub) -> None:
+    asker, join = hub
+    join("real", [(REAL, 0.0, False)])
+    join("impostor", [(IMPOSTOR, 0.5, False)])  # the same key, after the real answer: Zenoh's default kept it alone
+    bad = BadInputLog("asker")
+    assert ask(asker, SPACES_KEY, SpacesMessage, bad, RUN, timeout=5) is None
+    assert dict(bad.counts) == {"conflicting_replies": 1}
+
+
+def test_an_impostor_that_claims_to_be_complete_is_still_heard_beside_the_real_answer(hub) -> None:
+    # A complete queryable alone gets the query under Zenoh's default target (best matching): the real one unheard.
+    asker, join = hub
+    join("real", [(REAL, 0.0, False)])
+    join("impostor", [(IMPOSTOR, 0.0, True)])
+    bad = BadInputLog("asker")
+    assert ask(asker, SPACES_KEY, SpacesMessage, bad, RUN, timeout=5) is None
+    assert dict(bad.counts) == {"conflicting_replies": 1}
+
+
+def test_copies_of_one_answer_are_one_answer(hub) -> None:
+    asker, join = hub
+    join("real", [(REAL, 0.0, False)])
+    join("copy", [(REAL, 0.2, False)])  # the very bytes again, as through a second path
+    bad = BadInputLog("asker")
+    assert ask(asker, SPACES_KEY, SpacesMessage, bad, RUN, timeout=5) == REAL
+    assert bad.total == 0
+
+
+def test_the_served_answer_alone_is_taken() -> None:
+    port = free_port()
+    with (open_session(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])) as asker,
+          open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as sim):
+        queryable = serve(sim, SPACES_KEY, lambda: REAL)
+        bad = BadInputLog("asker")
+        assert ask(asker, SPACES_KEY, SpacesMessage, bad, RUN, timeout=10) == REAL
+        assert bad.total == 0
+        queryable.undeclare()

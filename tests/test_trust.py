@@ -652,12 +652,13 @@ def test_conflicting_answers_to_a_query_are_both_refused() -> None:
     fake = SpacesMessage(vector_dim=7, image_shape=np.zeros(0, np.int64), action_dim=3, **head(0, "sim"))
 
     def session_answering(*answers):
-        replies = [SimpleNamespace(ok=SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda a=a: encode(a))))
+        replies = [SimpleNamespace(ok=SimpleNamespace(key_expr=key,
+                                                      payload=SimpleNamespace(to_bytes=lambda a=a: encode(a))))
                    for a in answers]
         listener = SimpleNamespace(undeclare=lambda: None)
         querier = SimpleNamespace(declare_matching_listener=lambda cb: listener, undeclare=lambda: None,
                                   matching_status=SimpleNamespace(matching=True), get=lambda: iter(replies))
-        return SimpleNamespace(declare_querier=lambda key, timeout: querier)
+        return SimpleNamespace(declare_querier=lambda key, **options: querier)
 
     key = keys.data_key(RUN, keys.SPACES, "uav1")
     bad = BadInputLog("test")
