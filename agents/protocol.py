@@ -26,6 +26,7 @@ from common.checkpoint import KEPT_SAVES, CheckpointFile, checkpoint_problem, la
 from common.schedules import sync_due
 from common.tally import MetricMeans
 from protocol import keys
+from protocol.errors import RefusalKind
 from protocol.faults import FREE_RUN_LEAD, Timeouts, peer_message_lost
 from protocol.follower import Lifetime
 from protocol.layout import IMAGE, STATE
@@ -44,12 +45,14 @@ from protocol.schemas import (
     SpacesMessage,
     StateMessage,
 )
-from protocol.trust import BadInputLog, EpochGate, Refusal, in_window, repeats
+from protocol.trust import BadInputLog, EpochGate, Refusal, bounded_problem, in_window, repeats
 
 if TYPE_CHECKING:
     from agents.node import AgentNodeSettings
 
 log = logging.getLogger("l2c.agent")
+
+OUT_OF_RANGE = RefusalKind.MESSAGE_OUT_OF_RANGE.value
 
 
 class AgentProtocol(ProtocolState):
@@ -144,6 +147,8 @@ class AgentProtocol(ProtocolState):
             return
         if message.message.shape != (self.learner.spec.message_dim,):
             self.refuse(message, "message_bad_size", f"{message.message.shape}")
+        elif (problem := bounded_problem("message", message.message, OUT_OF_RANGE)) is not None:
+            self.refuse(message, problem)  # a peer's tanh output is in [-1, 1]: beyond it, it would poison o_i
         elif not in_window(message.step, current, g.assembler.window, behind=2):
             self.refuse(message, "message_outside_window", f"step {message.step}, now {current}")
         elif key in g.peer_messages:

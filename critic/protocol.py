@@ -32,7 +32,7 @@ from protocol.layout import AgentLayout
 from protocol.lockstep import StepAssembler
 from protocol.outbox import Outgoing, ProtocolState
 from protocol.schemas import BatchReply, CriticProgress, ObservationMessage, OutcomeMessage
-from protocol.trust import BadInputLog, EpochGate, Refusal, repeats
+from protocol.trust import BadInputLog, EpochGate, Refusal, bounded_problem, repeats, stored_parts, stored_problem
 
 if TYPE_CHECKING:
     from critic.node import CriticNodeSettings
@@ -63,7 +63,7 @@ class _Tallies:
     means: MetricMeans = field(default_factory=MetricMeans)
     counters: dict[str, int] = field(default_factory=lambda: {
         "rounds_abandoned": 0, "episode_breaks": 0, "slices_sent": 0, "requests_resent": 0, "progress_resent": 0,
-        "unexecuted_skipped": 0, "unheard_skipped": 0})
+        "unexecuted_skipped": 0, "unheard_skipped": 0, "replay_rows_dropped": 0})
     episodes: EpisodeTally = field(default_factory=EpisodeTally)
     started: float = field(default_factory=time.monotonic)
     started_transitions: int = 0
@@ -83,6 +83,9 @@ class CriticProtocol(ProtocolState):
         self.layouts = layouts
         self.obs_dims = [layout.obs_dim for layout in layouts]  # checked against every message: computed once
         self.action_dims = [layout.ext_action_dim for layout in layouts]
+        self.obs_storage = [stored_parts(layout.obs_parts, segments)
+                            for layout, segments in zip(layouts, replay.obs_segments, strict=True)]
+        """Per agent, the parts of its observation as the replay stores them (``protocol.trust.stored_problem``)."""
         self.critic = critic
         self.tallies = _Tallies()
         self.frames = ReplayFrames(replay, settings.checkpoint_path)
@@ -143,9 +146,10 @@ class CriticProtocol(ProtocolState):
         i = self.team.index(message.sender)
         if message.observation.size != self.obs_dims[i] or message.previous_action.size not in (0, self.action_dims[i]):
             return Refusal("observation_bad_size", f"{message.observation.size} / {message.previous_action.size}")
-        if message.previous_action.size and float(abs(message.previous_action).max()) > 1.0 + 1e-4:
-            return Refusal("action_out_of_range", "previous action outside [-1, 1]")
-        return None
+        if (problem := bounded_problem("previous action", message.previous_action, "action_out_of_range")) is not None:
+            return problem
+        # What the replay keeps, as it keeps it: a finite float32 1e30 would be an inf in a float16 column.
+        return stored_problem(message.observation, self.obs_storage[i])
 
     def _on_part(self, message: OutcomeMessage | ObservationMessage, group: int) -> None:
         line = self.lines[group]
@@ -361,6 +365,8 @@ class CriticProtocol(ProtocolState):
         state = self.checkpoint.load(self._apply_checkpoint)
         with self.checkpoint.judging():
             counters = self.frames.load(len(self.lines))
+        if self.frames.store is not None:  # frames of values that are not finite, dropped on loading
+            self.counters["replay_rows_dropped"] = self.frames.store.dropped_rows
         if counters is not None:  # the journal's counters are the newest: the network may be older
             self.transitions = self.tallies.started_transitions = int(counters["transitions"])
             self.rounds.batch_id = max(self.rounds.batch_id, int(counters["batch_id"]))

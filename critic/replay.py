@@ -164,6 +164,31 @@ class ReplayBuffer:
         linked = np.flatnonzero(self.valid[: self.filled])
         self.prev[self.next[linked]] = linked
 
+    def drop_non_finite(self) -> np.ndarray:
+        """Frames holding a value that is not finite (an observation, action or reward stored as NaN or Inf: a
+        float16 column overflowed, or a file was damaged) are never trained on: their transition, and the one
+        leading into them, are invalidated and their rows zeroed; a stream whose open frame it is ends its episode.
+        Returns those frames (after restoring the arrays: a replay saved before the critic refused such values)."""
+        n = self.filled
+        bad = np.zeros(self.capacity, bool)
+        for a in [*(seg for segs in self.obs for seg in segs), *self.actions]:
+            if a.dtype.kind == "f" and a.shape[1]:
+                bad[:n] |= ~np.isfinite(a[:n]).all(axis=1)
+        bad[:n] |= ~np.isfinite(self.reward[:n])
+        frames = np.flatnonzero(bad)
+        if not frames.size:
+            return frames
+        into = np.flatnonzero(self.valid[:n] & bad[self.next[:n]])
+        self.valid[frames] = False
+        self.valid[into] = False
+        for a in [*(seg for segs in self.obs for seg in segs), *self.actions]:
+            a[frames] = 0
+        self.reward[frames] = 0.0
+        self.num_valid = int(self.valid[:n].sum())
+        self.open = {stream: frame for stream, frame in self.open.items() if not bad[frame]}
+        self.rebuild_previous()
+        return frames
+
     def __len__(self) -> int:
         """Number of transitions that can be sampled."""
         return self.num_valid
@@ -265,3 +290,4 @@ class ReplayBuffer:
             a[:] = 0
             a[:n] = s[key][:n]
         self.rebuild_previous()
+        self.drop_non_finite()

@@ -20,6 +20,7 @@ replay: no other file has to be kept in step with it, and the critic's network c
 from __future__ import annotations
 
 import json
+import logging
 import struct
 import zlib
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -29,6 +30,8 @@ from typing import BinaryIO
 import numpy as np
 
 from critic.replay import ReplayBuffer
+
+log = logging.getLogger("l2c.critic")
 
 REPLAY_COUNTERS = ("written", "head", "filled", "num_valid")
 """The replay's own counters, kept with every increment and record (``written``: frames ever written)."""
@@ -159,6 +162,8 @@ class ReplayStore:
         self._journaled = 0
         """Slots written to the live journal."""
         self._counter_names: tuple[str, ...] = ()
+        self.dropped_rows = 0
+        """Frames the last ``load`` found holding values that are not finite, and dropped (``drop_non_finite``)."""
 
     # ------------------------------------------------------------------ reading
     def load(self) -> dict[str, int] | None:
@@ -184,7 +189,15 @@ class ReplayStore:
         replay.rebuild_previous()
         replay.open = {}  # no stream's episode in flight is continued
         self.compacted = max((_end(p) for p in self.folder.glob("inc-*.npz")), default=0)
-        if len(journal_slots):  # the journal held steps: saved as an increment, and a fresh journal started
+        poisoned = replay.drop_non_finite()
+        self.dropped_rows = len(poisoned)
+        if len(poisoned):  # saved before the critic refused such values, or damaged: never trained on
+            log.warning("replay %s: %d frames hold values that are not finite (NaN or Inf); dropped, with the "
+                        "transitions into and out of them (%d left)", self.folder, len(poisoned), replay.num_valid)
+            # The whole replay as one increment: with nothing journaled it has the newest one's name, which it
+            # replaces, so it must hold every slot (what the critic keeps now, the zeroed rows included).
+            self.changed[:replay.filled] = True
+        if len(journal_slots) or len(poisoned):  # saved as an increment, and a fresh journal started
             self.changed[journal_slots] = True
             self.compact(counters)
         return counters

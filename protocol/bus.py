@@ -29,7 +29,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from protocol.codec import decode, encode
-from protocol.errors import DecodeError
+from protocol.errors import DecodeError, RefusalKind
 from protocol.faults import RECONNECT_RETRY_MS
 from protocol.keys import Role, alive_key, alive_wildcard, parse_alive_key, parse_data_key
 from protocol.meter import BandwidthMeter
@@ -184,29 +184,38 @@ class Received(Generic[M]):
     size: int
     group: int = 0
     """The rollout group named by the key (``protocol.keys``): 0 for a key without a group chunk."""
+    sender: str = ""
+    """Who sent it, as its key says (``protocol.trust.key_sender``): the identity to believe (under ``--secure``
+    the access control lets only the key's owner publish on it); the message's own ``sender`` field equals it."""
 
 
 def accept_sample(sample: zenoh.Sample, schema: type[WireMessage], run: str, bad: BadInputLog,
                   meter: BandwidthMeter | None = None) -> Received[WireMessage] | None:
-    """``sample`` decoded and checked as an inbox takes it in, or None (refused and counted in ``bad``): a payload
-    that breaks ``schema``, a message of another run, or one whose ``sender`` does not own its key."""
+    """``sample`` decoded and checked as an inbox takes it in, or None (refused and counted in ``bad``): a key the
+    protocol cannot parse (a wildcard such as ``*``, ``**`` or ``$*`` in a published key names no owner, and one
+    inside a role's own grant would otherwise reach every subscriber it intersects), a payload that breaks
+    ``schema``, a message of another run, or one whose ``sender`` does not own its key."""
     key = str(sample.key_expr)
     payload = sample.payload.to_bytes()
     if meter is not None:
         meter.record(key, len(payload))
+    parsed = parse_data_key(key)
+    if parsed is None:
+        bad.refuse(key, RefusalKind.KEY_NOT_PARSED.value,
+                   "no data key of the protocol: a wildcard in a published key, or a chunk that is no role, id, stream")
+        return None
     try:
         message = decode(payload, schema)
     except DecodeError as err:
         bad.refuse(key, err.kind.value, err.detail)
         return None
-    parsed = parse_data_key(key)
-    if message.run != run or (parsed is not None and parsed.run != run):
-        bad.refuse(key, "wrong_run", f"run {message.run!r}, expected {run!r}")
+    if message.run != run or parsed.run != run:
+        bad.refuse(key, RefusalKind.WRONG_RUN.value, f"run {message.run!r}, expected {run!r}")
         return None
     if (problem := sender_problem(key, message.sender)) is not None:
         bad.refuse(key, problem, f"sender {message.sender!r} on {key}")
         return None
-    return Received(key, message, len(payload), parsed.group if parsed is not None else 0)
+    return Received(key, message, len(payload), parsed.group, message.sender)
 
 
 class _Reading(Generic[M]):

@@ -34,12 +34,15 @@ from protocol.bus import (
     PullInbox,
     declare_alive,
     open_session,
+    zenoh_config,
 )
+from protocol.denials import access_control_on, unwatch_denials, watch_denials
+from protocol.errors import RefusalKind
 from protocol.keys import Role, Stream
 from protocol.meter import BandwidthMeter
 from protocol.outbox import Outgoing, PublishMetrics
 from protocol.schemas import MetricsMessage, TrafficField, TrafficMessage
-from protocol.trust import SENDER_OF_ROLE, BadInputLog
+from protocol.trust import SENDER_OF_ROLE, BadInputLog, metric_names_of
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +92,9 @@ class NodeRuntime:
         # the liveliness token, the liveliness watch, the session, then the departure is logged.
         with contextlib.ExitStack() as stack:
             stack.callback(self._log_departure)
+            if access_control_on(zenoh_config(self.bus)):  # --secure: what Zenoh denies is counted too
+                watch_denials(self.run, self.bad)
+                stack.callback(unwatch_denials, self.bad)
             self.session = stack.enter_context(open_session(self.bus))
             self.liveliness = Liveliness(self.session, self.run)
             stack.callback(self.liveliness.undeclare)
@@ -204,6 +210,8 @@ class NodeRuntime:
                         values: dict[str, float]) -> None:
         """Named figures on ``publisher``, then this node's traffic report (``publish_traffic``)."""
         finite = {k: float(v) for k, v in values.items() if math.isfinite(v)}
+        if (denied := self.bad.counts.get(RefusalKind.ACCESS_DENIED.value)) and (own := metric_names_of(publisher.key)):
+            finite[f"{own[0]}access_denied"] = float(denied)  # dropped by Zenoh before any inbox: in bad_input too
         publisher.put(MetricsMessage(run=self.run, sender=self.sender, episode=episode, step=step,
                                      values=dict(list(finite.items())[:48])))
         self._last_metrics_head = (step, episode)

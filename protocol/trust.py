@@ -23,6 +23,14 @@ state as it was.
 - **Gradients finite and bounded** (``gradient_problem``): refused beyond a configured norm.
 - **Traffic reports only about the sender's own topics** (``traffic_problem``): a role cannot
   inflate or hide another role's bytes.
+- **Metrics only under the sender's own names** (``metrics_problem``): ``agent/<id>/...`` for an agent,
+  ``critic/...`` and ``train/...`` for the critic, ``env/...`` for the simulator; a role cannot write
+  another's figures into ``metrics.csv`` or the live status.
+- **Values inside their bounds**: a peer's message inside the action bound (``bounded_problem``), and an
+  observation the critic stores storable as it is (``stored_problem``): finite in the dtype of the column that
+  keeps it (a finite float32 1e30 is inf in float16), its image features and received messages (tanh outputs)
+  inside [-1, 1] and its state inside ``STATE_BOUND``. A key the protocol cannot parse (a wildcard in a
+  published key) names no owner and is refused before any of these (``protocol.bus.accept_sample``).
 
 Every check runs on decoded values: update traffic that travelled as float16 is float32 by then
 (``protocol.codec``), so shapes, finiteness and norms are those the learner will use.
@@ -38,11 +46,13 @@ from __future__ import annotations
 import logging
 import threading
 from collections import Counter
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from protocol.codec import encode
+from protocol.errors import RefusalKind
 from protocol.keys import PREFIX, Role, parse_data_key
 
 # The name its refusal warnings have always carried (the log line of a refusal is unchanged since it moved here).
@@ -78,7 +88,30 @@ def sender_problem(key: str, sender: str) -> str | None:
     """``sender_mismatch`` when the message's own sender field is not the key's owner."""
     owner = key_sender(key)
     if owner is not None and sender != owner:
-        return "sender_mismatch"
+        return RefusalKind.SENDER_MISMATCH.value
+    return None
+
+
+METRIC_NAMES_OF_ROLE = {Role.SIM: ("env/",), Role.CRITIC: ("critic/", "train/")}
+"""The prefixes of the figures a role publishes (an agent's are ``agent/<its id>/``)."""
+
+
+def metric_names_of(key: str) -> tuple[str, ...]:
+    """The name prefixes a metrics message on ``key`` may use (none for a key that is no data key)."""
+    parsed = parse_data_key(key)
+    if parsed is None:
+        return ()
+    role = parsed.stream.role
+    return (f"agent/{parsed.entity_id}/",) if role is Role.AGENT else METRIC_NAMES_OF_ROLE.get(role, ())
+
+
+def metrics_problem(key: str, names: Iterable[str]) -> Refusal | None:
+    """A metrics message on ``key`` may name only its owner's figures (``metric_names_of``)."""
+    own = metric_names_of(key)
+    for name in names:
+        if not name.startswith(own) or not own:
+            return Refusal(RefusalKind.METRICS_FOREIGN_NAME.value,
+                           f"{key_sender(key)!r} wrote {name!r}, outside its names {list(own)}")
     return None
 
 
@@ -190,6 +223,51 @@ def weights_problem(weights: np.ndarray, size: int) -> Refusal | None:
     are not finite; what values an actor can have, ``AgentLearner.load_actor_weights`` checks)."""
     if weights.shape != (size,):
         return Refusal("weights_bad_size", f"shape {weights.shape}, expected ({size},)")
+    return None
+
+
+def bounded_problem(name: str, values: np.ndarray, reason: str, bound: float = ACTION_BOUND) -> Refusal | None:
+    """``values`` inside [-bound, bound] (NaN and Inf are outside); else a ``reason`` refusal."""
+    if values.size and not (np.abs(values) <= bound).all():
+        return Refusal(reason, f"{name} outside [-{bound:g}, {bound:g}] (max |x| {float(np.abs(values).max()):.3g})")
+    return None
+
+
+STATE_BOUND = 1e6
+"""What an entry of the vector (state) part of an observation may be at most in size: an env state (metres, m/s,
+radians) is never near it, and under it the critic's float32 running mean and variance cannot overflow."""
+
+StoredPart = tuple[int, str, float]
+"""One part of an observation as a store keeps it: (size, dtype of its column, bound on its entries' size)."""
+
+
+def stored_parts(obs_parts: Sequence[int], segments: Sequence[tuple[int, str]]) -> list[StoredPart]:
+    """How a store keeps an observation of parts ``obs_parts`` (``AgentLayout.obs_parts``: vector, image features,
+    received messages) in its ``segments`` (``AgentLayout.segments``: one column per part that is not empty): the
+    vector within ``STATE_BOUND``, the image features and messages (tanh outputs) within [-1, 1]. Segments laid out
+    otherwise are bounded by finiteness in their dtype alone."""
+    sizes = [d for d in obs_parts if d > 0]
+    if [d for d, _ in segments] != sizes:
+        return [(int(d), str(t), float("inf")) for d, t in segments]
+    bounds = [b for d, b in zip(obs_parts, (STATE_BOUND, ACTION_BOUND, ACTION_BOUND), strict=True) if d > 0]
+    return [(int(d), str(t), b) for (d, t), b in zip(segments, bounds, strict=True)]
+
+
+def stored_problem(observation: np.ndarray, parts: Sequence[StoredPart]) -> Refusal | None:
+    """An observation the critic can store as it is: each part within its bound and finite once cast to the dtype
+    of its column (a finite float32 1e30 is inf in float16). ``parts`` must cover the observation."""
+    start = 0
+    for size, dtype, bound in parts:
+        part = observation[start:start + size]
+        where = f"entries {start}..{start + size - 1}"
+        if bound < float("inf") and (problem := bounded_problem(
+                where, part, RefusalKind.OBSERVATION_OUT_OF_RANGE.value, bound)) is not None:
+            return problem
+        with np.errstate(over="ignore", invalid="ignore"):
+            finite = np.isfinite(part.astype(dtype, copy=False)).all()
+        if not finite:
+            return Refusal(RefusalKind.OBSERVATION_NOT_STORABLE.value, f"{where} are not finite as {dtype}")
+        start += size
     return None
 
 

@@ -20,7 +20,7 @@ from deploy.report.metrics import EpisodeLog, MetricsWriter
 from protocol.bus import BadInputLog, Received
 from protocol.meter import BandwidthMeter, TrafficTotals
 from protocol.schemas import MetricsMessage, OutcomeMessage, TrafficMessage
-from protocol.trust import Refusal
+from protocol.trust import Refusal, metrics_problem
 
 log = logging.getLogger("l2c.up")
 
@@ -71,24 +71,27 @@ class RunWatcher:
             if finished is not None:
                 self._episodes.write(self.env_steps, outcome.episode, finished, outcome.reason, group)
 
-    def on_metrics(self, message: MetricsMessage) -> None:
+    def on_metrics(self, message: MetricsMessage, source: str) -> None:
+        """Figures of ``source`` (who sent them, as their key says: ``Received.sender``, never a field of theirs)."""
         with self._lock:
             self.metrics.update(message.values)
             if message.values:  # step: the env steps seen so far, as in l2c train's rows
-                self._metrics.write(self.env_steps, message.sender, message.values)
+                self._metrics.write(self.env_steps, source, message.values)
 
-    def on_traffic(self, message: TrafficMessage) -> Refusal | None:
-        """A role's byte counts per topic; refused (and returned) if it names topics of another role."""
+    def on_traffic(self, message: TrafficMessage, source: str) -> Refusal | None:
+        """``source``'s byte counts per topic; refused (and returned) if it names topics of another role."""
         with self._lock:
-            return self.traffic.add(message.sender, message.sent)
+            return self.traffic.add(source, message.sent)
 
     def on_report(self, received: Received, bad: BadInputLog) -> None:
-        """A message of the roles' metrics-and-traffic inbox."""
+        """A message of the roles' metrics-and-traffic inbox, believed as coming from the owner of its key: a report
+        of another role's topics, or figures under another role's names, is refused and counted in ``bad``."""
         if isinstance(received.message, TrafficMessage):
-            if (refusal := self.on_traffic(received.message)) is not None:
-                bad.refuse(received.key, refusal.reason, refusal.detail)
-        else:
-            self.on_metrics(received.message)
+            refusal = self.on_traffic(received.message, received.sender)
+        elif (refusal := metrics_problem(received.key, received.message.values)) is None:
+            self.on_metrics(received.message, received.sender)
+        if refusal is not None:
+            bad.refuse(received.key, refusal.reason, refusal.detail)
 
     def on_eval(self, entry: dict) -> None:
         """An evaluation of the agents' checkpoints (deploy.orchestrate.in_run_eval) into metrics.csv and the status."""

@@ -1,0 +1,227 @@
+"""Access-control denials, counted and logged once per kind (``l2c up --secure``).
+
+Under ``--secure`` each node's Zenoh access control drops, on the way in, what a certificate may not do: a put on
+another role's exact key, a reply or a liveliness token in its name. No subscriber ever sees such a message, and
+zenoh-python (1.10) offers no hook for it: no callback, and no counter (the admin space's ``metrics`` are those of
+a build without Zenoh's ``stats`` feature, whose ``access-control`` drop counts would say it). The one trace is
+Zenoh's own log: its access-control interceptor writes a trace line for every decision it takes,
+``<zid> on <subject> is unauthorized to Put (ingress) on <key>``, and zenoh-python sends Zenoh's log to the
+process's standard output through Rust's ``tracing`` (not to Python's ``logging``).
+
+``watch_denials(bad)`` reads that log: it turns on Zenoh's trace log of the access-control interceptor alone and
+takes the process's file descriptor 1 through a pipe, read by a thread of its own. Each ingress denial on a key of
+``run`` is counted in ``bad`` as ``access_denied`` (``BadInputLog`` logs the first, naming the certificate); the
+interceptor's other lines (every permitted message has one) are dropped, and everything else written to the
+standard output goes on to where it went before.
+
+What this cannot see, and so does not count: what Zenoh drops on another node (each node counts what reached it);
+queries it denies (a query's decision is logged like the permission cache Zenoh fills for a key expression, and
+its lines are skipped as such); and anything, if Zenoh's log is configured otherwise (``RUST_LOG`` set by hand,
+which Zenoh's logging takes instead) or its wording changes (``tests/test_insider.py`` pins it for this version).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import logging
+import os
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from protocol.errors import RefusalKind
+from protocol.keys import ALIVE_PREFIX, PREFIX
+from protocol.trust import BadInputLog
+
+log = logging.getLogger(__name__)
+
+ACL_LOG_TARGET = "zenoh::net::routing::interceptor::access_control"
+"""The ``tracing`` target of Zenoh's access-control decisions (trace level)."""
+
+READ_PERIOD_S = 0.05
+"""How long the reader sleeps between reads: the lines of a burst are taken in one go (the pipe holds them)."""
+
+PIPE_BYTES = 1 << 20
+"""The pipe's capacity (Linux's unprivileged maximum): ~4,000 decision lines, a burst's worth between reads, so that
+Zenoh's threads never wait on a full pipe while the reader sleeps."""
+
+_ANSI = re.compile(rb"\x1b\[[0-9;]*m")
+_DECISION = re.compile(
+    r"ThreadId\((?P<thread>\d+)\).*?access_control: (?:Using cached result: )?[0-9a-f]+"
+    r"(?: on (?P<subject>\S+))? is (?P<verdict>authorized|unauthorized) to (?P<action>[A-Za-z/ ]+?) "
+    r"\((?P<flow>ingress|egress)\) on (?P<key>\S+)")
+_SUBJECT_NAME = re.compile(r"CertCommonName\(([^)]*)\)")
+
+_CACHE_HEAD = ("Query", "Reply", "Put", "Delete", "Declare/Undeclare Subscriber")
+"""The first lines Zenoh writes when it fills its permission cache for a key expression (one per kind of message,
+in this order, whatever the message that made it): no message is behind them."""
+_CACHE_LAST = "Declare Liveliness Subscriber"
+_CACHE_TAIL = {"Declare/Undeclare Queryable", "Declare/Undeclare Liveliness Token", "Liveliness Query", _CACHE_LAST}
+
+
+@dataclass
+class _Decision:
+    thread: str
+    subject: str
+    denied: bool
+    action: str
+    key: str
+
+
+@dataclass
+class _ThreadLines:
+    """A thread's decisions that may be the start of a permission-cache fill (held until that is known)."""
+
+    held: list[_Decision] = field(default_factory=list)
+    cache_key: str | None = None
+    """The key of the cache fill whose tail lines are being skipped."""
+
+
+class DenialLog:
+    """Reads Zenoh's access-control decisions from the log lines handed to ``feed`` and counts the ingress denials on
+    keys of ``run`` in every ``BadInputLog`` watching that run (pure: ``watch_denials`` hands it the lines)."""
+
+    def __init__(self) -> None:
+        self.watchers: list[tuple[str, BadInputLog]] = []
+        self._threads: dict[str, _ThreadLines] = {}
+        self._lock = threading.Lock()
+
+    def watch(self, run: str, bad: BadInputLog) -> None:
+        with self._lock:
+            if not any(b is bad for _, b in self.watchers):
+                self.watchers.append((run, bad))
+
+    def unwatch(self, bad: BadInputLog) -> None:
+        with self._lock:
+            self.watchers = [(run, b) for run, b in self.watchers if b is not bad]
+
+    @property
+    def holding(self) -> bool:
+        """Some thread's lines may be a permission-cache fill: every ingress decision matters until that is known."""
+        return any(lines.held or lines.cache_key is not None for lines in self._threads.values())
+
+    def feed(self, line: str) -> None:
+        """One line of Zenoh's access-control log (others are ignored)."""
+        match = _DECISION.search(line)
+        if match is None or match["flow"] != "ingress":
+            return
+        subject = _SUBJECT_NAME.search(match["subject"] or "")
+        decision = _Decision(match["thread"], subject[1] if subject else "?", match["verdict"] == "unauthorized",
+                             match["action"], match["key"])
+        lines = self._threads.setdefault(decision.thread, _ThreadLines())
+        if lines.cache_key is not None:
+            if decision.key == lines.cache_key and decision.action in _CACHE_TAIL:
+                if decision.action == _CACHE_LAST:
+                    lines.cache_key = None
+                return
+            lines.cache_key = None
+        if lines.held:
+            expected = _CACHE_HEAD[len(lines.held)]
+            if decision.key == lines.held[0].key and decision.action == expected:
+                lines.held.append(decision)
+                if len(lines.held) == len(_CACHE_HEAD):  # a cache fill: none of its lines was a message
+                    lines.held, lines.cache_key = [], decision.key
+                return
+            held, lines.held = lines.held, []
+            for earlier in held[1:] if held[0].action == "Query" else held:
+                self._count(earlier)  # not a cache fill after all (a real query is never counted: see the module)
+        if decision.action == "Query":
+            lines.held = [decision]
+            return
+        if decision.action.startswith("Declare/Undeclare"):
+            return  # only a cache fill writes these
+        self._count(decision)
+
+    def _count(self, decision: _Decision) -> None:
+        if not decision.denied:
+            return
+        with self._lock:
+            watchers = list(self.watchers)
+        for run, bad in watchers:
+            if decision.key.startswith((f"{PREFIX}/{run}/", f"{ALIVE_PREFIX}/{run}/")):
+                bad.refuse(decision.key, RefusalKind.ACCESS_DENIED.value,
+                           f"Zenoh's access control denied {decision.subject!r}'s certificate a "
+                           f"{decision.action} on it")
+
+
+class _StdoutTap:
+    """File descriptor 1 through a pipe: Zenoh's access-control lines to the ``DenialLog``, the rest to where fd 1
+    went before."""
+
+    def __init__(self, denials: DenialLog) -> None:
+        self.denials = denials
+        self.read_end, write_end = os.pipe()
+        with contextlib.suppress(OSError):  # a smaller pipe only makes the reader's bursts smaller
+            fcntl.fcntl(write_end, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+        self.forward = os.dup(1)
+        os.dup2(write_end, 1)
+        self.pipe_inode = os.fstat(write_end).st_ino
+        os.close(write_end)
+        self.thread = threading.Thread(target=self._read, name="zenoh acl log", daemon=True)
+        self.thread.start()
+
+    @property
+    def installed(self) -> bool:
+        """fd 1 is still this pipe (a test harness may have put its own back since)."""
+        try:
+            return os.fstat(1).st_ino == self.pipe_inode
+        except OSError:
+            return False
+
+    def _read(self) -> None:
+        rest = b""
+        while True:
+            try:
+                chunk = os.read(self.read_end, PIPE_BYTES)
+            except OSError:
+                return
+            if not chunk:
+                return
+            lines = (rest + chunk).split(b"\n")
+            rest = lines.pop()
+            passed = []
+            for raw in lines:
+                if ACL_LOG_TARGET.encode() in raw:
+                    # Lines of permitted messages (one per message) matter only inside a possible cache fill.
+                    if b"unauthorized" in raw or b"Query (ingress)" in raw or b"Declare/Undeclare" in raw \
+                            or (self.denials.holding and b"(ingress)" in raw):
+                        self.denials.feed(_ANSI.sub(b"", raw).decode("utf-8", "replace"))
+                else:
+                    passed.append(raw + b"\n")
+            if passed:
+                with contextlib.suppress(OSError):
+                    os.write(self.forward, b"".join(passed))
+            time.sleep(READ_PERIOD_S)
+
+
+_denials = DenialLog()
+_tap: _StdoutTap | None = None
+_tap_lock = threading.Lock()
+
+
+def access_control_on(config: zenoh.Config) -> bool:
+    """``config`` enables Zenoh's access control (``l2c up --secure`` gives every role such a config)."""
+    try:
+        return config.get_json("access_control/enabled") == "true"
+    except zenoh.ZError:
+        return False
+
+
+def watch_denials(run: str, bad: BadInputLog) -> DenialLog:
+    """Count the access-control denials of this process's Zenoh sessions on keys of ``run`` in ``bad`` (see the
+    module's docstring) until ``unwatch_denials``. Safe to call again (one reader per process)."""
+    global _tap
+    with _tap_lock:
+        zenoh.init_log_from_env_or(f"{ACL_LOG_TARGET}=trace")  # Zenoh's log is set up once per process
+        if _tap is None or not _tap.installed:
+            _tap = _StdoutTap(_denials)
+    _denials.watch(run, bad)
+    return _denials
+
+
+def unwatch_denials(bad: BadInputLog) -> None:
+    _denials.unwatch(bad)
