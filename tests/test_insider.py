@@ -24,7 +24,9 @@ from deploy.orchestrate.watcher import RunWatcher
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Inbox, MeteredPublisher, PullInbox, open_session
 from protocol.codec import encode
-from protocol.denials import DenialLog, unwatch_denials, watch_denials
+from protocol.denials import DenialLog
+from protocol.keys import Role
+from protocol.node import NodeRuntime
 from protocol.ports import free_port
 from protocol.schemas import AgentMessage, CommandMessage, MetricsMessage, ObservationMessage, TrafficMessage
 from protocol.trust import metrics_problem, stored_problem
@@ -155,7 +157,8 @@ def test_a_wildcard_key_is_refused_by_name_and_its_sender_field_never_believed(s
     own.put(ObservationMessage(observation=np.zeros(6, np.float32), previous_action=np.zeros(0, np.float32),
                                run=RUN, sender="uav1", episode=0, step=7, epoch=1))
     got = _until(box, own_key)
-    assert [(g.key, g.sender) for g in got] == [(own_key, "uav1")]
+    assert [g.key for g in got] == [own_key]
+    assert got[0].sender == "uav1"  # the identity downstream code takes: the key's
     assert dict(bad.counts) == {"key_not_parsed": 1}
     own.undeclare()
     box.undeclare()
@@ -237,30 +240,35 @@ def test_secure_denials_on_other_roles_keys_are_counted_and_logged_once(tmp_path
                                                                        caplog: pytest.LogCaptureFixture) -> None:
     folder = make_credentials(tmp_path / "secure", RUN, TEAM)
     hub = f"tls/127.0.0.1:{free_port()}"
-    bad = BadInputLog("sim")
-    watch_denials(RUN, bad)  # what NodeRuntime does when its config turns access control on
-    try:
-        with caplog.at_level(logging.WARNING, logger="protocol.bus"), \
-                open_session(BusConfig(listen=[hub], zenoh_config_file=config_path(folder, "sim"))) as sim, \
-                open_session(BusConfig(listen=[], connect=[hub], zenoh_config_file=config_path(folder, "uav2"))) \
-                as uav2:
-            commands = Inbox(sim, keys.stream_wildcard(RUN, keys.COMMAND), CommandMessage, bad, RUN)
-            own_key = keys.data_key(RUN, keys.COMMAND, "uav2")
-            own, forged = MeteredPublisher(uav2, own_key), MeteredPublisher(uav2, keys.data_key(RUN, keys.COMMAND,
-                                                                                               "uav1"))
-            assert own.wait_matched(20)
-            for _ in range(5):
-                forged.put(command("uav1", -1.0))  # uav2's certificate on uav1's exact key: denied by the sim's ACL
-            own.put(command("uav2", 0.5))
-            got = _until(commands, own_key, timeout=20)
-            deadline = time.monotonic() + 10
-            while bad.counts["access_denied"] < 5 and time.monotonic() < deadline:
-                time.sleep(0.05)
-            for thing in (commands, own, forged):
-                thing.undeclare()
-        assert [g.key for g in got] == [own_key]
-        assert dict(bad.counts) == {"access_denied": 5}
-        warnings = [r.getMessage() for r in caplog.records if "access_denied" in r.getMessage()]
-        assert len(warnings) == 1 and "'uav2'" in warnings[0] and "agent/uav1/command" in warnings[0]
-    finally:
-        unwatch_denials(bad)
+    sim_bus = BusConfig(listen=[hub], zenoh_config_file=config_path(folder, "sim"))
+    with caplog.at_level(logging.WARNING, logger="protocol.bus"), \
+            NodeRuntime(RUN, Role.SIM, keys.ENV_ID, sim_bus, handle_signals=False) as sim, \
+            open_session(BusConfig(listen=[], connect=[hub], zenoh_config_file=config_path(folder, "uav2"))) as uav2, \
+            open_session(BusConfig(listen=[], connect=[hub], zenoh_config_file=config_path(folder, "supervisor"))) \
+            as supervisor:
+        commands = sim.inbox(keys.COMMAND)
+        own_key = keys.data_key(RUN, keys.COMMAND, "uav2")
+        own, forged = MeteredPublisher(uav2, own_key), MeteredPublisher(uav2, keys.data_key(RUN, keys.COMMAND, "uav1"))
+        assert own.wait_matched(20)
+        for _ in range(5):
+            forged.put(command("uav1", -1.0))  # uav2's certificate on uav1's exact key: denied by the sim's ACL
+        own.put(command("uav2", 0.5))
+        got = _until(commands, own_key, timeout=20)
+        deadline = time.monotonic() + 10
+        while sim.bad.counts["access_denied"] < 5 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        counts = dict(sim.bad.counts)
+        metrics = sim.publisher(keys.SIM_METRICS, keys.ENV_ID, must_arrive=False)
+        reports = Inbox(supervisor, keys.data_key(RUN, keys.SIM_METRICS, keys.ENV_ID), MetricsMessage,
+                        BadInputLog("supervisor"), RUN)
+        assert metrics.wait_matched(20)
+        sim.publish_metrics(metrics, step=1, episode=0, values={"env/episodes": 0.0})
+        report = reports.get(timeout=10)
+        for thing in (own, forged, reports):
+            thing.undeclare()
+    assert [g.key for g in got] == [own_key]
+    assert counts == {"access_denied": 5}
+    assert report is not None and report.message.values["env/access_denied"] == 5.0
+    warnings = [r.getMessage() for r in caplog.records
+                if r.name == "protocol.bus" and "access_denied" in r.getMessage()]
+    assert len(warnings) == 1 and "'uav2'" in warnings[0] and "agent/uav1/command" in warnings[0]
