@@ -50,6 +50,10 @@ PIPE_BYTES = 1 << 20
 Zenoh's threads never wait on a full pipe while the reader sleeps."""
 
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
+_TARGET = ACL_LOG_TARGET.encode()
+_ACL_LINE = re.compile(rb"[^\n]*" + re.escape(_TARGET) + rb"[^\n]*\n")
+_MARKERS = (b"unauthorized", b"Query (ingress)", b"Declare/Undeclare")
+"""What a line of a denial, or of the start of a permission-cache fill, holds (any other decision is a permit)."""
 _DECISION = re.compile(
     r"ThreadId\((?P<thread>\d+)\).*?access_control: (?:Using cached result: )?[0-9a-f]+"
     r"(?: on (?P<subject>\S+))? is (?P<verdict>authorized|unauthorized) to (?P<action>[A-Za-z/ ]+?) "
@@ -181,21 +185,28 @@ class _StdoutTap:
                 return
             if not chunk:
                 return
-            lines = (rest + chunk).split(b"\n")
-            rest = lines.pop()
-            passed = []
-            for raw in lines:
-                if ACL_LOG_TARGET.encode() in raw:
-                    # Lines of permitted messages (one per message) matter only inside a possible cache fill.
-                    if b"unauthorized" in raw or b"Query (ingress)" in raw or b"Declare/Undeclare" in raw \
-                            or (self.denials.holding and b"(ingress)" in raw):
-                        self.denials.feed(_ANSI.sub(b"", raw).decode("utf-8", "replace"))
-                else:
-                    passed.append(raw + b"\n")
+            data = rest + chunk
+            end = data.rfind(b"\n") + 1
+            data, rest = data[:end], data[end:]
+            if self.denials.holding or any(marker in data for marker in _MARKERS):
+                passed = self._lines(data)
+            else:  # the usual case: permitted messages only, whose lines go (in C, not line by line)
+                passed = _ACL_LINE.sub(b"", data)
             if passed:
                 with contextlib.suppress(OSError):
-                    os.write(self.forward, b"".join(passed))
+                    os.write(self.forward, passed)
             time.sleep(READ_PERIOD_S)
+
+    def _lines(self, data: bytes) -> bytes:
+        """Feed the decisions that may matter to the ``DenialLog``; what is not Zenoh's access-control log, back."""
+        passed = []
+        for raw in data.split(b"\n")[:-1]:
+            if _TARGET not in raw:
+                passed.append(raw + b"\n")
+            elif any(marker in raw for marker in _MARKERS) or (self.denials.holding and b"(ingress)" in raw):
+                # Lines of permitted messages (one per message) matter only inside a possible cache fill.
+                self.denials.feed(_ANSI.sub(b"", raw).decode("utf-8", "replace"))
+        return b"".join(passed)
 
 
 _denials = DenialLog()

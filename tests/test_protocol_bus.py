@@ -313,7 +313,7 @@ def test_nodes_report_their_traffic_typed_and_the_watcher_refuses_forged_reports
             for step in range(3):
                 messages.put(AgentMessage(run=RUN, sender="uav1", episode=0, step=step,
                                           message=np.zeros(4, np.float32)))
-            node.publish_metrics(metrics, step=3, episode=0, values={"actor/loss": 1.0})
+            node.publish_metrics(metrics, step=3, episode=0, values={"agent/uav1/actor_loss": 1.0})
             sent = {r.key: (r.total_bytes, r.total_messages) for r in node.meter.rates()}
             got = [reports.get(timeout=10), reports.get(timeout=10)]
             assert all(g is not None for g in got)
@@ -323,7 +323,7 @@ def test_nodes_report_their_traffic_typed_and_the_watcher_refuses_forged_reports
             assert traffic.sender == "uav1" and set(traffic.sent) <= {"agent/uav1/message", "agent/uav1/metrics"}
             message_key = keys.data_key(RUN, keys.MESSAGE, "uav1")
             assert watcher.traffic.totals()[message_key] == sent[message_key]
-            assert "actor/loss" in watcher.metrics and not any("bytes" in name for name in watcher.metrics)
+            assert "agent/uav1/actor_loss" in watcher.metrics and not any("bytes" in name for name in watcher.metrics)
         # The last report, sent as the node closes, completes the totals (its traffic key included).
         final = reports.get(timeout=10)
         assert final is not None and isinstance(final.message, TrafficMessage)
