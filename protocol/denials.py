@@ -22,11 +22,13 @@ which Zenoh's logging takes instead) or its wording changes (``tests/test_inside
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import fcntl
 import logging
 import os
 import re
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -161,12 +163,28 @@ class _StdoutTap:
         self.read_end, write_end = os.pipe()
         with contextlib.suppress(OSError):  # a smaller pipe only makes the reader's bursts smaller
             fcntl.fcntl(write_end, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+        with contextlib.suppress(ValueError, OSError):
+            sys.stdout.flush()
         self.forward = os.dup(1)
         os.dup2(write_end, 1)
         self.pipe_inode = os.fstat(write_end).st_ino
         os.close(write_end)
+        if os.isatty(self.forward):
+            # Python's own output goes straight to the terminal: a live display (rich) must still see one.
+            sys.stdout = open(os.dup(self.forward), "w", buffering=1, encoding=sys.stdout.encoding,  # noqa: SIM115
+                              errors=sys.stdout.errors)
         self.thread = threading.Thread(target=self._read, name="zenoh acl log", daemon=True)
         self.thread.start()
+        atexit.register(self.close)
+
+    def close(self) -> None:
+        """Give fd 1 back to where it went, and let the reader pass on what the pipe still holds (at exit: the last
+        lines a process prints must not be lost)."""
+        with contextlib.suppress(ValueError, OSError):
+            sys.stdout.flush()
+        if self.installed:
+            os.dup2(self.forward, 1)  # the pipe's last write end is gone: the reader drains it and stops
+            self.thread.join(timeout=2.0)
 
     @property
     def installed(self) -> bool:
@@ -183,7 +201,10 @@ class _StdoutTap:
                 chunk = os.read(self.read_end, PIPE_BYTES)
             except OSError:
                 return
-            if not chunk:
+            if not chunk:  # fd 1 given back (or closed): what is left of a last line, then stop
+                if rest and _TARGET not in rest:
+                    with contextlib.suppress(OSError):
+                        os.write(self.forward, rest)
                 return
             data = rest + chunk
             end = data.rfind(b"\n") + 1
@@ -195,7 +216,8 @@ class _StdoutTap:
             if passed:
                 with contextlib.suppress(OSError):
                     os.write(self.forward, passed)
-            time.sleep(READ_PERIOD_S)
+            if len(chunk) < PIPE_BYTES // 2:  # a burst leaves more waiting: take it at once
+                time.sleep(READ_PERIOD_S)
 
     def _lines(self, data: bytes) -> bytes:
         """Feed the decisions that may matter to the ``DenialLog``; what is not Zenoh's access-control log, back."""
