@@ -14,10 +14,11 @@ takes the process's file descriptor 1 through a pipe, read by a thread of its ow
 interceptor's other lines (every permitted message has one) are dropped, and everything else written to the
 standard output goes on to where it went before.
 
-What this cannot see, and so does not count: what Zenoh drops on another node (each node counts what reached it);
-queries it denies (a query's decision is logged like the permission cache Zenoh fills for a key expression, and
-its lines are skipped as such); and anything, if Zenoh's log is configured otherwise (``RUST_LOG`` set by hand,
-which Zenoh's logging takes instead) or its wording changes (``tests/test_insider.py`` pins it for this version).
+The decisions Zenoh logs when it fills its permission cache for a key expression (``caching permissions for
+`<key>```, then one line per kind of message) stand for no message and are skipped. What this cannot see, and so
+does not count: what Zenoh drops on another node (each node counts what reached it), and anything if Zenoh's log
+is configured otherwise (``RUST_LOG`` set by hand, which Zenoh's logging takes instead) or its wording changes
+(``tests/test_insider.py`` pins it for this version, on a live ``--secure`` pair of sessions).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import re
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import zenoh
 
@@ -54,19 +55,19 @@ Zenoh's threads never wait on a full pipe while the reader sleeps."""
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
 _TARGET = ACL_LOG_TARGET.encode()
 _ACL_LINE = re.compile(rb"[^\n]*" + re.escape(_TARGET) + rb"[^\n]*\n")
-_MARKERS = (b"unauthorized", b"Query (ingress)", b"Declare/Undeclare")
-"""What a line of a denial, or of the start of a permission-cache fill, holds (any other decision is a permit)."""
+_MARKERS = (b"unauthorized", b"caching permissions")
+"""What a line of a denial, or the start of a permission-cache fill, holds (any other decision is a permit)."""
 _DECISION = re.compile(
     r"ThreadId\((?P<thread>\d+)\).*?access_control: (?:Using cached result: )?[0-9a-f]+"
     r"(?: on (?P<subject>\S+))? is (?P<verdict>authorized|unauthorized) to (?P<action>[A-Za-z/ ]+?) "
     r"\((?P<flow>ingress|egress)\) on (?P<key>\S+)")
 _SUBJECT_NAME = re.compile(r"CertCommonName\(([^)]*)\)")
 
-_CACHE_HEAD = ("Query", "Reply", "Put", "Delete", "Declare/Undeclare Subscriber")
-"""The first lines Zenoh writes when it fills its permission cache for a key expression (one per kind of message,
-in this order, whatever the message that made it): no message is behind them."""
-_CACHE_LAST = "Declare Liveliness Subscriber"
-_CACHE_TAIL = {"Declare/Undeclare Queryable", "Declare/Undeclare Liveliness Token", "Liveliness Query", _CACHE_LAST}
+_CACHE_FILL = re.compile(r"ThreadId\((?P<thread>\d+)\).*?access_control: ACL \(ingress\): caching permissions for "
+                         r"`(?P<key>[^`]*)`")
+CACHE_FILL_LINES = 9
+"""The decisions Zenoh logs after ``caching permissions for `<key>```, one per kind of message, whatever the message
+that made it fill its permission cache for that key expression: no message is behind them."""
 
 
 @dataclass
@@ -79,12 +80,11 @@ class _Decision:
 
 
 @dataclass
-class _ThreadLines:
-    """A thread's decisions that may be the start of a permission-cache fill (held until that is known)."""
+class _CacheFill:
+    """A thread's permission-cache fill in progress: its key and the lines of it still to come."""
 
-    held: list[_Decision] = field(default_factory=list)
-    cache_key: str | None = None
-    """The key of the cache fill whose tail lines are being skipped."""
+    key: str
+    left: int = CACHE_FILL_LINES
 
 
 class DenialLog:
@@ -93,7 +93,7 @@ class DenialLog:
 
     def __init__(self) -> None:
         self.watchers: list[tuple[str, BadInputLog]] = []
-        self._threads: dict[str, _ThreadLines] = {}
+        self._fills: dict[str, _CacheFill] = {}
         self._lock = threading.Lock()
 
     def watch(self, run: str, bad: BadInputLog) -> None:
@@ -107,40 +107,27 @@ class DenialLog:
 
     @property
     def holding(self) -> bool:
-        """Some thread's lines may be a permission-cache fill: every ingress decision matters until that is known."""
-        return any(lines.held or lines.cache_key is not None for lines in self._threads.values())
+        """Some thread is filling a permission cache: its permitted decisions must be read too, to count it out."""
+        return bool(self._fills)
 
     def feed(self, line: str) -> None:
         """One line of Zenoh's access-control log (others are ignored)."""
+        if (fill := _CACHE_FILL.search(line)) is not None:
+            self._fills[fill["thread"]] = _CacheFill(fill["key"])
+            return
         match = _DECISION.search(line)
         if match is None or match["flow"] != "ingress":
             return
-        subject = _SUBJECT_NAME.search(match["subject"] or "")
-        decision = _Decision(match["thread"], subject[1] if subject else "?", match["verdict"] == "unauthorized",
-                             match["action"], match["key"])
-        lines = self._threads.setdefault(decision.thread, _ThreadLines())
-        if lines.cache_key is not None:
-            if decision.key == lines.cache_key and decision.action in _CACHE_TAIL:
-                if decision.action == _CACHE_LAST:
-                    lines.cache_key = None
-                return
-            lines.cache_key = None
-        if lines.held:
-            expected = _CACHE_HEAD[len(lines.held)]
-            if decision.key == lines.held[0].key and decision.action == expected:
-                lines.held.append(decision)
-                if len(lines.held) == len(_CACHE_HEAD):  # a cache fill: none of its lines was a message
-                    lines.held, lines.cache_key = [], decision.key
-                return
-            held, lines.held = lines.held, []
-            for earlier in held[1:] if held[0].action == "Query" else held:
-                self._count(earlier)  # not a cache fill after all (a real query is never counted: see the module)
-        if decision.action == "Query":
-            lines.held = [decision]
-            return
-        if decision.action.startswith("Declare/Undeclare"):
-            return  # only a cache fill writes these
-        self._count(decision)
+        filling = self._fills.get(match["thread"])
+        if filling is not None and match["key"] == filling.key:
+            filling.left -= 1
+            if filling.left <= 0:
+                del self._fills[match["thread"]]
+            return  # a line of the cache fill, not a message
+        if match["verdict"] == "unauthorized":
+            subject = _SUBJECT_NAME.search(match["subject"] or "")
+            self._count(_Decision(match["thread"], subject[1] if subject else "?", True, match["action"],
+                                  match["key"]))
 
     def _count(self, decision: _Decision) -> None:
         if not decision.denied:

@@ -207,6 +207,8 @@ def test_metric_names_of_each_role() -> None:
 
 # ------------------------------------------------------------------ finding 8: access-control denials
 ACL_LINES = [  # Zenoh 1.10's trace lines (ANSI colours removed): a cache fill for a declared prefix, then two puts
+    "2026-12-20T20:17:18.938760Z TRACE ThreadId(01) zenoh::net::routing::interceptor::access_control: ACL (ingress): "
+    f"caching permissions for `l2c/{RUN}/agent` ...",
     *(f"2026-12-20T20:17:18.938766Z TRACE ThreadId(01) zenoh::net::routing::interceptor::access_control: b2ec on "
       f"Interface(lo)+CertCommonName(uav2)+Transport(Tls)+b2ec is {verdict} to {action} (ingress) on l2c/{RUN}/agent"
       for action, verdict in [("Query", "unauthorized"), ("Reply", "unauthorized"), ("Put", "unauthorized"),
@@ -221,6 +223,10 @@ ACL_LINES = [  # Zenoh 1.10's trace lines (ANSI colours removed): a cache fill f
     f"Interface(lo)+CertCommonName(uav2)+Transport(Tls)+b2ec is authorized to Put (ingress) on l2c/{RUN}/agent/uav2/x",
     f"2026-12-20T20:17:18.942800Z TRACE rx-0 ThreadId(10) zenoh::net::routing::interceptor::access_control: b2ec on "
     f"Interface(lo)+CertCommonName(uav2)+Transport(Tls)+b2ec is unauthorized to Put (egress) on l2c/{RUN}/agent/x",
+    f"2026-12-20T20:17:18.942900Z TRACE rx-0 ThreadId(10) zenoh::net::routing::interceptor::access_control: b2ec on "
+    f"Interface(lo)+CertCommonName(uav2)+Transport(Tls)+b2ec is unauthorized to Query (ingress) on l2c/{RUN}/sim/x",
+    "2026-12-20T20:17:18.943000Z TRACE rx-0 ThreadId(10) zenoh::net::routing::interceptor::access_control: b2ec on "
+    "Interface(lo)+CertCommonName(uav2)+Transport(Tls)+b2ec is unauthorized to Put (ingress) on l2c/other/agent/x",
 ]
 
 
@@ -229,7 +235,7 @@ def test_denial_log_counts_ingress_denials_and_skips_permission_cache_fills() ->
     denials.watch(RUN, bad)
     for line in ACL_LINES:
         denials.feed(line)
-    assert dict(bad.counts) == {"access_denied": 2}
+    assert dict(bad.counts) == {"access_denied": 3}  # the two puts and the query of this run, not the cache fill
 
 
 def command(sender: str, value: float) -> CommandMessage:
