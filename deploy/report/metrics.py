@@ -2,8 +2,9 @@
 
 - ``metrics.csv``: long format, columns ``step,source,name,value,wall_time``: ``step`` is
   env steps (transitions) so far, ``source`` the process that measured it (``train`` for the
-  serial trainer; ``sim``, ``critic``, ``uav1``, ... under ``l2c up``), ``name`` a fixed
-  metric name, ``wall_time`` Unix seconds. Update figures (losses, step sizes, gradient
+  serial trainer; ``sim``, ``critic``, ``uav1``, ... under ``l2c up``: the owner of the key the
+  figures came on, which may name only its own figures, ``protocol.trust.metrics_problem``),
+  ``name`` a fixed metric name, ``wall_time`` Unix seconds. Update figures (losses, step sizes, gradient
   norms) are means over the updates since the source's previous row; counters and gauges
   are their current value; ``train/*`` are means over the last 20 episodes.
 - ``episodes.csv``: one row per finished training episode,
