@@ -5,7 +5,8 @@ Each role then joins with its own file and TLS endpoints, e.g.
 ``l2c sim --run r1 --bus-listen tls/127.0.0.1:7447 --bus-zenoh-config-file certs/sim.json5`` and
 ``l2c agent --run r1 --id uav1 --bus-connect tls/127.0.0.1:7447 --bus-listen tls/127.0.0.1:0
 --bus-zenoh-config-file certs/uav1.json5``. Copy to each host only its own ``<identity>.{pem,key,json5}``
-and ``ca.pem`` (never ``ca.key``).
+and ``ca.pem``. Every call makes a new CA (its private key is never written) and re-issues every certificate:
+the files of an earlier call no longer join, so hand every host its new ones.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ class SecureConfig:
     team: list[str] = field(default_factory=lambda: ["uav1", "uav2"])
     """Agent ids (each gets its own certificate)."""
     out: str = "secure"
-    """Folder for ca.pem, <identity>.pem/.key/.json5 (an existing CA there is reused)."""
+    """Folder for ca.pem, <identity>.pem/.key/.json5 (what an earlier call wrote there is replaced, its CA too)."""
 
     def __post_init__(self) -> None:
         keys.check_name("run", self.run)

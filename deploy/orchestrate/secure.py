@@ -2,7 +2,10 @@
 
 ``make_credentials(folder, run, team)`` writes into ``folder``:
 
-- ``ca.pem`` / ``ca.key``: a certificate authority made for this run only;
+- ``ca.pem``: a certificate authority made for this start of the run only: every call makes a new one and
+  re-issues every certificate from it, so ``l2c up --resume`` (which calls it again) leaves every earlier
+  certificate, a stolen one too, unable to join. Its private key is never written: nothing can issue another
+  certificate under it once the call returns (and an older run's ``ca.key`` is deleted);
 - ``<identity>.pem`` / ``<identity>.key``: one certificate per role instance, whose common name
   is its identity (``sim``, ``critic``, ``supervisor``, ``monitor`` and each agent id);
 - ``<identity>.json5``: that role's Zenoh config: TLS only, mutual authentication against the
@@ -124,28 +127,25 @@ def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
 
 
 def make_credentials(folder: str | Path, run: str, team: list[str], days: int = 365) -> Path:
-    """A fresh CA and one certificate + Zenoh config per identity of the run, in ``folder`` (kept if present)."""
+    """A new CA and one certificate + Zenoh config per identity of the run, in ``folder``, replacing what an
+    earlier call wrote there (the certificates of an earlier start no longer join)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     os.chmod(folder, 0o700)
+    (folder / "ca.key").unlink(missing_ok=True)  # written by runs before the CA became one per start
     now = datetime.datetime.now(datetime.UTC)
-    if (folder / "ca.pem").exists() and (folder / "ca.key").exists():
-        ca_cert = x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
-        ca_key = serialization.load_pem_private_key((folder / "ca.key").read_bytes(), None)
-    else:
-        ca_key = ec.generate_private_key(ec.SECP256R1())
-        ca_cert = (x509.CertificateBuilder().subject_name(_name(f"l2c-{run}-ca")).issuer_name(_name(f"l2c-{run}-ca"))
-                   .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
-                   .not_valid_before(now - datetime.timedelta(minutes=5))
-                   .not_valid_after(now + datetime.timedelta(days=days))
-                   .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-                   .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                                content_commitment=False, key_encipherment=False,
-                                                data_encipherment=False, key_agreement=False, encipher_only=False,
-                                                decipher_only=False), critical=True)
-                   .sign(ca_key, hashes.SHA256()))
-        _write_private(folder / "ca.key", _key_pem(ca_key))
-        (folder / "ca.pem").write_bytes(ca_cert.public_bytes(serialization.Encoding.PEM))
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_cert = (x509.CertificateBuilder().subject_name(_name(f"l2c-{run}-ca")).issuer_name(_name(f"l2c-{run}-ca"))
+               .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+               .not_valid_before(now - datetime.timedelta(minutes=5))
+               .not_valid_after(now + datetime.timedelta(days=days))
+               .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+               .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                            content_commitment=False, key_encipherment=False,
+                                            data_encipherment=False, key_agreement=False, encipher_only=False,
+                                            decipher_only=False), critical=True)
+               .sign(ca_key, hashes.SHA256()))
+    (folder / "ca.pem").write_bytes(ca_cert.public_bytes(serialization.Encoding.PEM))
     acl = access_control(run, team)
     for identity in identities(team):
         key = ec.generate_private_key(ec.SECP256R1())
