@@ -30,7 +30,7 @@ from deploy.orchestrate.in_run_eval import UpEvaluator
 from deploy.orchestrate.role_plan import role_configs, role_processes
 from deploy.orchestrate.run_report import final_evaluations, write_run_report
 from deploy.orchestrate.supervised_run import supervise
-from deploy.orchestrate.supervisor import ROLE_ENV, Supervisor
+from deploy.orchestrate.supervisor import ROLE_ENV, Supervisor, private_run_folder
 from deploy.orchestrate.up_config import UpConfig, refusal_to_start, resolve
 from deploy.orchestrate.watcher import RunWatcher
 
@@ -44,6 +44,7 @@ def run(config: UpConfig) -> int:
     if (refusal := refusal_to_start(config, folder)) is not None:
         log.error("%s", refusal)
         return 2
+    private_run_folder(folder)  # before anything is written there: 700, files 600 (the roles inherit the umask)
     (folder / "roles").mkdir(parents=True, exist_ok=True)
     log.info("run %s: folder %s%s", config.run, folder, " (resuming)" if config.resume else "")
     save(config, folder / "config.toml")

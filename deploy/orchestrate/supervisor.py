@@ -14,6 +14,10 @@ start-up the same way (same last log line) twice in a row.
 Children die with the supervisor: each gets ``PR_SET_PDEATHSIG`` (SIGTERM when the
 supervisor dies, even by SIGKILL), and ``stop_all`` stops them on SIGINT, SIGTERM and
 SIGHUP (closing the terminal).
+
+The run folder is its user's alone (``private_run_folder``): mode 700, and the supervisor's umask 077, which
+every child inherits, makes everything the run writes there (checkpoints, replay journal, logs, metrics,
+TensorBoard events, reports, videos) 600.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import ctypes
 import logging
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -54,6 +59,26 @@ def log_tail(path: Path, lines: int = 6) -> list[str]:
     except OSError:
         return []
     return [line for line in text.splitlines() if line.strip()][-lines:]
+
+
+PRIVATE_UMASK = 0o077
+"""The umask of ``l2c up`` and, inherited, of every role: files 600, folders 700."""
+
+
+def private_run_folder(folder: Path) -> None:
+    """Make ``folder`` (created if missing) readable by its owner alone, and what this process and its children
+    write from now on: umask ``PRIVATE_UMASK``, the folder 700, and whatever an earlier part of the run left
+    readable to others (a run resumed from before this rule) taken back to its owner. Checkpoints, the replay
+    and the logs are the run's learning and the way into it (``--secure``'s keys are in ``secure/``, 700 itself)."""
+    os.umask(PRIVATE_UMASK)
+    folder.mkdir(parents=True, exist_ok=True)
+    os.chmod(folder, 0o700)
+    for parent, folders, files in os.walk(folder):  # follows no links: a link's target is not the run's
+        for name in [*folders, *files]:
+            path = os.path.join(parent, name)
+            mode = os.lstat(path).st_mode
+            if not stat.S_ISLNK(mode) and mode & 0o077:
+                os.chmod(path, stat.S_IMODE(mode) & ~0o077)
 
 
 ROLE_ENV = {"MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
