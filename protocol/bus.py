@@ -35,6 +35,7 @@ from protocol.faults import RECONNECT_RETRY_MS
 from protocol.keys import Role, alive_key, alive_wildcard, parse_alive_key, parse_data_key
 from protocol.meter import BandwidthMeter
 from protocol.schemas import WireMessage
+from protocol.transport import listen_endpoint, set_transport_limits
 from protocol.trust import BadInputLog, sender_problem
 
 log = logging.getLogger(__name__)
@@ -76,47 +77,12 @@ class BusConfig:
             raise ValueError(f"zenoh_config_file {self.zenoh_config_file!r} does not exist")
 
 
-ACCEPT_TIMEOUT_MS = 3_000
-"""How long a listener waits for an accepted link to finish Zenoh's own handshake (Zenoh: 10 s). A link that
-says nothing (an idle TCP connection, or a certified insider's idle TLS link) holds one pending slot this long;
-on loopback or a LAN a real handshake takes milliseconds."""
-
-ACCEPT_PENDING = 4_096
-"""Accepted links a listener keeps in that handshake at once (Zenoh: 100); beyond it a new link, a real
-session's too, is closed at once. Zenoh's 100 let ~150 idle TCP connections, reopened as they were
-dropped, keep every new session out of the hub (issue 31); 4096 idle links cost ~40 MB of a listener's
-memory (10 KB each, measured), so a stranger has to hold thousands of connections open to do the same."""
-
-TLS_HANDSHAKE_TIMEOUT_MS = 3_600_000
-"""How long a TLS listener waits for a connection's TLS handshake (Zenoh: 10 s), set on each ``tls/`` listen
-endpoint. Zenoh's TLS listener pauses accepting for 100 ms after every failed handshake, a timed-out one
-included (eclipse-zenoh/zenoh#2685, not configurable): 150 idle connections timing out together at 10 s
-shut out every join for 15 s, and held again at once, for good. An idle connection now costs its holder
-an open socket for an hour, not the run its joins. Connections that fail their handshake quickly (open
-and close at once, tens a second) still stall the listener: only Zenoh can fix that."""
-
-_ZENOH_DEFAULTS = zenoh.Config()
-
-_TRANSPORT_LIMITS = {"transport/unicast/accept_timeout": ACCEPT_TIMEOUT_MS,
-                     "transport/unicast/accept_pending": ACCEPT_PENDING}
-
-
-def _with_handshake_timeout(endpoint: str) -> str:
-    """A ``tls/`` listen endpoint with ``TLS_HANDSHAKE_TIMEOUT_MS`` in its endpoint config, unless it sets its own."""
-    if not endpoint.startswith("tls/") or "tls_handshake_timeout_ms" in endpoint:
-        return endpoint
-    return f"{endpoint}{';' if '#' in endpoint else '#'}tls_handshake_timeout_ms={TLS_HANDSHAKE_TIMEOUT_MS}"
-
-
 def zenoh_config(bus: BusConfig) -> zenoh.Config:
-    """A ``zenoh.Config`` for ``bus``, with the transport limits above (a config file's own values stay)."""
+    """A ``zenoh.Config`` for ``bus``, with ``protocol.transport``'s limits (a config file's own values stay)."""
     config = zenoh.Config.from_file(bus.zenoh_config_file) if bus.zenoh_config_file else zenoh.Config()
     config.insert_json5("mode", json.dumps(bus.mode))
-    config.insert_json5("listen/endpoints", json.dumps([_with_handshake_timeout(e) for e in bus.listen]))
-    for key, value in _TRANSPORT_LIMITS.items():
-        # A file that sets its own value keeps it (one that sets Zenoh's default is taken for not setting it).
-        if config.get_json(key) == _ZENOH_DEFAULTS.get_json(key):
-            config.insert_json5(key, json.dumps(value))
+    config.insert_json5("listen/endpoints", json.dumps([listen_endpoint(e) for e in bus.listen]))
+    set_transport_limits(config)
     config.insert_json5("connect/endpoints", json.dumps(bus.connect))
     config.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
     if json.loads(config.get_json("connect/retry")) is None:  # a config file's own retry rules stay

@@ -12,18 +12,10 @@ from pathlib import Path
 import pytest
 
 from deploy.orchestrate.secure import config_path, make_credentials
-from protocol.bus import (
-    ACCEPT_PENDING,
-    ACCEPT_TIMEOUT_MS,
-    TLS_HANDSHAKE_TIMEOUT_MS,
-    BusConfig,
-    Liveliness,
-    declare_alive,
-    open_session,
-    zenoh_config,
-)
+from protocol.bus import BusConfig, Liveliness, declare_alive, open_session, zenoh_config
 from protocol.keys import Role
 from protocol.ports import free_port
+from protocol.transport import ACCEPT_PENDING, ACCEPT_TIMEOUT_MS, TLS_HANDSHAKE_TIMEOUT_MS
 
 RUN = "floodtest"
 TEAM = ["uav1", "uav2"]
@@ -92,7 +84,7 @@ class IdleFlood:
 def test_a_new_session_joins_hubs_held_by_idle_connections(tmp_path: Path) -> None:
     """A plain TCP hub and a ``--secure`` TLS hub, each held by 150 idle connections for 11 s. On Zenoh's
     defaults neither let a new session in (the TCP hub's 100 pending links stay full; the TLS hub stalls 100 ms
-    per timed-out handshake); with ``protocol.bus``'s limits both do, in well under ``JOIN_S``."""
+    per timed-out handshake); with ``protocol.transport``'s limits both do, in well under ``JOIN_S``."""
     folder = make_credentials(tmp_path / "secure", RUN, TEAM)
     tcp_hub, tls_hub = f"tcp/127.0.0.1:{free_port()}", f"tls/127.0.0.1:{free_port()}"
     with open_session(BusConfig(listen=[tcp_hub])) as plain, \
