@@ -34,6 +34,7 @@ from protocol.faults import RECONNECT_RETRY_MS
 from protocol.keys import Role, alive_key, alive_wildcard, parse_alive_key, parse_data_key
 from protocol.meter import BandwidthMeter
 from protocol.schemas import WireMessage
+from protocol.transport import listen_endpoint, set_transport_limits
 from protocol.trust import BadInputLog, sender_problem
 
 log = logging.getLogger(__name__)
@@ -76,10 +77,11 @@ class BusConfig:
 
 
 def zenoh_config(bus: BusConfig) -> zenoh.Config:
-    """A ``zenoh.Config`` for ``bus``."""
+    """A ``zenoh.Config`` for ``bus``, with ``protocol.transport``'s limits (a config file's own values stay)."""
     config = zenoh.Config.from_file(bus.zenoh_config_file) if bus.zenoh_config_file else zenoh.Config()
     config.insert_json5("mode", json.dumps(bus.mode))
-    config.insert_json5("listen/endpoints", json.dumps(bus.listen))
+    config.insert_json5("listen/endpoints", json.dumps([listen_endpoint(e) for e in bus.listen]))
+    set_transport_limits(config)
     config.insert_json5("connect/endpoints", json.dumps(bus.connect))
     config.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
     if json.loads(config.get_json("connect/retry")) is None:  # a config file's own retry rules stay
