@@ -18,11 +18,13 @@ def test_paper_td3_preset_file_is_the_dataclass_defaults() -> None:
 
 def test_the_commands_default_preset_is_paper_td3_with_the_settings_its_figures_were_measured_with() -> None:
     """bench/results/archive/learn_vector.md ("A code that stands still") ran paper_td3 (then called default) with
-    these flags; the preset (then called lean) is exactly that."""
+    these flags; the preset (then called lean) is exactly that, with its encoder's burst started at env step 750 on a
+    thread and taken at 1,000 (bench/results/headline.md)."""
     assert presets.COMMANDS_DEFAULT == "default"
     measured = preset("paper_td3", actors_learn_at="critic", actor_sync_every=200, update_wire_dtype="float16",
                       agent=dict(acting_statistics="at_sending", message_reconstruction=10.0, message_q_weight=0.0,
-                                 message_noise_std=0.0, message_noise_std_final=0.0),
+                                 message_noise_std=0.0, message_noise_std_final=0.0, encoder_pretrain_step=750,
+                                 encoder_pretrain_lag=250),
                       critic=dict(relabel_messages=True))
     assert preset("default") == measured
     assert preset() == measured
