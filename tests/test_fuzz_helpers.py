@@ -1,6 +1,6 @@
-"""bench/fuzz.py's pure helpers: the stranger's malformed payloads are built in the current positional wire layout
-(schema 6) and each reaches the decoder path it is named for; what the insider bench counts as poisoned or forged
-is counted right. No bus, no run: milliseconds."""
+"""The pure helpers of bench/fuzz.py and its fuzz_common / fuzz_insider: the stranger's malformed payloads are built
+in the current positional wire layout (schema 6) and each reaches the decoder path it is named for; what the insider
+bench counts as poisoned or forged is counted right. No bus, no run: milliseconds."""
 
 from __future__ import annotations
 
@@ -11,24 +11,18 @@ import msgpack
 import numpy as np
 import pytest
 
-from bench.fuzz import (
-    MARK_BYTES,
-    MARK_METRIC,
+from bench.fuzz import _forgeries, _subscribed_keys, parse_args
+from bench.fuzz_common import (
     MARK_OBS,
-    SCENARIOS,
-    _forgeries,
-    _subscribed_keys,
     agent_ready,
     critic_dims,
-    forged_metric_rows,
-    forged_traffic_topics,
     malformed_payloads,
     marked_rows,
-    parse_args,
     poisoned_rows,
     stalled,
     with_nan,
 )
+from bench.fuzz_insider import MARK_BYTES, MARK_METRIC, SCENARIOS, forged_metric_rows, forged_traffic_topics
 from protocol.codec import decode, encode
 from protocol.errors import DecodeError, DecodeErrorKind
 from protocol.schemas import (
