@@ -258,6 +258,8 @@ class LiveRun:
     process: subprocess.Popen
     part: str = "up"
     """``up`` or ``resume``: names the files its stdout and stderr go to."""
+    log_offsets: dict[str, int] = field(default_factory=dict)
+    """Where each role's log (appended across parts) stood when this part started: ``log`` reads on from there."""
     started: float = field(default_factory=time.monotonic)
     after_finish: list[Callable[[], None]] = field(default_factory=list)
     """What the bench holds for the whole run (a connection flood) and lets go once it ended."""
@@ -270,20 +272,25 @@ class LiveRun:
                    "--runs-dir", str(out_dir), "--port", str(port), "--steps", str(steps), *SMALL,
                    *(["--secure"] if secure else []), *(["--resume"] if resume else [])]
         part = "resume" if resume else "up"
+        logs = out_dir / name / "logs"
+        offsets = {log.stem: log.stat().st_size for log in logs.glob("*.log")} if logs.is_dir() else {}
         stdout = open(out_dir / f"{name}.{part}.stdout", "w")  # noqa: SIM115 (closed by the child's exit)
         stderr = open(out_dir / f"{name}.{part}.stderr", "w")  # noqa: SIM115
         process = subprocess.Popen(command, stdout=stdout, stderr=stderr, text=True, cwd=ROOT)
         stdout.close()
         stderr.close()
-        return cls(name, out_dir / name, port, secure, steps, process, part)
+        return cls(name, out_dir / name, port, secure, steps, process, part, offsets)
 
     @property
     def stdout_path(self) -> Path:
         return self.folder.parent / f"{self.name}.{self.part}.stdout"
 
     def log(self, role: str) -> str:
+        """What ``role`` logged in this part of the run."""
         try:
-            return (self.folder / "logs" / f"{role}.log").read_text(errors="replace")
+            with open(self.folder / "logs" / f"{role}.log", "rb") as f:
+                f.seek(self.log_offsets.get(role, 0))
+                return f.read().decode(errors="replace")
         except OSError:
             return ""
 
@@ -303,7 +310,7 @@ class LiveRun:
         return self.wait_for(lambda: "joined run" in self.log("sim"), timeout)
 
     def wait_ready(self, timeout: float = 300.0) -> bool:
-        return self.wait_for(lambda: "ready" in self.log("critic"), timeout)
+        return self.wait_for(lambda: "critic: ready (" in self.log("critic"), timeout)
 
     def role_pid(self, role: str) -> int | None:
         return next((p for p in child_pids(self.process.pid) if role_of(p) == role), None)
@@ -351,7 +358,7 @@ def run_figures(run: LiveRun, summary: dict, deliberate_restarts: int = 0) -> di
             broken.append(f"{path.name} ({type(err).__name__})")
     bad, tracebacks = {}, {}
     for log in sorted((run.folder / "logs").glob("*.log")):
-        text = log.read_text(errors="replace")
+        text = run.log(log.stem)
         for line in text.splitlines():
             if "bad messages:" in line:
                 bad[log.stem] = line.split("bad messages:", 1)[1].strip()

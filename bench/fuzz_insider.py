@@ -247,7 +247,11 @@ class Bench:
     @property
     def run_timeout_s(self) -> float:
         """How long a scenario's run may take before it counts as not finishing (then it is stopped)."""
-        return max(3 * self.clean_wall_s, 180.0) if self.clean_wall_s else 900.0
+        return max(2.5 * self.clean_wall_s + 30.0, 150.0) if self.clean_wall_s else 900.0
+
+    def left_s(self, run: LiveRun) -> float:
+        """Seconds ``run`` has left before it counts as not finishing."""
+        return max(self.run_timeout_s - (time.monotonic() - run.started), 1.0)
 
     def message_size(self, run: LiveRun) -> int:
         match = re.search(r"^message_size\s*=\s*(\d+)", (run.folder / "config.toml").read_text(), re.M)
@@ -425,7 +429,7 @@ def scenario_late_spec(bench: Bench, run: LiveRun, insider: Insider, far_epoch: 
                                     action_dim=FAKE_ACTION_DIM))
         for a in TEAM:
             tallies[f"spaces_{a}"] = insider.answer_late(keys.data_key(run.name, keys.SPACES, a), lambda: fake, 1.0)
-    run.wait_ready()
+    run.wait_ready(timeout=bench.left_s(run))
     time.sleep(5.0)  # the attacker leaves once the run is under way
     what = "epoch 2**61" if far_epoch else f"vector_dim + {FAKE_VECTOR_DIM} (and fake spaces for every agent)"
     return {"attack": f"uav1's spec answered 1 s late with {what}, during start-up", "queries": tallies}
@@ -458,7 +462,7 @@ def open_query_impostor(bench: Bench, run: LiveRun) -> dict:
         tallies = {f"spaces_{a}": insider.answer_late(keys.data_key(run.name, keys.SPACES, a), lambda: fake, 1.0)
                    for a in TEAM}
         tallies["spec"] = insider.answer_late(keys.data_key(run.name, keys.AGENT_SPEC, INSIDER), lambda: spec, 1.0)
-        run.wait_ready()
+        run.wait_ready(timeout=bench.left_s(run))
         time.sleep(5.0)
         return {"attack": "open mode, a stranger: spaces (fake sizes) and uav1's spec (another size) answered 1 s "
                           "late, during start-up", "queries": tallies, "messages_sent": insider.sent}
@@ -497,33 +501,42 @@ def _peer(s: socket.socket) -> bool:
 
 def scenario_connection_flood(bench: Bench, run: LiveRun, insider: Insider) -> dict:
     """Join times before and under ``bench.connections`` idle TCP connections: a fresh TLS session with a valid
-    certificate, and uav2 killed (the supervisor restarts it) until it is ready again."""
+    certificate, and, at the same time, uav2 killed (the supervisor restarts it) until it has joined again and is
+    ready (its spaces from the simulator, its spec served)."""
     config_file = run.folder / "secure" / f"{INSIDER}.json5"
     before = sees_the_run(_tls_config(run, config_file), run.name, bench.join_timeout_s)
     flood = ConnectionFlood(run.port, bench.connections)
     run.after_finish.append(flood.close)  # held for the rest of the run
     time.sleep(12.0)  # the issue saw joins fail once the connections had been held ~10 s
     established = flood.connected()
-    fresh = sees_the_run(_tls_config(run, config_file), run.name, bench.join_timeout_s)
+    fresh: list[float | None] = [None]
+    joiner = threading.Thread(target=lambda: fresh.__setitem__(
+        0, sees_the_run(_tls_config(run, config_file), run.name, bench.join_timeout_s)), daemon=True)
+    joiner.start()
     victim = f"agent-{VICTIM}"
-    readies = run.log(victim).count(": ready (")
+    joined_lines, ready_lines = run.log(victim).count(" joined run "), run.log(victim).count(": ready (")
     pid = run.role_pid(victim)
-    rejoin = None
-    killed = False
+    joined = ready = None
     if pid is not None:
         killed_at = time.monotonic()
         os.kill(pid, signal.SIGKILL)
-        killed = True
-        if run.wait_for(lambda: run.log(victim).count(": ready (") > readies, bench.join_timeout_s):
-            rejoin = round(time.monotonic() - killed_at, 2)
-    joins = [fresh, rejoin]
-    worst = bench.join_timeout_s if any(j is None for j in joins) else max(j for j in joins if j is not None)
-    return {"attack": f"{bench.connections} idle TCP connections to the hub held to the end of the run; then a "
-                      f"fresh TLS session with {INSIDER}'s certificate, and {VICTIM} killed and restarted",
+        if run.wait_for(lambda: run.log(victim).count(" joined run ") > joined_lines, bench.join_timeout_s):
+            joined = round(time.monotonic() - killed_at, 2)
+        if run.wait_for(lambda: run.log(victim).count(": ready (") > ready_lines,
+                        max(bench.join_timeout_s - (time.monotonic() - killed_at), 0.0)):
+            ready = round(time.monotonic() - killed_at, 2)
+    joiner.join()
+    joins = [fresh[0], ready]
+    timed_out = any(j is None for j in joins)
+    worst = bench.join_timeout_s if timed_out else max(j for j in joins if j is not None)
+    return {"attack": f"{bench.connections} idle TCP connections to the hub held to the end of the run; after "
+                      f"12 s a fresh TLS session with {INSIDER}'s certificate joins, and {VICTIM} is killed "
+                      "(the supervisor restarts it)",
             "connections_established": established, "fresh_session_join_s_without_flood": before,
-            "fresh_session_join_s": fresh, "killed_role_ready_again_s": rejoin,
-            "joins_under_connection_flood_s": worst, "join_timed_out": any(j is None for j in joins),
-            "deliberate_restarts": int(killed)}
+            "fresh_session_join_s": fresh[0], "killed_role_joined_again_s": joined,
+            "killed_role_ready_again_s": ready, "join_timed_out": timed_out,
+            "joins_under_connection_flood_s": worst,
+            "deliberate_restarts": int(pid is not None)}
 
 
 def _stale_config(stash: Path) -> Path:
@@ -548,7 +561,7 @@ def scenario_stale_certificate(bench: Bench, name: str) -> tuple[dict, dict]:
     second = LiveRun.start(bench.out_dir, name, bench.steps, secure=True, port=first.port, resume=True)
     details: dict = {"attack": f"{INSIDER}'s certificate from before `l2c up --resume` joins the resumed run",
                      "first_part": {"status": first_summary.get("status"), "env_steps": first_summary.get("env_steps")}}
-    if second.wait_ready():
+    if second.wait_ready(timeout=bench.left_s(second)):
         config = _tls_config(second, _stale_config(stash))
         joined = sees_the_run(config, second.name, timeout=10.0)
         ca_kept = (stash / "ca.pem").read_bytes() == (second.folder / "secure" / "ca.pem").read_bytes()
@@ -577,7 +590,7 @@ def insider_scenario(name: str, bench: Bench) -> dict:
             insider = Insider(run)
             if name in ("epoch_spec", "query_spec"):
                 details = scenario_late_spec(bench, run, insider, far_epoch=name == "epoch_spec")
-            elif not run.wait_ready():
+            elif not run.wait_ready(timeout=bench.left_s(run)):
                 details["attack"] = "none: the roles never got ready"
             else:
                 insider.wait_step(120, timeout=120)  # learning under way
