@@ -6,6 +6,7 @@ pure (``tests/test_fuzz_helpers.py``)."""
 
 from __future__ import annotations
 
+import ast
 import json
 import math
 import os
@@ -342,6 +343,19 @@ class LiveRun:
         return summary
 
 
+def refusals(log_text: str) -> dict[str, int]:
+    """What a role counted and dropped, by kind, from the last ``dropped N bad messages: {...}`` line of its log
+    (written as it leaves the run)."""
+    lines = [line for line in log_text.splitlines() if "bad messages:" in line]
+    if not lines:
+        return {}
+    try:
+        counts = ast.literal_eval(lines[-1].split("bad messages:", 1)[1].strip())
+    except (ValueError, SyntaxError):
+        return {}
+    return {str(k): int(v) for k, v in counts.items()} if isinstance(counts, dict) else {}
+
+
 def run_figures(run: LiveRun, summary: dict, deliberate_restarts: int = 0) -> dict:
     """What every run reports: how it ended, its speed, crashes (restarts the bench did not cause, a failed run),
     poisoned replay rows, checkpoints with NaN or Inf, and what each role refused."""
@@ -359,9 +373,8 @@ def run_figures(run: LiveRun, summary: dict, deliberate_restarts: int = 0) -> di
     bad, tracebacks = {}, {}
     for log in sorted((run.folder / "logs").glob("*.log")):
         text = run.log(log.stem)
-        for line in text.splitlines():
-            if "bad messages:" in line:
-                bad[log.stem] = line.split("bad messages:", 1)[1].strip()
+        if counts := refusals(text):
+            bad[log.stem] = counts
         if text.count("Traceback"):
             tracebacks[log.stem] = text.count("Traceback")
     return {

@@ -613,8 +613,9 @@ def insider_scenario(name: str, bench: Bench) -> dict:
         details.update(wildcard_findings(run))
     if name in ("query_spec", "query_spaces_open", "epoch_spec"):
         details.update(query_findings(run, spec_changed=name != "epoch_spec"))
-    if name == "epoch_observation":
+    if name in ("epoch_observation", "epoch_spec"):
         details["critic_saw_simulator_restarts"] = run.log("critic").count("restarted (epoch")
+        details["critic_refused_old_epoch"] = figures["refused_by_role"].get("critic", {}).get("old_epoch", 0)
     return _judged(name, details, figures, bench)
 
 

@@ -19,6 +19,7 @@ from bench.fuzz_common import (
     malformed_payloads,
     marked_rows,
     poisoned_rows,
+    refusals,
     stalled,
     with_nan,
 )
@@ -167,3 +168,11 @@ def test_the_cli_picks_modes_and_scenarios_and_names_a_bad_flag(capsys: pytest.C
         parse_args(["--scenarios", "values,nope"])
     with pytest.raises(SystemExit, match="--modes"):
         parse_args(["--modes", "insiders"])
+
+
+def test_a_roles_refusals_are_read_from_its_last_departure_line() -> None:
+    log = ("2026-12-20 18:11:36,307 protocol.node WARNING critic/main dropped 3 bad messages: {'old_epoch': 3}\n"
+           "2026-12-20 18:12:36,307 protocol.node WARNING critic/main dropped 7 bad messages: "
+           "{'old_epoch': 5, 'sender_mismatch': 2}\n")
+    assert refusals(log) == {"old_epoch": 5, "sender_mismatch": 2}
+    assert refusals("no departure yet") == {}
