@@ -312,12 +312,14 @@ def summarize(args: argparse.Namespace, runs: dict[str, dict], insider: dict[str
             "insider_scenarios": list(insider),
             "insider_crashes": sum(r["crashes"] for r in insider.values()),
             "insider_stalls": sum(int(r["stalled"]) for r in insider.values()),
-            "insider_forged_on_other_keys": sum(r.get("forged_on_other_keys", 0) for r in insider.values()),
+            "insider_forged_on_other_keys": sum(r.get("forged_on_other_keys", 0) for r in insider.values())
+            if "wildcards" in insider else None,
             "insider_poisoned_rows": sum(r["poisoned_rows"] for r in insider.values()),
             "joins_under_connection_flood_s": flood.get("joins_under_connection_flood_s"),
             "insider_stale_certificate_joins": int(bool(stale.get("stale_certificate_joined")))
             if "stale_certificate" in insider else None,
-            "query_impostors_won": sum(r.get("impostors_won", 0) for r in insider.values()),
+            "query_impostors_won": sum(r.get("impostors_won", 0) for r in insider.values())
+            if {"query_spec", "query_spaces_open"} & set(insider) else None,
             "insider_messages_sent": sum(r.get("messages_sent", 0) for r in insider.values()),
             "env_steps_per_s_insider": {n: r["env_steps_per_s"] for n, r in insider.items()}})
     return final
@@ -326,6 +328,20 @@ def summarize(args: argparse.Namespace, runs: dict[str, dict], insider: dict[str
 def _cell(value: Any) -> str:
     return "-" if value is None else (f"{value:,}" if isinstance(value, int) and not isinstance(value, bool)
                                       else str(value))
+
+
+def _targets(final: dict) -> list[tuple[str, str, str]]:
+    """(figure, target, met: yes / no / not measured) for each insider figure issue 31 sets a target for."""
+    out = []
+    for name, target, ok in (("insider_crashes", "0", lambda v: v == 0), ("insider_stalls", "0", lambda v: v == 0),
+                             ("insider_forged_on_other_keys", "0", lambda v: v == 0),
+                             ("insider_poisoned_rows", "0", lambda v: v == 0),
+                             ("joins_under_connection_flood_s", "<= 10", lambda v: v <= 10),
+                             ("insider_stale_certificate_joins", "0", lambda v: v == 0),
+                             ("query_impostors_won", "0", lambda v: v == 0)):
+        value = final.get(name)
+        out.append((name, target, "not measured" if value is None else ("yes" if ok(value) else "no")))
+    return out
 
 
 def markdown(args: argparse.Namespace, runs: dict[str, dict], insider: dict[str, dict], final: dict) -> str:
@@ -353,6 +369,10 @@ def markdown(args: argparse.Namespace, runs: dict[str, dict], insider: dict[str,
         for n, r in insider.items():
             out.append(f"- **{n}**: {r.get('attack', '')}. " + "; ".join(
                 f"{k} {json.dumps(v)}" for k, v in r.items() if k not in skip | {"attack"} and v not in ({}, [], None)))
+    if insider:
+        out.append("\nIssue 31's targets, as measured here:\n\n| figure | value | target | met |\n|---|---|---|---|")
+        for name, target, met in _targets(final):
+            out.append(f"| `{name}` | {_cell(final.get(name))} | {target} | {met} |")
     out.append("\n```json\n" + json.dumps(final) + "\n```\n")
     return "\n".join(out)
 
