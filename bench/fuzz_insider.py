@@ -247,7 +247,7 @@ class Bench:
     @property
     def run_timeout_s(self) -> float:
         """How long a scenario's run may take before it counts as not finishing (then it is stopped)."""
-        return max(2.5 * self.clean_wall_s + 30.0, 150.0) if self.clean_wall_s else 900.0
+        return max(2 * self.clean_wall_s + 30.0, 120.0) if self.clean_wall_s else 900.0
 
     def left_s(self, run: LiveRun) -> float:
         """Seconds ``run`` has left before it counts as not finishing."""
