@@ -10,6 +10,7 @@ import random
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from bench.fuzz import _forgeries, _subscribed_keys, parse_args
 from bench.fuzz_common import (
@@ -23,7 +24,17 @@ from bench.fuzz_common import (
     stalled,
     with_nan,
 )
-from bench.fuzz_insider import MARK_BYTES, MARK_METRIC, SCENARIOS, forged_metric_rows, forged_traffic_topics
+from bench.fuzz_insider import (
+    INSIDER,
+    MARK_BYTES,
+    MARK_METRIC,
+    SCENARIOS,
+    WILDCARDS,
+    forged_metric_rows,
+    forged_traffic_topics,
+)
+from deploy.orchestrate.secure import access_control
+from protocol import keys
 from protocol.codec import decode, encode
 from protocol.errors import DecodeError, DecodeErrorKind
 from protocol.schemas import (
@@ -176,3 +187,20 @@ def test_a_roles_refusals_are_read_from_its_last_departure_line() -> None:
            "{'old_epoch': 5, 'sender_mismatch': 2}\n")
     assert refusals(log) == {"old_epoch": 5, "sender_mismatch": 2}
     assert refusals("no departure yet") == {}
+
+
+def test_the_insiders_wildcard_keys_are_inside_its_grant_and_reach_other_roles_subscriptions() -> None:
+    # What the ACL lets uav1's certificate put (deploy.orchestrate.secure), and what some role subscribes to.
+    acl = access_control(RUN, ["uav1", "uav2"])
+    grant = next(r for r in acl["rules"] if r["id"].startswith(f"{INSIDER}-") and r["messages"] == ["put"])
+    subscriptions = [keys.stream_wildcard(RUN, s) for s in (keys.OBSERVATION, keys.MESSAGE, keys.AGENT_METRICS,
+                                                            keys.AGENT_TRAFFIC, keys.BATCH_REPLY)]
+    reached = set()
+    for wildcard in WILDCARDS:
+        key = zenoh.KeyExpr(f"l2c/{RUN}/agent/{INSIDER}/{wildcard}")
+        assert any(zenoh.KeyExpr(g).includes(key) for g in grant["key_exprs"]), wildcard
+        assert keys.parse_data_key(str(key)) is None  # no key of the protocol: whoever takes it in must refuse it
+        hits = [s for s in subscriptions if zenoh.KeyExpr(s).intersects(key)]
+        assert hits, wildcard
+        reached.update(hits)
+    assert reached == set(subscriptions)
