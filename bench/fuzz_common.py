@@ -7,6 +7,8 @@ pure (``tests/test_fuzz_helpers.py``)."""
 from __future__ import annotations
 
 import ast
+import csv
+import io
 import json
 import math
 import os
@@ -28,6 +30,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import msgpack  # noqa: E402
 import numpy as np  # noqa: E402
 
+from protocol import keys  # noqa: E402
 from protocol.codec import DTYPE_CODES, SPLIT, decode  # noqa: E402
 from protocol.ports import free_port  # noqa: E402
 from protocol.schemas import (  # noqa: E402
@@ -37,6 +40,14 @@ from protocol.schemas import (  # noqa: E402
 )
 
 TEAM = ["uav1", "uav2"]
+INSIDER = "uav1"
+"""Whose certificate the insider holds."""
+MARK_METRIC = -999.0
+"""A forged metric's value."""
+MARK_BYTES = 10**12
+"""A forged traffic report's byte count (a TB: no role of a short run sends that much)."""
+OWN_METRIC_PREFIXES = {"sim": ("env/",), "critic": ("critic/", "train/"), "eval": ("eval/",)}
+"""A role's metric names (agents: ``agent/``)."""
 MARK_OBS = 0.777
 """Marked values the insider sends under another identity (in range: only the identity is forged)."""
 FAKE_VECTOR_DIM, FAKE_ACTION_DIM = 7, 3
@@ -165,6 +176,32 @@ def stalled(figures: dict, steps: int, clean_steps_per_s: float | None) -> bool:
     if figures.get("status") != "finished" or (figures.get("env_steps") or 0) < steps:
         return True
     return clean_steps_per_s is not None and (figures.get("env_steps_per_s") or 0.0) < clean_steps_per_s / 2
+
+
+def forged_metric_rows(metrics_csv: str, mark: float = MARK_METRIC, insider: str = INSIDER) -> dict[str, int]:
+    """Marked rows of ``metrics.csv`` (step, source, name, value, wall time) that the supervisor took in: credited to
+    a role other than ``insider``, or under a name of another role (``OWN_METRIC_PREFIXES``; agents: ``agent/``)."""
+    credited, names = 0, 0
+    for row in csv.DictReader(io.StringIO(metrics_csv)):
+        try:
+            value = float(row.get("value") or "nan")
+        except ValueError:
+            continue
+        if value != mark:
+            continue
+        source, name = row.get("source", ""), row.get("name", "")
+        if source != insider:
+            credited += 1
+        elif not name.startswith(OWN_METRIC_PREFIXES.get(source, ("agent/",))):
+            names += 1
+    return {"credited_to_other_roles": credited, "in_other_roles_names": names}
+
+
+def forged_traffic_topics(bandwidth: dict, run: str, mark_bytes: int = MARK_BYTES, insider: str = INSIDER) -> list[str]:
+    """Topics of the run's bandwidth report (``report/bandwidth.json``) not the insider's, with a forged byte count."""
+    own = f"{keys.PREFIX}/{run}/agent/{insider}/"
+    return sorted(topic for topic, figures in (bandwidth.get("topics") or {}).items()
+                  if not topic.startswith(own) and figures.get("total_bytes", 0) >= mark_bytes)
 
 
 _CRITIC_READY = re.compile(r"critic: ready \(team \[[^]]*\], obs \[([0-9, ]*)\], actions \[([0-9, ]*)\]")

@@ -6,9 +6,7 @@ figures: ``bench/fuzz.py``'s docstring)."""
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
-import io
 import json
 import os
 import re
@@ -32,11 +30,16 @@ import zenoh  # noqa: E402
 from bench.fuzz_common import (  # noqa: E402
     FAKE_ACTION_DIM,
     FAKE_VECTOR_DIM,
+    INSIDER,
+    MARK_BYTES,
+    MARK_METRIC,
     MARK_OBS,
     TEAM,
     LiveRun,
     agent_ready,
     critic_dims,
+    forged_metric_rows,
+    forged_traffic_topics,
     marked_rows,
     run_figures,
     saved_replay,
@@ -59,50 +62,17 @@ from protocol.schemas import (  # noqa: E402
 )
 from protocol.trust import BadInputLog  # noqa: E402
 
-INSIDER = "uav1"
-"""Whose certificate the insider holds."""
 VICTIM = "uav2"
 """Whom the insider impersonates."""
 MARK_DENIED = 0.555
 """Marked values the insider sends on other roles' exact keys (the access control must drop them)."""
-MARK_METRIC = -999.0
-MARK_BYTES = 10**12
-"""A forged traffic report's byte count (a TB: no role of a short run sends that much)."""
 HUGE = (1e30, 7e4, -1e30)
 """Finite float32 values far outside [-1, 1]; 7e4 (and 1e30) is Inf as float16, the replay's compact dtype."""
 FAR_EPOCH = 2**61
 WILDCARDS = ("**", "*", "o$*", "m$*", "t$*", "$*y", "*/**")
 """Key expressions inside uav1's grant ``agent/uav1/**`` that no protocol key parser knows."""
-OWN_METRIC_PREFIXES = {"sim": ("env/",), "critic": ("critic/", "train/"), "eval": ("eval/",)}
-"""A role's metric names (agents: ``agent/``)."""
 SCENARIOS = ("values", "wildcards", "epoch_observation", "epoch_spec", "query_spec", "query_spaces_open",
              "connection_flood", "stale_certificate")
-
-
-def forged_metric_rows(metrics_csv: str, mark: float = MARK_METRIC, insider: str = INSIDER) -> dict[str, int]:
-    """Marked rows of ``metrics.csv`` (step, source, name, value, wall time) that the supervisor took in: credited to
-    a role other than ``insider``, or under a name of another role (``OWN_METRIC_PREFIXES``; agents: ``agent/``)."""
-    credited, names = 0, 0
-    for row in csv.DictReader(io.StringIO(metrics_csv)):
-        try:
-            value = float(row.get("value") or "nan")
-        except ValueError:
-            continue
-        if value != mark:
-            continue
-        source, name = row.get("source", ""), row.get("name", "")
-        if source != insider:
-            credited += 1
-        elif not name.startswith(OWN_METRIC_PREFIXES.get(source, ("agent/",))):
-            names += 1
-    return {"credited_to_other_roles": credited, "in_other_roles_names": names}
-
-
-def forged_traffic_topics(bandwidth: dict, run: str, mark_bytes: int = MARK_BYTES, insider: str = INSIDER) -> list[str]:
-    """Topics of the run's bandwidth report (``report/bandwidth.json``) not the insider's, with a forged byte count."""
-    own = f"{keys.PREFIX}/{run}/agent/{insider}/"
-    return sorted(topic for topic, figures in (bandwidth.get("topics") or {}).items()
-                  if not topic.startswith(own) and figures.get("total_bytes", 0) >= mark_bytes)
 
 
 class Insider:

@@ -14,9 +14,14 @@ import zenoh
 
 from bench.fuzz import _forgeries, _subscribed_keys, parse_args
 from bench.fuzz_common import (
+    INSIDER,
+    MARK_BYTES,
+    MARK_METRIC,
     MARK_OBS,
     agent_ready,
     critic_dims,
+    forged_metric_rows,
+    forged_traffic_topics,
     malformed_payloads,
     marked_rows,
     poisoned_rows,
@@ -24,15 +29,7 @@ from bench.fuzz_common import (
     stalled,
     with_nan,
 )
-from bench.fuzz_insider import (
-    INSIDER,
-    MARK_BYTES,
-    MARK_METRIC,
-    SCENARIOS,
-    WILDCARDS,
-    forged_metric_rows,
-    forged_traffic_topics,
-)
+from bench.fuzz_insider import SCENARIOS, WILDCARDS
 from deploy.orchestrate.secure import access_control
 from protocol import keys
 from protocol.codec import decode, encode
