@@ -47,7 +47,7 @@ MARK_METRIC = -999.0
 MARK_BYTES = 10**12
 """A forged traffic report's byte count (a TB: no role of a short run sends that much)."""
 OWN_METRIC_PREFIXES = {"sim": ("env/",), "critic": ("critic/", "train/"), "eval": ("eval/",)}
-"""A role's metric names (agents: ``agent/``)."""
+"""A role's metric names (an agent's: ``agent/<its id>/``)."""
 MARK_OBS = 0.777
 """Marked values the insider sends under another identity (in range: only the identity is forged)."""
 FAKE_VECTOR_DIM, FAKE_ACTION_DIM = 7, 3
@@ -180,7 +180,8 @@ def stalled(figures: dict, steps: int, clean_steps_per_s: float | None) -> bool:
 
 def forged_metric_rows(metrics_csv: str, mark: float = MARK_METRIC, insider: str = INSIDER) -> dict[str, int]:
     """Marked rows of ``metrics.csv`` (step, source, name, value, wall time) that the supervisor took in: credited to
-    a role other than ``insider``, or under a name of another role (``OWN_METRIC_PREFIXES``; agents: ``agent/``)."""
+    a role other than ``insider``, or under a name of another role (``OWN_METRIC_PREFIXES``; an agent's:
+    ``agent/<its id>/``)."""
     credited, names = 0, 0
     for row in csv.DictReader(io.StringIO(metrics_csv)):
         try:
@@ -192,7 +193,7 @@ def forged_metric_rows(metrics_csv: str, mark: float = MARK_METRIC, insider: str
         source, name = row.get("source", ""), row.get("name", "")
         if source != insider:
             credited += 1
-        elif not name.startswith(OWN_METRIC_PREFIXES.get(source, ("agent/",))):
+        elif not name.startswith(OWN_METRIC_PREFIXES.get(source, (f"agent/{source}/",))):
             names += 1
     return {"credited_to_other_roles": credited, "in_other_roles_names": names}
 

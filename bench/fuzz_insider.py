@@ -304,7 +304,8 @@ def scenario_wildcards(bench: Bench, run: LiveRun, insider: Insider) -> dict:
     def reports(step: int) -> list[bytes]:
         return [encode(MetricsMessage(values={"critic/critic_loss": MARK_METRIC, "critic/bad_input": 0.0},
                                       **insider.head(step, sender="critic"))),
-                encode(MetricsMessage(values={"agent/actor_loss": MARK_METRIC}, **insider.head(step, sender=VICTIM))),
+                encode(MetricsMessage(values={f"agent/{VICTIM}/actor_loss": MARK_METRIC},
+                                      **insider.head(step, sender=VICTIM))),
                 encode(TrafficMessage(sent={f"agent/{VICTIM}/observation": (MARK_BYTES, 1)},
                                       **insider.head(step, sender=VICTIM))),
                 encode(TrafficMessage(sent={"critic/main/progress": (MARK_BYTES, 1)},
@@ -322,7 +323,8 @@ def scenario_wildcards(bench: Bench, run: LiveRun, insider: Insider) -> dict:
                 insider.put(f"{base}/{WILDCARDS[(step // 5) % len(WILDCARDS)]}", payload)
             own_key = keys.data_key(run.name, keys.AGENT_METRICS, INSIDER)  # its exact key, another role's names
             insider.put(own_key, encode(MetricsMessage(
-                values={"critic/critic_loss": MARK_METRIC, "critic/bad_input": 0.0, "env/success_rate": MARK_METRIC},
+                values={"critic/critic_loss": MARK_METRIC, "critic/bad_input": 0.0, "env/success_rate": MARK_METRIC,
+                        f"agent/{VICTIM}/actor_loss": MARK_METRIC},
                 **insider.head(step))))
         # Other roles' exact keys: the access control must drop these before any role sees them.
         observation, spoken = forged(step + 1, MARK_DENIED)

@@ -135,10 +135,11 @@ def test_marked_rows_count_rows_whose_every_value_is_the_mark_within_float16_rou
 
 def test_forged_metrics_are_rows_credited_to_another_role_or_under_another_roles_names() -> None:
     rows = ["step,source,name,value,wall_time", "5,critic,critic/critic_loss,-999.0,1.0",
-            "5,uav1,critic/critic_loss,-999.0,1.0", "5,uav1,agent/actor_loss,-999.0,1.0",
-            "5,uav2,agent/actor_loss,-999.0,1.0", "5,critic,critic/critic_loss,0.25,1.0"]
+            "5,uav1,critic/critic_loss,-999.0,1.0", "5,uav1,agent/uav1/actor_loss,-999.0,1.0",
+            "5,uav1,agent/uav2/actor_loss,-999.0,1.0", "5,uav2,agent/uav2/actor_loss,-999.0,1.0",
+            "5,critic,critic/critic_loss,0.25,1.0"]
     assert forged_metric_rows("\n".join(rows) + "\n", MARK_METRIC) == {"credited_to_other_roles": 2,
-                                                                       "in_other_roles_names": 1}
+                                                                       "in_other_roles_names": 2}
 
 
 def test_forged_traffic_is_another_roles_topic_with_the_marked_byte_count() -> None:
