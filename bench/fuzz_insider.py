@@ -244,7 +244,7 @@ def _insider_spec(bench: Bench, run: LiveRun, spaces: SpacesMessage, **changes: 
     layout = AgentLayout(name=INSIDER, vector_dim=spaces.vector_dim, image_shape=None, action_dim=spaces.action_dim,
                          received_dim=size * (len(TEAM) - 1), message_dim=size)
     spec = layout.spec_message(run.name, step=spaces.step)
-    return dataclasses.replace(spec, epoch=spaces.epoch, **changes)
+    return dataclasses.replace(spec, **{"epoch": spaces.epoch, **changes})  # a change may name the epoch too
 
 
 def scenario_values(bench: Bench, run: LiveRun, insider: Insider) -> dict:
