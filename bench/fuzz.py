@@ -1,7 +1,7 @@
 """Hostile sessions attack live learning ``l2c up`` runs: a stranger (open mode, then ``--secure``), then a
 certified insider holding one real role's certificate under ``--secure``.
 
-Every run is a small ground-truth task (lockstep, learning on, the ``paper_td3`` preset). A clean run (nobody
+Every run is a small ground-truth task (lockstep, learning on, the commands' default preset). A clean run (nobody
 hostile) gives the reference speed.
 
 **Stranger modes** (``open``, ``secure``): once the roles are up a stranger joins the bus (open mode: a plain

@@ -307,8 +307,9 @@ class LiveRun:
     def start(cls, out_dir: Path, name: str, steps: int, secure: bool, port: int | None = None,
               resume: bool = False) -> LiveRun:
         port = port or free_port()
-        command = [sys.executable, "-m", "deploy.cli", "up", "--preset", "paper_td3", "--run", name,
-                   "--runs-dir", str(out_dir), "--port", str(port), "--steps", str(steps), *SMALL,
+        # The commands' default preset; a resumed run keeps its saved config, so it takes only the run's flags.
+        command = [sys.executable, "-m", "deploy.cli", "up", "--run", name, "--runs-dir", str(out_dir),
+                   "--port", str(port), "--steps", str(steps), *([] if resume else SMALL),
                    *(["--secure"] if secure else []), *(["--resume"] if resume else [])]
         part = "resume" if resume else "up"
         logs = out_dir / name / "logs"

@@ -114,12 +114,17 @@ class CriticNode:
 
     def __init__(self, node: NodeRuntime, settings: CriticNodeSettings,
                  make_learner: Callable[[list[AgentLayout]], tuple[CentralCritic, ReplayBuffer]],
-                 make_copies: Callable[[list[AgentLayout]], list[ActorCopy]] | None = None) -> None:
-        """``make_copies``: the copies of the agents' actors, with ``actors_learn_at = "critic"``."""
+                 make_copies: Callable[[list[AgentLayout]], list[ActorCopy]] | None = None,
+                 layout_of: Callable[[str, SpacesMessage], AgentLayout] | None = None) -> None:
+        """``make_copies``: the copies of the agents' actors, with ``actors_learn_at = "critic"``. ``layout_of``: an
+        agent's layout from its spaces as its simulator tells them (and the run's config); given, the critic asks the
+        simulator, never the agents, so an agent's late or conflicting spec answer cannot hold its start-up (without
+        it, each agent's spec answer is the layout)."""
         self.node = node
         self.s = settings
         self.team = list(settings.team)
         self.make_learner = make_learner
+        self.layout_of = layout_of
         if settings.actors_learn_at == "critic" and make_copies is None:
             raise ValueError("actors_learn_at = critic needs make_copies")
         self.make_copies = make_copies if settings.actors_learn_at == "critic" else None
@@ -169,6 +174,8 @@ class CriticNode:
     # ----------------------------------------------------------------- set-up
     def _ask_layouts(self) -> tuple[list[AgentLayout], list[tuple[int | None, int | None]]] | None:
         """Every agent's layout, and each group's simulator epoch and current step (asked of the simulator)."""
+        if self.layout_of is not None:
+            return self._layouts_from_simulator()
         specs: dict[str, AgentSpecMessage] = {}
         while not self.node.stopping and len(specs) < len(self.team):
             for agent in self.team:
@@ -181,18 +188,40 @@ class CriticNode:
                 log.info("critic: waiting for the specs of %s", sorted(set(self.team) - set(specs)))
         if len(specs) < len(self.team):
             return None
-        # Where the run is, each group's epoch and the step window's anchor: asked of its simulator, never taken from
-        # an agent's spec (only the simulator's own messages may set an epoch: protocol.follower).
+        starts = self._starts()
+        if starts is None:
+            return None
+        return [dataclasses.replace(AgentLayout.from_spec_message(specs[a]), name=a) for a in self.team], starts
+
+    def _spaces(self, agent: str, group: int) -> SpacesMessage | None:
+        """What group ``group``'s simulator says of ``agent``'s spaces (asked until it answers; None: stopping)."""
+        key = keys.data_key(self.node.run, keys.SPACES, agent, group)
+        spaces = None
+        while spaces is None and not self.node.stopping:
+            spaces = ask(self.node.session, key, SpacesMessage, self.node.bad, self.node.run, timeout=2.0)
+        return spaces
+
+    def _starts(self) -> list[tuple[int | None, int | None]] | None:
+        """Where the run is, each group's epoch and the step window's anchor: asked of its simulator, never taken
+        from an agent (only the simulator's own messages may set an epoch: protocol.follower)."""
         starts: list[tuple[int | None, int | None]] = []
         for g in range(self.s.groups):
-            key = keys.data_key(self.node.run, keys.SPACES, self.team[0], g)
-            spaces = None
-            while spaces is None and not self.node.stopping:
-                spaces = ask(self.node.session, key, SpacesMessage, self.node.bad, self.node.run, timeout=2.0)
+            spaces = self._spaces(self.team[0], g)
             if spaces is None:
                 return None
             starts.append((spaces.epoch, spaces.step))
-        return [dataclasses.replace(AgentLayout.from_spec_message(specs[a]), name=a) for a in self.team], starts
+        return starts
+
+    def _layouts_from_simulator(self) -> tuple[list[AgentLayout], list[tuple[int | None, int | None]]] | None:
+        """Every agent's layout from what group 0's simulator says of its spaces (``layout_of``), and the starts."""
+        layouts = []
+        for agent in self.team:
+            spaces = self._spaces(agent, 0)
+            if spaces is None:
+                return None
+            layouts.append(self.layout_of(agent, spaces))
+        starts = self._starts()
+        return None if starts is None else (layouts, starts)
 
     def build(self, layouts: list[AgentLayout], starts: list[tuple[int | None, int | None]]) -> CriticProtocol:
         """The learner and the protocol state for ``layouts``, resumed from the checkpoint if there is one

@@ -20,10 +20,11 @@ from fakes import RUN, FakePeers, NodeThread
 from test_trust import EPOCH, critic_step, feed_step, make_agent, make_critic_node
 from test_trust import head as machine_head
 
+from agents.config import AgentConfig
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
 from deploy.build.learn_config import LearnConfig
-from deploy.build.roles import make_critic
+from deploy.build.roles import agent_layout, make_critic
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, Liveliness, ask, declare_alive, open_session, serve
 from protocol.codec import encode
@@ -65,12 +66,15 @@ def critic_with():
     the simulator's), beside a fake simulator that answers the spaces query with ``SIM_EPOCH``."""
     started: list[tuple[NodeThread, FakePeers]] = []
 
-    def start(spec_epochs: dict[str, int] | None = None) -> tuple[NodeThread, FakePeers, object]:
+    def start(spec_epochs: dict[str, int] | None = None, layouts_from_simulator: bool = False,
+              impostor_spec: dict | None = None) -> tuple[NodeThread, FakePeers, object]:
         config = LearnConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
-                                                 replay_capacity=100))
+                                                 replay_capacity=100), agent=AgentConfig(message_size=2))
         settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=1000, timeout_s=8.0)
+        layout_of = ((lambda agent, spaces: agent_layout(config, TEAM, agent, spaces.vector_dim, None,
+                                                         spaces.action_dim)) if layouts_from_simulator else None)
         critic = NodeThread(Role.CRITIC, "main", lambda runtime: CriticNode(
-            runtime, settings, lambda layouts: make_critic(config, layouts)))
+            runtime, settings, lambda layouts: make_critic(config, layouts), layout_of=layout_of))
         fakes = FakePeers(critic.port)
         started.append((critic, fakes))
         for agent in TEAM:
@@ -78,8 +82,13 @@ def critic_with():
             spec = AgentSpecMessage(**SPECS[agent], **head(5, agent, epoch))
             fakes.serve(keys.AGENT_SPEC, agent, lambda spec=spec: spec)
             fakes.alive(Role.AGENT, agent)
-        spaces = SpacesMessage(vector_dim=4, image_shape=np.zeros(0, np.int64), action_dim=2, **head(0, "sim"))
-        fakes.serve(keys.SPACES, TEAM[0], lambda: spaces)
+        if impostor_spec is not None:  # a second answer on uav1's spec key, as its stolen certificate may give
+            forged = AgentSpecMessage(**{**SPECS["uav1"], **impostor_spec}, **head(5, "uav1"))
+            fakes.serve(keys.AGENT_SPEC, "uav1", lambda: forged)
+        for agent in TEAM:
+            spaces = SpacesMessage(vector_dim=SPECS[agent]["vector_dim"], image_shape=np.zeros(0, np.int64),
+                                   action_dim=SPECS[agent]["action_dim"], **head(0, "sim"))
+            fakes.serve(keys.SPACES, agent, lambda spaces=spaces: spaces)
         fakes.alive(Role.SIM, keys.ENV_ID)
         progress = fakes.listen(keys.CRITIC_PROGRESS, "main")
         critic.start()
@@ -149,6 +158,18 @@ def test_the_critic_takes_the_epoch_from_the_simulator_not_from_an_agents_spec(c
         reported = progress_of(progress, t, within_s=10)
         assert (reported.transitions, reported.epoch) == (t, SIM_EPOCH)
     assert critic.node.protocol.lines[0].epochs.epoch == SIM_EPOCH and critic.node.protocol.restarts == 0
+
+
+def test_an_insiders_conflicting_spec_cannot_hold_the_critics_start_when_it_asks_the_simulator(critic_with) -> None:
+    # The fuzz bench: uav1's stolen certificate answered uav1's spec query beside the real uav1 with another size;
+    # the critic refused the conflict, asked again, and never started while it lasted. As l2c critic runs it, the
+    # critic derives each agent's layout from the simulator's spaces and the run's config, and asks no agent.
+    critic, fakes, progress = critic_with(layouts_from_simulator=True, impostor_spec={"vector_dim": 40})
+    for t in range(3):
+        step(fakes, t)
+        assert progress_of(progress, t, within_s=10).transitions == t
+    assert critic.node.protocol.obs_dims == [OBS[a] for a in TEAM]
+    assert critic.runtime.bad.counts.get("conflicting_replies", 0) == 0  # no agent was asked
 
 
 # ------------------------------------------------------------------ the protocol machines (no bus)

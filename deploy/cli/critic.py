@@ -11,10 +11,11 @@ from common.checkpoint import FATAL_EXIT, CheckpointError
 from common.device import DeviceUnavailable, resolve_device
 from critic.node import CriticNode, CriticNodeSettings
 from deploy.build.role_config import CriticRunConfig, read_role_file
-from deploy.build.roles import actor_copies, make_critic
+from deploy.build.roles import actor_copies, agent_layout, make_critic
 from deploy.build.seeds import sampling_seed
 from deploy.cli.command import Command
 from protocol.keys import Role
+from protocol.layout import image_shape_of
 from protocol.node import NodeRuntime
 
 
@@ -44,7 +45,10 @@ def run(config: CriticRunConfig) -> int:
     try:
         with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:
             return CriticNode(node, settings, lambda layouts: make_critic(c, layouts, device),
-                              lambda layouts: actor_copies(c, config.team, layouts, device)).run()
+                              lambda layouts: actor_copies(c, config.team, layouts, device),
+                              lambda agent, spaces: agent_layout(c, config.team, agent, spaces.vector_dim,
+                                                                 image_shape_of(spaces.image_shape),
+                                                                 spaces.action_dim)).run()
     except CheckpointError as err:
         logging.getLogger("l2c").error("%s: not restarting (fix or move the file away)", err)
         return FATAL_EXIT
