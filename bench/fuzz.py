@@ -311,7 +311,11 @@ def summarize(args: argparse.Namespace, runs: dict[str, dict], insider: dict[str
         final.update({
             "insider_scenarios": list(insider),
             "insider_crashes": sum(r["crashes"] for r in insider.values()),
-            "insider_stalls": sum(int(r["stalled"]) for r in insider.values()),
+            # query_spaces_open is a stranger in open mode (no certificate to tell it from the simulator): its stall
+            # is counted on its own, not as an insider's.
+            "insider_stalls": sum(int(r["stalled"]) for n, r in insider.items() if n != "query_spaces_open"),
+            "open_stranger_query_stalls": int(insider["query_spaces_open"]["stalled"])
+            if "query_spaces_open" in insider else None,
             "insider_forged_on_other_keys": sum(r.get("forged_on_other_keys", 0) for r in insider.values())
             if "wildcards" in insider else None,
             "insider_poisoned_rows": sum(r["poisoned_rows"] for r in insider.values()),
