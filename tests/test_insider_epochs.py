@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 from fakes import RUN, FakePeers, NodeThread
+from test_node_critic import ACT, OBS, SPECS, TEAM
 from test_trust import EPOCH, critic_step, feed_step, make_agent, make_critic_node
 from test_trust import head as machine_head
 
@@ -42,17 +43,8 @@ from protocol.schemas import (
 
 pytestmark = pytest.mark.timeout(120)
 
-TEAM = ["uav1", "uav2"]
 SIM_EPOCH = 1_700_000_000_000_000_000
 """The simulator's lifetime in these runs (a start time in ns, as the real one's)."""
-SPECS = {
-    "uav1": dict(vector_dim=4, image_shape=np.zeros(0, np.int64), feature_dim=0, received_dim=2, action_dim=2,
-                 message_dim=2),
-    "uav2": dict(vector_dim=3, image_shape=np.zeros(0, np.int64), feature_dim=0, received_dim=2, action_dim=0,
-                 message_dim=2),
-}
-OBS = {"uav1": 6, "uav2": 5}
-ACT = {"uav1": 4, "uav2": 2}
 
 
 def head(step: int, sender: str, epoch: int = SIM_EPOCH) -> dict:
