@@ -116,15 +116,25 @@ class UrbanSearchEnv(ParallelEnv):
         """Start an episode. `options` may pin the start (tests, demos): "person_xy",
         "person_yaw", "uav_xy", "uav_yaw" (metres, rad); the rest is drawn as usual. Under
         ``random_cities`` the episode's city is ``drawn_city(seed)`` (without a seed: drawn from the
-        episode generator), repainted before the start is drawn on its roads."""
+        episode generator), repainted before the start is drawn on its roads; option "city" (a layout seed,
+        an evaluation city included) shows that city instead, as an env built for it alone does (its buildings
+        in the fixed city's light: what ``l2c eval --sim-layout-seed N`` shows), so one env evaluates many."""
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        if self.config.random_cities:
+        options = options or {}
+        if "city" in options:
+            city = options["city"]
+            if not self.config.random_cities:
+                raise ValueError(f"reset option city={city!r}: this env shows only its own city "
+                                 f"{self.config.layout_seed}; build it with random_cities to choose one per episode")
+            if not isinstance(city, (int, np.integer)) or isinstance(city, bool) or city < 0:
+                raise ValueError(f"reset option city={city!r}: must be a non-negative layout seed")
+            self.world.set_city(int(city), visuals=False)
+        elif self.config.random_cities:
             self.world.set_city(drawn_city(seed if seed is not None else int(self._rng.integers(2**62))))
         person_xy, uav_xy = self._sample_start()
         person_yaw = float(self._rng.uniform(-math.pi, math.pi))
         uav_yaw = float(self._rng.uniform(-math.pi, math.pi))
-        options = options or {}
         person_xy = np.asarray(options.get("person_xy", person_xy), dtype=np.float64)
         uav_xy = np.asarray(options.get("uav_xy", uav_xy), dtype=np.float64)
         person_yaw = float(options.get("person_yaw", person_yaw))

@@ -69,12 +69,13 @@ class World:
             self._pool.paint(self.scene.city)  # parks the empty slots out of contact
 
     # -- cities ---------------------------------------------------------------------
-    def set_city(self, layout_seed: int) -> None:
-        """Repaint the model as city ``layout_seed`` with its visuals (``random_cities`` only); takes effect at
+    def set_city(self, layout_seed: int, visuals: bool = True) -> None:
+        """Repaint the model as city ``layout_seed`` (``random_cities`` only), with its drawn lighting and colours
+        or (``visuals=False``) in the fixed city's, as a world built for that one city shows it; takes effect at
         the next ``reset``."""
         if self._pool is None:
             raise RuntimeError("set_city needs a world built with random_cities (a pool of geoms to repaint)")
-        city = draw_city(self.config, layout_seed, visuals=True)
+        city = draw_city(self.config, layout_seed, visuals=visuals)
         self._pool.paint(city)
         self.scene.city, self.scene.footprints = city, list(city.footprints)
         self.layout_seed = layout_seed

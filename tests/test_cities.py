@@ -166,6 +166,34 @@ def test_collisions_follow_the_repainted_city() -> None:
         assert ("building" in {hit for hit, _ in flights}), flights
 
 
+def test_a_city_chosen_at_reset_is_the_city_an_env_of_its_own_shows() -> None:
+    """One random-city env evaluates any held-out city: option ``city`` shows what ``--sim-layout-seed`` shows."""
+    many = parallel_env(random_cities=True)
+    for city in (3, 17):
+        alone = parallel_env(layout_seed=city)
+        seed = evaluation_episode_seed(1_000_000, city)
+        obs_many, _ = many.reset(seed=seed, options={"city": city})
+        obs_alone, _ = alone.reset(seed=seed)
+        assert many.layout_seed == city
+        for _ in range(3):
+            for agent in obs_alone:
+                for key in obs_alone[agent]:
+                    np.testing.assert_array_equal(obs_many[agent][key], obs_alone[agent][key])
+            actions = {a: alone.action_space(a).sample() for a in alone.agents}
+            obs_many, *_ = many.step(actions)
+            obs_alone, *_ = alone.step(actions)
+        alone.close()
+    many.reset(seed=2)  # no option: back to the drawn cities
+    assert many.layout_seed == drawn_city(2)
+    with pytest.raises(ValueError, match="city"):
+        many.reset(seed=2, options={"city": -1})
+    many.close()
+    fixed = parallel_env(observation="ground_truth")
+    with pytest.raises(ValueError, match="random_cities"):
+        fixed.reset(seed=0, options={"city": 3})
+    fixed.close()
+
+
 def test_repainting_keeps_the_model_and_the_cameras() -> None:
     env = parallel_env(random_cities=True)
     env.reset(seed=0)
@@ -232,6 +260,41 @@ def test_cities_gives_each_city_and_the_pool_with_a_wilson_interval(urban_team: 
         city = out["by_messages"][mode]["by_city"]["3"]
         assert city["mean_return"] == alone["by_messages"][mode]["mean_return"]
         assert city["successes"] == alone["by_messages"][mode]["successes"]
+
+
+def test_an_evaluation_spread_over_cities_is_each_city_alone(urban_team: Path) -> None:
+    """``--eval-cities``' evaluation (one random-city env, episode k in the k-th city) = each episode in its city's
+    own env, as ``l2c eval --sim-layout-seed N`` runs it."""
+    from deploy.build.policies import load_team
+
+    team = load_team(urban_team)
+    seeds = evaluation.evaluation_seeds(1_000_000, 3)
+    env = evaluation.task_env(team, {"max_episode_steps": 5})
+    try:
+        spread = evaluation.evaluate(env, team.policy, seeds, cities=[3, 5])
+    finally:
+        env.close()
+    assert [r.layout_seed for r in spread] == [3, 5, 3]
+    for result, city in zip(spread, (3, 5, 3), strict=True):
+        alone = evaluation.task_env(team, {"max_episode_steps": 5, "layout_seed": city, "random_cities": False})
+        try:
+            own, _ = evaluation.run_episode(alone, team.policy, result.seed)
+        finally:
+            alone.close()
+        assert (own.return_, own.length, own.success, own.final_distance) == (
+            result.return_, result.length, result.success, result.final_distance)
+
+
+def test_l2c_train_evaluates_on_held_out_cities(tmp_path: Path, capsys) -> None:
+    args = [a if a != "1" else "3" for a in TINY_URBAN]  # 3 evaluation episodes
+    assert main(["train", *args, "--eval-cities", "7,8", "--run-dir", str(tmp_path / "run")]) == 0
+    last = last_json(capsys.readouterr().out)["last_eval"]
+    assert {"eval/success_rate", "eval_zero_messages/success_rate"} <= set(last)
+    with pytest.raises(SystemExit) as stop:  # a fixed-city task cannot show another city
+        main(["train", "--env-kwargs", '{"observation": "ground_truth"}', "--eval-cities", "7",
+              "--run-dir", str(tmp_path / "bad")])
+    assert stop.value.code == 2
+    assert "random_cities" in capsys.readouterr().err
 
 
 def test_contradicting_city_flags_are_refused(urban_team: Path, capsys) -> None:

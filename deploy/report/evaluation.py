@@ -98,8 +98,10 @@ def _first_info(infos: dict) -> dict:
 
 def run_episode(env: Any, policy: TeamPolicy, seed: int, messages: str = "live",
                 pool: list[list[np.ndarray]] | None = None, rng: np.random.Generator | None = None,
-                observer: Observer | None = None) -> tuple[EpisodeResult, list[list[np.ndarray]]]:
-    """One deterministic episode. Returns its result and the messages each agent sent (per step)."""
+                observer: Observer | None = None,
+                city: int | None = None) -> tuple[EpisodeResult, list[list[np.ndarray]]]:
+    """One deterministic episode, in ``city`` where given (a layout seed: the env must draw its cities,
+    ``random_cities``). Returns its result and the messages each agent sent (per step)."""
     if messages not in MESSAGE_MODES:
         raise ValueError(f"messages={messages!r}: must be one of {MESSAGE_MODES}")
     rng = rng or np.random.default_rng(seed)
@@ -113,7 +115,7 @@ def run_episode(env: Any, policy: TeamPolicy, seed: int, messages: str = "live",
                     for j, m in enumerate(msgs)]
         return policy.received(msgs)
 
-    raw, infos = env.reset(seed=int(seed))
+    raw, infos = env.reset(seed=int(seed)) if city is None else env.reset(seed=int(seed), options={"city": int(city)})
     city = getattr(env, "layout_seed", None)
     msgs = policy.initial_messages()
     received = policy.received(msgs)     # zeros at an episode start, in every mode
@@ -163,14 +165,16 @@ def record_pool(env: Any, policy: TeamPolicy, seeds: Sequence[int]) -> list[list
 
 def evaluate(env: Any, policy: TeamPolicy, seeds: Sequence[int], messages: str = "live",
              pool_seeds: Sequence[int] = (), observer: Observer | None = None,
-             pool: list[list[np.ndarray]] | None = None) -> list[EpisodeResult]:
-    """Deterministic episodes on ``seeds``. ``shuffle`` draws from ``pool``, or first records one from
+             pool: list[list[np.ndarray]] | None = None, cities: Sequence[int] = ()) -> list[EpisodeResult]:
+    """Deterministic episodes on ``seeds``, spread over ``cities`` where given (episode k in ``cities[k % n]``;
+    the env must draw its cities, ``random_cities``). ``shuffle`` draws from ``pool``, or first records one from
     live episodes on ``pool_seeds`` (which should be disjoint from ``seeds``)."""
     if messages == "shuffle" and pool is None:
         if not pool_seeds:
             raise ValueError("messages='shuffle' needs pool_seeds for its pool of live messages")
         pool = record_pool(env, policy, pool_seeds)
-    return [run_episode(env, policy, s, messages, pool, None, observer)[0] for s in seeds]
+    return [run_episode(env, policy, s, messages, pool, None, observer,
+                        city=cities[k % len(cities)] if cities else None)[0] for k, s in enumerate(seeds)]
 
 
 def evaluation_seeds(first: int, episodes: int) -> list[int]:

@@ -43,6 +43,11 @@ class SerialRun:
     eval_zero_messages: bool = True
     """Also evaluate with every received message replaced by zeros (does the message matter?)."""
 
+    eval_cities: str = ""
+    """Spread each evaluation's episodes over these cities (layout seeds), episode k in the k-th in turn: e.g.
+    1-10, or 0,3,7 (0-999 are the held-out cities that random_cities never trains in; needs "random_cities":
+    true in env_kwargs). Each is shown as l2c eval --sim-layout-seed N shows it. Empty: the task's own cities."""
+
     log_every: int = 1_000
     """Write averaged update metrics every this many env steps (>= 1)."""
 
@@ -56,6 +61,12 @@ class SerialRun:
         except json.JSONDecodeError as e:
             raise ValueError(f"{type(self).__name__}.env_kwargs={self.env_kwargs!r}: not JSON ({e})") from e
         _check(self, isinstance(kw, dict), "env_kwargs", "must be a JSON object")
+        if self.eval_cities:
+            from deploy.report.evaluation import parse_cities  # numpy only; refuses a bad list by name
+
+            parse_cities(self.eval_cities)
+            _check(self, kw.get("random_cities") is True, "eval_cities",
+                   'needs "random_cities": true in env_kwargs (an env that shows one city cannot show another)')
         _check(self, self.total_steps >= 1, "total_steps", "must be >= 1")
         _check(self, self.eval_every >= 0, "eval_every", "must be >= 0")
         _check(self, self.eval_episodes >= 1, "eval_episodes", "must be >= 1")

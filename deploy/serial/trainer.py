@@ -256,9 +256,10 @@ class SerialTrainer:
         seed = c.eval_seed if seed is None else seed
         if self.eval_env is None:
             self.eval_env = self._open_env()
+        cities = evaluation.parse_cities(c.eval_cities) if c.eval_cities else ()
         results = evaluation.evaluate(self.eval_env, self.team,
                                       evaluation.evaluation_seeds(seed, episodes),
-                                      "zero" if zero_messages else "live")
+                                      "zero" if zero_messages else "live", cities=cities)
         s = evaluation.summarize(results)
         keys = ("success_rate", "success_rate_ci95_low", "success_rate_ci95_high", "mean_return",
                 "mean_length", "mean_final_distance", "collision_rate")
