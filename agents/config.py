@@ -17,6 +17,12 @@ class AgentConfig:
     message_size: int = 4
     """Size of the learned message each agent sends (floats in [-1,1]); 0 disables messages."""
 
+    message_age_steps: int = 0
+    """Append to the observation, for each speaking peer, the age of its last heard message: the steps since it was
+    last heard (a lost or timed-out message is not heard), as min(age, A) / A in [0, 1], A this many steps (1 before
+    anything was heard in the episode); >= 0, 0: off (the observation as before). A lost message stays zeros, so
+    the policy can tell zeros that stand for a lost message from a message that says zero."""
+
     feature_dim: int = 32
     """Dimension D of the encoded image features f(v) sent to the critic (unused w/o camera)."""
 
@@ -182,6 +188,7 @@ class AgentConfig:
         _check(0 <= self.encoder_ema <= 1, "encoder_ema", self.encoder_ema, "must be in [0, 1]")
         _check(self.augment_shift >= 0, "augment_shift", self.augment_shift, "must be >= 0")
         _check(self.message_size >= 0, "message_size", self.message_size, "must be >= 0")
+        _check(self.message_age_steps >= 0, "message_age_steps", self.message_age_steps, "must be >= 0")
         _check(self.feature_dim >= 1, "feature_dim", self.feature_dim, "must be >= 1")
         _check(self.conv_channels >= 1, "conv_channels", self.conv_channels, "must be >= 1")
         _check(1 <= self.conv_layers <= 8, "conv_layers", self.conv_layers, "must be in 1..8")

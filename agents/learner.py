@@ -155,13 +155,14 @@ class AgentLearner:
 
     def abstract_observation(self, vector: np.ndarray | None, image: np.ndarray | None,
                              received: np.ndarray | None) -> np.ndarray:
-        """o_i = concat(vector obs, f(v), received messages), float32 of size spec.obs_dim."""
+        """o_i = concat(vector obs, f(v), received), float32 of size spec.obs_dim; ``received``: the received
+        messages, then their ages where the layout has them (``agents.messages.Hearing``)."""
         parts = []
         if self.spec.vector_dim:
             parts.append(np.asarray(vector, dtype=np.float32).reshape(-1))
         if self.spec.image_shape is not None:
             parts.append(self.encode(np.asarray(image)[None])[0])
-        if self.spec.received_dim:
+        if self.spec.received_dim or self.spec.age_dim:
             parts.append(np.asarray(received, dtype=np.float32).reshape(-1))
         if not parts:
             return np.zeros(0, dtype=np.float32)

@@ -7,6 +7,8 @@ from enum import Enum
 
 import numpy as np
 
+from agents.link import LOSSLESS, EpisodeLink
+from agents.messages import Hearing
 from protocol.follower import SimulatorLine
 from protocol.layout import IMAGE, STATE
 from protocol.schemas import (
@@ -46,6 +48,14 @@ class AgentLine(SimulatorLine):
     progress_at: float = 0.0
     waiting_since: float = 0.0
     heard_all: bool = True
+    hearing: Hearing | None = None
+    """What this agent heard in the group's current episode (its observation's received part and ages)."""
+    link: EpisodeLink = LOSSLESS
+    """The link of the group's current episode (``agents.link``): which of the messages that came it loses."""
+    link_episode: int | None = None
+    """The episode ``link`` and ``hearing`` are for."""
+    episode_first_step: int = 0
+    """The step id of that episode's first observation: a step of the episode is counted from it."""
     recent_actions: list[CommandMessage | AgentMessage] = field(default_factory=list)
     """What the agent sent lately in this group, sent again when a peer shows it missed it (protocol.faults)."""
     observation_message: ObservationMessage | None = None

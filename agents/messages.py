@@ -1,8 +1,16 @@
 """What an agent hears: the other agents' messages of the previous step, in team order.
 
 The message part of agent j's extended action at step t is part of every other agent's
-observation at t+1; zeros stand for a message not heard (at an episode start, or a peer
-that timed out). The serial trainer and the agent node both build it here.
+observation at t+1; zeros stand for a message not heard (at an episode start, a peer
+that timed out, or a message the link lost: ``agents.link``). The serial trainer, evaluation and
+the agent node all build it here (``Hearing``).
+
+With ``AgentConfig.message_age_steps`` = A > 0 the observation also holds, after the messages, the age of each
+speaking peer's last heard message: the steps since it was last heard, min(age, A) / A in [0, 1] (1 before
+anything was heard in the episode), so a policy can tell a fresh message from zeros that stand for a lost one.
+A lost message stays zeros (it is not replaced by the last heard one): what a listener gets for a message that
+never came is one thing everywhere, and the critic's relabelling (``critic.rounds.relabel_messages``) can tell a
+slot that heard nothing by its zeros.
 """
 
 from __future__ import annotations
@@ -21,3 +29,46 @@ def received_messages(peers: Sequence[str], heard: Mapping[str, np.ndarray], siz
     """Concatenated messages of ``peers`` (each of ``size``), zeros for a peer not in ``heard``."""
     parts = [np.asarray(heard[p], np.float32) if p in heard else np.zeros(size, np.float32) for p in peers]
     return np.concatenate(parts) if parts else np.zeros(0, np.float32)
+
+
+def age_entries(peers: Sequence[str], size: int, age_steps: int) -> int:
+    """How many age entries a listener's observation has: one per speaking peer with ages on, else none."""
+    return len(peers) if age_steps > 0 and size > 0 else 0
+
+
+class Hearing:
+    """What one listener has heard in the current episode: the tail of its observation at each step (the received
+    messages, then their ages where ``age_steps`` > 0)."""
+
+    def __init__(self, peers: Sequence[str], size: int, age_steps: int = 0) -> None:
+        self.peers = list(peers)
+        self.size = size
+        self.age_steps = age_steps if age_entries(self.peers, size, age_steps) else 0
+        self.last_heard: dict[str, int] = {}
+        """Peer -> the episode step at which its message was last heard."""
+
+    @property
+    def dim(self) -> int:
+        """Size of the tail: received messages and ages."""
+        return self.size * len(self.peers) + (len(self.peers) if self.age_steps else 0)
+
+    def start(self) -> np.ndarray:
+        """The tail at an episode's first step: nothing heard yet."""
+        self.last_heard = {}
+        return self._tail(0, {})
+
+    def hear(self, step: int, heard: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The tail at episode step ``step`` (>= 1) given the messages that came (peer -> message; a peer not in it
+        was not heard: zeros)."""
+        for p in self.peers:
+            if p in heard:
+                self.last_heard[p] = step
+        return self._tail(step, heard)
+
+    def _tail(self, step: int, heard: Mapping[str, np.ndarray]) -> np.ndarray:
+        messages = received_messages(self.peers, heard, self.size)
+        if not self.age_steps:
+            return messages
+        a = self.age_steps
+        ages = [min(step - self.last_heard[p], a) / a if p in self.last_heard else 1.0 for p in self.peers]
+        return np.concatenate([messages, np.asarray(ages, np.float32)])

@@ -97,6 +97,9 @@ class AgentNodeSettings:
     and learns, and the run stays exactly the serial trainer's."""
     actor_sync_every: int = 1_000
     """``LearnConfig.actor_sync_every`` (with the actors at the critic)."""
+    message_dropout: float = 0.0
+    """``LearnConfig.message_dropout``: each message this agent would hear is dropped (zeros, the transition still
+    stored) with this probability, on top of the task's link (``agents.link``)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.groups <= keys.MAX_GROUPS:
@@ -110,8 +113,12 @@ class AgentNode:
 
     def __init__(self, node: NodeRuntime, settings: AgentNodeSettings,
                  make_learner: Callable[[SpacesMessage], AgentLearner],
-                 make_store: Callable[[AgentLearner], SentObservations] | None = None) -> None:
+                 make_store: Callable[[AgentLearner], SentObservations] | None = None,
+                 reset_seed: Callable[[int, int, int], int] | None = None) -> None:
+        """``reset_seed``: (simulator seed, episode, group) -> the episode's reset seed (``deploy.build.seeds``), from
+        which a lossy link's draws follow (``agents.protocol.AgentProtocol``)."""
         self.node = node
+        self.reset_seed = reset_seed
         self.s = settings
         self.me = settings.agent_id
         self.make_learner = make_learner
@@ -167,7 +174,7 @@ class AgentNode:
                              "every group must run the same task")
         learner = self.make_learner(spaces)
         sent = self.make_store(learner) if self.make_store else None
-        self.protocol = AgentProtocol(self.s, self.node.run, self.node.bad, learner, sent, every)
+        self.protocol = AgentProtocol(self.s, self.node.run, self.node.bad, learner, sent, every, self.reset_seed)
         self.protocol.load_checkpoint()
         return self.protocol
 

@@ -12,14 +12,15 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from agents.learner import AgentLearner
 from agents.lines import OUTCOME, PART_OF, AgentLine, Phase
-from agents.messages import peers_of, received_messages
+from agents.link import DEFAULT_HORIZON, EpisodeLink, Link, dropout
+from agents.messages import Hearing, peers_of
 from agents.sent_observations import SentObservations
 from agents.update_round import RoundServer
 from common.checkpoint import KEPT_SAVES, CheckpointFile, checkpoint_problem, layout_record
@@ -59,8 +60,12 @@ class AgentProtocol(ProtocolState):
     """One agent's lockstep in every group around its ``AgentLearner``."""
 
     def __init__(self, settings: AgentNodeSettings, run: str, bad: BadInputLog, learner: AgentLearner,
-                 sent: SentObservations | None, spaces: Sequence[SpacesMessage]) -> None:
-        """``spaces``: each group's simulator's description of this agent's spaces (where its run stands)."""
+                 sent: SentObservations | None, spaces: Sequence[SpacesMessage],
+                 reset_seed: Callable[[int, int, int], int] | None = None) -> None:
+        """``spaces``: each group's simulator's description of this agent's spaces (where its run stands) and of the
+        task's link. ``reset_seed``: (simulator seed, episode, group) -> that episode's reset seed (the run's rule,
+        ``deploy.build.seeds.episode_seed``), from which the link's draws follow; needed only with a lossy link or
+        message dropout (ValueError without it then)."""
         super().__init__(run, bad)
         self.s = settings
         self.me = settings.agent_id
@@ -70,13 +75,20 @@ class AgentProtocol(ProtocolState):
         self.has_camera = learner.spec.image_shape is not None
         self.timeouts = Timeouts(settings.timeout_s)
         self.counters = {"message_timeouts": 0, "critic_timeouts": 0, "unknown_batches": 0, "store_misses": 0,
-                         "replies_resent": 0, "resends": 0}
+                         "replies_resent": 0, "resends": 0, "link_lost": 0}
         self.means = MetricMeans()
         self.rounds = RoundServer(self, self.me, learner, sent, self.timeouts, self.counters, self.means,
                                   settings.max_q_gradient_norm, settings.update_wire_dtype)
         parts = [STATE, OUTCOME] + ([IMAGE] if self.has_camera else [])
         self.groups = [AgentLine(g, StepAssembler(parts, anchor=s.step), EpochGate(s.epoch))
                        for g, s in enumerate(spaces)]
+        spec = learner.spec
+        for g in self.groups:
+            g.hearing = Hearing(self.peers, spec.message_dim, learner.config.message_age_steps if spec.age_dim else 0)
+        self.links, self.sim_seed = self._links(spaces, settings.message_dropout)
+        self.reset_seed = reset_seed
+        if self.links and reset_seed is None:
+            raise ValueError(f"{self.me}: a lossy link or message dropout needs the run's episode seeds (reset_seed)")
         self.transitions = 0
         """Transitions of every group (the schedules and the warm-up count them all, as the critic does)."""
         self.resumed_behind = False
@@ -90,6 +102,19 @@ class AgentProtocol(ProtocolState):
         self.on(ActorWeights, self._on_weights)
         self.on(BatchRequest, self._on_request)
         self.on(QGradient, self._on_gradient)
+
+    def _links(self, spaces: Sequence[SpacesMessage], dropout_probability: float) -> tuple[list[Link], int]:
+        """What loses this agent's received messages: the task's link as the simulators describe it (the same in
+        every group) and the training's message dropout; and the simulators' seed."""
+        links = {(s.message_loss, s.message_outage, s.episode_steps, s.seed) for s in spaces}
+        if len(links) > 1:
+            raise ValueError(f"{self.me}: the groups' simulators describe different links or seeds {sorted(links)}")
+        if not spaces:
+            return [], 0
+        first = spaces[0]
+        horizon = first.episode_steps or DEFAULT_HORIZON
+        task = Link(loss=first.message_loss, outage=first.message_outage, horizon=horizon)  # ValueError if out of range
+        return [link for link in (task, dropout(dropout_probability, horizon)) if not link.lossless], first.seed
 
     # ------------------------------------------------- group 0 (a one-group run's lockstep)
     @property
@@ -292,7 +317,7 @@ class AgentProtocol(ProtocolState):
             g.waiting_since = time.monotonic()
         t, parts = g.step
         outcome: OutcomeMessage = parts[OUTCOME]
-        received = self._received(g, t, outcome.episode_start)
+        received = self._received(g, t, outcome)
         if received is None:
             return False
         image = parts[IMAGE].image if self.has_camera else None
@@ -316,12 +341,26 @@ class AgentProtocol(ProtocolState):
             del g.peer_messages[key]
         return True
 
-    def _received(self, g: AgentLine, t: int, episode_start: bool) -> np.ndarray | None:
-        """The other agents' messages of step t-1 in group ``g`` (``agents.messages``); None while still waiting."""
+    def _open_episode(self, g: AgentLine, episode: int, first_step: int) -> None:
+        """Group ``g``'s channel for ``episode``, whose first observation was step ``first_step``."""
+        g.link_episode, g.episode_first_step = episode, first_step
+        g.link = EpisodeLink(self.links, self.reset_seed(self.sim_seed, episode, g.index) if self.links else 0)
+        g.hearing.start()
+
+    def _received(self, g: AgentLine, t: int, outcome: OutcomeMessage) -> np.ndarray | None:
+        """What this agent hears at step t in group ``g``: the other agents' messages of step t-1 less what the link
+        loses, then their ages if it observes them (``agents.messages``, ``agents.link``); None while still waiting."""
         size = self.learner.spec.message_dim
         g.heard_all = True
-        if episode_start or size == 0:
-            return received_messages(self.peers, {}, size)
+        if outcome.episode_start:
+            self._open_episode(g, outcome.episode, t)
+            return g.hearing.start()
+        if g.link_episode != outcome.episode:
+            # Joined mid-episode (a restart): the episode's steps are counted from here.
+            self._open_episode(g, outcome.episode, t - 1)
+        step = t - g.episode_first_step
+        if size == 0:
+            return g.hearing.hear(step, {})
         heard = {p: g.peer_messages[(p, t - 1)] for p in self.peers if (p, t - 1) in g.peer_messages}
         missing = [p for p in self.peers if p not in heard]
         if missing:
@@ -332,7 +371,10 @@ class AgentProtocol(ProtocolState):
             self.counters["message_timeouts"] += 1
             g.heard_all = False  # the critic stores no transition through this observation
             log.warning("%s: no message of step %d from %s; using zeros (marked unheard)", self.me, t - 1, missing)
-        return received_messages(self.peers, heard, size)
+        # A message the link loses is zeros too, but the observation stays a heard one: the critic stores it.
+        delivered = g.link.delivered(self.me, step, heard)
+        self.counters["link_lost"] += len(heard) - len(delivered)
+        return g.hearing.hear(step, delivered)
 
     def _act(self, ready: list[AgentLine]) -> None:
         """Act in every group of ``ready`` (each has observed its step and may act on it)."""

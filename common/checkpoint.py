@@ -138,8 +138,13 @@ def restore(path: str | Path | None, apply: Callable[[dict[str, Any]], None]) ->
 
 
 def layout_record(layout: Any) -> dict[str, Any]:
-    """A layout dataclass (``protocol.layout.AgentLayout``) as plain values for a checkpoint."""
+    """A layout dataclass (``protocol.layout.AgentLayout``) as plain values for a checkpoint. A field marked
+    ``omitted_at_default`` is left out while it holds its default: it came after checkpoints were written, and
+    theirs, which lack it, still fit a layout that does not use it."""
     record = dataclasses.asdict(layout)
+    for f in dataclasses.fields(layout):
+        if f.metadata.get("omitted_at_default") and record[f.name] == f.default:
+            del record[f.name]
     return {k: list(v) if isinstance(v, tuple) else v for k, v in record.items()}
 
 

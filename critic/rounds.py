@@ -137,8 +137,9 @@ def local_round(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[
 def relabel_messages(batch: TransitionBatch, copies: Sequence[ActorCopy]) -> TransitionBatch:
     """``batch`` with every message as the copies' current actors would send it (``CriticConfig.relabel_messages``):
     speaker j's in its stored action and in each listener's o' is the message part of mu_j(o_j), and in each
-    listener's o the message part of mu_j at j's observation one step before (``batch.previous_obs``); at an
-    episode's first step, where nothing was heard yet, o keeps what it holds. One-step transitions."""
+    listener's o the message part of mu_j at j's observation one step before (``batch.previous_obs``). A slot that
+    heard nothing keeps what it holds, zeros: at an episode's first step, and where the link lost the message
+    (``agents.link``; a lost message is stored as exactly zeros, ``heard_slots``). One-step transitions."""
     slots = message_slots([copy.spec for copy in copies])
     obs, next_obs = [o.copy() for o in batch.obs], [o.copy() for o in batch.next_obs]
     actions = [a.copy() for a in batch.actions]
@@ -151,9 +152,16 @@ def relabel_messages(batch: TransitionBatch, copies: Sequence[ActorCopy]) -> Tra
         actions[j][:, k:] = now
         for speaker, i, start, size in slots:
             if speaker == j:
-                next_obs[i][:, start:start + size] = now
-                obs[i][:, start:start + size] = np.where(heard_before, before, obs[i][:, start:start + size])
+                stored_next, stored = next_obs[i][:, start:start + size], obs[i][:, start:start + size]
+                next_obs[i][:, start:start + size] = np.where(heard_slots(stored_next), now, stored_next)
+                obs[i][:, start:start + size] = np.where(heard_before & heard_slots(stored), before, stored)
     return dataclasses.replace(batch, obs=obs, next_obs=next_obs, actions=actions)
+
+
+def heard_slots(slot: np.ndarray) -> np.ndarray:
+    """(M, 1): which rows of a message slot (M, size) heard a message. One that heard nothing (an episode's start, a
+    message the link lost) holds exactly zeros, which a tanh message never is in every entry at once."""
+    return np.any(slot != 0, axis=1, keepdims=True)
 
 
 def listener_message_gradients(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[ActorCopy],
@@ -166,7 +174,8 @@ def listener_message_gradients(critic: CentralCritic, batch: TransitionBatch, co
     depend on it), so Q(o, a) = r + discount * Q(o', mu(o')) depends on m_j through o' alone: this is the derivative
     dQ/dm_j that the critic's own gradient estimates, with the critic's guess at the channel replaced by the
     channel, so a speaker learns from its listeners' response from the first round (the channel is known, as in
-    DIAL, Foerster et al. 2016). Needs one-step transitions: o' is the step after o."""
+    DIAL, Foerster et al. 2016). A listener that heard nothing at o' (the link lost the message: ``heard_slots``) keeps
+    its zeros, so m_j acts on it not at all there. Needs one-step transitions: o' is the step after o."""
     slots = message_slots([copy.spec for copy in copies])
     discount = torch.from_numpy(batch.discount).to(critic.device).float()
     next_obs = [torch.from_numpy(x).to(critic.device).float() for x in batch.next_obs]
@@ -179,7 +188,10 @@ def listener_message_gradients(critic: CentralCritic, batch: TransitionBatch, co
         heard_obs, heard_actions = list(next_obs), list(next_actions)
         for speaker, i, start, size in slots:
             if speaker == j:
-                heard_obs[i] = torch.cat([heard_obs[i][:, :start], message, heard_obs[i][:, start + size:]], 1)
+                stored = heard_obs[i][:, start:start + size]
+                heard = torch.from_numpy(heard_slots(batch.next_obs[i][:, start:start + size])).to(critic.device)
+                heard_obs[i] = torch.cat([heard_obs[i][:, :start], torch.where(heard, message, stored),
+                                          heard_obs[i][:, start + size:]], 1)
                 heard_actions[i] = copies[i].differentiable_actions(heard_obs[i])
         q = critic.q_values(heard_obs, heard_actions)[0]
         (g,) = torch.autograd.grad((discount * q).sum(), message)

@@ -1,6 +1,6 @@
 """The agent-layout contract: the sizes of one agent, written once for every role.
 
-An agent's abstract observation is ``o_i = (vector, f(image), received messages)`` and its
+An agent's abstract observation is ``o_i = (vector, f(image), received messages[, their ages])`` and its
 extended action is ``a_i = (actuator command, message)``. ``AgentLayout`` holds those sizes;
 the simulator, the agents, the critic and the serial trainer all derive ``obs_dim``, the
 replay segments and the critic's normalisation mask from it, and it crosses the bus as an
@@ -12,7 +12,7 @@ observations use the keys ``STATE`` and ``IMAGE``.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -51,6 +51,10 @@ class AgentLayout:
     """Size of this agent's own message (0 disables)."""
     feature_dim: int = 32
     """Encoded image feature size D (used only with a camera)."""
+    age_dim: int = field(default=0, metadata={"omitted_at_default": True})
+    """Entries after the received messages: the age of each speaking peer's last heard message, in [0, 1]
+    (``AgentConfig.message_age_steps``; 0: none). Left out of a checkpoint's layout record while 0, so the records
+    written before it existed still match."""
 
     @property
     def image_feature_dim(self) -> int:
@@ -58,9 +62,9 @@ class AgentLayout:
         return self.feature_dim if self.image_shape is not None else 0
 
     @property
-    def obs_parts(self) -> tuple[int, int, int]:
-        """Sizes of the three parts of o_i: (vector, image features, received messages)."""
-        return self.vector_dim, self.image_feature_dim, self.received_dim
+    def obs_parts(self) -> tuple[int, int, int, int]:
+        """Sizes of the four parts of o_i: (vector, image features, received messages, their ages)."""
+        return self.vector_dim, self.image_feature_dim, self.received_dim, self.age_dim
 
     @property
     def own_obs_dim(self) -> int:
@@ -69,7 +73,7 @@ class AgentLayout:
 
     @property
     def obs_dim(self) -> int:
-        """Size of the abstract observation o_i = (vector, f(v), received messages)."""
+        """Size of the abstract observation o_i = (vector, f(v), received messages, their ages)."""
         return sum(self.obs_parts)
 
     @property
@@ -78,9 +82,9 @@ class AgentLayout:
         return self.action_dim + self.message_dim
 
     def segments(self, compact_dtype: str = "float16") -> list[tuple[int, str]]:
-        """Storage of o_i's parts (replay, sent store): the vector float32, features and
-        messages (bounded in [-1, 1]) in ``compact_dtype``; empty parts left out."""
-        parts = zip(self.obs_parts, ("float32", compact_dtype, compact_dtype), strict=True)
+        """Storage of o_i's parts (replay, sent store): the vector float32, features,
+        messages (bounded in [-1, 1]) and ages (in [0, 1]) in ``compact_dtype``; empty parts left out."""
+        parts = zip(self.obs_parts, ("float32", compact_dtype, compact_dtype, compact_dtype), strict=True)
         return [(d, t) for d, t in parts if d > 0]
 
     def as_stored(self, observation: np.ndarray, compact_dtype: str = "float16") -> np.ndarray:
@@ -98,7 +102,7 @@ class AgentLayout:
 
     def norm_mask(self) -> np.ndarray:
         """Which entries of o_i the critic normalises: the vector part only."""
-        return np.array([True] * self.vector_dim + [False] * (self.image_feature_dim + self.received_dim), bool)
+        return np.array([True] * self.vector_dim + [False] * (self.obs_dim - self.vector_dim), bool)
 
     # ------------------------------------------------------------------ on the wire
     def spec_message(self, run: str, episode: int = 0, step: int = 0) -> AgentSpecMessage:
@@ -106,19 +110,20 @@ class AgentLayout:
         return AgentSpecMessage(run=run, sender=self.name, episode=episode, step=step, vector_dim=self.vector_dim,
                                 image_shape=shape, feature_dim=self.image_feature_dim,
                                 received_dim=self.received_dim, action_dim=self.action_dim,
-                                message_dim=self.message_dim)
+                                message_dim=self.message_dim, age_dim=self.age_dim)
 
     @classmethod
     def from_spec_message(cls, message: AgentSpecMessage) -> AgentLayout:
         return cls(name=message.sender, vector_dim=message.vector_dim, image_shape=image_shape_of(message.image_shape),
                    action_dim=message.action_dim, received_dim=message.received_dim,
-                   message_dim=message.message_dim, feature_dim=message.feature_dim)
+                   message_dim=message.message_dim, feature_dim=message.feature_dim, age_dim=message.age_dim)
 
 
 def message_slots(layouts: Sequence[AgentLayout]) -> list[tuple[int, int, int, int]]:
     """Where each message is heard: (speaker j, listener i, start, size) for every pair, j's message at
     ``o_i[start:start + size]``. Listener i's received part holds its peers' messages in team order
-    (``agents.messages.received_messages``); ValueError for a layout whose received part is not that."""
+    (``agents.messages.received_messages``; their ages, if any, follow it); ValueError for a layout whose received
+    part is not that."""
     slots = []
     for i, listener in enumerate(layouts):
         start = listener.own_obs_dim
@@ -126,7 +131,7 @@ def message_slots(layouts: Sequence[AgentLayout]) -> list[tuple[int, int, int, i
             if j != i and speaker.message_dim:
                 slots.append((j, i, start, speaker.message_dim))
                 start += speaker.message_dim
-        if start != listener.obs_dim:
+        if start != listener.own_obs_dim + listener.received_dim:
             raise ValueError(f"agent {listener.name}: received_dim {listener.received_dim} is not its peers' "
                              f"messages ({start - listener.own_obs_dim})")
     return slots

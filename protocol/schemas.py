@@ -17,13 +17,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 """Bumped on any change to a schema below or to the wire layout; decoders refuse other versions (3: the header's
 ``epoch``; the ``commands_missing`` / ``heard_all`` marks of outcomes / observations. 4: update traffic may travel as
 float16 and step ids as int32; the typed ``TrafficMessage`` replaces byte counts in metric names. 5: ``ActorWeights``.
 6: the compact envelope: a positional msgpack array with the type as a small int (``CODE``) and arrays as
 ``[dtype code, *shape, bytes]`` instead of a map with string keys, float32 arrays with a float16-exact tail sent
-half-size; ``protocol.codec``)."""
+half-size; ``protocol.codec``). 7: the simulator's link (``SpacesMessage.message_loss`` / ``message_outage`` /
+``episode_steps`` / ``seed``) and the message ages of a layout (``AgentSpecMessage.age_dim``)."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 """Run ids, sender ids and agent ids: safe as Zenoh key chunks and in file names."""
@@ -258,8 +259,10 @@ class ObservationMessage(WireMessage):
     previous_action: np.ndarray = rule(_vector(512))
     """Extended action (actuator command, then message) taken at ``step - 1``; empty at an episode's start."""
     heard_all: bool = rule(BoolField(), default=True)
-    """Every peer's message of ``step - 1`` was heard; False: zeros stand in for a missing one, so no
-    transition through this observation is stored."""
+    """Every peer's message of ``step - 1`` came; False: zeros stand in for one that timed out, so no
+    transition through this observation is stored. A message the link lost on purpose (``agents.link``: the
+    simulator's ``message_loss`` / ``message_outage``, the training's message dropout) leaves it True: the agent
+    really acted on those zeros, and the transition is stored."""
 
 
 @dataclass(eq=False)
@@ -392,6 +395,17 @@ class SpacesMessage(WireMessage):
     """(C, H, W) of the images published on ``image``; empty: no camera."""
     action_dim: int = rule(IntField(high=64))
     """Size of the actuator command the simulator expects (0: the agent only speaks)."""
+    message_loss: float = rule(FloatField(), default=0.0)
+    """The task's link (``SimConfig.message_loss``): each message this agent would hear is lost with this
+    probability, per sender and step (``agents.link``); the agent refuses a value outside [0, 1]."""
+    message_outage: int = rule(IntField(high=2**31), default=0)
+    """The task's link (``SimConfig.message_outage``): every message is lost for this many consecutive steps of
+    each episode."""
+    episode_steps: int = rule(IntField(high=2**31), default=0)
+    """The episode time limit in steps (``SimConfig.max_episode_steps``): where an outage is placed (0: unknown)."""
+    seed: int = rule(IntField(low=-(2**62)), default=0)
+    """The simulator's seed, from which it derives each episode's reset seed (``deploy.build.seeds.episode_seed``):
+    the link's draws follow the episode's reset seed."""
 
 
 @dataclass(eq=False)
@@ -414,6 +428,8 @@ class AgentSpecMessage(WireMessage):
     """Leading part of the extended action: the actuator command."""
     message_dim: int = rule(IntField(high=256))
     """Last part of the extended action: the message sent to the others."""
+    age_dim: int = rule(IntField(high=MAX_VECTOR), default=0)
+    """After the received messages in o_i: the age of each speaking peer's last heard message (0: none)."""
 
 
 MESSAGE_TYPES: dict[str, type[WireMessage]] = {

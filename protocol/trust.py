@@ -243,13 +243,14 @@ StoredPart = tuple[int, str, float]
 
 def stored_parts(obs_parts: Sequence[int], segments: Sequence[tuple[int, str]]) -> list[StoredPart]:
     """How a store keeps an observation of parts ``obs_parts`` (``AgentLayout.obs_parts``: vector, image features,
-    received messages) in its ``segments`` (``AgentLayout.segments``: one column per part that is not empty): the
-    vector within ``STATE_BOUND``, the image features and messages (tanh outputs) within [-1, 1]. Segments laid out
-    otherwise are bounded by finiteness in their dtype alone."""
+    received messages, their ages) in its ``segments`` (``AgentLayout.segments``: one column per part that is not
+    empty): the vector within ``STATE_BOUND``, the image features and messages (tanh outputs) and the ages (in
+    [0, 1]) within [-1, 1]. Segments laid out otherwise are bounded by finiteness in their dtype alone."""
     sizes = [d for d in obs_parts if d > 0]
     if [d for d, _ in segments] != sizes:
         return [(int(d), str(t), float("inf")) for d, t in segments]
-    bounds = [b for d, b in zip(obs_parts, (STATE_BOUND, ACTION_BOUND, ACTION_BOUND), strict=True) if d > 0]
+    bounds = [b for d, b in zip(obs_parts, (STATE_BOUND, ACTION_BOUND, ACTION_BOUND, ACTION_BOUND)[:len(obs_parts)],
+                                strict=True) if d > 0]
     return [(int(d), str(t), b) for (d, t), b in zip(segments, bounds, strict=True)]
 
 

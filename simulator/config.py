@@ -66,6 +66,13 @@ class SimConfig:
     """None or 'rgb_array' (render() returns the third-person view as HxWx3 uint8)."""
     max_episode_steps: int = 300
     """Time limit in decisions (truncation); 300 decisions = 30 s of game time at 10 Hz."""
+    message_loss: float = 0.0
+    """The link between the agents: each message an agent would hear is lost with this probability, independently
+    per listener, sender and step (0..1; 0: every message arrives). The listeners apply it (``agents.link``), the
+    serial trainer too; a lost message is zeros, and the transition is still stored."""
+    message_outage: int = 0
+    """The link between the agents: every message is lost for this many consecutive steps of each episode, from a
+    start step drawn per episode in 1 .. max(1, max_episode_steps - message_outage) (>= 0; 0: no outage)."""
     physics_timestep_s: float = 1.0 / 60.0
     """Physics step in seconds (the paper's engine runs at 60 Hz)."""
     physics_steps_per_decision: int = 6
@@ -186,6 +193,10 @@ class SimConfig:
         for name in ("failure_reward", "time_penalty", "closer_reward"):
             if not math.isfinite(getattr(self, name)):
                 _bad(name, getattr(self, name), "a finite number")
+        if not isinstance(self.message_loss, int | float) or not 0.0 <= self.message_loss <= 1.0:
+            _bad("message_loss", self.message_loss, "a probability in [0, 1]")
+        if not isinstance(self.message_outage, int) or isinstance(self.message_outage, bool) or self.message_outage < 0:
+            _bad("message_outage", self.message_outage, "a non-negative integer (steps)")
         if not 0.0 < self.shaping_discount <= 1.0:
             _bad("shaping_discount", self.shaping_discount, "in (0, 1]")
         if self.failure_reward > 0:

@@ -92,6 +92,8 @@ class SimNode:
             vector_dim=int(vector.shape[0]) if vector is not None else 0,
             image_shape=np.array(image.shape if image is not None else (), dtype=np.int64),
             action_dim=int(self.env.action_space(agent).shape[0]),
+            message_loss=float(self.config.sim.message_loss), message_outage=self.config.sim.message_outage,
+            episode_steps=self.config.sim.max_episode_steps, seed=self.config.sim.seed,
         )
 
     def build(self, node: NodeRuntime) -> SimProtocol:

@@ -43,6 +43,12 @@ class LearnConfig:
     backpropagated through each camera agent's encoder, on the images it kept for those steps, scaled by this
     weight (>= 0; 0: off, the encoder learns by reconstruction only). Serial trainer only, so far."""
 
+    message_dropout: float = 0.0
+    """While training only, each message an agent would hear is dropped (zeros) with this probability, independently
+    per listener, sender and step, by the same link model as the task's message loss (``agents.link``; its own
+    draws, from each episode's reset seed) and on top of it; the transition is stored, as the listener acted on the
+    zeros (0..1; 0: off). Evaluation never drops (``l2c eval --message-loss`` measures a link)."""
+
     seed: int = 0
     """Seed of networks, exploration, replay sampling and training episodes."""
 
@@ -85,6 +91,7 @@ class LearnConfig:
         _check(self.updates_per_step > 0, "updates_per_step", self.updates_per_step, "must be > 0")
         _check(self.encoder_every >= 0, "encoder_every", self.encoder_every, "must be >= 0")
         _check(self.torch_threads >= 1, "torch_threads", self.torch_threads, "must be >= 1")
+        _check(0.0 <= self.message_dropout <= 1.0, "message_dropout", self.message_dropout, "must be in [0, 1]")
         _check(self.feature_gradient_weight >= 0, "feature_gradient_weight", self.feature_gradient_weight,
                "must be >= 0")
         _check(self.device in DEVICE_NAMES, "device", self.device, f"must be one of {', '.join(DEVICE_NAMES)}")

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from agents.learner import AgentLearner
+from agents.messages import age_entries, peers_of
 from agents.sent_observations import SentObservations
 from common.device import CPU
 from common.memory import check_fits
@@ -40,9 +41,11 @@ def agent_layout(config: LearnConfig, team: Sequence[str], agent_id: str, vector
                  image_shape: tuple[int, int, int] | None, action_dim: int) -> AgentLayout:
     """Agent ``agent_id``'s layout from what the env provides it (vector, camera, actuators)."""
     message = config.agent.message_size
+    peers = peers_of(team, agent_id)
     return AgentLayout(name=agent_id, vector_dim=int(vector_dim), image_shape=image_shape, action_dim=int(action_dim),
-                       received_dim=message * (len(team) - 1), message_dim=message,
-                       feature_dim=config.agent.feature_dim)
+                       received_dim=message * len(peers), message_dim=message,
+                       feature_dim=config.agent.feature_dim,
+                       age_dim=age_entries(peers, message, config.agent.message_age_steps))
 
 
 def replay_layout(config: LearnConfig, layouts: Sequence[AgentLayout]

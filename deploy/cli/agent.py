@@ -12,6 +12,7 @@ from common.checkpoint import FATAL_EXIT, CheckpointError
 from common.device import DeviceUnavailable, resolve_device
 from deploy.build.role_config import AgentRunConfig, read_role_file
 from deploy.build.roles import make_agent_learner, make_sent_store
+from deploy.build.seeds import episode_seed
 from deploy.cli.command import Command
 from protocol.keys import Role
 from protocol.node import NodeRuntime
@@ -33,14 +34,16 @@ def run(config: AgentRunConfig) -> int:
         checkpoint_path=str(Path(config.run_dir) / "checkpoints" / f"agent-{config.id}.pt"),
         checkpoint_every=config.checkpoint_every, update_wire_dtype=config.train.update_wire_dtype,
         feature_dtype=config.train.feature_dtype,
-        actors_learn_at=config.train.actors_learn_at, actor_sync_every=config.train.actor_sync_every)
+        actors_learn_at=config.train.actors_learn_at, actor_sync_every=config.train.actor_sync_every,
+        message_dropout=config.train.message_dropout)
     try:
         with NodeRuntime(config.run, Role.AGENT, config.id, config.bus, announce_on_enter=False) as node:
             return AgentNode(node, settings,
                              lambda spaces: make_agent_learner(config.train, config.team, config.id, spaces, device),
                              # Actors trained at the critic: it never asks for what this agent sent.
                              (lambda learner: make_sent_store(config.train, learner, config.groups))
-                             if config.train.actors_learn_at == "agents" else None).run()
+                             if config.train.actors_learn_at == "agents" else None,
+                             reset_seed=episode_seed).run()
     except CheckpointError as err:
         logging.getLogger("l2c").error("%s: not restarting (fix or move the file away)", err)
         return FATAL_EXIT

@@ -12,6 +12,11 @@ The task is the one the team trained on, with every ``--sim-*`` flag given repla
 (``deploy.report.evaluation.task_env``): ``--sim-layout-seed N`` evaluates every episode in city N, and
 ``--cities 0-9`` every city of a list in turn (the same episode seeds in each), with the figures of each city
 and pooled over all (one Wilson interval over every episode).
+
+``--message-loss P --message-outage S`` put a lossy link under every messages mode (``agents.link``): each received
+message lost with probability P, and all of them for S consecutive steps of each episode, drawn from the episode's
+seed (the same episodes lose the same messages in every run); a lost message is zeros, as a live node hears it. The
+JSON carries them as ``link``.
 """
 
 from __future__ import annotations
@@ -26,8 +31,10 @@ from typing import Any, ClassVar
 
 import torch
 
+from agents.link import Link
 from common.device import DEVICE_NAMES, DeviceName, DeviceUnavailable, resolve_device
 from deploy.build.policies import load_team
+from deploy.build.team import env_horizon
 from deploy.cli.command import Command
 from deploy.report import evaluation
 from deploy.report.evaluation import MESSAGE_MODES
@@ -66,6 +73,12 @@ class EvalConfig:
     device: DeviceName = "cpu"
     """Where the actors and encoders run: cpu, cuda, or auto (cuda where there is one); any device reads any
     run's checkpoints, whatever device trained it."""
+    message_loss: float = 0.0
+    """Each received message is lost with this probability, independently per listener, sender and step, on top of
+    --messages (0..1; 0: none): the listener hears zeros, as a live node does for a lost message."""
+    message_outage: int = 0
+    """All messages are lost for this many consecutive steps of each episode, from a start step drawn per episode in
+    1 .. max(1, the time limit - S) (>= 0; 0: none)."""
     cities: str = ""
     """Evaluate in each of these cities (layout seeds) in turn, --episodes in each on the same episode seeds, and
     report each city and all pooled: e.g. 0-9 or 0,3,7 (0-999 are the held-out cities that training with
@@ -91,6 +104,21 @@ class EvalConfig:
                 raise ValueError(f"messages={self.messages!r}: each must be one of {', '.join(MESSAGE_MODES)}")
         if self.cities:
             evaluation.parse_cities(self.cities)
+        if not 0.0 <= self.message_loss <= 1.0:
+            raise ValueError(f"message_loss must be in [0, 1], got {self.message_loss}")
+        if self.message_outage < 0:
+            raise ValueError(f"message_outage must be >= 0 steps, got {self.message_outage}")
+
+    @property
+    def link(self) -> dict[str, float | int]:
+        """The link every episode is evaluated through, as the JSON reports it."""
+        return {"message_loss": self.message_loss, "message_outage_steps": self.message_outage}
+
+    def links(self, env: Any) -> list[Link]:
+        """The link of --message-loss / --message-outage in ``env``'s task (its outages within its time limit)."""
+        if self.message_loss == 0 and self.message_outage == 0:
+            return []
+        return [Link(loss=self.message_loss, outage=self.message_outage, horizon=env_horizon(env))]
 
     @property
     def modes(self) -> list[str]:
@@ -108,6 +136,11 @@ class EvalConfig:
         plain = SimConfig()
         chosen = {f.name: getattr(self.sim, f.name) for f in fields(SimConfig)
                   if f.name in self.sim_flags or getattr(self.sim, f.name) != getattr(plain, f.name)}
+        for name in ("message_loss", "message_outage"):
+            if name in chosen:
+                flag = name.replace("_", "-")
+                raise ValueError(f"--sim-{flag} is the link a run trains through; l2c eval measures a link with "
+                                 f"--{flag}")
         fixed_city = "layout_seed" in chosen or bool(self.cities)
         if self.cities and "layout_seed" in chosen:
             raise ValueError("--cities and --sim-layout-seed both choose the city: give one")
@@ -146,6 +179,9 @@ def describe(summary: dict[str, Any], mode: str) -> list[str]:
     lines.append(f"  length         mean {summary['mean_length']:.1f} steps")
     if "reasons" in summary:
         lines.append("  outcomes       " + ", ".join(f"{k} {v}" for k, v in summary["reasons"].items()))
+    if "messages_lost" in summary:
+        lines.append(f"  link           {summary['messages_lost']} messages lost "
+                     f"({_pct(summary['messages_lost_share'])} of those sent to a listener)")
     return lines
 
 
@@ -184,6 +220,10 @@ def run(config: EvalConfig) -> int:
     print(f"l2c eval {config.checkpoint}: l2c {team.source} checkpoint after {team.env_steps:,} env steps; "
           f"{config.episodes} episodes{where}, seeds {seeds[0]}, {seeds[1] if len(seeds) > 1 else ''}..."
           + (f"; task settings {overrides}" if overrides else ""))
+    if config.message_loss or config.message_outage:
+        print(f"link: each message lost with probability {config.message_loss:g}"
+              + (f", all of them for {config.message_outage} steps of each episode" if config.message_outage else "")
+              + " (zeros, as a live node hears a lost message)")
     film = bool(config.video)
     out_dir = Path(config.out) if config.out else team.run_dir / "eval"
     results: dict[str, list[evaluation.EpisodeResult]] = {mode: [] for mode in config.modes}
@@ -214,7 +254,8 @@ def run(config: EvalConfig) -> int:
                     if recorder is not None and mode == "live":
                         observers.append(recorder)
                     observer = (lambda env_, rec, obs=observers: [o(env_, rec) for o in obs]) if observers else None
-                    results[mode] += evaluation.evaluate(env, team.policy, [seed], mode, observer=observer, pool=pool)
+                    results[mode] += evaluation.evaluate(env, team.policy, [seed], mode, observer=observer, pool=pool,
+                                                         links=config.links(env))
                     if k < filmed:
                         film_k.close()
                         videos.append(str(path))
@@ -245,7 +286,7 @@ def run(config: EvalConfig) -> int:
     layouts = sorted({r.layout_seed for rs in results.values() for r in rs if r.layout_seed is not None})
     line = {"command": "eval", "checkpoint": config.checkpoint, "source": team.source, "env_steps": team.env_steps,
             "messages": config.modes[0], "seed": config.seed, "seconds": round(time.monotonic() - started, 2),
-            **first, "by_messages": by_mode, "videos": videos, "sim_overrides": overrides,
+            **first, "by_messages": by_mode, "link": config.link, "videos": videos, "sim_overrides": overrides,
             "cities": [c for c in cities if c is not None], "layout_seeds": layouts}
     if config.json_out:
         Path(config.json_out).parent.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,9 @@ channel is the serial trainer's (``TeamPolicy``; zeros at an episode start), wit
   another episode (a pool recorded from live episodes on other seeds), so the messages keep their
   distribution but lose their link to this episode.
 
+On top of the mode, ``links`` (``agents.link``; ``l2c eval --message-loss P --message-outage S``) lose messages as a
+radio link would, drawn from each episode's seed: a lost message is zeros, as a live node hears it.
+
 ``evaluate(env, policy, seeds)`` -> one ``EpisodeResult`` per seed; ``summarize`` turns them into the
 reported figures (success rate with its 95% Wilson interval only where the env reports success), and
 ``summarize_by_city`` into the figures of each city (layout seed) beside the pooled ones (``parse_cities``
@@ -28,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from agents.link import Link
 from deploy.build.env_adapter import make_env_factory
 from deploy.build.seeds import evaluation_episode_seed
 from deploy.build.team import TeamPolicy
@@ -87,6 +91,10 @@ class EpisodeResult:
     reason: str | None
     layout_seed: int | None = None
     """The city the episode ran in, where the env has one (``layout_seed``)."""
+    messages_due: int = 0
+    """Messages the listeners would have heard in the episode (one per listener, speaking peer and step)."""
+    messages_lost: int = 0
+    """Of them, those the link lost (0 without ``links``)."""
 
 
 Observer = Callable[[Any, StepRecord], None]
@@ -98,27 +106,27 @@ def _first_info(infos: dict) -> dict:
 
 def run_episode(env: Any, policy: TeamPolicy, seed: int, messages: str = "live",
                 pool: list[list[np.ndarray]] | None = None, rng: np.random.Generator | None = None,
-                observer: Observer | None = None,
-                city: int | None = None) -> tuple[EpisodeResult, list[list[np.ndarray]]]:
+                observer: Observer | None = None, city: int | None = None, links: Sequence[Link] = ()
+                ) -> tuple[EpisodeResult, list[list[np.ndarray]]]:
     """One deterministic episode, in ``city`` where given (a layout seed: the env must draw its cities,
-    ``random_cities``). Returns its result and the messages each agent sent (per step)."""
+    ``random_cities``), its messages lost as ``links`` lose them (drawn from ``seed``). Returns its result and the
+    messages each agent sent (per step)."""
     if messages not in MESSAGE_MODES:
         raise ValueError(f"messages={messages!r}: must be one of {MESSAGE_MODES}")
     rng = rng or np.random.default_rng(seed)
     sent: list[list[np.ndarray]] = [[] for _ in policy.names]
+    channel = policy.channel(int(seed), links)
 
     def heard(msgs: list[np.ndarray]) -> list[np.ndarray]:
-        if messages == "zero":
-            msgs = [np.zeros_like(m) for m in msgs]
-        elif messages == "shuffle":
+        if messages == "shuffle":
             msgs = [pool[j][int(rng.integers(len(pool[j])))] if pool and pool[j] else np.zeros_like(m)
                     for j, m in enumerate(msgs)]
-        return policy.received(msgs)
+        return channel.hear(msgs, zero=messages == "zero")
 
     raw, infos = env.reset(seed=int(seed)) if city is None else env.reset(seed=int(seed), options={"city": int(city)})
     city = getattr(env, "layout_seed", None)
     msgs = policy.initial_messages()
-    received = policy.received(msgs)     # zeros at an episode start, in every mode
+    received = channel.start()     # zeros at an episode start, in every mode
     obs = policy.observe(raw, received)
     info = _first_info(infos)
     if observer is not None:
@@ -149,7 +157,8 @@ def run_episode(env: Any, policy: TeamPolicy, seed: int, messages: str = "live",
                            success=success if reports_success else None,
                            final_distance=float(distance) if distance is not None else None,
                            collision=collision, reason=info.get("reason"),
-                           layout_seed=int(city) if city is not None else None)
+                           layout_seed=int(city) if city is not None else None,
+                           messages_due=channel.messages_due, messages_lost=channel.messages_lost)
     return result, sent
 
 
@@ -165,16 +174,19 @@ def record_pool(env: Any, policy: TeamPolicy, seeds: Sequence[int]) -> list[list
 
 def evaluate(env: Any, policy: TeamPolicy, seeds: Sequence[int], messages: str = "live",
              pool_seeds: Sequence[int] = (), observer: Observer | None = None,
-             pool: list[list[np.ndarray]] | None = None, cities: Sequence[int] = ()) -> list[EpisodeResult]:
+             pool: list[list[np.ndarray]] | None = None, cities: Sequence[int] = (),
+             links: Sequence[Link] = ()) -> list[EpisodeResult]:
     """Deterministic episodes on ``seeds``, spread over ``cities`` where given (episode k in ``cities[k % n]``;
-    the env must draw its cities, ``random_cities``). ``shuffle`` draws from ``pool``, or first records one from
-    live episodes on ``pool_seeds`` (which should be disjoint from ``seeds``)."""
+    the env must draw its cities, ``random_cities``), through ``links`` (none: every message arrives). ``shuffle``
+    draws from ``pool``, or first records one from live episodes on ``pool_seeds`` (which should be disjoint from
+    ``seeds``; the pool's episodes lose nothing)."""
     if messages == "shuffle" and pool is None:
         if not pool_seeds:
             raise ValueError("messages='shuffle' needs pool_seeds for its pool of live messages")
         pool = record_pool(env, policy, pool_seeds)
     return [run_episode(env, policy, s, messages, pool, None, observer,
-                        city=cities[k % len(cities)] if cities else None)[0] for k, s in enumerate(seeds)]
+                        city=cities[k % len(cities)] if cities else None, links=links)[0]
+            for k, s in enumerate(seeds)]
 
 
 def evaluation_seeds(first: int, episodes: int) -> list[int]:
@@ -204,6 +216,10 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
     reasons = Counter(r.reason for r in results if r.reason)
     if reasons:
         out["reasons"] = dict(sorted(reasons.items()))
+    due = sum(r.messages_due for r in results)
+    if any(r.messages_lost for r in results):
+        out["messages_lost"] = sum(r.messages_lost for r in results)
+        out["messages_lost_share"] = out["messages_lost"] / due if due else 0.0
     return out
 
 

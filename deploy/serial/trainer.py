@@ -4,7 +4,8 @@
 (uint8 image (C,H,W) and/or float vector, or a Dict {"image": ..., "state": ...}) and Box
 actions (possibly of shape (0,)), and adds the message channel on top of it: the message part
 of agent j's extended action at step t is part of every other agent's observation at t+1
-(zeros at the start of an episode; ``agents.messages``).
+(zeros at the start of an episode; ``agents.messages``), through the task's link and, while training, the message
+dropout (``agents.link``, drawn from each episode's reset seed as every agent node draws it).
 
 Everything is built by ``deploy.build.roles`` and every update round is ``critic.rounds`` plus the
 agents' ``round_actions`` / ``apply_q_gradient``, exactly as the critic and agent nodes run
@@ -31,6 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from agents.link import dropout
 from common.checkpoint import load_checkpoint, save_checkpoint
 from common.device import resolve_device
 from common.schedules import sync_due
@@ -38,7 +40,7 @@ from common.tally import EpisodeTally, MetricMeans
 from critic.rounds import UpdateCredit, critic_round, local_round, sample_batch
 from deploy.build import roles, seeds
 from deploy.build.env_adapter import describe_agent, make_env_factory
-from deploy.build.team import TeamPolicy
+from deploy.build.team import TeamChannel, TeamPolicy, env_horizon, task_link
 from deploy.report import evaluation
 from deploy.report.metrics import EpisodeLog, MetricsWriter
 from deploy.serial.config import SerialConfig
@@ -90,6 +92,9 @@ class SerialTrainer:
                       for io in self.io]
         self.agents = [roles.agent_learner(c, self.names, s, self.device) for s in self.specs]
         self.team = TeamPolicy(self.io, self.agents)   # the message channel and env wiring
+        # What the training episodes' channel loses: the task's link and the training-only dropout (agents.link).
+        self.links = [task_link(self.env), dropout(c.message_dropout, env_horizon(self.env))]
+        self._channel: TeamChannel | None = None
         self.critic, self.replay = roles.make_critic(c, self.specs, self.device)
         # Actors trained at the critic: its copies learn, the agents act with the weights last sent to them.
         self.copies = (roles.actor_copies(c, self.names, self.specs, self.device)
@@ -99,6 +104,8 @@ class SerialTrainer:
         random.seed(c.seed)
         self.env_step = 0
         self.episode = 0
+        self.messages_lost = 0
+        """Messages the link (and the dropout) lost in training, as the agent nodes count theirs (link_lost)."""
         self.credit = UpdateCredit(c.learning_starts, c.updates_per_step)
         self.run_dir = Path(config.run_dir)
         self.history: list[dict[str, float]] = []   # evaluation results
@@ -122,9 +129,11 @@ class SerialTrainer:
         return raw, messages, reward, terminated, truncated, success
 
     def _reset(self) -> None:
-        raw, _ = self.env.reset(seed=seeds.episode_seed(self.config.train.seed, self.episode))
+        reset_seed = seeds.episode_seed(self.config.train.seed, self.episode)
+        raw, _ = self.env.reset(seed=reset_seed)
         self._messages = [np.zeros(s.message_dim, np.float32) for s in self.specs]
-        self._obs = self.team.observe(raw, self.team.received(self._messages), store_images=True)
+        self._channel = self.team.channel(reset_seed, self.links)
+        self._obs = self.team.observe(raw, self._channel.start(), store_images=True)
         self.replay.start_episode(self._obs)
         self._frame_written()
         self._critic_observes(self._obs)
@@ -144,7 +153,9 @@ class SerialTrainer:
                 copy.observe_for_norm(o)  # what the agent's own actor would have taken into its statistics
         raw, messages, reward, terminated, truncated, success = self._env_step(self.env, actions)
         self._messages = messages
-        next_obs = self.team.observe(raw, self.team.received(messages), self._obs, store_images=True)
+        lost_before = self._channel.messages_lost
+        next_obs = self.team.observe(raw, self._channel.hear(messages), self._obs, store_images=True)
+        self.messages_lost += self._channel.messages_lost - lost_before
         self.replay.add(actions, reward, terminated, next_obs)
         self._frame_written()
         self._critic_observes(next_obs)
