@@ -97,25 +97,39 @@ def _assert_states_close(mine: Any, theirs: Any, where: str = "", skip: tuple[st
         assert mine == theirs, where
 
 
+LINK = {"message_loss": 0.3, "message_outage": 4}
+"""The lossy link of the cases with ``link`` (SimConfig fields), under a message dropout and with message ages on."""
+
+
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=CUDA)])
-@pytest.mark.parametrize(("observation", "wire", "actors", "message_gradient", "reconstruction", "relabel"), [
-    ("ground_truth", "float32", "agents", "critic", 0.0, False), ("camera", "float32", "agents", "critic", 0.0, False),
-    ("ground_truth", "float16", "agents", "critic", 0.0, False),
-    ("ground_truth", "float16", "critic", "critic", 0.0, False),
-    ("ground_truth", "float16", "critic", "listeners", 0.0, False),
-    ("ground_truth", "float32", "agents", "critic", 10.0, False),
-    ("ground_truth", "float16", "critic", "critic", 10.0, True)])
+@pytest.mark.parametrize(("observation", "wire", "actors", "message_gradient", "reconstruction", "relabel", "link"), [
+    ("ground_truth", "float32", "agents", "critic", 0.0, False, False),
+    ("camera", "float32", "agents", "critic", 0.0, False, False),
+    ("ground_truth", "float16", "agents", "critic", 0.0, False, False),
+    ("ground_truth", "float16", "critic", "critic", 0.0, False, False),
+    ("ground_truth", "float16", "critic", "listeners", 0.0, False, False),
+    ("ground_truth", "float32", "agents", "critic", 10.0, False, False),
+    ("ground_truth", "float16", "critic", "critic", 10.0, True, False),
+    ("ground_truth", "float32", "agents", "critic", 0.0, False, True),
+    ("ground_truth", "float16", "critic", "listeners", 0.0, True, True)])
 def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, observation: str, wire: str, actors: str,
                                                     message_gradient: str, reconstruction: float, relabel: bool,
-                                                    device: str) -> None:
+                                                    link: bool, device: str) -> None:
     """float16 on the wire: the serial trainer rounds actions and Q-gradients as the wire does, so the
     parameters still agree (without that rounding they drift apart after the first actor round). Actors
     trained at the critic: its copies learn what the serial trainer's learn, and the agents act with the weights
     sent every 7 transitions, rounded as the wire rounds them; and so with the messages learning through their
     listeners there, with the messages coding their speakers' observations (at the agents, and at the critic
     with the replay's messages relabelled). The critic's checkpoint mid-run holds the serial trainer's state after
-    the same step: it is saved once the step is done, never halfway."""
+    the same step: it is saved once the step is done, never halfway. With ``link``: the simulator's lossy link and
+    the message dropout lose the same messages at the agent nodes as in the serial trainer (agents.link), the
+    critic stores those transitions, and the ages of the heard messages are part of every observation."""
     run = training(observation)
+    sim_link = LINK if link else {}
+    if link:
+        run.env_kwargs = json.dumps({**json.loads(run.env_kwargs), **LINK})
+        run.train.message_dropout = 0.2
+        run.train.agent.message_age_steps = 5
     config = run.train  # the learning settings the serial trainer and every role share
     config.update_wire_dtype = wire
     config.actors_learn_at = actors
@@ -148,6 +162,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
             update_wire_dtype=config.update_wire_dtype,
             actors_learn_at=actors,
             actor_sync_every=config.actor_sync_every,
+            message_dropout=config.message_dropout,
         )
 
         def make(spaces):
@@ -158,7 +173,8 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
             Role.AGENT,
             agent,
             lambda rt: AgentNode(rt, settings, make,
-                                 (lambda learner: make_sent_store(config, learner)) if actors == "agents" else None),
+                                 (lambda learner: make_sent_store(config, learner)) if actors == "agents" else None,
+                                 reset_seed=episode_seed),
             connect=[f"tcp/127.0.0.1:{hub}"],
         )
 
@@ -188,7 +204,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
             run=RUN,
             bus=BusConfig(listen=[f"tcp/127.0.0.1:{hub}"]),
             timeout_s=60,
-            sim=SimConfig(observation=observation, reward="shaped", seed=config.seed, **EPISODES),
+            sim=SimConfig(observation=observation, reward="shaped", seed=config.seed, **EPISODES, **sim_link),
         ),
         stop=sim_stop,
         episode_seed=episode_seed,
@@ -245,6 +261,13 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
     sim_thread.join(timeout=30)
 
     assert critic.node.transitions == serial.env_step == K
+    lost = sum(n.node.counters["link_lost"] for n in agents.values())
+    assert (lost > 0) == link and critic.node.counters["unheard_skipped"] == 0
+    if link:  # the critic stored what the serial trainer stored, the lost messages' zeros and the ages with them
+        assert all(n.node.learner.spec.age_dim == 1 for n in agents.values())
+        for mine, theirs in zip(critic.node.replay.obs, serial.replay.obs, strict=True):
+            for a, b in zip(mine, theirs, strict=True):
+                np.testing.assert_allclose(a[:K], b[:K], rtol=1e-5, atol=1e-6)
     # What travelled: a float16 Q-gradient takes 2 bytes a value, a float32 one 4, plus a header of ~120 B.
     bytes_per_value = {"float32": 4, "float16": 2}[wire]
     streams = {rates.key.split("/")[-1] for rates in critic.runtime.meter.rates()}

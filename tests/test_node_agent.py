@@ -11,10 +11,13 @@ import torch
 from fakes import RUN, FakePeers, NodeThread, expect
 
 from agents.config import AgentConfig
+from agents.link import EpisodeLink, dropout
+from agents.link import Link as RadioLink
 from agents.node import AgentNode, AgentNodeSettings
 from common.nn import flat_weights
 from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import make_agent_learner
+from deploy.build.seeds import episode_seed
 from protocol import keys
 from protocol.keys import Link, Role
 from protocol.schemas import (
@@ -76,13 +79,15 @@ def system(request):
     yield from _agent_against_fakes(small_training(), settings)
 
 
-def _agent_against_fakes(config: LearnConfig, settings: AgentNodeSettings):
-    """Agent uav1's node against a fake simulator, peer and critic: yields (agent, fakes, what it sent)."""
-    spaces = SpacesMessage(vector_dim=36, image_shape=np.array(IMAGE_SHAPE), action_dim=2, **head(0))
+def _agent_against_fakes(config: LearnConfig, settings: AgentNodeSettings, **link):
+    """Agent uav1's node against a fake simulator, peer and critic: yields (agent, fakes, what it sent). ``link``: the
+    simulator's link fields of its spaces (message_loss, message_outage, episode_steps, seed)."""
+    spaces = SpacesMessage(vector_dim=36, image_shape=np.array(IMAGE_SHAPE), action_dim=2, **link, **head(0))
     agent = NodeThread(
         Role.AGENT,
         "uav1",
-        lambda runtime: AgentNode(runtime, settings, lambda s: make_agent_learner(config, TEAM, "uav1", s)),
+        lambda runtime: AgentNode(runtime, settings, lambda s: make_agent_learner(config, TEAM, "uav1", s),
+                                  reset_seed=episode_seed),
     )
     fakes = FakePeers(agent.port)
     fakes.serve(keys.SPACES, "uav1", lambda: spaces)
@@ -103,8 +108,9 @@ def _agent_against_fakes(config: LearnConfig, settings: AgentNodeSettings):
 
 
 def publish_step(fakes: FakePeers, step: int, rng: np.random.Generator, **outcome_kw) -> None:
-    fakes.publish(keys.STATE, "uav1", StateMessage(vector=rng.standard_normal(36).astype(np.float32), **head(step)))
-    fakes.publish(keys.IMAGE, "uav1", ImageMessage(image=rng.integers(0, 256, IMAGE_SHAPE, np.uint8), **head(step)))
+    at = head(step, outcome_kw.get("episode", 0))
+    fakes.publish(keys.STATE, "uav1", StateMessage(vector=rng.standard_normal(36).astype(np.float32), **at))
+    fakes.publish(keys.IMAGE, "uav1", ImageMessage(image=rng.integers(0, 256, IMAGE_SHAPE, np.uint8), **at))
     fakes.publish(keys.OUTCOME, keys.ENV_ID, outcome(step, **outcome_kw))
 
 
@@ -301,6 +307,50 @@ def test_agent_node_resynchronises_after_lost_messages(system) -> None:
     publish_step(fakes, 2, rng, reward=1.0)
     obs2 = expect(sent["observation"], 2, timeout=5.0)
     assert not obs2.heard_all and agent.node.counters["message_timeouts"] == 1
+
+
+LOSS = {"message_loss": 0.5, "message_outage": 2, "episode_steps": 12, "seed": 7}
+"""The simulator's link in ``lossy_system``."""
+
+
+@pytest.fixture
+def lossy_system():
+    """uav1 behind a lossy link (``LOSS``), with message dropout, observing the age of what it heard (4 steps)."""
+    config = small_training()
+    config.agent.message_age_steps = 4
+    settings = AgentNodeSettings(agent_id="uav1", team=TEAM, lockstep=True, learning_starts=1, encoder_every=1,
+                                 message_dropout=0.25)
+    yield from _agent_against_fakes(config, settings, **LOSS)
+
+
+def test_agent_node_loses_what_the_link_model_loses_and_still_marks_it_heard(lossy_system) -> None:
+    """The node hears through the link the serial trainer and l2c eval use (agents.link, from the episode's reset
+    seed): the lost messages are zeros, yet the observation is marked heard, so the critic stores it (a peer that
+    timed out is marked unheard instead); the ages count the steps since each peer was last heard."""
+    agent, fakes, sent = lossy_system
+    assert fakes.ask(keys.AGENT_SPEC, "uav1").age_dim == 1
+    horizon = LOSS["episode_steps"]
+    link = EpisodeLink([RadioLink(loss=0.5, outage=2, horizon=horizon), dropout(0.25, horizon)],
+                       episode_seed(LOSS["seed"], 3, 0))
+    rng = np.random.default_rng(2)
+    first, last_heard, lost = 0, None, 0
+    for k in range(10):
+        publish_step(fakes, first + k, rng, start=k == 0, episode=3)
+        obs = expect(sent["observation"], first + k)
+        heard, age = obs.observation[-5:-1], obs.observation[-1]
+        assert obs.heard_all and agent.node.counters["message_timeouts"] == 0
+        if k > 0 and not link.lost("uav1", "uav2", k):
+            last_heard = k
+            np.testing.assert_allclose(heard, np.full(4, 0.5), rtol=1e-3)
+        else:
+            lost += k > 0
+            assert np.all(heard == 0), k
+        assert age == pytest.approx(1.0 if last_heard is None else min(k - last_heard, 4) / 4, abs=1e-3), k
+        progress(fakes, first + k)
+        expect(sent["command"], first + k)
+        fakes.publish(keys.MESSAGE, "uav2", AgentMessage(message=np.full(4, 0.5, np.float32),
+                                                           **head(first + k, 3, "uav2")))
+    assert 0 < lost < 9 and agent.node.counters["link_lost"] == lost
 
 
 @pytest.fixture

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from agents.link import dropout
+from agents.link import Link, dropout
 from common.checkpoint import load_checkpoint, save_checkpoint
 from common.device import resolve_device
 from common.schedules import sync_due
@@ -92,9 +92,8 @@ class SerialTrainer:
                       for io in self.io]
         self.agents = [roles.agent_learner(c, self.names, s, self.device) for s in self.specs]
         self.team = TeamPolicy(self.io, self.agents)   # the message channel and env wiring
-        # What the training episodes' channel loses: the task's link and the training-only dropout (agents.link).
-        self.links = [task_link(self.env), dropout(c.message_dropout, env_horizon(self.env))]
         self._channel: TeamChannel | None = None
+        """The current training episode's message channel (``links``)."""
         self.critic, self.replay = roles.make_critic(c, self.specs, self.device)
         # Actors trained at the critic: its copies learn, the agents act with the weights last sent to them.
         self.copies = (roles.actor_copies(c, self.names, self.specs, self.device)
@@ -104,19 +103,22 @@ class SerialTrainer:
         random.seed(c.seed)
         self.env_step = 0
         self.episode = 0
-        self.messages_lost = 0
-        """Messages the link (and the dropout) lost in training, as the agent nodes count theirs (link_lost)."""
         self.credit = UpdateCredit(c.learning_starts, c.updates_per_step)
         self.run_dir = Path(config.run_dir)
         self.history: list[dict[str, float]] = []   # evaluation results
         self.tally = EpisodeTally()
         self._obs: list[np.ndarray] | None = None
-        self._messages: list[np.ndarray] = []
         # With task-shaped features: the number (``ImageBuffer.added``) of the image each replay frame's features
         # were made from (every stored observation adds one image to each camera agent's buffer); else None.
         self._camera_images = [ag.image_buffer for ag in self.agents if ag.image_buffer is not None]
         self.frame_images = (np.full(self.replay.capacity, -1, np.int64)
                              if c.feature_gradient_weight > 0 and self._camera_images else None)
+
+    @property
+    def links(self) -> list[Link]:
+        """What the training episodes' channel loses: the task's link and the training-only message dropout
+        (``agents.link``), drawn from each episode's reset seed as the agent nodes draw them."""
+        return [task_link(self.env), dropout(self.config.train.message_dropout, env_horizon(self.env))]
 
     # ------------------------------------------------------------ env helpers
     def _env_step(self, env: Any, actions: list[np.ndarray]):
@@ -131,7 +133,6 @@ class SerialTrainer:
     def _reset(self) -> None:
         reset_seed = seeds.episode_seed(self.config.train.seed, self.episode)
         raw, _ = self.env.reset(seed=reset_seed)
-        self._messages = [np.zeros(s.message_dim, np.float32) for s in self.specs]
         self._channel = self.team.channel(reset_seed, self.links)
         self._obs = self.team.observe(raw, self._channel.start(), store_images=True)
         self.replay.start_episode(self._obs)
@@ -152,10 +153,7 @@ class SerialTrainer:
             for copy, o in zip(self.copies, self._obs, strict=False):
                 copy.observe_for_norm(o)  # what the agent's own actor would have taken into its statistics
         raw, messages, reward, terminated, truncated, success = self._env_step(self.env, actions)
-        self._messages = messages
-        lost_before = self._channel.messages_lost
         next_obs = self.team.observe(raw, self._channel.hear(messages), self._obs, store_images=True)
-        self.messages_lost += self._channel.messages_lost - lost_before
         self.replay.add(actions, reward, terminated, next_obs)
         self._frame_written()
         self._critic_observes(next_obs)
