@@ -21,6 +21,8 @@ transition.
 
 from __future__ import annotations
 
+import hashlib
+import struct
 import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -46,9 +48,9 @@ def _name_key(name: str) -> int:
 
 
 def _uniform(*words: int) -> float:
-    """A uniform number in [0, 1) that depends on ``words`` alone (a SeedSequence hash: no state, no order)."""
-    state = np.random.SeedSequence([w & 0xFFFF_FFFF_FFFF_FFFF for w in words]).generate_state(1, np.uint64)[0]
-    return float(int(state) >> 11) * _UNIT
+    """A uniform number in [0, 1) that depends on ``words`` alone (a BLAKE2 hash of them: no state, no order)."""
+    data = struct.pack(f"<{len(words)}Q", *(w & 0xFFFF_FFFF_FFFF_FFFF for w in words))
+    return (int.from_bytes(hashlib.blake2b(data, digest_size=8).digest(), "little") >> 11) * _UNIT
 
 
 @dataclass(frozen=True)
