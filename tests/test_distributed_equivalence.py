@@ -265,9 +265,11 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
     assert (lost > 0) == link and critic.node.counters["unheard_skipped"] == 0
     if link:  # the critic stored what the serial trainer stored, the lost messages' zeros and the ages with them
         assert all(n.node.learner.spec.age_dim == 1 for n in agents.values())
+        frames = serial.replay.filled
+        assert critic.node.replay.filled == frames and critic.node.replay.num_valid == serial.replay.num_valid == K
         for mine, theirs in zip(critic.node.replay.obs, serial.replay.obs, strict=True):
             for a, b in zip(mine, theirs, strict=True):
-                np.testing.assert_allclose(a[:K], b[:K], rtol=1e-5, atol=1e-6)
+                np.testing.assert_allclose(a[:frames], b[:frames], rtol=1e-5, atol=1e-6)
     # What travelled: a float16 Q-gradient takes 2 bytes a value, a float32 one 4, plus a header of ~120 B.
     bytes_per_value = {"float32": 4, "float16": 2}[wire]
     streams = {rates.key.split("/")[-1] for rates in critic.runtime.meter.rates()}
