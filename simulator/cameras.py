@@ -14,7 +14,7 @@ import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from simulator.scene import CHASE_CAMERA, FRONT_CAMERA, TOP_CAMERA  # noqa: E402
+from simulator.scene import CHASE_CAMERA, down_camera, front_camera  # noqa: E402
 from simulator.world import World  # noqa: E402
 
 
@@ -31,19 +31,20 @@ class Cameras:
         renderer.update_scene(self.world.data, camera=camera)
         return renderer.render()  # a fresh (H, W, 3) uint8 array
 
-    def front_gray(self) -> np.ndarray:
-        """UAV 1's front camera as (H, W) uint8 grayscale."""
+    def front_gray(self, seeker: int = 0) -> np.ndarray:
+        """Seeker ``seeker``'s front camera as (H, W) uint8 grayscale (0: UAV 1)."""
         c = self.world.config
-        rgb = self._render(FRONT_CAMERA, c.front_height, c.front_width)
+        rgb = self._render(front_camera(c.seeker_names[seeker]), c.front_height, c.front_width)
         return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
-    def top_rgb(self) -> np.ndarray:
-        """UAV 2's down-facing camera as (H, W, 3) uint8 RGB; image up is world +y."""
+    def top_rgb(self, observer: int = 0) -> np.ndarray:
+        """Observer ``observer``'s down-facing camera as (H, W, 3) uint8 RGB; image up is world +y (0: UAV 2 of the
+        two-agent task)."""
         c = self.world.config
-        return self._render(TOP_CAMERA, c.top_height, c.top_width)
+        return self._render(down_camera(c.observer_names[observer]), c.top_height, c.top_width)
 
     def third_person(self) -> np.ndarray:
-        """A fixed camera that keeps UAV 1 in view, (H, W, 3) uint8 RGB."""
+        """A fixed camera that keeps UAV 1 (the first seeker) in view, (H, W, 3) uint8 RGB."""
         c = self.world.config
         return self._render(CHASE_CAMERA, c.render_height, c.render_width)
 

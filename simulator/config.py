@@ -25,6 +25,10 @@ REWARDS = ("shaped", "paper", "potential")
 OBSERVATIONS = ("camera", "ground_truth")
 RENDER_MODES = (None, "rgb_array")
 MAX_IMAGE_SIDE = 1024
+MAX_SEEKERS = 8
+"""Most seekers of a team (``SimConfig.seekers``)."""
+MAX_OBSERVERS = 9
+"""Most observers of a team (``SimConfig.observers``): their tiles are at most a 3 x 3 grid."""
 EVALUATION_CITIES = range(0, 1000)
 """Layout seeds kept for evaluation: no episode under ``random_cities`` is in one of these cities."""
 
@@ -39,26 +43,27 @@ def drawn_city(reset_seed: int) -> int:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Urban search task: UAV 1 low over an intersection, UAV 2 hovering above it."""
+    """Urban search task: seekers (today one, UAV 1) low over an intersection, observers (today one, UAV 2)
+    hovering above it."""
 
     seed: int = 0
     """Seed of the episode generator used until reset(seed=...) is called (integer)."""
     preset: Literal["default", "paper"] = "default"
     """Image size preset: 'default' (front 48x96, top 96x96, for CPU) or 'paper' (100x200, 200x200)."""
     front_height: int | None = None
-    """UAV 1 front camera image height in pixels (None: from the preset)."""
+    """Seekers' (UAV 1's) front camera image height in pixels (None: from the preset)."""
     front_width: int | None = None
-    """UAV 1 front camera image width in pixels (None: from the preset)."""
+    """Seekers' (UAV 1's) front camera image width in pixels (None: from the preset)."""
     top_height: int | None = None
-    """UAV 2 down-facing camera image height in pixels (None: from the preset)."""
+    """Observers' (UAV 2's) down-facing camera image height in pixels (None: from the preset)."""
     top_width: int | None = None
-    """UAV 2 down-facing camera image width in pixels (None: from the preset)."""
+    """Observers' (UAV 2's) down-facing camera image width in pixels (None: from the preset)."""
     render_height: int = 240
     """Height in pixels of the third-person view returned by render()."""
     render_width: int = 320
     """Width in pixels of the third-person view returned by render()."""
     observation: Literal["camera", "ground_truth"] = "camera"
-    """'camera' (images + UAV 1 state) or 'ground_truth' (vectors only, no rendering at all)."""
+    """'camera' (images + the seekers' states) or 'ground_truth' (vectors only, no rendering at all)."""
     reward: Literal["shaped", "paper", "potential"] = "shaped"
     """'shaped' (k x decrease in distance, not farmable), 'paper' (+1 per closer step, as published) or
     'potential' (gamma*Phi(s')-Phi(s), Phi=-k*distance, 0 at terminal states: policy-invariant)."""
@@ -71,23 +76,31 @@ class SimConfig:
     physics_steps_per_decision: int = 6
     """Physics steps per decision (6 at 60 Hz = decisions at 10 Hz game time)."""
     max_speed_mps: float = 3.0
-    """UAV 1 forward/backward speed bound in m/s (action +-1 maps to +-this)."""
+    """Seekers' (UAV 1's) forward/backward speed bound in m/s (action +-1 maps to +-this)."""
     max_yaw_rate_rad_s: float = math.pi / 2
-    """UAV 1 yaw rate bound in rad/s (action +-1 maps to +-this; default 90 deg/s)."""
+    """Seekers' (UAV 1's) yaw rate bound in rad/s (action +-1 maps to +-this; default 90 deg/s)."""
     uav1_altitude_m: float = 2.0
-    """Altitude in metres that UAV 1's controller holds (below the 2.4 m vehicle roofs)."""
+    """Altitude in metres that each seeker's (UAV 1's) controller holds (below the 2.4 m vehicle roofs)."""
     uav1_mass_kg: float = 1.0
-    """Mass of UAV 1 in kg (the controller scales its forces by it)."""
+    """Mass of each seeker (UAV 1) in kg (the controller scales its forces by it)."""
     front_fovy_deg: float = 60.0
-    """Vertical field of view of UAV 1's front camera in degrees."""
+    """Vertical field of view of each seeker's (UAV 1's) front camera in degrees."""
     uav2_altitude_m: float = 20.0
-    """Altitude in metres of UAV 2, hovering above the centre of the intersection."""
+    """Altitude in metres of the observers (UAV 2, hovering above the centre of the intersection)."""
     top_view_half_extent_m: float = 13.0
-    """Half-width in metres of the ground square that UAV 2's camera sees (sets its fov)."""
+    """Half-width in metres of the ground square that UAV 2's camera sees (sets its fov); several observers share
+    this square out between them (``observer_views``)."""
+    # -- the team: its size and shape (agent names, views and spaces follow from these two) --------------------
+    seekers: int = 1
+    """Seekers K: low UAVs with a front camera and a state vector, actuated (forward speed, yaw rate), named uav1 ..
+    uavK. Success when any seeker reaches the person; failure when any touches an obstacle or another seeker."""
+    observers: int = 1
+    """Observers M: UAVs hovering at uav2_altitude_m with a down camera, message only (an empty action), named
+    uav(K+1) .. uav(K+M). With M > 1 each sees its own tile of the top view's square (0: seekers alone)."""
     success_radius_m: float = 3.0
-    """Success when UAV 1 is within this horizontal distance of the person, metres."""
+    """Success when a seeker (UAV 1) is within this horizontal distance of the person, metres."""
     failure_radius_m: float = 30.0
-    """Failure when UAV 1 is farther than this horizontal distance from the person, metres."""
+    """Failure when the closest seeker (UAV 1) is farther than this horizontal distance from the person, metres."""
     success_reward: float = 100.0
     """Reward on success (paper: +100)."""
     failure_reward: float = -100.0
@@ -95,17 +108,18 @@ class SimConfig:
     time_penalty: float = 0.05
     """Subtracted from the reward on every decision step (paper: 0.05)."""
     closer_reward: float = 1.0
-    """reward='paper' only: reward for a step that brings UAV 1 closer (paper: +1)."""
+    """reward='paper' only: reward for a step that brings the closest seeker (UAV 1) closer (paper: +1)."""
     shaped_reward_per_m: float = 3.0
     """reward='shaped' only: reward per metre of decrease in distance (3/m: ~+1 per step at full speed)."""
     shaping_discount: float = 0.95
     """reward='potential' only: the gamma of gamma*Phi(s')-Phi(s); set it to the learner's discount."""
     min_start_distance_m: float = 5.0
-    """Smallest start distance in metres between UAV 1 and the person (above the success radius)."""
+    """Smallest start distance in metres between each seeker (UAV 1) and the person (above the success radius)."""
     spawn_arm_length_m: float = 12.0
     """Start positions lie on the roads within this distance of the centre, metres."""
     spawn_clearance_m: float = 1.0
-    """Smallest start distance in metres from UAV 1 to any obstacle footprint."""
+    """Smallest start distance in metres from each seeker (UAV 1) to any obstacle footprint (seekers start twice
+    this apart)."""
     layout_seed: int = 0
     """Seed of the city layout (building sizes, car, sign and pole placement); fixed per env. Cities 0-999 are
     the evaluation cities: random_cities never draws them."""
@@ -177,6 +191,10 @@ class SimConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= 64:
                 _bad(name, value, "an integer in [0, 64]")
+        for name, most in (("seekers", MAX_SEEKERS), ("observers", MAX_OBSERVERS)):
+            value, least = getattr(self, name), 1 if name == "seekers" else 0
+            if not isinstance(value, int) or isinstance(value, bool) or not least <= value <= most:
+                _bad(name, value, f"an integer in [{least}, {most}]")
         positive = [f.name for f in fields(self) if f.name.endswith(("_m", "_s", "_mps", "_kg"))]
         positive += ["shaped_reward_per_m", "success_reward", "front_fovy_deg"]
         for name in positive:
@@ -244,7 +262,45 @@ class SimConfig:
     @property
     def top_fovy_deg(self) -> float:
         """UAV 2's vertical field of view that shows the configured ground square."""
-        return math.degrees(2 * math.atan(self.top_view_half_extent_m / self.uav2_altitude_m))
+        return self.view_fovy_deg(self.top_view_half_extent_m)
+
+    # The team: names and the observers' views, kept here so that scene, env and the supervisor agree.
+    @property
+    def agent_names(self) -> tuple[str, ...]:
+        """Every agent, seekers first: uav1 .. uavK, then the observers uav(K+1) .. uav(K+M)."""
+        return tuple(f"uav{i + 1}" for i in range(self.seekers + self.observers))
+
+    @property
+    def seeker_names(self) -> tuple[str, ...]:
+        return self.agent_names[: self.seekers]
+
+    @property
+    def observer_names(self) -> tuple[str, ...]:
+        return self.agent_names[self.seekers:]
+
+    def observer_views(self) -> tuple[tuple[float, float, float], ...]:
+        """(centre x, centre y, half-width) in metres of the ground square each observer's camera sees.
+
+        One observer sees the whole square of half-width ``top_view_half_extent_m`` around the centre, as UAV 2
+        always did. M observers split that square into a grid of ceil(sqrt(M)) columns and ceil(M / columns) rows,
+        filled row by row from the south-west (west to east, south to north; the last row's tiles share its width
+        when it is short); each observer hovers over its tile's centre and sees the smallest square that holds its
+        tile (4 observers: one quadrant each; 2: the west and east halves, which overlap over the middle)."""
+        h, m = self.top_view_half_extent_m, self.observers
+        columns = math.ceil(math.sqrt(m)) if m else 0
+        rows = math.ceil(m / columns) if m else 0
+        views = []
+        for k in range(m):
+            row, column = divmod(k, columns) if columns else (0, 0)
+            in_row = columns if row < rows - 1 else m - columns * (rows - 1)
+            width, height = 2 * h / in_row, 2 * h / rows
+            views.append((-h + width * (column + 0.5), -h + height * (row + 0.5), max(width, height) / 2))
+        return tuple(views)
+
+    def view_fovy_deg(self, half_width_m: float) -> float:
+        """The vertical field of view of a down camera at ``uav2_altitude_m`` that sees a square of this
+        half-width."""
+        return math.degrees(2 * math.atan(half_width_m / self.uav2_altitude_m))
 
     def max_start_distance_m(self) -> float:
         """Upper bound on the distance between two start points on the road cross."""

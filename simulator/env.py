@@ -1,18 +1,21 @@
-"""The urban search task as a PettingZoo ParallelEnv.
+"""The urban search task as a PettingZoo ParallelEnv, for a team of K seekers and M observers.
 
-Agents: "uav1" (low, actuated: normalised forward speed and yaw rate) and
-"uav2" (hovering, empty action). Messages between them are the learning
-framework's business, not the env's. Rewards are the team reward, the same
-for both agents. Episode logic lives in `rewards.py`, physics in `world.py`,
-images in `cameras.py`; this module only wires them to the PettingZoo API.
+Agents (``SimConfig.agent_names``): the seekers uav1 .. uavK (low, actuated: normalised forward speed and yaw
+rate), then the observers uav(K+1) .. uav(K+M) (hovering, empty action). The default team, one of each, is uav1
+and uav2, the task as it always was. Messages between them are the learning framework's business, not the env's.
+Rewards are the team reward, the same for every agent, from the team distance: the closest seeker's distance to
+the person. Success when any seeker comes within the success radius; failure when the closest is beyond the
+failure radius or any seeker touches an obstacle or another seeker (collision ``uav``). Episode logic lives in
+`rewards.py`, physics in `world.py`, images in `cameras.py`; this module only wires them to the PettingZoo API.
 
 Observations (channels first; stacks are ordered oldest first, newest last):
-- observation="camera": uav1 {"image": (3, H, W) uint8 grayscale front frames
-  t-2, t-1, t; "state": (36,) float32 states t-2, t-1, t}, uav2 {"image":
-  (3, H, W) uint8 RGB top view, image up = world +y}.
-- observation="ground_truth" (nothing is rendered): uav1 (36,) float32 stacked
-  states; uav2 (4,) float32 = person x, y and UAV 1 x, y in the world frame,
-  metres, not normalised (the intersection spans about +-12 m).
+- observation="camera": a seeker {"image": (3, H, W) uint8 grayscale front frames t-2, t-1, t; "state": (36,)
+  float32 states t-2, t-1, t}, an observer {"image": (3, H, W) uint8 RGB view down, image up = world +y}, of its
+  own part of the area when there are several (``SimConfig.observer_views``).
+- observation="ground_truth" (nothing is rendered): a seeker (36,) float32 stacked states; an observer
+  (2 + 2K,) float32 = person x, y and every seeker's x, y in the world frame, metres, not normalised (the
+  intersection spans about +-12 m); with several observers the person's x, y are zeros for an observer whose
+  view does not hold the person (one observer is told it wherever it is, as UAV 2 always was).
 The 12-dim state is [x, y, z (m, world), vx, vy, vz (m/s, world), roll, pitch,
 yaw (rad), p, q, r (rad/s, body axes)]. At reset the stacks hold three copies
 of the first frame/state.
@@ -37,7 +40,8 @@ from simulator.world import World
 
 STACK = 3
 STATE_DIM = 12
-AGENTS = ("uav1", "uav2")
+AGENTS = SimConfig().agent_names
+"""The default team's agents: ("uav1", "uav2"), one seeker and one observer."""
 PERSON_CLEARANCE_M = 0.5
 
 
@@ -48,7 +52,9 @@ class UrbanSearchEnv(ParallelEnv):
     def __init__(self, config: SimConfig | None = None) -> None:
         self.config = config or SimConfig()
         self.render_mode = self.config.render_mode
-        self.possible_agents = list(AGENTS)
+        self.possible_agents = list(self.config.agent_names)
+        self.seekers = list(self.config.seeker_names)
+        self.observers = list(self.config.observer_names)
         self.agents: list[str] = []
         self.world = World(self.config)
         self._cameras: Any = None  # simulator.cameras.Cameras, created on first render
@@ -56,33 +62,37 @@ class UrbanSearchEnv(ParallelEnv):
         c = self.config
         self._observation_spaces = self._make_observation_spaces()
         self._action_spaces = {
-            "uav1": spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32),
-            "uav2": spaces.Box(-1.0, 1.0, shape=(0,), dtype=np.float32),
+            **{a: spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32) for a in self.seekers},
+            **{a: spaces.Box(-1.0, 1.0, shape=(0,), dtype=np.float32) for a in self.observers},
         }
-        self.state_space = spaces.Box(-np.inf, np.inf, shape=(STATE_DIM + 6,), dtype=np.float32)
-        self._states = np.zeros((STACK, STATE_DIM), dtype=np.float32)
-        self._frames = np.zeros((STACK, c.front_height, c.front_width), dtype=np.uint8)
-        self._top = np.zeros((3, c.top_height, c.top_width), dtype=np.uint8)
+        k, m = len(self.seekers), len(self.observers)
+        self.state_space = spaces.Box(-np.inf, np.inf, shape=(k * STATE_DIM + 2 + 3 * m + 1,), dtype=np.float32)
+        self._states = np.zeros((k, STACK, STATE_DIM), dtype=np.float32)
+        self._frames = np.zeros((k, STACK, c.front_height, c.front_width), dtype=np.uint8)
+        self._tops = [np.zeros((3, c.top_height, c.top_width), dtype=np.uint8) for _ in self.observers]
         self._step = 0
         self._distance = 0.0
 
     # -- spaces -----------------------------------------------------------------------
     def _make_observation_spaces(self) -> dict[str, spaces.Space]:
         c = self.config
-        state = spaces.Box(-np.inf, np.inf, shape=(STACK * STATE_DIM,), dtype=np.float32)
+        k = c.seekers
+
+        def state() -> spaces.Box:
+            return spaces.Box(-np.inf, np.inf, shape=(STACK * STATE_DIM,), dtype=np.float32)
+
         if c.observation == "ground_truth":
-            return {"uav1": state,
-                    "uav2": spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)}
+            return {**{a: state() for a in c.seeker_names},
+                    **{a: spaces.Box(-np.inf, np.inf, shape=(2 + 2 * k,), dtype=np.float32)
+                       for a in c.observer_names}}
         return {
-            "uav1": spaces.Dict({
-                IMAGE: spaces.Box(0, 255, shape=(STACK, c.front_height, c.front_width),
-                                  dtype=np.uint8),
-                STATE: state,
-            }),
-            "uav2": spaces.Dict({
-                IMAGE: spaces.Box(0, 255, shape=(3, c.top_height, c.top_width),
-                                  dtype=np.uint8),
-            }),
+            **{a: spaces.Dict({
+                IMAGE: spaces.Box(0, 255, shape=(STACK, c.front_height, c.front_width), dtype=np.uint8),
+                STATE: state(),
+            }) for a in c.seeker_names},
+            **{a: spaces.Dict({
+                IMAGE: spaces.Box(0, 255, shape=(3, c.top_height, c.top_width), dtype=np.uint8),
+            }) for a in c.observer_names},
         }
 
     def observation_space(self, agent: str) -> spaces.Space:
@@ -114,7 +124,8 @@ class UrbanSearchEnv(ParallelEnv):
     def reset(self, seed: int | None = None,
               options: dict | None = None) -> tuple[dict[str, Any], dict[str, dict]]:
         """Start an episode. `options` may pin the start (tests, demos): "person_xy",
-        "person_yaw", "uav_xy", "uav_yaw" (metres, rad); the rest is drawn as usual. Under
+        "person_yaw", "uav_xy", "uav_yaw" (metres, rad; "uav_xy" (2,) and a number "uav_yaw" pin UAV 1, a (K, 2)
+        array and K numbers every seeker); the rest is drawn as usual. Under
         ``random_cities`` the episode's city is ``drawn_city(seed)`` (without a seed: drawn from the
         episode generator), repainted before the start is drawn on its roads."""
         if seed is not None:
@@ -123,40 +134,46 @@ class UrbanSearchEnv(ParallelEnv):
             self.world.set_city(drawn_city(seed if seed is not None else int(self._rng.integers(2**62))))
         person_xy, uav_xy = self._sample_start()
         person_yaw = float(self._rng.uniform(-math.pi, math.pi))
-        uav_yaw = float(self._rng.uniform(-math.pi, math.pi))
+        uav_yaw = [float(self._rng.uniform(-math.pi, math.pi)) for _ in self.seekers]
         options = options or {}
         person_xy = np.asarray(options.get("person_xy", person_xy), dtype=np.float64)
-        uav_xy = np.asarray(options.get("uav_xy", uav_xy), dtype=np.float64)
         person_yaw = float(options.get("person_yaw", person_yaw))
-        uav_yaw = float(options.get("uav_yaw", uav_yaw))
+        if "uav_xy" in options:
+            pinned = np.asarray(options["uav_xy"], dtype=np.float64)
+            uav_xy[: len(pinned.reshape(-1, 2))] = pinned.reshape(-1, 2)
+        if "uav_yaw" in options:
+            pinned_yaw = [float(y) for y in np.atleast_1d(np.asarray(options["uav_yaw"], dtype=np.float64))]
+            uav_yaw[: len(pinned_yaw)] = pinned_yaw
         self.world.reset(uav_xy, uav_yaw, person_xy, person_yaw)
         self.agents = list(self.possible_agents)
         self._step = 0
         self._distance = self.world.distance()
-        state = self.world.uav_state().vector()
-        self._states[:] = state
+        for i in range(len(self.seekers)):
+            self._states[i] = self.world.uav_state(i).vector()
         if self.config.observation == "camera":
-            self._frames[:] = self.cameras.front_gray()
-            self._top = self._render_top()
+            for i in range(len(self.seekers)):
+                self._frames[i] = self.cameras.front_gray(i)
+            self._tops = [self._render_top(j) for j in range(len(self.observers))]
         info = self._info(Outcome(False, False, False, None), None)
         return self._observations(), {agent: dict(info) for agent in self.agents}
 
     def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
             return {}, {}, {}, {}, {}
-        forward, yaw_rate = self._command(actions.get("uav1"))
-        collision = self.world.step(forward, yaw_rate)
+        collision = self.world.step_team([self._command(actions.get(a)) for a in self.seekers])
         self._step += 1
         previous, self._distance = self._distance, self.world.distance()
         outcome = judge(self.config, self._distance, collision, self._step)
         reward = team_reward(self.config, previous, self._distance, outcome)
 
-        self._states[:-1] = self._states[1:]
-        self._states[-1] = self.world.uav_state().vector()
+        self._states[:, :-1] = self._states[:, 1:]
+        for i in range(len(self.seekers)):
+            self._states[i, -1] = self.world.uav_state(i).vector()
         if self.config.observation == "camera":
-            self._frames[:-1] = self._frames[1:]
-            self._frames[-1] = self.cameras.front_gray()
-            self._top = self._render_top()
+            self._frames[:, :-1] = self._frames[:, 1:]
+            for i in range(len(self.seekers)):
+                self._frames[i, -1] = self.cameras.front_gray(i)
+            self._tops = [self._render_top(j) for j in range(len(self.observers))]
 
         agents = self.agents
         observations = self._observations()
@@ -170,7 +187,7 @@ class UrbanSearchEnv(ParallelEnv):
         return observations, rewards, terminations, truncations, infos
 
     def _command(self, action: np.ndarray | None) -> tuple[float, float]:
-        """Scale a normalised uav1 action; a missing or non-finite one means hover."""
+        """Scale a seeker's normalised action; a missing or non-finite one means hover."""
         if action is None:
             return 0.0, 0.0
         a = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -180,15 +197,23 @@ class UrbanSearchEnv(ParallelEnv):
         return float(a[0]) * self.config.max_speed_mps, float(a[1]) * self.config.max_yaw_rate_rad_s
 
     def _sample_start(self) -> tuple[np.ndarray, np.ndarray]:
-        """Person and UAV 1 uniformly on the road cross, clear of obstacles and apart."""
+        """Person and the seekers (K, 2) uniformly on the road cross, clear of obstacles, each seeker away from the
+        person and from the seekers drawn before it (twice the obstacle clearance)."""
         c = self.config
         footprints = self.world.scene.footprints  # this episode's city's
         person = self._sample_on_roads(footprints, PERSON_CLEARANCE_M)
-        for _ in range(10_000):
-            uav = self._sample_on_roads(footprints, c.spawn_clearance_m)
-            if np.hypot(*(uav - person)) >= c.min_start_distance_m:
-                return person, uav
-        raise RuntimeError("could not place UAV 1 away from the person; check the layout")
+        seekers: list[np.ndarray] = []
+        for _ in self.seekers:
+            for _ in range(10_000):
+                uav = self._sample_on_roads(footprints, c.spawn_clearance_m)
+                if np.hypot(*(uav - person)) >= c.min_start_distance_m and all(
+                        np.hypot(*(uav - other)) >= 2 * c.spawn_clearance_m for other in seekers):
+                    seekers.append(uav)
+                    break
+            else:
+                raise RuntimeError(f"could not place seeker {len(seekers) + 1} away from the person and the other "
+                                   "seekers; check the layout")
+        return person, np.array(seekers)
 
     def _sample_on_roads(self, footprints: list[Footprint], clearance: float) -> np.ndarray:
         c = self.config
@@ -208,21 +233,30 @@ class UrbanSearchEnv(ParallelEnv):
         raise RuntimeError("no free start position on the roads; check the layout")
 
     # -- observations -----------------------------------------------------------------
-    def _render_top(self) -> np.ndarray:
+    def _render_top(self, observer: int) -> np.ndarray:
         # A fresh channels-first array each step: observations never alias buffers.
-        return np.ascontiguousarray(self.cameras.top_rgb().transpose(2, 0, 1))
+        return np.ascontiguousarray(self.cameras.top_rgb(observer).transpose(2, 0, 1))
+
+    def person_in_view(self, observer: int) -> bool:
+        """Whether the person stands inside observer ``observer``'s view (``SimConfig.observer_views``)."""
+        x, y, half = self.config.observer_views()[observer]
+        px, py = self.world.person_xy
+        return abs(px - x) <= half and abs(py - y) <= half
 
     def _observations(self) -> dict[str, Any]:
         if self.config.observation == "ground_truth":
             person = self.world.person_xy
-            uav = self.world.uav_xy()
+            seekers = [float(v) for i in range(len(self.seekers)) for v in self.world.uav_xy(i)]
+            told = len(self.observers) == 1  # one observer is told where the person is, wherever it is
             return {
-                "uav1": self._states.reshape(-1).copy(),
-                "uav2": np.array([person[0], person[1], uav[0], uav[1]], dtype=np.float32),
+                **{a: self._states[i].reshape(-1).copy() for i, a in enumerate(self.seekers)},
+                **{a: np.array([*(person if told or self.person_in_view(j) else (0.0, 0.0)), *seekers],
+                               dtype=np.float32) for j, a in enumerate(self.observers)},
             }
         return {
-            "uav1": {IMAGE: self._frames.copy(), STATE: self._states.reshape(-1).copy()},
-            "uav2": {IMAGE: self._top},
+            **{a: {IMAGE: self._frames[i].copy(), STATE: self._states[i].reshape(-1).copy()}
+               for i, a in enumerate(self.seekers)},
+            **{a: {IMAGE: self._tops[j]} for j, a in enumerate(self.observers)},
         }
 
     def _info(self, outcome: Outcome, collision: str | None) -> dict[str, Any]:
@@ -230,12 +264,12 @@ class UrbanSearchEnv(ParallelEnv):
                 "reason": outcome.reason, "step": self._step}
 
     def state(self) -> np.ndarray:
-        """Centralised view: UAV 1's 12-dim state, person x y, UAV 2 x y z, elapsed fraction."""
-        uav2 = self.world.data.body("uav2").xpos
+        """Centralised view: every seeker's 12-dim state, person x y, every observer's x y z, elapsed fraction
+        (one of each: UAV 1's state, person, UAV 2, elapsed)."""
         return np.concatenate([
-            self.world.uav_state().vector(),
+            *(self.world.uav_state(i).vector() for i in range(len(self.seekers))),
             self.world.person_xy,
-            uav2,
+            *(self.world.data.body(a).xpos for a in self.observers),
             [self._step / self.config.max_episode_steps],
         ]).astype(np.float32)
 

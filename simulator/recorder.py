@@ -1,7 +1,7 @@
 """Episode recorder: MP4 (OpenCV) of the third-person view beside both cameras.
 
-Each video frame is [third-person | UAV 1 front (newest frame, grayscale) |
-UAV 2 top view], all scaled to the third-person view's height, with a caption
+Each video frame is [third-person | each seeker's front camera (newest frame, grayscale) |
+each observer's top view] (one of each: UAV 1 and UAV 2), all scaled to the third-person view's height, with a caption
 line (step, distance, reward, outcome). Works in either observation mode: the
 recorder renders what it needs itself.
 
@@ -42,9 +42,9 @@ class EpisodeRecorder:
         cameras = self.env.cameras
         third = cameras.third_person()
         height = third.shape[0]
-        front = cv2.cvtColor(cameras.front_gray(), cv2.COLOR_GRAY2RGB)
-        top = cameras.top_rgb()
-        frame = np.hstack([third, self._panel(front, height), self._panel(top, height)])
+        fronts = [cv2.cvtColor(cameras.front_gray(i), cv2.COLOR_GRAY2RGB) for i in range(self.env.config.seekers)]
+        tops = [cameras.top_rgb(j) for j in range(self.env.config.observers)]
+        frame = np.hstack([third, *(self._panel(view, height) for view in fronts + tops)])
         frame = cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)
         if caption:
             cv2.putText(frame, caption, (6, height - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
@@ -70,7 +70,8 @@ class EpisodeRecorder:
 
 def record_episode(env: UrbanSearchEnv, policy: Policy, path: str | Path,
                    seed: int | None = None) -> dict:
-    """Run one episode with `policy(env) -> uav1 action`, write the MP4, return the last info."""
+    """Run one episode with `policy(env) -> uav1 action` (any other seeker hovers), write the MP4, return the last
+    info."""
     recorder = EpisodeRecorder(env, path)
     _, infos = env.reset(seed=seed)
     info, total = infos["uav1"], 0.0

@@ -5,7 +5,13 @@ road runs along x, one along y. Buildings fill the four corner blocks, vans
 are parked at the curbs of the four arms, signs and lamp poles stand on the
 sidewalks. Every obstacle geom is named ``<kind>_<index>[_part]`` and is listed
 in ``Scene.geom_kinds`` so that contacts can be told apart (building, car,
-sign, pole, ground, person). The layout is drawn from ``config.layout_seed``.
+sign, pole, ground, person; a seeker's hull is of kind ``uav`` to the other seekers). The layout is drawn from
+``config.layout_seed``.
+
+The team: seeker ``<name>`` (``config.seeker_names``) is a free body ``<name>`` with hull ``<name>_hull`` and front
+camera ``<name>_front``; observer ``<name>`` (``config.observer_names``) a static body with down camera
+``<name>_down`` over its view's centre (``config.observer_views``). One seeker and one observer are uav1 and uav2,
+the MJCF as it always was.
 
 A city is a list of ``Part`` (one static geom each, named by its slot) with its footprints and lighting:
 ``draw_city(config, layout_seed)``. With ``config.random_cities`` the MJCF is a pool: every slot the config
@@ -26,7 +32,7 @@ import numpy as np
 
 from simulator.config import SimConfig
 
-OBSTACLE_KINDS = ("building", "car", "sign", "pole", "ground", "person")
+OBSTACLE_KINDS = ("building", "car", "sign", "pole", "uav", "ground", "person")
 
 # Vehicle colours: none of them is close to the person's magenta.
 CAR_COLOURS = (
@@ -37,12 +43,33 @@ BUILDING_COLOURS = (
     (0.76, 0.68, 0.55), (0.62, 0.5, 0.42), (0.7, 0.72, 0.74), (0.55, 0.6, 0.66),
     (0.8, 0.76, 0.7),
 )
-UAV1_BODY = "uav1"
-UAV1_GEOM = "uav1_hull"
+SEEKER_COLOURS = (
+    (0.1, 0.55, 0.95), (0.95, 0.55, 0.1), (0.2, 0.8, 0.3), (0.95, 0.9, 0.2),
+    (0.3, 0.9, 0.9), (0.9, 0.3, 0.2), (0.5, 0.5, 0.5), (1.0, 1.0, 1.0),
+)
+"""Hull colours of seekers 1, 2, ... (UAV 1's blue first); none is close to the person's magenta."""
 PERSON_BODY = "person"
-FRONT_CAMERA = "uav1_front"
-TOP_CAMERA = "uav2_down"
 CHASE_CAMERA = "chase"
+UAV_KIND = "uav"
+"""Contact kind of a seeker's hull, as another seeker touches it."""
+
+
+def hull_geom(seeker: str) -> str:
+    return f"{seeker}_hull"
+
+
+def front_camera(seeker: str) -> str:
+    return f"{seeker}_front"
+
+
+def down_camera(observer: str) -> str:
+    return f"{observer}_down"
+
+
+FRONT_CAMERA = front_camera("uav1")
+"""UAV 1's front camera (the first seeker's)."""
+TOP_CAMERA = down_camera("uav2")
+"""UAV 2's down camera (the observer of the two-agent task)."""
 SUN_LIGHT = "sun"
 
 
@@ -345,6 +372,23 @@ def _to_xml(c: SimConfig, parts: list[Part], looks: Visuals, named: bool) -> str
         for sx in (1, -1) for sy in (1, -1)
     )
     static = "\n    ".join(_geom_xml(p, named) for p in parts)
+    # Observers before the person and the seekers after it, in team order: one of each is the MJCF as it was.
+    observers = "".join(f"""    <body name="{name}" pos="{_f(x, y)} {c.uav2_altitude_m:.4g}">
+      <geom type="box" size="0.35 0.35 0.06" pos="0 0 0.3" rgba="0.2 0.2 0.25 1"
+            contype="0" conaffinity="0"/>
+      <camera name="{down_camera(name)}" pos="0 0 0" xyaxes="1 0 0 0 1 0"
+              fovy="{c.view_fovy_deg(half):.6g}"/>
+    </body>
+""" for name, (x, y, half) in zip(c.observer_names, c.observer_views(), strict=True))
+    seekers = "".join(f"""    <body name="{name}" pos="0 0 {c.uav1_altitude_m:.4g}">
+      <freejoint name="{name}_free"/>
+      <inertial pos="0 0 0" mass="{m:.6g}" diaginertia="{_f(*inertia)}"/>
+      <geom name="{hull_geom(name)}" type="box" size="{_f(*hull)}" rgba="{_f(*colour, 1)}" mass="0"/>
+{rotors}
+      <camera name="{front_camera(name)}" pos="{hull[0] + 0.01:.4g} 0 0" xyaxes="0 -1 0 0 0 1"
+              fovy="{c.front_fovy_deg:.6g}"/>
+    </body>
+""" for name, colour in zip(c.seeker_names, SEEKER_COLOURS, strict=False))
     # Down the open south road, above the roofs: nothing stands between it and UAV 1.
     chase = (0.0, -(c.spawn_arm_length_m + 12), c.building_max_height_m + 4)
     return f"""<mujoco model="urban_intersection">
@@ -364,27 +408,13 @@ def _to_xml(c: SimConfig, parts: list[Part], looks: Visuals, named: bool) -> str
     <light name="{SUN_LIGHT}" directional="true" castshadow="false" pos="0 0 50" dir="{_f(*looks.sun_dir)}"
            diffuse="{_f(*[looks.sun_diffuse] * 3)}" specular="0 0 0"/>
     {static}
-    <camera name="{CHASE_CAMERA}" mode="targetbody" target="{UAV1_BODY}" pos="{_f(*chase)}"
+    <camera name="{CHASE_CAMERA}" mode="targetbody" target="{c.seeker_names[0]}" pos="{_f(*chase)}"
             fovy="50"/>
-    <body name="uav2" pos="0 0 {c.uav2_altitude_m:.4g}">
-      <geom type="box" size="0.35 0.35 0.06" pos="0 0 0.3" rgba="0.2 0.2 0.25 1"
-            contype="0" conaffinity="0"/>
-      <camera name="{TOP_CAMERA}" pos="0 0 0" xyaxes="1 0 0 0 1 0"
-              fovy="{c.top_fovy_deg:.6g}"/>
-    </body>
-    <body name="{PERSON_BODY}" mocap="true" pos="0 0 0">
+{observers}    <body name="{PERSON_BODY}" mocap="true" pos="0 0 0">
       <geom name="person_body" type="capsule" fromto="0 0 {r:.4g} 0 0 {max(h - r, r + 0.01):.4g}"
             size="{r:.4g}" rgba="{_f(*c.person_rgb, 1)}" material="glow"/>
     </body>
-    <body name="{UAV1_BODY}" pos="0 0 {c.uav1_altitude_m:.4g}">
-      <freejoint name="uav1_free"/>
-      <inertial pos="0 0 0" mass="{m:.6g}" diaginertia="{_f(*inertia)}"/>
-      <geom name="{UAV1_GEOM}" type="box" size="{_f(*hull)}" rgba="0.1 0.55 0.95 1" mass="0"/>
-{rotors}
-      <camera name="{FRONT_CAMERA}" pos="{hull[0] + 0.01:.4g} 0 0" xyaxes="0 -1 0 0 0 1"
-              fovy="{c.front_fovy_deg:.6g}"/>
-    </body>
-  </worldbody>
+{seekers}  </worldbody>
   <asset>
     <texture type="skybox" builtin="gradient" rgb1="0.55 0.7 0.9" rgb2="0.9 0.93 0.97"
              width="32" height="32"/>

@@ -1,7 +1,7 @@
-"""The MuJoCo world: UAV 1's free body under the PID controller, the person, contacts.
+"""The MuJoCo world: each seeker's free body under its PID controller (UAV 1 alone by default), the person, contacts.
 
 No episode logic and no rendering here: `World` places bodies, advances one
-decision (several physics steps) and reports what UAV 1 touched. Under
+decision (several physics steps) and reports what the seekers touched (another seeker's hull is kind ``uav``). Under
 ``random_cities`` it also repaints its one compiled model as another city
 (``set_city``): geom positions, sizes and colours, contact flags, bounding
 volumes and lights are written in place, so nothing is recompiled and the
@@ -15,6 +15,8 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported anywhere
 
 import math  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
@@ -26,18 +28,32 @@ from simulator.scene import (  # noqa: E402
     PARKED_SIZE,
     PERSON_BODY,
     SUN_LIGHT,
-    UAV1_BODY,
-    UAV1_GEOM,
+    UAV_KIND,
     City,
     Part,
     Scene,
     build_scene,
     draw_city,
+    hull_geom,
 )
 
 # Contact priority when several kinds touch in one decision: the person last,
 # because touching the person is not a failure (it is inside the success radius).
-_PRIORITY = ("building", "car", "sign", "pole", "ground", "person")
+_PRIORITY = ("building", "car", "sign", "pole", UAV_KIND, "ground", "person")
+
+
+@dataclass
+class Seeker:
+    """Where one seeker lives in the model, and its controller."""
+
+    name: str
+    body: int
+    geom: int
+    qpos: int
+    """First of its free joint's 7 qpos entries (position, quaternion)."""
+    qvel: int
+    """First of its free joint's 6 dofs (linear velocity in the world frame, angular in the body frame)."""
+    controller: VelocityController
 
 
 class World:
@@ -48,25 +64,42 @@ class World:
         self.scene = scene or build_scene(config)
         self.model = mujoco.MjModel.from_xml_string(self.scene.xml)
         self.data = mujoco.MjData(self.model)
-        self.uav_body = self.model.body(UAV1_BODY).id
-        self.uav_geom = self.model.geom(UAV1_GEOM).id
+        self.seekers = [self._seeker(name) for name in config.seeker_names]
         self.person_mocap = int(self.model.body_mocapid[self.model.body(PERSON_BODY).id])
         # geom id -> obstacle kind ("" for geoms that are not obstacles).
         self.geom_kind = [""] * self.model.ngeom
         for name, kind in self.scene.geom_kinds.items():
             self.geom_kind[self.model.geom(name).id] = kind
         self.geom_kind[self.model.geom("person_body").id] = "person"
-        self.controller = VelocityController(
-            mass_kg=float(self.model.body_subtreemass[self.uav_body]),
-            inertia_kgm2=tuple(float(v) for v in self.model.body_inertia[self.uav_body]),
-            altitude_m=config.uav1_altitude_m,
-        )
+        for seeker in self.seekers:  # what one seeker is to another
+            self.geom_kind[seeker.geom] = UAV_KIND
+        self._hulls = {seeker.geom for seeker in self.seekers}
         self.person_xy = np.zeros(2)
         self.layout_seed = config.layout_seed
         """The city shown now (``set_city`` changes it)."""
         self._pool = CityPool(self.model, self.scene.pool) if self.scene.pool else None
         if self._pool is not None and self.scene.city is not None:
             self._pool.paint(self.scene.city)  # parks the empty slots out of contact
+
+    def _seeker(self, name: str) -> Seeker:
+        body = self.model.body(name).id
+        joint = int(self.model.body_jntadr[body])
+        controller = VelocityController(
+            mass_kg=float(self.model.body_subtreemass[body]),
+            inertia_kgm2=tuple(float(v) for v in self.model.body_inertia[body]),
+            altitude_m=self.config.uav1_altitude_m,
+        )
+        return Seeker(name, body, self.model.geom(hull_geom(name)).id, int(self.model.jnt_qposadr[joint]),
+                      int(self.model.jnt_dofadr[joint]), controller)
+
+    @property
+    def controller(self) -> VelocityController:
+        """UAV 1's (the first seeker's) controller."""
+        return self.seekers[0].controller
+
+    @controller.setter
+    def controller(self, controller: VelocityController) -> None:
+        self.seekers[0].controller = controller
 
     # -- cities ---------------------------------------------------------------------
     def set_city(self, layout_seed: int) -> None:
@@ -80,39 +113,61 @@ class World:
         self.layout_seed = layout_seed
 
     # -- placement ------------------------------------------------------------------
-    def reset(self, uav_xy: np.ndarray, uav_yaw: float, person_xy: np.ndarray,
+    def reset(self, uav_xy: np.ndarray, uav_yaw: float | Sequence[float], person_xy: np.ndarray,
               person_yaw: float) -> None:
+        """Place the seekers (``uav_xy``: (2,) for one, (K, 2) for K; ``uav_yaw`` a number or K of them) and the
+        person, at rest."""
+        seekers_xy = np.asarray(uav_xy, dtype=np.float64).reshape(-1, 2)
+        yaws = [float(y) for y in np.atleast_1d(np.asarray(uav_yaw, dtype=np.float64))]
+        if len(seekers_xy) != len(self.seekers) or len(yaws) != len(self.seekers):
+            raise ValueError(f"{len(self.seekers)} seekers need as many positions and yaws, got {len(seekers_xy)} "
+                             f"and {len(yaws)}")
         mujoco.mj_resetData(self.model, self.data)
         qpos = self.data.qpos
-        qpos[0:3] = (uav_xy[0], uav_xy[1], self.config.uav1_altitude_m)
-        qpos[3:7] = (math.cos(uav_yaw / 2), 0.0, 0.0, math.sin(uav_yaw / 2))
+        for seeker, xy, yaw in zip(self.seekers, seekers_xy, yaws, strict=True):
+            a = seeker.qpos
+            qpos[a:a + 3] = (xy[0], xy[1], self.config.uav1_altitude_m)
+            qpos[a + 3:a + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+            seeker.controller.reset()
         self.data.mocap_pos[self.person_mocap] = (person_xy[0], person_xy[1], 0.0)
         self.data.mocap_quat[self.person_mocap] = (math.cos(person_yaw / 2), 0, 0,
                                                    math.sin(person_yaw / 2))
         self.person_xy = np.asarray(person_xy, dtype=np.float64).copy()
-        self.controller.reset()
         mujoco.mj_forward(self.model, self.data)
 
     # -- dynamics -------------------------------------------------------------------
-    def uav_state(self) -> RigidBodyState:
+    def uav_state(self, seeker: int = 0) -> RigidBodyState:
+        """Seeker ``seeker``'s state (0: UAV 1)."""
         qpos, qvel = self.data.qpos, self.data.qvel
+        a, d = self.seekers[seeker].qpos, self.seekers[seeker].qvel
         return RigidBodyState(
-            position=qpos[0:3].copy(),
-            velocity=qvel[0:3].copy(),  # free joint: linear velocity in the world frame
-            rpy=rpy_from_quaternion(qpos[3:7]),
-            body_rates=qvel[3:6].copy(),  # free joint: angular velocity in the body frame
+            position=qpos[a:a + 3].copy(),
+            velocity=qvel[d:d + 3].copy(),  # free joint: linear velocity in the world frame
+            rpy=rpy_from_quaternion(qpos[a + 3:a + 7]),
+            body_rates=qvel[d + 3:d + 6].copy(),  # free joint: angular velocity in the body frame
         )
 
     def step(self, forward_mps: float, yaw_rate_rad_s: float) -> str | None:
-        """Advance one decision; return the kind of obstacle UAV 1 touched, if any."""
+        """Advance one decision with UAV 1's command (any other seeker hovers); return the kind of obstacle a seeker
+        touched, if any."""
+        return self.step_team([(forward_mps, yaw_rate_rad_s)] + [(0.0, 0.0)] * (len(self.seekers) - 1))
+
+    def step_team(self, commands: Sequence[tuple[float, float]]) -> str | None:
+        """Advance one decision with each seeker's (forward m/s, yaw rate rad/s), in team order; return the kind of
+        obstacle (or ``uav``: another seeker) a seeker touched, if any."""
+        if len(commands) != len(self.seekers):
+            raise ValueError(f"{len(self.seekers)} seekers need as many commands, got {len(commands)}")
         touched: set[str] = set()
         dt = self.config.physics_timestep_s
-        data, wrench = self.data, self.data.xfrc_applied[self.uav_body]
+        data = self.data
+        wrenches = [data.xfrc_applied[s.body] for s in self.seekers]
         for _ in range(self.config.physics_steps_per_decision):
-            force, moment = self.controller(data.qpos[0:7].tolist(), data.qvel[0:6].tolist(),
-                                            forward_mps, yaw_rate_rad_s, dt)
-            wrench[0:3] = force
-            wrench[3:6] = moment
+            for seeker, wrench, (forward_mps, yaw_rate_rad_s) in zip(self.seekers, wrenches, commands, strict=True):
+                a, d = seeker.qpos, seeker.qvel
+                force, moment = seeker.controller(data.qpos[a:a + 7].tolist(), data.qvel[d:d + 6].tolist(),
+                                                  forward_mps, yaw_rate_rad_s, dt)
+                wrench[0:3] = force
+                wrench[3:6] = moment
             mujoco.mj_step(self.model, data)
             if data.ncon:
                 touched |= self._touching()
@@ -128,11 +183,12 @@ class World:
     def _touching(self) -> set[str]:
         kinds: set[str] = set()
         contact = self.data.contact
+        hulls = self._hulls
         for i in range(self.data.ncon):
             g1, g2 = int(contact.geom1[i]), int(contact.geom2[i])
-            if g1 == self.uav_geom:
+            if g1 in hulls:
                 other = g2
-            elif g2 == self.uav_geom:
+            elif g2 in hulls:
                 other = g1
             else:
                 continue
@@ -140,12 +196,19 @@ class World:
                 kinds.add(self.geom_kind[other])
         return kinds
 
-    def uav_xy(self) -> np.ndarray:
-        return self.data.qpos[0:2].copy()
+    def uav_xy(self, seeker: int = 0) -> np.ndarray:
+        """Seeker ``seeker``'s horizontal position (0: UAV 1)."""
+        a = self.seekers[seeker].qpos
+        return self.data.qpos[a:a + 2].copy()
+
+    def distances(self) -> list[float]:
+        """Horizontal distance from each seeker to the person, metres, in team order."""
+        qpos = self.data.qpos
+        return [float(np.hypot(*(qpos[s.qpos:s.qpos + 2] - self.person_xy))) for s in self.seekers]
 
     def distance(self) -> float:
-        """Horizontal distance from UAV 1 to the person, metres."""
-        return float(np.hypot(*(self.data.qpos[0:2] - self.person_xy)))
+        """Horizontal distance from the closest seeker (UAV 1 alone by default) to the person, metres."""
+        return min(self.distances())
 
 
 class CityPool:

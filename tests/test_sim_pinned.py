@@ -106,7 +106,7 @@ def trace(config: SimConfig, seeds: tuple[int, ...], steps: int, policy: str) ->
 def test_one_seeker_one_observer_is_the_recorded_task(case):
     fields, seeds, steps, policy = CASES[case]
     config = SimConfig(**fields)
-    assert (getattr(config, "seekers", 1), getattr(config, "observers", 1)) == (1, 1)
+    assert (config.seekers, config.observers) == (1, 1)
     assert trace(config, seeds, steps, policy) == RECORDED[case]
 
 

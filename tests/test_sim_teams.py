@@ -1,0 +1,145 @@
+"""Teams of any size in the urban search env: K seekers and M observers (``SimConfig.seekers``, ``observers``)."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from pettingzoo.test import parallel_api_test  # noqa: E402
+
+from simulator.config import MAX_OBSERVERS, MAX_SEEKERS, SimConfig  # noqa: E402
+from simulator.env import UrbanSearchEnv  # noqa: E402
+
+HOVER = np.zeros(2, np.float32)
+
+
+@pytest.mark.parametrize("field,value", [("seekers", 0), ("seekers", MAX_SEEKERS + 1), ("observers", -1),
+                                         ("observers", MAX_OBSERVERS + 1), ("seekers", True), ("observers", 1.5)])
+def test_a_bad_team_is_refused_by_name(field, value):
+    with pytest.raises(ValueError, match=f"SimConfig.{field}="):
+        SimConfig(**{field: value})
+
+
+def test_names_follow_from_k_and_m():
+    assert SimConfig().agent_names == ("uav1", "uav2")
+    team = SimConfig(seekers=2, observers=2)
+    assert team.agent_names == ("uav1", "uav2", "uav3", "uav4")
+    assert (team.seeker_names, team.observer_names) == (("uav1", "uav2"), ("uav3", "uav4"))
+    assert SimConfig(seekers=3, observers=0).agent_names == ("uav1", "uav2", "uav3")
+
+
+@pytest.mark.parametrize("m", range(1, MAX_OBSERVERS + 1))
+def test_the_observers_views_cover_the_square(m):
+    config = SimConfig(observers=m)
+    h = config.top_view_half_extent_m
+    views = config.observer_views()
+    assert len(views) == m
+    grid = np.linspace(-h, h, 53)
+    for x in grid:
+        for y in grid:
+            assert any(abs(x - cx) <= half + 1e-9 and abs(y - cy) <= half + 1e-9 for cx, cy, half in views), (x, y)
+    if m == 1:
+        assert views == ((0.0, 0.0, h),)  # UAV 2's view, as it always was
+    if m == 4:  # one quadrant each
+        assert sorted(views) == sorted((sx * h / 2, sy * h / 2, h / 2) for sx in (-1, 1) for sy in (-1, 1))
+
+
+@pytest.mark.parametrize("observation", ["camera", "ground_truth"])
+def test_a_team_of_two_seekers_and_two_observers_steps(observation):
+    env = UrbanSearchEnv(SimConfig(seekers=2, observers=2, observation=observation))
+    try:
+        assert env.possible_agents == ["uav1", "uav2", "uav3", "uav4"]
+        for seeker in ("uav1", "uav2"):
+            assert env.action_space(seeker).shape == (2,)
+        for observer in ("uav3", "uav4"):
+            assert env.action_space(observer).shape == (0,)
+        if observation == "camera":
+            assert env.observation_space("uav2")["image"].shape == (3, 48, 96)
+            assert env.observation_space("uav2")["state"].shape == (36,)
+            assert env.observation_space("uav4")["image"].shape == (3, 96, 96)
+        else:
+            assert env.observation_space("uav2").shape == (36,)
+            assert env.observation_space("uav3").shape == (2 + 2 * 2,)
+        assert env.state_space.shape == (2 * 12 + 2 + 3 * 2 + 1,)
+        parallel_api_test(env, num_cycles=30)
+        obs, _ = env.reset(seed=5)
+        obs, rewards, *_ = env.step({"uav1": np.array([1.0, 0.0], np.float32), "uav2": HOVER})
+        assert len(set(rewards.values())) == 1  # the team reward
+        state = obs["uav1"] if observation == "ground_truth" else obs["uav1"]["state"]
+        other = obs["uav2"] if observation == "ground_truth" else obs["uav2"]["state"]
+        np.testing.assert_array_equal(state[-12:], env.world.uav_state(0).vector())
+        np.testing.assert_array_equal(other[-12:], env.world.uav_state(1).vector())
+        assert np.linalg.norm(state[-12:][3:5]) > np.linalg.norm(other[-12:][3:5])  # uav1 flies, uav2 hovers
+        assert env.state().shape == env.state_space.shape
+    finally:
+        env.close()
+
+
+def _magenta(image: np.ndarray) -> int:
+    r, g, b = image.astype(int)
+    return int(((r > 180) & (g < 90) & (b > 180)).sum())
+
+
+def test_two_observers_see_different_parts():
+    env = UrbanSearchEnv(SimConfig(seekers=2, observers=2))
+    gt = UrbanSearchEnv(SimConfig(seekers=2, observers=2, observation="ground_truth"))
+    try:
+        start = {"uav_xy": [(0.0, -10.0), (0.0, 10.0)]}
+        for person, sees, blind in (((-11.0, 1.0), "uav3", "uav4"), ((11.0, -1.0), "uav4", "uav3")):
+            obs, _ = env.reset(seed=0, options={**start, "person_xy": person})
+            assert _magenta(obs[sees]["image"]) >= 5 and _magenta(obs[blind]["image"]) == 0, person
+            obs, _ = gt.reset(seed=0, options={**start, "person_xy": person})
+            np.testing.assert_allclose(obs[sees][:2], person)
+            np.testing.assert_array_equal(obs[blind][:2], (0.0, 0.0))
+            np.testing.assert_allclose(obs[blind][2:], [0.0, -10.0, 0.0, 10.0])  # every seeker's x, y
+    finally:
+        env.close()
+        gt.close()
+
+
+def test_which_observer_sees_the_person_changes_between_episodes():
+    env = UrbanSearchEnv(SimConfig(observers=4, observation="ground_truth"))
+    seen_by = set()
+    for seed in range(30):
+        obs, _ = env.reset(seed=seed)
+        seeing = [a for a in env.observers if np.any(obs[a][:2] != 0)]
+        assert seeing, seed  # someone always sees it: the views cover the roads
+        seen_by.update(seeing)
+    assert len(seen_by) == 4
+
+
+def test_success_when_any_seeker_reaches_the_person():
+    env = UrbanSearchEnv(SimConfig(seekers=2, observers=1, observation="ground_truth"))
+    env.reset(seed=0, options={"uav_xy": [(-10.0, 0.0), (8.0, 0.0)], "uav_yaw": [0.0, np.pi],
+                               "person_xy": (4.0, 0.0)})
+    assert env.world.distances() == pytest.approx([14.0, 4.0])
+    for _ in range(20):
+        _, _, _, _, infos = env.step({"uav1": HOVER, "uav2": np.array([1.0, 0.0], np.float32)})
+        if not env.agents:
+            break
+    assert infos["uav1"]["success"] and infos["uav1"]["reason"] == "success"
+    assert infos["uav1"]["distance"] == pytest.approx(min(env.world.distances()))
+    assert env.world.distances()[0] > 10  # uav1 never moved: uav2 found the person
+
+
+def test_seekers_collide_with_each_other():
+    env = UrbanSearchEnv(SimConfig(seekers=2, observers=0, observation="ground_truth"))
+    env.reset(seed=0, options={"uav_xy": [(-3.0, 0.0), (3.0, 0.0)], "uav_yaw": [0.0, np.pi],
+                               "person_xy": (0.0, 10.0)})
+    forward = np.array([1.0, 0.0], np.float32)
+    for _ in range(40):
+        _, _, _, _, infos = env.step({"uav1": forward, "uav2": forward})
+        if not env.agents:
+            break
+    assert infos["uav1"]["reason"] == "collision" and infos["uav1"]["collision"] == "uav"
+
+
+def test_drawn_seekers_start_apart_and_away_from_the_person():
+    config = SimConfig(seekers=4, observers=0, observation="ground_truth")
+    env = UrbanSearchEnv(config)
+    for seed in range(10):
+        env.reset(seed=seed)
+        xy = [env.world.uav_xy(i) for i in range(4)]
+        assert min(env.world.distances()) >= config.min_start_distance_m
+        assert min(np.hypot(*(a - b)) for i, a in enumerate(xy) for b in xy[i + 1:]) >= 2 * config.spawn_clearance_m
