@@ -1,12 +1,14 @@
 """Deterministic lockstep: the distributed roles learn exactly what the one-process trainer learns.
 
-Simulator, both agents and the critic run as nodes on real loopback Zenoh (threads of this
+Simulator, the agents and the critic run as nodes on real loopback Zenoh (threads of this
 process, each with its own session); after the same K env steps their actor and critic
-parameters must equal the serial trainer's, to float tolerance.
+parameters must equal the serial trainer's, to float tolerance. The two-agent task (one seeker, one
+observer) and teams of three (two seekers and an observer; a seeker and two observers) are covered.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 from pathlib import Path
@@ -37,7 +39,6 @@ from protocol.ports import free_port
 from simulator.config import SimConfig
 from simulator.node import SimNode, SimNodeConfig
 
-TEAM = ["uav1", "uav2"]
 K = 60
 EPISODES = {"max_episode_steps": 25, "success_radius_m": 9.0, "min_start_distance_m": 9.5}
 """Short episodes with a wide success radius: the K steps cross a truncation (step 25) and a termination."""
@@ -45,9 +46,10 @@ CHECKPOINT_AT = 31
 """Mid-episode, at a weight sending of the actors at the critic (10, 17, 24, 31, ...)."""
 
 
-def training(observation: str) -> SerialConfig:
+def training(observation: str, seekers: int = 1, observers: int = 1) -> SerialConfig:
     return SerialConfig(
-        env_kwargs=json.dumps({"observation": observation, "reward": "shaped", **EPISODES}),
+        env_kwargs=json.dumps({"observation": observation, "reward": "shaped", "seekers": seekers,
+                               "observers": observers, **EPISODES}),
         total_steps=K,
         eval_every=0,
         checkpoint_every=0,
@@ -98,16 +100,20 @@ def _assert_states_close(mine: Any, theirs: Any, where: str = "", skip: tuple[st
 
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=CUDA)])
-@pytest.mark.parametrize(("observation", "wire", "actors", "message_gradient", "reconstruction", "relabel"), [
-    ("ground_truth", "float32", "agents", "critic", 0.0, False), ("camera", "float32", "agents", "critic", 0.0, False),
-    ("ground_truth", "float16", "agents", "critic", 0.0, False),
-    ("ground_truth", "float16", "critic", "critic", 0.0, False),
-    ("ground_truth", "float16", "critic", "listeners", 0.0, False),
-    ("ground_truth", "float32", "agents", "critic", 10.0, False),
-    ("ground_truth", "float16", "critic", "critic", 10.0, True)])
+@pytest.mark.parametrize(("observation", "wire", "actors", "message_gradient", "reconstruction", "relabel", "team"), [
+    ("ground_truth", "float32", "agents", "critic", 0.0, False, (1, 1)),
+    ("camera", "float32", "agents", "critic", 0.0, False, (1, 1)),
+    ("ground_truth", "float16", "agents", "critic", 0.0, False, (1, 1)),
+    ("ground_truth", "float16", "critic", "critic", 0.0, False, (1, 1)),
+    ("ground_truth", "float16", "critic", "listeners", 0.0, False, (1, 1)),
+    ("ground_truth", "float32", "agents", "critic", 10.0, False, (1, 1)),
+    ("ground_truth", "float16", "critic", "critic", 10.0, True, (1, 1)),
+    # teams of three: (seekers, observers)
+    ("ground_truth", "float32", "agents", "critic", 0.0, False, (2, 1)),
+    ("ground_truth", "float16", "critic", "listeners", 0.0, False, (1, 2))])
 def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, observation: str, wire: str, actors: str,
                                                     message_gradient: str, reconstruction: float, relabel: bool,
-                                                    device: str) -> None:
+                                                    team: tuple[int, int], device: str) -> None:
     """float16 on the wire: the serial trainer rounds actions and Q-gradients as the wire does, so the
     parameters still agree (without that rounding they drift apart after the first actor round). Actors
     trained at the critic: its copies learn what the serial trainer's learn, and the agents act with the weights
@@ -115,7 +121,11 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
     listeners there, with the messages coding their speakers' observations (at the agents, and at the critic
     with the replay's messages relabelled). The critic's checkpoint mid-run holds the serial trainer's state after
     the same step: it is saved once the step is done, never halfway."""
-    run = training(observation)
+    seekers, observers = team
+    run = training(observation, seekers, observers)
+    sim_config = SimConfig(observation=observation, reward="shaped", seed=3, seekers=seekers, observers=observers,
+                           **EPISODES)
+    names = list(sim_config.agent_names)
     config = run.train  # the learning settings the serial trainer and every role share
     config.update_wire_dtype = wire
     config.actors_learn_at = actors
@@ -141,7 +151,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
     def agent_node(agent: str):
         settings = AgentNodeSettings(
             agent_id=agent,
-            team=TEAM,
+            team=names,
             lockstep=True,
             learning_starts=config.learning_starts,
             encoder_every=config.encoder_every,
@@ -152,7 +162,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
 
         def make(spaces):
             with build_lock:
-                return make_agent_learner(config, TEAM, agent, spaces, on)
+                return make_agent_learner(config, names, agent, spaces, on)
 
         return NodeThread(
             Role.AGENT,
@@ -168,10 +178,10 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
 
     def make_copies_locked(layouts):
         with build_lock:
-            return actor_copies(config, TEAM, layouts, on)
+            return actor_copies(config, names, layouts, on)
 
     critic_settings = CriticNodeSettings(
-        team=TEAM,
+        team=names,
         seed=config.seed,
         learning_starts=config.learning_starts,
         updates_per_step=config.updates_per_step,
@@ -188,7 +198,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
             run=RUN,
             bus=BusConfig(listen=[f"tcp/127.0.0.1:{hub}"]),
             timeout_s=60,
-            sim=SimConfig(observation=observation, reward="shaped", seed=config.seed, **EPISODES),
+            sim=dataclasses.replace(sim_config, seed=config.seed),
         ),
         stop=sim_stop,
         episode_seed=episode_seed,
@@ -201,7 +211,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
         lambda rt: CriticNode(rt, critic_settings, make_critic_locked, make_copies_locked),
         connect=[f"tcp/127.0.0.1:{hub}"],
     )
-    agents = {a: agent_node(a) for a in TEAM}
+    agents = {a: agent_node(a) for a in names}
     done = threading.Event()
     with open_session(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{hub}"])) as watcher:
         progress = Inbox(
@@ -234,10 +244,10 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
         ends = {(o.message.step, o.message.terminated, o.message.truncated) for o in outcomes.drain()
                 if o.message.terminated or o.message.truncated}
         outcomes.undeclare()
-    # The ground-truth run crosses a truncation (step 25) and a termination (step 36); the camera
-    # policy's episodes differ and end by the time limit (steps 25 and 51).
+    # The ground-truth run of the two-agent task crosses a truncation (step 25) and a termination (step 36); the
+    # camera policy's episodes differ and end by the time limit (steps 25 and 51), as the teams of three do.
     assert any(trunc for _, _, trunc in ends), ends
-    if observation == "ground_truth":
+    if observation == "ground_truth" and team == (1, 1):
         assert any(term for _, term, _ in ends), ends
     sim_stop.set()
     for node in (critic, *agents.values()):
@@ -250,10 +260,10 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
     streams = {rates.key.split("/")[-1] for rates in critic.runtime.meter.rates()}
     for rates in critic.runtime.meter.rates():
         if rates.key.endswith("/q_gradient"):
-            values = 16 * critic.node.action_dims[TEAM.index(rates.key.split("/")[3])]  # M=16 rows
+            values = 16 * critic.node.action_dims[names.index(rates.key.split("/")[3])]  # M=16 rows
             assert values * bytes_per_value < rates.size_mean < values * bytes_per_value + 160, rates
         if rates.key.endswith("/actor_weights"):
-            values = critic.node.copies[TEAM.index(rates.key.split("/")[3])].actor_weights_size()
+            values = critic.node.copies[names.index(rates.key.split("/")[3])].actor_weights_size()
             assert values * bytes_per_value < rates.size_mean < values * bytes_per_value + 160, rates
     assert critic.node.critic.updates == serial.critic.updates > 0
     node_saved = load_checkpoint(tmp_path / f"critic.pt.{CHECKPOINT_AT}")
@@ -274,7 +284,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
         # No update round crossed the bus; the weights went out at 10, 17, ..., 59 transitions.
         assert "actor_weights" in streams and not streams & {"batch_request", "q_gradient"}, streams
         assert final.gradients == 8
-        for i, agent in enumerate(TEAM):
+        for i, agent in enumerate(names):
             copy, reference = critic.node.copies[i], serial.copies[i]
             assert copy.actor_updates == reference.actor_updates > 0
             # The copy has taken in the observation the agents act on next too (the serial copy will as it acts).
@@ -294,7 +304,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
                 assert acting.actor.norm.count >= serial_acting.actor.norm.count > 1
         return
     assert "actor_weights" not in streams, streams
-    for i, agent in enumerate(TEAM):
+    for i, agent in enumerate(names):
         distributed, reference = agents[agent].node.learner, serial.agents[i]
         assert distributed.actor_updates == reference.actor_updates > 0
         for mine, theirs in zip(distributed.actor.parameters(), reference.actor.parameters(), strict=True):

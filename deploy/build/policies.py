@@ -145,8 +145,8 @@ def _load_up(run_dir: Path, require_consistent: bool, device: torch.device, step
         raise FileNotFoundError(f"{run_dir}/config.toml is missing: not an l2c up run folder")
     saved = load_toml(run_dir / "config.toml")  # l2c up's UpConfig: only its team, task and learning are read here
     learning, _ = split_saved(saved.get("train", {}))  # runs written before the split kept serial fields there
-    team = list(saved.get("team", ["uav1", "uav2"]))
     sim = build(SimConfig, saved.get("sim", {}), "sim.")
+    team = list(saved.get("team") or sim.agent_names)
     train = build(LearnConfig, learning, "train.")
     folder = run_dir / "checkpoints"
     if require_consistent or step is not None:

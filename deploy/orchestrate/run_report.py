@@ -13,7 +13,7 @@ from deploy.orchestrate.in_run_eval import UpEvaluator
 from deploy.orchestrate.supervised_run import RunEnd
 from deploy.orchestrate.supervisor import RoleProcess, Supervisor
 from deploy.orchestrate.watcher import RunWatcher
-from deploy.report.bandwidth import ImageSizes, run_image_sizes, write_report
+from deploy.report.bandwidth import CameraCounts, ImageSizes, run_camera_counts, run_image_sizes, write_report
 from deploy.report.curves import plot_learning_curve
 
 log = logging.getLogger("l2c.up")
@@ -41,10 +41,19 @@ def saved_image_sizes(folder: Path) -> ImageSizes | None:
         return None
 
 
+def saved_camera_counts(folder: Path) -> CameraCounts | None:
+    """How many front and top cameras the run's team carries, from its config.toml (None: no file)."""
+    try:
+        return run_camera_counts(load_toml(folder / "config.toml").get("sim", {}))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def write_run_report(folder: Path, end: RunEnd, watcher: RunWatcher, supervisor: Supervisor,
                      roles: list[RoleProcess], history: list[dict[str, Any]]) -> dict[str, Any]:
     """report/: the bandwidth figures, summary.json and learning_curve.png; returns the summary."""
-    figures = write_report(watcher.meter(), folder / "report", image_sizes=saved_image_sizes(folder))
+    figures = write_report(watcher.meter(), folder / "report", image_sizes=saved_image_sizes(folder),
+                           camera_counts=saved_camera_counts(folder))
     at_paper = figures["raw_images_to_network_ratio_at_paper_sizes"]
     summary: dict[str, Any] = {
         "bench": "up", "status": end.status, "env_steps": watcher.env_steps,

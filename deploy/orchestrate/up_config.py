@@ -38,8 +38,9 @@ class UpConfig:
     groups: int = 1
     """Rollout groups: simulator processes, each an independent copy of the task with its own episodes (seeded
     apart), all feeding the one critic; each agent process serves every group (one actor per agent)."""
-    team: list[str] = field(default_factory=lambda: ["uav1", "uav2"])
-    """Agent ids, in the critic's order; must be the simulator's agents."""
+    team: list[str] = field(default_factory=list)
+    """Agent ids, in the critic's order; must be the simulator's agents (empty: the simulator's, in its order:
+    the --sim-seekers uav1 .. uavK, then the --sim-observers; uav1 uav2 by default)."""
     lockstep: bool = True
     """Deterministic lockstep (agents wait for the critic's update round before acting); otherwise free-running:
     agents act at once, waiting only to stay within 32 steps of what the critic has stored."""
@@ -99,11 +100,13 @@ class UpConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.eval_episodes < 1:
             raise ValueError(f"eval_episodes must be >= 1, got {self.eval_episodes}")
+        if not self.team:
+            self.team = list(self.sim.agent_names)
         RoleConfig(run=self.run, team=self.team)  # same checks as the roles will make
-        from simulator.env import AGENTS
-
-        if sorted(self.team) != sorted(AGENTS):  # otherwise the roles would wait for each other for ever
-            raise ValueError(f"team {self.team} must list the simulator's agents {list(AGENTS)} (in any order)")
+        agents = list(self.sim.agent_names)
+        if sorted(self.team) != sorted(agents):  # otherwise the roles would wait for each other for ever
+            raise ValueError(f"team {self.team} must list the simulator's agents {agents} (in any order; "
+                             f"--sim-seekers {self.sim.seekers} --sim-observers {self.sim.observers})")
         if self.secure and self.bus.zenoh_config_file:
             raise ValueError("secure and bus.zenoh_config_file exclude each other: --secure writes each role's "
                              "Zenoh config itself")

@@ -3,7 +3,8 @@
 The raw-images ratio (raw image bytes / network bytes) holds at the run's own image sizes, which the report
 names; beside it, what the ratio would be at the paper's sizes: the network bytes per step do not grow with the
 images (only features cross the network), so it is the paper's raw image bytes per step over the same network
-bytes per step.
+bytes per step. A team of K seekers and M observers carries K front cameras and M top cameras (``CameraCounts``):
+the raw bytes of both ratios count every one of them.
 """
 
 from __future__ import annotations
@@ -21,8 +22,12 @@ from simulator.config import PRESET_IMAGE_SIZES
 ImageSizes = dict[str, tuple[int, int, int]]
 """Camera name -> (C, H, W) of its uint8 images."""
 
+CameraCounts = dict[str, int]
+"""Camera name -> how many agents of the team carry it (a name left out: one)."""
+
 CAMERA_CHANNELS = {"front": 3, "top": 3}
-"""UAV 1's front camera sends 3 stacked grayscale frames, UAV 2's top camera RGB (``simulator.env``)."""
+"""A seeker's (UAV 1's) front camera sends 3 stacked grayscale frames, an observer's (UAV 2's) top camera RGB
+(``simulator.env``)."""
 
 PAPER_IMAGE_SIZES: ImageSizes = {
     camera: (CAMERA_CHANNELS[camera], PRESET_IMAGE_SIZES["paper"][f"{camera}_height"],
@@ -30,13 +35,19 @@ PAPER_IMAGE_SIZES: ImageSizes = {
 """The paper's cameras: front 3x100x200, top 3x200x200."""
 
 
-def image_pixel_bytes(sizes: ImageSizes) -> int:
-    """Bytes of one uint8 image of every camera (one env step's raw images, headers left out)."""
-    return sum(math.prod(shape) for shape in sizes.values())
+def image_pixel_bytes(sizes: ImageSizes, counts: CameraCounts | None = None) -> int:
+    """Bytes of one uint8 image of every camera of the team (one env step's raw images, headers left out)."""
+    counts = counts or {}
+    return sum(counts.get(camera, 1) * math.prod(shape) for camera, shape in sizes.items())
 
 
 PAPER_RAW_IMAGE_BYTES_PER_STEP = image_pixel_bytes(PAPER_IMAGE_SIZES)
-"""180,000: one frame of both cameras at the paper's sizes."""
+"""180,000: one frame of both cameras of the two-agent task at the paper's sizes."""
+
+
+def run_camera_counts(sim: Mapping[str, Any]) -> CameraCounts:
+    """How many front cameras (seekers) and top cameras (observers) a run's simulator settings carry."""
+    return {"front": int(sim.get("seekers", 1)), "top": int(sim.get("observers", 1))}
 
 
 def run_image_sizes(sim: Mapping[str, Any]) -> ImageSizes | None:
@@ -50,11 +61,15 @@ def run_image_sizes(sim: Mapping[str, Any]) -> ImageSizes | None:
             for camera, channels in CAMERA_CHANNELS.items()}
 
 
-def sizes_text(sizes: ImageSizes | None) -> str:
-    """``front 3x48x96 + top 3x96x96`` ("unknown" without sizes)."""
+def sizes_text(sizes: ImageSizes | None, counts: CameraCounts | None = None) -> str:
+    """``front 3x48x96 + top 3x96x96``, ``2 x front 3x48x96 + 2 x top 3x96x96`` for two of each ("unknown" without
+    sizes; a camera no agent carries is left out)."""
     if not sizes:
         return "unknown"
-    return " + ".join(f"{camera} {'x'.join(str(d) for d in shape)}" for camera, shape in sizes.items())
+    counts = counts or {}
+    return " + ".join(("" if counts.get(camera, 1) == 1 else f"{counts[camera]} x ")
+                      + f"{camera} {'x'.join(str(d) for d in shape)}"
+                      for camera, shape in sizes.items() if counts.get(camera, 1) > 0)
 
 
 def raw_image_bytes(meter: BandwidthMeter) -> int:
@@ -67,22 +82,25 @@ def raw_image_bytes(meter: BandwidthMeter) -> int:
     return total
 
 
-def report_figures(meter: BandwidthMeter, image_sizes: ImageSizes | None = None) -> dict[str, Any]:
+def report_figures(meter: BandwidthMeter, image_sizes: ImageSizes | None = None,
+                   camera_counts: CameraCounts | None = None) -> dict[str, Any]:
     """Totals per link, and how many times fewer bytes the network carries than raw images would: at the run's
-    image sizes (``image_sizes``, when known) and at the paper's."""
+    image sizes (``image_sizes``, when known) and at the paper's, for the team's cameras (``camera_counts``; one
+    of each by default)."""
     figures: dict[str, Any] = dict(meter.summary())
     raw = raw_image_bytes(meter)
     network = meter.total_bytes(Link.NETWORK)
     figures["raw_image_bytes"] = raw
     figures["raw_image_bytes_per_step"] = raw / meter.env_steps if meter.env_steps else 0.0
     figures["raw_images_to_network_ratio"] = raw / network if network else 0.0
-    figures["image_sizes"] = sizes_text(image_sizes) if image_sizes else ("none (no camera)" if not raw else "unknown")
-    figures["paper_image_sizes"] = sizes_text(PAPER_IMAGE_SIZES)
-    figures["paper_raw_image_bytes_per_step"] = PAPER_RAW_IMAGE_BYTES_PER_STEP
+    figures["image_sizes"] = (sizes_text(image_sizes, camera_counts) if image_sizes
+                              else ("none (no camera)" if not raw else "unknown"))
+    figures["paper_image_sizes"] = sizes_text(PAPER_IMAGE_SIZES, camera_counts)
+    paper_raw = image_pixel_bytes(PAPER_IMAGE_SIZES, camera_counts)
+    figures["paper_raw_image_bytes_per_step"] = paper_raw
     per_step = figures["network_bytes_per_step"]
     # Only a run with cameras sends features for images; a ground-truth run's network bytes say nothing about them.
-    figures["raw_images_to_network_ratio_at_paper_sizes"] = (
-        PAPER_RAW_IMAGE_BYTES_PER_STEP / per_step if raw and per_step else None)
+    figures["raw_images_to_network_ratio_at_paper_sizes"] = paper_raw / per_step if raw and per_step else None
     figures["topics"] = {
         r.key: {"link": r.link.value, "total_bytes": r.total_bytes, "messages": r.total_messages,
                 "bytes_per_step": r.bytes_per_step, "size_mean_bytes": r.size_mean}
@@ -93,13 +111,13 @@ def report_figures(meter: BandwidthMeter, image_sizes: ImageSizes | None = None)
 
 def write_report(meter: BandwidthMeter, folder: str | Path, title: str = "bandwidth",
                  sender_totals: dict[str, tuple[int, int]] | None = None,
-                 image_sizes: ImageSizes | None = None) -> dict[str, Any]:
+                 image_sizes: ImageSizes | None = None, camera_counts: CameraCounts | None = None) -> dict[str, Any]:
     """Writes ``<title>.txt``, ``<title>.json`` and ``<title>.png`` into ``folder``; ``sender_totals``
     (key -> (bytes, messages) since each sender started, from their traffic reports) go into the JSON;
-    ``image_sizes``: the run's cameras, named beside its raw-images ratio."""
+    ``image_sizes`` and ``camera_counts``: the run's cameras, named beside its raw-images ratio."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    figures = report_figures(meter, image_sizes)
+    figures = report_figures(meter, image_sizes, camera_counts)
     if sender_totals:
         figures["sender_totals"] = {key: {"total_bytes": nbytes, "messages": messages}
                                     for key, (nbytes, messages) in sorted(sender_totals.items())}

@@ -1,6 +1,7 @@
 """Evaluation videos: browser-playable H.264 MP4 (imageio-ffmpeg's own ffmpeg, libx264, yuv420p).
 
-Each frame: [third-person view | UAV 1 front camera | UAV 2 top view] above an info strip with the
+Each frame: [third-person view | every seeker's front camera | every observer's top view] (one of each: UAV 1
+and UAV 2; a team too wide for one row of MAX_VIEWS_WIDTH pixels takes several) above an info strip with the
 step, distance, return and outcome, and each agent's message of this step as a small bar chart
 (one bar per component, up for positive, down for negative, full height at +-1).
 """
@@ -22,7 +23,8 @@ BAR_HALF_HEIGHT = 30
 POSITIVE = (60, 200, 255)   # RGB of a positive message component
 NEGATIVE = (255, 140, 40)   # RGB of a negative one
 TEXT = (255, 255, 255)
-PANEL_TITLES = ("third person", "UAV 1 front camera", "UAV 2 top camera")
+MAX_VIEWS_WIDTH = 1920
+"""Views wider than this in one row wrap onto the next row (teams of many agents)."""
 
 
 def _fit(image: np.ndarray, height: int) -> np.ndarray:
@@ -32,25 +34,46 @@ def _fit(image: np.ndarray, height: int) -> np.ndarray:
     return cv2.resize(np.ascontiguousarray(image), (width, height), interpolation=cv2.INTER_NEAREST)
 
 
-def env_panels(env: Any) -> list[np.ndarray]:
-    """RGB views of the env's current state: the urban task's three cameras, else env.render()."""
+def env_views(env: Any) -> list[tuple[str, np.ndarray]]:
+    """(title, RGB or grey view) of the env's current state: the urban task's third-person view, every seeker's
+    front camera and every observer's top camera, titled by agent; else env.render()."""
     cameras = getattr(env, "cameras", None)
-    if cameras is not None and hasattr(cameras, "third_person"):
-        return [cameras.third_person(), cameras.front_gray(), cameras.top_rgb()]
+    config = getattr(env, "config", None)
+    if cameras is not None and hasattr(cameras, "third_person") and hasattr(config, "seeker_names"):
+        return ([("third person", cameras.third_person())]
+                + [(f"{a} front camera", cameras.front_gray(i)) for i, a in enumerate(config.seeker_names)]
+                + [(f"{a} top camera", cameras.top_rgb(j)) for j, a in enumerate(config.observer_names)])
     frame = env.render() if hasattr(env, "render") else None
     if isinstance(frame, np.ndarray) and frame.ndim == 3:
-        return [frame]
+        return [("", frame)]
     blank = np.zeros((PANEL_HEIGHT, PANEL_HEIGHT, 3), np.uint8)
     cv2.putText(blank, "no view", (10, PANEL_HEIGHT // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.6, TEXT, 1, cv2.LINE_AA)
-    return [blank]
+    return [("", blank)]
 
 
-def bar_origin(frame_width: int, agent_index: int, n_components: Sequence[int]) -> tuple[int, int]:
-    """(x, baseline y) in a composed frame of the first bar of agent ``agent_index``'s chart."""
+def _rows(fitted: Sequence[np.ndarray]) -> np.ndarray:
+    """The fitted views side by side, wrapping onto a new row where one would pass ``MAX_VIEWS_WIDTH``."""
+    rows: list[list[np.ndarray]] = [[]]
+    for image in fitted:
+        if rows[-1] and sum(v.shape[1] for v in rows[-1]) + image.shape[1] > MAX_VIEWS_WIDTH:
+            rows.append([])
+        rows[-1].append(image)
+    width = max(sum(v.shape[1] for v in row) for row in rows)
+    out = np.zeros((PANEL_HEIGHT * len(rows), width, 3), np.uint8)
+    for r, row in enumerate(rows):
+        line = np.hstack(row)
+        out[r * PANEL_HEIGHT:(r + 1) * PANEL_HEIGHT, : line.shape[1]] = line
+    return out
+
+
+def bar_origin(frame_width: int, agent_index: int, n_components: Sequence[int],
+               views_height: int = PANEL_HEIGHT) -> tuple[int, int]:
+    """(x, baseline y) in a composed frame of the first bar of agent ``agent_index``'s chart (``views_height``:
+    the height of the views above the strip, one row of them by default)."""
     x = 8
     for j in range(agent_index):
         x += _chart_width(n_components[j]) + 24
-    return x, PANEL_HEIGHT + STRIP_HEIGHT - BAR_HALF_HEIGHT - 8
+    return x, views_height + STRIP_HEIGHT - BAR_HALF_HEIGHT - 8
 
 
 def _chart_width(n: int) -> int:
@@ -63,19 +86,20 @@ def compose(panels: Sequence[np.ndarray], caption: str, messages: Sequence[tuple
     fitted = [_fit(p, PANEL_HEIGHT) for p in panels]
     for image, title in zip(fitted, titles, strict=False):
         cv2.putText(image, title, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 0), 1, cv2.LINE_AA)
-    views = np.hstack(fitted)
+    views = _rows(fitted)
+    top = views.shape[0]
     charts = [(name, np.asarray(m, np.float32).reshape(-1)) for name, m in messages]
     sizes = [m.size for _, m in charts]
     need = 8 + sum(_chart_width(n) + 24 for n in sizes)
     width = max(views.shape[1], need, 320)
     width += (-width) % 16
-    height = PANEL_HEIGHT + STRIP_HEIGHT
+    height = top + STRIP_HEIGHT
     height += (-height) % 16
     frame = np.zeros((height, width, 3), np.uint8)
-    frame[:PANEL_HEIGHT, : views.shape[1]] = views
-    cv2.putText(frame, caption, (8, PANEL_HEIGHT + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, TEXT, 1, cv2.LINE_AA)
+    frame[:top, : views.shape[1]] = views
+    cv2.putText(frame, caption, (8, top + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, TEXT, 1, cv2.LINE_AA)
     for i, (name, m) in enumerate(charts):
-        x0, base = bar_origin(width, i, sizes)
+        x0, base = bar_origin(width, i, sizes, top)
         cv2.putText(frame, f"{name} says", (x0, base - BAR_HALF_HEIGHT - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
                     TEXT, 1, cv2.LINE_AA)
         cv2.line(frame, (x0, base), (x0 + _chart_width(m.size), base), (120, 120, 120), 1)
@@ -161,9 +185,9 @@ class EpisodeFilm:
             if info.get("collision"):
                 outcome += f" ({info['collision']})"
             parts.append(outcome)
-        panels = env_panels(env)
-        titles = PANEL_TITLES if len(panels) == len(PANEL_TITLES) else ()
-        frame = compose(panels, "  ".join(parts), [(n, record.messages[i]) for n, i in self.speakers], titles)
+        views = env_views(env)
+        frame = compose([view for _, view in views], "  ".join(parts),
+                        [(n, record.messages[i]) for n, i in self.speakers], [title for title, _ in views])
         self.writer.write(frame)
 
     def close(self) -> None:
