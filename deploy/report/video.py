@@ -87,19 +87,19 @@ def compose(panels: Sequence[np.ndarray], caption: str, messages: Sequence[tuple
     for image, title in zip(fitted, titles, strict=False):
         cv2.putText(image, title, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 0), 1, cv2.LINE_AA)
     views = _rows(fitted)
-    top = views.shape[0]
+    views_height = views.shape[0]
     charts = [(name, np.asarray(m, np.float32).reshape(-1)) for name, m in messages]
     sizes = [m.size for _, m in charts]
     need = 8 + sum(_chart_width(n) + 24 for n in sizes)
     width = max(views.shape[1], need, 320)
     width += (-width) % 16
-    height = top + STRIP_HEIGHT
+    height = views_height + STRIP_HEIGHT
     height += (-height) % 16
     frame = np.zeros((height, width, 3), np.uint8)
-    frame[:top, : views.shape[1]] = views
-    cv2.putText(frame, caption, (8, top + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, TEXT, 1, cv2.LINE_AA)
+    frame[:views_height, : views.shape[1]] = views
+    cv2.putText(frame, caption, (8, views_height + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, TEXT, 1, cv2.LINE_AA)
     for i, (name, m) in enumerate(charts):
-        x0, base = bar_origin(width, i, sizes, top)
+        x0, base = bar_origin(width, i, sizes, views_height)
         cv2.putText(frame, f"{name} says", (x0, base - BAR_HALF_HEIGHT - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
                     TEXT, 1, cv2.LINE_AA)
         cv2.line(frame, (x0, base), (x0 + _chart_width(m.size), base), (120, 120, 120), 1)

@@ -1,0 +1,67 @@
+"""A team of two seekers and two observers through ``l2c up`` on loopback and ``l2c eval`` (ground truth: cheap)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from deploy.build.policies import load_team
+from deploy.config import load_toml
+from deploy.report.video import PANEL_HEIGHT, read_frames
+from protocol.ports import free_port
+
+TEAM = ["uav1", "uav2", "uav3", "uav4"]
+STEPS = 300
+
+
+def last_json(text: str) -> dict:
+    return json.loads(text.strip().splitlines()[-1])
+
+
+def test_two_seekers_and_two_observers_learn_through_up_and_are_evaluated_and_filmed(tmp_path: Path) -> None:
+    command = [sys.executable, "-m", "deploy.cli", "up", "--run", "teams", "--runs-dir", str(tmp_path), "--port",
+               str(free_port()), "--sim-seekers", "2", "--sim-observers", "2", "--sim-observation", "ground_truth",
+               "--sim-max-episode-steps", "40", "--train-learning-starts", "50", "--train-critic-batch-size", "16",
+               "--train-critic-replay-capacity", "1000", "--train-agent-hidden", "16", "--train-critic-hidden", "16",
+               "--train-actor-sync-every", "50", "--checkpoint-every", "100", "--status-every-s", "5",
+               "--steps", str(STEPS), "--eval-every", str(STEPS), "--eval-episodes", "2"]
+    up = subprocess.run(command, capture_output=True, text=True, timeout=400)
+    assert up.returncode == 0, up.stderr[-3000:]
+    folder = tmp_path / "teams"
+    assert load_toml(folder / "config.toml")["team"] == TEAM  # from --sim-seekers and --sim-observers
+    summary = json.loads((folder / "report" / "summary.json").read_text())
+    assert summary["status"] == "finished" and summary["env_steps"] >= STEPS
+    assert summary["final_eval"] is not None and summary["final_eval"]["episodes"] == 2
+    assert "eval_zero_messages/success_rate" in summary["final_eval"]
+    for agent in TEAM:
+        state = torch.load(folder / "checkpoints" / f"agent-{agent}.pt", weights_only=False)
+        assert int(state["transitions"]) >= STEPS // 2, agent
+    # Every agent speaks on the network, and hears the three others: (N - 1) x the message size.
+    topics = json.loads((folder / "report" / "bandwidth.json").read_text())["topics"]
+    for agent in TEAM:
+        assert topics[f"l2c/teams/agent/{agent}/message"]["messages"] >= STEPS, agent
+    for seeker in ("uav1", "uav2"):
+        assert topics[f"l2c/teams/agent/{seeker}/command"]["messages"] >= STEPS, seeker
+    assert not any(key.endswith(("uav3/command", "uav4/command")) for key in topics)  # observers only speak
+    team = load_team(folder)
+    assert team.policy.names == TEAM
+    for spec in team.policy.specs:
+        assert spec.received_dim == (len(TEAM) - 1) * spec.message_dim > 0, spec
+    assert [spec.action_dim for spec in team.policy.specs] == [2, 2, 0, 0]
+    assert [spec.vector_dim for spec in team.policy.specs] == [36, 36, 2 + 2 * 2, 2 + 2 * 2]
+
+    video = tmp_path / "video"
+    run = subprocess.run([sys.executable, "-m", "deploy.cli", "eval", str(folder), "--episodes", "2", "--video",
+                          str(video), "--messages", "live,zero"], capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stderr[-3000:]
+    out = last_json(run.stdout)
+    assert out["source"] == "up" and out["episodes"] == 2 and set(out["by_messages"]) == {"live", "zero"}
+    assert 0.0 <= out["success_rate"] <= 1.0
+    frames = read_frames(out["videos"][0])
+    assert len(frames) >= 2
+    # The third-person view, two front cameras (1:2) and two top cameras (1:1), one row at PANEL_HEIGHT.
+    assert frames[0].shape[1] >= PANEL_HEIGHT * (4 / 3 + 2 * 2 + 2 * 1)
