@@ -65,3 +65,8 @@ def test_two_seekers_and_two_observers_learn_through_up_and_are_evaluated_and_fi
     assert len(frames) >= 2
     # The third-person view, two front cameras (1:2) and two top cameras (1:1), one row at PANEL_HEIGHT.
     assert frames[0].shape[1] >= PANEL_HEIGHT * (4 / 3 + 2 * 2 + 2 * 1)
+
+    # Another team shape is refused by name, before any episode runs.
+    other = subprocess.run([sys.executable, "-m", "deploy.cli", "eval", str(folder), "--episodes", "1",
+                            "--sim-seekers", "1"], capture_output=True, text=True, timeout=240)
+    assert other.returncode == 2 and "team shape it was trained with" in other.stderr, other.stderr[-2000:]

@@ -173,6 +173,7 @@ def run(config: EvalConfig) -> int:
         if overrides and team.source == "train" and not str(team.details.get("env", "")).startswith("simulator"):
             raise ValueError(f"--sim-* flags and --cities set the urban task's settings; this team was trained "
                              f"on {team.details.get('env')}")
+        evaluation.check_team_shape(team, overrides)
     except (DeviceUnavailable, FileNotFoundError, ImportError, RuntimeError, ValueError, KeyError) as err:
         print(f"l2c eval: error: {err}", file=sys.stderr)
         return 2

@@ -43,7 +43,8 @@ MESSAGE_MODES = ("live", "zero", "shuffle")
 def task_env(team: LoadedTeam, sim: dict[str, Any], render: bool = False) -> Any:
     """The team's task with the ``SimConfig`` fields in ``sim`` replacing those it was trained with (``l2c eval
     --sim-*``: a city, an episode length, ...); with an empty ``sim`` it is ``team.make_env(render)``. Raises
-    ValueError for a team trained on another env than the urban task."""
+    ValueError for a team trained on another env than the urban task, and for a task whose agents are not the
+    team's (``--sim-seekers`` / ``--sim-observers`` of another team shape)."""
     if not sim:
         return team.make_env(render=render)
     settings = {**sim, "render_mode": "rgb_array" if render else None}
@@ -51,11 +52,35 @@ def task_env(team: LoadedTeam, sim: dict[str, Any], render: bool = False) -> Any
         from simulator.config import SimConfig  # the urban task's settings, from the run's config.toml
         from simulator.env import UrbanSearchEnv  # MuJoCo: only the urban task needs it
 
-        return UrbanSearchEnv(dataclasses.replace(SimConfig(**team.details["sim"]), **settings))
-    spec = str(team.details.get("env", ""))
-    if not spec.startswith("simulator"):
-        raise ValueError(f"--sim-* flags set the urban task's settings; this team was trained on {spec}")
-    return make_env_factory(spec, json.dumps({**team.details["env_kwargs"], **settings}))()
+        env = UrbanSearchEnv(dataclasses.replace(SimConfig(**team.details["sim"]), **settings))
+    else:
+        spec = str(team.details.get("env", ""))
+        if not spec.startswith("simulator"):
+            raise ValueError(f"--sim-* flags set the urban task's settings; this team was trained on {spec}")
+        env = make_env_factory(spec, json.dumps({**team.details["env_kwargs"], **settings}))()
+    agents = sorted(getattr(env, "possible_agents", team.policy.names))
+    if agents != sorted(team.policy.names):
+        if hasattr(env, "close"):
+            env.close()
+        raise ValueError(f"the task's agents {agents} are not the team's {list(team.policy.names)}: a team is "
+                         "evaluated on the team shape it was trained with (--sim-seekers, --sim-observers)")
+    return env
+
+
+def check_team_shape(team: LoadedTeam, sim: dict[str, Any]) -> None:
+    """ValueError where ``sim`` (``l2c eval --sim-*``) would give the urban task another team than ``team``'s:
+    its agents follow from ``seekers`` and ``observers``."""
+    shape = {k: sim[k] for k in ("seekers", "observers") if k in sim}
+    if not shape:
+        return
+    from simulator.config import SimConfig
+
+    trained = team.details.get("sim") if team.source == "up" else team.details.get("env_kwargs")
+    names = SimConfig(**{**{k: v for k, v in (trained or {}).items() if k in ("seekers", "observers")},
+                         **shape}).agent_names
+    if sorted(names) != sorted(team.policy.names):
+        raise ValueError(f"--sim-seekers/--sim-observers {shape} make the agents {list(names)}, not the team's "
+                         f"{list(team.policy.names)}: a team is evaluated on the team shape it was trained with")
 
 
 # ------------------------------------------------------------------------------ episodes
