@@ -208,9 +208,9 @@ class OutcomeMessage(WireMessage):
     truncated: bool = rule(BoolField())
     """The episode ended by the time limit."""
     distance: float = rule(FloatField())
-    """Distance from UAV 1 to the person, metres."""
+    """Distance from the closest seeker (UAV 1 in the two-agent task) to the person, metres."""
     success: bool = rule(BoolField())
-    """UAV 1 came within the success radius."""
+    """A seeker (UAV 1 in the two-agent task) came within the success radius."""
     collision: str | None = rule(StrField(optional=True))
     """Kind of object hit (building, car, sign, ...) or None."""
     reason: str | None = rule(StrField(optional=True))
@@ -227,7 +227,7 @@ class CommandMessage(WireMessage):
     TYPE: ClassVar[str] = "command"
     CODE: ClassVar[int] = 3
     command: np.ndarray = rule(_vector(64))
-    """Normalised actuator command in [-1, 1] (UAV 1: forward speed, yaw rate)."""
+    """Normalised actuator command in [-1, 1] (a seeker: forward speed, yaw rate)."""
 
 
 @dataclass(eq=False)

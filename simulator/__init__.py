@@ -1,4 +1,4 @@
-"""Urban search simulator: MuJoCo city intersection, PID-controlled UAV 1, hovering UAV 2.
+"""Urban search simulator: MuJoCo city intersection, PID-controlled seekers (UAV 1), hovering observers (UAV 2).
 
 `parallel_env(**kwargs)` returns the PettingZoo ParallelEnv; kwargs are
 `SimConfig` fields.
