@@ -26,7 +26,8 @@ class RoleConfig:
     run: str = "local"
     """Run id: every key of this run starts with l2c/<run>/ (roles of other runs are ignored)."""
     team: list[str] = field(default_factory=lambda: ["uav1", "uav2"])
-    """Every agent of the team, in the order the critic concatenates them."""
+    """Every agent of the team, in the order the critic concatenates them (the simulator's: --sim-seekers K and
+    --sim-observers M make uav1 .. uav(K+M), seekers first)."""
     lockstep: bool = True
     """Deterministic lockstep: agents wait for the critic's update round before acting (same as the serial trainer)."""
     run_dir: str = "runs/local"

@@ -25,7 +25,7 @@ class SecureConfig:
     run: str = "local"
     """Run id: the access-control rules cover this run's keys only."""
     team: list[str] = field(default_factory=lambda: ["uav1", "uav2"])
-    """Agent ids (each gets its own certificate)."""
+    """Agent ids (each gets its own certificate): uav1 .. uav(K+M) for a team of K seekers and M observers."""
     out: str = "secure"
     """Folder for ca.pem, <identity>.pem/.key/.json5 (what an earlier call wrote there is replaced, its CA too)."""
 
