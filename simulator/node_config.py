@@ -39,7 +39,7 @@ class SimNodeConfig:
     record_every: int = 0
     """Record every N-th episode (0, N, 2N, ...) as MP4 under record_dir (0: never; slows the sim)."""
     record_dir: str = "runs/videos"
-    """Folder for episode videos: third-person view beside both cameras."""
+    """Folder for episode videos: third-person view beside every seeker's and observer's camera."""
     bus: BusConfig = field(default_factory=BusConfig)
     """How this process joins the Zenoh bus."""
     sim: SimConfig = field(default_factory=SimConfig)
