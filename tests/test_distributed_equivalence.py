@@ -101,19 +101,19 @@ def _assert_states_close(mine: Any, theirs: Any, where: str = "", skip: tuple[st
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=CUDA)])
 @pytest.mark.parametrize(("observation", "wire", "actors", "message_gradient", "reconstruction", "relabel", "team"), [
-    ("ground_truth", "float32", "agents", "critic", 0.0, False, (1, 1)),
-    ("camera", "float32", "agents", "critic", 0.0, False, (1, 1)),
-    ("ground_truth", "float16", "agents", "critic", 0.0, False, (1, 1)),
-    ("ground_truth", "float16", "critic", "critic", 0.0, False, (1, 1)),
-    ("ground_truth", "float16", "critic", "listeners", 0.0, False, (1, 1)),
-    ("ground_truth", "float32", "agents", "critic", 10.0, False, (1, 1)),
-    ("ground_truth", "float16", "critic", "critic", 10.0, True, (1, 1)),
-    # teams of three: (seekers, observers)
-    ("ground_truth", "float32", "agents", "critic", 0.0, False, (2, 1)),
-    ("ground_truth", "float16", "critic", "listeners", 0.0, False, (1, 2))])
+    ("ground_truth", "float32", "agents", "critic", 0.0, False, "1x1"),
+    ("camera", "float32", "agents", "critic", 0.0, False, "1x1"),
+    ("ground_truth", "float16", "agents", "critic", 0.0, False, "1x1"),
+    ("ground_truth", "float16", "critic", "critic", 0.0, False, "1x1"),
+    ("ground_truth", "float16", "critic", "listeners", 0.0, False, "1x1"),
+    ("ground_truth", "float32", "agents", "critic", 10.0, False, "1x1"),
+    ("ground_truth", "float16", "critic", "critic", 10.0, True, "1x1"),
+    # teams of three: seekers x observers
+    ("ground_truth", "float32", "agents", "critic", 0.0, False, "2x1"),
+    ("ground_truth", "float16", "critic", "listeners", 0.0, False, "1x2")])
 def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, observation: str, wire: str, actors: str,
                                                     message_gradient: str, reconstruction: float, relabel: bool,
-                                                    team: tuple[int, int], device: str) -> None:
+                                                    team: str, device: str) -> None:
     """float16 on the wire: the serial trainer rounds actions and Q-gradients as the wire does, so the
     parameters still agree (without that rounding they drift apart after the first actor round). Actors
     trained at the critic: its copies learn what the serial trainer's learn, and the agents act with the weights
@@ -121,7 +121,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
     listeners there, with the messages coding their speakers' observations (at the agents, and at the critic
     with the replay's messages relabelled). The critic's checkpoint mid-run holds the serial trainer's state after
     the same step: it is saved once the step is done, never halfway."""
-    seekers, observers = team
+    seekers, observers = (int(n) for n in team.split("x"))
     run = training(observation, seekers, observers)
     sim_config = SimConfig(observation=observation, reward="shaped", seed=3, seekers=seekers, observers=observers,
                            **EPISODES)
@@ -247,7 +247,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
     # The ground-truth run of the two-agent task crosses a truncation (step 25) and a termination (step 36); the
     # camera policy's episodes differ and end by the time limit (steps 25 and 51), as the teams of three do.
     assert any(trunc for _, _, trunc in ends), ends
-    if observation == "ground_truth" and team == (1, 1):
+    if observation == "ground_truth" and team == "1x1":
         assert any(term for _, term, _ in ends), ends
     sim_stop.set()
     for node in (critic, *agents.values()):
