@@ -1,4 +1,5 @@
-"""A team of two seekers and two observers through ``l2c up`` on loopback and ``l2c eval`` (ground truth: cheap)."""
+"""Teams of any size in the system: l2c up's team from the simulator, the bandwidth report's cameras, and a team of two
+seekers and two observers through ``l2c up`` on loopback and ``l2c eval`` (ground truth: cheap)."""
 
 from __future__ import annotations
 
@@ -7,15 +8,46 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from deploy.build.policies import load_team
 from deploy.config import load_toml
+from deploy.report.bandwidth import (
+    PAPER_IMAGE_SIZES,
+    PAPER_RAW_IMAGE_BYTES_PER_STEP,
+    image_pixel_bytes,
+    run_camera_counts,
+    run_image_sizes,
+    sizes_text,
+)
 from deploy.report.video import PANEL_HEIGHT, read_frames
 from protocol.ports import free_port
 
 TEAM = ["uav1", "uav2", "uav3", "uav4"]
 STEPS = 300
+
+
+def test_up_takes_its_team_from_the_simulator_and_refuses_another() -> None:
+    from deploy.orchestrate.up_config import UpConfig
+    from simulator.config import SimConfig
+
+    assert UpConfig(run="r").team == ["uav1", "uav2"]
+    assert UpConfig(run="r", sim=SimConfig(seekers=2, observers=2)).team == TEAM
+    assert UpConfig(run="r", sim=SimConfig(seekers=1, observers=2), team=["uav3", "uav1", "uav2"]).team[0] == "uav3"
+    with pytest.raises(ValueError, match="must list the simulator's agents"):
+        UpConfig(run="r", sim=SimConfig(seekers=2, observers=2), team=["uav1", "uav2"])
+
+
+def test_the_raw_images_ratio_counts_every_camera_of_the_team() -> None:
+    sim = {"seekers": 2, "observers": 2}
+    counts = run_camera_counts(sim)
+    assert counts == {"front": 2, "top": 2}
+    sizes = run_image_sizes(sim)
+    assert sizes_text(sizes, counts) == "2 x front 3x48x96 + 2 x top 3x96x96"
+    assert sizes_text(sizes, run_camera_counts({})) == "front 3x48x96 + top 3x96x96"
+    assert sizes_text(sizes, run_camera_counts({"observers": 0})) == "front 3x48x96"
+    assert image_pixel_bytes(PAPER_IMAGE_SIZES, counts) == 2 * PAPER_RAW_IMAGE_BYTES_PER_STEP
 
 
 def last_json(text: str) -> dict:
