@@ -10,6 +10,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import types
 from pathlib import Path
 
 import mujoco
@@ -318,7 +319,8 @@ def test_task_env_of_an_up_run_keeps_its_settings_under_the_flags() -> None:
     from deploy.build.policies import LoadedTeam
 
     saved = SimConfig(observation="ground_truth", layout_seed=2, max_episode_steps=17)
-    team = LoadedTeam(policy=None, make_env=lambda render=False: None, source="up", run_dir=Path("."),  # type: ignore
+    two = types.SimpleNamespace(names=["uav1", "uav2"])  # all task_env reads of a policy: its agents' names
+    team = LoadedTeam(policy=two, make_env=lambda render=False: None, source="up", run_dir=Path("."),  # type: ignore
                       train_config=None, env_steps=0, details={"sim": dataclasses.asdict(saved)})  # type: ignore
     env = evaluation.task_env(team, {"layout_seed": 5, "random_cities": False})
     try:
