@@ -135,6 +135,8 @@ class AgentNode:
             for stream in (keys.COMMAND, keys.MESSAGE, keys.OBSERVATION):
                 self.publishers.declare(stream, self.me, group=g)
         self.publishers.declare(keys.BATCH_REPLY, self.me)
+        if settings.actors_learn_at == "critic":
+            self.publishers.declare(keys.WEIGHTS_WANTED, self.me)  # a delta it cannot decode: ask for it whole
         self.publishers.declare_metrics(keys.AGENT_METRICS, self.me)
 
     # ------------------------------------------------------------ what tests and reports read

@@ -2,7 +2,9 @@
 
 The critic's batch requests are answered with mu'_i(o'_i) (and mu_i(o_i) when an actor round follows) once every
 Q-gradient sent before them was applied (``protocol.faults.GradientCount``); a Q-gradient steps the actor down
-dQ/da_i for the batch it belongs to. With the actors at the critic, the critic's weights replace the actor's.
+dQ/da_i for the batch it belongs to. With the actors at the critic, the critic's weights replace the actor's: each
+sending a lossless delta against the one this agent holds (``protocol.weights_delta.WeightsReceiver``); one it cannot
+decode (it restarted, or missed the base) leaves the actor as it is, and this agent asks for it whole.
 The numbers are ``AgentLearner.round_actions`` / ``apply_q_gradient``, the serial trainer's calls.
 """
 
@@ -21,8 +23,9 @@ from protocol import keys
 from protocol.codec import wire_floats
 from protocol.faults import GradientCount, Timeouts
 from protocol.outbox import ProtocolState
-from protocol.schemas import ActorWeights, BatchReply, BatchRequest, QGradient
-from protocol.trust import MAX_WAITING_REQUESTS, batch_request_problem, gradient_problem, repeats, weights_problem
+from protocol.schemas import ActorWeights, BatchReply, BatchRequest, QGradient, WeightsWanted
+from protocol.trust import MAX_WAITING_REQUESTS, batch_request_problem, gradient_problem, weights_problem
+from protocol.weights_delta import LACKING_BASE, WeightsPayloadError, WeightsReceiver
 
 log = logging.getLogger("l2c.agent")
 
@@ -54,6 +57,9 @@ class RoundServer:
         """What this agent replied lately, sent again when the critic shows it missed it (protocol.faults)."""
         self.weights_heard: ActorWeights | None = None
         """The last actor weights applied (actors trained at the critic)."""
+        self.weights = WeightsReceiver()
+        """The sending this agent holds: the base of the next delta."""
+        self.undecodable_logged = False
 
     def on_request(self, message: BatchRequest) -> None:
         if self.state.refuse(message, batch_request_problem(
@@ -139,18 +145,43 @@ class RoundServer:
         self.answer_ready_requests()
 
     def on_weights(self, message: ActorWeights) -> None:
-        """Act with the critic's weights from now on: only a newer sending, of this actor's size, finite."""
+        """Act with the critic's weights from now on: only a newer sending, of this actor's size, that decodes
+        against the sending held to values that match its checksum and that an actor can have."""
+        self.counters.setdefault("weights_undecodable", 0)  # in the metrics of a run that sends weights
         last = self.weights_heard
         if last is not None and message.version <= last.version:
-            if not (message.version == last.version and repeats(last, message)):  # else: sent again, applied
+            if not (message.version == last.version and message.checksum == last.checksum):
                 self.state.refuse(message, "weights_old", f"version {message.version}, applied {last.version}")
-            return
-        if self.state.refuse(message, weights_problem(message.weights, self.learner.actor_weights_size())):
+            return  # else: sent again (or whole, as asked, after this agent had decoded the delta): applied
+        if self.state.refuse(message, weights_problem(message.count, self.learner.actor_weights_size())):
             return
         try:
-            self.learner.load_actor_weights(message.weights)
+            values = self.weights.decode(message.version, message.base, message.count, message.checksum,
+                                         message.payload.tobytes())
+        except WeightsPayloadError as err:
+            if err.reason in LACKING_BASE:
+                self._ask_whole(message, err)
+            else:
+                self.state.refuse(message, err.reason, err.detail)
+            return
+        try:
+            self.learner.load_actor_weights(values.astype(np.float32))
         except ValueError as err:
             self.state.refuse(message, "weights_bad_values", str(err))
             return
+        self.weights.hold(message.version, values, message.checksum)
         self.weights_heard = message
         self.gradients.on_numbered(message.version)
+
+    def _ask_whole(self, message: ActorWeights, err: WeightsPayloadError) -> None:
+        """A delta on a sending this agent does not hold: act on with the weights it has and ask for it whole (the
+        critic answers at once; in lockstep this agent waits for it as for any sending, so it acts as it would
+        have)."""
+        self.counters["weights_undecodable"] += 1
+        if not self.undecodable_logged:
+            self.undecodable_logged = True
+            log.warning("%s: cannot decode actor weights (%s); asking the critic for them whole (counted as "
+                        "weights_undecodable, logged once)", self.me, err)
+        self.state.send(keys.WEIGHTS_WANTED, self.me, WeightsWanted(
+            run=self.state.run, sender=self.me, episode=message.episode, step=message.step, epoch=message.epoch,
+            held=self.weights.held_version, wanted=message.version))

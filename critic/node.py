@@ -15,7 +15,8 @@ Actors trained at the critic (``actors_learn_at = "critic"``): the round is ``cr
 the critic's copies of the actors, run here in place of the requests and replies, and every ``actor_sync_every``
 transitions (``common.schedules.sync_due``) each agent gets its copy's weights (``ActorWeights``) before the progress
 that reports the step; the progress counts them where it counts Q-gradients otherwise, so an agent in lockstep
-acts on a step only with the weights sent for it.
+acts on a step only with the weights sent for it. The weights go as a lossless delta against the sending before
+(``protocol.weights_delta``); an agent that lacks that base asks (``WeightsWanted``) and gets the last sending whole.
 
 Rollout groups (``groups`` > 1): one critic, one replay, one update round for every group; each
 group's steps are assembled, stored and reported on their own (``critic.protocol.CriticLine``: its
@@ -51,6 +52,7 @@ from protocol.keys import Role
 from protocol.layout import AgentLayout
 from protocol.node import NodeRuntime, Publishers
 from protocol.schemas import AgentSpecMessage, SpacesMessage
+from protocol.weights_delta import KEY_EVERY
 
 log = logging.getLogger("l2c.critic")
 
@@ -99,6 +101,8 @@ class CriticNodeSettings:
     here; their weights go to the agents every ``actor_sync_every`` transitions)."""
     actor_sync_every: int = 1_000
     """``LearnConfig.actor_sync_every``."""
+    actor_sync_key_every: int = KEY_EVERY
+    """``LearnConfig.actor_sync_key_every``: every this many-th sending goes whole, the others as deltas."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.groups <= keys.MAX_GROUPS:
@@ -107,6 +111,8 @@ class CriticNodeSettings:
             raise ValueError(f"actors_learn_at must be one of {ACTOR_HOMES}, got {self.actors_learn_at!r}")
         if self.actor_sync_every < 1:
             raise ValueError(f"actor_sync_every must be >= 1, got {self.actor_sync_every}")
+        if self.actor_sync_key_every < 0:
+            raise ValueError(f"actor_sync_key_every must be >= 0, got {self.actor_sync_key_every}")
 
 
 class CriticNode:
@@ -134,7 +140,8 @@ class CriticNode:
         self.publishers = Publishers(node)
         for g in range(settings.groups):
             self.publishers.declare(keys.CRITIC_PROGRESS, "main", group=g)
-        self.inbox = node.inbox(keys.OBSERVATION, "*", (keys.OUTCOME, keys.ENV_ID), (keys.BATCH_REPLY, "*"),
+        wanted = [(keys.WEIGHTS_WANTED, "*")] if self.make_copies else []  # an agent asking for a key sending
+        self.inbox = node.inbox(keys.OBSERVATION, "*", (keys.OUTCOME, keys.ENV_ID), (keys.BATCH_REPLY, "*"), *wanted,
                                 groups=range(settings.groups), pull=True)
         streams = [keys.BATCH_REQUEST, keys.Q_GRADIENT] + ([keys.ACTOR_WEIGHTS] if self.make_copies else [])
         for stream in streams:

@@ -31,7 +31,7 @@ from protocol.follower import Lifetime, SimulatorLine
 from protocol.layout import AgentLayout
 from protocol.lockstep import StepAssembler
 from protocol.outbox import Outgoing, ProtocolState
-from protocol.schemas import BatchReply, CriticProgress, ObservationMessage, OutcomeMessage
+from protocol.schemas import BatchReply, CriticProgress, ObservationMessage, OutcomeMessage, WeightsWanted
 from protocol.trust import BadInputLog, EpochGate, Refusal, bounded_problem, repeats, stored_parts, stored_problem
 
 if TYPE_CHECKING:
@@ -91,7 +91,8 @@ class CriticProtocol(ProtocolState):
         self.frames = ReplayFrames(replay, settings.checkpoint_path)
         self.rounds = UpdateRounds(self, self.team, self.obs_dims, critic, copies, self.frames,
                                    np.random.default_rng(settings.seed), self.timeouts, self.tallies.counters,
-                                   self.tallies.means, settings.send_slices, settings.update_wire_dtype)
+                                   self.tallies.means, settings.send_slices, settings.update_wire_dtype,
+                                   settings.actor_sync_key_every)
         self.lines = [CriticLine(g, StepAssembler(["outcome", *self.team], anchor=anchor), EpochGate(epoch))
                       for g, (epoch, anchor) in enumerate(starts)]
         self._next_line = 0
@@ -107,6 +108,7 @@ class CriticProtocol(ProtocolState):
         self.on(OutcomeMessage, self._on_part)
         self.on(ObservationMessage, self._on_part)
         self.on(BatchReply, self._on_reply)
+        self.on(WeightsWanted, self._on_weights_wanted)
 
     # ------------------------------------------------------------ what tests and reports read
     @property
@@ -168,6 +170,9 @@ class CriticProtocol(ProtocolState):
 
     def _on_reply(self, message: BatchReply, group: int) -> None:
         self.rounds.on_reply(message, self._head())
+
+    def _on_weights_wanted(self, message: WeightsWanted, group: int) -> None:
+        self.rounds.on_weights_wanted(message, self._head())
 
     # ------------------------------------------------------------ step logic
     def advance(self) -> Outgoing:

@@ -3,8 +3,9 @@
 The paper's round (actors at the agents): a batch request to every agent, their replies with mu_i(o_i) and
 mu'_i(o'_i), one critic step (``critic.rounds.critic_round``) and, on the policy-delay cadence, the Q-gradients
 back. With the actors at the critic (``actors_learn_at = "critic"``) the whole round runs here with the copies of
-the actors (``critic.rounds.local_round``) and each agent gets its copy's weights when they are due. The numbers are
-those the serial trainer computes: this class keeps only the round's messages and counts.
+the actors (``critic.rounds.local_round``) and each agent gets its copy's weights when they are due, as a lossless
+delta against the sending before (``protocol.weights_delta.WeightsSender``; whole to an agent that asks). The numbers
+are those the serial trainer computes: this class keeps only the round's messages and counts.
 """
 
 from __future__ import annotations
@@ -25,8 +26,9 @@ from protocol import keys
 from protocol.codec import wire_floats, wire_ids
 from protocol.faults import Timeouts
 from protocol.outbox import ProtocolState
-from protocol.schemas import ActorWeights, BatchReply, BatchRequest, QGradient
+from protocol.schemas import ActorWeights, BatchReply, BatchRequest, QGradient, WeightsWanted
 from protocol.trust import actions_problem, repeats
+from protocol.weights_delta import KEY_EVERY, WeightsSender
 
 log = logging.getLogger("l2c.critic")
 
@@ -60,7 +62,8 @@ class UpdateRounds:
 
     def __init__(self, state: ProtocolState, team: list[str], obs_dims: list[int], critic: CentralCritic,
                  copies: list[ActorCopy], frames: ReplayFrames, rng: np.random.Generator, timeouts: Timeouts,
-                 counters: dict[str, int], means: MetricMeans, send_slices: bool, wire_dtype: str) -> None:
+                 counters: dict[str, int], means: MetricMeans, send_slices: bool, wire_dtype: str,
+                 key_every: int = KEY_EVERY) -> None:
         self.state = state
         self.team = team
         self.obs_dims = obs_dims
@@ -81,6 +84,8 @@ class UpdateRounds:
         """The actors' weights are due once the rounds of the step stored last are done."""
         self.acted_on: list[np.ndarray] | None = None
         """Observations of the step being stored that the agents will act on (``copies_observe``)."""
+        self.weights = WeightsSender(key_every, timeouts.resend_s)
+        """Each agent's last sending of weights (the next one's base); keys when due or asked for."""
 
     def start(self, head: RoundHead, restarts: np.ndarray, groups: int) -> None:
         """One round: over the bus to the agents, or here with the copies of the actors."""
@@ -113,10 +118,26 @@ class UpdateRounds:
         """Each agent its copy's weights, as the wire carries them; counted where Q-gradients are counted."""
         self.sync_pending = False
         self.gradients_sent += 1
+        self.counters.setdefault("weights_keys_asked", 0)  # in the metrics of a run that sends weights
         for agent, copy in zip(self.team, self.copies, strict=True):
+            values = wire_floats(copy.actor_weights(), self.wire_dtype)
             self.state.send(keys.ACTOR_WEIGHTS, agent, ActorWeights(
                 run=self.state.run, sender="critic", episode=0, step=head.step, epoch=head.epoch,
-                version=self.gradients_sent, weights=wire_floats(copy.actor_weights(), self.wire_dtype)))
+                **self.weights.fields(agent, self.gradients_sent, values)))
+
+    def on_weights_wanted(self, message: WeightsWanted, head: RoundHead) -> None:
+        """An agent could not decode a delta (it lacks the base): its last sending again, whole, at once (the agent
+        waits for it in lockstep, so it acts with the very weights it would have)."""
+        if message.sender not in self.team or not self.copies:
+            self.state.refuse(message, "weights_wanted_unexpected", f"from {message.sender!r}")
+            return
+        fields = self.weights.key_for(message.sender, message.wanted, time.monotonic())
+        if fields is not None:
+            self.counters["weights_keys_asked"] += 1
+            log.info("critic: %s holds weights %d, could not decode %d: sending %d whole", message.sender,
+                     message.held, message.wanted, fields["version"])
+            self.state.send(keys.ACTOR_WEIGHTS, message.sender, ActorWeights(
+                run=self.state.run, sender="critic", episode=0, step=head.step, epoch=head.epoch, **fields))
 
     def _request(self, agent: str, with_slices: bool, head: RoundHead) -> None:
         r, i = self.round, self.team.index(agent)

@@ -22,8 +22,10 @@ from protocol.schemas import (
     SpacesMessage,
     StateMessage,
     TrafficMessage,
+    WeightsWanted,
     WireMessage,
 )
+from protocol.weights_delta import encode_weights, weights_checksum
 
 
 def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tuple[Stream, str, WireMessage]]:
@@ -33,6 +35,12 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
 
     def floats(*shape: int) -> np.ndarray:
         return rng.uniform(-1, 1, shape).astype(np.float32)
+
+    # A delta sending (a key, base 0, at step 0): an actor's float16 weights, moved a little since the one before.
+    base = floats(4_000).astype(np.float16)
+    weights = (base + floats(4_000) * 1e-3).astype(np.float16)
+    if step == 0:
+        base = None
 
     return [
         (keys.STATE, "uav1", StateMessage(sender="sim", vector=floats(12), **head)),
@@ -81,7 +89,11 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
             BatchReply(sender="uav1", batch_id=step, actions=floats(batch, 6), target_actions=floats(batch, 6), **head),
         ),
         (keys.Q_GRADIENT, "uav1", QGradient(sender="critic", batch_id=step, dq_da=floats(batch, 6), **head)),
-        (keys.ACTOR_WEIGHTS, "uav1", ActorWeights(sender="critic", version=step, weights=floats(4_000), **head)),
+        (keys.ACTOR_WEIGHTS, "uav1", ActorWeights(sender="critic", version=step + 1, base=step, count=weights.size,
+                                                  checksum=weights_checksum(weights),
+                                                  payload=np.frombuffer(encode_weights(base, weights), np.uint8),
+                                                  **head)),
+        (keys.WEIGHTS_WANTED, "uav1", WeightsWanted(sender="uav1", held=step, wanted=step + 1, **head)),
         (
             keys.CRITIC_PROGRESS,
             "main",

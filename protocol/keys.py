@@ -36,7 +36,8 @@ The lockstep contract (step ids are a run-wide counter of published observations
    gets a ``BATCH_REQUEST``, answers with a ``BATCH_REPLY`` and may get a
    ``Q_GRADIENT``; then publishes ``CRITIC_PROGRESS`` with step id ``t``. With the actors trained
    at the critic (``LearnConfig.actors_learn_at``) the rounds cross no network: every
-   ``actor_sync_every`` transitions it sends each agent ``ACTOR_WEIGHTS`` before that progress.
+   ``actor_sync_every`` transitions it sends each agent ``ACTOR_WEIGHTS`` before that progress (a delta
+   against the sending before; an agent that lacks that base asks for it whole on ``WEIGHTS_WANTED``).
 
 Rollout groups (``l2c up --groups N``): N simulators, each an independent copy of the task,
 feed one critic; each agent process serves every group. The per-group streams
@@ -75,6 +76,7 @@ from protocol.schemas import (
     SpacesMessage,
     StateMessage,
     TrafficMessage,
+    WeightsWanted,
     WireMessage,
 )
 
@@ -119,6 +121,8 @@ BATCH_REQUEST = Stream(Role.CRITIC, "batch_request", BatchRequest, Link.NETWORK)
 Q_GRADIENT = Stream(Role.CRITIC, "q_gradient", QGradient, Link.NETWORK)
 ACTOR_WEIGHTS = Stream(Role.CRITIC, "actor_weights", ActorWeights, Link.NETWORK)
 """Actors trained at the critic: each agent's weights, instead of the update round's three streams."""
+WEIGHTS_WANTED = Stream(Role.AGENT, "weights_wanted", WeightsWanted, Link.NETWORK)
+"""Actors trained at the critic: an agent that cannot decode a delta sending asks for the last one whole."""
 CRITIC_PROGRESS = Stream(Role.CRITIC, "progress", CriticProgress, Link.NETWORK, grouped=True)
 SIM_METRICS = Stream(Role.SIM, "metrics", MetricsMessage, Link.NETWORK, grouped=True)
 AGENT_METRICS = Stream(Role.AGENT, "metrics", MetricsMessage, Link.NETWORK)
@@ -144,6 +148,7 @@ STREAMS: tuple[Stream, ...] = (
     BATCH_REQUEST,
     Q_GRADIENT,
     ACTOR_WEIGHTS,
+    WEIGHTS_WANTED,
     CRITIC_PROGRESS,
     SIM_METRICS,
     AGENT_METRICS,

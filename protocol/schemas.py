@@ -17,14 +17,16 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-SCHEMA_VERSION = 7
+SCHEMA_VERSION = 8
 """Bumped on any change to a schema below or to the wire layout; decoders refuse other versions (3: the header's
 ``epoch``; the ``commands_missing`` / ``heard_all`` marks of outcomes / observations. 4: update traffic may travel as
 float16 and step ids as int32; the typed ``TrafficMessage`` replaces byte counts in metric names. 5: ``ActorWeights``.
 6: the compact envelope: a positional msgpack array with the type as a small int (``CODE``) and arrays as
 ``[dtype code, *shape, bytes]`` instead of a map with string keys, float32 arrays with a float16-exact tail sent
 half-size; ``protocol.codec``). 7: the simulator's link (``SpacesMessage.message_loss`` / ``message_outage`` /
-``episode_steps`` / ``seed``) and the message ages of a layout (``AgentSpecMessage.age_dim``)."""
+``episode_steps`` / ``seed``) and the message ages of a layout (``AgentSpecMessage.age_dim``). 8: ``ActorWeights`` as a
+compressed delta against the sending the agent holds (``protocol.weights_delta``), and ``WeightsWanted``, an agent's
+request for a whole sending."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 """Run ids, sender ids and agent ids: safe as Zenoh key chunks and in file names."""
@@ -323,22 +325,53 @@ class QGradient(WireMessage):
 MAX_WEIGHTS = 2**22
 """Most floats an actor's weights may have on the wire (16 MiB as float32)."""
 
+MAX_WEIGHTS_PAYLOAD = 4 * MAX_WEIGHTS + 2**16
+"""Most bytes of an ``ActorWeights`` payload: ``MAX_WEIGHTS`` float32 values that did not compress, and zlib's
+overhead on them (5 bytes a 16 KiB block)."""
+
 
 @dataclass(eq=False)
 class ActorWeights(WireMessage):
     """Network, critic -> one agent (actors trained at the critic): the weights to act with from now on.
 
     The critic's copy of the agent's actor, parameters and running statistics in ``state_dict`` order
-    (``common.nn.flat_weights``), sent every ``actor_sync_every`` transitions instead of any update round.
+    (``common.nn.flat_weights``), sent every ``actor_sync_every`` transitions instead of any update round, as float16
+    when the run's ``update_wire_dtype`` is (``protocol.codec.wire_floats``). They travel as a lossless delta against
+    the sending the agent holds, or whole (a key sending: the first, every ``actor_sync_key_every``-th, and whenever
+    the agent asks with ``WeightsWanted``), compressed (``protocol.weights_delta``).
     """
 
     TYPE: ClassVar[str] = "actor_weights"
     CODE: ClassVar[int] = 9
     version: int = rule(IntField())
     """Sendings of weights so far, this one included (the critic's progress counts them as ``gradients``)."""
-    weights: np.ndarray = rule(ArrayField(dtypes=("float32", "float16"), ndim=1, max_dims=(MAX_WEIGHTS,),
-                                          decoded_dtype="float32"))
-    """The actor's flat weights, float16 when the run's ``update_wire_dtype`` is."""
+    base: int = rule(IntField())
+    """0: a key sending (the payload is the whole weights); else the ``version`` of the sending the payload is a
+    delta against, which the agent must hold to decode it."""
+    count: int = rule(IntField(high=MAX_WEIGHTS))
+    """How many values the weights have (the decoder inflates the payload to exactly that many, never more)."""
+    checksum: int = rule(IntField(high=2**32 - 1))
+    """CRC-32 of the decoded weights' bytes in their wire dtype (``protocol.weights_delta.weights_checksum``): a
+    delta applied to any other base than the one it was made against does not match, and is never acted on."""
+    payload: np.ndarray = rule(ArrayField(dtypes=("uint8",), ndim=1, max_dims=(MAX_WEIGHTS_PAYLOAD,),
+                                          max_bytes=MAX_WEIGHTS_PAYLOAD))
+    """``protocol.weights_delta.encode_weights``: the wire dtype's code, the compression's, the compressed delta."""
+
+
+@dataclass(eq=False)
+class WeightsWanted(WireMessage):
+    """Network, agent -> critic (actors trained at the critic): this agent could not decode a delta sending, as it
+    does not hold its base (it restarted, or a sending was lost): send the last sending whole.
+
+    The agent acts with the weights it holds meanwhile; the critic answers at once with its last sending as a key
+    (``ActorWeights.base`` 0), at most once a resend interval per agent and sending."""
+
+    TYPE: ClassVar[str] = "weights_wanted"
+    CODE: ClassVar[int] = 15
+    held: int = rule(IntField())
+    """The ``version`` of the sending this agent holds (0: none since it started)."""
+    wanted: int = rule(IntField())
+    """The ``version`` of the sending it could not decode."""
 
 
 @dataclass(eq=False)
@@ -450,6 +483,7 @@ MESSAGE_TYPES: dict[str, type[WireMessage]] = {
         TrafficMessage,
         SpacesMessage,
         AgentSpecMessage,
+        WeightsWanted,
     )
 }
 """Type name -> schema."""

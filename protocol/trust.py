@@ -218,11 +218,12 @@ def gradient_problem(dq_da: np.ndarray, rows: int, width: int, max_norm: float) 
     return None
 
 
-def weights_problem(weights: np.ndarray, size: int) -> Refusal | None:
-    """An actor's flat weights for an actor of ``size`` floats: the right length (the codec has refused any that
-    are not finite; what values an actor can have, ``AgentLearner.load_actor_weights`` checks)."""
-    if weights.shape != (size,):
-        return Refusal("weights_bad_size", f"shape {weights.shape}, expected ({size},)")
+def weights_problem(count: int, size: int) -> Refusal | None:
+    """A sending of ``count`` weights for an actor of ``size`` floats: the right length, checked before its payload
+    is decoded (which inflates it to exactly ``count`` values; whether they are finite and values an actor can have,
+    ``AgentLearner.load_actor_weights`` checks)."""
+    if count != size:
+        return Refusal("weights_bad_size", f"{count} values, expected {size}")
     return None
 
 

@@ -288,8 +288,10 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
             values = 16 * critic.node.action_dims[names.index(rates.key.split("/")[3])]  # M=16 rows
             assert values * bytes_per_value < rates.size_mean < values * bytes_per_value + 160, rates
         if rates.key.endswith("/actor_weights"):
+            # The first sending whole, the others as deltas on the one before (protocol.weights_delta): less than the
+            # weights' own bytes on average, and the agents act with the very values sent (checked below).
             values = critic.node.copies[names.index(rates.key.split("/")[3])].actor_weights_size()
-            assert values * bytes_per_value < rates.size_mean < values * bytes_per_value + 160, rates
+            assert rates.size_mean < values * bytes_per_value, rates
     assert critic.node.critic.updates == serial.critic.updates > 0
     node_saved = load_checkpoint(tmp_path / f"critic.pt.{CHECKPOINT_AT}")
     serial_saved = load_checkpoint(Path(run.run_dir) / f"checkpoint.pt.{CHECKPOINT_AT}")

@@ -14,7 +14,7 @@ from agents.config import AgentConfig
 from agents.link import EpisodeLink, dropout
 from agents.link import Link as RadioLink
 from agents.node import AgentNode, AgentNodeSettings
-from common.nn import flat_weights
+from common.nn import flat_weights, load_flat_weights
 from deploy.build.learn_config import LearnConfig
 from deploy.build.roles import make_agent_learner
 from deploy.build.seeds import episode_seed
@@ -30,7 +30,9 @@ from protocol.schemas import (
     QGradient,
     SpacesMessage,
     StateMessage,
+    WeightsWanted,
 )
+from protocol.weights_delta import encode_weights, weights_checksum
 
 TEAM = ["uav1", "uav2"]
 IMAGE_SHAPE = (3, 16, 16)
@@ -363,6 +365,15 @@ def weights_system():
     yield from _agent_against_fakes(config, settings)
 
 
+def sending(version: int, values: np.ndarray, base: tuple[int, np.ndarray] | None = None, step: int = 1
+            ) -> ActorWeights:
+    """Sending ``version`` of ``values`` as the critic makes it: whole, or a delta on ``base`` (version, values)."""
+    return ActorWeights(version=version, base=base[0] if base else 0, count=values.size,
+                        checksum=weights_checksum(values),
+                        payload=np.frombuffer(encode_weights(base[1] if base else None, values), np.uint8),
+                        **head(step, 0, "critic"))
+
+
 def parameters(module: torch.nn.Module) -> np.ndarray:
     return np.concatenate([p.detach().numpy().reshape(-1) for p in module.parameters()])
 
@@ -379,7 +390,7 @@ def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_s
     size = learner.actor_weights_size()
 
     def weights(version: int, values: np.ndarray) -> ActorWeights:
-        return ActorWeights(version=version, weights=values, **head(1, 0, "critic"))
+        return sending(version, values)
 
     def peer_said(step: int) -> None:
         fakes.publish(keys.MESSAGE, "uav2", AgentMessage(message=np.zeros(4, np.float32), **head(step, 0, "uav2")))
@@ -414,7 +425,8 @@ def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_s
                   QGradient(batch_id=1, dq_da=np.ones((8, 6), np.float32), **head(1, 0, "critic")))
     with torch.no_grad():
         next(trained.parameters()).add_(0.5)
-    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(2, flat_weights(trained)))  # after the hostile ones: heard
+    # After the hostile ones, a delta on the sending held: heard.
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", sending(2, flat_weights(trained), base=(1, first)))
     peer_said(1)
     publish_step(fakes, 2, rng)
     progress(fakes, 2, gradients=2)
@@ -429,3 +441,74 @@ def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_s
     assert (counts["weights_bad_size"], counts["weights_old"], counts["weights_bad_values"],
             counts["update_round_unexpected"]) == (1, 1, 2, 2), counts
     assert sent["reply"].get(timeout=0) is None and learner.actor_updates == 0
+
+
+def _as_actor(learner, values: np.ndarray) -> np.ndarray:
+    """The parameters an actor has with flat weights ``values``."""
+    actor = copy.deepcopy(learner.actor)
+    load_flat_weights(actor, values.astype(np.float32))
+    return parameters(actor)
+
+
+def test_agent_node_asks_for_a_sending_whole_when_it_lacks_a_deltas_base_and_refuses_bad_payloads(
+        weights_system) -> None:
+    agent, fakes, sent = weights_system
+    wanted = fakes.listen(keys.WEIGHTS_WANTED, "uav1")
+    rng = np.random.default_rng(4)
+    publish_step(fakes, 0, rng, start=True)
+    expect(sent["observation"], 0)
+    progress(fakes, 0)
+    expect(sent["command"], 0)
+    learner = agent.node.learner
+    before = parameters(learner.actor)
+    held_by_critic = flat_weights(learner.actor).astype(np.float16)  # float16, as the default wire carries them
+    # Each moved by about 1% (a variance of the running statistics stays positive).
+    versions = [(held_by_critic * (1 + 0.01 * k * rng.standard_normal(held_by_critic.size))).astype(np.float16)
+                for k in range(1, 5)]
+
+    # Sending 3 is a delta on sending 2, which this agent never had (it restarted, or missed it): it acts on with
+    # its weights and asks for sending 3 whole, saying what it holds (nothing).
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", sending(3, versions[1], base=(2, versions[0])))
+    ask = expect(wanted)
+    assert isinstance(ask, WeightsWanted) and (ask.held, ask.wanted, ask.sender) == (0, 3, "uav1")
+    np.testing.assert_array_equal(parameters(learner.actor), before)
+    # In lockstep it waits for sending 3 (the progress counts it), and acts once it has it whole.
+    fakes.publish(keys.MESSAGE, "uav2", AgentMessage(message=np.zeros(4, np.float32), **head(0, 0, "uav2")))
+    publish_step(fakes, 1, rng)
+    expect(sent["observation"], 1)
+    progress(fakes, 1, gradients=3)
+    assert sent["command"].get(timeout=1.0) is None, "acted before the weights the critic's progress counts"
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", sending(3, versions[1]))
+    expect(sent["command"], 1)
+    np.testing.assert_array_equal(parameters(learner.actor), _as_actor(learner, versions[1]))
+    # The next delta decodes against it.
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", sending(4, versions[2], base=(3, versions[1])))
+    fakes.publish(keys.MESSAGE, "uav2", AgentMessage(message=np.zeros(4, np.float32), **head(1, 0, "uav2")))
+    publish_step(fakes, 2, rng)
+    progress(fakes, 2, gradients=4)
+    expect(sent["command"], 2)
+    np.testing.assert_array_equal(parameters(learner.actor), _as_actor(learner, versions[2]))
+
+    # A delta made on other values than the agent holds for its base: the checksum tells, it asks again.
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", sending(5, versions[3], base=(4, versions[0])))
+    ask = expect(wanted)
+    assert (ask.held, ask.wanted) == (4, 5)
+    np.testing.assert_array_equal(parameters(learner.actor), _as_actor(learner, versions[2]))
+    # Payloads that cannot be decoded (cut short, a byte after the stream, no stream) are refused and counted as
+    # bad input, and not asked for: the critic's real sending is not one of them.
+    good = sending(5, versions[3], base=(4, versions[2]))
+    for payload in (good.payload[:-10], np.concatenate([good.payload, good.payload[:1]]), good.payload[:1]):
+        fakes.publish(keys.ACTOR_WEIGHTS, "uav1", ActorWeights(
+            version=5, base=4, count=good.count, checksum=good.checksum, payload=payload, **head(1, 0, "critic")))
+    counts = agent.runtime.bad.counts
+    deadline = time.monotonic() + 10.0
+    while counts["weights_bad_payload"] < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert counts["weights_bad_payload"] == 3, counts
+    assert wanted.get(timeout=0.5) is None
+    assert agent.node.counters["weights_undecodable"] == 2
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", good)  # the real one: applied
+    deadline = time.monotonic() + 10.0
+    while agent.node.protocol.rounds.weights.held_version < 5 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    np.testing.assert_array_equal(parameters(learner.actor), _as_actor(learner, versions[3]))

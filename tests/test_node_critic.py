@@ -9,10 +9,18 @@ from fakes import RUN, FakePeers, NodeThread, expect
 from critic.config import CriticConfig
 from critic.node import CriticNode, CriticNodeSettings
 from deploy.build.learn_config import LearnConfig
-from deploy.build.roles import make_critic
+from deploy.build.roles import actor_copies, make_critic
 from protocol import keys
 from protocol.keys import Role
-from protocol.schemas import AgentSpecMessage, BatchReply, ObservationMessage, OutcomeMessage, SpacesMessage
+from protocol.schemas import (
+    AgentSpecMessage,
+    BatchReply,
+    ObservationMessage,
+    OutcomeMessage,
+    SpacesMessage,
+    WeightsWanted,
+)
+from protocol.weights_delta import WeightsReceiver
 
 TEAM = ["uav1", "uav2"]
 SPECS = {
@@ -31,13 +39,28 @@ def head(step: int, sender: str, episode: int = 0) -> dict:
 
 @pytest.fixture(params=[True], ids=["lockstep"])
 def system(request):
-    lockstep = request.param
+    yield from _critic_against_fakes(request.param)
+
+
+@pytest.fixture
+def weights_system():
+    """The critic of a run whose actors learn at the critic: its weights every 2 transitions, as float16."""
+    yield from _critic_against_fakes(True, actors_at_critic=True)
+
+
+def _critic_against_fakes(lockstep: bool, actors_at_critic: bool = False):
     config = LearnConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
                                              replay_capacity=100))
     settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=2, updates_per_step=1.0,
                                   timeout_s=8.0, lockstep=lockstep)
+    if actors_at_critic:
+        config.actors_learn_at, config.update_wire_dtype = "critic", "float16"
+        settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=2, updates_per_step=1.0, timeout_s=8.0,
+                                      lockstep=lockstep, actors_learn_at="critic", actor_sync_every=2,
+                                      update_wire_dtype="float16")
     critic = NodeThread(Role.CRITIC, "main", lambda runtime: CriticNode(
-        runtime, settings, lambda layouts: make_critic(config, layouts)))
+        runtime, settings, lambda layouts: make_critic(config, layouts),
+        (lambda layouts: actor_copies(config, TEAM, layouts)) if actors_at_critic else None))
     fakes = FakePeers(critic.port)
     for agent in TEAM:
         spec = AgentSpecMessage(**SPECS[agent], **head(0, agent))
@@ -50,6 +73,7 @@ def system(request):
         "request": {a: fakes.listen(keys.BATCH_REQUEST, a) for a in TEAM},
         "gradient": {a: fakes.listen(keys.Q_GRADIENT, a) for a in TEAM},
         "progress": fakes.listen(keys.CRITIC_PROGRESS, "main"),
+        "weights": {a: fakes.listen(keys.ACTOR_WEIGHTS, a) for a in TEAM},
     }
     critic.start()
     assert fakes.liveliness.wait_for({(Role.CRITIC, "main")}, timeout=60)
@@ -209,3 +233,46 @@ def test_critic_node_resends_a_lost_request_and_its_progress(system) -> None:
     assert progress.updates == 1 and critic.node.counters["rounds_abandoned"] == 0
     # Waiting for step 4, the critic repeats its progress for agents that missed it.
     assert expect(inbox["progress"], timeout=1.5).step == 3
+
+
+def test_critic_node_sends_weights_as_deltas_and_a_sending_whole_to_an_agent_that_asks(weights_system) -> None:
+    critic, fakes, inbox = weights_system
+    episode = Episode(fakes, np.random.default_rng(6))
+    receivers = {a: WeightsReceiver() for a in TEAM}
+
+    def take(agent: str, message) -> np.ndarray:
+        values = receivers[agent].decode(message.version, message.base, message.count, message.checksum,
+                                         message.payload.tobytes())
+        receivers[agent].hold(message.version, values, message.checksum)
+        return values
+
+    sendings: dict[str, list] = {a: [] for a in TEAM}
+    for t in range(5):  # weights go out once transitions 2 and 4 are stored, before their progress
+        episode.step(t, start=t == 0, reward=1.0)
+        progress = expect(inbox["progress"], t)
+        for agent in TEAM:
+            if t in (2, 4):
+                sendings[agent].append(expect(inbox["weights"][agent], timeout=5.0))
+                assert progress.gradients == len(sendings[agent])
+    for agent in TEAM:
+        first, second = sendings[agent]
+        assert (first.version, first.base, second.version, second.base) == (1, 0, 2, 1)
+        assert first.payload[0] == 3  # float16, as the run's update_wire_dtype says
+        take(agent, first)
+        values = take(agent, second)
+        assert values.dtype == np.float16 and values.size == critic.node.copies[TEAM.index(agent)].actor_weights_size()
+    # uav2 restarted and cannot decode sending 2: it asks, and gets sending 2 whole, the same values; asked again
+    # at once (its request sent twice), it is not sent again.
+    for _ in range(2):
+        fakes.publish(keys.WEIGHTS_WANTED, "uav2", WeightsWanted(held=0, wanted=2, **head(4, "uav2")))
+    whole = expect(inbox["weights"]["uav2"], timeout=5.0)
+    assert (whole.version, whole.base, whole.checksum) == (2, 0, sendings["uav2"][1].checksum)
+    restarted = WeightsReceiver()
+    np.testing.assert_array_equal(restarted.decode(whole.version, 0, whole.count, whole.checksum,
+                                                   whole.payload.tobytes()).view(np.uint16),
+                                  receivers["uav2"].held.values.view(np.uint16))
+    assert inbox["weights"]["uav2"].get(timeout=1.0) is None and inbox["weights"]["uav1"].get(timeout=0) is None
+    assert critic.node.counters["weights_keys_asked"] == 1
+    # A request for a sending not made yet names nothing to send (a forgery): nothing goes out.
+    fakes.publish(keys.WEIGHTS_WANTED, "uav1", WeightsWanted(held=2, wanted=9, **head(4, "uav1")))
+    assert inbox["weights"]["uav1"].get(timeout=1.0) is None

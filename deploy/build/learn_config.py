@@ -17,6 +17,7 @@ from common.schedules import ACTOR_HOMES
 from critic.config import CriticConfig
 from deploy.build import presets
 from protocol.codec import WIRE_FLOAT_DTYPES
+from protocol.weights_delta import KEY_EVERY
 
 
 def _check(cond: bool, name: str, value: object, why: str) -> None:
@@ -80,6 +81,12 @@ class LearnConfig:
     """With actors_learn_at = critic: transitions between two sendings of the actors' weights to the agents
     (>= 1): their policy is up to this many transitions behind the critic's copy."""
 
+    actor_sync_key_every: int = KEY_EVERY
+    """With actors_learn_at = critic: every this many-th sending of an actor's weights goes whole (a key); the
+    others go as a lossless compressed delta against the sending before (protocol.weights_delta: the same values,
+    about 60% of a float16 sending's bytes). Beside these, the first sending and the one an agent asks for (it
+    restarted, or missed the base) go whole. 1: every sending whole; 0: only those (>= 0)."""
+
     agent: AgentConfig = field(default_factory=AgentConfig)
     """Actor-encoder hyper-parameters (same for every agent)."""
 
@@ -102,6 +109,7 @@ class LearnConfig:
         _check(self.actors_learn_at in ACTOR_HOMES, "actors_learn_at", self.actors_learn_at,
                f"must be one of {', '.join(ACTOR_HOMES)}")
         _check(self.actor_sync_every >= 1, "actor_sync_every", self.actor_sync_every, "must be >= 1")
+        _check(self.actor_sync_key_every >= 0, "actor_sync_key_every", self.actor_sync_key_every, "must be >= 0")
         _check(self.actors_learn_at == "agents" or self.feature_gradient_weight == 0, "feature_gradient_weight",
                self.feature_gradient_weight, "needs actors_learn_at = agents (the encoders are at the agents)")
         if isinstance(self.agent, dict):

@@ -41,6 +41,7 @@ def run(config: CriticRunConfig) -> int:
         update_wire_dtype=c.update_wire_dtype,
         actors_learn_at=c.actors_learn_at,
         actor_sync_every=c.actor_sync_every,
+        actor_sync_key_every=c.actor_sync_key_every,
     )
     try:
         with NodeRuntime(config.run, Role.CRITIC, "main", config.bus, announce_on_enter=False) as node:

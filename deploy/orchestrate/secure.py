@@ -71,7 +71,8 @@ def _grants_of_group_0(run: str, identity: str, team: list[str]) -> dict[str, li
                 "declare_subscriber": [f"{p}/agent/*/command"], "liveliness_token": [f"{alive}/sim/**"], **watch}
     if identity == "critic":
         return {"put": [f"{p}/critic/**"],
-                "declare_subscriber": [f"{p}/agent/*/observation", f"{p}/sim/env/outcome", f"{p}/agent/*/batch_reply"],
+                "declare_subscriber": [f"{p}/agent/*/observation", f"{p}/sim/env/outcome", f"{p}/agent/*/batch_reply",
+                                       f"{p}/agent/*/weights_wanted"],
                 "query": [*(f"{p}/agent/{a}/spec" for a in team), f"{p}/sim/*/spaces"],
                 "liveliness_token": [f"{alive}/critic/**"], **watch}
     if identity == SUPERVISOR:
