@@ -60,6 +60,9 @@ class RoundServer:
         self.weights = WeightsReceiver()
         """The sending this agent holds: the base of the next delta."""
         self.undecodable_logged = False
+        self.asked: tuple[float, WeightsWanted] | None = None
+        """The last request for a sending whole, and when it went (asked again every resend interval until a
+        sending as new comes: the request or its answer may be lost)."""
 
     def on_request(self, message: BatchRequest) -> None:
         if self.state.refuse(message, batch_request_problem(
@@ -82,7 +85,15 @@ class RoundServer:
         self.answer_ready_requests()
 
     def give_up_waiting(self, now: float) -> None:
-        """Q-gradients that a waiting request counts and that have not come a resend interval after it: lost."""
+        """Q-gradients that a waiting request counts and that have not come a resend interval after it: lost. (And
+        a request for a sending whole that has not been answered within a resend interval: sent again.)"""
+        if self.asked is not None:
+            since, request = self.asked
+            if self.weights.held_version >= request.wanted:
+                self.asked = None
+            elif now - since > self.timeouts.resend_s:
+                self.asked = (now, request)
+                self.state.send(keys.WEIGHTS_WANTED, self.me, request)
         for since, request in self.waiting_requests:
             if not self.gradients.ready(request.gradients_before) and now - since > self.timeouts.resend_s:
                 log.warning("%s: Q-gradients before batch %d never came; counted lost", self.me, request.batch_id)
@@ -171,6 +182,7 @@ class RoundServer:
             return
         self.weights.hold(message.version, values, message.checksum)
         self.weights_heard = message
+        self.asked = None  # the critic's sendings decode again (a request for a forged number is asked no more)
         self.gradients.on_numbered(message.version)
 
     def _ask_whole(self, message: ActorWeights, err: WeightsPayloadError) -> None:
@@ -182,6 +194,7 @@ class RoundServer:
             self.undecodable_logged = True
             log.warning("%s: cannot decode actor weights (%s); asking the critic for them whole (counted as "
                         "weights_undecodable, logged once)", self.me, err)
-        self.state.send(keys.WEIGHTS_WANTED, self.me, WeightsWanted(
-            run=self.state.run, sender=self.me, episode=message.episode, step=message.step, epoch=message.epoch,
-            held=self.weights.held_version, wanted=message.version))
+        request = WeightsWanted(run=self.state.run, sender=self.me, episode=message.episode, step=message.step,
+                                epoch=message.epoch, held=self.weights.held_version, wanted=message.version)
+        self.asked = (time.monotonic(), request)
+        self.state.send(keys.WEIGHTS_WANTED, self.me, request)

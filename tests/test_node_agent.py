@@ -494,6 +494,9 @@ def test_agent_node_asks_for_a_sending_whole_when_it_lacks_a_deltas_base_and_ref
     ask = expect(wanted)
     assert (ask.held, ask.wanted) == (4, 5)
     np.testing.assert_array_equal(parameters(learner.actor), _as_actor(learner, versions[2]))
+    # Unanswered (the request or its answer lost), it asks again a resend interval later.
+    again = expect(wanted, timeout=2 * agent.node.protocol.timeouts.resend_s + 2.0)
+    assert (again.held, again.wanted) == (4, 5)
     # Payloads that cannot be decoded (cut short, a byte after the stream, no stream) are refused and counted as
     # bad input, and not asked for: the critic's real sending is not one of them.
     good = sending(5, versions[3], base=(4, versions[2]))
@@ -505,7 +508,7 @@ def test_agent_node_asks_for_a_sending_whole_when_it_lacks_a_deltas_base_and_ref
     while counts["weights_bad_payload"] < 3 and time.monotonic() < deadline:
         time.sleep(0.01)
     assert counts["weights_bad_payload"] == 3, counts
-    assert wanted.get(timeout=0.5) is None
+    assert {(a.message.held, a.message.wanted) for a in wanted.drain()} <= {(4, 5)}  # asked again, for no other
     assert agent.node.counters["weights_undecodable"] == 2
     fakes.publish(keys.ACTOR_WEIGHTS, "uav1", good)  # the real one: applied
     deadline = time.monotonic() + 10.0
