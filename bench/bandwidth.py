@@ -8,7 +8,8 @@ ratio), and splits what crossed the network (from the roles' own traffic reports
   progress, metrics, traffic reports;
 - update traffic: batch requests (step ids), batch replies (mu, mu'), Q-gradients; or, with the
   actors trained at the critic (a setting ``WIRE:M:UTD:critic<K>``), the actors' weights every K
-  transitions, and no round on the network;
+  transitions (deltas on the sending before, the first whole: ``protocol.weights_delta``), and no round on the
+  network;
 
 and compares with the raw images the cameras produced per step (the onboard ``image`` topics),
 i.e. what sending the images over the network instead would cost. The image sizes are checked:
@@ -50,7 +51,8 @@ from deploy.build.presets import COMMANDS_DEFAULT  # noqa: E402
 from protocol.ports import free_port  # noqa: E402
 from simulator.config import SimConfig  # noqa: E402
 
-UPDATE_STREAMS = ("batch_request", "batch_reply", "q_gradient", "actor_weights")
+UPDATE_STREAMS = ("batch_request", "batch_reply", "q_gradient", "actor_weights", "weights_wanted")
+"""The update traffic (``weights_wanted``: an agent's request for a sending whole, none in a clean run)."""
 TARGET_RATIO = 200.0
 """Issue 27: raw images / network bytes per env step while learning, at the paper's sizes (100.0 before it)."""
 
