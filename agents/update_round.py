@@ -57,8 +57,9 @@ class RoundServer:
         """What this agent replied lately, sent again when the critic shows it missed it (protocol.faults)."""
         self.weights_heard: ActorWeights | None = None
         """The last actor weights applied (actors trained at the critic)."""
-        self.weights = WeightsReceiver()
-        """The sending this agent holds: the base of the next delta."""
+        self.weights = WeightsReceiver(wire_floats(learner.actor_weights(), wire_dtype))
+        """The sending this agent holds, the base of the next delta: at first its actor as built (sending 0, which the
+        critic's copy of it starts from too)."""
         self.undecodable_logged = False
         self.asked: tuple[float, WeightsWanted] | None = None
         """The last request for a sending whole, and when it went (asked again every resend interval until a

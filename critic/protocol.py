@@ -384,6 +384,7 @@ class CriticProtocol(ProtocolState):
                 else:  # it restarted while this critic was down: its step ids may start again
                     line.restarts += 1
         if state is not None or counters is not None:
+            self.rounds.weights.forget()  # what the agents hold is unknown: the next sendings go whole
             log.info("critic: resumed from %s (%d transitions, %d in replay%s)", self.checkpoint.path,
                      self.transitions, len(self.replay), "" if state is not None else "; no network checkpoint yet")
 

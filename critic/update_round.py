@@ -86,6 +86,8 @@ class UpdateRounds:
         """Observations of the step being stored that the agents will act on (``copies_observe``)."""
         self.weights = WeightsSender(key_every, timeouts.resend_s)
         """Each agent's last sending of weights (the next one's base); keys when due or asked for."""
+        for agent, copy in zip(team, copies, strict=True) if copies else ():  # from the agent's seed, as its actor
+            self.weights.start(agent, wire_floats(copy.actor_weights(), wire_dtype))
 
     def start(self, head: RoundHead, restarts: np.ndarray, groups: int) -> None:
         """One round: over the bus to the agents, or here with the copies of the actors."""

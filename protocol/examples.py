@@ -36,7 +36,7 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
     def floats(*shape: int) -> np.ndarray:
         return rng.uniform(-1, 1, shape).astype(np.float32)
 
-    # A delta sending (a key, base 0, at step 0): an actor's float16 weights, moved a little since the one before.
+    # A delta sending (a key, base -1, at step 0): an actor's float16 weights, moved a little since the one before.
     base = floats(4_000).astype(np.float16)
     weights = (base + floats(4_000) * 1e-3).astype(np.float16)
     if step == 0:
@@ -89,7 +89,8 @@ def example_messages(run: str, step: int, rng: np.random.Generator) -> list[tupl
             BatchReply(sender="uav1", batch_id=step, actions=floats(batch, 6), target_actions=floats(batch, 6), **head),
         ),
         (keys.Q_GRADIENT, "uav1", QGradient(sender="critic", batch_id=step, dq_da=floats(batch, 6), **head)),
-        (keys.ACTOR_WEIGHTS, "uav1", ActorWeights(sender="critic", version=step + 1, base=step, count=weights.size,
+        (keys.ACTOR_WEIGHTS, "uav1", ActorWeights(sender="critic", version=step + 1, base=step if step else -1,
+                                                  count=weights.size,
                                                   checksum=weights_checksum(weights),
                                                   payload=np.frombuffer(encode_weights(base, weights), np.uint8),
                                                   **head)),

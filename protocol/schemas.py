@@ -337,17 +337,19 @@ class ActorWeights(WireMessage):
     The critic's copy of the agent's actor, parameters and running statistics in ``state_dict`` order
     (``common.nn.flat_weights``), sent every ``actor_sync_every`` transitions instead of any update round, as float16
     when the run's ``update_wire_dtype`` is (``protocol.codec.wire_floats``). They travel as a lossless delta against
-    the sending the agent holds, or whole (a key sending: the first, every ``actor_sync_key_every``-th, and whenever
-    the agent asks with ``WeightsWanted``), compressed (``protocol.weights_delta``).
+    the sending the agent holds (the first against the initial weights both ends built), or whole (a key sending:
+    every ``actor_sync_key_every``-th, the first after the critic resumed, and whenever the agent asks with
+    ``WeightsWanted``), compressed (``protocol.weights_delta``).
     """
 
     TYPE: ClassVar[str] = "actor_weights"
     CODE: ClassVar[int] = 9
     version: int = rule(IntField())
     """Sendings of weights so far, this one included (the critic's progress counts them as ``gradients``)."""
-    base: int = rule(IntField())
-    """0: a key sending (the payload is the whole weights); else the ``version`` of the sending the payload is a
-    delta against, which the agent must hold to decode it."""
+    base: int = rule(IntField(low=-1))
+    """The ``version`` of the sending the payload is a delta against, which the agent must hold to decode it: 0 is
+    the actor as both ends built it from the agent's seed, before any update (``protocol.weights_delta.INITIAL``);
+    -1: none, a key sending (the payload is the whole weights, ``WHOLE``)."""
     count: int = rule(IntField(high=MAX_WEIGHTS))
     """How many values the weights have (the decoder inflates the payload to exactly that many, never more)."""
     checksum: int = rule(IntField(high=2**32 - 1))
@@ -364,12 +366,12 @@ class WeightsWanted(WireMessage):
     does not hold its base (it restarted, or a sending was lost): send the last sending whole.
 
     The agent acts with the weights it holds meanwhile; the critic answers at once with its last sending as a key
-    (``ActorWeights.base`` 0), at most once a resend interval per agent and sending."""
+    (``ActorWeights.base`` -1), at most once a resend interval per agent and sending."""
 
     TYPE: ClassVar[str] = "weights_wanted"
     CODE: ClassVar[int] = 15
     held: int = rule(IntField())
-    """The ``version`` of the sending this agent holds (0: none since it started)."""
+    """The ``version`` of the sending this agent holds (0: the initial weights it built, or none)."""
     wanted: int = rule(IntField())
     """The ``version`` of the sending it could not decode."""
 

@@ -15,6 +15,8 @@ the last place in most weights. So a sending travels as its difference from the 
 
 A key sending is the same against no base (the difference from zero). Decoding undoes it bit for bit, so an agent
 acts with the very values the critic sent, and learning, and the distributed = serial equivalence, stay exact.
+Sending 0 is the actor as both ends built it from the agent's seed (the critic's copy before its first update, the
+agent's actor at its start: the same values), so even the first sending, at the end of the warm-up, is a delta.
 
 The payload is ``[dtype code, compression code, compressed bytes]`` (dtype codes as ``protocol.codec.DTYPE_CODES``).
 Which sending a delta is against travels in the message (``ActorWeights.base``), with a CRC-32 of the result
@@ -160,6 +162,11 @@ def decode_weights(previous: np.ndarray | None, payload: bytes, count: int) -> n
 
 # --------------------------------------------------------------- both ends of the sendings
 
+WHOLE = -1
+"""``ActorWeights.base`` of a key sending: against no base, the whole weights."""
+INITIAL = 0
+"""The number of the virtual sending 0: the actor's weights as both ends built them, before any update."""
+
 KEY_EVERY = 50
 """The default of ``LearnConfig.actor_sync_key_every``: every 50th sending goes whole (about 1% more bytes than
 deltas alone), so an agent that missed one, and whose request for a key was lost too, is back within 50 sendings."""
@@ -179,9 +186,9 @@ class Sending:
 
 
 class WeightsSender:
-    """The critic's end: per agent, the last sending (the base of the next one); each new sending a delta against
-    it, or a key (the first, a change of dtype or size, every ``key_every``-th), and the last sending again whole
-    for an agent that asks (``key_for``)."""
+    """The critic's end: per agent, the last sending (the base of the next one; sending 0, the initial weights,
+    once ``start`` has it); each new sending a delta against it, or a key (with no base, after a change of dtype or
+    size, every ``key_every``-th), and the last sending again whole for an agent that asks (``key_for``)."""
 
     def __init__(self, key_every: int = KEY_EVERY, resend_s: float = 0.5) -> None:
         if key_every < 0:
@@ -194,6 +201,17 @@ class WeightsSender:
         """Key sendings made, those due and those asked for."""
         self.keys_asked = 0
         """Key sendings made because an agent asked."""
+
+    def start(self, agent: str, initial: np.ndarray) -> None:
+        """``agent``'s actor as both ends built it (the copy's weights before any update, as the wire carries them):
+        sending 0, the base of the first sending."""
+        self.last[agent] = Sending(INITIAL, initial, weights_checksum(initial))
+
+    def forget(self) -> None:
+        """No sending is known to be held any more (this critic resumed: the agents hold what it sent before, or,
+        restarted, their initial weights): the next sending to each agent goes whole."""
+        self.last.clear()
+        self._answered.clear()
 
     def fields(self, agent: str, version: int, values: np.ndarray) -> dict[str, object]:
         """The ``ActorWeights`` fields (besides the header) of sending ``version`` of ``values`` to ``agent``."""
@@ -210,7 +228,7 @@ class WeightsSender:
         ``wanted``; None when there is nothing to send: nothing sent yet, a sending not made yet (a forgery), or
         this one answered already within the resend interval (a request sent again, or a flood)."""
         last = self.last.get(agent)
-        if last is None or wanted > last.version:
+        if last is None or last.version == INITIAL or wanted > last.version:
             return None
         answered = self._answered.get(agent)
         if answered is not None and answered[0] == last.version and now - answered[1] < self.resend_s:
@@ -223,19 +241,24 @@ class WeightsSender:
 
 def _fields(sending: Sending, base: Sending | None) -> dict[str, object]:
     payload = encode_weights(None if base is None else base.values, sending.values)
-    return {"version": sending.version, "base": 0 if base is None else base.version, "count": sending.values.size,
+    return {"version": sending.version, "base": WHOLE if base is None else base.version, "count": sending.values.size,
             "checksum": sending.checksum, "payload": np.frombuffer(payload, np.uint8)}
 
 
 class WeightsReceiver:
-    """The agent's end: the sending it holds, and the weights each new one decodes to (``decode``), checked."""
+    """The agent's end: the sending it holds (at first sending 0, ``initial``), and the weights each new one decodes
+    to (``decode``), checked."""
 
-    def __init__(self) -> None:
+    def __init__(self, initial: np.ndarray | None = None) -> None:
+        """``initial``: the agent's actor as it built it, as the wire carries it (sending 0); None: none held."""
         self.held: Sending | None = None
+        if initial is not None:
+            self.hold(INITIAL, initial, weights_checksum(initial))
 
     @property
     def held_version(self) -> int:
-        return self.held.version if self.held is not None else 0
+        """The number of the sending held (``INITIAL`` also when none is)."""
+        return self.held.version if self.held is not None else INITIAL
 
     def decode(self, version: int, base: int, count: int, checksum: int, payload: bytes) -> np.ndarray:
         """The values of a sending (``ActorWeights``' fields), in its wire dtype. ``WeightsPayloadError``: with a
@@ -243,14 +266,14 @@ class WeightsReceiver:
         checksum (so it was made against another base); else for a payload that cannot be decoded, or values that
         are not finite."""
         previous = None
-        if base:
+        if base != WHOLE:
             if self.held is None or self.held.version != base:
                 raise WeightsPayloadError("weights_base_missing",
                                           f"sending {version} is a delta on {base}, holding {self.held_version}")
             previous = self.held.values
         values = decode_weights(previous, payload, count)
         if weights_checksum(values) != checksum:
-            if base:
+            if base != WHOLE:
                 raise WeightsPayloadError("weights_wrong_base", f"sending {version} on {base}: checksum differs")
             raise WeightsPayloadError("weights_bad_checksum", f"key sending {version}: checksum differs")
         if not np.isfinite(values).all():  # what the codec refused when the weights travelled as an array

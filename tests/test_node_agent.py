@@ -368,7 +368,7 @@ def weights_system():
 def sending(version: int, values: np.ndarray, base: tuple[int, np.ndarray] | None = None, step: int = 1
             ) -> ActorWeights:
     """Sending ``version`` of ``values`` as the critic makes it: whole, or a delta on ``base`` (version, values)."""
-    return ActorWeights(version=version, base=base[0] if base else 0, count=values.size,
+    return ActorWeights(version=version, base=base[0] if base else -1, count=values.size,
                         checksum=weights_checksum(values),
                         payload=np.frombuffer(encode_weights(base[1] if base else None, values), np.uint8),
                         **head(step, 0, "critic"))
@@ -408,7 +408,10 @@ def test_agent_node_acts_with_the_critics_weights_and_refuses_bad_ones(weights_s
         for p in trained.parameters():
             p.add_(0.01 * torch.randn_like(p))
     first = flat_weights(trained)
-    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", weights(1, first))
+    # The first sending is a delta on sending 0, the actor as the agent built it (the critic's copy is built alike).
+    built = make_agent_learner(small_training(), TEAM, "uav1", SpacesMessage(
+        vector_dim=36, image_shape=np.array(IMAGE_SHAPE), action_dim=2, **head(0))).actor_weights()
+    fakes.publish(keys.ACTOR_WEIGHTS, "uav1", sending(1, first, base=(0, built)))
     expect(sent["command"], 1)
     # It acts with the sent parameters, and its own running statistics (the critic's copy takes in the same steps).
     np.testing.assert_array_equal(parameters(learner.actor), parameters(trained))

@@ -48,13 +48,20 @@ def weights_system():
     yield from _critic_against_fakes(True, actors_at_critic=True)
 
 
+def weights_config() -> LearnConfig:
+    config = LearnConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
+                                             replay_capacity=100))
+    config.actors_learn_at, config.update_wire_dtype = "critic", "float16"
+    return config
+
+
 def _critic_against_fakes(lockstep: bool, actors_at_critic: bool = False):
     config = LearnConfig(critic=CriticConfig(hidden=16, hidden_layers=1, policy_delay=1, batch_size=4,
                                              replay_capacity=100))
     settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=2, updates_per_step=1.0,
                                   timeout_s=8.0, lockstep=lockstep)
     if actors_at_critic:
-        config.actors_learn_at, config.update_wire_dtype = "critic", "float16"
+        config = weights_config()
         settings = CriticNodeSettings(team=TEAM, seed=0, learning_starts=2, updates_per_step=1.0, timeout_s=8.0,
                                       lockstep=lockstep, actors_learn_at="critic", actor_sync_every=2,
                                       update_wire_dtype="float16")
@@ -256,8 +263,12 @@ def test_critic_node_sends_weights_as_deltas_and_a_sending_whole_to_an_agent_tha
                 assert progress.gradients == len(sendings[agent])
     for agent in TEAM:
         first, second = sendings[agent]
+        # The first on sending 0: the actor as the agent builds it from its seed, as the critic built its copy.
         assert (first.version, first.base, second.version, second.base) == (1, 0, 2, 1)
         assert first.payload[0] == 3  # float16, as the run's update_wire_dtype says
+        layout = critic.node.protocol.layouts[TEAM.index(agent)]
+        built = actor_copies(weights_config(), TEAM, [layout])[0].actor_weights().astype(np.float16)
+        receivers[agent] = WeightsReceiver(built)
         take(agent, first)
         values = take(agent, second)
         assert values.dtype == np.float16 and values.size == critic.node.copies[TEAM.index(agent)].actor_weights_size()
@@ -266,9 +277,9 @@ def test_critic_node_sends_weights_as_deltas_and_a_sending_whole_to_an_agent_tha
     for _ in range(2):
         fakes.publish(keys.WEIGHTS_WANTED, "uav2", WeightsWanted(held=0, wanted=2, **head(4, "uav2")))
     whole = expect(inbox["weights"]["uav2"], timeout=5.0)
-    assert (whole.version, whole.base, whole.checksum) == (2, 0, sendings["uav2"][1].checksum)
+    assert (whole.version, whole.base, whole.checksum) == (2, -1, sendings["uav2"][1].checksum)
     restarted = WeightsReceiver()
-    np.testing.assert_array_equal(restarted.decode(whole.version, 0, whole.count, whole.checksum,
+    np.testing.assert_array_equal(restarted.decode(whole.version, -1, whole.count, whole.checksum,
                                                    whole.payload.tobytes()).view(np.uint16),
                                   receivers["uav2"].held.values.view(np.uint16))
     assert inbox["weights"]["uav2"].get(timeout=1.0) is None and inbox["weights"]["uav1"].get(timeout=0) is None

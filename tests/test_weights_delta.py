@@ -20,6 +20,7 @@ from protocol.weights_delta import (
     HEADER,
     LZMA,
     LZMA_FILTERS,
+    WHOLE,
     WeightsPayloadError,
     WeightsReceiver,
     WeightsSender,
@@ -35,12 +36,13 @@ def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
 
 @functools.cache
 def _actor_sendings(dtype: str, count: int = 8) -> list[np.ndarray]:
-    """Consecutive sendings of a real actor trained by Adam, as the wire carries them (``wire_floats``)."""
+    """A real actor as built, then ``count`` consecutive sendings of it trained by Adam, as the wire carries them
+    (``wire_floats``)."""
     torch.manual_seed(0)
     actor = torch.nn.Sequential(torch.nn.Linear(40, 64), torch.nn.ReLU(), torch.nn.Linear(64, 6), torch.nn.Tanh())
     opt = torch.optim.Adam(actor.parameters(), lr=5e-4)
     x = torch.randn(256, 40)
-    sendings = []
+    sendings = [wire_floats(flat_weights(actor), dtype)]
     for _ in range(count):
         for _ in range(20):  # the actor updates between two sendings
             opt.zero_grad()
@@ -52,19 +54,20 @@ def _actor_sendings(dtype: str, count: int = 8) -> list[np.ndarray]:
 
 @pytest.mark.parametrize("dtype", ["float16", "float32"])
 def test_a_chain_of_deltas_decodes_bit_for_bit_and_costs_less_than_the_weights(dtype: str) -> None:
-    sendings = _actor_sendings(dtype)
-    sender, receiver = WeightsSender(key_every=0), WeightsReceiver()
+    initial, *sendings = _actor_sendings(dtype)
+    sender, receiver = WeightsSender(key_every=0), WeightsReceiver(initial)  # both ends built the same actor
+    sender.start("uav1", initial)
     for version, values in enumerate(sendings, start=1):
         fields = sender.fields("uav1", version, values)
-        assert fields["base"] == (0 if version == 1 else version - 1)
+        assert fields["base"] == version - 1  # the first on sending 0, the actor as built
         message = decode(encode(ActorWeights(run="r", sender="critic", episode=0, step=version, **fields)))
         got = receiver.decode(message.version, message.base, message.count, message.checksum,
                               message.payload.tobytes())
         assert _same_bits(got, values), version
         receiver.hold(message.version, got, message.checksum)
-        if version > 1:  # a delta: most weights moved by a few units in the last place
-            assert message.payload.size < 0.8 * values.nbytes, (version, message.payload.size, values.nbytes)
-            assert message.payload.size < len(encode_weights(None, values))
+        # A delta: most weights moved by a few units in the last place.
+        assert message.payload.size < 0.8 * values.nbytes, (version, message.payload.size, values.nbytes)
+        assert message.payload.size < len(encode_weights(None, values))
 
 
 def test_every_bit_pattern_survives_a_delta_signed_zeros_subnormals_infinities_and_nans_included() -> None:
@@ -82,9 +85,10 @@ def test_every_bit_pattern_survives_a_delta_signed_zeros_subnormals_infinities_a
 
 
 def test_a_delta_applied_to_another_base_is_detected_never_acted_on() -> None:
-    first, second, third = _actor_sendings("float16")[:3]
-    sender, receiver = WeightsSender(key_every=0), WeightsReceiver()
+    first, second, third = _actor_sendings("float16")[1:4]
+    sender, receiver = WeightsSender(key_every=0), WeightsReceiver()  # not started: the first sending goes whole
     key, delta = sender.fields("uav1", 1, first), sender.fields("uav1", 2, second)
+    assert (key["base"], delta["base"]) == (WHOLE, 1)
 
     def take(fields: dict) -> np.ndarray:
         return receiver.decode(fields["version"], fields["base"], fields["count"], fields["checksum"],
@@ -105,12 +109,12 @@ def test_a_delta_applied_to_another_base_is_detected_never_acted_on() -> None:
     assert bad.value.reason == "weights_bad_checksum"
     nan = np.full(first.size, np.nan, np.float16)
     with pytest.raises(WeightsPayloadError) as not_finite:
-        receiver.decode(3, 0, nan.size, weights_checksum(nan), encode_weights(None, nan))
+        receiver.decode(3, WHOLE, nan.size, weights_checksum(nan), encode_weights(None, nan))
     assert not_finite.value.reason == "weights_not_finite"
 
 
 def test_truncated_oversized_garbage_and_bomb_payloads_are_refused_by_name() -> None:
-    previous, current = _actor_sendings("float16")[:2]
+    previous, current = _actor_sendings("float16")[1:3]
     n = current.size
     good = encode_weights(previous, current)
 
@@ -140,19 +144,24 @@ def test_truncated_oversized_garbage_and_bomb_payloads_are_refused_by_name() -> 
 
 
 def test_the_critics_end_sends_keys_first_when_due_and_when_asked_at_most_once_a_resend_interval() -> None:
-    a, b, c = _actor_sendings("float16")[:3]
+    initial, a, b, c = _actor_sendings("float16")[:4]
     sender = WeightsSender(key_every=3, resend_s=0.5)
+    sender.start("uav1", initial)
+    assert sender.key_for("uav1", 1, now=0.0) is None  # nothing sent yet: the initial weights each end has
     bases = [sender.fields("uav1", 1, a)["base"], sender.fields("uav1", 2, b)["base"],
              sender.fields("uav1", 3, c)["base"], sender.fields("uav1", 4, a)["base"],
              sender.fields("uav1", 5, c.astype(np.float32))["base"]]  # a value beyond float16: a new dtype
-    assert bases == [0, 1, 0, 3, 0] and sender.fields("uav2", 5, a)["base"] == 0  # each agent its own chain
+    assert bases == [0, 1, WHOLE, 3, WHOLE]
+    assert sender.fields("uav2", 5, a)["base"] == WHOLE  # each agent its own chain; not started: whole
     assert sender.key_for("uav1", 6, now=10.0) is None  # a sending not made yet: a forgery
     assert sender.key_for("uav3", 1, now=10.0) is None  # nothing sent to it
     whole = sender.key_for("uav1", 5, now=10.0)
-    assert (whole["version"], whole["base"]) == (5, 0)
+    assert (whole["version"], whole["base"]) == (5, WHOLE)
     assert _same_bits(decode_weights(None, whole["payload"].tobytes(), whole["count"]), c.astype(np.float32))
     assert sender.key_for("uav1", 4, now=10.2) is None  # answered already: the agent's requests sent again
     assert sender.key_for("uav1", 5, now=10.6)["version"] == 5  # a resend interval later: asked again, sent again
-    assert (sender.keys_sent, sender.keys_asked) == (6, 2)
+    assert (sender.keys_sent, sender.keys_asked) == (5, 2)
+    sender.forget()  # the critic resumed: what the agents hold is unknown
+    assert sender.fields("uav1", 6, b)["base"] == WHOLE
     with pytest.raises(ValueError, match="actor_sync_key_every"):
         WeightsSender(key_every=-1)
