@@ -8,8 +8,8 @@ ratio), and splits what crossed the network (from the roles' own traffic reports
   progress, metrics, traffic reports;
 - update traffic: batch requests (step ids), batch replies (mu, mu'), Q-gradients; or, with the
   actors trained at the critic (a setting ``WIRE:M:UTD:critic<K>``), the actors' weights every K
-  transitions (deltas on the sending before, the first whole: ``protocol.weights_delta``), and no round on the
-  network;
+  transitions (deltas on the sending before, the first on the initial weights both ends built:
+  ``protocol.weights_delta``), and no round on the network;
 
 and compares with the raw images the cameras produced per step (the onboard ``image`` topics),
 i.e. what sending the images over the network instead would cost. The image sizes are checked:
@@ -26,7 +26,10 @@ stream too (``network_bytes_per_step_by_stream``): where the bytes go.
 
 Target (issue 27): at least 200x fewer network bytes than raw image bytes, update traffic included,
 at the paper's sizes, once learning runs (observation path + update bytes per round x rounds per
-step, or + bytes per weight sending / K).
+step, or + bytes per weight sending / K). The bytes per weight sending are the run's mean: the first
+sending, a delta on the initial weights, costs next to nothing, so a run with few sendings (two in 400
+steps from step 100) is below the steady state, where each sending is a delta on the one 200
+transitions before (``docs/options.md``, ``actor_sync_key_every``).
 Ends by printing one line of JSON, whose top-level ``raw_image_bytes_per_step``,
 ``learning_network_bytes_per_step`` and ``raw_images_to_learning_network_ratio`` are the preset's own.
 """

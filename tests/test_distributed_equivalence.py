@@ -288,8 +288,8 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
             values = 16 * critic.node.action_dims[names.index(rates.key.split("/")[3])]  # M=16 rows
             assert values * bytes_per_value < rates.size_mean < values * bytes_per_value + 160, rates
         if rates.key.endswith("/actor_weights"):
-            # The first sending whole, the others as deltas on the one before (protocol.weights_delta): less than the
-            # weights' own bytes on average, and the agents act with the very values sent (checked below).
+            # Deltas on the sending before, the first on the initial weights both ends built (protocol.weights_delta):
+            # less than the weights' own bytes on average, and the agents act with the very values sent (below).
             values = critic.node.copies[names.index(rates.key.split("/")[3])].actor_weights_size()
             assert rates.size_mean < values * bytes_per_value, rates
     assert critic.node.critic.updates == serial.critic.updates > 0

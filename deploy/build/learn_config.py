@@ -83,9 +83,10 @@ class LearnConfig:
 
     actor_sync_key_every: int = KEY_EVERY
     """With actors_learn_at = critic: every this many-th sending of an actor's weights goes whole (a key); the
-    others go as a lossless compressed delta against the sending before (protocol.weights_delta: the same values,
-    about 60% of a float16 sending's bytes). Beside these, the first sending and the one an agent asks for (it
-    restarted, or missed the base) go whole. 1: every sending whole; 0: only those (>= 0)."""
+    others go as a lossless compressed delta against the sending before, the first against the initial weights both
+    ends built (protocol.weights_delta: the same values, about 55% of a float16 sending's bytes). Beside these, the
+    first sending after the critic resumed and one an agent asks for (it restarted, or missed the base) go whole.
+    1: every sending whole; 0: only those (>= 0)."""
 
     agent: AgentConfig = field(default_factory=AgentConfig)
     """Actor-encoder hyper-parameters (same for every agent)."""
