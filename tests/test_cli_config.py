@@ -240,7 +240,7 @@ def test_the_pre_split_run_fields_are_the_serial_runs() -> None:
 
     # every field a flat file of then held, and only those; a serial field added since is named here (no file of
     # then has it, so the split needs no rule for it)
-    added_since = {"eval_cities"}
+    added_since = {"eval_cities", "overlap_learning"}
     assert PRE_SPLIT_RUN_FIELDS == {f.name for f in dataclasses.fields(SerialConfig)} - {"train"} - added_since
     assert PRE_SPLIT_RUN_FIELDS == set(tomllib.loads(SERIAL_FIELDS_OF_THEN))
 
@@ -271,7 +271,8 @@ def test_a_train_config_written_before_the_split_still_reads(tmp_path: Path) -> 
     made = SerialConfig(total_steps=77, eval_seed=9, run_dir=str(tmp_path / "run"), train=LearnConfig(seed=5))
     text = dump_toml(made)
     flat = text.replace("\n[train]\n", "\n").replace("[train.agent]", "[agent]").replace("[train.critic]", "[critic]")
-    flat = flat.replace('eval_cities = ""\n', "")  # a field added since: no file of then has it
+    flat = flat.replace('eval_cities = ""\n', "")  # fields added since: no file of then has them
+    flat = flat.replace("overlap_learning = true\n", "")
     assert "train" not in tomllib.loads(flat) and tomllib.loads(flat)["seed"] == 5
     (tmp_path / "config.toml").write_text(flat)
     assert cli.command_config(["train", "--config", str(tmp_path / "config.toml")])[1] == made

@@ -16,6 +16,16 @@ closes both.
 
 Checkpoints hold all networks, optimisers, schedules, replay, image buffers, counters and RNG
 states; the environment itself is not checkpointed, so a resumed run starts a new episode.
+
+Overlapped learning (``SerialRun.overlap_learning``, ``overlaps``): with the actors trained at the critic the agents
+act with the weights last sent to them, so the next action does not wait for the update rounds just begun. ``train``
+then hands each step's critic side (storing the transition in the replay and the input statistics, then the step's
+update rounds) to a worker thread, in order, while this thread acts, steps and renders the env and encodes the images
+of the next steps (MuJoCo's GL context stays on the thread that made it), up to ``OVERLAP_DEPTH`` steps ahead. The
+critic side sees the same operations in the same order as in the plain loop, the acting side touches nothing of it,
+and the two draw from generators of their own (the agents'; the trainer's and the critic's), so the run is the plain
+one, number for number. Before a sending of weights, a log row, an evaluation, a checkpoint and the last step the loop
+waits for the worker (``settle``).
 """
 
 from __future__ import annotations
@@ -25,7 +35,10 @@ import dataclasses
 import math
 import random
 import time
+from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +63,20 @@ SOURCE = "train"
 """The ``source`` column of this trainer's rows in metrics.csv."""
 
 
+OVERLAP_DEPTH = 8
+"""Steps whose critic side may be queued or running on the worker thread at once: how far the env steps may run
+ahead of the update rounds (a few absorb the jitter of a busy machine; a sending of weights drains them anyway)."""
+
+
+@dataclass
+class _QueuedStep:
+    """A step whose critic side was handed to the worker thread: its job (the stores, then the update rounds, whose
+    metrics it returns) and the metrics of the encoders' updates, which ran on the loop's thread."""
+
+    job: Future
+    encoder_metrics: dict[str, float]
+
+
 class SerialTrainer:
     """Runs environment, agents and critic in one process (see module docstring)."""
 
@@ -61,6 +88,9 @@ class SerialTrainer:
         self._envs = contextlib.ExitStack()  # the training env, and the evaluation env once made: close() closes both
         self.env = self._open_env()
         self.eval_env: Any = None
+        self._worker: ThreadPoolExecutor | None = None  # made on the first overlapped step; close() ends it
+        self._queued: deque[_QueuedStep] = deque()  # oldest first
+        self._unstored: list[Callable[[], None]] = []  # the critic side's stores of the step being collected
         try:
             self._build(c)
         except BaseException:
@@ -74,8 +104,16 @@ class SerialTrainer:
         return env
 
     def close(self) -> None:
-        """Close the training and evaluation envs (the learners hold no other resource)."""
-        self._envs.close()
+        """Wait for update rounds still running, end the worker thread, close the training and evaluation envs."""
+        try:
+            for queued in self._queued:
+                queued.job.exception()  # waits; an error there is no reason not to close
+            self._queued.clear()
+            if self._worker is not None:
+                self._worker.shutdown(wait=True)
+                self._worker = None
+        finally:
+            self._envs.close()
 
     def __enter__(self) -> SerialTrainer:
         return self
@@ -113,6 +151,10 @@ class SerialTrainer:
         self._camera_images = [ag.image_buffer for ag in self.agents if ag.image_buffer is not None]
         self.frame_images = (np.full(self.replay.capacity, -1, np.int64)
                              if c.feature_gradient_weight > 0 and self._camera_images else None)
+        self.overlaps = config.overlap_learning and bool(self.copies) and self.frame_images is None
+        """Whether ``train`` runs update rounds beside the next env step (see the module docstring): only where the
+        acting agents' weights change at sendings alone (the actors trained at the critic) and no update reads the
+        agents' images (``feature_gradient_weight`` 0); else (or with ``overlap_learning`` off) one after the other."""
 
     @property
     def links(self) -> list[Link]:
@@ -134,29 +176,59 @@ class SerialTrainer:
         reset_seed = seeds.episode_seed(self.config.train.seed, self.episode)
         raw, _ = self.env.reset(seed=reset_seed)
         self._channel = self.team.channel(reset_seed, self.links)
-        self._obs = self.team.observe(raw, self._channel.start(), store_images=True)
-        self.replay.start_episode(self._obs)
-        self._frame_written()
-        self._critic_observes(self._obs)
+        self._obs = first = self.team.observe(raw, self._channel.start(), store_images=True)
+        image = self._image_number()
+
+        def store() -> None:
+            self.replay.start_episode(first)
+            self._frame_written(image)
+            self._critic_observes(first)
+
+        self._critic_side(store)
         self.tally.start()
+
+    def _critic_side(self, store: Callable[[], None]) -> None:
+        """``store``: what the critic's side keeps of the step being collected (replay frame, input statistics), kept
+        until the step's critic side runs, here (``_store``) or on the worker thread."""
+        self._unstored.append(store)
+
+    def _store(self) -> None:
+        stores, self._unstored = self._unstored, []
+        for store in stores:
+            store()
 
     # ------------------------------------------------------------------ steps
     def collect_step(self) -> dict[str, float] | None:
         """One env step with exploration; stores the transition. Returns episode stats at end."""
+        self._check_settled("collect_step")
+        episode = self._collect()
+        self._store()
+        return episode
+
+    def _collect(self) -> dict[str, float] | None:
+        """``collect_step`` but the stores, which wait in ``_unstored``."""
         if self._obs is None:
             self._reset()
+        acted_on = None
         if self.env_step < self.config.train.learning_starts:
             actions = [ag.random_action() for ag in self.agents]
         else:
             actions = [ag.act(o, self.env_step, explore=True)
                        for ag, o in zip(self.agents, self._obs, strict=True)]
-            for copy, o in zip(self.copies, self._obs, strict=False):
-                copy.observe_for_norm(o)  # what the agent's own actor would have taken into its statistics
+            acted_on = self._obs
         raw, messages, reward, terminated, truncated, success = self._env_step(self.env, actions)
         next_obs = self.team.observe(raw, self._channel.hear(messages), self._obs, store_images=True)
-        self.replay.add(actions, reward, terminated, next_obs)
-        self._frame_written()
-        self._critic_observes(next_obs)
+        image = self._image_number()
+
+        def store() -> None:
+            if acted_on is not None:
+                for copy, o in zip(self.copies, acted_on, strict=False):
+                    copy.observe_for_norm(o)  # what the agent's own actor would have taken into its statistics
+            self.replay.add(actions, reward, terminated, next_obs)
+            self._frame_written(image)
+            self._critic_observes(next_obs)
+
+        self._critic_side(store)
         self._obs = next_obs
         self.env_step += 1
         finished = self.tally.step(reward, terminated or truncated, success)
@@ -176,9 +248,13 @@ class SerialTrainer:
         dtype = self.config.train.feature_dtype
         self.critic.observe([spec.as_stored(o, dtype)[None] for spec, o in zip(self.specs, observations, strict=True)])
 
-    def _frame_written(self) -> None:
+    def _image_number(self) -> int:
+        """The number of the newest image in the first camera agent's buffer (-1 without task-shaped features)."""
+        return self._camera_images[0].added - 1 if self.frame_images is not None else -1
+
+    def _frame_written(self, image: int) -> None:
         if self.frame_images is not None:
-            self.frame_images[self.replay.open_frame(0)] = self._camera_images[0].added - 1
+            self.frame_images[self.replay.open_frame(0)] = image
 
     def _feature_round(self, batch: Any, observation_gradients: list[torch.Tensor]) -> dict[str, float]:
         """Each camera agent's encoder step down the TD loss (``feature_gradient_weight``), on the images it still
@@ -242,13 +318,88 @@ class SerialTrainer:
     def learn_step(self, step: int) -> dict[str, float]:
         """Everything learned after env step ``step``: the update rounds its credit pays for
         (update-to-data ratio), then the encoders' scheduled updates. Returns their metrics."""
+        self._check_settled("learn_step")
+        return self._learn(step, self.credit.rounds_after(step))
+
+    def _check_settled(self, what: str) -> None:
+        if self._queued or self._unstored:
+            raise RuntimeError(f"{what} while steps' critic side waits for the worker thread: settle() first")
+
+    def _learn(self, step: int, rounds: int) -> dict[str, float]:
         means = MetricMeans()
-        for _ in range(self.credit.rounds_after(step)):
+        for _ in range(rounds):
             means.add(self.update_round())
-        if self.copies and sync_due(step, self.config.train.learning_starts, self.config.train.actor_sync_every):
+        if self._sync_due(step):
             self.sync_actors()
         means.add(self.encoder_round(step))
         return means.pop()
+
+    def _sync_due(self, step: int) -> bool:
+        return bool(self.copies) and sync_due(step, self.config.train.learning_starts,
+                                              self.config.train.actor_sync_every)
+
+    def _critic_side_job(self, stores: list[Callable[[], None]], rounds: int) -> list[dict[str, float]]:
+        """A step's critic side, on the worker thread: its stores, then its update rounds (their metrics)."""
+        for store in stores:
+            store()
+        return [self.update_round() for _ in range(rounds)]
+
+    def advance(self, leave_running: bool = False) -> tuple[dict[str, float] | None, list[dict[str, float]]]:
+        """One env step (``collect_step``) and the learning after it (``learn_step``): (the episode's stats if it
+        ended, the learning metrics of the steps finished since the last call, oldest first).
+
+        With ``leave_running`` and ``overlaps``, unless the step sends the actors' weights, the step's critic side
+        (its stores, then its update rounds) goes to the worker thread behind those of earlier steps, the encoders'
+        scheduled updates run here meanwhile (they share nothing with it), and the call returns once at most
+        ``OVERLAP_DEPTH`` steps are left there; the next calls collect beside them. Else it first waits for them
+        (``settle``). The numbers are those of ``collect_step`` and ``learn_step`` one after the other."""
+        episode = self._collect()
+        step = self.env_step
+        rounds = self.credit.rounds_after(step)
+        if not (leave_running and self.overlaps and rounds and not self._sync_due(step)):
+            finished = self.settle()
+            self._store()
+            finished.append(self._learn(step, rounds))
+            return episode, finished
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(1, thread_name_prefix="l2c-update")
+        stores, self._unstored = self._unstored, []
+        queued = _QueuedStep(self._worker.submit(self._critic_side_job, stores, rounds), {})
+        self._queued.append(queued)
+        queued.encoder_metrics = self.encoder_round(step)
+        return episode, self._finished(depth=OVERLAP_DEPTH)
+
+    def settle(self) -> list[dict[str, float]]:
+        """Wait for the steps whose critic side ``advance`` left to the worker thread; their learning metrics, oldest
+        first (empty if none was left)."""
+        return self._finished(depth=0)
+
+    def _finished(self, depth: int) -> list[dict[str, float]]:
+        """The metrics of the queued steps that are done, oldest first, after waiting for the oldest until at most
+        ``depth`` are left."""
+        out = []
+        while self._queued and (self._queued[0].job.done() or len(self._queued) > depth):
+            queued = self._queued[0]
+            try:
+                rounds = queued.job.result()
+            finally:  # an interrupted wait leaves it queued: it still runs
+                if queued.job.done():
+                    self._queued.popleft()
+            means = MetricMeans()
+            for metrics in rounds:
+                means.add(metrics)
+            means.add(queued.encoder_metrics)
+            out.append(means.pop())
+        return out
+
+    def _settle_after_an_error(self) -> None:
+        """After an error or an interrupt on this thread: let the queued steps' critic side run, then store what was
+        collected since (their metrics go), so that the state (the checkpoint l2c train saves next) is that of whole
+        steps, as in the plain loop."""
+        while self._queued:
+            with contextlib.suppress(Exception):
+                self.settle()
+        self._store()
 
     def sync_actors(self) -> None:
         """The agents act from now on with their critic copies' weights, as the wire carries them."""
@@ -289,6 +440,7 @@ class SerialTrainer:
         return self.run_dir / "checkpoint.pt"
 
     def state_dict(self) -> dict:
+        self._check_settled("state_dict")
         return {"config": dataclasses.asdict(self.config),
                 "agents": [ag.state_dict() for ag in self.agents],
                 **({"actor_copies": [copy.state_dict() for copy in self.copies]} if self.copies else {}),
@@ -335,11 +487,13 @@ class SerialTrainer:
         started, started_step = time.monotonic(), self.env_step
         try:
             while self.env_step < c.total_steps:
-                ep = self.collect_step()
+                # What reads the step's learning (a log row, an evaluation, a checkpoint, the end) waits for it.
+                ep, learned = self.advance(leave_running=not self._settles_at(self.env_step + 1))
                 step = self.env_step
                 if ep is not None and self.tally.last is not None:
                     episodes.write(step, int(ep["episode"]), self.tally.last)
-                means.add(self.learn_step(step))
+                for metrics in learned:
+                    means.add(metrics)
                 if step % c.log_every == 0:
                     logged = means.pop()
                     for ag in self.agents:
@@ -363,11 +517,19 @@ class SerialTrainer:
                     progress.update(step, self.tally, ev)
             self.save_checkpoint()
         finally:
+            self._settle_after_an_error()
             writer.close()
             episodes.close()
             if progress is not None:
                 progress.close()
         return self.history
+
+    def _settles_at(self, step: int) -> bool:
+        """Whether env step ``step``'s learning must be done before the next step (it is logged, evaluated,
+        checkpointed or the last)."""
+        c = self.config
+        return (step % c.log_every == 0 or (c.eval_every > 0 and step % c.eval_every == 0)
+                or (c.checkpoint_every > 0 and step % c.checkpoint_every == 0) or step >= c.total_steps)
 
 
 class _Progress:
