@@ -15,12 +15,13 @@ split into phases by timing the learners' own calls:
 - encoder update: the autoencoder steps (``AgentLearner.encoder_step``)
 - other: the rest (replay insertion, abstract observations, Python)
 
-With ``--loop both`` (the default) each task runs twice, in the trainer's overlapped loop (the
-update rounds on a worker thread beside the next env step, render and encoding, where the
-preset allows it: ``SerialRun.overlap_learning``) and in the plain one (one after the other); the
-plain twin starts from the overlapped one's checkpoint after the warm-up. In the overlapped loop
-the critic and actor rounds run on the worker, beside the other phases; ``wait_for_update`` is
-how long the loop waited for them, and ``other`` is the rest of this thread's time.
+With ``--loop both`` (the default) each task that the trainer overlaps (``SerialRun.overlap_learning``:
+the update rounds on a worker thread beside the next env steps, renders and encodings; with the
+actors at the critic, on the camera task) runs twice: in the overlapped loop and in the plain one
+(one after the other), the plain twin (``*_plain``) starting from its twin's checkpoint after the
+warm-up. In the overlapped loop the critic and actor rounds run on the worker, beside the other
+phases; ``wait_for_update`` is how long the loop waited for them, and ``other`` is the rest of
+this thread's time. The ground-truth task runs the plain loop either way.
 
     .venv/bin/python bench/train_speed.py --timed-steps 1500 --learning-starts 2000
 
@@ -206,16 +207,17 @@ def main() -> None:
     p.add_argument("--preset", default=COMMANDS_DEFAULT,
                    help="learning preset of every task (deploy/build/presets; the commands' default unless told)")
     p.add_argument("--loop", choices=("both", "overlapped", "plain"), default="both",
-                   help="the trainer's loop: overlapped (update rounds beside the next env step where the preset "
-                        "allows it), plain (one after the other), or both, each task twice (the plain twins named "
-                        "*_plain)")
+                   help="the trainer's loop: overlapped (update rounds beside the next env steps where the trainer "
+                        "overlaps: actors at the critic, camera task), plain (one after the other), or both: each "
+                        "task that overlaps twice (the plain twins named *_plain)")
     p.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS),
                    help="camera-task levers to measure beside the default (in the overlapped loop unless --loop plain)")
     args = p.parse_args()
     overlapped = args.loop != "plain"
     tasks = [Task("ground_truth", "ground_truth", args, {}, overlapped), Task("camera", "camera", args, {}, overlapped)]
     if args.loop == "both":
-        tasks += [Task(f"{t.name}_plain", t.observation, args, {}, overlapped=False, warm_from=t) for t in tasks]
+        tasks += [Task(f"{t.name}_plain", t.observation, args, {}, overlapped=False, warm_from=t)
+                  for t in tasks if t.trainer.overlaps]
     tasks += [Task(v, "camera", args, VARIANTS[v], overlapped) for v in args.variants]
     for task in sorted(tasks, key=lambda t: t.warm_from is not None):  # warm-up (and the bursts), untimed
         task.warm_up(args.learning_starts)
@@ -242,11 +244,11 @@ def main() -> None:
             "ratio_camera_to_ground_truth": round(camera["steps_per_s"] / gt, 3),
             "camera_pretrain_s": round(burst, 1), "camera_pretrain_wait_s": round(camera["pretrain_wait_s"], 1),
             "ratio_with_pretraining_over_200k": round(with_burst, 3)}
-    if args.loop == "both":  # the same ratio in the plain loop, and what the overlap gained each task
-        plain_gt = results["ground_truth_plain"]["steps_per_s"]
-        line["ratio_camera_to_ground_truth_plain"] = round(results["camera_plain"]["steps_per_s"] / plain_gt, 3)
-        line["overlap_speedup"] = {name: round(results[name]["steps_per_s"] / results[f"{name}_plain"]["steps_per_s"],
-                                               3) for name in ("ground_truth", "camera")}
+    if "camera_plain" in results:  # the same ratio in the plain loop, and what the overlap gained
+        line["ratio_camera_to_ground_truth_plain"] = round(results["camera_plain"]["steps_per_s"] / gt, 3)
+        line["overlap_speedup"] = {name[: -len("_plain")]: round(results[name[: -len("_plain")]]["steps_per_s"]
+                                                                 / r["steps_per_s"], 3)
+                                   for name, r in results.items() if name.endswith("_plain")}
     line.update({
         "steps_per_s": {name: round(r["steps_per_s"], 2) for name, r in results.items()},
         "overlapped": {name: r["overlapped"] for name, r in results.items()},

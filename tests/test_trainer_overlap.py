@@ -105,14 +105,15 @@ def test_overlapped_learning_gives_the_sequential_runs_numbers(tmp_path, learnin
     assert _rows(tmp_path / "True" / "episodes.csv") == _rows(tmp_path / "False" / "episodes.csv")
 
 
-def test_overlap_is_only_where_the_acting_weights_wait_for_a_sending(tmp_path):
-    """Actors trained at the agents (every actor round changes what the next step acts with) or an update reading the
-    agents' images: the steps run one after the other."""
-    vector = json.dumps({"observation": "ground_truth"})
-    common = dict(env_kwargs=vector, run_dir=str(tmp_path), progress=False)
-    assert SerialTrainer(serial_preset("default", **common)).overlaps
-    assert not SerialTrainer(serial_preset("default", overlap_learning=False, **common)).overlaps
-    assert not SerialTrainer(serial_preset("paper_td3", **common)).overlaps
+def test_overlap_is_only_where_the_acting_weights_wait_for_a_sending_and_there_are_images(tmp_path):
+    """Actors trained at the agents (every actor round changes what the next step acts with) or a vector task (no
+    render to hide): the steps run one after the other."""
+    camera, vector = json.dumps(CAMERA), json.dumps({"observation": "ground_truth"})
+    common = dict(run_dir=str(tmp_path), progress=False)
+    assert SerialTrainer(serial_preset("default", env_kwargs=camera, **common)).overlaps
+    assert not SerialTrainer(serial_preset("default", env_kwargs=camera, overlap_learning=False, **common)).overlaps
+    assert not SerialTrainer(serial_preset("paper_td3", env_kwargs=camera, **common)).overlaps
+    assert not SerialTrainer(serial_preset("default", env_kwargs=vector, **common)).overlaps
 
 
 class _Stop(Exception):
@@ -135,14 +136,8 @@ def test_an_interrupt_while_waiting_for_the_rounds_leaves_the_state_of_whole_ste
 
     monkeypatch.setattr(Future, "result", interruptible)
     states = {}
-    vector = json.dumps({"observation": "ground_truth", "max_episode_steps": 25})
     for overlap in (True, False):
-        config = serial_preset("default", env_kwargs=vector, total_steps=160, eval_every=0, checkpoint_every=0,
-                               log_every=45, progress=False, overlap_learning=overlap,
-                               run_dir=str(tmp_path / str(overlap)), learning_starts=50, actor_sync_every=37,
-                               agent=dict(hidden=16, hidden_layers=1),
-                               critic=dict(hidden=16, hidden_layers=1, batch_size=16, replay_capacity=500))
-        with SerialTrainer(config) as trainer:
+        with SerialTrainer(_camera_run(tmp_path / str(overlap), overlap)) as trainer:
             if overlap:
                 step, calls = trainer.env.step, []
 

@@ -55,10 +55,11 @@ class SerialRun:
     """Save a checkpoint every this many env steps, and at the end (0: only at the end)."""
 
     overlap_learning: bool = True
-    """Run each step's update rounds on a second thread while the next env step, its rendering and the encoding of
-    its images run, where that changes no number: with the actors trained at the critic (actors_learn_at = critic:
-    the agents act with weights sent every actor_sync_every transitions) and no update reading the images
-    (feature_gradient_weight 0). Elsewhere, or off, the steps run one after the other. Off for one core."""
+    """Run each step's update rounds on a second thread while the next env steps, their rendering and the encoding
+    of their images run, where that changes no number and there are images to hide: with the actors trained at the
+    critic (actors_learn_at = critic: the agents act with weights sent every actor_sync_every transitions), an agent
+    observing images and no update reading them (feature_gradient_weight 0). Elsewhere, or off, the steps run one
+    after the other. Off where only one core is free."""
 
     def __post_init__(self) -> None:
         _check(self, ":" in self.env, "env", "must be 'module:function'")

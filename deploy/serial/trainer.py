@@ -18,14 +18,15 @@ Checkpoints hold all networks, optimisers, schedules, replay, image buffers, cou
 states; the environment itself is not checkpointed, so a resumed run starts a new episode.
 
 Overlapped learning (``SerialRun.overlap_learning``, ``overlaps``): with the actors trained at the critic the agents
-act with the weights last sent to them, so the next action does not wait for the update rounds just begun. ``train``
-then hands each step's critic side (storing the transition in the replay and the input statistics, then the step's
-update rounds) to a worker thread, in order, while this thread acts, steps and renders the env and encodes the images
-of the next steps (MuJoCo's GL context stays on the thread that made it), up to ``OVERLAP_DEPTH`` steps ahead. The
-critic side sees the same operations in the same order as in the plain loop, the acting side touches nothing of it,
-and the two draw from generators of their own (the agents'; the trainer's and the critic's), so the run is the plain
-one, number for number. Before a sending of weights, a log row, an evaluation, a checkpoint and the last step the loop
-waits for the worker (``settle``).
+act with the weights last sent to them, so the next action does not wait for the update rounds just begun. On a task
+whose agents observe images (their renders and encodings are what there is to hide) ``train`` then hands each step's
+critic side (storing the transition in the replay and the input statistics, then the step's update rounds) to a
+worker thread, in order, while this thread acts, steps and renders the env and encodes the images of the next steps
+(MuJoCo's GL context stays on the thread that made it), up to ``OVERLAP_DEPTH`` steps ahead. The critic side sees the
+same operations in the same order as in the plain loop, the acting side touches nothing of it, and the two draw from
+generators of their own (the agents'; the trainer's and the critic's), so the run is the plain one, number for
+number. Before a sending of weights, a log row, an evaluation, a checkpoint and the last step the loop waits for the
+worker (``settle``).
 """
 
 from __future__ import annotations
@@ -151,10 +152,13 @@ class SerialTrainer:
         self._camera_images = [ag.image_buffer for ag in self.agents if ag.image_buffer is not None]
         self.frame_images = (np.full(self.replay.capacity, -1, np.int64)
                              if c.feature_gradient_weight > 0 and self._camera_images else None)
-        self.overlaps = config.overlap_learning and bool(self.copies) and self.frame_images is None
-        """Whether ``train`` runs update rounds beside the next env step (see the module docstring): only where the
-        acting agents' weights change at sendings alone (the actors trained at the critic) and no update reads the
-        agents' images (``feature_gradient_weight`` 0); else (or with ``overlap_learning`` off) one after the other."""
+        self.overlaps = (config.overlap_learning and bool(self.copies) and bool(self._camera_images)
+                         and self.frame_images is None)
+        """Whether ``train`` runs update rounds beside the next env steps (see the module docstring): only where the
+        acting agents' weights change at sendings alone (the actors trained at the critic), an agent observes images
+        (the renders and encodings are what there is to hide: a vector env's step is too short to pay for the
+        thread) and no update reads the images (``feature_gradient_weight`` 0, which LearnConfig allows only with the
+        actors at the agents); else (or with ``overlap_learning`` off) one after the other."""
 
     @property
     def links(self) -> list[Link]:
