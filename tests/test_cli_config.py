@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import subprocess
 import sys
 import tomllib
@@ -235,12 +236,12 @@ SERIAL_FIELDS_OF_THEN = ('env = "simulator:parallel_env"\nenv_kwargs = "{}"\ntot
 def test_the_pre_split_run_fields_are_the_serial_runs() -> None:
     import dataclasses
 
-    from deploy.build.learn_config import PRE_SPLIT_RUN_FIELDS
+    from deploy.build.learn_config import PRE_SPLIT_RUN_FIELDS, SERIAL_FIELDS_ADDED_SINCE_THE_SPLIT
     from deploy.serial.config import SerialConfig
 
-    # every field a flat file of then held, and only those; a serial field added since is named here (no file of
+    # every field a flat file of then held, and only those; a serial field added since is named there (no file of
     # then has it, so the split needs no rule for it)
-    added_since = {"eval_cities", "overlap_learning"}
+    added_since = SERIAL_FIELDS_ADDED_SINCE_THE_SPLIT
     assert PRE_SPLIT_RUN_FIELDS == {f.name for f in dataclasses.fields(SerialConfig)} - {"train"} - added_since
     assert PRE_SPLIT_RUN_FIELDS == set(tomllib.loads(SERIAL_FIELDS_OF_THEN))
 
@@ -264,15 +265,15 @@ def test_a_role_file_written_before_the_split_still_reads(tmp_path: Path, role: 
 
 
 def test_a_train_config_written_before_the_split_still_reads(tmp_path: Path) -> None:
-    from deploy.build.learn_config import LearnConfig
+    from deploy.build.learn_config import SERIAL_FIELDS_ADDED_SINCE_THE_SPLIT, LearnConfig
     from deploy.serial.config import SerialConfig
 
     # l2c train wrote the flat TrainConfig: the run's and the learning fields side by side, [agent] and [critic]
     made = SerialConfig(total_steps=77, eval_seed=9, run_dir=str(tmp_path / "run"), train=LearnConfig(seed=5))
     text = dump_toml(made)
     flat = text.replace("\n[train]\n", "\n").replace("[train.agent]", "[agent]").replace("[train.critic]", "[critic]")
-    flat = flat.replace('eval_cities = ""\n', "")  # fields added since: no file of then has them
-    flat = flat.replace("overlap_learning = true\n", "")
+    for name in SERIAL_FIELDS_ADDED_SINCE_THE_SPLIT:  # no file of then has them
+        flat = re.sub(rf"^{name} = .*\n", "", flat, flags=re.M)
     assert "train" not in tomllib.loads(flat) and tomllib.loads(flat)["seed"] == 5
     (tmp_path / "config.toml").write_text(flat)
     assert cli.command_config(["train", "--config", str(tmp_path / "config.toml")])[1] == made

@@ -125,8 +125,10 @@ def test_a_policy_exported_before_the_config_split_still_evaluates(train_run: Pa
     # Policies written before the split embed one flat TrainConfig dict: the serial run's and the learning fields
     state = torch.load(export_policy(train_run / "checkpoint.pt", tmp_path / "new.pt"), weights_only=False)
     nested = state["config"]
-    added_since = {"train", "eval_cities"}  # eval_cities came after the split: no policy of then has it
-    flat = {**{k: v for k, v in nested.items() if k not in added_since}, **nested["train"]}
+    from deploy.build.learn_config import SERIAL_FIELDS_ADDED_SINCE_THE_SPLIT  # no policy of then has them
+
+    flat = {**{k: v for k, v in nested.items() if k != "train" and k not in SERIAL_FIELDS_ADDED_SINCE_THE_SPLIT},
+            **nested["train"]}
     assert "agent" in flat and "total_steps" in flat and "train" not in flat
     torch.save({**state, "config": flat}, tmp_path / "old.pt")
     outs = []

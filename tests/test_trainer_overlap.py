@@ -86,7 +86,7 @@ def test_overlapped_learning_gives_the_sequential_runs_numbers(tmp_path, learnin
                 return update_round()
 
             def queued(depth, finished=finished, trainer=trainer, depths=depths):
-                depths.append(len(trainer._queued))
+                depths.append(len(trainer._backlog.steps))
                 return finished(depth)
 
             trainer.update_round, trainer._finished = spied, queued

@@ -148,7 +148,11 @@ PRE_SPLIT_RUN_FIELDS = frozenset({"env", "env_kwargs", "total_steps", "eval_ever
                                   "eval_zero_messages", "log_every", "checkpoint_every", "run_dir", "resume",
                                   "progress"})
 """The serial run's fields that the flat ``TrainConfig`` of files written before 2026-12-20 held beside the learning
-settings: ``SerialConfig``'s own fields (tests/test_cli_config.py keeps the two the same)."""
+settings: ``SerialConfig``'s own fields then (tests/test_cli_config.py keeps them ``SerialConfig``'s fields but
+``SERIAL_FIELDS_ADDED_SINCE_THE_SPLIT``)."""
+
+SERIAL_FIELDS_ADDED_SINCE_THE_SPLIT = frozenset({"eval_cities", "overlap_learning"})
+"""``SerialConfig``'s fields added after the split: no flat file has them, so the split needs no rule for them."""
 
 
 def written_before_the_split(table: dict[str, Any]) -> bool:

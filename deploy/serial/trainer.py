@@ -78,6 +78,32 @@ class _QueuedStep:
     encoder_metrics: dict[str, float]
 
 
+class _Backlog:
+    """What the critic side has not done yet: the steps handed to the worker thread (oldest first) and the stores of
+    the step being collected."""
+
+    def __init__(self) -> None:
+        self.executor: ThreadPoolExecutor | None = None  # made on the first overlapped step; close() ends it
+        self.steps: deque[_QueuedStep] = deque()
+        self.unstored: list[Callable[[], None]] = []
+
+    def submit(self, job: Callable[..., list[dict[str, float]]], *args: Any) -> _QueuedStep:
+        if self.executor is None:
+            self.executor = ThreadPoolExecutor(1, thread_name_prefix="l2c-update")
+        queued = _QueuedStep(self.executor.submit(job, *args), {})
+        self.steps.append(queued)
+        return queued
+
+    def close(self) -> None:
+        """Wait for the steps still running (an error there is no reason not to close), then end the thread."""
+        for queued in self.steps:
+            queued.job.exception()
+        self.steps.clear()
+        if self.executor is not None:
+            self.executor.shutdown(wait=True)
+            self.executor = None
+
+
 class SerialTrainer:
     """Runs environment, agents and critic in one process (see module docstring)."""
 
@@ -89,9 +115,7 @@ class SerialTrainer:
         self._envs = contextlib.ExitStack()  # the training env, and the evaluation env once made: close() closes both
         self.env = self._open_env()
         self.eval_env: Any = None
-        self._worker: ThreadPoolExecutor | None = None  # made on the first overlapped step; close() ends it
-        self._queued: deque[_QueuedStep] = deque()  # oldest first
-        self._unstored: list[Callable[[], None]] = []  # the critic side's stores of the step being collected
+        self._backlog = _Backlog()
         try:
             self._build(c)
         except BaseException:
@@ -107,12 +131,7 @@ class SerialTrainer:
     def close(self) -> None:
         """Wait for update rounds still running, end the worker thread, close the training and evaluation envs."""
         try:
-            for queued in self._queued:
-                queued.job.exception()  # waits; an error there is no reason not to close
-            self._queued.clear()
-            if self._worker is not None:
-                self._worker.shutdown(wait=True)
-                self._worker = None
+            self._backlog.close()
         finally:
             self._envs.close()
 
@@ -149,16 +168,23 @@ class SerialTrainer:
         self._obs: list[np.ndarray] | None = None
         # With task-shaped features: the number (``ImageBuffer.added``) of the image each replay frame's features
         # were made from (every stored observation adds one image to each camera agent's buffer); else None.
-        self._camera_images = [ag.image_buffer for ag in self.agents if ag.image_buffer is not None]
         self.frame_images = (np.full(self.replay.capacity, -1, np.int64)
                              if c.feature_gradient_weight > 0 and self._camera_images else None)
-        self.overlaps = (config.overlap_learning and bool(self.copies) and bool(self._camera_images)
-                         and self.frame_images is None)
+
+    @property
+    def _camera_images(self) -> list[Any]:
+        """The camera agents' image buffers."""
+        return [ag.image_buffer for ag in self.agents if ag.image_buffer is not None]
+
+    @property
+    def overlaps(self) -> bool:
         """Whether ``train`` runs update rounds beside the next env steps (see the module docstring): only where the
         acting agents' weights change at sendings alone (the actors trained at the critic), an agent observes images
         (the renders and encodings are what there is to hide: a vector env's step is too short to pay for the
         thread) and no update reads the images (``feature_gradient_weight`` 0, which LearnConfig allows only with the
         actors at the agents); else (or with ``overlap_learning`` off) one after the other."""
+        return (self.config.overlap_learning and bool(self.copies) and bool(self._camera_images)
+                and self.frame_images is None)
 
     @property
     def links(self) -> list[Link]:
@@ -194,10 +220,10 @@ class SerialTrainer:
     def _critic_side(self, store: Callable[[], None]) -> None:
         """``store``: what the critic's side keeps of the step being collected (replay frame, input statistics), kept
         until the step's critic side runs, here (``_store``) or on the worker thread."""
-        self._unstored.append(store)
+        self._backlog.unstored.append(store)
 
     def _store(self) -> None:
-        stores, self._unstored = self._unstored, []
+        stores, self._backlog.unstored = self._backlog.unstored, []
         for store in stores:
             store()
 
@@ -210,7 +236,7 @@ class SerialTrainer:
         return episode
 
     def _collect(self) -> dict[str, float] | None:
-        """``collect_step`` but the stores, which wait in ``_unstored``."""
+        """``collect_step`` but the stores, which wait in the backlog (``_Backlog.unstored``)."""
         if self._obs is None:
             self._reset()
         acted_on = None
@@ -326,7 +352,7 @@ class SerialTrainer:
         return self._learn(step, self.credit.rounds_after(step))
 
     def _check_settled(self, what: str) -> None:
-        if self._queued or self._unstored:
+        if self._backlog.steps or self._backlog.unstored:
             raise RuntimeError(f"{what} while steps' critic side waits for the worker thread: settle() first")
 
     def _learn(self, step: int, rounds: int) -> dict[str, float]:
@@ -365,11 +391,8 @@ class SerialTrainer:
             self._store()
             finished.append(self._learn(step, rounds))
             return episode, finished
-        if self._worker is None:
-            self._worker = ThreadPoolExecutor(1, thread_name_prefix="l2c-update")
-        stores, self._unstored = self._unstored, []
-        queued = _QueuedStep(self._worker.submit(self._critic_side_job, stores, rounds), {})
-        self._queued.append(queued)
+        stores, self._backlog.unstored = self._backlog.unstored, []
+        queued = self._backlog.submit(self._critic_side_job, stores, rounds)
         queued.encoder_metrics = self.encoder_round(step)
         return episode, self._finished(depth=OVERLAP_DEPTH)
 
@@ -382,13 +405,14 @@ class SerialTrainer:
         """The metrics of the queued steps that are done, oldest first, after waiting for the oldest until at most
         ``depth`` are left."""
         out = []
-        while self._queued and (self._queued[0].job.done() or len(self._queued) > depth):
-            queued = self._queued[0]
+        steps = self._backlog.steps
+        while steps and (steps[0].job.done() or len(steps) > depth):
+            queued = steps[0]
             try:
                 rounds = queued.job.result()
             finally:  # an interrupted wait leaves it queued: it still runs
                 if queued.job.done():
-                    self._queued.popleft()
+                    steps.popleft()
             means = MetricMeans()
             for metrics in rounds:
                 means.add(metrics)
@@ -400,7 +424,7 @@ class SerialTrainer:
         """After an error or an interrupt on this thread: let the queued steps' critic side run, then store what was
         collected since (their metrics go), so that the state (the checkpoint l2c train saves next) is that of whole
         steps, as in the plain loop."""
-        while self._queued:
+        while self._backlog.steps:
             with contextlib.suppress(Exception):
                 self.settle()
         self._store()
