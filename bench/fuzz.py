@@ -75,11 +75,11 @@ from bench.fuzz_common import (  # noqa: E402
     malformed_payloads,
     marked_rows,
     role_of,
-    rss_mb,
     run_figures,
     saved_replay,
 )
 from bench.fuzz_insider import INSIDER, SCENARIOS, Bench, insider_scenario  # noqa: E402
+from common.memory import rss_mb  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
 from protocol.errors import DecodeError  # noqa: E402
@@ -252,13 +252,14 @@ def stranger_run(mode: str, steps: int, flood_s: float, out_dir: Path, rng: rand
         held = stranger.impersonate()
         roles = {role_of(p): p for p in child_pids(run.process.pid)}
         for name, pid in roles.items():
-            rss[name] = [rss_mb(pid)]
+            rss[name] = [mb for mb in [rss_mb(pid)] if mb is not None]  # none for a process already gone
         sampler_stop = threading.Event()
 
         def sample() -> None:
             while not sampler_stop.wait(0.5):
                 for name, pid in roles.items():
-                    rss[name].append(rss_mb(pid))
+                    if (mb := rss_mb(pid)) is not None:
+                        rss[name].append(mb)
 
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()

@@ -49,17 +49,17 @@ import signal
 import statistics
 import subprocess
 import sys
-import threading
 import time
 import tomllib
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from common.memory import MemorySampler  # noqa: E402
 from critic.config import CriticConfig  # noqa: E402
 from deploy.report.stats import nan_to_none, wilson_interval  # noqa: E402
 from protocol.ports import free_port  # noqa: E402
@@ -83,44 +83,6 @@ def progress(text: str) -> None:
 # --- processes and their memory -------------------------------------------------------------------------------
 
 
-def children_by_parent() -> dict[int, list[int]]:
-    """Parent pid -> its children's pids, for every process now alive (one pass over /proc)."""
-    tree: dict[int, list[int]] = {}
-    for entry in os.scandir("/proc"):
-        if not entry.name.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry.name}/stat", "rb") as f:
-                stat = f.read()
-        except OSError:
-            continue
-        # The command name (field 2) may hold spaces and parentheses: the ppid comes after its last ')'.
-        parent = int(stat[stat.rindex(b")") + 2:].split()[1])
-        tree.setdefault(parent, []).append(int(entry.name))
-    return tree
-
-
-def descendants(root: int) -> list[int]:
-    tree = children_by_parent()
-    found, stack = [], [root]
-    while stack:
-        pid = stack.pop()
-        found.append(pid)
-        stack.extend(tree.get(pid, []))
-    return found
-
-
-def rss_mb(pid: int) -> float | None:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        return None
-    return None  # a zombie has no VmRSS
-
-
 def role_of(pid: int, supervisor_pid: int) -> str:
     """The role a process of the run plays, from its command line: deploy.orchestrate.role_plan starts each role
     as ``python -m deploy.cli <command> --config <run>/roles/<role>.toml`` (so the file's stem names the role,
@@ -138,50 +100,6 @@ def role_of(pid: int, supervisor_pid: int) -> str:
         if rest:
             return rest[0]
     return "other:" + Path(argv[0]).name if argv and argv[0] else "other"
-
-
-@dataclass
-class MemorySampler:
-    """Samples the RSS of a process tree every ``period_s`` in a thread: each role's maximum and the maximum of the
-    sum over every process at one moment (with and without the in-run evaluation's process)."""
-
-    root_pid: int
-    period_s: float = 1.0
-    max_per_role: dict[str, float] = field(default_factory=dict)
-    total_max: float = 0.0
-    learning_total_max: float = 0.0
-    samples: int = 0
-    _stop: threading.Event = field(default_factory=threading.Event)
-    _thread: threading.Thread | None = None
-
-    def sample(self) -> None:
-        total = learning_total = 0.0
-        for pid in descendants(self.root_pid):
-            mb = rss_mb(pid)
-            if mb is None:
-                continue
-            role = role_of(pid, self.root_pid)
-            # Two processes of one role (a restart overlapping its predecessor) count as one role's sum.
-            self.max_per_role[role] = max(self.max_per_role.get(role, 0.0), mb)
-            total += mb
-            if role != "eval":
-                learning_total += mb
-        self.total_max = max(self.total_max, total)
-        self.learning_total_max = max(self.learning_total_max, learning_total)
-        self.samples += 1
-
-    def _loop(self) -> None:
-        while not self._stop.wait(self.period_s):
-            self.sample()
-
-    def start(self) -> None:
-        self._thread = threading.Thread(target=self._loop, name="rss-sampler", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
 
 
 def stop_process_group(process: subprocess.Popen[bytes]) -> None:
@@ -285,7 +203,7 @@ def run_up(args: argparse.Namespace, paths: SeedPaths, record: dict[str, Any], p
         # A process group of its own: Ctrl-C reaches this bench, which stops l2c up in order (stop_process_group).
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=child_env(),
                                    start_new_session=True)
-    sampler = MemorySampler(process.pid)
+    sampler = MemorySampler(process.pid, lambda pid: role_of(pid, process.pid), apart=("eval",))
     sampler.start()
     try:
         code = process.wait()
@@ -306,7 +224,7 @@ def run_up(args: argparse.Namespace, paths: SeedPaths, record: dict[str, Any], p
             record["rss_mb_max_per_role"][role] = round(max(record["rss_mb_max_per_role"].get(role, 0.0), mb), 1)
         record["rss_mb_total_max"] = round(max(record["rss_mb_total_max"], sampler.total_max), 1)
         record["rss_mb_learning_roles_total_max"] = round(
-            max(record["rss_mb_learning_roles_total_max"], sampler.learning_total_max), 1)
+            max(record["rss_mb_learning_roles_total_max"], sampler.total_without_apart_max), 1)
         save_record(paths, record)
     return code
 
