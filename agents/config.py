@@ -105,6 +105,13 @@ class AgentConfig:
     encoder_batch: int = 32
     """Images per encoder (autoencoder) update, P in the paper (>= 1)."""
 
+    encoder_micro_batch: int = 8
+    """Images of an autoencoder update that go through the networks at once (>= 0): the update's gradient is
+    summed over its parts, the same update up to float rounding in a quarter of the working memory at 8 of 32
+    (the keypoint autoencoder: ~4.5 MB per 96x96 image; UAV 2's agent peaked 150 MB higher during its
+    pre-training burst with the whole batch). 0: the whole batch at once, as with encoder_norm='batch' (its
+    statistics are the whole batch's)."""
+
     encoder: str = "keypoints"
     """Image encoder: 'keypoints' (spatial softmax over the input minus its mean image: D/2 learned
     keypoints (x, y) that follow what moves; D must be even) or 'conv' (the paper's: stride-2
@@ -211,3 +218,5 @@ class AgentConfig:
         _check(self.image_buffer_size >= 1, "image_buffer_size", self.image_buffer_size,
                "must be >= 1")
         _check(self.encoder_batch >= 1, "encoder_batch", self.encoder_batch, "must be >= 1")
+        _check(self.encoder_micro_batch >= 0, "encoder_micro_batch", self.encoder_micro_batch,
+               "must be >= 0 (0: the whole batch at once)")

@@ -11,14 +11,19 @@ from __future__ import annotations
 import torch
 
 
-def foreground_weighted_mean(error: torch.Tensor, target: torch.Tensor, background: torch.Tensor,
-                             foreground_weight: float) -> torch.Tensor:
-    """Mean of ``error`` (B,C,H,W) where pixels whose target differs from the background image
-    by 0.1 or more (any channel) weigh 1 + foreground_weight, ramping up from no difference;
-    normalised by the mean weight, so the loss keeps the scale of a plain mean."""
+def foreground_weights(target: torch.Tensor, background: torch.Tensor, foreground_weight: float) -> torch.Tensor:
+    """(B,1,H,W) weights of ``target``'s pixels (B,C,H,W): those that differ from the background image by 0.1 or
+    more (any channel) weigh 1 + foreground_weight, ramping up from no difference; no gradient."""
     with torch.no_grad():
         difference = (target - background).abs().amax(1, keepdim=True)
-        weight = 1.0 + foreground_weight * (difference / 0.1).clamp(0.0, 1.0)
+        return 1.0 + foreground_weight * (difference / 0.1).clamp(0.0, 1.0)
+
+
+def foreground_weighted_mean(error: torch.Tensor, target: torch.Tensor, background: torch.Tensor,
+                             foreground_weight: float) -> torch.Tensor:
+    """Mean of ``error`` (B,C,H,W) weighted by ``foreground_weights``, normalised by the mean weight, so the loss
+    keeps the scale of a plain mean."""
+    weight = foreground_weights(target, background, foreground_weight)
     return (weight * error).mean() / weight.mean()
 
 
@@ -41,10 +46,16 @@ def rare_pixels(target: torch.Tensor, rare_share: float) -> torch.Tensor:
     return (share < rare_share).view(b, 1, h, w)
 
 
+def rare_colour_weights(target: torch.Tensor, foreground_weight: float, rare_share: float) -> torch.Tensor:
+    """(B,1,H,W) weights of ``target``'s pixels: rare ones (``rare_pixels``) weigh 1 + foreground_weight, the others
+    1; no gradient."""
+    with torch.no_grad():
+        return 1.0 + foreground_weight * rare_pixels(target, rare_share).float()
+
+
 def rare_colour_weighted_mean(error: torch.Tensor, target: torch.Tensor, foreground_weight: float,
                               rare_share: float) -> torch.Tensor:
-    """Mean of ``error`` (B,C,H,W) where rare pixels (``rare_pixels``) weigh 1 + foreground_weight; normalised by
-    the mean weight, so the loss keeps the scale of a plain mean."""
-    with torch.no_grad():
-        weight = 1.0 + foreground_weight * rare_pixels(target, rare_share).float()
+    """Mean of ``error`` (B,C,H,W) weighted by ``rare_colour_weights``, normalised by the mean weight, so the loss
+    keeps the scale of a plain mean."""
+    weight = rare_colour_weights(target, foreground_weight, rare_share)
     return (weight * error).mean() / weight.mean()

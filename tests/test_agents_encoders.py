@@ -295,3 +295,57 @@ def test_ema_feature_encoder_follows_the_encoder_at_its_rate_and_is_what_acts_an
         AgentConfig(encoder_ema=1.5)
     with pytest.raises(ValueError, match="augment_shift"):
         AgentConfig(augment_shift=-1)
+
+
+@pytest.mark.parametrize("option", [
+    dict(encoder="keypoints", encoder_norm="group", reconstruction="foreground"),
+    dict(encoder="keypoints", encoder_norm="group", reconstruction="foreground", augment_shift=2),
+    dict(encoder="keypoints", encoder_norm="none", reconstruction="rare"),
+    dict(encoder="conv", encoder_norm="group", reconstruction="mse"),
+], ids=["keypoints-foreground", "keypoints-shifted", "keypoints-rare", "conv-mse"])
+def test_micro_batched_update_is_the_whole_batch_update(option):
+    """Parts of 3 of a batch of 8 (3 + 3 + 2): the same loss, gradients and running means as the batch at once,
+    up to float rounding, and so the same weights after a few updates; the whole batch (0) is one pass."""
+    images, _ = _blob_images(64, np.random.default_rng(1))
+    whole, parts = _learner(encoder_batch=8, encoder_micro_batch=0, **option), \
+        _learner(encoder_batch=8, encoder_micro_batch=3, **option)
+    for learner in (whole, parts):
+        for image in images:
+            learner.observe_image(image)
+    losses = {}
+    for name, learner in (("whole", whole), ("parts", parts)):
+        grads = []
+        for _ in range(4):  # the same draws from each learner's generator: the same batches and shifts
+            losses.setdefault(name, []).append(learner.encoder_step()["ae_loss"])
+            params = [*learner.encoder.parameters(), *learner.decoder.parameters()]
+            grads.append([p.grad.clone() for p in params if p.grad is not None])
+        losses[name + "_grads"] = grads
+    assert losses["whole"] == pytest.approx(losses["parts"], rel=1e-5)
+    for whole_grads, part_grads in zip(losses["whole_grads"], losses["parts_grads"], strict=True):
+        assert len(whole_grads) == len(part_grads) > 0
+        a, b = torch.cat([g.flatten() for g in whole_grads]), torch.cat([g.flatten() for g in part_grads])
+        # Relative to the whole gradient: a conv bias before a group norm has a gradient of float noise only.
+        assert float((a - b).norm()) <= 1e-4 * float(a.norm()), float((a - b).norm() / a.norm())
+    # Adam moves a weight with a noise-only gradient by up to its step size (2e-3) either way: far less here.
+    for a, b in zip(whole.encoder.state_dict().values(), parts.encoder.state_dict().values(), strict=True):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-4)
+    assert torch.allclose(whole.target_mean, parts.target_mean, atol=1e-7)
+    batch = torch.as_tensor(images[:8])
+    with torch.no_grad():
+        one = whole.reconstruction_loss(batch)
+    assert torch.equal(whole.reconstruction_loss(batch, micro_batch=8).detach(), one.detach())  # M >= B: at once
+    with pytest.raises(ValueError, match="encoder_micro_batch"):
+        AgentConfig(encoder_micro_batch=-1)
+
+
+def test_batch_norm_encoder_goes_through_at_once():
+    """Batch normalisation's statistics are the whole batch's: a micro batch does not split its update."""
+    option = dict(encoder="conv", encoder_norm="batch", reconstruction="mse", encoder_batch=8)
+    images, _ = _blob_images(16, np.random.default_rng(2))
+    learners = [_learner(encoder_micro_batch=m, **option) for m in (0, 3)]
+    for learner in learners:
+        for image in images:
+            learner.observe_image(image)
+        learner.encoder_step()
+    for a, b in zip(*(learner.encoder.state_dict().values() for learner in learners), strict=True):
+        assert torch.equal(a, b)
