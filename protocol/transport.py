@@ -1,5 +1,6 @@
 """The Zenoh transport limits every session of the project sets (``protocol.bus.zenoh_config``): they keep joins
-working while strangers hold connections open on a listener (docs/protocol.md#transport-settings)."""
+working while strangers hold connections open on a listener, and a session's shared memory small
+(docs/protocol.md#transport-settings)."""
 
 from __future__ import annotations
 
@@ -26,10 +27,17 @@ shut out every join for 15 s, and for good when reopened at once. Dropped only a
 connection costs its holder a socket and the run nothing. Connections that fail their handshake quickly
 (opened and closed at once, tens a second) still stall the listener: only Zenoh can fix that."""
 
+SHM_POOL_BYTES = 2 * 2**20
+"""Shared memory a session takes for the payloads of 3 KB or more it sends to sessions on its host (Zenoh: 16 MiB).
+Every page of it ends up resident in the sender and in each receiver that reads from it, so Zenoh's 16 MiB put
+~17.7 MB into the resident set of both (2 MiB: 3.3 MB), in every role: a run's per-step payloads (images of at
+most 28 KB, actor weights of 52 KB) need far less. A payload that finds the pool full goes the ordinary way."""
+
 _ZENOH_DEFAULTS = zenoh.Config()
 
 _TRANSPORT_LIMITS = {"transport/unicast/accept_timeout": ACCEPT_TIMEOUT_MS,
-                     "transport/unicast/accept_pending": ACCEPT_PENDING}
+                     "transport/unicast/accept_pending": ACCEPT_PENDING,
+                     "transport/shared_memory/transport_optimization/pool_size": SHM_POOL_BYTES}
 
 
 def listen_endpoint(endpoint: str) -> str:

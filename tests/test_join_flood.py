@@ -15,7 +15,7 @@ from deploy.orchestrate.secure import config_path, make_credentials
 from protocol.bus import BusConfig, Liveliness, declare_alive, open_session, zenoh_config
 from protocol.keys import Role
 from protocol.ports import free_port
-from protocol.transport import ACCEPT_PENDING, ACCEPT_TIMEOUT_MS, TLS_HANDSHAKE_TIMEOUT_MS
+from protocol.transport import ACCEPT_PENDING, ACCEPT_TIMEOUT_MS, SHM_POOL_BYTES, TLS_HANDSHAKE_TIMEOUT_MS
 
 RUN = "floodtest"
 TEAM = ["uav1", "uav2"]
@@ -120,11 +120,14 @@ def test_the_transport_limits_are_set_unless_a_config_file_sets_its_own(tmp_path
     config = zenoh_config(BusConfig(listen=["tls/127.0.0.1:0", "tcp/127.0.0.1:0"]))
     assert json.loads(config.get_json("transport/unicast/accept_timeout")) == ACCEPT_TIMEOUT_MS
     assert json.loads(config.get_json("transport/unicast/accept_pending")) == ACCEPT_PENDING
+    assert json.loads(config.get_json("transport/shared_memory/transport_optimization/pool_size")) == SHM_POOL_BYTES
     assert json.loads(config.get_json("listen/endpoints")) == [
         f"tls/127.0.0.1:0#tls_handshake_timeout_ms={TLS_HANDSHAKE_TIMEOUT_MS}", "tcp/127.0.0.1:0"]
     own = tmp_path / "own.json5"
-    own.write_text('{transport: {unicast: {accept_timeout: 20000, accept_pending: 50}}}')
+    own.write_text('{transport: {unicast: {accept_timeout: 20000, accept_pending: 50}, '
+                   'shared_memory: {transport_optimization: {pool_size: 4194304}}}}')
     mine = zenoh_config(BusConfig(listen=["tls/127.0.0.1:0#tls_handshake_timeout_ms=5"], zenoh_config_file=str(own)))
     assert json.loads(mine.get_json("transport/unicast/accept_timeout")) == 20_000
     assert json.loads(mine.get_json("transport/unicast/accept_pending")) == 50
+    assert json.loads(mine.get_json("transport/shared_memory/transport_optimization/pool_size")) == 4 * 2**20
     assert json.loads(mine.get_json("listen/endpoints")) == ["tls/127.0.0.1:0#tls_handshake_timeout_ms=5"]
