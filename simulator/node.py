@@ -32,7 +32,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -48,7 +48,9 @@ from simulator.counters import StepCounters
 from simulator.env import UrbanSearchEnv
 from simulator.node_config import SimNodeConfig
 from simulator.protocol import SENDER, SimProtocol, SimStats
-from simulator.recorder import EpisodeRecorder
+
+if TYPE_CHECKING:
+    from simulator.recorder import EpisodeRecorder
 
 log = logging.getLogger("l2c.sim")
 
@@ -230,6 +232,8 @@ class SimNode:
             return
         group = f"-g{self.config.group}" if self.config.group else ""
         path = Path(self.config.record_dir) / f"{self.config.run}{group}-episode{episode:06d}.mp4"
+        from simulator.recorder import EpisodeRecorder  # OpenCV: only a run that records loads it
+
         self._recorder = EpisodeRecorder(self.env, path)
         self._capture(infos, 0.0)
 

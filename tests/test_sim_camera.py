@@ -64,3 +64,63 @@ def test_front_camera_sees_the_person_ahead_not_behind():
     assert changed.sum() >= 10  # the person covers some pixels of the front view
     assert not np.array_equal(behind["uav1"]["image"][-1], ahead["uav1"]["image"][-1])
     env.close()
+
+
+def test_grey_front_view_is_opencvs_bit_for_bit_and_the_simulator_loads_no_opencv():
+    """UAV 1's grey frames are OpenCV's COLOR_RGB2GRAY, computed without it: a simulator process (its node, the
+    env, a camera step) never imports cv2; recording a video does."""
+    import subprocess
+    import sys
+
+    import cv2
+
+    from simulator.cameras import rgb_to_gray
+
+    rng = np.random.default_rng(0)
+    colours = rng.integers(0, 256, (512, 512, 3), dtype=np.uint8)
+    colours[0, :8] = [[0, 0, 0], [255, 255, 255], [255, 0, 0], [0, 255, 0], [0, 0, 255], [1, 1, 1], [128, 127, 129],
+                      [254, 255, 253]]
+    assert np.array_equal(rgb_to_gray(colours), cv2.cvtColor(colours, cv2.COLOR_RGB2GRAY))
+    code = ("import sys\n"
+            "import deploy.cli.sim\n"
+            "from simulator import parallel_env\n"
+            "env = parallel_env(observation='camera')\n"
+            "obs, _ = env.reset(seed=0)\n"
+            "env.step({a: env.action_space(a).sample() for a in env.agents})\n"
+            "print('cv2' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False", out.stderr[-2000:]
+
+
+@pytest.mark.parametrize("preset", ["default", "paper"])
+def test_one_context_renders_mujocos_pixels_for_every_camera_and_size(preset):
+    """Every camera through the one shared context gives mujoco.Renderer's image of its size, bit for bit, step
+    after step; a renderer dropped while it is not current does not disturb it."""
+    import mujoco
+
+    from simulator.cameras import OneContextRenderer
+    from simulator.scene import CHASE_CAMERA, FRONT_CAMERA, TOP_CAMERA
+
+    cfg = SimConfig(preset=preset)
+    env = parallel_env(cfg)
+    env.reset(seed=3)
+    world = env.unwrapped.world if hasattr(env, "unwrapped") else env.world
+    sizes = {FRONT_CAMERA: (cfg.front_height, cfg.front_width), TOP_CAMERA: (cfg.top_height, cfg.top_width),
+             CHASE_CAMERA: (cfg.render_height, cfg.render_width)}
+    first = OneContextRenderer(world.model)
+    first.render(world.data, TOP_CAMERA, *sizes[TOP_CAMERA])
+    shared = OneContextRenderer(world.model)
+    del first  # dropped while another context is current: it must free its own objects, not the other's
+    references = {camera: mujoco.Renderer(world.model, h, w) for camera, (h, w) in sizes.items()}
+    for _ in range(5):
+        env.step({a: env.action_space(a).sample() for a in env.agents})
+        for camera, (h, w) in sizes.items():
+            references[camera].update_scene(world.data, camera=camera)
+            expected = references[camera].render()
+            assert np.array_equal(shared.render(world.data, camera, h, w), expected), camera
+    with pytest.raises(ValueError, match="offscreen buffer"):
+        shared.render(world.data, TOP_CAMERA, cfg.top_height, 10_000)
+    shared.close()
+    for renderer in references.values():
+        renderer.close()
+    env.close()
