@@ -29,13 +29,13 @@ import ipaddress
 import json
 import os
 from pathlib import Path
-
-from cryptography import x509
-from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+from typing import TYPE_CHECKING
 
 from protocol import keys
+
+if TYPE_CHECKING:  # imported where certificates are made: l2c up without --secure never loads it (~13 MB)
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
 
 SUPERVISOR = "supervisor"
 MONITOR = "monitor"
@@ -112,6 +112,9 @@ def access_control(run: str, team: list[str]) -> dict:
 
 
 def _name(common_name: str) -> x509.Name:
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
     return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name),
                       x509.NameAttribute(NameOID.ORGANIZATION_NAME, "learn2comm run")])
 
@@ -123,6 +126,8 @@ def _write_private(path: Path, data: bytes) -> None:
 
 
 def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
     return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                              serialization.NoEncryption())
 
@@ -130,6 +135,11 @@ def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
 def make_credentials(folder: str | Path, run: str, team: list[str], days: int = 365) -> Path:
     """A new CA and one certificate + Zenoh config per identity of the run, in ``folder``, replacing what an
     earlier call wrote there (the certificates of an earlier start no longer join)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     os.chmod(folder, 0o700)
