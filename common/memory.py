@@ -52,17 +52,28 @@ def release_freed_memory() -> bool:
         return False
 
 
-def rss_mb(pid: int | str = "self") -> float | None:
-    """Resident set (``VmRSS``) of process ``pid`` ("self": this one) in MB (kB / 1024); None if it is gone or a
-    zombie (which has no VmRSS)."""
+RSS_PARTS = ("VmRSS", "RssAnon", "RssFile", "RssShmem")
+"""What ``rss_parts`` reads: the resident set and its three parts, the process's own memory (anonymous), pages of
+files it maps (libraries' code: shared with every process that maps them, counted in each one's VmRSS) and shared
+memory (Zenoh's pools)."""
+
+
+def rss_parts(pid: int | str = "self") -> dict[str, float] | None:
+    """``RSS_PARTS`` of process ``pid`` ("self": this one) in MB (kB / 1024), from ``/proc/<pid>/status``; None if
+    it is gone or a zombie (which has no VmRSS)."""
     try:
         with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
+            parts = {line.split(":")[0]: int(line.split()[1]) / 1024 for line in f if line.startswith(RSS_PARTS)}
+    except (OSError, ValueError, IndexError):
         return None
-    return None
+    return parts if "VmRSS" in parts else None
+
+
+def rss_mb(pid: int | str = "self") -> float | None:
+    """Resident set (``VmRSS``) of process ``pid`` ("self": this one) in MB (kB / 1024); None if it is gone or a
+    zombie."""
+    parts = rss_parts(pid)
+    return None if parts is None else parts["VmRSS"]
 
 
 def children_by_parent() -> dict[int, list[int]]:
@@ -98,7 +109,8 @@ class MemorySampler:
     """Samples the RSS of a process tree every ``period_s`` on a thread, naming each process by ``role_of(pid)``:
     each role's maximum, the maximum of the sum over every process at one moment, and of the sum without the roles
     in ``apart`` (a process beside the run, such as an in-run evaluation). ``timeline`` (when ``keep_timeline``):
-    (seconds since ``start``, {role: MB}) per sample."""
+    (seconds since ``start``, {role: MB}) per sample; ``parts_at_max``: each role's ``RSS_PARTS`` when it reached
+    its maximum."""
 
     root_pid: int
     role_of: Callable[[int], str]
@@ -106,6 +118,7 @@ class MemorySampler:
     apart: tuple[str, ...] = ()
     keep_timeline: bool = False
     max_per_role: dict[str, float] = field(default_factory=dict)
+    parts_at_max: dict[str, dict[str, float]] = field(default_factory=dict)
     total_max: float = 0.0
     total_without_apart_max: float = 0.0
     samples: int = 0
@@ -118,14 +131,16 @@ class MemorySampler:
         total = without_apart = 0.0
         now: dict[str, float] = {}
         for pid in descendants(self.root_pid):
-            mb = rss_mb(pid)
-            if mb is None:
+            parts = rss_parts(pid)
+            if parts is None:
                 continue
-            role = self.role_of(pid)
+            mb, role = parts["VmRSS"], self.role_of(pid)
             # A role's maximum is one process's (a restart overlapping its predecessor does not add to it); the
             # timeline sums a role's processes.
             now[role] = now.get(role, 0.0) + mb
-            self.max_per_role[role] = max(self.max_per_role.get(role, 0.0), mb)
+            if mb > self.max_per_role.get(role, 0.0):
+                self.max_per_role[role] = mb
+                self.parts_at_max[role] = parts
             total += mb
             if role not in self.apart:
                 without_apart += mb
