@@ -5,9 +5,9 @@ outlasts the peers' wait for a message (a quarter of ``--timeout-s`` 8, so 2 s),
 zeros, marked unheard, and the critic leaves those transitions out. On its thread, paced over the lag, a step
 waits at most for a quarter of an update. The run must record no unheard message and no skipped transition,
 and the agents must have taken the trained encoder. It also checks what an agent process holds: no
-torch._dynamo (``common.optim``), and once the burst's encoder is taken, resident memory within a loose bound of a
-bare torch import (the burst's working memory is handed back then; while it runs, an agent peaks ~200 MB higher,
-a known gap of issue 27's 300 MB per agent)."""
+torch._dynamo (``common.optim``), and resident memory within a loose bound of a bare torch import, while the burst
+runs and once its encoder is taken (its working memory is handed back then). The whole batch of 32 at once made
+UAV 2's agent peak ~200 MB above the bare import, in parts of 8 (``AgentConfig.encoder_micro_batch``) ~100 MB."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ import threading
 import time
 from pathlib import Path
 
+from common.memory import rss_mb
 from protocol.ports import free_port
 
 BURST = ["--train-agent-encoder-pretrain-step", "30", "--train-agent-encoder-pretrain-updates", "40",
@@ -28,14 +29,6 @@ SMALL = ["--train-learning-starts", "20", "--train-critic-batch-size", "16", "--
 STEPS = 220
 
 
-def _rss_mb(pid: int) -> float | None:
-    try:
-        text = Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return None
-    return int(text.split("VmRSS:")[1].split()[0]) / 1024
-
-
 def _agent_pids(run_dir: Path) -> list[int]:
     """This run's agent processes (their role files are in its folder)."""
     out = subprocess.run(["pgrep", "-f", f"deploy.cli agent --config {run_dir}/roles/"], capture_output=True,
@@ -44,9 +37,9 @@ def _agent_pids(run_dir: Path) -> list[int]:
 
 
 def _bare_torch_rss_mb() -> float:
-    code = ("import torch, zenoh, numpy; from pathlib import Path; "
-            "print(int(Path('/proc/self/status').read_text().split('VmRSS:')[1].split()[0]) / 1024)")
-    return float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    code = "import torch, zenoh, numpy; from common.memory import rss_mb; print(rss_mb())"
+    return float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                                cwd=Path(__file__).resolve().parents[1]).stdout)
 
 
 def test_burst_on_a_thread_leaves_no_message_unheard(tmp_path: Path) -> None:
@@ -59,7 +52,7 @@ def test_burst_on_a_thread_leaves_no_message_unheard(tmp_path: Path) -> None:
     def sample() -> None:  # the agents' resident memory, every half second, through the run
         while not done.wait(0.5):
             for pid in _agent_pids(tmp_path / "burst"):
-                mb = _rss_mb(pid)
+                mb = rss_mb(pid)
                 if mb is not None:
                     peak[pid] = max(peak.get(pid, 0.0), mb)
                     last[pid] = mb
@@ -81,11 +74,14 @@ def test_burst_on_a_thread_leaves_no_message_unheard(tmp_path: Path) -> None:
         assert f"agent/{agent}/pretrain_ae_loss" in metrics, f"{agent} never took its pre-trained encoder"
     assert metrics["critic/unheard_skipped"] == 0
     assert "no message of step" not in (tmp_path / "burst" / "logs" / "agent-uav1.log").read_text()
-    # Loose and machine-independent: a bare torch + zenoh import, plus what an agent keeps on top of it after the
-    # burst (networks, a bus session). torch.optim's torch._dynamo alone was ~70 MB, a 10,000-image buffer of
-    # UAV 2's views 276 MB, the burst's working memory kept by malloc ~120 MB.
+    # Loose and machine-independent: a bare torch + zenoh import, plus what an agent keeps on top of it (networks,
+    # a bus session, torch's code as it is first run: ~65 MB after the burst here) and, during the burst, its
+    # images and working memory. torch.optim's torch._dynamo alone was ~70 MB, a 10,000-image buffer of UAV 2's
+    # views 276 MB, the burst's working memory kept by malloc ~120 MB, the whole batch at once ~100 MB more.
     bound = _bare_torch_rss_mb() + 150
-    assert len(last) == 2 and max(last.values()) < bound, {"after the burst": last, "peak": peak, "bound": bound}
+    memory = {"after the burst": last, "peak": peak, "bound": bound}
+    assert len(last) == 2 and max(last.values()) < bound, memory
+    assert max(peak.values()) < bound, memory
 
 
 def test_agent_process_imports_neither_dynamo_nor_mujoco() -> None:
