@@ -48,11 +48,48 @@ def kept_checkpoints(path: str | Path) -> dict[int, Path]:
     return found
 
 
+ARRAY_AS_TENSOR_BYTES = 64 * 1024
+"""numpy arrays of at least this many bytes are saved as tensors and read back as arrays (``_arrays_as_tensors``):
+``torch.save`` pickles an array's bytes through several copies, so saving an agent's 750 warm-up images (21 MB)
+took 129 MB more memory while it lasted and loading them 109 MB, where a tensor's storage goes to and comes from the
+file as it is (under 1 MB)."""
+
+_ARRAY = "numpy_array_as_tensor"
+"""The one key of the dict that stands for a numpy array in a saved state."""
+
+_TENSOR_DTYPES = frozenset(np.dtype(name) for name in ("bool", "uint8", "int8", "int16", "int32", "int64", "float16",
+                                                        "float32", "float64"))
+
+
+def _arrays_as_tensors(tree: Any) -> Any:
+    """``tree`` (nested dicts, lists, tuples) with every large numpy array as ``{_ARRAY: tensor}`` (no copy)."""
+    if isinstance(tree, np.ndarray) and tree.nbytes >= ARRAY_AS_TENSOR_BYTES and tree.dtype in _TENSOR_DTYPES:
+        import torch
+
+        return {_ARRAY: torch.from_numpy(np.require(tree, requirements=["C", "W"]))}
+    if isinstance(tree, dict):
+        return type(tree)((k, _arrays_as_tensors(v)) for k, v in tree.items())
+    if isinstance(tree, list | tuple):
+        return type(tree)(_arrays_as_tensors(v) for v in tree)
+    return tree
+
+
+def _tensors_as_arrays(tree: Any) -> Any:
+    """The inverse of ``_arrays_as_tensors`` (the arrays share the loaded tensors' memory)."""
+    if isinstance(tree, dict):
+        if len(tree) == 1 and _ARRAY in tree:
+            return tree[_ARRAY].numpy()
+        return type(tree)((k, _tensors_as_arrays(v)) for k, v in tree.items())
+    if isinstance(tree, list | tuple):
+        return type(tree)(_tensors_as_arrays(v) for v in tree)
+    return tree
+
+
 def _write(path: Path, state: dict[str, Any]) -> None:
     import torch  # here, not at the top: the supervisor reads this module's names and runs no torch
 
     tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
+    torch.save(_arrays_as_tensors(state), tmp)
     tmp.replace(path)
 
 
@@ -104,10 +141,11 @@ def _numpy_globals() -> list[Any]:
 
 
 def safe_load(path: str | Path) -> Any:
-    """``torch.load`` that cannot run code (weights_only) but reads our numpy arrays and RNG states."""
+    """``torch.load`` that cannot run code (weights_only) but reads our numpy arrays (pickled, or saved as tensors:
+    ``ARRAY_AS_TENSOR_BYTES``) and RNG states."""
     import torch
     with torch.serialization.safe_globals(_numpy_globals()):
-        return torch.load(path, weights_only=True, map_location="cpu")
+        return _tensors_as_arrays(torch.load(path, weights_only=True, map_location="cpu"))
 
 
 def load_checkpoint(path: str | Path | None) -> dict[str, Any] | None:

@@ -50,3 +50,48 @@ def test_replay_memory_bench_runs_at_any_capacity(capacity):
     assert out["checkpoint_increments_full_buffer"] >= 1 and out["checkpoint_bytes_on_disk"] > 0
     with pytest.raises(ValueError, match="capacity"):
         measure(0, verbose=False)
+
+
+def _peak_growth_mb(work) -> float:
+    """How far this process's RSS rose above its start while ``work`` ran (sampled every millisecond)."""
+    import threading
+
+    from common.memory import release_freed_memory
+
+    release_freed_memory()
+    start = rss_mb()
+    peak, done = [start], threading.Event()
+
+    def sample() -> None:
+        while not done.wait(0.001):
+            peak[0] = max(peak[0], rss_mb())
+
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    try:
+        work()
+    finally:
+        done.set()
+        sampler.join()
+    return peak[0] - start
+
+
+def test_checkpoint_saves_and_loads_a_large_array_without_copies_of_it(tmp_path):
+    """A 32 MB array goes to the file and back as a tensor's storage: torch.save pickling it took ~6 times its size
+    in memory while saving and ~5 while loading. Small arrays are pickled as before; both come back as arrays."""
+    import torch
+
+    from common.checkpoint import safe_load, save_checkpoint
+
+    images = np.random.default_rng(0).integers(0, 256, (1_000, 3, 96, 116), dtype=np.uint8)  # 33 MB
+    state = {"buffer": {"images": images, "head": 3}, "small": np.arange(5, dtype=np.float32), "rng": [images[:2]]}
+    saved = _peak_growth_mb(lambda: save_checkpoint(tmp_path / "a.pt", state))
+    assert saved < 0.5 * images.nbytes / 2**20, saved
+    loaded: dict = {}
+    growth = _peak_growth_mb(lambda: loaded.update(safe_load(tmp_path / "a.pt")))
+    assert growth < 1.5 * images.nbytes / 2**20, growth  # the array itself, once
+    assert isinstance(loaded["buffer"]["images"], np.ndarray) and np.array_equal(loaded["buffer"]["images"], images)
+    assert loaded["buffer"]["head"] == 3 and np.array_equal(loaded["small"], state["small"])
+    assert np.array_equal(loaded["rng"][0], images[:2])
+    torch.save(state, tmp_path / "old.pt")  # a checkpoint of before: its arrays pickled
+    assert np.array_equal(safe_load(tmp_path / "old.pt")["buffer"]["images"], images)
