@@ -408,17 +408,18 @@ class AgentLearner:
         weight = self._pixel_weights(target, inputs.shape[-1], shifts, pad)  # None: a plain mean
         if not parts:
             return error.mean() if weight is None else (weight * error).mean() / weight.mean()
-        # The whole batch's loss is sum(weight * error) / (N * mean weight), N its target's entries: each part
-        # adds its own sum on the same scale.
-        scale = target.numel() if weight is None else (target.numel(), weight.mean())
+        # The whole batch's loss is sum(weight * error) / N / mean weight, N its target's entries: each part adds
+        # its own sum on the same scale.
+        entries = target.numel()
+        mean_weight = None if weight is None else weight.mean()
         total = torch.zeros(())
         for start in range(0, len(images), micro_batch):
             part = slice(start, start + micro_batch)
             x = inputs[part]
             features = self.encoder(x) if mean is None else self.encoder(x, mean[part] if mean.dim() == 4 else mean)
             error = (self.decoder(features) - target[part]) ** 2
-            loss = (error.sum() / scale if weight is None
-                    else (weight[part] * error).sum() / scale[0] / scale[1])
+            loss = (error.sum() / entries if weight is None
+                    else (weight[part] * error).sum() / entries / mean_weight)
             loss.backward()
             total += loss.detach().cpu()
         return total
