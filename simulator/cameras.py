@@ -31,16 +31,18 @@ class OneContextRenderer:
     one ``mujoco.MjrContext`` and one scene. ``mujoco.Renderer`` holds all three for its one image size, ~22 MB
     of memory each here (llvmpipe), so one per camera size made the simulator ~22 MB larger per size. The pixels
     are ``mujoco.Renderer``'s: the same calls, the image drawn into the buffer's corner of its own size and read
-    back from there."""
+    back from there. Its scene holds room for ``max_geom`` geoms (None: 4x the model's geoms and sites;
+    ``mujoco.Renderer``: 10,000, 9.3 MB), and twice as much again whenever a scene fills it, so no geom is ever left
+    out."""
 
-    def __init__(self, model: mujoco.MjModel, max_geom: int = 10_000) -> None:
+    def __init__(self, model: mujoco.MjModel, max_geom: int | None = None) -> None:
         self.model = model
         self._context: mujoco.MjrContext | None = None  # so that close() is safe if __init__ fails below
         self._gl = mujoco.GLContext(model.vis.global_.offwidth, model.vis.global_.offheight)
         self._gl.make_current()
         self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._context)
-        self._scene = mujoco.MjvScene(model=model, maxgeom=max_geom)
+        self._scene = mujoco.MjvScene(model=model, maxgeom=max_geom or 4 * (model.ngeom + model.nsite) + 100)
         self._option = mujoco.MjvOption()
         self._cameras: dict[str, mujoco.MjvCamera] = {}
 
@@ -66,6 +68,10 @@ class OneContextRenderer:
         self._gl.make_current()
         mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera(camera),
                                mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
+        while self._scene.ngeom >= self._scene.maxgeom:  # full: geoms may have been left out
+            self._scene = mujoco.MjvScene(model=self.model, maxgeom=2 * self._scene.maxgeom)
+            mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera(camera),
+                                   mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
         rect = mujoco.MjrRect(0, 0, width, height)
         mujoco.mjr_render(rect, self._scene, self._context)
         image = np.empty((height, width, 3), np.uint8)

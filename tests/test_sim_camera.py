@@ -95,7 +95,7 @@ def test_grey_front_view_is_opencvs_bit_for_bit_and_the_simulator_loads_no_openc
 @pytest.mark.parametrize("preset", ["default", "paper"])
 def test_one_context_renders_mujocos_pixels_for_every_camera_and_size(preset):
     """Every camera through the one shared context gives mujoco.Renderer's image of its size, bit for bit, step
-    after step; a renderer dropped while it is not current does not disturb it."""
+    after step, from a scene that had to grow; a renderer dropped while it is not current does not disturb it."""
     import mujoco
 
     from simulator.cameras import OneContextRenderer
@@ -109,7 +109,7 @@ def test_one_context_renders_mujocos_pixels_for_every_camera_and_size(preset):
              CHASE_CAMERA: (cfg.render_height, cfg.render_width)}
     first = OneContextRenderer(world.model)
     first.render(world.data, TOP_CAMERA, *sizes[TOP_CAMERA])
-    shared = OneContextRenderer(world.model)
+    shared = OneContextRenderer(world.model, max_geom=8)  # fewer than the scene's geoms: it grows to hold them all
     del first  # dropped while another context is current: it must free its own objects, not the other's
     references = {camera: mujoco.Renderer(world.model, h, w) for camera, (h, w) in sizes.items()}
     for _ in range(5):
@@ -118,6 +118,7 @@ def test_one_context_renders_mujocos_pixels_for_every_camera_and_size(preset):
             references[camera].update_scene(world.data, camera=camera)
             expected = references[camera].render()
             assert np.array_equal(shared.render(world.data, camera, h, w), expected), camera
+    assert shared._scene.maxgeom > shared._scene.ngeom > 8  # grown, and not full
     with pytest.raises(ValueError, match="offscreen buffer"):
         shared.render(world.data, TOP_CAMERA, cfg.top_height, 10_000)
     shared.close()
