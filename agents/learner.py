@@ -43,7 +43,7 @@ from agents.networks import (
     random_shift,
 )
 from agents.pretraining import PretrainingBurst
-from agents.reconstruction import foreground_weights, rare_colour_weights
+from agents.reconstruction import backward_in_parts, pixel_weights
 from agents.schedules import linear_decay
 from common.device import CPU, to_cpu
 from common.nn import RunningNorm, flat_size, flat_weights, load_flat_weights, soft_update
@@ -386,59 +386,29 @@ class AgentLearner:
         ``shifts`` (B, 2), with ``augment_shift`` > 0: the images are randomly shifted first
         (``agents.networks.random_shift``), and so are the mean images they are compared with,
         so what never moves still cancels; the running means follow the unshifted images.
-
-        ``micro_batch`` M with 0 < M < B: the loss is back-propagated here, M images at a time, each part's
-        gradient added into the parameters' ``.grad``, and returned detached. Every image's part of the loss and
-        its gradient are the ones of the whole batch (the weights' normaliser is the whole batch's), so the sum is
-        the whole batch's gradient up to float rounding, in the working memory of M images instead of B (the
-        networks' activations: ~4.5 MB per 96x96 image for the keypoint autoencoder)."""
+        ``micro_batch`` M with 0 < M < B: back-propagated here, M images at a time, and returned detached
+        (``agents.reconstruction.backward_in_parts``)."""
         pad = self.config.augment_shift if shifts is not None else 0
         inputs = random_shift(images, shifts, pad) if pad else images
         target = self.decoder.target(inputs)
         input_mean = getattr(self.encoder, "input_mean", None)
-        mean = random_shift(input_mean, shifts, pad) if pad and input_mean is not None else None
-        parts = 0 < micro_batch < len(images)
-        if parts and mean is None and input_mean is not None:
-            mean = input_mean.clone()  # what the encoder subtracts, before _track_background moves it
-        if not parts:
-            features = self.encoder(inputs) if mean is None else self.encoder(inputs, mean)
-            error = (self.decoder(features) - target) ** 2
-        if track_background:
-            self._track_background(images, self.decoder.target(images) if pad else target)
-        weight = self._pixel_weights(target, inputs.shape[-1], shifts, pad)  # None: a plain mean
-        if not parts:
-            return error.mean() if weight is None else (weight * error).mean() / weight.mean()
-        # The whole batch's loss is sum(weight * error) / N / mean weight, N its target's entries: each part adds
-        # its own sum on the same scale.
-        entries = target.numel()
-        mean_weight = None if weight is None else weight.mean()
-        total = torch.zeros(())
-        for start in range(0, len(images), micro_batch):
-            part = slice(start, start + micro_batch)
+        # What the encoder subtracts, as it was before _track_background moves it.
+        mean = None if input_mean is None else random_shift(input_mean, shifts, pad) if pad else input_mean.clone()
+
+        def errors(part: slice = slice(None)) -> torch.Tensor:
             x = inputs[part]
             features = self.encoder(x) if mean is None else self.encoder(x, mean[part] if mean.dim() == 4 else mean)
-            error = (self.decoder(features) - target[part]) ** 2
-            loss = (error.sum() / entries if weight is None
-                    else (weight[part] * error).sum() / entries / mean_weight)
-            loss.backward()
-            total += loss.detach().cpu()
-        return total
+            return (self.decoder(features) - target[part]) ** 2
 
-    def _pixel_weights(self, target: torch.Tensor, input_width: int, shifts: torch.Tensor | None,
-                       pad: int) -> torch.Tensor | None:
-        """The reconstruction's pixel weights (B,1,H,W) for ``target``, None for a plain mean (``mse``, or no
-        running mean image yet)."""
-        if self.config.reconstruction == "rare":
-            return rare_colour_weights(target, self.config.foreground_weight, self.config.rare_share)
-        if self.config.reconstruction == "mse" or self.target_mean.shape != target.shape[1:]:
-            return None
-        background = self.target_mean
-        if pad:  # the decoder's target may be smaller than the image (keypoints: half): shift in its pixels
-            scale = target.shape[-1] / input_width
-            target_pad = round(pad * scale)
-            scaled = ((shifts - pad).float() * scale).round().long() + target_pad
-            background = random_shift(background, scaled.clamp(0, 2 * target_pad), target_pad)
-        return foreground_weights(target, background, self.config.foreground_weight)
+        if track_background:
+            self._track_background(images, self.decoder.target(images) if pad else target)
+        c = self.config
+        weight = pixel_weights(c.reconstruction, target, self.target_mean, c.foreground_weight, c.rare_share,
+                               shifts, pad, inputs.shape[-1])  # None: a plain mean
+        if 0 < micro_batch < len(images):
+            return backward_in_parts(errors, len(images), micro_batch, target.numel(), weight)
+        error = errors()
+        return error.mean() if weight is None else (weight * error).mean() / weight.mean()
 
     @torch.no_grad()
     def _track_background(self, images: torch.Tensor, target: torch.Tensor) -> None:

@@ -8,7 +8,11 @@ background and forgets the person loses almost nothing. Both weightings here mak
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
+
+from agents.networks import random_shift
 
 
 def foreground_weights(target: torch.Tensor, background: torch.Tensor, foreground_weight: float) -> torch.Tensor:
@@ -59,3 +63,43 @@ def rare_colour_weighted_mean(error: torch.Tensor, target: torch.Tensor, foregro
     keeps the scale of a plain mean."""
     weight = rare_colour_weights(target, foreground_weight, rare_share)
     return (weight * error).mean() / weight.mean()
+
+
+def backward_in_parts(errors: Callable[[slice], torch.Tensor], batch: int, micro_batch: int, entries: int,
+                      weight: torch.Tensor | None) -> torch.Tensor:
+    """Back-propagate a batch's (weighted) mean squared error ``micro_batch`` samples at a time; the loss, detached.
+
+    ``errors(part)`` computes the squared errors of the samples ``part`` with their graph, ``entries`` is the whole
+    batch's count of them and ``weight`` its (B,1,H,W) pixel weights (None: a plain mean). The whole loss is
+    sum(weight * error) / entries / mean weight; each part adds its own sum on that scale, the gradient of every
+    error the whole batch's, and its gradient into the parameters' ``.grad``. So the sum is the whole batch's
+    gradient up to float rounding, in the working memory of ``micro_batch`` samples (the keypoint autoencoder's
+    activations: ~4.5 MB per 96x96 image)."""
+    mean_weight = None if weight is None else weight.mean()
+    total = torch.zeros(())
+    for start in range(0, batch, micro_batch):
+        part = slice(start, start + micro_batch)
+        error = errors(part)
+        loss = error.sum() / entries if weight is None else (weight[part] * error).sum() / entries / mean_weight
+        loss.backward()
+        total += loss.detach().cpu()
+    return total
+
+
+def pixel_weights(reconstruction: str, target: torch.Tensor, background: torch.Tensor, foreground_weight: float,
+                  rare_share: float, shifts: torch.Tensor | None = None, pad: int = 0,
+                  input_width: int = 0) -> torch.Tensor | None:
+    """The (B,1,H,W) pixel weights of ``AgentConfig.reconstruction`` for ``target``: ``rare_colour_weights``,
+    ``foreground_weights`` against ``background`` (the running mean image; shifted as the inputs were, ``pad`` > 0,
+    in the target's pixels: the keypoint decoder's target is half the ``input_width``), or None for a plain mean
+    (``mse``, or no mean image yet)."""
+    if reconstruction == "rare":
+        return rare_colour_weights(target, foreground_weight, rare_share)
+    if reconstruction == "mse" or background.shape != target.shape[1:]:
+        return None
+    if pad:
+        scale = target.shape[-1] / input_width
+        target_pad = round(pad * scale)
+        scaled = ((shifts - pad).float() * scale).round().long() + target_pad
+        background = random_shift(background, scaled.clamp(0, 2 * target_pad), target_pad)
+    return foreground_weights(target, background, foreground_weight)
