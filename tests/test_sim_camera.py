@@ -93,7 +93,7 @@ def test_grey_front_view_is_opencvs_bit_for_bit_and_the_simulator_loads_no_openc
 
 
 @pytest.mark.parametrize("preset", ["default", "paper"])
-def test_one_context_renders_mujocos_pixels_for_every_camera_and_size(preset):
+def test_one_context_renders_mujocos_pixels_for_every_camera_and_size(preset, tmp_path, monkeypatch):
     """Every camera through the one shared context gives mujoco.Renderer's image of its size, bit for bit, step
     after step, from a scene that had to grow; a renderer dropped while it is not current does not disturb it."""
     import mujoco
@@ -101,6 +101,7 @@ def test_one_context_renders_mujocos_pixels_for_every_camera_and_size(preset):
     from simulator.cameras import OneContextRenderer
     from simulator.scene import CHASE_CAMERA, FRONT_CAMERA, TOP_CAMERA
 
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning that the small scene was full to MUJOCO_LOG.TXT here
     cfg = SimConfig(preset=preset)
     env = parallel_env(cfg)
     env.reset(seed=3)
