@@ -198,9 +198,9 @@ def test_a_city_chosen_at_reset_is_the_city_an_env_of_its_own_shows() -> None:
 def test_repainting_keeps_the_model_and_the_cameras() -> None:
     env = parallel_env(random_cities=True)
     env.reset(seed=0)
-    model, renderers = env.world.model, dict(env.cameras._renderers)
+    model, renderer = env.world.model, env.cameras._renderer
     env.reset(seed=2)
-    assert env.world.model is model and env.cameras._renderers == renderers
+    assert renderer is not None and env.world.model is model and env.cameras._renderer is renderer
     assert isinstance(model, mujoco.MjModel)
     env.close()
 
