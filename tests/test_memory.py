@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,11 +16,14 @@ from common.memory import MemorySampler, descendants, rss_mb
 
 
 def test_rss_follows_what_a_process_touches_and_names_the_processes_of_a_tree():
-    before = rss_mb()
-    held = np.ones(64 * 2**20, np.uint8)  # 64 MB, every page touched
-    grown = rss_mb()
-    assert before is not None and grown is not None and grown - before > 60, (before, grown)
-    del held
+    # In a fresh process: this one, after other tests, may reuse pages it already holds for a new array.
+    touch = ("from common.memory import rss_mb; import numpy as np; before = rss_mb(); "
+             "held = np.ones(64 * 2**20, np.uint8); print(before, rss_mb())")  # 64 MB, every page touched
+    out = subprocess.run([sys.executable, "-c", touch], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}).stdout
+    before, grown = (float(x) for x in out.split())
+    assert grown - before > 60, (before, grown)
+    assert rss_mb() is not None
     assert rss_mb(2**22 + 12345) is None  # no such process (above Linux's largest pid)
     child = subprocess.Popen([sys.executable, "-c", "import time; b = bytearray(48 * 2**20); time.sleep(30)"])
     try:
