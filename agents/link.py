@@ -5,7 +5,10 @@ peer sent at step k - 1. Under a ``Link(loss=P, outage=S)``:
 
 - each such message is lost independently with probability P, per (listener, sender, step);
 - every message is lost for S consecutive steps of each episode, from a start step drawn uniformly in
-  1 .. max(1, horizon - S) (so the whole outage falls within an episode that runs to its time limit ``horizon``).
+  1 .. min(OUTAGE_START_WINDOW, max(1, horizon - S)): early, so that the outage meets every episode, the short
+  successful ones too (a trained team finds the person in about 40 steps of a 300-step time limit; a start drawn
+  over the whole limit fell after most episodes had ended), and within an episode that runs to its time limit
+  ``horizon``.
 
 The draws depend on nothing but the episode's reset seed, the link's ``salt``, the names of listener and sender and
 the step, never on the order in which they are asked: the same episode loses the same messages in the serial
@@ -37,6 +40,10 @@ DEFAULT_HORIZON = 300
 """The episode time limit outages are placed within where the env does not say its own (the urban task's
 default ``max_episode_steps``)."""
 
+OUTAGE_START_WINDOW = 10
+"""An outage starts at one of an episode's first this many steps (drawn per episode), while the seeker still
+depends on what it hears to find the person."""
+
 _OUTAGE = 0xFFFF_FFFF
 """Stands for the listener in the draw of an episode's outage start (which is everyone's)."""
 _UNIT = 2.0 ** -53
@@ -63,7 +70,7 @@ class Link:
     """Consecutive steps of each episode in which every message is lost (>= 0; 0: no outage)."""
     horizon: int = DEFAULT_HORIZON
     """The episode time limit in steps (>= 1): the outage starts at a step drawn uniformly in
-    1 .. max(1, horizon - outage)."""
+    1 .. min(OUTAGE_START_WINDOW, max(1, horizon - outage))."""
     salt: int = TASK_SALT
     """Keeps the draws of two links on one channel independent."""
 
@@ -83,7 +90,8 @@ class Link:
         """The steps of the episode reset with ``seed`` in which every message is lost (empty without an outage)."""
         if self.outage == 0:
             return range(0)
-        start = 1 + int(_uniform(self.salt, seed, _OUTAGE) * max(1, self.horizon - self.outage))
+        starts = min(OUTAGE_START_WINDOW, max(1, self.horizon - self.outage))
+        start = 1 + int(_uniform(self.salt, seed, _OUTAGE) * starts)
         return range(start, start + self.outage)
 
     def drops(self, seed: int, listener: str, sender: str, step: int) -> bool:

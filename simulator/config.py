@@ -77,7 +77,7 @@ class SimConfig:
     serial trainer too; a lost message is zeros, and the transition is still stored."""
     message_outage: int = 0
     """The link between the agents: every message is lost for this many consecutive steps of each episode, from a
-    start step drawn per episode in 1 .. max(1, max_episode_steps - message_outage) (>= 0; 0: no outage)."""
+    start step drawn per episode in 1 .. min(10, max_episode_steps - message_outage) (>= 0; 0: no outage)."""
     physics_timestep_s: float = 1.0 / 60.0
     """Physics step in seconds (the paper's engine runs at 60 Hz)."""
     physics_steps_per_decision: int = 6

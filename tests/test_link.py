@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from agents.link import DEFAULT_HORIZON, EpisodeLink, Link, dropout
+from agents.link import DEFAULT_HORIZON, OUTAGE_START_WINDOW, EpisodeLink, Link, dropout
 from agents.messages import Hearing
 from common.checkpoint import checkpoint_problem, layout_record
 from deploy.build.learn_config import LearnConfig
@@ -45,17 +45,23 @@ def test_losses_follow_the_episode_seed_alone_and_their_rate_is_p() -> None:
     assert not lost_pattern(EpisodeLink([Link(loss=0.0)], 3)).any()
 
 
-def test_an_outage_loses_every_message_for_s_consecutive_steps_within_the_time_limit() -> None:
+def test_an_outage_loses_every_message_for_s_consecutive_steps_from_an_early_step() -> None:
     starts = set()
     for seed in range(300):
         link = EpisodeLink([Link(outage=20, horizon=100)], seed)
         lost = np.flatnonzero(lost_pattern(link, 120))
         assert len(lost) == 20 and lost[-1] - lost[0] == 19, seed
-        assert 1 <= lost[0] and lost[-1] < 100
+        assert 1 <= lost[0] <= OUTAGE_START_WINDOW  # early enough to meet a short, successful episode
         assert link.lost("uav2", "uav1", int(lost[0])) and link.lost("ugv", "uav2", int(lost[-1]))  # every message
         starts.add(int(lost[0]))
-    assert len(starts) > 50  # a random step of each episode
+    assert starts == set(range(1, OUTAGE_START_WINDOW + 1))  # a random step of the window, each episode its own
     assert Link().horizon == DEFAULT_HORIZON
+
+
+def test_an_outage_stays_within_a_short_time_limit() -> None:
+    for seed in range(100):
+        lost = np.flatnonzero(lost_pattern(EpisodeLink([Link(outage=8, horizon=12)], seed), 40))
+        assert len(lost) == 8 and 1 <= lost[0] and lost[-1] < 12, seed
 
 
 def test_dropout_draws_are_independent_of_the_tasks_link() -> None:

@@ -78,7 +78,7 @@ class EvalConfig:
     --messages (0..1; 0: none): the listener hears zeros, as a live node does for a lost message."""
     message_outage: int = 0
     """All messages are lost for this many consecutive steps of each episode, from a start step drawn per episode in
-    1 .. max(1, the time limit - S) (>= 0; 0: none)."""
+    1 .. min(10, the time limit - S) (>= 0; 0: none)."""
     cities: str = ""
     """Evaluate in each of these cities (layout seeds) in turn, --episodes in each on the same episode seeds, and
     report each city and all pooled: e.g. 0-9 or 0,3,7 (0-999 are the held-out cities that training with
