@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from deploy.cli.bw import TopicCounter
-from deploy.report.bandwidth import write_report
+from deploy.report.bandwidth import report_figures, write_report
 from protocol import keys
 from protocol.bus import BusConfig, MeteredPublisher, open_session
 from protocol.meter import BandwidthMeter
@@ -124,3 +124,26 @@ def test_cli_runs_for_a_set_duration_and_writes_a_report(tmp_path: Path) -> None
     )
     assert result.returncode == 0, result.stderr
     assert json.loads((tmp_path / "bandwidth.json").read_text())["env_steps"] == 0
+
+
+def test_the_ratios_are_stated_for_the_watched_runs_team(tmp_path: Path, monkeypatch) -> None:
+    """A 2 + 2 team carries two cameras of each kind: the paper-sizes ratio counts all four, as l2c up's report."""
+    from deploy.cli.bw import BwConfig, run_cameras
+
+    run_dir = tmp_path / "runs" / RUN
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.toml").write_text('[sim]\npreset = "default"\nobservation = "camera"\nseekers = 2\n'
+                                         'observers = 2\n')
+    monkeypatch.chdir(tmp_path)
+    sizes, counts = run_cameras(BwConfig(run=RUN))  # found under runs/<run>
+    assert counts == {"front": 2, "top": 2} and sizes == {"front": (3, 48, 96), "top": (3, 96, 96)}
+    assert run_cameras(BwConfig(run="other")) == (None, None)  # no such folder: one of each assumed
+    assert run_cameras(BwConfig(run="other", run_dir=str(run_dir)))[1] == counts
+    meter = BandwidthMeter()
+    meter.record(keys.data_key(RUN, keys.IMAGE, "uav1"), 3 * 48 * 96)  # onboard
+    meter.record(keys.data_key(RUN, keys.OBSERVATION, "uav1"), 1000)  # network
+    meter.count_step()
+    pair = report_figures(meter)["raw_images_to_network_ratio_at_paper_sizes"]
+    team = report_figures(meter, sizes, counts)["raw_images_to_network_ratio_at_paper_sizes"]
+    assert pair == 180_000 / 1000 and team == 2 * pair
+    assert f"{team:.1f}x at the paper's sizes" in str(TopicCounter(meter, RUN, sizes, counts).table().caption)

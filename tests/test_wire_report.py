@@ -9,12 +9,13 @@ from types import SimpleNamespace
 
 import pytest
 
-from deploy.orchestrate.run_report import saved_image_sizes, write_run_report
+from deploy.orchestrate.run_report import write_run_report
 from deploy.report.bandwidth import (
     PAPER_IMAGE_SIZES,
     PAPER_RAW_IMAGE_BYTES_PER_STEP,
     report_figures,
     run_image_sizes,
+    saved_run_cameras,
     write_report,
 )
 from protocol.meter import BandwidthMeter
@@ -89,8 +90,8 @@ def test_up_s_summary_says_it(tmp_path: Path) -> None:
                                           'front_width = 96\ntop_height = 96\ntop_width = 96\n'
                                           'observation = "camera"\n')
     (tmp_path / "episodes.csv").write_text("env_step,episode,return,success\n")
-    assert saved_image_sizes(tmp_path) == DEFAULT_SIZES
-    assert saved_image_sizes(tmp_path / "missing") is None
+    assert saved_run_cameras(tmp_path) == (DEFAULT_SIZES, {"front": 1, "top": 1})
+    assert saved_run_cameras(tmp_path / "missing") == (None, None)
     watcher = SimpleNamespace(meter=_meter, env_steps=100, run_episodes=1, steps_per_s=lambda: 10.0)
     summary = write_run_report(tmp_path, SimpleNamespace(status="done"), watcher, SimpleNamespace(failed=None),
                                [SimpleNamespace(name="sim", restarts=0)], [])

@@ -6,7 +6,9 @@ env steps (one ``outcome`` message per step), and shows a table like
 ``ros2 topic bw``. Beside what it heard since it joined, the table shows each
 topic's total since its sender started, from the roles' own traffic reports
 (``TrafficMessage``, checked like every input: see ``protocol.trust``). On exit
-(Ctrl-C or ``--duration-s``) it writes the report.
+(Ctrl-C or ``--duration-s``) it writes the report. The raw-images ratios are stated for the run's team and
+image sizes, read from the config.toml ``l2c up`` saved in the run's folder (``--run-dir``; by default
+``runs/<run>`` where it exists on this host).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import signal
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 from rich.console import Console
@@ -23,7 +26,7 @@ from rich.live import Live
 from rich.table import Table
 
 from deploy.cli.command import Command
-from deploy.report.bandwidth import report_figures, write_report
+from deploy.report.bandwidth import CameraCounts, ImageSizes, report_figures, saved_run_cameras, write_report
 from protocol import keys
 from protocol.bus import BadInputLog, BusConfig, open_session
 from protocol.codec import decode
@@ -51,6 +54,10 @@ class BwConfig:
     """Stop after this many seconds (0: run until Ctrl-C)."""
     report_dir: str = ""
     """Write bandwidth.txt/.json/.png here at the end (empty: print the table only)."""
+    run_dir: str = ""
+    """The run's folder on this host, whose config.toml (saved by l2c up) gives the team and the image sizes the
+    raw-images ratios are stated for (empty: runs/<run> where it exists, else one camera of each at unknown
+    sizes)."""
 
     def __post_init__(self) -> None:
         keys.check_name("run", self.run)
@@ -65,9 +72,12 @@ class TopicCounter:
     """Subscriber callback: counts bytes per key; one outcome message = one env step; takes the roles'
     traffic reports into ``reported`` (totals since each sender started)."""
 
-    def __init__(self, meter: BandwidthMeter, run: str) -> None:
+    def __init__(self, meter: BandwidthMeter, run: str, image_sizes: ImageSizes | None = None,
+                 camera_counts: CameraCounts | None = None) -> None:
         self.meter = meter
         self.run = run
+        self.image_sizes = image_sizes
+        self.camera_counts = camera_counts
         self.reported = TrafficTotals(run)
         self.bad = BadInputLog("l2c bw")
         self._lock = threading.Lock()
@@ -106,7 +116,7 @@ class TopicCounter:
     def table(self) -> Table:
         with self._lock:
             rows = self.meter.rates()
-            figures = report_figures(self.meter)
+            figures = report_figures(self.meter, self.image_sizes, self.camera_counts)
             reported = self.reported.totals()
         table = Table(title=f"bandwidth per topic ({self.meter.env_steps} env steps)")
         table.add_column("topic", no_wrap=True, min_width=26)  # the key names are the point: never cut them
@@ -120,12 +130,25 @@ class TopicCounter:
         table.caption = (f"network {figures['network_bytes_per_step']:,.0f} B/step, "
                          f"onboard {figures['onboard_bytes_per_step']:,.0f} B/step, raw images "
                          f"{figures['raw_images_to_network_ratio']:.1f}x network")
+        at_paper = figures["raw_images_to_network_ratio_at_paper_sizes"]
+        if at_paper is not None:
+            table.caption += f", {at_paper:.1f}x at the paper's sizes ({figures['paper_image_sizes']})"
         return table
+
+
+def run_cameras(config: BwConfig) -> tuple[ImageSizes | None, CameraCounts | None]:
+    """The watched run's image sizes and cameras per kind, from its folder's config.toml (None, None: unknown)."""
+    folder = Path(config.run_dir) if config.run_dir else Path("runs") / config.run
+    if not config.run_dir and not (folder / "config.toml").exists():
+        log.info("no %s here: the raw-images ratios assume one camera of each kind", folder / "config.toml")
+        return None, None
+    return saved_run_cameras(folder)
 
 
 def run(config: BwConfig) -> int:
     meter = BandwidthMeter(window_s=config.window_s)
-    counter = TopicCounter(meter, config.run)
+    image_sizes, camera_counts = run_cameras(config)
+    counter = TopicCounter(meter, config.run, image_sizes, camera_counts)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -143,7 +166,8 @@ def run(config: BwConfig) -> int:
     if counter.bad.total:
         log.warning("l2c bw refused %d traffic reports: %s", counter.bad.total, dict(counter.bad.counts))
     if config.report_dir:
-        figures = write_report(meter, config.report_dir, sender_totals=counter.sender_totals())
+        figures = write_report(meter, config.report_dir, sender_totals=counter.sender_totals(),
+                               image_sizes=image_sizes, camera_counts=camera_counts)
         log.info("report written to %s (raw images / network = %.1fx)", config.report_dir,
                  figures["raw_images_to_network_ratio"])
     return 0

@@ -8,12 +8,11 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from deploy.config import load_toml
 from deploy.orchestrate.in_run_eval import UpEvaluator
 from deploy.orchestrate.supervised_run import RunEnd
 from deploy.orchestrate.supervisor import RoleProcess, Supervisor
 from deploy.orchestrate.watcher import RunWatcher
-from deploy.report.bandwidth import CameraCounts, ImageSizes, run_camera_counts, run_image_sizes, write_report
+from deploy.report.bandwidth import saved_run_cameras, write_report
 from deploy.report.curves import plot_learning_curve
 
 log = logging.getLogger("l2c.up")
@@ -32,28 +31,11 @@ def final_evaluations(evaluator: UpEvaluator | None, watcher: RunWatcher, end: R
     return evaluator.history
 
 
-def saved_image_sizes(folder: Path) -> ImageSizes | None:
-    """The run's camera sizes, from the config.toml ``l2c up`` saved in its folder (None: no camera, or no file)."""
-    try:
-        return run_image_sizes(load_toml(folder / "config.toml").get("sim", {}))
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        log.warning("no image sizes for the bandwidth report: %s", err)
-        return None
-
-
-def saved_camera_counts(folder: Path) -> CameraCounts | None:
-    """How many front and top cameras the run's team carries, from its config.toml (None: no file)."""
-    try:
-        return run_camera_counts(load_toml(folder / "config.toml").get("sim", {}))
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-
-
 def write_run_report(folder: Path, end: RunEnd, watcher: RunWatcher, supervisor: Supervisor,
                      roles: list[RoleProcess], history: list[dict[str, Any]]) -> dict[str, Any]:
     """report/: the bandwidth figures, summary.json and learning_curve.png; returns the summary."""
-    figures = write_report(watcher.meter(), folder / "report", image_sizes=saved_image_sizes(folder),
-                           camera_counts=saved_camera_counts(folder))
+    image_sizes, camera_counts = saved_run_cameras(folder)
+    figures = write_report(watcher.meter(), folder / "report", image_sizes=image_sizes, camera_counts=camera_counts)
     at_paper = figures["raw_images_to_network_ratio_at_paper_sizes"]
     summary: dict[str, Any] = {
         "bench": "up", "status": end.status, "env_steps": watcher.env_steps,

@@ -10,14 +10,18 @@ the raw bytes of both ratios count every one of them.
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from deploy.config import load_toml
 from protocol.keys import IMAGE, Link, parse_data_key
 from protocol.meter import BandwidthMeter, format_table
 from simulator.config import PRESET_IMAGE_SIZES
+
+log = logging.getLogger("l2c.report")
 
 ImageSizes = dict[str, tuple[int, int, int]]
 """Camera name -> (C, H, W) of its uint8 images."""
@@ -59,6 +63,18 @@ def run_image_sizes(sim: Mapping[str, Any]) -> ImageSizes | None:
     return {camera: (channels, int(sim.get(f"{camera}_height") or preset[f"{camera}_height"]),
                      int(sim.get(f"{camera}_width") or preset[f"{camera}_width"]))
             for camera, channels in CAMERA_CHANNELS.items()}
+
+
+def saved_run_cameras(folder: str | Path) -> tuple[ImageSizes | None, CameraCounts | None]:
+    """The run's camera sizes and how many of each camera its team carries, from the config.toml ``l2c up`` saved
+    in its folder; (None, None) when the file is missing or unreadable (a run without cameras: sizes None)."""
+    path = Path(folder) / "config.toml"
+    try:
+        sim = load_toml(path).get("sim", {})
+        return run_image_sizes(sim), run_camera_counts(sim)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        log.warning("no image sizes for the bandwidth report (%s): %s", path, err)
+        return None, None
 
 
 def sizes_text(sizes: ImageSizes | None, counts: CameraCounts | None = None) -> str:
