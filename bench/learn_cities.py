@@ -27,7 +27,6 @@ import csv
 import json
 import math
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -36,6 +35,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from bench.l2c_cli import run_l2c  # noqa: E402
 from deploy.report.evaluation import parse_cities  # noqa: E402
 from deploy.report.stats import nan_to_none, wilson_interval  # noqa: E402
 
@@ -54,21 +54,6 @@ CONFIGS: dict[str, list[str]] = {
     "rare_w200": ["--train-agent-reconstruction", "rare", "--train-agent-foreground-weight", "200",
                   "--no-train-agent-subtract-mean-image"],
 }
-
-
-def _cli(*args: str, log: Path) -> list[str]:
-    """Run ``l2c ARGS`` (this checkout's) with its output appended to ``log``; returns the stdout lines."""
-    cmd = [sys.executable, "-m", "deploy.cli", *args]
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    with log.open("a") as err:
-        err.write(f"\n$ l2c {' '.join(args)}\n")
-        err.flush()
-        done = subprocess.run(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=err, text=True)
-    with log.open("a") as out:
-        out.write(done.stdout)
-    if done.returncode != 0:
-        raise SystemExit(f"l2c {args[0]} failed ({done.returncode}); see {log}")
-    return done.stdout.splitlines()
 
 
 def train_args(name: str, seed: int, args: argparse.Namespace) -> list[str]:
@@ -115,11 +100,11 @@ def run_one(name: str, seed: int, args: argparse.Namespace) -> dict:
     started = time.time()
     train = train_args(name, seed, args)
     print(f"[{name} s{seed}] l2c {' '.join(train)}", flush=True)
-    _cli(*train, log=log)
+    run_l2c(*train, log=log)
     final_json = Path(args.runs_dir) / f"{name}_s{seed}_final.json"
     evaluate = eval_args(str(run_dir), args, final_json)
     print(f"[{name} s{seed}] l2c {' '.join(evaluate)}", flush=True)
-    _cli(*evaluate, log=log)
+    run_l2c(*evaluate, log=log)
     curve = curve_of(run_dir)
     result = {"config": name, "seed": seed, "finished": True, "train_command": "l2c " + " ".join(train),
               "eval_command": "l2c " + " ".join(evaluate), "train_flags": CONFIGS[name], "curve": curve,
@@ -137,7 +122,7 @@ def baseline(args: argparse.Namespace) -> dict:
     final_json = Path(args.runs_dir) / "baseline_final.json"
     evaluate = eval_args(args.baseline, args, final_json)
     print(f"[baseline] l2c {' '.join(evaluate)}", flush=True)
-    _cli(*evaluate, log=log)
+    run_l2c(*evaluate, log=log)
     result = {"policy": args.baseline, "eval_command": "l2c " + " ".join(evaluate),
               "final": json.loads(final_json.read_text())}
     out.write_text(json.dumps(result, indent=1))

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -29,6 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from bench.l2c_cli import run_l2c  # noqa: E402
 from deploy.report.stats import wilson_interval  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
@@ -38,17 +38,9 @@ OUTAGES = (10, 20)
 
 def evaluate(policy: str, flags: list[str], out: Path, episodes: int, log: Path) -> dict:
     """``l2c eval POLICY --episodes N FLAGS`` with its JSON in ``out`` (read back if it is there)."""
-    if out.exists():
-        return json.loads(out.read_text())
-    args = ["eval", policy, "--episodes", str(episodes), "--json-out", str(out), *flags]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with log.open("a") as f:
-        f.write(f"\n$ l2c {' '.join(args)}\n")
-        f.flush()
-        done = subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, stdout=f, stderr=f,
-                              env={**os.environ, "PYTHONPATH": str(ROOT)})
-    if done.returncode != 0:
-        raise SystemExit(f"l2c {' '.join(args)} failed ({done.returncode}); see {log}")
+    if not out.exists():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        run_l2c("eval", policy, "--episodes", str(episodes), "--json-out", str(out), *flags, log=log)
     return json.loads(out.read_text())
 
 
