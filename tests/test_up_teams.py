@@ -88,10 +88,16 @@ def test_two_seekers_and_two_observers_learn_through_up_and_are_evaluated_and_fi
 
     video = tmp_path / "video"
     run = subprocess.run([sys.executable, "-m", "deploy.cli", "eval", str(folder), "--episodes", "2", "--video",
-                          str(video), "--messages", "live,zero"], capture_output=True, text=True, timeout=240)
+                          str(video), "--messages", "live,zero", "--analyse-messages"], capture_output=True, text=True,
+                         timeout=240)
     assert run.returncode == 0, run.stderr[-3000:]
     out = last_json(run.stdout)
     assert out["source"] == "up" and out["episodes"] == 2 and set(out["by_messages"]) == {"live", "zero"}
+    # The message probe follows every seeker, each from its own position (the top level is UAV 1's).
+    per_seeker = out["probe_per_seeker"]
+    assert set(per_seeker) == {"uav1", "uav2"} and per_seeker["uav1"]["probe_error_m_live"] == out["probe_error_m_live"]
+    assert per_seeker["uav1"]["probe_error_m_mean_guess"] != per_seeker["uav2"]["probe_error_m_mean_guess"]
+    assert "offset from uav2" in run.stdout and Path(out["message_analysis_png"]).exists()
     assert 0.0 <= out["success_rate"] <= 1.0
     frames = read_frames(out["videos"][0])
     assert len(frames) >= 2

@@ -1,12 +1,13 @@
-"""What the messages say: each component against the person's bearing and distance from UAV 1,
-and how much of the person's position relative to UAV 1 a small probe recovers from them.
+"""What the messages say: each component against the person's bearing and distance from each seeker,
+and how much of the person's position relative to each seeker a small probe recovers from them.
 
 The recorder is an evaluation observer: the message an agent sends at step t was computed from the
 observation of step t-1, so it is paired with the geometry of step t-1. The probe is a ridge
 regression (on the messages and their squares) from every agent's message to the person's offset
-from UAV 1 in UAV 1's frame (forward, left; metres), fitted on 80% of the episodes and scored on the
+from a seeker in that seeker's frame (forward, left; metres), fitted on 80% of the episodes and scored on the
 other 20%; "shuffled" refits it with the messages permuted across samples (the level of no
-information), "mean" is always guessing the training mean.
+information), "mean" is always guessing the training mean. A team of K seekers gets one probe per seeker
+(``probe_per_seeker``); the top-level figures are the first seeker's (UAV 1's), as for the two-agent task.
 """
 
 from __future__ import annotations
@@ -17,17 +18,25 @@ from typing import Any
 
 import numpy as np
 
+Geometry = tuple[float, float, float, float]
+"""The person from one seeker: forward and left offset in the seeker's frame (m), bearing (deg, + left), distance
+(m)."""
 
-def _geometry(env: Any) -> tuple[float, float, float, float] | None:
+
+def _geometry(env: Any) -> list[Geometry] | None:
+    """The person from each seeker, in team order (None off the urban task)."""
     world = getattr(env, "world", None)
     if world is None:
         return None
-    state = world.uav_state().vector()
-    dx, dy = np.asarray(world.person_xy, float) - np.asarray(world.uav_xy(), float)
-    yaw = float(state[8])
-    forward = math.cos(yaw) * dx + math.sin(yaw) * dy
-    left = -math.sin(yaw) * dx + math.cos(yaw) * dy
-    return forward, left, math.degrees(math.atan2(left, forward)), math.hypot(dx, dy)
+    geometry = []
+    for seeker in range(len(world.seekers)):
+        state = world.uav_state(seeker).vector()
+        dx, dy = np.asarray(world.person_xy, float) - np.asarray(world.uav_xy(seeker), float)
+        yaw = float(state[8])
+        forward = math.cos(yaw) * dx + math.sin(yaw) * dy
+        left = -math.sin(yaw) * dx + math.cos(yaw) * dy
+        geometry.append((forward, left, math.degrees(math.atan2(left, forward)), math.hypot(dx, dy)))
+    return geometry
 
 
 class MessageRecorder:
@@ -35,14 +44,17 @@ class MessageRecorder:
 
     def __init__(self) -> None:
         self.messages: list[np.ndarray] = []
-        self.geometry: list[tuple[float, float, float, float]] = []
+        self.geometry: list[list[Geometry]] = []
+        """Per sample, the person from each seeker."""
+        self.seekers: list[str] = []
         self.episode: list[int] = []
-        self._last: tuple[float, float, float, float] | None = None
+        self._last: list[Geometry] | None = None
         self._episodes = -1
 
     def __call__(self, env: Any, record: Any) -> None:
         if record.step == 0:
             self._episodes += 1
+            self.seekers = list(getattr(env, "seekers", [])) or self.seekers
         elif self._last is not None:
             self.messages.append(np.concatenate([np.asarray(m, np.float32).reshape(-1) for m in record.messages]))
             self.geometry.append(self._last)
@@ -95,27 +107,33 @@ def analyse(recorder: MessageRecorder, labels: list[str], out_png: Path) -> dict
     if not recorder.messages:
         return {"message_analysis": "no messages or no urban-task geometry recorded"}
     m = np.stack(recorder.messages)
-    g = np.array(recorder.geometry, float)
+    g = np.array(recorder.geometry, float)  # samples x seekers x (forward, left, bearing, distance)
     ep = np.array(recorder.episode)
-    result: dict[str, Any] = probe(m, g[:, :2], ep)
-    _plot(m, g, labels, out_png)
+    names = recorder.seekers if len(recorder.seekers) == g.shape[1] else [f"uav{i + 1}" for i in range(g.shape[1])]
+    per_seeker = {name: probe(m, g[:, s, :2], ep) for s, name in enumerate(names)}
+    result: dict[str, Any] = dict(per_seeker[names[0]])
+    result["probe_per_seeker"] = per_seeker
+    _plot(m, g, labels, names, out_png)
     result["message_analysis_png"] = str(out_png)
     return result
 
 
-def _plot(m: np.ndarray, g: np.ndarray, labels: list[str], path: Path) -> None:
+def _plot(m: np.ndarray, g: np.ndarray, labels: list[str], seekers: list[str], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     k = m.shape[1]
-    fig, axes = plt.subplots(k, 2, figsize=(8, 1.9 * k + 0.6), squeeze=False, sharey="row")
+    columns = [(s, axis) for s in range(len(seekers)) for axis in (2, 3)]  # bearing, then distance, per seeker
+    fig, axes = plt.subplots(k, len(columns), figsize=(4 * len(columns), 1.9 * k + 0.6), squeeze=False,
+                             sharey="row")
     for c in range(k):
-        for col, (x, name) in enumerate(((g[:, 2], "bearing of the person from UAV 1 (deg, + left)"),
-                                         (g[:, 3], "distance from UAV 1 to the person (m)"))):
+        for col, (s, axis) in enumerate(columns):
+            name = (f"bearing of the person from {seekers[s]} (deg, + left)" if axis == 2
+                    else f"distance from {seekers[s]} to the person (m)")
             ax = axes[c][col]
-            ax.scatter(x, m[:, c], s=3, alpha=0.35, c=g[:, 3] if col == 0 else g[:, 2], cmap="viridis")
+            ax.scatter(g[:, s, axis], m[:, c], s=3, alpha=0.35, c=g[:, s, 5 - axis], cmap="viridis")
             ax.set_ylim(-1.05, 1.05)
             if col == 0:
                 ax.set_ylabel(labels[c] if c < len(labels) else f"m{c}", fontsize=8)
