@@ -9,7 +9,11 @@ For each team shape of the camera task at the default preset's settings, from th
   against the machine before allocating);
 - the update traffic of the default (actors trained at the critic): each agent's observation and action to the
   critic every step, and each agent's actor weights every ``actor_sync_every`` transitions in the wire dtype,
-  payload bytes per env step (message headers left out: about 120 B per message).
+  payload bytes per env step (message headers left out: about 120 B per message). The weights go as a whole
+  (a key sending) every ``actor_sync_key_every``-th sending and as a lossless delta from the last one otherwise
+  (``protocol.weights_delta``), whose size depends on how much training moved them: the bench gives the bounds,
+  every sending whole (``actor_weights_whole_bytes_per_step``) and the key sendings alone
+  (``actor_weights_key_bytes_per_step``); ``bench/bandwidth.py`` measures the real figure.
 
     python bench/team_sizes.py                  # K + M = 2, 3, 4, 6
     python bench/team_sizes.py --shapes 1x1 4x4
@@ -71,7 +75,9 @@ def team_sizes(seekers: int, observers: int, preset_name: str = "default") -> di
         "replay_mb": round(frame * config.critic.replay_capacity / 1e6, 1),
         "actor_weights_values": weights,
         "observation_bytes_per_step": observations,
-        "actor_weights_bytes_per_step": round(weights * wire / config.actor_sync_every, 1),
+        "actor_weights_whole_bytes_per_step": round(weights * wire / config.actor_sync_every, 1),
+        "actor_weights_key_bytes_per_step": round(
+            weights * wire / (config.actor_sync_every * max(1, config.actor_sync_key_every)), 1),
         "messages_bytes_per_step": len(names) * config.agent.message_size * 4,
     }
 
@@ -84,12 +90,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     rows = [team_sizes(*(int(v) for v in shape.split("x")), args.preset) for shape in args.shapes]
     print("| K | M | N | heard (N-1) x message | critic input | replay frame B | replay MB | "
-          "to the critic B/step | actor weights B/step | messages B/step |")
+          "to the critic B/step | actor weights B/step (keys .. all whole) | messages B/step |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['seekers']} | {r['observers']} | {r['agents']} | {r['listener_received_dim'][0]} | "
               f"{r['critic_input_dim']} | {r['replay_frame_bytes']} | {r['replay_mb']} | "
-              f"{r['observation_bytes_per_step']} | {r['actor_weights_bytes_per_step']} | "
+              f"{r['observation_bytes_per_step']} | {r['actor_weights_key_bytes_per_step']} .. "
+              f"{r['actor_weights_whole_bytes_per_step']} | "
               f"{r['messages_bytes_per_step']} |")
     print(json.dumps({"bench": "team_sizes", "preset": args.preset, "shapes": rows}))
     return 0
