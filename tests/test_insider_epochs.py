@@ -233,20 +233,15 @@ REAL = SpacesMessage(vector_dim=36, image_shape=np.zeros(0, np.int64), action_di
 IMPOSTOR = SpacesMessage(vector_dim=36, image_shape=np.zeros(0, np.int64), action_dim=2, **head(4, "sim", 2**61))
 
 
-def test_a_late_impostors_answer_is_a_conflict_refused_by_name(hub) -> None:
-    asker, join = hub
-    join("real", [(REAL, 0.0, False)])
-    join("impostor", [(IMPOSTOR, 0.5, False)])  # the same key, after the real answer: Zenoh's default kept it alone
-    bad = BadInputLog("asker")
-    assert ask(asker, SPACES_KEY, SpacesMessage, bad, RUN, timeout=5) is None
-    assert dict(bad.counts) == {"conflicting_replies": 1}
-
-
-def test_an_impostor_that_claims_to_be_complete_is_still_heard_beside_the_real_answer(hub) -> None:
+@pytest.mark.parametrize(("delay_s", "complete"), [
+    (0.5, False),  # the same key, after the real answer: Zenoh's default kept it alone
     # A complete queryable alone gets the query under Zenoh's default target (best matching): the real one unheard.
+    (0.0, True)], ids=["a_late_impostor", "an_impostor_that_claims_to_be_complete"])
+def test_an_impostors_answer_beside_the_real_one_is_a_conflict_refused_by_name(hub, delay_s: float,
+                                                                               complete: bool) -> None:
     asker, join = hub
     join("real", [(REAL, 0.0, False)])
-    join("impostor", [(IMPOSTOR, 0.0, True)])
+    join("impostor", [(IMPOSTOR, delay_s, complete)])
     bad = BadInputLog("asker")
     assert ask(asker, SPACES_KEY, SpacesMessage, bad, RUN, timeout=5) is None
     assert dict(bad.counts) == {"conflicting_replies": 1}
