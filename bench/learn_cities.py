@@ -171,8 +171,9 @@ def aggregate(args: argparse.Namespace) -> dict:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(results / "learn_cities.png", dpi=110)
-    summary["png"] = "bench/results/learn_cities.png"
+    png = results / "learn_cities.png"
+    fig.savefig(png, dpi=110)
+    summary["png"] = str(png.relative_to(ROOT)) if png.resolve().is_relative_to(ROOT) else str(png)
     for name in sorted({r["config"] for r in runs}):
         rs = sorted((r for r in runs if r["config"] == name), key=lambda r: r["seed"])
         finals = [_figures(r["final"]) for r in rs]
