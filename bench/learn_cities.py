@@ -173,7 +173,7 @@ def aggregate(args: argparse.Namespace) -> dict:
     fig.tight_layout()
     png = results / "learn_cities.png"
     fig.savefig(png, dpi=110)
-    summary["png"] = str(png.relative_to(ROOT)) if png.resolve().is_relative_to(ROOT) else str(png)
+    summary["png"] = str(png.resolve().relative_to(ROOT)) if png.resolve().is_relative_to(ROOT) else str(png)
     for name in sorted({r["config"] for r in runs}):
         rs = sorted((r for r in runs if r["config"] == name), key=lambda r: r["seed"])
         finals = [_figures(r["final"]) for r in rs]
