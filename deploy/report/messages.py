@@ -68,7 +68,9 @@ def _ridge_fit_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndar
         return np.hstack([x, x**2])
 
     f_train, f_test = features(x_train), features(x_test)
-    mu, sd = f_train.mean(0), f_train.std(0) + 1e-8
+    mu, sd = f_train.mean(0), f_train.std(0)
+    sd = np.where(sd > 1e-3, sd, 1.0)  # a component (near) constant in training, e.g. a saturated message, must not
+    # blow up the held-out samples where it moves
     a, b = (f_train - mu) / sd, (f_test - mu) / sd
     a1 = np.hstack([a, np.ones((len(a), 1))])
     reg = alpha * len(a) * np.eye(a1.shape[1])
