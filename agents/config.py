@@ -21,7 +21,13 @@ class AgentConfig:
     """Append to the observation, for each speaking peer, the age of its last heard message: the steps since it was
     last heard (a lost or timed-out message is not heard), as min(age, A) / A in [0, 1], A this many steps (1 before
     anything was heard in the episode); >= 0, 0: off (the observation as before). A lost message stays zeros, so
-    the policy can tell zeros that stand for a lost message from a message that says zero."""
+    the policy can tell zeros that stand for a lost message from a message that says zero (unless message_hold)."""
+
+    message_hold: bool = False
+    """Hold the last heard message: a peer's slot in the observation keeps the last message heard from it in this
+    episode (zeros before the first) instead of zeros while its messages are lost or time out. Needs
+    message_age_steps > 0, so the policy can tell a held (stale) message from a fresh one. The memory is in the
+    observation: the replay stores it as any observation, nothing more crosses the network."""
 
     feature_dim: int = 32
     """Dimension D of the encoded image features f(v) sent to the critic (unused w/o camera)."""
@@ -196,6 +202,9 @@ class AgentConfig:
         _check(self.augment_shift >= 0, "augment_shift", self.augment_shift, "must be >= 0")
         _check(self.message_size >= 0, "message_size", self.message_size, "must be >= 0")
         _check(self.message_age_steps >= 0, "message_age_steps", self.message_age_steps, "must be >= 0")
+        _check(not self.message_hold or self.message_age_steps > 0, "message_hold", self.message_hold,
+               f"needs message_age_steps > 0 (is {self.message_age_steps}): the ages tell a held message from a "
+               "fresh one")
         _check(self.feature_dim >= 1, "feature_dim", self.feature_dim, "must be >= 1")
         _check(self.conv_channels >= 1, "conv_channels", self.conv_channels, "must be >= 1")
         _check(1 <= self.conv_layers <= 8, "conv_layers", self.conv_layers, "must be in 1..8")

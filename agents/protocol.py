@@ -83,8 +83,10 @@ class AgentProtocol(ProtocolState):
         self.groups = [AgentLine(g, StepAssembler(parts, anchor=s.step), EpochGate(s.epoch))
                        for g, s in enumerate(spaces)]
         spec = learner.spec
+        aged = bool(spec.age_dim)
         for g in self.groups:
-            g.hearing = Hearing(self.peers, spec.message_dim, learner.config.message_age_steps if spec.age_dim else 0)
+            g.hearing = Hearing(self.peers, spec.message_dim, learner.config.message_age_steps if aged else 0,
+                                learner.config.message_hold and aged)
         self.links, self.sim_seed = self._links(spaces, settings.message_dropout)
         self.reset_seed = reset_seed
         if self.links and reset_seed is None:
@@ -370,7 +372,8 @@ class AgentProtocol(ProtocolState):
                 return None
             self.counters["message_timeouts"] += 1
             g.heard_all = False  # the critic stores no transition through this observation
-            log.warning("%s: no message of step %d from %s; using zeros (marked unheard)", self.me, t - 1, missing)
+            log.warning("%s: no message of step %d from %s; using zeros or the held message "
+                        "(marked unheard)", self.me, t - 1, missing)
         # A message the link loses is zeros too, but the observation stays a heard one: the critic stores it.
         delivered = g.link.delivered(self.me, step, heard)
         self.counters["link_lost"] += len(heard) - len(delivered)

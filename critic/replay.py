@@ -49,6 +49,25 @@ class TransitionBatch:
     ``has_previous`` is False), shape (M, obs_dim_i)."""
     has_previous: np.ndarray | None = None
     """(M,) bool: o is not its episode's first observation and the one before it is still stored."""
+    held: dict[int, HeldSources] | None = None
+    """With held messages (``critic.rounds.sample_batch``, ``AgentConfig.message_hold``): per message slot (its index
+    in ``protocol.layout.message_slots``) of a listener that holds, where the messages held in it were sent from."""
+
+
+@dataclass
+class HeldSources:
+    """For one message slot of a listener that holds the last heard message, in o and in o': the speaker's
+    observation from which the message the slot holds was sent (a held slot's, not a fresh one's: those are the
+    step before's), where that observation is still stored."""
+
+    obs: np.ndarray
+    """(M, obs_dim_speaker): for the slot in o (zeros where not ``has_obs``)."""
+    has_obs: np.ndarray
+    """(M,) bool: the slot in o holds a held message, and the observation it was sent from is stored."""
+    next_obs: np.ndarray
+    """(M, obs_dim_speaker): for the slot in o'."""
+    has_next: np.ndarray
+    """(M,) bool: the same for o'."""
 
 
 Segments = Sequence[tuple[int, str]]
@@ -194,6 +213,39 @@ class ReplayBuffer:
         return self.num_valid
 
     # -------------------------------------------------------------- sampling
+    def agent_obs(self, agent: int, frames: np.ndarray) -> np.ndarray:
+        """Agent ``agent``'s stored observations at ``frames`` (float32, (len(frames), obs_dim))."""
+        segs = self.obs[agent]
+        k = np.asarray(frames, dtype=np.int64)
+        return (np.concatenate([seg[k].astype(np.float32) for seg in segs], axis=1) if segs
+                else np.zeros((len(k), 0), np.float32))
+
+    def last_frame_where(self, frames: np.ndarray, agent: int, column: int, value: float) -> np.ndarray:
+        """For each of ``frames``, the latest frame at or before it in its episode (along ``previous``) whose agent
+        ``agent``'s observation holds ``value`` at ``column``; -1 where none is stored (the episode's start, or the
+        chain overwritten)."""
+        cur = np.asarray(frames, dtype=np.int64).copy()
+        out = np.full(cur.size, -1, dtype=np.int64)
+        seg, col = self._segment_of(agent, column)
+        searching = cur >= 0
+        for _ in range(self.capacity):
+            if not searching.any():
+                break
+            hit = searching & (self.obs[agent][seg][np.maximum(cur, 0), col] == value)
+            out[hit] = cur[hit]
+            searching &= ~hit
+            cur = np.where(searching, self.previous(np.maximum(cur, 0)), -1)
+            searching &= cur >= 0
+        return out
+
+    def _segment_of(self, agent: int, column: int) -> tuple[int, int]:
+        start = 0
+        for s, (d, _) in enumerate(self.obs_segments[agent]):
+            if column < start + d:
+                return s, column - start
+            start += d
+        raise ValueError(f"ReplayBuffer: agent {agent} has no column {column} (its observation has {start})")
+
     def _gather_obs(self, k: np.ndarray) -> list[np.ndarray]:
         return [np.concatenate([seg[k].astype(np.float32) for seg in segs], axis=1)
                 if segs else np.zeros((len(k), 0), np.float32) for segs in self.obs]

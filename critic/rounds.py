@@ -28,13 +28,49 @@ import torch
 
 from critic.config import CriticConfig
 from critic.learner import CentralCritic
-from critic.replay import ReplayBuffer, TransitionBatch
-from protocol.layout import AgentLayout, message_slots
+from critic.replay import HeldSources, ReplayBuffer, TransitionBatch
+from protocol.layout import AgentLayout, age_columns, message_slots
 
 
-def sample_batch(replay: ReplayBuffer, config: CriticConfig, rng: np.random.Generator) -> TransitionBatch:
-    """The round's mini-batch: ``config.batch_size`` transitions, ``n_step`` returns at ``gamma``."""
-    return replay.sample(config.batch_size, rng, config.n_step, config.gamma, previous=config.relabel_messages)
+def sample_batch(replay: ReplayBuffer, config: CriticConfig, rng: np.random.Generator,
+                 layouts: Sequence[AgentLayout] = ()) -> TransitionBatch:
+    """The round's mini-batch: ``config.batch_size`` transitions, ``n_step`` returns at ``gamma``. With
+    ``relabel_messages`` also the observations one step before, and, for listeners that hold the last heard message
+    (``layouts``' ``message_hold``), where each held message was sent from (``held_sources``)."""
+    batch = replay.sample(config.batch_size, rng, config.n_step, config.gamma, previous=config.relabel_messages)
+    if config.relabel_messages and any(layout.message_hold for layout in layouts):
+        batch.held = held_sources(replay, batch, layouts)
+    return batch
+
+
+def held_sources(replay: ReplayBuffer, batch: TransitionBatch, layouts: Sequence[AgentLayout]
+                 ) -> dict[int, HeldSources]:
+    """For every message slot of a listener that holds (``AgentLayout.message_hold``), in o and o': the speaker's
+    stored observation from which the held message was sent.
+
+    A held slot (age > 0, not zeros) holds the message heard at the latest earlier frame of the episode where the
+    slot's age was 0, so it was sent from the speaker's observation of the frame before that one: the replay's
+    ``previous`` links reach it however old the message is (the age itself saturates at A, so it could not say how
+    far back). Where the chain is broken (the frames overwritten since) or the message found is not the one held
+    (a node restarted mid-episode and its memory with it) the slot is left as stored."""
+    out: dict[int, HeldSources] = {}
+    for s, ((j, i, start, size), column) in enumerate(zip(message_slots(layouts), age_columns(layouts), strict=True)):
+        if not layouts[i].message_hold or column is None:
+            continue
+        parts = []
+        for frames, stored in ((batch.index, batch.obs[i]), (batch.next_index, batch.next_obs[i])):
+            slot = stored[:, start:start + size]
+            held = (stored[:, column] > 0) & np.any(slot != 0, axis=1)
+            heard_at = np.full(len(frames), -1, np.int64)
+            heard_at[held] = replay.last_frame_where(frames[held], i, column, 0.0)
+            found = heard_at >= 0
+            there = replay.agent_obs(i, np.maximum(heard_at, 0))[:, start:start + size]
+            sent_from = np.where(found, replay.previous(np.maximum(heard_at, 0)), -1)
+            has = (sent_from >= 0) & np.all(there == slot, axis=1)
+            obs = np.where(has[:, None], replay.agent_obs(j, np.maximum(sent_from, 0)), 0.0).astype(np.float32)
+            parts += [obs, has]
+        out[s] = HeldSources(obs=parts[0], has_obs=parts[1], next_obs=parts[2], has_next=parts[3])
+    return out
 
 
 def critic_round(critic: CentralCritic, batch: TransitionBatch, target_actions: Sequence[torch.Tensor],
@@ -139,29 +175,52 @@ def relabel_messages(batch: TransitionBatch, copies: Sequence[ActorCopy]) -> Tra
     speaker j's in its stored action and in each listener's o' is the message part of mu_j(o_j), and in each
     listener's o the message part of mu_j at j's observation one step before (``batch.previous_obs``). A slot that
     heard nothing keeps what it holds, zeros: at an episode's first step, and where the link lost the message
-    (``agents.link``; a lost message is stored as exactly zeros, ``heard_slots``). One-step transitions."""
-    slots = message_slots([copy.spec for copy in copies])
+    (``agents.link``; a lost message is stored as exactly zeros, ``fresh_rows``). One-step transitions.
+
+    A listener that holds the last heard message (``AgentLayout.message_hold``) has in a lost message's slot an older
+    message: it is relabelled as mu_j at the observation it was sent from (``batch.held``, ``held_sources``), so the
+    held slot speaks the same current code as the fresh slot it was heard in; where that observation is no longer
+    stored the slot keeps the message as heard."""
+    layouts = [copy.spec for copy in copies]
+    slots = message_slots(layouts)
+    columns = age_columns(layouts)
     obs, next_obs = [o.copy() for o in batch.obs], [o.copy() for o in batch.next_obs]
     actions = [a.copy() for a in batch.actions]
     heard_before = batch.has_previous[:, None]
+    held = batch.held or {}
     for j in sorted({speaker for speaker, *_ in slots}):
         k = copies[j].spec.action_dim
-        with torch.no_grad():
-            now, before = (copies[j].differentiable_actions(torch.from_numpy(o))[:, k:].cpu().numpy()
-                           for o in (batch.obs[j], batch.previous_obs[j]))
+
+        def speak(o: np.ndarray, speaker: int = j, k: int = k) -> np.ndarray:
+            with torch.no_grad():
+                return copies[speaker].differentiable_actions(torch.from_numpy(o))[:, k:].cpu().numpy()
+
+        now, before = speak(batch.obs[j]), speak(batch.previous_obs[j])
         actions[j][:, k:] = now
-        for speaker, i, start, size in slots:
-            if speaker == j:
-                stored_next, stored = next_obs[i][:, start:start + size], obs[i][:, start:start + size]
-                next_obs[i][:, start:start + size] = np.where(heard_slots(stored_next), now, stored_next)
-                obs[i][:, start:start + size] = np.where(heard_before & heard_slots(stored), before, stored)
+        for s, (speaker, i, start, size) in enumerate(slots):
+            if speaker != j:
+                continue
+            cut = slice(start, start + size)
+            hold_column = columns[s] if layouts[i].message_hold else None
+            stored_next, stored = next_obs[i][:, cut], obs[i][:, cut]
+            next_obs[i][:, cut] = np.where(fresh_rows(next_obs[i], cut, hold_column), now, stored_next)
+            obs[i][:, cut] = np.where(heard_before & fresh_rows(obs[i], cut, hold_column), before, stored)
+            if s in held:
+                for rows, sources, has in ((obs[i], held[s].obs, held[s].has_obs),
+                                           (next_obs[i], held[s].next_obs, held[s].has_next)):
+                    if has.any():
+                        rows[has, cut] = speak(sources[has])
     return dataclasses.replace(batch, obs=obs, next_obs=next_obs, actions=actions)
 
 
-def heard_slots(slot: np.ndarray) -> np.ndarray:
-    """(M, 1): which rows of a message slot (M, size) heard a message. One that heard nothing (an episode's start, a
-    message the link lost) holds exactly zeros, which a tanh message never is in every entry at once."""
-    return np.any(slot != 0, axis=1, keepdims=True)
+def fresh_rows(obs: np.ndarray, cut: slice, age_column: int | None = None) -> np.ndarray:
+    """(M, 1): which rows of listeners' observations ``obs`` heard a message at this step in the slot ``cut``. One
+    that heard nothing (an episode's start, a message the link lost) holds exactly zeros, which a tanh message never
+    is in every entry at once; for a listener that holds the last heard message (``age_column``: where that slot's
+    age is) a lost message's slot holds an older one, and only an age of 0 says the message is fresh."""
+    if age_column is not None:
+        return obs[:, age_column:age_column + 1] == 0
+    return np.any(obs[:, cut] != 0, axis=1, keepdims=True)
 
 
 def listener_message_gradients(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[ActorCopy],
@@ -174,9 +233,12 @@ def listener_message_gradients(critic: CentralCritic, batch: TransitionBatch, co
     depend on it), so Q(o, a) = r + discount * Q(o', mu(o')) depends on m_j through o' alone: this is the derivative
     dQ/dm_j that the critic's own gradient estimates, with the critic's guess at the channel replaced by the
     channel, so a speaker learns from its listeners' response from the first round (the channel is known, as in
-    DIAL, Foerster et al. 2016). A listener that heard nothing at o' (the link lost the message: ``heard_slots``) keeps
-    its zeros, so m_j acts on it not at all there. Needs one-step transitions: o' is the step after o."""
-    slots = message_slots([copy.spec for copy in copies])
+    DIAL, Foerster et al. 2016). A listener that heard nothing at o' (the link lost the message: ``fresh_rows``) keeps
+    what its slot holds (zeros, or a held older message), so m_j acts on it not at all there. Needs one-step
+    transitions: o' is the step after o."""
+    layouts = [copy.spec for copy in copies]
+    slots = message_slots(layouts)
+    columns = age_columns(layouts)
     discount = torch.from_numpy(batch.discount).to(critic.device).float()
     next_obs = [torch.from_numpy(x).to(critic.device).float() for x in batch.next_obs]
     with torch.no_grad():
@@ -186,10 +248,12 @@ def listener_message_gradients(critic: CentralCritic, batch: TransitionBatch, co
         k = copies[j].spec.action_dim
         message = policy_actions[j][:, k:].detach().to(critic.device).float().clone().requires_grad_(True)
         heard_obs, heard_actions = list(next_obs), list(next_actions)
-        for speaker, i, start, size in slots:
+        for s, (speaker, i, start, size) in enumerate(slots):
             if speaker == j:
                 stored = heard_obs[i][:, start:start + size]
-                heard = torch.from_numpy(heard_slots(batch.next_obs[i][:, start:start + size])).to(critic.device)
+                fresh = fresh_rows(batch.next_obs[i], slice(start, start + size),
+                                   columns[s] if layouts[i].message_hold else None)
+                heard = torch.from_numpy(fresh).to(critic.device)
                 heard_obs[i] = torch.cat([heard_obs[i][:, :start], torch.where(heard, message, stored),
                                           heard_obs[i][:, start + size:]], 1)
                 heard_actions[i] = copies[i].differentiable_actions(heard_obs[i])

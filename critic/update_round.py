@@ -91,7 +91,7 @@ class UpdateRounds:
 
     def start(self, head: RoundHead, restarts: np.ndarray, groups: int) -> None:
         """One round: over the bus to the agents, or here with the copies of the actors."""
-        batch = sample_batch(self.frames.replay, self.critic.config, self.rng)
+        batch = sample_batch(self.frames.replay, self.critic.config, self.rng, [copy.spec for copy in self.copies])
         if self.copies:
             metrics, actor_metrics = local_round(self.critic, batch, self.copies)
             for agent, m in zip(self.team, actor_metrics, strict=True):

@@ -55,6 +55,14 @@ class AgentLayout:
     """Entries after the received messages: the age of each speaking peer's last heard message, in [0, 1]
     (``AgentConfig.message_age_steps``; 0: none). Left out of a checkpoint's layout record while 0, so the records
     written before it existed still match."""
+    message_hold: bool = field(default=False, metadata={"omitted_at_default": True})
+    """Each received-message slot keeps the message last heard from that peer in the episode while its messages are
+    lost (``AgentConfig.message_hold``; needs ``age_dim``). Left out of a checkpoint's layout record while off."""
+
+    def __post_init__(self) -> None:
+        if self.message_hold and not self.age_dim:
+            raise ValueError(f"AgentLayout {self.name}: message_hold={self.message_hold!r} needs age_dim > 0 (is "
+                             f"{self.age_dim}): the ages tell a held message from a fresh one")
 
     @property
     def image_feature_dim(self) -> int:
@@ -110,13 +118,15 @@ class AgentLayout:
         return AgentSpecMessage(run=run, sender=self.name, episode=episode, step=step, vector_dim=self.vector_dim,
                                 image_shape=shape, feature_dim=self.image_feature_dim,
                                 received_dim=self.received_dim, action_dim=self.action_dim,
-                                message_dim=self.message_dim, age_dim=self.age_dim)
+                                message_dim=self.message_dim, age_dim=self.age_dim,
+                                message_hold=self.message_hold)
 
     @classmethod
     def from_spec_message(cls, message: AgentSpecMessage) -> AgentLayout:
         return cls(name=message.sender, vector_dim=message.vector_dim, image_shape=image_shape_of(message.image_shape),
                    action_dim=message.action_dim, received_dim=message.received_dim,
-                   message_dim=message.message_dim, feature_dim=message.feature_dim, age_dim=message.age_dim)
+                   message_dim=message.message_dim, feature_dim=message.feature_dim, age_dim=message.age_dim,
+                   message_hold=message.message_hold)
 
 
 def message_slots(layouts: Sequence[AgentLayout]) -> list[tuple[int, int, int, int]]:
@@ -135,3 +145,21 @@ def message_slots(layouts: Sequence[AgentLayout]) -> list[tuple[int, int, int, i
             raise ValueError(f"agent {listener.name}: received_dim {listener.received_dim} is not its peers' "
                              f"messages ({start - listener.own_obs_dim})")
     return slots
+
+
+def age_columns(layouts: Sequence[AgentLayout]) -> list[int | None]:
+    """For each of ``message_slots(layouts)``, in its order: the column of o_i that holds the age of that slot's
+    message (one age per speaking peer, after the received messages, in the same order), None where the listener
+    has no ages; ValueError for a listener whose ages are not one per slot."""
+    slots = message_slots(layouts)
+    columns: list[int | None] = []
+    for i, listener in enumerate(layouts):
+        mine = [s for s in slots if s[1] == i]
+        if listener.age_dim and listener.age_dim != len(mine):
+            raise ValueError(f"agent {listener.name}: age_dim {listener.age_dim} is not one per heard peer "
+                             f"({len(mine)})")
+        first = listener.own_obs_dim + listener.received_dim
+        ages = iter(range(first, first + listener.age_dim))
+        columns += [next(ages) if listener.age_dim else None for _ in mine]
+    # message_slots lists the slots listener by listener, as this loop does
+    return columns

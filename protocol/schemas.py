@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-SCHEMA_VERSION = 8
+SCHEMA_VERSION = 9
 """Bumped on any change to a schema below or to the wire layout; decoders refuse other versions (3: the header's
 ``epoch``; the ``commands_missing`` / ``heard_all`` marks of outcomes / observations. 4: update traffic may travel as
 float16 and step ids as int32; the typed ``TrafficMessage`` replaces byte counts in metric names. 5: ``ActorWeights``.
@@ -26,7 +26,7 @@ float16 and step ids as int32; the typed ``TrafficMessage`` replaces byte counts
 half-size; ``protocol.codec``). 7: the simulator's link (``SpacesMessage.message_loss`` / ``message_outage`` /
 ``episode_steps`` / ``seed``) and the message ages of a layout (``AgentSpecMessage.age_dim``). 8: ``ActorWeights`` as a
 compressed delta against the sending the agent holds (``protocol.weights_delta``), and ``WeightsWanted``, an agent's
-request for a whole sending."""
+request for a whole sending. 9: ``AgentSpecMessage.message_hold``."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 """Run ids, sender ids and agent ids: safe as Zenoh key chunks and in file names."""
@@ -465,6 +465,8 @@ class AgentSpecMessage(WireMessage):
     """Last part of the extended action: the message sent to the others."""
     age_dim: int = rule(IntField(high=MAX_VECTOR), default=0)
     """After the received messages in o_i: the age of each speaking peer's last heard message (0: none)."""
+    message_hold: bool = rule(BoolField(), default=False)
+    """A lost message's slot in o_i holds the peer's last heard message rather than zeros (needs ``age_dim``)."""
 
 
 MESSAGE_TYPES: dict[str, type[WireMessage]] = {

@@ -42,10 +42,11 @@ def agent_layout(config: LearnConfig, team: Sequence[str], agent_id: str, vector
     """Agent ``agent_id``'s layout from what the env provides it (vector, camera, actuators)."""
     message = config.agent.message_size
     peers = peers_of(team, agent_id)
+    ages = age_entries(peers, message, config.agent.message_age_steps)
     return AgentLayout(name=agent_id, vector_dim=int(vector_dim), image_shape=image_shape, action_dim=int(action_dim),
                        received_dim=message * len(peers), message_dim=message,
-                       feature_dim=config.agent.feature_dim,
-                       age_dim=age_entries(peers, message, config.agent.message_age_steps))
+                       feature_dim=config.agent.feature_dim, age_dim=ages,
+                       message_hold=config.agent.message_hold and ages > 0)
 
 
 def replay_layout(config: LearnConfig, layouts: Sequence[AgentLayout]

@@ -2,9 +2,10 @@
 
 The message part of agent j's extended action at step t is what every other agent hears at t+1 (zeros at an
 episode start; ``agents.messages``), unless the link loses it (``agents.link``: the task's message loss and
-outage, the training's message dropout). The serial trainer collects and trains with it, and evaluation
-(``deploy.report.evaluation``) runs its episodes with it, so both hear the same channel; the agent node applies the
-same pure pieces to what comes over the bus (``agents.protocol``).
+outage, the training's message dropout; a listener with ``AgentConfig.message_hold`` then keeps the last one
+heard). The serial trainer collects and trains with it, and evaluation (``deploy.report.evaluation``) runs its
+episodes with it, so both hear the same channel; the agent node applies the same pure pieces to what comes over the
+bus (``agents.protocol``).
 """
 
 from __future__ import annotations
@@ -36,11 +37,14 @@ def task_link(env: Any) -> Link:
 class TeamChannel:
     """The channel of one episode: what each agent hears at each step, through the episode's link."""
 
-    def __init__(self, names: Sequence[str], specs: Sequence[Any], age_steps: Sequence[int], link: EpisodeLink) -> None:
+    def __init__(self, names: Sequence[str], specs: Sequence[Any], age_steps: Sequence[int], link: EpisodeLink,
+                 hold: Sequence[bool] = ()) -> None:
+        """``hold``: per agent, whether it holds the last heard message (``AgentConfig.message_hold``; none: no)."""
         self.names = list(names)
         self.link = link
-        self.hearings = [Hearing(peers_of(self.names, s.name), s.message_dim, a)
-                         for s, a in zip(specs, age_steps, strict=True)]
+        holds = list(hold) or [False] * len(self.names)
+        self.hearings = [Hearing(peers_of(self.names, s.name), s.message_dim, a, h)
+                         for s, a, h in zip(specs, age_steps, holds, strict=True)]
         self.step = 0
         self.messages_due = 0
         """Messages the listeners would have heard this episode (before the link)."""
@@ -82,7 +86,8 @@ class TeamPolicy:
     def channel(self, seed: int = 0, links: Sequence[Link] = ()) -> TeamChannel:
         """The channel of an episode reset with ``seed`` through ``links`` (none: every message arrives)."""
         ages = [ag.config.message_age_steps if ag.spec.age_dim else 0 for ag in self.learners]
-        return TeamChannel(self.names, self.specs, ages, EpisodeLink(links, seed))
+        hold = [ag.config.message_hold and bool(ag.spec.age_dim) for ag in self.learners]
+        return TeamChannel(self.names, self.specs, ages, EpisodeLink(links, seed), hold)
 
     def received(self, messages: Sequence[np.ndarray], zero: bool = False) -> list[np.ndarray]:
         """What each agent of a team without message ages hears, every message arriving: the others' messages in

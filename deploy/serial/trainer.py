@@ -308,7 +308,7 @@ class SerialTrainer:
 
         Actions and Q-gradients are rounded as the wire would round them (``update_wire_dtype``),
         so that this trainer learns what the distributed roles learn."""
-        batch = sample_batch(self.replay, self.config.train.critic, self.rng)
+        batch = sample_batch(self.replay, self.config.train.critic, self.rng, [copy.spec for copy in self.copies])
         if self.copies:  # the whole round at the critic: nothing crosses a wire, nothing is rounded
             critic_metrics, actor_metrics = local_round(self.critic, batch, self.copies)
             m = {f"critic/{k}": v for k, v in critic_metrics.items()}
