@@ -115,12 +115,13 @@ LINK = {"message_loss": 0.3, "message_outage": 4}
     ("ground_truth", "float16", "critic", "critic", 10.0, True, False, "1x1"),
     ("ground_truth", "float32", "agents", "critic", 0.0, False, True, "1x1"),
     ("ground_truth", "float16", "critic", "listeners", 0.0, True, True, "1x1"),
+    ("ground_truth", "float16", "critic", "listeners", 0.0, True, "hold", "1x1"),
     # teams of three: seekers x observers
     ("ground_truth", "float32", "agents", "critic", 0.0, False, False, "2x1"),
     ("ground_truth", "float16", "critic", "listeners", 0.0, False, False, "1x2")])
 def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, observation: str, wire: str, actors: str,
                                                     message_gradient: str, reconstruction: float, relabel: bool,
-                                                    link: bool, team: str, device: str) -> None:
+                                                    link: bool | str, team: str, device: str) -> None:
     """float16 on the wire: the serial trainer rounds actions and Q-gradients as the wire does, so the
     parameters still agree (without that rounding they drift apart after the first actor round). Actors
     trained at the critic: its copies learn what the serial trainer's learn, and the agents act with the weights
@@ -129,7 +130,9 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
     with the replay's messages relabelled). The critic's checkpoint mid-run holds the serial trainer's state after
     the same step: it is saved once the step is done, never halfway. With ``link``: the simulator's lossy link and
     the message dropout lose the same messages at the agent nodes as in the serial trainer (agents.link), the
-    critic stores those transitions, and the ages of the heard messages are part of every observation."""
+    critic stores those transitions, and the ages of the heard messages are part of every observation; with ``link``
+    "hold" the listeners also hold the last heard message in a lost one's slot (``AgentConfig.message_hold``), and
+    the critic relabels the held slots from the observations they were sent from."""
     seekers, observers = (int(n) for n in team.split("x"))
     run = training(observation, seekers, observers)
     sim_link = LINK if link else {}
@@ -137,6 +140,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
         run.env_kwargs = json.dumps({**json.loads(run.env_kwargs), **LINK})
         run.train.message_dropout = 0.2
         run.train.agent.message_age_steps = 5
+        run.train.agent.message_hold = link == "hold"
     sim_config = SimConfig(observation=observation, reward="shaped", seed=3, seekers=seekers, observers=observers,
                            **EPISODES, **sim_link)
     names = list(sim_config.agent_names)
@@ -272,7 +276,7 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
 
     assert critic.node.transitions == serial.env_step == K
     lost = sum(n.node.counters["link_lost"] for n in agents.values())
-    assert (lost > 0) == link and critic.node.counters["unheard_skipped"] == 0
+    assert (lost > 0) == bool(link) and critic.node.counters["unheard_skipped"] == 0
     if link:  # the critic stored what the serial trainer stored, the lost messages' zeros and the ages with them
         assert all(n.node.learner.spec.age_dim == 1 for n in agents.values())
         frames = serial.replay.filled
@@ -280,6 +284,15 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
         for mine, theirs in zip(critic.node.replay.obs, serial.replay.obs, strict=True):
             for a, b in zip(mine, theirs, strict=True):
                 np.testing.assert_allclose(a[:frames], b[:frames], rtol=1e-5, atol=1e-6)
+        held = 0
+        for i, spec in enumerate(serial.specs):  # a held slot: an older message (not zeros) with an age above 0
+            stored = np.concatenate([np.asarray(a[:frames], np.float32) for a in serial.replay.obs[i]], axis=1)
+            start = spec.own_obs_dim
+            slot, age = stored[:, start:start + spec.received_dim], stored[:, start + spec.received_dim]
+            held += int(np.sum(np.any(slot != 0, axis=1) & (age > 0)))
+        assert (held > 0) == (link == "hold"), held
+        assert all(n.node.learner.spec.message_hold == (link == "hold") for n in agents.values())
+        assert all(copy.spec.message_hold == (link == "hold") for copy in critic.node.copies)  # from the agents' specs
     # What travelled: a float16 Q-gradient takes 2 bytes a value, a float32 one 4, plus a header of ~120 B.
     bytes_per_value = {"float32": 4, "float16": 2}[wire]
     streams = {rates.key.split("/")[-1] for rates in critic.runtime.meter.rates()}
