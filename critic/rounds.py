@@ -57,16 +57,19 @@ def held_sources(replay: ReplayBuffer, batch: TransitionBatch, layouts: Sequence
     for s, ((j, i, start, size), column) in enumerate(zip(message_slots(layouts), age_columns(layouts), strict=True)):
         if not layouts[i].message_hold or column is None:
             continue
+        slot, next_slot = batch.obs[i][:, start:start + size], batch.next_obs[i][:, start:start + size]
+        age, next_age = batch.obs[i][:, column], batch.next_obs[i][:, column]
+        held = (age > 0) & np.any(slot != 0, axis=1)
+        heard_at = np.full(len(batch.index), -1, np.int64)
+        heard_at[held] = replay.last_frame_where(batch.index[held], i, column, 0.0)
+        # o' is the frame after o (one-step transitions): a slot held there was last fresh at o, or where o's was.
+        next_held = (next_age > 0) & np.any(next_slot != 0, axis=1)
+        next_heard_at = np.where(next_held, np.where(age == 0, batch.index, heard_at), -1)
         parts = []
-        for frames, stored in ((batch.index, batch.obs[i]), (batch.next_index, batch.next_obs[i])):
-            slot = stored[:, start:start + size]
-            held = (stored[:, column] > 0) & np.any(slot != 0, axis=1)
-            heard_at = np.full(len(frames), -1, np.int64)
-            heard_at[held] = replay.last_frame_where(frames[held], i, column, 0.0)
-            found = heard_at >= 0
-            there = replay.agent_obs(i, np.maximum(heard_at, 0))[:, start:start + size]
-            sent_from = np.where(found, replay.previous(np.maximum(heard_at, 0)), -1)
-            has = (sent_from >= 0) & np.all(there == slot, axis=1)
+        for at, stored in ((heard_at, slot), (next_heard_at, next_slot)):
+            there = replay.agent_obs(i, np.maximum(at, 0))[:, start:start + size]
+            sent_from = np.where(at >= 0, replay.previous(np.maximum(at, 0)), -1)
+            has = (sent_from >= 0) & np.all(there == stored, axis=1)
             obs = np.where(has[:, None], replay.agent_obs(j, np.maximum(sent_from, 0)), 0.0).astype(np.float32)
             parts += [obs, has]
         out[s] = HeldSources(obs=parts[0], has_obs=parts[1], next_obs=parts[2], has_next=parts[3])

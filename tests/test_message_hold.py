@@ -16,7 +16,9 @@ from critic.config import CriticConfig
 from critic.replay import ReplayBuffer
 from critic.rounds import fresh_rows, held_sources, relabel_messages, sample_batch
 from deploy.build.learn_config import LearnConfig
+from deploy.build.policies import load_team
 from deploy.build.roles import agent_layout
+from deploy.cli import command_config
 from deploy.serial.config import SerialConfig
 from deploy.serial.trainer import SerialTrainer
 from protocol.codec import decode, encode
@@ -55,6 +57,15 @@ def test_holding_without_ages_is_refused_naming_both_fields() -> None:
     with pytest.raises(ValueError, match="message_hold.*age_dim"):
         AgentLayout("uav1", 3, None, 2, 4, 4, age_dim=0, message_hold=True)
     assert AgentConfig(message_hold=True, message_age_steps=3).message_hold
+
+
+@pytest.mark.parametrize("command", ["train", "up", "agent", "critic"])
+def test_every_command_takes_the_flag_and_refuses_it_without_ages(command: str, capsys) -> None:
+    on = command_config([command, "--train-agent-message-hold", "--train-agent-message-age-steps", "5"])[1].train
+    assert on.agent.message_hold and on.agent.message_age_steps == 5
+    with pytest.raises(SystemExit):
+        command_config([command, "--train-agent-message-hold", "--train-agent-message-age-steps", "0"])
+    assert "message_hold=True: needs message_age_steps > 0" in capsys.readouterr().err
 
 
 def test_the_layout_carries_hold_only_when_on_and_across_the_wire() -> None:
@@ -190,3 +201,6 @@ def test_the_serial_trainer_stores_the_held_messages(tmp_path: Path) -> None:
             np.testing.assert_array_equal(slot[frame], slot[frame - 1])  # held: what the step before heard
             held += 1
     assert held > 5 and replay.num_valid == 60
+    # l2c eval runs the team as it trained: holding, from the checkpoint's config.
+    team = load_team(tmp_path / "checkpoint.pt")
+    assert team.train_config.agent.message_hold and all(h.hold for h in team.policy.channel().hearings)

@@ -15,8 +15,9 @@ and pooled over all (one Wilson interval over every episode).
 
 ``--message-loss P --message-outage S`` put a lossy link under every messages mode (``agents.link``): each received
 message lost with probability P, and all of them for S consecutive steps of each episode, drawn from the episode's
-seed (the same episodes lose the same messages in every run); a lost message is zeros, as a live node hears it. The
-JSON carries them as ``link``.
+seed (the same episodes lose the same messages in every run); a lost message is zeros, as a live node hears it (or,
+for a team trained with ``AgentConfig.message_hold``, the last message heard from that peer). The JSON carries them
+as ``link``.
 """
 
 from __future__ import annotations
@@ -75,7 +76,8 @@ class EvalConfig:
     run's checkpoints, whatever device trained it."""
     message_loss: float = 0.0
     """Each received message is lost with this probability, independently per listener, sender and step, on top of
-    --messages (0..1; 0: none): the listener hears zeros, as a live node does for a lost message."""
+    --messages (0..1; 0: none): the listener hears zeros, as a live node does for a lost message (a team trained with
+    message_hold: the last message heard from that peer)."""
     message_outage: int = 0
     """All messages are lost for this many consecutive steps of each episode, from a start step drawn per episode in
     1 .. min(10, the time limit - S) (>= 0; 0: none)."""
