@@ -286,6 +286,11 @@ def run(config: EvalConfig) -> int:
                       f"error {fit['probe_error_m_live']:.2f} m live; R^2 {fit['probe_r2_shuffled']:.2f}, "
                       f"error {fit['probe_error_m_shuffled']:.2f} m shuffled "
                       f"(mean guess {fit['probe_error_m_mean_guess']:.2f} m)")
+        on_map = summary.get("probe_person_in_world", {})
+        if "probe_r2_live" in on_map:
+            print(f"  message probe  person's position on the map: R^2 {on_map['probe_r2_live']:.2f}, "
+                  f"error {on_map['probe_error_m_live']:.2f} m live "
+                  f"(mean guess {on_map['probe_error_m_mean_guess']:.2f} m)")
         if "message_analysis_png" in summary:
             print(f"  message analysis: {summary['message_analysis_png']}")
     first = by_mode[config.modes[0]]

@@ -8,6 +8,8 @@ from a seeker in that seeker's frame (forward, left; metres), fitted on 80% of t
 other 20%; "shuffled" refits it with the messages permuted across samples (the level of no
 information), "mean" is always guessing the training mean. A team of K seekers gets one probe per seeker
 (``probe_per_seeker``); the top-level figures are the first seeker's (UAV 1's), as for the two-agent task.
+``probe_person_in_world`` fits the person's position on the map instead: what an observer, whose camera does not
+move, can say directly, where the offset from a seeker also depends on the seeker's pose.
 """
 
 from __future__ import annotations
@@ -47,8 +49,11 @@ class MessageRecorder:
         self.geometry: list[list[Geometry]] = []
         """Per sample, the person from each seeker."""
         self.seekers: list[str] = []
+        self.person_xy: list[np.ndarray] = []
+        """Per sample, the person's position on the map (m)."""
         self.episode: list[int] = []
         self._last: list[Geometry] | None = None
+        self._last_person: np.ndarray | None = None
         self._episodes = -1
 
     def __call__(self, env: Any, record: Any) -> None:
@@ -58,8 +63,11 @@ class MessageRecorder:
         elif self._last is not None:
             self.messages.append(np.concatenate([np.asarray(m, np.float32).reshape(-1) for m in record.messages]))
             self.geometry.append(self._last)
+            self.person_xy.append(self._last_person)
             self.episode.append(self._episodes)
         self._last = _geometry(env)
+        world = getattr(env, "world", None)
+        self._last_person = None if world is None else np.asarray(world.person_xy, float).copy()
 
 
 def _ridge_fit_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, alpha: float = 1e-2
@@ -115,6 +123,7 @@ def analyse(recorder: MessageRecorder, labels: list[str], out_png: Path) -> dict
     per_seeker = {name: probe(m, g[:, s, :2], ep) for s, name in enumerate(names)}
     result: dict[str, Any] = dict(per_seeker[names[0]])
     result["probe_per_seeker"] = per_seeker
+    result["probe_person_in_world"] = probe(m, np.array(recorder.person_xy, float), ep)
     _plot(m, g, labels, names, out_png)
     result["message_analysis_png"] = str(out_png)
     return result
