@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from deploy.report.messages import probe
+from deploy.report.messages import probe, probe_lines
 
 
 def _messages_that_code(target: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -34,3 +34,12 @@ def test_a_message_saturated_in_training_but_not_held_out_does_not_blow_up_the_p
     fit = probe(messages, target, episode)
     assert fit["probe_test_samples"] == 6 * 30  # the held-out episodes are those assumed here
     assert fit["probe_r2_live"] > 0.9, fit
+
+
+def test_the_console_names_each_probes_target() -> None:
+    fit = {"probe_r2_live": 0.5, "probe_error_m_live": 2.0, "probe_r2_shuffled": 0.0, "probe_error_m_mean_guess": 4.0}
+    lines = probe_lines({"probe_per_seeker": {"uav1": fit}, "probe_person_in_world": fit,
+                         "probe_seekers_in_world": {"uav1": {}}, "message_analysis_png": "m.png"})
+    assert [line.split(":")[0] for line in lines] == ["message probe  person's offset from uav1",
+                                                       "message probe  person's position on the map",
+                                                       "message analysis"]  # a probe with too few samples: no line

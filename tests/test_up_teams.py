@@ -99,6 +99,7 @@ def test_two_seekers_and_two_observers_learn_through_up_and_are_evaluated_and_fi
     assert per_seeker["uav1"]["probe_error_m_mean_guess"] != per_seeker["uav2"]["probe_error_m_mean_guess"]
     assert "offset from uav2" in run.stdout and Path(out["message_analysis_png"]).exists()
     assert out["probe_person_in_world"]["probe_test_samples"] == per_seeker["uav1"]["probe_test_samples"]
+    assert set(out["probe_seekers_in_world"]) == {"uav1", "uav2"}
     assert 0.0 <= out["success_rate"] <= 1.0
     frames = read_frames(out["videos"][0])
     assert len(frames) >= 2

@@ -280,19 +280,11 @@ def run(config: EvalConfig) -> int:
         by_mode[mode] = summary
         for line in describe(summary, mode if not config.cities else f"{mode}, pooled over {len(cities)} cities"):
             print(line)
-        for seeker, fit in summary.get("probe_per_seeker", {}).items():
-            if "probe_r2_live" in fit:
-                print(f"  message probe  person's offset from {seeker}: R^2 {fit['probe_r2_live']:.2f}, "
-                      f"error {fit['probe_error_m_live']:.2f} m live; R^2 {fit['probe_r2_shuffled']:.2f}, "
-                      f"error {fit['probe_error_m_shuffled']:.2f} m shuffled "
-                      f"(mean guess {fit['probe_error_m_mean_guess']:.2f} m)")
-        on_map = summary.get("probe_person_in_world", {})
-        if "probe_r2_live" in on_map:
-            print(f"  message probe  person's position on the map: R^2 {on_map['probe_r2_live']:.2f}, "
-                  f"error {on_map['probe_error_m_live']:.2f} m live "
-                  f"(mean guess {on_map['probe_error_m_mean_guess']:.2f} m)")
         if "message_analysis_png" in summary:
-            print(f"  message analysis: {summary['message_analysis_png']}")
+            from deploy.report.messages import probe_lines
+
+            for text in probe_lines(summary):
+                print(f"  {text}")
     first = by_mode[config.modes[0]]
     layouts = sorted({r.layout_seed for rs in results.values() for r in rs if r.layout_seed is not None})
     line = {"command": "eval", "checkpoint": config.checkpoint, "source": team.source, "env_steps": team.env_steps,

@@ -9,7 +9,9 @@ other 20%; "shuffled" refits it with the messages permuted across samples (the l
 information), "mean" is always guessing the training mean. A team of K seekers gets one probe per seeker
 (``probe_per_seeker``); the top-level figures are the first seeker's (UAV 1's), as for the two-agent task.
 ``probe_person_in_world`` fits the person's position on the map instead: what an observer, whose camera does not
-move, can say directly, where the offset from a seeker also depends on the seeker's pose.
+move, can say directly, where the offset from a seeker also depends on the seeker's pose; and
+``probe_seekers_in_world`` each seeker's, which an observer's camera also sees (a code of the seekers' positions
+says nothing of where the person is).
 """
 
 from __future__ import annotations
@@ -51,9 +53,12 @@ class MessageRecorder:
         self.seekers: list[str] = []
         self.person_xy: list[np.ndarray] = []
         """Per sample, the person's position on the map (m)."""
+        self.seekers_xy: list[np.ndarray] = []
+        """Per sample, each seeker's position on the map (seekers x 2, m)."""
         self.episode: list[int] = []
         self._last: list[Geometry] | None = None
         self._last_person: np.ndarray | None = None
+        self._last_seekers: np.ndarray | None = None
         self._episodes = -1
 
     def __call__(self, env: Any, record: Any) -> None:
@@ -64,10 +69,13 @@ class MessageRecorder:
             self.messages.append(np.concatenate([np.asarray(m, np.float32).reshape(-1) for m in record.messages]))
             self.geometry.append(self._last)
             self.person_xy.append(self._last_person)
+            self.seekers_xy.append(self._last_seekers)
             self.episode.append(self._episodes)
         self._last = _geometry(env)
         world = getattr(env, "world", None)
-        self._last_person = None if world is None else np.asarray(world.person_xy, float).copy()
+        if world is not None:
+            self._last_person = np.asarray(world.person_xy, float).copy()
+            self._last_seekers = np.array([world.uav_xy(s) for s in range(len(world.seekers))], float)
 
 
 def _ridge_fit_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, alpha: float = 1e-2
@@ -124,9 +132,23 @@ def analyse(recorder: MessageRecorder, labels: list[str], out_png: Path) -> dict
     result: dict[str, Any] = dict(per_seeker[names[0]])
     result["probe_per_seeker"] = per_seeker
     result["probe_person_in_world"] = probe(m, np.array(recorder.person_xy, float), ep)
+    seekers_xy = np.array(recorder.seekers_xy, float)
+    result["probe_seekers_in_world"] = {name: probe(m, seekers_xy[:, s], ep) for s, name in enumerate(names)}
     _plot(m, g, labels, names, out_png)
     result["message_analysis_png"] = str(out_png)
     return result
+
+
+def probe_lines(summary: dict[str, Any]) -> list[str]:
+    """The probe's figures in ``summary`` (``analyse``'s), one line per target, for the console."""
+    fits = [(f"person's offset from {seeker}", fit) for seeker, fit in summary.get("probe_per_seeker", {}).items()]
+    fits.append(("person's position on the map", summary.get("probe_person_in_world", {})))
+    fits += [(f"{seeker}'s position on the map", fit)
+             for seeker, fit in summary.get("probe_seekers_in_world", {}).items()]
+    lines = [f"message probe  {what}: R^2 {fit['probe_r2_live']:.2f}, error {fit['probe_error_m_live']:.2f} m live; "
+             f"shuffled R^2 {fit['probe_r2_shuffled']:.2f}; mean guess {fit['probe_error_m_mean_guess']:.2f} m"
+             for what, fit in fits if "probe_r2_live" in fit]
+    return [*lines, f"message analysis: {summary['message_analysis_png']}"]
 
 
 def _plot(m: np.ndarray, g: np.ndarray, labels: list[str], seekers: list[str], path: Path) -> None:
