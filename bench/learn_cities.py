@@ -53,6 +53,10 @@ CONFIGS: dict[str, list[str]] = {
     # subtracted: nothing in it is one city's (probe: 0.42 m on held-out cities, 0.34 m at home).
     "rare_w200": ["--train-agent-reconstruction", "rare", "--train-agent-foreground-weight", "200",
                   "--no-train-agent-subtract-mean-image"],
+    # The same, with the critic's dQ/dm moving the messages beside their code of what UAV 2 sees: trained on
+    # random cities, rare_w200's messages coded UAV 1's position, which UAV 1 knows (learn_cities.md).
+    "rare_w200_q1": ["--train-agent-reconstruction", "rare", "--train-agent-foreground-weight", "200",
+                     "--no-train-agent-subtract-mean-image", "--train-agent-message-q-weight", "1"],
 }
 
 
