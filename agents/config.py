@@ -90,6 +90,14 @@ class AgentConfig:
     its speaker observes, so the code settles once it is lossless instead of moving with every change of the
     critic's guess at what a listener makes of it; the listener then learns to read a code that stands still."""
 
+    message_code_given_listeners: bool = False
+    """With ``message_reconstruction``: the message decoder also reads what the listeners already know, each
+    listener's own part of its observation (vector and image features, normalised as its actor sees it; no gradient
+    goes into it), beside the message. Still linear, so the part of the speaker's observation that the listeners'
+    own observations predict linearly (a listener's own position, which the speaker sees) costs the message nothing,
+    and its capacity goes to the rest (the person). Nothing more crosses the wire: the decoder lives where the actor
+    is trained, and needs the listeners' rows of the batch there, so LearnConfig.actors_learn_at = critic."""
+
     noise_std: float = 0.3
     """Initial std of the Gaussian exploration noise on the actuator command (units of [-1,1])."""
 
@@ -220,6 +228,9 @@ class AgentConfig:
             _check(v >= 0, name, v, "must be >= 0")
         _check(self.message_q_weight > 0 or self.message_reconstruction > 0, "message_q_weight",
                self.message_q_weight, "0 needs message_reconstruction > 0 (else nothing trains the messages)")
+        _check(not self.message_code_given_listeners or self.message_reconstruction > 0,
+               "message_code_given_listeners", self.message_code_given_listeners,
+               "needs message_reconstruction > 0 (it changes what the message decoder reads)")
         _check(self.lr_decay_steps >= 1, "lr_decay_steps", self.lr_decay_steps, "must be >= 1")
         _check(0 < self.tau <= 1, "tau", self.tau, "must be in (0, 1]")
         _check(self.noise_decay_steps >= 1, "noise_decay_steps", self.noise_decay_steps,

@@ -27,21 +27,15 @@ on the local image buffer at the slowest time scale (or is frozen after a pre-tr
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 
 from agents.config import AgentConfig
 from agents.image_buffer import ImageBuffer
-from agents.networks import (
-    ActorHead,
-    ConvDecoder,
-    ConvEncoder,
-    KeypointDecoder,
-    KeypointEncoder,
-    as_float_image,
-    random_shift,
-)
+from agents.message_code import MessageCode, check_code_trained, codes_messages
+from agents.networks import ActorHead, as_float_image, make_autoencoder, random_shift
 from agents.pretraining import PretrainingBurst
 from agents.reconstruction import backward_in_parts, pixel_weights
 from agents.schedules import linear_decay
@@ -53,18 +47,6 @@ from protocol.layout import AgentLayout
 
 AgentSpec = AgentLayout
 """The agent side's name for the layout contract ``protocol.layout.AgentLayout``."""
-
-
-def make_autoencoder(image_shape: tuple[int, int, int], feature_dim: int,
-                     config: AgentConfig) -> tuple[torch.nn.Module, torch.nn.Module]:
-    """The encoder and decoder that ``config.encoder`` names (see ``agents.networks``)."""
-    if config.encoder == "keypoints":
-        encoder = KeypointEncoder(image_shape, feature_dim, config.conv_channels, config.conv_layers,
-                                  config.encoder_norm)
-        return encoder, KeypointDecoder(encoder, image_shape, config.conv_channels)
-    encoder = ConvEncoder(image_shape, feature_dim, config.conv_channels, config.conv_layers,
-                          config.encoder_norm)
-    return encoder, ConvDecoder(encoder, image_shape[0], config.decoder)
 
 
 MAX_ACTOR_WEIGHT = 1e4
@@ -82,11 +64,15 @@ class AgentLearner:
     """Actor-encoder of one agent with its optimisers, schedules and local image buffer."""
 
     def __init__(self, spec: AgentSpec, config: AgentConfig, seed: int = 0, device: torch.device = CPU,
-                 actor_only: bool = False, keeps_images: bool = True) -> None:
+                 actor_only: bool = False, keeps_images: bool = True,
+                 listener_obs_dims: Sequence[int] | None = None) -> None:
         """``actor_only``: the critic's copy of the actor (``LearnConfig.actors_learn_at = "critic"``), without
         autoencoder or images (the autoencoder is built and dropped all the same, so that the copy starts from this
         agent's weights). ``keeps_images`` False: nothing reads the images after the pre-training burst (a frozen
-        encoder), so the buffer is freed when it starts."""
+        encoder), so the buffer is freed when it starts. ``listener_obs_dims``: with
+        ``AgentConfig.message_code_given_listeners``, the ``own_obs_dim`` of each agent that hears this one, in team
+        order, which the message decoder reads beside the message; None: this learner has no message decoder (it is
+        not where the actor is trained: only the critic's copies, which know the team, train the code)."""
         self.spec, self.config = spec, config
         self.device = device
         self.rng = np.random.default_rng(seed)
@@ -129,12 +115,12 @@ class AgentLearner:
             self.actor_opt = Adam(self.actor.parameters(), lr=config.actor_lr, foreach=True)
             self.actor_sched = LambdaSchedule(
                 self.actor_opt, lambda t: step_size_factor(t, config.lr_decay_steps, config.actor_lr_power))
-        self.message_decoder = None
-        if config.message_reconstruction > 0 and spec.message_dim and spec.own_obs_dim:
+        self.message_code: MessageCode | None = None
+        given = config.message_code_given_listeners
+        if codes_messages(spec, config) and (not given or listener_obs_dims is not None):
             # Built after the actor, so the actor's initial weights do not depend on it; not part of the actor,
             # so nothing of it crosses the wire (actor_weights).
-            self.message_decoder = torch.nn.Linear(spec.message_dim, spec.own_obs_dim).to(device)
-            self.message_decoder_opt = Adam(self.message_decoder.parameters(), lr=config.actor_lr)
+            self.message_code = MessageCode(spec, config, sum(listener_obs_dims) if given else 0, device)
         torch.random.set_rng_state(gen_state)
         self._scratch_actor: ActorHead | None = None  # where sent weights are checked before they are used
         self._norm_rows: list[np.ndarray] = []  # the critic's copy: observations not yet in its statistics
@@ -236,14 +222,37 @@ class AgentLearner:
             return torch.zeros(next_obs.shape[0], 0)
         return self.target_actor(next_obs.to(self.device).float())[0].cpu()
 
-    def policy_gradient_step(self, obs: torch.Tensor, dq_da: torch.Tensor) -> dict[str, float]:
+    @property
+    def message_decoder(self) -> torch.nn.Linear | None:
+        """The linear decoder of ``AgentConfig.message_reconstruction`` (``agents.message_code``), None without."""
+        return None if self.message_code is None else self.message_code.decoder
+
+    @property
+    def message_code_given(self) -> bool:
+        """Whether this actor's step needs its listeners' own observations (``message_code_given_listeners``)."""
+        return self.message_code is not None and self.message_code.given_dim > 0
+
+    def own_observation(self, obs: torch.Tensor) -> torch.Tensor:
+        """The own part of o (M, obs_dim) -> (M, own_obs_dim) on ``device``, normalised as this agent's actor sees
+        it, detached: what a speaker's message decoder reads of this listener (``message_code_given_listeners``)."""
+        obs = obs.to(self.device).float()
+        if self.actor is not None:
+            self._fold_norm()
+            obs = self.actor.normalize(obs)
+        return obs[:, : self.spec.own_obs_dim].detach()
+
+    def policy_gradient_step(self, obs: torch.Tensor, dq_da: torch.Tensor,
+                             given: torch.Tensor | None = None) -> dict[str, float]:
         """One actor step from the critic's per-sample gradients dQ/da_i (M, ext_action_dim).
 
         Minimises the surrogate -(1/M) sum_m <dq_da_m, mu(o_m)>, whose gradient is exactly
-        -(1/M) sum_m dQ/da_i * dmu/dtheta (the sampled deterministic policy gradient).
+        -(1/M) sum_m dQ/da_i * dmu/dtheta (the sampled deterministic policy gradient). ``given``: with
+        ``message_code_given_listeners``, the listeners' ``own_observation`` of the same rows, side by side in
+        team order (M, sum of their own_obs_dim).
         """
         if self.actor is None:
             return {}
+        check_code_trained(self.spec, self.config, self.message_code)
         obs, dq_da = obs.to(self.device).float(), dq_da.detach().to(self.device).float()
         pushed = dq_da
         if self.config.message_q_weight != 1.0 and self.spec.message_dim:
@@ -258,10 +267,11 @@ class AgentLearner:
         if self.config.message_l2 > 0 and self.spec.message_dim:
             loss = loss + self.config.message_l2 * (pre[:, self.spec.action_dim:] ** 2).mean()
         extra: dict[str, float] = {}
-        if self.message_decoder is not None:
-            error = self.message_reconstruction_error(obs, act)
-            loss = loss + self.config.message_reconstruction * error
-            self.message_decoder_opt.zero_grad(set_to_none=True)
+        if self.message_code is not None:
+            own = self.actor.normalize(obs)[:, : self.spec.own_obs_dim].detach()  # as the actor sees it
+            error, minimised = self.message_code.losses(own, act, given)
+            loss = loss + self.config.message_reconstruction * minimised
+            self.message_code.opt.zero_grad(set_to_none=True)
             extra["message_reconstruction_error"] = float(error.detach())
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -269,21 +279,14 @@ class AgentLearner:
         lr = self.actor_opt.param_groups[0]["lr"]
         self.actor_opt.step()
         self.actor_sched.step()
-        if self.message_decoder is not None:
-            self.message_decoder_opt.step()
+        if self.message_code is not None:
+            self.message_code.opt.step()
         self.actor_updates += 1
         # A saturated tanh passes no gradient, so an actor pinned at its bounds stays there (action_l2 pulls it back)
         return {**extra, "actor_grad_norm": float(gnorm), "actor_lr": lr,
                 "dq_da_abs_mean": float(dq_da.abs().mean()),
                 "actor_pre_tanh_abs_mean": float(pre.detach().abs().mean()),
                 "actor_saturated_fraction": float((act.detach().abs() > SATURATED).float().mean())}
-
-    def message_reconstruction_error(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Mean squared error of the message decoder's reading of the messages in ``actions`` (M, ext_action_dim)
-        against the speaker's own part of ``obs`` (M, obs_dim), normalised as the actor sees it; differentiable in
-        the messages and the decoder (``AgentConfig.message_reconstruction``)."""
-        own = self.actor.normalize(obs)[:, : self.spec.own_obs_dim].detach()
-        return ((self.message_decoder(actions[:, self.spec.action_dim:]) - own) ** 2).mean()
 
     def soft_update_target(self) -> None:
         """theta' <- tau*theta + (1-tau)*theta' (running-norm buffers are copied)."""
@@ -297,9 +300,11 @@ class AgentLearner:
         self._fold_norm()
         return self.target_actions(next_obs), (None if obs is None else self.policy_actions(obs))
 
-    def apply_q_gradient(self, obs: torch.Tensor, dq_da: torch.Tensor) -> dict[str, float]:
-        """The end of an actor round: one actor step from dQ/da_i, then the soft target update."""
-        metrics = self.policy_gradient_step(obs, dq_da)
+    def apply_q_gradient(self, obs: torch.Tensor, dq_da: torch.Tensor,
+                         given: torch.Tensor | None = None) -> dict[str, float]:
+        """The end of an actor round: one actor step from dQ/da_i (``given``: see ``policy_gradient_step``), then
+        the soft target update."""
+        metrics = self.policy_gradient_step(obs, dq_da, given)
         self.soft_update_target()
         return metrics
 
@@ -555,9 +560,8 @@ class AgentLearner:
                      actor_sched=self.actor_sched.state_dict())
             if self.own_norm is not None:  # acting with the statistics at the last sending: the running ones too
                 s["own_norm"] = self.own_norm.state_dict()
-        if self.message_decoder is not None:
-            s.update(message_decoder=self.message_decoder.state_dict(),
-                     message_decoder_opt=self.message_decoder_opt.state_dict())
+        if self.message_code is not None:
+            s.update(self.message_code.state_dict())
         if self.encoder is not None:
             s.update(encoder=self.encoder.state_dict(), decoder=self.decoder.state_dict(),
                      ae_opt=self.ae_opt.state_dict(), ae_sched=self.ae_sched.state_dict(),
@@ -581,12 +585,8 @@ class AgentLearner:
             if "own_norm" in s and self.actor.norm is not None:
                 self.own_norm = copy.deepcopy(self.actor.norm)
                 self.own_norm.load_state_dict(s["own_norm"])
-        if self.message_decoder is not None:
-            if "message_decoder" not in s:
-                raise ValueError("the checkpoint has no message decoder: it was made without "
-                                 "AgentConfig.message_reconstruction")
-            self.message_decoder.load_state_dict(s["message_decoder"])
-            self.message_decoder_opt.load_state_dict(s["message_decoder_opt"])
+        if self.message_code is not None:
+            self.message_code.load_state_dict(s)
         if self.encoder is not None:
             self.encoder.load_state_dict(s["encoder"])
             if self.feature_encoder is not self.encoder:  # a checkpoint without one: start from the encoder

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from agents.config import AgentConfig
 from common.nn import RunningNorm  # the running norm shared with the critic (re-exported)
 
 NORMS = ("batch", "group", "none")
@@ -269,3 +270,15 @@ class ActorHead(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         pre = self.out(self.body(self.normalize(obs)))
         return torch.tanh(pre), pre
+
+
+def make_autoencoder(image_shape: tuple[int, int, int], feature_dim: int,
+                     config: AgentConfig) -> tuple[torch.nn.Module, torch.nn.Module]:
+    """The encoder and decoder that ``config.encoder`` names (the classes above)."""
+    if config.encoder == "keypoints":
+        encoder = KeypointEncoder(image_shape, feature_dim, config.conv_channels, config.conv_layers,
+                                  config.encoder_norm)
+        return encoder, KeypointDecoder(encoder, image_shape, config.conv_channels)
+    encoder = ConvEncoder(image_shape, feature_dim, config.conv_channels, config.conv_layers,
+                          config.encoder_norm)
+    return encoder, ConvDecoder(encoder, image_shape[0], config.decoder)

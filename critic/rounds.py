@@ -29,7 +29,7 @@ import torch
 from critic.config import CriticConfig
 from critic.learner import CentralCritic
 from critic.replay import HeldSources, ReplayBuffer, TransitionBatch
-from protocol.layout import AgentLayout, age_columns, message_slots
+from protocol.layout import AgentLayout, age_columns, listeners_of, message_slots
 
 
 def sample_batch(replay: ReplayBuffer, config: CriticConfig, rng: np.random.Generator,
@@ -135,7 +135,13 @@ class ActorCopy(Protocol):
     def round_actions(self, next_obs: torch.Tensor, obs: torch.Tensor | None = None
                       ) -> tuple[torch.Tensor, torch.Tensor | None]: ...
 
-    def apply_q_gradient(self, obs: torch.Tensor, dq_da: torch.Tensor) -> dict[str, float]: ...
+    message_code_given: bool
+    """Whether its actor step reads its listeners' own observations (``AgentConfig.message_code_given_listeners``)."""
+
+    def own_observation(self, obs: torch.Tensor) -> torch.Tensor: ...
+
+    def apply_q_gradient(self, obs: torch.Tensor, dq_da: torch.Tensor,
+                         given: torch.Tensor | None = None) -> dict[str, float]: ...
 
     def observe_for_norm(self, obs: np.ndarray) -> None: ...
 
@@ -170,7 +176,29 @@ def local_round(critic: CentralCritic, batch: TransitionBatch, copies: Sequence[
             metrics[f"message_gradient_abs_mean/{copies[j].spec.name}"] = float(g.abs().mean())
             metrics[f"critic_message_gradient_abs_mean/{copies[j].spec.name}"] = float(grads[j][:, k:].abs().mean())
             grads[j] = torch.cat([grads[j][:, :k], g], 1)
-    return metrics, [copy.apply_q_gradient(o, g) for copy, o, g in zip(copies, obs, grads, strict=True)]
+    given = listeners_observations(copies, obs)
+    return metrics, [copy.apply_q_gradient(o, g, h) for copy, o, g, h in zip(copies, obs, grads, given, strict=True)]
+
+
+def listeners_observations(copies: Sequence[ActorCopy], obs: Sequence[torch.Tensor]) -> list[torch.Tensor | None]:
+    """For each copy whose message decoder reads its listeners' own observations (``message_code_given``): those of
+    the same batch rows, normalised as each listener's actor sees them, side by side in team order
+    (``protocol.layout.listeners_of``); None for the others. Taken before any actor steps."""
+    if not any(copy.message_code_given for copy in copies):
+        return [None] * len(copies)
+    layouts = [copy.spec for copy in copies]
+    own: dict[int, torch.Tensor] = {}
+    out: list[torch.Tensor | None] = []
+    for j, copy in enumerate(copies):
+        if not copy.message_code_given:
+            out.append(None)
+            continue
+        listeners = listeners_of(layouts, j)
+        for i in listeners:
+            if i not in own:
+                own[i] = copies[i].own_observation(obs[i])
+        out.append(torch.cat([own[i] for i in listeners], 1))
+    return out
 
 
 def relabel_messages(batch: TransitionBatch, copies: Sequence[ActorCopy]) -> TransitionBatch:

@@ -147,6 +147,11 @@ def message_slots(layouts: Sequence[AgentLayout]) -> list[tuple[int, int, int, i
     return slots
 
 
+def listeners_of(layouts: Sequence[AgentLayout], speaker: int) -> list[int]:
+    """The agents that hear agent ``speaker``'s message, in team order (``message_slots``)."""
+    return [i for j, i, _, _ in message_slots(layouts) if j == speaker]
+
+
 def age_columns(layouts: Sequence[AgentLayout]) -> list[int | None]:
     """For each of ``message_slots(layouts)``, in its order: the column of o_i that holds the age of that slot's
     message (one age per speaking peer, after the received messages, in the same order), None where the listener

@@ -123,6 +123,11 @@ class LearnConfig:
                self.critic.relabel_messages, "needs actors_learn_at = critic (the speakers' actors there); the "
                f"{presets.COMMANDS_DEFAULT!r} preset, every command's default, sets it: for the paper's round start "
                "from --preset paper_td3")
+        _check(not self.agent.message_code_given_listeners or self.actors_learn_at == "critic",
+               "agent.message_code_given_listeners", self.agent.message_code_given_listeners,
+               f"needs actors_learn_at = critic (is {self.actors_learn_at!r}): the message decoder reads the "
+               "listeners' rows of the batch (TransitionBatch.obs), and an agent that learns its own actor receives "
+               "only its own")
         _check(self.encoder_every > 0 or self.agent.encoder_pretrain_updates > 0, "encoder_every", self.encoder_every,
                "0 (frozen after the pre-training burst) needs agent.encoder_pretrain_updates > 0, or the encoder "
                "would never learn")

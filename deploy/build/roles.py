@@ -30,7 +30,7 @@ from critic.learner import CentralCritic
 from critic.replay import ReplayBuffer
 from deploy.build.learn_config import LearnConfig
 from deploy.build.seeds import agent_seed, critic_seed
-from protocol.layout import AgentLayout, image_shape_of
+from protocol.layout import AgentLayout, image_shape_of, listeners_of
 from protocol.schemas import SpacesMessage
 
 # Seeds live in deploy.build.seeds (no torch: the simulator process needs them).
@@ -82,9 +82,12 @@ def images_read_after_pretraining(config: LearnConfig) -> bool:
 def actor_copies(config: LearnConfig, team: Sequence[str], layouts: Sequence[AgentLayout],
                  device: torch.device = CPU) -> list[AgentLearner]:
     """The critic's copies of the agents' actors (``actors_learn_at = "critic"``), in team order: each starts
-    from its agent's initial weights (the same seed); no autoencoder, no images."""
+    from its agent's initial weights (the same seed); no autoencoder, no images. Each knows its listeners' own
+    observation sizes (``AgentConfig.message_code_given_listeners``: its message decoder reads them)."""
     return [AgentLearner(layout, config.agent, seed=agent_seed(config.seed, list(team).index(layout.name)),
-                         device=device, actor_only=True) for layout in layouts]
+                         device=device, actor_only=True,
+                         listener_obs_dims=[layouts[i].own_obs_dim for i in listeners_of(layouts, j)])
+            for j, layout in enumerate(layouts)]
 
 
 def make_agent_learner(config: LearnConfig, team: Sequence[str], agent_id: str, spaces: SpacesMessage,
