@@ -93,10 +93,12 @@ class AgentConfig:
     message_code_given_listeners: bool = False
     """With ``message_reconstruction``: the message decoder also reads what the listeners already know, each
     listener's own part of its observation (vector and image features, normalised as its actor sees it; no gradient
-    goes into it), beside the message. Still linear, so the part of the speaker's observation that the listeners'
-    own observations predict linearly (a listener's own position, which the speaker sees) costs the message nothing,
-    and its capacity goes to the rest (the person). Nothing more crosses the wire: the decoder lives where the actor
-    is trained, and needs the listeners' rows of the batch there, so LearnConfig.actors_learn_at = critic."""
+    goes into it), beside the message. Still linear, fitted in two parts (``agents.message_code``): from what the
+    listeners know alone, then from the message to what that leaves; so the part of the speaker's observation that
+    the listeners' own observations predict linearly (a listener's own position, which the speaker sees) costs the
+    message nothing, and its capacity goes to the rest (the person). Nothing more crosses the wire: the decoder lives
+    where the actor is trained, and needs the listeners' rows of the batch there, so LearnConfig.actors_learn_at =
+    critic."""
 
     noise_std: float = 0.3
     """Initial std of the Gaussian exploration noise on the actuator command (units of [-1,1])."""

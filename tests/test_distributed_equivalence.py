@@ -113,6 +113,8 @@ LINK = {"message_loss": 0.3, "message_outage": 4}
     ("ground_truth", "float16", "critic", "listeners", 0.0, False, False, "1x1"),
     ("ground_truth", "float32", "agents", "critic", 10.0, False, False, "1x1"),
     ("ground_truth", "float16", "critic", "critic", 10.0, True, False, "1x1"),
+    # ... given what their listeners know (AgentConfig.message_code_given_listeners)
+    pytest.param("ground_truth", "float16", "critic", "critic", "given", True, False, "1x1", id="code-given"),
     ("ground_truth", "float32", "agents", "critic", 0.0, False, True, "1x1"),
     ("ground_truth", "float16", "critic", "listeners", 0.0, True, True, "1x1"),
     ("ground_truth", "float16", "critic", "listeners", 0.0, True, "hold", "1x1"),
@@ -120,7 +122,7 @@ LINK = {"message_loss": 0.3, "message_outage": 4}
     ("ground_truth", "float32", "agents", "critic", 0.0, False, False, "2x1"),
     ("ground_truth", "float16", "critic", "listeners", 0.0, False, False, "1x2")])
 def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, observation: str, wire: str, actors: str,
-                                                    message_gradient: str, reconstruction: float, relabel: bool,
+                                                    message_gradient: str, reconstruction: float | str, relabel: bool,
                                                     link: bool | str, team: str, device: str) -> None:
     """float16 on the wire: the serial trainer rounds actions and Q-gradients as the wire does, so the
     parameters still agree (without that rounding they drift apart after the first actor round). Actors
@@ -132,7 +134,8 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
     the message dropout lose the same messages at the agent nodes as in the serial trainer (agents.link), the
     critic stores those transitions, and the ages of the heard messages are part of every observation; with ``link``
     "hold" the listeners also hold the last heard message in a lost one's slot (``AgentConfig.message_hold``), and
-    the critic relabels the held slots from the observations they were sent from."""
+    the critic relabels the held slots from the observations they were sent from. With ``reconstruction`` "given" the
+    copies' message decoders also read their listeners' own observations of the batch rows."""
     seekers, observers = (int(n) for n in team.split("x"))
     run = training(observation, seekers, observers)
     sim_link = LINK if link else {}
@@ -149,7 +152,9 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
     config.actors_learn_at = actors
     config.critic.message_gradient = message_gradient
     config.critic.relabel_messages = relabel
-    config.agent.message_reconstruction = reconstruction
+    # "given": weight 10, the decoder also reading the listeners' own observations
+    config.agent.message_reconstruction = 10.0 if reconstruction == "given" else reconstruction
+    config.agent.message_code_given_listeners = reconstruction == "given"
     config.actor_sync_every = 7
     run.run_dir = str(tmp_path / "serial")
     config.device = device  # the serial trainer's; the roles get theirs as their commands give it
@@ -320,6 +325,9 @@ def test_distributed_lockstep_equals_serial_trainer(tmp_path, monkeypatch, obser
                 assert mine["actor"]["norm.count"] == theirs["actor"]["norm.count"] + 1
     for mine, theirs in zip(critic.node.critic.qs.parameters(), serial.critic.qs.parameters(), strict=True):
         torch.testing.assert_close(mine, theirs, **tolerance)
+    if reconstruction == "given":  # the decoders that read the listeners' observations were checkpointed above
+        assert all(copy.message_code_given for copy in critic.node.copies)
+        assert all(copy.message_code_given for copy in serial.copies)
     if actors == "critic":
         # No update round crossed the bus; the weights went out at 10, 17, ..., 59 transitions.
         assert "actor_weights" in streams and not streams & {"batch_request", "q_gradient"}, streams
