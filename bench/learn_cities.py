@@ -57,6 +57,10 @@ CONFIGS: dict[str, list[str]] = {
     # random cities, rare_w200's messages coded UAV 1's position, which UAV 1 knows (learn_cities.md).
     "rare_w200_q1": ["--train-agent-reconstruction", "rare", "--train-agent-foreground-weight", "200",
                      "--no-train-agent-subtract-mean-image", "--train-agent-message-q-weight", "1"],
+    # The same, with the message a code of what UAV 2 sees beyond what UAV 1 already knows (its own observation):
+    # coding UAV 1's position buys the message nothing (AgentConfig.message_code_given_listeners).
+    "rare_w200_given": ["--train-agent-reconstruction", "rare", "--train-agent-foreground-weight", "200",
+                        "--no-train-agent-subtract-mean-image", "--train-agent-message-code-given-listeners"],
 }
 
 
