@@ -84,9 +84,13 @@ def actor_copies(config: LearnConfig, team: Sequence[str], layouts: Sequence[Age
     """The critic's copies of the agents' actors (``actors_learn_at = "critic"``), in team order: each starts
     from its agent's initial weights (the same seed); no autoencoder, no images. Each knows its listeners' own
     observation sizes (``AgentConfig.message_code_given_listeners``: its message decoder reads them)."""
+    given = config.agent.message_code_given_listeners  # only then the whole team's layouts are needed
+
+    def listener_dims(j: int) -> list[int] | None:
+        return [layouts[i].own_obs_dim for i in listeners_of(layouts, j)] if given else None
+
     return [AgentLearner(layout, config.agent, seed=agent_seed(config.seed, list(team).index(layout.name)),
-                         device=device, actor_only=True,
-                         listener_obs_dims=[layouts[i].own_obs_dim for i in listeners_of(layouts, j)])
+                         device=device, actor_only=True, listener_obs_dims=listener_dims(j))
             for j, layout in enumerate(layouts)]
 
 
