@@ -424,11 +424,13 @@ def target_checks(per_seed: list[dict[str, Any]], rss_total: float, rss_roles: d
 
 
 def git_commit() -> str:
+    """This checkout's commit; for a tree exported without .git (``git archive``), the one its COMMIT file names."""
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                               check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+        stamp = ROOT / "COMMIT"
+        return stamp.read_text().strip() if stamp.exists() else "unknown"
 
 
 CRITIC_FRAME_IDS_BYTES = 8 + 4 + 8
