@@ -59,6 +59,10 @@ CONFIGS: dict[str, list[str]] = {
                      "--no-train-agent-subtract-mean-image", "--train-agent-message-q-weight", "1"],
     # The same, with the message a code of what UAV 2 sees beyond what UAV 1 already knows (its own observation):
     # coding UAV 1's position buys the message nothing (AgentConfig.message_code_given_listeners).
+    # The messages moved by the task's dQ/dm alone, no code: with the code's loss at 10, q-weight 1 still coded UAV 1.
+    "rare_w200_qonly": ["--train-agent-reconstruction", "rare", "--train-agent-foreground-weight", "200",
+                        "--no-train-agent-subtract-mean-image", "--train-agent-message-q-weight", "1",
+                        "--train-agent-message-reconstruction", "0"],
     "rare_w200_given": ["--train-agent-reconstruction", "rare", "--train-agent-foreground-weight", "200",
                         "--no-train-agent-subtract-mean-image", "--train-agent-message-code-given-listeners"],
 }
