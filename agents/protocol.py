@@ -86,7 +86,7 @@ class AgentProtocol(ProtocolState):
         aged = bool(spec.age_dim)
         for g in self.groups:
             g.hearing = Hearing(self.peers, spec.message_dim, learner.config.message_age_steps if aged else 0,
-                                learner.config.message_hold and aged)
+                                spec.message_hold)
         self.links, self.sim_seed = self._links(spaces, settings.message_dropout)
         self.reset_seed = reset_seed
         if self.links and reset_seed is None:

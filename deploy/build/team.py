@@ -86,7 +86,7 @@ class TeamPolicy:
     def channel(self, seed: int = 0, links: Sequence[Link] = ()) -> TeamChannel:
         """The channel of an episode reset with ``seed`` through ``links`` (none: every message arrives)."""
         ages = [ag.config.message_age_steps if ag.spec.age_dim else 0 for ag in self.learners]
-        hold = [ag.config.message_hold and bool(ag.spec.age_dim) for ag in self.learners]
+        hold = [ag.spec.message_hold for ag in self.learners]  # the layout decided it (roles.agent_layout)
         return TeamChannel(self.names, self.specs, ages, EpisodeLink(links, seed), hold)
 
     def received(self, messages: Sequence[np.ndarray], zero: bool = False) -> list[np.ndarray]:
