@@ -65,6 +65,12 @@ CONFIGS: dict[str, list[str]] = {
                         "--train-agent-message-reconstruction", "0"],
     "rare_w200_given": ["--train-agent-reconstruction", "rare", "--train-agent-foreground-weight", "200",
                         "--no-train-agent-subtract-mean-image", "--train-agent-message-code-given-listeners"],
+    # rare_w200 with a longer message: its 4 numbers coded UAV 1's position (2 of them would do) and none of the
+    # person's, so room for both may leave the person in the code.
+    "rare_w200_m8": ["--train-agent-reconstruction", "rare", "--train-agent-foreground-weight", "200",
+                     "--no-train-agent-subtract-mean-image", "--train-agent-message-size", "8"],
+    "rare_w200_m16": ["--train-agent-reconstruction", "rare", "--train-agent-foreground-weight", "200",
+                      "--no-train-agent-subtract-mean-image", "--train-agent-message-size", "16"],
 }
 
 
