@@ -51,8 +51,15 @@ def figures(result: dict, mode: str = "live") -> dict:
             "messages_lost_share": s.get("messages_lost_share", 0.0)}
 
 
+def archive_name(policy: str) -> str:
+    """What a policy's evaluations are filed under: a policy file's stem; for a run folder its parent's name and
+    its own (``runs/headline/seed0`` -> ``headline_seed0``), since every bench names its seeds' folders alike."""
+    path = Path(policy)
+    return "_".join(path.parts[-2:]) if path.is_dir() else path.stem
+
+
 def measure(policy: str, args: argparse.Namespace) -> dict:
-    name = Path(policy).stem
+    name = archive_name(policy)
     where = Path(args.out) / "archive" / "resilience"
     log = where / f"{name}.log"
     by_loss, by_outage = {}, {}
