@@ -45,6 +45,7 @@ import csv
 import json
 import math
 import os
+import shlex
 import signal
 import statistics
 import subprocess
@@ -187,7 +188,7 @@ def up_command(args: argparse.Namespace, paths: SeedPaths, port: int, resume: bo
     command = [str(L2C), "up", *common, "--train-seed", str(paths.seed)]
     if args.checkpoint_every:
         command += ["--checkpoint-every", str(args.checkpoint_every)]
-    return command
+    return command + shlex.split(args.up_flags)
 
 
 def run_up(args: argparse.Namespace, paths: SeedPaths, record: dict[str, Any], port: int) -> int:
@@ -465,7 +466,8 @@ def aggregate(args: argparse.Namespace, per_seed: list[dict[str, Any]]) -> dict[
     bytes_per_step = [s["network_bytes_per_step"] for s in per_seed if s["network_bytes_per_step"] is not None]
     return {
         "bench": "headline", "runner": "l2c up", "command": " ".join([Path(sys.executable).name, *sys.argv]),
-        "commit": git_commit(), "seeds": [s["seed"] for s in per_seed], "steps": args.steps,
+        "commit": git_commit(), "up_flags": args.up_flags, "seeds": [s["seed"] for s in per_seed],
+        "steps": args.steps,
         "eval_every": args.eval_every, "eval_episodes": args.final_episodes,
         "in_run_eval_episodes": args.eval_episodes or "l2c up's default",
         "final_success_rate_per_seed": [s["final_live"]["success_rate"] for s in per_seed],
@@ -507,8 +509,9 @@ def fmt(value: Any, spec: str = "") -> str:
 
 def markdown(result: dict[str, Any]) -> str:
     sizes = result["image_sizes"] or {}
+    variant = f" with `{result['up_flags']}`" if result.get("up_flags") else ""
     lines = [
-        "# Headline: `l2c up` from the cameras, preset `default`, on "
+        f"# Headline: `l2c up` from the cameras, preset `default`{variant}, on "
         f"{len(result['seeds'])} seed(s)", "",
         f"Commit `{result['commit']}`, runner `{result['runner']}`, {result['steps']:,} env steps per seed, "
         f"in-run evaluations every {result['eval_every']:,} env steps ({result['in_run_eval_episodes']} episodes), "
@@ -581,7 +584,13 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--max-attempts", type=int, default=3,
                         help="l2c up parts per seed before giving up (a failed part is resumed)")
     parser.add_argument("--out", default=str(ROOT / "bench" / "results"), help="folder of headline.json|md")
+    parser.add_argument("--up-flags", default="",
+                        help="more l2c up flags for a variant of the default, one string (e.g. "
+                             "'--train-message-dropout 0.3'); given to each seed's first part, which its run "
+                             "folder's config keeps for a resumed one. The headline itself is the default's: none")
     args = parser.parse_args()
+    if args.up_flags and Path(args.out).resolve() == (ROOT / "bench" / "results").resolve():
+        parser.error("--up-flags makes a variant, not the headline: give it its own --out (and --runs-dir)")
     if args.eval_every <= 0 or args.steps < args.eval_every:
         parser.error("need 0 < --eval-every <= --steps: the curve and the targets come from in-run evaluations")
     return args

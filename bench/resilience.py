@@ -64,11 +64,11 @@ def measure(policy: str, args: argparse.Namespace) -> dict:
     log = where / f"{name}.log"
     by_loss, by_outage = {}, {}
     commands = []
-    for p in LOSSES:
+    for p in args.losses:
         flags = ["--messages", "live"] + (["--message-loss", str(p)] if p else [])
         by_loss[str(p)] = figures(evaluate(policy, flags, where / f"{name}_loss{p}.json", args.episodes, log))
         commands.append(f"l2c eval {policy} --episodes {args.episodes} {' '.join(flags)}")
-    for s in OUTAGES:
+    for s in args.outages:
         flags = ["--messages", "live", "--message-outage", str(s)]
         by_outage[str(s)] = figures(evaluate(policy, flags, where / f"{name}_outage{s}.json", args.episodes, log))
         commands.append(f"l2c eval {policy} --episodes {args.episodes} {' '.join(flags)}")
@@ -96,6 +96,9 @@ def main() -> None:
     p.add_argument("--policies", nargs="+", required=True, help="policies or run folders to measure")
     p.add_argument("--episodes", type=int, default=100, help="evaluation episodes per condition")
     p.add_argument("--label", default="baseline", help="what these policies are (the JSON's key)")
+    p.add_argument("--losses", type=float, nargs="+", default=list(LOSSES),
+                   help="message-loss probabilities to evaluate at (0: no loss, the live figure)")
+    p.add_argument("--outages", type=int, nargs="*", default=list(OUTAGES), help="outage lengths in steps")
     p.add_argument("--out", default=str(RESULTS), help="results folder (resilience.json; archive/resilience/)")
     args = p.parse_args()
     runs = [measure(policy, args) for policy in args.policies]
