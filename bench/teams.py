@@ -1,0 +1,159 @@
+"""Teams bench: the city task with K seekers and M observers, from the cameras, through ``l2c up`` (issue 30).
+
+For each team shape (``k2_m2``: two seekers, two observers) it runs the headline bench's runner
+(``bench/headline.py``: the installed ``l2c up`` with the commands' defaults, one run folder per seed, RSS sampled,
+the final checkpoints evaluated on ``--final-episodes`` fixed episodes with the messages live and zeroed) with
+``--up-flags "--sim-seekers K --sim-observers M"``, each shape in a folder of its own under ``--runs-dir``. The
+headline runner resumes an interrupted seed and skips a finished one, so rerunning the same command goes on where
+it stopped.
+
+It writes ``<out>/teams.json`` (one object per shape: per-seed final success live and zeroed, first env steps to
+>= 90% in the in-run evaluations, network bytes per env step, the largest RSS of a run's processes together, env
+steps/s, the commands) and ``<out>/teams.md``, and ends by printing one line of JSON.
+
+    MUJOCO_GL=egl .venv/bin/python bench/teams.py --shapes k2_m2 k1_m2 --seeds 0 1 2 --steps 100000
+
+Targets (issue 30, each shape, every seed): >= 90% within 100k env steps on 100 fixed evaluation episodes, and the
+messages zeroed at least 40 points lower.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGET_SUCCESS = 0.90
+TARGET_STEPS = 100_000
+TARGET_ZERO_MESSAGE_GAP = 0.40
+
+
+def parse_shape(shape: str) -> tuple[int, int]:
+    """``k2_m2`` -> (2, 2); ValueError for anything else."""
+    match = re.fullmatch(r"k(\d+)_m(\d+)", shape)
+    if not match or int(match[1]) < 1 or int(match[2]) < 1:
+        raise ValueError(f"team shape {shape!r}: write it k<seekers>_m<observers>, each >= 1 (e.g. k2_m2)")
+    return int(match[1]), int(match[2])
+
+
+def headline_command(shape: str, args: argparse.Namespace) -> list[str]:
+    seekers, observers = parse_shape(shape)
+    runs = Path(args.runs_dir) / shape
+    command = [sys.executable, str(ROOT / "bench" / "headline.py"), "--seeds", *map(str, args.seeds),
+               "--steps", str(args.steps), "--eval-every", str(args.eval_every),
+               "--final-episodes", str(args.final_episodes), "--runs-dir", str(runs),
+               "--out", str(runs.with_name(f"{shape}-out")),
+               "--up-flags", f"--sim-seekers {seekers} --sim-observers {observers}"]
+    if args.eval_episodes:
+        command += ["--eval-episodes", str(args.eval_episodes)]
+    if args.checkpoint_every:
+        command += ["--checkpoint-every", str(args.checkpoint_every)]
+    return command
+
+
+def shape_figures(shape: str, headline: dict[str, Any], command: list[str]) -> dict[str, Any]:
+    """The issue's figures of one shape from its headline.json, with the targets judged."""
+    live = headline["final_success_rate_per_seed"]
+    zero = headline["final_success_rate_zero_messages_per_seed"]
+    first = headline["first_env_steps_to_90pct_per_seed"]
+    seekers, observers = parse_shape(shape)
+    gaps = [round(a - b, 4) for a, b in zip(live, zero, strict=True)]
+    return {
+        "seekers": seekers, "observers": observers, "seeds": headline["seeds"], "steps": headline["steps"],
+        "final_success_rate_per_seed": live, "final_success_rate_ci95_per_seed":
+            headline["final_success_rate_ci95_per_seed"],
+        "final_success_rate_pooled": headline["final_success_rate_pooled"],
+        "final_success_rate_zero_messages_per_seed": zero,
+        "first_env_steps_to_90pct_per_seed": first,
+        "network_bytes_per_step": headline["network_bytes_per_step"],
+        "network_bytes_per_step_per_seed": headline["network_bytes_per_step_per_seed"],
+        "rss_mb_total_max": headline["rss_mb_total_max"], "rss_mb_max_per_role": headline["rss_mb_max_per_role"],
+        "env_steps_per_s_per_seed": headline["env_steps_per_s_per_seed"],
+        "eval_curves": [s["eval_curve"] for s in headline["per_seed"]],
+        "commit": headline["commit"], "command": " ".join(command),
+        "up_commands": [c for s in headline["per_seed"] for c in s["up_commands"]],
+        "final_eval_commands": [s["final_eval_command"] for s in headline["per_seed"]],
+        "targets": [
+            {"target": f"every seed >= {TARGET_SUCCESS:.0%} within {TARGET_STEPS:,} env steps (in-run)",
+             "figure": first, "pass": all(s is not None and s <= TARGET_STEPS for s in first)},
+            {"target": f"every seed >= {TARGET_SUCCESS:.0%} in the final evaluation", "figure": live,
+             "pass": all(x >= TARGET_SUCCESS for x in live)},
+            {"target": f"messages zeroed >= {TARGET_ZERO_MESSAGE_GAP * 100:.0f} points lower (every seed)",
+             "figure": gaps, "pass": all(g >= TARGET_ZERO_MESSAGE_GAP for g in gaps)},
+        ],
+    }
+
+
+def markdown(result: dict[str, Any]) -> str:
+    lines = ["# Teams: K seekers and M observers from the cameras through `l2c up` (issue 30)", "",
+             "```", result["command"], "```", ""]
+    for shape, f in result["shapes"].items():
+        lines += [f"## `{shape}`: {f['seekers']} seeker(s), {f['observers']} observer(s)", "",
+                  f"Commit `{f['commit']}`, {f['steps']:,} env steps per seed; the runner's command:", "",
+                  "```", f["command"], "```", "",
+                  "| seed | final success [Wilson 95%] | messages zeroed | first >= 90% at (in-run) | env steps/s |",
+                  "|---|---|---|---|---|"]
+        for i, seed in enumerate(f["seeds"]):
+            low, high = f["final_success_rate_ci95_per_seed"][i]
+            first = f["first_env_steps_to_90pct_per_seed"][i]
+            lines.append(f"| {seed} | {f['final_success_rate_per_seed'][i]:.2f} [{low:.3f}-{high:.3f}] "
+                         f"| {f['final_success_rate_zero_messages_per_seed'][i]:.2f} "
+                         f"| {'never' if first is None else f'{first:,}'} | {f['env_steps_per_s_per_seed'][i]} |")
+        lines += ["", f"Network {f['network_bytes_per_step']} B per env step (median of the seeds); largest RSS of a "
+                  f"run's processes together {f['rss_mb_total_max']:,.0f} MB.", "",
+                  "| target | figure | pass |", "|---|---|---|"]
+        lines += [f"| {t['target']} | {t['figure']} | {'yes' if t['pass'] else 'no'} |" for t in f["targets"]]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--shapes", nargs="+", default=["k2_m2", "k1_m2"], help="team shapes, k<seekers>_m<observers>")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--steps", type=int, default=TARGET_STEPS, help="env steps of each run (l2c up --steps)")
+    p.add_argument("--eval-every", type=int, default=10_000, help="in-run evaluations (l2c up --eval-every)")
+    p.add_argument("--eval-episodes", type=int, default=0, help="episodes of each in-run evaluation (0: l2c up's)")
+    p.add_argument("--checkpoint-every", type=int, default=0,
+                   help="l2c up --checkpoint-every (0: its default); must divide --eval-every")
+    p.add_argument("--final-episodes", type=int, default=100, help="fixed episodes of each final evaluation")
+    p.add_argument("--runs-dir", default=str(ROOT / "runs" / "teams"), help="<runs-dir>/<shape>/seed<S> per run")
+    p.add_argument("--out", default=str(ROOT / "bench" / "results"), help="folder of teams.json|md")
+    args = p.parse_args()
+    for shape in args.shapes:
+        try:
+            parse_shape(shape)
+        except ValueError as e:
+            p.error(str(e))
+    result: dict[str, Any] = {"bench": "teams", "command": " ".join([Path(sys.executable).name, *sys.argv]),
+                              "shapes": {}}
+    for shape in args.shapes:
+        command = headline_command(shape, args)
+        print(f"[teams] {shape}: {' '.join(command)}", file=sys.stderr, flush=True)
+        code = subprocess.run(command).returncode
+        if code != 0:
+            print(f"[teams] {shape}: the headline runner exited with {code}; rerun to resume", file=sys.stderr)
+            return code
+        out = Path(args.runs_dir) / f"{shape}-out" / "headline.json"
+        result["shapes"][shape] = shape_figures(shape, json.loads(out.read_text()), command)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "teams.json").write_text(json.dumps(result, indent=1) + "\n")
+    (out_dir / "teams.md").write_text(markdown(result))
+    line = {"bench": "teams"}
+    for shape, f in result["shapes"].items():
+        line[shape] = {k: f[k] for k in ("final_success_rate_per_seed", "final_success_rate_zero_messages_per_seed",
+                                         "first_env_steps_to_90pct_per_seed", "network_bytes_per_step",
+                                         "rss_mb_total_max", "env_steps_per_s_per_seed")}
+    print(json.dumps(line))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
