@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -75,7 +76,7 @@ def shape_figures(shape: str, headline: dict[str, Any], command: list[str]) -> d
         "rss_mb_total_max": headline["rss_mb_total_max"], "rss_mb_max_per_role": headline["rss_mb_max_per_role"],
         "env_steps_per_s_per_seed": headline["env_steps_per_s_per_seed"],
         "eval_curves": [s["eval_curve"] for s in headline["per_seed"]],
-        "commit": headline["commit"], "command": " ".join(command),
+        "commit": headline["commit"], "command": shlex.join(command),
         "up_commands": [c for s in headline["per_seed"] for c in s["up_commands"]],
         "final_eval_commands": [s["final_eval_command"] for s in headline["per_seed"]],
         "targets": [
@@ -131,11 +132,11 @@ def main() -> int:
             parse_shape(shape)
         except ValueError as e:
             p.error(str(e))
-    result: dict[str, Any] = {"bench": "teams", "command": " ".join([Path(sys.executable).name, *sys.argv]),
+    result: dict[str, Any] = {"bench": "teams", "command": shlex.join([Path(sys.executable).name, *sys.argv]),
                               "shapes": {}}
     for shape in args.shapes:
         command = headline_command(shape, args)
-        print(f"[teams] {shape}: {' '.join(command)}", file=sys.stderr, flush=True)
+        print(f"[teams] {shape}: {shlex.join(command)}", file=sys.stderr, flush=True)
         code = subprocess.run(command).returncode
         if code != 0:
             print(f"[teams] {shape}: the headline runner exited with {code}; rerun to resume", file=sys.stderr)
