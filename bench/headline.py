@@ -465,7 +465,7 @@ def aggregate(args: argparse.Namespace, per_seed: list[dict[str, Any]]) -> dict[
     rss_total = max((s["rss_mb_total_max"] for s in per_seed), default=0.0)
     bytes_per_step = [s["network_bytes_per_step"] for s in per_seed if s["network_bytes_per_step"] is not None]
     return {
-        "bench": "headline", "runner": "l2c up", "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "bench": "headline", "runner": "l2c up", "command": shlex.join([Path(sys.executable).name, *sys.argv]),
         "commit": git_commit(), "up_flags": args.up_flags, "seeds": [s["seed"] for s in per_seed],
         "steps": args.steps,
         "eval_every": args.eval_every, "eval_episodes": args.final_episodes,
