@@ -165,7 +165,9 @@ def aggregate(args: argparse.Namespace) -> dict:
     import matplotlib.pyplot as plt
 
     results = Path(args.out)
-    runs = [json.loads(p.read_text()) for p in sorted((results / "archive").glob("learn_cities_*_s*.json"))]
+    # Only the bench's own finished records: other runs' records share the archive (e.g. the home-city run's).
+    runs = [r for p in sorted((results / "archive").glob("learn_cities_*_s*.json"))
+            if (r := json.loads(p.read_text())).get("finished") and "final" in r]
     base_path = results / "archive" / "learn_cities_baseline.json"
     base = json.loads(base_path.read_text()) if base_path.exists() else None
     summary: dict = {"bench": "learn_cities", "heldout_layout_seeds": parse_cities(args.heldout),
