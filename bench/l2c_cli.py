@@ -1,5 +1,6 @@
 """The CLI a user runs, from a bench: ``python -m deploy.cli ARGS`` of this checkout, in a subprocess, its output
-appended to a log file, a failure ending the bench with the log's name."""
+appended to a log file, a failure ending the bench with the log's name. The subprocess dies with the bench (a
+bench killed mid-run must not leave a trainer behind that goes on writing into the run folder it resumes)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,9 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from deploy.orchestrate.supervisor import die_with_parent  # noqa: E402
 
 
 def run_l2c(*args: str, log: Path) -> list[str]:
@@ -18,7 +22,8 @@ def run_l2c(*args: str, log: Path) -> list[str]:
         err.write(f"\n$ l2c {' '.join(args)}\n")
         err.flush()
         done = subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=err, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                              stderr=err, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                              preexec_fn=die_with_parent)
     with log.open("a") as out:
         out.write(done.stdout)
     if done.returncode != 0:

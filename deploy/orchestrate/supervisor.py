@@ -45,7 +45,7 @@ _HINTS = (("Address already in use", "another process holds the port: choose ano
           ("checkpoint", "move the named checkpoint away, or start a new --run"))
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
+def die_with_parent() -> None:  # runs in the child between fork and exec
     if sys.platform.startswith("linux"):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
@@ -125,7 +125,7 @@ class Supervisor:
         with open(role.log_path, "ab") as out:
             with exec_follows():  # the fork that preexec_fn needs is followed by exec: no session is shared
                 role.process = subprocess.Popen(role.argv, stdout=out, stderr=subprocess.STDOUT, env=self.env,
-                                                start_new_session=True, preexec_fn=_die_with_parent)
+                                                start_new_session=True, preexec_fn=die_with_parent)
         role.started = time.monotonic()
         log.info("started %s (pid %d), log: %s", role.name, role.process.pid, role.log_path)
 
