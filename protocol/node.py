@@ -55,7 +55,6 @@ FINAL_REPORT_LINGER_S = 0.2
 """How long a node waits after its final traffic report before closing its session (one TX flush)."""
 
 
-
 def _exit_after(seconds: float, name: str) -> None:
     time.sleep(seconds)
     log.error("%s still running %.0f s after the stop signal; exiting now", name, seconds)
@@ -123,8 +122,8 @@ class NodeRuntime:
             except Exception:
                 log.debug("final traffic report failed", exc_info=True)
             else:
-                # A put queues the sample; the session closed right after it could drop it unsent (seen: 1 in
-                # ~7 runs of tests/test_up_e2e.py lost an agent's final counts). Give the queue time to go out.
+                # A put queues the sample; the session closed right after it could drop it unsent (seen: 2 of
+                # 8 runs of tests/test_up_e2e.py lost an agent's final counts). Give the queue time to go out.
                 time.sleep(FINAL_REPORT_LINGER_S)
 
     def _undeclare_token(self) -> None:
