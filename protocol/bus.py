@@ -262,9 +262,12 @@ class Inbox(_Reading[M]):
         self.meter = meter
         self.per_key = per_key
         self.maxsize = maxsize
-        # A C queue (put and get ~0.6 us, against ~11 us for queue.Queue, whose Python condition variables also
-        # make every wake-up of a waiting node cost more); the bounds are kept by the counts beside it.
-        self._queue: queue.SimpleQueue[Received[M]] = queue.SimpleQueue()
+        # Not queue.SimpleQueue, though it is faster (~1 us a message against ~6): a signal that comes while
+        # CPython 3.11's SimpleQueue.get(timeout=...) waits, and whose handler returns after the deadline, makes it
+        # wait again with a negative timeout, that is forever. A node's main loop got its SIGTERM there and hung
+        # until the supervisor killed it, final traffic report unsent (tests/test_protocol_bus.py shows the case).
+        # The bounds are kept by the counts beside it.
+        self._queue: queue.Queue[Received[M]] = queue.Queue()
         self._queued: Counter[str] = Counter()
         self._queued_total = 0
         self._queued_lock = threading.Lock()
@@ -419,7 +422,7 @@ class PullInbox(_Reading[M]):
         self.bad = bad
         self.run = run
         self.capacity = capacity
-        self._woken: queue.SimpleQueue[tuple[_PulledStream, zenoh.Sample]] = queue.SimpleQueue()
+        self._woken: queue.Queue[tuple[_PulledStream, zenoh.Sample]] = queue.Queue()  # not SimpleQueue: see Inbox
         self._streams: list[_PulledStream] = []
         self._pulled: list[_PulledStream] = []
         self._turn = 0

@@ -51,9 +51,6 @@ STOP_GRACE_S = 60.0
 """A role still running this long after SIGTERM/SIGINT/SIGHUP exits at once (longer than the supervisor's own
 30 s before its SIGKILL, so under ``l2c up`` the supervisor decides)."""
 
-FINAL_REPORT_LINGER_S = 0.2
-"""How long a node waits after its final traffic report before closing its session (one TX flush)."""
-
 
 def _exit_after(seconds: float, name: str) -> None:
     time.sleep(seconds)
@@ -121,10 +118,6 @@ class NodeRuntime:
                 self.publish_traffic(*self._last_metrics_head)
             except Exception:
                 log.debug("final traffic report failed", exc_info=True)
-            else:
-                # A put queues the sample; the session closed right after it could drop it unsent (seen: 2 of
-                # 8 runs of tests/test_up_e2e.py lost an agent's final counts). Give the queue time to go out.
-                time.sleep(FINAL_REPORT_LINGER_S)
 
     def _undeclare_token(self) -> None:
         if self._token is not None:

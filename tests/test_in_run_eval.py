@@ -155,3 +155,28 @@ def test_a_run_written_before_saves_were_kept_still_loads_its_newest_pair_of_one
                         {"learner": learners[agent], "transitions": transitions, "gradients_applied": 30})
     team = load_team(folder)
     assert team.env_steps == 6_043 and team.details["transitions"] == {"uav1": 6_055, "uav2": 6_043}
+
+
+def test_an_evaluation_dies_with_the_thread_that_started_it(tmp_path: Path) -> None:
+    # PR_SET_PDEATHSIG fires when the thread that forked the child ends (on Linux), so a thread standing in for the
+    # supervisor shows what its exit does: the evaluation gets SIGTERM instead of running on, orphaned.
+    import signal
+    import sys
+    import threading
+
+    import pytest
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("PR_SET_PDEATHSIG is Linux's")
+    folder, learners = up_folder(tmp_path)
+    for agent in TEAM:
+        agent_saves(folder, learners, agent, 5_000, 25)
+    evaluator = UpEvaluator(folder, TEAM, every=5_000, episodes=200, seed=1)
+    supervisor = threading.Thread(target=evaluator.poll, kwargs={"env_steps": 5_010})
+    supervisor.start()
+    supervisor.join()
+    assert evaluator.process is not None
+    try:
+        assert evaluator.process.wait(timeout=60) == -signal.SIGTERM
+    finally:
+        evaluator.process.kill()  # only if it still runs: the check failed

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
 
@@ -191,6 +192,31 @@ def test_a_pulled_inbox_wakes_for_a_message_after_idling_and_undeclares_while_wa
     inbox.undeclare()
     assert time.monotonic() - began < 2.0 and not any(t.is_alive() for t in waiters)
     publisher.put(_observation(9, "uav2"))  # nobody listens now: nothing breaks
+
+
+@pytest.mark.parametrize("inbox_kind", INBOXES)
+def test_a_signal_whose_handler_outlasts_a_timed_get_does_not_make_it_wait_forever(sessions, inbox_kind) -> None:
+    # A node's main loop waits in get(timeout=0.2) when its SIGTERM comes. CPython 3.11's SimpleQueue, once a handler
+    # returned after the deadline, waited on with a negative timeout: forever, until the supervisor's SIGKILL (its
+    # final traffic report lost). Here the handler sleeps past the deadline; a message 5 s later ends a hung get.
+    sender, receiver = sessions
+    inbox = inbox_kind(receiver, keys.stream_wildcard(RUN, keys.STATE), StateMessage, BadInputLog("t"), RUN)
+    publisher = MeteredPublisher(sender, keys.data_key(RUN, keys.STATE, "uav1"))
+    assert publisher.wait_matched(10)
+    rescue = threading.Timer(5.0, publisher.put, args=(
+        StateMessage(run=RUN, sender="sim", episode=0, step=1, vector=np.ones(12, np.float32)),))
+    previous = signal.signal(signal.SIGUSR1, lambda *_: time.sleep(0.3))
+    try:
+        rescue.start()
+        threading.Timer(0.1, signal.pthread_kill, args=(threading.main_thread().ident, signal.SIGUSR1)).start()
+        began = time.monotonic()
+        got = inbox.get(timeout=0.2)
+        waited = time.monotonic() - began
+    finally:
+        rescue.cancel()
+        signal.signal(signal.SIGUSR1, previous)
+    assert got is None and 0.35 < waited < 2.0, f"got {got}, after {waited:.2f} s"
+    inbox.undeclare()
 
 
 def test_a_pulled_inbox_closes_promptly_with_its_channel_full(sessions) -> None:

@@ -24,7 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from common.checkpoint import kept_checkpoints, link_or_copy
-from deploy.orchestrate.supervisor import ROLE_ENV
+from deploy.orchestrate.supervisor import ROLE_ENV, die_with_parent
+from protocol.bus import exec_follows
 
 log = logging.getLogger("l2c.up")
 
@@ -139,8 +140,11 @@ class UpEvaluator:
         if self.record_every and len(self.history) % self.record_every == 0:
             command += ["--video", str(self.folder / "videos"), "--record", "1"]
         env = {**os.environ, **ROLE_ENV}
-        with open(self.folder / "logs" / "eval.log", "a") as logfile:
-            self.process = subprocess.Popen(command, stdout=logfile, stderr=subprocess.STDOUT, env=env)
+        # It dies with the supervisor (PR_SET_PDEATHSIG), like the roles: a supervisor that exits mid-evaluation
+        # (a second stop signal, its grace spent) once left this child running on its own.
+        with open(self.folder / "logs" / "eval.log", "a") as logfile, exec_follows():
+            self.process = subprocess.Popen(command, stdout=logfile, stderr=subprocess.STDOUT, env=env,
+                                            preexec_fn=die_with_parent)
 
     def _release(self) -> None:
         if self._held is not None:
