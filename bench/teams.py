@@ -105,6 +105,11 @@ def markdown(result: dict[str, Any]) -> str:
             lines.append(f"| {seed} | {f['final_success_rate_per_seed'][i]:.2f} [{low:.3f}-{high:.3f}] "
                          f"| {f['final_success_rate_zero_messages_per_seed'][i]:.2f} "
                          f"| {'never' if first is None else f'{first:,}'} | {f['env_steps_per_s_per_seed'][i]} |")
+        lines += ["", "In-run evaluations (success live / zeroed at env steps):", ""]
+        for seed, curve in zip(f["seeds"], f["eval_curves"], strict=True):
+            points = ", ".join(f"{p['env_step']:,}: {p['success_rate']:.2f} / {p['success_rate_zero_messages']:.2f}"
+                               for p in curve)
+            lines.append(f"- seed {seed}: {points or 'none'}")
         lines += ["", f"Network {f['network_bytes_per_step']} B per env step (median of the seeds); largest RSS of a "
                   f"run's processes together {f['rss_mb_total_max']:,.0f} MB.", "",
                   "| target | figure | pass |", "|---|---|---|"]
