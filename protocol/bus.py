@@ -262,11 +262,8 @@ class Inbox(_Reading[M]):
         self.meter = meter
         self.per_key = per_key
         self.maxsize = maxsize
-        # Not queue.SimpleQueue, though it is faster (~1 us a message against ~6): a signal that comes while
-        # CPython 3.11's SimpleQueue.get(timeout=...) waits, and whose handler returns after the deadline, makes it
-        # wait again with a negative timeout, that is forever. A node's main loop got its SIGTERM there and hung
-        # until the supervisor killed it, final traffic report unsent (tests/test_protocol_bus.py shows the case).
-        # The bounds are kept by the counts beside it.
+        # Not SimpleQueue (faster): its timed get waits forever once a signal handler outlasts the deadline (CPython
+        # 3.11; docs/architecture.md, tests/test_protocol_bus.py). The bounds are kept by the counts beside it.
         self._queue: queue.Queue[Received[M]] = queue.Queue()
         self._queued: Counter[str] = Counter()
         self._queued_total = 0
