@@ -507,6 +507,13 @@ def fmt(value: Any, spec: str = "") -> str:
     return format(value, spec)
 
 
+def curve_points(curve: list[dict[str, Any]], wall: bool = True) -> str:
+    """In-run evaluations as ``5,000: 0.20 / 0.05 (209 s), ...`` (success live / zeroed at env steps)."""
+    return ", ".join(f"{p['env_step']:,}: {fmt(p['success_rate'], '.2f')} / "
+                     f"{fmt(p['success_rate_zero_messages'], '.2f')}" + (f" ({p['wall_s']:.0f} s)" if wall else "")
+                     for p in curve) or "none"
+
+
 def markdown(result: dict[str, Any]) -> str:
     sizes = result["image_sizes"] or {}
     variant = f" with `{result['up_flags']}`" if result.get("up_flags") else ""
@@ -536,10 +543,7 @@ def markdown(result: dict[str, Any]) -> str:
               f"{zero['ci95'][0]:.3f}-{zero['ci95'][1]:.3f}.", "",
               "In-run evaluations (success live / zeroed at env steps, wall s):", ""]
     for s in result["per_seed"]:
-        points = ", ".join(f"{p['env_step']:,}: {fmt(p['success_rate'], '.2f')} / "
-                           f"{fmt(p['success_rate_zero_messages'], '.2f')} ({p['wall_s']:.0f} s)"
-                           for p in s["eval_curve"])
-        lines.append(f"- seed {s['seed']}{' (resumed)' if s['resumed'] else ''}: {points or 'none'}")
+        lines.append(f"- seed {s['seed']}{' (resumed)' if s['resumed'] else ''}: {curve_points(s['eval_curve'])}")
     lines += ["", "RSS max per role (MB, VmRSS sampled every second): "
               + ", ".join(f"{role} {mb:,.0f}" for role, mb in result["rss_mb_max_per_role"].items())
               + f"; all processes together {result['rss_mb_total_max']:,.0f} (without the in-run evaluation "

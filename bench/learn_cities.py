@@ -55,15 +55,15 @@ CONFIGS: dict[str, list[str]] = {
     "default": [],
     # Reconstruction weighted on the rare pixels of each image (agents/reconstruction.py), no mean image
     # subtracted: nothing in it is one city's (probe: 0.42 m on held-out cities, 0.34 m at home).
-    "rare_w200": RARE_W200,
+    "rare_w200": [*RARE_W200],
     # The same, with the critic's dQ/dm moving the messages beside their code of what UAV 2 sees: trained on
     # random cities, rare_w200's messages coded UAV 1's position, which UAV 1 knows (learn_cities.md).
     "rare_w200_q1": [*RARE_W200, "--train-agent-message-q-weight", "1"],
-    # The same, with the message a code of what UAV 2 sees beyond what UAV 1 already knows (its own observation):
-    # coding UAV 1's position buys the message nothing (AgentConfig.message_code_given_listeners).
     # The messages moved by the task's dQ/dm alone, no code: with the code's loss at 10, q-weight 1 still coded UAV 1.
     "rare_w200_qonly": [*RARE_W200, "--train-agent-message-q-weight", "1",
                         "--train-agent-message-reconstruction", "0"],
+    # The same, with the message a code of what UAV 2 sees beyond what UAV 1 already knows (its own observation):
+    # coding UAV 1's position buys the message nothing (AgentConfig.message_code_given_listeners).
     "rare_w200_given": [*RARE_W200, "--train-agent-message-code-given-listeners"],
     # rare_w200 with a longer message: its 4 numbers coded UAV 1's position (2 of them would do) and none of the
     # person's, so room for both may leave the person in the code.

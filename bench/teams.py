@@ -29,6 +29,10 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.headline import curve_points  # noqa: E402
+
 TARGET_SUCCESS = 0.90
 TARGET_STEPS = 100_000
 TARGET_ZERO_MESSAGE_GAP = 0.40
@@ -106,10 +110,8 @@ def markdown(result: dict[str, Any]) -> str:
                          f"| {f['final_success_rate_zero_messages_per_seed'][i]:.2f} "
                          f"| {'never' if first is None else f'{first:,}'} | {f['env_steps_per_s_per_seed'][i]} |")
         lines += ["", "In-run evaluations (success live / zeroed at env steps):", ""]
-        for seed, curve in zip(f["seeds"], f["eval_curves"], strict=True):
-            points = ", ".join(f"{p['env_step']:,}: {p['success_rate']:.2f} / {p['success_rate_zero_messages']:.2f}"
-                               for p in curve)
-            lines.append(f"- seed {seed}: {points or 'none'}")
+        lines += [f"- seed {seed}: {curve_points(curve, wall=False)}"
+                  for seed, curve in zip(f["seeds"], f["eval_curves"], strict=True)]
         lines += ["", f"Network {f['network_bytes_per_step']} B per env step (median of the seeds); largest RSS of a "
                   f"run's processes together {f['rss_mb_total_max']:,.0f} MB.", "",
                   "| target | figure | pass |", "|---|---|---|"]
