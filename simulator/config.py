@@ -22,6 +22,7 @@ PRESET_IMAGE_SIZES: dict[str, dict[str, int]] = {
 }
 PRESETS = tuple(PRESET_IMAGE_SIZES)
 REWARDS = ("shaped", "paper", "potential")
+PROGRESS_DISTANCES = ("mean", "closest")
 OBSERVATIONS = ("camera", "ground_truth")
 RENDER_MODES = (None, "rgb_array")
 MAX_IMAGE_SIDE = 1024
@@ -104,6 +105,14 @@ class SimConfig:
     observers: int = 1
     """Observers M: UAVs hovering at uav2_altitude_m with a down camera, message only (an empty action), named
     uav(K+1) .. uav(K+M). With M > 1 each sees its own tile of the top view's square (0: seekers alone)."""
+    seekers_see_seekers: bool = True
+    """With K > 1, each seeker's state vector ends with where the other seekers are: their x, y relative to it
+    (metres, world frame, newest step; 2 (K - 1) numbers after its stacked states), as a team sharing positions
+    has them; its camera sees another seeker only ahead. One seeker: nothing is added."""
+    progress_distance: Literal["mean", "closest"] = "mean"
+    """Whose approach the step reward pays: 'mean', the seekers' mean distance to the person, so each seeker is paid
+    for its own approach and none is left to idle or wander; 'closest', the closest seeker's (the team distance that
+    success and failure are judged on). One seeker: the same."""
     success_radius_m: float = 3.0
     """Success when a seeker (UAV 1) is within this horizontal distance of the person, metres."""
     failure_radius_m: float = 30.0
@@ -184,8 +193,11 @@ class SimConfig:
             _bad("reward", self.reward, f"one of {REWARDS}")
         if self.render_mode not in RENDER_MODES:
             _bad("render_mode", self.render_mode, f"one of {RENDER_MODES}")
-        if not isinstance(self.random_cities, bool):
-            _bad("random_cities", self.random_cities, "true or false")
+        if self.progress_distance not in PROGRESS_DISTANCES:
+            _bad("progress_distance", self.progress_distance, f"one of {PROGRESS_DISTANCES}")
+        for name in ("random_cities", "seekers_see_seekers"):
+            if not isinstance(getattr(self, name), bool):
+                _bad(name, getattr(self, name), "true or false")
         for name in ("seed", "layout_seed"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:

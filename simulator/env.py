@@ -3,16 +3,18 @@
 Agents (``SimConfig.agent_names``): the seekers uav1 .. uavK (low, actuated: normalised forward speed and yaw
 rate), then the observers uav(K+1) .. uav(K+M) (hovering, empty action). The default team, one of each, is uav1
 and uav2, the task as it always was. Messages between them are the learning framework's business, not the env's.
-Rewards are the team reward, the same for every agent, from the team distance: the closest seeker's distance to
-the person. Success when any seeker comes within the success radius; failure when the closest is beyond the
-failure radius or any seeker touches an obstacle or another seeker (collision ``uav``). Episode logic lives in
+Rewards are the team reward, the same for every agent. Success when any seeker comes within the success radius of
+the person; failure when the closest is beyond the failure radius or any seeker touches an obstacle or another
+seeker (collision ``uav``). The step reward pays the approach of the seekers' mean distance to the person
+(``SimConfig.progress_distance``; one seeker: its own). Episode logic lives in
 `rewards.py`, physics in `world.py`, images in `cameras.py`; this module only wires them to the PettingZoo API.
 
 Observations (channels first; stacks are ordered oldest first, newest last):
 - observation="camera": a seeker {"image": (3, H, W) uint8 grayscale front frames t-2, t-1, t; "state": (36,)
-  float32 states t-2, t-1, t}, an observer {"image": (3, H, W) uint8 RGB view down, image up = world +y}, of its
+  float32 states t-2, t-1, t, then with K > 1 the other seekers' x, y relative to it, newest step (2 (K - 1) more;
+  ``SimConfig.seekers_see_seekers``)}, an observer {"image": (3, H, W) uint8 RGB view down, image up = world +y}, of its
   own part of the area when there are several (``SimConfig.observer_views``).
-- observation="ground_truth" (nothing is rendered): a seeker (36,) float32 stacked states; an observer
+- observation="ground_truth" (nothing is rendered): a seeker the same "state" vector alone; an observer
   (2 + 2K,) float32 = person x, y and every seeker's x, y in the world frame, metres, not normalised (the
   intersection spans about +-12 m); with several observers the person's x, y are zeros for an observer whose
   view does not hold the person (one observer is told it wherever it is, as UAV 2 always was).
@@ -72,14 +74,18 @@ class UrbanSearchEnv(ParallelEnv):
         self._tops = [np.zeros((3, c.top_height, c.top_width), dtype=np.uint8) for _ in self.observers]
         self._step = 0
         self._distance = 0.0
+        self._progress = 0.0  # the distance whose approach the step reward pays (progress_distance)
+        self._sees_seekers = c.seekers_see_seekers and k > 1
 
     # -- spaces -----------------------------------------------------------------------
     def _make_observation_spaces(self) -> dict[str, spaces.Space]:
         c = self.config
         k = c.seekers
 
+        others = 2 * (k - 1) if c.seekers_see_seekers else 0
+
         def state() -> spaces.Box:
-            return spaces.Box(-np.inf, np.inf, shape=(STACK * STATE_DIM,), dtype=np.float32)
+            return spaces.Box(-np.inf, np.inf, shape=(STACK * STATE_DIM + others,), dtype=np.float32)
 
         if c.observation == "ground_truth":
             return {**{a: state() for a in c.seeker_names},
@@ -157,7 +163,7 @@ class UrbanSearchEnv(ParallelEnv):
         self.world.reset(uav_xy, uav_yaw, person_xy, person_yaw)
         self.agents = list(self.possible_agents)
         self._step = 0
-        self._distance = self.world.distance()
+        self._set_distances()
         for i in range(len(self.seekers)):
             self._states[i] = self.world.uav_state(i).vector()
         if self.config.observation == "camera":
@@ -172,9 +178,10 @@ class UrbanSearchEnv(ParallelEnv):
             return {}, {}, {}, {}, {}
         collision = self.world.step_team([self._command(actions.get(a)) for a in self.seekers])
         self._step += 1
-        previous, self._distance = self._distance, self.world.distance()
+        previous = self._progress
+        self._set_distances()
         outcome = judge(self.config, self._distance, collision, self._step)
-        reward = team_reward(self.config, previous, self._distance, outcome)
+        reward = team_reward(self.config, previous, self._progress, outcome)
 
         self._states[:, :-1] = self._states[:, 1:]
         for i in range(len(self.seekers)):
@@ -195,6 +202,13 @@ class UrbanSearchEnv(ParallelEnv):
         if outcome.terminated or outcome.truncated:
             self.agents = []
         return observations, rewards, terminations, truncations, infos
+
+    def _set_distances(self) -> None:
+        """The team distance (the closest seeker's, for success and failure) and the one the reward pays."""
+        distances = self.world.distances()
+        self._distance = min(distances)
+        mean = self.config.progress_distance == "mean"
+        self._progress = sum(distances) / len(distances) if mean else self._distance
 
     def _command(self, action: np.ndarray | None) -> tuple[float, float]:
         """Scale a seeker's normalised action; a missing or non-finite one means hover."""
@@ -259,15 +273,25 @@ class UrbanSearchEnv(ParallelEnv):
             seekers = [float(v) for i in range(len(self.seekers)) for v in self.world.uav_xy(i)]
             told = len(self.observers) == 1  # one observer is told where the person is, wherever it is
             return {
-                **{a: self._states[i].reshape(-1).copy() for i, a in enumerate(self.seekers)},
+                **{a: self._seeker_state(i) for i, a in enumerate(self.seekers)},
                 **{a: np.array([*(person if told or self.person_in_view(j) else (0.0, 0.0)), *seekers],
                                dtype=np.float32) for j, a in enumerate(self.observers)},
             }
         return {
-            **{a: {IMAGE: self._frames[i].copy(), STATE: self._states[i].reshape(-1).copy()}
+            **{a: {IMAGE: self._frames[i].copy(), STATE: self._seeker_state(i)}
                for i, a in enumerate(self.seekers)},
             **{a: {IMAGE: self._tops[j]} for j, a in enumerate(self.observers)},
         }
+
+    def _seeker_state(self, i: int) -> np.ndarray:
+        """Seeker ``i``'s state vector: its stacked states, then (``seekers_see_seekers``, K > 1) the others' x, y
+        relative to it at the newest step."""
+        stacked = self._states[i].reshape(-1)
+        if not self._sees_seekers:
+            return stacked.copy()
+        here = self._states[i, -1, :2]
+        others = [self._states[j, -1, :2] - here for j in range(len(self.seekers)) if j != i]
+        return np.concatenate([stacked, *others]).astype(np.float32)
 
     def _info(self, outcome: Outcome, collision: str | None) -> dict[str, Any]:
         return {"distance": self._distance, "success": outcome.success, "collision": collision,

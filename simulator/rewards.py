@@ -61,7 +61,8 @@ def judge(config: SimConfig, distance_m: float, collision: str | None, step: int
 
 def team_reward(config: SimConfig, previous_distance_m: float, distance_m: float,
                 outcome: Outcome) -> float:
-    """Reward of one decision step, shared by both agents."""
+    """Reward of one decision step, shared by every agent; the two distances are the ones whose approach it pays
+    (``SimConfig.progress_distance``: the seekers' mean, or the closest seeker's)."""
     reward = -config.time_penalty
     if config.reward == "paper":
         if distance_m < previous_distance_m - CLOSER_EPS_M:

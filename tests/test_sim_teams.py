@@ -56,10 +56,10 @@ def test_a_team_of_two_seekers_and_two_observers_steps(observation):
             assert env.action_space(observer).shape == (0,)
         if observation == "camera":
             assert env.observation_space("uav2")["image"].shape == (3, 48, 96)
-            assert env.observation_space("uav2")["state"].shape == (36,)
+            assert env.observation_space("uav2")["state"].shape == (36 + 2,)  # and where the other seeker is
             assert env.observation_space("uav4")["image"].shape == (3, 96, 96)
         else:
-            assert env.observation_space("uav2").shape == (36,)
+            assert env.observation_space("uav2").shape == (36 + 2,)
             assert env.observation_space("uav3").shape == (2 + 2 * 2,)
         assert env.state_space.shape == (2 * 12 + 2 + 3 * 2 + 1,)
         parallel_api_test(env, num_cycles=30)
@@ -68,9 +68,9 @@ def test_a_team_of_two_seekers_and_two_observers_steps(observation):
         assert len(set(rewards.values())) == 1  # the team reward
         state = obs["uav1"] if observation == "ground_truth" else obs["uav1"]["state"]
         other = obs["uav2"] if observation == "ground_truth" else obs["uav2"]["state"]
-        np.testing.assert_array_equal(state[-12:], env.world.uav_state(0).vector())
-        np.testing.assert_array_equal(other[-12:], env.world.uav_state(1).vector())
-        assert np.linalg.norm(state[-12:][3:5]) > np.linalg.norm(other[-12:][3:5])  # uav1 flies, uav2 hovers
+        np.testing.assert_array_equal(state[24:36], env.world.uav_state(0).vector())
+        np.testing.assert_array_equal(other[24:36], env.world.uav_state(1).vector())
+        assert np.linalg.norm(state[27:29]) > np.linalg.norm(other[27:29])  # uav1 flies, uav2 hovers
         assert env.state().shape == env.state_space.shape
     finally:
         env.close()
@@ -143,3 +143,68 @@ def test_drawn_seekers_start_apart_and_away_from_the_person():
         xy = [env.world.uav_xy(i) for i in range(4)]
         assert min(env.world.distances()) >= config.min_start_distance_m
         assert min(np.hypot(*(a - b)) for i, a in enumerate(xy) for b in xy[i + 1:]) >= 2 * config.spawn_clearance_m
+
+
+@pytest.mark.parametrize("observation", ["camera", "ground_truth"])
+def test_each_seeker_knows_where_the_others_are(observation):
+    seekers = UrbanSearchEnv(SimConfig(seekers=3, observers=1, observation=observation))
+    alone = UrbanSearchEnv(SimConfig(seekers=3, observers=1, observation=observation, seekers_see_seekers=False))
+    try:
+        start = {"uav_xy": [(-8.0, 0.0), (0.0, -9.0), (7.0, 0.0)], "uav_yaw": [0.0, 0.0, 0.0], "person_xy": (0.0, 9.0)}
+        for env in (seekers, alone):
+            env.reset(seed=3, options=start)
+        go = {"uav1": np.array([1.0, 0.0], np.float32), "uav2": HOVER, "uav3": HOVER}
+        obs = seekers.step(go)[0]
+        bare = alone.step(go)[0]
+        for i, name in enumerate(("uav1", "uav2", "uav3")):
+            state = obs[name] if observation == "ground_truth" else obs[name]["state"]
+            without = bare[name] if observation == "ground_truth" else bare[name]["state"]
+            assert state.shape == (36 + 4,) and without.shape == (36,)
+            np.testing.assert_array_equal(state[:36], without)  # the same stacked states, then the others
+            here = seekers.world.uav_xy(i)
+            others = [seekers.world.uav_xy(j) - here for j in range(3) if j != i]
+            np.testing.assert_allclose(state[36:], np.concatenate(others), atol=1e-5)
+    finally:
+        seekers.close()
+        alone.close()
+
+
+@pytest.mark.parametrize("progress", ["mean", "closest"])
+def test_the_reward_pays_the_chosen_distance(progress):
+    config = SimConfig(seekers=2, observers=1, observation="ground_truth", progress_distance=progress)
+    env = UrbanSearchEnv(config)
+    # uav2 is the closer; uav1 flies towards the person while uav2 hovers.
+    env.reset(seed=0, options={"uav_xy": [(-12.0, 0.0), (0.0, -6.0)], "uav_yaw": [0.0, 0.0],
+                               "person_xy": (0.0, 0.0)})
+    before = env.world.distances()
+    _, rewards, *_ = env.step({"uav1": np.array([1.0, 0.0], np.float32), "uav2": HOVER})
+    after = env.world.distances()
+    assert after[0] < before[0] - 0.05 and abs(after[1] - before[1]) < 0.05
+    paid = np.mean(before) - np.mean(after) if progress == "mean" else min(before) - min(after)
+    assert rewards["uav1"] == pytest.approx(config.shaped_reward_per_m * paid - config.time_penalty)
+    if progress == "mean":
+        assert rewards["uav1"] > 0  # the far seeker's approach is paid
+    else:
+        assert rewards["uav1"] < 0.05  # only the closest seeker's approach counts
+
+
+def test_one_seeker_is_paid_and_sees_the_same_under_either_option():
+    runs = []
+    for options in ({}, {"progress_distance": "closest", "seekers_see_seekers": False}):
+        env = UrbanSearchEnv(SimConfig(observation="ground_truth", **options))
+        obs, _ = env.reset(seed=11)
+        trace = [obs["uav1"]]
+        for t in range(25):
+            obs, rewards, *_ = env.step({"uav1": np.array([1.0, 0.3 * np.sin(t)], np.float32),
+                                         "uav2": np.zeros(0, np.float32)})
+            trace += [obs["uav1"], np.array([rewards["uav1"]])]
+            if not env.agents:
+                break
+        runs.append(np.concatenate(trace))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+@pytest.mark.parametrize("field,value", [("progress_distance", "max"), ("seekers_see_seekers", 1)])
+def test_a_bad_team_option_is_refused_by_name(field, value):
+    with pytest.raises(ValueError, match=f"SimConfig.{field}="):
+        SimConfig(**{field: value})

@@ -84,7 +84,8 @@ def test_two_seekers_and_two_observers_learn_through_up_and_are_evaluated_and_fi
     for spec in team.policy.specs:
         assert spec.received_dim == (len(TEAM) - 1) * spec.message_dim > 0, spec
     assert [spec.action_dim for spec in team.policy.specs] == [2, 2, 0, 0]
-    assert [spec.vector_dim for spec in team.policy.specs] == [36, 36, 2 + 2 * 2, 2 + 2 * 2]
+    # A seeker's stacked states and the other seeker's x, y relative to it; an observer's (2 + 2K) vector.
+    assert [spec.vector_dim for spec in team.policy.specs] == [36 + 2, 36 + 2, 2 + 2 * 2, 2 + 2 * 2]
 
     video = tmp_path / "video"
     run = subprocess.run([sys.executable, "-m", "deploy.cli", "eval", str(folder), "--episodes", "2", "--video",
