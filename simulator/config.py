@@ -30,8 +30,18 @@ MAX_SEEKERS = 8
 """Most seekers of a team (``SimConfig.seekers``)."""
 MAX_OBSERVERS = 9
 """Most observers of a team (``SimConfig.observers``): their tiles are at most a 3 x 3 grid."""
+TEAM_FIELDS_ADDED_LATER: dict[str, object] = {"seekers_see_seekers": False, "progress_distance": "closest"}
+"""Task fields added after the first team runs were saved (commit ef0bf78), each with the value that gives such a run
+the task it trained on. An ``l2c up`` run saves every field, so a saved task without one predates it
+(``saved_task``); K = 1 is the same task either way."""
 EVALUATION_CITIES = range(0, 1000)
 """Layout seeds kept for evaluation: no episode under ``random_cities`` is in one of these cities."""
+
+
+def saved_task(values: dict[str, object]) -> dict[str, object]:
+    """The ``[sim]`` table of an ``l2c up`` run's config.toml, with any field it predates given the value it trained
+    with (``TEAM_FIELDS_ADDED_LATER``), so an older run's checkpoints load and resume on its own task."""
+    return {**TEAM_FIELDS_ADDED_LATER, **values}
 
 
 def drawn_city(reset_seed: int) -> int:

@@ -227,6 +227,21 @@ def test_an_up_run_folder_written_before_the_split_still_loads(tmp_path: Path) -
     assert saved_up_config(tmp_path / "config.toml") == UpConfig(run="old", steps=9, eval_seed=77)
 
 
+def test_an_up_team_run_saved_before_the_seekers_shared_positions_keeps_its_task(tmp_path: Path) -> None:
+    from deploy.orchestrate.up_config import UpConfig, saved_up_config
+    from simulator.config import SimConfig
+
+    team = UpConfig(run="old", sim=SimConfig(seekers=2, observers=2))
+    text = dump_toml(team)
+    old = text.replace("\nseekers_see_seekers = true\n", "\n").replace('\nprogress_distance = "mean"\n', "\n")
+    assert "seekers_see_seekers" not in old and "progress_distance" not in old
+    (tmp_path / "config.toml").write_text(old)
+    sim = saved_up_config(tmp_path / "config.toml").sim
+    assert (sim.seekers, sim.seekers_see_seekers, sim.progress_distance) == (2, False, "closest")
+    (tmp_path / "config.toml").write_text(text)  # a run saved since: its own settings
+    assert saved_up_config(tmp_path / "config.toml") == team
+
+
 SERIAL_FIELDS_OF_THEN = ('env = "simulator:parallel_env"\nenv_kwargs = "{}"\ntotal_steps = 100000\neval_every = 5000\n'
                          'eval_episodes = 100\neval_seed = 77\neval_zero_messages = true\nlog_every = 1000\n'
                          'run_dir = "runs/train"\ncheckpoint_every = 25000\nresume = false\nprogress = true\n')

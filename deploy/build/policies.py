@@ -26,7 +26,7 @@ from deploy.build.env_adapter import describe_agent, make_env_factory
 from deploy.build.learn_config import LearnConfig, split_saved
 from deploy.build.team import TeamPolicy
 from deploy.config import build, load_toml
-from simulator.config import SimConfig
+from simulator.config import SimConfig, saved_task
 
 
 @dataclass
@@ -145,7 +145,7 @@ def _load_up(run_dir: Path, require_consistent: bool, device: torch.device, step
         raise FileNotFoundError(f"{run_dir}/config.toml is missing: not an l2c up run folder")
     saved = load_toml(run_dir / "config.toml")  # l2c up's UpConfig: only its team, task and learning are read here
     learning, _ = split_saved(saved.get("train", {}))  # runs written before the split kept serial fields there
-    sim = build(SimConfig, saved.get("sim", {}), "sim.")
+    sim = build(SimConfig, saved_task(saved.get("sim", {})), "sim.")
     team = list(saved.get("team") or sim.agent_names)
     train = build(LearnConfig, learning, "train.")
     folder = run_dir / "checkpoints"

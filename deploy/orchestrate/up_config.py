@@ -14,7 +14,7 @@ from deploy.build.role_config import RoleConfig, refuse_serial_only
 from deploy.config import build, load_toml
 from protocol import keys
 from protocol.bus import BusConfig
-from simulator.config import SimConfig
+from simulator.config import SimConfig, saved_task
 
 
 def _up_bus() -> BusConfig:
@@ -115,12 +115,12 @@ class UpConfig:
 def saved_up_config(path: Path) -> UpConfig:
     """A run folder's config.toml. Runs written before the learning settings were split from the serial run's kept
     l2c train's fields in [train] too: those are dropped (l2c up never read them), and its train.eval_seed is
-    the run's eval_seed."""
+    the run's eval_seed. A task field the run predates gets the value it trained with (``saved_task``)."""
     values = load_toml(path)
     learning, serial_only = split_saved(values.get("train", {}))
     if "eval_seed" in serial_only:
         values.setdefault("eval_seed", serial_only["eval_seed"])
-    return build(UpConfig, {**values, "train": learning})
+    return build(UpConfig, {**values, "sim": saved_task(values.get("sim", {})), "train": learning})
 
 
 RESUME_MAY_CHANGE = frozenset({"steps", "resume", "run", "runs_dir", "port", "max_restarts", "status_every_s",
