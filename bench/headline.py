@@ -537,6 +537,9 @@ def markdown(result: dict[str, Any]) -> str:
             f"| {fmt(s['first_env_steps_to_90pct'], ',')} | {fmt(s['wall_s_to_90pct'])} "
             f"({fmt(s['wall_s_to_90pct_known'])}) | {fmt(s['env_steps_per_s'])} | {fmt(s['network_bytes_per_step'])} "
             f"| {s['rss_mb_total_max']:,.0f} | {sum(s['unheard_messages'].values())} |")
+    if any(s["resumed"] for s in result["per_seed"]):
+        lines += ["", "A resumed seed's env steps/s and network B/step are its last sitting's: l2c up reports on "
+                  "one sitting (a sitting of a few steps gives a rate that says nothing of the run)."]
     live, zero = result["final_success_rate_pooled"], result["final_success_rate_zero_messages_pooled"]
     lines += ["", f"Pooled: {live['successes']}/{live['episodes']} live, Wilson {live['ci95'][0]:.3f}-"
               f"{live['ci95'][1]:.3f}; {zero['successes']}/{zero['episodes']} messages zeroed, Wilson "
