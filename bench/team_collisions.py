@@ -4,7 +4,9 @@ A team of K seekers fails as soon as any one of them touches an obstacle or anot
 trained team's fixed evaluation episodes (the seeds ``l2c eval`` uses, messages live, in process) and records for
 each episode its outcome, the seeker(s) in the ending contact, whether that seeker was then the closest to the
 person, and how far each seeker flew and ended from the person. It tells a seeker left idle or wandering (far from
-the person at the end after flying a long way) from one that crashes on its way.
+the person at the end after flying a long way) from one that crashes on its way. Who touched is the world's own record
+(``World.touching_seekers``, over every physics step of the last decision); where two seekers touch something in
+the same decision and one of them is the closest, the episode counts for the closest.
 
     MUJOCO_GL=egl .venv/bin/python bench/team_collisions.py runs/teams/k2_m2/seed0 --episodes 100
 
@@ -33,20 +35,6 @@ from deploy.cli.evaluate import EvalConfig  # noqa: E402
 from deploy.report import evaluation  # noqa: E402
 
 
-def seekers_in_contact(world: Any) -> list[int]:
-    """The seekers (team order) whose hull touches something at the world's current contacts."""
-    bodies = {seeker.body: i for i, seeker in enumerate(world.seekers)}
-    contact, found = world.data.contact, set()
-    for c in range(world.data.ncon):
-        if contact.dist[c] > 0.0:
-            continue
-        for geom in (int(contact.geom1[c]), int(contact.geom2[c])):
-            body = int(world.model.geom_bodyid[geom])
-            if body in bodies:
-                found.add(bodies[body])
-    return sorted(found)
-
-
 def play(env: Any, team: Any, seed: int) -> dict[str, Any]:
     """One live episode; where each seeker went and, if it ended in a collision, who touched."""
     positions: list[np.ndarray] = []
@@ -61,9 +49,7 @@ def play(env: Any, team: Any, seed: int) -> dict[str, Any]:
     track = np.array(positions)
     flown = np.linalg.norm(np.diff(track, axis=0), axis=2).sum(axis=0) if len(track) > 1 else np.zeros(track.shape[1])
     end = distances[-1]
-    touching = seekers_in_contact(env.world) if result.collision else []
-    if result.collision == "uav" and not touching:
-        touching = list(range(len(end)))  # the contact was inside the decision's physics steps: both touched
+    touching = list(env.world.touching_seekers) if result.collision else []  # over the last decision's physics
     closest = int(np.argmin(end))
     return {"seed": seed, "reason": result.reason, "collision": result.collision, "length": result.length,
             "touching": touching, "closest_at_end": closest, "closest_touched": closest in touching,
@@ -83,6 +69,7 @@ def summarize(episodes: list[dict[str, Any]]) -> dict[str, Any]:
         "city_collisions": len(city),
         "city_collisions_by_the_closest_seeker": sum(e["closest_touched"] for e in city),
         "city_collisions_by_another_seeker": sum(bool(e["touching"]) and not e["closest_touched"] for e in city),
+        "city_collisions_unattributed": sum(not e["touching"] for e in city),
         "seeker_collisions": sum(e["collision"] == "uav" for e in episodes),
         "other_seekers_end_distance_m_median": round(float(np.median(far)), 2) if far else None,
         "other_seekers_ending_beyond_15m": sum(d > 15.0 for d in far),
@@ -94,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run", help="an l2c up or l2c train run folder (or a policy file) of a team of seekers")
     parser.add_argument("--episodes", type=int, default=100, help="fixed evaluation episodes (l2c eval's seeds)")
     parser.add_argument("--seed", type=int, default=EvalConfig.seed,
-                        help="first index of the evaluation set, as l2c eval --seed (the same default)")
+                        help="first index of the evaluation set, as l2c eval --seed (the same default: the episodes "
+                             "of the runners' final evaluations)")
     parser.add_argument("--out", type=Path, default=None, help="write each episode and the summary here (JSON lines)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)

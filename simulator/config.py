@@ -30,18 +30,23 @@ MAX_SEEKERS = 8
 """Most seekers of a team (``SimConfig.seekers``)."""
 MAX_OBSERVERS = 9
 """Most observers of a team (``SimConfig.observers``): their tiles are at most a 3 x 3 grid."""
-TEAM_FIELDS_ADDED_LATER: dict[str, object] = {"seekers_see_seekers": False, "progress_distance": "closest"}
-"""Task fields added after the first team runs were saved (commit ef0bf78), each with the value that gives such a run
-the task it trained on. An ``l2c up`` run saves every field, so a saved task without one predates it
-(``saved_task``); K = 1 is the same task either way."""
+TASK_FIELDS_ADDED_LATER: dict[str, object] = {"seekers_see_seekers": False, "progress_distance": "closest"}
+"""Task fields added after runs had saved their task (commit ef0bf78), each with the value that gives such a run the
+task it trained on (``saved_task``); K = 1 is the same task either way. A field added from now on goes here too,
+with the value that reproduces the runs saved before it."""
 EVALUATION_CITIES = range(0, 1000)
 """Layout seeds kept for evaluation: no episode under ``random_cities`` is in one of these cities."""
 
 
 def saved_task(values: dict[str, object]) -> dict[str, object]:
-    """The ``[sim]`` table of an ``l2c up`` run's config.toml, with any field it predates given the value it trained
-    with (``TEAM_FIELDS_ADDED_LATER``), so an older run's checkpoints load and resume on its own task."""
-    return {**TEAM_FIELDS_ADDED_LATER, **values}
+    """A task table (``[sim]``) read back from a run's file (its config.toml, its roles/sim.toml). A run writes every
+    field, so a table that lacks only fields of ``TASK_FIELDS_ADDED_LATER`` was written before they existed: they get
+    the values that run trained with, and its checkpoints load and resume on its own task. A table that leaves out
+    other fields too (one a user wrote) keeps the defaults."""
+    missing = {f.name for f in fields(SimConfig)} - set(values)
+    if missing and missing <= set(TASK_FIELDS_ADDED_LATER):
+        return {**{name: TASK_FIELDS_ADDED_LATER[name] for name in missing}, **values}
+    return dict(values)
 
 
 def drawn_city(reset_seed: int) -> int:
@@ -134,7 +139,8 @@ class SimConfig:
     time_penalty: float = 0.05
     """Subtracted from the reward on every decision step (paper: 0.05)."""
     closer_reward: float = 1.0
-    """reward='paper' only: reward for a step that brings the closest seeker (UAV 1) closer (paper: +1)."""
+    """reward='paper' only: reward for a step that shortens the distance progress_distance names (one seeker: UAV
+    1's to the person) (paper: +1)."""
     shaped_reward_per_m: float = 3.0
     """reward='shaped' only: reward per metre of decrease in distance (3/m: ~+1 per step at full speed)."""
     shaping_discount: float = 0.95

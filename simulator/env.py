@@ -10,10 +10,10 @@ seeker (collision ``uav``). The step reward pays the approach of the seekers' me
 `rewards.py`, physics in `world.py`, images in `cameras.py`; this module only wires them to the PettingZoo API.
 
 Observations (channels first; stacks are ordered oldest first, newest last):
-- observation="camera": a seeker {"image": (3, H, W) uint8 grayscale front frames t-2, t-1, t; "state": (36,)
-  float32 states t-2, t-1, t, then with K > 1 the other seekers' x, y relative to it, newest step (2 (K - 1) more;
-  ``SimConfig.seekers_see_seekers``)}, an observer {"image": (3, H, W) uint8 RGB view down, image up = world +y}, of its
-  own part of the area when there are several (``SimConfig.observer_views``).
+- observation="camera": a seeker {"image": (3, H, W) uint8 grayscale front frames t-2, t-1, t; "state":
+  (36 + 2 (K - 1),) float32 states t-2, t-1, t, then the other seekers' x, y relative to it at t
+  (``SimConfig.seekers_see_seekers``; off or K = 1: (36,))}, an observer {"image": (3, H, W) uint8 RGB view
+  down, image up = world +y}, of its own part of the area when there are several (``SimConfig.observer_views``).
 - observation="ground_truth" (nothing is rendered): a seeker the same "state" vector alone; an observer
   (2 + 2K,) float32 = person x, y and every seeker's x, y in the world frame, metres, not normalised (the
   intersection spans about +-12 m); with several observers the person's x, y are zeros for an observer whose

@@ -73,7 +73,9 @@ class World:
         self.geom_kind[self.model.geom("person_body").id] = "person"
         for seeker in self.seekers:  # what one seeker is to another
             self.geom_kind[seeker.geom] = UAV_KIND
-        self._hulls = {seeker.geom for seeker in self.seekers}
+        self._hulls = {seeker.geom: i for i, seeker in enumerate(self.seekers)}  # hull geom id -> seeker index
+        self.touching_seekers: list[int] = []
+        """The seekers (team order) that touched an obstacle or another seeker during the last decision."""
         self.person_xy = np.zeros(2)
         self.layout_seed = config.layout_seed
         """The city shown now (``set_city`` changes it)."""
@@ -118,6 +120,7 @@ class World:
               person_yaw: float) -> None:
         """Place the seekers (``uav_xy``: (2,) for one, (K, 2) for K; ``uav_yaw`` a number or K of them) and the
         person, at rest."""
+        self.touching_seekers = []
         seekers_xy = np.asarray(uav_xy, dtype=np.float64).reshape(-1, 2)
         yaws = [float(y) for y in np.atleast_1d(np.asarray(uav_yaw, dtype=np.float64))]
         if len(seekers_xy) != len(self.seekers) or len(yaws) != len(self.seekers):
@@ -159,6 +162,7 @@ class World:
         if len(commands) != len(self.seekers):
             raise ValueError(f"{len(self.seekers)} seekers need as many commands, got {len(commands)}")
         touched: set[str] = set()
+        seekers: set[int] = set()
         dt = self.config.physics_timestep_s
         data = self.data
         wrenches = [data.xfrc_applied[s.body] for s in self.seekers]
@@ -171,17 +175,20 @@ class World:
                 wrench[3:6] = moment
             mujoco.mj_step(self.model, data)
             if data.ncon:
-                touched |= self._touching()
+                touched |= self._touching(seekers)
         # mj_step leaves kinematics and contacts at the state before its
         # integration; one forward pass makes cameras and contacts current.
         mujoco.mj_forward(self.model, self.data)
-        touched |= self._touching()
+        touched |= self._touching(seekers)
+        self.touching_seekers = sorted(seekers)
         for kind in _PRIORITY:
             if kind in touched:
                 return kind
         return None
 
-    def _touching(self) -> set[str]:
+    def _touching(self, seekers: set[int]) -> set[str]:
+        """The kinds a seeker's hull touches now; the seekers that touch an obstacle or another seeker are added to
+        ``seekers``."""
         kinds: set[str] = set()
         contact = self.data.contact
         hulls = self._hulls
@@ -193,8 +200,11 @@ class World:
                 other = g1
             else:
                 continue
-            if contact.dist[i] <= 0.0 and self.geom_kind[other]:
-                kinds.add(self.geom_kind[other])
+            kind = self.geom_kind[other]
+            if contact.dist[i] <= 0.0 and kind:
+                kinds.add(kind)
+                if kind != "person":
+                    seekers.update(hulls[g] for g in (g1, g2) if g in hulls)
         return kinds
 
     def uav_xy(self, seeker: int = 0) -> np.ndarray:

@@ -133,6 +133,20 @@ def test_seekers_collide_with_each_other():
         if not env.agents:
             break
     assert infos["uav1"]["reason"] == "collision" and infos["uav1"]["collision"] == "uav"
+    assert env.world.touching_seekers == [0, 1]
+
+
+def test_the_world_says_which_seeker_touched_the_city():
+    env = UrbanSearchEnv(SimConfig(seekers=2, observers=0, observation="ground_truth"))
+    env.reset(seed=0, options={"uav_xy": [(-8.0, 0.0), (8.0, 0.0)], "uav_yaw": [0.0, np.pi / 2],
+                               "person_xy": (0.0, -4.0)})
+    assert env.world.touching_seekers == []
+    for _ in range(60):  # uav2 flies north off the road into whatever stands there; uav1 hovers
+        _, _, _, _, infos = env.step({"uav1": HOVER, "uav2": np.array([1.0, 0.0], np.float32)})
+        if not env.agents:
+            break
+    assert infos["uav1"]["reason"] == "collision" and infos["uav1"]["collision"] not in (None, "uav")
+    assert env.world.touching_seekers == [1]
 
 
 def test_drawn_seekers_start_apart_and_away_from_the_person():
@@ -208,3 +222,56 @@ def test_one_seeker_is_paid_and_sees_the_same_under_either_option():
 def test_a_bad_team_option_is_refused_by_name(field, value):
     with pytest.raises(ValueError, match=f"SimConfig.{field}="):
         SimConfig(**{field: value})
+
+
+# SimConfig's fields when runs first saved their task whole (before commit ef0bf78); every field since is in
+# TASK_FIELDS_ADDED_LATER with the value that reproduces those runs.
+FIELDS_BEFORE_EF0BF78 = (
+    "seed preset front_height front_width top_height top_width render_height render_width observation reward "
+    "render_mode max_episode_steps message_loss message_outage physics_timestep_s physics_steps_per_decision "
+    "max_speed_mps max_yaw_rate_rad_s uav1_altitude_m uav1_mass_kg front_fovy_deg uav2_altitude_m "
+    "top_view_half_extent_m seekers observers success_radius_m failure_radius_m success_reward failure_reward "
+    "time_penalty closer_reward shaped_reward_per_m shaping_discount min_start_distance_m spawn_arm_length_m "
+    "spawn_clearance_m layout_seed random_cities road_width_m sidewalk_width_m block_extent_m buildings_per_block "
+    "building_min_height_m building_max_height_m n_cars car_length_m car_width_m car_height_m n_signs n_poles "
+    "person_radius_m person_height_m person_rgb").split()
+
+
+def test_every_task_field_added_since_runs_saved_their_task_says_what_those_runs_had():
+    from dataclasses import fields
+
+    from simulator.config import TASK_FIELDS_ADDED_LATER
+
+    added = {f.name for f in fields(SimConfig)} - set(FIELDS_BEFORE_EF0BF78)
+    assert added == set(TASK_FIELDS_ADDED_LATER)
+    SimConfig(**TASK_FIELDS_ADDED_LATER)  # valid values
+
+
+def test_a_saved_task_lacking_only_later_fields_is_the_older_task_and_a_partial_one_keeps_the_defaults():
+    from dataclasses import asdict
+
+    from simulator.config import saved_task
+
+    whole = {k: v for k, v in asdict(SimConfig(seekers=2)).items() if k not in ("seekers_see_seekers",
+                                                                                 "progress_distance")}
+    older = SimConfig(**saved_task(whole))
+    assert (older.seekers, older.seekers_see_seekers, older.progress_distance) == (2, False, "closest")
+    written = SimConfig(**saved_task({"seekers": 2, "observers": 2}))  # a table a user wrote: the defaults
+    assert (written.seekers_see_seekers, written.progress_distance) == (True, "mean")
+    assert saved_task(asdict(SimConfig(seekers=2))) == asdict(SimConfig(seekers=2))  # a run saved since
+
+
+def test_l2c_sim_reruns_an_older_runs_role_file_on_its_own_task(tmp_path):
+    from dataclasses import asdict
+
+    from deploy import cli
+    from deploy.config import dump_toml
+    from simulator.node import SimNodeConfig
+
+    text = dump_toml(SimNodeConfig(sim=SimConfig(seekers=2, observers=2)))
+    older = text.replace("\nseekers_see_seekers = true\n", "\n").replace('\nprogress_distance = "mean"\n', "\n")
+    assert older != text and "progress_distance" not in older
+    (tmp_path / "sim.toml").write_text(older)
+    _, config = cli.command_config(["sim", "--config", str(tmp_path / "sim.toml")])
+    assert (config.sim.seekers, config.sim.seekers_see_seekers, config.sim.progress_distance) == (2, False, "closest")
+    assert asdict(config.sim)["observers"] == 2

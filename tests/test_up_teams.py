@@ -111,3 +111,12 @@ def test_two_seekers_and_two_observers_learn_through_up_and_are_evaluated_and_fi
     other = subprocess.run([sys.executable, "-m", "deploy.cli", "eval", str(folder), "--episodes", "1",
                             "--sim-seekers", "1"], capture_output=True, text=True, timeout=240)
     assert other.returncode == 2 and "team shape it was trained with" in other.stderr, other.stderr[-2000:]
+
+    # The run's saved task is read as written: without the two fields of ef0bf78 it is the older task (36 state
+    # numbers a seeker), which this run's checkpoints (38) do not fit.
+    saved = (folder / "config.toml").read_text()
+    older = saved.replace("\nseekers_see_seekers = true\n", "\n").replace('\nprogress_distance = "mean"\n', "\n")
+    assert older != saved
+    (folder / "config.toml").write_text(older)
+    with pytest.raises(RuntimeError, match="size mismatch"):
+        load_team(folder)
