@@ -96,7 +96,10 @@ def shape_figures(shape: str, headline: dict[str, Any], command: list[str]) -> d
 
 def markdown(result: dict[str, Any]) -> str:
     lines = ["# Teams: K seekers and M observers from the cameras through `l2c up` (issue 30)", "",
-             "```", result["command"], "```", ""]
+             "```", *result.get("earlier_commands", []), result["command"], "```", ""]
+    if result.get("earlier_commands"):
+        lines += ["The last command wrote its shapes over the earlier file's (`--merge`); each shape below names "
+                  "its own runner command.", ""]
     for shape, f in result["shapes"].items():
         lines += [f"## `{shape}`: {f['seekers']} seeker(s), {f['observers']} observer(s)", "",
                   f"Commit `{f['commit']}`, {f['steps']:,} env steps per seed; the runner's command:", "",
@@ -133,6 +136,8 @@ def main() -> int:
     p.add_argument("--final-episodes", type=int, default=100, help="fixed episodes of each final evaluation")
     p.add_argument("--runs-dir", default=str(ROOT / "runs" / "teams"), help="<runs-dir>/<shape>/seed<S> per run")
     p.add_argument("--out", default=str(ROOT / "bench" / "results"), help="folder of teams.json|md")
+    p.add_argument("--merge", action="store_true",
+                   help="keep the shapes of an existing <out>/teams.json that --shapes does not name")
     args = p.parse_args()
     for shape in args.shapes:
         try:
@@ -141,6 +146,11 @@ def main() -> int:
             p.error(str(e))
     result: dict[str, Any] = {"bench": "teams", "command": shlex.join([Path(sys.executable).name, *sys.argv]),
                               "shapes": {}}
+    earlier = Path(args.out) / "teams.json"
+    if args.merge and earlier.exists():
+        before = json.loads(earlier.read_text())
+        result["earlier_commands"] = [*before.get("earlier_commands", []), before["command"]]
+        result["shapes"] = {k: v for k, v in before["shapes"].items() if k not in args.shapes}
     for shape in args.shapes:
         command = headline_command(shape, args)
         print(f"[teams] {shape}: {shlex.join(command)}", file=sys.stderr, flush=True)
