@@ -82,8 +82,10 @@ def _step_messages(t: int, rng: np.random.Generator, epoch: int) -> list[object]
                                         sender="sim", **head)]
     for layout in LAYOUTS:
         action = np.zeros(0, np.float32) if start else rng.uniform(-1, 1, layout.ext_action_dim).astype(np.float32)
-        out.append(ObservationMessage(observation=rng.normal(size=layout.obs_dim).astype(np.float32),
-                                      previous_action=action, sender=layout.name, **head))
+        # The state part anything finite; the heard messages tanh outputs, in [-1, 1] as the critic requires.
+        observation = np.concatenate([rng.normal(size=layout.vector_dim),
+                                      rng.uniform(-1, 1, layout.obs_dim - layout.vector_dim)]).astype(np.float32)
+        out.append(ObservationMessage(observation=observation, previous_action=action, sender=layout.name, **head))
     return out
 
 
