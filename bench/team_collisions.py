@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     team = load_team(args.run)
     env = evaluation.task_env(team, {})
     try:
-        if len(getattr(getattr(env, "world", None), "seekers", [])) < 1:
+        if not hasattr(env, "world"):
             parser.error(f"{args.run}: not a team of the urban task's seekers")
         episodes = [play(env, team, seed) for seed in evaluation.evaluation_seeds(args.seed, args.episodes)]
     finally:

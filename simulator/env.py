@@ -62,6 +62,7 @@ class UrbanSearchEnv(ParallelEnv):
         self._cameras: Any = None  # simulator.cameras.Cameras, created on first render
         self._rng = np.random.default_rng(self.config.seed)
         c = self.config
+        self._sees_seekers = c.seekers_see_seekers and c.seekers > 1
         self._observation_spaces = self._make_observation_spaces()
         self._action_spaces = {
             **{a: spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32) for a in self.seekers},
@@ -75,14 +76,13 @@ class UrbanSearchEnv(ParallelEnv):
         self._step = 0
         self._distance = 0.0
         self._progress = 0.0  # the distance whose approach the step reward pays (progress_distance)
-        self._sees_seekers = c.seekers_see_seekers and k > 1
 
     # -- spaces -----------------------------------------------------------------------
     def _make_observation_spaces(self) -> dict[str, spaces.Space]:
         c = self.config
         k = c.seekers
 
-        others = 2 * (k - 1) if c.seekers_see_seekers else 0
+        others = 2 * (k - 1) if self._sees_seekers else 0
 
         def state() -> spaces.Box:
             return spaces.Box(-np.inf, np.inf, shape=(STACK * STATE_DIM + others,), dtype=np.float32)

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from older_files import written_before_the_later_task_fields
 
 from deploy import cli
 from deploy.config import ConfigError, add_arguments, build, dump_toml, field_docs, from_args, load_toml, save
@@ -233,7 +234,7 @@ def test_an_up_team_run_saved_before_the_seekers_shared_positions_keeps_its_task
 
     team = UpConfig(run="old", sim=SimConfig(seekers=2, observers=2))
     text = dump_toml(team)
-    old = text.replace("\nseekers_see_seekers = true\n", "\n").replace('\nprogress_distance = "mean"\n', "\n")
+    old = written_before_the_later_task_fields(text)
     assert "seekers_see_seekers" not in old and "progress_distance" not in old
     (tmp_path / "config.toml").write_text(old)
     sim = saved_up_config(tmp_path / "config.toml").sim

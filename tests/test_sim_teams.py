@@ -6,6 +6,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from older_files import written_before_the_later_task_fields  # noqa: E402
 from pettingzoo.test import parallel_api_test  # noqa: E402
 
 from simulator.config import MAX_OBSERVERS, MAX_SEEKERS, SimConfig  # noqa: E402
@@ -269,7 +270,7 @@ def test_l2c_sim_reruns_an_older_runs_role_file_on_its_own_task(tmp_path):
     from simulator.node import SimNodeConfig
 
     text = dump_toml(SimNodeConfig(sim=SimConfig(seekers=2, observers=2)))
-    older = text.replace("\nseekers_see_seekers = true\n", "\n").replace('\nprogress_distance = "mean"\n', "\n")
+    older = written_before_the_later_task_fields(text)
     assert older != text and "progress_distance" not in older
     (tmp_path / "sim.toml").write_text(older)
     _, config = cli.command_config(["sim", "--config", str(tmp_path / "sim.toml")])

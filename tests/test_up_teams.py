@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from older_files import written_before_the_later_task_fields
 
 from deploy.build.policies import load_team
 from deploy.config import load_toml
@@ -115,7 +116,7 @@ def test_two_seekers_and_two_observers_learn_through_up_and_are_evaluated_and_fi
     # The run's saved task is read as written: without the two fields of ef0bf78 it is the older task (36 state
     # numbers a seeker), which this run's checkpoints (38) do not fit.
     saved = (folder / "config.toml").read_text()
-    older = saved.replace("\nseekers_see_seekers = true\n", "\n").replace('\nprogress_distance = "mean"\n', "\n")
+    older = written_before_the_later_task_fields(saved)
     assert older != saved
     (folder / "config.toml").write_text(older)
     with pytest.raises(RuntimeError, match="size mismatch"):
