@@ -54,6 +54,7 @@ from protocol.schemas import (  # noqa: E402
     MetricsMessage,
     ObservationMessage,
     OutcomeMessage,
+    SpacesMessage,
 )
 
 RUN = "scale"
@@ -150,6 +151,9 @@ def ingest_bus(transitions: int, runs: Path, encode_live: bool = False) -> dict:
         epoch = time.time_ns()
         specs = [serve(fake, keys.data_key(RUN, keys.AGENT_SPEC, layout.name),
                        lambda layout=layout: _spec(layout, epoch)) for layout in LAYOUTS]
+        # Where the run is (epoch, step 0): the critic asks the simulator, never the agents (critic.node._starts).
+        specs += [serve(fake, keys.data_key(RUN, keys.SPACES, layout.name),
+                        lambda layout=layout: _spaces(layout, epoch)) for layout in LAYOUTS]
         tokens = [declare_alive(fake, RUN, Role.AGENT, a) for a in TEAM]
         tokens.append(declare_alive(fake, RUN, Role.SIM, keys.ENV_ID))
         progress = Inbox(fake, keys.data_key(RUN, keys.CRITIC_PROGRESS, "main"), CriticProgress, BadInputLog("f"),
@@ -157,7 +161,9 @@ def ingest_bus(transitions: int, runs: Path, encode_live: bool = False) -> dict:
         metrics = Inbox(fake, keys.data_key(RUN, keys.CRITIC_METRICS, "main"), MetricsMessage, BadInputLog("f"), RUN)
         pubs = {"sim": MeteredPublisher(fake, keys.data_key(RUN, keys.OUTCOME, keys.ENV_ID))}
         pubs.update({a: MeteredPublisher(fake, keys.data_key(RUN, keys.OBSERVATION, a)) for a in TEAM})
-        critic = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        (runs / "ingest").mkdir(parents=True, exist_ok=True)
+        log = open(runs / "ingest" / "critic.log", "w")  # the critic's own account, when a feed stalls
+        critic = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
         try:
             for pub in pubs.values():
                 if not pub.wait_matched(timeout=120):
@@ -178,7 +184,7 @@ def ingest_bus(transitions: int, runs: Path, encode_live: bool = False) -> dict:
                     t += 1
                 got = progress.get(timeout=60)
                 if got is None:
-                    raise RuntimeError(f"the critic stalled at step {acked}")
+                    raise RuntimeError(f"the critic stalled at step {acked}; its log: {log.name}")
                 heard = [got, *progress.drain()]
                 refused = _refused(metrics, refused)
                 acked = max([acked, *(g.message.step for g in heard)])
@@ -190,6 +196,7 @@ def ingest_bus(transitions: int, runs: Path, encode_live: bool = False) -> dict:
         finally:
             critic.terminate()
             critic.wait(timeout=60)
+            log.close()
         refused = _refused(metrics, refused)  # its final metrics count what it refused
         for closer in [*specs, *tokens, progress, metrics, *pubs.values()]:
             closer.undeclare()
@@ -207,6 +214,13 @@ def _spec(layout: AgentLayout, epoch: int) -> object:
     import dataclasses
 
     return dataclasses.replace(layout.spec_message(RUN), epoch=epoch, step=0)
+
+
+def _spaces(layout: AgentLayout, epoch: int) -> SpacesMessage:
+    """What the simulator would answer of ``layout``'s spaces: the run at step 0 of ``epoch``."""
+    shape = np.array(layout.image_shape or (), np.int64)
+    return SpacesMessage(run=RUN, sender="sim", episode=0, step=0, epoch=epoch, vector_dim=layout.vector_dim,
+                         image_shape=shape, action_dim=layout.action_dim)
 
 
 def scale(groups: int, steps: int, learning_starts: int, runs: Path) -> dict:
