@@ -94,7 +94,11 @@ def shape_figures(shape: str, headline: dict[str, Any], command: list[str]) -> d
     }
 
 
-def markdown(result: dict[str, Any]) -> str:
+HAND_WRITTEN = "## Conditions"
+"""Where teams.md's hand-written part begins: --merge carries it over from the earlier file, as it stood."""
+
+
+def markdown(result: dict[str, Any], hand_written: str = "") -> str:
     lines = ["# Teams: K seekers and M observers from the cameras through `l2c up` (issue 30)", "",
              "```", *result.get("earlier_commands", []), result["command"], "```", ""]
     if result.get("earlier_commands"):
@@ -120,7 +124,19 @@ def markdown(result: dict[str, Any]) -> str:
                   "| target | figure | pass |", "|---|---|---|"]
         lines += [f"| {t['target']} | {t['figure']} | {'yes' if t['pass'] else 'no'} |" for t in f["targets"]]
         lines.append("")
-    return "\n".join(lines)
+    return "\n".join(lines) + (hand_written and "\n" + hand_written)
+
+
+def merge_earlier(result: dict[str, Any], out: Path, shapes: list[str]) -> str:
+    """Carry into ``result`` what ``out``'s earlier teams.json holds of shapes not in ``shapes``, and its commands;
+    returns the hand-written part of the earlier teams.md ("" if none)."""
+    earlier = out / "teams.json"
+    if earlier.exists():
+        before = json.loads(earlier.read_text())
+        result["earlier_commands"] = [*before.get("earlier_commands", []), before["command"]]
+        result["shapes"] = {k: v for k, v in before["shapes"].items() if k not in shapes}
+    text = earlier.with_suffix(".md").read_text() if earlier.with_suffix(".md").exists() else ""
+    return text[text.index(HAND_WRITTEN):] if HAND_WRITTEN in text else ""
 
 
 def main() -> int:
@@ -137,7 +153,8 @@ def main() -> int:
     p.add_argument("--runs-dir", default=str(ROOT / "runs" / "teams"), help="<runs-dir>/<shape>/seed<S> per run")
     p.add_argument("--out", default=str(ROOT / "bench" / "results"), help="folder of teams.json|md")
     p.add_argument("--merge", action="store_true",
-                   help="keep the shapes of an existing <out>/teams.json that --shapes does not name")
+                   help="keep the shapes of an existing <out>/teams.json that --shapes does not name, and the "
+                   f"hand-written part of its teams.md (from '{HAND_WRITTEN}' on)")
     args = p.parse_args()
     for shape in args.shapes:
         try:
@@ -146,11 +163,7 @@ def main() -> int:
             p.error(str(e))
     result: dict[str, Any] = {"bench": "teams", "command": shlex.join([Path(sys.executable).name, *sys.argv]),
                               "shapes": {}}
-    earlier = Path(args.out) / "teams.json"
-    if args.merge and earlier.exists():
-        before = json.loads(earlier.read_text())
-        result["earlier_commands"] = [*before.get("earlier_commands", []), before["command"]]
-        result["shapes"] = {k: v for k, v in before["shapes"].items() if k not in args.shapes}
+    hand_written = merge_earlier(result, Path(args.out), args.shapes) if args.merge else ""
     for shape in args.shapes:
         command = headline_command(shape, args)
         print(f"[teams] {shape}: {shlex.join(command)}", file=sys.stderr, flush=True)
@@ -163,7 +176,7 @@ def main() -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "teams.json").write_text(json.dumps(result, indent=1) + "\n")
-    (out_dir / "teams.md").write_text(markdown(result))
+    (out_dir / "teams.md").write_text(markdown(result, hand_written))
     line = {"bench": "teams"}
     for shape, f in result["shapes"].items():
         line[shape] = {k: f[k] for k in ("final_success_rate_per_seed", "final_success_rate_zero_messages_per_seed",
