@@ -36,6 +36,13 @@ def test_a_resumed_run_keeps_its_earlier_evaluations_and_numbers_the_next_file_a
     assert evaluator.launched == 4  # the next evaluation writes eval-0005.json, overwriting none
 
 
+def test_a_late_evaluation_does_not_shift_the_later_ones_off_the_grid(tmp_path: Path) -> None:
+    write_eval(tmp_path, 1, 10_000, 0.5, 0.2)
+    write_eval(tmp_path, 2, 25_000, 0.5, 0.2)  # a resumed part's first kept set past 20,000
+    evaluator = UpEvaluator(tmp_path, ["uav1", "uav2"], every=10_000, episodes=20, seed=1)
+    assert evaluator.next_due == 30_000  # not 35,000
+
+
 # ------------------------------------------------------- the team's checkpoints of one step (issue 27)
 TEAM = ["uav1", "uav2"]
 

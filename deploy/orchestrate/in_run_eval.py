@@ -93,8 +93,11 @@ class UpEvaluator:
 
     @property
     def next_due(self) -> int:
-        """The env step the next evaluation waits for: ``every`` after the last one evaluated."""
-        return (self.history[-1]["env_step"] if self.history else 0) + self.every
+        """The env step the next evaluation waits for: the multiple of ``every`` after the last one evaluated. On the
+        grid, not ``every`` after it: one late evaluation (a resumed run's first set past its due step) would
+        otherwise shift every later one off it."""
+        last = self.history[-1]["env_step"] if self.history else 0
+        return (last // self.every + 1) * self.every
 
     def _checkpoint(self, agent: str) -> Path:
         return self.folder / "checkpoints" / f"agent-{agent}.pt"
