@@ -14,6 +14,8 @@ class Episode:
     ret: float
     length: int
     success: bool
+    reason: str | None = None
+    """Why it ended, as the simulator says (``simulator.rewards``: success, collision, ...); None: not told."""
 
 
 class EpisodeTally:
@@ -47,13 +49,14 @@ class EpisodeTally:
         """A new episode of ``stream`` begins (a reset, or a break in the data: what was in flight is dropped)."""
         self.in_flight[stream] = (0.0, 0)
 
-    def step(self, reward: float, ended: bool = False, success: bool = False, stream: int = 0) -> Episode | None:
+    def step(self, reward: float, ended: bool = False, success: bool = False, stream: int = 0,
+             reason: str | None = None) -> Episode | None:
         ret, length = self.in_flight.get(stream, (0.0, 0))
         ret, length = ret + float(reward), length + 1
         self.in_flight[stream] = (ret, length)
         if not ended:
             return None
-        episode = Episode(ret, length, bool(success))
+        episode = Episode(ret, length, bool(success), reason)
         self.episodes += 1
         self.successes += episode.success
         self.recent.append(episode)

@@ -242,3 +242,17 @@ def test_actors_at_the_critic_with_weights_every_transition_as_float32_are_the_p
         torch.testing.assert_close(mine, theirs, rtol=0, atol=0)
     for mine, theirs in zip(paper.replay.actions, at_critic.replay.actions, strict=True):
         np.testing.assert_array_equal(mine, theirs)
+
+
+def test_the_city_tasks_episodes_say_why_they_ended(tmp_path):
+    """episodes.csv's reason column, as l2c up's says it (success, collision, ...), from the serial trainer too."""
+    env_kwargs = json.dumps({"observation": "ground_truth", "max_episode_steps": 40})
+    cfg = _cfg(tmp_path, env="simulator:parallel_env", env_kwargs=env_kwargs, total_steps=200,
+               learning_starts=1000, eval_every=0, checkpoint_every=0)
+    with SerialTrainer(cfg) as tr:
+        tr.train()
+    with open(tmp_path / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) >= 200 // 40
+    assert all(row["reason"] in {"success", "too_far", "collision", "time_limit"} for row in rows), rows
+    assert all((row["reason"] == "success") == (row["success"] == "1") for row in rows)

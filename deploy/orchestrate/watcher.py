@@ -67,9 +67,9 @@ class RunWatcher:
                 return
             self.env_steps += 1
             finished = self.tally.step(outcome.reward, outcome.terminated or outcome.truncated, outcome.success,
-                                       stream=group)
+                                       stream=group, reason=outcome.reason)
             if finished is not None:
-                self._episodes.write(self.env_steps, outcome.episode, finished, outcome.reason, group)
+                self._episodes.write(self.env_steps, outcome.episode, finished, group)
 
     def on_metrics(self, message: MetricsMessage, source: str) -> None:
         """Figures of ``source`` (who sent them, as their key says: ``Received.sender``, never a field of theirs)."""

@@ -91,9 +91,9 @@ class EpisodeLog:
         self.path = Path(run_dir) / "episodes.csv"
         self.file, self.csv = _open_csv(self.path, EPISODES_COLUMNS)
 
-    def write(self, env_step: int, episode: int, finished: Episode, reason: str | None = None, group: int = 0) -> None:
+    def write(self, env_step: int, episode: int, finished: Episode, group: int = 0) -> None:
         self.csv.writerow([env_step, episode, f"{finished.ret:.3f}", finished.length, int(finished.success),
-                           reason or "", group])
+                           finished.reason or "", group])
         self.file.flush()
 
     def close(self) -> None:

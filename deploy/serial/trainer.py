@@ -200,7 +200,8 @@ class SerialTrainer:
         terminated = any(bool(v) for v in term.values())
         truncated = any(bool(v) for v in trunc.values()) or not env.agents
         success = any(bool(inf.get("success", False)) for inf in infos.values())
-        return raw, messages, reward, terminated, truncated, success
+        reason = next((inf["reason"] for inf in infos.values() if inf.get("reason")), None)  # episodes.csv's
+        return raw, messages, reward, terminated, truncated, success, reason
 
     def _reset(self) -> None:
         reset_seed = seeds.episode_seed(self.config.train.seed, self.episode)
@@ -246,7 +247,7 @@ class SerialTrainer:
             actions = [ag.act(o, self.env_step, explore=True)
                        for ag, o in zip(self.agents, self._obs, strict=True)]
             acted_on = self._obs
-        raw, messages, reward, terminated, truncated, success = self._env_step(self.env, actions)
+        raw, messages, reward, terminated, truncated, success, reason = self._env_step(self.env, actions)
         next_obs = self.team.observe(raw, self._channel.hear(messages), self._obs, store_images=True)
         image = self._image_number()
 
@@ -261,7 +262,7 @@ class SerialTrainer:
         self._critic_side(store)
         self._obs = next_obs
         self.env_step += 1
-        finished = self.tally.step(reward, terminated or truncated, success)
+        finished = self.tally.step(reward, terminated or truncated, success, reason=reason)
         if finished is not None:
             stats = {"episode": float(self.episode), "return": finished.ret, "length": float(finished.length),
                      "success": float(finished.success)}
