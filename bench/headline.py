@@ -174,8 +174,17 @@ def read_summary(folder: Path) -> dict[str, Any] | None:
 
 
 def training_done(folder: Path, steps: int) -> bool:
+    """The roles finished a run whose budget (its config's ``steps``) is at least ``steps``. "finished" is the
+    roles' word that the budget is spent; the summary's env steps are the supervisor's count of the outcomes it
+    heard, which fell 251 short of 100,000 in a run resumed on a crowded machine (and so was resumed again, in vain)."""
     summary = read_summary(folder)
-    return summary is not None and summary.get("status") == "finished" and int(summary.get("env_steps", 0)) >= steps
+    if summary is None or summary.get("status") != "finished":
+        return False
+    try:
+        budget = int(tomllib.loads((folder / "config.toml").read_text())["steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        budget = int(summary.get("env_steps", 0))
+    return budget >= steps
 
 
 def up_command(args: argparse.Namespace, paths: SeedPaths, port: int, resume: bool) -> list[str]:

@@ -1,0 +1,25 @@
+"""bench/headline.py's reading of a run folder: when a seed's training is done."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from bench.headline import training_done
+
+
+def run_folder(folder: Path, status: str, budget: int, counted: int) -> Path:
+    (folder / "report").mkdir(parents=True)
+    (folder / "config.toml").write_text(f'run = "seed0"\nsteps = {budget}\n')
+    (folder / "report" / "summary.json").write_text(json.dumps({"status": status, "env_steps": counted}))
+    return folder
+
+
+def test_a_finished_run_is_done_though_the_supervisor_counted_fewer_steps(tmp_path: Path) -> None:
+    assert training_done(run_folder(tmp_path, "finished", 100_000, 99_814), 100_000)
+
+
+def test_a_run_finished_with_a_smaller_budget_or_interrupted_is_not_done(tmp_path: Path) -> None:
+    assert not training_done(run_folder(tmp_path / "a", "finished", 60_000, 60_000), 100_000)
+    assert not training_done(run_folder(tmp_path / "b", "interrupted", 100_000, 100_000), 100_000)
+    assert not training_done(tmp_path / "none", 100_000)
