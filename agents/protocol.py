@@ -225,16 +225,18 @@ class AgentProtocol(ProtocolState):
 
     def _catch_up(self, progress: CriticProgress) -> None:
         """Resumed from a checkpoint, this agent's transition count lags the run's by what it counted since (up to
-        ``checkpoint_every``); the critic's count, kept exactly across any restart, is the run's. Adopt it once,
-        if it is ahead by no more than that lag can be, so that schedules (noise, learning start, the encoder's
-        pre-training burst) go on in step with the peers'."""
+        ``checkpoint_every``), or leads it by the steps it observed and the critic did not store before both
+        stopped; the critic's count, kept exactly across any restart, is the run's. Adopt it once, if it is that
+        close, so that schedules (noise, learning start, the encoder's pre-training burst) and the kept saves go on
+        in step with the peers' (one agent a step ahead saved every later set one weight sending early, and no
+        set of the team was of one round)."""
         if not self.resumed_behind:
             return
         self.resumed_behind = False
         lag = progress.transitions - self.transitions
-        if 0 < lag <= self.s.checkpoint_every + FREE_RUN_LEAD * len(self.groups):
-            log.info("%s: %d transitions behind the critic after resuming; counting from its %d", self.me, lag,
-                     progress.transitions)
+        if lag != 0 and abs(lag) <= self.s.checkpoint_every + FREE_RUN_LEAD * len(self.groups):
+            log.info("%s: %d transitions %s the critic after resuming; counting from its %d", self.me, abs(lag),
+                     "behind" if lag > 0 else "ahead of", progress.transitions)
             self.transitions = progress.transitions
             for g in self.groups:
                 g.count = self.transitions

@@ -358,13 +358,15 @@ def test_agent_checkpoint_of_other_spaces_is_refused_and_never_overwritten(tmp_p
     assert make_agent(tmp_path).transitions == 7  # the right spaces still resume from it
 
 
-@pytest.mark.parametrize("critic_count,adopted", [(12, 12), (50, 7), (5, 7)])
-def test_a_resumed_agent_counts_from_the_critics_transitions_once(tmp_path: Path, critic_count: int,
+@pytest.mark.parametrize("saved,critic_count,adopted", [(7, 12, 12), (7, 50, 7), (7, 5, 5), (100, 5, 100)])
+def test_a_resumed_agent_counts_from_the_critics_transitions_once(tmp_path: Path, saved: int, critic_count: int,
                                                                    adopted: int) -> None:
-    """Its checkpoint's count lags the run's; the critic's (kept exactly) is adopted if the lag is plausible
-    (at most checkpoint_every + the free-running lead: 10 + 32 here), never backwards, and only once."""
+    """Its checkpoint's count lags the run's (its last save was older) or leads it (it observed steps the critic
+    never stored before both stopped: one step ahead, every later kept save of it was one weight sending early and
+    no set of the team was of one round); the critic's (kept exactly) is adopted if the gap is plausible (at most
+    checkpoint_every + the free-running lead: 10 + 32 here), and only once."""
     agent = make_agent(tmp_path)
-    agent.transitions = 7
+    agent.transitions = saved
     agent.save_checkpoint()
     again = make_agent(tmp_path)
     again.s.checkpoint_every = 10
