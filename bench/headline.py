@@ -369,6 +369,15 @@ def mode_figures(result: dict[str, Any], mode: str) -> dict[str, Any]:
             "ci95": [round(summary["success_rate_ci95_low"], 4), round(summary["success_rate_ci95_high"], 4)]}
 
 
+def longest_sitting(parts: list[dict[str, Any]], summary: dict[str, Any]) -> float | None:
+    """Env steps/s of the longest of a seed's sittings that reported one (l2c up rates one sitting: a resumed run's
+    last may be a few steps, whose rate says nothing of the run); the summary's if no part kept its own."""
+    rated = [p for p in parts if (p.get("summary") or {}).get("env_steps_per_s") is not None and p.get("end_unix")]
+    if not rated:
+        return summary.get("env_steps_per_s")
+    return max(rated, key=lambda p: p["end_unix"] - p["start_unix"])["summary"]["env_steps_per_s"]
+
+
 def seed_figures(args: argparse.Namespace, record: dict[str, Any]) -> dict[str, Any]:
     paths = SeedPaths(Path(args.runs_dir), record["seed"])
     summary = read_summary(paths.folder) or {}
@@ -377,7 +386,7 @@ def seed_figures(args: argparse.Namespace, record: dict[str, Any]) -> dict[str, 
     result = record["final_eval"]["result"]
     return {
         "seed": record["seed"], "run_dir": str(paths.folder), "resumed": len(record["parts"]) > 1,
-        "env_steps": summary.get("env_steps"), "env_steps_per_s": summary.get("env_steps_per_s"),
+        "env_steps": summary.get("env_steps"), "env_steps_per_s": longest_sitting(record["parts"], summary),
         "network_bytes_per_step": summary.get("network_bytes_per_step"),
         "raw_images_to_network_ratio": summary.get("raw_images_to_network_ratio"),
         "raw_images_to_network_ratio_at_paper_sizes": summary.get("raw_images_to_network_ratio_at_paper_sizes"),
@@ -547,8 +556,8 @@ def markdown(result: dict[str, Any]) -> str:
             f"({fmt(s['wall_s_to_90pct_known'])}) | {fmt(s['env_steps_per_s'])} | {fmt(s['network_bytes_per_step'])} "
             f"| {s['rss_mb_total_max']:,.0f} | {sum(s['unheard_messages'].values())} |")
     if any(s["resumed"] for s in result["per_seed"]):
-        lines += ["", "A resumed seed's env steps/s and network B/step are its last sitting's: l2c up reports on "
-                  "one sitting (a sitting of a few steps gives a rate that says nothing of the run)."]
+        lines += ["", "A resumed seed's env steps/s are its longest sitting's (l2c up rates one sitting; a sitting of "
+                  "a few steps gives a rate that says nothing of the run), its network B/step its last sitting's."]
     live, zero = result["final_success_rate_pooled"], result["final_success_rate_zero_messages_pooled"]
     lines += ["", f"Pooled: {live['successes']}/{live['episodes']} live, Wilson {live['ci95'][0]:.3f}-"
               f"{live['ci95'][1]:.3f}; {zero['successes']}/{zero['episodes']} messages zeroed, Wilson "
