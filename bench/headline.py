@@ -369,10 +369,29 @@ def mode_figures(result: dict[str, Any], mode: str) -> dict[str, Any]:
             "ci95": [round(summary["success_rate_ci95_low"], 4), round(summary["success_rate_ci95_high"], 4)]}
 
 
+def own_reports(parts: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The parts that left a report of their own: a part whose l2c up exited before writing one (it outlasted its
+    stop grace) reads the part before's summary, unchanged."""
+    own, before = [], None
+    for part in parts:
+        summary = part.get("summary") or {}
+        if summary.get("env_steps_per_s") is not None and part.get("end_unix") and summary != before:
+            own.append(part)
+        before = summary
+    return own
+
+
+def lost_report(parts: list[dict[str, Any]]) -> bool:
+    """Whether a part before the last left no report of its own: the parts after it counted its env steps on (from
+    episodes.csv) but not the bytes it sent, so the run's bytes per step are unknown."""
+    own = {id(part) for part in own_reports(parts)}
+    return any(id(part) not in own for part in parts[:-1])
+
+
 def longest_sitting(parts: list[dict[str, Any]], summary: dict[str, Any]) -> float | None:
-    """Env steps/s of the longest of a seed's sittings that reported one (l2c up rates one sitting: a resumed run's
-    last may be a few steps, whose rate says nothing of the run); the summary's if no part kept its own."""
-    rated = [p for p in parts if (p.get("summary") or {}).get("env_steps_per_s") is not None and p.get("end_unix")]
+    """Env steps/s of the longest of a seed's sittings that reported their own (l2c up rates one sitting: a resumed
+    run's last may be a few steps, whose rate says nothing of the run); the summary's if none did."""
+    rated = own_reports(parts)
     if not rated:
         return summary.get("env_steps_per_s")
     return max(rated, key=lambda p: p["end_unix"] - p["start_unix"])["summary"]["env_steps_per_s"]
@@ -387,7 +406,7 @@ def seed_figures(args: argparse.Namespace, record: dict[str, Any]) -> dict[str, 
     return {
         "seed": record["seed"], "run_dir": str(paths.folder), "resumed": len(record["parts"]) > 1,
         "env_steps": summary.get("env_steps"), "env_steps_per_s": longest_sitting(record["parts"], summary),
-        "network_bytes_per_step": summary.get("network_bytes_per_step"),
+        "network_bytes_per_step": None if lost_report(record["parts"]) else summary.get("network_bytes_per_step"),
         "raw_images_to_network_ratio": summary.get("raw_images_to_network_ratio"),
         "raw_images_to_network_ratio_at_paper_sizes": summary.get("raw_images_to_network_ratio_at_paper_sizes"),
         "restarts": summary.get("restarts"), "run_wall_s": round(active_seconds(record["parts"], time.time()), 1),
@@ -557,7 +576,8 @@ def markdown(result: dict[str, Any]) -> str:
             f"| {s['rss_mb_total_max']:,.0f} | {sum(s['unheard_messages'].values())} |")
     if any(s["resumed"] for s in result["per_seed"]):
         lines += ["", "A resumed seed's env steps/s are its longest sitting's (l2c up rates one sitting; a sitting of "
-                  "a few steps gives a rate that says nothing of the run), its network B/step its last sitting's."]
+                  "a few steps gives a rate that says nothing of the run), its network B/step its last sitting's (none "
+                  "where a sitting left no report: the bytes it sent were not carried on)."]
     live, zero = result["final_success_rate_pooled"], result["final_success_rate_zero_messages_pooled"]
     lines += ["", f"Pooled: {live['successes']}/{live['episodes']} live, Wilson {live['ci95'][0]:.3f}-"
               f"{live['ci95'][1]:.3f}; {zero['successes']}/{zero['episodes']} messages zeroed, Wilson "

@@ -98,6 +98,17 @@ HAND_WRITTEN = "## Conditions"
 """Where teams.md's hand-written part begins: --merge carries it over from the earlier file, as it stood."""
 
 
+def network_sentence(f: dict[str, Any]) -> str:
+    """The shape's network bytes per env step, over the seeds that know theirs (a seed one of whose sittings left
+    no report does not: ``bench.headline.lost_report``)."""
+    known = [seed for seed, b in zip(f["seeds"], f["network_bytes_per_step_per_seed"], strict=True) if b is not None]
+    if not known:
+        return "Network B per env step unknown (every seed has a sitting that left no report)"
+    others = "" if len(known) == len(f["seeds"]) else "; the others have a sitting that left no report"
+    return (f"Network {f['network_bytes_per_step']} B per env step (median of seeds "
+            f"{', '.join(map(str, known))}{others})")
+
+
 def markdown(result: dict[str, Any], hand_written: str = "") -> str:
     lines = ["# Teams: K seekers and M observers from the cameras through `l2c up` (issue 30)", "",
              "```", *result.get("earlier_commands", []), result["command"], "```", ""]
@@ -119,9 +130,8 @@ def markdown(result: dict[str, Any], hand_written: str = "") -> str:
         lines += ["", "In-run evaluations (success live / zeroed at env steps):", ""]
         lines += [f"- seed {seed}: {curve_points(curve, wall=False)}"
                   for seed, curve in zip(f["seeds"], f["eval_curves"], strict=True)]
-        lines += ["", f"Network {f['network_bytes_per_step']} B per env step (median of the seeds); largest RSS of a "
-                  f"run's processes together {f['rss_mb_total_max']:,.0f} MB.", "",
-                  "| target | figure | pass |", "|---|---|---|"]
+        lines += ["", f"{network_sentence(f)}; largest RSS of a run's processes together "
+                  f"{f['rss_mb_total_max']:,.0f} MB.", "", "| target | figure | pass |", "|---|---|---|"]
         lines += [f"| {t['target']} | {t['figure']} | {'yes' if t['pass'] else 'no'} |" for t in f["targets"]]
         lines.append("")
     return "\n".join(lines) + (hand_written and "\n" + hand_written)

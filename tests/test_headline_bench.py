@@ -25,11 +25,15 @@ def test_a_run_finished_with_a_smaller_budget_or_interrupted_is_not_done(tmp_pat
     assert not training_done(tmp_path / "none", 100_000)
 
 
-def test_a_resumed_seeds_rate_is_its_longest_sittings() -> None:
-    from bench.headline import longest_sitting
+def test_a_resumed_seeds_rate_is_its_longest_sittings_that_reported_its_own() -> None:
+    from bench.headline import longest_sitting, lost_report
 
-    parts = [{"start_unix": 0.0, "end_unix": 5000.0, "summary": {"env_steps_per_s": 11.4}},
-             {"start_unix": 6000.0, "end_unix": None},  # killed: no summary of its own
-             {"start_unix": 7000.0, "end_unix": 7300.0, "summary": {"env_steps_per_s": 0.11}}]
-    assert longest_sitting(parts, {"env_steps_per_s": 0.11}) == 11.4
+    first = {"status": "interrupted", "env_steps": 209, "env_steps_per_s": 13.9}
+    parts = [{"start_unix": 0.0, "end_unix": 15.0, "summary": first},
+             {"start_unix": 20.0, "end_unix": 4100.0, "summary": dict(first)},  # no report of its own: the first's
+             {"start_unix": 4200.0, "end_unix": 5000.0, "summary": {"env_steps": 100_016, "env_steps_per_s": 25.8}},
+             {"start_unix": 5100.0, "end_unix": 5200.0, "summary": {"env_steps": 100_050, "env_steps_per_s": 0.1}}]
+    assert longest_sitting(parts, {"env_steps_per_s": 0.1}) == 25.8
+    assert lost_report(parts) and not lost_report([parts[0], parts[2], parts[3]])
+    assert lost_report([{"start_unix": 0.0, "end_unix": 5891.0, "summary": {"env_steps": None}}, parts[2]])
     assert longest_sitting([], {"env_steps_per_s": 3.0}) == 3.0
