@@ -200,7 +200,7 @@ class SerialTrainer:
         terminated = any(bool(v) for v in term.values())
         truncated = any(bool(v) for v in trunc.values()) or not env.agents
         success = any(bool(inf.get("success", False)) for inf in infos.values())
-        reason = next((inf["reason"] for inf in infos.values() if inf.get("reason")), None)  # episodes.csv's
+        reason = next((inf["reason"] for inf in infos.values() if inf.get("reason")), None)  # for episodes.csv
         return raw, messages, reward, terminated, truncated, success, reason
 
     def _reset(self) -> None:
