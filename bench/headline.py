@@ -369,29 +369,24 @@ def mode_figures(result: dict[str, Any], mode: str) -> dict[str, Any]:
             "ci95": [round(summary["success_rate_ci95_low"], 4), round(summary["success_rate_ci95_high"], 4)]}
 
 
-def own_reports(parts: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The parts that left a report of their own: a part whose l2c up exited before writing one (it outlasted its
-    stop grace) reads the part before's summary, unchanged."""
-    own, before = [], None
-    for part in parts:
-        summary = part.get("summary") or {}
-        if summary.get("env_steps_per_s") is not None and part.get("end_unix") and summary != before:
-            own.append(part)
-        before = summary
-    return own
+def reported_its_own(parts: list[dict[str, Any]]) -> list[bool]:
+    """Per part, whether it left a report of its own: a part whose l2c up exited before writing one (it outlasted
+    its stop grace) reads the part before's summary, unchanged, or none."""
+    summaries = [part.get("summary") or {} for part in parts]
+    return [s.get("env_steps_per_s") is not None and bool(part.get("end_unix")) and (i == 0 or s != summaries[i - 1])
+            for i, (part, s) in enumerate(zip(parts, summaries, strict=True))]
 
 
 def lost_report(parts: list[dict[str, Any]]) -> bool:
     """Whether a part before the last left no report of its own: the parts after it counted its env steps on (from
     episodes.csv) but not the bytes it sent, so the run's bytes per step are unknown."""
-    own = {id(part) for part in own_reports(parts)}
-    return any(id(part) not in own for part in parts[:-1])
+    return not all(reported_its_own(parts)[:-1])
 
 
 def longest_sitting(parts: list[dict[str, Any]], summary: dict[str, Any]) -> float | None:
     """Env steps/s of the longest of a seed's sittings that reported their own (l2c up rates one sitting: a resumed
     run's last may be a few steps, whose rate says nothing of the run); the summary's if none did."""
-    rated = own_reports(parts)
+    rated = [part for part, own in zip(parts, reported_its_own(parts), strict=True) if own]
     if not rated:
         return summary.get("env_steps_per_s")
     return max(rated, key=lambda p: p["end_unix"] - p["start_unix"])["summary"]["env_steps_per_s"]

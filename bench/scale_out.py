@@ -147,13 +147,15 @@ def ingest_bus(transitions: int, runs: Path, encode_live: bool = False) -> dict:
                "--run-dir", str(runs / "ingest"), "--checkpoint-every", "0", "--train-learning-starts", "1000000000",
                "--train-critic-replay-capacity", "200000", "--bus-listen", "tcp/127.0.0.1:0",
                "--bus-connect", f"tcp/127.0.0.1:{port}"]
-    with open_session(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])) as fake:
+    (runs / "ingest").mkdir(parents=True, exist_ok=True)
+    with open_session(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])) as fake, \
+            open(runs / "ingest" / "critic.log", "w") as log:  # the critic's own account, when a feed stalls
         epoch = time.time_ns()
-        specs = [serve(fake, keys.data_key(RUN, keys.AGENT_SPEC, layout.name),
-                       lambda layout=layout: _spec(layout, epoch)) for layout in LAYOUTS]
+        queryables = [serve(fake, keys.data_key(RUN, keys.AGENT_SPEC, layout.name),
+                            lambda layout=layout: _spec(layout, epoch)) for layout in LAYOUTS]
         # Where the run is (epoch, step 0): the critic asks the simulator, never the agents (critic.node._starts).
-        specs += [serve(fake, keys.data_key(RUN, keys.SPACES, layout.name),
-                        lambda layout=layout: _spaces(layout, epoch)) for layout in LAYOUTS]
+        queryables += [serve(fake, keys.data_key(RUN, keys.SPACES, layout.name),
+                             lambda layout=layout: _spaces(layout, epoch)) for layout in LAYOUTS]
         tokens = [declare_alive(fake, RUN, Role.AGENT, a) for a in TEAM]
         tokens.append(declare_alive(fake, RUN, Role.SIM, keys.ENV_ID))
         progress = Inbox(fake, keys.data_key(RUN, keys.CRITIC_PROGRESS, "main"), CriticProgress, BadInputLog("f"),
@@ -161,8 +163,6 @@ def ingest_bus(transitions: int, runs: Path, encode_live: bool = False) -> dict:
         metrics = Inbox(fake, keys.data_key(RUN, keys.CRITIC_METRICS, "main"), MetricsMessage, BadInputLog("f"), RUN)
         pubs = {"sim": MeteredPublisher(fake, keys.data_key(RUN, keys.OUTCOME, keys.ENV_ID))}
         pubs.update({a: MeteredPublisher(fake, keys.data_key(RUN, keys.OBSERVATION, a)) for a in TEAM})
-        (runs / "ingest").mkdir(parents=True, exist_ok=True)
-        log = open(runs / "ingest" / "critic.log", "w")  # the critic's own account, when a feed stalls
         critic = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
         try:
             for pub in pubs.values():
@@ -196,9 +196,8 @@ def ingest_bus(transitions: int, runs: Path, encode_live: bool = False) -> dict:
         finally:
             critic.terminate()
             critic.wait(timeout=60)
-            log.close()
         refused = _refused(metrics, refused)  # its final metrics count what it refused
-        for closer in [*specs, *tokens, progress, metrics, *pubs.values()]:
+        for closer in [*queryables, *tokens, progress, metrics, *pubs.values()]:
             closer.undeclare()
     return {"wall": stored / elapsed, "per_cpu_s": stored / cpu, "stored": stored, "refused": refused}
 

@@ -58,12 +58,14 @@ def run(config: UpConfig) -> int:
                              config.record_every) if config.eval_every else None)
     end = supervise(config.run, config.groups, plan.supervisor_bus, roles, supervisor, watcher, evaluator,
                     config.status_every_s)
-    # The report first, then again with the final evaluation: after a stop signal the supervisor exits 60 s on
+    # The report first, then again if the final evaluation added to it: after a stop signal the supervisor exits 60 s on
     # (protocol.node.STOP_GRACE_S), and an evaluation on a crowded machine once outlasted that, losing the part's
     # report, so the resumed run counted its env steps on but not the bytes it had sent.
-    write_run_report(folder, end, watcher, supervisor, roles, evaluator.history if evaluator else [])
+    before = list(evaluator.history) if evaluator else []
+    summary = write_run_report(folder, end, watcher, supervisor, roles, before)
     history = final_evaluations(evaluator, watcher, end)
-    summary = write_run_report(folder, end, watcher, supervisor, roles, history)
+    if history != before:
+        summary = write_run_report(folder, end, watcher, supervisor, roles, history)
     watcher.close()
     with contextlib.suppress(OSError):
         print(json.dumps(summary))
