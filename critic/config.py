@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+FORMS = ("joint", "sum", "joint_and_sum")
+"""The values of ``CriticConfig.form`` (``critic.networks.q_network``)."""
+
 MESSAGE_GRADIENTS = ("critic", "listeners")
 """The values of ``CriticConfig.message_gradient``."""
 
@@ -22,6 +25,12 @@ class CriticConfig:
 
     hidden_layers: int = 2
     """Number of hidden layers of the critic (>= 1)."""
+
+    form: str = "joint"
+    """How Q reads its input. joint: one MLP on every agent's observation and action (the paper). sum: one MLP per
+    agent on its own observation and action, summed (value decomposition: each actor's dQ/da_i comes from its own
+    term, so one agent's failure does not move another's; ``critic.networks.SummedQNetwork``). joint_and_sum: both,
+    added."""
 
     layer_norm: bool = False
     """A LayerNorm after each hidden layer of the Q networks, before its ReLU (keeps Q's features at one scale
@@ -100,6 +109,7 @@ class CriticConfig:
         _check(self.policy_delay >= 1, "policy_delay", self.policy_delay, "must be >= 1")
         _check(self.n_step >= 1, "n_step", self.n_step, "must be >= 1")
         _check(self.batch_size >= 1, "batch_size", self.batch_size, "must be >= 1")
+        _check(self.form in FORMS, "form", self.form, f"must be one of {', '.join(FORMS)}")
         _check(self.message_gradient in MESSAGE_GRADIENTS, "message_gradient", self.message_gradient,
                f"must be one of {', '.join(MESSAGE_GRADIENTS)}")
         _check(self.message_gradient == "critic" or self.n_step == 1, "message_gradient", self.message_gradient,

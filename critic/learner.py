@@ -30,7 +30,7 @@ from common.nn import RunningNorm, soft_update
 from common.optim import Adam, LambdaSchedule
 from common.schedules import step_size_factor
 from critic.config import CriticConfig
-from critic.networks import QNetwork
+from critic.networks import q_network
 
 Tensors = Sequence[torch.Tensor]
 
@@ -49,10 +49,10 @@ class CentralCritic:
         self.config = config
         gen_state = torch.random.get_rng_state()
         torch.manual_seed(seed)
-        in_dim = sum(self.obs_dims) + sum(self.action_dims)
         n_q = 2 if config.twin_q else 1
         self.qs = torch.nn.ModuleList(
-            QNetwork(in_dim, config.hidden, config.hidden_layers, config.layer_norm) for _ in range(n_q)).to(device)
+            q_network(config.form, self.obs_dims, self.action_dims, config.hidden, config.hidden_layers,
+                      config.layer_norm) for _ in range(n_q)).to(device)
         self.target_qs = copy.deepcopy(self.qs)
         for p in self.target_qs.parameters():
             p.requires_grad_(False)

@@ -1,12 +1,29 @@
 """Networks of the central critic: Q(o, a_1..a_N) on concatenated observations and actions.
 
 Its input normalisation is ``common.nn.RunningNorm`` with a mask (only vector inputs).
+``CriticConfig.form`` picks how the input is read: one MLP on all of it (``QNetwork``, the paper's), or a sum of
+one MLP per agent on that agent's own observation and action (``SummedQNetwork``), with or without the joint MLP.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import nn
+
+from critic.config import FORMS
+
+
+def mlp(in_dim: int, hidden: int, layers: int, layer_norm: bool) -> nn.Sequential:
+    """``layers`` hidden Linear(+LayerNorm)+ReLU layers of ``hidden`` units, then a Linear to one output."""
+    mods: list[nn.Module] = []
+    d = in_dim
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), *([nn.LayerNorm(hidden)] if layer_norm else []), nn.ReLU()]
+        d = hidden
+    mods.append(nn.Linear(d, 1))
+    return nn.Sequential(*mods)
 
 
 class QNetwork(nn.Module):
@@ -15,13 +32,47 @@ class QNetwork(nn.Module):
 
     def __init__(self, in_dim: int, hidden: int, layers: int, layer_norm: bool = False) -> None:
         super().__init__()
-        mods: list[nn.Module] = []
-        d = in_dim
-        for _ in range(layers):
-            mods += [nn.Linear(d, hidden), *([nn.LayerNorm(hidden)] if layer_norm else []), nn.ReLU()]
-            d = hidden
-        mods.append(nn.Linear(d, 1))
-        self.net = nn.Sequential(*mods)
+        self.net = mlp(in_dim, hidden, layers, layer_norm)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x).squeeze(-1)
+
+
+class SummedQNetwork(nn.Module):
+    """Q(o, a) = sum_i Q_i(o_i, a_i), one MLP per agent on its own observation (what it heard included) and its own
+    action, plus, with ``joint``, the joint MLP on all of it (``QNetwork``).
+
+    A team reward gives every agent the same return, so a joint Q must learn from it which agent's state and action a
+    failure came from: one seeker's collision moves the value of the other seeker's actions too, and each actor's
+    dQ/da_i carries that noise. In the sum, agent i's dQ/da_i = dQ_i/da_i is learned from what agent i saw and did
+    alone, as in value decomposition (VDN, Sunehag et al. 2018). A message's value to its listeners lies in their
+    terms, at the next step: ``CriticConfig.message_gradient = "listeners"`` follows it there.
+    """
+
+    def __init__(self, obs_dims: Sequence[int], action_dims: Sequence[int], hidden: int, layers: int,
+                 layer_norm: bool = False, joint: bool = False) -> None:
+        super().__init__()
+        self.obs_dims, self.action_dims = [int(d) for d in obs_dims], [int(d) for d in action_dims]
+        self.terms = nn.ModuleList(mlp(o + a, hidden, layers, layer_norm)
+                                   for o, a in zip(self.obs_dims, self.action_dims, strict=True))
+        self.joint = mlp(sum(self.obs_dims) + sum(self.action_dims), hidden, layers, layer_norm) if joint else None
+        obs_starts = [sum(self.obs_dims[:i]) for i in range(len(self.obs_dims))]
+        action_starts = [sum(self.obs_dims) + sum(self.action_dims[:i]) for i in range(len(self.action_dims))]
+        self._index = [torch.cat([torch.arange(o, o + do), torch.arange(a, a + da)])
+                       for o, do, a, da in zip(obs_starts, self.obs_dims, action_starts, self.action_dims, strict=True)]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        q = sum(term(x[:, index.to(x.device)]) for term, index in zip(self.terms, self._index, strict=True))
+        if self.joint is not None:
+            q = q + self.joint(x)
+        return q.squeeze(-1)
+
+
+def q_network(form: str, obs_dims: Sequence[int], action_dims: Sequence[int], hidden: int, layers: int,
+              layer_norm: bool) -> nn.Module:
+    """The Q network of ``CriticConfig.form`` for agents of these observation and action sizes."""
+    if form == "joint":
+        return QNetwork(sum(obs_dims) + sum(action_dims), hidden, layers, layer_norm)
+    if form in ("sum", "joint_and_sum"):
+        return SummedQNetwork(obs_dims, action_dims, hidden, layers, layer_norm, joint=form == "joint_and_sum")
+    raise ValueError(f"critic form {form!r}: one of {', '.join(FORMS)}")

@@ -101,6 +101,32 @@ def test_action_gradients_are_per_sample_dq_da():
     assert "policy_q_mean" in m
 
 
+def test_summed_q_is_each_agents_own_term_and_its_gradient_reads_nothing_of_the_others():
+    """form=sum: Q is the sum of one network per agent on that agent's own observation and action, so agent 0's
+    dQ/da_0 is the same whatever agent 1 sees or does (and joint_and_sum adds the joint network on top)."""
+    torch.manual_seed(0)
+    obs_dims, action_dims = [3, 2], [2, 1]
+    c = CentralCritic(obs_dims, action_dims, _cfg(twin_q=True, form="sum"))
+    o = [torch.randn(6, 3), torch.randn(6, 2)]
+    a = [torch.rand(6, 2) - 0.5, torch.rand(6, 1) - 0.5]
+    for net in c.qs:
+        by_hand = sum(term(torch.cat([oi, ai], 1)).squeeze(-1) for term, oi, ai in zip(net.terms, o, a, strict=True))
+        torch.testing.assert_close(net(torch.cat(o + a, 1)), by_hand)
+    policy = [torch.rand(6, 2) - 0.5, torch.rand(6, 1) - 0.5]
+    grads, _ = c.action_gradients(o, a, policy)
+    other_obs, other_action = [o[0], torch.randn(6, 2) * 5], [a[0], torch.rand(6, 1) - 0.5]
+    moved, _ = c.action_gradients(other_obs, other_action, policy)
+    torch.testing.assert_close(moved[0], grads[0])
+    assert not torch.allclose(moved[1], grads[1])  # agent 1's own term does read its own observation
+
+    both = CentralCritic(obs_dims, action_dims, _cfg(twin_q=False, form="joint_and_sum"))
+    net, x = both.qs[0], torch.cat(o + a, 1)
+    terms = sum(term(torch.cat([oi, ai], 1)).squeeze(-1) for term, oi, ai in zip(net.terms, o, a, strict=True))
+    torch.testing.assert_close(net(x), terms + net.joint(x).squeeze(-1))
+    joint_grads, _ = both.action_gradients(other_obs, other_action, policy)
+    assert not torch.allclose(joint_grads[0], both.action_gradients(o, a, policy)[0][0])
+
+
 def test_input_normalisation_only_on_masked_dimensions():
     c = CentralCritic([2, 1], [0, 0], CriticConfig(hidden=4, hidden_layers=1),
                       norm_mask=np.array([True, True, False]))
@@ -112,7 +138,7 @@ def test_input_normalisation_only_on_masked_dimensions():
 
 @pytest.mark.parametrize("field,value", [("gamma", 1.0), ("tau", 2.0), ("n_step", 0),
                                          ("policy_delay", 0), ("batch_size", 0),
-                                         ("critic_lr", -1.0), ("replay_capacity", 1)])
+                                         ("critic_lr", -1.0), ("replay_capacity", 1), ("form", "mixed")])
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         CriticConfig(**{field: value})
