@@ -1,7 +1,8 @@
-"""The vector task with UAV 1 told where the person is: what perfect messages could give at best.
+"""The vector task with every seeker told where the person is: what perfect messages could give at best.
 
-``parallel_env(**kwargs)`` is ``simulator.parallel_env`` with observation="ground_truth", except that UAV 1's
-observation is its 36-dim stacked state followed by the person's x, y (world frame, metres), as UAV 2 sees them.
+``parallel_env(**kwargs)`` is ``simulator.parallel_env`` with observation="ground_truth", except that each seeker's
+observation (UAV 1's, with one seeker: its 36-dim stacked state) is followed by the person's x, y (world frame,
+metres), as the observers see them.
 ``bench/learn_vector.py --informed`` trains on it: if the learner does not meet the bar even so, what fails is the
 control, not the communication.
 """
@@ -16,31 +17,30 @@ from gymnasium import spaces
 from simulator import parallel_env as urban_env
 
 
-class InformedUAV1:
-    """A PettingZoo ParallelEnv wrapper: UAV 1 also observes the person's position."""
+class InformedSeekers:
+    """A PettingZoo ParallelEnv wrapper: every seeker also observes the person's position."""
 
     def __init__(self, env: Any) -> None:
         self.env = env
         self.possible_agents = env.possible_agents
         self.metadata = env.metadata
-        dim = int(np.prod(env.observation_space("uav1").shape)) + 2
-        self._uav1_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
+        self.seekers = list(env.config.seeker_names)
+        self._spaces = {a: spaces.Box(-np.inf, np.inf, shape=(int(np.prod(env.observation_space(a).shape)) + 2,),
+                                      dtype=np.float32) for a in self.seekers}
 
     @property
     def agents(self) -> list[str]:
         return self.env.agents
 
     def observation_space(self, agent: str) -> spaces.Space:
-        return self._uav1_space if agent == "uav1" else self.env.observation_space(agent)
+        return self._spaces[agent] if agent in self._spaces else self.env.observation_space(agent)
 
     def action_space(self, agent: str) -> spaces.Space:
         return self.env.action_space(agent)
 
     def _inform(self, obs: dict) -> dict:
-        if "uav1" in obs:
-            person = np.asarray(self.env.world.person_xy, np.float32)
-            obs = {**obs, "uav1": np.concatenate([obs["uav1"], person]).astype(np.float32)}
-        return obs
+        person = np.asarray(self.env.world.person_xy, np.float32)
+        return {a: np.concatenate([o, person]).astype(np.float32) if a in self._spaces else o for a, o in obs.items()}
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         obs, info = self.env.reset(seed=seed, options=options)
@@ -54,7 +54,7 @@ class InformedUAV1:
         return getattr(self.env, name)
 
 
-def parallel_env(**kwargs: Any) -> InformedUAV1:
+def parallel_env(**kwargs: Any) -> InformedSeekers:
     if kwargs.setdefault("observation", "ground_truth") != "ground_truth":
         raise ValueError("the informed task is the ground-truth one (observation='ground_truth')")
-    return InformedUAV1(urban_env(**kwargs))
+    return InformedSeekers(urban_env(**kwargs))

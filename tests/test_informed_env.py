@@ -1,4 +1,5 @@
-"""bench/informed_env.py: the vector task with UAV 1 also told where the person is (``learn_vector --informed``)."""
+"""bench/informed_env.py: the vector task with every seeker also told where the person is (``learn_vector
+--informed``)."""
 
 import json
 import sys
@@ -29,6 +30,20 @@ def test_uav1_observes_its_state_and_where_the_person_is_and_the_rest_is_the_tas
         assert step[1] == ref_step[1]
     with pytest.raises(ValueError, match="ground-truth"):
         parallel_env(observation="camera")
+
+
+def test_with_two_seekers_each_is_told_and_the_observers_see_what_they_saw():
+    informed = parallel_env(seekers=2, observers=2)
+    plain = urban_env(observation="ground_truth", seekers=2, observers=2)
+    obs, _ = informed.reset(seed=3)
+    ref, _ = plain.reset(seed=3)
+    person = np.asarray(plain.world.person_xy, np.float32)
+    for seeker in ("uav1", "uav2"):
+        assert informed.observation_space(seeker).shape == (ref[seeker].size + 2,)
+        np.testing.assert_array_equal(obs[seeker], np.concatenate([ref[seeker], person]))
+    for observer in ("uav3", "uav4"):
+        assert informed.observation_space(observer) == plain.observation_space(observer)
+        np.testing.assert_array_equal(obs[observer], ref[observer])
 
 
 def test_the_serial_trainer_trains_on_it():
