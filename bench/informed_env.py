@@ -4,7 +4,9 @@
 observation (UAV 1's, with one seeker: its 36-dim stacked state) is followed by the person's x, y (world frame,
 metres), as the observers see them.
 ``bench/learn_vector.py --informed`` trains on it: if the learner does not meet the bar even so, what fails is the
-control, not the communication.
+control, not the communication. ``hovering_seekers=H`` makes the last H seekers hover whatever their actors say
+(they still observe, speak and are learned for): a team with one seeker flying among others that stand still, to
+tell a second flying, learning seeker's cost from that of the larger team itself.
 """
 
 from __future__ import annotations
@@ -20,11 +22,14 @@ from simulator import parallel_env as urban_env
 class InformedSeekers:
     """A PettingZoo ParallelEnv wrapper: every seeker also observes the person's position."""
 
-    def __init__(self, env: Any) -> None:
+    def __init__(self, env: Any, hovering_seekers: int = 0) -> None:
         self.env = env
         self.possible_agents = env.possible_agents
         self.metadata = env.metadata
         self.seekers = list(env.config.seeker_names)
+        if not 0 <= hovering_seekers <= len(self.seekers):
+            raise ValueError(f"hovering_seekers={hovering_seekers!r}: between 0 and the {len(self.seekers)} seekers")
+        self.hovering = self.seekers[len(self.seekers) - hovering_seekers:]
         self._spaces = {a: spaces.Box(-np.inf, np.inf, shape=(int(np.prod(env.observation_space(a).shape)) + 2,),
                                       dtype=np.float32) for a in self.seekers}
 
@@ -47,14 +52,14 @@ class InformedSeekers:
         return self._inform(obs), info
 
     def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
-        obs, *rest = self.env.step(actions)
+        obs, *rest = self.env.step({**actions, **{a: np.zeros(2, np.float32) for a in self.hovering}})
         return (self._inform(obs), *rest)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.env, name)
 
 
-def parallel_env(**kwargs: Any) -> InformedSeekers:
+def parallel_env(hovering_seekers: int = 0, **kwargs: Any) -> InformedSeekers:
     if kwargs.setdefault("observation", "ground_truth") != "ground_truth":
         raise ValueError("the informed task is the ground-truth one (observation='ground_truth')")
-    return InformedSeekers(urban_env(**kwargs))
+    return InformedSeekers(urban_env(**kwargs), hovering_seekers)

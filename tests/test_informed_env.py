@@ -46,6 +46,19 @@ def test_with_two_seekers_each_is_told_and_the_observers_see_what_they_saw():
         np.testing.assert_array_equal(obs[observer], ref[observer])
 
 
+def test_hovering_seekers_stand_still_whatever_they_are_told():
+    env = parallel_env(seekers=2, observers=1, hovering_seekers=1)
+    env.reset(seed=4)
+    start = [np.array(env.world.uav_xy(i)) for i in range(2)]
+    for _ in range(10):
+        env.step({"uav1": np.array([1.0, 0.0], np.float32), "uav2": np.array([1.0, 0.5], np.float32),
+                  "uav3": np.zeros(0, np.float32)})
+    assert np.hypot(*(np.array(env.world.uav_xy(0)) - start[0])) > 1.0
+    assert np.hypot(*(np.array(env.world.uav_xy(1)) - start[1])) < 0.1
+    with pytest.raises(ValueError, match="hovering_seekers"):
+        parallel_env(seekers=2, hovering_seekers=3)
+
+
 def test_the_serial_trainer_trains_on_it():
     cfg = serial_preset("paper_td3", env="bench.informed_env:parallel_env", env_kwargs=json.dumps({"reward": "paper"}),
                  total_steps=60, learning_starts=30, eval_every=0, checkpoint_every=0, progress=False)
