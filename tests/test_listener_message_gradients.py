@@ -115,3 +115,8 @@ def test_the_listeners_gradient_is_refused_where_it_cannot_be_taken():
     with pytest.raises(ValueError, match="actors_learn_at = critic"):
         LearnConfig(critic={"message_gradient": "listeners"})
     LearnConfig(actors_learn_at="critic", critic={"message_gradient": "listeners"})
+    # The messages' Q-gradients weighted to zero: the listeners' gradient would move nothing (as the default preset
+    # has it; a summed-critic run on the vector k2_m2 gave the same numbers with either message gradient).
+    with pytest.raises(ValueError, match="message_q_weight = 0"):
+        LearnConfig(actors_learn_at="critic", agent={"message_q_weight": 0.0, "message_reconstruction": 10.0},
+                    critic={"message_gradient": "listeners"})

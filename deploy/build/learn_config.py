@@ -119,6 +119,10 @@ class LearnConfig:
             self.critic = CriticConfig(**self.critic)
         _check(self.critic.message_gradient == "critic" or self.actors_learn_at == "critic", "critic.message_gradient",
                self.critic.message_gradient, "listeners needs actors_learn_at = critic (the listeners' actors there)")
+        _check(self.critic.message_gradient == "critic" or self.agent.message_q_weight > 0, "critic.message_gradient",
+               self.critic.message_gradient, "listeners with agent.message_q_weight = 0 would change nothing: that "
+               f"weight scales every Q-gradient on the messages to zero (the {presets.COMMANDS_DEFAULT!r} preset sets "
+               "it); give --train-agent-message-q-weight > 0 too")
         _check(not self.critic.relabel_messages or self.actors_learn_at == "critic", "critic.relabel_messages",
                self.critic.relabel_messages, "needs actors_learn_at = critic (the speakers' actors there); the "
                f"{presets.COMMANDS_DEFAULT!r} preset, every command's default, sets it: for the paper's round start "
