@@ -46,7 +46,8 @@ class SummedQNetwork(nn.Module):
     failure came from: one seeker's collision moves the value of the other seeker's actions too, and each actor's
     dQ/da_i carries that noise. In the sum, agent i's dQ/da_i = dQ_i/da_i is learned from what agent i saw and did
     alone, as in value decomposition (VDN, Sunehag et al. 2018). A message's value to its listeners lies in their
-    terms, at the next step: ``CriticConfig.message_gradient = "listeners"`` follows it there.
+    terms, at the next step: ``CriticConfig.message_gradient = "listeners"`` follows it there (with
+    ``AgentConfig.message_q_weight`` > 0; the preset ``default`` leaves the messages to their code alone).
     """
 
     def __init__(self, obs_dims: Sequence[int], action_dims: Sequence[int], hidden: int, layers: int,
