@@ -52,7 +52,8 @@ class InformedSeekers:
         return self._inform(obs), info
 
     def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
-        obs, *rest = self.env.step({**actions, **{a: np.zeros(2, np.float32) for a in self.hovering}})
+        hover = {a: np.zeros(self.env.action_space(a).shape, np.float32) for a in self.hovering}
+        obs, *rest = self.env.step({**actions, **hover})
         return (self._inform(obs), *rest)
 
     def __getattr__(self, name: str) -> Any:

@@ -59,11 +59,14 @@ class SummedQNetwork(nn.Module):
         self.joint = mlp(sum(self.obs_dims) + sum(self.action_dims), hidden, layers, layer_norm) if joint else None
         obs_starts = [sum(self.obs_dims[:i]) for i in range(len(self.obs_dims))]
         action_starts = [sum(self.obs_dims) + sum(self.action_dims[:i]) for i in range(len(self.action_dims))]
-        self._index = [torch.cat([torch.arange(o, o + do), torch.arange(a, a + da)])
-                       for o, do, a, da in zip(obs_starts, self.obs_dims, action_starts, self.action_dims, strict=True)]
+        for i, (o, do, a, da) in enumerate(zip(obs_starts, self.obs_dims, action_starts, self.action_dims,
+                                               strict=True)):
+            # Buffers, so they move with the network to its device once, not on every forward.
+            self.register_buffer(f"columns_{i}", torch.cat([torch.arange(o, o + do), torch.arange(a, a + da)]),
+                                 persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        q = sum(term(x[:, index.to(x.device)]) for term, index in zip(self.terms, self._index, strict=True))
+        q = sum(term(x[:, getattr(self, f"columns_{i}")]) for i, term in enumerate(self.terms))
         if self.joint is not None:
             q = q + self.joint(x)
         return q.squeeze(-1)
