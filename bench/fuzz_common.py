@@ -104,7 +104,10 @@ def malformed_payloads(good: bytes, rng: random.Random) -> list[tuple[str | None
                     ("bad_field", changed(index, "1.0"))]
         if not isinstance(spec, ArrayField):
             continue
-        code, shape = body[index][0], _sized(list(np.shape(getattr(decode(good, cls), name))))
+        if body[index] is None:  # an optional array left out: its faults are those of a one-value array
+            code, shape = None, [1] * spec.ndim
+        else:
+            code, shape = body[index][0], _sized(list(np.shape(getattr(decode(good, cls), name))))
         plain = next(c for c, n in DTYPE_CODES.items() if n == spec.dtypes[0])
         size = int(np.prod(shape)) * np.dtype(spec.dtypes[0]).itemsize
         out += [("bad_dtype", changed(index, [9, *shape, bytes(size)])),

@@ -32,6 +32,11 @@ class CriticConfig:
     term, so one agent's failure does not move another's; ``critic.networks.SummedQNetwork``). joint_and_sum: both,
     added."""
 
+    per_agent_rewards: bool = False
+    """One Q value per agent, agent i's learned on its own reward, and each actor climbs its own (MADDPG's Q_i, Lowe
+    et al. 2017): the replay keeps every agent's reward. Needs a task that pays each agent its own
+    (``--sim-reward-split own``). Off: one Q on the team reward."""
+
     layer_norm: bool = False
     """A LayerNorm after each hidden layer of the Q networks, before its ReLU (keeps Q's features at one scale
     while the targets move; RLPD, Ball et al. 2023)."""

@@ -50,9 +50,11 @@ class CentralCritic:
         gen_state = torch.random.get_rng_state()
         torch.manual_seed(seed)
         n_q = 2 if config.twin_q else 1
+        self.heads = len(self.action_dims) if config.per_agent_rewards else 1
+        """Q values per sample: one per agent (agent i's on its own reward), or one on the team reward."""
         self.qs = torch.nn.ModuleList(
             q_network(config.form, self.obs_dims, self.action_dims, config.hidden, config.hidden_layers,
-                      config.layer_norm) for _ in range(n_q)).to(device)
+                      config.layer_norm, self.heads) for _ in range(n_q)).to(device)
         self.target_qs = copy.deepcopy(self.qs)
         for p in self.target_qs.parameters():
             p.requires_grad_(False)
@@ -77,7 +79,7 @@ class CentralCritic:
         return torch.cat([o] + [a.to(self.device).float() for a in actions], 1)
 
     def q_values(self, obs: Tensors, actions: Tensors, target: bool = False) -> list[torch.Tensor]:
-        """[Q_1(o,a), Q_2(o,a)] (one entry without twin), each (M,)."""
+        """[Q_1(o,a), Q_2(o,a)] (one entry without twin), each (M,), or (M, N) with a value per agent."""
         x = self._inputs(obs, actions)
         return [q(x) for q in (self.target_qs if target else self.qs)]
 
@@ -126,11 +128,13 @@ class CentralCritic:
                   target_actions: Tensors) -> torch.Tensor:
         """y = r + discount * min_j Q'_j(o', a'), a' = (smoothed) target actors' actions at o'.
 
-        ``discount`` is gamma^k * (1 - terminated) from the replay buffer (k-step returns).
+        ``discount`` is gamma^k * (1 - terminated) from the replay buffer (k-step returns); with a value per agent,
+        ``reward`` (M, N) holds each agent's own return and y is (M, N).
         """
         qs = self.q_values(next_obs, self.smooth(target_actions), target=True)
         q_next = torch.min(torch.stack(qs), 0).values
-        return reward.to(self.device).float() + discount.to(self.device).float() * q_next
+        discount = discount.to(self.device).float()
+        return reward.to(self.device).float() + (discount[:, None] if q_next.dim() == 2 else discount) * q_next
 
     # -------------------------------------------------------------- updates
     def update(self, obs: Tensors, actions: Tensors, reward: torch.Tensor,
@@ -175,7 +179,8 @@ class CentralCritic:
 
     def action_gradients(self, obs: Tensors, actions: Tensors,
                          policy_actions: Tensors) -> tuple[list[torch.Tensor], dict[str, float]]:
-        """dQ_1/da_i at (o, mu_i(o_i), a_-i stored) for every agent i, each (M, a_i).
+        """dQ_1/da_i at (o, mu_i(o_i), a_-i stored) for every agent i, each (M, a_i); with a value per agent, of
+        agent i's own.
 
         Per-sample gradients (Q_m depends only on sample m); the agent averages over M.
         """
@@ -185,6 +190,7 @@ class CentralCritic:
             a_i = pa.detach().to(self.device).float().clone().requires_grad_(True)
             acts = [a_i if j == i else a.to(self.device).float() for j, a in enumerate(actions)]
             q = self.q_values(obs, acts)[0]
+            q = q[:, i] if q.dim() == 2 else q
             (g,) = torch.autograd.grad(q.sum(), a_i) if a_i.shape[1] else (torch.zeros_like(a_i),)
             grads.append(g.detach().cpu())
             q_pi.append(float(q.detach().mean()))

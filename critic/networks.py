@@ -15,27 +15,28 @@ from torch import nn
 from critic.config import FORMS
 
 
-def mlp(in_dim: int, hidden: int, layers: int, layer_norm: bool) -> nn.Sequential:
-    """``layers`` hidden Linear(+LayerNorm)+ReLU layers of ``hidden`` units, then a Linear to one output."""
+def mlp(in_dim: int, hidden: int, layers: int, layer_norm: bool, outputs: int = 1) -> nn.Sequential:
+    """``layers`` hidden Linear(+LayerNorm)+ReLU layers of ``hidden`` units, then a Linear to ``outputs``."""
     mods: list[nn.Module] = []
     d = in_dim
     for _ in range(layers):
         mods += [nn.Linear(d, hidden), *([nn.LayerNorm(hidden)] if layer_norm else []), nn.ReLU()]
         d = hidden
-    mods.append(nn.Linear(d, 1))
+    mods.append(nn.Linear(d, outputs))
     return nn.Sequential(*mods)
 
 
 class QNetwork(nn.Module):
-    """MLP on concat(o_1..o_N, a_1..a_N) -> scalar Q (shape (M,)); ``layer_norm``: a LayerNorm after each hidden
-    Linear, before its ReLU."""
+    """MLP on concat(o_1..o_N, a_1..a_N) -> scalar Q (shape (M,)), or one per agent (``heads`` > 1: (M, heads));
+    ``layer_norm``: a LayerNorm after each hidden Linear, before its ReLU."""
 
-    def __init__(self, in_dim: int, hidden: int, layers: int, layer_norm: bool = False) -> None:
+    def __init__(self, in_dim: int, hidden: int, layers: int, layer_norm: bool = False, heads: int = 1) -> None:
         super().__init__()
-        self.net = mlp(in_dim, hidden, layers, layer_norm)
+        self.net = mlp(in_dim, hidden, layers, layer_norm, heads)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x).squeeze(-1)
+        q = self.net(x)
+        return q.squeeze(-1) if q.shape[-1] == 1 else q
 
 
 class SummedQNetwork(nn.Module):
@@ -51,12 +52,13 @@ class SummedQNetwork(nn.Module):
     """
 
     def __init__(self, obs_dims: Sequence[int], action_dims: Sequence[int], hidden: int, layers: int,
-                 layer_norm: bool = False, joint: bool = False) -> None:
+                 layer_norm: bool = False, joint: bool = False, heads: int = 1) -> None:
         super().__init__()
         self.obs_dims, self.action_dims = [int(d) for d in obs_dims], [int(d) for d in action_dims]
-        self.terms = nn.ModuleList(mlp(o + a, hidden, layers, layer_norm)
+        self.terms = nn.ModuleList(mlp(o + a, hidden, layers, layer_norm, heads)
                                    for o, a in zip(self.obs_dims, self.action_dims, strict=True))
-        self.joint = mlp(sum(self.obs_dims) + sum(self.action_dims), hidden, layers, layer_norm) if joint else None
+        self.joint = (mlp(sum(self.obs_dims) + sum(self.action_dims), hidden, layers, layer_norm, heads) if joint
+                      else None)
         obs_starts = [sum(self.obs_dims[:i]) for i in range(len(self.obs_dims))]
         action_starts = [sum(self.obs_dims) + sum(self.action_dims[:i]) for i in range(len(self.action_dims))]
         for i, (o, do, a, da) in enumerate(zip(obs_starts, self.obs_dims, action_starts, self.action_dims,
@@ -69,14 +71,16 @@ class SummedQNetwork(nn.Module):
         q = sum(term(x[:, getattr(self, f"columns_{i}")]) for i, term in enumerate(self.terms))
         if self.joint is not None:
             q = q + self.joint(x)
-        return q.squeeze(-1)
+        return q.squeeze(-1) if q.shape[-1] == 1 else q
 
 
 def q_network(form: str, obs_dims: Sequence[int], action_dims: Sequence[int], hidden: int, layers: int,
-              layer_norm: bool) -> nn.Module:
-    """The Q network of ``CriticConfig.form`` for agents of these observation and action sizes."""
+              layer_norm: bool, heads: int = 1) -> nn.Module:
+    """The Q network of ``CriticConfig.form`` for agents of these observation and action sizes; ``heads`` values
+    (``CriticConfig.per_agent_rewards``: one per agent), or one."""
     if form == "joint":
-        return QNetwork(sum(obs_dims) + sum(action_dims), hidden, layers, layer_norm)
+        return QNetwork(sum(obs_dims) + sum(action_dims), hidden, layers, layer_norm, heads)
     if form in ("sum", "joint_and_sum"):
-        return SummedQNetwork(obs_dims, action_dims, hidden, layers, layer_norm, joint=form == "joint_and_sum")
+        return SummedQNetwork(obs_dims, action_dims, hidden, layers, layer_norm, joint=form == "joint_and_sum",
+                              heads=heads)
     raise ValueError(f"critic form {form!r}: one of {', '.join(FORMS)}")

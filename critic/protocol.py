@@ -284,6 +284,16 @@ class CriticProtocol(ProtocolState):
                         [o.size for o in observations], self.obs_dims)
             self.bad.refuse("observation", "bad_size", f"step {t}")
             return
+        own = outcome.agent_rewards
+        if (replay.agent_rewards is not None and not outcome.episode_start
+                and (own is None or own.size != len(self.team))):
+            # A critic with a value per agent learns nothing from a team reward alone (the task must pay each its own).
+            self.bad.refuse("outcome", "no_agent_rewards",
+                            f"step {t}: {len(self.team)} agents' own rewards needed (--sim-reward-split own), got "
+                            f"{None if own is None else own.size}")
+            replay.end_episode(g)
+            line.previous_episode, line.previous_step = outcome.episode, t
+            return
         if not all(parts[a].heard_all for a in self.team):
             # A peer's message is missing from o_t (zeros stand in): no transition into or out of it is stored.
             self.counters["unheard_skipped"] += 1
@@ -309,7 +319,8 @@ class CriticProtocol(ProtocolState):
                 tally.step(0.0, True, outcome.success, stream=g)
         else:
             completed = replay.open_frame(g)
-            replay.add(actions, outcome.reward, outcome.terminated, observations, stream=g)
+            replay.add(actions, outcome.reward, outcome.terminated, observations, stream=g,
+                       agent_rewards=own if replay.agent_rewards is not None else None)
             self.transitions += 1
             self.frames.wrote(g, line.restarts, t, [completed, replay.open_frame(g)])
             tally.step(outcome.reward, ended, outcome.success, stream=g)

@@ -35,7 +35,8 @@ class TransitionBatch:
     actions: list[np.ndarray]
     """Per agent i: stored extended action a_i, shape (M, ext_action_dim_i)."""
     reward: np.ndarray
-    """(M,) n-step discounted return sum_{j<k} gamma^j r_{t+j}."""
+    """(M,) n-step discounted return sum_{j<k} gamma^j r_{t+j}; (M, N), agent i's own in column i, from a replay that
+    keeps each agent's reward (``agent_rewards``)."""
     discount: np.ndarray
     """(M,) bootstrap factor gamma^k * (1 - terminated): y = reward + discount * Q'(o', a')."""
     next_obs: list[np.ndarray]
@@ -77,7 +78,9 @@ class ReplayBuffer:
     """Uniform replay of up to ``capacity`` observation frames."""
 
     def __init__(self, capacity: int, obs_segments: Sequence[Segments],
-                 action_dims: Sequence[int], action_dtype: str = "float32") -> None:
+                 action_dims: Sequence[int], action_dtype: str = "float32", agent_rewards: bool = False) -> None:
+        """``agent_rewards``: keep each agent's own reward beside the team's (``CriticConfig.per_agent_rewards``),
+        and sample those."""
         if capacity < 2:
             raise ValueError(f"ReplayBuffer capacity={capacity!r}: must be >= 2")
         self.capacity = int(capacity)
@@ -87,6 +90,8 @@ class ReplayBuffer:
         self.obs = [[np.zeros((c, d), dtype=t) for d, t in segs] for segs in self.obs_segments]
         self.actions = [np.zeros((c, d), dtype=action_dtype) for d in self.action_dims]
         self.reward = np.zeros(c, dtype=np.float32)
+        self.agent_rewards = np.zeros((c, len(self.action_dims)), np.float32) if agent_rewards else None
+        """(C, N): each agent's own reward of frame k's transition, where kept."""
         self.terminated = np.zeros(c, dtype=bool)
         self.valid = np.zeros(c, dtype=bool)
         self.next = ((np.arange(c, dtype=np.int64) + 1) % c).astype(np.int32)
@@ -151,14 +156,21 @@ class ReplayBuffer:
         self._set_open(stream, k)
 
     def add(self, actions: Sequence[np.ndarray], reward: float, terminated: bool,
-            next_obs: Sequence[np.ndarray], stream: int = 0) -> None:
-        """Store (a_t, r_t, terminated_t) for ``stream``'s open frame and o_{t+1} as its next frame.
+            next_obs: Sequence[np.ndarray], stream: int = 0, agent_rewards: Sequence[float] | None = None) -> None:
+        """Store (a_t, r_t, terminated_t) for ``stream``'s open frame and o_{t+1} as its next frame; a replay that
+        keeps each agent's reward needs ``agent_rewards``, one per agent in team order.
 
         After a termination or truncation call ``start_episode`` before the next ``add``.
         """
         p = self.open_frame(stream)
         if p < 0:
             raise RuntimeError(f"ReplayBuffer.add before start_episode (stream {stream})")
+        if self.agent_rewards is not None:
+            own = np.asarray(agent_rewards if agent_rewards is not None else (), np.float32).reshape(-1)
+            if own.shape != (len(self.action_dims),):
+                raise ValueError(f"ReplayBuffer.add: {len(self.action_dims)} agents' own rewards needed, got "
+                                 f"{None if agent_rewards is None else own.size}")
+            self.agent_rewards[p] = own
         for i, a in enumerate(actions):
             self.actions[i][p] = np.asarray(a, dtype=np.float32).reshape(-1)
         self.reward[p] = reward
@@ -194,6 +206,8 @@ class ReplayBuffer:
             if a.dtype.kind == "f" and a.shape[1]:
                 bad[:n] |= ~np.isfinite(a[:n]).all(axis=1)
         bad[:n] |= ~np.isfinite(self.reward[:n])
+        if self.agent_rewards is not None:
+            bad[:n] |= ~np.isfinite(self.agent_rewards[:n]).all(axis=1)
         frames = np.flatnonzero(bad)
         if not frames.size:
             return frames
@@ -203,6 +217,8 @@ class ReplayBuffer:
         for a in [*(seg for segs in self.obs for seg in segs), *self.actions]:
             a[frames] = 0
         self.reward[frames] = 0.0
+        if self.agent_rewards is not None:
+            self.agent_rewards[frames] = 0.0
         self.num_valid = int(self.valid[:n].sum())
         self.open = {stream: frame for stream, frame in self.open.items() if not bad[frame]}
         self.rebuild_previous()
@@ -271,14 +287,15 @@ class ReplayBuffer:
         the observations one step before (``TransitionBatch.previous_obs``)."""
         idx = np.asarray(idx, dtype=np.int64)
         m = idx.size
-        ret = np.zeros(m, dtype=np.float64)
+        rewards = self.reward if self.agent_rewards is None else self.agent_rewards
+        ret = np.zeros((m, *rewards.shape[1:]), dtype=np.float64)
         g = np.ones(m, dtype=np.float64)
         done = np.zeros(m, dtype=bool)
         last = idx.copy()
         cur = idx.copy()
         alive = np.ones(m, dtype=bool)
         for _ in range(n_step):
-            ret[alive] += g[alive] * self.reward[cur[alive]]
+            ret[alive] += (g[alive] * rewards[cur[alive]].T).T
             g[alive] *= gamma
             last[alive] = cur[alive]
             term = self.terminated[cur]
@@ -307,6 +324,7 @@ class ReplayBuffer:
         """Bytes held by the preallocated arrays."""
         arrs = [a for segs in self.obs for a in segs] + self.actions + [
             self.reward, self.terminated, self.valid, self.next, self.prev]
+        arrs += [] if self.agent_rewards is None else [self.agent_rewards]
         return int(sum(a.nbytes for a in arrs))
 
     def state_dict(self) -> dict:
@@ -321,6 +339,8 @@ class ReplayBuffer:
                 s[f"obs_{i}_{j}"] = a[:n].copy()
         for i, a in enumerate(self.actions):
             s[f"act_{i}"] = a[:n].copy()
+        if self.agent_rewards is not None:
+            s["agent_rewards"] = self.agent_rewards[:n].copy()
         return s
 
     def load_state_dict(self, s: dict) -> None:
@@ -338,6 +358,11 @@ class ReplayBuffer:
         arrays += [(a, f"obs_{i}_{j}") for i, segs in enumerate(self.obs)
                    for j, a in enumerate(segs)]
         arrays += [(a, f"act_{i}") for i, a in enumerate(self.actions)]
+        if self.agent_rewards is not None:
+            if "agent_rewards" not in s:
+                raise ValueError("ReplayBuffer.load_state_dict: the saved replay has no agents' own rewards, this one "
+                                 "keeps them (CriticConfig.per_agent_rewards)")
+            arrays.append((self.agent_rewards, "agent_rewards"))
         for a, key in arrays:
             a[:] = 0
             a[:n] = s[key][:n]

@@ -49,6 +49,8 @@ def replay_arrays(replay: ReplayBuffer) -> dict[str, np.ndarray]:
             out[f"obs_{i}_{j}"] = a
     for i, a in enumerate(replay.actions):
         out[f"act_{i}"] = a
+    if replay.agent_rewards is not None:
+        out["agent_rewards"] = replay.agent_rewards
     return out
 
 

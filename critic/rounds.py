@@ -289,6 +289,8 @@ def listener_message_gradients(critic: CentralCritic, batch: TransitionBatch, co
                                           heard_obs[i][:, start + size:]], 1)
                 heard_actions[i] = copies[i].differentiable_actions(heard_obs[i])
         q = critic.q_values(heard_obs, heard_actions)[0]
+        if q.dim() == 2:  # a value per agent: the message is worth what it is to its listeners, every other agent
+            q = q[:, [h for h in range(q.shape[1]) if h != j]].sum(1)
         (g,) = torch.autograd.grad((discount * q).sum(), message)
         out[j] = g.detach().cpu()
     return out

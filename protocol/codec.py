@@ -219,7 +219,11 @@ def _array_checker(where: str, spec: ArrayField) -> Callable[[Any], np.ndarray]:
     ndim, max_dims, max_bytes = spec.ndim, spec.max_dims, spec.max_bytes
     plain_len, split_len = ndim + 2, ndim + 3
 
-    def check_array(value: Any) -> np.ndarray:
+    optional = spec.optional
+
+    def check_array(value: Any) -> np.ndarray | None:
+        if value is None and optional:
+            return None
         if type(value) is list:
             size, data = len(value), value[-1] if value else None
             code = value[0] if size else None
@@ -272,7 +276,9 @@ def _unpack(payload: bytes) -> Any:
         raise DecodeError(DecodeErrorKind.MALFORMED, f"not a msgpack message ({err!r})") from err
 
 
-def _encode_array(name: str, value: Any, spec: ArrayField) -> list[Any]:
+def _encode_array(name: str, value: Any, spec: ArrayField) -> list[Any] | None:
+    if value is None and spec.optional:
+        return None
     if not isinstance(value, np.ndarray):
         raise ValueError(f"field {name} must be a numpy array, got {type(value).__name__}")
     if value.dtype.name not in _DTYPES:
@@ -342,7 +348,9 @@ def _check_traffic(where: str, value: Any, spec: TrafficField) -> dict[str, tupl
     return out
 
 
-def _check_array(where: str, value: Any, spec: ArrayField) -> np.ndarray:
+def _check_array(where: str, value: Any, spec: ArrayField) -> np.ndarray | None:
+    if value is None and spec.optional:
+        return None
     form = f"[dtype, *{spec.ndim} dims, bytes]"
     if not (isinstance(value, list) and len(value) >= 2):
         raise DecodeError(DecodeErrorKind.BAD_FIELD, f"{where} must be {form}")

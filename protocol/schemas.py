@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-SCHEMA_VERSION = 9
+SCHEMA_VERSION = 10
 """Bumped on any change to a schema below or to the wire layout; decoders refuse other versions (3: the header's
 ``epoch``; the ``commands_missing`` / ``heard_all`` marks of outcomes / observations. 4: update traffic may travel as
 float16 and step ids as int32; the typed ``TrafficMessage`` replaces byte counts in metric names. 5: ``ActorWeights``.
@@ -43,6 +43,9 @@ MAX_BATCH = 4096
 
 MAX_VECTOR = 65536
 """Largest abstract observation (floats) per agent."""
+
+MAX_TEAM = 1024
+"""Largest team a per-agent field may list."""
 
 
 # --- field rules ---------------------------------------------------------------------------
@@ -83,6 +86,8 @@ class ArrayField:
     decoded_dtype: str | None = None
     """The dtype the decoder hands out whatever the wire dtype (``float32`` for update traffic that may
     travel as float16): no receiver ever computes on the compact wire form."""
+    optional: bool = False
+    """None is allowed too (one byte on the wire)."""
 
 
 @dataclass(frozen=True)
@@ -221,6 +226,10 @@ class OutcomeMessage(WireMessage):
     commands_missing: bool = rule(BoolField(), default=False)
     """Some actuated agent's command for ``step - 1`` did not come in time and the fallback (hover) was
     executed instead: the transition into this step is not the one the agents report (never stored)."""
+    agent_rewards: np.ndarray | None = rule(ArrayField(dtypes=("float32",), ndim=1, max_dims=(MAX_TEAM,),
+                                                       optional=True), default=None)
+    """Each agent's own reward for the transition, in team order, where the task pays them apart
+    (``SimConfig.reward_split = "own"``); None where every agent earns ``reward``."""
 
 
 @dataclass(eq=False)

@@ -23,6 +23,7 @@ PRESET_IMAGE_SIZES: dict[str, dict[str, int]] = {
 PRESETS = tuple(PRESET_IMAGE_SIZES)
 REWARDS = ("shaped", "paper", "potential")
 PROGRESS_DISTANCES = ("mean", "closest")
+REWARD_SPLITS = ("team", "own")
 OBSERVATIONS = ("camera", "ground_truth")
 RENDER_MODES = (None, "rgb_array")
 MAX_IMAGE_SIDE = 1024
@@ -30,7 +31,8 @@ MAX_SEEKERS = 8
 """Most seekers of a team (``SimConfig.seekers``)."""
 MAX_OBSERVERS = 9
 """Most observers of a team (``SimConfig.observers``): their tiles are at most a 3 x 3 grid."""
-TASK_FIELDS_ADDED_LATER: dict[str, object] = {"seekers_see_seekers": False, "progress_distance": "closest"}
+TASK_FIELDS_ADDED_LATER: dict[str, object] = {"seekers_see_seekers": False, "progress_distance": "closest",
+                                               "reward_split": "team"}
 """Task fields added after runs had saved their task (commit ef0bf78), each with the value that gives such a run the
 task it trained on (``saved_task``); K = 1 is the same task either way. A field added from now on goes here too,
 with the value that reproduces the runs saved before it."""
@@ -128,6 +130,12 @@ class SimConfig:
     """Whose approach the step reward pays: 'mean', the seekers' mean distance to the person, so each seeker is paid
     for its own approach and none is left to idle or wander; 'closest', the closest seeker's (the team distance that
     success and failure are judged on). One seeker: the same."""
+    reward_split: Literal["team", "own"] = "team"
+    """Who earns what: 'team', every agent the team reward; 'own', each seeker its own, as MADDPG pays agent i its
+    r_i: the approach of its own distance to the person, the failure reward of a collision only when it touched
+    something itself (another seeker's crash ends its episode all the same), the team's success and its other
+    failures; each observer the team reward. One seeker: the same as 'team'. Needs a critic with one value per
+    agent (``--train-critic-per-agent-rewards``)."""
     success_radius_m: float = 3.0
     """Success when a seeker (UAV 1) is within this horizontal distance of the person, metres."""
     failure_radius_m: float = 30.0
@@ -211,6 +219,8 @@ class SimConfig:
             _bad("render_mode", self.render_mode, f"one of {RENDER_MODES}")
         if self.progress_distance not in PROGRESS_DISTANCES:
             _bad("progress_distance", self.progress_distance, f"one of {PROGRESS_DISTANCES}")
+        if self.reward_split not in REWARD_SPLITS:
+            _bad("reward_split", self.reward_split, f"one of {REWARD_SPLITS}")
         for name in ("random_cities", "seekers_see_seekers"):
             if not isinstance(getattr(self, name), bool):
                 _bad(name, getattr(self, name), "true or false")

@@ -3,7 +3,8 @@
 Agents (``SimConfig.agent_names``): the seekers uav1 .. uavK (low, actuated: normalised forward speed and yaw
 rate), then the observers uav(K+1) .. uav(K+M) (hovering, empty action). The default team, one of each, is uav1
 and uav2, the task as it always was. Messages between them are the learning framework's business, not the env's.
-Rewards are the team reward, the same for every agent. Success when any seeker comes within the success radius of
+Rewards are the team reward, the same for every agent (``SimConfig.reward_split = "own"``: each seeker its own, the
+team's in every info's "team_reward"). Success when any seeker comes within the success radius of
 the person; failure when the closest is beyond the failure radius or any seeker touches an obstacle or another
 seeker (collision ``uav``). The step reward pays the approach of the seekers' mean distance to the person
 (``SimConfig.progress_distance``; one seeker: its own). Episode logic lives in
@@ -36,7 +37,7 @@ from pettingzoo import ParallelEnv
 
 from protocol.layout import IMAGE, STATE
 from simulator.config import SimConfig, drawn_city
-from simulator.rewards import Outcome, judge, team_reward
+from simulator.rewards import Outcome, agent_rewards, judge, team_reward
 from simulator.scene import Footprint
 from simulator.world import World
 
@@ -76,6 +77,7 @@ class UrbanSearchEnv(ParallelEnv):
         self._step = 0
         self._distance = 0.0
         self._progress = 0.0  # the distance whose approach the step reward pays (progress_distance)
+        self._distances: list[float] = []  # each seeker's, in team order (reward_split = "own" pays its own)
 
     # -- spaces -----------------------------------------------------------------------
     def _make_observation_spaces(self) -> dict[str, spaces.Space]:
@@ -178,10 +180,16 @@ class UrbanSearchEnv(ParallelEnv):
             return {}, {}, {}, {}, {}
         collision = self.world.step_team([self._command(actions.get(a)) for a in self.seekers])
         self._step += 1
-        previous = self._progress
+        previous, previous_each = self._progress, self._distances
         self._set_distances()
         outcome = judge(self.config, self._distance, collision, self._step)
         reward = team_reward(self.config, previous, self._progress, outcome)
+        if self.config.reward_split == "own":
+            own = agent_rewards(self.config, previous_each, self._distances, outcome,
+                                set(self.world.touching_seekers), reward, len(self.observers))
+            rewards = dict(zip(self.possible_agents, own, strict=True))
+        else:
+            rewards = dict.fromkeys(self.possible_agents, reward)
 
         self._states[:, :-1] = self._states[:, 1:]
         for i in range(len(self.seekers)):
@@ -195,7 +203,9 @@ class UrbanSearchEnv(ParallelEnv):
         agents = self.agents
         observations = self._observations()
         info = self._info(outcome, collision)
-        rewards = {agent: reward for agent in agents}
+        if self.config.reward_split == "own":
+            info["team_reward"] = reward
+        rewards = {agent: rewards[agent] for agent in agents}
         terminations = {agent: outcome.terminated for agent in agents}
         truncations = {agent: outcome.truncated for agent in agents}
         infos = {agent: dict(info) for agent in agents}
@@ -206,6 +216,7 @@ class UrbanSearchEnv(ParallelEnv):
     def _set_distances(self) -> None:
         """The team distance (the closest seeker's, for success and failure) and the one the reward pays."""
         distances = self.world.distances()
+        self._distances = distances
         self._distance = min(distances)
         mean = self.config.progress_distance == "mean"
         self._progress = sum(distances) / len(distances) if mean else self._distance

@@ -180,11 +180,13 @@ class SimNode:
             observations, rewards, terms, truncs, infos = self.env.step(actions)
             step += 1
             node.meter.count_step()
-            reward = float(rewards[self.agents[0]])
+            first = infos[self.agents[0]]
+            reward = float(first.get("team_reward", rewards[self.agents[0]]))
+            own = np.array([rewards[a] for a in self.agents], np.float32) if "team_reward" in first else None
             ended = any(terms.values()) or any(truncs.values())
-            finished = tally.step(reward, ended, bool(infos[self.agents[0]]["success"]))
+            finished = tally.step(reward, ended, bool(first["success"]))
             put(machine.publish(step, episode, observations, infos, reward=reward, terminated=any(terms.values()),
-                                truncated=any(truncs.values())))
+                                truncated=any(truncs.values()), agent_rewards=own))
             self.stats.steps = step
             if self._recorder is not None:
                 self._capture(infos, tally.ret if finished is None else finished.ret)

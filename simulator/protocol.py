@@ -111,8 +111,9 @@ class SimProtocol(ProtocolState):
     # ------------------------------------------------------------------ steps out
     def publish(self, step: int, episode: int, observations: dict[str, Any], infos: dict[str, dict], *,
                 reward: float = 0.0, terminated: bool = False, truncated: bool = False,
-                episode_start: bool = False) -> Outgoing:
-        """The messages of step id ``step`` (the first of ``episode`` with ``episode_start``), now in flight."""
+                episode_start: bool = False, agent_rewards: np.ndarray | None = None) -> Outgoing:
+        """The messages of step id ``step`` (the first of ``episode`` with ``episode_start``), now in flight;
+        ``agent_rewards``: each agent's own reward, in team order, where the task pays them apart."""
         self.counters.reserve(step, episode)  # before the step is sent: a restart never sends its id again
         self.step, self.episode = step, episode
         head = {"run": self.run, "sender": SENDER, "episode": episode, "step": step, "epoch": self.epoch}
@@ -127,7 +128,7 @@ class SimProtocol(ProtocolState):
             episode_start=episode_start, reward=reward, terminated=terminated,
             truncated=truncated, distance=float(info["distance"]), success=bool(info["success"]),
             collision=info["collision"], reason=info["reason"],
-            commands_missing=self.commands_missing and not episode_start, **head,
+            commands_missing=self.commands_missing and not episode_start, agent_rewards=agent_rewards, **head,
         ), self.group)
         self._in_flight = self.take()
         return list(self._in_flight)

@@ -63,6 +63,24 @@ def team_reward(config: SimConfig, previous_distance_m: float, distance_m: float
                 outcome: Outcome) -> float:
     """Reward of one decision step, shared by every agent; the two distances are the ones whose approach it pays
     (``SimConfig.progress_distance``: the seekers' mean, or the closest seeker's)."""
+    return _reward(config, previous_distance_m, distance_m, outcome, charged=True)
+
+
+def agent_rewards(config: SimConfig, previous_m: list[float], distances_m: list[float], outcome: Outcome,
+                  touching: set[int], team: float, observers: int) -> list[float]:
+    """Each agent's own reward of one step (``SimConfig.reward_split = "own"``), in team order: seeker i's from the
+    approach of its own distance (``previous_m[i]`` to ``distances_m[i]``), charged the failure of a collision only
+    when it is among the seekers ``touching`` something; then ``team`` for each of the ``observers``. With one
+    seeker its reward is ``team_reward``'s, bit for bit."""
+    crashed = outcome.reason == COLLISION
+    seekers = [_reward(config, before, now, outcome, charged=not crashed or i in touching)
+               for i, (before, now) in enumerate(zip(previous_m, distances_m, strict=True))]
+    return seekers + [team] * observers
+
+
+def _reward(config: SimConfig, previous_distance_m: float, distance_m: float, outcome: Outcome,
+            charged: bool) -> float:
+    """The step reward for the approach from one distance to the other; the failure reward only if ``charged``."""
     reward = -config.time_penalty
     if config.reward == "paper":
         if distance_m < previous_distance_m - CLOSER_EPS_M:
@@ -73,7 +91,7 @@ def team_reward(config: SimConfig, previous_distance_m: float, distance_m: float
         reward += config.shaped_reward_per_m * (previous_distance_m - distance_m)
     if outcome.success:
         reward += config.success_reward
-    elif outcome.terminated:
+    elif outcome.terminated and charged:
         reward += config.failure_reward
     return float(reward)
 

@@ -118,8 +118,9 @@ def test_what_an_agent_sends_is_what_the_replay_stores_at_2_bytes_a_feature() ->
 def test_the_other_per_step_messages_stay_small() -> None:
     outcome = OutcomeMessage(sender="sim", episode_start=False, reward=-0.05, terminated=False, truncated=False,
                              distance=12.5, success=False, collision=None, reason=None, **HEAD)
-    # nine fields: five bools and two nils one byte each, two float64s nine each
-    assert len(encode(outcome)) <= _envelope("sim", 9) + 5 * BOOL + 2 + 2 * 9 < 184 / 3  # schema 5: 184 B
+    # ten fields: five bools and three nils (agent_rewards None: a team reward alone) one byte each, two float64s
+    # nine each
+    assert len(encode(outcome)) <= _envelope("sim", 10) + 5 * BOOL + 3 + 2 * 9 < 184 / 3  # schema 5: 184 B
     progress = CriticProgress(sender="critic", transitions=10**6, updates=10**6, gradients=10**4, **HEAD)
     assert len(encode(progress)) <= _envelope("critic", 3) + 3 * 5 < 108 / 2  # schema 5: 108 B
 

@@ -137,6 +137,15 @@ class LearnConfig:
                "would never learn")
 
 
+def check_reward_split(learning: LearnConfig, reward_split: str) -> None:
+    """A critic with a value per agent needs a task that pays each agent its own reward, and such a task needs that
+    critic (a single Q would learn on the team reward and leave the agents' own unused)."""
+    if learning.critic.per_agent_rewards != (reward_split == "own"):
+        raise ValueError(f"critic.per_agent_rewards={learning.critic.per_agent_rewards} with the task's reward_split="
+                         f"{reward_split!r}: give --train-critic-per-agent-rewards and --sim-reward-split own "
+                         '(l2c train: "reward_split": "own" in --env-kwargs) together, or neither')
+
+
 def preset(name: str = presets.COMMANDS_DEFAULT, **overrides: Any) -> LearnConfig:
     """Preset ``name``'s LearnConfig (deploy/build/presets/<name>.toml; see ``presets`` for what each is).
 

@@ -117,9 +117,11 @@ def make_critic(config: LearnConfig, layouts: Sequence[AgentLayout], device: tor
     """The central critic on ``device`` and its replay buffer (CPU numpy) for the agents' layouts (in team order)."""
     segments, mask = replay_layout(config, layouts)
     action_dims = [layout.ext_action_dim for layout in layouts]
-    frame = sum(d * np.dtype(t).itemsize for segs in segments for d, t in segs) + 4 * sum(action_dims) + 14
+    own = config.critic.per_agent_rewards
+    frame = (sum(d * np.dtype(t).itemsize for segs in segments for d, t in segs) + 4 * sum(action_dims) + 14
+             + (4 * len(layouts) if own else 0))
     check_fits("critic.replay_capacity", config.critic.replay_capacity, config.critic.replay_capacity * frame)
-    replay = ReplayBuffer(config.critic.replay_capacity, segments, action_dims)
+    replay = ReplayBuffer(config.critic.replay_capacity, segments, action_dims, agent_rewards=own)
     critic = CentralCritic([layout.obs_dim for layout in layouts], action_dims, config.critic,
                            seed=critic_seed(config.seed), norm_mask=mask, device=device)
     return critic, replay

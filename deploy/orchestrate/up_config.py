@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from deploy.build.learn_config import LearnConfig, split_saved
+from deploy.build.learn_config import LearnConfig, check_reward_split, split_saved
 from deploy.build.role_config import RoleConfig, refuse_serial_only
 from deploy.config import build, load_toml
 from protocol import keys
@@ -107,6 +107,7 @@ class UpConfig:
         if sorted(self.team) != sorted(agents):  # otherwise the roles would wait for each other for ever
             raise ValueError(f"team {self.team} must list the simulator's agents {agents} (in any order; "
                              f"--sim-seekers {self.sim.seekers} --sim-observers {self.sim.observers})")
+        check_reward_split(self.train, self.sim.reward_split)
         if self.secure and self.bus.zenoh_config_file:
             raise ValueError("secure and bus.zenoh_config_file exclude each other: --secure writes each role's "
                              "Zenoh config itself")

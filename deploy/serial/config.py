@@ -8,7 +8,7 @@ import logging
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from deploy.build.learn_config import LearnConfig, preset, split_saved, written_before_the_split
+from deploy.build.learn_config import LearnConfig, check_reward_split, preset, split_saved, written_before_the_split
 
 
 def _check(config: object, cond: bool, name: str, why: str) -> None:
@@ -96,6 +96,10 @@ class SerialConfig(SerialRun):
 
     train: LearnConfig = field(default_factory=LearnConfig)
     """Learning settings (the same as l2c up's, agent's and critic's --train-*)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_reward_split(self.train, json.loads(self.env_kwargs).get("reward_split", "team"))
 
 
 

@@ -196,12 +196,14 @@ class SerialTrainer:
     def _env_step(self, env: Any, actions: list[np.ndarray]):
         env_actions, messages = self.team.split(actions, env.agents)
         raw, rew, term, trunc, infos = env.step(env_actions)
-        reward = float(np.mean(list(rew.values()))) if rew else 0.0
+        first = next(iter(infos.values()), {})  # "team_reward" where the task pays each agent its own (reward_split)
+        own = [float(rew[a]) for a in self.names] if "team_reward" in first else None
+        reward = float(first["team_reward"]) if own else float(np.mean(list(rew.values()))) if rew else 0.0
         terminated = any(bool(v) for v in term.values())
         truncated = any(bool(v) for v in trunc.values()) or not env.agents
         success = any(bool(inf.get("success", False)) for inf in infos.values())
         reason = next((inf["reason"] for inf in infos.values() if inf.get("reason")), None)  # for episodes.csv
-        return raw, messages, reward, terminated, truncated, success, reason
+        return raw, messages, (reward, own), terminated, truncated, success, reason
 
     def _reset(self) -> None:
         reset_seed = seeds.episode_seed(self.config.train.seed, self.episode)
@@ -247,7 +249,7 @@ class SerialTrainer:
             actions = [ag.act(o, self.env_step, explore=True)
                        for ag, o in zip(self.agents, self._obs, strict=True)]
             acted_on = self._obs
-        raw, messages, reward, terminated, truncated, success, reason = self._env_step(self.env, actions)
+        raw, messages, (reward, own), terminated, truncated, success, reason = self._env_step(self.env, actions)
         next_obs = self.team.observe(raw, self._channel.hear(messages), self._obs, store_images=True)
         image = self._image_number()
 
@@ -255,7 +257,7 @@ class SerialTrainer:
             if acted_on is not None:
                 for copy, o in zip(self.copies, acted_on, strict=False):
                     copy.observe_for_norm(o)  # what the agent's own actor would have taken into its statistics
-            self.replay.add(actions, reward, terminated, next_obs)
+            self.replay.add(actions, reward, terminated, next_obs, agent_rewards=own)
             self._frame_written(image)
             self._critic_observes(next_obs)
 
