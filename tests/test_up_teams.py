@@ -12,6 +12,7 @@ import pytest
 import torch
 from older_files import written_before_the_later_task_fields
 
+from critic.replay_journal import read_replay_folder
 from deploy.build.policies import load_team
 from deploy.config import load_toml
 from deploy.report.bandwidth import (
@@ -53,6 +54,25 @@ def test_the_raw_images_ratio_counts_every_camera_of_the_team() -> None:
 
 def last_json(text: str) -> dict:
     return json.loads(text.strip().splitlines()[-1])
+
+
+def test_each_agents_own_reward_crosses_the_bus_into_the_critics_replay(tmp_path: Path) -> None:
+    steps = 120
+    command = [sys.executable, "-m", "deploy.cli", "up", "--run", "own", "--runs-dir", str(tmp_path), "--port",
+               str(free_port()), "--sim-seekers", "2", "--sim-observers", "2", "--sim-observation", "ground_truth",
+               "--sim-reward-split", "own", "--train-critic-per-agent-rewards", "--sim-max-episode-steps", "40",
+               "--train-learning-starts", "50", "--train-critic-batch-size", "16", "--train-critic-replay-capacity",
+               "1000", "--train-agent-hidden", "16", "--train-critic-hidden", "16", "--train-actor-sync-every", "50",
+               "--status-every-s", "5", "--steps", str(steps), "--eval-every", "0", "--eval-episodes", "1"]
+    up = subprocess.run(command, capture_output=True, text=True, timeout=400)
+    assert up.returncode == 0, up.stderr[-3000:]
+    arrays, counters = read_replay_folder(tmp_path / "own" / "checkpoints" / "critic.replay")
+    n = counters["filled"]
+    valid, own, team = arrays["valid"][:n], arrays["agent_rewards"][:n], arrays["reward"][:n]
+    assert valid.sum() >= steps // 2
+    own, team = own[valid], team[valid]
+    assert (own[:, 2:] == team[:, None]).all()  # the observers earn the team reward
+    assert (own[:, 0] != own[:, 1]).mean() > 0.5  # each seeker its own approach
 
 
 def test_two_seekers_and_two_observers_learn_through_up_and_are_evaluated_and_filmed(tmp_path: Path) -> None:
