@@ -1,4 +1,4 @@
-"""Episode outcome and team reward (pure functions).
+"""Episode outcome, the team reward and each agent's own (pure functions).
 
 Paper (Sec. III): success within 3 m of the person (+100); failure when more
 than 30 m away or touching any object (-100); +1 for each step that brings
