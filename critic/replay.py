@@ -166,10 +166,10 @@ class ReplayBuffer:
         if p < 0:
             raise RuntimeError(f"ReplayBuffer.add before start_episode (stream {stream})")
         if self.agent_rewards is not None:
-            own = np.asarray(agent_rewards if agent_rewards is not None else (), np.float32).reshape(-1)
-            if own.shape != (len(self.action_dims),):
+            own = None if agent_rewards is None else np.asarray(agent_rewards, np.float32).reshape(-1)
+            if own is None or own.shape != (len(self.action_dims),):
                 raise ValueError(f"ReplayBuffer.add: {len(self.action_dims)} agents' own rewards needed, got "
-                                 f"{None if agent_rewards is None else own.size}")
+                                 f"{None if own is None else own.size}")
             self.agent_rewards[p] = own
         for i, a in enumerate(actions):
             self.actions[i][p] = np.asarray(a, dtype=np.float32).reshape(-1)

@@ -102,7 +102,6 @@ class SerialConfig(SerialRun):
         check_reward_split(self.train, json.loads(self.env_kwargs).get("reward_split", "team"))
 
 
-
 def read_serial_file(values: dict[str, Any]) -> dict[str, Any]:
     """``l2c train``'s ``--config`` file as it would be written now: a config.toml written before 2026-12-20 was the
     flat ``TrainConfig``, the learning settings beside the run's fields; they move under [train] (a key of neither

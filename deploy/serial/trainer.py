@@ -198,7 +198,7 @@ class SerialTrainer:
         raw, rew, term, trunc, infos = env.step(env_actions)
         first = next(iter(infos.values()), {})  # "team_reward" where the task pays each agent its own (reward_split)
         own = [float(rew[a]) for a in self.names] if "team_reward" in first else None
-        reward = float(first["team_reward"]) if own else float(np.mean(list(rew.values()))) if rew else 0.0
+        reward = float(first["team_reward"]) if own is not None else float(np.mean(list(rew.values()))) if rew else 0.0
         terminated = any(bool(v) for v in term.values())
         truncated = any(bool(v) for v in trunc.values()) or not env.agents
         success = any(bool(inf.get("success", False)) for inf in infos.values())
