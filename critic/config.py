@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-FORMS = ("joint", "sum", "joint_and_sum")
+FORMS = ("joint", "sum", "joint_and_sum", "attention")
 """The values of ``CriticConfig.form`` (``critic.networks.q_network``)."""
 
 MESSAGE_GRADIENTS = ("critic", "listeners")
@@ -30,7 +30,8 @@ class CriticConfig:
     """How Q reads its input. joint: one MLP on every agent's observation and action (the paper). sum: one MLP per
     agent on its own observation and action, summed (value decomposition: each actor's dQ/da_i comes from its own
     term, so one agent's failure does not move another's; ``critic.networks.SummedQNetwork``). joint_and_sum: both,
-    added."""
+    added. attention: each agent's value from its own observation and action and what it attends to of the others'
+    (MAAC, Iqbal & Sha 2019; ``critic.networks.AttentionQNetwork``); on the team reward, their mean."""
 
     per_agent_rewards: bool = False
     """One Q value per agent, agent i's learned on its own reward, and each actor climbs its own (MADDPG's Q_i, Lowe

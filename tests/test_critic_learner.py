@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from critic import CentralCritic, CriticConfig
+from critic.networks import AttentionQNetwork
 
 torch.set_num_threads(1)
 
@@ -125,6 +126,39 @@ def test_summed_q_is_each_agents_own_term_and_its_gradient_reads_nothing_of_the_
     torch.testing.assert_close(net(x), terms + net.joint(x).squeeze(-1))
     joint_grads, _ = both.action_gradients(other_obs, other_action, policy)
     assert not torch.allclose(joint_grads[0], both.action_gradients(o, a, policy)[0][0])
+
+
+def test_attention_q_reads_the_others_only_through_what_each_agent_attends_to():
+    """form=attention: one value per agent, from its own embedding and its attention over the others'; agent 0's
+    value moves with agent 1's observation, and a team of one (nothing to attend to) is its own embedding alone."""
+    torch.manual_seed(0)
+    obs_dims, action_dims = [3, 2, 4], [2, 1, 0]
+    c = CentralCritic(obs_dims, action_dims, _cfg(twin_q=False, form="attention", hidden_layers=2,
+                                                  per_agent_rewards=True))
+    o = [torch.randn(6, d) for d in obs_dims]
+    a = [torch.rand(6, d) - 0.5 for d in action_dims]
+    (q,) = c.q_values(o, a)
+    assert q.shape == (6, 3)
+    torch.testing.assert_close(q, _attended(c.qs[0], o, a))
+    moved = [o[0], torch.randn(6, 2) * 3, o[2]]
+    assert not torch.allclose(c.q_values(moved, a)[0][:, 0], q[:, 0])
+
+    team = CentralCritic(obs_dims, action_dims, _cfg(twin_q=False, form="attention", hidden_layers=2))
+    torch.testing.assert_close(team.q_values(o, a)[0], _attended(team.qs[0], o, a).mean(1))
+    alone = CentralCritic([3], [2], _cfg(twin_q=False, form="attention"))
+    e0 = torch.relu(alone.qs[0].embed[0](torch.cat([o[0], a[0]], 1)))
+    torch.testing.assert_close(alone.q_values(o[:1], a[:1])[0],
+                               alone.qs[0].values[0](torch.cat([e0, torch.zeros_like(e0)], 1)).squeeze(-1))
+    with pytest.raises(ValueError, match="one value per agent"):
+        AttentionQNetwork(obs_dims, action_dims, 8, 1, heads=2)
+
+
+def _attended(net, o, a):
+    """(M, N): each agent's value of an attention network, by hand."""
+    e = torch.stack([torch.relu(g(torch.cat([oi, ai], 1))) for g, oi, ai in zip(net.embed, o, a, strict=True)], 1)
+    scores = (net.query(e) @ net.key(e).transpose(1, 2) * net.scale).masked_fill(~net.others, float("-inf"))
+    context = torch.softmax(scores, -1) @ net.value(e)
+    return torch.cat([f(torch.cat([e[:, i], context[:, i]], 1)) for i, f in enumerate(net.values)], 1)
 
 
 def test_input_normalisation_only_on_masked_dimensions():
