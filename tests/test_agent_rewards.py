@@ -108,7 +108,7 @@ def test_the_replay_keeps_and_returns_each_agents_n_step_return() -> None:
         again.load_state_dict(plain.state_dict())
 
 
-@pytest.mark.parametrize("form", ["joint", "sum"])
+@pytest.mark.parametrize("form", ["joint", "sum", "attention"])
 def test_each_actor_climbs_its_own_value(form: str) -> None:
     critic = CentralCritic([3, 2], [2, 1], CriticConfig(hidden=8, hidden_layers=1, form=form, per_agent_rewards=True))
     obs = [torch.randn(5, 3), torch.randn(5, 2)]
