@@ -8,7 +8,12 @@ the person at the end after flying a long way) from one that crashes on its way.
 (``World.touching_seekers``, over every physics step of the last decision); where two seekers touch something in
 the same decision and one of them is the closest, the episode counts for the closest.
 
+``--hold closest|farthest`` holds one seeker still (it hovers, whatever its actor says; it still observes and
+speaks), the one closest to or farthest from the person at the episode's start, and lets the others fly: how well
+each seeker of a trained team does without its teammate's flying, on the same episodes.
+
     MUJOCO_GL=egl .venv/bin/python bench/team_collisions.py runs/teams/k2_m2/seed0 --episodes 100
+    MUJOCO_GL=egl .venv/bin/python bench/team_collisions.py runs/teams/k2_m2/seed0 --episodes 100 --hold farthest
 
 It writes ``--out`` (one JSON line per episode, then the summary) where given, and ends by printing one line of JSON.
 """
@@ -33,6 +38,33 @@ import torch  # noqa: E402
 from deploy.build.policies import load_team  # noqa: E402
 from deploy.cli.evaluate import EvalConfig  # noqa: E402
 from deploy.report import evaluation  # noqa: E402
+
+HOLD_RULES = ("closest", "farthest")
+
+
+class HeldSeeker:
+    """The task with one seeker held still: at each reset, the one ``rule`` names (closest to or farthest from the
+    person at the start) hovers whatever its action says, for the whole episode."""
+
+    def __init__(self, env: Any, rule: str) -> None:
+        if rule not in HOLD_RULES:
+            raise ValueError(f"hold={rule!r}: must be one of {HOLD_RULES}")
+        self.env, self.rule = env, rule
+        self.held: str | None = None
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        out = self.env.reset(seed=seed, options=options)
+        distances = self.env.world.distances()
+        index = int(np.argmin(distances) if self.rule == "closest" else np.argmax(distances))
+        self.held = self.env.config.seeker_names[index]
+        return out
+
+    def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
+        hover = {self.held: np.zeros(self.env.action_space(self.held).shape, np.float32)} if self.held else {}
+        return self.env.step({**actions, **hover})
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.env, name)
 
 
 def play(env: Any, team: Any, seed: int) -> dict[str, Any]:
@@ -83,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=EvalConfig.seed,
                         help="first index of the evaluation set, as l2c eval --seed (the same default: the episodes "
                              "of the runners' final evaluations)")
+    parser.add_argument("--hold", choices=HOLD_RULES, default=None,
+                        help="hold one seeker still all episode (it hovers): the one closest to or farthest from the "
+                             "person at the start; the others fly as trained")
     parser.add_argument("--out", type=Path, default=None, help="write each episode and the summary here (JSON lines)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -91,10 +126,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not hasattr(env, "world"):
             parser.error(f"{args.run}: not a team of the urban task's seekers")
+        if args.hold and len(env.config.seeker_names) < 2:
+            parser.error(f"--hold: {args.run} has one seeker; holding it still leaves nobody flying")
+        if args.hold:
+            env = HeldSeeker(env, args.hold)
         episodes = [play(env, team, seed) for seed in evaluation.evaluation_seeds(args.seed, args.episodes)]
     finally:
         env.close()
-    summary = {"bench": "team_collisions", "run": args.run, "env_steps": team.env_steps, **summarize(episodes)}
+    summary = {"bench": "team_collisions", "run": args.run, "env_steps": team.env_steps, "hold": args.hold,
+               **summarize(episodes)}
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text("".join(json.dumps(e) + "\n" for e in episodes) + json.dumps(summary) + "\n")
