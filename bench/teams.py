@@ -23,6 +23,7 @@ import argparse
 import json
 import re
 import shlex
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -32,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.headline import curve_points  # noqa: E402
+from deploy.report.stats import wilson_interval  # noqa: E402
 
 TARGET_SUCCESS = 0.90
 TARGET_STEPS = 100_000
@@ -61,28 +63,83 @@ def headline_command(shape: str, args: argparse.Namespace) -> list[str]:
     return command
 
 
-def shape_figures(shape: str, headline: dict[str, Any], command: list[str]) -> dict[str, Any]:
-    """The issue's figures of one shape from its headline.json, with the targets judged."""
-    live = headline["final_success_rate_per_seed"]
-    zero = headline["final_success_rate_zero_messages_per_seed"]
-    first = headline["first_env_steps_to_90pct_per_seed"]
+def seed_entries(headline: dict[str, Any], command: list[str]) -> list[dict[str, Any]]:
+    """One entry per seed of a headline.json: what teams.json keeps of it, with the commit and the runner's command
+    that made it, so that seeds gathered by different calls can stand in one shape."""
+    return [{"seed": s["seed"], "commit": headline["commit"], "command": shlex.join(command),
+             "final_live": s["final_live"], "final_zero": s["final_zero"],
+             "first_env_steps_to_90pct": s["first_env_steps_to_90pct"],
+             "network_bytes_per_step": s["network_bytes_per_step"], "env_steps_per_s": s["env_steps_per_s"],
+             "eval_curve": s["eval_curve"], "rss_mb_total_max": s["rss_mb_total_max"],
+             "rss_mb_max_per_role": s["rss_mb_max_per_role"], "up_commands": s["up_commands"],
+             "final_eval_command": s["final_eval_command"]} for s in headline["per_seed"]]
+
+
+def entries_of(shape: str, figures: dict[str, Any]) -> list[dict[str, Any]]:
+    """The per-seed entries of a shape object of teams.json. An object written before it kept them (``per_seed``)
+    is split from its per-seed lists; its figures of the whole run (RSS, commit, commands) belong to one seed only
+    when it holds one, so an older object of several seeds is refused."""
+    if "per_seed" in figures:
+        return figures["per_seed"]
+    if len(figures["seeds"]) != 1:
+        raise ValueError(f"{shape}: the earlier teams.json holds seeds {figures['seeds']} without per-seed "
+                         "entries; gather all of them again rather than merge")
+    pooled = figures["final_success_rate_pooled"]
+    zero_rate = figures["final_success_rate_zero_messages_per_seed"][0]
+    return [{"seed": figures["seeds"][0], "commit": figures["commit"], "command": figures["command"],
+             "final_live": {k: pooled[k] for k in ("successes", "episodes", "success_rate", "ci95")},
+             "final_zero": {"successes": round(zero_rate * pooled["episodes"]), "episodes": pooled["episodes"],
+                            "success_rate": zero_rate},
+             "first_env_steps_to_90pct": figures["first_env_steps_to_90pct_per_seed"][0],
+             "network_bytes_per_step": figures["network_bytes_per_step_per_seed"][0],
+             "env_steps_per_s": figures["env_steps_per_s_per_seed"][0], "eval_curve": figures["eval_curves"][0],
+             "rss_mb_total_max": figures["rss_mb_total_max"], "rss_mb_max_per_role": figures["rss_mb_max_per_role"],
+             "up_commands": figures["up_commands"], "final_eval_command": figures["final_eval_commands"][0]}]
+
+
+def merge_seeds(earlier: list[dict[str, Any]], new: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The earlier entries of seeds the new ones do not hold, with the new ones, in seed order."""
+    gathered = {e["seed"]: e for e in earlier} | {e["seed"]: e for e in new}
+    return [gathered[seed] for seed in sorted(gathered)]
+
+
+def shape_figures(shape: str, entries: list[dict[str, Any]], steps: int) -> dict[str, Any]:
+    """The issue's figures of one shape from its seeds' entries, with the targets judged."""
+    live = [e["final_live"]["success_rate"] for e in entries]
+    zero = [e["final_zero"]["success_rate"] for e in entries]
+    first = [e["first_env_steps_to_90pct"] for e in entries]
+    bytes_per_step = [e["network_bytes_per_step"] for e in entries]
+    known_bytes = [b for b in bytes_per_step if b is not None]
+    successes = sum(e["final_live"]["successes"] for e in entries)
+    episodes = sum(e["final_live"]["episodes"] for e in entries)
+    low, high = wilson_interval(successes, episodes)
+    rss_roles: dict[str, float] = {}
+    for e in entries:
+        for role, mb in e["rss_mb_max_per_role"].items():
+            rss_roles[role] = max(rss_roles.get(role, 0.0), mb)
     seekers, observers = parse_shape(shape)
     gaps = [round(a - b, 4) for a, b in zip(live, zero, strict=True)]
+    commits = list(dict.fromkeys(e["commit"] for e in entries))
+    commands = list(dict.fromkeys(e["command"] for e in entries))
     return {
-        "seekers": seekers, "observers": observers, "seeds": headline["seeds"], "steps": headline["steps"],
-        "final_success_rate_per_seed": live, "final_success_rate_ci95_per_seed":
-            headline["final_success_rate_ci95_per_seed"],
-        "final_success_rate_pooled": headline["final_success_rate_pooled"],
+        "seekers": seekers, "observers": observers, "seeds": [e["seed"] for e in entries], "steps": steps,
+        "final_success_rate_per_seed": live,
+        "final_success_rate_ci95_per_seed": [e["final_live"]["ci95"] for e in entries],
+        "final_success_rate_pooled": {"ci95": [round(low, 4), round(high, 4)], "episodes": episodes,
+                                      "success_rate": successes / episodes if episodes else None,
+                                      "successes": successes},
         "final_success_rate_zero_messages_per_seed": zero,
         "first_env_steps_to_90pct_per_seed": first,
-        "network_bytes_per_step": headline["network_bytes_per_step"],
-        "network_bytes_per_step_per_seed": headline["network_bytes_per_step_per_seed"],
-        "rss_mb_total_max": headline["rss_mb_total_max"], "rss_mb_max_per_role": headline["rss_mb_max_per_role"],
-        "env_steps_per_s_per_seed": headline["env_steps_per_s_per_seed"],
-        "eval_curves": [s["eval_curve"] for s in headline["per_seed"]],
-        "commit": headline["commit"], "command": shlex.join(command),
-        "up_commands": [c for s in headline["per_seed"] for c in s["up_commands"]],
-        "final_eval_commands": [s["final_eval_command"] for s in headline["per_seed"]],
+        "network_bytes_per_step": statistics.median(known_bytes) if known_bytes else None,
+        "network_bytes_per_step_per_seed": bytes_per_step,
+        "rss_mb_total_max": max(e["rss_mb_total_max"] for e in entries),
+        "rss_mb_max_per_role": dict(sorted(rss_roles.items())),
+        "env_steps_per_s_per_seed": [e["env_steps_per_s"] for e in entries],
+        "eval_curves": [e["eval_curve"] for e in entries],
+        "commit": commits[0] if len(commits) == 1 else None, "commit_per_seed": [e["commit"] for e in entries],
+        "command": commands[0] if len(commands) == 1 else None, "commands": commands,
+        "up_commands": [c for e in entries for c in e["up_commands"]],
+        "final_eval_commands": [e["final_eval_command"] for e in entries],
         "targets": [
             {"target": f"every seed >= {TARGET_SUCCESS:.0%} within {TARGET_STEPS:,} env steps (in-run)",
              "figure": first, "pass": all(s is not None and s <= TARGET_STEPS for s in first)},
@@ -91,6 +148,7 @@ def shape_figures(shape: str, headline: dict[str, Any], command: list[str]) -> d
             {"target": f"messages zeroed >= {TARGET_ZERO_MESSAGE_GAP * 100:.0f} points lower (every seed)",
              "figure": gaps, "pass": all(g >= TARGET_ZERO_MESSAGE_GAP for g in gaps)},
         ],
+        "per_seed": entries,
     }
 
 
@@ -116,17 +174,23 @@ def markdown(result: dict[str, Any], hand_written: str = "") -> str:
         lines += ["The last command wrote its shapes over the earlier file's (`--merge`); each shape below names "
                   "its own runner command.", ""]
     for shape, f in result["shapes"].items():
-        lines += [f"## `{shape}`: {f['seekers']} seeker(s), {f['observers']} observer(s)", "",
-                  f"Commit `{f['commit']}`, {f['steps']:,} env steps per seed; the runner's command:", "",
-                  "```", f["command"], "```", "",
-                  "| seed | final success [Wilson 95%] | messages zeroed | first >= 90% at (in-run) | env steps/s |",
-                  "|---|---|---|---|---|"]
+        lines += [f"## `{shape}`: {f['seekers']} seeker(s), {f['observers']} observer(s)", ""]
+        if f.get("commit") and f.get("command"):  # one call gathered every seed (and every file before per_seed)
+            lines += [f"Commit `{f['commit']}`, {f['steps']:,} env steps per seed; the runner's command:", "",
+                      "```", f["command"], "```", ""]
+        else:  # seeds gathered by several calls (--merge): each seed's commit is in the table
+            lines += [f"{f['steps']:,} env steps per seed; the runner's commands (each seed's is the one that "
+                      "names it in `--seeds`):", "", "```", *f["commands"], "```", ""]
+        commits = f.get("commit_per_seed") if not f.get("commit") else None
+        lines += [f"| seed | final success [Wilson 95%] | messages zeroed | first >= 90% at (in-run) | env steps/s "
+                  f"|{' commit |' if commits else ''}", "|---|---|---|---|---|" + ("---|" if commits else "")]
         for i, seed in enumerate(f["seeds"]):
             low, high = f["final_success_rate_ci95_per_seed"][i]
             first = f["first_env_steps_to_90pct_per_seed"][i]
             lines.append(f"| {seed} | {f['final_success_rate_per_seed'][i]:.2f} [{low:.3f}-{high:.3f}] "
                          f"| {f['final_success_rate_zero_messages_per_seed'][i]:.2f} "
-                         f"| {'never' if first is None else f'{first:,}'} | {f['env_steps_per_s_per_seed'][i]} |")
+                         f"| {'never' if first is None else f'{first:,}'} | {f['env_steps_per_s_per_seed'][i]} |"
+                         + (f" `{commits[i]}` |" if commits else ""))
         lines += ["", "In-run evaluations (success live / zeroed at env steps):", ""]
         lines += [f"- seed {seed}: {curve_points(curve, wall=False)}"
                   for seed, curve in zip(f["seeds"], f["eval_curves"], strict=True)]
@@ -137,14 +201,15 @@ def markdown(result: dict[str, Any], hand_written: str = "") -> str:
     return "\n".join(lines) + (hand_written and "\n" + hand_written)
 
 
-def merge_earlier(result: dict[str, Any], out: Path, shapes: list[str]) -> str:
-    """Carry into ``result`` what ``out``'s earlier teams.json holds of shapes not in ``shapes``, and its commands;
-    returns the hand-written part of the earlier teams.md ("" if none)."""
+def merge_earlier(result: dict[str, Any], out: Path) -> str:
+    """Carry into ``result`` every shape of ``out``'s earlier teams.json, and its commands; ``main`` then merges
+    each shape it gathers with the earlier seeds of that shape (``merge_seeds``). Returns the hand-written part of
+    the earlier teams.md ("" if none)."""
     earlier = out / "teams.json"
     if earlier.exists():
         before = json.loads(earlier.read_text())
         result["earlier_commands"] = [*before.get("earlier_commands", []), before["command"]]
-        result["shapes"] = {k: v for k, v in before["shapes"].items() if k not in shapes}
+        result["shapes"] = dict(before["shapes"])
     text = earlier.with_suffix(".md").read_text() if earlier.with_suffix(".md").exists() else ""
     return text[text.index(HAND_WRITTEN):] if HAND_WRITTEN in text else ""
 
@@ -163,8 +228,9 @@ def main() -> int:
     p.add_argument("--runs-dir", default=str(ROOT / "runs" / "teams"), help="<runs-dir>/<shape>/seed<S> per run")
     p.add_argument("--out", default=str(ROOT / "bench" / "results"), help="folder of teams.json|md")
     p.add_argument("--merge", action="store_true",
-                   help="keep the shapes of an existing <out>/teams.json that --shapes does not name, and the "
-                   f"hand-written part of its teams.md (from '{HAND_WRITTEN}' on)")
+                   help="keep what an existing <out>/teams.json holds: the shapes --shapes does not name, the "
+                   "seeds of a named shape that --seeds does not (a seed run again replaces its earlier figures), "
+                   f"and the hand-written part of its teams.md (from '{HAND_WRITTEN}' on)")
     args = p.parse_args()
     for shape in args.shapes:
         try:
@@ -173,7 +239,7 @@ def main() -> int:
             p.error(str(e))
     result: dict[str, Any] = {"bench": "teams", "command": shlex.join([Path(sys.executable).name, *sys.argv]),
                               "shapes": {}}
-    hand_written = merge_earlier(result, Path(args.out), args.shapes) if args.merge else ""
+    hand_written = merge_earlier(result, Path(args.out)) if args.merge else ""
     for shape in args.shapes:
         command = headline_command(shape, args)
         print(f"[teams] {shape}: {shlex.join(command)}", file=sys.stderr, flush=True)
@@ -182,7 +248,14 @@ def main() -> int:
             print(f"[teams] {shape}: the headline runner exited with {code}; rerun to resume", file=sys.stderr)
             return code
         out = Path(args.runs_dir) / f"{shape}-out" / "headline.json"
-        result["shapes"][shape] = shape_figures(shape, json.loads(out.read_text()), command)
+        entries = seed_entries(json.loads(out.read_text()), command)
+        if shape in result["shapes"]:  # --merge: the earlier seeds this call did not run stay
+            try:
+                entries = merge_seeds(entries_of(shape, result["shapes"][shape]), entries)
+            except ValueError as e:
+                print(f"[teams] {e}", file=sys.stderr)
+                return 2
+        result["shapes"][shape] = shape_figures(shape, entries, args.steps)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "teams.json").write_text(json.dumps(result, indent=1) + "\n")

@@ -1,4 +1,5 @@
-"""bench/teams.py's gathering: --merge keeps the other shapes, the commands and teams.md's hand-written part."""
+"""bench/teams.py's gathering: --merge keeps the other shapes, a named shape's other seeds, the commands and
+teams.md's hand-written part."""
 
 from __future__ import annotations
 
@@ -6,7 +7,9 @@ import json
 import shutil
 from pathlib import Path
 
-from bench.teams import HAND_WRITTEN, markdown, merge_earlier
+import pytest
+
+from bench.teams import HAND_WRITTEN, entries_of, markdown, merge_earlier, merge_seeds, seed_entries, shape_figures
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -17,9 +20,9 @@ def test_merge_keeps_the_other_shapes_and_the_hand_written_conditions(tmp_path: 
     notes = f"{HAND_WRITTEN}, and what it shows\n\n- written by hand\n"
     (tmp_path / "teams.md").write_text(markdown(before) + "\n" + notes)
     result = {"bench": "teams", "command": "python bench/teams.py --shapes k1_m2 --merge", "shapes": {}}
-    hand_written = merge_earlier(result, tmp_path, ["k1_m2"])
+    hand_written = merge_earlier(result, tmp_path)
     assert hand_written == notes
-    assert set(result["shapes"]) == set(before["shapes"]) - {"k1_m2"}
+    assert result["shapes"] == before["shapes"]
     assert result["earlier_commands"] == [*before.get("earlier_commands", []), before["command"]]
     result["shapes"]["k1_m2"] = before["shapes"]["k1_m2"]  # as if gathered again
     text = markdown(result, hand_written)
@@ -28,5 +31,47 @@ def test_merge_keeps_the_other_shapes_and_the_hand_written_conditions(tmp_path: 
 
 def test_merge_with_no_earlier_file_keeps_nothing(tmp_path: Path) -> None:
     result = {"bench": "teams", "command": "c", "shapes": {}}
-    assert merge_earlier(result, tmp_path, ["k2_m2"]) == "" and result == {"bench": "teams", "command": "c",
+    assert merge_earlier(result, tmp_path) == "" and result == {"bench": "teams", "command": "c",
                                                                           "shapes": {}}
+
+
+ARCHIVE = ROOT / "bench" / "results" / "archive" / "teams"
+
+
+def test_a_shapes_earlier_seed_stays_beside_the_new_ones() -> None:
+    """k2_m2's seed 0 as the committed teams.json holds it (no per-seed entries yet) and seed 1 as its runner's
+    archived headline.json gives it: one shape of both seeds, each with its own commit, pooled over 200 episodes."""
+    earlier = json.loads((ROOT / "bench" / "results" / "teams.json").read_text())["shapes"]["k2_m2"]
+    headline = json.loads((ARCHIVE / "k2_m2_seed1.headline_out.json").read_text())
+    new = seed_entries(headline, ["python", "bench/headline.py", "--seeds", "1"])
+    merged = shape_figures("k2_m2", merge_seeds(entries_of("k2_m2", earlier), new), 100_000)
+    assert merged["seeds"] == [0, 1]
+    assert merged["final_success_rate_per_seed"] == [earlier["final_success_rate_per_seed"][0],
+                                                     headline["final_success_rate_per_seed"][0]]
+    assert merged["final_success_rate_zero_messages_per_seed"][1] == \
+        headline["final_success_rate_zero_messages_per_seed"][0]
+    pooled = merged["final_success_rate_pooled"]
+    assert pooled["episodes"] == 200
+    assert pooled["successes"] == earlier["final_success_rate_pooled"]["successes"] + \
+        headline["final_success_rate_pooled"]["successes"]
+    assert merged["commit"] is None and merged["commit_per_seed"] == [earlier["commit"], headline["commit"]]
+    assert merged["rss_mb_total_max"] == max(earlier["rss_mb_total_max"], headline["rss_mb_total_max"])
+    # seed 0 left no network report and seed 1 did: the median is seed 1's alone
+    assert merged["network_bytes_per_step"] == headline["network_bytes_per_step"]
+    assert [t["pass"] for t in merged["targets"]] == [False, False, False]  # 0.60 is 24 points above its zeroed
+    text = markdown({"bench": "teams", "command": "c", "shapes": {"k2_m2": merged}})
+    assert f"`{earlier['commit']}` |" in text and f"`{headline['commit']}` |" in text
+
+
+def test_a_seed_run_again_replaces_its_earlier_figures() -> None:
+    earlier = [{"seed": 0, "x": "old"}, {"seed": 2, "x": "old"}]
+    assert merge_seeds(earlier, [{"seed": 1, "x": "new"}, {"seed": 2, "x": "new"}]) == [
+        {"seed": 0, "x": "old"}, {"seed": 1, "x": "new"}, {"seed": 2, "x": "new"}]
+
+
+def test_an_older_shape_of_several_seeds_is_not_split() -> None:
+    """Its RSS and commands are the run's, not one seed's: merging into it would misattribute them."""
+    earlier = json.loads((ROOT / "bench" / "results" / "teams.json").read_text())["shapes"]["k1_m2"]
+    assert len(earlier["seeds"]) > 1
+    with pytest.raises(ValueError, match="gather all of them again"):
+        entries_of("k1_m2", earlier)
