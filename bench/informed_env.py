@@ -19,6 +19,12 @@ from gymnasium import spaces
 from simulator import parallel_env as urban_env
 
 
+def hover_actions(env: Any, seekers: list[str]) -> dict[str, np.ndarray]:
+    """Actions that hold ``seekers`` still: a seeker's zero action (no forward speed, no yaw rate) hovers in place.
+    Given over an actor's own, they keep a seeker put whatever it says."""
+    return {a: np.zeros(env.action_space(a).shape, np.float32) for a in seekers}
+
+
 class InformedSeekers:
     """A PettingZoo ParallelEnv wrapper: every seeker also observes the person's position."""
 
@@ -52,8 +58,7 @@ class InformedSeekers:
         return self._inform(obs), info
 
     def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
-        hover = {a: np.zeros(self.env.action_space(a).shape, np.float32) for a in self.hovering}
-        obs, *rest = self.env.step({**actions, **hover})
+        obs, *rest = self.env.step({**actions, **hover_actions(self.env, self.hovering)})
         return (self._inform(obs), *rest)
 
     def __getattr__(self, name: str) -> Any:

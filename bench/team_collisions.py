@@ -35,6 +35,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
+from bench.informed_env import hover_actions  # noqa: E402
 from deploy.build.policies import load_team  # noqa: E402
 from deploy.cli.evaluate import EvalConfig  # noqa: E402
 from deploy.report import evaluation  # noqa: E402
@@ -60,8 +61,7 @@ class HeldSeeker:
         return out
 
     def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
-        hover = {self.held: np.zeros(self.env.action_space(self.held).shape, np.float32)} if self.held else {}
-        return self.env.step({**actions, **hover})
+        return self.env.step({**actions, **hover_actions(self.env, [self.held] if self.held else [])})
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.env, name)
@@ -126,9 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not hasattr(env, "world"):
             parser.error(f"{args.run}: not a team of the urban task's seekers")
-        if args.hold and len(env.config.seeker_names) < 2:
-            parser.error(f"--hold: {args.run} has one seeker; holding it still leaves nobody flying")
         if args.hold:
+            if len(env.config.seeker_names) < 2:
+                parser.error(f"--hold: {args.run} has one seeker; holding it still leaves nobody flying")
             env = HeldSeeker(env, args.hold)
         episodes = [play(env, team, seed) for seed in evaluation.evaluation_seeds(args.seed, args.episodes)]
     finally:
