@@ -488,12 +488,18 @@ def rss_at_full_replay(rss_roles: dict[str, float], env_steps: int) -> dict[str,
             "rss_mb_total": round(sum(estimate.values()) + rss_roles.get("eval", 0.0), 1)}
 
 
-def aggregate(args: argparse.Namespace, per_seed: list[dict[str, Any]]) -> dict[str, Any]:
-    """The bench's figures from every seed's ``seed_figures``."""
+def max_per_role(per_seed: list[dict[str, Any]]) -> dict[str, float]:
+    """Each role's largest RSS over the seeds (each seed's ``rss_mb_max_per_role``)."""
     rss_roles: dict[str, float] = {}
     for s in per_seed:
         for role, mb in s["rss_mb_max_per_role"].items():
             rss_roles[role] = max(rss_roles.get(role, 0.0), mb)
+    return rss_roles
+
+
+def aggregate(args: argparse.Namespace, per_seed: list[dict[str, Any]]) -> dict[str, Any]:
+    """The bench's figures from every seed's ``seed_figures``."""
+    rss_roles = max_per_role(per_seed)
     rss_total = max((s["rss_mb_total_max"] for s in per_seed), default=0.0)
     bytes_per_step = [s["network_bytes_per_step"] for s in per_seed if s["network_bytes_per_step"] is not None]
     return {

@@ -32,8 +32,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.headline import curve_points  # noqa: E402
-from deploy.report.stats import wilson_interval  # noqa: E402
+from bench.headline import curve_points, max_per_role, pooled  # noqa: E402
 
 TARGET_SUCCESS = 0.90
 TARGET_STEPS = 100_000
@@ -110,13 +109,6 @@ def shape_figures(shape: str, entries: list[dict[str, Any]], steps: int) -> dict
     first = [e["first_env_steps_to_90pct"] for e in entries]
     bytes_per_step = [e["network_bytes_per_step"] for e in entries]
     known_bytes = [b for b in bytes_per_step if b is not None]
-    successes = sum(e["final_live"]["successes"] for e in entries)
-    episodes = sum(e["final_live"]["episodes"] for e in entries)
-    low, high = wilson_interval(successes, episodes)
-    rss_roles: dict[str, float] = {}
-    for e in entries:
-        for role, mb in e["rss_mb_max_per_role"].items():
-            rss_roles[role] = max(rss_roles.get(role, 0.0), mb)
     seekers, observers = parse_shape(shape)
     gaps = [round(a - b, 4) for a, b in zip(live, zero, strict=True)]
     commits = list(dict.fromkeys(e["commit"] for e in entries))
@@ -125,15 +117,13 @@ def shape_figures(shape: str, entries: list[dict[str, Any]], steps: int) -> dict
         "seekers": seekers, "observers": observers, "seeds": [e["seed"] for e in entries], "steps": steps,
         "final_success_rate_per_seed": live,
         "final_success_rate_ci95_per_seed": [e["final_live"]["ci95"] for e in entries],
-        "final_success_rate_pooled": {"ci95": [round(low, 4), round(high, 4)], "episodes": episodes,
-                                      "success_rate": successes / episodes if episodes else None,
-                                      "successes": successes},
+        "final_success_rate_pooled": pooled([e["final_live"] for e in entries]),
         "final_success_rate_zero_messages_per_seed": zero,
         "first_env_steps_to_90pct_per_seed": first,
         "network_bytes_per_step": statistics.median(known_bytes) if known_bytes else None,
         "network_bytes_per_step_per_seed": bytes_per_step,
         "rss_mb_total_max": max(e["rss_mb_total_max"] for e in entries),
-        "rss_mb_max_per_role": dict(sorted(rss_roles.items())),
+        "rss_mb_max_per_role": dict(sorted(max_per_role(entries).items())),
         "env_steps_per_s_per_seed": [e["env_steps_per_s"] for e in entries],
         "eval_curves": [e["eval_curve"] for e in entries],
         "commit": commits[0] if len(commits) == 1 else None, "commit_per_seed": [e["commit"] for e in entries],
@@ -175,12 +165,13 @@ def markdown(result: dict[str, Any], hand_written: str = "") -> str:
                   "its own runner command.", ""]
     for shape, f in result["shapes"].items():
         lines += [f"## `{shape}`: {f['seekers']} seeker(s), {f['observers']} observer(s)", ""]
-        if f.get("commit") and f.get("command"):  # one call gathered every seed (and every file before per_seed)
-            lines += [f"Commit `{f['commit']}`, {f['steps']:,} env steps per seed; the runner's command:", "",
+        commit = f"Commit `{f['commit']}`, " if f.get("commit") else ""  # else each seed's is in the table
+        if f.get("command"):  # one call gathered every seed (and every file before per_seed)
+            lines += [f"{commit}{f['steps']:,} env steps per seed; the runner's command:", "",
                       "```", f["command"], "```", ""]
-        else:  # seeds gathered by several calls (--merge): each seed's commit is in the table
-            lines += [f"{f['steps']:,} env steps per seed; the runner's commands (each seed's is the one that "
-                      "names it in `--seeds`):", "", "```", *f["commands"], "```", ""]
+        else:  # seeds gathered by several calls (--merge)
+            lines += [f"{commit}{f['steps']:,} env steps per seed; the runner's commands (each seed's is the one "
+                      "that names it in `--seeds`):", "", "```", *f["commands"], "```", ""]
         commits = f.get("commit_per_seed") if not f.get("commit") else None
         lines += [f"| seed | final success [Wilson 95%] | messages zeroed | first >= 90% at (in-run) | env steps/s "
                   f"|{' commit |' if commits else ''}", "|---|---|---|---|---|" + ("---|" if commits else "")]

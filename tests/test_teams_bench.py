@@ -95,3 +95,11 @@ def test_an_older_shape_of_several_seeds_is_not_split() -> None:
     assert len(older["seeds"]) > 1
     with pytest.raises(ValueError, match="gather all of them again"):
         entries_of("k2_m2", older)
+
+
+def test_seeds_of_one_commit_gathered_by_two_calls_still_name_it() -> None:
+    seeds = committed_seeds("k2_m2")[:2]
+    same = [{**e, "commit": "abc1234", "command": f"python bench/headline.py --seeds {e['seed']}"} for e in seeds]
+    text = markdown({"bench": "teams", "command": "c", "shapes": {"k2_m2": shape_figures("k2_m2", same, 100_000)}})
+    assert "Commit `abc1234`, 100,000 env steps per seed; the runner's commands" in text
+    assert all(f"python bench/headline.py --seeds {e['seed']}" in text for e in seeds)
