@@ -102,6 +102,15 @@ def merge_seeds(earlier: list[dict[str, Any]], new: list[dict[str, Any]]) -> lis
     return [gathered[seed] for seed in sorted(gathered)]
 
 
+def keep_earlier_seeds(shape: str, earlier: dict[str, Any] | None, new: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``new`` with the seeds of ``earlier`` (the shape's object in the earlier teams.json, ``--merge``; None:
+    none) that it does not hold. Where the new entries hold every earlier seed nothing of the earlier object is
+    kept, so an older object is not split (``entries_of``) for nothing."""
+    if earlier is None or set(earlier["seeds"]) <= {e["seed"] for e in new}:
+        return new
+    return merge_seeds(entries_of(shape, earlier), new)
+
+
 def shape_figures(shape: str, entries: list[dict[str, Any]], steps: int) -> dict[str, Any]:
     """The issue's figures of one shape from its seeds' entries, with the targets judged."""
     live = [e["final_live"]["success_rate"] for e in entries]
@@ -240,12 +249,11 @@ def main() -> int:
             return code
         out = Path(args.runs_dir) / f"{shape}-out" / "headline.json"
         entries = seed_entries(json.loads(out.read_text()), command)
-        if shape in result["shapes"]:  # --merge: the earlier seeds this call did not run stay
-            try:
-                entries = merge_seeds(entries_of(shape, result["shapes"][shape]), entries)
-            except ValueError as e:
-                print(f"[teams] {e}", file=sys.stderr)
-                return 2
+        try:
+            entries = keep_earlier_seeds(shape, result["shapes"].get(shape), entries)
+        except ValueError as e:
+            print(f"[teams] {e}", file=sys.stderr)
+            return 2
         result["shapes"][shape] = shape_figures(shape, entries, args.steps)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,16 @@ from pathlib import Path
 
 import pytest
 
-from bench.teams import HAND_WRITTEN, entries_of, markdown, merge_earlier, merge_seeds, seed_entries, shape_figures
+from bench.teams import (
+    HAND_WRITTEN,
+    entries_of,
+    keep_earlier_seeds,
+    markdown,
+    merge_earlier,
+    merge_seeds,
+    seed_entries,
+    shape_figures,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -103,3 +112,15 @@ def test_seeds_of_one_commit_gathered_by_two_calls_still_name_it() -> None:
     text = markdown({"bench": "teams", "command": "c", "shapes": {"k2_m2": shape_figures("k2_m2", same, 100_000)}})
     assert "Commit `abc1234`, 100,000 env steps per seed; the runner's commands" in text
     assert all(f"python bench/headline.py --seeds {e['seed']}" in text for e in seeds)
+
+
+def test_gathering_every_earlier_seed_again_keeps_nothing_of_the_older_object() -> None:
+    """An older object of several seeds cannot be split, and need not be when all its seeds come again."""
+    seeds = committed_seeds("k2_m2")
+    older = older_form(shape_figures("k2_m2", seeds, 100_000))
+    assert keep_earlier_seeds("k2_m2", older, seeds) == seeds
+    assert keep_earlier_seeds("k2_m2", None, seeds[1:]) == seeds[1:]
+    with pytest.raises(ValueError, match="gather all of them again"):
+        keep_earlier_seeds("k2_m2", older, seeds[1:])
+    newer = shape_figures("k2_m2", seeds, 100_000)
+    assert keep_earlier_seeds("k2_m2", newer, seeds[1:]) == seeds
